@@ -1,0 +1,19 @@
+# Towing-kite reproduction: robust NMPC -> network approximation -> verified backoff -> firmware in the loop.
+# `snakemake --cores 2` runs the paper-scale reproduction on config/config.yaml;
+# `snakemake --cores 2 --configfile config/smoke.yaml` the same DAG at tiny sizes.
+
+configfile: "config/config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/simulate.smk"
+include: "workflow/rules/learn.smk"
+include: "workflow/rules/verify.smk"
+include: "workflow/rules/firmware.smk"
+include: "workflow/rules/report.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        ALL_TARGETS,

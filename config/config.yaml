@@ -1,0 +1,105 @@
+# Paper-scale configuration: `snakemake --cores 2` reproduces the whole paper with it.
+# Every key is documented in config/README.md; the schema is workflow/schemas/config.schema.yaml.
+seed: 20190318              # root of every random draw (with the draw-set name and the run index)
+
+kite:                       # DESIGN §1 and Table I
+  area: 300.0               # A [m^2]
+  tether_length: 400.0      # L_T [m]
+  c_tilde: 0.028
+  beta: 0.0                 # [rad]
+  rho: 1.0                  # [kg/m^3]
+  h_min: 100.0              # [m]
+  u_max: 10.0
+
+sim:
+  t_e: 0.05                 # plant / EKF step [s]
+  plant_substeps: 10        # RK4 substeps per t_e of the true plant (error < 1e-8 rad, tested)
+
+ekf:                        # paper §V
+  Q: [0.001, 0.001, 0.05, 0.005, 1.0]
+  R: [0.01, 0.01]
+  P0: [0.01, 0.01, 0.01, 0.1, 0.2]
+  E0_init: 5.0
+  v0_init: 10.0
+
+nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
+  horizon: 80
+  t_c: 0.15                 # [s]
+  rk4_substeps: 2           # RK4 substeps per t_c in the prediction model
+  E0_scenarios: [4.0, 6.0]
+  v0_scenarios: [7.0, 13.0]
+  w_F: 1.0e-4               # per N of thrust
+  w_u: 0.5
+  w_s: 1000.0
+  solver: fatrop            # fatrop (fast, structure-exploiting) or ipopt (plain baseline)
+  max_iter: 200
+  tol: 1.0e-6
+
+draws:                      # DESIGN §1: the boxes random draws come from
+  E0: [4.0, 6.0]
+  v_m: [8.0, 12.0]
+  v_A: [0.0, 1.0]
+  v_f: [0.05, 0.15]
+  v_off: [0.0, 6.283185307179586]
+  theta0: [0.5, 0.7]
+  phi0: [-0.3, 0.3]
+  psi0: [-1.0, 1.0]
+
+campaigns:
+  train_eta0:                 {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta0, shards: 20, role: train}
+  test_rnmpc_eta0:            {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12}
+  nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta0_x3_tc150:           {controller: nn, model: nn_eta0_x3, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 30.0, draw_set: eta_sweep, shards: 20, role: sweep}
+  test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12}
+  train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 20, role: train}
+  nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta_tc100:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta_tc50:                {controller: nn, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: guarantee, shards: 10, role: guarantee}
+
+verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep window" and "backoff rounding"
+  sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
+  window_s: 30.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration
+  eta_grid_m: 0.5           # backoff η = smallest multiple strictly above η_sat [m] (4.7 -> 5.0)
+  eta_override: null        # null: use the computed η; a number [m] (e.g. 5.0, the paper's) pins it
+  curve: {eta_min: 0.0, eta_max: 10.0, step: 0.05}   # η grid on which p_sat is evaluated [m]
+  random_state: 0           # seeds the SVM's Platt-scaling CV and the GP optimizer restarts
+  guarantee_campaigns: [guarantee_nn_eta, test_rnmpc_eta]   # γ_h over the whole run, Clopper-Pearson
+  confidence: 0.95          # 1 - δ of the lower bound on P(γ_h = +1)
+  runs_needed:              # (ε, δ) pairs: runs needed, none failing, for P(γ_h=+1) >= 1-ε at 1-δ
+    - {epsilon: 0.01, delta: 0.05}
+    - {epsilon: 0.005, delta: 0.05}
+    - {epsilon: 0.001, delta: 0.05}
+    - {epsilon: 0.01, delta: 0.01}
+
+train:                      # issue 3, paper §III eq. (7), §VI-B: the network approximation (towkite.nn)
+  layers: 6                 # L hidden layers (int >= 1)
+  width: 10                 # M tanh neurons per hidden layer (int >= 1)
+  features: x3u             # default input: x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev; models override
+  lr: 1.0e-3                # Adam learning rate (> 0)
+  batch_size: 128           # mini-batch size (int >= 1)
+  max_epochs: 2000          # upper bound on the epochs (int >= 1)
+  patience: 100             # epochs without a new best validation loss before stopping (int >= 1)
+  val_fraction: 0.2         # fraction of the runs held out for validation (0 < f < 1), split by run
+  seed: 1                   # split, initial weights, batch order (int)
+
+models:                     # results/models/<name>/ ← train on the campaign; other keys override train:
+  nn_eta0:    {campaign: train_eta0, features: x3u}
+  nn_eta0_x3: {campaign: train_eta0, features: x3}
+  nn_eta:     {campaign: train_eta, features: x3u}
+
+firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
+  models: [nn_eta0]         # networks to build: results/models/<name>/weights.json
+  primary_model: nn_eta0    # copied to results/firmware/size.json and timing.json
+  icount_shift: 6           # QEMU -icount shift: 2^6 ns per instruction (1.6 SysTick ticks each)
+  stack_reserve: 4096       # [bytes] stack set aside by the linker (checked against 96 kB RAM)
+  timeout_s: 5.0            # host reply timeout per request [s]
+  check_steps: 40           # steps of the post-build run measuring the stack high-water mark
+  timing_steps: 200         # steps of the timing run (controller every step: t_c = t_e)
+  cpi_assumed: 1.25         # cycles per instruction for the ms figures
+  clock_mhz: 89.0           # the paper's Cortex-M3 clock

@@ -1,0 +1,77 @@
+# The same DAG as config.yaml at tiny sizes: seconds per job. Used by the tests and CI.
+seed: 7
+
+kite: {area: 300.0, tether_length: 400.0, c_tilde: 0.028, beta: 0.0, rho: 1.0, h_min: 100.0, u_max: 10.0}
+sim: {t_e: 0.05, plant_substeps: 10}
+ekf:
+  Q: [0.001, 0.001, 0.05, 0.005, 1.0]
+  R: [0.01, 0.01]
+  P0: [0.01, 0.01, 0.01, 0.1, 0.2]
+  E0_init: 5.0
+  v0_init: 10.0
+nmpc:
+  horizon: 20
+  t_c: 0.15
+  rk4_substeps: 2
+  E0_scenarios: [4.0, 6.0]
+  v0_scenarios: [7.0, 13.0]
+  w_F: 1.0e-4
+  w_u: 0.5
+  w_s: 1000.0
+  solver: fatrop
+  max_iter: 200
+  tol: 1.0e-6
+draws:
+  E0: [4.0, 6.0]
+  v_m: [8.0, 12.0]
+  v_A: [0.0, 1.0]
+  v_f: [0.05, 0.15]
+  v_off: [0.0, 6.283185307179586]
+  theta0: [0.5, 0.7]
+  phi0: [-0.3, 0.3]
+  psi0: [-1.0, 1.0]
+campaigns:
+  train_eta0:                 {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta0, shards: 2, role: train}
+  test_rnmpc_eta0:            {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2}
+  nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta0_x3_tc150:           {controller: nn, model: nn_eta0_x3, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 4, duration: 2.0, draw_set: eta_sweep, shards: 2, role: sweep}
+  test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2}
+  train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta, shards: 2, role: train}
+  nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta_tc100:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta_tc50:                {controller: nn, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: guarantee, shards: 2, role: guarantee}
+
+verification:
+  sweep_campaign: eta_sweep
+  window_s: 2.0             # must not exceed the smoke sweep's duration
+  eta_grid_m: 0.5
+  eta_override: null
+  curve: {eta_min: 0.0, eta_max: 10.0, step: 0.05}
+  random_state: 0
+  guarantee_campaigns: [guarantee_nn_eta, test_rnmpc_eta]
+  confidence: 0.95
+  runs_needed:
+    - {epsilon: 0.01, delta: 0.05}
+
+train: {layers: 6, width: 10, features: x3u, lr: 1.0e-3, batch_size: 32, max_epochs: 5, patience: 3, val_fraction: 0.34, seed: 1}
+models:
+  nn_eta0:    {campaign: train_eta0, features: x3u}
+  nn_eta0_x3: {campaign: train_eta0, features: x3}
+  nn_eta:     {campaign: train_eta, features: x3u}
+
+firmware:
+  models: [nn_eta0]
+  primary_model: nn_eta0
+  icount_shift: 6
+  stack_reserve: 4096
+  timeout_s: 5.0
+  check_steps: 10
+  timing_steps: 20
+  cpi_assumed: 1.25
+  clock_mhz: 89.0

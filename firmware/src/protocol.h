@@ -1,0 +1,83 @@
+/* Framing of the host link: SYNC0 SYNC1 type len payload[len] crc16_lo crc16_hi.
+ * The CRC-16/CCITT-FALSE covers type, len and payload. Integers and floats are little endian.
+ * towkite.hil mirrors every constant here. */
+#ifndef PROTOCOL_H
+#define PROTOCOL_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#define PROTO_SYNC0 0xA5u
+#define PROTO_SYNC1 0x5Au
+#define PROTO_MAX_PAYLOAD 64u
+#define PROTO_OVERHEAD 6u
+
+/* host -> target */
+#define MSG_STEP 0x01u     /* u32 k, u8 flags (bit0: control now), f32 y_theta, f32 y_phi */
+#define MSG_RESET 0x02u    /* f32 x0[5] */
+#define MSG_SHUTDOWN 0x03u /* empty: the target ends QEMU through semihosting */
+#define MSG_STATS 0x04u    /* empty */
+#define MSG_CALIB 0x05u    /* u32 n: run a 2n-instruction loop and report its ticks */
+/* target -> host */
+#define MSG_STEP_REPLY 0x81u
+#define MSG_RESET_ACK 0x82u
+#define MSG_STATS_REPLY 0x84u
+#define MSG_CALIB_REPLY 0x85u
+#define MSG_NACK 0xEEu
+
+#define LEN_STEP 13u
+#define LEN_RESET 20u
+#define LEN_CALIB 4u
+/* u32 k, u8 status, f32 u, f32 u_prev, f32 x_hat[5], u32 ticks_ekf, u32 ticks_nn, u32 ticks_frame,
+ * u16 err_crc, u16 err_header, u16 err_seq, u16 err_value */
+#define LEN_STEP_REPLY 53u
+/* u16 err_crc, err_header, err_seq, err_value, u32 sync_skipped, u32 stack_high_water, u32 stack_reserve,
+ * u32 uart_overruns, u8 nn_fixed */
+#define LEN_STATS_REPLY 25u
+#define LEN_CALIB_REPLY 8u
+/* u8 reason, u8 type, u16 err_crc, err_header, err_seq, err_value */
+#define LEN_NACK 10u
+
+#define NACK_BAD_CRC 1u
+#define NACK_BAD_HEADER 2u /* unknown type or wrong length for the type */
+#define NACK_SEQUENCE 3u   /* step index neither the next one nor a repeat of the last one */
+#define NACK_NOT_READY 4u  /* STEP before RESET */
+#define NACK_BAD_VALUE 5u  /* non-finite measurement or state */
+
+#define STEP_FLAG_CONTROL 0x01u
+#define STEP_STATUS_OK 0u
+#define STEP_STATUS_REPEAT 1u /* reply of an already processed step, resent unchanged */
+
+typedef enum {
+    PROTO_NONE = 0,   /* byte consumed, no complete frame yet */
+    PROTO_FRAME,      /* a frame with a valid CRC is in rx->type / rx->payload */
+    PROTO_BAD_CRC,    /* a complete frame failed its CRC: drop it */
+    PROTO_BAD_HEADER, /* unknown type or length: drop it */
+} proto_event;
+
+typedef struct {
+    uint8_t state;
+    uint8_t type;
+    uint8_t len;
+    uint8_t n;
+    uint8_t crc_lo;
+    uint8_t payload[PROTO_MAX_PAYLOAD];
+    uint32_t sync_skipped; /* bytes dropped while hunting for the sync pair */
+} proto_rx;
+
+void proto_rx_init(proto_rx *rx);
+/* Feeds one received byte; the CRC is checked when the frame's last byte arrives. */
+proto_event proto_feed(proto_rx *rx, uint8_t byte);
+/* Writes a complete frame into out (at least len + PROTO_OVERHEAD bytes); returns its size. */
+size_t proto_encode(uint8_t type, const uint8_t *payload, uint8_t len, uint8_t *out);
+/* Expected payload length of a host -> target type, or -1 for an unknown type. */
+int proto_request_length(uint8_t type);
+
+/* Little-endian packing helpers. */
+void put_u16(uint8_t *p, uint16_t v);
+void put_u32(uint8_t *p, uint32_t v);
+void put_f32(uint8_t *p, float v);
+uint32_t get_u32(const uint8_t *p);
+float get_f32(const uint8_t *p);
+
+#endif

@@ -1,0 +1,30 @@
+/* SysTick as a free-running 24-bit down-counter of processor clock ticks. */
+#ifndef SYSTICK_H
+#define SYSTICK_H
+
+#include <stdint.h>
+
+void systick_init(void);
+
+#ifdef HOST_BUILD
+static inline uint32_t systick_now(void)
+{
+    return 0u; /* host builds (tests) have no SysTick */
+}
+#else
+static inline uint32_t systick_now(void)
+{
+    return *(volatile uint32_t *)0xE000E018u;
+}
+#endif
+
+/* Ticks from `start` to `end` (both from systick_now), valid below 2^24 ticks. */
+static inline uint32_t systick_elapsed(uint32_t start, uint32_t end)
+{
+    return (start - end) & 0x00FFFFFFu;
+}
+
+/* Runs exactly 2 * n + a few instructions (subs/bne loop), for calibrating ticks per instruction. */
+void systick_calibration_loop(uint32_t n);
+
+#endif

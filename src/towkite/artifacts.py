@@ -1,0 +1,51 @@
+"""Atomic artifact writing and checked reading: nothing half-written, a corrupt file named."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+
+def _temp_beside(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike) -> None:
+    """Write ``frame`` to ``path`` via a temporary file in the same folder and an atomic rename."""
+    path = Path(path)
+    tmp = _temp_beside(path)
+    try:
+        frame.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(data: Any, path: str | os.PathLike) -> None:
+    """Write ``data`` as indented JSON to ``path`` atomically."""
+    path = Path(path)
+    tmp = _temp_beside(path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_parquet_checked(path: str | os.PathLike, rule: str = "merge") -> pd.DataFrame:
+    """Read a Parquet artifact; a missing or corrupt file raises an error naming it and its rule."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist; it is made by rule '{rule}' (snakemake {path})")
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:  # pyarrow raises several types for damaged files
+        raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}'") from exc

@@ -1,0 +1,188 @@
+"""Campaigns: a named set of closed-loop runs (controller, η, t_c, noise, runs, duration, draw set).
+
+A shard of a campaign is a contiguous block of its runs; the runs themselves depend only on the draw set
+and the run index (``towkite.draws``), never on the sharding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.draws import DrawBoxes, draw_run
+from towkite.ekf import KiteEKF
+from towkite.model import KiteModel, KiteParameters
+
+CONTROLLERS = ("rnmpc", "nn", "nnq")
+SOURCES = ("host", "hil")
+ROLES = ("train", "test", "sweep", "guarantee")
+BACKOFF = "backoff"
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """One campaign of the config (section ``campaigns.<name>``).
+
+    Attributes
+    ----------
+    name : str
+        Campaign name.
+    controller : str
+        ``rnmpc`` (multi-stage NMPC) or ``nn`` (trained network, host).
+    eta : float or str or dict
+        Backoff η [m]: a number, ``"backoff"`` (read from ``results/verification/psat.json`` inside the job),
+        or ``{"uniform": [lo, hi]}`` drawn per run.
+    t_c : float
+        Controller sampling time [s].
+    noise_std : float
+        Measurement noise standard deviation [rad].
+    runs : int
+        Number of runs.
+    duration : float
+        Run length [s].
+    draw_set : str
+        Name of the draw set.
+    shards : int
+        Number of shards (Snakemake jobs).
+    model : str or None
+        Network name for ``nn``/``nnq`` campaigns (``results/models/<model>/weights.json``).
+    role : str
+        ``train``, ``test`` (a Table II column), ``sweep`` or ``guarantee``.
+    source : str
+        ``host`` (EKF and controller in Python) or ``hil`` (firmware under QEMU).
+    """
+
+    name: str
+    controller: str
+    eta: Any
+    t_c: float
+    noise_std: float
+    runs: int
+    duration: float
+    draw_set: str
+    shards: int
+    model: str | None = None
+    role: str = "test"
+    source: str = "host"
+
+    @classmethod
+    def from_config(cls, name: str, cfg: dict) -> "CampaignSpec":
+        spec = cls(name=name, **cfg)
+        spec.check()
+        return spec
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming the key of an inconsistent setting."""
+        key = f"campaigns.{self.name}"
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"{key}.controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.controller in ("nn", "nnq") and not self.model:
+            raise ValueError(f"{key}.model is required for a network campaign (a key of `models`)")
+        if self.source not in SOURCES:
+            raise ValueError(f"{key}.source must be one of {SOURCES}, got {self.source!r}")
+        if self.role not in ROLES:
+            raise ValueError(f"{key}.role must be one of {ROLES}, got {self.role!r}")
+        if self.controller == "nnq" and self.source != "hil":
+            raise ValueError(f"{key}: the fixed-point network (nnq) runs only on the firmware; set source: hil")
+        if self.controller == "rnmpc" and self.source != "host":
+            raise ValueError(f"{key}: the NMPC runs on the host only; set source: host")
+        if not 1 <= self.shards <= self.runs:
+            raise ValueError(f"{key}.shards must be in [1, runs={self.runs}], got {self.shards}")
+        if isinstance(self.eta, dict):
+            lo, hi = self.eta.get("uniform", (None, None))
+            if lo is None or not 0 <= lo <= hi:
+                raise ValueError(f"{key}.eta as a draw must be {{uniform: [lo, hi]}} with 0 <= lo <= hi, got {self.eta}")
+        elif isinstance(self.eta, str):
+            if self.eta != BACKOFF:
+                raise ValueError(f"{key}.eta must be a number >= 0, 'backoff' or {{uniform: [lo, hi]}}, got {self.eta!r}")
+        elif not (np.isfinite(self.eta) and self.eta >= 0):
+            raise ValueError(f"{key}.eta must be >= 0 m, got {self.eta!r}")
+
+    def shard_runs(self, shard: int) -> range:
+        """Run indices of ``shard`` (contiguous blocks of near-equal size)."""
+        if not 0 <= shard < self.shards:
+            raise ValueError(f"shard {shard} out of range for campaign {self.name} with {self.shards} shards")
+        return range(shard * self.runs // self.shards, (shard + 1) * self.runs // self.shards)
+
+    def run_eta(self, eta_unit: float, backoff: float | None) -> float:
+        """η of a run [m] from the run's U[0, 1) draw or the verified backoff."""
+        if isinstance(self.eta, dict):
+            lo, hi = self.eta["uniform"]
+            return float(lo + (hi - lo) * eta_unit)
+        if self.eta == BACKOFF:
+            if backoff is None:
+                raise ValueError(f"campaign {self.name} uses the verified backoff but no psat.json was given")
+            return float(backoff)
+        return float(self.eta)
+
+
+def kite_model(config: dict) -> KiteModel:
+    """The kite model of the config section ``kite``."""
+    return KiteModel(KiteParameters(**config["kite"]))
+
+
+def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights: str | Path | None):
+    if spec.controller == "rnmpc":
+        from towkite.nmpc import MultiStageNMPC, NMPCSettings
+
+        settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
+        return MultiStageNMPC(model, settings)
+    from towkite.nn_controller import NetworkController
+
+    if weights is None:
+        raise ValueError(f"campaign {spec.name} needs the weights.json of model {spec.model}")
+    return NetworkController(weights)
+
+
+def simulate_shard(
+    config: dict,
+    campaign: str,
+    shard: int,
+    weights: str | Path | None = None,
+    backoff: float | None = None,
+) -> pd.DataFrame:
+    """Simulate the runs of one shard of ``campaign`` and return their rows (DESIGN §3).
+
+    Parameters
+    ----------
+    config : dict
+        The validated configuration.
+    campaign : str
+        Campaign name (a key of ``config["campaigns"]``).
+    shard : int
+        Shard index.
+    weights : path, optional
+        ``weights.json`` of the network for ``nn`` campaigns.
+    backoff : float, optional
+        Verified backoff η [m] for campaigns with ``eta: backoff``.
+    """
+    if campaign not in config["campaigns"]:
+        raise ValueError(f"unknown campaign {campaign!r}; the config defines {sorted(config['campaigns'])}")
+    spec = CampaignSpec.from_config(campaign, config["campaigns"][campaign])
+    model = kite_model(config)
+    boxes = DrawBoxes.from_config(config["draws"])
+    timing = LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c)
+    ekf_cfg = config["ekf"]
+    controller = _make_controller(spec, config, model, weights)
+    frames = []
+    for run in spec.shard_runs(shard):
+        draw = draw_run(config["seed"], spec.draw_set, run, boxes)
+        eta = spec.run_eta(draw.eta_unit, backoff)
+        if hasattr(controller, "reset"):
+            controller.reset()
+            controller.eta = eta
+        ekf = KiteEKF(
+            model, timing.t_e, ekf_cfg["Q"], ekf_cfg["R"], ekf_cfg["P0"],
+            initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"]),
+        )
+        label = spec.controller if spec.controller == "rnmpc" else f"nn:{spec.model}"
+        frames.append(simulate_run(
+            model, draw, HostFeedback(ekf, controller), timing, spec.noise_std, config["sim"]["plant_substeps"],
+            {"campaign": campaign, "eta": eta, "controller": label},
+        ))
+    return pd.concat(frames, ignore_index=True)

@@ -1,0 +1,158 @@
+"""Closed loop of one run: plant and output feedback every t_e, controller every t_c (zero-order hold).
+
+Rows follow the data contract of DESIGN §3, one per plant step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from towkite.control import Controller, FeedbackOutput
+from towkite.draws import RunDraw
+from towkite.ekf import KiteEKF
+from towkite.model import KiteModel
+from towkite.plant import KitePlant, measure
+
+#: Column order of a trajectory table (DESIGN §3).
+COLUMNS = [
+    "campaign", "run", "t", "theta", "phi", "psi", "theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat",
+    "y_theta", "y_phi", "u", "u_prev", "ctrl", "E0", "v0", "v_m", "v_A", "v_f", "v_off", "eta", "t_c",
+    "noise_std", "controller", "seed", "thrust_kN", "height_m", "solve_s", "status",
+]
+
+
+@dataclass(frozen=True)
+class LoopTiming:
+    """Time grid of a run: integer step counters only (DESIGN §1, time grid).
+
+    Attributes
+    ----------
+    t_e : float
+        Plant / estimator step [s].
+    n_steps : int
+        Steps per run; the run covers t ∈ [0, n_steps t_e).
+    control_every : int
+        Controller period in plant steps (t_c = control_every · t_e).
+    """
+
+    t_e: float
+    n_steps: int
+    control_every: int
+
+    @classmethod
+    def from_seconds(cls, t_e: float, duration: float, t_c: float) -> "LoopTiming":
+        """Grid from seconds; ``duration`` and ``t_c`` must be integer multiples of ``t_e``."""
+        if t_e <= 0:
+            raise ValueError(f"sim.t_e must be positive, got {t_e!r}")
+        steps, every = duration / t_e, t_c / t_e
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"campaign duration {duration!r} s must be a positive multiple of t_e = {t_e} s")
+        if abs(every - round(every)) > 1e-9 or round(every) < 1:
+            raise ValueError(f"t_c = {t_c!r} s must be a positive multiple of t_e = {t_e} s")
+        return cls(t_e=t_e, n_steps=int(round(steps)), control_every=int(round(every)))
+
+    @property
+    def t_c(self) -> float:
+        return self.control_every * self.t_e
+
+
+class HostFeedback:
+    """EKF plus a controller on the host (implements :class:`towkite.control.OutputFeedback`).
+
+    At step k > 0 the EKF predicts with the input applied on the previous step, then updates with y_k.
+    When the controller is due it runs on the updated estimate with u_prev = the input applied last;
+    the first call sees u_prev = 0.
+    """
+
+    def __init__(self, ekf: KiteEKF, controller: Controller) -> None:
+        self.ekf = ekf
+        self.controller = controller
+        self._u_applied = 0.0
+        self._u_prev_at_call = 0.0
+
+    def step(self, y: np.ndarray, k: int, control_now: bool) -> FeedbackOutput:
+        if k > 0:
+            self.ekf.predict(self._u_applied)
+        self.ekf.update(y)
+        status, solve_s = "", 0.0
+        if control_now:
+            self._u_prev_at_call = self._u_applied
+            outcome = self.controller.control(self.ekf.x.copy(), self._u_prev_at_call)
+            self._u_applied, status, solve_s = outcome.u, outcome.status, outcome.solve_s
+        return FeedbackOutput(self._u_applied, self.ekf.x.copy(), self._u_prev_at_call, status, solve_s)
+
+
+def initial_estimate(draw: RunDraw, P0: np.ndarray, E0_init: float, v0_init: float) -> np.ndarray:
+    """EKF start: true angles plus N(0, P0[:3]) noise, E0 and v0 at their nominal values (DESIGN §1)."""
+    return np.r_[draw.x0 + np.sqrt(np.asarray(P0, dtype=float)[:3]) * draw.ekf_x0_noise, E0_init, v0_init]
+
+
+def simulate_run(
+    model: KiteModel,
+    draw: RunDraw,
+    feedback,
+    timing: LoopTiming,
+    noise_std: float,
+    plant_substeps: int,
+    meta: dict,
+) -> pd.DataFrame:
+    """Simulate one closed-loop run and return its rows (DESIGN §3).
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model (the plant uses it with the true E0 and wind of ``draw``).
+    draw : RunDraw
+        The run's random draws.
+    feedback : OutputFeedback
+        Estimator and controller (host or hardware in the loop).
+    timing : LoopTiming
+        Time grid.
+    noise_std : float
+        Standard deviation of the angle measurement noise [rad].
+    plant_substeps : int
+        RK4 substeps per plant step.
+    meta : dict
+        Constant columns: ``campaign``, ``eta`` [m], ``controller``.
+    """
+    if not noise_std >= 0:
+        raise ValueError(f"noise_std must be >= 0 rad, got {noise_std!r}")
+    plant = KitePlant(model, timing.t_e, plant_substeps, draw.E0, draw.wind)
+    noise = noise_std * draw.measurement_noise(timing.n_steps)
+    n = timing.n_steps
+    state = np.empty((n, 3))
+    est = np.empty((n, 5))
+    ys = np.empty((n, 2))
+    u = np.empty(n)
+    u_prev = np.empty(n)
+    ctrl = np.zeros(n, dtype=bool)
+    thrust = np.empty(n)
+    height = np.empty(n)
+    solve_s = np.zeros(n)
+    status = [""] * n
+    x = draw.x0.copy()
+    for k in range(n):
+        y = measure(x, noise[k])
+        control_now = k % timing.control_every == 0
+        out = feedback.step(y, k, control_now)
+        state[k], est[k], ys[k] = x, out.x_hat, y
+        u[k], u_prev[k], ctrl[k] = out.u, out.u_prev, control_now
+        solve_s[k], status[k] = out.solve_s, out.status
+        t_f, h = plant.thrust_and_height(x, out.u, k)
+        thrust[k], height[k] = t_f / 1e3, h
+        x = plant.step(x, out.u, k)
+    t = np.arange(n) * timing.t_e
+    frame = pd.DataFrame({
+        "campaign": meta["campaign"], "run": draw.run, "t": t,
+        "theta": state[:, 0], "phi": state[:, 1], "psi": state[:, 2],
+        "theta_hat": est[:, 0], "phi_hat": est[:, 1], "psi_hat": est[:, 2], "E0_hat": est[:, 3], "v0_hat": est[:, 4],
+        "y_theta": ys[:, 0], "y_phi": ys[:, 1], "u": u, "u_prev": u_prev, "ctrl": ctrl,
+        "E0": draw.E0, "v0": draw.wind.speed(t), "v_m": draw.wind.v_m, "v_A": draw.wind.v_A, "v_f": draw.wind.v_f,
+        "v_off": draw.wind.v_off, "eta": float(meta["eta"]), "t_c": timing.t_c, "noise_std": float(noise_std),
+        "controller": meta["controller"], "seed": np.int64(draw.seed), "thrust_kN": thrust, "height_m": height,
+        "solve_s": solve_s, "status": status,
+    })
+    return frame[COLUMNS]

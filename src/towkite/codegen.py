@@ -1,0 +1,482 @@
+"""C code generation for the firmware: the EKF from the one CasADi model, the network from ``weights.json``.
+
+Everything the chip runs that depends on the model or on trained numbers is generated here into a
+directory of its own (``results/firmware/<model>/``), never into ``firmware/``:
+
+``ekf_model.c`` / ``ekf_model.h``
+    CasADi-generated single-precision code of ``ekf_fF`` (transition and exact Jacobian, for tests),
+    ``ekf_pred`` (x, P, u) -> (x⁺, F P Fᵀ + Q) and ``ekf_upd`` (x, P, y) -> Joseph-form correction.
+    P is stored as its packed lower triangle (15 floats), so it is symmetric by construction.
+``ekf_params.h``
+    Sizes of the generated functions' work arrays, P0 and t_e.
+``nn_config.h``
+    Sizes, feature layout and u_max of the network (macros).
+``nn_weights.h``
+    The float network: ``const float`` weights with the input scaling folded into the first layer and
+    the output scaling into the last one, u_max and the feature layout.
+``nn_weights_q.h``
+    The fixed-point network: Q15 int16 weights with per-layer binary exponents, a Q15 tanh table.
+
+The generated C uses ``float`` and the ``*f`` maths functions only; :func:`check_single_precision`
+rejects any double-precision maths call left in generated code.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any, Sequence
+
+import casadi as ca
+import numpy as np
+
+from towkite.ekf import H_MEASURE, N_AUG, ekf_transition_jacobian
+from towkite.model import KiteModel
+
+WEIGHTS_FORMAT = "towkite-mlp-1"
+FEATURE_NAMES = ("theta_hat", "phi_hat", "psi_hat", "u_prev")
+#: Packed lower triangle, column by column: index of P[i, j] (i >= j).
+TRI_INDEX = [(i, j) for j in range(N_AUG) for i in range(j, N_AUG)]
+N_TRI = len(TRI_INDEX)
+
+#: Input of the fixed-point network: Q20 in int32 (|z| < 2048).
+Q_IN_FRAC = 20
+#: Pre-activations enter the tanh table in Q16.
+Q_PRE_FRAC = 16
+#: Tanh table: entries per unit of the argument and the table's range [0, TANH_Q_RANGE).
+TANH_Q_PER_UNIT = 64
+TANH_Q_RANGE = 8
+
+_DOUBLE_MATH = ("sin", "cos", "tan", "sqrt", "fabs", "exp", "log", "pow", "atan2", "atan", "asin",
+                "acos", "sinh", "cosh", "tanh", "floor", "ceil", "fmin", "fmax", "copysign", "erf")
+
+
+# ----------------------------------------------------------------------------------------------- EKF
+
+def pack_tri(P: np.ndarray) -> np.ndarray:
+    """Pack the lower triangle of a symmetric 5 × 5 matrix column by column, shape (15,)."""
+    P = np.asarray(P, dtype=float)
+    if P.shape != (N_AUG, N_AUG):
+        raise ValueError(f"pack_tri needs a {N_AUG}x{N_AUG} matrix, got shape {P.shape}")
+    return np.array([P[i, j] for i, j in TRI_INDEX])
+
+
+def unpack_tri(p: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_tri`: the symmetric 5 × 5 matrix of a packed lower triangle."""
+    p = np.asarray(p, dtype=float).ravel()
+    if p.shape != (N_TRI,):
+        raise ValueError(f"unpack_tri needs {N_TRI} entries, got {p.shape}")
+    P = np.zeros((N_AUG, N_AUG))
+    for v, (i, j) in zip(p, TRI_INDEX):
+        P[i, j] = P[j, i] = v
+    return P
+
+
+def _sym_from_tri(p: ca.SX) -> ca.SX:
+    P = ca.SX.zeros(N_AUG, N_AUG)
+    for n, (i, j) in enumerate(TRI_INDEX):
+        P[i, j] = p[n]
+        P[j, i] = p[n]
+    return P
+
+
+def _tri_of(P: ca.SX) -> ca.SX:
+    return ca.vertcat(*[P[i, j] for i, j in TRI_INDEX])
+
+
+def ekf_functions(model: KiteModel, t_e: float, Q: Sequence[float], R: Sequence[float]) -> list[ca.Function]:
+    """The EKF of :class:`towkite.ekf.KiteEKF` as straight-line CasADi functions for code generation.
+
+    Parameters
+    ----------
+    model : KiteModel
+        The one kite model.
+    t_e : float
+        Filter step [s].
+    Q : sequence of float, length 5
+        Diagonal of the per-step process-noise covariance.
+    R : sequence of float, length 2
+        Diagonal of the measurement-noise covariance [rad²].
+
+    Returns
+    -------
+    list of casadi.Function
+        ``ekf_fF(xa[5], u) -> (xa_next[5], F[25], column-major dense)``,
+        ``ekf_pred(x[5], p[15], u) -> (x[5], p[15])`` with P⁺ = F P Fᵀ + Q, and
+        ``ekf_upd(x[5], p[15], y[2]) -> (x[5], p[15])`` with the Joseph form
+        P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ. ``p`` is the packed lower triangle (:data:`TRI_INDEX`).
+    """
+    Q = np.asarray(Q, dtype=float)
+    R = np.asarray(R, dtype=float)
+    if Q.shape != (N_AUG,) or R.shape != (2,) or np.any(Q <= 0) or np.any(R <= 0):
+        raise ValueError(f"EKF Q needs 5 and R 2 positive entries, got Q={Q.tolist()}, R={R.tolist()}")
+    fF = ekf_transition_jacobian(model, t_e)
+    xa = ca.SX.sym("xa", N_AUG)
+    u = ca.SX.sym("u")
+    xn, F = fF(xa, u)
+    f_fF = ca.Function("ekf_fF", [xa, u], [ca.cse(ca.densify(xn)), ca.cse(ca.densify(ca.vec(F)))],
+                       ["xa", "u"], ["xa_next", "F"])
+
+    p = ca.SX.sym("p", N_TRI)
+    P = _sym_from_tri(p)
+    Pn = ca.mtimes([F, P, F.T]) + ca.diag(ca.DM(Q))
+    pred_out = ca.cse(ca.vertcat(xn, _tri_of(Pn)))
+    f_pred = ca.Function("ekf_pred", [xa, p, u], [pred_out[:N_AUG], pred_out[N_AUG:]],
+                         ["x", "p", "u"], ["x_next", "p_next"])
+
+    y = ca.SX.sym("y", 2)
+    H = ca.DM(H_MEASURE)
+    S = ca.mtimes([H, P, H.T]) + ca.diag(ca.DM(R))
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    S_inv = ca.vertcat(ca.horzcat(S[1, 1], -S[0, 1]), ca.horzcat(-S[1, 0], S[0, 0])) / det
+    K = ca.mtimes([P, H.T, S_inv])
+    x_up = xa + ca.mtimes(K, y - ca.mtimes(H, xa))
+    A = ca.DM.eye(N_AUG) - ca.mtimes(K, H)
+    P_up = ca.mtimes([A, P, A.T]) + ca.mtimes([K, ca.diag(ca.DM(R)), K.T])
+    up_out = ca.cse(ca.vertcat(x_up, _tri_of(P_up)))
+    f_up = ca.Function("ekf_upd", [xa, p, y], [up_out[:N_AUG], up_out[N_AUG:]],
+                       ["x", "p", "y"], ["x_next", "p_next"])
+    return [f_fF, f_pred, f_up]
+
+
+def to_single_precision(code: str) -> str:
+    """Rewrite double-precision maths calls of CasADi-generated C into their ``float`` versions."""
+    pattern = re.compile(r"(?<![\w.])(" + "|".join(_DOUBLE_MATH) + r")\s*\(")
+    return pattern.sub(lambda m: m.group(1) + "f(", code)
+
+
+def check_single_precision(code: str, name: str = "generated code") -> None:
+    """Raise ``ValueError`` if ``code`` calls a double-precision maths function or declares a double."""
+    pattern = re.compile(r"(?<![\w.])(" + "|".join(_DOUBLE_MATH) + r")\s*\(")
+    hits = sorted(set(pattern.findall(code)))
+    if hits:
+        raise ValueError(f"{name} still calls double-precision maths: {hits}")
+    if re.search(r"\bdouble\b", code):
+        raise ValueError(f"{name} declares a double")
+
+
+def generate_ekf(out_dir: Path | str, model: KiteModel, t_e: float, Q: Sequence[float],
+                 R: Sequence[float], P0: Sequence[float]) -> list[Path]:
+    """Write ``ekf_model.c``, ``ekf_model.h`` and ``ekf_params.h`` into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : path
+        Directory of the generated sources (created).
+    model, t_e, Q, R
+        As in :func:`ekf_functions`.
+    P0 : sequence of float, length 5
+        Diagonal of the initial estimate covariance.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    P0 = np.asarray(P0, dtype=float)
+    if P0.shape != (N_AUG,) or np.any(P0 <= 0):
+        raise ValueError(f"EKF P0 needs 5 positive entries, got {P0.tolist()}")
+    funcs = ekf_functions(model, t_e, Q, R)
+    cg = ca.CodeGenerator("ekf_model.c", {"casadi_real": "float", "casadi_int": "int", "with_header": True,
+                                          "with_export": False, "verbose": False})
+    for f in funcs:
+        cg.add(f)
+    tmp = out_dir / "_casadi"
+    tmp.mkdir(exist_ok=True)
+    cg.generate(str(tmp) + "/")
+    written = []
+    for name in ("ekf_model.c", "ekf_model.h"):
+        code = to_single_precision((tmp / name).read_text())
+        check_single_precision(code, name)
+        (out_dir / name).write_text(code)
+        (tmp / name).unlink()
+        written.append(out_dir / name)
+    tmp.rmdir()
+
+    lines = [
+        "/* Generated by towkite.codegen.generate_ekf: do not edit. */",
+        "#ifndef EKF_PARAMS_H", "#define EKF_PARAMS_H", "",
+        f"#define EKF_N_AUG {N_AUG}", f"#define EKF_N_TRI {N_TRI}",
+        f"#define EKF_T_E {_c_float(t_e)}",
+    ]
+    for f in funcs:
+        up = f.name().upper()
+        lines += [f"#define {up}_SZ_ARG {f.sz_arg()}", f"#define {up}_SZ_RES {f.sz_res()}",
+                  f"#define {up}_SZ_IW {max(f.sz_iw(), 1)}", f"#define {up}_SZ_W {max(f.sz_w(), 1)}"]
+    lines += ["", "/* Packed lower triangle of P0 (column by column). */",
+              f"#define EKF_P0_TRI {{{', '.join(_c_float(v) for v in pack_tri(np.diag(P0)))}}}",
+              "", "#endif", ""]
+    (out_dir / "ekf_params.h").write_text("\n".join(lines))
+    written.append(out_dir / "ekf_params.h")
+    return written
+
+
+# ------------------------------------------------------------------------------------------- network
+
+def load_weights(path: Path | str) -> dict[str, Any]:
+    """Read and check a ``towkite-mlp-1`` ``weights.json``.
+
+    Raises
+    ------
+    ValueError
+        If the format, the features, the activation or a layer's shape is not what the firmware runs.
+    """
+    w = json.loads(Path(path).read_text())
+    return check_weights(w, str(path))
+
+
+def check_weights(w: dict[str, Any], name: str = "weights") -> dict[str, Any]:
+    """Check a network description (see :func:`load_weights`) and return it."""
+    if w.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(f"{name}: format must be {WEIGHTS_FORMAT!r}, got {w.get('format')!r}")
+    feats = list(w["features"])
+    if feats not in (list(FEATURE_NAMES[:3]), list(FEATURE_NAMES)):
+        raise ValueError(f"{name}: features must be {list(FEATURE_NAMES[:3])} or {list(FEATURE_NAMES)}, got {feats}")
+    if w.get("activation") != "tanh":
+        raise ValueError(f"{name}: only activation 'tanh' is supported, got {w.get('activation')!r}")
+    n_in = len(feats)
+    for key in ("input_mean", "input_std"):
+        if len(w[key]) != n_in:
+            raise ValueError(f"{name}: {key} needs {n_in} entries, got {len(w[key])}")
+    if np.any(np.asarray(w["input_std"], dtype=float) <= 0) or not float(w["output_std"]) > 0:
+        raise ValueError(f"{name}: input_std and output_std must be positive")
+    if not float(w["u_max"]) > 0:
+        raise ValueError(f"{name}: u_max must be positive, got {w['u_max']!r}")
+    layers = w["layers"]
+    if len(layers) < 1:
+        raise ValueError(f"{name}: needs at least one layer")
+    width = n_in
+    for i, layer in enumerate(layers):
+        W = np.asarray(layer["W"], dtype=float)
+        b = np.asarray(layer["b"], dtype=float)
+        if W.ndim != 2 or W.shape[1] != width or b.shape != (W.shape[0],):
+            raise ValueError(f"{name}: layer {i} has W {W.shape} and b {b.shape}, expected (*, {width}) and (*,)")
+        if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
+            raise ValueError(f"{name}: layer {i} holds a non-finite weight")
+        width = W.shape[0]
+    if width != 1:
+        raise ValueError(f"{name}: the last layer must have one output, got {width}")
+    return w
+
+
+def random_weights(n_hidden_layers: int = 6, width: int = 10, with_u_prev: bool = False,
+                   seed: int = 0) -> dict[str, Any]:
+    """A ``towkite-mlp-1`` network with random (Xavier-like) weights, for tests and benchmarks."""
+    rng = np.random.default_rng(seed)
+    feats = list(FEATURE_NAMES[:4] if with_u_prev else FEATURE_NAMES[:3])
+    dims = [len(feats)] + [width] * n_hidden_layers + [1]
+    layers = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers.append({"W": (rng.normal(size=(b, a)) * math.sqrt(2.0 / (a + b)) * 1.5).tolist(),
+                       "b": (rng.normal(size=b) * 0.3).tolist()})
+    mean = [0.9, 0.0, 0.0, 0.0][: len(feats)]
+    std = [0.2, 0.4, 1.8, 4.0][: len(feats)]
+    return {"format": WEIGHTS_FORMAT, "features": feats, "wrap_psi": True, "activation": "tanh",
+            "input_mean": mean, "input_std": std, "output_mean": 0.3, "output_std": 4.0, "u_max": 10.0,
+            "layers": layers}
+
+
+def network_features(weights: dict[str, Any], x_hat: np.ndarray, u_prev: np.ndarray | float) -> np.ndarray:
+    """Network input rows from estimates ``x_hat`` (…, ≥3) and ``u_prev`` (…), ψ̂ wrapped if asked."""
+    x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+    feats = x_hat[:, :3].copy()
+    if weights.get("wrap_psi", True):
+        feats[:, 2] = (feats[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    if len(weights["features"]) == 4:
+        feats = np.column_stack([feats, np.broadcast_to(np.asarray(u_prev, dtype=float), (feats.shape[0],))])
+    return feats
+
+
+def mlp_forward(weights: dict[str, Any], features: np.ndarray) -> np.ndarray:
+    """Float64 reference of the network on feature rows (N, n_in) → u (N,), clipped to ±u_max."""
+    z = (np.atleast_2d(np.asarray(features, dtype=float)) - np.asarray(weights["input_mean"])) / np.asarray(
+        weights["input_std"])
+    layers = weights["layers"]
+    for i, layer in enumerate(layers):
+        z = z @ np.asarray(layer["W"], dtype=float).T + np.asarray(layer["b"], dtype=float)
+        if i < len(layers) - 1:
+            z = np.tanh(z)
+    out = z[:, 0] * float(weights["output_std"]) + float(weights["output_mean"])
+    return np.clip(out, -float(weights["u_max"]), float(weights["u_max"]))
+
+
+def folded_layers(weights: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Layers with the input scaling folded into the first and the output scaling into the last."""
+    mean = np.asarray(weights["input_mean"], dtype=float)
+    std = np.asarray(weights["input_std"], dtype=float)
+    out = []
+    layers = weights["layers"]
+    for i, layer in enumerate(layers):
+        W = np.asarray(layer["W"], dtype=float)
+        b = np.asarray(layer["b"], dtype=float)
+        if i == 0:
+            W, b = W / std, b - (W / std) @ mean
+        if i == len(layers) - 1:
+            W, b = W * float(weights["output_std"]), b * float(weights["output_std"]) + float(weights["output_mean"])
+        out.append((W, b))
+    return out
+
+
+def _c_float(v: float) -> str:
+    v = float(v)
+    if not math.isfinite(v):
+        raise ValueError(f"cannot write a non-finite constant {v!r}")
+    s = repr(float(np.float32(v)))
+    if "e" not in s and "." not in s:
+        s += ".0"
+    return s + "f"
+
+
+def _c_array(ctype: str, name: str, values: Sequence, fmt=str) -> str:
+    vals = [fmt(v) for v in values]
+    rows = [", ".join(vals[i:i + 8]) for i in range(0, len(vals), 8)]
+    return f"static const {ctype} {name}[{len(vals)}] = {{\n    " + ",\n    ".join(rows) + "\n};"
+
+
+def write_network_config(weights: dict[str, Any], path: Path | str) -> Path:
+    """Write ``nn_config.h``: the network's sizes, feature layout and u_max as macros (no arrays)."""
+    check_weights(weights)
+    dims = [len(weights["features"])] + [len(layer["b"]) for layer in weights["layers"]]
+    lines = [
+        f"/* Generated by towkite.codegen from a {WEIGHTS_FORMAT} network: do not edit. */",
+        "#ifndef NN_CONFIG_H", "#define NN_CONFIG_H", "",
+        f"#define NN_N_IN {dims[0]}",
+        f"#define NN_N_LAYERS {len(weights['layers'])}",
+        f"#define NN_MAX_WIDTH {max(dims)}",
+        f"#define NN_USE_U_PREV {1 if dims[0] == 4 else 0}",
+        f"#define NN_WRAP_PSI {1 if weights.get('wrap_psi', True) else 0}",
+        f"#define NN_U_MAX {_c_float(weights['u_max'])}",
+        f"#define NN_DIMS {{{', '.join(str(d) for d in dims)}}}",
+        "", "#endif", "",
+    ]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+    return path
+
+
+def _network_common(weights: dict[str, Any], guard: str) -> list[str]:
+    return [
+        f"/* Generated by towkite.codegen from a {WEIGHTS_FORMAT} network: do not edit. */",
+        f"#ifndef {guard}", f"#define {guard}", "", "#include <stdint.h>", '#include "nn_config.h"', "",
+        "static const uint8_t nn_dims[NN_N_LAYERS + 1] = NN_DIMS;",
+    ]
+
+
+def write_network_header(weights: dict[str, Any], path: Path | str) -> Path:
+    """Write the float network header ``nn_weights.h`` (scalings folded into the first/last layer)."""
+    check_weights(weights)
+    lines = _network_common(weights, "NN_WEIGHTS_H")
+    W_all, b_all = [], []
+    for W, b in folded_layers(weights):
+        W_all += W.ravel().tolist()
+        b_all += b.tolist()
+    lines += ["/* Row-major W (out x in) of every layer, one after the other. */",
+              _c_array("float", "nn_W", W_all, _c_float),
+              _c_array("float", "nn_b", b_all, _c_float), "", "#endif", ""]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+    return path
+
+
+def quantize_network(weights: dict[str, Any]) -> dict[str, Any]:
+    """Q15 quantization of the folded network, as the fixed-point firmware evaluates it.
+
+    Returns
+    -------
+    dict
+        ``W`` (list of int16 arrays), ``w_frac`` (per-layer fraction bits of W), ``b_q16`` (int32 biases
+        in Q16), ``a_frac`` (fraction bits of each layer's input: Q20 for the first, Q15 after a tanh),
+        ``tanh_table`` (Q15, :data:`TANH_Q_PER_UNIT` entries per unit over [0, :data:`TANH_Q_RANGE`]).
+    """
+    Ws, fracs, bs, a_fracs = [], [], [], []
+    a_frac = Q_IN_FRAC
+    for W, b in folded_layers(weights):
+        m = float(np.max(np.abs(W)))
+        frac = 15 - max(0, math.ceil(math.log2(m + 1e-12)) if m > 0 else 0)
+        frac = min(frac, 15)
+        if a_frac + frac < Q_PRE_FRAC or a_frac + frac > 62 - 16:
+            raise ValueError(f"weights of magnitude {m:g} do not fit the Q15 format")
+        Wq = np.clip(np.round(W * 2.0**frac), -32768, 32767).astype(np.int16)
+        bq = np.round(b * 2.0**Q_PRE_FRAC)
+        if np.any(np.abs(bq) >= 2**31):
+            raise ValueError(f"a bias of {np.max(np.abs(b)):g} does not fit Q16 in int32")
+        Ws.append(Wq)
+        fracs.append(frac)
+        bs.append(bq.astype(np.int64))
+        a_fracs.append(a_frac)
+        a_frac = 15
+    n = TANH_Q_PER_UNIT * TANH_Q_RANGE
+    table = np.round(np.tanh(np.arange(n + 2) / TANH_Q_PER_UNIT) * 32767.0).astype(np.int64)
+    return {"W": Ws, "w_frac": fracs, "b_q16": bs, "a_frac": a_fracs, "tanh_table": table}
+
+
+def write_network_q_header(weights: dict[str, Any], path: Path | str) -> Path:
+    """Write the fixed-point network header ``nn_weights_q.h`` (see :func:`quantize_network`)."""
+    check_weights(weights)
+    q = quantize_network(weights)
+    lines = _network_common(weights, "NN_WEIGHTS_Q_H")
+    lines += [f"#define NNQ_IN_FRAC {Q_IN_FRAC}", f"#define NNQ_PRE_FRAC {Q_PRE_FRAC}",
+              f"#define NNQ_TANH_PER_UNIT_LOG2 {int(math.log2(TANH_Q_PER_UNIT))}",
+              f"#define NNQ_TANH_N {TANH_Q_PER_UNIT * TANH_Q_RANGE}",
+              _c_array("uint8_t", "nnq_shift", [a + w for a, w in zip(q["a_frac"], q["w_frac"])]),
+              _c_array("int16_t", "nnq_W", np.concatenate([W.ravel() for W in q["W"]]).tolist()),
+              _c_array("int32_t", "nnq_b", np.concatenate(q["b_q16"]).tolist()),
+              "/* Scale of the last layer's accumulator: 2^-(a_frac + w_frac). */",
+              f"#define NNQ_OUT_SCALE {_c_float(2.0 ** -(q['a_frac'][-1] + q['w_frac'][-1]))}",
+              _c_array("int16_t", "nnq_tanh", q["tanh_table"].tolist()), "", "#endif", ""]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+    return path
+
+
+def mlp_forward_q(weights: dict[str, Any], features: np.ndarray) -> np.ndarray:
+    """Bit-exact integer model of the fixed-point firmware network (for tests), feature rows → u."""
+    q = quantize_network(weights)
+    mean = np.asarray(weights["input_mean"], dtype=float)
+    feats = np.atleast_2d(np.asarray(features, dtype=float))
+    # The firmware folds the input mean and std into layer 0; it converts the raw features to Q20.
+    a = np.clip(np.trunc(feats.astype(np.float32).astype(float) * 2.0**Q_IN_FRAC), -2**31, 2**31 - 1).astype(np.int64)
+    del mean
+    n_layers = len(q["W"])
+    for li in range(n_layers):
+        W = q["W"][li].astype(np.int64)
+        shift = q["a_frac"][li] + q["w_frac"][li]
+        acc = a @ W.T + (q["b_q16"][li] << (shift - Q_PRE_FRAC))
+        if li == n_layers - 1:
+            out = (acc[:, 0].astype(np.float64) * 2.0 ** -shift)
+            break
+        s = acc >> (shift - Q_PRE_FRAC)
+        a = _tanh_q_table(s, q["tanh_table"])
+    return np.clip(out, -float(weights["u_max"]), float(weights["u_max"]))
+
+
+def _tanh_q_table(s: np.ndarray, table: np.ndarray) -> np.ndarray:
+    sign = np.where(s < 0, -1, 1)
+    m = np.abs(s)
+    lim = (TANH_Q_PER_UNIT * TANH_Q_RANGE) << (Q_PRE_FRAC - int(math.log2(TANH_Q_PER_UNIT)))
+    sh = Q_PRE_FRAC - int(math.log2(TANH_Q_PER_UNIT))
+    m = np.minimum(m, lim)
+    i = m >> sh
+    f = m & ((1 << sh) - 1)
+    i = np.minimum(i, TANH_Q_PER_UNIT * TANH_Q_RANGE)
+    t = table[i] + (((table[i + 1] - table[i]) * f) >> sh)
+    return sign * t
+
+
+def generate(weights_path: Path | str, out_dir: Path | str, model: KiteModel, t_e: float,
+             Q: Sequence[float], R: Sequence[float], P0: Sequence[float]) -> list[Path]:
+    """Generate every firmware header and source of one network into ``out_dir``."""
+    weights = load_weights(weights_path)
+    out_dir = Path(out_dir)
+    files = generate_ekf(out_dir, model, t_e, Q, R, P0)
+    files.append(write_network_config(weights, out_dir / "nn_config.h"))
+    files.append(write_network_header(weights, out_dir / "nn_weights.h"))
+    files.append(write_network_q_header(weights, out_dir / "nn_weights_q.h"))
+    return files

@@ -1,0 +1,104 @@
+"""Extended Kalman filter on the augmented state [θ, φ, ψ, E0, v0] (paper §V, DESIGN §1).
+
+Discrete time: the prediction is one RK4 step over t_e with the input held, E0 and v0 are random walks,
+and the paper's Q is the per-step covariance of the discrete process noise. Jacobians are exact, from
+the one CasADi model. The same discrete map and Jacobian feed the generated C EKF of the firmware.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from towkite.model import KiteModel
+
+N_AUG = 5
+#: Measurement matrix: y = [θ, φ] + w.
+H_MEASURE = np.array([[1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0]])
+EKF_RK4_SUBSTEPS = 1
+
+
+def ekf_transition(model: KiteModel, t_e: float) -> ca.Function:
+    """Discrete augmented transition ``f_d(xa, u) -> xa_next`` over ``t_e`` [s] (RK4, 1 step)."""
+    xa = ca.SX.sym("xa", N_AUG)
+    u = ca.SX.sym("u")
+    step = model.rk4_step(t_e, EKF_RK4_SUBSTEPS, name="ekf_rk4")
+    x_next = step(xa[:3], u, xa[3], xa[4])
+    return ca.Function("ekf_f", [xa, u], [ca.vertcat(x_next, xa[3], xa[4])], ["xa", "u"], ["xa_next"])
+
+
+def ekf_transition_jacobian(model: KiteModel, t_e: float) -> ca.Function:
+    """Transition and its exact Jacobian: ``ekf_fF(xa, u) -> (xa_next, F)`` with F = ∂f_d/∂xa (5 × 5)."""
+    f = ekf_transition(model, t_e)
+    xa = ca.SX.sym("xa", N_AUG)
+    u = ca.SX.sym("u")
+    x_next = f(xa, u)
+    return ca.Function("ekf_fF", [xa, u], [x_next, ca.jacobian(x_next, xa)], ["xa", "u"], ["xa_next", "F"])
+
+
+class KiteEKF:
+    """EKF (filterpy) for the kite with measurement of θ and φ.
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    t_e : float
+        Filter step [s].
+    Q : array_like, shape (5,)
+        Diagonal of the per-step process-noise covariance.
+    R : array_like, shape (2,)
+        Diagonal of the measurement-noise covariance [rad²].
+    P0 : array_like, shape (5,)
+        Diagonal of the initial estimate covariance.
+    x0 : array_like, shape (5,)
+        Initial estimate [θ, φ, ψ, E0, v0].
+    """
+
+    def __init__(self, model: KiteModel, t_e: float, Q, R, P0, x0) -> None:
+        Q, R, P0, x0 = (np.asarray(a, dtype=float) for a in (Q, R, P0, x0))
+        for name, arr, n in (("Q", Q, N_AUG), ("R", R, 2), ("P0", P0, N_AUG), ("x0", x0, N_AUG)):
+            if arr.shape != (n,):
+                raise ValueError(f"EKF {name} must have {n} entries, got shape {arr.shape}")
+            if name != "x0" and np.any(arr <= 0):
+                raise ValueError(f"EKF {name} must be positive, got {arr.tolist()}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"EKF initial estimate must be finite, got {x0.tolist()}")
+        self._fF = ekf_transition_jacobian(model, t_e)
+        self._filter = ExtendedKalmanFilter(dim_x=N_AUG, dim_z=2)
+        self._filter.x = x0.copy()
+        self._filter.P = np.diag(P0)
+        self._filter.Q = np.diag(Q)
+        self._filter.R = np.diag(R)
+
+    @property
+    def x(self) -> np.ndarray:
+        """Current estimate [θ, φ, ψ, E0, v0], shape (5,)."""
+        return self._filter.x
+
+    @property
+    def P(self) -> np.ndarray:
+        """Current estimate covariance, shape (5, 5)."""
+        return self._filter.P
+
+    def predict(self, u: float) -> None:
+        """Propagate the estimate over one t_e with input ``u`` held."""
+        x_next, F = self._fF(self._filter.x, u)
+        f = self._filter
+        f.x = np.asarray(x_next, dtype=float).ravel()
+        F = np.asarray(F, dtype=float)
+        f.P = F @ f.P @ F.T + f.Q
+
+    def update(self, y: np.ndarray) -> None:
+        """Correct the estimate with a measurement ``y = [θ, φ]`` [rad].
+
+        Raises
+        ------
+        ValueError
+            If ``y`` holds a NaN or an infinity.
+        """
+        y = np.asarray(y, dtype=float).reshape(2)
+        if not np.all(np.isfinite(y)):
+            raise ValueError(f"EKF measurement must be finite, got y = {y.tolist()}")
+        self._filter.update(y, HJacobian=lambda _x: H_MEASURE, Hx=lambda x: H_MEASURE @ x)

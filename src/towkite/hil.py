@@ -1,0 +1,599 @@
+"""Hardware in the loop: the firmware under QEMU (mps2-an385, Cortex-M3) as an :class:`OutputFeedback`.
+
+The host runs the plant and the noise; the firmware runs the EKF every t_e and the network every t_c.
+They talk over the emulated CMSDK UART0, which QEMU connects to a loopback TCP socket.
+
+Framing (mirrors ``firmware/src/protocol.h``): ``A5 5A type len payload[len] crc16`` with the
+CRC-16/CCITT-FALSE over type, len and payload, little endian throughout. A frame that fails its CRC
+or header check is rejected and counted on both sides and never acted on; the firmware answers a bad
+request with a NACK, and a repeated step index makes it resend its last reply unchanged, so the host
+can retry safely.
+
+Typical use::
+
+    with HilSession(elf) as hil:            # starts QEMU, always reaps it
+        fb = hil.feedback(x0_hat)           # resets the firmware's filter to x0_hat
+        out = fb.step(y, k, control_now)    # -> FeedbackOutput
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import socket
+import struct
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from towkite.control import FeedbackOutput
+
+INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
+                "qemu-system-arm")
+
+SYNC = b"\xA5\x5A"
+MSG_STEP, MSG_RESET, MSG_SHUTDOWN, MSG_STATS, MSG_CALIB = 0x01, 0x02, 0x03, 0x04, 0x05
+MSG_STEP_REPLY, MSG_RESET_ACK, MSG_STATS_REPLY, MSG_CALIB_REPLY, MSG_NACK = 0x81, 0x82, 0x84, 0x85, 0xEE
+NACK_REASONS = {1: "bad CRC", 2: "bad header", 3: "step out of sequence", 4: "step before reset",
+                5: "non-finite value"}
+_STEP_REPLY = struct.Struct("<IBff5fIIIHHHH")
+_STATS = struct.Struct("<HHHHIIIIB")
+_NACK = struct.Struct("<BBHHHH")
+_REPLY_LEN = {MSG_STEP_REPLY: _STEP_REPLY.size, MSG_RESET_ACK: _STATS.size, MSG_STATS_REPLY: _STATS.size,
+              MSG_CALIB_REPLY: 8, MSG_NACK: _NACK.size}
+
+#: Processor clock of QEMU's mps2-an385 (SysTick counts it) [Hz].
+MPS2_SYSCLK_HZ = 25_000_000
+#: The paper's chip: 89 MHz, and the cycles per instruction assumed for converting counts to time.
+TARGET_CLOCK_HZ = 89e6
+CPI_ASSUMED = 1.25
+
+
+class HilError(RuntimeError):
+    """The target did not answer as the protocol requires."""
+
+
+class HilTimeout(HilError):
+    """No reply within the timeout."""
+
+
+class HilTargetDied(HilError):
+    """QEMU exited or closed the link."""
+
+
+class ToolMissing(RuntimeError):
+    """The cross toolchain or QEMU is not installed."""
+
+
+def require_tool(name: str) -> str:
+    """Path of the executable ``name``, or :class:`ToolMissing` saying what to install."""
+    path = shutil.which(name)
+    if path is None:
+        raise ToolMissing(f"'{name}' was not found on PATH. Install the firmware toolchain and emulator with:\n"
+                          f"  {INSTALL_HINT}")
+    return path
+
+
+def crc16(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE of ``data`` (poly 0x1021, init 0xFFFF)."""
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+_CRC_TABLE = [crc16(bytes([i]), 0) for i in range(256)]
+
+
+def _crc16_fast(data: bytes) -> int:
+    crc = 0xFFFF
+    for byte in data:
+        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]
+    return crc
+
+
+def encode_frame(msg_type: int, payload: bytes = b"") -> bytes:
+    """A complete frame of ``msg_type`` with ``payload`` (at most 64 bytes)."""
+    if len(payload) > 64:
+        raise ValueError(f"payload of {len(payload)} bytes exceeds 64")
+    body = bytes([msg_type, len(payload)]) + payload
+    return SYNC + body + struct.pack("<H", _crc16_fast(body))
+
+
+def encode_step(k: int, y: Sequence[float], control_now: bool) -> bytes:
+    """STEP request: step index ``k``, measurement ``y = [θ, φ]`` [rad], controller flag."""
+    return encode_frame(MSG_STEP, struct.pack("<IBff", int(k), 1 if control_now else 0, float(y[0]), float(y[1])))
+
+
+@dataclass(frozen=True)
+class StepReply:
+    """The firmware's answer to one step (SysTick tick counts of this step and error counters)."""
+
+    k: int
+    status: int
+    u: float
+    u_prev: float
+    x_hat: np.ndarray
+    ticks_ekf: int
+    ticks_nn: int
+    ticks_frame: int
+    err_crc: int
+    err_header: int
+    err_seq: int
+    err_value: int
+
+
+@dataclass(frozen=True)
+class TargetStats:
+    """Counters and stack use reported by the firmware."""
+
+    err_crc: int
+    err_header: int
+    err_seq: int
+    err_value: int
+    sync_skipped: int
+    stack_high_water: int
+    stack_reserve: int
+    uart_overruns: int
+    nn_fixed: bool
+
+
+@dataclass
+class HostCounters:
+    """Frames the host rejected and retries it made."""
+
+    bad_crc: int = 0
+    bad_header: int = 0
+    sync_skipped: int = 0
+    nacks: int = 0
+    retries: int = 0
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class QemuTarget:
+    """QEMU running one firmware ELF with UART0 on a loopback TCP port; a context manager.
+
+    Parameters
+    ----------
+    elf : path
+        Firmware image.
+    icount_shift : int
+        ``-icount shift=N``: every instruction advances virtual time by 2^N ns (deterministic counts).
+    timeout_s : float
+        Reply timeout of one request [s].
+    start_timeout_s : float
+        Time allowed for QEMU to open its port [s].
+    """
+
+    def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,
+                 start_timeout_s: float = 10.0) -> None:
+        self.elf = Path(elf)
+        if not self.elf.is_file():
+            raise FileNotFoundError(f"firmware image {self.elf} does not exist (build it with the 'firmware' rule)")
+        if not 0 <= int(icount_shift) <= 10:
+            raise ValueError(f"icount_shift must be in [0, 10], got {icount_shift!r}")
+        self.icount_shift = int(icount_shift)
+        self.timeout_s = float(timeout_s)
+        self.start_timeout_s = float(start_timeout_s)
+        self.qemu = require_tool("qemu-system-arm")
+        self.proc: subprocess.Popen | None = None
+        self.sock: socket.socket | None = None
+        self.counters = HostCounters()
+        self._buf = bytearray()
+        self._stderr = None
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def command(self, port: int) -> list[str]:
+        """The QEMU command line for ``port``."""
+        return [self.qemu, "-M", "mps2-an385", "-display", "none", "-monitor", "none",
+                "-semihosting-config", "enable=on,target=native", "-icount", f"shift={self.icount_shift}",
+                "-serial", f"tcp:127.0.0.1:{port},server=on,wait=on,nodelay=on", "-kernel", str(self.elf)]
+
+    def __enter__(self) -> "QemuTarget":
+        try:
+            self.start()
+        except BaseException:
+            self.close(graceful=False)
+            raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(graceful=exc_type is None)
+
+    def start(self) -> None:
+        """Start QEMU on a free port and connect (retrying if the port was taken meanwhile)."""
+        last = ""
+        for _attempt in range(3):
+            port = free_port()
+            self._stderr = tempfile.TemporaryFile()
+            self.proc = subprocess.Popen(self.command(port), stdin=subprocess.DEVNULL, stdout=self._stderr,
+                                         stderr=self._stderr)
+            deadline = time.monotonic() + self.start_timeout_s
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    break
+                try:
+                    sock = socket.create_connection(("127.0.0.1", port), timeout=0.5)
+                except OSError:
+                    time.sleep(0.02)
+                    continue
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.settimeout(self.timeout_s)
+                self.sock = sock
+                return
+            last = self.stderr_text()
+            self._reap(kill=True)
+        raise HilTargetDied(f"QEMU did not open its serial port; stderr:\n{last}")
+
+    def stderr_text(self) -> str:
+        """What QEMU has written to stdout/stderr so far."""
+        if self._stderr is None:
+            return ""
+        try:
+            self._stderr.seek(0)
+            return self._stderr.read().decode(errors="replace")[-4000:]
+        except (OSError, ValueError):
+            return ""
+
+    def _reap(self, kill: bool) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(OSError):
+                self.sock.close()
+            self.sock = None
+        if self.proc is not None:
+            if kill and self.proc.poll() is None:
+                self.proc.kill()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self.proc = None
+
+    def close(self, graceful: bool = True) -> TargetStats | None:
+        """Stop the target: ask it to end QEMU (graceful), then kill what is left. Always reaps QEMU."""
+        stats = None
+        if graceful and self.proc is not None and self.sock is not None and self.proc.poll() is None:
+            try:
+                stats = self.shutdown()
+                self.proc.wait(timeout=5)
+            except (HilError, OSError, subprocess.TimeoutExpired):
+                pass
+        self._reap(kill=True)
+        if self._stderr is not None:
+            self._stderr.close()
+            self._stderr = None
+        return stats
+
+    # -- frames ---------------------------------------------------------------------------------
+    def send_raw(self, data: bytes) -> None:
+        """Write bytes to the target as they are (tests use it to send corrupted frames)."""
+        assert self.sock is not None, "target not started"
+        try:
+            self.sock.sendall(data)
+        except OSError as e:
+            raise self._died(f"sending failed ({e})") from e
+
+    def _died(self, what: str) -> HilTargetDied:
+        code = self.proc.poll() if self.proc is not None else None
+        return HilTargetDied(f"{what}; QEMU exit code {code}; stderr:\n{self.stderr_text()}")
+
+    def _fill(self, context: str) -> None:
+        assert self.sock is not None
+        try:
+            chunk = self.sock.recv(4096)
+        except socket.timeout as e:
+            code = self.proc.poll() if self.proc is not None else None
+            if code is not None:
+                raise self._died(f"no reply to {context}: QEMU exited") from e
+            raise HilTimeout(f"no reply to {context} within {self.timeout_s} s (QEMU still running, "
+                             f"pid {self.proc.pid if self.proc else '?'}); stderr:\n{self.stderr_text()}") from e
+        except OSError as e:
+            raise self._died(f"link broke waiting for {context} ({e})") from e
+        if not chunk:
+            raise self._died(f"QEMU closed the link waiting for {context}")
+        self._buf += chunk
+
+    def receive(self, context: str) -> tuple[int, bytes]:
+        """Next valid frame ``(type, payload)``; invalid frames are counted and skipped."""
+        buf = self._buf
+        while True:
+            i = buf.find(SYNC)
+            if i < 0:
+                keep = 1 if buf[-1:] == SYNC[:1] else 0
+                self.counters.sync_skipped += len(buf) - keep
+                del buf[: len(buf) - keep]
+                self._fill(context)
+                continue
+            if i > 0:
+                self.counters.sync_skipped += i
+                del buf[:i]
+            if len(buf) < 4:
+                self._fill(context)
+                continue
+            msg_type, length = buf[2], buf[3]
+            if _REPLY_LEN.get(msg_type) != length:
+                self.counters.bad_header += 1
+                del buf[:2]
+                continue
+            if len(buf) < 6 + length:
+                self._fill(context)
+                continue
+            body = bytes(buf[2: 4 + length])
+            crc = buf[4 + length] | (buf[5 + length] << 8)
+            if _crc16_fast(body) != crc:
+                self.counters.bad_crc += 1
+                del buf[:2]
+                continue
+            del buf[: 6 + length]
+            return msg_type, body[2:]
+
+    def request(self, frame: bytes, expect: int, context: str, retries: int = 2) -> bytes:
+        """Send ``frame`` and return the payload of the ``expect`` reply; a NACK for a bad CRC is retried."""
+        for attempt in range(retries + 1):
+            self.send_raw(frame)
+            msg_type, payload = self.receive(context)
+            if msg_type == expect:
+                return payload
+            if msg_type == MSG_NACK:
+                self.counters.nacks += 1
+                reason, rtype, *counts = _NACK.unpack(payload)
+                if reason == 1 and attempt < retries:
+                    self.counters.retries += 1
+                    continue
+                raise HilError(f"target rejected {context}: {NACK_REASONS.get(reason, reason)} "
+                               f"(type 0x{rtype:02x}, target counters crc/header/seq/value = {counts})")
+            raise HilError(f"unexpected reply type 0x{msg_type:02x} to {context}")
+        raise HilError(f"{context}: no valid reply after {retries} retries")
+
+    # -- messages -------------------------------------------------------------------------------
+    def reset(self, x0: Sequence[float]) -> TargetStats:
+        """Start a run: the firmware's filter at ``x0 = [θ, φ, ψ, E0, v0]``, u = u_prev = 0."""
+        x0 = np.asarray(x0, dtype=float).reshape(5)
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be finite, got {x0.tolist()}")
+        return TargetStats(*_STATS.unpack(self.request(encode_frame(MSG_RESET, struct.pack("<5f", *x0)),
+                                                       MSG_RESET_ACK, "reset")))
+
+    def step(self, k: int, y: Sequence[float], control_now: bool) -> StepReply:
+        """Process step ``k`` with measurement ``y`` on the target."""
+        payload = self.request(encode_step(k, y, control_now), MSG_STEP_REPLY, f"step {k}")
+        v = _STEP_REPLY.unpack(payload)
+        reply = StepReply(v[0], v[1], v[2], v[3], np.array(v[4:9], dtype=float), *v[9:])
+        if reply.k != k:
+            raise HilError(f"reply to step {k} carries step {reply.k}")
+        return reply
+
+    def stats(self) -> TargetStats:
+        """Error counters and stack high-water mark of the target."""
+        return TargetStats(*_STATS.unpack(self.request(encode_frame(MSG_STATS), MSG_STATS_REPLY, "stats")))
+
+    def calibrate(self, n: int = 20000) -> float:
+        """SysTick ticks per instruction, from two loops of 2n and 4n instructions."""
+        t1 = struct.unpack("<II", self.request(encode_frame(MSG_CALIB, struct.pack("<I", n)),
+                                               MSG_CALIB_REPLY, "calibration"))[1]
+        t2 = struct.unpack("<II", self.request(encode_frame(MSG_CALIB, struct.pack("<I", 2 * n)),
+                                               MSG_CALIB_REPLY, "calibration"))[1]
+        return (t2 - t1) / (2.0 * n)
+
+    def shutdown(self) -> TargetStats:
+        """Ask the firmware to end QEMU (semihosting exit); returns its last counters."""
+        payload = self.request(encode_frame(MSG_SHUTDOWN), MSG_STATS_REPLY, "shutdown")
+        return TargetStats(*_STATS.unpack(payload))
+
+    def ticks_per_instruction_nominal(self) -> float:
+        """SysTick ticks per instruction implied by the icount shift and the 25 MHz clock."""
+        return MPS2_SYSCLK_HZ * 2.0**self.icount_shift / 1e9
+
+
+def instructions_to_ms(instructions: float, clock_hz: float = TARGET_CLOCK_HZ, cpi: float = CPI_ASSUMED) -> float:
+    """Time [ms] of ``instructions`` on the paper's chip at ``clock_hz`` and ``cpi`` cycles per instruction."""
+    return float(instructions) * cpi / clock_hz * 1e3
+
+
+@dataclass
+class HilFeedback:
+    """The firmware as an :class:`towkite.control.OutputFeedback` (EKF + network on target).
+
+    ``solve_s`` is the network's time on the paper's chip (instruction count × CPI / 89 MHz), not the
+    host's wall time. ``replies`` keeps every :class:`StepReply` and ``round_trip_s`` the host round trips.
+    """
+
+    target: QemuTarget
+    ticks_per_instruction: float
+    status_ok: str = "ok"
+    replies: list[StepReply] = field(default_factory=list)
+    round_trip_s: list[float] = field(default_factory=list)
+    keep_replies: bool = True
+
+    def step(self, y: np.ndarray, k: int, control_now: bool) -> FeedbackOutput:
+        """Send ``y`` and ``k`` to the firmware and return its input and estimate."""
+        y = np.asarray(y, dtype=float).reshape(2)
+        if not np.all(np.isfinite(y)):
+            raise ValueError(f"measurement of step {k} must be finite, got {y.tolist()}")
+        t0 = time.perf_counter()
+        r = self.target.step(k, y, control_now)
+        self.round_trip_s.append(time.perf_counter() - t0)
+        if self.keep_replies:
+            self.replies.append(r)
+        solve_s = instructions_to_ms(r.ticks_nn / self.ticks_per_instruction) / 1e3 if control_now else 0.0
+        return FeedbackOutput(u=float(r.u), x_hat=r.x_hat.copy(), u_prev=float(r.u_prev),
+                              status=self.status_ok if control_now else "", solve_s=solve_s)
+
+
+class HilSession:
+    """One QEMU process for many runs: ``feedback(x0)`` resets the firmware and returns a :class:`HilFeedback`.
+
+    Parameters
+    ----------
+    elf : path
+        Firmware image (``firmware.elf`` or ``firmware_q.elf``).
+    icount_shift, timeout_s
+        See :class:`QemuTarget`.
+    """
+
+    def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0) -> None:
+        self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s)
+        self.ticks_per_instruction = float("nan")
+        self.final_stats: TargetStats | None = None
+
+    def __enter__(self) -> "HilSession":
+        self.target.__enter__()
+        try:
+            self.ticks_per_instruction = self.target.calibrate()
+        except BaseException:
+            self.target.close(graceful=False)
+            raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.final_stats = self.target.close(graceful=exc_type is None)
+
+    def feedback(self, x0: Sequence[float]) -> HilFeedback:
+        """Reset the firmware's filter to ``x0`` and return the feedback of a new run."""
+        self.target.reset(x0)
+        return HilFeedback(self.target, self.ticks_per_instruction)
+
+
+@contextlib.contextmanager
+def hil_feedback(elf: Path | str, x0: Sequence[float], icount_shift: int = 6,
+                 timeout_s: float = 5.0) -> Iterator[HilFeedback]:
+    """A :class:`HilFeedback` for one run, with QEMU started and always reaped around it."""
+    with HilSession(elf, icount_shift=icount_shift, timeout_s=timeout_s) as session:
+        yield session.feedback(x0)
+
+
+def replay(session: HilSession, x0: Sequence[float], y: np.ndarray, ctrl: np.ndarray) -> dict[str, np.ndarray]:
+    """Feed a recorded measurement sequence to the firmware open loop, step for step.
+
+    Parameters
+    ----------
+    session : HilSession
+        A running target.
+    x0 : array_like, shape (5,)
+        Initial estimate of the recorded run.
+    y : array_like, shape (n, 2)
+        Measurements ``y_theta, y_phi`` of the run [rad].
+    ctrl : array_like of bool, shape (n,)
+        Where the controller was evaluated.
+
+    Returns
+    -------
+    dict
+        ``u`` (n,), ``u_prev`` (n,), ``x_hat`` (n, 5), ``ticks_ekf``, ``ticks_nn``, ``ticks_frame`` (n,).
+    """
+    y = np.asarray(y, dtype=float)
+    ctrl = np.asarray(ctrl, dtype=bool)
+    if y.ndim != 2 or y.shape[1] != 2 or ctrl.shape != (y.shape[0],):
+        raise ValueError(f"replay needs y (n, 2) and ctrl (n,), got {y.shape} and {ctrl.shape}")
+    fb = session.feedback(x0)
+    n = y.shape[0]
+    out = {"u": np.empty(n), "u_prev": np.empty(n), "x_hat": np.empty((n, 5)),
+           "ticks_ekf": np.empty(n, dtype=np.int64), "ticks_nn": np.empty(n, dtype=np.int64),
+           "ticks_frame": np.empty(n, dtype=np.int64)}
+    for k in range(n):
+        r = session.target.step(k, y[k], bool(ctrl[k]))
+        out["u"][k], out["u_prev"][k], out["x_hat"][k] = r.u, r.u_prev, r.x_hat
+        out["ticks_ekf"][k], out["ticks_nn"][k], out["ticks_frame"][k] = r.ticks_ekf, r.ticks_nn, r.ticks_frame
+    del fb
+    return out
+
+
+def replay_agreement(run: "object", fw: dict[str, np.ndarray]) -> dict[str, float]:
+    """Largest |Δu| and |Δx̂| between a recorded host run (DESIGN §3 rows) and its firmware replay."""
+    cols = ["theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat"]
+    x_host = np.asarray(run[cols], dtype=float)  # type: ignore[index]
+    u_host = np.asarray(run["u"], dtype=float)  # type: ignore[index]
+    return {"replay_max_abs_du": float(np.max(np.abs(fw["u"] - u_host))),
+            "replay_max_abs_dx": float(np.max(np.abs(fw["x_hat"] - x_host))),
+            "replay_max_abs_dx_per_state": np.max(np.abs(fw["x_hat"] - x_host), axis=0).tolist(),
+            "replay_steps": int(len(u_host))}
+
+
+def environment_check() -> None:
+    """Raise :class:`ToolMissing` naming the package to install if the toolchain or QEMU is absent."""
+    for tool in ("arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm"):
+        require_tool(tool)
+
+
+__all__ = [
+    "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "QemuTarget", "HilSession", "HilFeedback",
+    "StepReply", "TargetStats", "hil_feedback", "replay", "replay_agreement", "require_tool",
+    "environment_check", "encode_frame", "encode_step", "crc16", "instructions_to_ms", "free_port",
+    "INSTALL_HINT", "CPI_ASSUMED", "TARGET_CLOCK_HZ",
+]
+
+os.environ.setdefault("QEMU_AUDIO_DRV", "none")
+
+
+class ReferenceFeedback:
+    """Host float64 reference of what the firmware does: :class:`towkite.ekf.KiteEKF` + the network.
+
+    Same step order as the firmware (predict with the input applied last for k > 0, update with y_k,
+    controller on the updated estimate with u_prev = the input applied last). Used for replay checks
+    and tests until the lead's host network controller is wired in.
+    """
+
+    def __init__(self, model, t_e: float, Q, R, P0, x0, weights: dict) -> None:
+        from towkite.codegen import mlp_forward, network_features
+        from towkite.ekf import KiteEKF
+
+        self._forward = mlp_forward
+        self._features = network_features
+        self.weights = weights
+        self.ekf = KiteEKF(model, t_e, Q, R, P0, x0)
+        self.u = 0.0
+        self.u_prev = 0.0
+
+    def step(self, y: np.ndarray, k: int, control_now: bool) -> FeedbackOutput:
+        """One step; see the class docstring."""
+        if k > 0:
+            self.ekf.predict(self.u)
+        self.ekf.update(y)
+        t0 = time.perf_counter()
+        if control_now:
+            self.u_prev = self.u
+            feats = self._features(self.weights, self.ekf.x, self.u_prev)
+            self.u = float(self._forward(self.weights, feats)[0])
+        return FeedbackOutput(u=self.u, x_hat=self.ekf.x.copy(), u_prev=self.u_prev,
+                              status="ok" if control_now else "",
+                              solve_s=time.perf_counter() - t0 if control_now else 0.0)
+
+
+def minimal_closed_loop(feedback, model, x_true0: Sequence[float], steps: int, control_every: int,
+                        noise_std: float, seed: int, E0: float = 5.0, v0: float = 10.0, t_e: float = 0.05,
+                        plant_substeps: int = 10) -> dict[str, np.ndarray]:
+    """A small closed loop (constant wind) for tests and timing runs, until ``towkite.closed_loop`` is used.
+
+    Returns
+    -------
+    dict
+        ``x`` (steps, 3) true state, ``y`` (steps, 2), ``ctrl`` (steps,), ``u`` (steps,), ``x_hat`` (steps, 5),
+        ``height`` (steps,) [m].
+    """
+    rng = np.random.default_rng(seed)
+    plant = model.rk4_step(t_e, plant_substeps, name="plant")
+    x = np.asarray(x_true0, dtype=float).copy()
+    out = {"x": np.empty((steps, 3)), "y": np.empty((steps, 2)), "ctrl": np.zeros(steps, dtype=bool),
+           "u": np.empty(steps), "x_hat": np.empty((steps, 5)), "height": np.empty(steps)}
+    for k in range(steps):
+        y = x[:2] + rng.normal(0.0, noise_std, size=2)
+        ctrl = k % control_every == 0
+        fb = feedback.step(y, k, ctrl)
+        out["x"][k], out["y"][k], out["ctrl"][k], out["u"][k], out["x_hat"][k] = x, y, ctrl, fb.u, fb.x_hat
+        out["height"][k] = float(model.height(x))
+        x = np.asarray(plant(x, fb.u, E0, v0), dtype=float).ravel()
+    return out

@@ -1,0 +1,251 @@
+"""Table II metrics per campaign and the long-form Table II (DESIGN §1 "Table II rows", §3).
+
+Metrics over all rows of all runs of a campaign: thrust (avg.) = mean ``thrust_kN``; violation =
+max(0, h_min − ``height_m``); violation (avg.) = its mean; violation (max.) = its maximum.
+
+The table's method, η, t_c, noise level and features come from the campaign table's own columns
+(``controller``, ``eta``, ``t_c``, ``noise_std``) and the network's weights.json — never from names.
+The paper's values (:data:`PAPER_TABLE2`) are filled in where a row matches one of its eight columns.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+#: Methods of the long-form table: robust NMPC, network (float), network as quantised/embedded.
+METHODS = ("rnmpc", "nn", "nnq")
+#: Where the closed loop ran.
+SOURCES = ("host", "hil")
+
+#: Columns of the long-form Table II, in order.
+TABLE2_COLUMNS = [
+    "campaign", "method", "source", "features", "eta", "t_c_ms", "noise_std",
+    "thrust_avg_kN", "violation_avg_m", "violation_max_m", "runs",
+    "paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m",
+]
+
+#: The paper's Table II (Lucia et al.), its eight columns, all at measurement noise σ = 0.01 rad.
+#: ``eta`` is ``"zero"`` (η = 0) or ``"backoff"`` (the paper's η = 5; matched by any η > 0).
+#: Values: thrust avg. [kN], violation avg. [m], violation max. [m].
+PAPER_TABLE2: tuple[dict[str, Any], ...] = (
+    {"method": "rnmpc", "eta": "zero", "t_c_ms": 150, "thrust_avg_kN": 224.44, "violation_avg_m": 2.621e-3, "violation_max_m": 2.499},
+    {"method": "nn", "eta": "zero", "t_c_ms": 150, "thrust_avg_kN": 226.85, "violation_avg_m": 1.001e-3, "violation_max_m": 1.177},
+    {"method": "nn", "eta": "zero", "t_c_ms": 100, "thrust_avg_kN": 226.97, "violation_avg_m": 1.669e-3, "violation_max_m": 1.799},
+    {"method": "nn", "eta": "zero", "t_c_ms": 50, "thrust_avg_kN": 227.05, "violation_avg_m": 1.110e-3, "violation_max_m": 2.419},
+    {"method": "rnmpc", "eta": "backoff", "t_c_ms": 150, "thrust_avg_kN": 221.59, "violation_avg_m": 0.0, "violation_max_m": 0.0},
+    {"method": "nn", "eta": "backoff", "t_c_ms": 150, "thrust_avg_kN": 221.59, "violation_avg_m": 0.0, "violation_max_m": 0.0},
+    {"method": "nn", "eta": "backoff", "t_c_ms": 100, "thrust_avg_kN": 222.19, "violation_avg_m": 0.0, "violation_max_m": 0.0},
+    {"method": "nn", "eta": "backoff", "t_c_ms": 50, "thrust_avg_kN": 223.05, "violation_avg_m": 0.0, "violation_max_m": 0.0},
+)
+#: Measurement-noise standard deviation of all the paper's Table II columns [rad].
+PAPER_NOISE_STD = 0.01
+
+
+def campaign_metrics(frame: pd.DataFrame, h_min: float = 100.0) -> dict[str, float | int]:
+    """Table II metrics of one campaign.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        All rows of all runs (columns ``run``, ``thrust_kN`` [kN], ``height_m`` [m]).
+    h_min : float
+        Minimum height [m].
+
+    Returns
+    -------
+    dict
+        ``thrust_avg_kN`` [kN], ``violation_avg_m`` [m], ``violation_max_m`` [m], ``runs``.
+    """
+    missing = [c for c in ("run", "thrust_kN", "height_m") if c not in frame.columns]
+    if missing:
+        raise ValueError(f"campaign table lacks columns {missing}; see DESIGN §3")
+    if len(frame) == 0:
+        raise ValueError("campaign table has no rows")
+    thrust = frame["thrust_kN"].to_numpy(dtype=np.float64)
+    height = frame["height_m"].to_numpy(dtype=np.float64)
+    if not (np.isfinite(thrust).all() and np.isfinite(height).all()):
+        raise ValueError("non-finite thrust_kN or height_m in the campaign table")
+    violation = np.maximum(0.0, h_min - height)
+    return {
+        "thrust_avg_kN": float(thrust.mean()),
+        "violation_avg_m": float(violation.mean()),
+        "violation_max_m": float(violation.max()),
+        "runs": int(frame["run"].nunique()),
+    }
+
+
+def method_of(controller: str) -> str:
+    """Table II method of a ``controller`` column value: ``rnmpc``, ``nn`` or ``nnq``.
+
+    The value itself or a qualified form ``"<method>:<detail>"`` (e.g. ``"nn:nn_eta0"``) is accepted.
+    """
+    head = str(controller).split(":", 1)[0].strip().lower()
+    if head not in METHODS:
+        raise ValueError(f"controller {controller!r} is none of the Table II methods {METHODS}")
+    return head
+
+
+def _single(frame: pd.DataFrame, column: str, campaign: str) -> Any:
+    if column not in frame.columns:
+        raise ValueError(f"campaign {campaign!r}: table lacks column {column!r}; see DESIGN §3")
+    values = frame[column].dropna().unique()
+    if len(values) != 1:
+        raise ValueError(f"campaign {campaign!r}: column {column!r} should hold one value, has {list(values)[:5]}")
+    return values[0]
+
+
+def paper_match(method: str, eta: float, t_c_ms: int, noise_std: float) -> dict[str, Any] | None:
+    """The paper's Table II column matching these settings, or ``None``."""
+    if not math.isclose(noise_std, PAPER_NOISE_STD, rel_tol=1e-6):
+        return None
+    eta_kind = "zero" if eta == 0 else "backoff"
+    for col in PAPER_TABLE2:
+        if col["method"] == method and col["eta"] == eta_kind and col["t_c_ms"] == t_c_ms:
+            return col
+    return None
+
+
+@dataclass(frozen=True)
+class Table2Row:
+    """One campaign for :func:`table2`.
+
+    Attributes
+    ----------
+    campaign : str
+        Campaign name.
+    frame : pandas.DataFrame
+        Its rows (DESIGN §3).
+    source : str
+        ``"host"`` or ``"hil"``; a ``source`` column in ``frame`` takes precedence.
+    features : str or None
+        Feature set of the network (``"x3"``/``"x3u"``, from its weights.json); ``None`` for the RNMPC.
+    """
+
+    campaign: str
+    frame: pd.DataFrame
+    source: str = "host"
+    features: str | None = None
+
+
+def table2_row(spec: Table2Row, h_min: float = 100.0) -> dict[str, Any]:
+    """One long-form Table II row (see :data:`TABLE2_COLUMNS`)."""
+    frame = spec.frame
+    method = method_of(_single(frame, "controller", spec.campaign))
+    eta = float(_single(frame, "eta", spec.campaign))
+    t_c_ms = int(round(float(_single(frame, "t_c", spec.campaign)) * 1000.0))
+    noise_std = float(_single(frame, "noise_std", spec.campaign))
+    source = str(_single(frame, "source", spec.campaign)) if "source" in frame.columns else spec.source
+    if source not in SOURCES:
+        raise ValueError(f"campaign {spec.campaign!r}: source {source!r} is none of {SOURCES}")
+    if method != "rnmpc" and spec.features is None:
+        raise ValueError(f"campaign {spec.campaign!r} is a network campaign; give the features of its weights.json")
+    row: dict[str, Any] = {
+        "campaign": spec.campaign,
+        "method": method,
+        "source": source,
+        "features": spec.features if method != "rnmpc" else "",
+        "eta": eta,
+        "t_c_ms": t_c_ms,
+        "noise_std": noise_std,
+        **campaign_metrics(frame, h_min),
+    }
+    paper = paper_match(method, eta, t_c_ms, noise_std)
+    for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
+        row[f"paper_{key}"] = paper[key] if paper else float("nan")
+    return row
+
+
+def table2(rows_spec: Iterable[Table2Row], h_min: float = 100.0) -> pd.DataFrame:
+    """The long-form Table II: one row per campaign, columns :data:`TABLE2_COLUMNS`."""
+    rows = [table2_row(spec, h_min) for spec in rows_spec]
+    return pd.DataFrame(rows, columns=TABLE2_COLUMNS)
+
+
+def _fmt(value: Any, column: str) -> str:
+    if isinstance(value, str):
+        return value or "–"
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    if column in ("runs", "t_c_ms"):
+        return str(int(value))
+    if column.endswith("thrust_avg_kN"):
+        return f"{value:.2f}"
+    if column.endswith("violation_avg_m"):
+        return f"{value:.3e}"
+    if column.endswith("violation_max_m"):
+        return f"{value:.3f}"
+    return f"{value:g}"
+
+
+def table2_markdown(table: pd.DataFrame) -> str:
+    """Markdown rendering of :func:`table2`'s output (paper values in the ``paper_*`` columns, – if none)."""
+    header = {
+        "campaign": "campaign", "method": "method", "source": "source", "features": "features",
+        "eta": "η [m]", "t_c_ms": "t_c [ms]", "noise_std": "σ [rad]",
+        "thrust_avg_kN": "thrust avg. [kN]", "violation_avg_m": "viol. avg. [m]",
+        "violation_max_m": "viol. max. [m]", "runs": "runs",
+        "paper_thrust_avg_kN": "paper thrust [kN]", "paper_violation_avg_m": "paper viol. avg. [m]",
+        "paper_violation_max_m": "paper viol. max. [m]",
+    }
+    cols = list(table.columns)
+    lines = [
+        "| " + " | ".join(header.get(c, c) for c in cols) + " |",
+        "|" + "|".join("---" if c in ("campaign", "method", "source", "features") else "---:" for c in cols) + "|",
+    ]
+    for _, r in table.iterrows():
+        lines.append("| " + " | ".join(_fmt(r[c], c) for c in cols) + " |")
+    note = ("\nPaper values: Lucia et al., Table II (σ = 0.01 rad; their backoff column η = 5 m is matched by any η > 0). "
+            "Violation = max(0, h_min − h) over all rows of all runs.\n")
+    return "\n".join(lines) + "\n" + note
+
+
+def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0) -> pd.DataFrame:
+    """:func:`table2` from files.
+
+    Parameters
+    ----------
+    entries : iterable of mapping
+        Each with ``campaign``, ``parquet`` (path), optional ``source`` (default ``"host"``) and optional
+        ``weights`` (path of the network's weights.json, for its features).
+    """
+    from towkite.dataset import feature_set_name
+    from towkite.nn_controller import load_weights
+
+    specs = []
+    for entry in entries:
+        features = None
+        if entry.get("weights"):
+            features = feature_set_name(load_weights(entry["weights"])["features"])
+        frame = pd.read_parquet(Path(entry["parquet"]), columns=None)
+        specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features))
+    return table2(specs, h_min)
+
+
+def table2_entries(config: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Inputs of rule ``table2``: one entry per test campaign of ``config["campaigns"]``.
+
+    Campaigns whose ``role`` is ``train``, ``sweep`` or ``guarantee`` are not Table II columns.
+
+    Each entry has ``campaign``, ``parquet`` (``results/campaigns/<campaign>.parquet``), ``source``
+    (the campaign's ``source`` key, default ``"host"``) and ``weights`` (the weights.json of the campaign's
+    ``model`` key, or ``None``), as :func:`table2_from_files` takes them.
+    """
+    entries = []
+    for name, spec in (config.get("campaigns") or {}).items():
+        if spec.get("role", "test") != "test":
+            continue
+        model = spec.get("model")
+        entries.append({
+            "campaign": name,
+            "parquet": f"results/campaigns/{name}.parquet",
+            "source": spec.get("source", "host"),
+            "weights": f"results/models/{model}/weights.json" if model else None,
+        })
+    return entries

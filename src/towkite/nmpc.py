@@ -1,0 +1,396 @@
+"""Multi-stage (scenario-tree) robust NMPC of the kite, paper eq. (8), (14), (15) and DESIGN §1.
+
+Robust horizon 1: four scenarios d_s = (E0, v0) ∈ {4, 6} × {7, 13} branch at the root and stay constant;
+their first inputs are tied (non-anticipativity). The four scenarios are stacked into one optimal-control
+problem (OCP) so that a structure-exploiting solver sees one stage-wise problem:
+
+* stage state  X_k = [x^1, x^2, x^3, x^4, u_prev^1..4]   (16 = 4 × 3 kite states + 4 previous inputs),
+* stage input  U_k = [u^1..4, σ^1..4]                    (8 = 4 inputs + 4 height slacks),
+* dynamics     x^s_{k+1} = F(x^s_k, u^s_k; d_s) (RK4, ``rk4_substeps`` per t_c), u_prev^s_{k+1} = u^s_k,
+* cost         Σ_s ω_s Σ_k [ −w_F T_F(x^s_{k+1}, u^s_k; d_s) + w_u (u^s_k − u^s_{k−1})² + w_s (σ^s_k)² ],
+  where T_F(x_{k+1}, u_k) is evaluated at stage k + 1 from its state (x_{k+1}, u_prev = u_k),
+* soft height  h_min + η − h(F(x^s_k, u^s_k; d_s)) ≤ σ^s_k, σ^s_k ≥ 0, with η a runtime parameter.
+
+Variables are declared stage by stage (X_0, U_0, X_1, …, X_N) and each gap-closing constraint precedes the
+path constraints of its stage, which is the layout that fatrop's structure detection needs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from towkite.control import ControlOutcome
+from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
+
+N_SCEN = 4
+NXS = N_SCEN * N_X + N_SCEN  # stage state size (16)
+NUS = 2 * N_SCEN  # stage input size (8)
+N_PARAM = 5  # [theta, phi, psi] estimate, u_prev, eta
+
+
+@dataclass(frozen=True)
+class NMPCSettings:
+    """Settings of the multi-stage NMPC (config section ``nmpc``).
+
+    Attributes
+    ----------
+    horizon : int
+        Prediction horizon N [steps].
+    t_c : float
+        Controller sampling time [s].
+    rk4_substeps : int
+        RK4 substeps per t_c in the prediction model.
+    E0_scenarios, v0_scenarios : tuple of float
+        Extreme values of E0 [-] and v0 [m/s]; the tree has their 4 combinations.
+    w_F : float
+        Thrust weight, per N.
+    w_u : float
+        Input-change weight.
+    w_s : float
+        Height-slack weight, per m².
+    solver : str
+        ``"fatrop"`` (structure exploiting) or ``"ipopt"`` (plain baseline).
+    max_iter : int
+        Iteration limit of the solver.
+    tol : float
+        Convergence tolerance.
+    """
+
+    horizon: int = 80
+    t_c: float = 0.15
+    rk4_substeps: int = 2
+    E0_scenarios: tuple[float, ...] = (4.0, 6.0)
+    v0_scenarios: tuple[float, ...] = (7.0, 13.0)
+    w_F: float = 1.0e-4
+    w_u: float = 0.5
+    w_s: float = 1.0e3
+    solver: str = "fatrop"
+    max_iter: int = 200
+    tol: float = 1.0e-6
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"nmpc.horizon must be >= 1, got {self.horizon!r}")
+        if self.t_c <= 0:
+            raise ValueError(f"nmpc.t_c must be positive, got {self.t_c!r}")
+        if len(self.E0_scenarios) != 2 or len(self.v0_scenarios) != 2:
+            raise ValueError("nmpc.E0_scenarios and nmpc.v0_scenarios need exactly two values each")
+        if self.solver not in ("fatrop", "ipopt"):
+            raise ValueError(f"nmpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
+
+    @property
+    def scenarios(self) -> list[tuple[float, float]]:
+        """The four (E0, v0) branches of the tree."""
+        return [(e, v) for e in self.E0_scenarios for v in self.v0_scenarios]
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "NMPCSettings":
+        """Settings from the config section ``nmpc`` (unknown keys are rejected)."""
+        cfg = dict(cfg)
+        for key in ("E0_scenarios", "v0_scenarios"):
+            if key in cfg:
+                cfg[key] = tuple(float(v) for v in cfg[key])
+        return cls(**cfg)
+
+
+@dataclass
+class StageFunctions:
+    """Per-stage SX functions of the stacked OCP (all evaluate one stage).
+
+    ``dynamics(X, U) -> X_next``, ``path(X, U, eta) -> h_min + η − h(x_next) − σ`` (≤ 0),
+    ``running_cost(X, U)`` (input change and slack terms) and ``thrust_cost(X)`` (−ω w_F T_F at a stage).
+    """
+
+    dynamics: ca.Function
+    path: ca.Function
+    running_cost: ca.Function
+    thrust_cost: ca.Function
+
+
+def build_stage_functions(model: KiteModel, settings: NMPCSettings) -> StageFunctions:
+    """Stage functions of the stacked four-scenario OCP (see module docstring)."""
+    F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
+    X = ca.SX.sym("X", NXS)
+    U = ca.SX.sym("U", NUS)
+    eta = ca.SX.sym("eta")
+    weight = 1.0 / N_SCEN
+    nxt, path, running, thrust = [], [], 0, 0
+    h_min = model.params.h_min
+    for s, (E0, v0) in enumerate(settings.scenarios):
+        x_s, u_s, slack, u_prev = X[3 * s : 3 * s + 3], U[s], U[N_SCEN + s], X[N_SCEN * N_X + s]
+        x_next = F(x_s, u_s, E0, v0)
+        nxt.append(x_next)
+        path.append(h_min + eta - model.height(x_next) - slack)
+        running += weight * (settings.w_u * (u_s - u_prev) ** 2 + settings.w_s * slack**2)
+        thrust += -weight * settings.w_F * model.thrust(x_s, u_prev, E0, v0)
+    return StageFunctions(
+        dynamics=ca.Function("stage_dynamics", [X, U], [ca.vertcat(*nxt, U[:N_SCEN])], ["X", "U"], ["X_next"]),
+        path=ca.Function("stage_path", [X, U, eta], [ca.vertcat(*path)], ["X", "U", "eta"], ["g"]),
+        running_cost=ca.Function("stage_running", [X, U], [running], ["X", "U"], ["l"]),
+        thrust_cost=ca.Function("stage_thrust", [X], [thrust], ["X"], ["l"]),
+    )
+
+
+@dataclass
+class OCPLayout:
+    """Index bookkeeping of the flat decision vector ``w = [X_0, U_0, X_1, U_1, …, X_N]``."""
+
+    horizon: int
+
+    @property
+    def n_w(self) -> int:
+        return self.horizon * (NXS + NUS) + NXS
+
+    def x_slice(self, k: int) -> slice:
+        start = k * (NXS + NUS)
+        return slice(start, start + NXS)
+
+    def u_slice(self, k: int) -> slice:
+        start = k * (NXS + NUS) + NXS
+        return slice(start, start + NUS)
+
+    def states(self, w: np.ndarray) -> np.ndarray:
+        """Stage states, shape (N + 1, 16)."""
+        return np.stack([w[self.x_slice(k)] for k in range(self.horizon + 1)])
+
+    def inputs(self, w: np.ndarray) -> np.ndarray:
+        """Stage inputs, shape (N, 8)."""
+        return np.stack([w[self.u_slice(k)] for k in range(self.horizon)])
+
+    def pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`states` / :meth:`inputs`."""
+        w = np.empty(self.n_w)
+        for k in range(self.horizon):
+            w[self.x_slice(k)] = states[k]
+            w[self.u_slice(k)] = inputs[k]
+        w[self.x_slice(self.horizon)] = states[self.horizon]
+        return w
+
+
+@dataclass
+class MultiStageNLP:
+    """The NLP of the stacked OCP with its bounds.
+
+    Attributes
+    ----------
+    nlp : dict
+        CasADi NLP ``{"x", "p", "f", "g"}`` in MX, ``p = [θ̂, φ̂, ψ̂, u_prev, η]``.
+    lbw, ubw : numpy.ndarray
+        Variable bounds.
+    lbg, ubg : numpy.ndarray
+        Constraint bounds.
+    equality : list of bool
+        Which constraints are equalities (fatrop needs it for structure detection).
+    layout : OCPLayout
+        Index bookkeeping.
+    stages : StageFunctions
+        The per-stage functions the NLP is made of.
+    """
+
+    nlp: dict
+    lbw: np.ndarray
+    lbg: np.ndarray
+    ubw: np.ndarray
+    ubg: np.ndarray
+    equality: list[bool]
+    layout: OCPLayout
+    stages: StageFunctions = field(repr=False)
+
+
+def build_nlp(model: KiteModel, settings: NMPCSettings) -> MultiStageNLP:
+    """Assemble the multi-stage NLP from mapped stage functions."""
+    stages = build_stage_functions(model, settings)
+    N = settings.horizon
+    layout = OCPLayout(N)
+    p = ca.MX.sym("p", N_PARAM)
+    Xs = [ca.MX.sym(f"X_{k}", NXS) for k in range(N + 1)]
+    Us = [ca.MX.sym(f"U_{k}", NUS) for k in range(N)]
+    X_mat, U_mat = ca.horzcat(*Xs[:N]), ca.horzcat(*Us)
+    dyn = stages.dynamics.map(N)(X_mat, U_mat)
+    path = stages.path.map(N)(X_mat, U_mat, p[4])
+    cost = ca.sum2(stages.running_cost.map(N)(X_mat, U_mat)) + ca.sum2(stages.thrust_cost.map(N)(ca.horzcat(*Xs[1:])))
+
+    u_max = model.params.u_max
+    x_lo = np.r_[np.tile(STATE_LOWER, N_SCEN), np.full(N_SCEN, -np.inf)]
+    x_hi = np.r_[np.tile(STATE_UPPER, N_SCEN), np.full(N_SCEN, np.inf)]
+    u_lo = np.r_[np.full(N_SCEN, -u_max), np.zeros(N_SCEN)]
+    u_hi = np.r_[np.full(N_SCEN, u_max), np.full(N_SCEN, np.inf)]
+    x0 = ca.vertcat(ca.repmat(p[:3], N_SCEN, 1), ca.repmat(p[3], N_SCEN, 1))
+
+    g, lbg, ubg, lbw, ubw, w = [], [], [], [], [], []
+
+    def add(expr: ca.MX, lo: float | np.ndarray, hi: float | np.ndarray) -> None:
+        n = expr.shape[0]
+        g.append(expr)
+        lbg.append(np.broadcast_to(lo, (n,)))
+        ubg.append(np.broadcast_to(hi, (n,)))
+
+    for k in range(N):
+        w += [Xs[k], Us[k]]
+        add(Xs[k + 1] - dyn[:, k], 0.0, 0.0)  # gap closing first: fatrop's structure detection
+        if k == 0:
+            lbw.append(np.full(NXS, -np.inf))
+            ubw.append(np.full(NXS, np.inf))
+            add(Xs[0] - x0, 0.0, 0.0)  # initial condition x_0 = x̂ (with u_prev)
+            add(Us[0][1:N_SCEN] - Us[0][0], 0.0, 0.0)  # non-anticipativity
+        else:
+            lbw.append(x_lo)
+            ubw.append(x_hi)
+        lbw.append(u_lo)
+        ubw.append(u_hi)
+        add(path[:, k], -np.inf, 0.0)
+    w.append(Xs[N])
+    lbw.append(x_lo)
+    ubw.append(x_hi)
+    lbg_arr, ubg_arr = np.concatenate(lbg), np.concatenate(ubg)
+    return MultiStageNLP(
+        nlp={"x": ca.vertcat(*w), "p": p, "f": cost, "g": ca.vertcat(*g)},
+        lbw=np.concatenate(lbw), ubw=np.concatenate(ubw), lbg=lbg_arr, ubg=ubg_arr,
+        equality=[bool(lo == hi) for lo, hi in zip(lbg_arr, ubg_arr)], layout=layout, stages=stages,
+    )
+
+
+def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "rnmpc") -> ca.Function:
+    """An ``nlpsol`` for ``problem`` with the configured solver (fatrop or ipopt), expanded to SX."""
+    common = {"expand": True, "print_time": False}
+    if settings.solver == "fatrop":
+        opts = {
+            **common, "structure_detection": "auto", "equality": problem.equality,
+            "fatrop": {"print_level": 0, "tol": settings.tol, "max_iter": settings.max_iter},
+        }
+    else:
+        opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": settings.tol, "max_iter": settings.max_iter}}
+    return ca.nlpsol(name, settings.solver, problem.nlp, opts)
+
+
+class MultiStageNMPC:
+    """Robust multi-stage NMPC controller (implements :class:`towkite.control.Controller`).
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    settings : NMPCSettings
+        Horizon, weights, scenarios and solver.
+    eta : float
+        Height backoff η [m] (a runtime parameter: changing it needs no rebuild).
+
+    Notes
+    -----
+    The first call starts from a cold guess: each scenario simulated from x̂ with u = u_prev and slacks
+    at their smallest feasible value. Later calls warm start from the previous solution shifted by one
+    stage (last stage repeated). ψ̂ is wrapped into [-π, π) before a solve, which is exact because ψ
+    enters the dynamics only through sin ψ and cos ψ. A solve that does not succeed is never applied:
+    its status is recorded with the fallback, the previous plan's next input (the scenario-weighted
+    mean of the stage-1 inputs), or u_prev if there is no previous plan.
+    """
+
+    def __init__(self, model: KiteModel, settings: NMPCSettings, eta: float = 0.0) -> None:
+        self.model = model
+        self.settings = settings
+        self.eta = float(eta)
+        self.problem = build_nlp(model, settings)
+        self.solver = create_solver(self.problem, settings)
+        self._previous: np.ndarray | None = None
+        self.last_solution: np.ndarray | None = None
+
+    @property
+    def eta(self) -> float:
+        """Height backoff η [m]."""
+        return self._eta
+
+    @eta.setter
+    def eta(self, value: float) -> None:
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"height backoff eta must be finite and >= 0 m, got {value!r}")
+        self._eta = float(value)
+
+    def reset(self) -> None:
+        """Forget the previous plan (the next call cold-starts)."""
+        self._previous = None
+
+    @cached_property
+    def _stage_dynamics(self) -> ca.Function:
+        return self.problem.stages.dynamics
+
+    def cold_guess(self, x_hat: np.ndarray, u_prev: float) -> np.ndarray:
+        """Each scenario simulated from ``x_hat`` with ``u = u_prev``; slacks at their minimum."""
+        layout = self.problem.layout
+        N = layout.horizon
+        states = np.empty((N + 1, NXS))
+        inputs = np.zeros((N, NUS))
+        states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
+        inputs[:, :N_SCEN] = u_prev
+        h_min = self.model.params.h_min
+        for k in range(N):
+            states[k + 1] = np.asarray(self._stage_dynamics(states[k], inputs[k])).ravel()
+            for s in range(N_SCEN):
+                h = float(self.model.height(states[k + 1][3 * s : 3 * s + 3]))
+                inputs[k, N_SCEN + s] = max(0.0, h_min + self.eta - h)
+        return layout.pack(states, inputs)
+
+    def shifted_guess(self, previous: np.ndarray, x_hat: np.ndarray, u_prev: float) -> np.ndarray:
+        """The previous solution shifted by one stage, the last stage repeated, stage 0 set to x̂."""
+        layout = self.problem.layout
+        states, inputs = layout.states(previous), layout.inputs(previous)
+        states = np.vstack([states[1:], states[-1:]])
+        inputs = np.vstack([inputs[1:], inputs[-1:]])
+        states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
+        return layout.pack(states, inputs)
+
+    def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray) -> tuple[np.ndarray, str, dict]:
+        """Solve from ``guess``; returns (solution, status, solver stats)."""
+        pr = self.problem
+        p = np.r_[x_hat, u_prev, self.eta]
+        result = self.solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+        stats = self.solver.stats()
+        w = np.asarray(result["x"], dtype=float).ravel()
+        status = solve_status(stats)
+        if status in ("ok", "acceptable") and not np.all(np.isfinite(w)):
+            status = "non_finite_solution"
+        return w, status, stats
+
+    def control(self, x_hat: np.ndarray, u_prev: float) -> ControlOutcome:
+        """Solve the multi-stage NLP at the estimate and return the first input (Controller protocol)."""
+        start = time.perf_counter()
+        x = np.asarray(x_hat, dtype=float)[:N_X].copy()
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"NMPC called with a non-finite state estimate {x.tolist()}")
+        x[2] = wrap_angle(x[2])
+        guess = self.cold_guess(x, u_prev) if self._previous is None else self.shifted_guess(self._previous, x, u_prev)
+        w, status, _ = self.solve(x, u_prev, guess)
+        if status in ("ok", "acceptable"):
+            self._previous = w
+            self.last_solution = w
+            u = float(w[self.problem.layout.u_slice(0)][0])
+        else:
+            u, fallback = self.fallback(u_prev)
+            status = f"{status}|fallback:{fallback}"
+        u = float(np.clip(u, -self.model.params.u_max, self.model.params.u_max))
+        return ControlOutcome(u=u, status=status, solve_s=time.perf_counter() - start)
+
+    def fallback(self, u_prev: float) -> tuple[float, str]:
+        """Input applied after a failed solve and its name: the previous plan's next input, else u_prev.
+
+        The previous plan is shifted so that a second failure in a row applies the plan's following input.
+        """
+        if self._previous is None:
+            return float(u_prev), "u_prev"
+        layout = self.problem.layout
+        u_next = float(np.mean(self._previous[layout.u_slice(1)][:N_SCEN]))
+        states, inputs = layout.states(self._previous), layout.inputs(self._previous)
+        self._previous = layout.pack(np.vstack([states[1:], states[-1:]]), np.vstack([inputs[1:], inputs[-1:]]))
+        return u_next, "prev_plan"
+
+
+def solve_status(stats: dict) -> str:
+    """Map solver stats to ``ok``, ``acceptable`` or the solver's own failure name."""
+    raw = str(stats.get("return_status", "unknown"))
+    if stats.get("success", False):
+        return "acceptable" if "acceptable" in raw.lower() else "ok"
+    return raw.replace(" ", "_").replace("|", "/") or "unknown"

@@ -1,0 +1,458 @@
+"""Deep-learning approximation of the robust NMPC (paper §III, eq. (4)–(7); §VI-B).
+
+A torch MLP with L hidden layers of M tanh neurons and a linear output, trained on standardised
+inputs and outputs with the mean squared error of eq. (7), Adam, mini-batches and early stopping on the
+validation loss (the best weights are restored). Training runs in float64 so that the exported
+``weights.json`` reproduces the torch model to rounding.
+
+Artifacts of :func:`train_and_save` under ``results/models/<name>/``:
+
+* ``model.pt``     — ``{"format", "n_in", "layers", "width", "features", "wrap_psi", "u_max", "state_dict"}``,
+  loaded by :func:`load_model` with ``torch.load(..., weights_only=True)``;
+* ``weights.json`` — the ``towkite-mlp-1`` contract of :mod:`towkite.nn_controller` (C generator input);
+* ``metrics.json`` — train/validation MSE [u²] and max abs error [u] of the clipped output, sizes, epochs;
+* ``loss.png``     — the scaled training and validation loss per epoch.
+
+Every file is written to a temporary name in the same directory and moved into place with ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from towkite.dataset import Pairs, build_pairs, feature_columns, split_by_run
+from towkite.nn_controller import WEIGHTS_FORMAT, validate_weights
+
+LOG = logging.getLogger(__name__)
+
+#: Value of the ``format`` key of model.pt.
+MODEL_FORMAT = WEIGHTS_FORMAT
+
+_DTYPE = torch.float64
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training (config ``train:`` merged with the ``models.<name>`` overrides).
+
+    Attributes
+    ----------
+    layers : int
+        Hidden layers L >= 1 (paper: 6).
+    width : int
+        Neurons per hidden layer M >= 1 (paper: 10).
+    features : str
+        ``"x3"`` = [θ̂, φ̂, ψ̂] (paper) or ``"x3u"`` = the same plus u_prev.
+    lr : float
+        Adam learning rate > 0.
+    batch_size : int
+        Mini-batch size >= 1.
+    max_epochs : int
+        Upper bound on the epochs >= 1.
+    patience : int
+        Epochs without a new best validation loss before stopping >= 1.
+    val_fraction : float
+        Fraction of the runs held out for validation, in (0, 1).
+    seed : int
+        Seed of the split, the initial weights and the batch order.
+    u_max : float
+        Input bound for the clipped output > 0 (config ``kite.u_max``).
+    """
+
+    layers: int = 6
+    width: int = 10
+    features: str = "x3u"
+    lr: float = 1e-3
+    batch_size: int = 256
+    max_epochs: int = 2000
+    patience: int = 100
+    val_fraction: float = 0.2
+    seed: int = 0
+    u_max: float = 10.0
+
+    def __post_init__(self) -> None:
+        feature_columns(self.features)
+        for name in ("layers", "width", "batch_size", "max_epochs", "patience"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"train.{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ValueError(f"train.seed must be an integer, got {self.seed!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"train.lr must be a positive number, got {self.lr!r}")
+        if not (isinstance(self.val_fraction, (int, float)) and 0.0 < self.val_fraction < 1.0):
+            raise ValueError(f"train.val_fraction must be a number in (0, 1), got {self.val_fraction!r}")
+        if not (isinstance(self.u_max, (int, float)) and self.u_max > 0):
+            raise ValueError(f"u_max must be a positive number, got {self.u_max!r}")
+
+    @classmethod
+    def from_mapping(cls, settings: Mapping[str, Any]) -> "TrainConfig":
+        """Build from a config mapping; unknown keys raise ``ValueError`` (``campaign`` is ignored)."""
+        known = {f.name for f in fields(cls)}
+        extra = set(settings) - known - {"campaign"}
+        if extra:
+            raise ValueError(f"unknown training settings {sorted(extra)}; known: {sorted(known)}")
+        return cls(**{k: v for k, v in settings.items() if k in known})
+
+
+class MLP(torch.nn.Module):
+    """``N(x) = f_{L+1} ∘ g_L ∘ f_L ∘ … ∘ g_1 ∘ f_1((x − μ_x)/σ_x) · σ_u + μ_u`` (eq. (4)–(5)), g = tanh.
+
+    Parameters
+    ----------
+    n_in : int
+        Input width (3 or 4).
+    layers, width : int
+        L hidden layers of M neurons.
+    features : sequence of str
+        Input column names (stored with the model).
+    u_max : float
+        Bound of :meth:`predict`.
+
+    Notes
+    -----
+    The scalings are buffers, so they travel with the ``state_dict``.
+    """
+
+    def __init__(self, n_in: int, layers: int, width: int, features: tuple[str, ...], u_max: float) -> None:
+        super().__init__()
+        if len(features) != n_in:
+            raise ValueError(f"{n_in} inputs but features {list(features)}")
+        self.features = tuple(features)
+        self.u_max = float(u_max)
+        self.layers = int(layers)
+        self.width = int(width)
+        dims = [n_in] + [width] * layers
+        self.hidden = torch.nn.ModuleList(torch.nn.Linear(a, b, dtype=_DTYPE) for a, b in zip(dims[:-1], dims[1:]))
+        self.out = torch.nn.Linear(width, 1, dtype=_DTYPE)
+        self.register_buffer("input_mean", torch.zeros(n_in, dtype=_DTYPE))
+        self.register_buffer("input_std", torch.ones(n_in, dtype=_DTYPE))
+        self.register_buffer("output_mean", torch.zeros((), dtype=_DTYPE))
+        self.register_buffer("output_std", torch.ones((), dtype=_DTYPE))
+
+    @property
+    def n_in(self) -> int:
+        """Input width."""
+        return len(self.features)
+
+    def set_scaling(self, x: np.ndarray, u: np.ndarray) -> None:
+        """Standardisation from training data ``x`` (n, n_in) and ``u`` (n,); a zero spread becomes 1."""
+        x_std = x.std(axis=0)
+        u_std = float(u.std())
+        self.input_mean.copy_(torch.as_tensor(x.mean(axis=0)))
+        self.input_std.copy_(torch.as_tensor(np.where(x_std > 1e-12, x_std, 1.0)))
+        self.output_mean.fill_(float(u.mean()))
+        self.output_std.fill_(u_std if u_std > 1e-12 else 1.0)
+
+    def scale_x(self, x: torch.Tensor) -> torch.Tensor:
+        """Standardised inputs, shape (n, n_in)."""
+        return (x - self.input_mean) / self.input_std
+
+    def scale_u(self, u: torch.Tensor) -> torch.Tensor:
+        """Standardised targets, shape (n,)."""
+        return (u - self.output_mean) / self.output_std
+
+    def forward_scaled(self, z: torch.Tensor) -> torch.Tensor:
+        """Standardised output, shape (n,), of standardised inputs ``z``, shape (n, n_in)."""
+        for layer in self.hidden:
+            z = torch.tanh(layer(z))
+        return self.out(z).squeeze(-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Unclipped network output u [-], shape (n,), of raw features ``x``, shape (n, n_in)."""
+        return self.forward_scaled(self.scale_x(x)) * self.output_std + self.output_mean
+
+    @torch.no_grad()
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """Clipped output ``clip(N(x), -u_max, u_max)``, shape (n,), of features ``x``, shape (n, n_in)."""
+        out = self.forward(torch.as_tensor(np.asarray(x, dtype=np.float64)))
+        return np.clip(out.numpy(), -self.u_max, self.u_max)
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train_model`.
+
+    Attributes
+    ----------
+    model : MLP
+        With the weights of the best validation epoch.
+    train_loss, val_loss : list of float
+        Scaled MSE per epoch (training: mean over the epoch's mini-batches).
+    best_epoch : int
+        1-based epoch of the restored weights.
+    metrics : dict
+        The content of metrics.json.
+    """
+
+    model: MLP
+    train_loss: list[float]
+    val_loss: list[float]
+    best_epoch: int
+    metrics: dict = field(default_factory=dict)
+
+
+def _errors(model: MLP, pairs: Pairs) -> tuple[float, float]:
+    err = model.predict(pairs.x) - pairs.u
+    return float(np.mean(err**2)), float(np.max(np.abs(err)))
+
+
+def train_model(pairs: Pairs, cfg: TrainConfig, progress: Callable[[int, float, float], None] | None = None) -> TrainResult:
+    """Fit an :class:`MLP` to ``pairs`` with a split by run and early stopping.
+
+    Parameters
+    ----------
+    pairs : Pairs
+        Features of ``cfg.features`` and targets.
+    cfg : TrainConfig
+        Settings.
+    progress : callable, optional
+        Called as ``progress(epoch, train_loss, val_loss)`` after every epoch.
+
+    Returns
+    -------
+    TrainResult
+        Deterministic for a given ``pairs`` and ``cfg`` (torch deterministic algorithms, seeded RNGs).
+    """
+    if pairs.features != cfg.features:
+        raise ValueError(f"pairs have features {pairs.features!r} but the config asks for {cfg.features!r}")
+    train_mask, val_mask = split_by_run(pairs.group, cfg.val_fraction, cfg.seed)
+    tr, va = pairs.subset(train_mask), pairs.subset(val_mask)
+
+    was_deterministic = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        torch.manual_seed(cfg.seed)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        model = MLP(pairs.x.shape[1], cfg.layers, cfg.width, pairs.columns, cfg.u_max)
+        model.set_scaling(tr.x, tr.u)
+        with torch.no_grad():
+            z_tr = model.scale_x(torch.as_tensor(tr.x))
+            y_tr = model.scale_u(torch.as_tensor(tr.u))
+            z_va = model.scale_x(torch.as_tensor(va.x))
+            y_va = model.scale_u(torch.as_tensor(va.u))
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)  # one kernel per step: ~2x faster on CPU
+        n = len(y_tr)
+        best, best_epoch, best_state, wait = math.inf, 0, copy.deepcopy(model.state_dict()), 0
+        train_hist: list[float] = []
+        val_hist: list[float] = []
+        for epoch in range(1, cfg.max_epochs + 1):
+            model.train()
+            perm = torch.randperm(n, generator=gen)
+            total = 0.0
+            for start in range(0, n, cfg.batch_size):
+                idx = perm[start : start + cfg.batch_size]
+                opt.zero_grad(set_to_none=True)
+                loss = torch.mean((model.forward_scaled(z_tr[idx]) - y_tr[idx]) ** 2)  # eq. (7), scaled
+                loss.backward()
+                opt.step()
+                total += loss.item() * len(idx)
+            model.eval()
+            with torch.no_grad():
+                val = float(torch.mean((model.forward_scaled(z_va) - y_va) ** 2))
+            train_hist.append(total / n)
+            val_hist.append(val)
+            if progress is not None:
+                progress(epoch, total / n, val)
+            if val < best:
+                best, best_epoch, wait = val, epoch, 0
+                best_state = copy.deepcopy(model.state_dict())
+            else:
+                wait += 1
+                if wait >= cfg.patience:
+                    break
+        model.load_state_dict(best_state)
+        model.eval()
+    finally:
+        torch.use_deterministic_algorithms(was_deterministic)
+
+    train_mse, train_max = _errors(model, tr)
+    val_mse, val_max = _errors(model, va)
+    metrics = {
+        "train_mse_u2": train_mse,
+        "val_mse_u2": val_mse,
+        "train_max_abs_error": train_max,
+        "val_max_abs_error": val_max,
+        "val_loss_scaled": best,
+        "n_train": int(len(tr.u)),
+        "n_val": int(len(va.u)),
+        "n_train_runs": int(len(np.unique(tr.group))),
+        "n_val_runs": int(len(np.unique(va.group))),
+        "n_excluded_failed": int(pairs.n_excluded_failed),
+        "epochs": len(val_hist),
+        "best_epoch": best_epoch,
+        "stopped_early": len(val_hist) < cfg.max_epochs,
+        "features": cfg.features,
+        "feature_columns": list(pairs.columns),
+        "config": asdict(cfg),
+    }
+    return TrainResult(model, train_hist, val_hist, best_epoch, metrics)
+
+
+# -- export / load ---------------------------------------------------------------------------------
+def model_state(model: MLP) -> dict:
+    """The object stored in model.pt (plain containers and tensors, ``weights_only``-loadable)."""
+    return {
+        "format": MODEL_FORMAT,
+        "n_in": model.n_in,
+        "layers": model.layers,
+        "width": model.width,
+        "features": list(model.features),
+        "wrap_psi": True,
+        "u_max": model.u_max,
+        "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+    }
+
+
+def export_weights(model: MLP) -> dict:
+    """The weights.json content (``towkite-mlp-1``) of ``model``; see :mod:`towkite.nn_controller`."""
+    layers = [*model.hidden, model.out]
+    weights = {
+        "format": WEIGHTS_FORMAT,
+        "features": list(model.features),
+        "wrap_psi": True,
+        "activation": "tanh",
+        "input_mean": model.input_mean.tolist(),
+        "input_std": model.input_std.tolist(),
+        "output_mean": float(model.output_mean),
+        "output_std": float(model.output_std),
+        "u_max": model.u_max,
+        "layers": [{"W": layer.weight.detach().tolist(), "b": layer.bias.detach().tolist()} for layer in layers],
+    }
+    return validate_weights(weights, "<exported weights>")
+
+
+def _retrain_hint(path: Path) -> str:
+    return f"retrain with `snakemake --cores 1 --force results/models/{path.parent.name or '<name>'}/model.pt`"
+
+
+def _short(err: Exception) -> str:
+    """A one-line reason from a torch.load error (whose messages run over many lines)."""
+    text = str(err)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    line = " ".join(lines[:2]) or ("empty or truncated file" if isinstance(err, EOFError) else "no detail")
+    return f"{type(err).__name__}: {line[:300]}"
+
+
+def load_model(path: str | Path) -> MLP:
+    """Rebuild an :class:`MLP` from a model.pt.
+
+    Raises
+    ------
+    ValueError
+        If the file is unreadable, not a torch file, not a ``towkite-mlp-1`` state, or its tensors do not
+        fit the stored architecture; the message names the file.
+    """
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types (UnpicklingError, RuntimeError, EOFError, ...)
+        raise ValueError(f"{path}: not a towkite model state ({_short(err)}); {_retrain_hint(path)}") from None
+    try:
+        if not isinstance(state, dict) or state.get("format") != MODEL_FORMAT:
+            got = state.get("format") if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"format is {got!r}, expected {MODEL_FORMAT!r}")
+        model = MLP(int(state["n_in"]), int(state["layers"]), int(state["width"]),
+                    tuple(state["features"]), float(state["u_max"]))
+        model.load_state_dict(state["state_dict"], strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{path}: not a towkite model state ({_short(err)}); {_retrain_hint(path)}") from None
+    model.eval()
+    return model
+
+
+def _replace_into(path: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary name beside ``path``, then move it into place."""
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_json(obj: Any) -> Callable[[Path], None]:
+    def write(tmp: Path) -> None:
+        tmp.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+
+    return write
+
+
+def plot_loss(result: TrainResult, title: str = ""):
+    """Figure of the scaled training/validation loss per epoch (log scale), best epoch marked."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.0, 3.6), layout="constrained")
+    ax = fig.add_subplot()
+    epochs = np.arange(1, len(result.val_loss) + 1)
+    ax.semilogy(epochs, result.train_loss, label="training (mean over mini-batches)")
+    ax.semilogy(epochs, result.val_loss, label="validation")
+    ax.axvline(result.best_epoch, color="0.5", ls="--", lw=0.8, label=f"best epoch {result.best_epoch}")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE of standardised u, eq. (7)")
+    ax.set_title(title)
+    ax.legend()
+    return fig
+
+
+def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
+    """Write model.pt, weights.json, metrics.json and loss.png into ``out_dir`` (atomically each)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png")}
+    _replace_into(paths["model.pt"], lambda tmp: torch.save(model_state(result.model), tmp))
+    _replace_into(paths["weights.json"], _write_json(export_weights(result.model)))
+    _replace_into(paths["metrics.json"], _write_json(result.metrics))
+    fig = plot_loss(result, title=f"{out.name}: {result.metrics.get('features', '')}, "
+                               f"val MSE {result.metrics.get('val_mse_u2', float('nan')):.3g} u²")
+    _replace_into(paths["loss.png"], lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    return paths
+
+
+def train_and_save(frame: pd.DataFrame, cfg: TrainConfig, out_dir: str | Path, log_every: int = 50) -> dict:
+    """Campaign table → pairs → trained network → artifacts in ``out_dir``.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        Campaign rows (DESIGN §3).
+    cfg : TrainConfig
+        Settings.
+    out_dir : str or pathlib.Path
+        ``results/models/<name>/``.
+    log_every : int
+        Log the losses every this many epochs (to the ``towkite.nn`` logger).
+
+    Returns
+    -------
+    dict
+        The metrics written to metrics.json.
+    """
+    pairs = build_pairs(frame, cfg.features)
+    LOG.info("pairs: %d (%d runs), features %s, excluded failed solves: %d",
+             len(pairs.u), len(np.unique(pairs.group)), list(pairs.columns), pairs.n_excluded_failed)
+
+    def progress(epoch: int, tr: float, va: float) -> None:
+        if epoch == 1 or epoch % log_every == 0:
+            LOG.info("epoch %5d  train %.4e  val %.4e", epoch, tr, va)
+
+    result = train_model(pairs, cfg, progress)
+    LOG.info("best epoch %d of %d; metrics %s", result.best_epoch, len(result.val_loss),
+             {k: v for k, v in result.metrics.items() if k != "config"})
+    save_artifacts(result, out_dir)
+    return result.metrics

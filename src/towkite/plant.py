@@ -1,0 +1,113 @@
+"""The true kite: time-varying sine wind, fixed glide ratio per run, accurate integration, noisy angles.
+
+Time advances by integer step counters: step ``k`` covers [k t_e, (k + 1) t_e).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from towkite.model import N_X, KiteModel
+
+
+@dataclass(frozen=True)
+class Wind:
+    """Wind speed v0(t) = v_m + v_A sin(2π v_f t + v_off), eq. (11e).
+
+    Attributes
+    ----------
+    v_m : float
+        Mean wind speed [m/s].
+    v_A : float
+        Amplitude [m/s].
+    v_f : float
+        Frequency [1/s].
+    v_off : float
+        Phase offset [rad].
+    """
+
+    v_m: float
+    v_A: float
+    v_f: float
+    v_off: float
+
+    def speed(self, t: float | np.ndarray) -> float | np.ndarray:
+        """Wind speed at time ``t`` [s], in m/s."""
+        return self.v_m + self.v_A * np.sin(2.0 * np.pi * self.v_f * np.asarray(t) + self.v_off)
+
+
+def plant_step_function(model: KiteModel, t_e: float, substeps: int) -> ca.Function:
+    """RK4 over one plant step with the sine wind resolved inside the step.
+
+    Returns ``step(x, u, E0, t0, wind) -> x_next`` with ``wind = [v_m, v_A, v_f, v_off]``;
+    the input is held over the step.
+    """
+    if substeps < 1:
+        raise ValueError(f"sim.plant_substeps must be >= 1, got {substeps!r}")
+    x = ca.SX.sym("x", N_X)
+    u, E0, t0 = ca.SX.sym("u"), ca.SX.sym("E0"), ca.SX.sym("t0")
+    wind = ca.SX.sym("wind", 4)
+
+    def v0(t: ca.SX) -> ca.SX:
+        return wind[0] + wind[1] * ca.sin(2 * ca.pi * wind[2] * t + wind[3])
+
+    h = t_e / substeps
+    xk = x
+    for i in range(substeps):
+        t = t0 + i * h
+        k1 = model.ode(xk, u, E0, v0(t))
+        k2 = model.ode(xk + h / 2 * k1, u, E0, v0(t + h / 2))
+        k3 = model.ode(xk + h / 2 * k2, u, E0, v0(t + h / 2))
+        k4 = model.ode(xk + h * k3, u, E0, v0(t + h))
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("plant_step", [x, u, E0, t0, wind], [xk], ["x", "u", "E0", "t0", "wind"], ["x_next"])
+
+
+class KitePlant:
+    """The simulated true kite of one run.
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    t_e : float
+        Plant step [s].
+    substeps : int
+        RK4 substeps per step.
+    E0 : float
+        True glide ratio of this run [-].
+    wind : Wind
+        True wind of this run.
+    """
+
+    def __init__(self, model: KiteModel, t_e: float, substeps: int, E0: float, wind: Wind) -> None:
+        self.model = model
+        self.t_e = t_e
+        self.E0 = float(E0)
+        self.wind = wind
+        self._step = plant_step_function(model, t_e, substeps)
+        self._wind_vec = np.array([wind.v_m, wind.v_A, wind.v_f, wind.v_off])
+
+    def time(self, k: int) -> float:
+        """Time of step ``k`` [s]."""
+        return k * self.t_e
+
+    def step(self, x: np.ndarray, u: float, k: int) -> np.ndarray:
+        """State at step ``k + 1`` from state ``x`` at step ``k`` with input ``u`` held [rad]."""
+        x_next = np.asarray(self._step(x, u, self.E0, self.time(k), self._wind_vec), dtype=float).ravel()
+        if not np.all(np.isfinite(x_next)):
+            raise FloatingPointError(f"plant state became non-finite at step {k}: x={x.tolist()}, u={u}")
+        return x_next
+
+    def thrust_and_height(self, x: np.ndarray, u: float, k: int) -> tuple[float, float]:
+        """True thrust [N] and height [m] at step ``k``."""
+        v0 = float(self.wind.speed(self.time(k)))
+        return float(self.model.thrust(x, u, self.E0, v0)), float(self.model.height(x))
+
+
+def measure(x: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Measurement y = [θ, φ] + noise, eq. (12) [rad]."""
+    return np.asarray(x[:2], dtype=float) + noise

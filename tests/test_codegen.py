@@ -1,0 +1,180 @@
+"""Generated C of the EKF and the network against their Python references (host gcc build of the same C)."""
+
+from __future__ import annotations
+
+import copy
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from towkite.codegen import (N_TRI, check_single_precision, check_weights, ekf_functions, mlp_forward,
+                             mlp_forward_q, pack_tri, to_single_precision, unpack_tri)
+from towkite.ekf import KiteEKF, ekf_transition_jacobian
+from towkite.model import KiteModel
+
+from towkite.firmware_build import PAPER_EKF, HostFirmware, build_host_library, prepare_sources
+from towkite.codegen import random_weights
+
+EKF_Q, EKF_R, EKF_P0, T_E = PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], PAPER_EKF["t_e"]
+
+
+@pytest.fixture(scope="module")
+def weights() -> dict:
+    return random_weights(n_hidden_layers=6, width=10, with_u_prev=False, seed=3)
+
+
+@pytest.fixture(scope="module")
+def gen_dir(tmp_path_factory, weights):
+    return prepare_sources(tmp_path_factory.mktemp("codegen"), weights)
+
+
+@pytest.fixture(scope="module")
+def host_fw(tmp_path_factory, gen_dir) -> HostFirmware:
+    if shutil.which("gcc") is None:
+        pytest.skip("host gcc not installed")
+    return HostFirmware(build_host_library(gen_dir, tmp_path_factory.mktemp("hostlib")))
+
+
+def torch_reference(w: dict) -> torch.nn.Module:
+    """The torch network of a weights.json (float64), with its input and output scaling."""
+    layers = []
+    for i, layer in enumerate(w["layers"]):
+        W = torch.tensor(layer["W"], dtype=torch.float64)
+        lin = torch.nn.Linear(W.shape[1], W.shape[0]).double()
+        with torch.no_grad():
+            lin.weight.copy_(W)
+            lin.bias.copy_(torch.tensor(layer["b"], dtype=torch.float64))
+        layers.append(lin)
+        if i < len(w["layers"]) - 1:
+            layers.append(torch.nn.Tanh())
+    net = torch.nn.Sequential(*layers)
+    mean = torch.tensor(w["input_mean"], dtype=torch.float64)
+    std = torch.tensor(w["input_std"], dtype=torch.float64)
+
+    class Scaled(torch.nn.Module):
+        def forward(self, x):
+            out = net((x - mean) / std)[:, 0] * w["output_std"] + w["output_mean"]
+            return torch.clamp(out, -w["u_max"], w["u_max"])
+
+    return Scaled()
+
+
+def random_features(n: int, seed: int, n_in: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    cols = [rng.uniform(0.1, 1.5, n), rng.uniform(-1.2, 1.2, n), rng.uniform(-np.pi, np.pi, n),
+            rng.uniform(-10, 10, n)][:n_in]
+    return np.column_stack(cols).astype(np.float32).astype(float)
+
+
+def test_generated_c_is_single_precision(gen_dir):
+    for name in ("ekf_model.c", "ekf_model.h"):
+        check_single_precision((gen_dir / name).read_text(), name)
+    assert "sinf(" in (gen_dir / "ekf_model.c").read_text()
+    with pytest.raises(ValueError, match="double-precision"):
+        check_single_precision("a = sin(x);")
+    assert to_single_precision("y = cos(a)+tan(b)+casadi_sq(c);") == "y = cosf(a)+tanf(b)+casadi_sq(c);"
+
+
+def test_packed_triangle_roundtrip():
+    A = np.random.default_rng(0).normal(size=(5, 5))
+    P = A @ A.T
+    assert pack_tri(P).shape == (N_TRI,)
+    np.testing.assert_array_equal(unpack_tri(pack_tri(P)), P)
+
+
+def test_symbolic_ekf_equals_python_ekf_in_float64():
+    """The generated functions' math (evaluated by CasADi in float64) is the Python EKF's."""
+    model = KiteModel()
+    _, pred, upd = ekf_functions(model, T_E, EKF_Q, EKF_R)
+    x0 = np.array([0.6, 0.1, 0.3, 5.0, 10.0])
+    ekf = KiteEKF(model, T_E, EKF_Q, EKF_R, EKF_P0, x0)
+    x, p = x0.copy(), pack_tri(np.diag(EKF_P0))
+    for k, (u, y) in enumerate([(0.0, [0.61, 0.09]), (1.5, [0.62, 0.1]), (-2.0, [0.6, 0.12])]):
+        if k > 0:
+            ekf.predict(u)
+            x, p = (np.asarray(v).ravel() for v in pred(x, p, u))
+        ekf.update(np.array(y))
+        x, p = (np.asarray(v).ravel() for v in upd(x, p, y))
+        np.testing.assert_allclose(x, ekf.x, atol=1e-12)
+        np.testing.assert_allclose(unpack_tri(p), ekf.P, atol=1e-12)
+
+
+def test_ekf_fF_matches_model_jacobian():
+    model = KiteModel()
+    fF_gen = ekf_functions(model, T_E, EKF_Q, EKF_R)[0]
+    fF = ekf_transition_jacobian(model, T_E)
+    xa, u = np.array([0.5, -0.2, 1.0, 4.5, 9.0]), 2.0
+    xn, F = fF(xa, u)
+    xg, Fg = fF_gen(xa, u)
+    np.testing.assert_allclose(np.asarray(xg).ravel(), np.asarray(xn).ravel(), atol=1e-14)
+    np.testing.assert_allclose(np.asarray(Fg).reshape(5, 5, order="F"), np.asarray(F), atol=1e-14)
+
+
+def test_float_network_equals_torch_on_10000_inputs(host_fw, weights):
+    F = random_features(10_000, seed=11, n_in=len(weights["features"]))
+    with torch.no_grad():
+        ref = torch_reference(weights)(torch.tensor(F)).numpy()
+    np.testing.assert_allclose(mlp_forward(weights, F), ref, atol=1e-12)
+    c = host_fw.nn(F)
+    assert np.max(np.abs(c - ref)) <= 1e-4, np.max(np.abs(c - ref))
+
+
+def test_rational_tanh_accuracy(host_fw):
+    x = np.linspace(-12.0, 12.0, 48_001).astype(np.float32).astype(float)
+    assert np.max(np.abs(host_fw.tanh(x) - np.tanh(x))) < 1e-6
+
+
+def test_fixed_point_network_matches_its_integer_model_and_stays_near_float(host_fw, weights):
+    F = random_features(2000, seed=5, n_in=len(weights["features"]))
+    q = host_fw.nn(F, fixed=True)
+    np.testing.assert_allclose(q, mlp_forward_q(weights, F), atol=2e-6)
+    assert np.max(np.abs(q - mlp_forward(weights, F))) < 0.05
+
+
+def test_check_weights_rejects_bad_networks(weights):
+    bad = copy.deepcopy(weights)
+    bad["format"] = "keras"
+    with pytest.raises(ValueError, match="format"):
+        check_weights(bad)
+    bad = copy.deepcopy(weights)
+    bad["layers"][1]["W"] = [[0.0] * 3] * 10
+    with pytest.raises(ValueError, match="layer 1"):
+        check_weights(bad)
+
+
+def ekf_run_inputs(steps: int, seed: int):
+    """y and u sequences of a 20 s run of the true plant (noise σ = 0.01 rad) under a smooth input."""
+    model = KiteModel()
+    plant = model.rk4_step(T_E, 10)
+    rng = np.random.default_rng(seed)
+    x = np.array([0.6, 0.1, 0.4])
+    ys, us = [], []
+    for k in range(steps):
+        ys.append(x[:2] + rng.normal(0, 0.01, 2))
+        u = 3.0 * np.sin(2 * np.pi * k * T_E / 8.0)
+        us.append(u)
+        x = np.asarray(plant(x, u, 5.2, 9.5)).ravel()
+    return np.array(ys), np.array(us)
+
+
+def test_c_ekf_tracks_python_ekf_over_20s(host_fw):
+    model = KiteModel()
+    ys, us = ekf_run_inputs(400, seed=2)
+    x0 = np.array([0.62, 0.08, 0.4, 5.0, 10.0])
+    ekf = KiteEKF(model, T_E, EKF_Q, EKF_R, EKF_P0, x0)
+    lib = host_fw.lib
+    lib.ekf_reset(host_fw._f32(x0))
+    worst = 0.0
+    for k in range(len(ys)):
+        if k > 0:
+            ekf.predict(us[k - 1])
+            lib.ekf_predict(float(us[k - 1]))
+        ekf.update(ys[k])
+        assert lib.ekf_update(host_fw._f32(ys[k])) == 0
+        xc = np.array(lib.ekf_state()[:5], dtype=float)
+        worst = max(worst, float(np.max(np.abs(xc - ekf.x))))
+        P = unpack_tri(host_fw.covariance_tri())
+        assert np.all(np.linalg.eigvalsh(P) > 0), f"P lost positive definiteness at step {k}"
+    assert worst <= 1e-3, worst

@@ -1,0 +1,108 @@
+"""Table II metrics and the long-form Table II (towkite.metrics)."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from towkite.metrics import (TABLE2_COLUMNS, Table2Row, campaign_metrics, method_of, table2,
+                             table2_from_files, table2_markdown)
+
+
+def tiny(controller="rnmpc", eta=0.0, t_c=0.15, noise_std=0.01, heights=(101.0, 99.0, 97.5, 100.0),
+         thrust=(200.0, 210.0, 220.0, 250.0)) -> pd.DataFrame:
+    """Two runs of two rows each."""
+    return pd.DataFrame({"run": [0, 0, 1, 1], "thrust_kN": thrust, "height_m": heights,
+                         "controller": controller, "eta": eta, "t_c": t_c, "noise_std": noise_std})
+
+
+def test_metrics_equal_hand_computation():
+    m = campaign_metrics(tiny())
+    assert m["thrust_avg_kN"] == pytest.approx((200 + 210 + 220 + 250) / 4)
+    # violations: 0, 1, 2.5, 0
+    assert m["violation_avg_m"] == pytest.approx(3.5 / 4)
+    assert m["violation_max_m"] == pytest.approx(2.5)
+    assert m["runs"] == 2
+    m90 = campaign_metrics(tiny(), h_min=98.0)
+    assert m90["violation_avg_m"] == pytest.approx(0.5 / 4) and m90["violation_max_m"] == pytest.approx(0.5)
+
+
+def test_no_violation_gives_zero():
+    m = campaign_metrics(tiny(heights=(120.0, 130.0, 100.0, 140.0)))
+    assert m["violation_avg_m"] == 0.0 and m["violation_max_m"] == 0.0
+
+
+def test_table2_fills_paper_values_only_for_matching_rows():
+    specs = [
+        Table2Row("test_rnmpc_eta0", tiny("rnmpc")),
+        Table2Row("nn_eta0_tc100", tiny("nn", t_c=0.1), "hil", "x3u"),
+        Table2Row("nn_eta_tc50", tiny("nn:nn_eta", eta=3.5, t_c=0.05), "host", "x3"),
+        Table2Row("rnmpc_tc100", tiny("rnmpc", t_c=0.1)),                   # the paper has no such column
+        Table2Row("nn_noise003", tiny("nn", noise_std=0.03), "host", "x3u"),  # other noise level
+        Table2Row("nnq_eta0", tiny("nnq"), "hil", "x3u"),                    # method not in the paper
+    ]
+    t = table2(specs)
+    assert list(t.columns) == TABLE2_COLUMNS
+    by = t.set_index("campaign")
+    assert by.loc["test_rnmpc_eta0", "paper_thrust_avg_kN"] == 224.44
+    assert by.loc["test_rnmpc_eta0", "paper_violation_max_m"] == 2.499
+    assert by.loc["test_rnmpc_eta0", "features"] == ""
+    assert by.loc["nn_eta0_tc100", "paper_thrust_avg_kN"] == 226.97
+    assert by.loc["nn_eta0_tc100", "paper_violation_avg_m"] == 1.669e-3
+    assert by.loc["nn_eta0_tc100", "source"] == "hil" and by.loc["nn_eta0_tc100", "t_c_ms"] == 100
+    assert by.loc["nn_eta_tc50", "method"] == "nn" and by.loc["nn_eta_tc50", "eta"] == 3.5
+    assert by.loc["nn_eta_tc50", "paper_thrust_avg_kN"] == 223.05
+    assert by.loc["nn_eta_tc50", "paper_violation_max_m"] == 0.0
+    for name in ("rnmpc_tc100", "nn_noise003", "nnq_eta0"):
+        assert by.loc[name, ["paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m"]].isna().all()
+    assert by.loc["nn_eta0_tc100", "thrust_avg_kN"] == pytest.approx(220.0)
+    md = table2_markdown(t)
+    assert md.count("\n| ") == len(specs) and "224.44" in md and "| – |" in md
+
+
+def test_method_and_settings_come_from_columns_not_names():
+    # a campaign named like an RNMPC one but run with the network
+    row = table2([Table2Row("test_rnmpc_eta0", tiny("nn", t_c=0.05), "host", "x3")]).iloc[0]
+    assert row["method"] == "nn" and row["t_c_ms"] == 50 and row["paper_thrust_avg_kN"] == 227.05
+    with pytest.raises(ValueError, match="controller 'mpc'"):
+        method_of("mpc")
+    mixed = tiny()
+    mixed.loc[0, "eta"] = 1.0
+    with pytest.raises(ValueError, match="'eta' should hold one value"):
+        table2([Table2Row("c", mixed)])
+    with pytest.raises(ValueError, match="features"):
+        table2([Table2Row("c", tiny("nn"))])
+
+
+def test_table2_from_files_reads_parquet_and_weights(tmp_path):
+    rnmpc, nn = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    tiny("rnmpc").to_parquet(rnmpc)
+    tiny("nn").to_parquet(nn)
+    weights = tmp_path / "nn_m" / "weights.json"
+    weights.parent.mkdir()
+    weights.write_text(json.dumps({
+        "format": "towkite-mlp-1", "features": ["theta_hat", "phi_hat", "psi_hat"], "wrap_psi": True,
+        "activation": "tanh", "input_mean": [0, 0, 0], "input_std": [1, 1, 1], "output_mean": 0.0,
+        "output_std": 1.0, "u_max": 10.0,
+        "layers": [{"W": [[0, 0, 0]], "b": [0]}, {"W": [[1]], "b": [0]}]}))
+    t = table2_from_files([{"campaign": "a", "parquet": rnmpc},
+                           {"campaign": "b", "parquet": nn, "source": "hil", "weights": weights}])
+    assert list(t["features"]) == ["", "x3"] and list(t["source"]) == ["host", "hil"]
+    assert t["thrust_avg_kN"].tolist() == [220.0, 220.0]
+    out = tmp_path / "t.csv"
+    t.to_csv(out, index=False)
+    back = pd.read_csv(out)
+    assert back["violation_avg_m"].tolist() == t["violation_avg_m"].tolist()   # full precision in the csv
+
+
+def test_table2_entries_from_config():
+    from towkite.metrics import table2_entries
+
+    config = {"campaigns": {"test_rnmpc_eta0": {"controller": "rnmpc"},
+                            "nn_hil": {"controller": "nn", "model": "nn_eta0", "source": "hil"}}}
+    assert table2_entries(config) == [
+        {"campaign": "test_rnmpc_eta0", "parquet": "results/campaigns/test_rnmpc_eta0.parquet",
+         "source": "host", "weights": None},
+        {"campaign": "nn_hil", "parquet": "results/campaigns/nn_hil.parquet", "source": "hil",
+         "weights": "results/models/nn_eta0/weights.json"},
+    ]

@@ -1,0 +1,295 @@
+"""Tests of towkite.verify: labels, η_sat / backoff, p_sat curves, psat.json, read_backoff."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from towkite.verify import (
+    VERIFICATION_DEFAULTS,
+    build_psat_report,
+    compute_backoff,
+    eta_curve_grid,
+    fit_psat_from_files,
+    fit_psat_curves,
+    label_runs,
+    read_backoff,
+    round_up_to_grid,
+    verification_settings,
+)
+
+T_E = 0.05
+
+
+def make_sweep(etas, violate, duration=40.0, dip_at=10.0, dip_depth=5.0, late_dip=None, h0=120.0):
+    """Synthetic η-sweep rows: height h0 with a dip to h_min − dip_depth at ``dip_at`` for violating runs.
+
+    ``late_dip`` (s): every run also dips below h_min there (outside a shorter window).
+    """
+    n = int(round(duration / T_E))
+    t = np.arange(n) * T_E
+    frames = []
+    for run, (eta, bad) in enumerate(zip(etas, violate)):
+        h = h0 + 5.0 * np.sin(2 * np.pi * t / 26.0)
+        if bad:
+            h = np.where(np.abs(t - dip_at) < 0.5, 100.0 - dip_depth, h)
+        if late_dip is not None:
+            h = np.where(np.abs(t - late_dip) < 0.3, 90.0, h)
+        frames.append(pd.DataFrame({"campaign": "eta_sweep", "run": run, "t": t, "height_m": h,
+                                    "eta": float(eta), "status": "ok", "controller": "rnmpc",
+                                    "t_c": 0.15, "noise_std": 0.01}))
+    return pd.concat(frames, ignore_index=True)
+
+
+def threshold_etas(n=100, seed=3):
+    etas = np.random.default_rng(seed).uniform(0.0, 10.0, n)
+    etas = np.where((etas > 3.6) & (etas < 3.8), etas + 0.5, etas)
+    etas[0] = 3.69  # the largest violating η is known exactly
+    return etas
+
+
+def settings(**kw):
+    s = verification_settings({"verification": {**kw}})
+    return s
+
+
+# ------------------------------------------------------------------------------------------- labels
+def test_labels_window_and_robustness():
+    df = make_sweep([1.0, 2.0, 3.0], [True, False, False], duration=40.0, dip_at=10.0, late_dip=35.0)
+    lab = label_runs(df, h_min=100.0, window_s=30.0, t_e=T_E)
+    assert list(lab.columns[:4]) == ["run", "eta", "gamma", "robustness"]
+    assert list(lab["gamma"]) == [-1, 1, 1]  # the dip at 35 s is outside [0, 30)
+    assert lab["robustness"].iloc[0] == pytest.approx(-5.0)
+    assert (lab["robustness"].iloc[1:] > 0).all()
+    assert (lab["n_rows"] == 600).all()
+    whole = label_runs(df, h_min=100.0, window_s=None, t_e=T_E)
+    assert list(whole["gamma"]) == [-1, -1, -1]
+    assert whole["robustness"].iloc[1] == pytest.approx(-10.0)
+
+
+def test_window_is_half_open_in_steps():
+    df = make_sweep([1.0], [False], duration=10.0)
+    # a violation exactly at t = window_s lies outside [0, window_s)
+    df.loc[np.isclose(df["t"], 5.0), "height_m"] = 50.0
+    assert label_runs(df, window_s=5.0, t_e=T_E)["gamma"].iloc[0] == 1
+    assert label_runs(df, window_s=5.05, t_e=T_E)["gamma"].iloc[0] == -1
+
+
+def test_window_longer_than_run_raises_naming_key():
+    df = make_sweep([1.0, 2.0], [False, False], duration=20.0)
+    label_runs(df, window_s=20.0, t_e=T_E)  # exactly the run: fine
+    with pytest.raises(ValueError, match=r"verification\.window_s = 30.0 s is longer than run 0"):
+        label_runs(df, window_s=30.0, t_e=T_E)
+    with pytest.raises(ValueError, match=r"verification\.window_s"):
+        label_runs(df, window_s=-1.0, t_e=T_E)
+
+
+def test_label_input_checks():
+    df = make_sweep([1.0, 2.0], [False, False], duration=5.0)
+    with pytest.raises(ValueError, match="missing or duplicate"):
+        label_runs(df.drop(index=10), window_s=5.0, t_e=T_E)
+    bad = df.copy()
+    bad.loc[3, "eta"] = 7.0
+    with pytest.raises(ValueError, match="'eta' is not one finite value"):
+        label_runs(bad, window_s=5.0, t_e=T_E)
+    with pytest.raises(ValueError, match="lacks column"):
+        label_runs(df.drop(columns="height_m"), window_s=5.0)
+    # t_e inferred from the data
+    assert (label_runs(df, window_s=5.0)["n_rows"] == 100).all()
+
+
+# ------------------------------------------------------------------------------------------ backoff
+@pytest.mark.parametrize("eta_sat, expected", [(4.7, 5.0), (3.69, 4.0), (5.0, 5.5), (0.0, 0.5), (4.5, 5.0),
+                                               (4.4999999, 4.5), (9.99, 10.0)])
+def test_round_up_strictly_above(eta_sat, expected):
+    assert round_up_to_grid(eta_sat, 0.5) == expected
+
+
+def test_round_up_float_multiples():
+    assert round_up_to_grid(0.3, 0.1) == pytest.approx(0.4)  # 0.3 / 0.1 = 2.9999999999999996
+
+
+def test_threshold_recovered_exactly():
+    etas = threshold_etas()
+    df = make_sweep(etas, etas < 3.7, duration=31.0)
+    lab = label_runs(df, window_s=30.0, t_e=T_E)
+    b = compute_backoff(lab, 0.5)
+    assert b.eta_sat == 3.69 == etas[etas < 3.7].max()
+    assert b.eta == 4.0
+    assert b.n_runs == 100 and b.n_violated == int((etas < 3.7).sum())
+    assert not b.no_violation
+
+
+def test_no_satisfied_run_raises_clear_error():
+    df = make_sweep([1.0, 5.0, 9.0], [True, True, True], duration=5.0, dip_at=2.0)
+    lab = label_runs(df, window_s=5.0, t_e=T_E)
+    with pytest.raises(ValueError, match="no run of the η-sweep satisfied.*sweep range is too small"):
+        compute_backoff(lab)
+    with pytest.raises(ValueError, match="no run of the η-sweep satisfied"):
+        build_psat_report(lab, settings(window_s=5.0))
+
+
+def test_no_violated_run_gives_zero_and_half_with_message():
+    etas = np.linspace(0.0, 10.0, 21)
+    lab = label_runs(make_sweep(etas, np.zeros(21, bool), duration=5.0), window_s=5.0, t_e=T_E)
+    rep = build_psat_report(lab, settings(window_s=5.0))
+    assert rep["eta_sat"] == 0.0 and rep["eta"] == 0.5 and rep["no_violation"] is True
+    assert any("no run violated" in m for m in rep["messages"])
+    for kind in ("svm", "gp"):  # one class: no curve, a reason, no crash
+        assert rep[kind]["p_sat"] is None and "only one class" in rep[kind]["reason"]
+    json.dumps(rep, allow_nan=False)
+
+
+def test_extrapolation_is_flagged():
+    lab = pd.DataFrame({"run": [0, 1, 2], "eta": [1.0, 2.0, 9.0], "gamma": [1, 1, -1],
+                        "robustness": [1.0, 1.0, -1.0]})
+    b = compute_backoff(lab)
+    assert b.eta_sat == 9.0 and b.eta == 9.5
+    assert any("extrapolation" in m for m in b.messages)
+
+
+# -------------------------------------------------------------------------------------------- p_sat
+def _check_rising(rec, grid):
+    p = np.asarray(rec["p_sat"])
+    assert rec["eta"] == pytest.approx(list(grid))
+    assert np.all((p >= 0) & (p <= 1))
+    assert p[0] < p[-1]
+    assert p[grid < 2.0].mean() < 0.3 < 0.7 < p[grid > 6.0].mean()
+
+
+def test_psat_curves_rise_on_threshold_data():
+    etas = threshold_etas()
+    gamma = np.where(etas < 3.7, -1, 1)
+    grid = eta_curve_grid(0.0, 10.0, 0.05)
+    assert grid.size == 201 and grid[-1] == 10.0
+    curves = fit_psat_curves(etas, gamma, grid, random_state=0)
+    for kind in ("svm", "gp"):
+        _check_rising(curves[kind], grid)
+    again = fit_psat_curves(etas, gamma, grid, random_state=0)
+    assert again["svm"]["p_sat"] == curves["svm"]["p_sat"]  # seeded: deterministic
+    assert again["gp"]["p_sat"] == curves["gp"]["p_sat"]
+
+
+def test_psat_curves_rise_on_noisy_labels():
+    rng = np.random.default_rng(11)
+    etas = rng.uniform(0.0, 10.0, 150)
+    p_true = 1.0 / (1.0 + np.exp(-(etas - 4.0) / 0.7))
+    gamma = np.where(rng.uniform(size=etas.size) < p_true, 1, -1)
+    grid = eta_curve_grid()
+    curves = fit_psat_curves(etas, gamma, grid, random_state=0)
+    for kind in ("svm", "gp"):
+        _check_rising(curves[kind], grid)
+        assert isinstance(curves[kind]["monotone"], bool) and curves[kind]["max_decrease"] >= 0
+
+
+# -------------------------------------------------------------------------------------- artifacts
+def test_fit_psat_from_files_and_read_backoff(tmp_path):
+    etas = threshold_etas(60, seed=5)
+    df = make_sweep(etas, etas < 3.7, duration=30.0)
+    src = tmp_path / "results/campaigns/eta_sweep.parquet"
+    src.parent.mkdir(parents=True)
+    df.to_parquet(src)
+    js, png = tmp_path / "v/psat.json", tmp_path / "v/psat.png"
+    fit_psat_from_files(src, js, png, settings(), h_min=100.0, t_e=T_E)
+    rep = json.loads(js.read_text())
+    for key in ("eta_sat", "eta", "n_runs", "n_violated", "window_s", "svm", "gp", "labels"):
+        assert key in rep
+    assert rep["eta_sat"] == 3.69 and rep["eta"] == 4.0 and rep["eta_source"] == "computed"
+    assert rep["n_runs"] == 60 and rep["window_s"] == 30.0 and rep["campaign"] == "eta_sweep"
+    assert len(rep["labels"]) == 60 and set(rep["labels"][0]) == {"run", "eta", "gamma", "robustness"}
+    assert len(rep["svm"]["eta"]) == len(rep["svm"]["p_sat"]) == 201
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert not [p for p in js.parent.iterdir() if p.name.startswith(".")]  # no temp files left
+    assert read_backoff(js) == 4.0
+
+    fit_psat_from_files(src, js, png, settings(eta_override=5.0), t_e=T_E)
+    rep = json.loads(js.read_text())
+    assert (rep["eta"], rep["eta_computed"], rep["eta_override"], rep["eta_source"]) == (5.0, 4.0, 5.0, "override")
+    assert read_backoff(js) == 5.0
+
+
+def test_read_backoff_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="fit_psat"):
+        read_backoff(tmp_path / "nope.json")
+    bad = tmp_path / "psat.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match=r"not valid JSON.*fit_psat"):
+        read_backoff(bad)
+    bad.write_text(json.dumps({"eta": None}))
+    with pytest.raises(ValueError, match="no finite 'eta'"):
+        read_backoff(bad)
+
+
+def test_settings_checks():
+    s = verification_settings({})
+    assert s["window_s"] == 30.0 and s["eta_grid_m"] == 0.5 and s["eta_override"] is None
+    assert set(s) == set(VERIFICATION_DEFAULTS)
+    for bad, key in ((dict(window_s=0), "verification.window_s"), (dict(eta_override=-1), "eta_override"),
+                     (dict(confidence=1.0), "verification.confidence"), (dict(typo=1), "unknown key"),
+                     (dict(curve={"eta_min": 5, "eta_max": 1}), "eta_min"),
+                     (dict(runs_needed=[{"epsilon": 0, "delta": 0.05}]), r"runs_needed\[0\]\.epsilon")):
+        with pytest.raises(ValueError, match=key):
+            verification_settings({"verification": bad})
+    assert math.isclose(verification_settings({"verification": {"eta_override": 5}})["eta_override"], 5.0)
+
+
+# ------------------------------------------------------------------------------------ snakemake rules
+def _snakemake(workdir, *args):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("snakemake")
+    return subprocess.run([str(exe), "-s", "Snakefile", "--cores", "1", "--nolock", *args], cwd=workdir,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_rules_end_to_end(tmp_path):
+    """verify.smk included by a minimal Snakefile: dry run from clean, real run, rerun on a changed sweep."""
+    import time
+    from pathlib import Path
+
+    import yaml
+
+    rules = Path(__file__).resolve().parents[1] / "workflow" / "rules" / "verify.smk"
+    campaigns = {"eta_sweep": {"runs": 40}, "g_nn": {"runs": 30}, "g_rnmpc": {"runs": 12}}
+    cfg = {"kite": {"h_min": 100.0}, "sim": {"t_e": T_E}, "campaigns": campaigns,
+           "verification": {"window_s": 5.0, "guarantee_campaigns": ["g_nn", "g_rnmpc"],
+                            "runs_needed": [{"epsilon": 0.01, "delta": 0.05}]}}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    (tmp_path / "Snakefile").write_text(
+        f'configfile: "config.yaml"\nALL_TARGETS = []\ninclude: "{rules}"\n'
+        "rule all:\n    input: ALL_TARGETS\n    default_target: True\n")
+    camp = tmp_path / "results" / "campaigns"
+    camp.mkdir(parents=True)
+    etas = threshold_etas(40, seed=8)
+    make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0).to_parquet(camp / "eta_sweep.parquet")
+    make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0).to_parquet(camp / "g_nn.parquet")
+    make_sweep(np.full(12, 4.0), np.arange(12) == 3, duration=6.0, dip_at=5.8).to_parquet(camp / "g_rnmpc.parquet")
+
+    dry = _snakemake(tmp_path, "-n")
+    assert dry.returncode == 0, dry.stderr
+    assert "fit_psat" in dry.stdout and "guarantee" in dry.stdout
+
+    run = _snakemake(tmp_path)
+    assert run.returncode == 0, run.stderr
+    out = tmp_path / "results" / "verification"
+    assert read_backoff(out / "psat.json") == 4.0
+    g = json.loads((out / "guarantee.json").read_text())
+    assert g["campaigns"]["g_nn"]["satisfied"] == 30 and g["campaigns"]["g_rnmpc"]["satisfied"] == 11
+    assert g["runs_needed"][0]["runs"] == 299
+    assert (tmp_path / "results/logs/fit_psat.log").exists()
+    assert (tmp_path / "results/benchmarks/guarantee.tsv").exists()
+
+    assert "Nothing to be done" in _snakemake(tmp_path, "-n").stdout + _snakemake(tmp_path, "-n").stderr
+    # a changed sweep (new content) reruns fit_psat but not the guarantee
+    time.sleep(1.1)
+    make_sweep(etas + 0.2, etas < 3.7, duration=6.0, dip_at=2.0).to_parquet(camp / "eta_sweep.parquet")
+    again = _snakemake(tmp_path, "-n")
+    assert again.returncode == 0, again.stderr
+    jobs = again.stdout.split("Job stats:")[1].split("Reasons:")[0] if "Job stats:" in again.stdout else again.stdout
+    assert "fit_psat" in jobs and "guarantee " not in jobs, again.stdout

@@ -1,0 +1,13 @@
+# Shared by every rule file: config validation and the list of default targets.
+
+from snakemake.utils import validate
+
+from towkite.campaign import CampaignSpec
+
+validate(config, schema="../schemas/config.schema.yaml")
+
+#: Campaign specs, checked once while the DAG is built (a bad value fails naming its key).
+CAMPAIGNS = {name: CampaignSpec.from_config(name, cfg) for name, cfg in config["campaigns"].items()}
+
+#: Final targets of `rule all`; each rule file extends it with what it makes.
+ALL_TARGETS = []

@@ -1,0 +1,93 @@
+# Firmware stage (DESIGN §2, step 8–9; issue 5): generated C → Cortex-M3 ELFs → footprint and time on target.
+# Included by the Snakefile after common.smk, which provides the validated `config` and `ALL_TARGETS`.
+
+FW_CFG = config["firmware"]
+FW_MODELS = list(FW_CFG["models"])
+
+wildcard_constraints:
+    model=r"[A-Za-z0-9_\-]+",
+
+FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn_weights.h", "nn_weights_q.h"]
+
+
+rule codegen:
+    input:
+        weights="results/models/{model}/weights.json",
+    output:
+        expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
+    params:
+        kite=config["kite"],
+        ekf=config["ekf"],
+        t_e=config["sim"]["t_e"],
+    log:
+        "results/logs/codegen/{model}.log",
+    benchmark:
+        "results/benchmarks/codegen/{model}.tsv"
+    script:
+        "../scripts/firmware_codegen.py"
+
+
+rule firmware:
+    input:
+        expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
+        makefile="firmware/Makefile",
+        linker="firmware/linker.ld",
+    output:
+        elf="results/firmware/{model}/firmware.elf",
+        elf_q="results/firmware/{model}/firmware_q.elf",
+        size="results/firmware/{model}/size.json",
+    params:
+        stack_reserve=FW_CFG["stack_reserve"],
+        icount_shift=FW_CFG["icount_shift"],
+        check_steps=FW_CFG["check_steps"],
+        ekf=config["ekf"],
+    log:
+        "results/logs/firmware/{model}.log",
+    benchmark:
+        "results/benchmarks/firmware/{model}.tsv"
+    script:
+        "../scripts/firmware_make.py"
+
+
+rule firmware_timing:
+    input:
+        elf="results/firmware/{model}/firmware.elf",
+        elf_q="results/firmware/{model}/firmware_q.elf",
+        weights="results/models/{model}/weights.json",
+    output:
+        timing="results/firmware/{model}/timing.json",
+        bench="results/bench/hil_round_trip_{model}.json",
+    params:
+        firmware=FW_CFG,
+        kite=config["kite"],
+        ekf=config["ekf"],
+        sim=config["sim"],
+        seed=config["seed"],
+    log:
+        "results/logs/firmware_timing/{model}.log",
+    benchmark:
+        "results/benchmarks/firmware_timing/{model}.tsv"
+    script:
+        "../scripts/firmware_timing.py"
+
+
+rule firmware_summary:
+    input:
+        size=f"results/firmware/{FW_CFG['primary_model']}/size.json",
+        timing=f"results/firmware/{FW_CFG['primary_model']}/timing.json",
+    output:
+        size="results/firmware/size.json",
+        timing="results/firmware/timing.json",
+    log:
+        "results/logs/firmware_summary.log",
+    benchmark:
+        "results/benchmarks/firmware_summary.tsv"
+    shell:
+        "(cp {input.size} {output.size} && cp {input.timing} {output.timing}) > {log} 2>&1"
+
+
+ALL_TARGETS.extend(
+    expand("results/firmware/{model}/{name}", model=FW_MODELS,
+           name=["firmware.elf", "firmware_q.elf", "size.json", "timing.json"])
+    + ["results/firmware/size.json", "results/firmware/timing.json"]
+)

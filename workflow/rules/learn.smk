@@ -1,0 +1,56 @@
+# Deep-learning approximation of the robust NMPC (DESIGN §2 stages 3–4): rules `train` and `table2`.
+# Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
+# The config helpers live in the package (towkite.dataset, towkite.metrics), where they are tested.
+
+from towkite.dataset import training_campaign_path, training_settings
+from towkite.metrics import table2_entries
+
+_TABLE2_ENTRIES = table2_entries(config)
+
+
+wildcard_constraints:
+    model=r"[A-Za-z0-9_\-]+",
+
+
+rule train:
+    """Torch MLP (L x M tanh) on the controller rows of a campaign; early stopping on a split by run."""
+    input:
+        campaign=lambda wc: training_campaign_path(config, wc.model),
+    output:
+        model="results/models/{model}/model.pt",
+        weights="results/models/{model}/weights.json",
+        metrics="results/models/{model}/metrics.json",
+        loss=report("results/models/{model}/loss.png", category="Training", subcategory="{model}"),
+    params:
+        train=lambda wc: training_settings(config, wc.model),
+        u_max=config["kite"]["u_max"],
+    log:
+        "results/logs/train/{model}.log",
+    benchmark:
+        "results/benchmarks/train/{model}.tsv"
+    threads: 1
+    script:
+        "../scripts/train.py"
+
+
+rule table2:
+    """Table II metrics per campaign, long form with the paper's values (DESIGN §1 "Table II rows")."""
+    input:
+        campaigns=[e["parquet"] for e in _TABLE2_ENTRIES],
+        weights=sorted({e["weights"] for e in _TABLE2_ENTRIES if e["weights"]}),
+    output:
+        csv="results/tables/table2.csv",
+        md="results/tables/table2.md",
+    params:
+        entries=_TABLE2_ENTRIES,
+        h_min=config["kite"]["h_min"],
+    log:
+        "results/logs/table2.log",
+    benchmark:
+        "results/benchmarks/table2.tsv"
+    script:
+        "../scripts/table2.py"
+
+
+ALL_TARGETS.extend(expand("results/models/{model}/weights.json", model=config.get("models") or {}))
+ALL_TARGETS.extend(["results/tables/table2.csv", "results/tables/table2.md"])

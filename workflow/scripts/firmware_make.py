@@ -1,0 +1,34 @@
+"""Snakemake rule `firmware`: both ELFs (float and Q15 network), their footprint and stack high-water mark."""
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from towkite.firmware_build import build_firmware, firmware_size, write_json
+from towkite.hil import HilSession
+
+sm = snakemake  # noqa: F821
+logging.basicConfig(filename=sm.log[0], level=logging.INFO, format="%(asctime)s %(message)s")
+gen_dir = Path(sm.input[0]).parent
+build_dir = Path(sm.output.elf).parent
+ekf = sm.params.ekf
+sizes = {}
+for nn, elf_out in (("float", sm.output.elf), ("q15", sm.output.elf_q)):
+    elf = build_firmware(gen_dir, build_dir, nn=nn, stack_reserve=int(sm.params.stack_reserve))
+    assert elf == Path(elf_out).resolve(), (elf, elf_out)
+    size = firmware_size(elf)
+    # Stack high-water mark: a short open-loop run through every code path (controller every step).
+    x0 = np.array([0.6, 0.0, 0.0, ekf["E0_init"], ekf["v0_init"]])
+    with HilSession(elf, icount_shift=int(sm.params.icount_shift)) as s:
+        fb = s.feedback(x0)
+        for k in range(int(sm.params.check_steps)):
+            fb.step(np.array([0.6 + 0.01 * np.sin(k), 0.01 * k]), k, True)
+        size["stack_high_water"] = int(s.target.stats().stack_high_water)
+    logging.info("%s: %s", nn, size)
+    sizes[nn] = size
+result = dict(sizes["float"])
+result["q15"] = sizes["q15"]
+result["target_total_bytes"] = 16 * 1024
+result["paper_total_bytes"] = 51320
+write_json(result, sm.output.size)
