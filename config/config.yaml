@@ -25,7 +25,7 @@ ekf:                        # paper §V
 nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
   horizon: 80
   t_c: 0.15                 # [s]
-  rk4_substeps: 2           # RK4 substeps per t_c in the prediction model
+  rk4_substeps: 1           # RK4 substeps per t_c (one-step error < 2e-7 rad vs an accurate integration, tested)
   E0_scenarios: [4.0, 6.0]
   v0_scenarios: [7.0, 13.0]
   w_F: 1.0e-4               # per N of thrust

@@ -12,7 +12,7 @@ ekf:
 nmpc:
   horizon: 20
   t_c: 0.15
-  rk4_substeps: 2
+  rk4_substeps: 1
   E0_scenarios: [4.0, 6.0]
   v0_scenarios: [7.0, 13.0]
   w_F: 1.0e-4

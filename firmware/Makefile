@@ -37,17 +37,19 @@ CC := $(CROSS)gcc
 SIZE := $(CROSS)size
 
 ARCH := -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
-CFLAGS := $(ARCH) -std=c11 -O2 -g -fsingle-precision-constant -Wdouble-promotion -Werror=double-promotion \
+CFLAGS := $(ARCH) -std=c11 -Os -g -fsingle-precision-constant -Wdouble-promotion -Werror=double-promotion \
           -Wall -Wextra -ffunction-sections -fdata-sections -fno-common \
           -DNN_FIXED=$(NN_FIXED) -I$(FW_DIR)/src -I$(abspath $(GEN_DIR)) $(EXTRA_CFLAGS)
 # CasADi's generated code: the same maths flags, fewer style warnings.
-GEN_CFLAGS := $(filter-out -Wall -Wextra,$(CFLAGS)) -Wno-unused-parameter
+GEN_CFLAGS := $(filter-out -Wall -Wextra,$(CFLAGS)) -Wno-unused-parameter -include $(FW_DIR)/src/fastmath.h
+# The networks' inner loops are short and fixed: unrolling pays.
+NN_CFLAGS := -O2
 LDFLAGS := $(ARCH) -T$(FW_DIR)/linker.ld -nostartfiles -specs=nano.specs -specs=nosys.specs \
            -Wl,--gc-sections -Wl,--defsym=__stack_size=$(STACK_RESERVE) -Wl,--print-memory-usage \
            -Wl,-Map=$(OBJ_DIR)/$(TARGET).map
 LDLIBS := -lm
 
-SRCS := startup.c main.c node.c ekf.c controller.c protocol.c crc16.c uart.c systick.c stack.c semihost.c
+SRCS := startup.c main.c node.c ekf.c controller.c protocol.c crc16.c uart.c systick.c stack.c semihost.c fastmath.c
 ifeq ($(NN_FIXED),1)
   SRCS += nn_q15.c
 else
@@ -66,6 +68,8 @@ $(ELF): $(OBJS) $(FW_DIR)/linker.ld
 
 $(OBJ_DIR)/%.o: $(FW_DIR)/src/%.c $(wildcard $(FW_DIR)/src/*.h) $(GEN_HDRS) | $(OBJ_DIR)
 	$(CC) $(CFLAGS) -c -o $@ $<
+
+$(OBJ_DIR)/nn_f32.o $(OBJ_DIR)/nn_q15.o: CFLAGS += $(NN_CFLAGS)
 
 $(OBJ_DIR)/ekf_model.o: $(abspath $(GEN_DIR))/ekf_model.c $(GEN_HDRS) | $(OBJ_DIR)
 	$(CC) $(GEN_CFLAGS) -c -o $@ $<

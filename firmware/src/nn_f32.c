@@ -1,34 +1,51 @@
 /* Float32 network: z = tanh(W z + b) per hidden layer, linear output, scalings folded by the generator. */
+#include <stdint.h>
+#include <string.h>
+
 #include "nn.h"
+#include "nn_tanh_table.h"
 #include "nn_weights.h"
 
-/* Rational minimax tanh (Eigen's generic_fast_tanh_float): a few ulp on [-7.9988, 7.9988], saturated
- * beyond. Costs 11 multiply-adds and one division, a third of newlib's tanhf in soft float. */
+/* tanh of a float by integer arithmetic: |x| is split into a piece index and a Q30 fraction straight
+ * from its bits, a cubic in the fraction is evaluated in Q30 (64-bit products), and the result is
+ * packed back into a float. Error about 3e-7; no soft-float library call, about 60 instructions. */
 float nn_tanhf(float x)
 {
-    const float clamp = 7.99881172180175781f;
-    if (x > clamp) {
-        x = clamp;
-    } else if (x < -clamp) {
-        x = -clamp;
-    }
-    if (x < 0.0004f && x > -0.0004f) {
+    uint32_t bits;
+    memcpy(&bits, &x, 4);
+    const uint32_t sign = bits & 0x80000000u;
+    const uint32_t mag = bits & 0x7FFFFFFFu;
+    uint32_t out;
+    if (mag >= 0x41000000u) { /* |x| >= 8 (or NaN/inf): saturate */
+        out = TANH_AT_RANGE_BITS;
+    } else if (mag < 0x38800000u) { /* |x| < 2^-14: tanh(x) = x to float precision */
         return x;
+    } else {
+        /* |x| * 2^TANH_PIECES_LOG2 as a fixed-point number with 30 fraction bits (fits 64 bits). */
+        const int e = (int)(mag >> 23) - 127;                /* |x| = m * 2^(e - 23) */
+        const uint64_t m = (uint64_t)((mag & 0x7FFFFFu) | 0x800000u);
+        const int sh = e - 23 + TANH_PIECES_LOG2 + 30;       /* shift of m to Q30 */
+        const uint64_t t = (sh >= 0) ? (m << sh) : (m >> -sh);
+        const uint32_t i = (uint32_t)(t >> 30);
+        const int64_t f = (int64_t)(t & 0x3FFFFFFFu);
+        const int32_t *c = &tanh_pieces[4u * i];
+        int64_t y = c[3];
+        y = c[2] + ((y * f) >> 30);
+        y = c[1] + ((y * f) >> 30);
+        y = c[0] + ((y * f) >> 30);
+        if (y <= 0) {
+            return x;
+        }
+        /* Q30 value in (0, 1) -> float, round to nearest. */
+        const uint32_t yq = (uint32_t)y;
+        const int lz = __builtin_clz(yq);
+        const uint32_t norm = yq << lz;                     /* leading one at bit 31 */
+        out = ((uint32_t)(128 - lz) << 23) + ((norm >> 8) & 0x7FFFFFu) + ((norm >> 7) & 1u);
     }
-    const float x2 = x * x;
-    float p = -2.76076847742355e-16f;
-    p = p * x2 + 2.00018790482477e-13f;
-    p = p * x2 + -8.60467152213735e-11f;
-    p = p * x2 + 5.12229709037114e-08f;
-    p = p * x2 + 1.48572235717979e-05f;
-    p = p * x2 + 6.37261928875436e-04f;
-    p = p * x2 + 4.89352455891786e-03f;
-    p = p * x;
-    float q = 1.19825839466702e-06f;
-    q = q * x2 + 1.18534705686654e-04f;
-    q = q * x2 + 2.26843463243900e-03f;
-    q = q * x2 + 4.89352518554385e-03f;
-    return p / q;
+    out |= sign;
+    float r;
+    memcpy(&r, &out, 4);
+    return r;
 }
 
 float nn_forward_f32(const float *features)

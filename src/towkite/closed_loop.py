@@ -129,8 +129,6 @@ def simulate_run(
     u = np.empty(n)
     u_prev = np.empty(n)
     ctrl = np.zeros(n, dtype=bool)
-    thrust = np.empty(n)
-    height = np.empty(n)
     solve_s = np.zeros(n)
     status = [""] * n
     x = draw.x0.copy()
@@ -141,9 +139,9 @@ def simulate_run(
         state[k], est[k], ys[k] = x, out.x_hat, y
         u[k], u_prev[k], ctrl[k] = out.u, out.u_prev, control_now
         solve_s[k], status[k] = out.solve_s, out.status
-        t_f, h = plant.thrust_and_height(x, out.u, k)
-        thrust[k], height[k] = t_f / 1e3, h
         x = plant.step(x, out.u, k)
+    thrust_n, height = plant.thrust_and_height(state, u, np.arange(n))
+    thrust = thrust_n / 1e3
     t = np.arange(n) * timing.t_e
     frame = pd.DataFrame({
         "campaign": meta["campaign"], "run": draw.run, "t": t,

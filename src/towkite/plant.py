@@ -102,10 +102,23 @@ class KitePlant:
             raise FloatingPointError(f"plant state became non-finite at step {k}: x={x.tolist()}, u={u}")
         return x_next
 
-    def thrust_and_height(self, x: np.ndarray, u: float, k: int) -> tuple[float, float]:
-        """True thrust [N] and height [m] at step ``k``."""
-        v0 = float(self.wind.speed(self.time(k)))
-        return float(self.model.thrust(x, u, self.E0, v0)), float(self.model.height(x))
+    def thrust_and_height(self, states: np.ndarray, inputs: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """True thrust [N] and height [m] along a trajectory, in one batched evaluation.
+
+        Parameters
+        ----------
+        states : numpy.ndarray, shape (n, 3)
+            True states [rad].
+        inputs : numpy.ndarray, shape (n,)
+            Applied inputs.
+        steps : numpy.ndarray, shape (n,)
+            Step indices (time = step · t_e).
+        """
+        n = len(states)
+        v0 = np.asarray(self.wind.speed(np.asarray(steps) * self.t_e), dtype=float)
+        thrust = self.model.thrust.map(n)(states.T, np.asarray(inputs, dtype=float)[None, :], self.E0, v0[None, :])
+        height = self.model.height.map(n)(states.T)
+        return np.asarray(thrust, dtype=float).ravel(), np.asarray(height, dtype=float).ravel()
 
 
 def measure(x: np.ndarray, noise: np.ndarray) -> np.ndarray:

@@ -7,7 +7,8 @@ FW_MODELS = list(FW_CFG["models"])
 wildcard_constraints:
     model=r"[A-Za-z0-9_\-]+",
 
-FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn_weights.h", "nn_weights_q.h"]
+FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn_weights.h", "nn_tanh_table.h",
+                "nn_weights_q.h"]
 
 
 rule codegen:
@@ -35,7 +36,7 @@ rule firmware:
     output:
         elf="results/firmware/{model}/firmware.elf",
         elf_q="results/firmware/{model}/firmware_q.elf",
-        size="results/firmware/{model}/size.json",
+        size_json="results/firmware/{model}/size.json",
     params:
         stack_reserve=FW_CFG["stack_reserve"],
         icount_shift=FW_CFG["icount_shift"],
@@ -73,17 +74,17 @@ rule firmware_timing:
 
 rule firmware_summary:
     input:
-        size=f"results/firmware/{FW_CFG['primary_model']}/size.json",
+        size_json=f"results/firmware/{FW_CFG['primary_model']}/size.json",
         timing=f"results/firmware/{FW_CFG['primary_model']}/timing.json",
     output:
-        size="results/firmware/size.json",
+        size_json="results/firmware/size.json",
         timing="results/firmware/timing.json",
     log:
         "results/logs/firmware_summary.log",
     benchmark:
         "results/benchmarks/firmware_summary.tsv"
     shell:
-        "(cp {input.size} {output.size} && cp {input.timing} {output.timing}) > {log} 2>&1"
+        "(cp {input.size_json} {output.size_json} && cp {input.timing} {output.timing}) > {log} 2>&1"
 
 
 ALL_TARGETS.extend(

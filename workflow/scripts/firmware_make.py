@@ -31,4 +31,4 @@ result = dict(sizes["float"])
 result["q15"] = sizes["q15"]
 result["target_total_bytes"] = 16 * 1024
 result["paper_total_bytes"] = 51320
-write_json(result, sm.output.size)
+write_json(result, sm.output.size_json)

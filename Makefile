@@ -1,0 +1,48 @@
+# Set-up and entry points. Every target is idempotent: the venv, the Python packages and the Debian
+# toolchain (ARM GCC, newlib, QEMU) are installed only when missing.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+CORES  ?= 2
+APT_PACKAGES := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: setup toolchain reproduce smoke test bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
+	touch $@
+
+toolchain:
+	@if ! command -v arm-none-eabi-gcc >/dev/null || ! command -v qemu-system-arm >/dev/null \
+	    || [ ! -e /usr/lib/arm-none-eabi/newlib/thumb/v7-m/nofp/libc_nano.a ]; then \
+	  echo "installing $(APT_PACKAGES) (Debian)"; \
+	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_PACKAGES); \
+	fi
+
+setup: $(VENV)/.installed toolchain
+
+## The full reproduction on the paper-scale config (config/config.yaml).
+reproduce: setup
+	$(BIN)/snakemake --cores $(CORES)
+
+## The same DAG at tiny sizes (config/smoke.yaml).
+smoke: setup
+	$(BIN)/snakemake --cores $(CORES) --configfile config/smoke.yaml
+
+## The test suite (runs the smoke pipeline inside the tests).
+test: setup
+	$(BIN)/python -m pytest -q
+
+## Benchmarks: JSON under results/bench/ (not tests).
+bench: setup
+	$(BIN)/python -m towkite.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
+	$(BIN)/python -m towkite.bench_nn --config config/config.yaml --out results/bench/nn.json \
+	  $$( [ -f results/models/nn_eta0/model.pt ] && echo --model results/models/nn_eta0/model.pt )
+
+clean:
+	rm -rf results .snakemake

@@ -1,0 +1,141 @@
+"""Figures of the report (issue 6), redrawn from the campaign tables and the verification artifacts.
+
+Every figure uses matplotlib's Agg backend and ``layout="constrained"``, and is saved as a PNG whose
+bytes depend only on the data (no ``Software``/date metadata), so the report is reproducible byte for byte.
+
+* :func:`fig_trajectory` — the paper's Fig. 2: the kite's path with the backoff η, RNMPC and network, one run;
+* :func:`fig_timeseries` — the paper's Fig. 3: thrust, input and wind over time for one parameter setting;
+* :func:`fig_eta_sweep` — the η-sweep: labelled runs, the SVM and GP p_sat curves, η_sat and the chosen η.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+#: Columns the trajectory figures read from a campaign table (DESIGN §3).
+TRAJECTORY_COLUMNS = ["run", "t", "theta", "phi", "u", "v0", "thrust_kN", "height_m", "eta", "controller"]
+
+_STYLE = {
+    "rnmpc": {"color": "tab:blue", "lw": 1.4, "label": "robust NMPC"},
+    "nn": {"color": "tab:orange", "lw": 1.1, "ls": "--", "label": "network"},
+}
+_DPI = 150
+
+
+def save_png(fig: plt.Figure, path: str | os.PathLike) -> Path:
+    """Write ``fig`` to ``path`` as a PNG without metadata (deterministic bytes) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    fig.savefig(tmp, format="png", dpi=_DPI, metadata={"Software": None})
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def select_run(frame: pd.DataFrame, run: int, name: str) -> pd.DataFrame:
+    """Rows of run ``run`` of a campaign table, ordered by time; ``ValueError`` naming the campaign if absent."""
+    missing = [c for c in TRAJECTORY_COLUMNS if c not in frame.columns]
+    if missing:
+        raise ValueError(f"campaign {name!r}: table lacks columns {missing}; see DESIGN §3")
+    sel = frame[frame["run"] == run].sort_values("t")
+    if sel.empty:
+        runs = sorted(frame["run"].unique().tolist())
+        raise ValueError(f"campaign {name!r} has no run {run} (runs: {runs[:10]}{'…' if len(runs) > 10 else ''})")
+    return sel
+
+
+def _eta_of(*frames: pd.DataFrame) -> float:
+    return float(frames[0]["eta"].iloc[0])
+
+
+def fig_trajectory(rnmpc: pd.DataFrame, nn: pd.DataFrame, path: str | os.PathLike, *, h_min: float = 100.0,
+                   title: str | None = None) -> Path:
+    """The paper's Fig. 2: (a) θ over φ, (b) height over φ with h_min and h_min + η, RNMPC and network.
+
+    Parameters
+    ----------
+    rnmpc, nn : pandas.DataFrame
+        One run each (:func:`select_run`), columns :data:`TRAJECTORY_COLUMNS`; angles in rad, height in m.
+    path : path-like
+        Output PNG.
+    h_min : float
+        Minimum height [m].
+    """
+    eta = _eta_of(rnmpc, nn)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(8.0, 3.4), layout="constrained")
+    for key, df in (("rnmpc", rnmpc), ("nn", nn)):
+        st = _STYLE[key]
+        ax1.plot(np.degrees(df["phi"]), np.degrees(df["theta"]), color=st["color"], lw=st["lw"],
+                 ls=st.get("ls", "-"), label=st["label"])
+        ax2.plot(np.degrees(df["phi"]), df["height_m"], color=st["color"], lw=st["lw"], ls=st.get("ls", "-"),
+                 label=st["label"])
+    ax1.set_xlabel("φ [deg]")
+    ax1.set_ylabel("θ [deg]")
+    ax1.set_title("(a) path in the wind window")
+    ax2.axhline(h_min, color="k", lw=1.0, label=f"h_min = {h_min:g} m")
+    ax2.axhline(h_min + eta, color="tab:red", lw=1.0, ls=":", label=f"h_min + η (η = {eta:g} m)")
+    ax2.set_xlabel("φ [deg]")
+    ax2.set_ylabel("height h [m]")
+    ax2.set_title("(b) height")
+    ax2.legend(fontsize=7, loc="best")
+    ax1.legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_png(fig, path)
+
+
+def fig_timeseries(rnmpc: pd.DataFrame, nn: pd.DataFrame, path: str | os.PathLike, *,
+                   title: str | None = None) -> Path:
+    """The paper's Fig. 3: thrust T_F [kN], input ũ and wind speed v0 [m/s] over time, RNMPC and network."""
+    fig, axes = plt.subplots(3, 1, figsize=(8.0, 5.6), sharex=True, layout="constrained")
+    for key, df in (("rnmpc", rnmpc), ("nn", nn)):
+        st = _STYLE[key]
+        kw = {"color": st["color"], "lw": st["lw"], "ls": st.get("ls", "-"), "label": st["label"]}
+        axes[0].plot(df["t"], df["thrust_kN"], **kw)
+        axes[1].step(df["t"], df["u"], where="post", **kw)
+        axes[2].plot(df["t"], df["v0"], **kw)
+    axes[0].set_ylabel("T_F [kN]")
+    axes[1].set_ylabel("ũ [-]")
+    axes[2].set_ylabel("v0 [m/s]")
+    axes[2].set_xlabel("t [s]")
+    axes[0].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_png(fig, path)
+
+
+def fig_eta_sweep(psat: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """The η-sweep of ``psat.json``: labelled runs (γ_h = ±1 at their η), SVM and GP p_sat(η), η_sat and η."""
+    fig, ax = plt.subplots(figsize=(7.0, 3.4), layout="constrained")
+    labels = psat.get("labels") or []
+    if labels:
+        eta = np.array([r["eta"] for r in labels], dtype=float)
+        ok = np.array([int(r["gamma"]) == 1 for r in labels])
+        ax.scatter(eta[ok], np.ones(ok.sum()), marker="o", s=14, color="tab:green",
+                   label=f"γ_h = +1 ({int(ok.sum())} runs)", zorder=3)
+        ax.scatter(eta[~ok], np.zeros((~ok).sum()), marker="x", s=18, color="tab:red",
+                   label=f"γ_h = −1 ({int((~ok).sum())} runs)", zorder=3)
+    for kind, color in (("svm", "tab:blue"), ("gp", "tab:purple")):
+        curve = psat.get(kind) or {}
+        if curve.get("eta") is not None and curve.get("p_sat") is not None:
+            ax.plot(curve["eta"], curve["p_sat"], color=color, lw=1.3, label=f"p_sat ({kind.upper()})")
+    if psat.get("eta_sat") is not None:
+        ax.axvline(float(psat["eta_sat"]), color="k", lw=1.0, ls="--", label=f"η_sat = {float(psat['eta_sat']):g} m")
+    if psat.get("eta") is not None:
+        ax.axvline(float(psat["eta"]), color="tab:red", lw=1.0, ls=":", label=f"chosen η = {float(psat['eta']):g} m")
+    ax.set_xlabel("backoff η [m]")
+    ax.set_ylabel("p_sat / label")
+    ax.set_ylim(-0.08, 1.08)
+    ax.legend(fontsize=7, loc="center right")
+    return save_png(fig, path)
