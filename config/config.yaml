@@ -61,6 +61,14 @@ campaigns:
   nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: guarantee, shards: 10, role: guarantee}
+  hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nn_eta0_tc100:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nn_eta0_tc50:           {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
 
 verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep window" and "backoff rounding"
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
@@ -94,8 +102,8 @@ models:                     # results/models/<name>/ ← train on the campaign; 
   nn_eta:     {campaign: train_eta, features: x3u}
 
 firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
-  models: [nn_eta0]         # networks to build: results/models/<name>/weights.json
-  primary_model: nn_eta0    # copied to results/firmware/size.json and timing.json
+  models: [nn_eta0, nn_eta]  # networks to build firmware for (results/models/<name>/weights.json)
+  primary_model: nn_eta     # the deployed (backoff) network, copied to results/firmware/size.json and timing.json
   icount_shift: 6           # QEMU -icount shift: 2^6 ns per instruction (1.6 SysTick ticks each)
   stack_reserve: 4096       # [bytes] stack set aside by the linker (checked against 96 kB RAM)
   timeout_s: 5.0            # host reply timeout per request [s]

@@ -4,6 +4,8 @@
 #ifndef FASTMATH_H
 #define FASTMATH_H
 
+#include <math.h> /* first, so that the macros below do not touch its declarations */
+
 float fm_sinf(float x);
 float fm_cosf(float x);
 float fm_tanf(float x);

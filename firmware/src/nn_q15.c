@@ -2,6 +2,7 @@
  * 64-bit accumulation (SMLAL), a Q15 tanh table with linear interpolation. Mirrors
  * towkite.codegen.mlp_forward_q. */
 #include <stdint.h>
+#include <string.h>
 
 #include "nn.h"
 #include "nn_weights_q.h"
@@ -21,15 +22,28 @@ static int32_t tanh_q15(int32_t s)
     return (s < 0) ? -t : t;
 }
 
+/* (int32_t)(x * 2^20) with |x| clamped to 2047, straight from the float's bits (no soft-float calls). */
 static int32_t to_q20(float x)
 {
-    const float lim = 2047.0f;
-    if (x > lim) {
-        x = lim;
-    } else if (x < -lim) {
-        x = -lim;
+    uint32_t bits;
+    memcpy(&bits, &x, 4);
+    const uint32_t mag = bits & 0x7FFFFFFFu;
+    int32_t v;
+    if (mag >= 0x44FFE000u) { /* |x| >= 2047, infinity or NaN */
+        v = (int32_t)(2047u << 20);
+    } else {
+        const int e = (int)(mag >> 23) - 127; /* |x| = m * 2^(e - 23) */
+        const uint32_t m = (mag & 0x7FFFFFu) | 0x800000u;
+        const int sh = e - 3;                 /* |x| * 2^20 = m * 2^(e - 3) */
+        if (sh >= 0) {
+            v = (int32_t)(m << sh);
+        } else if (sh > -24) {
+            v = (int32_t)(m >> -sh);
+        } else {
+            v = 0;
+        }
     }
-    return (int32_t)(x * 1048576.0f);
+    return (bits & 0x80000000u) ? -v : v;
 }
 
 float nn_forward_q15(const float *features)

@@ -145,6 +145,7 @@ def simulate_shard(
     shard: int,
     weights: str | Path | None = None,
     backoff: float | None = None,
+    elf: str | Path | None = None,
 ) -> pd.DataFrame:
     """Simulate the runs of one shard of ``campaign`` and return their rows (DESIGN §3).
 
@@ -157,18 +158,40 @@ def simulate_shard(
     shard : int
         Shard index.
     weights : path, optional
-        ``weights.json`` of the network for ``nn`` campaigns.
+        ``weights.json`` of the network for host ``nn`` campaigns.
     backoff : float, optional
         Verified backoff η [m] for campaigns with ``eta: backoff``.
+    elf : path, optional
+        Firmware image for ``source: hil`` campaigns (the EKF and the network run on it under QEMU).
     """
     if campaign not in config["campaigns"]:
         raise ValueError(f"unknown campaign {campaign!r}; the config defines {sorted(config['campaigns'])}")
     spec = CampaignSpec.from_config(campaign, config["campaigns"][campaign])
+    if spec.source == "hil":
+        if elf is None:
+            raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
+        from towkite.hil import HilSession
+
+        fw = config["firmware"]
+        with HilSession(elf, icount_shift=fw["icount_shift"], timeout_s=fw["timeout_s"]) as session:
+            return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff)
+    model = kite_model(config)
+    ekf_cfg = config["ekf"]
+    t_e = config["sim"]["t_e"]
+    controller = _make_controller(spec, config, model, weights)
+
+    def host_feedback(draw, x0_hat):
+        return HostFeedback(KiteEKF(model, t_e, ekf_cfg["Q"], ekf_cfg["R"], ekf_cfg["P0"], x0_hat), controller)
+
+    return _simulate_runs(config, spec, shard, host_feedback, backoff, controller)
+
+
+def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, backoff, controller=None) -> pd.DataFrame:
     model = kite_model(config)
     boxes = DrawBoxes.from_config(config["draws"])
     timing = LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c)
     ekf_cfg = config["ekf"]
-    controller = _make_controller(spec, config, model, weights)
+    label = spec.controller if spec.controller == "rnmpc" else f"{spec.controller}:{spec.model}"
     frames = []
     for run in spec.shard_runs(shard):
         draw = draw_run(config["seed"], spec.draw_set, run, boxes)
@@ -176,13 +199,9 @@ def simulate_shard(
         if hasattr(controller, "reset"):
             controller.reset()
             controller.eta = eta
-        ekf = KiteEKF(
-            model, timing.t_e, ekf_cfg["Q"], ekf_cfg["R"], ekf_cfg["P0"],
-            initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"]),
-        )
-        label = spec.controller if spec.controller == "rnmpc" else f"nn:{spec.model}"
+        x0_hat = initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"])
         frames.append(simulate_run(
-            model, draw, HostFeedback(ekf, controller), timing, spec.noise_std, config["sim"]["plant_substeps"],
-            {"campaign": campaign, "eta": eta, "controller": label},
+            model, draw, make_feedback(draw, x0_hat), timing, spec.noise_std, config["sim"]["plant_substeps"],
+            {"campaign": spec.name, "eta": eta, "controller": label},
         ))
     return pd.concat(frames, ignore_index=True)

@@ -20,7 +20,7 @@ from towkite.hil import (CPI_ASSUMED, TARGET_CLOCK_HZ, HilSession, ToolMissing, 
                          require_tool)
 
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
-HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c")
+HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c")
 
 
 class FirmwareBuildError(RuntimeError):
@@ -117,7 +117,7 @@ def build_host_library(gen_dir: Path | str, out_dir: Path | str) -> Path:
     srcs = [str(FIRMWARE_DIR / "src" / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")]
     cmd = [gcc, "-shared", "-fPIC", "-O2", "-std=c11", "-ffp-contract=off", "-fno-fast-math",
            "-fsingle-precision-constant", "-Wdouble-promotion", "-Werror=double-promotion", "-DHOST_BUILD",
-           "-DNN_FIXED=0", f"-I{FIRMWARE_DIR / 'src'}", f"-I{gen_dir}", "-o", str(lib), *srcs, "-lm"]
+           "-DNN_FIXED=0", "-include", str(FIRMWARE_DIR / "src" / "fastmath.h"), f"-I{FIRMWARE_DIR / 'src'}", f"-I{gen_dir}", "-o", str(lib), *srcs, "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FirmwareBuildError(f"host build failed:\n{proc.stderr[-3000:]}")

@@ -533,7 +533,7 @@ __all__ = [
     "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "QemuTarget", "HilSession", "HilFeedback",
     "StepReply", "TargetStats", "hil_feedback", "replay", "replay_agreement", "require_tool",
     "environment_check", "encode_frame", "encode_step", "crc16", "instructions_to_ms", "free_port",
-    "INSTALL_HINT", "CPI_ASSUMED", "TARGET_CLOCK_HZ",
+    "INSTALL_HINT", "CPI_ASSUMED", "TARGET_CLOCK_HZ", "ReferenceFeedback", "minimal_closed_loop",
 ]
 
 os.environ.setdefault("QEMU_AUDIO_DRV", "none")

@@ -59,6 +59,10 @@ class NMPCSettings:
         Iteration limit of the solver.
     tol : float
         Convergence tolerance.
+    compiled : bool
+        fatrop only: evaluate the NLP and its exact derivatives from a compiled library of per-stage
+        blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
+        (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
     """
 
     horizon: int = 80
@@ -72,6 +76,7 @@ class NMPCSettings:
     solver: str = "fatrop"
     max_iter: int = 200
     tol: float = 1.0e-6
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -255,8 +260,16 @@ def build_nlp(model: KiteModel, settings: NMPCSettings) -> MultiStageNLP:
     )
 
 
-def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "rnmpc") -> ca.Function:
-    """An ``nlpsol`` for ``problem`` with the configured solver (fatrop or ipopt), expanded to SX."""
+def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "rnmpc",
+                  model: KiteModel | None = None) -> ca.Function:
+    """An ``nlpsol`` for ``problem`` with the configured solver (fatrop or ipopt).
+
+    fatrop with ``settings.compiled`` (and ``model`` given) runs on the compiled NLP library of
+    :mod:`towkite.nmpc_compiled` (same NLP, exact derivatives from per-stage blocks); otherwise the
+    NLP is expanded to SX and CasADi differentiates it (the plain IPOPT baseline).
+    """
+    if settings.solver == "fatrop" and settings.compiled and model is not None:
+        return create_compiled_solver(problem, settings, model, name)[0]
     common = {"expand": True, "print_time": False}
     if settings.solver == "fatrop":
         opts = {
@@ -266,6 +279,24 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "r
     else:
         opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": settings.tol, "max_iter": settings.max_iter}}
     return ca.nlpsol(name, settings.solver, problem.nlp, opts)
+
+
+def fatrop_options(settings: NMPCSettings) -> dict:
+    """Options handed to fatrop."""
+    return {"print_level": 0, "tol": settings.tol, "max_iter": settings.max_iter}
+
+
+def create_compiled_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteModel,
+                           name: str = "rnmpc"):
+    """fatrop on the compiled NLP library; returns ``(solver, CompiledNLP)``."""
+    from towkite.nmpc_compiled import compiled_nlp
+
+    lib, _ = compiled_nlp(model, settings)
+    opts = {
+        "print_time": False, "structure_detection": "auto", "equality": problem.equality, "calc_lam_p": False,
+        "fatrop": fatrop_options(settings),
+    }
+    return ca.nlpsol(name, "fatrop", lib.function("nlp"), opts), lib
 
 
 class MultiStageNMPC:
@@ -295,7 +326,12 @@ class MultiStageNMPC:
         self.settings = settings
         self.eta = float(eta)
         self.problem = build_nlp(model, settings)
-        self.solver = create_solver(self.problem, settings)
+        #: The compiled NLP library (None when the solver runs on CasADi's SX expansion).
+        self.library = None
+        if settings.solver == "fatrop" and settings.compiled:
+            self.solver, self.library = create_compiled_solver(self.problem, settings, model)
+        else:
+            self.solver = create_solver(self.problem, settings)
         self._previous: np.ndarray | None = None
         self.last_solution: np.ndarray | None = None
 

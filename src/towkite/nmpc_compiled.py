@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 
 #: Functions of the generated library (and the names nlpsol's factory asks for).
-NLP_FUNCTIONS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+NLP_FUNCTIONS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l")
 
 #: Compiler flags: -O2 keeps the compile of the N = 80 library to a few seconds.
 CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno")
@@ -103,143 +103,185 @@ def _nz_triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(row, dtype=np.int64), np.asarray(col, dtype=np.int64)
 
 
-def _scatter(n_row: int, n_col: int, blocks: list[tuple[ca.Sparsity, int, int, int]],
-             n_source: int) -> tuple[ca.Sparsity, np.ndarray]:
-    """Global sparsity of a block assembly and, per global nonzero, its index into the source vector.
+def _scatter(n_row: int, n_col: int, rows: np.ndarray, cols: np.ndarray) -> tuple[ca.Sparsity, np.ndarray]:
+    """Sparsity of the nonzeros at (``rows``, ``cols``) and the permutation to CasADi's nonzero order.
 
-    ``blocks`` lists (local sparsity, row offset, column offset, offset of its nonzeros in the source).
+    Returns ``(sp, order)``: global nonzero ``i`` of ``sp`` is source entry ``order[i]``.
     """
-    rows, cols, src = [], [], []
-    for sp, r0, c0, s0 in blocks:
-        r, c = _nz_triplets(sp)
-        rows.append(r + r0)
-        cols.append(c + c0)
-        src.append(s0 + np.arange(sp.nnz()))
-    rows_a, cols_a, src_a = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
-    order = np.lexsort((rows_a, cols_a))
-    rows_a, cols_a, src_a = rows_a[order], cols_a[order], src_a[order]
-    if len(rows_a) > 1:
-        dup = (np.diff(rows_a) == 0) & (np.diff(cols_a) == 0)
-        if np.any(dup):
-            raise ValueError("overlapping blocks in a derivative assembly")
-    if src_a.size and src_a.max() >= n_source:
-        raise ValueError("block nonzeros exceed the source vector")
-    sp = ca.Sparsity.triplet(n_row, n_col, rows_a.tolist(), cols_a.tolist())
+    order = np.lexsort((rows, cols))
+    r, c = rows[order], cols[order]
+    if len(r) > 1 and np.any((np.diff(r) == 0) & (np.diff(c) == 0)):
+        raise ValueError("overlapping entries in a derivative assembly")
+    sp = ca.Sparsity.triplet(n_row, n_col, r.tolist(), c.tolist())
     check_r, check_c = _nz_triplets(sp)
-    if not (np.array_equal(check_r, rows_a) and np.array_equal(check_c, cols_a)):
+    if not (np.array_equal(check_r, r) and np.array_equal(check_c, c)):
         raise AssertionError("nonzero order of the assembled sparsity differs from the scatter")
-    return sp, src_a
+    return sp, order
 
 
-def _assemble(sp: ca.Sparsity, src: np.ndarray, source: ca.MX) -> ca.MX:
-    """Sparse MX matrix of sparsity ``sp`` whose nonzeros are ``source[src]``."""
-    return ca.sparsity_cast(source[src.tolist()], sp)
+def _block_entries(sp: ca.Sparsity, row_map: np.ndarray, col_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Global (rows, cols) of the nonzeros of a block of sparsity ``sp``, one block per column of the maps.
 
-
-def build_nlp_functions(stages, n_horizon: int, n_xs: int, n_us: int, n_scen: int, n_x: int,
-                        n_param: int) -> dict[str, ca.Function]:
-    """The six NLP functions (MX over mapped SX stage blocks) of the stacked multi-stage OCP.
-
-    ``stages`` is :class:`towkite.nmpc.StageFunctions`. The constraint order, the cost and the
-    decision vector are exactly those of :func:`towkite.nmpc.build_nlp`.
+    ``row_map`` (n_local_rows x n_blocks) and ``col_map`` (n_local_cols x n_blocks) give the global index of
+    each local row / column; the entries come block by block, each in the block's nonzero order.
     """
-    N = n_horizon
-    if N < 2:
-        raise ValueError(f"the compiled NLP needs horizon >= 2, got {N!r}")
-    nz = n_xs + n_us
-    # ---- per-stage SX blocks
-    z = ca.SX.sym("z", nz)
-    xn = ca.SX.sym("xn", n_xs)
-    eta = ca.SX.sym("eta")
-    p = ca.SX.sym("p", n_param)
-    lam_f = ca.SX.sym("lam_f")
-    X, U = z[:n_xs], z[n_xs:]
-    dyn = stages.dynamics(X, U)
-    zx = ca.vertcat(z, xn)
+    r, c = _nz_triplets(sp)
+    return row_map[r, :].T.ravel(), col_map[c, :].T.ravel()
 
-    def blocks(name: str, g: ca.SX, f: ca.SX, par: ca.SX) -> tuple[dict[str, ca.Function], ca.Sparsity, ca.Sparsity]:
-        """Constraint, cost and Lagrangian functions of one stage (separate: each call computes only its own)."""
-        lam = ca.SX.sym("lam", g.shape[0])
-        jac = ca.jacobian(g, zx)
-        lag = lam_f * f + ca.dot(lam, g)
-        hess, grad_z = ca.hessian(lag, z)
-        grad_lag = ca.vertcat(grad_z, ca.jacobian(lag, xn).T)
-        funs = {
-            "con": ca.Function(f"{name}_con", [z, xn, par], [g, ca.vertcat(*jac.nonzeros())],
-                               ["z", "xn", "par"], ["g", "jac_nz"]),
-            "cost": ca.Function(f"{name}_cost", [z], [f, ca.gradient(f, z)], ["z"], ["f", "grad_f"]),
-            "lag": ca.Function(f"{name}_lag", [z, xn, par, lam_f, lam], [grad_lag, ca.vertcat(*hess.nonzeros())],
-                               ["z", "xn", "par", "lam_f", "lam"], ["grad_lag", "hess_nz"]),
-        }
-        return funs, jac.sparsity(), hess.sparsity()
 
-    # stage 0: gap, initial condition (with u_prev), non-anticipativity, path
-    x0 = ca.vertcat(ca.repmat(p[:n_x], n_scen, 1), ca.repmat(p[n_x], n_scen, 1))
-    g0 = ca.vertcat(xn - dyn, X - x0, U[1:n_scen] - U[0], stages.path(X, U, p[n_param - 1]))
-    f0 = stages.running_cost(X, U)
-    fun0, jsp0, hsp0 = blocks("tk_stage0", g0, f0, p)
-    # generic stage k = 1 .. N-1
-    gk = ca.vertcat(xn - dyn, stages.path(X, U, eta))
-    fk = stages.running_cost(X, U) + stages.thrust_cost(X)
-    funk, jspk, hspk = blocks("tk_stage", gk, fk, eta)
-    # terminal thrust term at X_N
-    XN = ca.SX.sym("XN", n_xs)
-    fN = stages.thrust_cost(XN)
-    hN, gN = ca.hessian(lam_f * fN, XN)
-    funN = {
-        "cost": ca.Function("tk_terminal_cost", [XN], [fN, ca.gradient(fN, XN)], ["X"], ["f", "grad_f"]),
-        "lag": ca.Function("tk_terminal_lag", [XN, lam_f], [gN, ca.vertcat(*hN.nonzeros())], ["X", "lam_f"],
-                           ["grad_lag", "hess_nz"]),
-    }
-    hspN = hN.sparsity()
+def _dense_scatter(n: int, targets: np.ndarray) -> np.ndarray:
+    """Gather index that builds a dense length-``n`` vector from a source whose entry i goes to ``targets[i]``.
 
-    n_g0, n_gk = g0.shape[0], gk.shape[0]
-    n_w = N * nz + n_xs
+    Entries of the result that no source entry targets read the extra zero appended at index ``len(targets)``.
+    """
+    idx = np.full(n, len(targets), dtype=np.int64)
+    if len(np.unique(targets)) != len(targets):
+        raise ValueError("two source entries target the same element")
+    idx[targets] = np.arange(len(targets))
+    return idx
+
+
+def _gather(source: ca.MX, index: np.ndarray) -> ca.MX:
+    return source[index.ravel().tolist()]
+
+
+def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
+    """The six NLP functions (MX over mapped SX scenario blocks) of the stacked multi-stage OCP.
+
+    The decision vector, the constraint order and the cost are exactly those of
+    :func:`towkite.nmpc.build_nlp` (a test checks values and derivatives against it). The four
+    scenarios are decoupled within a stage, so the blocks are per (stage, scenario): local
+    variables ``v = [x (3), u_prev, u, slack]``, next-stage variables ``vn = [x_next (3), u_prev_next]``,
+    block constraints ``[x_next − F(x, u; d), u_prev_next − u, h_min + η − h(F(x, u; d)) − slack]`` and block
+    cost ``ω (w_u (u − u_prev)² + w_s slack²) + c_thr (−ω w_F T_F(x, u_prev; d))`` with c_thr = 0 at stage 0
+    (the thrust sum runs over stages 1 … N, the terminal term is a block of its own). The initial
+    condition and non-anticipativity rows are linear and assembled directly.
+    """
+    from towkite.model import N_X
+    from towkite.nmpc import N_PARAM, N_SCEN, NUS, NXS
+
+    N = settings.horizon
+    nz = NXS + NUS
+    n_w = N * nz + NXS
+    n_g0 = 2 * NXS + (N_SCEN - 1) + N_SCEN
+    n_gk = NXS + N_SCEN
     n_g = n_g0 + (N - 1) * n_gk
-    # ---- global scatter patterns
-    nnz_j0, nnz_jk = jsp0.nnz(), jspk.nnz()
-    jac_blocks = [(jsp0, 0, 0, 0)]
-    jac_blocks += [(jspk, n_g0 + (k - 1) * n_gk, k * nz, nnz_j0 + (k - 1) * nnz_jk) for k in range(1, N)]
-    jac_sp, jac_src = _scatter(n_g, n_w, jac_blocks, nnz_j0 + (N - 1) * nnz_jk)
-    nnz_h0, nnz_hk = hsp0.nnz(), hspk.nnz()
-    hess_blocks = [(hsp0, 0, 0, 0)]
-    hess_blocks += [(hspk, k * nz, k * nz, nnz_h0 + (k - 1) * nnz_hk) for k in range(1, N)]
-    hess_blocks.append((hspN, N * nz, N * nz, nnz_h0 + (N - 1) * nnz_hk))
-    hess_sp, hess_src = _scatter(n_w, n_w, hess_blocks, nnz_h0 + (N - 1) * nnz_hk + hspN.nnz())
+    n_b = N * N_SCEN
+    weight = 1.0 / N_SCEN
+    F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
+    h_min = model.params.h_min
+    scen = settings.scenarios
+
+    # ---- one (stage, scenario) block in SX
+    v = ca.SX.sym("v", N_X + 3)
+    vn = ca.SX.sym("vn", N_X + 1)
+    par = ca.SX.sym("par", 4)  # E0, v0, eta, c_thr
+    lam_f = ca.SX.sym("lam_f")
+    lam = ca.SX.sym("lam", N_X + 2)
+    x, u_prev, u, slack = v[:N_X], v[N_X], v[N_X + 1], v[N_X + 2]
+    E0, v0, eta, c_thr = par[0], par[1], par[2], par[3]
+    x_next = F(x, u, E0, v0)
+    g_b = ca.vertcat(vn[:N_X] - x_next, vn[N_X] - u, h_min + eta - model.height(x_next) - slack)
+    f_b = (weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * slack**2)
+           - c_thr * weight * settings.w_F * model.thrust(x, u_prev, E0, v0))
+    vv = ca.vertcat(v, vn)
+    jac_b = ca.jacobian(g_b, vv)
+    lag_b = lam_f * f_b + ca.dot(lam, g_b)
+    hess_b, grad_v = ca.hessian(lag_b, v)
+    grad_lag_b = ca.vertcat(grad_v, ca.jacobian(lag_b, vn).T)
+    cse = {"cse": True}
+    con = ca.Function("tk_block_con", [v, vn, par], [g_b, ca.vertcat(*jac_b.nonzeros())],
+                      ["v", "vn", "par"], ["g", "jac_nz"], cse)
+    cost = ca.Function("tk_block_cost", [v, par], [f_b, ca.gradient(f_b, v)], ["v", "par"], ["f", "grad_f"], cse)
+    lag = ca.Function("tk_block_lag", [v, vn, par, lam_f, lam], [grad_lag_b, ca.vertcat(*hess_b.nonzeros())],
+                      ["v", "vn", "par", "lam_f", "lam"], ["grad_lag", "hess_nz"], cse)
+    # terminal block: thrust at X_N of one scenario, vt = [x, u_prev]
+    vt = ca.SX.sym("vt", N_X + 1)
+    part = ca.SX.sym("part", 2)
+    f_t = -weight * settings.w_F * model.thrust(vt[:N_X], vt[N_X], part[0], part[1])
+    hess_t, grad_t = ca.hessian(lam_f * f_t, vt)
+    cost_t = ca.Function("tk_term_cost", [vt, part], [f_t, ca.gradient(f_t, vt)], ["v", "par"], ["f", "grad_f"], cse)
+    lag_t = ca.Function("tk_term_lag", [vt, part, lam_f], [grad_t, ca.vertcat(*hess_t.nonzeros())],
+                        ["v", "par", "lam_f"], ["grad_lag", "hess_nz"], cse)
+
+    # ---- index maps (one column per block b = k * N_SCEN + s)
+    ks = np.repeat(np.arange(N), N_SCEN)
+    ss = np.tile(np.arange(N_SCEN), N)
+    off, off_n = ks * nz, (ks + 1) * nz
+    # X_k = [x^1 .. x^4 (3 each), u_prev^1..4], U_k = [u^1..4, slack^1..4]
+    v_idx = np.vstack([off + 3 * ss, off + 3 * ss + 1, off + 3 * ss + 2, off + N_SCEN * N_X + ss,
+                       off + NXS + ss, off + NXS + N_SCEN + ss])
+    vn_idx = np.vstack([off_n + 3 * ss, off_n + 3 * ss + 1, off_n + 3 * ss + 2, off_n + N_SCEN * N_X + ss])
+    row0 = np.where(ks == 0, 0, n_g0 + (ks - 1) * n_gk)
+    path_off = np.where(ks == 0, 2 * NXS + N_SCEN - 1, NXS)
+    g_idx = np.vstack([row0 + 3 * ss, row0 + 3 * ss + 1, row0 + 3 * ss + 2, row0 + N_SCEN * N_X + ss,
+                       row0 + path_off + ss])
+    vt_idx = np.vstack([N * nz + 3 * np.arange(N_SCEN) + i for i in range(N_X)]
+                       + [N * nz + N_SCEN * N_X + np.arange(N_SCEN)])
+    E0s = np.array([scen[s][0] for s in ss])
+    v0s = np.array([scen[s][1] for s in ss])
+    c_thr = (ks > 0).astype(float)
+
+    # linear rows of stage 0: X_0 − x0(p) (rows NXS..2NXS−1) and U_0[s] − U_0[0] (next N_SCEN − 1 rows)
+    lin_rows = np.r_[NXS + np.arange(NXS), np.repeat(2 * NXS + np.arange(N_SCEN - 1), 2)]
+    lin_cols = np.r_[np.arange(NXS), np.ravel([[NXS + s, NXS] for s in range(1, N_SCEN)])]
+    lin_vals = np.r_[np.ones(NXS), np.tile([1.0, -1.0], N_SCEN - 1)]
+
+    # ---- global sparsity patterns
+    jr, jc = _block_entries(jac_b.sparsity(), g_idx, np.vstack([v_idx, vn_idx]))
+    jac_sp, jac_order = _scatter(n_g, n_w, np.r_[jr, lin_rows], np.r_[jc, lin_cols])
+    hr, hc = _block_entries(hess_b.sparsity(), v_idx, v_idx)
+    tr, tc = _block_entries(hess_t.sparsity(), vt_idx, vt_idx)
+    hess_sp, hess_order = _scatter(n_w, n_w, np.r_[hr, tr], np.r_[hc, tc])
     if not hess_sp.is_symmetric():
         raise AssertionError("assembled Hessian sparsity is not symmetric")
+    g_gather = _dense_scatter(n_g, np.r_[g_idx.T.ravel(), NXS + np.arange(NXS), 2 * NXS + np.arange(N_SCEN - 1)])
+    gv_gather = _dense_scatter(n_w, np.r_[v_idx.T.ravel(), vt_idx.T.ravel()])
+    gn_gather = _dense_scatter(n_w, vn_idx.T.ravel())
 
     # ---- MX assembly
     w = ca.MX.sym("x", n_w)
-    pm = ca.MX.sym("p", n_param)
+    pm = ca.MX.sym("p", N_PARAM)
     lf = ca.MX.sym("lam_f")
     lg = ca.MX.sym("lam_g", n_g)
-    Zfull = ca.reshape(ca.vertcat(w, ca.MX.zeros(n_us)), nz, N + 1)
-    Z0, Zk = Zfull[:, 0], Zfull[:, 1:N]
-    Xn = Zfull[:n_xs, 1:N + 1]
-    X1, Xk1, X_N = Xn[:, 0], Xn[:, 1:N], Xn[:, N - 1]
-    etam = pm[n_param - 1]
-    lam0, lamk = lg[:n_g0], ca.reshape(lg[n_g0:], n_gk, N - 1)
-    con0 = fun0["con"](Z0, X1, pm)
-    conk = funk["con"].map(N - 1, "serial")(Zk, Xk1, etam)
-    cost0 = fun0["cost"](Z0)
-    costk = funk["cost"].map(N - 1, "serial")(Zk)
-    costN = funN["cost"](X_N)
-    lag0 = fun0["lag"](Z0, X1, pm, lf, lam0)
-    lagk = funk["lag"].map(N - 1, "serial")(Zk, Xk1, etam, lf, lamk)
-    lagN = funN["lag"](X_N, lf)
+    V = ca.reshape(_gather(w, v_idx.T), v_idx.shape[0], n_b)
+    VN = ca.reshape(_gather(w, vn_idx.T), vn_idx.shape[0], n_b)
+    VT = ca.reshape(_gather(w, vt_idx.T), vt_idx.shape[0], N_SCEN)
+    PAR = ca.vertcat(ca.DM(np.vstack([E0s, v0s])), ca.repmat(pm[N_PARAM - 1], 1, n_b), ca.DM(c_thr).T)
+    PART = ca.DM(np.array(scen, dtype=float).T)
+    LAM = ca.reshape(_gather(lg, g_idx.T), g_idx.shape[0], n_b)
+    x0 = ca.vertcat(ca.repmat(pm[:N_X], N_SCEN, 1), ca.repmat(pm[N_X], N_SCEN, 1))
+    U0 = w[NXS:NXS + N_SCEN]
+    g_lin = ca.vertcat(w[:NXS] - x0, U0[1:] - U0[0])
 
-    f = cost0[0] + ca.sum2(costk[0]) + costN[0]
-    g = ca.vertcat(con0[0], ca.vec(conk[0]))
-    grad_f = ca.vertcat(cost0[1], ca.vec(costk[1]), costN[1])
-    jac = _assemble(jac_sp, jac_src, ca.vertcat(con0[1], ca.vec(conk[1])))
-    # gradient of the Lagrangian: stage k contributes to z_k (first nz) and to X_{k+1} (last n_xs)
-    G = ca.horzcat(lag0[0], lagk[0])  # (nz + n_xs) x N
-    Gz = ca.horzcat(G[:nz, :], ca.MX.zeros(nz, 1))
-    Gx = ca.vertcat(ca.horzcat(ca.MX.zeros(n_xs, 1), G[nz:, :]), ca.MX.zeros(n_us, N + 1))
-    grad_lag = ca.vec(Gz + Gx)[:n_w] + ca.vertcat(ca.MX.zeros(N * nz), lagN[0])
-    hess_src_vec = ca.vertcat(lag0[1], ca.vec(lagk[1]), lagN[1])
-    hess = _assemble(hess_sp, hess_src, hess_src_vec)
+    con_o = con.map(n_b, "serial")(V, VN, PAR)
+    cost_o = cost.map(n_b, "serial")(V, PAR)
+    costt_o = cost_t.map(N_SCEN, "serial")(VT, PART)
+    lag_o = lag.map(n_b, "serial")(V, VN, PAR, lf, LAM)
+    lagt_o = lag_t.map(N_SCEN, "serial")(VT, PART, lf)
+
+    zero = ca.MX.zeros(1)
+    f = ca.sum2(cost_o[0]) + ca.sum2(costt_o[0])
+    g = _gather(ca.vertcat(ca.vec(con_o[0]), g_lin, zero), g_gather)
+    grad_f = _gather(ca.vertcat(ca.vec(cost_o[1]), ca.vec(costt_o[1]), zero), gv_gather)
+    jac_nz = ca.vertcat(ca.vec(con_o[1]), ca.DM(lin_vals))
+    jac = ca.sparsity_cast(_gather(jac_nz, jac_order), jac_sp)
+    n_v = v_idx.shape[0]
+    GL = lag_o[0]  # (n_v + n_vn) x n_b
+    grad_v_part = ca.vertcat(ca.vec(GL[:n_v, :]), ca.vec(lagt_o[0]), zero)
+    grad_n_part = ca.vertcat(ca.vec(GL[n_v:, :]), zero)
+    lam_lin = lg[NXS:2 * NXS]
+    lam_na = lg[2 * NXS:2 * NXS + N_SCEN - 1]
+    grad_lin = ca.vertcat(lam_lin[:NXS], -ca.sum1(lam_na), lam_na, ca.MX.zeros(n_w - NXS - N_SCEN))
+    grad_lag = _gather(grad_v_part, gv_gather) + _gather(grad_n_part, gn_gather) + grad_lin
+    hess = ca.sparsity_cast(_gather(ca.vertcat(ca.vec(lag_o[1]), ca.vec(lagt_o[1])), hess_order), hess_sp)
+    # gradient of the Lagrangian in p: p enters through x0(p) (−λ of the initial-condition rows) and η (path rows)
+    lam_x0 = ca.reshape(lam_lin, NXS, 1)
+    grad_p = ca.vertcat(
+        -sum(lam_x0[N_X * s:N_X * s + N_X] for s in range(N_SCEN)),
+        -ca.sum1(lam_x0[N_X * N_SCEN:]),
+        ca.sum1(_gather(lg, g_idx[N_X + 1])),
+    )
 
     return {
         "nlp": ca.Function("nlp", [w, pm], [f, g], ["x", "p"], ["f", "g"]),
@@ -247,6 +289,8 @@ def build_nlp_functions(stages, n_horizon: int, n_xs: int, n_us: int, n_scen: in
         "nlp_g": ca.Function("nlp_g", [w, pm], [g], ["x", "p"], ["g"]),
         "nlp_grad_f": ca.Function("nlp_grad_f", [w, pm], [grad_f], ["x", "p"], ["grad_f_x"]),
         "nlp_jac_g": ca.Function("nlp_jac_g", [w, pm], [g, jac], ["x", "p"], ["g", "jac_g_x"]),
+        "nlp_grad": ca.Function("nlp_grad", [w, pm, lf, lg], [f, g, lf * grad_f + ca.mtimes(jac.T, lg), grad_p],
+                                ["x", "p", "lam_f", "lam_g"], ["f", "g", "grad_gamma_x", "grad_gamma_p"]),
         "nlp_hess_l": ca.Function("nlp_hess_l", [w, pm, lf, lg], [grad_lag, hess],
                                   ["x", "p", "lam_f", "lam_g"], ["grad_gamma_x", "hess_gamma_x_x"]),
     }
@@ -297,11 +341,10 @@ def compile_library(source: str, root: Path | None = None) -> CompiledNLP:
     return CompiledNLP(lib, key, True, 0.0, time.perf_counter() - start, len(source))
 
 
-def compiled_nlp(stages, n_horizon: int, n_xs: int, n_us: int, n_scen: int, n_x: int, n_param: int,
-                 root: Path | None = None) -> tuple[CompiledNLP, dict[str, ca.Function]]:
+def compiled_nlp(model, settings, root: Path | None = None) -> tuple[CompiledNLP, dict[str, ca.Function]]:
     """Build, code-generate and compile (or load from the cache) the NLP library of a formulation."""
     start = time.perf_counter()
-    funcs = build_nlp_functions(stages, n_horizon, n_xs, n_us, n_scen, n_x, n_param)
+    funcs = build_nlp_functions(model, settings)
     source = generate_source(funcs)
     codegen_s = time.perf_counter() - start
     lib = compile_library(source, root)

@@ -1,0 +1,85 @@
+# Stage 10 (DESIGN §2; issue 6): figures, per-stage wall time, the PDF report.
+# Included by the Snakefile after the other rule files; common.smk provides `config`, `CAMPAIGNS`, `ALL_TARGETS`.
+# Inputs are listed from the config only (towkite.report.report_inputs); an optional artifact of another stage
+# (results/bench/nmpc.json, results/bench/nn.json, results/hil/agreement.json) is an input when a rule of this
+# workflow makes it, when it exists, or when `report.require` lists it.
+
+import os as _os
+
+from towkite.report import figure_inputs, figure_outputs, report_inputs, report_settings
+from towkite.provenance import config_hash
+
+_REPORT = report_settings(config)
+localrules: figures, pipeline_bench, report
+
+_OWN_TARGETS = ["results/bench/pipeline.json", "results/report/report.pdf", "results/report/report.typ"]
+
+
+def _producible(path):
+    return any(r.is_producer(path) for r in workflow.rules if r.name not in ("all", "report"))
+
+
+def _pipeline_inputs(wildcards):
+    """Every final target of the other stages, so every benchmark file of the DAG exists before this job."""
+    return sorted({t for t in ALL_TARGETS if t not in _OWN_TARGETS})
+
+
+def _cores():
+    try:
+        return workflow.cores
+    except Exception:
+        return None
+
+
+rule figures:
+    """Fig. 2, Fig. 3, the η-sweep and the training curves as PNGs under results/figures/."""
+    input:
+        **figure_inputs(config),
+    output:
+        **{k: report(v, category="Figures", caption="../report/figure.rst") for k, v in figure_outputs(config).items()},
+    params:
+        settings={k: _REPORT[k] for k in ("figure_campaigns", "figure_run")},
+        h_min=config["kite"]["h_min"],
+    log:
+        "results/logs/figures.log",
+    benchmark:
+        "results/benchmarks/figures.tsv"
+    script:
+        "../scripts/figures.py"
+
+
+rule pipeline_bench:
+    """Seconds per stage from the benchmark TSVs, wall time of the run and cores -> results/bench/pipeline.json."""
+    input:
+        _pipeline_inputs,
+    output:
+        json=report("results/bench/pipeline.json", category="Speed", caption="../report/pipeline.rst"),
+    params:
+        cores=_cores(),
+        root="results/benchmarks",
+        exclude=["pipeline_bench", "report"],
+    log:
+        "results/logs/pipeline_bench.log",
+    script:
+        "../scripts/pipeline_bench.py"
+
+
+rule report:
+    """The typst report: Table II beside the paper's, the figures, backoff, embedded, speed, provenance."""
+    input:
+        **report_inputs(config, producible=_producible),
+    output:
+        pdf=report("results/report/report.pdf", category="Report", caption="../report/report.rst"),
+        typ="results/report/report.typ",
+    params:
+        config_sha256=config_hash(config),
+    log:
+        "results/logs/report.log",
+    benchmark:
+        "results/benchmarks/report.tsv"
+    script:
+        "../scripts/report.py"
+
+
+ALL_TARGETS.extend(figure_outputs(config).values())
+ALL_TARGETS.extend(_OWN_TARGETS)

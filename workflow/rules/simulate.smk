@@ -13,7 +13,10 @@ wildcard_constraints:
 def _simulate_inputs(wildcards):
     spec = CAMPAIGNS[wildcards.campaign]
     inputs = {}
-    if spec.controller == "nn":
+    if spec.source == "hil":
+        image = "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf"
+        inputs["elf"] = f"results/firmware/{spec.model}/{image}"
+    elif spec.controller == "nn":
         inputs["weights"] = f"results/models/{spec.model}/weights.json"
     if spec.eta == BACKOFF:
         inputs["psat"] = PSAT_FILE

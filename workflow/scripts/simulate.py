@@ -13,7 +13,10 @@ if "psat" in snakemake.input.keys():
     backoff = read_backoff(snakemake.input.psat)
     logging.info("verified backoff eta = %s m from %s", backoff, snakemake.input.psat)
 weights = snakemake.input.weights if "weights" in snakemake.input.keys() else None
-frame = simulate_shard(snakemake.config, snakemake.wildcards.campaign, int(snakemake.wildcards.shard), weights, backoff)
+elf = snakemake.input.elf if "elf" in snakemake.input.keys() else None
+frame = simulate_shard(
+    snakemake.config, snakemake.wildcards.campaign, int(snakemake.wildcards.shard), weights, backoff, elf
+)
 status = frame.loc[frame["ctrl"], "status"]
 failed = int((~status.isin(["ok", "acceptable"])).sum())
 logging.info("%d rows, %d controller calls, %d failed solves (recorded with their fallback)", len(frame), len(status), failed)

@@ -1,0 +1,100 @@
+"""Shared fixtures: the smoke pipeline run once per test session, and helpers to run Snakemake in a copy.
+
+Fixtures
+--------
+``smoke_run`` (session scope)
+    A temporary copy of the workflow (``Snakefile``, ``workflow/``, ``config/`` and ``firmware/``, whose
+    Makefile and linker script are inputs of the firmware rules) in which
+    ``snakemake --cores 2 --configfile config/smoke.yaml`` has run the whole DAG once. Returns the
+    :class:`pathlib.Path` of that copy; artifacts are under ``<smoke_run>/results/`` exactly as in a real
+    checkout, the Snakemake output is in ``<smoke_run>/smoke.log``. Treat the folder as read-only: every
+    test of the session shares it (report tests read the Table II / figures artifacts from it; the pipeline
+    tests read the campaign Parquets). A failed pipeline fails every test that uses the fixture, with the
+    tail of the log.
+``workflow_copy`` (function scope)
+    A factory ``workflow_copy(name) -> Path`` making a fresh copy of the workflow in a new temp folder, for
+    tests that need their own (modified) config or their own ``results/``.
+``run_snakemake`` (session scope)
+    A callable ``run_snakemake(workdir, *args, check=True, timeout=600) -> CompletedProcess`` running the
+    venv's ``snakemake`` with ``args`` in ``workdir`` (stdout and stderr merged into ``.stdout``).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+#: What a working copy of the pipeline needs (firmware/ holds inputs of the firmware rules).
+WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware")
+SMOKE_TIMEOUT_S = 1200
+
+
+def snakemake_executable() -> str:
+    """The ``snakemake`` of the interpreter running the tests (the project's venv), else the one on PATH."""
+    candidate = Path(sys.executable).parent / "snakemake"
+    if candidate.exists():
+        return str(candidate)
+    found = shutil.which("snakemake")
+    if found is None:
+        raise RuntimeError("snakemake is not installed next to the test interpreter nor on PATH")
+    return found
+
+
+def copy_workflow(dest: Path) -> Path:
+    """Copy the pipeline sources (not ``results/`` nor ``.snakemake/``) into ``dest`` and return it."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for item in WORKFLOW_ITEMS:
+        src = REPO / item
+        if not src.exists():
+            continue
+        if src.is_dir():
+            shutil.copytree(src, dest / item, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "build"))
+        else:
+            shutil.copy2(src, dest / item)
+    return dest
+
+
+def snakemake(workdir: Path, *args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``snakemake *args`` in ``workdir``; with ``check`` a non-zero exit fails the test with the output."""
+    proc = subprocess.run(
+        [snakemake_executable(), *args], cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True, timeout=timeout,
+    )
+    if check and proc.returncode != 0:
+        pytest.fail(f"snakemake {' '.join(args)} failed in {workdir} (exit {proc.returncode}):\n"
+                    f"{proc.stdout[-6000:]}")
+    return proc
+
+
+@pytest.fixture(scope="session")
+def run_snakemake():
+    """``run_snakemake(workdir, *args, check=True, timeout=600)``: the venv's snakemake in ``workdir``."""
+    return snakemake
+
+
+@pytest.fixture
+def workflow_copy(tmp_path_factory):
+    """Factory ``workflow_copy(name="wf") -> Path``: a fresh copy of the workflow in a new temp folder."""
+    def make(name: str = "wf") -> Path:
+        return copy_workflow(tmp_path_factory.mktemp(name))
+    return make
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory) -> Path:
+    """Temp copy of the workflow where the whole smoke DAG has run once (see the module docstring)."""
+    root = copy_workflow(tmp_path_factory.mktemp("smoke_run"))
+    proc = subprocess.run(
+        [snakemake_executable(), "--cores", "2", "--configfile", "config/smoke.yaml"],
+        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=SMOKE_TIMEOUT_S,
+    )
+    (root / "smoke.log").write_text(proc.stdout, encoding="utf-8")
+    if proc.returncode != 0:
+        pytest.fail(f"smoke pipeline failed in {root} (exit {proc.returncode}); tail of the output:\n"
+                    f"{proc.stdout[-6000:]}")
+    return root

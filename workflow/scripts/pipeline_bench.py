@@ -1,0 +1,20 @@
+"""Snakemake script of rule ``pipeline_bench``: benchmark TSVs → results/bench/pipeline.json."""
+
+import json
+import logging
+import os
+from pathlib import Path
+
+from towkite.pipeline_bench import discover, summarize
+
+smk = snakemake  # noqa: F821  (injected by Snakemake)
+logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,
+                    format="%(name)s %(levelname)s %(message)s")
+paths = discover(smk.params.root, exclude_stages=smk.params.exclude)
+summary = summarize(paths, smk.params.cores, root=smk.params.root)
+logging.getLogger(__name__).info("%d benchmark files; wall %.1f s", len(paths), summary["wall_s"])
+out = Path(smk.output.json)
+out.parent.mkdir(parents=True, exist_ok=True)
+tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+os.replace(tmp, out)
