@@ -33,7 +33,10 @@ nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
   w_s: 1000.0
   solver: fatrop            # fatrop (fast, structure-exploiting) or ipopt (plain baseline)
   max_iter: 200
-  tol: 1.0e-6
+  tol: 1.0e-6                # IPOPT tolerance (and fatrop's when fatrop_tol is null)
+  fatrop_tol: 1.0e-4          # fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
+  mu_init: 1.0e-4             # fatrop initial barrier parameter (warm starts)
+  compiled: true              # exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
 
 draws:                      # DESIGN §1: the boxes random draws come from
   E0: [4.0, 6.0]
@@ -111,3 +114,14 @@ firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
   timing_steps: 200         # steps of the timing run (controller every step: t_c = t_e)
   cpi_assumed: 1.25         # cycles per instruction for the ms figures
   clock_mhz: 89.0           # the paper's Cortex-M3 clock
+  agreement:                # results/hil/agreement.json: host runs replayed open loop on the firmware
+    campaign: nn_eta_tc150  # host campaign whose runs are replayed (its model's firmware.elf/firmware_q.elf)
+    runs: [0, 1, 2]         # run indices replayed (each a whole run, step for step)
+
+report:                     # issue 6: the PDF (towkite.report; defaults in towkite.report.DEFAULTS)
+  figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
+  figure_run: 0             # run index drawn in Fig. 2/3
+  feature_comparison: {x3u: nn_eta0_tc150, x3: nn_eta0_x3_tc150}  # features -> closed-loop campaign
+  noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
+  speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
+  require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

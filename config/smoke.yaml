@@ -21,6 +21,9 @@ nmpc:
   solver: fatrop
   max_iter: 200
   tol: 1.0e-6
+  fatrop_tol: 1.0e-4
+  mu_init: 1.0e-4
+  compiled: true
 draws:
   E0: [4.0, 6.0]
   v_m: [8.0, 12.0]
@@ -83,3 +86,12 @@ firmware:
   timing_steps: 20
   cpi_assumed: 1.25
   clock_mhz: 89.0
+  agreement: {campaign: nn_eta_tc150, runs: [0, 1]}
+
+report:                     # issue 6: the PDF (towkite.report; defaults in towkite.report.DEFAULTS)
+  figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
+  figure_run: 0             # run index drawn in Fig. 2/3
+  feature_comparison: {x3u: nn_eta0_tc150, x3: nn_eta0_x3_tc150}  # features -> closed-loop campaign
+  noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
+  speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
+  require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

@@ -4,7 +4,7 @@ Fixtures
 --------
 ``smoke_run`` (session scope)
     A temporary copy of the workflow (``Snakefile``, ``workflow/``, ``config/`` and ``firmware/``, whose
-    Makefile and linker script are inputs of the firmware rules) in which
+    Makefile and linker script are inputs of the firmware rules, and profiles/) in which
     ``snakemake --cores 2 --configfile config/smoke.yaml`` has run the whole DAG once. Returns the
     :class:`pathlib.Path` of that copy; artifacts are under ``<smoke_run>/results/`` exactly as in a real
     checkout, the Snakemake output is in ``<smoke_run>/smoke.log``. Treat the folder as read-only: every
@@ -30,7 +30,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 #: What a working copy of the pipeline needs (firmware/ holds inputs of the firmware rules).
-WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware")
+WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware", "profiles")
 SMOKE_TIMEOUT_S = 1200
 
 

@@ -70,3 +70,44 @@ def test_missing_tool_says_what_to_install(monkeypatch):
         in str(err.value)
     with pytest.raises(ToolMissing, match="arm-none-eabi-gcc"):
         environment_check()
+
+
+# --- HIL agreement bookkeeping (pure Python: no toolchain needed) -------------------------------------
+
+def _campaign(**kw):
+    base = {"controller": "nn", "model": "m", "eta": 0.0, "t_c": 0.15, "noise_std": 0.01, "runs": 2,
+            "duration": 3.0, "draw_set": "test", "shards": 1}
+    return {**base, **kw}
+
+
+def test_hil_twin_pairs_come_from_the_config():
+    from towkite.hil import hil_twin_pairs
+
+    camps = {"nn_a": _campaign(), "nn_a_noise": _campaign(noise_std=0.03), "other": _campaign(),
+             "hil_nn_a": _campaign(source="hil"), "hil_nnq_a": _campaign(source="hil", controller="nnq"),
+             "hil_b": _campaign(source="hil", t_c=0.1, model="m2"), "nn_b_x": _campaign(t_c=0.1, model="m2"),
+             "rnmpc": _campaign(controller="rnmpc", model=None)}
+    pairs = hil_twin_pairs(camps)
+    assert pairs == [{"hil": "hil_nn_a", "host": "nn_a", "controller": "nn"},
+                     {"hil": "hil_nnq_a", "host": "nn_a", "controller": "nnq"},
+                     {"hil": "hil_b", "host": "nn_b_x", "controller": "nn"}]
+    with pytest.raises(ValueError, match="no host twin"):
+        hil_twin_pairs({"hil_x": _campaign(source="hil", t_c=0.05)})
+    with pytest.raises(ValueError, match="several"):
+        hil_twin_pairs({"hil_x": _campaign(source="hil"), "p": _campaign(), "q": _campaign()})
+
+
+def test_closed_loop_comparison_on_a_tiny_table():
+    import numpy as np
+    import pandas as pd
+
+    from towkite.hil import closed_loop_comparison
+
+    host = pd.DataFrame({"run": [0, 0, 1, 1], "thrust_kN": [200.0, 210.0, 190.0, 200.0],
+                         "height_m": [120.0, 101.0, 99.0, 130.0]})
+    hil = host.assign(thrust_kN=host["thrust_kN"] * 1.002, height_m=[120.0, 99.5, 99.0, 130.0])
+    c = closed_loop_comparison(hil, host, h_min=100.0)
+    assert c["thrust_host_kN"] == 200.0 and np.isclose(c["thrust_rel_diff"], 0.002)
+    assert c["violation_max_host_m"] == 1.0 and c["violation_avg_hil_m"] == pytest.approx(1.5 / 4)
+    with pytest.raises(ValueError, match="different runs"):
+        closed_loop_comparison(hil[hil["run"] == 0], host, 100.0)

@@ -141,3 +141,25 @@ def test_fixed_point_firmware_runs(elfs):
         assert s.target.stats().nn_fixed
     assert np.all(np.isfinite(run["u"]))
     assert 0 < fb.replies[0].ticks_nn < fb.replies[0].ticks_ekf
+
+
+def test_replay_run_compares_a_recorded_table_row_by_row(session, weights):
+    """The agreement of rule hil_agreement on a tiny DESIGN §3 table: identical for the firmware's own run."""
+    import pandas as pd
+
+    from towkite.hil import X_HAT_COLUMNS, replay_run, run_rows
+
+    fb = session.feedback(X_HAT0)
+    run = minimal_closed_loop(fb, KiteModel(), X_TRUE0, 12, 3, noise_std=0.01, seed=2)
+    table = pd.DataFrame(run["x_hat"], columns=list(X_HAT_COLUMNS))
+    table["y_theta"], table["y_phi"] = run["y"][:, 0], run["y"][:, 1]
+    table["u"], table["ctrl"], table["run"], table["t"] = run["u"], run["ctrl"], 4, np.arange(12) * 0.05
+    table = table.iloc[::-1]  # run_rows puts the rows back in time order
+    r = replay_run(session, run_rows(table, 4), X_HAT0)
+    assert r["steps"] == 12 and r["max_abs_du"] == 0.0 and r["max_abs_dx"] == 0.0
+    table.loc[table["t"] == 0.25, "v0_hat"] += 1e-3
+    r = replay_run(session, run_rows(table, 4), X_HAT0)
+    assert r["argmax_dx_state"] == "v0_hat" and r["max_abs_dx"] == pytest.approx(1e-3, rel=1e-3)
+    assert r["max_abs_dx_angles"] == 0.0
+    with pytest.raises(ValueError, match="run 5"):
+        run_rows(table, 5)

@@ -1,6 +1,11 @@
 /* Fixed-point network: Q20 inputs, Q15 hidden activations, int16 weights with per-layer exponents,
  * 64-bit accumulation (SMLAL), a Q15 tanh table with linear interpolation. Mirrors
- * towkite.codegen.mlp_forward_q. */
+ * towkite.codegen.mlp_forward_q bit for bit.
+ *
+ * The generator lists the layers in NNQ_LAYERS with their sizes, offsets and shifts as constants, so each
+ * layer below is specialised at compile time: the dot products unroll and the 64-bit shifts are by
+ * constants. A hidden neuron's bias is added after the shift, which is exact: (acc + b 2^d) >> d equals
+ * (acc >> d) + b for an arithmetic shift. */
 #include <stdint.h>
 #include <string.h>
 
@@ -10,11 +15,16 @@
 #define TANH_SH (NNQ_PRE_FRAC - NNQ_TANH_PER_UNIT_LOG2)
 #define TANH_LIM ((int32_t)NNQ_TANH_N << TANH_SH)
 
-static int32_t tanh_q15(int32_t s)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+
+/* tanh of s in Q16 -> Q15; |s| is clamped to the table's range. */
+ALWAYS_INLINE int32_t tanh_q15(int64_t s)
 {
-    uint32_t m = (s < 0) ? (uint32_t)0 - (uint32_t)s : (uint32_t)s;
-    if (m > (uint32_t)TANH_LIM) {
+    uint32_t m;
+    if (s >= (int64_t)TANH_LIM || s <= -(int64_t)TANH_LIM) {
         m = (uint32_t)TANH_LIM;
+    } else {
+        m = (s < 0) ? (uint32_t)(-(int32_t)s) : (uint32_t)s;
     }
     const uint32_t i = m >> TANH_SH;
     const int32_t f = (int32_t)(m & ((1u << TANH_SH) - 1u));
@@ -46,47 +56,53 @@ static int32_t to_q20(float x)
     return (bits & 0x80000000u) ? -v : v;
 }
 
+ALWAYS_INLINE int64_t dot(const int32_t *a, const int16_t *w, const int n)
+{
+    int64_t acc = 0;
+#pragma GCC unroll 16
+    for (int i = 0; i < n; i++) {
+        acc += (int64_t)a[i] * w[i];
+    }
+    return acc;
+}
+
+ALWAYS_INLINE void hidden(const int32_t *in, int32_t *out, const int n_in, const int n_out, const int w_off,
+                          const int b_off, const int down)
+{
+    const int16_t *w = nnq_W + w_off;
+    for (int o = 0; o < n_out; o++) {
+        const int64_t s = (dot(in, w, n_in) >> down) + nnq_b[b_off + o];
+        out[o] = tanh_q15(s);
+        w += n_in;
+    }
+}
+
+ALWAYS_INLINE float output(const int32_t *in, const int n_in, const int w_off, const int b_off, const int down)
+{
+    const int64_t acc = dot(in, nnq_W + w_off, n_in) + ((int64_t)nnq_b[b_off] << down);
+    return (float)acc * NNQ_OUT_SCALE;
+}
+
 float nn_forward_q15(const float *features)
 {
     int32_t buf_a[NN_MAX_WIDTH];
     int32_t buf_b[NN_MAX_WIDTH];
     int32_t *in = buf_a;
     int32_t *out = buf_b;
-    const int16_t *w = nnq_W;
-    const int32_t *b = nnq_b;
+    int32_t *t;
     float u = 0.0f;
 
     for (int i = 0; i < NN_N_IN; i++) {
         in[i] = to_q20(features[i]);
     }
-    for (int l = 0; l < NN_N_LAYERS; l++) {
-        const int n_in = nn_dims[l];
-        const int n_out = nn_dims[l + 1];
-        const int down = nnq_shift[l] - NNQ_PRE_FRAC;
-        const int64_t bias_scale = (int64_t)1 << down;
-        for (int o = 0; o < n_out; o++) {
-            int64_t acc = (int64_t)b[o] * bias_scale;
-            for (int i = 0; i < n_in; i++) {
-                acc += (int64_t)in[i] * w[i];
-            }
-            w += n_in;
-            if (l == NN_N_LAYERS - 1) {
-                u = (float)acc * NNQ_OUT_SCALE;
-            } else {
-                int64_t s = acc >> down;
-                if (s > INT32_MAX) {
-                    s = INT32_MAX;
-                } else if (s < -INT32_MAX) {
-                    s = -INT32_MAX;
-                }
-                out[o] = tanh_q15((int32_t)s);
-            }
-        }
-        b += n_out;
-        int32_t *t = in;
-        in = out;
-        out = t;
-    }
+#define NNQ_HIDDEN(n_in, n_out, w_off, b_off, down) \
+    hidden(in, out, n_in, n_out, w_off, b_off, down); t = in; in = out; out = t;
+#define NNQ_OUTPUT(n_in, w_off, b_off, down) u = output(in, n_in, w_off, b_off, down);
+    NNQ_LAYERS
+#undef NNQ_HIDDEN
+#undef NNQ_OUTPUT
+    (void)t;
+    (void)out;
     if (u > NN_U_MAX) {
         u = NN_U_MAX;
     } else if (u < -NN_U_MAX) {

@@ -19,6 +19,14 @@
 #define UART_STATE_RXOVR 0x8u
 #define UART_CTRL_TXEN 0x1u
 #define UART_CTRL_RXEN 0x2u
+#define UART_CTRL_RXINTEN 0x8u
+#define UART_INT_RX 0x2u
+/* UART0's receive interrupt on the AN385 (QEMU hw/arm/mps2.c: RX IRQ 0, TX IRQ 1). */
+#define UART0_RX_IRQ 0u
+
+/* NVIC set-enable and clear-pending registers of IRQs 0..31. */
+#define NVIC_ISER0 REG32(0xE000E100u)
+#define NVIC_ICPR0 REG32(0xE000E280u)
 
 /* SysTick (ARMv7-M system control space). */
 #define SYST_CSR REG32(0xE000E010u)

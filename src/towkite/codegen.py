@@ -4,9 +4,14 @@ Everything the chip runs that depends on the model or on trained numbers is gene
 directory of its own (``results/firmware/<model>/``), never into ``firmware/``:
 
 ``ekf_model.c`` / ``ekf_model.h``
-    CasADi-generated single-precision code of ``ekf_fF`` (transition and exact Jacobian, for tests),
-    ``ekf_pred`` (x, P, u) -> (x⁺, F P Fᵀ + Q) and ``ekf_upd`` (x, P, y) -> Joseph-form correction.
-    P is stored as its packed lower triangle (15 floats), so it is symmetric by construction.
+    CasADi-generated single-precision code of ``ekf_fF`` (transition and exact Jacobian, for tests; the
+    linker drops it from the firmware), ``ekf_pred`` (x, P, u) -> (x⁺, F P Fᵀ + Q) and ``ekf_upd``
+    (x, P, y) -> Joseph-form correction. P is stored as its packed lower triangle (15 floats), so it is
+    symmetric by construction. ``ekf_pred`` and ``ekf_upd`` are MX functions: the ODE with its analytic
+    Jacobian is generated once (``ekf_stage``) and called at the four RK4 stages with the sensitivity
+    propagated through them, and the matrix products exploit H = [I 0] and F = [F₁; 0 I] in small loops.
+    That is about 3.5 kB of Thumb-2 code where the fully unrolled SX expressions took 9 kB, for about
+    25 % more instructions (see :func:`_ekf_pred_mx`).
 ``ekf_params.h``
     Sizes of the generated functions' work arrays, P0 and t_e.
 ``nn_config.h``
@@ -121,26 +126,89 @@ def ekf_functions(model: KiteModel, t_e: float, Q: Sequence[float], R: Sequence[
     f_fF = ca.Function("ekf_fF", [xa, u], [ca.cse(ca.densify(xn)), ca.cse(ca.densify(ca.vec(F)))],
                        ["xa", "u"], ["xa_next", "F"])
 
-    p = ca.SX.sym("p", N_TRI)
-    P = _sym_from_tri(p)
-    Pn = ca.mtimes([F, P, F.T]) + ca.diag(ca.DM(Q))
-    pred_out = ca.cse(ca.vertcat(xn, _tri_of(Pn)))
-    f_pred = ca.Function("ekf_pred", [xa, p, u], [pred_out[:N_AUG], pred_out[N_AUG:]],
-                         ["x", "p", "u"], ["x_next", "p_next"])
+    f_pred = _ekf_pred_mx(model, t_e, Q)
 
-    y = ca.SX.sym("y", 2)
-    H = ca.DM(H_MEASURE)
-    S = ca.mtimes([H, P, H.T]) + ca.diag(ca.DM(R))
-    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-    S_inv = ca.vertcat(ca.horzcat(S[1, 1], -S[0, 1]), ca.horzcat(-S[1, 0], S[0, 0])) / det
-    K = ca.mtimes([P, H.T, S_inv])
-    x_up = xa + ca.mtimes(K, y - ca.mtimes(H, xa))
-    A = ca.DM.eye(N_AUG) - ca.mtimes(K, H)
-    P_up = ca.mtimes([A, P, A.T]) + ca.mtimes([K, ca.diag(ca.DM(R)), K.T])
-    up_out = ca.cse(ca.vertcat(x_up, _tri_of(P_up)))
-    f_up = ca.Function("ekf_upd", [xa, p, y], [up_out[:N_AUG], up_out[N_AUG:]],
-                       ["x", "p", "y"], ["x_next", "p_next"])
+    f_up = _ekf_upd_mx(R)
     return [f_fF, f_pred, f_up]
+
+
+def _ekf_stage(model: KiteModel) -> ca.Function:
+    """One RK4 stage with its sensitivity: ``ekf_stage(xa[5], u, S[15]) -> (f[3], A S_aug [15])``.
+
+    ``f`` is the kite ODE at ``xa``, ``A = ∂f/∂xa`` (3 × 5, analytic) and ``S_aug = [S; 0 I₂]`` with ``S`` the
+    3 × 5 top block of a sensitivity ∂x/∂xa₀ (column-major); E0 and v0 are constant, so the bottom block of
+    the sensitivity stays ``[0 I₂]``.
+    """
+    xa = ca.SX.sym("xa", N_AUG)
+    u = ca.SX.sym("u")
+    S = ca.SX.sym("S", 3, N_AUG)
+    f = model.ode(xa[:3], u, xa[3], xa[4])
+    A = ca.jacobian(f, xa)
+    S_aug = ca.vertcat(S, ca.horzcat(ca.DM.zeros(2, 3), ca.DM.eye(2)))
+    out = ca.cse(ca.vertcat(f, ca.vec(ca.mtimes(A, S_aug))))
+    return ca.Function("ekf_stage", [xa, u, ca.vec(S)], [out[:3], out[3:]], ["xa", "u", "S"], ["f", "dS"])
+
+
+def _ekf_pred_mx(model: KiteModel, t_e: float, Q: np.ndarray) -> ca.Function:
+    """``ekf_pred(x[5], p[15], u) -> (x⁺[5], p⁺[15])``, P⁺ = F P Fᵀ + Q, as a compact MX function.
+
+    The RK4 step over ``t_e`` (one step, the tableau of :meth:`KiteModel.rk4_step` as used by
+    :func:`towkite.ekf.ekf_transition`) is propagated together with its sensitivity (the variational
+    equations through the same stages), which is exactly the analytic Jacobian F = ∂f_d/∂xa of the discrete
+    map. The ODE and its Jacobian are generated once (:func:`_ekf_stage`) and called at the four stages, and
+    F P Fᵀ uses the block structure F = [F₁; 0 I₂]: G = F₁ P, P⁺₁₁ = G F₁ᵀ, P⁺₁₂ = G[:, 3:5], P⁺₂₂ = P₂₂.
+    Generated code is about a third of the straight-line SX version's (which differentiated the unrolled
+    RK4 and expanded the products entry by entry).
+    """
+    from towkite.ekf import EKF_RK4_SUBSTEPS
+
+    if EKF_RK4_SUBSTEPS != 1:
+        raise NotImplementedError("the compact EKF prediction assumes one RK4 step per t_e")
+    stage = _ekf_stage(model)
+    x = ca.MX.sym("x", N_AUG)
+    p = ca.MX.sym("p", N_TRI)
+    u = ca.MX.sym("u")
+    h = float(t_e)
+    S0 = ca.vec(ca.DM(np.hstack([np.eye(3), np.zeros((3, 2))])))
+    x3, th = x[:3], x[3:]
+    k1, d1 = stage(x, u, S0)
+    k2, d2 = stage(ca.vertcat(x3 + h / 2 * k1, th), u, S0 + h / 2 * d1)
+    k3, d3 = stage(ca.vertcat(x3 + h / 2 * k2, th), u, S0 + h / 2 * d2)
+    k4, d4 = stage(ca.vertcat(x3 + h * k3, th), u, S0 + h * d3)
+    xn = x3 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    F1 = ca.reshape(S0 + h / 6 * (d1 + 2 * d2 + 2 * d3 + d4), 3, N_AUG)
+    full = [TRI_INDEX.index((max(i, j), min(i, j))) for j in range(N_AUG) for i in range(N_AUG)]
+    P = ca.reshape(p[full], N_AUG, N_AUG)
+    G = ca.mtimes(F1, P)
+    P11 = ca.mtimes(G, F1.T)
+    Pn = ca.blockcat([[P11, G[:, 3:]], [G[:, 3:].T, P[3:, 3:]]]) + ca.diag(ca.DM(Q))
+    pn = ca.vec(Pn)[[i + N_AUG * j for i, j in TRI_INDEX]]
+    return ca.Function("ekf_pred", [x, p, u], [ca.vertcat(xn, th), pn], ["x", "p", "u"], ["x_next", "p_next"])
+
+
+def _ekf_upd_mx(R: np.ndarray) -> ca.Function:
+    """``ekf_upd(x[5], p[15], y[2]) -> (x⁺[5], p⁺[15])``: the Joseph-form update as a compact MX function.
+
+    With H = [I₂ 0]: S = P[:2, :2] + R, K = P[:, :2] S⁻¹ (2 × 2 inverse in closed form), x⁺ = x + K (y − x[:2]),
+    and P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ evaluated, for any K exactly, as M − (M Hᵀ − K R) Kᵀ with
+    M = (I − K H) P = P − K P[:2, :].
+    """
+    x = ca.MX.sym("x", N_AUG)
+    p = ca.MX.sym("p", N_TRI)
+    y = ca.MX.sym("y", 2)
+    full = [TRI_INDEX.index((max(i, j), min(i, j))) for j in range(N_AUG) for i in range(N_AUG)]
+    P = ca.reshape(p[full], N_AUG, N_AUG)
+    s00, s01, s11 = P[0, 0] + float(R[0]), P[1, 0], P[1, 1] + float(R[1])
+    det = s00 * s11 - s01 * s01
+    S_inv = ca.vertcat(ca.horzcat(s11, -s01), ca.horzcat(-s01, s00)) / det
+    PHt = P[:, :2]
+    K = ca.mtimes(PHt, S_inv)
+    x_up = x + ca.mtimes(K, y - x[:2])
+    M = P - ca.mtimes(K, PHt.T)
+    C = M[:, :2] - ca.mtimes(K, ca.diag(ca.DM(R)))
+    P_up = M - ca.mtimes(C, K.T)
+    pn = ca.vec(P_up)[[i + N_AUG * j for i, j in TRI_INDEX]]
+    return ca.Function("ekf_upd", [x, p, y], [x_up, pn], ["x", "p", "y"], ["x_next", "p_next"])
 
 
 def to_single_precision(code: str) -> str:
@@ -463,6 +531,21 @@ def quantize_network(weights: dict[str, Any]) -> dict[str, Any]:
     return {"W": Ws, "w_frac": fracs, "b_q16": bs, "a_frac": a_fracs, "tanh_table": table}
 
 
+def _q_layer_macros(q: dict[str, Any]) -> list[str]:
+    """Lines of the ``NNQ_LAYERS`` macro of :func:`write_network_q_header`."""
+    out, w_off, b_off, n = [], 0, 0, len(q["W"])
+    for li, W in enumerate(q["W"]):
+        n_out, n_in = W.shape
+        down = q["a_frac"][li] + q["w_frac"][li] - Q_PRE_FRAC
+        if li < n - 1:
+            out.append(f"    NNQ_HIDDEN({n_in}, {n_out}, {w_off}, {b_off}, {down}) \\")
+        else:
+            out.append(f"    NNQ_OUTPUT({n_in}, {w_off}, {b_off}, {down})")
+        w_off += W.size
+        b_off += n_out
+    return out
+
+
 def write_network_q_header(weights: dict[str, Any], path: Path | str) -> Path:
     """Write the fixed-point network header ``nn_weights_q.h`` (see :func:`quantize_network`)."""
     check_weights(weights)
@@ -476,6 +559,10 @@ def write_network_q_header(weights: dict[str, Any], path: Path | str) -> Path:
               _c_array("int32_t", "nnq_b", np.concatenate(q["b_q16"]).tolist()),
               "/* Scale of the last layer's accumulator: 2^-(a_frac + w_frac). */",
               f"#define NNQ_OUT_SCALE {_c_float(2.0 ** -(q['a_frac'][-1] + q['w_frac'][-1]))}",
+              "/* The layers with compile-time sizes and shifts (offsets into nnq_W and nnq_b), so the firmware's",
+              " * loops unroll and its 64-bit shifts are by constants: NNQ_HIDDEN(n_in, n_out, w_off, b_off, down)",
+              " * for each hidden layer, NNQ_OUTPUT(n_in, w_off, b_off, down) for the linear output. */",
+              "#define NNQ_LAYERS \\", *_q_layer_macros(q), "",
               _c_array("int16_t", "nnq_tanh", q["tanh_table"].tolist()), "", "#endif", ""]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -18,6 +18,7 @@ Typical use::
 
 from __future__ import annotations
 
+import binascii
 import contextlib
 import os
 import shutil
@@ -28,7 +29,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -92,11 +93,16 @@ def crc16(data: bytes, crc: int = 0xFFFF) -> int:
 _CRC_TABLE = [crc16(bytes([i]), 0) for i in range(256)]
 
 
-def _crc16_fast(data: bytes) -> int:
+def _crc16_table(data: bytes) -> int:
     crc = 0xFFFF
     for byte in data:
         crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]
     return crc
+
+
+def _crc16_fast(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE in C (``binascii.crc_hqx`` is the same polynomial, unreflected, init 0xFFFF)."""
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def encode_frame(msg_type: int, payload: bytes = b"") -> bytes:
@@ -534,6 +540,7 @@ __all__ = [
     "StepReply", "TargetStats", "hil_feedback", "replay", "replay_agreement", "require_tool",
     "environment_check", "encode_frame", "encode_step", "crc16", "instructions_to_ms", "free_port",
     "INSTALL_HINT", "CPI_ASSUMED", "TARGET_CLOCK_HZ", "ReferenceFeedback", "minimal_closed_loop",
+    "hil_twin_pairs", "closed_loop_comparison", "run_rows", "replay_run", "X_HAT_COLUMNS",
 ]
 
 os.environ.setdefault("QEMU_AUDIO_DRV", "none")
@@ -597,3 +604,105 @@ def minimal_closed_loop(feedback, model, x_true0: Sequence[float], steps: int, c
         out["height"][k] = float(model.height(x))
         x = np.asarray(plant(x, fb.u, E0, v0), dtype=float).ravel()
     return out
+
+
+# ------------------------------------------------------------------------------------------ agreement
+
+#: Estimate columns of a DESIGN §3 table, in the firmware's state order.
+X_HAT_COLUMNS = ("theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat")
+#: Units of the estimate components (the replay differences are absolute, in these units).
+X_HAT_UNITS = ("rad", "rad", "rad", "-", "m/s")
+#: Fields a HIL campaign and its host twin must share (same draws, same loop, same network).
+TWIN_FIELDS = ("model", "eta", "t_c", "noise_std", "runs", "duration", "draw_set")
+
+
+def hil_twin_pairs(campaigns: dict[str, dict]) -> list[dict[str, str]]:
+    """Pairs (HIL campaign, host twin) of a config's ``campaigns`` section.
+
+    Every campaign with ``source: hil`` is paired with the host ``nn`` campaign of the same model, η, t_c,
+    noise, runs, duration and draw set (the fixed-point ``nnq`` columns compare with the float host network).
+    Among several such campaigns the one named like the HIL campaign without ``hil_`` (``hil_nnq_X`` →
+    ``nn_X``) is taken.
+
+    Returns
+    -------
+    list of dict
+        ``{"hil": name, "host": name, "controller": "nn" | "nnq"}`` in config order.
+
+    Raises
+    ------
+    ValueError
+        If a HIL campaign has no host twin, or several none of which is named like it.
+    """
+    pairs = []
+    for name, cfg in campaigns.items():
+        if cfg.get("source", "host") != "hil":
+            continue
+        cands = [h for h, c in campaigns.items()
+                 if c.get("source", "host") == "host" and c.get("controller") == "nn"
+                 and all(c.get(f) == cfg.get(f) for f in TWIN_FIELDS)]
+        stem = name[4:] if name.startswith("hil_") else name
+        preferred = [stem, stem.replace("nnq_", "nn_", 1)]
+        pick = next((p for p in preferred if p in cands), cands[0] if len(cands) == 1 else None)
+        if pick is None:
+            raise ValueError(f"HIL campaign {name!r} has {'no' if not cands else 'several'} host twin(s) "
+                             f"{cands} (same {', '.join(TWIN_FIELDS)} and controller nn, source host)")
+        pairs.append({"hil": name, "host": pick, "controller": str(cfg.get("controller"))})
+    return pairs
+
+
+def closed_loop_comparison(hil_frame, host_frame, h_min: float) -> dict[str, float]:
+    """Table II thrust and violations of a HIL campaign beside its host twin (same draws).
+
+    ``thrust_rel_diff`` = |thrust_hil − thrust_host| / thrust_host of the mean ``thrust_kN`` over all rows.
+    """
+    from towkite.metrics import campaign_metrics
+
+    if sorted(hil_frame["run"].unique()) != sorted(host_frame["run"].unique()):
+        raise ValueError("HIL and host campaigns cover different runs: "
+                         f"{sorted(hil_frame['run'].unique())[:5]}... vs {sorted(host_frame['run'].unique())[:5]}...")
+    if len(hil_frame) != len(host_frame):
+        raise ValueError(f"HIL and host campaigns have {len(hil_frame)} and {len(host_frame)} rows")
+    m_hil = campaign_metrics(hil_frame, h_min)
+    m_host = campaign_metrics(host_frame, h_min)
+    rel = abs(m_hil["thrust_avg_kN"] - m_host["thrust_avg_kN"]) / abs(m_host["thrust_avg_kN"])
+    return {"thrust_hil_kN": m_hil["thrust_avg_kN"], "thrust_host_kN": m_host["thrust_avg_kN"],
+            "thrust_rel_diff": float(rel),
+            "violation_avg_hil_m": m_hil["violation_avg_m"], "violation_avg_host_m": m_host["violation_avg_m"],
+            "violation_max_hil_m": m_hil["violation_max_m"], "violation_max_host_m": m_host["violation_max_m"],
+            "runs": int(m_hil["runs"])}
+
+
+def run_rows(frame, run: int):
+    """The rows of run ``run`` of a DESIGN §3 table, in time order."""
+    rows = frame[frame["run"] == run].sort_values("t")
+    if len(rows) == 0:
+        raise ValueError(f"run {run} is not in the table (runs {sorted(frame['run'].unique())[:10]})")
+    return rows
+
+
+def replay_run(session: HilSession, rows, x0_hat: Sequence[float]) -> dict[str, Any]:
+    """Replay one recorded host run (DESIGN §3 rows of one run) on the firmware and compare.
+
+    The firmware gets the run's measurements ``y_theta, y_phi`` and controller flags ``ctrl`` open loop,
+    step for step, from the run's initial estimate ``x0_hat``; its u and x̂ are compared with the host's
+    columns ``u`` and :data:`X_HAT_COLUMNS` row by row.
+
+    Returns
+    -------
+    dict
+        ``max_abs_du`` (all steps), ``max_abs_du_ctrl`` (steps where the controller ran),
+        ``max_abs_dx`` (over all five components), ``max_abs_dx_per_state`` {column: value} (absolute, in the
+        state's own units), ``max_abs_dx_angles`` (θ̂, φ̂, ψ̂ only), ``steps``.
+    """
+    y = rows[["y_theta", "y_phi"]].to_numpy(dtype=float)
+    ctrl = rows["ctrl"].to_numpy(dtype=bool)
+    fw = replay(session, x0_hat, y, ctrl)
+    x_host = rows[list(X_HAT_COLUMNS)].to_numpy(dtype=float)
+    du = np.abs(fw["u"] - rows["u"].to_numpy(dtype=float))
+    dx = np.abs(fw["x_hat"] - x_host)
+    per = dx.max(axis=0)
+    return {"max_abs_du": float(du.max()), "max_abs_du_ctrl": float(du[ctrl].max()) if ctrl.any() else 0.0,
+            "max_abs_dx": float(dx.max()), "max_abs_dx_angles": float(per[:3].max()),
+            "max_abs_dx_per_state": {c: float(v) for c, v in zip(X_HAT_COLUMNS, per)},
+            "argmax_dx_state": X_HAT_COLUMNS[int(np.argmax(per))], "steps": int(len(rows))}

@@ -13,12 +13,18 @@ problem (OCP) so that a structure-exploiting solver sees one stage-wise problem:
 
 Variables are declared stage by stage (X_0, U_0, X_1, …, X_N) and each gap-closing constraint precedes the
 path constraints of its stage, which is the layout that fatrop's structure detection needs.
+
+Solvers: ``fatrop`` (default) runs on a compiled library of this very NLP with exact derivatives assembled
+from per-(stage, scenario) SX blocks (:mod:`towkite.nmpc_compiled`; compiled once per formulation, about
+1.5 s at N = 80, cached in ``~/.cache/towkite`` or ``$TOWKITE_CACHE_DIR``). ``ipopt`` is the plain baseline:
+the same NLP expanded to SX, CasADi's AD, IPOPT's default options.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import casadi as ca
@@ -58,7 +64,13 @@ class NMPCSettings:
     max_iter : int
         Iteration limit of the solver.
     tol : float
-        Convergence tolerance.
+        Convergence tolerance of IPOPT (the plain baseline), and of fatrop when ``fatrop_tol`` is None.
+    fatrop_tol : float or None
+        fatrop's convergence tolerance (its scaled KKT error). 1e-4 keeps |Δu0| against a tight IPOPT
+        solve below 1e-4 on the paper problem (measured, ``make bench``) at about half the iterations of 1e-6.
+    mu_init : float
+        fatrop's initial barrier parameter; the warm-started guess is close to the optimum, so a small value
+        skips the early barrier stages (default 1e-4; fatrop's own default is 1e-1).
     compiled : bool
         fatrop only: evaluate the NLP and its exact derivatives from a compiled library of per-stage
         blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
@@ -76,6 +88,8 @@ class NMPCSettings:
     solver: str = "fatrop"
     max_iter: int = 200
     tol: float = 1.0e-6
+    fatrop_tol: float | None = 1.0e-4
+    mu_init: float = 1.0e-4
     compiled: bool = True
 
     def __post_init__(self) -> None:
@@ -85,6 +99,12 @@ class NMPCSettings:
             raise ValueError(f"nmpc.t_c must be positive, got {self.t_c!r}")
         if len(self.E0_scenarios) != 2 or len(self.v0_scenarios) != 2:
             raise ValueError("nmpc.E0_scenarios and nmpc.v0_scenarios need exactly two values each")
+        for key in ("tol", "mu_init") + (("fatrop_tol",) if self.fatrop_tol is not None else ()):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and 0 < value < 1):
+                raise ValueError(f"nmpc.{key} must lie in (0, 1), got {value!r}")
+        if self.max_iter < 1:
+            raise ValueError(f"nmpc.max_iter must be >= 1, got {self.max_iter!r}")
         if self.solver not in ("fatrop", "ipopt"):
             raise ValueError(f"nmpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
 
@@ -274,7 +294,7 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "r
     if settings.solver == "fatrop":
         opts = {
             **common, "structure_detection": "auto", "equality": problem.equality,
-            "fatrop": {"print_level": 0, "tol": settings.tol, "max_iter": settings.max_iter},
+            "fatrop": fatrop_options(settings),
         }
     else:
         opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": settings.tol, "max_iter": settings.max_iter}}
@@ -283,7 +303,8 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "r
 
 def fatrop_options(settings: NMPCSettings) -> dict:
     """Options handed to fatrop."""
-    return {"print_level": 0, "tol": settings.tol, "max_iter": settings.max_iter}
+    tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
+    return {"print_level": 0, "tol": tol, "max_iter": settings.max_iter, "mu_init": settings.mu_init}
 
 
 def create_compiled_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteModel,
@@ -329,7 +350,14 @@ class MultiStageNMPC:
         #: The compiled NLP library (None when the solver runs on CasADi's SX expansion).
         self.library = None
         if settings.solver == "fatrop" and settings.compiled:
-            self.solver, self.library = create_compiled_solver(self.problem, settings, model)
+            from towkite.nmpc_compiled import compiler
+
+            if compiler() is None:
+                warnings.warn("no C compiler found: the NMPC falls back to CasADi's SX expansion (about 15x "
+                              "slower); install gcc for the compiled NLP library", RuntimeWarning, stacklevel=2)
+                self.solver = create_solver(self.problem, replace(settings, compiled=False))
+            else:
+                self.solver, self.library = create_compiled_solver(self.problem, settings, model)
         else:
             self.solver = create_solver(self.problem, settings)
         self._previous: np.ndarray | None = None
@@ -371,11 +399,20 @@ class MultiStageNMPC:
         return layout.pack(states, inputs)
 
     def shifted_guess(self, previous: np.ndarray, x_hat: np.ndarray, u_prev: float) -> np.ndarray:
-        """The previous solution shifted by one stage, the last stage repeated, stage 0 set to x̂."""
+        """The previous solution shifted by one stage, stage 0 set to x̂.
+
+        The last input is repeated and the last state is simulated from it with the prediction model (so
+        the tail is dynamically consistent, with its slack at the smallest feasible value).
+        """
         layout = self.problem.layout
         states, inputs = layout.states(previous), layout.inputs(previous)
         states = np.vstack([states[1:], states[-1:]])
         inputs = np.vstack([inputs[1:], inputs[-1:]])
+        states[-1] = np.asarray(self._stage_dynamics(states[-2], inputs[-1])).ravel()
+        h_min = self.model.params.h_min
+        for s in range(N_SCEN):
+            h = float(self.model.height(states[-1][3 * s : 3 * s + 3]))
+            inputs[-1, N_SCEN + s] = max(0.0, h_min + self.eta - h)
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         return layout.pack(states, inputs)
 
@@ -424,9 +461,28 @@ class MultiStageNMPC:
         return u_next, "prev_plan"
 
 
+#: fatrop's integer return flags (``fatrop::IpSolverReturnFlag``), as CasADi reports them in ``return_status``.
+FATROP_RETURN_FLAGS = (
+    "Success", "MaxIterExceeded", "StopAtTinyStep", "StopAtAcceptablePoint", "LocalInfeasibility",
+    "FeasiblePointFound", "DivergingIterates", "ErrorInStepComputation", "InvalidOption", "InternalError",
+    "Unknown",
+)
+
+
 def solve_status(stats: dict) -> str:
-    """Map solver stats to ``ok``, ``acceptable`` or the solver's own failure name."""
-    raw = str(stats.get("return_status", "unknown"))
+    """Map solver stats to ``ok``, ``acceptable`` or the solver's own failure name.
+
+    IPOPT reports strings (``Solve_Succeeded``, ``Solved_To_Acceptable_Level``, ``Maximum_Iterations_Exceeded``,
+    …); fatrop reports an integer flag, named here from :data:`FATROP_RETURN_FLAGS`. ``acceptable`` is
+    returned only with CasADi's success flag or fatrop's StopAtAcceptablePoint; everything else that is not
+    a success is a failure (the caller applies a fallback).
+    """
+    raw = stats.get("return_status", "unknown")
+    if isinstance(raw, (int, np.integer)) and not isinstance(raw, bool):
+        raw = FATROP_RETURN_FLAGS[raw] if 0 <= raw < len(FATROP_RETURN_FLAGS) else f"fatrop_flag_{raw}"
+    raw = str(raw)
+    if raw == "StopAtAcceptablePoint":
+        return "acceptable"
     if stats.get("success", False):
         return "acceptable" if "acceptable" in raw.lower() else "ok"
     return raw.replace(" ", "_").replace("|", "/") or "unknown"

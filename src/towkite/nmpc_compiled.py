@@ -22,7 +22,7 @@ names (``nlp_jac_g(x, p) -> (g, jac_g_x)``, ``nlp_hess_l(x, p, lam_f, lam_g) -> 
 hess_gamma_x_x)``, …) instead of differentiating the NLP itself.
 
 Cache folder: ``$TOWKITE_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/towkite`` or
-``~/.cache/towkite``; one sub-folder per source hash holding ``nlp.c`` and ``nlp.so``. The library
+``~/.cache/towkite``; one sub-folder per key (SHA-256 of the source, compiler name and flags) holding ``nlp.c`` and ``nlp.so``. The library
 is written to a temporary name and renamed atomically, so concurrent jobs never load a partial file.
 """
 
@@ -304,6 +304,13 @@ def generate_source(functions: dict[str, ca.Function]) -> str:
     return gen.dump()
 
 
+def library_key(source: str, cc: str | None = None) -> str:
+    """Cache key: SHA-256 of the C source, the compiler's name and the flags."""
+    h = hashlib.sha256(source.encode())
+    h.update(("\0" + os.path.basename(cc or "") + "\0" + " ".join(CFLAGS)).encode())
+    return h.hexdigest()
+
+
 def compile_library(source: str, root: Path | None = None) -> CompiledNLP:
     """Compile ``source`` into ``<root>/<sha256>/nlp.so``, or reuse the cached library.
 
@@ -313,12 +320,12 @@ def compile_library(source: str, root: Path | None = None) -> CompiledNLP:
         If no C compiler is installed or the compiler fails (with its message).
     """
     global COMPILE_COUNT
-    key = hashlib.sha256(source.encode()).hexdigest()
+    cc = compiler()
+    key = library_key(source, cc)
     folder = (root or cache_dir()) / key
     lib = folder / "nlp.so"
     if lib.is_file():
         return CompiledNLP(lib, key, False, 0.0, 0.0, len(source))
-    cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler (gcc/cc, or $CC) found to build the NMPC's NLP library")
     folder.mkdir(parents=True, exist_ok=True)

@@ -307,7 +307,7 @@ def md_to_typst(md: str, level_offset: int = 1, skip_sections: Sequence[str] = (
             for r in rows:
                 r = (r + [""] * n)[:n]
                 cells += [f"[{md_inline(c)}]" for c in r]
-            widths = "(auto, auto, 1fr)" if n == 3 else f"{n}"
+            widths = "(1fr, 1.6fr, 1.6fr)" if n == 3 else f"(1fr,) * {n}"
             out.append(f"#block(text(size: 7.5pt, table(columns: {widths}, inset: 3pt, align: left, "
                        f"{', '.join(cells)})))\n")
             i = j
@@ -413,7 +413,7 @@ def table2_typst(tab: pd.DataFrame, preferred_features: str | None) -> str:
     rows.append(["Backoff η [m]"] + [
         _cell(esc(_fmt(float(c["ours"]["eta"]), "eta")) if c["ours"] else "–",
               _grey("0" if c["paper"]["eta"] == "zero" else esc(f"{PAPER_VALUES['eta_m']:g}"))) for c in cols])
-    rows.append(["Sampling time t#sub[c] [ms]"] + [esc(c["paper"]["t_c_ms"]) for c in cols])
+    rows.append(["Sampling time t#sub[c]; [ms]"] + [esc(c["paper"]["t_c_ms"]) for c in cols])
     for key, label in _METRICS:
         cells = []
         for c in cols:
@@ -444,7 +444,7 @@ def table2_typst(tab: pd.DataFrame, preferred_features: str | None) -> str:
             f"Network columns use the features {esc(preferred_features or '–')} where several match. "
             + (f"{n_missing} column(s) have no matching campaign in the config. " if n_missing else "")
             + f"Paper: noise σ = {esc(PAPER_NOISE_STD)} rad, its backoff η = {esc(PAPER_VALUES['eta_m'])} m; "
-            "our backoff columns use the verified η of psat.json. Violation = max(0, h#sub[min] − h) over all rows "
+            "our backoff columns use the verified η of psat.json. Violation = max(0, h#sub[min]; − h) over all rows "
             "of all runs.\n")
     return body + "\n" + note
 
@@ -453,7 +453,7 @@ def long_table_typst(tab: pd.DataFrame) -> str:
     """Every row of table2.csv (long form, ours only)."""
     keys = ["campaign", "method", "source", "features", "eta", "t_c_ms", "noise_std", "thrust_avg_kN",
             "violation_avg_m", "violation_max_m", "runs"]
-    head = ["campaign", "method", "source", "feat.", "η [m]", "t#sub[c] [ms]", "σ [rad]", "thrust [kN]",
+    head = ["campaign", "method", "source", "feat.", "η [m]", "t#sub[c]; [ms]", "σ [rad]", "thrust [kN]",
             "viol. avg. [m]", "viol. max. [m]", "runs"]
     rows = [[f"#text(size: 6.5pt)[{esc(_fmt(r[k], k))}]" if k == "campaign" else esc(_fmt(r[k], k)) for k in keys]
             for r in tab.to_dict("records")]
@@ -506,7 +506,7 @@ def _config_summary(config: Mapping[str, Any]) -> tuple[str, list[list[str]]]:
                      esc(eta), esc(f"{float(c['t_c']) * 1000:.0f}"), esc(c["noise_std"]), esc(c["runs"]),
                      esc(f"{float(c['duration']):g}"), esc(c.get("role", "test")), esc(c.get("source", "host"))])
     text = (f"The pipeline ran {esc(len(camps))} campaigns ({esc(sum(int(c['runs']) for c in camps.values()))} "
-            f"closed-loop runs, t#sub[e] = {esc(t_e)} s) and about {esc(solves)} robust-NMPC solves (horizon "
+            f"closed-loop runs, t#sub[e]; = {esc(t_e)} s) and about {esc(solves)} robust-NMPC solves (horizon "
             f"N = {esc(config['nmpc']['horizon'])}, solver {esc(config['nmpc']['solver'])}), trained "
             f"{esc(len(config.get('models') or {}))} networks, fitted the backoff curve and bounded the "
             "probability of constraint satisfaction.")
@@ -541,13 +541,13 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
     add(f"= {esc(SECTIONS[0])}\n")
     text, rows = _config_summary(config)
     add(text + "\n\n")
-    add(table(["campaign", "ctrl.", "model", "η [m]", "t#sub[c] [ms]", "σ [rad]", "runs", "T [s]", "role",
+    add(table(["campaign", "ctrl.", "model", "η [m]", "t#sub[c]; [ms]", "σ [rad]", "runs", "T [s]", "role",
                "source"], rows, columns="(auto,) * 10", size="7pt"))
     add(f"= {esc(SECTIONS[1])}\n")
     if inputs.get("readme"):
         md = Path(inputs["readme"]).read_text(encoding="utf-8")
         add(f"From {esc(s['readme'])}:\n\n")
-        add(md_to_typst(md, level_offset=1, skip_sections=s["readme_skip_sections"]))
+        add(md_to_typst(md, level_offset=0, skip_sections=s["readme_skip_sections"]))
     else:
         add(f"#text(fill: red)[{esc(s['readme'])} was not found: the decision table is missing from this "
             "report.]\n")
@@ -570,17 +570,17 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
     if inputs.get("fig_trajectory") and len(frames) == 2:
         add(figure(inputs["fig_trajectory"],
                    f"Kite trajectory with backoff η (run {esc(run)} of {esc(fc['rnmpc'])} and {esc(fc['nn'])}; "
-                   f"{_run_caption(frames['rnmpc'])}). Left: θ over φ; right: height with h#sub[min] and "
-                   f"h#sub[min] + η. The paper's Fig. 2 uses η = {esc(PAPER_VALUES['eta_m'])} m.", root))
+                   f"{_run_caption(frames['rnmpc'])}). Left: θ over φ; right: height with h#sub[min]; and "
+                   f"h#sub[min]; + η. The paper's Fig. 2 uses η = {esc(PAPER_VALUES['eta_m'])} m.", root))
         mh = {k: float(v["height_m"].min()) for k, v in frames.items()}
         add(f"Lowest height in this run: RNMPC {num(mh['rnmpc'], 4)} m, network {num(mh['nn'], 4)} m "
-            f"(h#sub[min] = {num(h_min)} m).\n")
+            f"(h#sub[min]; = {num(h_min)} m).\n")
     else:
         add("Not drawn: the config defines no figure campaigns (report.figure_campaigns).\n")
     add(f"= {esc(SECTIONS[4])}\n")
     if inputs.get("fig_timeseries") and len(frames) == 2:
         add(figure(inputs["fig_timeseries"],
-                   f"Thrust T#sub[F], input ũ and wind speed v#sub[0] over time, RNMPC and network, same run and "
+                   f"Thrust T#sub[F];, input ũ and wind speed v#sub[0]; over time, RNMPC and network, same run and "
                    f"parameter draw ({_run_caption(frames['nn'])}).", root))
         tf = {k: float(v["thrust_kN"].mean()) for k, v in frames.items()}
         du = float(np.abs(frames["rnmpc"]["u"].to_numpy() - frames["nn"]["u"].to_numpy()[:len(frames["rnmpc"])]).max()) \
@@ -595,11 +595,11 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
     if psat is not None:
         if inputs.get("fig_eta_sweep"):
             add(figure(inputs["fig_eta_sweep"],
-                       f"η-sweep ({esc(psat.get('campaign'))}): labelled runs (γ#sub[h] = ±1), SVM and GP "
-                       "p#sub[sat](η), η#sub[sat] and the chosen η.", root, width="85%"))
+                       f"η-sweep ({esc(psat.get('campaign'))}): labelled runs (γ#sub[h]; = ±1), SVM and GP "
+                       "p#sub[sat];(η), η#sub[sat]; and the chosen η.", root, width="85%"))
         add(f"Sweep: {num(psat.get('n_runs'))} runs (paper {esc(PAPER_VALUES['sweep_runs'])}), window "
             f"{num(psat.get('window_s'))} s (paper {esc(PAPER_VALUES['sweep_window_s'])} s), "
-            f"{num(psat.get('n_violated'))} violated. η#sub[sat] = {num(psat.get('eta_sat'))} m (paper "
+            f"{num(psat.get('n_violated'))} violated. η#sub[sat]; = {num(psat.get('eta_sat'))} m (paper "
             f"{esc(PAPER_VALUES['eta_sat_m'])} m); chosen η = {num(psat.get('eta'))} m (paper "
             f"{esc(PAPER_VALUES['eta_m'])} m; source: {esc(psat.get('eta_source'))}).\n\n")
         for msg in psat.get("messages") or []:
@@ -613,9 +613,9 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
             rows.append([esc(name), num(g.get("runs")), num(g.get("satisfied")), num(g.get("violated")),
                          num(g.get("p_hat"), 4), num(g.get("p_sat_lower"), 4),
                          num(g.get("violation_prob_upper"), 4), num(g.get("min_robustness_m"), 4)])
-        add(f"\nConfidence bound on P(γ#sub[h] = +1) at {esc(f'{conf:.0%}')} "
+        add(f"\nConfidence bound on P(γ#sub[h]; = +1) at {esc(f'{conf:.0%}')} "
             f"({esc(guar.get('method', ''))}):\n\n")
-        add(table(["campaign", "runs", "satisfied", "violated", "p̂", "p#sub[sat] lower", "P(viol.) upper",
+        add(table(["campaign", "runs", "satisfied", "violated", "p̂", "p#sub[sat]; lower", "P(viol.) upper",
                    "min. robustness [m]"], rows, columns="(auto,) * 8"))
         from towkite.guarantee import clopper_pearson_lower, runs_needed
         n_paper = int(PAPER_VALUES["test_runs"])
@@ -624,7 +624,7 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
         need_txt = "; ".join(f"P ≥ {1 - float(r['epsilon']):g} at {1 - float(r['delta']):.0%} needs {int(r['runs'])} "
                              "runs, none failing" for r in need)
         add(f"\nWhat 60 runs can and cannot show: {n_paper}/{n_paper} satisfied runs (the paper's evidence for "
-            f"each backoff column) give only p#sub[sat] ≥ {esc(f'{lb60:.3f}')} at {esc(f'{conf:.0%}')} confidence "
+            f"each backoff column) give only p#sub[sat]; ≥ {esc(f'{lb60:.3f}')} at {esc(f'{conf:.0%}')} confidence "
             f"— a violation probability of up to {esc(f'{1 - lb60:.1%}')} per run is consistent with them. "
             f"Zero violations in {n_paper} runs cannot exclude a rare failure; "
             f"{esc(need_txt + '.') if need_txt else ''} A bound also holds only for the draw distribution, "
@@ -646,7 +646,7 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
         mrows.append([esc(m), esc(met.get("features")), num(met.get("n_train")), num(met.get("n_val")),
                       num(met.get("epochs")), num(met.get("best_epoch")), num(met.get("train_mse_u2"), 4),
                       num(met.get("val_mse_u2"), 4), num(met.get("val_max_abs_error"), 4)])
-    add(table(["model", "features", "n#sub[train]", "n#sub[val]", "epochs", "best", "train MSE", "val MSE",
+    add(table(["model", "features", "n#sub[train];", "n#sub[val];", "epochs", "best", "train MSE", "val MSE",
                "val max |e|"], mrows, columns="(auto,) * 9"))
     loss_figs = [(m, inputs[f"fig_loss_{m}"]) for m in models if inputs.get(f"fig_loss_{m}")]
     if loss_figs:
@@ -666,7 +666,7 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
                      esc(_fmt(r["thrust_avg_kN"], "thrust_avg_kN")), esc(_fmt(r["violation_avg_m"], "violation_avg_m")),
                      esc(_fmt(r["violation_max_m"], "violation_max_m")), esc(_fmt(r["runs"], "runs"))])
     if rows:
-        add("\n*Feature choice* (x3 = [θ̂, φ̂, ψ̂] as in the paper, x3u = plus u#sub[prev]): validation MSE "
+        add("\n*Feature choice* (x3 = [θ̂, φ̂, ψ̂] as in the paper, x3u = plus u#sub[prev];): validation MSE "
             "from metrics.json, closed loop from table2.csv.\n\n")
         add(table(["features", "campaign", "model", "val MSE", "thrust [kN]", "viol. avg. [m]", "viol. max. [m]",
                    "runs"], rows, columns="(auto,) * 8"))
@@ -689,7 +689,7 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
                          esc(_fmt(r["violation_avg_m"], "violation_avg_m")),
                          esc(_fmt(r["violation_max_m"], "violation_max_m")), esc(_fmt(r["runs"], "runs"))])
     if rows:
-        add("Network with backoff at t#sub[c] = 150 ms under less and more measurement noise; thrust change "
+        add("Network with backoff at t#sub[c]; = 150 ms under less and more measurement noise; thrust change "
             "relative to σ = 0.01 rad (paper in grey: σ = 0.001 → +0.4 %, σ = 0.03 → −2.7 %, no violation in "
             "either).\n\n")
         add(table(["campaign", "σ [rad]", "thrust [kN]", "change [%]", "paper [%]", "viol. avg. [m]",
@@ -720,7 +720,7 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
                          _grey(esc(PAPER_VALUES["nn_ms"]))])
             if timing.get("nnq_ms_at_89MHz") is not None:
                 rows.append(["fixed-point network [ms]", num(timing.get("nnq_ms_at_89MHz"), 4), _grey("–")])
-            rows.append(["slack at t#sub[c] = 50 ms [ms]", num(timing.get("slack_ms_at_50ms"), 4),
+            rows.append(["slack at t#sub[c]; = 50 ms [ms]", num(timing.get("slack_ms_at_50ms"), 4),
                          _grey(esc(PAPER_VALUES["slack_ms_at_50ms"]))])
             rows.append(["cycles per instruction assumed", num(timing.get("cpi_assumed")), _grey("–")])
         add(table(["quantity", "ours", "paper"], rows, columns="(auto, auto, auto)"))
@@ -729,6 +729,12 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
     if hil is not None:
         add("\n*HIL agreement* (results/hil/agreement.json):\n\n")
         add(table(["key", "value"], _kv_rows(hil), columns="(auto, auto)"))
+        for key, val in sorted(hil.items()):
+            if isinstance(val, list) and val and all(isinstance(v, Mapping) for v in val):
+                keys = [k for k in val[0] if all(isinstance(v.get(k), (int, float, str, type(None))) for v in val)]
+                rows = [[esc(v.get(k)) if isinstance(v.get(k), str) else num(v.get(k), 4) for k in keys] for v in val]
+                add(f"\n#text(size: 8pt)[{esc(key)}:]\n\n")
+                add(table([esc(k) for k in keys], rows, columns=f"(auto,) * {len(keys)}", size="6.5pt"))
     else:
         add(f"\nHIL agreement: not available in this run (made by {esc(OPTIONAL['hil_agreement'][1])}).\n")
 

@@ -92,3 +92,33 @@ ALL_TARGETS.extend(
            name=["firmware.elf", "firmware_q.elf", "size.json", "timing.json"])
     + ["results/firmware/size.json", "results/firmware/timing.json"]
 )
+
+
+# HIL agreement: replay of host runs on the firmware (numerics) and every HIL campaign against its host twin
+# (closed loop, Table II thrust). The pairs come from the config (campaigns with source: hil).
+from towkite.hil import hil_twin_pairs
+
+HIL_PAIRS = hil_twin_pairs(config["campaigns"])
+FW_AGREE = FW_CFG.get("agreement")
+
+if FW_AGREE and HIL_PAIRS:
+    _AGREE_MODEL = config["campaigns"][FW_AGREE["campaign"]]["model"]
+
+    rule hil_agreement:
+        input:
+            tables=sorted({f"results/campaigns/{p[k]}.parquet" for p in HIL_PAIRS for k in ("hil", "host")}),
+            replay=f"results/campaigns/{FW_AGREE['campaign']}.parquet",
+            elf=f"results/firmware/{_AGREE_MODEL}/firmware.elf",
+            elf_q=f"results/firmware/{_AGREE_MODEL}/firmware_q.elf",
+        output:
+            "results/hil/agreement.json",
+        params:
+            pairs=HIL_PAIRS,
+        log:
+            "results/logs/hil_agreement.log",
+        benchmark:
+            "results/benchmarks/hil_agreement.tsv"
+        script:
+            "../scripts/hil_agreement.py"
+
+    ALL_TARGETS.append("results/hil/agreement.json")

@@ -4,7 +4,6 @@
 # (results/bench/nmpc.json, results/bench/nn.json, results/hil/agreement.json) is an input when a rule of this
 # workflow makes it, when it exists, or when `report.require` lists it.
 
-import os as _os
 
 from towkite.report import figure_inputs, figure_outputs, report_inputs, report_settings
 from towkite.provenance import config_hash
@@ -13,22 +12,6 @@ _REPORT = report_settings(config)
 localrules: figures, pipeline_bench, report
 
 _OWN_TARGETS = ["results/bench/pipeline.json", "results/report/report.pdf", "results/report/report.typ"]
-
-
-def _producible(path):
-    return any(r.is_producer(path) for r in workflow.rules if r.name not in ("all", "report"))
-
-
-def _pipeline_inputs(wildcards):
-    """Every final target of the other stages, so every benchmark file of the DAG exists before this job."""
-    return sorted({t for t in ALL_TARGETS if t not in _OWN_TARGETS})
-
-
-def _cores():
-    try:
-        return workflow.cores
-    except Exception:
-        return None
 
 
 rule figures:
@@ -51,15 +34,18 @@ rule figures:
 rule pipeline_bench:
     """Seconds per stage from the benchmark TSVs, wall time of the run and cores -> results/bench/pipeline.json."""
     input:
-        _pipeline_inputs,
+        # every final target of the other stages, so every benchmark file of the DAG exists before this job
+        lambda wc: sorted({t for t in ALL_TARGETS if t not in _OWN_TARGETS}),
     output:
         json=report("results/bench/pipeline.json", category="Speed", caption="../report/pipeline.rst"),
     params:
-        cores=_cores(),
         root="results/benchmarks",
         exclude=["pipeline_bench", "report"],
     log:
         "results/logs/pipeline_bench.log",
+    # threads = the run's cores: the job reads them as snakemake.threads (threads, unlike params, do not
+    # trigger a rerun, so a later `--cores 1` invocation does not redo this summary of the earlier run)
+    threads: lambda wc: int(workflow._cores or 1)
     script:
         "../scripts/pipeline_bench.py"
 
@@ -67,7 +53,10 @@ rule pipeline_bench:
 rule report:
     """The typst report: Table II beside the paper's, the figures, backoff, embedded, speed, provenance."""
     input:
-        **report_inputs(config, producible=_producible),
+        # evaluated when the DAG is built, after every rule file is parsed: an optional artifact is an input
+        # when any rule makes it (see towkite.report.report_inputs)
+        unpack(lambda wc: report_inputs(config, producible=lambda p: any(
+            r.is_producer(p) for r in workflow.rules if r.name not in ("all", "report")))),
     output:
         pdf=report("results/report/report.pdf", category="Report", caption="../report/report.rst"),
         typ="results/report/report.typ",

@@ -43,6 +43,7 @@ properties:
       v0_init: {$ref: "#/definitions/positive"}
   nmpc:
     type: object
+    additionalProperties: false
     required: [horizon, t_c, rk4_substeps, E0_scenarios, v0_scenarios, w_F, w_u, w_s, solver, max_iter, tol]
     properties:
       horizon: {type: integer, minimum: 1, maximum: 400}
@@ -56,6 +57,9 @@ properties:
       solver: {enum: [fatrop, ipopt]}
       max_iter: {type: integer, minimum: 1, maximum: 10000}
       tol: {type: number, exclusiveMinimum: 0, maximum: 0.1}
+      fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1}]}
+      mu_init: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      compiled: {type: boolean}
   draws:
     type: object
     additionalProperties: false

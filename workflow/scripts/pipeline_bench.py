@@ -11,7 +11,7 @@ smk = snakemake  # noqa: F821  (injected by Snakemake)
 logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,
                     format="%(name)s %(levelname)s %(message)s")
 paths = discover(smk.params.root, exclude_stages=smk.params.exclude)
-summary = summarize(paths, smk.params.cores, root=smk.params.root)
+summary = summarize(paths, smk.threads, root=smk.params.root)
 logging.getLogger(__name__).info("%d benchmark files; wall %.1f s", len(paths), summary["wall_s"])
 out = Path(smk.output.json)
 out.parent.mkdir(parents=True, exist_ok=True)

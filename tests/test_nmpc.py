@@ -1,0 +1,210 @@
+"""Multi-stage NMPC: the compiled NLP equals the plain one, the solution satisfies the OCP, the fast
+solver agrees with plain IPOPT, failures fall back, and the compiled library is cached per formulation.
+
+Short horizon (N = 20) to keep the file fast; the paper horizon is measured by ``make bench``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from towkite import nmpc_compiled
+from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
+from towkite.nmpc import (
+    N_SCEN, NUS, NXS, MultiStageNMPC, NMPCSettings, create_solver, solve_status,
+)
+
+N_TEST = 20
+STATES = [np.array([0.6, 0.1, 0.3]), np.array([0.5, -0.2, -0.8]), np.array([0.7, 0.25, 1.0])]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("towkite-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TOWKITE_CACHE_DIR", str(root))
+    yield root
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return KiteModel()
+
+
+@pytest.fixture(scope="module")
+def settings():
+    return NMPCSettings(horizon=N_TEST)
+
+
+@pytest.fixture(scope="module")
+def ctrl(cache, model, settings):
+    return MultiStageNMPC(model, settings)
+
+
+@pytest.fixture(scope="module")
+def ipopt(ctrl, settings):
+    return create_solver(ctrl.problem, replace(settings, solver="ipopt"), name="plain_ipopt")
+
+
+def _solve_from(solver, ctrl, x, u_prev, guess, eta=0.0):
+    pr = ctrl.problem
+    res = solver(x0=guess, p=np.r_[x, u_prev, eta], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+    return np.asarray(res["x"]).ravel(), solve_status(solver.stats())
+
+
+def test_compiled_nlp_equals_plain_nlp(ctrl, model, settings):
+    """Values, Jacobian, Lagrangian gradient and Hessian of the library equal CasADi's AD of build_nlp."""
+    pr = ctrl.problem
+    lib = ctrl.library
+    assert lib is not None
+    rng = np.random.default_rng(3)
+    w = 0.5 + 0.3 * rng.uniform(-1, 1, pr.layout.n_w)
+    p = np.r_[0.6, 0.1, 0.2, 0.5, 2.0]
+    lam_f, lam_g = 0.7, rng.normal(size=pr.lbg.size)
+    x, pp = pr.nlp["x"], pr.nlp["p"]
+    lag = lam_f * pr.nlp["f"] + ca.dot(ca.DM(lam_g), pr.nlp["g"])
+    hess, grad = ca.hessian(lag, x)
+    ref = ca.Function("ref", [x, pp], [pr.nlp["f"], pr.nlp["g"], ca.jacobian(pr.nlp["g"], x), grad, hess]).expand()
+    f0, g0, j0, gl0, h0 = ref(w, p)
+    f1, g1 = lib.function("nlp")(w, p)
+    _, j1 = lib.function("nlp_jac_g")(w, p)
+    gl1, h1 = lib.function("nlp_hess_l")(w, p, lam_f, lam_g)
+    assert float(f1) == pytest.approx(float(f0), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(ca.densify(j1)), np.asarray(ca.densify(j0)), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(gl1), np.asarray(gl0), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(ca.densify(h1)), np.asarray(ca.densify(h0)), atol=1e-8)
+
+
+def test_solution_satisfies_constraints(ctrl, model, settings):
+    x_hat, u_prev = STATES[0], 0.0
+    w, status = ctrl.solve(x_hat, u_prev, ctrl.cold_guess(x_hat, u_prev))[:2]
+    assert status == "ok"
+    lay = ctrl.problem.layout
+    X, U = lay.states(w), lay.inputs(w)
+    # initial condition, with u_prev
+    np.testing.assert_allclose(X[0], np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)], atol=1e-8)
+    F = model.rk4_step(settings.t_c, settings.rk4_substeps)
+    h_min = model.params.h_min
+    tol = 1e-6
+    for k in range(N_TEST):
+        for s, (E0, v0) in enumerate(settings.scenarios):
+            x_next = np.asarray(F(X[k, 3 * s:3 * s + 3], U[k, s], E0, v0)).ravel()
+            np.testing.assert_allclose(X[k + 1, 3 * s:3 * s + 3], x_next, atol=1e-7)  # dynamics
+            assert X[k + 1, N_SCEN * N_X + s] == pytest.approx(U[k, s], abs=1e-8)  # u_prev shift
+            slack = U[k, N_SCEN + s]
+            viol = h_min + ctrl.eta - float(model.height(x_next))
+            assert slack >= -tol and slack >= viol - tol  # slack definition (soft height)
+            assert slack == pytest.approx(max(0.0, viol), abs=1e-3)  # optimal slack is the violation
+        assert np.all(np.abs(U[k, :N_SCEN]) <= model.params.u_max + tol)
+    kite = X[1:, : N_SCEN * N_X].reshape(N_TEST, N_SCEN, N_X)
+    assert np.all(kite >= STATE_LOWER - tol) and np.all(kite <= STATE_UPPER + tol)
+
+
+def test_non_anticipativity(ctrl):
+    for x_hat in STATES:
+        w, status = ctrl.solve(x_hat, 0.3, ctrl.cold_guess(x_hat, 0.3))[:2]
+        assert status == "ok"
+        u0 = w[ctrl.problem.layout.u_slice(0)][:N_SCEN]
+        assert np.ptp(u0) < 1e-8
+
+
+def _min_predicted_height(ctrl, model, w):
+    X = ctrl.problem.layout.states(w)[1:, : N_SCEN * N_X].reshape(-1, N_X)
+    return min(float(model.height(x)) for x in X)
+
+
+def test_larger_eta_raises_predicted_minimum_height(cache, model, settings):
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)
+    x_hat = np.array([0.3, 0.0, 1.5])  # 118 m high, heading down: the height constraint becomes active
+    assert float(model.height(x_hat)) > model.params.h_min
+    heights = []
+    for eta in (0.0, 5.0):
+        ctrl.eta = eta
+        w, status = ctrl.solve(x_hat, 0.0, ctrl.cold_guess(x_hat, 0.0))[:2]
+        assert status == "ok"
+        heights.append(_min_predicted_height(ctrl, model, w))
+    assert heights[0] == pytest.approx(model.params.h_min, abs=0.1)
+    assert heights[1] > heights[0] + 4.0, heights
+
+
+def test_fast_solver_matches_plain_ipopt(ctrl, ipopt):
+    """Same NLP, same guesses (cold at three states, then a shifted warm start): |Δu0| ≤ 1e-3."""
+    for x_hat in STATES:
+        guess = ctrl.cold_guess(x_hat, 0.0)
+        w_fast, s_fast = _solve_from(ctrl.solver, ctrl, x_hat, 0.0, guess)
+        w_ref, s_ref = _solve_from(ipopt, ctrl, x_hat, 0.0, guess)
+        assert s_fast == "ok" and s_ref == "ok"
+        i0 = ctrl.problem.layout.u_slice(0).start
+        assert abs(w_fast[i0] - w_ref[i0]) <= 1e-3
+        shifted = ctrl.shifted_guess(w_fast, x_hat + 0.01, w_fast[i0])
+        w_fast2, _ = _solve_from(ctrl.solver, ctrl, x_hat + 0.01, w_fast[i0], shifted)
+        w_ref2, _ = _solve_from(ipopt, ctrl, x_hat + 0.01, w_fast[i0], shifted)
+        assert abs(w_fast2[i0] - w_ref2[i0]) <= 1e-3
+
+
+def test_forced_failure_falls_back(cache, model, settings, ctrl):
+    failing = MultiStageNMPC(model, replace(settings, max_iter=1))
+    x_hat = STATES[0]
+    out = failing.control(x_hat, 0.4)  # no previous plan: u_prev is held
+    assert out.status.endswith("|fallback:u_prev") and out.status.split("|")[0] not in ("ok", "acceptable")
+    assert out.u == 0.4
+    # with a previous plan: its next input, never the failed solve's input
+    good = ctrl.solve(x_hat, 0.4, ctrl.cold_guess(x_hat, 0.4))[0]
+    failing._previous = good.copy()
+    failed_w, failed_status, _ = failing.solve(x_hat, 0.4, failing.shifted_guess(good, x_hat, 0.4))
+    assert failed_status not in ("ok", "acceptable")
+    failing._previous = good.copy()
+    out = failing.control(x_hat, 0.4)
+    lay = failing.problem.layout
+    expected = float(np.mean(good[lay.u_slice(1)][:N_SCEN]))
+    assert out.status.endswith("|fallback:prev_plan")
+    assert out.u == pytest.approx(expected)
+    assert out.u != pytest.approx(float(failed_w[lay.u_slice(0)][0]))
+
+
+def test_library_cache_is_reused(cache, model, settings, ctrl):
+    lib = ctrl.library
+    mtime = lib.path.stat().st_mtime_ns
+    count = nmpc_compiled.COMPILE_COUNT
+    again = MultiStageNMPC(model, settings)
+    assert again.library.key == lib.key and again.library.path == lib.path
+    assert not again.library.compiled
+    assert nmpc_compiled.COMPILE_COUNT == count
+    assert lib.path.stat().st_mtime_ns == mtime
+    assert lib.path.parent.parent == cache
+
+
+def test_changed_formulation_changes_cache_key(model, settings):
+    def key(s):
+        src = nmpc_compiled.generate_source(nmpc_compiled.build_nlp_functions(model, s))
+        return nmpc_compiled.library_key(src, "gcc")
+
+    base = key(replace(settings, horizon=4))
+    assert key(replace(settings, horizon=4)) == base  # deterministic
+    assert key(replace(settings, horizon=4, w_u=0.6)) != base
+    assert key(replace(settings, horizon=5)) != base
+    assert key(replace(settings, horizon=4, max_iter=7)) == base  # solver options are not the formulation
+
+
+def test_solve_status_mapping():
+    assert solve_status({"return_status": 0, "success": True}) == "ok"
+    assert solve_status({"return_status": 3, "success": True}) == "acceptable"
+    assert solve_status({"return_status": 1, "success": False}) == "MaxIterExceeded"
+    assert solve_status({"return_status": "Solve_Succeeded", "success": True}) == "ok"
+    assert solve_status({"return_status": "Solved_To_Acceptable_Level", "success": True}) == "acceptable"
+    assert solve_status({"return_status": "Maximum_Iterations_Exceeded", "success": False}) == \
+        "Maximum_Iterations_Exceeded"
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="mu_init"):
+        NMPCSettings(mu_init=0.0)
+    with pytest.raises(ValueError, match="fatrop_tol"):
+        NMPCSettings(fatrop_tol=2.0)
+    assert NXS == 16 and NUS == 8

@@ -1,0 +1,262 @@
+"""The Snakemake pipeline end to end: smoke artifacts, dry run of the paper config, config validation,
+shard invariance and recovery from an interrupted run (issue 2, "Tests" and "Reliability").
+
+Every run happens in a temporary copy of the workflow (``conftest.copy_workflow``); the paper config is
+only ever dry-run.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from conftest import copy_workflow, snakemake, snakemake_executable
+
+pytestmark = pytest.mark.slow
+
+#: DESIGN §3, in the order of its table.
+DESIGN_COLUMNS = [
+    "campaign", "run", "t", "theta", "phi", "psi", "theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat",
+    "y_theta", "y_phi", "u", "u_prev", "ctrl", "E0", "v0", "v_m", "v_A", "v_f", "v_off", "eta", "t_c",
+    "noise_std", "controller", "seed", "thrust_kN", "height_m", "solve_s", "status",
+]
+TIMING_COLUMNS = ["solve_s"]
+CAMPAIGN = "test_rnmpc_eta0"
+TARGET = f"results/campaigns/{CAMPAIGN}.parquet"
+
+
+def job_counts(output: str) -> dict[str, int]:
+    """The 'Job stats' table Snakemake prints before running (or dry-running): rule -> job count."""
+    match = re.search(r"Job stats:\n.*?\n-+\s+-+\n(.*?)\n(?:total|\n)", output, flags=re.S)
+    if match is None:
+        return {}
+    counts = {}
+    for line in match.group(1).splitlines():
+        parts = line.split()
+        if len(parts) == 2 and parts[1].isdigit():
+            counts[parts[0]] = int(parts[1])
+    return counts
+
+
+def write_config(root: Path, name: str, **campaign_changes) -> str:
+    """The smoke config with ``campaigns.test_rnmpc_eta0`` changed; returns its path relative to root."""
+    cfg = yaml.safe_load((root / "config" / "smoke.yaml").read_text())
+    cfg["campaigns"][CAMPAIGN].update(campaign_changes)
+    path = root / "config" / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return str(path.relative_to(root))
+
+
+def without_timing(frame: pd.DataFrame) -> pd.DataFrame:
+    return frame.drop(columns=TIMING_COLUMNS).reset_index(drop=True)
+
+
+# ------------------------------------------------------------------------------------------ smoke
+
+def test_smoke_campaign_parquets_have_design_columns(smoke_run):
+    smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
+    t_e = smoke["sim"]["t_e"]
+    merged = sorted((smoke_run / "results" / "campaigns").glob("*.parquet"))
+    assert {p.stem for p in merged} == set(smoke["campaigns"])
+    for path in merged:
+        spec = smoke["campaigns"][path.stem]
+        frame = pd.read_parquet(path)
+        assert list(frame.columns) == DESIGN_COLUMNS, path.name
+        steps = round(spec["duration"] / t_e)
+        every = round(spec["t_c"] / t_e)
+        assert len(frame) == spec["runs"] * steps, path.name
+        assert sorted(frame["run"].unique()) == list(range(spec["runs"])), path.name
+        assert int(frame["ctrl"].sum()) == spec["runs"] * len(range(0, steps, every)), path.name
+        assert (frame["campaign"] == path.stem).all()
+        assert frame[["theta", "phi", "psi", "u", "thrust_kN", "height_m"]].notna().all().all(), path.name
+        assert (frame.loc[frame["ctrl"], "status"] != "").all(), path.name
+        shards = sorted((smoke_run / "results" / "campaigns" / path.stem).glob("shard-*.parquet"))
+        assert len(shards) == spec["shards"], path.name
+        for shard in shards:
+            assert list(pd.read_parquet(shard).columns) == DESIGN_COLUMNS, shard
+    assert not list((smoke_run / "results").rglob("*.tmp"))
+
+
+# ------------------------------------------------------------------------------------------ DAG and config
+
+def test_paper_config_dry_run_plans_the_whole_dag(tmp_path):
+    """``snakemake -n`` on config/config.yaml: every rule of the workflow is planned, with one simulate job
+    per shard and one merge per campaign (the one use of the paper config in the tests: a dry run)."""
+    root = copy_workflow(tmp_path / "wf")
+    paper = yaml.safe_load((root / "config" / "config.yaml").read_text())
+    proc = snakemake(root, "-n", "--cores", "2", timeout=300)
+    counts = job_counts(proc.stdout)
+    assert counts, f"no job stats in the dry-run output:\n{proc.stdout[-3000:]}"
+    assert counts["simulate"] == sum(c["shards"] for c in paper["campaigns"].values())
+    assert counts["merge"] == len(paper["campaigns"])
+    assert counts["train"] == len(paper["models"])
+    listed = subprocess.run([snakemake_executable(), "--list-rules"], cwd=root, capture_output=True, text=True,
+                            check=True, timeout=300).stdout  # stdout only: the rules, one a line
+    rules = {m.group(1) for m in re.finditer(r"^([A-Za-z_]\w*)(?: \(.*\))?$", listed, flags=re.M)}
+    assert {"simulate", "merge", "all"} <= rules, listed
+    missing = rules - set(counts)
+    assert not missing, f"rules not planned by the dry run: {sorted(missing)}"
+    assert not (root / "results").exists() or not any((root / "results").rglob("*.parquet"))
+
+
+@pytest.mark.parametrize("section, key, value, names", [
+    ("nmpc", "horizon", 0, ["nmpc", "horizon"]),
+    ("campaigns", "noise_std", -1, ["campaigns", CAMPAIGN, "noise_std"]),
+    ("campaigns", "shards", 5, [f"campaigns.{CAMPAIGN}.shards"]),  # a cross-key check (shards > runs)
+])
+def test_out_of_range_config_fails_dry_run_naming_the_key(tmp_path, section, key, value, names):
+    root = copy_workflow(tmp_path / "wf")
+    cfg = yaml.safe_load((root / "config" / "smoke.yaml").read_text())
+    if section == "campaigns":
+        cfg["campaigns"][CAMPAIGN][key] = value
+    else:
+        cfg[section][key] = value
+    (root / "config" / "bad.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    proc = snakemake(root, "-n", "--configfile", "config/bad.yaml", check=False, timeout=300)
+    assert proc.returncode != 0, f"the dry run accepted {section}.{key} = {value}"
+    for name in names:
+        assert name in proc.stdout, f"error does not name {name!r}:\n{proc.stdout[-3000:]}"
+
+
+# ------------------------------------------------------------------------------------------ shards
+
+def _run_campaign(root: Path, config: str, cores: int = 2) -> subprocess.CompletedProcess:
+    # the target goes first: --configfile takes every following word as a config file
+    return snakemake(root, TARGET, "--cores", str(cores), "--configfile", config, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def one_shard(tmp_path_factory) -> pd.DataFrame:
+    """The smoke's test_rnmpc_eta0 with 3 runs in 1 shard (simulate + merge of that campaign only)."""
+    root = copy_workflow(tmp_path_factory.mktemp("one_shard"))
+    proc = _run_campaign(root, write_config(root, "one", runs=3, shards=1))
+    assert job_counts(proc.stdout).get("simulate") == 1
+    return pd.read_parquet(root / TARGET)
+
+
+@pytest.fixture(scope="module")
+def three_shards(tmp_path_factory) -> tuple[Path, pd.DataFrame]:
+    root = copy_workflow(tmp_path_factory.mktemp("three_shards"))
+    proc = _run_campaign(root, write_config(root, "three", runs=3, shards=3))
+    assert job_counts(proc.stdout).get("simulate") == 3
+    return root, pd.read_parquet(root / TARGET)
+
+
+def test_same_campaign_in_1_and_3_shards_gives_identical_runs(one_shard, three_shards):
+    root, merged3 = three_shards
+    assert list(one_shard.columns) == DESIGN_COLUMNS and len(one_shard) == 3 * 60
+    pd.testing.assert_frame_equal(without_timing(one_shard), without_timing(merged3), check_exact=True)
+    for shard in range(3):  # each shard holds exactly its run
+        part = pd.read_parquet(root / f"results/campaigns/{CAMPAIGN}/shard-{shard}.parquet")
+        assert part["run"].unique().tolist() == [shard]
+
+
+def test_runs_do_not_depend_on_the_campaign_size(one_shard, smoke_run):
+    """Runs 0 and 1 of the 3-run campaign equal the smoke's 2-run, 2-shard campaign (same draw set)."""
+    smoke = pd.read_parquet(smoke_run / TARGET)
+    pd.testing.assert_frame_equal(without_timing(one_shard[one_shard["run"] < 2]), without_timing(smoke),
+                                  check_exact=True)
+
+
+# ------------------------------------------------------------------------------------------ interruption
+
+def _shard_files(root: Path) -> dict[str, int]:
+    folder = root / "results" / "campaigns" / CAMPAIGN
+    return {p.name: p.stat().st_mtime_ns for p in sorted(folder.glob("shard-*.parquet"))} if folder.exists() else {}
+
+
+def _flagged_incomplete(root: Path) -> set[str]:
+    """Outputs Snakemake marked incomplete (.snakemake/incomplete/<base64 of the path>): it reruns those."""
+    folder = root / ".snakemake" / "incomplete"
+    names = set()
+    for marker in folder.glob("*") if folder.exists() else []:
+        try:
+            names.add(Path(base64.b64decode(marker.name).decode()).name)
+        except ValueError:
+            continue
+    return names
+
+
+def _assert_no_half_written_files(root: Path) -> None:
+    results = root / "results"
+    leftovers = [str(p) for p in results.rglob("*") if p.name.endswith(".tmp")]
+    assert not leftovers, f"temporary files left behind: {leftovers}"
+    for path in results.rglob("*.parquet"):
+        pd.read_parquet(path)  # raises on a truncated file
+
+
+ALL_SHARDS = {f"shard-{i}.parquet" for i in range(3)}
+
+
+@pytest.mark.parametrize("moment", ["first_job_finished", "first_file_appeared"])
+def test_interrupted_run_resumes_with_only_the_missing_shards(tmp_path, one_shard, moment):
+    """SIGINT (as Ctrl-C: the whole process group) midway through a 3-shard campaign, then rerun.
+
+    ``first_job_finished``: SIGINT once Snakemake reports the first job done ("1 of 4 steps"); that shard
+    must survive and not be recomputed. ``first_file_appeared``: SIGINT the moment the first shard file
+    exists — the atomic write has happened but the job's process may still be exiting, so Snakemake may
+    count the job as interrupted and flag its (complete) output incomplete; it then recomputes it, which is
+    correct. In both cases: exactly the shards Snakemake does not hold as complete are recomputed (the
+    others keep their mtime), no temporary or unreadable Parquet remains, and the merged table equals the
+    uninterrupted run's (timing column solve_s aside).
+    """
+    root = copy_workflow(tmp_path / "wf")
+    config = write_config(root, "three", runs=3, shards=3)
+    log_path = root / "interrupted.log"
+    log = log_path.open("w")
+    proc = subprocess.Popen(
+        [snakemake_executable(), TARGET, "--cores", "1", "--configfile", config],
+        cwd=root, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+
+    def reached() -> bool:
+        if moment == "first_file_appeared":
+            return bool(_shard_files(root))
+        return re.search(r"^1 of \d+ steps", log_path.read_text(), flags=re.M) is not None
+
+    try:
+        deadline = time.monotonic() + 300
+        while not reached() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert reached(), f"the first shard was not done before the run ended or timed out:\n{log_path.read_text()}"
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        log.close()
+    output = log_path.read_text()
+    assert proc.returncode != 0, f"snakemake was not interrupted:\n{output[-3000:]}"
+    before = _shard_files(root)
+    kept = set(before) - _flagged_incomplete(root)
+    assert len(before) < 3, f"the interruption was not midway: shards present {sorted(before)}"
+    if moment == "first_job_finished":
+        assert len(kept) >= 1, f"no finished shard survived the interruption: {sorted(before)}"
+    assert not (root / TARGET).exists()
+    _assert_no_half_written_files(root)
+
+    to_compute = ALL_SHARDS - kept
+    plan = snakemake(root, TARGET, "-n", "--cores", "1", "--configfile", config)
+    assert job_counts(plan.stdout) == {"simulate": len(to_compute), "merge": 1}, plan.stdout[-3000:]
+    for name in to_compute:
+        assert f"{CAMPAIGN}/{name}" in plan.stdout
+    rerun = snakemake(root, TARGET, "--cores", "1", "--configfile", config, timeout=600)
+    assert job_counts(rerun.stdout).get("simulate") == len(to_compute)
+    after = _shard_files(root)
+    assert set(after) == ALL_SHARDS
+    for name in kept:
+        assert after[name] == before[name], f"{name} was recomputed although it was complete"
+    _assert_no_half_written_files(root)
+    assert not _flagged_incomplete(root)
+    pd.testing.assert_frame_equal(without_timing(pd.read_parquet(root / TARGET)), without_timing(one_shard),
+                                  check_exact=True)

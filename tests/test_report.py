@@ -1,0 +1,252 @@
+"""The report stage (issue 6): PDF sections and Table II numbers, byte-identical rebuilds, missing inputs,
+pipeline.json, Snakemake's HTML report, partial reruns, and the unit pieces of towkite.report."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from towkite import report as R
+from towkite.metrics import PAPER_TABLE2, _fmt
+from towkite.pipeline_bench import stage_of, summarize
+
+pypdf = pytest.importorskip("pypdf")
+
+
+def _config(root: Path) -> dict:
+    """The config the smoke run saw: config.yaml updated with smoke.yaml, as Snakemake merges them."""
+    from snakemake.utils import update_config
+    cfg = yaml.safe_load((root / "config" / "config.yaml").read_text())
+    update_config(cfg, yaml.safe_load((root / "config" / "smoke.yaml").read_text()))
+    return cfg
+
+
+def _text(pdf: Path) -> str:
+    reader = pypdf.PdfReader(str(pdf))
+    return re.sub(r"\s+", " ", " ".join(page.extract_text() for page in reader.pages))
+
+
+@pytest.fixture(scope="module")
+def smoke_copy(smoke_run, tmp_path_factory) -> Path:
+    """A private copy of the finished smoke run (results and .snakemake metadata, mtimes kept)."""
+    dest = tmp_path_factory.mktemp("smoke_copy") / "repo"
+    shutil.copytree(smoke_run, dest, symlinks=True)
+    return dest
+
+
+@pytest.fixture(scope="module")
+def pdf_text(smoke_run) -> str:
+    return _text(smoke_run / "results" / "report" / "report.pdf")
+
+
+# ----------------------------------------------------------------------------------------------- end to end
+@pytest.mark.slow
+def test_pdf_has_every_section(pdf_text):
+    for heading in R.SECTIONS:
+        assert heading in pdf_text, f"section {heading!r} missing from the PDF text"
+
+
+@pytest.mark.slow
+def test_pdf_table2_numbers_equal_table2_csv(smoke_run, pdf_text):
+    tab = pd.read_csv(smoke_run / "results" / "tables" / "table2.csv", keep_default_na=False, na_values=[""])
+    tab["features"] = tab["features"].fillna("")
+    assert len(tab) > 0
+    for row in tab.to_dict("records"):
+        for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
+            assert _fmt(row[key], key) in pdf_text, (row["campaign"], key, _fmt(row[key], key))
+    # the paper-layout Table II: each of the eight columns shows our row's values and the paper's
+    cfg = _config(smoke_run)
+    cols = R.table2_columns(tab, cfg.get("train", {}).get("features"))
+    assert len(cols) == len(PAPER_TABLE2) == 8
+    for col in cols:
+        assert col["ours"] is not None, f"no campaign for paper column {col['paper']}"
+        assert col["ours"]["campaign"].replace("_", "") in pdf_text.replace("_", "")
+        for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
+            assert _fmt(col["paper"][key], key) in pdf_text
+    # HIL network rows are preferred over host rows when the config has them
+    hil = {(r["method"], r["eta"] == 0, r["t_c_ms"]) for r in tab.to_dict("records") if r["source"] == "hil"}
+    for col in cols:
+        key = ("nn", col["paper"]["eta"] == "zero", col["paper"]["t_c_ms"])
+        if col["paper"]["method"] == "nn" and key in hil:
+            assert col["ours"]["source"] == "hil" and col["host"] is not None
+
+
+@pytest.mark.slow
+def test_figures_kept_under_results_figures(smoke_run):
+    cfg = _config(smoke_run)
+    outs = R.figure_outputs(cfg)
+    assert {"fig_trajectory", "fig_timeseries", "fig_eta_sweep"} <= set(outs)
+    for path in outs.values():
+        data = (smoke_run / path).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+
+
+@pytest.mark.slow
+def test_report_pdf_byte_identical_on_rerun(smoke_copy, run_snakemake):
+    pdf = smoke_copy / "results" / "report" / "report.pdf"
+    first = pdf.read_bytes()
+    run_snakemake(smoke_copy, "--cores", "1", "--configfile", "config/smoke.yaml", "--forcerun", "report",
+                  "results/report/report.pdf")
+    second = pdf.read_bytes()
+    assert first == second, "report.pdf differs between two runs on the same inputs"
+    # and built a third time directly from the library, into another file
+    cfg = _config(smoke_copy)
+    inputs = {k: str(smoke_copy / v) for k, v in R.report_inputs(cfg, exists=lambda p: (smoke_copy / p).exists()).items()}
+    from towkite.provenance import collect
+    out = smoke_copy / "results" / "report" / "again.pdf"
+    R.make_report(inputs, cfg, out, smoke_copy / "results" / "report" / "again.typ", collect(cfg, smoke_copy),
+                  root=smoke_copy)
+    assert out.read_bytes() == first
+
+
+@pytest.mark.slow
+def test_report_has_no_time_stamp(smoke_run):
+    typ = (smoke_run / "results" / "report" / "report.typ").read_text(encoding="utf-8")
+    assert "date: none" in typ
+    assert not re.search(r"20\d\d-\d\d-\d\d[ T]\d\d:\d\d", typ)
+    assert b"/CreationDate" not in (smoke_run / "results" / "report" / "report.pdf").read_bytes()
+
+
+@pytest.mark.slow
+def test_missing_input_names_its_stage(smoke_copy):
+    cfg = _config(smoke_copy)
+    inputs = {k: str(smoke_copy / v) for k, v in R.report_inputs(cfg).items()}
+    inputs["psat"] = str(smoke_copy / "results" / "verification" / "nope.json")
+    with pytest.raises(R.MissingArtifactError, match=r"fit_psat"):
+        R.make_report(inputs, cfg, smoke_copy / "x.pdf", smoke_copy / "x.typ", {}, root=smoke_copy)
+    inputs = {k: str(smoke_copy / v) for k, v in R.report_inputs(cfg).items()}
+    inputs["table2"] = str(smoke_copy / "missing.csv")
+    with pytest.raises(FileNotFoundError, match=r"rule `table2`"):
+        R.make_report(inputs, cfg, smoke_copy / "x.pdf", smoke_copy / "x.typ", {}, root=smoke_copy)
+
+
+def test_required_optional_artifact_is_an_input_and_named():
+    cfg = {"campaigns": {}, "report": {"require": ["hil_agreement"]}}
+    inputs = R.report_inputs(cfg, exists=lambda p: False)
+    assert inputs["hil_agreement"] == "results/hil/agreement.json"
+    assert "nmpc_bench" not in inputs
+    inputs = R.report_inputs({"campaigns": {}}, producible=lambda p: p == "results/bench/nmpc.json",
+                             exists=lambda p: False)
+    assert "nmpc_bench" in inputs and "hil_agreement" not in inputs
+    with pytest.raises(R.MissingArtifactError, match="HIL stage"):
+        R.check_inputs({"hil_agreement": "/nonexistent/agreement.json"})
+    with pytest.raises(ValueError, match="unknown key"):
+        R.report_settings({"report": {"colour": 1}})
+
+
+@pytest.mark.slow
+def test_pipeline_json(smoke_run):
+    pipe = json.loads((smoke_run / "results" / "bench" / "pipeline.json").read_text())
+    assert pipe["cores"] == 2
+    assert pipe["wall_s"] > 0
+    for stage in ("simulate", "merge", "train", "table2", "fit_psat", "guarantee"):
+        assert stage in pipe["stages"], stage
+    assert pipe["busy_s"] == pytest.approx(sum(v["s"] for v in pipe["stages"].values()), abs=0.01)
+    cfg = _config(smoke_run)
+    assert pipe["stages"]["simulate"]["jobs"] == sum(c["shards"] for c in cfg["campaigns"].values())
+    assert set(pipe["simulate_campaigns"]) == set(cfg["campaigns"])
+    assert "report" not in pipe["stages"] and "pipeline_bench" not in pipe["stages"]
+
+
+@pytest.mark.slow
+def test_snakemake_html_report(smoke_copy, run_snakemake):
+    run_snakemake(smoke_copy, "--configfile", "config/smoke.yaml", "--report", "results/report/report.html")
+    html = smoke_copy / "results" / "report" / "report.html"
+    assert html.exists() and html.stat().st_size > 10_000
+
+
+def _planned(output: str) -> list[tuple[str, dict[str, str]]]:
+    """(rule, wildcards) of every job of a dry run's output."""
+    jobs = []
+    for block in re.split(r"\n(?=(?:local)?rule \w+:)", output):
+        m = re.match(r"(?:local)?rule (\w+):", block.strip())
+        if not m:
+            continue
+        wc = re.search(r"^\s+wildcards: (.*)$", block, re.M)
+        wildcards = dict(kv.split("=", 1) for kv in wc.group(1).split(", ")) if wc else {}
+        jobs.append((m.group(1), wildcards))
+    return jobs
+
+
+@pytest.mark.slow
+def test_changing_train_settings_retrains_without_any_nmpc_solve(smoke_copy, run_snakemake):
+    cfg = _config(smoke_copy)
+    nothing = run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke.yaml")
+    assert "Nothing to be done" in nothing.stdout, nothing.stdout[-3000:]
+    cfg["train"]["max_epochs"] = int(cfg["train"]["max_epochs"]) + 1
+    (smoke_copy / "config" / "smoke_train.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    proc = run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke_train.yaml")
+    jobs = _planned(proc.stdout)
+    rules = {r for r, _ in jobs}
+    assert "train" in rules and {"table2", "report"} <= rules, sorted(rules)
+    assert {w["model"] for r, w in jobs if r == "train"} == set(cfg["models"])
+    simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
+    rnmpc = {n for n, c in cfg["campaigns"].items() if c["controller"] == "rnmpc"}
+    assert simulated, "network campaigns should re-run with the retrained networks"
+    assert not simulated & rnmpc, f"changing train: re-solves NMPC campaigns {sorted(simulated & rnmpc)}"
+    assert all(cfg["campaigns"][c]["controller"] in ("nn", "nnq") for c in simulated)
+    assert "fit_psat" not in rules  # the sweep is an RNMPC campaign: its η is unchanged
+
+
+# ------------------------------------------------------------------------------------------------ units
+def test_esc_and_markdown_roundtrip(tmp_path):
+    md = ("# Title\n\nText with `code_x`, **bold** and a [link](https://example.org/a_b).\n\n## Decisions\n\n"
+          "| item | value | why |\n|---|---|---|\n| a_b | 1 \\| 2 | #x $y$ <z> @w |\n\n- one\n- two_2\n\n"
+          "## Keys\n\nskipped text\n")
+    body = R.md_to_typst(md, level_offset=0, skip_sections=["Keys"])
+    assert "skipped" not in body
+    src = "#set document(date: none)\n" + body
+    (tmp_path / "a.typ").write_text(src, encoding="utf-8")
+    R.compile_pdf(tmp_path / "a.typ", tmp_path / "a.pdf", tmp_path)
+    text = _text(tmp_path / "a.pdf")
+    for piece in ("Decisions", "code_x", "bold", "link", "a_b", "1 | 2", "#x $y$ <z> @w", "two_2"):
+        assert piece in text, piece
+
+
+def test_table2_columns_prefers_hil_and_features():
+    rows = []
+    for src, method, feat, camp in (("host", "nn", "x3", "x3"), ("host", "nn", "x3u", "x3u"),
+                                     ("hil", "nnq", "x3u", "q"), ("hil", "nn", "x3u", "hil")):
+        rows.append({"campaign": camp, "method": method, "source": src, "features": feat, "eta": 0.0,
+                     "t_c_ms": 150, "noise_std": 0.01, "thrust_avg_kN": 1.0, "violation_avg_m": 0.0,
+                     "violation_max_m": 0.0, "runs": 2})
+    cols = R.table2_columns(pd.DataFrame(rows), "x3u")
+    assert cols[1]["ours"]["campaign"] == "hil" and cols[1]["host"]["campaign"] == "x3u"
+    assert cols[0]["ours"] is None
+    cols = R.table2_columns(pd.DataFrame(rows[:2]), "x3u")
+    assert cols[1]["ours"]["campaign"] == "x3u" and cols[1]["host"] is None
+
+
+def test_pipeline_bench_summary(tmp_path):
+    root = tmp_path / "results" / "benchmarks"
+    header = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
+    files = {"simulate/a/shard-0.tsv": 2.0, "simulate/a/shard-1.tsv": 3.0, "simulate/b/shard-0.tsv": 1.0,
+             "train/m.tsv": 4.0, "fit_psat.tsv": 0.5}
+    import os
+    for i, (rel, s) in enumerate(files.items()):
+        p = root / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(header + f"{s}\t0:00:0{int(s)}\t1\t1\t1\t1\t0\t0\t50\t{s / 2}\n")
+        os.utime(p, (1000.0 + 10 * i, 1000.0 + 10 * i))
+    assert stage_of(root / "simulate/a/shard-0.tsv", root) == ("simulate", "a/shard-0")
+    out = summarize([str(root / r) for r in files], cores=2, root=root)
+    assert out["stages"]["simulate"] == {"s": 6.0, "cpu_s": 3.0, "jobs": 3}
+    assert out["simulate_campaigns"]["a"] == {"s": 5.0, "jobs": 2}
+    assert out["busy_s"] == out["total_s"] == 10.5
+    assert out["wall_s"] == pytest.approx(1040.0 - (1000.0 - 2.0))
+    assert out["cores"] == 2
+
+
+def test_provenance_has_no_time():
+    from towkite.provenance import collect, config_hash
+    cfg = {"b": 1, "a": [1, 2]}
+    assert config_hash(cfg) == config_hash({"a": [1, 2], "b": 1})
+    prov = collect(cfg)
+    assert set(prov) == {"git", "config_sha256", "packages", "machine"}
+    assert not re.search(r"\d\d:\d\d:\d\d", json.dumps(prov))
