@@ -689,9 +689,13 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
                          esc(_fmt(r["violation_avg_m"], "violation_avg_m")),
                          esc(_fmt(r["violation_max_m"], "violation_max_m")), esc(_fmt(r["runs"], "runs"))])
     if rows:
-        add("Network with backoff at t#sub[c]; = 150 ms under less and more measurement noise; thrust change "
-            "relative to σ = 0.01 rad (paper in grey: σ = 0.001 → +0.4 %, σ = 0.03 → −2.7 %, no violation in "
-            "either).\n\n")
+        pv = PAPER_VALUES
+        lo = f"{pv['noise_low_thrust_change_pct']:+.1f}"
+        hi = f"{pv['noise_high_thrust_change_pct']:+.1f}"
+        add(f"Network with backoff at t#sub[c]; = {esc(_fmt(base['t_c_ms'], 't_c_ms'))} ms under less and more "
+            f"measurement noise; thrust change relative to σ = {esc(_fmt(base['noise_std'], 'noise_std'))} rad "
+            f"(paper in grey: σ = {esc(pv['noise_low_std'])} → {esc(lo)} %, σ = {esc(pv['noise_high_std'])} → "
+            f"{esc(hi)} %, no violation in either).\n\n")
         add(table(["campaign", "σ [rad]", "thrust [kN]", "change [%]", "paper [%]", "viol. avg. [m]",
                    "viol. max. [m]", "runs"], rows, columns="(auto,) * 8"))
     else:
