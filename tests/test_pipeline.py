@@ -246,12 +246,11 @@ def test_interrupted_run_resumes_with_only_the_missing_shards(tmp_path, one_shar
     _assert_no_half_written_files(root)
 
     to_compute = ALL_SHARDS - kept
-    plan = snakemake(root, TARGET, "-n", "--cores", "1", "--configfile", config)
-    assert job_counts(plan.stdout) == {"simulate": len(to_compute), "merge": 1}, plan.stdout[-3000:]
-    for name in to_compute:
-        assert f"{CAMPAIGN}/{name}" in plan.stdout
     rerun = snakemake(root, TARGET, "--cores", "1", "--configfile", config, timeout=600)
-    assert job_counts(rerun.stdout).get("simulate") == len(to_compute)
+    # Snakemake's plan (the job stats it prints first) holds exactly the shards to compute and the merge
+    assert job_counts(rerun.stdout) == {"simulate": len(to_compute), "merge": 1}, rerun.stdout[-3000:]
+    planned = set(re.findall(rf"output: results/campaigns/{CAMPAIGN}/(shard-\d+\.parquet)", rerun.stdout))
+    assert planned == to_compute, rerun.stdout[-3000:]
     after = _shard_files(root)
     assert set(after) == ALL_SHARDS
     for name in kept:
@@ -260,3 +259,36 @@ def test_interrupted_run_resumes_with_only_the_missing_shards(tmp_path, one_shar
     assert not _flagged_incomplete(root)
     pd.testing.assert_frame_equal(without_timing(pd.read_parquet(root / TARGET)), without_timing(one_shard),
                                   check_exact=True)
+
+
+# ------------------------------------------------------------------------------------------ atomic artifacts
+
+def test_failed_parquet_write_leaves_old_file_and_no_temporary(tmp_path, monkeypatch):
+    """A write that dies half-way (here: after 100 bytes) keeps the previous artifact and no .tmp file."""
+    from towkite.artifacts import write_parquet_atomic
+
+    target = tmp_path / "campaigns" / "c" / "shard-0.parquet"
+    old = pd.DataFrame({"a": [1, 2, 3]})
+    write_parquet_atomic(old, target)
+
+    def dying_to_parquet(self, path, *args, **kwargs):
+        Path(path).write_bytes(b"PAR1" + b"\0" * 96)
+        raise KeyboardInterrupt  # what SIGINT raises inside the job
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", dying_to_parquet)
+    with pytest.raises(KeyboardInterrupt):
+        write_parquet_atomic(pd.DataFrame({"a": [9]}), target)
+    monkeypatch.undo()
+    pd.testing.assert_frame_equal(pd.read_parquet(target), old)
+    assert sorted(p.name for p in target.parent.iterdir()) == ["shard-0.parquet"]
+
+
+def test_corrupt_parquet_is_named_with_its_rule(tmp_path):
+    from towkite.artifacts import read_parquet_checked
+
+    bad = tmp_path / "shard-1.parquet"
+    bad.write_bytes(b"PAR1 truncated")
+    with pytest.raises(ValueError, match=r"shard-1\.parquet.*rule 'simulate'"):
+        read_parquet_checked(bad, rule="simulate")
+    with pytest.raises(FileNotFoundError, match="shard-7.parquet"):
+        read_parquet_checked(tmp_path / "shard-7.parquet", rule="simulate")
