@@ -35,8 +35,10 @@ nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
   max_iter: 200
   tol: 1.0e-6                # IPOPT tolerance (and fatrop's when fatrop_tol is null)
   fatrop_tol: 1.0e-4          # fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
-  mu_init: 1.0e-4             # fatrop initial barrier parameter (warm starts)
+  mu_init: 3.0e-2             # fatrop initial barrier parameter (measured on closed-loop estimates, config/README.md)
   compiled: true              # exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
+  bound_push: 5.0e-2           # fatrop bound_push
+  layout: series              # four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
 
 draws:                      # DESIGN §1: the boxes random draws come from
   E0: [4.0, 6.0]

@@ -22,8 +22,10 @@ nmpc:
   max_iter: 200
   tol: 1.0e-6
   fatrop_tol: 1.0e-4
-  mu_init: 1.0e-4
+  mu_init: 3.0e-2
   compiled: true
+  bound_push: 5.0e-2
+  layout: series
 draws:
   E0: [4.0, 6.0]
   v_m: [8.0, 12.0]

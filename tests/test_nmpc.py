@@ -1,5 +1,6 @@
 """Multi-stage NMPC: the compiled NLP equals the plain one, the solution satisfies the OCP, the fast
-solver agrees with plain IPOPT, failures fall back, and the compiled library is cached per formulation.
+solver agrees with plain IPOPT, the stacked and series layouts give the same solution, failures fall back,
+and the compiled library is cached per formulation.
 
 Short horizon (N = 20) to keep the file fast; the paper horizon is measured by ``make bench``.
 """
@@ -43,7 +44,14 @@ def settings():
 
 @pytest.fixture(scope="module")
 def ctrl(cache, model, settings):
+    """The controller with the default layout (series)."""
+    assert settings.layout == "series"
     return MultiStageNMPC(model, settings)
+
+
+@pytest.fixture(scope="module")
+def stacked(cache, model, settings):
+    return MultiStageNMPC(model, replace(settings, layout="stacked"))
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +65,10 @@ def _solve_from(solver, ctrl, x, u_prev, guess, eta=0.0):
     return np.asarray(res["x"]).ravel(), solve_status(solver.stats())
 
 
-def test_compiled_nlp_equals_plain_nlp(ctrl, model, settings):
+def test_compiled_nlp_equals_plain_nlp(stacked, model, settings):
     """Values, Jacobian, Lagrangian gradient and Hessian of the library equal CasADi's AD of build_nlp."""
-    pr = ctrl.problem
-    lib = ctrl.library
+    pr = stacked.problem
+    lib = stacked.library
     assert lib is not None
     rng = np.random.default_rng(3)
     w = 0.5 + 0.3 * rng.uniform(-1, 1, pr.layout.n_w)
@@ -79,6 +87,63 @@ def test_compiled_nlp_equals_plain_nlp(ctrl, model, settings):
     np.testing.assert_allclose(np.asarray(ca.densify(j1)), np.asarray(ca.densify(j0)), atol=1e-9)
     np.testing.assert_allclose(np.asarray(gl1), np.asarray(gl0), atol=1e-8)
     np.testing.assert_allclose(np.asarray(ca.densify(h1)), np.asarray(ca.densify(h0)), atol=1e-8)
+
+
+def test_series_library_matches_stacked_nlp(ctrl, model, settings):
+    """The series library: its cost at the mapped point equals the stacked NLP's, its derivatives equal
+    CasADi's AD of its own values, and its constraints vanish at the mapped stacked solution."""
+    from towkite.nmpc_compiled import build_nlp_functions, series_constraint_bounds, series_structure
+
+    lib = ctrl.library
+    lay, maps, structure = series_structure(settings)
+    assert lay.K == N_SCEN * (N_TEST + 1) and len(structure["nx"]) == lay.K
+    assert sum(structure["nx"][1:]) + sum(structure["ng"]) == maps.n_g
+    rng = np.random.default_rng(4)
+    pr = ctrl.problem
+    w = 0.5 + 0.3 * rng.uniform(-1, 1, pr.layout.n_w)
+    p = np.r_[0.6, 0.1, 0.2, 0.5, 2.0]
+    z = lay.from_stacked(w)
+    np.testing.assert_array_equal(lay.to_stacked(z), w)
+    f_stacked = float(ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])(w, p))
+    f1, _ = lib.function("nlp")(z, p)
+    assert float(f1) == pytest.approx(f_stacked, rel=1e-12)
+    # derivatives of the library against AD of the (uncompiled) series functions
+    funcs = build_nlp_functions(model, settings)
+    x, pp, lf, lg = ca.MX.sym("x", lay.n_w), ca.MX.sym("p", 5), ca.MX.sym("lf"), ca.MX.sym("lg", maps.n_g)
+    f, g = funcs["nlp"](x, pp)
+    hess, grad = ca.hessian(lf * f + ca.dot(lg, g), x)
+    ref = ca.Function("ref", [x, pp, lf, lg], [ca.jacobian(g, x), grad, hess])
+    lam = rng.normal(size=maps.n_g)
+    j0, gl0, h0 = ref(z, p, 0.7, lam)
+    _, j1 = lib.function("nlp_jac_g")(z, p)
+    gl1, h1 = lib.function("nlp_hess_l")(z, p, 0.7, lam)
+    np.testing.assert_allclose(np.asarray(ca.densify(j1)), np.asarray(ca.densify(j0)), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(gl1), np.asarray(gl0), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(ca.densify(h1)), np.asarray(ca.densify(h0)), atol=1e-8)
+    # a stacked solution is feasible for the series OCP (the same NLP)
+    x_hat, u_prev = STATES[1], 0.2
+    w_opt, status = ctrl.solve(x_hat, u_prev, ctrl.cold_guess(x_hat, u_prev))[:2]
+    assert status == "ok"
+    _, g_opt = lib.function("nlp")(lay.from_stacked(w_opt), np.r_[x_hat, u_prev, 0.0])
+    lbg, ubg = series_constraint_bounds(settings)
+    g_opt = np.asarray(g_opt).ravel()
+    assert np.all(g_opt >= lbg - 1e-6) and np.all(g_opt <= ubg + 1e-6)
+
+
+def test_layouts_give_the_same_solution(ctrl, stacked):
+    """Stacked and series layouts: same u0 (within 1e-6) from the same cold and warm guesses."""
+    i0 = ctrl.problem.layout.u_slice(0).start
+    for x_hat in STATES:
+        guess = ctrl.cold_guess(x_hat, 0.1)
+        w_s, st_s, _ = ctrl.solve(x_hat, 0.1, guess)
+        w_k, st_k, _ = stacked.solve(x_hat, 0.1, guess)
+        assert st_s == "ok" and st_k == "ok"
+        assert abs(w_s[i0] - w_k[i0]) <= 1e-6
+        x2 = x_hat + 0.01
+        shifted = ctrl.shifted_guess(w_s, x2, w_s[i0])
+        w_s2 = ctrl.solve(x2, w_s[i0], shifted)[0]
+        w_k2 = stacked.solve(x2, w_s[i0], shifted)[0]
+        assert abs(w_s2[i0] - w_k2[i0]) <= 1e-6
 
 
 def test_solution_satisfies_constraints(ctrl, model, settings):
@@ -207,4 +272,8 @@ def test_settings_are_checked():
         NMPCSettings(mu_init=0.0)
     with pytest.raises(ValueError, match="fatrop_tol"):
         NMPCSettings(fatrop_tol=2.0)
+    with pytest.raises(ValueError, match="bound_push"):
+        NMPCSettings(bound_push=0.0)
+    with pytest.raises(ValueError, match="nmpc.layout"):
+        NMPCSettings(layout="diagonal")
     assert NXS == 16 and NUS == 8

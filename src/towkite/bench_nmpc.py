@@ -210,6 +210,7 @@ def main(argv: list[str] | None = None) -> dict:
         settings = replace(settings, horizon=args.horizon)
     settings = replace(settings, solver="fatrop")
     t0 = time.perf_counter()
+    load_start = os.getloadavg()
 
     from towkite.provenance import machine_info, package_versions
 
@@ -224,6 +225,7 @@ def main(argv: list[str] | None = None) -> dict:
     base_stats = _stats(base["seconds"])
     result = {
         "horizon": settings.horizon,
+        "layout": settings.layout,
         "steps": len(fast["solve_s"]),
         **fast_stats,
         "iterations_median": float(np.median(fast["iterations"])),
@@ -259,7 +261,8 @@ def main(argv: list[str] | None = None) -> dict:
         "compile": compile_info,
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()},
         "plant": {"E0": E0_NOMINAL, "v0": V0_NOMINAL, "x_start": X_START.tolist(), "feedback": "full state"},
-        "machine": {**machine_info(), "loadavg_1min": os.getloadavg()[0]},
+        "machine": {**machine_info(), "loadavg_1min": os.getloadavg()[0], "loadavg_start": list(load_start),
+                    "loadavg_end": list(os.getloadavg())},
         "packages": package_versions(),
         "wall_s": time.perf_counter() - t0,
         "fast_build_and_loop_s": time.perf_counter() - build_start,

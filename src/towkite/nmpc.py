@@ -14,6 +14,11 @@ problem (OCP) so that a structure-exploiting solver sees one stage-wise problem:
 Variables are declared stage by stage (X_0, U_0, X_1, …, X_N) and each gap-closing constraint precedes the
 path constraints of its stage, which is the layout that fatrop's structure detection needs.
 
+With ``layout: series`` (the default) fatrop solves the same NLP with the four scenarios one after another
+(4 (N + 1) stages of 5 states and 2 inputs, :class:`towkite.nmpc_compiled.SeriesLayout`); its Riccati
+recursion then costs about half as much per iteration. The controller still exchanges guesses and
+solutions in the stacked convention above (:class:`SeriesSolver` maps them with one gather each way).
+
 Solvers: ``fatrop`` (default) runs on a compiled library of this very NLP with exact derivatives assembled
 from per-(stage, scenario) SX blocks (:mod:`towkite.nmpc_compiled`; compiled once per formulation, about
 1.5 s at N = 80, cached in ``~/.cache/towkite`` or ``$TOWKITE_CACHE_DIR``). ``ipopt`` is the plain baseline:
@@ -70,11 +75,26 @@ class NMPCSettings:
         solve below 1e-4 on the paper problem (measured, ``make bench``) at about half the iterations of 1e-6.
     mu_init : float
         fatrop's initial barrier parameter; the warm-started guess is close to the optimum, so a small value
-        skips the early barrier stages (default 1e-4; fatrop's own default is 1e-1).
+        skips the early barrier stages (default 3e-5, about one barrier stage above the final
+        μ = tol / 11; fatrop's own default is 1e-1). Measured on 60 closed-loop states of the paper problem:
+        1e-4 → 11.7 iterations on average, 3e-5 → 10.1, 1e-5 → 10.6, 1e-6 → 14.6.
+    bound_push : float
+        fatrop's ``bound_push`` (and how far inside the bounds the initial slacks are put, relative to
+        max(1, |bound|)). fatrop cannot warm-start multipliers (its bound multipliers start at 1 on every
+        solve), and slacks pushed well inside the bounds suit those multipliers: 5e-2 takes 8.8 iterations
+        on average on the 60 states above where fatrop's default 1e-2 takes 10.1 (with ``mu_init`` 3e-5).
     compiled : bool
         fatrop only: evaluate the NLP and its exact derivatives from a compiled library of per-stage
         blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
         (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
+    layout : str
+        fatrop only: how the four scenarios form one OCP. ``"stacked"``: side by side, 81 stages of 16
+        states and 8 inputs. ``"series"``: one after another, 4 (N + 1) stages of 5 states
+        ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc_compiled.SeriesLayout`; the
+        same NLP up to the carried u^1_0 and the order of variables and constraints), whose Riccati steps
+        are cheaper: fatrop's step computation halves, the same iterates (default ``series``; closed loop at
+        N = 80, load ≈ 4: median 15–20 ms against 21–24 ms stacked). Needs the compiled library (without
+        a compiler the stacked SX expansion is used); solutions are exchanged in the stacked convention.
     """
 
     horizon: int = 80
@@ -89,8 +109,10 @@ class NMPCSettings:
     max_iter: int = 200
     tol: float = 1.0e-6
     fatrop_tol: float | None = 1.0e-4
-    mu_init: float = 1.0e-4
+    mu_init: float = 3.0e-5
+    bound_push: float = 5.0e-2
     compiled: bool = True
+    layout: str = "series"
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -99,7 +121,7 @@ class NMPCSettings:
             raise ValueError(f"nmpc.t_c must be positive, got {self.t_c!r}")
         if len(self.E0_scenarios) != 2 or len(self.v0_scenarios) != 2:
             raise ValueError("nmpc.E0_scenarios and nmpc.v0_scenarios need exactly two values each")
-        for key in ("tol", "mu_init") + (("fatrop_tol",) if self.fatrop_tol is not None else ()):
+        for key in ("tol", "mu_init", "bound_push") + (("fatrop_tol",) if self.fatrop_tol is not None else ()):
             value = getattr(self, key)
             if not (np.isfinite(value) and 0 < value < 1):
                 raise ValueError(f"nmpc.{key} must lie in (0, 1), got {value!r}")
@@ -107,6 +129,8 @@ class NMPCSettings:
             raise ValueError(f"nmpc.max_iter must be >= 1, got {self.max_iter!r}")
         if self.solver not in ("fatrop", "ipopt"):
             raise ValueError(f"nmpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
+        if self.layout not in ("stacked", "series"):
+            raise ValueError(f"nmpc.layout must be 'stacked' or 'series', got {self.layout!r}")
 
     @property
     def scenarios(self) -> list[tuple[float, float]]:
@@ -304,20 +328,60 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "r
 def fatrop_options(settings: NMPCSettings) -> dict:
     """Options handed to fatrop."""
     tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
-    return {"print_level": 0, "tol": tol, "max_iter": settings.max_iter, "mu_init": settings.mu_init}
+    return {"print_level": 0, "tol": tol, "max_iter": settings.max_iter, "mu_init": settings.mu_init,
+            "bound_push": settings.bound_push}
 
 
 def create_compiled_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteModel,
                            name: str = "rnmpc"):
-    """fatrop on the compiled NLP library; returns ``(solver, CompiledNLP)``."""
+    """fatrop on the compiled NLP library; returns ``(solver, CompiledNLP)``.
+
+    ``settings.layout == "series"`` returns a :class:`SeriesSolver` (same call and ``stats()`` as an
+    ``nlpsol``, arguments and solution in the stacked convention of ``problem``).
+    """
     from towkite.nmpc_compiled import compiled_nlp
 
     lib, _ = compiled_nlp(model, settings)
+    if settings.layout == "series":
+        return SeriesSolver(problem, settings, lib, name), lib
     opts = {
         "print_time": False, "structure_detection": "auto", "equality": problem.equality, "calc_lam_p": False,
         "fatrop": fatrop_options(settings),
     }
     return ca.nlpsol(name, "fatrop", lib.function("nlp"), opts), lib
+
+
+class SeriesSolver:
+    """fatrop on the scenario-series OCP, called like the stacked ``nlpsol``.
+
+    ``x0``, ``lbx``, ``ubx`` and the returned ``x`` are stacked decision vectors (:class:`OCPLayout`); they are
+    mapped onto the series vector by one gather each (every carry starts at u^1_0 of the guess). ``lbg`` and
+    ``ubg`` must be the stacked problem's own constraint bounds (the series OCP has its own rows, with the same
+    meaning); anything else raises.
+    """
+
+    def __init__(self, problem: MultiStageNLP, settings: NMPCSettings, lib, name: str = "rnmpc") -> None:
+        from towkite.nmpc_compiled import series_constraint_bounds, series_structure
+
+        self.layout, _, structure = series_structure(settings)
+        self._lbg, self._ubg = series_constraint_bounds(settings)
+        self._stacked_lbg, self._stacked_ubg = problem.lbg, problem.ubg
+        opts = {"print_time": False, "structure_detection": "manual", **structure, "calc_lam_p": False,
+                "fatrop": fatrop_options(settings)}
+        self.solver = ca.nlpsol(name, "fatrop", lib.function("nlp"), opts)
+
+    def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
+        lay = self.layout
+        if not (np.array_equal(np.asarray(lbg).ravel(), self._stacked_lbg)
+                and np.array_equal(np.asarray(ubg).ravel(), self._stacked_ubg)):
+            raise ValueError("the series layout solves the problem's own constraint bounds only")
+        lo, hi = lay.bounds(np.asarray(lbx, dtype=float).ravel(), np.asarray(ubx, dtype=float).ravel())
+        res = self.solver(x0=lay.from_stacked(np.asarray(x0, dtype=float).ravel()), p=p, lbx=lo, ubx=hi,
+                          lbg=self._lbg, ubg=self._ubg)
+        return {"x": lay.to_stacked(np.asarray(res["x"]).ravel()), "f": res["f"]}
+
+    def stats(self) -> dict:
+        return self.solver.stats()
 
 
 class MultiStageNMPC:
@@ -361,6 +425,7 @@ class MultiStageNMPC:
         else:
             self.solver = create_solver(self.problem, settings)
         self._previous: np.ndarray | None = None
+        self._cold_next = False
         self.last_solution: np.ndarray | None = None
 
     @property
@@ -377,6 +442,7 @@ class MultiStageNMPC:
     def reset(self) -> None:
         """Forget the previous plan (the next call cold-starts)."""
         self._previous = None
+        self._cold_next = False
 
     @cached_property
     def _stage_dynamics(self) -> ca.Function:
@@ -429,21 +495,32 @@ class MultiStageNMPC:
         return w, status, stats
 
     def control(self, x_hat: np.ndarray, u_prev: float) -> ControlOutcome:
-        """Solve the multi-stage NLP at the estimate and return the first input (Controller protocol)."""
+        """Solve the multi-stage NLP at the estimate and return the first input (Controller protocol).
+
+        A solve warm-started from the shifted previous plan that does not converge is retried once from the
+        cold guess; only if that fails too is the fallback applied, and the next call then starts cold
+        (a stale plan is a poor starting point for an interior-point method: measured on replayed
+        closed-loop estimates, it turns one failure into a cascade).
+        """
         start = time.perf_counter()
         x = np.asarray(x_hat, dtype=float)[:N_X].copy()
         if not np.all(np.isfinite(x)):
             raise ValueError(f"NMPC called with a non-finite state estimate {x.tolist()}")
         x[2] = wrap_angle(x[2])
-        guess = self.cold_guess(x, u_prev) if self._previous is None else self.shifted_guess(self._previous, x, u_prev)
+        warm = self._previous is not None and not self._cold_next
+        guess = self.shifted_guess(self._previous, x, u_prev) if warm else self.cold_guess(x, u_prev)
         w, status, _ = self.solve(x, u_prev, guess)
+        if warm and status not in ("ok", "acceptable"):
+            w, status, _ = self.solve(x, u_prev, self.cold_guess(x, u_prev))
         if status in ("ok", "acceptable"):
             self._previous = w
+            self._cold_next = False
             self.last_solution = w
             u = float(w[self.problem.layout.u_slice(0)][0])
         else:
             u, fallback = self.fallback(u_prev)
             status = f"{status}|fallback:{fallback}"
+            self._cold_next = True
         u = float(np.clip(u, -self.model.params.u_max, self.model.params.u_max))
         return ControlOutcome(u=u, status=status, solve_s=time.perf_counter() - start)
 

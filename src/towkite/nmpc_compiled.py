@@ -145,34 +145,91 @@ def _gather(source: ca.MX, index: np.ndarray) -> ca.MX:
     return source[index.ravel().tolist()]
 
 
-def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
-    """The six NLP functions (MX over mapped SX scenario blocks) of the stacked multi-stage OCP.
+@dataclass
+class SeriesLayout:
+    """Index bookkeeping of the scenario-series OCP (``nmpc.layout: series``).
 
-    The decision vector, the constraint order and the cost are exactly those of
-    :func:`towkite.nmpc.build_nlp` (a test checks values and derivatives against it). The four
-    scenarios are decoupled within a stage, so the blocks are per (stage, scenario): local
-    variables ``v = [x (3), u_prev, u, slack]``, next-stage variables ``vn = [x_next (3), u_prev_next]``,
-    block constraints ``[x_next − F(x, u; d), u_prev_next − u, h_min + η − h(F(x, u; d)) − slack]`` and block
-    cost ``ω (w_u (u − u_prev)² + w_s slack²) + c_thr (−ω w_F T_F(x, u_prev; d))`` with c_thr = 0 at stage 0
-    (the thrust sum runs over stages 1 … N, the terminal term is a block of its own). The initial
-    condition and non-anticipativity rows are linear and assembled directly.
+    The four scenarios run one after another as one OCP of 4 (N + 1) stages; chain ``s`` stage ``k`` is global
+    stage ``j = s (N + 1) + k`` with state ``[x (3), u_prev, carry]`` and input ``[u, σ]`` (no input at k = N).
+    ``carry`` holds the first input of scenario 1 (``carry_1 = u^1_0``, then ``carry_{k+1} = carry_k``) and takes
+    it to the stage 0 of the later chains, where ``u^s_0 − carry = 0`` is the non-anticipativity constraint; the
+    last stage of a chain jumps to ``[x̂, u_prev, carry]``, the first state of the next chain, by its dynamics.
+    Stage 0 of chain 1 has no carry yet and the stages k ≥ 1 of chain 4 need none (4 states there).
+
+    Constraint rows of a stage (the order fatrop's manual structure needs): the gap-closing rows of the next
+    stage first (x_next − F, u_prev_next − u, carry), then the stage's own rows (initial condition of chain 1
+    or non-anticipativity, then the soft-height row).
+
+    Besides its own sizes it maps the stacked decision vector of :class:`towkite.nmpc.OCPLayout` onto this one
+    (``from_stacked``: a gather; every carry reads u^1_0) and back (``to_stacked``), so the rest of the
+    controller keeps the stacked convention.
     """
-    from towkite.model import N_X
-    from towkite.nmpc import N_PARAM, N_SCEN, NUS, NXS
 
-    N = settings.horizon
-    nz = NXS + NUS
-    n_w = N * nz + NXS
-    n_g0 = 2 * NXS + (N_SCEN - 1) + N_SCEN
-    n_gk = NXS + N_SCEN
-    n_g = n_g0 + (N - 1) * n_gk
-    n_b = N * N_SCEN
+    horizon: int
+
+    def __post_init__(self) -> None:
+        from towkite.model import N_X
+        from towkite.nmpc import N_SCEN, NUS, NXS
+
+        N = self.horizon
+        K = N_SCEN * (N + 1)
+        nx = np.full(K, N_X + 2, dtype=np.int64)
+        nx[0] = N_X + 1
+        nx[(N_SCEN - 1) * (N + 1) + 1:] = N_X + 1
+        nu = np.where(np.arange(K) % (N + 1) == N, 0, 2)
+        off = np.r_[0, np.cumsum(nx + nu)]
+        self.K, self.nx, self.nu, self.x_off, self.u_off = K, nx, nu, off[:-1], off[:-1] + nx
+        self.n_w = int(off[-1])
+        # stacked index of each series variable (carries read U_0[0] = u^1_0)
+        nz = NXS + NUS
+        src = np.empty(self.n_w, dtype=np.int64)
+        for s in range(N_SCEN):
+            for k in range(N + 1):
+                j = s * (N + 1) + k
+                xo = self.x_off[j]
+                src[xo:xo + N_X] = k * nz + N_X * s + np.arange(N_X)
+                src[xo + N_X] = k * nz + N_SCEN * N_X + s
+                if nx[j] > N_X + 1:
+                    src[xo + N_X + 1] = NXS  # U_0[0]
+                if nu[j]:
+                    src[self.u_off[j]] = k * nz + NXS + s
+                    src[self.u_off[j] + 1] = k * nz + NXS + N_SCEN + s
+        self.src = src
+        n_stacked = N * nz + NXS
+        dst = np.full(n_stacked, -1, dtype=np.int64)
+        is_carry = np.zeros(self.n_w, dtype=bool)
+        for j in range(K):
+            if nx[j] > N_X + 1:
+                is_carry[self.x_off[j] + N_X + 1] = True
+        dst[src[~is_carry]] = np.flatnonzero(~is_carry)
+        if np.any(dst < 0):
+            raise AssertionError("series layout misses a stacked variable")
+        self.dst, self.is_carry = dst, is_carry
+
+    def stage(self, s: int, k: int) -> int:
+        return s * (self.horizon + 1) + k
+
+    def from_stacked(self, w: np.ndarray) -> np.ndarray:
+        return np.asarray(w, dtype=float)[self.src]
+
+    def to_stacked(self, z: np.ndarray) -> np.ndarray:
+        return np.asarray(z, dtype=float)[self.dst]
+
+    def bounds(self, lbw: np.ndarray, ubw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds from the stacked ones (carries unbounded)."""
+        lo, hi = lbw[self.src].copy(), ubw[self.src].copy()
+        lo[self.is_carry], hi[self.is_carry] = -np.inf, np.inf
+        return lo, hi
+
+
+def _block_functions(model, settings) -> dict:
+    """SX functions of one (stage, scenario) block and of the terminal block, and their sparsities."""
+    from towkite.model import N_X
+    from towkite.nmpc import N_SCEN
+
     weight = 1.0 / N_SCEN
     F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
     h_min = model.params.h_min
-    scen = settings.scenarios
-
-    # ---- one (stage, scenario) block in SX
     v = ca.SX.sym("v", N_X + 3)
     vn = ca.SX.sym("vn", N_X + 1)
     par = ca.SX.sym("par", 4)  # E0, v0, eta, c_thr
@@ -190,21 +247,54 @@ def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
     hess_b, grad_v = ca.hessian(lag_b, v)
     grad_lag_b = ca.vertcat(grad_v, ca.jacobian(lag_b, vn).T)
     cse = {"cse": True}
-    con = ca.Function("tk_block_con", [v, vn, par], [g_b, ca.vertcat(*jac_b.nonzeros())],
-                      ["v", "vn", "par"], ["g", "jac_nz"], cse)
-    cost = ca.Function("tk_block_cost", [v, par], [f_b, ca.gradient(f_b, v)], ["v", "par"], ["f", "grad_f"], cse)
-    lag = ca.Function("tk_block_lag", [v, vn, par, lam_f, lam], [grad_lag_b, ca.vertcat(*hess_b.nonzeros())],
-                      ["v", "vn", "par", "lam_f", "lam"], ["grad_lag", "hess_nz"], cse)
-    # terminal block: thrust at X_N of one scenario, vt = [x, u_prev]
     vt = ca.SX.sym("vt", N_X + 1)
     part = ca.SX.sym("part", 2)
     f_t = -weight * settings.w_F * model.thrust(vt[:N_X], vt[N_X], part[0], part[1])
     hess_t, grad_t = ca.hessian(lam_f * f_t, vt)
-    cost_t = ca.Function("tk_term_cost", [vt, part], [f_t, ca.gradient(f_t, vt)], ["v", "par"], ["f", "grad_f"], cse)
-    lag_t = ca.Function("tk_term_lag", [vt, part, lam_f], [grad_t, ca.vertcat(*hess_t.nonzeros())],
-                        ["v", "par", "lam_f"], ["grad_lag", "hess_nz"], cse)
+    return {
+        "con": ca.Function("tk_block_con", [v, vn, par], [g_b, ca.vertcat(*jac_b.nonzeros())],
+                           ["v", "vn", "par"], ["g", "jac_nz"], cse),
+        "cost": ca.Function("tk_block_cost", [v, par], [f_b, ca.gradient(f_b, v)], ["v", "par"], ["f", "grad_f"], cse),
+        "lag": ca.Function("tk_block_lag", [v, vn, par, lam_f, lam], [grad_lag_b, ca.vertcat(*hess_b.nonzeros())],
+                           ["v", "vn", "par", "lam_f", "lam"], ["grad_lag", "hess_nz"], cse),
+        "cost_t": ca.Function("tk_term_cost", [vt, part], [f_t, ca.gradient(f_t, vt)], ["v", "par"],
+                              ["f", "grad_f"], cse),
+        "lag_t": ca.Function("tk_term_lag", [vt, part, lam_f], [grad_t, ca.vertcat(*hess_t.nonzeros())],
+                             ["v", "par", "lam_f"], ["grad_lag", "hess_nz"], cse),
+        "jac_sp": jac_b.sparsity(), "hess_sp": hess_b.sparsity(), "hess_t_sp": hess_t.sparsity(),
+    }
 
-    # ---- index maps (one column per block b = k * N_SCEN + s)
+
+@dataclass
+class _Maps:
+    """Where the blocks and the linear rows of a layout sit in the NLP (see :func:`_assemble`)."""
+
+    n_w: int
+    n_g: int
+    v_idx: np.ndarray  # (6, n_b) global index of [x, u_prev, u, slack] of block b
+    vn_idx: np.ndarray  # (4, n_b) global index of [x_next, u_prev_next]
+    g_idx: np.ndarray  # (5, n_b) global rows of the block's constraints (the last one: soft height)
+    vt_idx: np.ndarray  # (4, N_SCEN) terminal blocks [x_N, u_prev_N]
+    ks: np.ndarray  # stage of block b
+    ss: np.ndarray  # scenario of block b
+    lin_target: np.ndarray  # global row of each linear row i: g_i = A_i w − P_i p
+    a_rows: np.ndarray
+    a_cols: np.ndarray
+    a_vals: np.ndarray
+    p_rows: np.ndarray
+    p_cols: np.ndarray
+    p_vals: np.ndarray
+
+
+def _stacked_maps(settings) -> _Maps:
+    from towkite.model import N_X
+    from towkite.nmpc import N_SCEN, NUS, NXS
+
+    N = settings.horizon
+    nz = NXS + NUS
+    n_w = N * nz + NXS
+    n_g0 = 2 * NXS + (N_SCEN - 1) + N_SCEN
+    n_gk = NXS + N_SCEN
     ks = np.repeat(np.arange(N), N_SCEN)
     ss = np.tile(np.arange(N_SCEN), N)
     off, off_n = ks * nz, (ks + 1) * nz
@@ -218,28 +308,115 @@ def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
                        row0 + path_off + ss])
     vt_idx = np.vstack([N * nz + 3 * np.arange(N_SCEN) + i for i in range(N_X)]
                        + [N * nz + N_SCEN * N_X + np.arange(N_SCEN)])
-    E0s = np.array([scen[s][0] for s in ss])
-    v0s = np.array([scen[s][1] for s in ss])
-    c_thr = (ks > 0).astype(float)
+    # linear rows of stage 0: X_0 − x0(p) (rows NXS..2NXS−1), then U_0[s] − U_0[0]
+    n_na = N_SCEN - 1
+    lin_target = np.r_[NXS + np.arange(NXS), 2 * NXS + np.arange(n_na)]
+    a_rows = np.r_[np.arange(NXS), np.repeat(NXS + np.arange(n_na), 2)]
+    a_cols = np.r_[np.arange(NXS), np.ravel([[NXS + s, NXS] for s in range(1, N_SCEN)])]
+    a_vals = np.r_[np.ones(NXS), np.tile([1.0, -1.0], n_na)]
+    p_rows = np.arange(NXS)
+    p_cols = np.r_[np.tile(np.arange(N_X), N_SCEN), np.full(N_SCEN, N_X)]
+    return _Maps(n_w, n_g0 + (N - 1) * n_gk, v_idx, vn_idx, g_idx, vt_idx, ks, ss, lin_target,
+                 a_rows, a_cols, a_vals, p_rows, p_cols, np.ones(NXS))
 
-    # linear rows of stage 0: X_0 − x0(p) (rows NXS..2NXS−1) and U_0[s] − U_0[0] (next N_SCEN − 1 rows)
-    lin_rows = np.r_[NXS + np.arange(NXS), np.repeat(2 * NXS + np.arange(N_SCEN - 1), 2)]
-    lin_cols = np.r_[np.arange(NXS), np.ravel([[NXS + s, NXS] for s in range(1, N_SCEN)])]
-    lin_vals = np.r_[np.ones(NXS), np.tile([1.0, -1.0], N_SCEN - 1)]
 
-    # ---- global sparsity patterns
-    jr, jc = _block_entries(jac_b.sparsity(), g_idx, np.vstack([v_idx, vn_idx]))
-    jac_sp, jac_order = _scatter(n_g, n_w, np.r_[jr, lin_rows], np.r_[jc, lin_cols])
-    hr, hc = _block_entries(hess_b.sparsity(), v_idx, v_idx)
-    tr, tc = _block_entries(hess_t.sparsity(), vt_idx, vt_idx)
+def series_structure(settings) -> tuple[SeriesLayout, _Maps, dict]:
+    """Layout, block maps and fatrop's manual structure (``N``, ``nx``, ``nu``, ``ng``) of the series OCP."""
+    from towkite.model import N_X
+    from towkite.nmpc import N_SCEN
+
+    N = settings.horizon
+    lay = SeriesLayout(N)
+    K, nx, nu = lay.K, lay.nx, lay.nu
+    # rows per stage: gap rows of stage j + 1 (nx[j + 1], none at the very last stage), then own rows
+    ng = np.zeros(K, dtype=np.int64)
+    for s in range(N_SCEN):
+        for k in range(N):
+            ng[lay.stage(s, k)] = 1 + (N_X + 1 if (s == 0 and k == 0) else (1 if k == 0 else 0))
+    n_gap = np.r_[nx[1:], 0]
+    row_off = np.r_[0, np.cumsum(n_gap + ng)]
+    lin_target, a_r, a_c, a_v, p_r, p_c = [], [], [], [], [], []
+
+    def lin(target, cols, vals, pcols=()):
+        i = len(lin_target)
+        lin_target.append(target)
+        a_r.extend([i] * len(cols)); a_c.extend(cols); a_v.extend(vals)
+        p_r.extend([i] * len(pcols)); p_c.extend(pcols)
+
+    blocks = {"v": [], "vn": [], "g": [], "k": [], "s": []}
+    vt = []
+    for s in range(N_SCEN):
+        for k in range(N + 1):
+            j = lay.stage(s, k)
+            xo, uo, r0 = lay.x_off[j], lay.u_off[j], row_off[j]
+            carry = xo + N_X + 1 if nx[j] > N_X + 1 else None
+            if k < N:
+                xn = lay.x_off[j + 1]
+                blocks["v"].append([xo, xo + 1, xo + 2, xo + N_X, uo, uo + 1])
+                blocks["vn"].append([xn, xn + 1, xn + 2, xn + N_X])
+                blocks["g"].append([r0, r0 + 1, r0 + 2, r0 + N_X, r0 + n_gap[j] + ng[j] - 1])
+                blocks["k"].append(k); blocks["s"].append(s)
+                if nx[j + 1] > N_X + 1:  # carry gap row: carry_{k+1} − (u^1_0 | carry_k)
+                    lin(r0 + N_X + 1, [xn + N_X + 1, uo if (s == 0 and k == 0) else carry], [1.0, -1.0])
+                if s == 0 and k == 0:  # initial condition [x, u_prev] − [x̂, u_prev]
+                    for i in range(N_X + 1):
+                        lin(r0 + n_gap[j] + i, [xo + i], [1.0], [i])
+                elif k == 0:  # non-anticipativity u^s_0 − carry
+                    lin(r0 + n_gap[j], [uo, carry], [1.0, -1.0])
+            else:
+                vt.append([xo, xo + 1, xo + 2, xo + N_X])
+                if s < N_SCEN - 1:  # jump to the next chain: [x̂, u_prev, carry]
+                    xn = lay.x_off[j + 1]
+                    for i in range(N_X + 1):
+                        lin(r0 + i, [xn + i], [1.0], [i])
+                    lin(r0 + N_X + 1, [xn + N_X + 1, carry], [1.0, -1.0])
+    maps = _Maps(
+        lay.n_w, int(row_off[-1]), np.array(blocks["v"]).T, np.array(blocks["vn"]).T, np.array(blocks["g"]).T,
+        np.array(vt).T, np.array(blocks["k"]), np.array(blocks["s"]), np.array(lin_target),
+        np.array(a_r), np.array(a_c), np.array(a_v, dtype=float), np.array(p_r), np.array(p_c),
+        np.ones(len(p_r)))
+    structure = {"N": K - 1, "nx": nx.tolist(), "nu": nu.tolist(), "ng": ng.tolist()}
+    return lay, maps, structure
+
+
+def series_constraint_bounds(settings) -> tuple[np.ndarray, np.ndarray]:
+    """Constraint bounds of the series OCP: equalities, the soft-height rows ≤ 0."""
+    _, maps, _ = series_structure(settings)
+    lbg, ubg = np.zeros(maps.n_g), np.zeros(maps.n_g)
+    lbg[maps.g_idx[-1]] = -np.inf
+    return lbg, ubg
+
+
+def _assemble(blk: dict, maps: _Maps, settings) -> dict[str, ca.Function]:
+    """The NLP functions of a layout from the mapped blocks and the linear rows."""
+    from towkite.nmpc import N_PARAM, N_SCEN
+
+    scen = settings.scenarios
+    n_w, n_g = maps.n_w, maps.n_g
+    v_idx, vn_idx, g_idx, vt_idx = maps.v_idx, maps.vn_idx, maps.g_idx, maps.vt_idx
+    n_b = v_idx.shape[1]
+    E0s = np.array([scen[s][0] for s in maps.ss])
+    v0s = np.array([scen[s][1] for s in maps.ss])
+    c_thr = (maps.ks > 0).astype(float)
+    n_lin = len(maps.lin_target)
+    A = ca.DM(ca.Sparsity.triplet(n_lin, n_w, maps.a_rows.tolist(), maps.a_cols.tolist()), 0.0)
+    for r, c, val in zip(maps.a_rows, maps.a_cols, maps.a_vals):
+        A[int(r), int(c)] = float(val)
+    P = ca.DM(ca.Sparsity.triplet(n_lin, N_PARAM, maps.p_rows.tolist(), maps.p_cols.tolist()), 0.0)
+    for r, c, val in zip(maps.p_rows, maps.p_cols, maps.p_vals):
+        P[int(r), int(c)] = float(val)
+
+    jr, jc = _block_entries(blk["jac_sp"], g_idx, np.vstack([v_idx, vn_idx]))
+    jac_sp, jac_order = _scatter(n_g, n_w, np.r_[jr, maps.lin_target[maps.a_rows]], np.r_[jc, maps.a_cols])
+    hr, hc = _block_entries(blk["hess_sp"], v_idx, v_idx)
+    tr, tc = _block_entries(blk["hess_t_sp"], vt_idx, vt_idx)
     hess_sp, hess_order = _scatter(n_w, n_w, np.r_[hr, tr], np.r_[hc, tc])
     if not hess_sp.is_symmetric():
         raise AssertionError("assembled Hessian sparsity is not symmetric")
-    g_gather = _dense_scatter(n_g, np.r_[g_idx.T.ravel(), NXS + np.arange(NXS), 2 * NXS + np.arange(N_SCEN - 1)])
+    g_gather = _dense_scatter(n_g, np.r_[g_idx.T.ravel(), maps.lin_target])
     gv_gather = _dense_scatter(n_w, np.r_[v_idx.T.ravel(), vt_idx.T.ravel()])
     gn_gather = _dense_scatter(n_w, vn_idx.T.ravel())
 
-    # ---- MX assembly
     w = ca.MX.sym("x", n_w)
     pm = ca.MX.sym("p", N_PARAM)
     lf = ca.MX.sym("lam_f")
@@ -250,38 +427,31 @@ def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
     PAR = ca.vertcat(ca.DM(np.vstack([E0s, v0s])), ca.repmat(pm[N_PARAM - 1], 1, n_b), ca.DM(c_thr).T)
     PART = ca.DM(np.array(scen, dtype=float).T)
     LAM = ca.reshape(_gather(lg, g_idx.T), g_idx.shape[0], n_b)
-    x0 = ca.vertcat(ca.repmat(pm[:N_X], N_SCEN, 1), ca.repmat(pm[N_X], N_SCEN, 1))
-    U0 = w[NXS:NXS + N_SCEN]
-    g_lin = ca.vertcat(w[:NXS] - x0, U0[1:] - U0[0])
+    g_lin = ca.mtimes(A, w) - ca.mtimes(P, pm)
+    lam_lin = _gather(lg, maps.lin_target)
 
-    con_o = con.map(n_b, "serial")(V, VN, PAR)
-    cost_o = cost.map(n_b, "serial")(V, PAR)
-    costt_o = cost_t.map(N_SCEN, "serial")(VT, PART)
-    lag_o = lag.map(n_b, "serial")(V, VN, PAR, lf, LAM)
-    lagt_o = lag_t.map(N_SCEN, "serial")(VT, PART, lf)
+    con_o = blk["con"].map(n_b, "serial")(V, VN, PAR)
+    cost_o = blk["cost"].map(n_b, "serial")(V, PAR)
+    costt_o = blk["cost_t"].map(N_SCEN, "serial")(VT, PART)
+    lag_o = blk["lag"].map(n_b, "serial")(V, VN, PAR, lf, LAM)
+    lagt_o = blk["lag_t"].map(N_SCEN, "serial")(VT, PART, lf)
 
     zero = ca.MX.zeros(1)
     f = ca.sum2(cost_o[0]) + ca.sum2(costt_o[0])
     g = _gather(ca.vertcat(ca.vec(con_o[0]), g_lin, zero), g_gather)
     grad_f = _gather(ca.vertcat(ca.vec(cost_o[1]), ca.vec(costt_o[1]), zero), gv_gather)
-    jac_nz = ca.vertcat(ca.vec(con_o[1]), ca.DM(lin_vals))
+    jac_nz = ca.vertcat(ca.vec(con_o[1]), ca.DM(maps.a_vals))
     jac = ca.sparsity_cast(_gather(jac_nz, jac_order), jac_sp)
     n_v = v_idx.shape[0]
     GL = lag_o[0]  # (n_v + n_vn) x n_b
     grad_v_part = ca.vertcat(ca.vec(GL[:n_v, :]), ca.vec(lagt_o[0]), zero)
     grad_n_part = ca.vertcat(ca.vec(GL[n_v:, :]), zero)
-    lam_lin = lg[NXS:2 * NXS]
-    lam_na = lg[2 * NXS:2 * NXS + N_SCEN - 1]
-    grad_lin = ca.vertcat(lam_lin[:NXS], -ca.sum1(lam_na), lam_na, ca.MX.zeros(n_w - NXS - N_SCEN))
-    grad_lag = _gather(grad_v_part, gv_gather) + _gather(grad_n_part, gn_gather) + grad_lin
+    grad_lag = _gather(grad_v_part, gv_gather) + _gather(grad_n_part, gn_gather) + ca.mtimes(A.T, lam_lin)
     hess = ca.sparsity_cast(_gather(ca.vertcat(ca.vec(lag_o[1]), ca.vec(lagt_o[1])), hess_order), hess_sp)
-    # gradient of the Lagrangian in p: p enters through x0(p) (−λ of the initial-condition rows) and η (path rows)
-    lam_x0 = ca.reshape(lam_lin, NXS, 1)
-    grad_p = ca.vertcat(
-        -sum(lam_x0[N_X * s:N_X * s + N_X] for s in range(N_SCEN)),
-        -ca.sum1(lam_x0[N_X * N_SCEN:]),
-        ca.sum1(_gather(lg, g_idx[N_X + 1])),
-    )
+    # gradient of the Lagrangian in p: −Pᵀ λ of the linear rows, and η in the soft-height rows
+    e_eta = ca.DM.zeros(N_PARAM, 1)
+    e_eta[N_PARAM - 1] = 1.0
+    grad_p = -ca.mtimes(P.T, lam_lin) + e_eta * ca.sum1(_gather(lg, g_idx[-1]))
 
     return {
         "nlp": ca.Function("nlp", [w, pm], [f, g], ["x", "p"], ["f", "g"]),
@@ -294,6 +464,26 @@ def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
         "nlp_hess_l": ca.Function("nlp_hess_l", [w, pm, lf, lg], [grad_lag, hess],
                                   ["x", "p", "lam_f", "lam_g"], ["grad_gamma_x", "hess_gamma_x_x"]),
     }
+
+
+def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
+    """The six NLP functions (MX over mapped SX scenario blocks) of the multi-stage OCP in ``settings.layout``.
+
+    ``stacked``: the decision vector, the constraint order and the cost are exactly those of
+    :func:`towkite.nmpc.build_nlp` (a test checks values and derivatives against it). ``series``: the
+    scenario-series OCP of :class:`SeriesLayout` (the same NLP up to the carried u^1_0 and the order of
+    variables and constraints; a test checks its cost against the stacked one and that both give the same
+    solution). The four scenarios are decoupled within a stage, so the blocks are per (stage, scenario):
+    local variables ``v = [x (3), u_prev, u, slack]``, next-stage variables ``vn = [x_next (3), u_prev_next]``,
+    block constraints ``[x_next − F(x, u; d), u_prev_next − u, h_min + η − h(F(x, u; d)) − slack]`` and block
+    cost ``ω (w_u (u − u_prev)² + w_s slack²) + c_thr (−ω w_F T_F(x, u_prev; d))`` with c_thr = 0 at stage 0
+    (the thrust sum runs over stages 1 … N, the terminal term is a block of its own). The initial
+    condition, non-anticipativity (and in series the carry and the jumps between chains) are linear rows
+    ``A w − P p``, assembled directly.
+    """
+    layout = getattr(settings, "layout", "stacked")
+    maps = series_structure(settings)[1] if layout == "series" else _stacked_maps(settings)
+    return _assemble(_block_functions(model, settings), maps, settings)
 
 
 def generate_source(functions: dict[str, ca.Function]) -> str:

@@ -60,6 +60,8 @@ properties:
       fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1}]}
       mu_init: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       compiled: {type: boolean}
+      bound_push: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      layout: {enum: [stacked, series]}
   draws:
     type: object
     additionalProperties: false
