@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from towkite import nmpc_compiled
-from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
+from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
 from towkite.nmpc import (
     N_SCEN, NUS, NXS, MultiStageNMPC, NMPCSettings, create_solver, solve_status,
 )
@@ -277,3 +277,46 @@ def test_settings_are_checked():
     with pytest.raises(ValueError, match="nmpc.layout"):
         NMPCSettings(layout="diagonal")
     assert NXS == 16 and NUS == 8
+
+
+
+class _SolveSpy:
+    """Wraps ``MultiStageNMPC.solve``: records every guess and reports the first ``fail`` solves as failed."""
+
+    def __init__(self, ctrl, fail: int) -> None:
+        self.real, self.fail, self.guesses = ctrl.solve, fail, []
+
+    def __call__(self, x, u_prev, guess):
+        self.guesses.append(guess.copy())
+        w, status, stats = self.real(x, u_prev, guess)
+        return (w, "MaxIterExceeded", stats) if len(self.guesses) <= self.fail else (w, status, stats)
+
+
+def _wrapped(x: np.ndarray) -> np.ndarray:
+    """The estimate as ``control`` hands it to the solver (ψ wrapped into [-π, π))."""
+    return np.r_[x[:2], wrap_angle(x[2])]
+
+
+def test_failed_warm_solve_is_retried_from_the_cold_guess(cache, model, settings):
+    ctrl = MultiStageNMPC(model, settings)
+    x_hat = _wrapped(STATES[0])
+    u1 = ctrl.control(x_hat, 0.0).u
+    ctrl.solve = spy = _SolveSpy(ctrl, fail=1)
+    out = ctrl.control(x_hat, u1)
+    assert len(spy.guesses) == 2
+    assert not np.allclose(spy.guesses[0], ctrl.cold_guess(x_hat, u1))  # first try: the shifted plan
+    np.testing.assert_array_equal(spy.guesses[1], ctrl.cold_guess(x_hat, u1))  # retry: cold
+    assert out.status == "ok"
+
+
+def test_after_a_fallback_the_next_call_starts_cold(cache, model, settings):
+    ctrl = MultiStageNMPC(model, settings)
+    x_hat = _wrapped(STATES[1])
+    u1 = ctrl.control(x_hat, 0.0).u
+    ctrl.solve = spy = _SolveSpy(ctrl, fail=2)  # warm try and cold retry both fail
+    out = ctrl.control(x_hat, u1)
+    assert out.status == "MaxIterExceeded|fallback:prev_plan"
+    ctrl.solve = spy = _SolveSpy(ctrl, fail=0)
+    ctrl.control(x_hat, out.u)
+    assert len(spy.guesses) == 1
+    np.testing.assert_array_equal(spy.guesses[0], ctrl.cold_guess(x_hat, out.u))
