@@ -4,6 +4,7 @@ pipeline.json, Snakemake's HTML report, partial reruns, and the unit pieces of t
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -250,3 +251,22 @@ def test_provenance_has_no_time():
     prov = collect(cfg)
     assert set(prov) == {"git", "config_sha256", "packages", "machine"}
     assert not re.search(r"\d\d:\d\d:\d\d", json.dumps(prov))
+
+
+@pytest.mark.slow
+def test_changed_sweep_reruns_the_backoff_branch_only(smoke_run, tmp_path_factory, run_snakemake):
+    """A new η-sweep table reruns fit_psat and every campaign with ``eta: backoff`` (they take psat.json as an
+    input), and leaves the η = 0 campaigns alone. Runs on its own copy so as not to disturb other tests."""
+    root = tmp_path_factory.mktemp("sweep_copy") / "repo"
+    shutil.copytree(smoke_run, root, symlinks=True)
+    cfg = _config(root)
+    sweep = root / "results" / "campaigns" / f"{cfg['verification']['sweep_campaign']}.parquet"
+    later = sweep.stat().st_mtime + 3600
+    os.utime(sweep, (later, later))
+    jobs = _planned(run_snakemake(root, "-n", "--cores", "2", "--configfile", "config/smoke.yaml").stdout)
+    rules = {r for r, _ in jobs}
+    assert "fit_psat" in rules
+    simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
+    backoff = {n for n, c in cfg["campaigns"].items() if c["eta"] == "backoff"}
+    assert backoff <= simulated, sorted(backoff - simulated)
+    assert not simulated - backoff, f"not downstream of the sweep, yet planned: {sorted(simulated - backoff)}"
