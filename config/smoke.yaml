@@ -72,7 +72,7 @@ verification:
   runs_needed:
     - {epsilon: 0.01, delta: 0.05}
 
-train: {layers: 6, width: 10, features: x3u, lr: 1.0e-3, batch_size: 32, max_epochs: 5, patience: 3, val_fraction: 0.34, seed: 1}
+train: {layers: 6, width: 10, features: x3u, lr: 3.0e-3, batch_size: 32, max_epochs: 300, patience: 40, val_fraction: 0.34, seed: 1}
 models:
   nn_eta0:    {campaign: train_eta0, features: x3u}
   nn_eta0_x3: {campaign: train_eta0, features: x3}

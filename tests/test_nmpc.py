@@ -258,9 +258,11 @@ def test_changed_formulation_changes_cache_key(model, settings):
 
 
 def test_solve_status_mapping():
-    assert solve_status({"return_status": 0, "success": True}) == "ok"
-    assert solve_status({"return_status": 3, "success": True}) == "acceptable"
-    assert solve_status({"return_status": 1, "success": False}) == "MaxIterExceeded"
+    # fatrop via CasADi: 0 = success, 1 = any failure; the iteration count tells a hit iteration limit
+    assert solve_status({"return_status": 0, "success": True, "iter_count": 9}, max_iter=200) == "ok"
+    assert solve_status({"return_status": 1, "success": False, "iter_count": 201}, max_iter=200) == "MaxIterExceeded"
+    assert solve_status({"return_status": 1, "success": False, "iter_count": 17}, max_iter=200) == "fatrop_failed"
+    assert solve_status({"return_status": 0, "success": False, "iter_count": 3}, max_iter=200) == "fatrop_failed"
     assert solve_status({"return_status": "Solve_Succeeded", "success": True}) == "ok"
     assert solve_status({"return_status": "Solved_To_Acceptable_Level", "success": True}) == "acceptable"
     assert solve_status({"return_status": "Maximum_Iterations_Exceeded", "success": False}) == \

@@ -83,7 +83,7 @@ def test_smoke_campaign_parquets_have_design_columns(smoke_run):
         assert len(shards) == spec["shards"], path.name
         for shard in shards:
             assert list(pd.read_parquet(shard).columns) == DESIGN_COLUMNS, shard
-    assert not list((smoke_run / "results").rglob("*.tmp"))
+    assert not [p for p in (smoke_run / "results").rglob("*") if ".tmp" in p.name]
 
 
 # ------------------------------------------------------------------------------------------ DAG and config
@@ -188,7 +188,7 @@ def _flagged_incomplete(root: Path) -> set[str]:
 
 def _assert_no_half_written_files(root: Path) -> None:
     results = root / "results"
-    leftovers = [str(p) for p in results.rglob("*") if p.name.endswith(".tmp")]
+    leftovers = [str(p) for p in results.rglob("*") if ".tmp" in p.name]
     assert not leftovers, f"temporary files left behind: {leftovers}"
     for path in results.rglob("*.parquet"):
         pd.read_parquet(path)  # raises on a truncated file

@@ -270,3 +270,17 @@ def test_changed_sweep_reruns_the_backoff_branch_only(smoke_run, tmp_path_factor
     backoff = {n for n, c in cfg["campaigns"].items() if c["eta"] == "backoff"}
     assert backoff <= simulated, sorted(backoff - simulated)
     assert not simulated - backoff, f"not downstream of the sweep, yet planned: {sorted(simulated - backoff)}"
+
+
+@pytest.mark.slow
+def test_changed_nmpc_settings_rerun_every_rnmpc_shard(smoke_run, tmp_path_factory, run_snakemake):
+    """The NMPC settings are parameters of the RNMPC shards: a new weight re-solves them all."""
+    root = tmp_path_factory.mktemp("nmpc_copy") / "repo"
+    shutil.copytree(smoke_run, root, symlinks=True)
+    cfg = _config(root)
+    cfg["nmpc"]["w_u"] = float(cfg["nmpc"]["w_u"]) * 2
+    (root / "config" / "smoke_nmpc.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    jobs = _planned(run_snakemake(root, "-n", "--cores", "2", "--configfile", "config/smoke_nmpc.yaml").stdout)
+    planned = {(w["campaign"], int(w["shard"])) for r, w in jobs if r == "simulate"}
+    rnmpc = {(n, i) for n, c in cfg["campaigns"].items() if c["controller"] == "rnmpc" for i in range(c["shards"])}
+    assert rnmpc <= planned, sorted(rnmpc - planned)

@@ -23,7 +23,7 @@ float wrap_pi(float psi)
     return (t >= PI_F) ? -PI_F : t;
 }
 
-float controller_eval(const float *x_hat, float u_prev)
+int controller_eval(const float *x_hat, float u_prev, float *u)
 {
     float f[NN_N_IN];
     f[0] = x_hat[0];
@@ -35,8 +35,8 @@ float controller_eval(const float *x_hat, float u_prev)
     (void)u_prev;
 #endif
 #if NN_FIXED
-    return nn_forward_q15(f);
+    return nn_forward_q15(f, u);
 #else
-    return nn_forward_f32(f);
+    return nn_forward_f32(f, u);
 #endif
 }

@@ -2,11 +2,26 @@
 #ifndef NN_H
 #define NN_H
 
-/* Float32 network with a rational tanh; input: raw features, output: u clipped to +-u_max. */
-float nn_forward_f32(const float *features);
+#include <stdint.h>
+#include <string.h>
+
+#define NN_OK 0
+#define NN_ERR_NOT_FINITE (-1) /* a feature or the result is NaN or infinite: *u is left unchanged */
+
+/* Float32 network with a piecewise-cubic tanh; input: raw features; *u: output clipped to +-u_max.
+ * Returns NN_OK or NN_ERR_NOT_FINITE. */
+int nn_forward_f32(const float *features, float *u);
 /* Q15 fixed-point network (int16 weights, int64 accumulation, tanh table); same interface. */
-float nn_forward_q15(const float *features);
-/* The rational tanh used by nn_forward_f32 (exposed for tests). */
+int nn_forward_q15(const float *features, float *u);
+/* The tanh used by nn_forward_f32 (exposed for tests); NaN in, NaN out. */
 float nn_tanhf(float x);
+
+/* 1 if x is NaN or infinite, from its bits (no soft-float call). */
+static inline int nn_not_finite(float x)
+{
+    uint32_t bits;
+    memcpy(&bits, &x, 4);
+    return (bits & 0x7FFFFFFFu) >= 0x7F800000u;
+}
 
 #endif

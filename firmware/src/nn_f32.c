@@ -16,7 +16,9 @@ float nn_tanhf(float x)
     const uint32_t sign = bits & 0x80000000u;
     const uint32_t mag = bits & 0x7FFFFFFFu;
     uint32_t out;
-    if (mag >= 0x41000000u) { /* |x| >= 8 (or NaN/inf): saturate */
+    if (mag > 0x7F800000u) { /* NaN: propagate it, so the caller sees a non-finite result */
+        return x;
+    } else if (mag >= 0x41000000u) { /* |x| >= 8 or infinite: saturate */
         out = TANH_AT_RANGE_BITS;
     } else if (mag < 0x38800000u) { /* |x| < 2^-14: tanh(x) = x to float precision */
         return x;
@@ -48,7 +50,7 @@ float nn_tanhf(float x)
     return r;
 }
 
-float nn_forward_f32(const float *features)
+int nn_forward_f32(const float *features, float *u_out)
 {
     float buf_a[NN_MAX_WIDTH];
     float buf_b[NN_MAX_WIDTH];
@@ -58,6 +60,9 @@ float nn_forward_f32(const float *features)
     const float *b = nn_b;
 
     for (int i = 0; i < NN_N_IN; i++) {
+        if (nn_not_finite(features[i])) {
+            return NN_ERR_NOT_FINITE;
+        }
         in[i] = features[i];
     }
     for (int l = 0; l < NN_N_LAYERS; l++) {
@@ -78,10 +83,14 @@ float nn_forward_f32(const float *features)
         out = t;
     }
     float u = in[0];
+    if (nn_not_finite(u)) { /* an overflow inside the network (inf - inf) gave NaN */
+        return NN_ERR_NOT_FINITE;
+    }
     if (u > NN_U_MAX) {
         u = NN_U_MAX;
     } else if (u < -NN_U_MAX) {
         u = -NN_U_MAX;
     }
-    return u;
+    *u_out = u;
+    return NN_OK;
 }

@@ -32,14 +32,17 @@ ALWAYS_INLINE int32_t tanh_q15(int64_t s)
     return (s < 0) ? -t : t;
 }
 
-/* (int32_t)(x * 2^20) with |x| clamped to 2047, straight from the float's bits (no soft-float calls). */
-static int32_t to_q20(float x)
+/* *q = (int32_t)(x * 2^20) with |x| clamped to 2047, straight from the float's bits (no soft-float calls).
+ * Returns NN_ERR_NOT_FINITE (and leaves *q unchanged) for NaN or infinity. */
+static int to_q20(float x, int32_t *q)
 {
     uint32_t bits;
     memcpy(&bits, &x, 4);
     const uint32_t mag = bits & 0x7FFFFFFFu;
     int32_t v;
-    if (mag >= 0x44FFE000u) { /* |x| >= 2047, infinity or NaN */
+    if (mag >= 0x7F800000u) { /* infinity or NaN */
+        return NN_ERR_NOT_FINITE;
+    } else if (mag >= 0x44FFE000u) { /* |x| >= 2047 */
         v = (int32_t)(2047u << 20);
     } else {
         const int e = (int)(mag >> 23) - 127; /* |x| = m * 2^(e - 23) */
@@ -53,7 +56,8 @@ static int32_t to_q20(float x)
             v = 0;
         }
     }
-    return (bits & 0x80000000u) ? -v : v;
+    *q = (bits & 0x80000000u) ? -v : v;
+    return NN_OK;
 }
 
 ALWAYS_INLINE int64_t dot(const int32_t *a, const int16_t *w, const int n)
@@ -83,7 +87,7 @@ ALWAYS_INLINE float output(const int32_t *in, const int n_in, const int w_off, c
     return (float)acc * NNQ_OUT_SCALE;
 }
 
-float nn_forward_q15(const float *features)
+int nn_forward_q15(const float *features, float *u_out)
 {
     int32_t buf_a[NN_MAX_WIDTH];
     int32_t buf_b[NN_MAX_WIDTH];
@@ -93,7 +97,9 @@ float nn_forward_q15(const float *features)
     float u = 0.0f;
 
     for (int i = 0; i < NN_N_IN; i++) {
-        in[i] = to_q20(features[i]);
+        if (to_q20(features[i], &in[i]) != NN_OK) {
+            return NN_ERR_NOT_FINITE;
+        }
     }
 #define NNQ_HIDDEN(n_in, n_out, w_off, b_off, down) \
     hidden(in, out, n_in, n_out, w_off, b_off, down); t = in; in = out; out = t;
@@ -108,5 +114,6 @@ float nn_forward_q15(const float *features)
     } else if (u < -NN_U_MAX) {
         u = -NN_U_MAX;
     }
-    return u;
+    *u_out = u;
+    return NN_OK;
 }

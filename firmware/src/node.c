@@ -22,12 +22,16 @@ int node_step(uint32_t k, int control_now, const float y[2], node_out *out)
     if (k > 0u) {
         ekf_predict(u_applied);
     }
-    const int rc = ekf_update(y);
+    int rc = ekf_update(y);
     const uint32_t t1 = systick_now();
     uint32_t t2 = t1;
     if (rc == 0 && control_now) {
-        u_before_call = u_applied;
-        u_applied = controller_eval(ekf_state(), u_before_call);
+        float u = u_applied;
+        rc = controller_eval(ekf_state(), u_applied, &u);
+        if (rc == 0) {
+            u_before_call = u_applied;
+            u_applied = u;
+        }
         t2 = systick_now();
     }
     out->u = u_applied;

@@ -18,7 +18,8 @@ typedef struct {
 /* Starts a run: the filter at x0, u = u_prev = 0. */
 void node_reset(const float x0[5]);
 /* Processes step k (k = 0 right after node_reset). Returns 0, or -1 if the EKF produced a non-finite
- * result (the update is then not applied). */
+ * result (the update is then not applied) or the network met a non-finite value (u and u_prev are then
+ * left as they were); the caller answers -1 with NACK_BAD_VALUE. */
 int node_step(uint32_t k, int control_now, const float y[2], node_out *out);
 
 #endif

@@ -40,6 +40,17 @@ def write_json_atomic(data: Any, path: str | os.PathLike) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def write_text_atomic(text: str, path: str | os.PathLike) -> None:
+    """Write ``text`` (UTF-8) to ``path`` via a temporary file in the same folder and an atomic rename."""
+    path = Path(path)
+    tmp = _temp_beside(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def read_parquet_checked(path: str | os.PathLike, rule: str = "merge") -> pd.DataFrame:
     """Read a Parquet artifact; a missing or corrupt file raises an error naming it and its rule."""
     path = Path(path)

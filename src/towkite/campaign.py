@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import logging
+
 import numpy as np
 import pandas as pd
 
@@ -18,6 +20,7 @@ from towkite.draws import DrawBoxes, draw_run
 from towkite.ekf import KiteEKF
 from towkite.model import KiteModel, KiteParameters
 
+LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
 SOURCES = ("host", "hil")
 ROLES = ("train", "test", "sweep", "guarantee")
@@ -198,10 +201,34 @@ def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, 
         eta = spec.run_eta(draw.eta_unit, backoff)
         if hasattr(controller, "reset"):
             controller.reset()
+        if hasattr(controller, "eta"):
             controller.eta = eta
         x0_hat = initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"])
         frames.append(simulate_run(
             model, draw, make_feedback(draw, x0_hat), timing, spec.noise_std, config["sim"]["plant_substeps"],
             {"campaign": spec.name, "eta": eta, "controller": label},
         ))
+    retries = getattr(controller, "cold_retries", 0)
+    if retries:
+        LOG.info("%s shard %d: %d warm-started solves failed and were retried from the cold guess", spec.name, shard, retries)
     return pd.concat(frames, ignore_index=True)
+
+
+def check_campaigns(campaigns: dict[str, CampaignSpec], t_e: float) -> None:
+    """Checks across campaigns, run while the DAG is built.
+
+    Every campaign's ``t_c`` and ``duration`` must be multiples of ``t_e``, and the Table II test campaigns
+    must be paired: one draw set, one run count and one duration for all of them (DESIGN §2).
+    """
+    for name, spec in campaigns.items():
+        try:
+            LoopTiming.from_seconds(t_e, spec.duration, spec.t_c)
+        except ValueError as err:
+            raise ValueError(f"campaigns.{name}: {err}") from None
+    tests = {name: (spec.draw_set, spec.runs, spec.duration) for name, spec in campaigns.items() if spec.role == "test"}
+    if len(set(tests.values())) > 1:
+        listing = ", ".join(f"{n}: draw_set={d}, runs={r}, duration={T}" for n, (d, r, T) in sorted(tests.items()))
+        raise ValueError(
+            "the Table II test campaigns (role: test) must share draw_set, runs and duration so that every column "
+            f"sees the same draws; got {listing}"
+        )

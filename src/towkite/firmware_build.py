@@ -3,16 +3,19 @@
 ``build_firmware`` calls ``firmware/Makefile``; ``firmware_size`` reads ``arm-none-eabi-size -A``;
 ``build_host_library`` compiles the same EKF/network C with the host's gcc into a shared library that
 :class:`HostFirmware` drives through ctypes (the numerical tests use it); ``measure_timing`` runs a
-short closed loop under QEMU and converts SysTick counts into instructions and milliseconds.
+short closed loop under QEMU and converts SysTick counts into instructions and milliseconds;
+``meets_targets`` checks measured figures against the issue's targets.
 """
 
 from __future__ import annotations
 
 import ctypes
 import json
+import logging
+import math
 import subprocess
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -20,7 +23,21 @@ from towkite.hil import (CPI_ASSUMED, TARGET_CLOCK_HZ, HilSession, ToolMissing, 
                          require_tool)
 
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
-HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c")
+HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
+
+#: The paper's real-time check is made at t_c = 50 ms (§VI-D: 20.14 ms slack), whatever t_e or t_c the
+#: config runs: ``slack_ms_at_50ms`` = SLACK_PERIOD_MS − (EKF + network + frame handling).
+SLACK_PERIOD_MS = 50.0
+#: Footprint target (issue 5: ≤ 16 kB) in bytes. Convention: 1 kB = 1000 B, as in the report and the
+#: paper's 51.32 kB (``paper_total_bytes`` = 51,320 B).
+FOOTPRINT_TARGET_BYTES = 16_000
+#: Paper's footprint (§VI-D: 51.32 kB) in bytes.
+PAPER_FOOTPRINT_BYTES = 51_320
+#: Time-on-target targets [ms at the configured clock]: key of ``timing.json``'s ``targets`` → measured key.
+TIMING_TARGETS_MS = {"ekf_ms": 1.5, "nn_ms": 1.0, "nnq_ms": 0.1}
+TIMING_MEASURED_KEYS = {"ekf_ms": "ekf_ms_at_89MHz", "nn_ms": "nn_ms_at_89MHz", "nnq_ms": "nnq_ms_at_89MHz"}
+
+_log = logging.getLogger(__name__)
 
 
 class FirmwareBuildError(RuntimeError):
@@ -135,10 +152,11 @@ class HostFirmware:
     def __init__(self, lib_path: Path | str) -> None:
         self.lib = ctypes.CDLL(str(lib_path))
         fp = ctypes.POINTER(ctypes.c_float)
-        self.lib.nn_forward_f32.restype = ctypes.c_float
-        self.lib.nn_forward_f32.argtypes = [fp]
-        self.lib.nn_forward_q15.restype = ctypes.c_float
-        self.lib.nn_forward_q15.argtypes = [fp]
+        for f in (self.lib.nn_forward_f32, self.lib.nn_forward_q15):
+            f.restype = ctypes.c_int
+            f.argtypes = [fp, fp]
+        self.lib.crc16_update.restype = ctypes.c_uint16
+        self.lib.crc16_update.argtypes = [ctypes.c_uint16, ctypes.c_char_p, ctypes.c_size_t]
         self.lib.nn_tanhf.restype = ctypes.c_float
         self.lib.nn_tanhf.argtypes = [ctypes.c_float]
         self.lib.node_reset.argtypes = [fp]
@@ -156,11 +174,26 @@ class HostFirmware:
         arr = np.asarray(values, dtype=np.float32).ravel()
         return (ctypes.c_float * len(arr))(*arr.tolist())
 
-    def nn(self, features: np.ndarray, fixed: bool = False) -> np.ndarray:
-        """Network output for each feature row (N, n_in)."""
+    def nn_call(self, features: Sequence[float], fixed: bool = False) -> tuple[int, float]:
+        """One network call: ``(return code, u)``; u is NaN where the code is not 0 (NN_OK)."""
         f = self.lib.nn_forward_q15 if fixed else self.lib.nn_forward_f32
+        u = ctypes.c_float(float("nan"))
+        rc = int(f(self._f32(features), ctypes.byref(u)))
+        return rc, float(u.value) if rc == 0 else float("nan")
+
+    def nn(self, features: np.ndarray, fixed: bool = False) -> np.ndarray:
+        """Network output for each feature row (N, n_in); a row the network rejects raises."""
         rows = np.atleast_2d(np.asarray(features, dtype=np.float32))
-        return np.array([f(self._f32(r)) for r in rows], dtype=float)
+        out = np.empty(len(rows))
+        for i, r in enumerate(rows):
+            rc, out[i] = self.nn_call(r, fixed)
+            if rc != 0:
+                raise FloatingPointError(f"the firmware network rejected feature row {i} {r.tolist()} (rc {rc})")
+        return out
+
+    def crc16(self, data: bytes) -> int:
+        """The firmware's CRC-16/CCITT-FALSE of ``data``."""
+        return int(self.lib.crc16_update(0xFFFF, bytes(data), len(data)))
 
     def tanh(self, x: np.ndarray) -> np.ndarray:
         """The firmware's rational tanh, elementwise."""
@@ -175,7 +208,7 @@ class HostFirmware:
         out = _NodeOut()
         rc = self.lib.node_step(int(k), 1 if control_now else 0, self._f32(y), ctypes.byref(out))
         if rc != 0:
-            raise FloatingPointError(f"firmware EKF produced a non-finite result at step {k}")
+            raise FloatingPointError(f"firmware EKF or network met a non-finite value at step {k}")
         return float(out.u), float(out.u_prev), np.array(out.x_hat[:], dtype=float)
 
     def covariance_tri(self) -> np.ndarray:
@@ -186,12 +219,13 @@ class HostFirmware:
 
 def measure_timing(elf: Path | str, elf_q: Path | str | None, y: np.ndarray, x0: Sequence[float],
                    control_every: int = 1, icount_shift: int = 6, clock_hz: float = TARGET_CLOCK_HZ,
-                   cpi: float = CPI_ASSUMED, period_ms: float = 50.0) -> dict[str, Any]:
+                   cpi: float = CPI_ASSUMED) -> dict[str, Any]:
     """Instruction counts of the EKF, the network(s) and the frame handling on the target.
 
     The firmware is fed the measurement sequence ``y`` (n, 2) open loop with the controller every
     ``control_every`` steps. Counts are SysTick ticks under ``-icount shift`` divided by the measured
-    ticks per instruction; times assume ``cpi`` cycles per instruction at ``clock_hz``.
+    ticks per instruction; times assume ``cpi`` cycles per instruction at ``clock_hz``. The slack is the
+    paper's real-time check at t_c = :data:`SLACK_PERIOD_MS` (50 ms), independent of the loop's t_e.
 
     Returns
     -------
@@ -202,11 +236,12 @@ def measure_timing(elf: Path | str, elf_q: Path | str | None, y: np.ndarray, x0:
 
     ctrl = (np.arange(len(y)) % int(control_every)) == 0
     res: dict[str, Any] = {"cpi_assumed": float(cpi), "clock_hz": float(clock_hz), "icount_shift": int(icount_shift),
-                           "steps": int(len(y)), "control_every": int(control_every)}
+                           "steps": int(len(y)), "control_every": int(control_every),
+                           "slack_period_ms": SLACK_PERIOD_MS}
     for tag, path in (("nn", elf), ("nnq", elf_q)):
         if path is None:
             continue
-        with HilSession(path, icount_shift=icount_shift) as s:
+        with HilSession(path, icount_shift=icount_shift, clock_hz=clock_hz, cpi=cpi) as s:
             out = replay(s, x0, y, ctrl)
             stats = s.target.stats()
             tpi = s.ticks_per_instruction
@@ -225,19 +260,49 @@ def measure_timing(elf: Path | str, elf_q: Path | str | None, y: np.ndarray, x0:
             res["frame_instructions"] = int(round(float(np.max(frame))))
             res["frame_ms_at_89MHz"] = instructions_to_ms(np.max(frame), clock_hz, cpi)
         busy = res["ekf_ms_at_89MHz"] + res[f"{tag}_ms_at_89MHz"] + res["frame_ms_at_89MHz"]
-        res["slack_ms_at_50ms" if tag == "nn" else "slack_ms_at_50ms_q"] = float(period_ms - busy)
+        res["slack_ms_at_50ms" if tag == "nn" else "slack_ms_at_50ms_q"] = float(SLACK_PERIOD_MS - busy)
     return res
 
 
-def write_json(obj: dict[str, Any], path: Path | str) -> None:
-    """Write ``obj`` as indented JSON (creating the directory)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+def meets_targets(measured: Mapping[str, Any], targets: Mapping[str, float], artifact: str,
+                  keys: Mapping[str, str] | None = None, logger: logging.Logger | None = None) -> dict[str, bool]:
+    """``{name: measured ≤ target}`` for every target; a missed or unmeasured one is logged as a warning.
+
+    Parameters
+    ----------
+    measured : mapping
+        The artifact's figures.
+    targets : mapping
+        Target (upper bound) of each figure, by name.
+    artifact : str
+        The artifact's name for the warning (e.g. ``results/firmware/timing.json``).
+    keys : mapping, optional
+        Key of ``measured`` for a target name (default: the name itself).
+    logger : logging.Logger, optional
+        Where the warnings go (default: this module's logger).
+
+    Returns
+    -------
+    dict of bool
+        ``False`` for a figure above its target, missing or NaN. The pipeline does not fail on a miss.
+    """
+    log = logger or _log
+    keys = keys or {}
+    met = {}
+    for name, target in targets.items():
+        key = keys.get(name, name)
+        value = measured.get(key)
+        ok = isinstance(value, (int, float)) and not math.isnan(float(value)) and float(value) <= float(target)
+        met[name] = bool(ok)
+        if not ok:
+            what = "not measured" if value is None else f"{value!r}"
+            log.warning("TARGET MISSED in %s: %s = %s, target <= %r", artifact, key, what, target)
+    return met
 
 
 __all__ = ["build_firmware", "firmware_size", "build_host_library", "HostFirmware", "measure_timing",
-           "FirmwareBuildError", "ToolMissing", "write_json", "FIRMWARE_DIR"]
+           "FirmwareBuildError", "ToolMissing", "FIRMWARE_DIR", "SLACK_PERIOD_MS", "FOOTPRINT_TARGET_BYTES",
+           "PAPER_FOOTPRINT_BYTES", "TIMING_TARGETS_MS", "TIMING_MEASURED_KEYS", "meets_targets"]
 
 
 #: The paper's EKF settings (config ``ekf:``), used by the firmware tests and benchmarks.
@@ -247,12 +312,13 @@ PAPER_EKF = {"Q": [0.001, 0.001, 0.05, 0.005, 1.0], "R": [0.01, 0.01], "P0": [0.
 
 def prepare_sources(root: Path | str, weights: dict[str, Any], ekf: dict[str, Any] | None = None) -> Path:
     """Write ``weights`` to ``root/weights.json`` and generate the firmware sources into ``root/gen``."""
+    from towkite.artifacts import write_json_atomic
     from towkite.codegen import generate
     from towkite.model import KiteModel
 
     ekf = ekf or PAPER_EKF
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    (root / "weights.json").write_text(json.dumps(weights))
+    write_json_atomic(weights, root / "weights.json")
     generate(root / "weights.json", root / "gen", KiteModel(), ekf["t_e"], ekf["Q"], ekf["R"], ekf["P0"])
     return root / "gen"

@@ -74,10 +74,10 @@ class NMPCSettings:
         fatrop's convergence tolerance (its scaled KKT error). 1e-4 keeps |Δu0| against a tight IPOPT
         solve below 1e-4 on the paper problem (measured, ``make bench``) at about half the iterations of 1e-6.
     mu_init : float
-        fatrop's initial barrier parameter; the warm-started guess is close to the optimum, so a small value
-        skips the early barrier stages (default 3e-5, about one barrier stage above the final
-        μ = tol / 11; fatrop's own default is 1e-1). Measured on 60 closed-loop states of the paper problem:
-        1e-4 → 11.7 iterations on average, 3e-5 → 10.1, 1e-5 → 10.6, 1e-6 → 14.6.
+        fatrop's initial barrier parameter (default 3e-2; fatrop's own default is 1e-1). Tuned on replayed
+        closed-loop EKF estimates of the paper problem (config/README.md): 1e-4 or 3e-5, best on the nominal
+        full-state benchmark (10–12 iterations), failed in 5–28 % of noisy closed-loop calls; 3e-2 in 0–1 %
+        at about 18 iterations per solve.
     bound_push : float
         fatrop's ``bound_push`` (and how far inside the bounds the initial slacks are put, relative to
         max(1, |bound|)). fatrop cannot warm-start multipliers (its bound multipliers start at 1 on every
@@ -109,7 +109,7 @@ class NMPCSettings:
     max_iter: int = 200
     tol: float = 1.0e-6
     fatrop_tol: float | None = 1.0e-4
-    mu_init: float = 3.0e-5
+    mu_init: float = 3.0e-2
     bound_push: float = 5.0e-2
     compiled: bool = True
     layout: str = "series"
@@ -426,6 +426,8 @@ class MultiStageNMPC:
             self.solver = create_solver(self.problem, settings)
         self._previous: np.ndarray | None = None
         self._cold_next = False
+        #: Warm-started solves that failed and were retried from the cold guess (the retry's status is recorded).
+        self.cold_retries = 0
         self.last_solution: np.ndarray | None = None
 
     @property
@@ -489,7 +491,7 @@ class MultiStageNMPC:
         result = self.solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
         stats = self.solver.stats()
         w = np.asarray(result["x"], dtype=float).ravel()
-        status = solve_status(stats)
+        status = solve_status(stats, self.settings.max_iter)
         if status in ("ok", "acceptable") and not np.all(np.isfinite(w)):
             status = "non_finite_solution"
         return w, status, stats
@@ -511,6 +513,7 @@ class MultiStageNMPC:
         guess = self.shifted_guess(self._previous, x, u_prev) if warm else self.cold_guess(x, u_prev)
         w, status, _ = self.solve(x, u_prev, guess)
         if warm and status not in ("ok", "acceptable"):
+            self.cold_retries += 1
             w, status, _ = self.solve(x, u_prev, self.cold_guess(x, u_prev))
         if status in ("ok", "acceptable"):
             self._previous = w
@@ -538,28 +541,24 @@ class MultiStageNMPC:
         return u_next, "prev_plan"
 
 
-#: fatrop's integer return flags (``fatrop::IpSolverReturnFlag``), as CasADi reports them in ``return_status``.
-FATROP_RETURN_FLAGS = (
-    "Success", "MaxIterExceeded", "StopAtTinyStep", "StopAtAcceptablePoint", "LocalInfeasibility",
-    "FeasiblePointFound", "DivergingIterates", "ErrorInStepComputation", "InvalidOption", "InternalError",
-    "Unknown",
-)
-
-
-def solve_status(stats: dict) -> str:
+def solve_status(stats: dict, max_iter: int | None = None) -> str:
     """Map solver stats to ``ok``, ``acceptable`` or the solver's own failure name.
 
     IPOPT reports strings (``Solve_Succeeded``, ``Solved_To_Acceptable_Level``, ``Maximum_Iterations_Exceeded``,
-    …); fatrop reports an integer flag, named here from :data:`FATROP_RETURN_FLAGS`. ``acceptable`` is
-    returned only with CasADi's success flag or fatrop's StopAtAcceptablePoint; everything else that is not
-    a success is a failure (the caller applies a fallback).
+    …). fatrop 1.1.8 through CasADi 3.8.2 reports only an integer, 0 for success and 1 for any other outcome
+    (``fatrop_ocp_c_solve``), so a fatrop failure is named ``MaxIterExceeded`` when the iteration count
+    reached ``max_iter`` and ``fatrop_failed`` otherwise; fatrop never reports ``acceptable`` this way.
+    Everything that is not a success is a failure (the caller applies a fallback).
     """
     raw = stats.get("return_status", "unknown")
     if isinstance(raw, (int, np.integer)) and not isinstance(raw, bool):
-        raw = FATROP_RETURN_FLAGS[raw] if 0 <= raw < len(FATROP_RETURN_FLAGS) else f"fatrop_flag_{raw}"
+        if raw == 0 and stats.get("success", False):
+            return "ok"
+        iterations = stats.get("iter_count")
+        if max_iter is not None and iterations is not None and iterations >= max_iter:
+            return "MaxIterExceeded"
+        return "fatrop_failed"
     raw = str(raw)
-    if raw == "StopAtAcceptablePoint":
-        return "acceptable"
     if stats.get("success", False):
         return "acceptable" if "acceptable" in raw.lower() else "ok"
     return raw.replace(" ", "_").replace("|", "/") or "unknown"

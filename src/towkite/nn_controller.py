@@ -207,6 +207,9 @@ class NetworkController:
             np.tanh(head, out=head)
             z = buf
         u = float(np.dot(self._last_row, z))
+        if not math.isfinite(u):
+            raise ValueError(f"network output is {u} for the estimate {list(map(float, x_hat))} and u_prev = {u_prev}; "
+                             "a non-finite estimate or a corrupt weights.json")
         u_max = self.u_max
         u = u_max if u > u_max else (-u_max if u < -u_max else u)
         return ControlOutcome(u, "ok", time.perf_counter() - t0)

@@ -23,6 +23,22 @@ def _simulate_inputs(wildcards):
     return inputs
 
 
+def _simulate_params(wildcards):
+    """Every config value a shard depends on, so that changing one reruns exactly the affected shards.
+
+    The NMPC settings matter to RNMPC campaigns only: retuning the network leaves them alone, and changing
+    the NMPC leaves the network campaigns alone (their dependence on it goes through the trained weights).
+    """
+    spec = CAMPAIGNS[wildcards.campaign]
+    shared = {key: config[key] for key in ("seed", "kite", "sim", "ekf", "draws")}
+    if spec.controller == "rnmpc":
+        shared["nmpc"] = config["nmpc"]
+    if spec.source == "hil":
+        shared["firmware"] = {k: v for k, v in config["firmware"].items()
+                              if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed")}
+    return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
+
+
 rule simulate:
     """Closed-loop runs of one shard: plant + noise + EKF + controller (DESIGN §3 rows)."""
     input:
@@ -30,7 +46,7 @@ rule simulate:
     output:
         "results/campaigns/{campaign}/shard-{shard}.parquet",
     params:
-        spec=lambda wc: config["campaigns"][wc.campaign],
+        settings=_simulate_params,
     log:
         "results/logs/simulate/{campaign}/shard-{shard}.log",
     benchmark:
