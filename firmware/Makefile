@@ -60,18 +60,30 @@ OBJS := $(addprefix $(OBJ_DIR)/,$(SRCS:.c=.o)) $(OBJ_DIR)/ekf_model.o
 ELF := $(abspath $(BUILD_DIR))/$(TARGET).elf
 GEN_HDRS := $(wildcard $(abspath $(GEN_DIR))/*.h)
 
+# Flags stamp: rewritten (at parse time) only when the compiler, flags or sources list differ from the last
+# build in OBJ_DIR, so a change of CFLAGS / EXTRA_CFLAGS / STACK_RESERVE rebuilds every object and relinks.
+# Every object and the ELF also depend on this Makefile itself.
+FLAGS_STAMP := $(OBJ_DIR)/flags.stamp
+BUILD_FLAGS := CC=$(CC) CFLAGS=$(CFLAGS) NN_CFLAGS=$(NN_CFLAGS) GEN_CFLAGS=$(GEN_CFLAGS) LDFLAGS=$(LDFLAGS) \
+               LDLIBS=$(LDLIBS) SRCS=$(SRCS)
+ifneq ($(file < $(FLAGS_STAMP)),$(BUILD_FLAGS))
+  $(shell mkdir -p $(OBJ_DIR))
+  $(file > $(FLAGS_STAMP),$(BUILD_FLAGS))
+endif
+BUILD_DEPS := $(FLAGS_STAMP) $(abspath $(MAKEFILE_LIST))
+
 .PHONY: all size clean
 all: $(ELF)
 
-$(ELF): $(OBJS) $(FW_DIR)/linker.ld
+$(ELF): $(OBJS) $(FW_DIR)/linker.ld $(BUILD_DEPS)
 	$(CC) $(LDFLAGS) -o $@ $(OBJS) $(LDLIBS)
 
-$(OBJ_DIR)/%.o: $(FW_DIR)/src/%.c $(wildcard $(FW_DIR)/src/*.h) $(GEN_HDRS) | $(OBJ_DIR)
+$(OBJ_DIR)/%.o: $(FW_DIR)/src/%.c $(wildcard $(FW_DIR)/src/*.h) $(GEN_HDRS) $(BUILD_DEPS) | $(OBJ_DIR)
 	$(CC) $(CFLAGS) -c -o $@ $<
 
 $(OBJ_DIR)/nn_f32.o $(OBJ_DIR)/nn_q15.o: CFLAGS += $(NN_CFLAGS)
 
-$(OBJ_DIR)/ekf_model.o: $(abspath $(GEN_DIR))/ekf_model.c $(GEN_HDRS) | $(OBJ_DIR)
+$(OBJ_DIR)/ekf_model.o: $(abspath $(GEN_DIR))/ekf_model.c $(GEN_HDRS) $(BUILD_DEPS) | $(OBJ_DIR)
 	$(CC) $(GEN_CFLAGS) -c -o $@ $<
 
 $(OBJ_DIR):

@@ -1,4 +1,8 @@
-"""Generated C of the EKF and the network against their Python references (host gcc build of the same C)."""
+"""Generated C of the EKF and the network against their Python references (host gcc build of the same C).
+
+The network fixtures run twice: on [θ̂, φ̂, ψ̂] (x3) and on [θ̂, φ̂, ψ̂, u_prev] (x3u, the deployed
+features).
+"""
 
 from __future__ import annotations
 
@@ -9,20 +13,21 @@ import numpy as np
 import pytest
 import torch
 
-from towkite.codegen import (N_TRI, check_single_precision, check_weights, ekf_functions, mlp_forward,
-                             mlp_forward_q, pack_tri, to_single_precision, unpack_tri)
+from towkite.codegen import (N_TRI, check_single_precision, ekf_functions, folded_layers, mlp_forward,
+                             mlp_forward_q, pack_tri, random_weights, to_single_precision, unpack_tri,
+                             write_network_header)
 from towkite.ekf import KiteEKF, ekf_transition_jacobian
-from towkite.model import KiteModel
-
 from towkite.firmware_build import PAPER_EKF, HostFirmware, build_host_library, prepare_sources
-from towkite.codegen import random_weights
+from towkite.hil import crc16
+from towkite.model import KiteModel
+from towkite.nn_controller import validate_weights
 
 EKF_Q, EKF_R, EKF_P0, T_E = PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], PAPER_EKF["t_e"]
 
 
-@pytest.fixture(scope="module")
-def weights() -> dict:
-    return random_weights(n_hidden_layers=6, width=10, with_u_prev=False, seed=3)
+@pytest.fixture(scope="module", params=[False, True], ids=["x3", "x3u"])
+def weights(request) -> dict:
+    return random_weights(n_hidden_layers=6, width=10, with_u_prev=request.param, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -133,15 +138,80 @@ def test_fixed_point_network_matches_its_integer_model_and_stays_near_float(host
     assert np.max(np.abs(q - mlp_forward(weights, F))) < 0.05
 
 
-def test_check_weights_rejects_bad_networks(weights):
+def test_generator_rejects_bad_networks(tmp_path, weights):
+    """The generator checks a network with the one weights.json contract (nn_controller.validate_weights)."""
     bad = copy.deepcopy(weights)
     bad["format"] = "keras"
     with pytest.raises(ValueError, match="format"):
-        check_weights(bad)
+        write_network_header(bad, tmp_path / "nn_weights.h")
     bad = copy.deepcopy(weights)
     bad["layers"][1]["W"] = [[0.0] * 3] * 10
     with pytest.raises(ValueError, match="layer 1"):
-        check_weights(bad)
+        validate_weights(bad)
+    assert not (tmp_path / "nn_weights.h").exists()
+
+
+def test_networks_reject_non_finite_features(host_fw, weights):
+    """NaN or infinity in: an error (rc != 0), never a saturated u; tanh passes NaN through."""
+    n = len(weights["features"])
+    good = [0.6, 0.1, 0.3, 1.0][:n]
+    for fixed in (False, True):
+        rc, u = host_fw.nn_call(good, fixed)
+        assert rc == 0 and np.isfinite(u)
+        for i in range(n):
+            for bad in (np.nan, np.inf, -np.inf):
+                row = list(good)
+                row[i] = bad
+                rc, u = host_fw.nn_call(row, fixed)
+                assert rc != 0 and np.isnan(u), (fixed, i, bad, rc, u)
+    t = host_fw.tanh(np.array([np.nan, np.inf, -np.inf]))
+    assert np.isnan(t[0]) and t[1] == pytest.approx(1.0, abs=1e-6) and t[2] == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_node_step_refuses_a_network_that_overflowed_to_nan(host_fw, weights):
+    """A finite but huge estimate whose first layer overflows to inf − inf = NaN: node_step fails (main.c
+    answers NACK_BAD_VALUE) and keeps the previous input instead of acting on a saturated one."""
+    W0 = folded_layers(weights)[0][0]
+    j = next(j for j in range(W0.shape[0]) if min(abs(W0[j, 0]), abs(W0[j, 1])) > 2.5)
+    big = 3e38  # the update halves it (P0 ≈ R): x̂ ≈ 1.5e38, finite, but |w x̂| > FLT_MAX
+    x0 = [big, -np.sign(W0[j, 0] * W0[j, 1]) * big, 0.3, 5.0, 10.0]
+    host_fw.reset(x0)
+    with pytest.raises(FloatingPointError, match="step 0"):
+        host_fw.step(0, [0.6, 0.1], True)
+    x_hat = np.array(host_fw.lib.ekf_state()[:5], dtype=float)
+    assert np.all(np.isfinite(x_hat)) and abs(x_hat[0]) > 1e38  # the EKF was fine: the network refused
+    assert host_fw.nn_call(list(x_hat[:3]) + [0.0] * (len(weights["features"]) - 3))[0] != 0
+    host_fw.reset([0.6, 0.1, 0.3, 5.0, 10.0])
+    u, _, _ = host_fw.step(0, [0.6, 0.1], True)
+    assert np.isfinite(u)
+
+
+def test_crc16_is_ccitt_false_in_python_and_in_c(host_fw):
+    assert crc16(b"123456789") == 0x29B1  # CRC-16/CCITT-FALSE check value
+    rng = np.random.default_rng(1)
+    for n in (0, 1, 13, 55):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert host_fw.crc16(data) == crc16(data)
+    assert host_fw.crc16(b"123456789") == 0x29B1
+
+
+def test_generated_headers_are_written_atomically(tmp_path, weights, monkeypatch):
+    """A write that fails midway leaves the previous header intact and no temporary file behind."""
+    import towkite.artifacts
+
+    path = tmp_path / "nn_weights.h"
+    write_network_header(weights, path)
+    before = path.read_text()
+    other = random_weights(with_u_prev=len(weights["features"]) == 4, seed=99)
+
+    def fail(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(towkite.artifacts.os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        write_network_header(other, path)
+    assert path.read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["nn_weights.h"]
 
 
 def ekf_run_inputs(steps: int, seed: int):

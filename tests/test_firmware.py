@@ -1,16 +1,27 @@
-"""Cross build of the firmware: flags, footprint, the linker's RAM limit, the missing-toolchain message."""
+"""Cross build of the firmware: flags, footprint, the linker's RAM limit, the missing-toolchain message,
+rebuilds when sources or flags change; pure-Python HIL bookkeeping (targets, reply status, QEMU env)."""
 
 from __future__ import annotations
 
+import ast
+import logging
+import os
+import re
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
+from conftest import copy_workflow, snakemake
 
 from towkite.codegen import random_weights
-from towkite.firmware_build import (FIRMWARE_DIR, FirmwareBuildError, build_firmware, firmware_size,
-                                    prepare_sources)
-from towkite.hil import INSTALL_HINT, ToolMissing, environment_check, require_tool
+from towkite.firmware_build import (FIRMWARE_DIR, FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, FirmwareBuildError,
+                                    build_firmware, firmware_size, meets_targets, prepare_sources)
+from towkite.hil import INSTALL_HINT, HilFeedback, StepReply, ToolMissing, environment_check, require_tool
+
+REPO = Path(__file__).resolve().parents[1]
 
 needs_arm = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
                                reason=f"arm-none-eabi-gcc not installed ({INSTALL_HINT})")
@@ -18,7 +29,8 @@ needs_arm = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
 
 @pytest.fixture(scope="module")
 def gen_dir(tmp_path_factory):
-    return prepare_sources(tmp_path_factory.mktemp("fwgen"), random_weights(seed=3))
+    # The deployed network's features [θ̂, φ̂, ψ̂, u_prev] (x3u); test_hil builds both feature sets.
+    return prepare_sources(tmp_path_factory.mktemp("fwgen"), random_weights(with_u_prev=True, seed=3))
 
 
 @needs_arm
@@ -111,3 +123,105 @@ def test_closed_loop_comparison_on_a_tiny_table():
     assert c["violation_max_host_m"] == 1.0 and c["violation_avg_hil_m"] == pytest.approx(1.5 / 4)
     with pytest.raises(ValueError, match="different runs"):
         closed_loop_comparison(hil[hil["run"] == 0], host, 100.0)
+
+
+# --- rebuilds: sources, Makefile and flags -------------------------------------------------------------
+
+def _make(gen_dir, build_dir, *extra):
+    proc = subprocess.run([shutil.which("make"), "-C", str(FIRMWARE_DIR), f"GEN_DIR={gen_dir}",
+                           f"BUILD_DIR={build_dir}", *extra], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def _compiled(stdout):
+    return sorted(re.findall(r" -c -o \S*/(\w+)\.o ", stdout))
+
+
+@needs_arm
+def test_a_flags_change_rebuilds_every_object(tmp_path, gen_dir):
+    first = _make(gen_dir, tmp_path)
+    assert "main" in _compiled(first) and "ekf_model" in _compiled(first)
+    assert _compiled(_make(gen_dir, tmp_path)) == []  # up to date
+    changed = _make(gen_dir, tmp_path, "EXTRA_CFLAGS=-DTOWKITE_FLAGS_TEST=1")
+    assert _compiled(changed) == _compiled(first), changed  # every object, not just a relink of stale ones
+    assert "firmware.elf" in changed
+    assert _compiled(_make(gen_dir, tmp_path, "EXTRA_CFLAGS=-DTOWKITE_FLAGS_TEST=1")) == []
+    relinked = _make(gen_dir, tmp_path, "EXTRA_CFLAGS=-DTOWKITE_FLAGS_TEST=1", "STACK_RESERVE=8192")
+    assert "firmware.elf" in relinked and firmware_size(tmp_path / "firmware.elf")["stack_reserve"] == 8192
+
+
+def test_firmware_rule_lists_every_firmware_source(tmp_path):
+    """``snakemake -n``: rule firmware's inputs include every C source and header of firmware/src, so an edit
+    rebuilds the ELFs (and what depends on them)."""
+    root = copy_workflow(tmp_path / "wf")
+    proc = snakemake(root, "results/firmware/nn_eta/firmware.elf", "-n", "--configfile", "config/smoke.yaml",
+                     timeout=300)
+    block = proc.stdout[proc.stdout.index("rule firmware:"):]
+    inputs = block.split("input:", 1)[1].split("\n", 1)[0]
+    listed = {p.strip() for p in inputs.split(",")}
+    sources = {f"firmware/src/{p.name}" for p in (REPO / "firmware" / "src").glob("*.[ch]")}
+    assert {"firmware/src/node.c", "firmware/src/nn_f32.c", "firmware/src/nn.h"} <= sources
+    assert sources <= listed, sorted(sources - listed)
+    assert {"firmware/Makefile", "firmware/linker.ld"} <= listed
+
+
+def test_hil_agreement_takes_its_settings_as_rule_params():
+    """hil_agreement.py reads no ``sm.config`` (a config change would not rerun it); every ``sm.params.X``
+    it reads is a param of rule hil_agreement."""
+    script = (REPO / "workflow" / "scripts" / "hil_agreement.py").read_text()
+    tree = ast.parse(script)
+    attrs = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
+    assert not [n for n in attrs if n.attr == "config"], "hil_agreement.py reads sm.config"
+    used = {n.attr for n in attrs if isinstance(n.value, ast.Attribute) and n.value.attr == "params"}
+    rules = (REPO / "workflow" / "rules" / "firmware.smk").read_text()
+    block = rules[rules.index("rule hil_agreement:"):]
+    params = block.split("params:", 1)[1].split("log:", 1)[0]
+    declared = set(re.findall(r"^\s*(\w+)=", params, flags=re.M))
+    assert {"agreement", "draws", "seed", "ekf", "kite"} <= used
+    assert used <= declared, sorted(used - declared)
+
+
+# --- targets ---------------------------------------------------------------------------------------------
+
+def test_meets_targets_flags_and_warns_about_a_missed_target(caplog):
+    with caplog.at_level(logging.WARNING):
+        met = meets_targets({"a_ms": 0.5, "b_ms": 2.0, "c_ms": float("nan")},
+                            {"a": 1.0, "b": 1.0, "c": 1.0, "d": 1.0}, "timing.json",
+                            keys={"a": "a_ms", "b": "b_ms", "c": "c_ms", "d": "d_ms"})
+    assert met == {"a": True, "b": False, "c": False, "d": False}
+    text = caplog.text
+    assert "TARGET MISSED in timing.json: b_ms = 2.0" in text and "d_ms = not measured" in text
+    assert "a_ms" not in text
+    assert FOOTPRINT_TARGET_BYTES == 16_000 and PAPER_FOOTPRINT_BYTES == 51_320  # 1 kB = 1000 B throughout
+    assert meets_targets({"total_bytes": 15_999}, {"total_bytes": FOOTPRINT_TARGET_BYTES}, "size.json") == \
+        {"total_bytes": True}
+
+
+# --- HilFeedback without a target: reply status and the network's time on the configured chip -----------
+
+class _StubTarget:
+    def __init__(self, status):
+        self.status = status
+
+    def step(self, k, y, control_now):
+        return StepReply(k, self.status, 1.5, 0.5, np.zeros(5), 1000, 3200 if control_now else 0, 50, 0, 0, 0, 0)
+
+
+def test_hil_feedback_records_the_firmware_status_and_the_configured_clock():
+    fb = HilFeedback(_StubTarget(0), ticks_per_instruction=1.6, clock_hz=50e6, cpi=2.0)
+    out = fb.step(np.array([0.6, 0.1]), 0, True)
+    assert out.status == "ok" and out.solve_s == pytest.approx(3200 / 1.6 * 2.0 / 50e6)
+    assert fb.step(np.array([0.6, 0.1]), 1, False).status == ""
+    repeat = HilFeedback(_StubTarget(1), ticks_per_instruction=1.6)
+    assert repeat.step(np.array([0.6, 0.1]), 0, True).status == "repeat"
+    assert repeat.step(np.array([0.6, 0.1]), 1, False).status == "repeat"
+    assert HilFeedback(_StubTarget(7), 1.6).step(np.array([0.6, 0.1]), 0, True).status == "status 7"
+
+
+def test_importing_hil_leaves_the_environment_alone():
+    code = ("import os, towkite.hil as h; "
+            "print('QEMU_AUDIO_DRV' in os.environ, h.QemuTarget.environment()['QEMU_AUDIO_DRV'])")
+    env = {k: v for k, v in os.environ.items() if k != "QEMU_AUDIO_DRV"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    assert out.split() == ["False", "none"]

@@ -51,6 +51,9 @@ def test_runs_needed():
         runs_needed(0.0, 0.05)
 
 
+STEPS = int(round(4.0 / T_E))  # steps per run of _campaign's default duration
+
+
 def _campaign(n_runs, violating, duration=4.0, eta=5.0, late=False):
     t = np.arange(int(round(duration / T_E))) * T_E
     rows = []
@@ -65,7 +68,8 @@ def _campaign(n_runs, violating, duration=4.0, eta=5.0, late=False):
 
 def test_build_guarantee_whole_run():
     rep = build_guarantee({"a": _campaign(60, set()), "b": _campaign(20, {3}, late=True)},
-                          pairs=[{"epsilon": 0.01, "delta": 0.05}], t_e=T_E)
+                          pairs=[{"epsilon": 0.01, "delta": 0.05}], t_e=T_E,
+                          expected_steps={"a": STEPS, "b": STEPS})
     a, b = rep["campaigns"]["a"], rep["campaigns"]["b"]
     assert (a["runs"], a["satisfied"], a["confidence"]) == (60, 60, 0.95)
     assert a["p_sat_lower"] == pytest.approx(0.05 ** (1 / 60))
@@ -74,17 +78,31 @@ def test_build_guarantee_whole_run():
     assert a["controller"] == "nn" and a["eta"] == 5.0 and a["duration_s"] == pytest.approx(4.0)
     assert rep["runs_needed"] == [{"epsilon": 0.01, "delta": 0.05, "confidence": 0.95, "runs": 299}]
     with pytest.raises(ValueError, match="config says runs = 61"):
-        build_guarantee({"a": _campaign(60, set())}, expected_runs={"a": 61})
+        build_guarantee({"a": _campaign(60, set())}, expected_runs={"a": 61}, expected_steps={"a": STEPS})
+
+
+def test_truncated_run_is_an_error_naming_campaign_and_run():
+    """A run cut short (its violating tail lost) must not count as a whole satisfied run (review item 3)."""
+    df = _campaign(10, set())
+    df = df[~((df["run"] == 7) & (df["t"] > 2.0))]  # run 7 stops at t = 2 s of 4 s
+    with pytest.raises(ValueError, match=r"campaign 'g'.*run 7: 41 rows.*80 steps.*truncated"):
+        build_guarantee({"g": df}, t_e=T_E, expected_steps={"g": STEPS})
+    # the run length is never inferred from the rows: every campaign needs its configured steps
+    with pytest.raises(ValueError, match=r"\['g'\].*duration / t_e"):
+        build_guarantee({"g": _campaign(10, set())}, t_e=T_E)
+    with pytest.raises(ValueError, match=r"campaign 'g', run 0.*80 steps"):
+        build_guarantee({"g": _campaign(10, set(), duration=5.0)}, t_e=T_E, expected_steps={"g": STEPS})
 
 
 def test_guarantee_from_files(tmp_path):
     p = tmp_path / "c.parquet"
     _campaign(30, {0, 1}).to_parquet(p)
     out = tmp_path / "v" / "guarantee.json"
-    guarantee_from_files({"c": p}, out, t_e=T_E)
+    guarantee_from_files({"c": p}, out, t_e=T_E, expected_steps={"c": STEPS})
     rep = json.loads(out.read_text())
     c = rep["campaigns"]["c"]
     assert {"runs", "satisfied", "confidence", "p_sat_lower"} <= set(c)
     assert c["satisfied"] == 28 and math.isclose(c["p_sat_lower"], stats.beta.ppf(0.05, 28, 3))
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        guarantee_from_files({"x": tmp_path / "missing.parquet"}, out)
+        guarantee_from_files({"x": tmp_path / "missing.parquet"}, out, expected_steps={"x": STEPS})
+    assert not [q for q in out.parent.iterdir() if q.name.startswith(".")]  # no temp files left

@@ -1,4 +1,10 @@
-"""The firmware under QEMU: protocol robustness, QEMU lifecycle, a short HIL closed loop, replay agreement."""
+"""The firmware under QEMU: protocol robustness, QEMU lifecycle, a short HIL closed loop, replay agreement.
+
+The closed loops are the campaigns' own: :func:`towkite.closed_loop.simulate_run` with the firmware's
+:class:`~towkite.hil.HilFeedback` or the host's :class:`~towkite.closed_loop.HostFeedback` +
+:class:`~towkite.nn_controller.NetworkController`. The firmware fixtures run twice: on [θ̂, φ̂, ψ̂] (x3) and on
+[θ̂, φ̂, ψ̂, u_prev] (x3u, the deployed features).
+"""
 
 from __future__ import annotations
 
@@ -8,23 +14,44 @@ import struct
 import numpy as np
 import pytest
 
-from towkite.codegen import random_weights
-from towkite.firmware_build import PAPER_EKF, build_firmware, prepare_sources
-from towkite.hil import (INSTALL_HINT, MSG_STEP, HilError, HilSession, HilTargetDied, HilTimeout,
-                         ReferenceFeedback, encode_step, minimal_closed_loop, replay, replay_agreement)
+from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.codegen import folded_layers, random_weights
+from towkite.draws import DrawBoxes, draw_run
+from towkite.ekf import KiteEKF
+from towkite.firmware_build import (PAPER_EKF, SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS,
+                                    build_firmware, measure_timing, meets_targets, prepare_sources)
+from towkite.hil import (INSTALL_HINT, MSG_STEP, HilError, HilSession, HilTargetDied, HilTimeout, encode_step,
+                         replay_run, run_rows)
 from towkite.model import KiteModel
+from towkite.nn_controller import NetworkController
 
 pytestmark = pytest.mark.skipif(
     shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
     reason=f"cross toolchain or QEMU missing ({INSTALL_HINT})")
 
-X_TRUE0 = np.array([0.55, 0.15, 0.3])
 X_HAT0 = np.array([0.56, 0.14, 0.32, 5.0, 10.0])
+#: The smoke config's draw boxes (config/smoke.yaml ``draws``).
+BOXES = DrawBoxes(E0=(4.0, 6.0), v_m=(8.0, 12.0), v_A=(0.0, 1.0), v_f=(0.05, 0.15), v_off=(0.0, 2 * np.pi),
+                  theta0=(0.5, 0.7), phi0=(-0.3, 0.3), psi0=(-1.0, 1.0))
+META = {"campaign": "test_hil", "eta": 0.0, "controller": "nn"}
 
 
-@pytest.fixture(scope="module")
-def weights():
-    return random_weights(seed=3)
+def draw_and_estimate(run: int):
+    draw = draw_run(7, "test_hil", run, BOXES)
+    return draw, initial_estimate(draw, PAPER_EKF["P0"], 5.0, 10.0)
+
+
+def host_run(weights, draw, x0_hat, steps: int, every: int):
+    """The host twin of a HIL run: float64 EKF + network, same draw."""
+    model = KiteModel()
+    fb = HostFeedback(KiteEKF(model, PAPER_EKF["t_e"], PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], x0_hat),
+                      NetworkController(weights))
+    return simulate_run(model, draw, fb, LoopTiming(PAPER_EKF["t_e"], steps, every), 0.01, 10, META)
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["x3", "x3u"])
+def weights(request):
+    return random_weights(with_u_prev=request.param, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -112,54 +139,75 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
 
 
 def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):
-    """3 s of kite time in closed loop through the firmware; then the host reference replayed open loop."""
-    model = KiteModel()
+    """3 s of kite time in closed loop through the firmware; then the host run of the same draw replayed
+    open loop on the firmware, within the issue's targets (|Δu| ≤ 1e-3, |Δx̂| ≤ 1e-4)."""
     steps, every = 60, 3
-    fb = session.feedback(X_HAT0)
-    run = minimal_closed_loop(fb, model, X_TRUE0, steps, every, noise_std=0.01, seed=4)
-    assert np.all(np.isfinite(run["x_hat"])) and np.all(np.abs(run["u"]) <= 10.0)
+    draw, x0_hat = draw_and_estimate(0)
+    fb = session.feedback(x0_hat)
+    hil = simulate_run(KiteModel(), draw, fb, LoopTiming(PAPER_EKF["t_e"], steps, every), 0.01, 10, META)
+    assert np.all(np.isfinite(hil[["theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat"]].to_numpy()))
+    assert np.all(np.abs(hil["u"]) <= 10.0)
+    assert (hil.loc[hil["ctrl"], "status"] == "ok").all() and (hil.loc[~hil["ctrl"], "status"] == "").all()
+    assert (hil.loc[hil["ctrl"], "solve_s"] > 0).all()
     assert max(fb.round_trip_s) < 1.0
-    ref = ReferenceFeedback(model, PAPER_EKF["t_e"], PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], X_HAT0,
-                            weights)
-    host = minimal_closed_loop(ref, model, X_TRUE0, steps, every, noise_std=0.01, seed=4)
-    fw = replay(session, X_HAT0, host["y"], host["ctrl"])
-    import pandas as pd
-
-    df = pd.DataFrame(host["x_hat"], columns=["theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat"])
-    df["u"] = host["u"]
-    agree = replay_agreement(df, fw)
-    assert agree["replay_max_abs_du"] <= 1e-3, agree
-    assert agree["replay_max_abs_dx"] <= 1e-4, agree
+    host = host_run(weights, draw, x0_hat, steps, every)
+    agree = replay_run(session, run_rows(host, 0), x0_hat)
+    assert agree["max_abs_du"] <= 1e-3, agree
+    assert agree["max_abs_dx"] <= 1e-4, agree
     stats = session.target.stats()
     assert 0 < stats.stack_high_water < stats.stack_reserve
 
 
-def test_fixed_point_firmware_runs(elfs):
+def test_fixed_point_firmware_runs_near_the_float_network(elfs, weights):
+    draw, x0_hat = draw_and_estimate(1)
     with HilSession(elfs["q15"]) as s:
-        fb = s.feedback(X_HAT0)
-        run = minimal_closed_loop(fb, KiteModel(), X_TRUE0, 20, 1, noise_std=0.01, seed=1)
+        fb = s.feedback(x0_hat)
+        hil = simulate_run(KiteModel(), draw, fb, LoopTiming(PAPER_EKF["t_e"], 20, 1), 0.01, 10, META)
         assert s.target.stats().nn_fixed
-    assert np.all(np.isfinite(run["u"]))
+        agree = replay_run(s, run_rows(host_run(weights, draw, x0_hat, 20, 1), draw.run), x0_hat)
+    assert np.all(np.isfinite(hil["u"]))
     assert 0 < fb.replies[0].ticks_nn < fb.replies[0].ticks_ekf
+    assert agree["max_abs_du"] <= 0.05, agree
 
 
-def test_replay_run_compares_a_recorded_table_row_by_row(session, weights):
+def test_replay_run_compares_a_recorded_table_row_by_row(session):
     """The agreement of rule hil_agreement on a tiny DESIGN §3 table: identical for the firmware's own run."""
-    import pandas as pd
-
-    from towkite.hil import X_HAT_COLUMNS, replay_run, run_rows
-
-    fb = session.feedback(X_HAT0)
-    run = minimal_closed_loop(fb, KiteModel(), X_TRUE0, 12, 3, noise_std=0.01, seed=2)
-    table = pd.DataFrame(run["x_hat"], columns=list(X_HAT_COLUMNS))
-    table["y_theta"], table["y_phi"] = run["y"][:, 0], run["y"][:, 1]
-    table["u"], table["ctrl"], table["run"], table["t"] = run["u"], run["ctrl"], 4, np.arange(12) * 0.05
-    table = table.iloc[::-1]  # run_rows puts the rows back in time order
-    r = replay_run(session, run_rows(table, 4), X_HAT0)
+    draw, x0_hat = draw_and_estimate(4)
+    fb = session.feedback(x0_hat)
+    table = simulate_run(KiteModel(), draw, fb, LoopTiming(PAPER_EKF["t_e"], 12, 3), 0.01, 10, META)
+    table = table.iloc[::-1].copy()  # run_rows puts the rows back in time order
+    r = replay_run(session, run_rows(table, 4), x0_hat)
     assert r["steps"] == 12 and r["max_abs_du"] == 0.0 and r["max_abs_dx"] == 0.0
-    table.loc[table["t"] == 0.25, "v0_hat"] += 1e-3
-    r = replay_run(session, run_rows(table, 4), X_HAT0)
+    table.loc[np.isclose(table["t"], 0.25), "v0_hat"] += 1e-3
+    r = replay_run(session, run_rows(table, 4), x0_hat)
     assert r["argmax_dx_state"] == "v0_hat" and r["max_abs_dx"] == pytest.approx(1e-3, rel=1e-3)
     assert r["max_abs_dx_angles"] == 0.0
     with pytest.raises(ValueError, match="run 5"):
         run_rows(table, 5)
+
+
+def test_network_nan_is_answered_with_nack_bad_value(session, weights):
+    """A finite but huge estimate overflows the float network to NaN: the target NACKs (non-finite value),
+    counts it, and does not act; the next run is unaffected."""
+    t = session.target
+    W0 = folded_layers(weights)[0][0]
+    j = next(j for j in range(W0.shape[0]) if min(abs(W0[j, 0]), abs(W0[j, 1])) > 2.5)
+    big = 3e38
+    before = t.stats().err_value
+    t.reset([big, -np.sign(W0[j, 0] * W0[j, 1]) * big, 0.3, 5.0, 10.0])
+    with pytest.raises(HilError, match="non-finite value"):
+        t.step(0, [0.6, 0.1], True)
+    assert t.stats().err_value == before + 1
+    t.reset(X_HAT0)
+    assert np.isfinite(t.step(0, [0.6, 0.1], True).u)
+
+
+def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
+    y = np.column_stack([0.6 + 0.01 * np.arange(6), 0.1 - 0.01 * np.arange(6)])
+    timing = measure_timing(elfs["float"], elfs["q15"], y, X_HAT0, control_every=1, clock_hz=50e6, cpi=2.0)
+    assert timing["slack_period_ms"] == SLACK_PERIOD_MS == 50.0
+    busy = timing["ekf_ms_at_89MHz"] + timing["nn_ms_at_89MHz"] + timing["frame_ms_at_89MHz"]
+    assert timing["slack_ms_at_50ms"] == pytest.approx(50.0 - busy)
+    assert timing["nn_ms_at_89MHz"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
+    met = meets_targets(timing, TIMING_TARGETS_MS, "timing.json", keys=TIMING_MEASURED_KEYS)
+    assert set(met) == {"ekf_ms", "nn_ms", "nnq_ms"} and all(isinstance(v, bool) for v in met.values())

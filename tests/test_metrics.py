@@ -5,8 +5,8 @@ import json
 import pandas as pd
 import pytest
 
-from towkite.metrics import (TABLE2_COLUMNS, Table2Row, campaign_metrics, method_of, table2,
-                             table2_from_files, table2_markdown)
+from towkite.metrics import (TABLE2_COLUMNS, Table2Row, campaign_metrics, format_cell, method_of, paper_eta_kind,
+                             table2, table2_entries, table2_from_files, table2_markdown)
 
 
 def tiny(controller="rnmpc", eta=0.0, t_c=0.15, noise_std=0.01, heights=(101.0, 99.0, 97.5, 100.0),
@@ -34,12 +34,13 @@ def test_no_violation_gives_zero():
 
 def test_table2_fills_paper_values_only_for_matching_rows():
     specs = [
-        Table2Row("test_rnmpc_eta0", tiny("rnmpc")),
-        Table2Row("nn_eta0_tc100", tiny("nn", t_c=0.1), "hil", "x3u"),
-        Table2Row("nn_eta_tc50", tiny("nn:nn_eta", eta=3.5, t_c=0.05), "host", "x3"),
-        Table2Row("rnmpc_tc100", tiny("rnmpc", t_c=0.1)),                   # the paper has no such column
-        Table2Row("nn_noise003", tiny("nn", noise_std=0.03), "host", "x3u"),  # other noise level
-        Table2Row("nnq_eta0", tiny("nnq"), "hil", "x3u"),                    # method not in the paper
+        Table2Row("test_rnmpc_eta0", tiny("rnmpc"), eta_spec=0.0),
+        Table2Row("nn_eta0_tc100", tiny("nn", t_c=0.1), "hil", "x3u", eta_spec=0.0),
+        Table2Row("nn_eta_tc50", tiny("nn:nn_eta", eta=3.5, t_c=0.05), "host", "x3", eta_spec="backoff"),
+        Table2Row("rnmpc_tc100", tiny("rnmpc", t_c=0.1), eta_spec=0.0),                   # no such paper column
+        Table2Row("nn_noise003", tiny("nn", noise_std=0.03), "host", "x3u", eta_spec=0.0),  # other noise level
+        Table2Row("nnq_eta0", tiny("nnq"), "hil", "x3u", eta_spec=0.0),                    # method not in the paper
+        Table2Row("rnmpc_eta2", tiny("rnmpc", eta=2.0), eta_spec=2.0),   # a fixed η > 0 is not the backoff column
     ]
     t = table2(specs)
     assert list(t.columns) == TABLE2_COLUMNS
@@ -53,7 +54,7 @@ def test_table2_fills_paper_values_only_for_matching_rows():
     assert by.loc["nn_eta_tc50", "method"] == "nn" and by.loc["nn_eta_tc50", "eta"] == 3.5
     assert by.loc["nn_eta_tc50", "paper_thrust_avg_kN"] == 223.05
     assert by.loc["nn_eta_tc50", "paper_violation_max_m"] == 0.0
-    for name in ("rnmpc_tc100", "nn_noise003", "nnq_eta0"):
+    for name in ("rnmpc_tc100", "nn_noise003", "nnq_eta0", "rnmpc_eta2"):
         assert by.loc[name, ["paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m"]].isna().all()
     assert by.loc["nn_eta0_tc100", "thrust_avg_kN"] == pytest.approx(220.0)
     md = table2_markdown(t)
@@ -62,7 +63,7 @@ def test_table2_fills_paper_values_only_for_matching_rows():
 
 def test_method_and_settings_come_from_columns_not_names():
     # a campaign named like an RNMPC one but run with the network
-    row = table2([Table2Row("test_rnmpc_eta0", tiny("nn", t_c=0.05), "host", "x3")]).iloc[0]
+    row = table2([Table2Row("test_rnmpc_eta0", tiny("nn", t_c=0.05), "host", "x3", eta_spec=0.0)]).iloc[0]
     assert row["method"] == "nn" and row["t_c_ms"] == 50 and row["paper_thrust_avg_kN"] == 227.05
     with pytest.raises(ValueError, match="controller 'mpc'"):
         method_of("mpc")
@@ -85,9 +86,11 @@ def test_table2_from_files_reads_parquet_and_weights(tmp_path):
         "activation": "tanh", "input_mean": [0, 0, 0], "input_std": [1, 1, 1], "output_mean": 0.0,
         "output_std": 1.0, "u_max": 10.0,
         "layers": [{"W": [[0, 0, 0]], "b": [0]}, {"W": [[1]], "b": [0]}]}))
-    t = table2_from_files([{"campaign": "a", "parquet": rnmpc},
-                           {"campaign": "b", "parquet": nn, "source": "hil", "weights": weights}])
+    t = table2_from_files([{"campaign": "a", "parquet": rnmpc, "eta": 0.0, "runs": 2, "steps_per_run": 2},
+                           {"campaign": "b", "parquet": nn, "source": "hil", "weights": weights, "eta": "backoff"}])
     assert list(t["features"]) == ["", "x3"] and list(t["source"]) == ["host", "hil"]
+    assert list(t["paper_eta"]) == ["zero", "backoff"]
+    assert t["paper_thrust_avg_kN"].tolist() == [224.44, 221.59]  # paper columns from the entries' η
     assert t["thrust_avg_kN"].tolist() == [220.0, 220.0]
     out = tmp_path / "t.csv"
     t.to_csv(out, index=False)
@@ -96,13 +99,53 @@ def test_table2_from_files_reads_parquet_and_weights(tmp_path):
 
 
 def test_table2_entries_from_config():
-    from towkite.metrics import table2_entries
-
-    config = {"campaigns": {"test_rnmpc_eta0": {"controller": "rnmpc"},
-                            "nn_hil": {"controller": "nn", "model": "nn_eta0", "source": "hil"}}}
+    config = {"sim": {"t_e": 0.05},
+              "campaigns": {"test_rnmpc_eta0": {"controller": "rnmpc", "eta": 0.0, "runs": 60, "duration": 70.0},
+                            "nn_hil": {"controller": "nn", "model": "nn_eta0", "source": "hil", "eta": "backoff",
+                                       "runs": 60, "duration": 70.0},
+                            "sweep": {"controller": "rnmpc", "eta": {"uniform": [0, 10]}, "runs": 4,
+                                      "duration": 2.0, "role": "sweep"}}}
     assert table2_entries(config) == [
         {"campaign": "test_rnmpc_eta0", "parquet": "results/campaigns/test_rnmpc_eta0.parquet",
-         "source": "host", "weights": None},
+         "source": "host", "weights": None, "eta": 0.0, "runs": 60, "steps_per_run": 1400},
         {"campaign": "nn_hil", "parquet": "results/campaigns/nn_hil.parquet", "source": "hil",
-         "weights": "results/models/nn_eta0/weights.json"},
+         "weights": "results/models/nn_eta0/weights.json", "eta": "backoff", "runs": 60, "steps_per_run": 1400},
     ]
+
+
+def test_paper_column_comes_from_the_campaign_spec_not_the_table_eta():
+    """verification.eta_override: 0 gives the backoff campaigns η = 0 in their tables; they must still fill the
+    paper's η = 5 columns, and not collide with the η = 0 campaigns (review item 4)."""
+    specs = [
+        Table2Row("test_rnmpc_eta0", tiny("rnmpc", thrust=(1.0,) * 4), eta_spec=0.0),
+        Table2Row("test_rnmpc_eta", tiny("rnmpc", eta=0.0, thrust=(2.0,) * 4), eta_spec="backoff"),
+        Table2Row("nn_eta_tc150", tiny("nn", eta=0.0), "host", "x3u", eta_spec="backoff"),
+    ]
+    by = table2(specs).set_index("campaign")
+    assert by.loc["test_rnmpc_eta0", "paper_eta"] == "zero"
+    assert by.loc["test_rnmpc_eta0", "paper_thrust_avg_kN"] == 224.44
+    assert by.loc["test_rnmpc_eta", "paper_eta"] == "backoff"
+    assert by.loc["test_rnmpc_eta", "paper_thrust_avg_kN"] == 221.59  # the paper's η = 5 column
+    assert by.loc["nn_eta_tc150", "paper_thrust_avg_kN"] == 221.59
+    assert by.loc["test_rnmpc_eta", "eta"] == 0.0  # the displayed η is the table's
+    assert (paper_eta_kind("backoff"), paper_eta_kind(0), paper_eta_kind(0.0)) == ("backoff", "zero", "zero")
+    assert paper_eta_kind(5.0) is None and paper_eta_kind({"uniform": [0, 10]}) is None
+    assert paper_eta_kind(False) is None and paper_eta_kind(None) is None
+
+
+def test_run_count_and_rows_per_run_checked_against_the_config():
+    ok = Table2Row("c", tiny(), eta_spec=0.0, runs=2, steps_per_run=2)
+    assert table2([ok]).iloc[0]["runs"] == 2
+    with pytest.raises(ValueError, match=r"campaign 'c': table has 2 runs, the config says runs = 3"):
+        table2([Table2Row("c", tiny(), eta_spec=0.0, runs=3, steps_per_run=2)])
+    truncated = tiny().iloc[:3]  # run 1 lost its last row
+    with pytest.raises(ValueError, match=r"campaign 'short': rows per run should be 2 .*run 1: 1"):
+        table2([Table2Row("short", truncated, eta_spec=0.0, runs=2, steps_per_run=2)])
+
+
+def test_format_cell_is_public():
+    assert format_cell(224.444, "thrust_avg_kN") == "224.44"
+    assert format_cell(0.0, "violation_avg_m") == "0.000e+00"
+    assert format_cell(2.4991, "paper_violation_max_m") == "2.499"
+    assert format_cell(float("nan"), "eta") == "–" and format_cell("", "features") == "–"
+    assert format_cell(60.0, "runs") == "60"

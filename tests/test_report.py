@@ -3,6 +3,7 @@ pipeline.json, Snakemake's HTML report, partial reruns, and the unit pieces of t
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -14,7 +15,7 @@ import pytest
 import yaml
 
 from towkite import report as R
-from towkite.metrics import PAPER_TABLE2, _fmt
+from towkite.metrics import PAPER_TABLE2, format_cell, paper_match
 from towkite.pipeline_bench import stage_of, summarize
 
 pypdf = pytest.importorskip("pypdf")
@@ -53,27 +54,160 @@ def test_pdf_has_every_section(pdf_text):
         assert heading in pdf_text, f"section {heading!r} missing from the PDF text"
 
 
+# ---------------------------------------------------------------------------------- report.typ table parser
+def _typst_tables(src: str) -> list[list[str]]:
+    """The cells (raw markup) of every ``table(...)`` in a typst source, in order."""
+    tables, pos = [], 0
+    while True:
+        start = src.find("table(", pos)
+        if start < 0:
+            return tables
+        i, paren, cells = start + len("table("), 1, []
+        while paren:
+            ch = src[i]
+            if ch == "[":  # a cell: collect up to its matching bracket, skipping escaped characters
+                depth, j = 1, i + 1
+                while depth:
+                    if src[j] == "\\":
+                        j += 2
+                        continue
+                    depth += {"[": 1, "]": -1}.get(src[j], 0)
+                    j += 1
+                cells.append(src[i + 1:j - 1])
+                i = j
+                continue
+            paren += {"(": 1, ")": -1}.get(ch, 0)
+            i += 1
+        tables.append(cells)
+        pos = i
+
+
+def _plain_lines(markup: str) -> list[str]:
+    """Typst markup of a cell → its text lines: escapes resolved, ``#f(..)[..]`` calls and ``*`` dropped,
+    ``\\ `` (a line break) splitting lines."""
+    out, i, n = [""], 0, len(markup)
+    while i < n:
+        ch = markup[i]
+        if ch == "\\":
+            nxt = markup[i + 1] if i + 1 < n else " "
+            if nxt == " ":
+                out.append("")
+            else:
+                out[-1] += nxt
+            i += 2
+        elif ch == "#":  # a function call: skip its name and (args); its [body] stays as text
+            i += 1
+            while i < n and (markup[i].isalnum() or markup[i] in "_."):
+                i += 1
+            if i < n and markup[i] == "(":
+                depth = 0
+                while True:
+                    depth += {"(": 1, ")": -1}.get(markup[i], 0)
+                    i += 1
+                    if depth == 0:
+                        break
+        elif ch in "[]*":
+            i += 1
+            if ch == "]" and i < n and markup[i] == ";":
+                i += 1
+        else:
+            out[-1] += ch
+            i += 1
+    return [line.strip() for line in out]
+
+
+def _read_table2(path: Path) -> pd.DataFrame:
+    tab = pd.read_csv(path, keep_default_na=False, na_values=[""])
+    tab["features"] = tab["features"].fillna("")
+    return tab
+
+
+_LONG_KEYS = ["campaign", "method", "source", "features", "eta", "t_c_ms", "noise_std", "thrust_avg_kN",
+              "violation_avg_m", "violation_max_m", "runs"]
+
+
+def _check_table2_cells(typ: str, tab: pd.DataFrame) -> None:
+    """Every cell of both Table II renderings in ``typ`` equals table2.csv formatted by ``format_cell``:
+    the long table row by row, and the paper-layout table column by column (ours, host twin, paper)."""
+    tables = _typst_tables(typ)
+    by_campaign = {r["campaign"]: r for r in tab.to_dict("records")}
+    # the long form: header + one row of 11 cells per csv row, in csv order
+    long = next(t for t in tables if [_plain_lines(c)[0] for c in t[:2]] == ["campaign", "method"])
+    body = [[" ".join(_plain_lines(c)) for c in long[i:i + 11]] for i in range(11, len(long), 11)]
+    expected = [[format_cell(r[k], k) for k in _LONG_KEYS] for r in tab.to_dict("records")]
+    assert len(body) == len(expected) > 0
+    for got, want in zip(body, expected):
+        assert got == want, (want[0], got, want)
+    # the paper layout: 9 columns (label + the paper's eight), rows keyed by their label
+    paper = next(t for t in tables if _plain_lines(t[0])[0] == "Method")
+    rows = {_plain_lines(paper[i])[0]: [_plain_lines(c) for c in paper[i + 1:i + 9]]
+            for i in range(9, len(paper), 9)}
+    row = {key: next(v for k, v in rows.items() if k.startswith(prefix)) for key, prefix in (
+        ("eta", "Backoff"), ("thrust_avg_kN", "Thrust"), ("violation_avg_m", "Violation (avg.)"),
+        ("violation_max_m", "Violation (max.)"), ("runs", "Runs"), ("source", "Source"), ("campaign", "Campaign"))}
+    for i, col in enumerate(PAPER_TABLE2):
+        camp = row["campaign"][i][0]
+        assert camp in by_campaign, f"paper column {i + 1}: no campaign ({camp!r})"
+        ours = by_campaign[camp]
+        method = "nn" if ours["method"] == "nnq" else ours["method"]
+        kind = ours["paper_eta"] if isinstance(ours["paper_eta"], str) else None
+        assert paper_match(method, kind, int(ours["t_c_ms"]), float(ours["noise_std"])) is col, (i, camp)
+        host = None
+        if len(row["thrust_avg_kN"][i]) == 3:  # a HIL column shows its host twin in the middle line
+            assert ours["source"] == "hil"
+            host = [r for r in by_campaign.values() if r["source"] == "host" and r["method"] == col["method"]
+                    and r["paper_eta"] == ours["paper_eta"] and r["t_c_ms"] == ours["t_c_ms"]
+                    and r["noise_std"] == ours["noise_std"]]
+            assert host, camp
+        for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
+            lines = row[key][i]
+            assert lines[0] == format_cell(ours[key], key), (camp, key, lines)
+            assert lines[-1] == format_cell(col[key], key), (camp, key, lines)
+            if host:
+                assert lines[1] in {f"host {format_cell(h[key], key)}" for h in host}, (camp, key, lines)
+        assert row["eta"][i] == [format_cell(float(ours["eta"]), "eta"), "0" if col["eta"] == "zero" else "5"]
+        assert row["runs"][i] == [format_cell(ours["runs"], "runs"), "60"]
+        assert row["source"][i][0].startswith(ours["source"].upper())
+
+
+def test_table2_cell_check_catches_a_wrong_cell():
+    """The per-cell check is not a substring test: one wrong violation cell (all others 0) fails it."""
+    recs = []
+    for camp, method, src, eta, kind, tc in (("r0", "rnmpc", "host", 0.0, "zero", 150), ("n0", "nn", "host", 0.0, "zero", 150),
+                                             ("n0b", "nn", "host", 0.0, "zero", 100), ("n0c", "nn", "host", 0.0, "zero", 50),
+                                             ("hil0", "nn", "hil", 0.0, "zero", 150),
+                                             ("r5", "rnmpc", "host", 0.0, "backoff", 150), ("n5", "nn", "host", 0.0, "backoff", 150),
+                                             ("n5b", "nn", "host", 0.0, "backoff", 100), ("n5c", "nn", "host", 0.0, "backoff", 50)):
+        recs.append({"campaign": camp, "method": method, "source": src, "features": "" if method == "rnmpc" else "x3u",
+                     "eta": eta, "t_c_ms": tc, "noise_std": 0.01, "thrust_avg_kN": 220.0 + tc / 100,
+                     "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 60, "paper_eta": kind})
+    tab = pd.DataFrame(recs)
+    typ = R.table2_typst(tab, "x3u") + R.long_table_typst(tab)
+    _check_table2_cells(typ, tab)
+    bad = tab.copy()
+    bad.loc[bad["campaign"] == "n5", "violation_max_m"] = 0.001  # the PDF shows 0.000, the csv says 0.001
+    with pytest.raises(AssertionError):
+        _check_table2_cells(typ, bad)
+
+
 @pytest.mark.slow
 def test_pdf_table2_numbers_equal_table2_csv(smoke_run, pdf_text):
-    tab = pd.read_csv(smoke_run / "results" / "tables" / "table2.csv", keep_default_na=False, na_values=[""])
-    tab["features"] = tab["features"].fillna("")
-    assert len(tab) > 0
-    for row in tab.to_dict("records"):
-        for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
-            assert _fmt(row[key], key) in pdf_text, (row["campaign"], key, _fmt(row[key], key))
-    # the paper-layout Table II: each of the eight columns shows our row's values and the paper's
+    tab = _read_table2(smoke_run / "results" / "tables" / "table2.csv")
+    typ = (smoke_run / "results" / "report" / "report.typ").read_text(encoding="utf-8")
+    _check_table2_cells(typ, tab)
+    # and the compiled PDF shows each row's numbers (the typst source above is what it was compiled from)
+    for r in tab.to_dict("records"):
+        cells = [format_cell(r[k], k) for k in _LONG_KEYS[4:]]
+        assert re.search(r"\s*".join(re.escape(c) for c in cells), pdf_text), (r["campaign"], cells)
     cfg = _config(smoke_run)
     cols = R.table2_columns(tab, cfg.get("train", {}).get("features"))
     assert len(cols) == len(PAPER_TABLE2) == 8
     for col in cols:
         assert col["ours"] is not None, f"no campaign for paper column {col['paper']}"
-        assert col["ours"]["campaign"].replace("_", "") in pdf_text.replace("_", "")
-        for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
-            assert _fmt(col["paper"][key], key) in pdf_text
     # HIL network rows are preferred over host rows when the config has them
-    hil = {(r["method"], r["eta"] == 0, r["t_c_ms"]) for r in tab.to_dict("records") if r["source"] == "hil"}
+    hil = {(r["method"], r["paper_eta"], r["t_c_ms"]) for r in tab.to_dict("records") if r["source"] == "hil"}
     for col in cols:
-        key = ("nn", col["paper"]["eta"] == "zero", col["paper"]["t_c_ms"])
+        key = ("nn", col["paper"]["eta"], col["paper"]["t_c_ms"])
         if col["paper"]["method"] == "nn" and key in hil:
             assert col["ours"]["source"] == "hil" and col["host"] is not None
 
@@ -86,6 +220,10 @@ def test_figures_kept_under_results_figures(smoke_run):
     for path in outs.values():
         data = (smoke_run / path).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+        assert b"Software" not in data, path  # no metadata: deterministic bytes
+    # one rendering of the η-sweep: the report's figure is psat.png, byte for byte
+    psat_png = (smoke_run / "results" / "verification" / "psat.png").read_bytes()
+    assert (smoke_run / outs["fig_eta_sweep"]).read_bytes() == psat_png
 
 
 @pytest.mark.slow
@@ -98,12 +236,41 @@ def test_report_pdf_byte_identical_on_rerun(smoke_copy, run_snakemake):
     assert first == second, "report.pdf differs between two runs on the same inputs"
     # and built a third time directly from the library, into another file
     cfg = _config(smoke_copy)
-    inputs = {k: str(smoke_copy / v) for k, v in R.report_inputs(cfg, exists=lambda p: (smoke_copy / p).exists()).items()}
+    inputs = {k: str(smoke_copy / v) for k, v in _report_job_inputs(smoke_copy).items()}
     from towkite.provenance import collect
     out = smoke_copy / "results" / "report" / "again.pdf"
     R.make_report(inputs, cfg, out, smoke_copy / "results" / "report" / "again.typ", collect(cfg, smoke_copy),
                   root=smoke_copy)
     assert out.read_bytes() == first
+
+
+def _report_job_inputs(root: Path) -> dict[str, str]:
+    """The named inputs Snakemake gave the report job (logged by workflow/scripts/report.py)."""
+    log = (root / "results" / "logs" / "report.log").read_text(encoding="utf-8")
+    return ast.literal_eval(re.search(r"inputs: (\{.*\})", log).group(1))
+
+
+@pytest.mark.slow
+def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake):
+    """A bench file left by `make bench` neither becomes a report input nor reruns the report (review item 1);
+    the optional artifacts the report got are those a rule makes (here the HIL agreement)."""
+    got = _report_job_inputs(smoke_copy)
+    assert "hil_agreement" in got and "nmpc_bench" not in got and "nn_bench" not in got
+    bench = smoke_copy / "results" / "bench"
+    strays = [bench / "nmpc.json", bench / "nn.json"]
+    try:
+        for p in strays:
+            p.write_text(json.dumps({"median_s": 0.001}))
+        proc = run_snakemake(smoke_copy, "-n", "--cores", "1", "--configfile", "config/smoke.yaml",
+                             "results/report/report.pdf")
+        assert "Nothing to be done" in proc.stdout, proc.stdout[-3000:]
+        assert set(R.report_inputs(_config(smoke_copy), exists=lambda p: True)) == \
+            set(R.report_inputs(_config(smoke_copy), exists=lambda p: p == "config/README.md"))
+    finally:
+        for p in strays:
+            p.unlink(missing_ok=True)
+    typ = (smoke_copy / "results" / "report" / "report.typ").read_text(encoding="utf-8")
+    assert '#raw("make bench")' in typ
 
 
 @pytest.mark.slow
@@ -132,6 +299,10 @@ def test_required_optional_artifact_is_an_input_and_named():
     inputs = R.report_inputs(cfg, exists=lambda p: False)
     assert inputs["hil_agreement"] == "results/hil/agreement.json"
     assert "nmpc_bench" not in inputs
+    # existing files do not change the input set: only rules (producible) and report.require do
+    assert set(R.report_inputs({"campaigns": {}}, exists=lambda p: True)) == \
+        set(R.report_inputs({"campaigns": {}}, exists=lambda p: p == "config/README.md"))
+    assert not {"nmpc_bench", "nn_bench", "hil_agreement"} & set(R.report_inputs({"campaigns": {}}, exists=lambda p: True))
     inputs = R.report_inputs({"campaigns": {}}, producible=lambda p: p == "results/bench/nmpc.json",
                              exists=lambda p: False)
     assert "nmpc_bench" in inputs and "hil_agreement" not in inputs
@@ -210,18 +381,71 @@ def test_esc_and_markdown_roundtrip(tmp_path):
         assert piece in text, piece
 
 
+def _minimal(tmp_path: Path, rows=()) -> tuple[dict, dict]:
+    """A config and inputs build_document can run on: a table2.csv and nothing else."""
+    from towkite.metrics import TABLE2_COLUMNS
+    pd.DataFrame(list(rows), columns=TABLE2_COLUMNS).to_csv(tmp_path / "table2.csv", index=False)
+    cfg = {"kite": {"h_min": 100.0}, "sim": {"t_e": 0.05}, "nmpc": {"horizon": 20, "solver": "fatrop"},
+           "campaigns": {}}
+    return cfg, {"table2": str(tmp_path / "table2.csv")}
+
+
+def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
+    cfg, inputs = _minimal(tmp_path)
+    (tmp_path / "nmpc.json").write_text(json.dumps({"median_s": 0.0123}))
+    typ = R.build_document(inputs, cfg, {}, root=str(tmp_path))
+    speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
+    assert '#raw("make bench")' in speed and "12.3" not in speed
+    typ = R.build_document({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, cfg, {}, root=str(tmp_path))
+    speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
+    assert "12\\.30" in speed and "nmpc\\.json and" not in speed  # read only when an input
+
+
+def test_report_uses_the_verification_defaults():
+    """No verification section: the guarantee campaigns default as in towkite.verify (review item 2)."""
+    camps = {c: {} for c in ("eta_sweep", "guarantee_nn_eta", "test_rnmpc_eta")}
+    inputs = R.report_inputs({"campaigns": camps}, exists=lambda p: False)
+    assert inputs["guarantee"] == "results/verification/guarantee.json"
+    assert inputs["psat"] == "results/verification/psat.json"
+    assert R.figure_inputs({"campaigns": camps})["psat_png"] == "results/verification/psat.png"
+    assert "guarantee" not in R.report_inputs({"campaigns": {"guarantee_nn_eta": {}}}, exists=lambda p: False)
+    with pytest.raises(ValueError, match="unknown key"):
+        R.report_inputs({"campaigns": camps, "verification": {"guarantee_campaign": []}})
+
+
+def test_inconsistent_guarantee_json_raises_value_error(tmp_path):
+    cfg, inputs = _minimal(tmp_path)
+    (tmp_path / "g.json").write_text(json.dumps({"confidence": 0.95, "campaigns": {},
+                                                 "runs_needed": [{"epsilon": 0.01, "delta": 0.05, "runs": 300}]}))
+    with pytest.raises(ValueError, match=r"runs_needed\[0\] = 300 disagrees .* 299"):
+        R.build_document({**inputs, "guarantee": str(tmp_path / "g.json")}, cfg, {}, root=str(tmp_path))
+
+
+def test_make_figures_copies_psat_png(tmp_path):
+    src = tmp_path / "psat.png"
+    src.write_bytes(b"\x89PNG-bytes")
+    out = tmp_path / "figs" / "eta_sweep.png"
+    R.make_figures({"psat_png": str(src)}, {"fig_eta_sweep": str(out)}, {"kite": {"h_min": 100.0}})
+    assert out.read_bytes() == src.read_bytes()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["eta_sweep.png"]
+
+
 def test_table2_columns_prefers_hil_and_features():
     rows = []
     for src, method, feat, camp in (("host", "nn", "x3", "x3"), ("host", "nn", "x3u", "x3u"),
                                      ("hil", "nnq", "x3u", "q"), ("hil", "nn", "x3u", "hil")):
         rows.append({"campaign": camp, "method": method, "source": src, "features": feat, "eta": 0.0,
-                     "t_c_ms": 150, "noise_std": 0.01, "thrust_avg_kN": 1.0, "violation_avg_m": 0.0,
-                     "violation_max_m": 0.0, "runs": 2})
+                     "paper_eta": "zero", "t_c_ms": 150, "noise_std": 0.01, "thrust_avg_kN": 1.0,
+                     "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 2})
     cols = R.table2_columns(pd.DataFrame(rows), "x3u")
     assert cols[1]["ours"]["campaign"] == "hil" and cols[1]["host"]["campaign"] == "x3u"
     assert cols[0]["ours"] is None
     cols = R.table2_columns(pd.DataFrame(rows[:2]), "x3u")
     assert cols[1]["ours"]["campaign"] == "x3u" and cols[1]["host"] is None
+    # the paper column comes from paper_eta, not from η: a backoff pinned to η = 0 fills the η = 5 column
+    pinned = [{**rows[1], "campaign": "b", "paper_eta": "backoff"}, {**rows[1], "campaign": "z"}]
+    cols = R.table2_columns(pd.DataFrame(pinned), "x3u")
+    assert cols[1]["ours"]["campaign"] == "z" and cols[5]["ours"]["campaign"] == "b"
 
 
 def test_pipeline_bench_summary(tmp_path):

@@ -17,6 +17,7 @@ from towkite.verify import (
     fit_psat_from_files,
     fit_psat_curves,
     label_runs,
+    plot_psat,
     read_backoff,
     round_up_to_grid,
     verification_settings,
@@ -66,9 +67,26 @@ def test_labels_window_and_robustness():
     assert lab["robustness"].iloc[0] == pytest.approx(-5.0)
     assert (lab["robustness"].iloc[1:] > 0).all()
     assert (lab["n_rows"] == 600).all()
-    whole = label_runs(df, h_min=100.0, window_s=None, t_e=T_E)
+    whole = label_runs(df, h_min=100.0, window_s=None, t_e=T_E, n_steps=800)
     assert list(whole["gamma"]) == [-1, -1, -1]
     assert whole["robustness"].iloc[1] == pytest.approx(-10.0)
+
+
+def test_whole_run_labels_need_the_configured_length():
+    """With window_s=None the run length comes from the config (n_steps), never from the rows: a truncated run
+    (here: cut before its late violation) is an error naming the campaign and the run (review item 3)."""
+    df = make_sweep([1.0, 2.0, 3.0], [False, False, False], duration=40.0, late_dip=35.0)
+    cut = df[~((df["run"] == 1) & (df["t"] >= 30.0))]
+    with pytest.raises(ValueError, match=r"campaign 'g_nn', run 1: 600 rows .* 800 steps .* truncated"):
+        label_runs(cut, window_s=None, t_e=T_E, n_steps=800, campaign="g_nn")
+    with pytest.raises(ValueError, match=r"needs n_steps"):
+        label_runs(cut, window_s=None, t_e=T_E)
+    with pytest.raises(ValueError, match=r"run 0: 800 rows .* 600 steps"):  # longer than configured: also wrong
+        label_runs(df, window_s=None, t_e=T_E, n_steps=600)
+    # a windowed label checks the configured length too when it is given
+    with pytest.raises(ValueError, match=r"campaign 'eta_sweep', run 1"):
+        label_runs(cut, window_s=20.0, t_e=T_E, n_steps=800, campaign="eta_sweep")
+    assert list(label_runs(cut, window_s=20.0, t_e=T_E)["gamma"]) == [1, 1, 1]
 
 
 def test_window_is_half_open_in_steps():
@@ -212,6 +230,41 @@ def test_fit_psat_from_files_and_read_backoff(tmp_path):
     assert read_backoff(js) == 5.0
 
 
+def test_psat_png_is_deterministic_without_metadata(tmp_path):
+    """psat.png is written by figures.save_png: the same report gives the same bytes, with no Software chunk
+    (review item 5; it is also the report's η-sweep figure, copied by rule figures)."""
+    etas = threshold_etas(40, seed=2)
+    labels = label_runs(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), window_s=5.0, t_e=T_E)
+    rep = build_psat_report(labels, settings(window_s=5.0))
+    a, b = tmp_path / "a" / "psat.png", tmp_path / "b" / "psat.png"
+    plot_psat(rep, a)
+    plot_psat(rep, b)
+    data = a.read_bytes()
+    assert data[:4] == b"\x89PNG" and data == b.read_bytes()
+    assert b"Software" not in data and b"matplotlib" not in data
+    assert not [p for p in a.parent.iterdir() if p.name != "psat.png"]  # no temp file left
+    import towkite.figures as F
+    assert not hasattr(F, "fig_eta_sweep")  # one rendering of the η-sweep
+
+
+def test_artifact_writers_leave_no_temp_file_on_failure(tmp_path):
+    from towkite.artifacts import replace_atomic, write_bytes_atomic, write_text_atomic
+
+    target = tmp_path / "out.bin"
+    write_bytes_atomic(b"old", target)
+
+    def broken(tmp):
+        tmp.write_bytes(b"half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        replace_atomic(target, broken)
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+    write_text_atomic("new\n", target)
+    assert target.read_text() == "new\n"
+
+
 def test_read_backoff_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="fit_psat"):
         read_backoff(tmp_path / "nope.json")
@@ -256,7 +309,8 @@ def test_rules_end_to_end(tmp_path):
     import yaml
 
     rules = Path(__file__).resolve().parents[1] / "workflow" / "rules" / "verify.smk"
-    campaigns = {"eta_sweep": {"runs": 40}, "g_nn": {"runs": 30}, "g_rnmpc": {"runs": 12}}
+    campaigns = {"eta_sweep": {"runs": 40, "duration": 6.0}, "g_nn": {"runs": 30, "duration": 6.0},
+                 "g_rnmpc": {"runs": 12, "duration": 6.0}}
     cfg = {"kite": {"h_min": 100.0}, "sim": {"t_e": T_E}, "campaigns": campaigns,
            "verification": {"window_s": 5.0, "guarantee_campaigns": ["g_nn", "g_rnmpc"],
                             "runs_needed": [{"epsilon": 0.01, "delta": 0.05}]}}

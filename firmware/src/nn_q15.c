@@ -1,4 +1,6 @@
-/* Fixed-point network: Q20 inputs, Q15 hidden activations, int16 weights with per-layer exponents,
+/* Fixed-point network: int32 inputs in Q(nnq_in_frac[i]) (at most Q20; the first layer's weights have one
+ * exponent per column, the generator matching each feature's fraction bits to it), Q15 hidden activations,
+ * int16 weights with per-layer exponents,
  * 64-bit accumulation (SMLAL), a Q15 tanh table with linear interpolation. Mirrors
  * towkite.codegen.mlp_forward_q bit for bit.
  *
@@ -32,22 +34,22 @@ ALWAYS_INLINE int32_t tanh_q15(int64_t s)
     return (s < 0) ? -t : t;
 }
 
-/* *q = (int32_t)(x * 2^20) with |x| clamped to 2047, straight from the float's bits (no soft-float calls).
- * Returns NN_ERR_NOT_FINITE (and leaves *q unchanged) for NaN or infinity. */
-static int to_q20(float x, int32_t *q)
+/* *q = (int32_t)(x * 2^frac) truncated, saturated at +-(2^31 - 1), straight from the float's bits (no
+ * soft-float calls); frac <= 20. Returns NN_ERR_NOT_FINITE (and leaves *q unchanged) for NaN or infinity. */
+ALWAYS_INLINE int to_q(float x, const int frac, int32_t *q)
 {
     uint32_t bits;
     memcpy(&bits, &x, 4);
     const uint32_t mag = bits & 0x7FFFFFFFu;
     int32_t v;
+    const int e = (int)(mag >> 23) - 127; /* |x| = m * 2^(e - 23) */
     if (mag >= 0x7F800000u) { /* infinity or NaN */
         return NN_ERR_NOT_FINITE;
-    } else if (mag >= 0x44FFE000u) { /* |x| >= 2047 */
-        v = (int32_t)(2047u << 20);
+    } else if (e + frac >= 31) { /* |x| * 2^frac >= 2^31 */
+        v = INT32_MAX;
     } else {
-        const int e = (int)(mag >> 23) - 127; /* |x| = m * 2^(e - 23) */
         const uint32_t m = (mag & 0x7FFFFFu) | 0x800000u;
-        const int sh = e - 3;                 /* |x| * 2^20 = m * 2^(e - 3) */
+        const int sh = e - 23 + frac;         /* |x| * 2^frac = m * 2^sh */
         if (sh >= 0) {
             v = (int32_t)(m << sh);
         } else if (sh > -24) {
@@ -97,7 +99,7 @@ int nn_forward_q15(const float *features, float *u_out)
     float u = 0.0f;
 
     for (int i = 0; i < NN_N_IN; i++) {
-        if (to_q20(features[i], &in[i]) != NN_OK) {
+        if (to_q(features[i], nnq_in_frac[i], &in[i]) != NN_OK) {
             return NN_ERR_NOT_FINITE;
         }
     }

@@ -6,7 +6,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pandas as pd
 
@@ -49,6 +49,28 @@ def write_text_atomic(text: str, path: str | os.PathLike) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def replace_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path:
+    """Call ``writer(tmp)`` on a temporary file beside ``path``, then rename it onto ``path`` atomically.
+
+    For writers that need a file name (``torch.save``, ``fig.savefig``, ``DataFrame.to_csv``); the
+    temporary name ends in ``.tmp``, so a writer that infers the format from the suffix must be told it.
+    On any failure the temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    tmp = _temp_beside(path)
+    try:
+        writer(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_bytes_atomic(data: bytes, path: str | os.PathLike) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and an atomic rename."""
+    replace_atomic(path, lambda tmp: tmp.write_bytes(data))
 
 
 def read_parquet_checked(path: str | os.PathLike, rule: str = "merge") -> pd.DataFrame:

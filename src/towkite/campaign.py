@@ -176,7 +176,8 @@ def simulate_shard(
         from towkite.hil import HilSession
 
         fw = config["firmware"]
-        with HilSession(elf, icount_shift=fw["icount_shift"], timeout_s=fw["timeout_s"]) as session:
+        with HilSession(elf, icount_shift=fw["icount_shift"], timeout_s=fw["timeout_s"],
+                        clock_hz=float(fw["clock_mhz"]) * 1e6, cpi=float(fw["cpi_assumed"])) as session:
             return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff)
     model = kite_model(config)
     ekf_cfg = config["ekf"]

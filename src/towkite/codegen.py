@@ -39,7 +39,7 @@ import casadi as ca
 import numpy as np
 
 from towkite.artifacts import write_text_atomic
-from towkite.ekf import H_MEASURE, N_AUG, ekf_transition_jacobian
+from towkite.ekf import N_AUG, ekf_transition_jacobian
 from towkite.model import KiteModel
 from towkite.nn_controller import WEIGHTS_FORMAT, load_weights, validate_weights
 
@@ -48,7 +48,8 @@ FEATURE_NAMES = ("theta_hat", "phi_hat", "psi_hat", "u_prev")
 TRI_INDEX = [(i, j) for j in range(N_AUG) for i in range(j, N_AUG)]
 N_TRI = len(TRI_INDEX)
 
-#: Input of the fixed-point network: Q20 in int32 (|z| < 2048).
+#: Input of the fixed-point network: at most Q20 in int32 (|z| < 2048); a feature whose first-layer weights
+#: are all small gets fewer fraction bits (see :func:`quantize_network`).
 Q_IN_FRAC = 20
 #: Pre-activations enter the tanh table in Q16.
 Q_PRE_FRAC = 16
@@ -453,21 +454,38 @@ def write_network_header(weights: dict[str, Any], path: Path | str) -> Path:
 def quantize_network(weights: dict[str, Any]) -> dict[str, Any]:
     """Q15 quantization of the folded network, as the fixed-point firmware evaluates it.
 
+    The first layer's weights are quantized column by column: column i gets the fraction bits c_i its own
+    largest weight allows, and feature i enters in Q``in_frac[i]`` with
+    ``in_frac[i] + c_i = a_frac[0] + w_frac[0]``, so every product lands on the layer's one
+    accumulator scale. A feature with a wide raw range but small folded weights (u_prev: ±10, std 4) then
+    keeps 15 significant weight bits instead of those left over by θ̂'s large ones.
+
     Returns
     -------
     dict
-        ``W`` (list of int16 arrays), ``w_frac`` (per-layer fraction bits of W), ``b_q16`` (int32 biases
-        in Q16), ``a_frac`` (fraction bits of each layer's input: Q20 for the first, Q15 after a tanh),
+        ``W`` (list of int16 arrays), ``w_frac`` (per-layer fraction bits of W; for the first layer those of
+        its largest column), ``b_q16`` (int32 biases in Q16), ``a_frac`` (fraction bits of each layer's
+        input: Q20 for the first, Q15 after a tanh), ``in_frac`` (fraction bits of each feature, ≤ 20),
         ``tanh_table`` (Q15, :data:`TANH_Q_PER_UNIT` entries per unit over [0, :data:`TANH_Q_RANGE`]).
     """
+
+    def w_frac(m: float) -> int:
+        return 15 - max(0, math.ceil(math.log2(m + 1e-12)) if m > 0 else 0)
+
     Ws, fracs, bs, a_fracs = [], [], [], []
     a_frac = Q_IN_FRAC
+    in_frac: list[int] = []
     for W, b in folded_layers(weights):
         m = float(np.max(np.abs(W)))
-        frac = 15 - max(0, math.ceil(math.log2(m + 1e-12)) if m > 0 else 0)
+        frac = w_frac(m)
         if a_frac + frac < Q_PRE_FRAC or a_frac + frac > 62 - 16:
             raise ValueError(f"weights of magnitude {m:g} do not fit the Q15 format")
-        Wq = np.clip(np.round(W * 2.0**frac), -32768, 32767).astype(np.int16)
+        if not in_frac:
+            col_frac = np.array([w_frac(float(c)) for c in np.max(np.abs(W), axis=0)])
+            in_frac = [int(a_frac + frac - c) for c in col_frac]
+            Wq = np.clip(np.round(W * 2.0 ** col_frac[None, :]), -32768, 32767).astype(np.int16)
+        else:
+            Wq = np.clip(np.round(W * 2.0**frac), -32768, 32767).astype(np.int16)
         bq = np.round(b * 2.0**Q_PRE_FRAC)
         if np.any(np.abs(bq) >= 2**31):
             raise ValueError(f"a bias of {np.max(np.abs(b)):g} does not fit Q16 in int32")
@@ -478,7 +496,7 @@ def quantize_network(weights: dict[str, Any]) -> dict[str, Any]:
         a_frac = 15
     n = TANH_Q_PER_UNIT * TANH_Q_RANGE
     table = np.round(np.tanh(np.arange(n + 2) / TANH_Q_PER_UNIT) * 32767.0).astype(np.int64)
-    return {"W": Ws, "w_frac": fracs, "b_q16": bs, "a_frac": a_fracs, "tanh_table": table}
+    return {"W": Ws, "w_frac": fracs, "b_q16": bs, "a_frac": a_fracs, "in_frac": in_frac, "tanh_table": table}
 
 
 def _q_layer_macros(q: dict[str, Any]) -> list[str]:
@@ -501,7 +519,9 @@ def write_network_q_header(weights: dict[str, Any], path: Path | str) -> Path:
     validate_weights(weights)
     q = quantize_network(weights)
     lines = _network_common(weights, "NN_WEIGHTS_Q_H")
-    lines += [f"#define NNQ_IN_FRAC {Q_IN_FRAC}", f"#define NNQ_PRE_FRAC {Q_PRE_FRAC}",
+    lines += ["/* Fraction bits of each feature's int32 input (at most 20; see towkite.codegen.quantize_network). */",
+              _c_array("uint8_t", "nnq_in_frac", q["in_frac"]),
+              f"#define NNQ_PRE_FRAC {Q_PRE_FRAC}",
               f"#define NNQ_TANH_PER_UNIT_LOG2 {int(math.log2(TANH_Q_PER_UNIT))}",
               f"#define NNQ_TANH_N {TANH_Q_PER_UNIT * TANH_Q_RANGE}",
               _c_array("int16_t", "nnq_W", np.concatenate([W.ravel() for W in q["W"]]).tolist()),
@@ -522,8 +542,10 @@ def mlp_forward_q(weights: dict[str, Any], features: np.ndarray) -> np.ndarray:
     """Bit-exact integer model of the fixed-point firmware network (for tests), feature rows → u."""
     q = quantize_network(weights)
     feats = np.atleast_2d(np.asarray(features, dtype=float))
-    # The firmware folds the input mean and std into layer 0; it converts the raw features to Q20.
-    a = np.clip(np.trunc(feats.astype(np.float32).astype(float) * 2.0**Q_IN_FRAC), -2**31, 2**31 - 1).astype(np.int64)
+    # The firmware folds the input mean and std into layer 0; it converts raw feature i to Q(in_frac[i]),
+    # truncating, and saturates at ±(2^31 − 1).
+    scale = 2.0 ** np.asarray(q["in_frac"], dtype=float)
+    a = np.clip(np.trunc(feats.astype(np.float32).astype(float) * scale), -(2**31 - 1), 2**31 - 1).astype(np.int64)
     n_layers = len(q["W"])
     for li in range(n_layers):
         W = q["W"][li].astype(np.int64)

@@ -4,16 +4,16 @@ Every figure uses matplotlib's Agg backend and ``layout="constrained"``, and is 
 bytes depend only on the data (no ``Software``/date metadata), so the report is reproducible byte for byte.
 
 * :func:`fig_trajectory` — the paper's Fig. 2: the kite's path with the backoff η, RNMPC and network, one run;
-* :func:`fig_timeseries` — the paper's Fig. 3: thrust, input and wind over time for one parameter setting;
-* :func:`fig_eta_sweep` — the η-sweep: labelled runs, the SVM and GP p_sat curves, η_sat and the chosen η.
+* :func:`fig_timeseries` — the paper's Fig. 3: thrust, input and wind over time for one parameter setting.
+
+The η-sweep figure has one rendering, :func:`towkite.verify.plot_psat` (``psat.png``, saved with
+:func:`save_png`); rule ``figures`` copies it to ``results/figures/eta_sweep.png``.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import matplotlib
 
@@ -21,6 +21,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+
+from towkite.artifacts import replace_atomic  # noqa: E402
 
 #: Columns the trajectory figures read from a campaign table (DESIGN §3).
 TRAJECTORY_COLUMNS = ["run", "t", "theta", "phi", "u", "v0", "thrust_kN", "height_m", "eta", "controller"]
@@ -34,13 +36,10 @@ _DPI = 150
 
 def save_png(fig: plt.Figure, path: str | os.PathLike) -> Path:
     """Write ``fig`` to ``path`` as a PNG without metadata (deterministic bytes) and close it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    fig.savefig(tmp, format="png", dpi=_DPI, metadata={"Software": None})
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        return replace_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=_DPI, metadata={"Software": None}))
+    finally:
+        plt.close(fig)
 
 
 def select_run(frame: pd.DataFrame, run: int, name: str) -> pd.DataFrame:
@@ -112,30 +111,4 @@ def fig_timeseries(rnmpc: pd.DataFrame, nn: pd.DataFrame, path: str | os.PathLik
     axes[0].legend(fontsize=7, loc="best")
     if title:
         fig.suptitle(title, fontsize=9)
-    return save_png(fig, path)
-
-
-def fig_eta_sweep(psat: Mapping[str, Any], path: str | os.PathLike) -> Path:
-    """The η-sweep of ``psat.json``: labelled runs (γ_h = ±1 at their η), SVM and GP p_sat(η), η_sat and η."""
-    fig, ax = plt.subplots(figsize=(7.0, 3.4), layout="constrained")
-    labels = psat.get("labels") or []
-    if labels:
-        eta = np.array([r["eta"] for r in labels], dtype=float)
-        ok = np.array([int(r["gamma"]) == 1 for r in labels])
-        ax.scatter(eta[ok], np.ones(ok.sum()), marker="o", s=14, color="tab:green",
-                   label=f"γ_h = +1 ({int(ok.sum())} runs)", zorder=3)
-        ax.scatter(eta[~ok], np.zeros((~ok).sum()), marker="x", s=18, color="tab:red",
-                   label=f"γ_h = −1 ({int((~ok).sum())} runs)", zorder=3)
-    for kind, color in (("svm", "tab:blue"), ("gp", "tab:purple")):
-        curve = psat.get(kind) or {}
-        if curve.get("eta") is not None and curve.get("p_sat") is not None:
-            ax.plot(curve["eta"], curve["p_sat"], color=color, lw=1.3, label=f"p_sat ({kind.upper()})")
-    if psat.get("eta_sat") is not None:
-        ax.axvline(float(psat["eta_sat"]), color="k", lw=1.0, ls="--", label=f"η_sat = {float(psat['eta_sat']):g} m")
-    if psat.get("eta") is not None:
-        ax.axvline(float(psat["eta"]), color="tab:red", lw=1.0, ls=":", label=f"chosen η = {float(psat['eta']):g} m")
-    ax.set_xlabel("backoff η [m]")
-    ax.set_ylabel("p_sat / label")
-    ax.set_ylim(-0.08, 1.08)
-    ax.legend(fontsize=7, loc="center right")
     return save_png(fig, path)

@@ -10,10 +10,10 @@ short closed loop under QEMU and converts SysTick counts into instructions and m
 from __future__ import annotations
 
 import ctypes
-import json
 import logging
 import math
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -296,7 +296,9 @@ def meets_targets(measured: Mapping[str, Any], targets: Mapping[str, float], art
         met[name] = bool(ok)
         if not ok:
             what = "not measured" if value is None else f"{value!r}"
-            log.warning("TARGET MISSED in %s: %s = %s, target <= %r", artifact, key, what, target)
+            msg = f"TARGET MISSED in {artifact}: {key} = {what}, target <= {target!r}"
+            log.warning(msg)
+            print(f"WARNING: {msg}", file=sys.stderr)
     return met
 
 

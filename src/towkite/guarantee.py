@@ -12,6 +12,7 @@ none may fail follow from (1 − ε)^N ≤ δ: N = ⌈ln(1/δ) / ln(1/(1 − ε)
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -20,7 +21,8 @@ from typing import Any, Mapping, Sequence
 import pandas as pd
 from scipy import stats
 
-from towkite.verify import atomic_write_json, infer_step, label_runs, read_campaign
+from towkite.artifacts import write_text_atomic
+from towkite.verify import infer_step, label_runs, read_campaign
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +103,9 @@ def campaign_guarantee(
     confidence: float = 0.95,
     t_e: float | None = None,
     expected_runs: int | None = None,
+    *,
+    n_steps: int,
+    campaign: str | None = None,
 ) -> dict[str, Any]:
     """Clopper–Pearson bound for one campaign, γ_h over the whole of each run.
 
@@ -117,6 +122,11 @@ def campaign_guarantee(
     expected_runs : int, optional
         The campaign's configured run count; a table with a different count is an error (a lost run
         would bias the bound).
+    n_steps : int
+        Steps every run must have: the campaign's configured ``duration / t_e`` (never inferred from the
+        rows: a truncated run would otherwise count as a whole, satisfied one).
+    campaign : str, optional
+        Campaign name, for error messages.
 
     Returns
     -------
@@ -125,10 +135,11 @@ def campaign_guarantee(
         ``violation_prob_upper`` (= 1 − p_sat_lower), ``min_robustness_m``, ``duration_s`` and the run
         settings ``controller``, ``eta``, ``t_c``, ``noise_std`` when present.
     """
-    labels = label_runs(df, h_min=h_min, window_s=None, t_e=t_e)
+    labels = label_runs(df, h_min=h_min, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
     n = int(len(labels))
     if expected_runs is not None and n != int(expected_runs):
-        raise ValueError(f"campaign has {n} runs but its config says runs = {expected_runs}; rebuild the campaign")
+        raise ValueError(f"campaign {campaign or '?'!r} has {n} runs but its config says runs = {expected_runs}; "
+                         "rebuild the campaign")
     k = int((labels["gamma"] > 0).sum())
     lower = clopper_pearson_lower(k, n, confidence)
     step = t_e if t_e is not None else infer_step(df)
@@ -155,6 +166,7 @@ def build_guarantee(
     pairs: Sequence[Mapping[str, float]] = ({"epsilon": 0.01, "delta": 0.05},),
     t_e: float | None = None,
     expected_runs: Mapping[str, int] | None = None,
+    expected_steps: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
     """``guarantee.json`` content for several campaigns plus the runs-needed table.
 
@@ -166,13 +178,22 @@ def build_guarantee(
         (ε, δ) pairs for the runs-needed table.
     expected_runs : mapping of str to int, optional
         Configured run counts per campaign.
+    expected_steps : mapping of str to int
+        Configured steps per run (``duration / t_e``) of every campaign; a campaign missing from it is an
+        error (its run length would otherwise be inferred from its own, possibly truncated, rows).
     """
     if not tables:
         raise ValueError("no campaigns to evaluate; list them in verification.guarantee_campaigns")
     expected_runs = dict(expected_runs or {})
+    expected_steps = dict(expected_steps or {})
+    missing = [name for name in tables if name not in expected_steps]
+    if missing:
+        raise ValueError(f"campaign(s) {missing}: no expected steps per run (duration / t_e from the config); "
+                         "the whole-run guarantee needs them")
     camps = {}
     for name, df in tables.items():
-        camps[name] = campaign_guarantee(df, h_min, confidence, t_e, expected_runs.get(name))
+        camps[name] = campaign_guarantee(df, h_min, confidence, t_e, expected_runs.get(name),
+                                         n_steps=expected_steps[name], campaign=name)
         c = camps[name]
         logger.info("%s: %d/%d satisfied, p_sat >= %.5f at %.0f%% confidence", name, c["satisfied"], c["runs"],
                     c["p_sat_lower"], 100 * confidence)
@@ -198,10 +219,15 @@ def guarantee_from_files(
     pairs: Sequence[Mapping[str, float]] = ({"epsilon": 0.01, "delta": 0.05},),
     t_e: float | None = None,
     expected_runs: Mapping[str, int] | None = None,
+    expected_steps: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
-    """Read the campaign Parquets, build the guarantee report and write ``json_path`` atomically."""
+    """Read the campaign Parquets, build the guarantee report and write ``json_path`` atomically.
+
+    ``expected_steps`` (campaign → ``duration / t_e``) is required for every campaign (see
+    :func:`build_guarantee`).
+    """
     cols = ["run", "t", "height_m", "eta", "controller", "t_c", "noise_std"]
     tables = {name: read_campaign(p, cols) for name, p in campaign_paths.items()}
-    report = build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs)
-    atomic_write_json(json_path, report)
+    report = build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs, expected_steps)
+    write_text_atomic(json.dumps(report, indent=2, allow_nan=False) + "\n", json_path)
     return report

@@ -29,7 +29,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -43,6 +43,8 @@ MSG_STEP, MSG_RESET, MSG_SHUTDOWN, MSG_STATS, MSG_CALIB = 0x01, 0x02, 0x03, 0x04
 MSG_STEP_REPLY, MSG_RESET_ACK, MSG_STATS_REPLY, MSG_CALIB_REPLY, MSG_NACK = 0x81, 0x82, 0x84, 0x85, 0xEE
 NACK_REASONS = {1: "bad CRC", 2: "bad header", 3: "step out of sequence", 4: "step before reset",
                 5: "non-finite value"}
+#: ``status`` of a STEP reply (protocol.h STEP_STATUS_*), as recorded in the table's ``status`` column.
+STEP_STATUS = {0: "ok", 1: "repeat"}
 _STEP_REPLY = struct.Struct("<IBff5fIIIHHHH")
 _STATS = struct.Struct("<HHHHIIIIB")
 _NACK = struct.Struct("<BBHHHH")
@@ -81,27 +83,9 @@ def require_tool(name: str) -> str:
     return path
 
 
-def crc16(data: bytes, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE of ``data`` (poly 0x1021, init 0xFFFF)."""
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
-    return crc
-
-
-_CRC_TABLE = [crc16(bytes([i]), 0) for i in range(256)]
-
-
-def _crc16_table(data: bytes) -> int:
-    crc = 0xFFFF
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]
-    return crc
-
-
-def _crc16_fast(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE in C (``binascii.crc_hqx`` is the same polynomial, unreflected, init 0xFFFF)."""
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE of ``data`` (poly 0x1021, init 0xFFFF, unreflected, no final xor; check value
+    ``crc16(b"123456789") == 0x29B1``), by ``binascii.crc_hqx``, which is that CRC with the init passed in."""
     return binascii.crc_hqx(data, 0xFFFF)
 
 
@@ -110,7 +94,7 @@ def encode_frame(msg_type: int, payload: bytes = b"") -> bytes:
     if len(payload) > 64:
         raise ValueError(f"payload of {len(payload)} bytes exceeds 64")
     body = bytes([msg_type, len(payload)]) + payload
-    return SYNC + body + struct.pack("<H", _crc16_fast(body))
+    return SYNC + body + struct.pack("<H", crc16(body))
 
 
 def encode_step(k: int, y: Sequence[float], control_now: bool) -> bytes:
@@ -202,6 +186,13 @@ class QemuTarget:
         self._stderr = None
 
     # -- lifecycle ------------------------------------------------------------------------------
+    @staticmethod
+    def environment() -> dict[str, str]:
+        """QEMU's environment: ours, with no audio backend unless one is set (QEMU_AUDIO_DRV=none)."""
+        env = dict(os.environ)
+        env.setdefault("QEMU_AUDIO_DRV", "none")
+        return env
+
     def command(self, port: int) -> list[str]:
         """The QEMU command line for ``port``."""
         return [self.qemu, "-M", "mps2-an385", "-display", "none", "-monitor", "none",
@@ -226,7 +217,7 @@ class QemuTarget:
             port = free_port()
             self._stderr = tempfile.TemporaryFile()
             self.proc = subprocess.Popen(self.command(port), stdin=subprocess.DEVNULL, stdout=self._stderr,
-                                         stderr=self._stderr)
+                                         stderr=self._stderr, env=self.environment())
             deadline = time.monotonic() + self.start_timeout_s
             while time.monotonic() < deadline:
                 if self.proc.poll() is not None:
@@ -340,7 +331,7 @@ class QemuTarget:
                 continue
             body = bytes(buf[2: 4 + length])
             crc = buf[4 + length] | (buf[5 + length] << 8)
-            if _crc16_fast(body) != crc:
+            if crc16(body) != crc:
                 self.counters.bad_crc += 1
                 del buf[:2]
                 continue
@@ -414,13 +405,17 @@ def instructions_to_ms(instructions: float, clock_hz: float = TARGET_CLOCK_HZ, c
 class HilFeedback:
     """The firmware as an :class:`towkite.control.OutputFeedback` (EKF + network on target).
 
-    ``solve_s`` is the network's time on the paper's chip (instruction count × CPI / 89 MHz), not the
-    host's wall time. ``replies`` keeps every :class:`StepReply` and ``round_trip_s`` the host round trips.
+    ``solve_s`` is the network's time on the configured chip (instruction count × ``cpi`` / ``clock_hz``,
+    config ``firmware.cpi_assumed`` and ``firmware.clock_mhz``), not the host's wall time. ``status`` is the
+    firmware's reply status (:data:`STEP_STATUS`: ``"ok"``, ``"repeat"``) where the controller ran or where
+    it is not ``"ok"``, else ``""``. ``replies`` keeps every :class:`StepReply` and ``round_trip_s`` the host
+    round trips.
     """
 
     target: QemuTarget
     ticks_per_instruction: float
-    status_ok: str = "ok"
+    clock_hz: float = TARGET_CLOCK_HZ
+    cpi: float = CPI_ASSUMED
     replies: list[StepReply] = field(default_factory=list)
     round_trip_s: list[float] = field(default_factory=list)
     keep_replies: bool = True
@@ -435,9 +430,11 @@ class HilFeedback:
         self.round_trip_s.append(time.perf_counter() - t0)
         if self.keep_replies:
             self.replies.append(r)
-        solve_s = instructions_to_ms(r.ticks_nn / self.ticks_per_instruction) / 1e3 if control_now else 0.0
+        solve_s = (instructions_to_ms(r.ticks_nn / self.ticks_per_instruction, self.clock_hz, self.cpi) / 1e3
+                   if control_now else 0.0)
+        status = STEP_STATUS.get(r.status, f"status {r.status}")
         return FeedbackOutput(u=float(r.u), x_hat=r.x_hat.copy(), u_prev=float(r.u_prev),
-                              status=self.status_ok if control_now else "", solve_s=solve_s)
+                              status=status if control_now or r.status != 0 else "", solve_s=solve_s)
 
 
 class HilSession:
@@ -449,10 +446,19 @@ class HilSession:
         Firmware image (``firmware.elf`` or ``firmware_q.elf``).
     icount_shift, timeout_s
         See :class:`QemuTarget`.
+    clock_hz, cpi
+        Clock [Hz] and cycles per instruction converting the network's instruction count into ``solve_s``
+        (config ``firmware.clock_mhz`` × 1e6 and ``firmware.cpi_assumed``; the defaults are the issue's
+        89 MHz and 1.25).
     """
 
-    def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0) -> None:
+    def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,
+                 clock_hz: float = TARGET_CLOCK_HZ, cpi: float = CPI_ASSUMED) -> None:
+        if not (float(clock_hz) > 0 and float(cpi) > 0):
+            raise ValueError(f"clock_hz and cpi must be positive, got {clock_hz!r} and {cpi!r}")
         self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s)
+        self.clock_hz = float(clock_hz)
+        self.cpi = float(cpi)
         self.ticks_per_instruction = float("nan")
         self.final_stats: TargetStats | None = None
 
@@ -471,15 +477,7 @@ class HilSession:
     def feedback(self, x0: Sequence[float]) -> HilFeedback:
         """Reset the firmware's filter to ``x0`` and return the feedback of a new run."""
         self.target.reset(x0)
-        return HilFeedback(self.target, self.ticks_per_instruction)
-
-
-@contextlib.contextmanager
-def hil_feedback(elf: Path | str, x0: Sequence[float], icount_shift: int = 6,
-                 timeout_s: float = 5.0) -> Iterator[HilFeedback]:
-    """A :class:`HilFeedback` for one run, with QEMU started and always reaped around it."""
-    with HilSession(elf, icount_shift=icount_shift, timeout_s=timeout_s) as session:
-        yield session.feedback(x0)
+        return HilFeedback(self.target, self.ticks_per_instruction, self.clock_hz, self.cpi)
 
 
 def replay(session: HilSession, x0: Sequence[float], y: np.ndarray, ctrl: np.ndarray) -> dict[str, np.ndarray]:
@@ -505,7 +503,7 @@ def replay(session: HilSession, x0: Sequence[float], y: np.ndarray, ctrl: np.nda
     ctrl = np.asarray(ctrl, dtype=bool)
     if y.ndim != 2 or y.shape[1] != 2 or ctrl.shape != (y.shape[0],):
         raise ValueError(f"replay needs y (n, 2) and ctrl (n,), got {y.shape} and {ctrl.shape}")
-    fb = session.feedback(x0)
+    session.target.reset(x0)
     n = y.shape[0]
     out = {"u": np.empty(n), "u_prev": np.empty(n), "x_hat": np.empty((n, 5)),
            "ticks_ekf": np.empty(n, dtype=np.int64), "ticks_nn": np.empty(n, dtype=np.int64),
@@ -514,19 +512,7 @@ def replay(session: HilSession, x0: Sequence[float], y: np.ndarray, ctrl: np.nda
         r = session.target.step(k, y[k], bool(ctrl[k]))
         out["u"][k], out["u_prev"][k], out["x_hat"][k] = r.u, r.u_prev, r.x_hat
         out["ticks_ekf"][k], out["ticks_nn"][k], out["ticks_frame"][k] = r.ticks_ekf, r.ticks_nn, r.ticks_frame
-    del fb
     return out
-
-
-def replay_agreement(run: "object", fw: dict[str, np.ndarray]) -> dict[str, float]:
-    """Largest |Δu| and |Δx̂| between a recorded host run (DESIGN §3 rows) and its firmware replay."""
-    cols = ["theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat"]
-    x_host = np.asarray(run[cols], dtype=float)  # type: ignore[index]
-    u_host = np.asarray(run["u"], dtype=float)  # type: ignore[index]
-    return {"replay_max_abs_du": float(np.max(np.abs(fw["u"] - u_host))),
-            "replay_max_abs_dx": float(np.max(np.abs(fw["x_hat"] - x_host))),
-            "replay_max_abs_dx_per_state": np.max(np.abs(fw["x_hat"] - x_host), axis=0).tolist(),
-            "replay_steps": int(len(u_host))}
 
 
 def environment_check() -> None:
@@ -537,74 +523,10 @@ def environment_check() -> None:
 
 __all__ = [
     "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "QemuTarget", "HilSession", "HilFeedback",
-    "StepReply", "TargetStats", "hil_feedback", "replay", "replay_agreement", "require_tool",
-    "environment_check", "encode_frame", "encode_step", "crc16", "instructions_to_ms", "free_port",
-    "INSTALL_HINT", "CPI_ASSUMED", "TARGET_CLOCK_HZ", "ReferenceFeedback", "minimal_closed_loop",
-    "hil_twin_pairs", "closed_loop_comparison", "run_rows", "replay_run", "X_HAT_COLUMNS",
+    "StepReply", "TargetStats", "replay", "require_tool", "environment_check", "encode_frame", "encode_step",
+    "crc16", "instructions_to_ms", "free_port", "INSTALL_HINT", "CPI_ASSUMED", "TARGET_CLOCK_HZ", "STEP_STATUS",
+    "hil_twin_pairs", "closed_loop_comparison", "run_rows", "replay_run", "X_HAT_COLUMNS", "X_HAT_UNITS",
 ]
-
-os.environ.setdefault("QEMU_AUDIO_DRV", "none")
-
-
-class ReferenceFeedback:
-    """Host float64 reference of what the firmware does: :class:`towkite.ekf.KiteEKF` + the network.
-
-    Same step order as the firmware (predict with the input applied last for k > 0, update with y_k,
-    controller on the updated estimate with u_prev = the input applied last). Used for replay checks
-    and tests until the lead's host network controller is wired in.
-    """
-
-    def __init__(self, model, t_e: float, Q, R, P0, x0, weights: dict) -> None:
-        from towkite.codegen import mlp_forward, network_features
-        from towkite.ekf import KiteEKF
-
-        self._forward = mlp_forward
-        self._features = network_features
-        self.weights = weights
-        self.ekf = KiteEKF(model, t_e, Q, R, P0, x0)
-        self.u = 0.0
-        self.u_prev = 0.0
-
-    def step(self, y: np.ndarray, k: int, control_now: bool) -> FeedbackOutput:
-        """One step; see the class docstring."""
-        if k > 0:
-            self.ekf.predict(self.u)
-        self.ekf.update(y)
-        t0 = time.perf_counter()
-        if control_now:
-            self.u_prev = self.u
-            feats = self._features(self.weights, self.ekf.x, self.u_prev)
-            self.u = float(self._forward(self.weights, feats)[0])
-        return FeedbackOutput(u=self.u, x_hat=self.ekf.x.copy(), u_prev=self.u_prev,
-                              status="ok" if control_now else "",
-                              solve_s=time.perf_counter() - t0 if control_now else 0.0)
-
-
-def minimal_closed_loop(feedback, model, x_true0: Sequence[float], steps: int, control_every: int,
-                        noise_std: float, seed: int, E0: float = 5.0, v0: float = 10.0, t_e: float = 0.05,
-                        plant_substeps: int = 10) -> dict[str, np.ndarray]:
-    """A small closed loop (constant wind) for tests and timing runs, until ``towkite.closed_loop`` is used.
-
-    Returns
-    -------
-    dict
-        ``x`` (steps, 3) true state, ``y`` (steps, 2), ``ctrl`` (steps,), ``u`` (steps,), ``x_hat`` (steps, 5),
-        ``height`` (steps,) [m].
-    """
-    rng = np.random.default_rng(seed)
-    plant = model.rk4_step(t_e, plant_substeps, name="plant")
-    x = np.asarray(x_true0, dtype=float).copy()
-    out = {"x": np.empty((steps, 3)), "y": np.empty((steps, 2)), "ctrl": np.zeros(steps, dtype=bool),
-           "u": np.empty(steps), "x_hat": np.empty((steps, 5)), "height": np.empty(steps)}
-    for k in range(steps):
-        y = x[:2] + rng.normal(0.0, noise_std, size=2)
-        ctrl = k % control_every == 0
-        fb = feedback.step(y, k, ctrl)
-        out["x"][k], out["y"][k], out["ctrl"][k], out["u"][k], out["x_hat"][k] = x, y, ctrl, fb.u, fb.x_hat
-        out["height"][k] = float(model.height(x))
-        x = np.asarray(plant(x, fb.u, E0, v0), dtype=float).ravel()
-    return out
-
 
 # ------------------------------------------------------------------------------------------ agreement
 

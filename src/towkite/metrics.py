@@ -5,7 +5,11 @@ max(0, h_min − ``height_m``); violation (avg.) = its mean; violation (max.) = 
 
 The table's method, η, t_c, noise level and features come from the campaign table's own columns
 (``controller``, ``eta``, ``t_c``, ``noise_std``) and the network's weights.json — never from names.
-The paper's values (:data:`PAPER_TABLE2`) are filled in where a row matches one of its eight columns.
+The paper's values (:data:`PAPER_TABLE2`) are filled in where a row matches one of its eight columns; which
+η column (η = 0 or the paper's backoff η = 5) a campaign belongs to is decided by its config spec
+(``eta: 0`` or ``eta: backoff``, :func:`paper_eta_kind`), never by the η value in its table, so a backoff
+pinned to 0 by ``verification.eta_override`` cannot land in the η = 0 columns. The displayed ``eta`` is
+still the table's.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ SOURCES = ("host", "hil")
 TABLE2_COLUMNS = [
     "campaign", "method", "source", "features", "eta", "t_c_ms", "noise_std",
     "thrust_avg_kN", "violation_avg_m", "violation_max_m", "runs",
-    "paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m",
+    "paper_eta", "paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m",
 ]
 
 #: The paper's Table II (Lucia et al.), its eight columns, all at measurement noise σ = 0.01 rad.
@@ -101,11 +105,26 @@ def _single(frame: pd.DataFrame, column: str, campaign: str) -> Any:
     return values[0]
 
 
-def paper_match(method: str, eta: float, t_c_ms: int, noise_std: float) -> dict[str, Any] | None:
-    """The paper's Table II column matching these settings, or ``None``."""
+def paper_eta_kind(eta_spec: Any) -> str | None:
+    """The paper's η column of a campaign from its config ``eta``: ``"backoff"`` for ``eta: backoff`` (the
+    paper's η = 5 column, whatever η the verification chose or ``eta_override`` pinned), ``"zero"`` for a
+    numeric 0, ``None`` for anything else (another fixed η, an η draw: no paper column)."""
+    if isinstance(eta_spec, str):
+        return "backoff" if eta_spec == "backoff" else None
+    if isinstance(eta_spec, (int, float)) and not isinstance(eta_spec, bool) and eta_spec == 0:
+        return "zero"
+    return None
+
+
+def paper_match(method: str, eta_kind: str | None, t_c_ms: int, noise_std: float) -> dict[str, Any] | None:
+    """The paper's Table II column matching these settings, or ``None``.
+
+    ``eta_kind`` is ``"zero"``, ``"backoff"`` (see :func:`paper_eta_kind`) or ``None`` (no paper column).
+    """
+    if eta_kind not in ("zero", "backoff"):
+        return None
     if not math.isclose(noise_std, PAPER_NOISE_STD, rel_tol=1e-6):
         return None
-    eta_kind = "zero" if eta == 0 else "backoff"
     for col in PAPER_TABLE2:
         if col["method"] == method and col["eta"] == eta_kind and col["t_c_ms"] == t_c_ms:
             return col
@@ -126,17 +145,46 @@ class Table2Row:
         ``"host"`` or ``"hil"``; a ``source`` column in ``frame`` takes precedence.
     features : str or None
         Feature set of the network (``"x3"``/``"x3u"``, from its weights.json); ``None`` for the RNMPC.
+    eta_spec : float or str or None
+        The campaign's ``eta`` in the config (``0.0``, ``"backoff"``, ...): decides the paper column
+        (:func:`paper_eta_kind`); ``None`` (not known) gives no paper column.
+    runs : int or None
+        The configured run count; the table must have exactly this many runs.
+    steps_per_run : int or None
+        The configured ``duration / t_e``; every run must have exactly this many rows.
     """
 
     campaign: str
     frame: pd.DataFrame
     source: str = "host"
     features: str | None = None
+    eta_spec: Any = None
+    runs: int | None = None
+    steps_per_run: int | None = None
+
+
+def check_run_counts(frame: pd.DataFrame, campaign: str, runs: int | None, steps_per_run: int | None) -> None:
+    """Raise ``ValueError`` naming ``campaign`` if its table does not have ``runs`` runs of ``steps_per_run``
+    rows each (the config's ``runs`` and ``duration / t_e``); ``None`` skips that check."""
+    if "run" not in frame.columns:
+        raise ValueError(f"campaign {campaign!r}: table lacks column 'run'; see DESIGN §3")
+    sizes = frame.groupby("run").size()
+    if runs is not None and len(sizes) != int(runs):
+        raise ValueError(f"campaign {campaign!r}: table has {len(sizes)} runs, the config says runs = {runs}; "
+                         "rebuild the campaign")
+    if steps_per_run is not None:
+        bad = sizes[sizes != int(steps_per_run)]
+        if len(bad):
+            listing = ", ".join(f"run {r}: {n}" for r, n in list(bad.items())[:5])
+            raise ValueError(f"campaign {campaign!r}: rows per run should be {steps_per_run} (duration / t_e), "
+                             f"got {listing}{' …' if len(bad) > 5 else ''}; a truncated run would bias the metrics; "
+                             "rebuild the campaign")
 
 
 def table2_row(spec: Table2Row, h_min: float = 100.0) -> dict[str, Any]:
     """One long-form Table II row (see :data:`TABLE2_COLUMNS`)."""
     frame = spec.frame
+    check_run_counts(frame, spec.campaign, spec.runs, spec.steps_per_run)
     method = method_of(_single(frame, "controller", spec.campaign))
     eta = float(_single(frame, "eta", spec.campaign))
     t_c_ms = int(round(float(_single(frame, "t_c", spec.campaign)) * 1000.0))
@@ -156,7 +204,9 @@ def table2_row(spec: Table2Row, h_min: float = 100.0) -> dict[str, Any]:
         "noise_std": noise_std,
         **campaign_metrics(frame, h_min),
     }
-    paper = paper_match(method, eta, t_c_ms, noise_std)
+    eta_kind = paper_eta_kind(spec.eta_spec)
+    row["paper_eta"] = eta_kind or ""
+    paper = paper_match(method, eta_kind, t_c_ms, noise_std)
     for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
         row[f"paper_{key}"] = paper[key] if paper else float("nan")
     return row
@@ -168,7 +218,10 @@ def table2(rows_spec: Iterable[Table2Row], h_min: float = 100.0) -> pd.DataFrame
     return pd.DataFrame(rows, columns=TABLE2_COLUMNS)
 
 
-def _fmt(value: Any, column: str) -> str:
+def format_cell(value: Any, column: str) -> str:
+    """A Table II value as printed (markdown table, report): ``column`` decides the format (thrust 2
+    decimals, violation avg. 3 significant digits in e-notation, violation max. 3 decimals, counts as
+    integers); None/NaN/empty as ``–``."""
     if isinstance(value, str):
         return value or "–"
     if value is None or (isinstance(value, float) and math.isnan(value)):
@@ -191,7 +244,7 @@ def table2_markdown(table: pd.DataFrame) -> str:
         "eta": "η [m]", "t_c_ms": "t_c [ms]", "noise_std": "σ [rad]",
         "thrust_avg_kN": "thrust avg. [kN]", "violation_avg_m": "viol. avg. [m]",
         "violation_max_m": "viol. max. [m]", "runs": "runs",
-        "paper_thrust_avg_kN": "paper thrust [kN]", "paper_violation_avg_m": "paper viol. avg. [m]",
+        "paper_eta": "paper η column", "paper_thrust_avg_kN": "paper thrust [kN]", "paper_violation_avg_m": "paper viol. avg. [m]",
         "paper_violation_max_m": "paper viol. max. [m]",
     }
     cols = list(table.columns)
@@ -200,8 +253,9 @@ def table2_markdown(table: pd.DataFrame) -> str:
         "|" + "|".join("---" if c in ("campaign", "method", "source", "features") else "---:" for c in cols) + "|",
     ]
     for _, r in table.iterrows():
-        lines.append("| " + " | ".join(_fmt(r[c], c) for c in cols) + " |")
-    note = ("\nPaper values: Lucia et al., Table II (σ = 0.01 rad; their backoff column η = 5 m is matched by any η > 0). "
+        lines.append("| " + " | ".join(format_cell(r[c], c) for c in cols) + " |")
+    note = ("\nPaper values: Lucia et al., Table II (σ = 0.01 rad; their backoff column η = 5 m is matched by the "
+            "campaigns with `eta: backoff` in the config, their η = 0 columns by `eta: 0`). "
             "Violation = max(0, h_min − h) over all rows of all runs.\n")
     return "\n".join(lines) + "\n" + note
 
@@ -212,8 +266,9 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0
     Parameters
     ----------
     entries : iterable of mapping
-        Each with ``campaign``, ``parquet`` (path), optional ``source`` (default ``"host"``) and optional
-        ``weights`` (path of the network's weights.json, for its features).
+        Each with ``campaign``, ``parquet`` (path), optional ``source`` (default ``"host"``), optional
+        ``weights`` (path of the network's weights.json, for its features), and optional ``eta`` (the
+        campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against the table).
     """
     from towkite.dataset import feature_set_name
     from towkite.nn_controller import load_weights
@@ -224,7 +279,9 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0
         if entry.get("weights"):
             features = feature_set_name(load_weights(entry["weights"])["features"])
         frame = pd.read_parquet(Path(entry["parquet"]), columns=None)
-        specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features))
+        specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features,
+                               eta_spec=entry.get("eta"), runs=entry.get("runs"),
+                               steps_per_run=entry.get("steps_per_run")))
     return table2(specs, h_min)
 
 
@@ -234,10 +291,13 @@ def table2_entries(config: Mapping[str, Any]) -> list[dict[str, Any]]:
     Campaigns whose ``role`` is ``train``, ``sweep`` or ``guarantee`` are not Table II columns.
 
     Each entry has ``campaign``, ``parquet`` (``results/campaigns/<campaign>.parquet``), ``source``
-    (the campaign's ``source`` key, default ``"host"``) and ``weights`` (the weights.json of the campaign's
-    ``model`` key, or ``None``), as :func:`table2_from_files` takes them.
+    (the campaign's ``source`` key, default ``"host"``), ``weights`` (the weights.json of the campaign's
+    ``model`` key, or ``None``), ``eta`` (the campaign's ``eta`` key: decides the paper column),
+    ``runs`` and ``steps_per_run`` (``duration / t_e``, with ``config["sim"]["t_e"]``), as
+    :func:`table2_from_files` takes them.
     """
     entries = []
+    t_e = float(config["sim"]["t_e"])
     for name, spec in (config.get("campaigns") or {}).items():
         if spec.get("role", "test") != "test":
             continue
@@ -247,5 +307,8 @@ def table2_entries(config: Mapping[str, Any]) -> list[dict[str, Any]]:
             "parquet": f"results/campaigns/{name}.parquet",
             "source": spec.get("source", "host"),
             "weights": f"results/models/{model}/weights.json" if model else None,
+            "eta": spec["eta"],
+            "runs": int(spec["runs"]),
+            "steps_per_run": int(round(float(spec["duration"]) / t_e)),
         })
     return entries

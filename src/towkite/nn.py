@@ -22,7 +22,6 @@ import copy
 import json
 import logging
 import math
-import os
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from towkite.artifacts import replace_atomic
 from towkite.dataset import Pairs, build_pairs, feature_columns, split_by_run
 from towkite.nn_controller import WEIGHTS_FORMAT, validate_weights
 
@@ -375,17 +375,6 @@ def load_model(path: str | Path) -> MLP:
     return model
 
 
-def _replace_into(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary name beside ``path``, then move it into place."""
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _write_json(obj: Any) -> Callable[[Path], None]:
     def write(tmp: Path) -> None:
         tmp.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
@@ -415,12 +404,12 @@ def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png")}
-    _replace_into(paths["model.pt"], lambda tmp: torch.save(model_state(result.model), tmp))
-    _replace_into(paths["weights.json"], _write_json(export_weights(result.model)))
-    _replace_into(paths["metrics.json"], _write_json(result.metrics))
+    replace_atomic(paths["model.pt"], lambda tmp: torch.save(model_state(result.model), tmp))
+    replace_atomic(paths["weights.json"], _write_json(export_weights(result.model)))
+    replace_atomic(paths["metrics.json"], _write_json(result.metrics))
     fig = plot_loss(result, title=f"{out.name}: {result.metrics.get('features', '')}, "
                                f"val MSE {result.metrics.get('val_mse_u2', float('nan')):.3g} u²")
-    _replace_into(paths["loss.png"], lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    replace_atomic(paths["loss.png"], lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     return paths
 
 

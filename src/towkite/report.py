@@ -6,7 +6,9 @@ labelled dict of the numbers the paper prints in its text. The document has no d
 figures are PNGs without metadata, so the same inputs give the same PDF bytes.
 
 Inputs are named (:func:`report_inputs`); a missing one raises :class:`MissingArtifactError` naming the
-rule (stage) that should have made it (:data:`STAGES`).
+rule (stage) that should have made it (:data:`STAGES`). The input set is a function of the config and the
+workflow's rules only, never of which files happen to exist: an optional artifact (:data:`OPTIONAL`) is an
+input when a rule of the workflow makes it or ``report.require`` lists it, and only inputs are read.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from towkite.metrics import PAPER_NOISE_STD, PAPER_TABLE2, _fmt, paper_match
+from towkite.artifacts import replace_atomic, write_bytes_atomic, write_text_atomic
+from towkite.metrics import PAPER_NOISE_STD, PAPER_TABLE2, format_cell, paper_match
+from towkite.verify import verification_settings
 
 #: Numbers the paper prints in its text (Lucia et al., §VI-C/D) — reference values, never results of ours.
 PAPER_VALUES: dict[str, Any] = {
@@ -57,10 +61,12 @@ DEFAULTS: dict[str, Any] = {
     "title": "Reproduction: learning-based approximation of robust NMPC with state estimation for a towing kite",
 }
 
-#: Optional artifacts of other stages: input name → (path, the stage that makes it).
+#: Optional artifacts of other stages: input name → (path, the stage that makes it). Each is an input of the
+#: report when a workflow rule makes it or ``report.require`` lists it — never merely because it exists.
 OPTIONAL: dict[str, tuple[str, str]] = {
-    "nmpc_bench": ("results/bench/nmpc.json", "the NMPC speed benchmark (issue 2, results/bench/nmpc.json)"),
-    "nn_bench": ("results/bench/nn.json", "the network speed benchmark (results/bench/nn.json)"),
+    "nmpc_bench": ("results/bench/nmpc.json", "`make bench` (the NMPC speed benchmark, issue 2; "
+                   "results/bench/nmpc.json)"),
+    "nn_bench": ("results/bench/nn.json", "`make bench` (the network speed benchmark; results/bench/nn.json)"),
     "hil_agreement": ("results/hil/agreement.json", "the HIL stage (issue 5, results/hil/agreement.json)"),
 }
 
@@ -68,6 +74,7 @@ OPTIONAL: dict[str, tuple[str, str]] = {
 STAGES: dict[str, str] = {
     "table2": "rule `table2` (workflow/rules/learn.smk)",
     "psat": "rule `fit_psat` (workflow/rules/verify.smk)",
+    "psat_png": "rule `fit_psat` (workflow/rules/verify.smk)",
     "guarantee": "rule `guarantee` (workflow/rules/verify.smk)",
     "metrics_": "rule `train` (workflow/rules/learn.smk)",
     "fw_size": "rule `firmware_summary` (workflow/rules/firmware.smk)",
@@ -136,15 +143,15 @@ def figure_outputs(config: Mapping[str, Any]) -> dict[str, str]:
     if fc.get("rnmpc") in camps and fc.get("nn") in camps:
         out["fig_trajectory"] = "results/figures/fig2_trajectory.png"
         out["fig_timeseries"] = "results/figures/fig3_timeseries.png"
-    if (config.get("verification") or {}).get("sweep_campaign", "eta_sweep") in camps:
-        out["fig_eta_sweep"] = "results/figures/eta_sweep.png"
+    if verification_settings(config)["sweep_campaign"] in camps:
+        out["fig_eta_sweep"] = "results/figures/eta_sweep.png"  # a copy of psat.png (one rendering)
     for model in config.get("models") or {}:
         out[f"fig_loss_{model}"] = f"results/figures/loss_{model}.png"
     return out
 
 
 def figure_inputs(config: Mapping[str, Any]) -> dict[str, str]:
-    """Inputs of rule ``figures``: the figure campaigns, psat.json and every model's loss.png."""
+    """Inputs of rule ``figures``: the figure campaigns, psat.png and every model's loss.png."""
     s = report_settings(config)
     outs = figure_outputs(config)
     inp = {}
@@ -152,7 +159,7 @@ def figure_inputs(config: Mapping[str, Any]) -> dict[str, str]:
         inp["camp_rnmpc"] = f"results/campaigns/{s['figure_campaigns']['rnmpc']}.parquet"
         inp["camp_nn"] = f"results/campaigns/{s['figure_campaigns']['nn']}.parquet"
     if "fig_eta_sweep" in outs:
-        inp["psat"] = "results/verification/psat.json"
+        inp["psat_png"] = "results/verification/psat.png"
     for model in config.get("models") or {}:
         inp[f"loss_{model}"] = f"results/models/{model}/loss.png"
     return inp
@@ -168,18 +175,19 @@ def report_inputs(config: Mapping[str, Any], producible: Callable[[str], bool] =
         The validated config.
     producible : callable
         ``producible(path)`` is true when a rule of the workflow makes ``path``; an optional artifact
-        (:data:`OPTIONAL`) is an input when it is producible, already exists, or ``report.require`` lists it.
+        (:data:`OPTIONAL`) is an input when it is producible or ``report.require`` lists it. Whether it
+        already exists does not matter (a bench file left by ``make bench`` is not read unless required).
     exists : callable
-        File test (for the README and optional artifacts).
+        File test for the README (a source file of the repository, not an artifact).
     """
     s = report_settings(config)
     camps = _campaigns(config)
-    ver = config.get("verification") or {}
+    ver = verification_settings(config)
     inp: dict[str, str] = {"table2": "results/tables/table2.csv", "pipeline": "results/bench/pipeline.json"}
     inp.update(figure_outputs(config))
-    if ver.get("sweep_campaign", "eta_sweep") in camps:
+    if ver["sweep_campaign"] in camps:
         inp["psat"] = "results/verification/psat.json"
-    gcs = ver.get("guarantee_campaigns", [])
+    gcs = ver["guarantee_campaigns"]
     if gcs and all(c in camps for c in gcs):
         inp["guarantee"] = "results/verification/guarantee.json"
     for model in config.get("models") or {}:
@@ -194,7 +202,7 @@ def report_inputs(config: Mapping[str, Any], producible: Callable[[str], bool] =
         inp["fw_size"] = "results/firmware/size.json"
         inp["fw_timing"] = "results/firmware/timing.json"
     for name, (path, _stage) in OPTIONAL.items():
-        if name in s["require"] or producible(path) or exists(path):
+        if name in s["require"] or producible(path):
             inp[name] = path
     if exists(s["readme"]):
         inp["readme"] = s["readme"]
@@ -379,6 +387,8 @@ def figure(path: str, caption: str, root: str, width: str = "100%") -> str:
 def table2_columns(tab: pd.DataFrame, preferred_features: str | None = None) -> list[dict[str, Any]]:
     """The paper's eight Table II columns with our matching rows.
 
+    A row belongs to a paper column by its ``paper_eta`` (decided from the campaign's config η by
+    :func:`towkite.metrics.paper_eta_kind`), method, t_c and noise level.
     For every column of :data:`PAPER_TABLE2`: ``paper`` (its values), ``ours`` (the row shown first: a HIL
     network row when there is one, otherwise the host row) and ``host`` (the host row, when ``ours`` is HIL).
     Among several matching host rows the one with ``preferred_features`` wins, then table order.
@@ -389,7 +399,9 @@ def table2_columns(tab: pd.DataFrame, preferred_features: str | None = None) -> 
         matches = []
         for r in records:
             method = "nn" if r["method"] == "nnq" else r["method"]
-            if paper_match(method, float(r["eta"]), int(r["t_c_ms"]), float(r["noise_std"])) is col:
+            kind = r.get("paper_eta")
+            kind = kind if isinstance(kind, str) and kind else None  # the csv's empty cell reads as NaN
+            if paper_match(method, kind, int(r["t_c_ms"]), float(r["noise_std"])) is col:
                 matches.append(r)
         hil = [r for r in matches if r["source"] == "hil" and col["method"] == "nn"]
         host = [r for r in matches if r["source"] == "host" and r["method"] == col["method"]]
@@ -411,20 +423,20 @@ def table2_typst(tab: pd.DataFrame, preferred_features: str | None) -> str:
     head = ["Method"] + [("RNMPC" if c["paper"]["method"] == "rnmpc" else "NN") for c in cols]
     rows = []
     rows.append(["Backoff η [m]"] + [
-        _cell(esc(_fmt(float(c["ours"]["eta"]), "eta")) if c["ours"] else "–",
+        _cell(esc(format_cell(float(c["ours"]["eta"]), "eta")) if c["ours"] else "–",
               _grey("0" if c["paper"]["eta"] == "zero" else esc(f"{PAPER_VALUES['eta_m']:g}"))) for c in cols])
     rows.append(["Sampling time t#sub[c]; [ms]"] + [esc(c["paper"]["t_c_ms"]) for c in cols])
     for key, label in _METRICS:
         cells = []
         for c in cols:
-            lines = [esc(_fmt(c["ours"][key], key)) if c["ours"] else "–"]
+            lines = [esc(format_cell(c["ours"][key], key)) if c["ours"] else "–"]
             if c["host"] is not None:
-                lines.append(esc(f"host {_fmt(c['host'][key], key)}"))
-            lines.append(_grey(esc(_fmt(c["paper"][key], key))))
+                lines.append(esc(f"host {format_cell(c['host'][key], key)}"))
+            lines.append(_grey(esc(format_cell(c["paper"][key], key))))
             cells.append(_cell(*lines))
         rows.append([esc(label)] + cells)
     rows.append(["Runs (ours / paper)"] + [
-        _cell(esc(_fmt(c["ours"]["runs"], "runs")) if c["ours"] else "–", _grey(esc(PAPER_VALUES["test_runs"])))
+        _cell(esc(format_cell(c["ours"]["runs"], "runs")) if c["ours"] else "–", _grey(esc(PAPER_VALUES["test_runs"])))
         for c in cols])
     rows.append(["Source"] + [
         esc(c["ours"]["source"].upper() + (" + host" if c["host"] is not None else "")) if c["ours"] else "–"
@@ -455,7 +467,7 @@ def long_table_typst(tab: pd.DataFrame) -> str:
             "violation_avg_m", "violation_max_m", "runs"]
     head = ["campaign", "method", "source", "feat.", "η [m]", "t#sub[c]; [ms]", "σ [rad]", "thrust [kN]",
             "viol. avg. [m]", "viol. max. [m]", "runs"]
-    rows = [[f"#text(size: 6.5pt)[{esc(_fmt(r[k], k))}]" if k == "campaign" else esc(_fmt(r[k], k)) for k in keys]
+    rows = [[f"#text(size: 6.5pt)[{esc(format_cell(r[k], k))}]" if k == "campaign" else esc(format_cell(r[k], k)) for k in keys]
             for r in tab.to_dict("records")]
     return table(head, rows, columns="(auto,) * 11", size="7pt")
 
@@ -631,7 +643,9 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
             "noise level and duration of the runs it counts.\n")
         if need:
             check = runs_needed(float(need[0]["epsilon"]), float(need[0]["delta"]))
-            assert check == int(need[0]["runs"]), "guarantee.json's runs_needed disagrees with towkite.guarantee"
+            if check != int(need[0]["runs"]):
+                raise ValueError(f"guarantee.json's runs_needed[0] = {need[0]['runs']} disagrees with "
+                                 f"towkite.guarantee.runs_needed = {check}; rerun rule `guarantee`")
 
     # 6 ---------------------------------------------------------------------------------------------------
     add(f"= {esc(SECTIONS[6])}\n")
@@ -663,8 +677,8 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
         if r is None:
             continue
         rows.append([esc(feat), esc(camp), esc(model or "–"), num(met.get("val_mse_u2"), 4) if met else "–",
-                     esc(_fmt(r["thrust_avg_kN"], "thrust_avg_kN")), esc(_fmt(r["violation_avg_m"], "violation_avg_m")),
-                     esc(_fmt(r["violation_max_m"], "violation_max_m")), esc(_fmt(r["runs"], "runs"))])
+                     esc(format_cell(r["thrust_avg_kN"], "thrust_avg_kN")), esc(format_cell(r["violation_avg_m"], "violation_avg_m")),
+                     esc(format_cell(r["violation_max_m"], "violation_max_m")), esc(format_cell(r["runs"], "runs"))])
     if rows:
         add("\n*Feature choice* (x3 = [θ̂, φ̂, ψ̂] as in the paper, x3u = plus u#sub[prev];): validation MSE "
             "from metrics.json, closed loop from table2.csv.\n\n")
@@ -682,18 +696,18 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
             if r is None:
                 continue
             change = 100.0 * (float(r["thrust_avg_kN"]) / float(base["thrust_avg_kN"]) - 1.0)
-            rows.append([esc(r["campaign"]), esc(_fmt(r["noise_std"], "noise_std")),
-                         esc(_fmt(r["thrust_avg_kN"], "thrust_avg_kN")),
+            rows.append([esc(r["campaign"]), esc(format_cell(r["noise_std"], "noise_std")),
+                         esc(format_cell(r["thrust_avg_kN"], "thrust_avg_kN")),
                          esc(f"{change:+.2f}") if key != "base" else "0",
                          _grey(esc(f"{PAPER_VALUES[paper_key]:+.1f}")) if paper_key else _grey("0"),
-                         esc(_fmt(r["violation_avg_m"], "violation_avg_m")),
-                         esc(_fmt(r["violation_max_m"], "violation_max_m")), esc(_fmt(r["runs"], "runs"))])
+                         esc(format_cell(r["violation_avg_m"], "violation_avg_m")),
+                         esc(format_cell(r["violation_max_m"], "violation_max_m")), esc(format_cell(r["runs"], "runs"))])
     if rows:
         pv = PAPER_VALUES
         lo = f"{pv['noise_low_thrust_change_pct']:+.1f}"
         hi = f"{pv['noise_high_thrust_change_pct']:+.1f}"
-        add(f"Network with backoff at t#sub[c]; = {esc(_fmt(base['t_c_ms'], 't_c_ms'))} ms under less and more "
-            f"measurement noise; thrust change relative to σ = {esc(_fmt(base['noise_std'], 'noise_std'))} rad "
+        add(f"Network with backoff at t#sub[c]; = {esc(format_cell(base['t_c_ms'], 't_c_ms'))} ms under less and more "
+            f"measurement noise; thrust change relative to σ = {esc(format_cell(base['noise_std'], 'noise_std'))} rad "
             f"(paper in grey: σ = {esc(pv['noise_low_std'])} → {esc(lo)} %, σ = {esc(pv['noise_high_std'])} → "
             f"{esc(hi)} %, no violation in either).\n\n")
         add(table(["campaign", "σ [rad]", "thrust [kN]", "change [%]", "paper [%]", "viol. avg. [m]",
@@ -760,11 +774,17 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
             rows.append(["speed-up over do-mpc", esc(f"{nmpc['dompc_median_s'] / nmpc['median_s']:.1f}×")])
         add("*NMPC solve time* (results/bench/nmpc.json):\n\n")
         add(table(["quantity", "value"], rows, columns="(auto, auto)"))
-    else:
-        add(f"NMPC benchmark: not available in this run (made by {esc(OPTIONAL['nmpc_bench'][1])}).\n\n")
     if nnb is not None:
         add("\n*Network evaluation* (results/bench/nn.json):\n\n")
         add(table(["key", "value"], _kv_rows(nnb), columns="(auto, auto)"))
+    absent = [n for n, v in (("nmpc_bench", nmpc), ("nn_bench", nnb)) if v is None]
+    if absent:
+        paths = " and ".join(OPTIONAL[n][0] for n in absent)
+        add(f"\n{esc(paths)}: not inputs of this report. Produce them with #raw(\"make bench\") and list "
+            f"{esc(' and '.join(absent))} in #raw(\"report.require\") to include them here. "
+            + esc("Rule: an optional artifact is read only when a workflow rule makes it or report.require "
+                  "lists it (then it is a declared input of the report); a file that merely exists is not read, "
+                  "so the report does not depend on what was run before.") + "\n\n")
     ct_rows = []
     for key, name in (("camp_speed", s["speed_campaign"]), ("camp_nn", fc.get("nn"))):
         if inputs.get(key):
@@ -807,11 +827,8 @@ def compile_pdf(typ_path: str | os.PathLike, pdf_path: str | os.PathLike, root: 
     """Compile ``typ_path`` with typst's bundled fonts only (no system fonts) into ``pdf_path``, atomically."""
     import typst
 
-    pdf_path = Path(pdf_path)
-    tmp = pdf_path.with_name(f".{pdf_path.name}.tmp-{os.getpid()}")
     data = typst.compile(str(typ_path), root=str(root), ignore_system_fonts=True, font_paths=[])
-    tmp.write_bytes(data)
-    os.replace(tmp, pdf_path)
+    write_bytes_atomic(data, pdf_path)
 
 
 def make_report(inputs: Mapping[str, str], config: Mapping[str, Any], pdf: str | os.PathLike,
@@ -819,14 +836,13 @@ def make_report(inputs: Mapping[str, str], config: Mapping[str, Any], pdf: str |
     """Check the inputs, write the typst source ``typ`` and compile it into ``pdf``."""
     check_inputs(inputs)
     source = build_document(inputs, config, provenance, root=str(root))
-    typ = Path(typ)
-    typ.parent.mkdir(parents=True, exist_ok=True)
-    typ.write_text(source, encoding="utf-8")
+    write_text_atomic(source, typ)
     compile_pdf(typ, pdf, root)
 
 
 def make_figures(inputs: Mapping[str, str], outputs: Mapping[str, str], config: Mapping[str, Any]) -> None:
-    """Rule ``figures``: Fig. 2, Fig. 3, the η-sweep and copies of every loss.png under results/figures/."""
+    """Rule ``figures``: Fig. 2, Fig. 3, and copies of psat.png (the η-sweep, drawn once by
+    :func:`towkite.verify.plot_psat`) and of every loss.png under results/figures/."""
     from towkite import figures as F
 
     check_inputs(inputs)
@@ -839,9 +855,8 @@ def make_figures(inputs: Mapping[str, str], outputs: Mapping[str, str], config: 
         nn = F.select_run(pd.read_parquet(inputs["camp_nn"], columns=F.TRAJECTORY_COLUMNS), run, fc["nn"])
         F.fig_trajectory(rn, nn, outputs["fig_trajectory"], h_min=h_min)
         F.fig_timeseries(rn, nn, outputs["fig_timeseries"])
+    copies = {name: inputs["loss_" + name[len("fig_loss_"):]] for name in outputs if name.startswith("fig_loss_")}
     if "fig_eta_sweep" in outputs:
-        F.fig_eta_sweep(_read_json(inputs["psat"]), outputs["fig_eta_sweep"])
-    for name, path in outputs.items():
-        if name.startswith("fig_loss_"):
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(inputs["loss_" + name[len("fig_loss_"):]], path)
+        copies["fig_eta_sweep"] = inputs["psat_png"]
+    for name, src in copies.items():
+        replace_atomic(outputs[name], lambda tmp, src=src: shutil.copyfile(src, tmp))

@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +28,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
+
+from towkite.artifacts import write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -163,6 +164,8 @@ def label_runs(
     h_min: float = 100.0,
     window_s: float | None = 30.0,
     t_e: float | None = None,
+    n_steps: int | None = None,
+    campaign: str | None = None,
 ) -> pd.DataFrame:
     """Label each run with the height requirement γ_h (paper eq. (16)) over a time window.
 
@@ -178,6 +181,13 @@ def label_runs(
     t_e : float, optional
         Row step [s]; inferred from ``t`` if not given. Times are compared as integer steps
         ``round(t / t_e)``, never by float remainder.
+    n_steps : int, optional
+        Steps every run must have: the campaign's ``duration / t_e`` from the config. When given, a run
+        with fewer (a truncated run) or more steps is an error naming the campaign and the run. Required
+        when ``window_s`` is None: a run's length must never be inferred from its own rows, or a
+        truncated run would count as a whole one.
+    campaign : str, optional
+        Campaign name, for error messages.
 
     Returns
     -------
@@ -191,7 +201,8 @@ def label_runs(
     ValueError
         Missing columns, an empty table, a non-constant η in a run, non-finite heights, a run that does
         not start at t = 0 or has missing/duplicate steps, or ``window_s`` longer than a run (the message
-        names ``verification.window_s``).
+        names ``verification.window_s``), a run whose length is not ``n_steps``, or ``window_s=None``
+        without ``n_steps``.
     """
     missing = [c for c in _LABEL_COLUMNS if c not in df.columns]
     if missing:
@@ -201,6 +212,14 @@ def label_runs(
     if window_s is not None:
         window_s = _positive("verification.window_s", window_s)
     t_e = infer_step(df) if t_e is None else _positive("t_e", t_e)
+    where = f"campaign {campaign!r}, " if campaign else ""
+    if n_steps is not None:
+        if isinstance(n_steps, bool) or int(n_steps) != n_steps or int(n_steps) < 1:
+            raise ValueError(f"{where}n_steps = {n_steps!r} must be a positive integer (duration / t_e)")
+        n_steps = int(n_steps)
+    elif window_s is None:
+        raise ValueError(f"{where}labelling whole runs (window_s=None) needs n_steps, the configured duration / t_e "
+                         "of the campaign; it is never inferred from the rows, so a truncated run cannot pass as whole")
 
     d = df.loc[:, list(_LABEL_COLUMNS)].copy()
     d["k"] = np.rint(d["t"].to_numpy(dtype=float) / t_e).astype(np.int64)
@@ -210,18 +229,27 @@ def label_runs(
     for run, g in d.groupby("run", sort=True):
         eta = g["eta"].to_numpy(dtype=float)
         if not np.all(np.isfinite(eta)) or np.ptp(eta) > _TOL:
-            raise ValueError(f"run {run}: column 'eta' is not one finite value per run (got {np.unique(eta)[:5]})")
+            raise ValueError(f"{where}run {run}: column 'eta' is not one finite value per run (got {np.unique(eta)[:5]})")
         k = g["k"].to_numpy()
         if k.min() != 0:
-            raise ValueError(f"run {run} starts at t = {g['t'].min()} s, not at t = 0")
-        run_steps = int(k.max()) + 1  # the run covers [0, run_steps * t_e)
+            raise ValueError(f"{where}run {run} starts at t = {g['t'].min()} s, not at t = 0")
+        if n_steps is not None:
+            if k.size != n_steps or k.max() != n_steps - 1 or np.unique(k).size != n_steps:
+                raise ValueError(
+                    f"{where}run {run}: {k.size} rows up to t = {g['t'].max():g} s, but the config's duration gives "
+                    f"{n_steps} steps of {t_e:g} s (t in [0, {n_steps * t_e:g}) s): the run is truncated or has "
+                    "missing/duplicate/extra steps; rebuild the campaign"
+                )
+            run_steps = n_steps
+        else:
+            run_steps = int(k.max()) + 1  # windowed labels only: the window is checked against the rows
         if window_s is None:
             sel = np.ones(k.size, dtype=bool)
             need = run_steps
         else:
             if k_end > run_steps:
                 raise ValueError(
-                    f"verification.window_s = {window_s} s is longer than run {run}, which covers "
+                    f"verification.window_s = {window_s} s is longer than {where}run {run}, which covers "
                     f"t in [0, {run_steps * t_e:g}) s; lower verification.window_s or lengthen the sweep campaign"
                 )
             sel = k < k_end
@@ -229,11 +257,11 @@ def label_runs(
         ks = k[sel]
         if ks.size != need or np.unique(ks).size != need:
             raise ValueError(
-                f"run {run}: {ks.size} rows for {need} steps of {t_e} s in the window (missing or duplicate times)"
+                f"{where}run {run}: {ks.size} rows for {need} steps of {t_e} s in the window (missing or duplicate times)"
             )
         h = g["height_m"].to_numpy(dtype=float)[sel]
         if not np.all(np.isfinite(h)):
-            raise ValueError(f"run {run}: non-finite height_m in the window; cannot label the run")
+            raise ValueError(f"{where}run {run}: non-finite height_m in the window; cannot label the run")
         rob = float(np.min(h - h_min))
         rows.append({"run": run, "eta": float(eta[0]), "gamma": 1 if rob >= 0.0 else -1,
                      "robustness": rob, "n_rows": int(need)})
@@ -451,23 +479,9 @@ def fit_psat_curves(
 
 
 # ----------------------------------------------------------------------------------------- artifacts
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same directory and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Atomic, strict JSON (``allow_nan=False``: NaN or inf is a bug, not an artifact)."""
-    atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
+def _json_text(obj: Any) -> str:
+    """Strict JSON (``allow_nan=False``: NaN or inf is a bug, not an artifact)."""
+    return json.dumps(obj, indent=2, allow_nan=False) + "\n"
 
 
 def build_psat_report(
@@ -535,11 +549,13 @@ def build_psat_report(
 
 
 def plot_psat(report: Mapping[str, Any], path: str | os.PathLike) -> None:
-    """Both p_sat curves over the labelled runs, η_sat and η marked; robustness below. Atomic write."""
-    import matplotlib
+    """Both p_sat curves over the labelled runs, η_sat and η marked; robustness below.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The one rendering of the η-sweep: ``psat.png``, which rule ``figures`` copies to
+    ``results/figures/eta_sweep.png`` for the report. Written atomically by :func:`towkite.figures.save_png`
+    (no PNG metadata, so the bytes depend only on ``report``).
+    """
+    from towkite.figures import plt, save_png
 
     lab = pd.DataFrame(report["labels"])
     fig, (ax, axr) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True, layout="constrained",
@@ -569,18 +585,7 @@ def plot_psat(report: Mapping[str, Any], path: str | os.PathLike) -> None:
     axr.axhline(0.0, color="0.4", lw=0.8)
     axr.set_xlabel(r"backoff $\eta$ [m]")
     axr.set_ylabel(r"$\min_t\,(h - h_\mathrm{min})$ [m]")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=150)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    finally:
-        plt.close(fig)
+    save_png(fig, path)
 
 
 def read_campaign(path: str | os.PathLike, columns: Sequence[str]) -> pd.DataFrame:
@@ -601,6 +606,7 @@ def fit_psat_from_files(
     settings: Mapping[str, Any],
     h_min: float = 100.0,
     t_e: float | None = None,
+    n_steps: int | None = None,
 ) -> dict[str, Any]:
     """Stage 6: label the η-sweep, fit p_sat, choose η, write ``psat.json`` and ``psat.png``.
 
@@ -617,6 +623,9 @@ def fit_psat_from_files(
         Minimal height [m].
     t_e : float, optional
         Row step [s] (inferred if None).
+    n_steps : int, optional
+        Steps per run of the sweep campaign (its configured ``duration / t_e``); a truncated run is an
+        error naming the campaign and the run (see :func:`label_runs`).
 
     Returns
     -------
@@ -625,14 +634,14 @@ def fit_psat_from_files(
     """
     df = read_campaign(campaign_path, ["campaign", "run", "t", "height_m", "eta"])
     campaign = str(df["campaign"].iloc[0]) if "campaign" in df.columns and len(df) else Path(campaign_path).stem
-    labels = label_runs(df, h_min=h_min, window_s=settings["window_s"], t_e=t_e)
+    labels = label_runs(df, h_min=h_min, window_s=settings["window_s"], t_e=t_e, n_steps=n_steps, campaign=campaign)
     report = build_psat_report(labels, settings, h_min=h_min, campaign=campaign)
     for m in report["messages"]:
         logger.info("%s", m)
     logger.info("eta_sat = %g m, eta = %g m (%s), %d runs, %d violated", report["eta_sat"], report["eta"],
                 report["eta_source"], report["n_runs"], report["n_violated"])
     plot_psat(report, png_path)
-    atomic_write_json(json_path, report)
+    write_text_atomic(_json_text(report), json_path)
     return report
 
 

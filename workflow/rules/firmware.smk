@@ -1,6 +1,8 @@
 # Firmware stage (DESIGN §2, step 8–9; issue 5): generated C → Cortex-M3 ELFs → footprint and time on target.
 # Included by the Snakefile after common.smk, which provides the validated `config` and `ALL_TARGETS`.
 
+import glob as _glob
+
 FW_CFG = config["firmware"]
 FW_MODELS = list(FW_CFG["models"])
 
@@ -33,6 +35,7 @@ rule firmware:
         expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
         makefile="firmware/Makefile",
         linker="firmware/linker.ld",
+        src=sorted(_glob.glob("firmware/src/*.[ch]")),
     output:
         elf="results/firmware/{model}/firmware.elf",
         elf_q="results/firmware/{model}/firmware_q.elf",
@@ -64,6 +67,7 @@ rule firmware_timing:
         ekf=config["ekf"],
         sim=config["sim"],
         seed=config["seed"],
+        draws=config["draws"],
     log:
         "results/logs/firmware_timing/{model}.log",
     benchmark:
@@ -83,8 +87,16 @@ rule firmware_summary:
         "results/logs/firmware_summary.log",
     benchmark:
         "results/benchmarks/firmware_summary.tsv"
-    shell:
-        "(cp {input.size_json} {output.size_json} && cp {input.timing} {output.timing}) > {log} 2>&1"
+    run:
+        # An atomic copy (temporary file beside the target, then a rename): never a half-written summary.
+        from pathlib import Path
+
+        from towkite.artifacts import write_text_atomic
+
+        with open(log[0], "w") as fh:
+            for src, dst in ((input.size_json, output.size_json), (input.timing, output.timing)):
+                write_text_atomic(Path(src).read_text(encoding="utf-8"), dst)
+                print(f"copied {src} -> {dst}", file=fh)
 
 
 ALL_TARGETS.extend(
@@ -114,6 +126,14 @@ if FW_AGREE and HIL_PAIRS:
             "results/hil/agreement.json",
         params:
             pairs=HIL_PAIRS,
+            agreement=FW_AGREE,
+            icount_shift=FW_CFG["icount_shift"],
+            timeout_s=FW_CFG["timeout_s"],
+            replay_campaign=config["campaigns"][FW_AGREE["campaign"]],
+            draws=config["draws"],
+            seed=config["seed"],
+            ekf=config["ekf"],
+            kite=config["kite"],
         log:
             "results/logs/hil_agreement.log",
         benchmark:

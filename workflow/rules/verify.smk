@@ -39,6 +39,10 @@ rule guarantee:
         names=VERIFICATION["guarantee_campaigns"],
         expected_runs={c: _CAMPAIGNS[c]["runs"] for c in VERIFICATION["guarantee_campaigns"]
                        if c in _CAMPAIGNS and "runs" in _CAMPAIGNS[c]},
+        # steps per run = duration / t_e from the config: γ_h is over the whole run, whose length must not
+        # be inferred from the (possibly truncated) rows
+        expected_steps={c: int(round(float(_CAMPAIGNS[c]["duration"]) / float(config["sim"]["t_e"])))
+                        for c in VERIFICATION["guarantee_campaigns"] if c in _CAMPAIGNS and "duration" in _CAMPAIGNS[c]},
         confidence=VERIFICATION["confidence"],
         pairs=VERIFICATION["runs_needed"],
         h_min=config["kite"]["h_min"],

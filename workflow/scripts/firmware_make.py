@@ -5,7 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from towkite.firmware_build import build_firmware, firmware_size, write_json
+from towkite.artifacts import write_json_atomic
+from towkite.firmware_build import (FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, build_firmware, firmware_size,
+                                    meets_targets)
 from towkite.hil import HilSession
 
 sm = snakemake  # noqa: F821
@@ -29,6 +31,12 @@ for nn, elf_out in (("float", sm.output.elf), ("q15", sm.output.elf_q)):
     sizes[nn] = size
 result = dict(sizes["float"])
 result["q15"] = sizes["q15"]
-result["target_total_bytes"] = 16 * 1024
-result["paper_total_bytes"] = 51320
-write_json(result, sm.output.size_json)
+# Bytes throughout; the report's kB are 1000 B (the 16 kB target = 16,000 B, the paper's 51.32 kB).
+result["kB_convention"] = "1 kB = 1000 B"
+result["target_total_bytes"] = FOOTPRINT_TARGET_BYTES
+result["paper_total_bytes"] = PAPER_FOOTPRINT_BYTES
+# A missed target is recorded and logged as a warning; it does not fail the pipeline.
+result["meets_targets"] = meets_targets(
+    {"total_bytes": result["total_bytes"], "q15_total_bytes": result["q15"]["total_bytes"]},
+    {"total_bytes": FOOTPRINT_TARGET_BYTES, "q15_total_bytes": FOOTPRINT_TARGET_BYTES}, sm.output.size_json)
+write_json_atomic(result, sm.output.size_json)

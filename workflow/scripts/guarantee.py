@@ -20,6 +20,7 @@ try:
         pairs=list(snakemake.params.pairs),
         t_e=float(snakemake.params.t_e),
         expected_runs=dict(snakemake.params.expected_runs),
+        expected_steps=dict(snakemake.params.expected_steps),
     )
 except Exception:
     logging.exception("guarantee failed")

@@ -6,32 +6,33 @@ import logging
 import numpy as np
 import pandas as pd
 
+from towkite.artifacts import write_json_atomic
 from towkite.closed_loop import initial_estimate
 from towkite.draws import DrawBoxes, draw_run
-from towkite.firmware_build import write_json
+from towkite.firmware_build import meets_targets
 from towkite.hil import (X_HAT_COLUMNS, X_HAT_UNITS, HilSession, closed_loop_comparison, replay_run,
                          run_rows)
 
 sm = snakemake  # noqa: F821
 logging.basicConfig(filename=sm.log[0], level=logging.INFO, format="%(asctime)s %(message)s")
-cfg = sm.config
-fw = cfg["firmware"]
-ag = fw["agreement"]
-ekf = cfg["ekf"]
+# Everything the script uses comes in as rule params (never sm.config), so a change of any reruns it.
+ag = sm.params.agreement
+ekf = sm.params.ekf
 pairs = sm.params.pairs
-h_min = float(cfg["kite"]["h_min"])
+spec = sm.params.replay_campaign
+icount_shift, timeout_s = int(sm.params.icount_shift), float(sm.params.timeout_s)
+h_min = float(sm.params.kite["h_min"])
 result = {"targets": {"replay_max_abs_du": 1e-3, "replay_max_abs_dx": 1e-4, "closed_loop_thrust_rel_diff": 5e-3}}
 
 # 1. Replay: the firmware fed the host run's own measurements open loop, step for step.
-spec = cfg["campaigns"][ag["campaign"]]
 host = pd.read_parquet(sm.input.replay)
-boxes = DrawBoxes.from_config(cfg["draws"])
+boxes = DrawBoxes.from_config(sm.params.draws)
 replays, replays_q = [], []
-with HilSession(sm.input.elf, icount_shift=int(fw["icount_shift"]), timeout_s=float(fw["timeout_s"])) as s, \
-        HilSession(sm.input.elf_q, icount_shift=int(fw["icount_shift"]), timeout_s=float(fw["timeout_s"])) as sq:
+with HilSession(sm.input.elf, icount_shift=icount_shift, timeout_s=timeout_s) as s, \
+        HilSession(sm.input.elf_q, icount_shift=icount_shift, timeout_s=timeout_s) as sq:
     for run in ag["runs"]:
         rows = run_rows(host, int(run))
-        draw = draw_run(cfg["seed"], spec["draw_set"], int(run), boxes)
+        draw = draw_run(int(sm.params.seed), spec["draw_set"], int(run), boxes)
         if int(rows["seed"].iloc[0]) != draw.seed:
             raise ValueError(f"run {run} of {ag['campaign']}: recorded seed {rows['seed'].iloc[0]} is not the "
                              f"draw's {draw.seed}; the table was made with another config")
@@ -78,4 +79,6 @@ if closed:
                                                             if c["controller"] == ctrl)
     result["closed_loop_violation_max_hil_m"] = max(c["violation_max_hil_m"] for c in closed)
     result["closed_loop_violation_max_host_m"] = max(c["violation_max_host_m"] for c in closed)
-write_json(result, sm.output[0])
+# A missed target is recorded and logged as a warning; it does not fail the pipeline.
+result["meets_targets"] = meets_targets(result, result["targets"], sm.output[0])
+write_json_atomic(result, sm.output[0])

@@ -2,9 +2,8 @@
 
 import json
 import logging
-import os
-from pathlib import Path
 
+from towkite.artifacts import write_text_atomic
 from towkite.pipeline_bench import discover, summarize
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
@@ -13,8 +12,4 @@ logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,
 paths = discover(smk.params.root, exclude_stages=smk.params.exclude)
 summary = summarize(paths, smk.threads, root=smk.params.root)
 logging.getLogger(__name__).info("%d benchmark files; wall %.1f s", len(paths), summary["wall_s"])
-out = Path(smk.output.json)
-out.parent.mkdir(parents=True, exist_ok=True)
-tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-os.replace(tmp, out)
+write_text_atomic(json.dumps(summary, indent=2, sort_keys=True) + "\n", smk.output.json)

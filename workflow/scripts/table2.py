@@ -1,9 +1,8 @@
 """Snakemake script of rule ``table2``: campaign Parquets (+ network weights) → Table II csv and md."""
 
 import logging
-import os
-from pathlib import Path
 
+from towkite.artifacts import write_text_atomic
 from towkite.metrics import table2_from_files, table2_markdown
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
@@ -13,12 +12,6 @@ logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,
 table = table2_from_files(smk.params.entries, h_min=float(smk.params.h_min))
 logging.getLogger(__name__).info("Table II rows:\n%s", table.to_string())
 
-
-def replace_into(path: str, write) -> None:
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp-{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-replace_into(smk.output.csv, lambda tmp: table.to_csv(tmp, index=False))
-replace_into(smk.output.md, lambda tmp: tmp.write_text(table2_markdown(table), encoding="utf-8"))
+# atomic: a failed write leaves neither a half-written file nor a temporary one behind
+write_text_atomic(table.to_csv(index=False), smk.output.csv)
+write_text_atomic(table2_markdown(table), smk.output.md)
