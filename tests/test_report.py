@@ -220,7 +220,8 @@ def test_figures_kept_under_results_figures(smoke_run):
     for path in outs.values():
         data = (smoke_run / path).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
-        assert b"Software" not in data, path  # no metadata: deterministic bytes
+        if not path.startswith("results/figures/loss_"):  # loss.png copies keep train's own PNG as written
+            assert b"Software" not in data, path  # no metadata: bytes depend on the data only
     # one rendering of the η-sweep: the report's figure is psat.png, byte for byte
     psat_png = (smoke_run / "results" / "verification" / "psat.png").read_bytes()
     assert (smoke_run / outs["fig_eta_sweep"]).read_bytes() == psat_png
@@ -261,8 +262,16 @@ def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake
     try:
         for p in strays:
             p.write_text(json.dumps({"median_s": 0.001}))
-        proc = run_snakemake(smoke_copy, "-n", "--cores", "1", "--configfile", "config/smoke.yaml",
-                             "results/report/report.pdf")
+        # the report job as planned: its input list (forced, so the dry run prints it) has no bench file
+        proc = run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
+                             "--configfile", "config/smoke.yaml", "--forcerun", "report")
+        planned = re.search(r"rule report:\n\s+input: (.*)\n", proc.stdout)
+        assert planned, proc.stdout[-3000:]
+        planned = {x.strip() for x in planned.group(1).split(",")}
+        assert "results/hil/agreement.json" in planned
+        assert not {"results/bench/nmpc.json", "results/bench/nn.json"} & planned, sorted(planned)
+        proc = run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
+                             "--configfile", "config/smoke.yaml")
         assert "Nothing to be done" in proc.stdout, proc.stdout[-3000:]
         assert set(R.report_inputs(_config(smoke_copy), exists=lambda p: True)) == \
             set(R.report_inputs(_config(smoke_copy), exists=lambda p: p == "config/README.md"))
@@ -485,6 +494,11 @@ def test_changed_sweep_reruns_the_backoff_branch_only(smoke_run, tmp_path_factor
     shutil.copytree(smoke_run, root, symlinks=True)
     cfg = _config(root)
     sweep = root / "results" / "campaigns" / f"{cfg['verification']['sweep_campaign']}.parquet"
+    # new content, not only a new mtime: Snakemake (>= 8) does not rerun on a newer input whose checksum is
+    # unchanged
+    table = pd.read_parquet(sweep)
+    table.loc[table.index[0], "height_m"] += 1e-3
+    table.to_parquet(sweep, index=False)
     later = sweep.stat().st_mtime + 3600
     os.utime(sweep, (later, later))
     jobs = _planned(run_snakemake(root, "-n", "--cores", "2", "--configfile", "config/smoke.yaml").stdout)

@@ -347,3 +347,11 @@ def test_rules_end_to_end(tmp_path):
     assert again.returncode == 0, again.stderr
     jobs = again.stdout.split("Job stats:")[1].split("Reasons:")[0] if "Job stats:" in again.stdout else again.stdout
     assert "fit_psat" in jobs and "guarantee " not in jobs, again.stdout
+
+    # the rules pass the configured run length (duration / t_e): a truncated run fails, naming campaign and run
+    g = make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0)
+    g[~((g["run"] == 4) & (g["t"] > 3.0))].to_parquet(camp / "g_nn.parquet")
+    failed = _snakemake(tmp_path, "results/verification/guarantee.json")
+    assert failed.returncode != 0
+    log = (tmp_path / "results/logs/guarantee.log").read_text()
+    assert "campaign 'g_nn', run 4" in log and "120 steps" in log, log[-2000:]

@@ -11,9 +11,17 @@ from typing import Any, Callable
 import pandas as pd
 
 
+def _default_mode() -> int:
+    """Permissions of a newly created file under the current umask (mkstemp alone would give 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def _temp_beside(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, _default_mode())
     os.close(fd)
     return Path(tmp)
 

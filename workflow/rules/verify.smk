@@ -11,6 +11,14 @@ VERIFICATION = verification_settings(config)
 _CAMPAIGNS = config.get("campaigns") or {}
 
 
+def _steps_per_run(campaign):
+    """duration / t_e of a configured campaign (None if the config does not define it)."""
+    spec = _CAMPAIGNS.get(campaign) or {}
+    if "duration" not in spec:
+        return None
+    return int(round(float(spec["duration"]) / float(config["sim"]["t_e"])))
+
+
 rule fit_psat:
     input:
         campaign=f"results/campaigns/{VERIFICATION['sweep_campaign']}.parquet",
@@ -22,6 +30,8 @@ rule fit_psat:
         settings={k: VERIFICATION[k] for k in ("window_s", "eta_grid_m", "eta_override", "curve", "random_state")},
         h_min=config["kite"]["h_min"],
         t_e=config["sim"]["t_e"],
+        # steps per run of the sweep (duration / t_e): a truncated run is an error naming it
+        n_steps=_steps_per_run(VERIFICATION["sweep_campaign"]),
     log:
         "results/logs/fit_psat.log",
     benchmark:
@@ -41,8 +51,8 @@ rule guarantee:
                        if c in _CAMPAIGNS and "runs" in _CAMPAIGNS[c]},
         # steps per run = duration / t_e from the config: γ_h is over the whole run, whose length must not
         # be inferred from the (possibly truncated) rows
-        expected_steps={c: int(round(float(_CAMPAIGNS[c]["duration"]) / float(config["sim"]["t_e"])))
-                        for c in VERIFICATION["guarantee_campaigns"] if c in _CAMPAIGNS and "duration" in _CAMPAIGNS[c]},
+        expected_steps={c: _steps_per_run(c) for c in VERIFICATION["guarantee_campaigns"]
+                        if _steps_per_run(c) is not None},
         confidence=VERIFICATION["confidence"],
         pairs=VERIFICATION["runs_needed"],
         h_min=config["kite"]["h_min"],

@@ -15,6 +15,7 @@ try:
         dict(snakemake.params.settings),
         h_min=float(snakemake.params.h_min),
         t_e=float(snakemake.params.t_e),
+        n_steps=snakemake.params.n_steps,
     )
 except Exception:
     logging.exception("fit_psat failed")
