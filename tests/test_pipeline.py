@@ -48,9 +48,13 @@ def job_counts(output: str) -> dict[str, int]:
 
 
 def write_config(root: Path, name: str, **campaign_changes) -> str:
-    """The smoke config with ``campaigns.test_rnmpc_eta0`` changed; returns its path relative to root."""
+    """The smoke config with ``campaigns.test_rnmpc_eta0`` changed; returns its path relative to root.
+
+    The changed campaign leaves Table II (``role: train``): with another run count it is no longer paired with
+    the other test columns, which the DAG refuses for Table II campaigns.
+    """
     cfg = yaml.safe_load((root / "config" / "smoke.yaml").read_text())
-    cfg["campaigns"][CAMPAIGN].update(campaign_changes)
+    cfg["campaigns"][CAMPAIGN].update({"role": "train", **campaign_changes})
     path = root / "config" / f"{name}.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return str(path.relative_to(root))
