@@ -56,7 +56,7 @@ campaigns:
   nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
-  nn_eta0_x3_tc150:           {controller: nn, model: nn_eta0_x3, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
+  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 30.0, draw_set: eta_sweep, shards: 20, role: sweep}
   test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12}
   train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 20, role: train}
@@ -93,7 +93,7 @@ verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep
 train:                      # issue 3, paper §III eq. (7), §VI-B: the network approximation (towkite.nn)
   layers: 6                 # L hidden layers (int >= 1)
   width: 10                 # M tanh neurons per hidden layer (int >= 1)
-  features: x3u             # default input: x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev; models override
+  features: x3              # default input (measured, config/README.md): x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev
   lr: 1.0e-3                # Adam learning rate (> 0)
   batch_size: 128           # mini-batch size (int >= 1)
   max_epochs: 2000          # upper bound on the epochs (int >= 1)
@@ -102,9 +102,9 @@ train:                      # issue 3, paper §III eq. (7), §VI-B: the network 
   seed: 1                   # split, initial weights, batch order (int)
 
 models:                     # results/models/<name>/ ← train on the campaign; other keys override train:
-  nn_eta0:    {campaign: train_eta0, features: x3u}
-  nn_eta0_x3: {campaign: train_eta0, features: x3}
-  nn_eta:     {campaign: train_eta, features: x3u}
+  nn_eta0:     {campaign: train_eta0, features: x3}
+  nn_eta0_x3u: {campaign: train_eta0, features: x3u}
+  nn_eta:      {campaign: train_eta, features: x3}
 
 firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
   models: [nn_eta0, nn_eta]  # networks to build firmware for (results/models/<name>/weights.json)
@@ -123,7 +123,7 @@ firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
 report:                     # issue 6: the PDF (towkite.report; defaults in towkite.report.DEFAULTS)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
-  feature_comparison: {x3u: nn_eta0_tc150, x3: nn_eta0_x3_tc150}  # features -> closed-loop campaign
+  feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

@@ -41,7 +41,7 @@ campaigns:
   nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
   nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
   nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta0_x3_tc150:           {controller: nn, model: nn_eta0_x3, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
   eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 4, duration: 2.0, draw_set: eta_sweep, shards: 2, role: sweep}
   test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2}
   train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta, shards: 2, role: train}
@@ -72,11 +72,11 @@ verification:
   runs_needed:
     - {epsilon: 0.01, delta: 0.05}
 
-train: {layers: 6, width: 10, features: x3u, lr: 3.0e-3, batch_size: 32, max_epochs: 300, patience: 40, val_fraction: 0.34, seed: 1}
+train: {layers: 6, width: 10, features: x3, lr: 3.0e-3, batch_size: 32, max_epochs: 300, patience: 40, val_fraction: 0.34, seed: 1}
 models:
-  nn_eta0:    {campaign: train_eta0, features: x3u}
-  nn_eta0_x3: {campaign: train_eta0, features: x3}
-  nn_eta:     {campaign: train_eta, features: x3u}
+  nn_eta0:     {campaign: train_eta0, features: x3}
+  nn_eta0_x3u: {campaign: train_eta0, features: x3u}
+  nn_eta:      {campaign: train_eta, features: x3}
 
 firmware:
   models: [nn_eta0, nn_eta]
@@ -93,7 +93,7 @@ firmware:
 report:                     # issue 6: the PDF (towkite.report; defaults in towkite.report.DEFAULTS)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
-  feature_comparison: {x3u: nn_eta0_tc150, x3: nn_eta0_x3_tc150}  # features -> closed-loop campaign
+  feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

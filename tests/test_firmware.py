@@ -29,7 +29,7 @@ needs_arm = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
 
 @pytest.fixture(scope="module")
 def gen_dir(tmp_path_factory):
-    # The deployed network's features [θ̂, φ̂, ψ̂, u_prev] (x3u); test_hil builds both feature sets.
+    # The larger input set [θ̂, φ̂, ψ̂, u_prev] (x3u); test_hil and test_codegen build both feature sets.
     return prepare_sources(tmp_path_factory.mktemp("fwgen"), random_weights(with_u_prev=True, seed=3))
 
 

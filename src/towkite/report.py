@@ -52,7 +52,7 @@ PAPER_VALUES: dict[str, Any] = {
 DEFAULTS: dict[str, Any] = {
     "figure_campaigns": {"rnmpc": "test_rnmpc_eta", "nn": "nn_eta_tc150"},
     "figure_run": 0,
-    "feature_comparison": {"x3u": "nn_eta0_tc150", "x3": "nn_eta0_x3_tc150"},
+    "feature_comparison": {"x3": "nn_eta0_tc150", "x3u": "nn_eta0_x3u_tc150"},
     "noise": {"base": "nn_eta_tc150", "low": "nn_eta_tc150_noise001", "high": "nn_eta_tc150_noise030"},
     "speed_campaign": "test_rnmpc_eta0",
     "require": [],
