@@ -15,6 +15,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
@@ -296,3 +297,22 @@ def test_corrupt_parquet_is_named_with_its_rule(tmp_path):
         read_parquet_checked(bad, rule="simulate")
     with pytest.raises(FileNotFoundError, match="shard-7.parquet"):
         read_parquet_checked(tmp_path / "shard-7.parquet", rule="simulate")
+
+
+def test_smoke_table2_equals_a_recomputation_from_the_campaign_parquets(smoke_run):
+    """Every Table II number of the smoke run, recomputed here from the merged campaign tables (DESIGN §3)."""
+    smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
+    h_min = smoke["kite"]["h_min"]
+    table = pd.read_csv(smoke_run / "results" / "tables" / "table2.csv")
+    tests = {n for n, c in smoke["campaigns"].items() if c.get("role", "test") == "test"}
+    assert set(table["campaign"]) == tests
+    eta0 = {n for n in tests if smoke["campaigns"][n]["eta"] == 0.0}
+    assert {"test_rnmpc_eta0", "nn_eta0_tc150", "nn_eta0_tc100", "nn_eta0_tc50"} <= eta0
+    for row in table.itertuples():
+        frame = pd.read_parquet(smoke_run / "results" / "campaigns" / f"{row.campaign}.parquet")
+        violation = np.maximum(0.0, h_min - frame["height_m"].to_numpy())
+        assert row.thrust_avg_kN == pytest.approx(frame["thrust_kN"].mean(), rel=1e-12, abs=1e-12), row.campaign
+        assert row.violation_avg_m == pytest.approx(violation.mean(), rel=1e-12, abs=1e-12), row.campaign
+        assert row.violation_max_m == pytest.approx(violation.max(), rel=1e-12, abs=1e-12), row.campaign
+        assert row.runs == frame["run"].nunique() == smoke["campaigns"][row.campaign]["runs"]
+        assert row.t_c_ms == round(1e3 * smoke["campaigns"][row.campaign]["t_c"])
