@@ -29,12 +29,10 @@ static float kernel_cos(float z)
            1.0f;
 }
 
-float fm_sinf(float x)
+/* sin of r + q·π/2 for the reduced argument r (z = r²): cos is the same with the quadrant advanced by one. */
+static float quadrant_sin(float r, float z, int q)
 {
-    int q;
-    const float r = reduce(x, &q);
-    const float z = r * r;
-    switch (q) {
+    switch (q & 3) {
     case 0:
         return kernel_sin(r, z);
     case 1:
@@ -46,21 +44,18 @@ float fm_sinf(float x)
     }
 }
 
+float fm_sinf(float x)
+{
+    int q;
+    const float r = reduce(x, &q);
+    return quadrant_sin(r, r * r, q);
+}
+
 float fm_cosf(float x)
 {
     int q;
     const float r = reduce(x, &q);
-    const float z = r * r;
-    switch (q) {
-    case 0:
-        return kernel_cos(z);
-    case 1:
-        return -kernel_sin(r, z);
-    case 2:
-        return -kernel_cos(z);
-    default:
-        return kernel_sin(r, z);
-    }
+    return quadrant_sin(r, r * r, q + 1);
 }
 
 float fm_tanf(float x)
