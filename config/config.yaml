@@ -57,7 +57,7 @@ campaigns:
   nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
   nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
-  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 30.0, draw_set: eta_sweep, shards: 20, role: sweep}
+  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: eta_sweep, shards: 20, role: sweep}
   test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12}
   train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 20, role: train}
   nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4}
@@ -77,7 +77,8 @@ campaigns:
 
 verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep window" and "backoff rounding"
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
-  window_s: 30.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration
+  window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
+                            # 70 s = the runs the backoff protects (30 s left violations: config/README.md)
   eta_grid_m: 0.5           # backoff η = smallest multiple strictly above η_sat [m] (4.7 -> 5.0)
   eta_override: null        # null: use the computed η; a number [m] (e.g. 5.0, the paper's) pins it
   curve: {eta_min: 0.0, eta_max: 10.0, step: 0.05}   # η grid on which p_sat is evaluated [m]

@@ -207,7 +207,7 @@ def test_psat_curves_rise_on_noisy_labels():
 # -------------------------------------------------------------------------------------- artifacts
 def test_fit_psat_from_files_and_read_backoff(tmp_path):
     etas = threshold_etas(60, seed=5)
-    df = make_sweep(etas, etas < 3.7, duration=30.0)
+    df = make_sweep(etas, etas < 3.7, duration=70.0)
     src = tmp_path / "results/campaigns/eta_sweep.parquet"
     src.parent.mkdir(parents=True)
     df.to_parquet(src)
@@ -217,7 +217,7 @@ def test_fit_psat_from_files_and_read_backoff(tmp_path):
     for key in ("eta_sat", "eta", "n_runs", "n_violated", "window_s", "svm", "gp", "labels"):
         assert key in rep
     assert rep["eta_sat"] == 3.69 and rep["eta"] == 4.0 and rep["eta_source"] == "computed"
-    assert rep["n_runs"] == 60 and rep["window_s"] == 30.0 and rep["campaign"] == "eta_sweep"
+    assert rep["n_runs"] == 60 and rep["window_s"] == 70.0 and rep["campaign"] == "eta_sweep"
     assert len(rep["labels"]) == 60 and set(rep["labels"][0]) == {"run", "eta", "gamma", "robustness"}
     assert len(rep["svm"]["eta"]) == len(rep["svm"]["p_sat"]) == 201
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
@@ -279,7 +279,7 @@ def test_read_backoff_errors(tmp_path):
 
 def test_settings_checks():
     s = verification_settings({})
-    assert s["window_s"] == 30.0 and s["eta_grid_m"] == 0.5 and s["eta_override"] is None
+    assert s["window_s"] == 70.0 and s["eta_grid_m"] == 0.5 and s["eta_override"] is None
     assert set(s) == set(VERIFICATION_DEFAULTS)
     for bad, key in ((dict(window_s=0), "verification.window_s"), (dict(eta_override=-1), "eta_override"),
                      (dict(confidence=1.0), "verification.confidence"), (dict(typo=1), "unknown key"),

@@ -39,7 +39,7 @@ _TOL = 1e-9
 #: Defaults of the ``verification:`` config section (see :func:`verification_settings`).
 VERIFICATION_DEFAULTS: dict[str, Any] = {
     "sweep_campaign": "eta_sweep",
-    "window_s": 30.0,
+    "window_s": 70.0,
     "eta_grid_m": 0.5,
     "eta_override": None,
     "curve": {"eta_min": 0.0, "eta_max": 10.0, "step": 0.05},
