@@ -90,7 +90,8 @@ def test_packed_triangle_roundtrip():
 
 
 def test_symbolic_ekf_equals_python_ekf_in_float64():
-    """The generated functions' math (evaluated by CasADi in float64) is the Python EKF's."""
+    """The generated functions' math (evaluated by CasADi in float64) is the Python EKF's: x⁺ = x + Δx with
+    ``ekf_pred``'s angle increment and ``ekf_upd``'s correction of the innovation y − x[:2]."""
     model = KiteModel()
     _, pred, upd = ekf_functions(model, T_E, EKF_Q, EKF_R)
     x0 = np.array([0.6, 0.1, 0.3, 5.0, 10.0])
@@ -99,9 +100,11 @@ def test_symbolic_ekf_equals_python_ekf_in_float64():
     for k, (u, y) in enumerate([(0.0, [0.61, 0.09]), (1.5, [0.62, 0.1]), (-2.0, [0.6, 0.12])]):
         if k > 0:
             ekf.predict(u)
-            x, p = (np.asarray(v).ravel() for v in pred(x, p, u))
+            dx, p = (np.asarray(v).ravel() for v in pred(x, p, u))
+            x = x + np.r_[dx, 0.0, 0.0]
         ekf.update(np.array(y))
-        x, p = (np.asarray(v).ravel() for v in upd(x, p, y))
+        dx, p = (np.asarray(v).ravel() for v in upd(p, np.asarray(y) - x[:2]))
+        x = x + dx
         np.testing.assert_allclose(x, ekf.x, atol=1e-12)
         np.testing.assert_allclose(unpack_tri(p), ekf.P, atol=1e-12)
 
@@ -214,8 +217,12 @@ def test_generated_headers_are_written_atomically(tmp_path, weights, monkeypatch
     assert sorted(p.name for p in tmp_path.iterdir()) == ["nn_weights.h"]
 
 
-def ekf_run_inputs(steps: int, seed: int):
-    """y and u sequences of a 20 s run of the true plant (noise σ = 0.01 rad) under a smooth input."""
+def ekf_run_inputs(steps: int, seed: int, u_mean: float = 0.0, u_amp: float = 3.0, E0: float = 5.2,
+                   v0: float = 9.5):
+    """y and u sequences of a run of the true plant (noise σ = 0.01 rad) under a smooth input.
+
+    u = u_mean + u_amp sin(2π t / 8 s); the plant has the given E0 [-] and wind v0 [m/s].
+    """
     model = KiteModel()
     plant = model.rk4_step(T_E, 10)
     rng = np.random.default_rng(seed)
@@ -223,28 +230,47 @@ def ekf_run_inputs(steps: int, seed: int):
     ys, us = [], []
     for k in range(steps):
         ys.append(x[:2] + rng.normal(0, 0.01, 2))
-        u = 3.0 * np.sin(2 * np.pi * k * T_E / 8.0)
+        u = u_mean + u_amp * np.sin(2 * np.pi * k * T_E / 8.0)
         us.append(u)
-        x = np.asarray(plant(x, u, 5.2, 9.5)).ravel()
+        x = np.asarray(plant(x, u, E0, v0)).ravel()
     return np.array(ys), np.array(us)
 
 
-def test_c_ekf_tracks_python_ekf_over_20s(host_fw):
-    model = KiteModel()
-    ys, us = ekf_run_inputs(400, seed=2)
-    x0 = np.array([0.62, 0.08, 0.4, 5.0, 10.0])
-    ekf = KiteEKF(model, T_E, EKF_Q, EKF_R, EKF_P0, x0)
+def c_and_python_ekf(host_fw, ys: np.ndarray, us: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates (n, 5) of the host-built C EKF and of the Python EKF on the same sequence (predict with the
+    previous step's u, then update), asserting that the C filter's P stays positive definite."""
+    ekf = KiteEKF(KiteModel(), T_E, EKF_Q, EKF_R, EKF_P0, x0)
     lib = host_fw.lib
     lib.ekf_reset(host_fw._f32(x0))
-    worst = 0.0
+    x_c, x_py = np.empty((len(ys), 5)), np.empty((len(ys), 5))
     for k in range(len(ys)):
         if k > 0:
             ekf.predict(us[k - 1])
             lib.ekf_predict(float(us[k - 1]))
         ekf.update(ys[k])
         assert lib.ekf_update(host_fw._f32(ys[k])) == 0
-        xc = np.array(lib.ekf_state()[:5], dtype=float)
-        worst = max(worst, float(np.max(np.abs(xc - ekf.x))))
+        x_c[k] = lib.ekf_state()[:5]
+        x_py[k] = ekf.x
         P = unpack_tri(host_fw.covariance_tri())
         assert np.all(np.linalg.eigvalsh(P) > 0), f"P lost positive definiteness at step {k}"
+    return x_c, x_py
+
+
+def test_c_ekf_tracks_python_ekf_over_20s(host_fw):
+    ys, us = ekf_run_inputs(400, seed=2)
+    x_c, x_py = c_and_python_ekf(host_fw, ys, us, np.array([0.62, 0.08, 0.4, 5.0, 10.0]))
+    worst = float(np.max(np.abs(x_c - x_py)))
     assert worst <= 1e-3, worst
+
+
+def test_c_ekf_replays_70s_of_a_looping_kite_within_1e_4(host_fw):
+    """1,400 steps with the kite looping (|φ|, |ψ| up to about 20 rad) and v0 estimated from 10 towards
+    12 m/s: the float32 C EKF stays within the replay target (1e-4, absolute, every state) of the float64
+    Python EKF. With the state stored as plain floats the rounding of the large angles drove v0_hat
+    1.7e-4 m/s away; the two-float state (firmware/src/ekf.c) keeps it near 2e-5, the floor set by the
+    float32 measurements."""
+    ys, us = ekf_run_inputs(1400, seed=1, u_mean=-4.0, u_amp=0.5, E0=5.0, v0=12.0)
+    x_c, x_py = c_and_python_ekf(host_fw, ys, us, np.array([0.62, 0.08, 0.4, 5.0, 10.0]))
+    assert np.max(np.abs(x_py[:, 1:3])) > 15.0  # the large angles are what the test is about
+    per_state = np.max(np.abs(x_c - x_py), axis=0)
+    assert np.all(per_state <= 1e-4), dict(zip(("theta", "phi", "psi", "E0", "v0"), per_state.tolist()))

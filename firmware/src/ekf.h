@@ -1,4 +1,6 @@
-/* Float32 EKF on [theta, phi, psi, E0, v0] around the CasADi-generated ekf_pred / ekf_upd. */
+/* Float32 EKF on [theta, phi, psi, E0, v0] around the CasADi-generated ekf_pred / ekf_upd. The estimate is
+ * kept as a two-float sum hi + lo (compensated accumulation of the increments, see ekf.c), so the rounding of
+ * large angles does not accumulate into v0; ekf_state() returns hi, the estimate rounded to float. */
 #ifndef EKF_H
 #define EKF_H
 

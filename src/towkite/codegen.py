@@ -5,8 +5,8 @@ directory of its own (``results/firmware/<model>/``), never into ``firmware/``:
 
 ``ekf_model.c`` / ``ekf_model.h``
     CasADi-generated single-precision code of ``ekf_fF`` (transition and exact Jacobian, for tests; the
-    linker drops it from the firmware), ``ekf_pred`` (x, P, u) -> (x⁺, F P Fᵀ + Q) and ``ekf_upd``
-    (x, P, y) -> Joseph-form correction. P is stored as its packed lower triangle (15 floats), so it is
+    linker drops it from the firmware), ``ekf_pred`` (x, P, u) -> (Δx, F P Fᵀ + Q) and ``ekf_upd``
+    (P, y − x[:2]) -> (Δx, Joseph-form P⁺). P is stored as its packed lower triangle (15 floats), so it is
     symmetric by construction. ``ekf_pred`` and ``ekf_upd`` are MX functions: the ODE with its analytic
     Jacobian is generated once (``ekf_stage``) and called at the four RK4 stages with the sensitivity
     propagated through them, and the matrix products exploit H = [I 0] and F = [F₁; 0 I] in small loops.
@@ -26,6 +26,12 @@ directory of its own (``results/firmware/<model>/``), never into ``firmware/``:
 
 The generated C uses ``float`` and the ``*f`` maths functions only; :func:`check_single_precision`
 rejects any double-precision maths call left in generated code.
+
+Numerics of the float32 EKF: the firmware (``firmware/src/ekf.c``) keeps x̂ as a two-float sum hi + lo and adds
+the generated functions' increments Δx with an error-free two-sum; the innovation is (y − hi) − lo. Stored as
+plain floats, the rounding of large angles (the kite loops: |φ̂|, |ψ̂| ≈ 20 rad, ulp 2e-6) drove v0_hat up to
+2e-4 m/s from the float64 EKF over 70 s; with the two-float state it stays near 2e-5, the floor of the
+float32 measurements (float32 arithmetic in P and in Δx adds < 2e-6). Cost: about 3.7k instructions, 200 B.
 """
 
 from __future__ import annotations
@@ -112,9 +118,11 @@ def ekf_functions(model: KiteModel, t_e: float, Q: Sequence[float], R: Sequence[
     -------
     list of casadi.Function
         ``ekf_fF(xa[5], u) -> (xa_next[5], F[25], column-major dense)``,
-        ``ekf_pred(x[5], p[15], u) -> (x[5], p[15])`` with P⁺ = F P Fᵀ + Q, and
-        ``ekf_upd(x[5], p[15], y[2]) -> (x[5], p[15])`` with the Joseph form
-        P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ. ``p`` is the packed lower triangle (:data:`TRI_INDEX`).
+        ``ekf_pred(x[5], p[15], u) -> (Δx[3], p[15])`` with x⁺[:3] = x[:3] + Δx and P⁺ = F P Fᵀ + Q, and
+        ``ekf_upd(p[15], e[2]) -> (Δx[5], p[15])`` with the innovation e = y − x[:2], x⁺ = x + Δx and the
+        Joseph form P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ. ``p`` is the packed lower triangle
+        (:data:`TRI_INDEX`). The state comes out as increments so that the firmware can add them to its
+        two-float state (module docstring).
     """
     Q = np.asarray(Q, dtype=float)
     R = np.asarray(R, dtype=float)
@@ -151,7 +159,10 @@ def _ekf_stage(model: KiteModel) -> ca.Function:
 
 
 def _ekf_pred_mx(model: KiteModel, t_e: float, Q: np.ndarray) -> ca.Function:
-    """``ekf_pred(x[5], p[15], u) -> (x⁺[5], p⁺[15])``, P⁺ = F P Fᵀ + Q, as a compact MX function.
+    """``ekf_pred(x[5], p[15], u) -> (Δx[3], p⁺[15])``, P⁺ = F P Fᵀ + Q, as a compact MX function.
+
+    ``Δx`` is the RK4 increment of the angles, x⁺[:3] = x[:3] + Δx (E0 and v0 do not move); the firmware adds it
+    to its two-float state (see the module docstring), so the function returns the increment, not x⁺.
 
     The RK4 step over ``t_e`` (one step, the tableau of :meth:`KiteModel.rk4_step` as used by
     :func:`towkite.ekf.ekf_transition`) is propagated together with its sensitivity (the variational
@@ -176,7 +187,7 @@ def _ekf_pred_mx(model: KiteModel, t_e: float, Q: np.ndarray) -> ca.Function:
     k2, d2 = stage(ca.vertcat(x3 + h / 2 * k1, th), u, S0 + h / 2 * d1)
     k3, d3 = stage(ca.vertcat(x3 + h / 2 * k2, th), u, S0 + h / 2 * d2)
     k4, d4 = stage(ca.vertcat(x3 + h * k3, th), u, S0 + h * d3)
-    xn = x3 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    dx = h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     F1 = ca.reshape(S0 + h / 6 * (d1 + 2 * d2 + 2 * d3 + d4), 3, N_AUG)
     full = [TRI_INDEX.index((max(i, j), min(i, j))) for j in range(N_AUG) for i in range(N_AUG)]
     P = ca.reshape(p[full], N_AUG, N_AUG)
@@ -184,19 +195,19 @@ def _ekf_pred_mx(model: KiteModel, t_e: float, Q: np.ndarray) -> ca.Function:
     P11 = ca.mtimes(G, F1.T)
     Pn = ca.blockcat([[P11, G[:, 3:]], [G[:, 3:].T, P[3:, 3:]]]) + ca.diag(ca.DM(Q))
     pn = ca.vec(Pn)[[i + N_AUG * j for i, j in TRI_INDEX]]
-    return ca.Function("ekf_pred", [x, p, u], [ca.vertcat(xn, th), pn], ["x", "p", "u"], ["x_next", "p_next"])
+    return ca.Function("ekf_pred", [x, p, u], [dx, pn], ["x", "p", "u"], ["dx", "p_next"])
 
 
 def _ekf_upd_mx(R: np.ndarray) -> ca.Function:
-    """``ekf_upd(x[5], p[15], y[2]) -> (x⁺[5], p⁺[15])``: the Joseph-form update as a compact MX function.
+    """``ekf_upd(p[15], e[2]) -> (Δx[5], p⁺[15])``: the Joseph-form update as a compact MX function.
 
-    With H = [I₂ 0]: S = P[:2, :2] + R, K = P[:, :2] S⁻¹ (2 × 2 inverse in closed form), x⁺ = x + K (y − x[:2]),
-    and P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ evaluated, for any K exactly, as M − (M Hᵀ − K R) Kᵀ with
-    M = (I − K H) P = P − K P[:2, :].
+    ``e = y − x[:2]`` is the innovation [rad], which the firmware forms from its two-float state (see the module
+    docstring), and x⁺ = x + Δx. With H = [I₂ 0]: S = P[:2, :2] + R, K = P[:, :2] S⁻¹ (2 × 2 inverse in closed
+    form), Δx = K e, and P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ evaluated, for any K exactly, as
+    M − (M Hᵀ − K R) Kᵀ with M = (I − K H) P = P − K P[:2, :].
     """
-    x = ca.MX.sym("x", N_AUG)
     p = ca.MX.sym("p", N_TRI)
-    y = ca.MX.sym("y", 2)
+    e = ca.MX.sym("e", 2)
     full = [TRI_INDEX.index((max(i, j), min(i, j))) for j in range(N_AUG) for i in range(N_AUG)]
     P = ca.reshape(p[full], N_AUG, N_AUG)
     s00, s01, s11 = P[0, 0] + float(R[0]), P[1, 0], P[1, 1] + float(R[1])
@@ -204,12 +215,12 @@ def _ekf_upd_mx(R: np.ndarray) -> ca.Function:
     S_inv = ca.vertcat(ca.horzcat(s11, -s01), ca.horzcat(-s01, s00)) / det
     PHt = P[:, :2]
     K = ca.mtimes(PHt, S_inv)
-    x_up = x + ca.mtimes(K, y - x[:2])
+    dx = ca.mtimes(K, e)
     M = P - ca.mtimes(K, PHt.T)
     C = M[:, :2] - ca.mtimes(K, ca.diag(ca.DM(R)))
     P_up = M - ca.mtimes(C, K.T)
     pn = ca.vec(P_up)[[i + N_AUG * j for i, j in TRI_INDEX]]
-    return ca.Function("ekf_upd", [x, p, y], [x_up, pn], ["x", "p", "y"], ["x_next", "p_next"])
+    return ca.Function("ekf_upd", [p, e], [dx, pn], ["p", "e"], ["dx", "p_next"])
 
 
 def to_single_precision(code: str) -> str:
