@@ -30,7 +30,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 #: What a working copy of the pipeline needs (firmware/ holds inputs of the firmware rules).
-WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware", "profiles")
+WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware", "profiles", "src")
 SMOKE_TIMEOUT_S = 1200
 
 
@@ -53,7 +53,8 @@ def copy_workflow(dest: Path) -> Path:
         if not src.exists():
             continue
         if src.is_dir():
-            shutil.copytree(src, dest / item, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "build"))
+            shutil.copytree(src, dest / item,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "build", "*.egg-info"))
         else:
             shutil.copy2(src, dest / item)
     return dest

@@ -375,6 +375,28 @@ def test_changing_train_settings_retrains_without_any_nmpc_solve(smoke_copy, run
     assert "fit_psat" not in rules  # the sweep is an RNMPC campaign: its η is unchanged
 
 
+@pytest.mark.slow
+def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(smoke_copy, run_snakemake):
+    """The codegen script only imports towkite.codegen, so the module is a declared input: an edit regenerates
+    the C, rebuilds the ELFs and re-runs the HIL columns, and nothing upstream of the networks."""
+    cfg = _config(smoke_copy)
+    generator = smoke_copy / "src" / "towkite" / "codegen.py"
+    source = generator.read_bytes()
+    generator.write_bytes(source + b"# edited\n")  # content: Snakemake skips a newer mtime with the same checksum
+    try:
+        proc = run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke.yaml")
+    finally:
+        generator.write_bytes(source)
+    jobs = _planned(proc.stdout)
+    rules = {r for r, _ in jobs}
+    assert {"codegen", "firmware", "report"} <= rules, sorted(rules)
+    assert {w["model"] for r, w in jobs if r == "codegen"} == set(cfg["firmware"]["models"])
+    simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
+    hil = {n for n, c in cfg["campaigns"].items() if c.get("source") == "hil"}
+    assert simulated == hil, f"re-simulated {sorted(simulated)}, expected the HIL campaigns {sorted(hil)}"
+    assert "train" not in rules and "fit_psat" not in rules
+
+
 # ------------------------------------------------------------------------------------------------ units
 def test_esc_and_markdown_roundtrip(tmp_path):
     md = ("# Title\n\nText with `code_x`, **bold** and a [link](https://example.org/a_b).\n\n## Decisions\n\n"

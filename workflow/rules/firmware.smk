@@ -16,6 +16,7 @@ FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn
 rule codegen:
     input:
         weights="results/models/{model}/weights.json",
+        generator="src/towkite/codegen.py",  # a changed generator regenerates the C (the script only imports it)
     output:
         expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
     params:
