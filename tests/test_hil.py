@@ -12,6 +12,7 @@ import shutil
 import struct
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
@@ -156,6 +157,19 @@ def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):
     assert agree["max_abs_dx"] <= 1e-4, agree
     stats = session.target.stats()
     assert 0 < stats.stack_high_water < stats.stack_reserve
+
+
+def test_polled_and_blocking_replies_give_the_same_closed_loop(session, elfs):
+    """The reply wait polls for ``spin_s`` before blocking (a latency measure, see QemuTarget): with the poll
+    off (spin_s = 0) the same 1.5 s closed loop gives the same table; a poll as long as the timeout is refused."""
+    draw, x0_hat = draw_and_estimate(1)
+    timing = LoopTiming(PAPER_EKF["t_e"], 30, 3)
+    polled = simulate_run(KiteModel(), draw, session.feedback(x0_hat), timing, 0.01, 10, META)
+    with HilSession(elfs["float"], spin_s=0.0) as blocking_session:
+        blocking = simulate_run(KiteModel(), draw, blocking_session.feedback(x0_hat), timing, 0.01, 10, META)
+    pd.testing.assert_frame_equal(polled.drop(columns="solve_s"), blocking.drop(columns="solve_s"))
+    with pytest.raises(ValueError, match="spin_s"):
+        HilSession(elfs["float"], timeout_s=1.0, spin_s=1.0)
 
 
 def test_fixed_point_firmware_runs_near_the_float_network(elfs, weights):

@@ -166,10 +166,15 @@ class QemuTarget:
         Reply timeout of one request [s].
     start_timeout_s : float
         Time allowed for QEMU to open its port [s].
+    spin_s : float
+        How long a reply is polled for, without sleeping, before the blocking wait [s]. On a virtual machine an
+        idle core takes long to wake: measured here, a 200-step round trip had a median of 2.1 ms with a
+        blocking wait on an otherwise idle machine and 0.65 ms with one core kept busy; polling keeps the
+        waiting core awake for the ~0.5 ms a step takes. 0 disables it.
     """
 
     def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,
-                 start_timeout_s: float = 10.0) -> None:
+                 start_timeout_s: float = 10.0, spin_s: float = 0.005) -> None:
         self.elf = Path(elf)
         if not self.elf.is_file():
             raise FileNotFoundError(f"firmware image {self.elf} does not exist (build it with the 'firmware' rule)")
@@ -178,6 +183,9 @@ class QemuTarget:
         self.icount_shift = int(icount_shift)
         self.timeout_s = float(timeout_s)
         self.start_timeout_s = float(start_timeout_s)
+        if not 0.0 <= float(spin_s) < self.timeout_s:
+            raise ValueError(f"spin_s must be in [0, timeout_s = {self.timeout_s}) s, got {spin_s!r}")
+        self.spin_s = float(spin_s)
         self.qemu = require_tool("qemu-system-arm")
         self.proc: subprocess.Popen | None = None
         self.sock: socket.socket | None = None
@@ -288,10 +296,26 @@ class QemuTarget:
         code = self.proc.poll() if self.proc is not None else None
         return HilTargetDied(f"{what}; QEMU exit code {code}; stderr:\n{self.stderr_text()}")
 
+    def _poll(self) -> bytes | None:
+        """Bytes that arrive within ``spin_s``, polled without sleeping; None if none did."""
+        deadline = time.perf_counter() + self.spin_s
+        self.sock.setblocking(False)  # a socket with a timeout would wait in poll() before each recv
+        try:
+            while time.perf_counter() < deadline:
+                try:
+                    return self.sock.recv(4096)
+                except BlockingIOError:
+                    continue
+            return None
+        finally:
+            self.sock.settimeout(self.timeout_s)
+
     def _fill(self, context: str) -> None:
         assert self.sock is not None
         try:
-            chunk = self.sock.recv(4096)
+            chunk = self._poll() if self.spin_s > 0 else None
+            if chunk is None:
+                chunk = self.sock.recv(4096)
         except socket.timeout as e:
             code = self.proc.poll() if self.proc is not None else None
             if code is not None:
@@ -444,7 +468,7 @@ class HilSession:
     ----------
     elf : path
         Firmware image (``firmware.elf`` or ``firmware_q.elf``).
-    icount_shift, timeout_s
+    icount_shift, timeout_s, spin_s
         See :class:`QemuTarget`.
     clock_hz, cpi
         Clock [Hz] and cycles per instruction converting the network's instruction count into ``solve_s``
@@ -453,10 +477,10 @@ class HilSession:
     """
 
     def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,
-                 clock_hz: float = TARGET_CLOCK_HZ, cpi: float = CPI_ASSUMED) -> None:
+                 clock_hz: float = TARGET_CLOCK_HZ, cpi: float = CPI_ASSUMED, spin_s: float = 0.005) -> None:
         if not (float(clock_hz) > 0 and float(cpi) > 0):
             raise ValueError(f"clock_hz and cpi must be positive, got {clock_hz!r} and {cpi!r}")
-        self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s)
+        self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s, spin_s=spin_s)
         self.clock_hz = float(clock_hz)
         self.cpi = float(cpi)
         self.ticks_per_instruction = float("nan")
