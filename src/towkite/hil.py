@@ -146,6 +146,10 @@ class HostCounters:
     retries: int = 0
 
 
+#: Default of ``QemuTarget.spin_s`` / ``HilSession.spin_s``: how long a reply is polled before blocking [s].
+REPLY_POLL_S = 0.005
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -174,7 +178,7 @@ class QemuTarget:
     """
 
     def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,
-                 start_timeout_s: float = 10.0, spin_s: float = 0.005) -> None:
+                 start_timeout_s: float = 10.0, spin_s: float = REPLY_POLL_S) -> None:
         self.elf = Path(elf)
         if not self.elf.is_file():
             raise FileNotFoundError(f"firmware image {self.elf} does not exist (build it with the 'firmware' rule)")
@@ -477,7 +481,7 @@ class HilSession:
     """
 
     def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,
-                 clock_hz: float = TARGET_CLOCK_HZ, cpi: float = CPI_ASSUMED, spin_s: float = 0.005) -> None:
+                 clock_hz: float = TARGET_CLOCK_HZ, cpi: float = CPI_ASSUMED, spin_s: float = REPLY_POLL_S) -> None:
         if not (float(clock_hz) > 0 and float(cpi) > 0):
             raise ValueError(f"clock_hz and cpi must be positive, got {clock_hz!r} and {cpi!r}")
         self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s, spin_s=spin_s)
