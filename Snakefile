@@ -2,6 +2,12 @@
 # `snakemake --cores 2` runs the paper-scale reproduction on config/config.yaml;
 # `snakemake --cores 2 --configfile config/smoke.yaml` the same DAG at tiny sizes.
 
+import os
+
+# Every job declares `threads: 1` (training: its own setting); numpy's OpenBLAS would otherwise start a thread
+# per core in every job and spin them against the other jobs' cores.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 configfile: "config/config.yaml"
 
 

@@ -84,6 +84,7 @@ firmware:
   icount_shift: 6
   stack_reserve: 4096
   timeout_s: 5.0
+  reply_poll_s: 0.0
   check_steps: 10
   timing_steps: 20
   cpi_assumed: 1.25

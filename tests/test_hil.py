@@ -225,3 +225,34 @@ def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
     assert timing["nn_ms_at_89MHz"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
     met = meets_targets(timing, TIMING_TARGETS_MS, "timing.json", keys=TIMING_MEASURED_KEYS)
     assert set(met) == {"ekf_ms", "nn_ms", "nnq_ms"} and all(isinstance(v, bool) for v in met.values())
+
+
+def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
+    """``firmware.reply_poll_s`` reaches the HIL session of a campaign (0 in both configs: pipeline jobs share the
+    cores, and a polling host takes the core QEMU needs); a value outside [0, timeout_s) names the key."""
+    import pathlib
+
+    import yaml
+
+    import towkite.hil
+    from towkite.campaign import simulate_shard
+
+    seen = {}
+
+    class Recorder:
+        def __init__(self, elf, **kwargs):
+            seen.update(kwargs)
+            raise RuntimeError("recorded")
+
+    monkeypatch.setattr(towkite.hil, "HilSession", Recorder)
+    root = pathlib.Path(__file__).resolve().parents[1]
+    for name in ("config.yaml", "smoke.yaml"):
+        cfg = yaml.safe_load((root / "config" / name).read_text())
+        assert cfg["firmware"]["reply_poll_s"] == 0.0
+        cfg["firmware"]["reply_poll_s"] = 0.002
+        with pytest.raises(RuntimeError, match="recorded"):
+            simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)
+        assert seen["spin_s"] == 0.002
+        cfg["firmware"]["reply_poll_s"] = cfg["firmware"]["timeout_s"]
+        with pytest.raises(ValueError, match=r"firmware\.reply_poll_s"):
+            simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)

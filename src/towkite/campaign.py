@@ -176,8 +176,11 @@ def simulate_shard(
         from towkite.hil import HilSession
 
         fw = config["firmware"]
+        poll = float(fw.get("reply_poll_s", 0.0))
+        if not 0.0 <= poll < float(fw["timeout_s"]):
+            raise ValueError(f"firmware.reply_poll_s must be in [0, firmware.timeout_s = {fw['timeout_s']}) s, got {poll!r}")
         with HilSession(elf, icount_shift=fw["icount_shift"], timeout_s=fw["timeout_s"],
-                        clock_hz=float(fw["clock_mhz"]) * 1e6, cpi=float(fw["cpi_assumed"])) as session:
+                        clock_hz=float(fw["clock_mhz"]) * 1e6, cpi=float(fw["cpi_assumed"]), spin_s=poll) as session:
             return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff)
     model = kite_model(config)
     ekf_cfg = config["ekf"]

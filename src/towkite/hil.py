@@ -174,7 +174,9 @@ class QemuTarget:
         How long a reply is polled for, without sleeping, before the blocking wait [s]. On a virtual machine an
         idle core takes long to wake: measured here, a 200-step round trip had a median of 2.1 ms with a
         blocking wait on an otherwise idle machine and 0.65 ms with one core kept busy; polling keeps the
-        waiting core awake for the ~0.5 ms a step takes. 0 disables it.
+        waiting core awake for the ~0.5 ms a step takes. 0 disables it. On a loaded machine it costs: with
+        another CPU-bound job on the second core, 4 runs × 70 s took 13.0 s polled and 6.2 s blocking (the
+        poll takes the core QEMU needs), so the pipeline's HIL campaigns block (``firmware.reply_poll_s: 0``).
     """
 
     def __init__(self, elf: Path | str, icount_shift: int = 6, timeout_s: float = 5.0,

@@ -133,5 +133,7 @@ properties:
       confidence: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
   firmware:
     type: object
+    properties:
+      reply_poll_s: {type: number, minimum: 0}
   report:
     type: object
