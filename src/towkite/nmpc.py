@@ -42,6 +42,8 @@ N_SCEN = 4
 NXS = N_SCEN * N_X + N_SCEN  # stage state size (16)
 NUS = 2 * N_SCEN  # stage input size (8)
 N_PARAM = 5  # [theta, phi, psi] estimate, u_prev, eta
+#: fatrop options that NMPCSettings sets from keys of its own (option -> config key).
+FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bound_push", "max_iter": "max_iter"}
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,10 @@ class NMPCSettings:
         fatrop only: evaluate the NLP and its exact derivatives from a compiled library of per-stage
         blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
         (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
+    fatrop_extra : tuple of (str, value) pairs
+        Further fatrop options passed verbatim (config: a mapping, e.g. ``{mu_linear_decrease_factor: 0.1}``);
+        options with a key of their own here (``tol``, ``mu_init``, ``bound_push``, ``max_iter``) are refused.
+        Empty by default; ``python -m towkite.nmpc_tuning`` measures such variants on replayed problems.
     layout : str
         fatrop only: how the four scenarios form one OCP. ``"stacked"``: side by side, 81 stages of 16
         states and 8 inputs. ``"series"``: one after another, 4 (N + 1) stages of 5 states
@@ -113,6 +119,7 @@ class NMPCSettings:
     bound_push: float = 5.0e-2
     compiled: bool = True
     layout: str = "series"
+    fatrop_extra: tuple[tuple[str, float | int | bool], ...] = ()
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -131,6 +138,11 @@ class NMPCSettings:
             raise ValueError(f"nmpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
         if self.layout not in ("stacked", "series"):
             raise ValueError(f"nmpc.layout must be 'stacked' or 'series', got {self.layout!r}")
+        for key, value in self.fatrop_extra:
+            if key in FATROP_OWN_KEYS:
+                raise ValueError(f"nmpc.fatrop_extra.{key}: set it with nmpc.{FATROP_OWN_KEYS[key]} instead")
+            if isinstance(value, str) or not np.isfinite(float(value)):
+                raise ValueError(f"nmpc.fatrop_extra.{key} must be a finite number or a boolean, got {value!r}")
 
     @property
     def scenarios(self) -> list[tuple[float, float]]:
@@ -144,6 +156,8 @@ class NMPCSettings:
         for key in ("E0_scenarios", "v0_scenarios"):
             if key in cfg:
                 cfg[key] = tuple(float(v) for v in cfg[key])
+        if "fatrop_extra" in cfg:
+            cfg["fatrop_extra"] = tuple(sorted(dict(cfg["fatrop_extra"] or {}).items()))
         return cls(**cfg)
 
 
@@ -329,7 +343,7 @@ def fatrop_options(settings: NMPCSettings) -> dict:
     """Options handed to fatrop."""
     tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
     return {"print_level": 0, "tol": tol, "max_iter": settings.max_iter, "mu_init": settings.mu_init,
-            "bound_push": settings.bound_push}
+            "bound_push": settings.bound_push, **dict(settings.fatrop_extra)}
 
 
 def create_compiled_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteModel,
@@ -488,7 +502,14 @@ class MultiStageNMPC:
         """Solve from ``guess``; returns (solution, status, solver stats)."""
         pr = self.problem
         p = np.r_[x_hat, u_prev, self.eta]
-        result = self.solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+        try:
+            result = self.solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+        except RuntimeError as err:
+            unsupported = [line for line in str(err).splitlines() if "option not supported" in line]
+            if unsupported:
+                raise ValueError(f"nmpc.fatrop_extra: {unsupported[-1].split(': ', 1)[-1]} (fatrop 1.1.8 rejects this "
+                                 "option name; remove it or correct its spelling)") from None
+            raise
         stats = self.solver.stats()
         w = np.asarray(result["x"], dtype=float).ravel()
         status = solve_status(stats, self.settings.max_iter)

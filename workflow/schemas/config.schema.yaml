@@ -62,6 +62,7 @@ properties:
       compiled: {type: boolean}
       bound_push: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       layout: {enum: [stacked, series]}
+      fatrop_extra: {type: object, additionalProperties: {type: [number, boolean]}}
   draws:
     type: object
     additionalProperties: false

@@ -1,0 +1,283 @@
+"""Solver variants measured on replayed closed-loop NMPC problems: iterations, CPU time and solution quality.
+
+A closed loop of the configured controller is run once and every problem it solved is recorded: the estimate
+x̂, u_prev, η, the warm-start guess and the solution. Each variant (a change of the ``nmpc`` settings, fatrop
+options included through ``nmpc.fatrop_extra``) then solves the same problems from the same guesses, and is
+compared problem by problem with the recorded solutions:
+
+* iterations (mean, median, max) and CPU time per solve [ms] (the best of ``reps`` passes),
+* failures (anything but ``ok``),
+* objective difference f_variant − f_recorded (the NLP is non-convex: a variant can end in another local minimum;
+  ``worse`` / ``better`` count the problems where it differs by more than 1),
+* |Δu₀|, the change of the applied input [rad/s].
+
+A replay is not the variant's own closed loop (its guesses would come from its own solutions), so it measures the
+solver on identical problems; closed-loop effects need a campaign. Usage::
+
+    python -m towkite.nmpc_tuning --config config/config.yaml            # the default variants
+    python -m towkite.nmpc_tuning --variant mu_init=1e-2 --variant fatrop_extra.barrier_tol_factor=100
+    python -m towkite.nmpc_tuning --dual-warm-start      # + closed loops of IPOPT with cold / warm duals
+
+writes ``results/bench/nmpc_tuning.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from towkite.nmpc import MultiStageNMPC, NMPCSettings, solve_status
+
+#: Variants measured by default (config/README.md, "Where a solve's time goes").
+DEFAULT_VARIANTS = (
+    "mu_init=1e-2",
+    "mu_init=3e-3",
+    "fatrop_tol=1e-3",
+    "fatrop_tol=3e-4",
+    "fatrop_extra.mu_superlinear_decrease_power=1.8",
+    "fatrop_extra.barrier_tol_factor=100",
+)
+
+#: A variant's objective counts as a different local minimum when it differs from the recorded one by more than this.
+OBJECTIVE_MARGIN = 1.0
+
+
+@dataclass
+class Problem:
+    """One recorded NMPC problem: its parameters, the warm-start guess it was solved from, and its solution."""
+
+    x_hat: np.ndarray
+    u_prev: float
+    eta: float
+    guess: np.ndarray
+    solution: np.ndarray
+    status: str
+
+
+def record_problems(config: dict, campaigns: tuple[str, ...] = ("train_eta0", "eta_sweep"), runs: int = 2,
+                    duration: float = 25.0) -> list[Problem]:
+    """Run the first ``runs`` runs (``duration`` s each) of ``campaigns`` and record every NMPC problem solved."""
+    from towkite.campaign import simulate_shard
+
+    recorded: list[Problem] = []
+    solve = MultiStageNMPC.solve
+
+    def recording_solve(self, x_hat, u_prev, guess):
+        w, status, stats = solve(self, x_hat, u_prev, guess)
+        recorded.append(Problem(np.array(x_hat, dtype=float), float(u_prev), float(self.eta),
+                                np.array(guess, dtype=float), np.array(w, dtype=float), status))
+        return w, status, stats
+
+    cfg = json.loads(json.dumps(config))
+    MultiStageNMPC.solve = recording_solve
+    try:
+        for name in campaigns:
+            spec = cfg["campaigns"][name]
+            if spec.get("controller") != "rnmpc":
+                raise ValueError(f"campaign {name} is not an RNMPC campaign; record from one with controller: rnmpc")
+            spec.update(runs=int(runs), duration=float(duration), shards=1)
+            simulate_shard(cfg, name, 0, backoff=0.0)
+    finally:
+        MultiStageNMPC.solve = solve
+    return recorded
+
+
+def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
+    """``key=value`` (an ``nmpc`` key) or ``fatrop_extra.<option>=value`` applied to ``base``."""
+    key, sep, raw = text.partition("=")
+    if not sep:
+        raise ValueError(f"variant {text!r}: write key=value, e.g. mu_init=1e-2 or fatrop_extra.barrier_tol_factor=100")
+    value = yaml.safe_load(raw)
+    if key.startswith("fatrop_extra."):
+        extra = dict(base.fatrop_extra)
+        extra[key.split(".", 1)[1]] = value
+        return replace(base, fatrop_extra=tuple(sorted(extra.items())))
+    if key not in NMPCSettings.__dataclass_fields__:
+        raise ValueError(f"variant {text!r}: {key!r} is not an nmpc setting")
+    return replace(base, **{key: type(getattr(base, key))(value) if getattr(base, key) is not None else value})
+
+
+def replay(model, settings: NMPCSettings, problems: list[Problem], reps: int = 1) -> dict:
+    """Solve every problem from its recorded guess with ``settings`` and compare with the recorded solutions.
+
+    With the recording's own settings the replay reproduces the recording exactly (the solver is deterministic):
+    zero objective difference and |Δu₀| = 0.
+    """
+    import casadi as ca
+
+    ctrl = MultiStageNMPC(model, settings)
+    pr = ctrl.problem
+    f_of = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
+    best = np.inf
+    for _ in range(max(1, int(reps))):
+        iterations, statuses, solutions = [], [], []
+        start = time.process_time()
+        for prob in problems:
+            ctrl.eta = prob.eta
+            w, status, stats = ctrl.solve(prob.x_hat, prob.u_prev, prob.guess)
+            iterations.append(int(stats.get("iter_count", -1)))
+            statuses.append(status)
+            solutions.append(w)
+        best = min(best, time.process_time() - start)
+    u0 = pr.layout.u_slice(0).start
+    f = np.array([float(f_of(w, np.r_[p.x_hat, p.u_prev, p.eta])) for w, p in zip(solutions, problems)])
+    f_rec = np.array([float(f_of(p.solution, np.r_[p.x_hat, p.u_prev, p.eta])) for p in problems])
+    du0 = np.abs(np.array([w[u0] - p.solution[u0] for w, p in zip(solutions, problems)]))
+    it = np.array(iterations)
+    both_ok = np.array([s == "ok" and p.status == "ok" for s, p in zip(statuses, problems)])
+    df = (f - f_rec)[both_ok]
+    return {
+        "cpu_ms_per_solve": round(best / len(problems) * 1e3, 3),
+        "iterations_mean": float(it.mean()), "iterations_median": float(np.median(it)), "iterations_max": int(it.max()),
+        "failures": int(sum(s != "ok" for s in statuses)),
+        "compared": int(both_ok.sum()),  # problems solved by the variant and by the recording (objective, minima)
+        "objective_diff_mean": float(df.mean()),
+        "worse_minimum_fraction": float(np.mean(df > OBJECTIVE_MARGIN)),
+        "better_minimum_fraction": float(np.mean(df < -OBJECTIVE_MARGIN)),
+        "abs_du0_median": float(np.median(du0)), "abs_du0_p90": float(np.percentile(du0, 90)),
+        "abs_du0_max": float(du0.max()),
+    }
+
+
+class DualWarmStartIpopt(MultiStageNMPC):
+    """IPOPT on the controller's NLP, warm-started in the primal and, with ``warm_duals``, in the duals.
+
+    fatrop 1.1.8 re-initialises its duals on every solve, so whether a primal-dual warm start would pay is measured
+    with IPOPT (same NLP, SX expansion): the previous solution's multipliers, shifted by one stage like the primal
+    guess, are passed as ``lam_x0`` / ``lam_g0`` with ``warm_start_init_point`` and small pushes.
+    """
+
+    def __init__(self, model, settings: NMPCSettings, mu_init: float, warm_duals: bool, eta: float = 0.0) -> None:
+        import casadi as ca
+
+        super().__init__(model, replace(settings, solver="ipopt"), eta)
+        tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
+        opts = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": settings.max_iter, "mu_init": float(mu_init)}
+        if warm_duals:
+            opts.update({"warm_start_init_point": "yes", **{f"warm_start_{k}": 1e-6 for k in (
+                "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac", "mult_bound_push")}})
+        self.solver = ca.nlpsol("rnmpc_ipopt_warm", "ipopt", self.problem.nlp,
+                                {"expand": True, "print_time": False, "ipopt": opts})
+        self.warm_duals = bool(warm_duals)
+        self.duals: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self.duals = None
+
+    def shifted_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Multipliers shifted by one stage: stage k takes stage k + 1's (the last stage keeps its own).
+
+        Stage 0's gap and path rows take stage 1's; its initial-condition and non-anticipativity rows keep theirs.
+        """
+        from towkite.nmpc import N_SCEN, NXS
+
+        lay = self.problem.layout
+        states, inputs = lay.states(lam_x), lay.inputs(lam_x)
+        lam_x = lay.pack(np.vstack([states[1:], states[-1:]]), np.vstack([inputs[1:], inputs[-1:]]))
+        n0, nk, N = 2 * NXS + 2 * N_SCEN - 1, NXS + N_SCEN, lay.horizon
+        rows = [lam_g[n0 + (k - 1) * nk: n0 + k * nk] for k in range(1, N)]
+        if not rows:
+            return lam_x, lam_g.copy()
+        stage0 = lam_g[:n0].copy()
+        stage0[:NXS], stage0[-N_SCEN:] = rows[0][:NXS], rows[0][NXS:]
+        return lam_x, np.concatenate([stage0, *rows[1:], rows[-1]])
+
+    def solve(self, x_hat, u_prev, guess):
+        pr = self.problem
+        duals = {}
+        if self.warm_duals and self.duals is not None and self._previous is not None:
+            duals = dict(zip(("lam_x0", "lam_g0"), self.shifted_duals(*self.duals)))
+        result = self.solver(x0=guess, p=np.r_[x_hat, u_prev, self.eta], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg,
+                             ubg=pr.ubg, **duals)
+        stats = self.solver.stats()
+        w = np.asarray(result["x"], dtype=float).ravel()
+        status = solve_status(stats, self.settings.max_iter)
+        if status == "ok":
+            self.duals = (np.asarray(result["lam_x"], dtype=float).ravel(), np.asarray(result["lam_g"], dtype=float).ravel())
+        return w, status, stats
+
+
+#: (warm duals, mu_init) pairs of the closed-loop experiment.
+DUAL_WARM_START_VARIANTS = ((False, 3e-2), (True, 1e-2), (True, 1e-4), (False, 1e-4))
+
+
+def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs: int = 2, duration: float = 20.0,
+                               variants=DUAL_WARM_START_VARIANTS) -> dict:
+    """Closed loops of :class:`DualWarmStartIpopt` (cold or warm duals, each ``mu_init``): iterations and thrust."""
+    from towkite.campaign import CampaignSpec, _simulate_runs, kite_model
+    from towkite.closed_loop import HostFeedback
+    from towkite.ekf import KiteEKF
+
+    cfg = json.loads(json.dumps(config))
+    cfg["campaigns"][campaign].update(runs=int(runs), duration=float(duration), shards=1)
+    spec = CampaignSpec.from_config(campaign, cfg["campaigns"][campaign])
+    model, ekf = kite_model(cfg), cfg["ekf"]
+    settings = NMPCSettings.from_config({**cfg["nmpc"], "t_c": spec.t_c})
+    out = {}
+    for warm, mu in variants:
+        ctrl = DualWarmStartIpopt(model, settings, mu, warm)
+        iterations = []
+        solve = ctrl.solve
+
+        def counted(*args, _solve=solve, _its=iterations):
+            w, status, stats = _solve(*args)
+            _its.append(int(stats["iter_count"]))
+            return w, status, stats
+
+        ctrl.solve = counted
+        start = time.process_time()
+        frame = _simulate_runs(cfg, spec, 0, lambda draw, x0: HostFeedback(
+            KiteEKF(model, cfg["sim"]["t_e"], ekf["Q"], ekf["R"], ekf["P0"], x0), ctrl), None, ctrl)
+        cpu = time.process_time() - start
+        calls = frame.loc[frame["ctrl"], "status"]
+        out[f"{'warm' if warm else 'cold'}_duals_mu_init_{mu:g}"] = {
+            "warm_duals": warm, "mu_init": mu, "iterations_mean": float(np.mean(iterations)),
+            "iterations_median": float(np.median(iterations)), "cpu_ms_per_call": round(cpu / len(calls) * 1e3, 2),
+            "thrust_avg_kN": float(frame["thrust_kN"].mean()), "height_min_m": float(frame["height_m"].min()),
+            "failed_calls": int((~calls.isin(["ok", "acceptable"])).sum()), "calls": int(len(calls))}
+    return {"campaign": campaign, "runs": int(runs), "duration_s": float(duration), "solver": "ipopt", "variants": out}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from towkite.artifacts import write_json_atomic
+    from towkite.campaign import kite_model
+    from towkite.provenance import machine_info
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="config/config.yaml")
+    ap.add_argument("--variant", action="append", help="key=value or fatrop_extra.<option>=value (repeatable)")
+    ap.add_argument("--runs", type=int, default=2, help="runs recorded per campaign")
+    ap.add_argument("--duration", type=float, default=25.0, help="seconds recorded per run")
+    ap.add_argument("--reps", type=int, default=2, help="timed passes per variant (the fastest counts)")
+    ap.add_argument("--dual-warm-start", action="store_true",
+                    help="also run the closed-loop IPOPT experiment: cold against shifted warm-started duals")
+    ap.add_argument("--out", default="results/bench/nmpc_tuning.json")
+    args = ap.parse_args(argv)
+    config = yaml.safe_load(Path(args.config).read_text())
+    base = NMPCSettings.from_config(config["nmpc"])
+    variants = {text: parse_variant(text, base) for text in (args.variant or DEFAULT_VARIANTS)}
+    problems = record_problems(config, runs=args.runs, duration=args.duration)
+    model = kite_model(config)
+    result = {"config": args.config, "problems": len(problems), "recorded_failures": sum(p.status != "ok" for p in problems),
+              "baseline": replay(model, base, problems, args.reps), "variants": {},
+              "objective_margin": OBJECTIVE_MARGIN, "machine": machine_info()}
+    for text, settings in variants.items():
+        result["variants"][text] = replay(model, settings, problems, args.reps)
+        base_ms = result["baseline"]["cpu_ms_per_solve"]
+        result["variants"][text]["cpu_ratio_to_baseline"] = round(result["variants"][text]["cpu_ms_per_solve"] / base_ms, 3)
+    if args.dual_warm_start:
+        result["dual_warm_start"] = dual_warm_start_experiment(config)
+    write_json_atomic(result, args.out)
+    print(json.dumps({k: v for k, v in result.items() if k != "machine"}, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main()

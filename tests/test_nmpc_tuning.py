@@ -1,0 +1,86 @@
+"""Solver variants on replayed NMPC problems (towkite.nmpc_tuning) and extra fatrop options (nmpc.fatrop_extra)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from towkite.campaign import kite_model
+from towkite.nmpc import MultiStageNMPC, NMPCSettings
+from towkite.nmpc_tuning import parse_variant, record_problems, replay
+
+SMOKE = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
+
+
+@pytest.fixture(scope="module")
+def problems():
+    return record_problems(SMOKE, campaigns=("train_eta0",), runs=1, duration=1.5)
+
+
+def test_replay_with_the_recording_settings_reproduces_the_recording(problems):
+    assert len(problems) == 10  # 1.5 s at t_c = 0.15 s
+    base = NMPCSettings.from_config(SMOKE["nmpc"])
+    same = replay(kite_model(SMOKE), base, problems)
+    assert same["objective_diff_mean"] == 0.0 and same["abs_du0_max"] == 0.0
+    assert same["failures"] == sum(p.status != "ok" for p in problems)
+    loose = replay(kite_model(SMOKE), parse_variant("fatrop_tol=1e-2", base), problems)
+    assert loose["iterations_mean"] < same["iterations_mean"]
+    assert loose["abs_du0_max"] > 0.0
+
+
+def test_variants_parse_into_settings_and_bad_ones_are_named():
+    base = NMPCSettings.from_config(SMOKE["nmpc"])
+    assert parse_variant("mu_init=1e-2", base).mu_init == 1e-2
+    extra = parse_variant("fatrop_extra.barrier_tol_factor=100", base).fatrop_extra
+    assert extra == (("barrier_tol_factor", 100),)
+    with pytest.raises(ValueError, match="not an nmpc setting"):
+        parse_variant("no_such_key=1", base)
+    with pytest.raises(ValueError, match="key=value"):
+        parse_variant("mu_init", base)
+
+
+def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
+    cfg = dict(SMOKE["nmpc"])
+    settings = NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_linear_decrease_factor": 0.6, "mu_superlinear_decrease_power": 1.1}})
+    x, u_prev = np.array([0.6, 0.1, 0.3]), 0.0
+    plain = MultiStageNMPC(kite_model(SMOKE), NMPCSettings.from_config(cfg))
+    tuned = MultiStageNMPC(kite_model(SMOKE), settings)
+    guess = plain.cold_guess(x, u_prev)
+    w_plain, status_plain, _ = plain.solve(x, u_prev, guess)
+    w_tuned, status_tuned, _ = tuned.solve(x, u_prev, guess)
+    # a slower barrier decrease (fatrop: mu <- min(0.2 mu, mu^1.5)) takes other iterates to a nearby point
+    assert status_plain == status_tuned == "ok"
+    assert not np.array_equal(w_plain, w_tuned) and np.max(np.abs(w_plain - w_tuned)) < 1e-2
+    with pytest.raises(ValueError, match=r"nmpc\.mu_init"):
+        NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_init": 1e-3}})
+    with pytest.raises(ValueError, match="finite number"):
+        replace(settings, fatrop_extra=(("kappa_soc", float("nan")),))
+    wrong = MultiStageNMPC(kite_model(SMOKE), replace(settings, fatrop_extra=(("no_such_option", 1.0),)))
+    with pytest.raises(ValueError, match=r"nmpc\.fatrop_extra: .*no_such_option"):
+        wrong.control(x, u_prev)
+
+
+def test_dual_warm_start_shifts_every_multiplier_by_one_stage():
+    from towkite.nmpc import N_SCEN, NXS
+    from towkite.nmpc_tuning import DualWarmStartIpopt
+
+    settings = NMPCSettings.from_config(SMOKE["nmpc"])
+    ctrl = DualWarmStartIpopt(kite_model(SMOKE), settings, mu_init=1e-4, warm_duals=True)
+    lay, N = ctrl.problem.layout, settings.horizon
+    stage_of_w = lay.pack(np.repeat(np.arange(N + 1.0)[:, None], NXS, 1), np.repeat(np.arange(N * 1.0)[:, None], 2 * N_SCEN, 1))
+    n0, nk = 2 * NXS + 2 * N_SCEN - 1, NXS + N_SCEN
+    stage_of_g = np.r_[np.zeros(n0), np.repeat(np.arange(1.0, N), nk)]
+    assert len(stage_of_g) == len(ctrl.problem.lbg)
+    lam_x, lam_g = ctrl.shifted_duals(stage_of_w, stage_of_g)
+    assert np.array_equal(lay.states(lam_x)[:, 0], np.r_[np.arange(1.0, N + 1), N])
+    assert np.array_equal(lay.inputs(lam_x)[:, 0], np.r_[np.arange(1.0, N), N - 1])
+    assert np.array_equal(lam_g[n0:], np.r_[np.repeat(np.arange(2.0, N), nk), np.full(nk, N - 1.0)])
+    assert np.all(lam_g[:NXS] == 1) and np.all(lam_g[n0 - N_SCEN:n0] == 1)  # stage 0's gap and path rows
+    assert np.all(lam_g[NXS:n0 - N_SCEN] == 0)  # initial condition and non-anticipativity keep their own
+    out = ctrl.control(np.array([0.6, 0.1, 0.3]), 0.0)
+    assert out.status == "ok" and ctrl.duals is not None
+    assert ctrl.control(np.array([0.61, 0.1, 0.3]), out.u).status == "ok"  # the second call runs warm
