@@ -37,6 +37,10 @@ def test_variants_parse_into_settings_and_bad_ones_are_named():
     assert parse_variant("mu_init=1e-2", base).mu_init == 1e-2
     extra = parse_variant("fatrop_extra.barrier_tol_factor=100", base).fatrop_extra
     assert extra == (("barrier_tol_factor", 100),)
+    assert parse_variant("fatrop_extra.tiny_step_tol=1e-9", base).fatrop_extra == (("tiny_step_tol", 1e-9),)
+    assert parse_variant("max_iter=50", base).max_iter == 50
+    with pytest.raises(ValueError, match="not a number"):
+        parse_variant("mu_init=small", base)
     with pytest.raises(ValueError, match="not an nmpc setting"):
         parse_variant("no_such_key=1", base)
     with pytest.raises(ValueError, match="key=value"):
@@ -84,3 +88,4 @@ def test_dual_warm_start_shifts_every_multiplier_by_one_stage():
     out = ctrl.control(np.array([0.6, 0.1, 0.3]), 0.0)
     assert out.status == "ok" and ctrl.duals is not None
     assert ctrl.control(np.array([0.61, 0.1, 0.3]), out.u).status == "ok"  # the second call runs warm
+    assert len(ctrl.iterations) == 2 and min(ctrl.iterations) > 0

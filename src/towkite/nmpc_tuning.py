@@ -94,13 +94,19 @@ def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
     if not sep:
         raise ValueError(f"variant {text!r}: write key=value, e.g. mu_init=1e-2 or fatrop_extra.barrier_tol_factor=100")
     value = yaml.safe_load(raw)
+    if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"variant {text!r}: {raw!r} is not a number") from None
     if key.startswith("fatrop_extra."):
         extra = dict(base.fatrop_extra)
         extra[key.split(".", 1)[1]] = value
         return replace(base, fatrop_extra=tuple(sorted(extra.items())))
     if key not in NMPCSettings.__dataclass_fields__:
         raise ValueError(f"variant {text!r}: {key!r} is not an nmpc setting")
-    return replace(base, **{key: type(getattr(base, key))(value) if getattr(base, key) is not None else value})
+    current = getattr(base, key)  # keep the field's type (an int stays an int); fatrop_tol may be None
+    return replace(base, **{key: value if current is None else type(current)(value)})
 
 
 def replay(model, settings: NMPCSettings, problems: list[Problem], reps: int = 1) -> dict:
@@ -166,6 +172,8 @@ class DualWarmStartIpopt(MultiStageNMPC):
                                 {"expand": True, "print_time": False, "ipopt": opts})
         self.warm_duals = bool(warm_duals)
         self.duals: tuple[np.ndarray, np.ndarray] | None = None
+        #: Iteration count of every solve.
+        self.iterations: list[int] = []
 
     def reset(self) -> None:
         super().reset()
@@ -197,6 +205,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
         result = self.solver(x0=guess, p=np.r_[x_hat, u_prev, self.eta], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg,
                              ubg=pr.ubg, **duals)
         stats = self.solver.stats()
+        self.iterations.append(int(stats["iter_count"]))
         w = np.asarray(result["x"], dtype=float).ravel()
         status = solve_status(stats, self.settings.max_iter)
         if status == "ok":
@@ -223,23 +232,14 @@ def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs:
     out = {}
     for warm, mu in variants:
         ctrl = DualWarmStartIpopt(model, settings, mu, warm)
-        iterations = []
-        solve = ctrl.solve
-
-        def counted(*args, _solve=solve, _its=iterations):
-            w, status, stats = _solve(*args)
-            _its.append(int(stats["iter_count"]))
-            return w, status, stats
-
-        ctrl.solve = counted
         start = time.process_time()
         frame = _simulate_runs(cfg, spec, 0, lambda draw, x0: HostFeedback(
             KiteEKF(model, cfg["sim"]["t_e"], ekf["Q"], ekf["R"], ekf["P0"], x0), ctrl), None, ctrl)
         cpu = time.process_time() - start
         calls = frame.loc[frame["ctrl"], "status"]
         out[f"{'warm' if warm else 'cold'}_duals_mu_init_{mu:g}"] = {
-            "warm_duals": warm, "mu_init": mu, "iterations_mean": float(np.mean(iterations)),
-            "iterations_median": float(np.median(iterations)), "cpu_ms_per_call": round(cpu / len(calls) * 1e3, 2),
+            "warm_duals": warm, "mu_init": mu, "iterations_mean": float(np.mean(ctrl.iterations)),
+            "iterations_median": float(np.median(ctrl.iterations)), "cpu_ms_per_call": round(cpu / len(calls) * 1e3, 2),
             "thrust_avg_kN": float(frame["thrust_kN"].mean()), "height_min_m": float(frame["height_m"].min()),
             "failed_calls": int((~calls.isin(["ok", "acceptable"])).sum()), "calls": int(len(calls))}
     return {"campaign": campaign, "runs": int(runs), "duration_s": float(duration), "solver": "ipopt", "variants": out}
