@@ -225,6 +225,11 @@ class OCPLayout:
         """Stage inputs, shape (N, 8)."""
         return np.stack([w[self.u_slice(k)] for k in range(self.horizon)])
 
+    def shifted(self, w: np.ndarray) -> np.ndarray:
+        """``w`` moved one stage earlier, its last state and input repeated."""
+        states, inputs = self.states(w), self.inputs(w)
+        return self.pack(np.vstack([states[1:], states[-1:]]), np.vstack([inputs[1:], inputs[-1:]]))
+
     def pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`states` / :meth:`inputs`."""
         w = np.empty(self.n_w)
@@ -557,8 +562,7 @@ class MultiStageNMPC:
             return float(u_prev), "u_prev"
         layout = self.problem.layout
         u_next = float(np.mean(self._previous[layout.u_slice(1)][:N_SCEN]))
-        states, inputs = layout.states(self._previous), layout.inputs(self._previous)
-        self._previous = layout.pack(np.vstack([states[1:], states[-1:]]), np.vstack([inputs[1:], inputs[-1:]]))
+        self._previous = layout.shifted(self._previous)
         return u_next, "prev_plan"
 
 

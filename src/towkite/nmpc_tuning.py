@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from towkite.nmpc import MultiStageNMPC, NMPCSettings, solve_status
+from towkite.nmpc import MultiStageNMPC, NMPCSettings, fatrop_options, solve_status
 
 #: Variants measured by default (config/README.md, "Where a solve's time goes").
 DEFAULT_VARIANTS = (
@@ -163,8 +163,9 @@ class DualWarmStartIpopt(MultiStageNMPC):
         import casadi as ca
 
         super().__init__(model, replace(settings, solver="ipopt"), eta)
-        tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
-        opts = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": settings.max_iter, "mu_init": float(mu_init)}
+        fatrop = fatrop_options(settings)  # the same tolerance and iteration limit as the fatrop controller
+        opts = {"print_level": 0, "sb": "yes", "tol": fatrop["tol"], "max_iter": fatrop["max_iter"],
+                "mu_init": float(mu_init)}
         if warm_duals:
             opts.update({"warm_start_init_point": "yes", **{f"warm_start_{k}": 1e-6 for k in (
                 "bound_push", "bound_frac", "slack_bound_push", "slack_bound_frac", "mult_bound_push")}})
@@ -187,8 +188,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
         from towkite.nmpc import N_SCEN, NXS
 
         lay = self.problem.layout
-        states, inputs = lay.states(lam_x), lay.inputs(lam_x)
-        lam_x = lay.pack(np.vstack([states[1:], states[-1:]]), np.vstack([inputs[1:], inputs[-1:]]))
+        lam_x = lay.shifted(lam_x)
         n0, nk, N = 2 * NXS + 2 * N_SCEN - 1, NXS + N_SCEN, lay.horizon
         rows = [lam_g[n0 + (k - 1) * nk: n0 + k * nk] for k in range(1, N)]
         if not rows:
