@@ -31,14 +31,14 @@ nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
   w_F: 1.0e-4               # per N of thrust
   w_u: 0.5
   w_s: 1000.0
-  solver: fatrop            # fatrop (fast, structure-exploiting) or ipopt (plain baseline)
+  solver: tree_ip           # tree_ip (our scenario-tree interior point, fastest), fatrop (general OCP solver) or ipopt (plain baseline)
   max_iter: 200
   tol: 1.0e-6                # IPOPT tolerance (and fatrop's when fatrop_tol is null)
-  fatrop_tol: 1.0e-4          # fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
-  mu_init: 3.0e-2             # fatrop initial barrier parameter (measured on closed-loop estimates, config/README.md)
-  compiled: true              # exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
-  bound_push: 5.0e-2           # fatrop bound_push
-  layout: series              # four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
+  fatrop_tol: 1.0e-4          # tree_ip and fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
+  mu_init: 3.0e-2             # tree_ip / fatrop initial barrier parameter (measured on closed-loop estimates, config/README.md)
+  compiled: true              # fatrop: exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
+  bound_push: 5.0e-2           # tree_ip / fatrop bound_push
+  layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
 
 draws:                      # DESIGN §1: the boxes random draws come from
   E0: [4.0, 6.0]

@@ -18,7 +18,7 @@ nmpc:
   w_F: 1.0e-4
   w_u: 0.5
   w_s: 1000.0
-  solver: fatrop
+  solver: tree_ip
   max_iter: 200
   tol: 1.0e-6
   fatrop_tol: 1.0e-4

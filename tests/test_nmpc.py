@@ -1,6 +1,6 @@
 """Multi-stage NMPC: the compiled NLP equals the plain one, the solution satisfies the OCP, the fast
-solver agrees with plain IPOPT, the stacked and series layouts give the same solution, failures fall back,
-and the compiled library is cached per formulation.
+solvers (tree_ip and fatrop) agree with plain IPOPT, the stacked and series layouts give the same solution,
+failures fall back, and the compiled library is cached per formulation.
 
 Short horizon (N = 20) to keep the file fast; the paper horizon is measured by ``make bench``.
 """
@@ -39,7 +39,20 @@ def model():
 
 @pytest.fixture(scope="module")
 def settings():
-    return NMPCSettings(horizon=N_TEST)
+    """fatrop's settings: the layout and library tests are about its compiled NLP."""
+    return NMPCSettings(horizon=N_TEST, solver="fatrop")
+
+
+@pytest.fixture(scope="module")
+def tree(cache, model, settings):
+    """The controller on the tree interior-point solver (the default)."""
+    return MultiStageNMPC(model, replace(settings, solver="tree_ip"))
+
+
+@pytest.fixture(scope="module", params=["tree_ip", "fatrop"])
+def fast(request, ctrl, tree):
+    """Each fast solver in turn, for the tests that hold for any of them."""
+    return tree if request.param == "tree_ip" else ctrl
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +159,8 @@ def test_layouts_give_the_same_solution(ctrl, stacked):
         assert abs(w_s2[i0] - w_k2[i0]) <= 1e-6
 
 
-def test_solution_satisfies_constraints(ctrl, model, settings):
+def test_solution_satisfies_constraints(fast, model, settings):
+    ctrl = fast
     x_hat, u_prev = STATES[0], 0.0
     w, status = ctrl.solve(x_hat, u_prev, ctrl.cold_guess(x_hat, u_prev))[:2]
     assert status == "ok"
@@ -171,7 +185,8 @@ def test_solution_satisfies_constraints(ctrl, model, settings):
     assert np.all(kite >= STATE_LOWER - tol) and np.all(kite <= STATE_UPPER + tol)
 
 
-def test_non_anticipativity(ctrl):
+def test_non_anticipativity(fast):
+    ctrl = fast
     for x_hat in STATES:
         w, status = ctrl.solve(x_hat, 0.3, ctrl.cold_guess(x_hat, 0.3))[:2]
         assert status == "ok"
@@ -184,8 +199,8 @@ def _min_predicted_height(ctrl, model, w):
     return min(float(model.height(x)) for x in X)
 
 
-def test_larger_eta_raises_predicted_minimum_height(cache, model, settings):
-    ctrl = MultiStageNMPC(model, settings, eta=0.0)
+def test_larger_eta_raises_predicted_minimum_height(cache, model, fast):
+    ctrl = MultiStageNMPC(model, fast.settings, eta=0.0)
     x_hat = np.array([0.3, 0.0, 1.5])  # 118 m high, heading down: the height constraint becomes active
     assert float(model.height(x_hat)) > model.params.h_min
     heights = []
@@ -198,8 +213,9 @@ def test_larger_eta_raises_predicted_minimum_height(cache, model, settings):
     assert heights[1] > heights[0] + 4.0, heights
 
 
-def test_fast_solver_matches_plain_ipopt(ctrl, ipopt):
+def test_fast_solver_matches_plain_ipopt(fast, ipopt):
     """Same NLP, same guesses (cold at three states, then a shifted warm start): |Δu0| ≤ 1e-3."""
+    ctrl = fast
     for x_hat in STATES:
         guess = ctrl.cold_guess(x_hat, 0.0)
         w_fast, s_fast = _solve_from(ctrl.solver, ctrl, x_hat, 0.0, guess)
@@ -213,8 +229,9 @@ def test_fast_solver_matches_plain_ipopt(ctrl, ipopt):
         assert abs(w_fast2[i0] - w_ref2[i0]) <= 1e-3
 
 
-def test_forced_failure_falls_back(cache, model, settings, ctrl):
-    failing = MultiStageNMPC(model, replace(settings, max_iter=1))
+def test_forced_failure_falls_back(cache, model, fast):
+    ctrl = fast
+    failing = MultiStageNMPC(model, replace(fast.settings, max_iter=1))
     x_hat = STATES[0]
     out = failing.control(x_hat, 0.4)  # no previous plan: u_prev is held
     assert out.status.endswith("|fallback:u_prev") and out.status.split("|")[0] not in ("ok", "acceptable")

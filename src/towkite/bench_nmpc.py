@@ -2,12 +2,13 @@
 
 One run measures, on the paper problem of the config (N = 80 unless ``--horizon``):
 
-* the fast solver (fatrop on the compiled NLP library) over ``--steps`` consecutive warm-started
+* the configured solver (``nmpc.solver``, tree_ip by default) over ``--steps`` consecutive warm-started
   closed-loop steps: nominal plant (:class:`towkite.plant.KitePlant`, E0 = 5, constant v0 = 10 m/s),
   full-state feedback, zero-order hold over t_c; the first (cold) call is excluded from the figures;
-* the plain baseline (IPOPT on the SX-expanded NLP, its default options as in
-  :func:`towkite.nmpc.create_solver`) from the same warm guesses at the first ``--agreement-states``
-  closed-loop states, and the largest |u0 difference| between the two solvers there (same NLP, same guess);
+* two references from the same warm guesses at the first ``--agreement-states`` closed-loop states: the
+  plain baseline (IPOPT on the SX-expanded NLP, its default options as in :func:`towkite.nmpc.create_solver`)
+  and fatrop on its compiled NLP library (when the configured solver is another), with the largest
+  |u0 difference| to the configured solver there (same NLP, same guess);
 * do-mpc 5.1 on the same model, horizon, four scenarios (robust horizon 1), cost and soft height
   constraint with its default collocation, over ``--dompc-steps`` closed-loop steps (a speed reference);
 * the compile time of the NLP library (fresh, in a temporary cache) and machine information.
@@ -97,10 +98,14 @@ def run_fast(model: KiteModel, settings: NMPCSettings, config: dict, steps: int)
     return rec
 
 
-def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC, cases: list) -> dict:
-    """Plain IPOPT on the same NLP from the same guesses; timings and |Δu0| against the fast solver."""
-    base_settings = replace(settings, solver="ipopt")
-    solver = create_solver(ctrl.problem, base_settings, name="baseline_ipopt")
+def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC, cases: list,
+                 solver_name: str = "ipopt") -> dict:
+    """A reference solver (plain IPOPT, or fatrop) on the same NLP from the same guesses; timings and |Δu0|
+    against the fast solver."""
+    if solver_name == "ipopt":
+        solver = create_solver(ctrl.problem, replace(settings, solver="ipopt"), name="baseline_ipopt")
+    else:
+        solver = MultiStageNMPC(model, replace(settings, solver=solver_name)).solver
     pr = ctrl.problem
     seconds, du, iters, statuses, df = [], [], [], [], []
     for x, u_prev, guess, u0_fast, f_fast in cases:
@@ -109,7 +114,7 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
         res = solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
         seconds.append(time.perf_counter() - start)
         st = solver.stats()
-        statuses.append(solve_status(st))
+        statuses.append(solve_status(st, settings.max_iter))
         iters.append(int(st.get("iter_count", -1)))
         u0 = float(np.asarray(res["x"]).ravel()[pr.layout.u_slice(0)][0])
         du.append(abs(u0 - u0_fast))
@@ -184,11 +189,21 @@ def _same_min_max(base: dict) -> float | None:
 
 
 def fresh_compile_seconds(model: KiteModel, settings: NMPCSettings) -> dict:
-    """Code generation and compile time of the NLP library in an empty temporary cache."""
-    from towkite.nmpc_compiled import compiled_nlp
+    """Code generation and compile time of the solver's library (tree_ip) or NLP library (fatrop) in an
+    empty temporary cache."""
+    from towkite.nmpc_compiled import compile_library, compiled_nlp
 
     with tempfile.TemporaryDirectory(prefix="towkite-bench-") as tmp:
-        lib, _ = compiled_nlp(model, settings, root=Path(tmp))
+        if settings.solver == "tree_ip":
+            from towkite import tree_ip
+
+            start = time.perf_counter()
+            source = tree_ip.generate_source(model, settings)
+            codegen_s = time.perf_counter() - start
+            lib = compile_library(source, root=Path(tmp), flags=tree_ip.CFLAGS)
+            lib.codegen_s = codegen_s
+        else:
+            lib, _ = compiled_nlp(model, settings, root=Path(tmp))
         return {"codegen_s": lib.codegen_s, "compile_s": lib.compile_s, "source_bytes": lib.source_bytes,
                 "key": lib.key}
 
@@ -208,7 +223,8 @@ def main(argv: list[str] | None = None) -> dict:
     settings = NMPCSettings.from_config(config["nmpc"])
     if args.horizon is not None:
         settings = replace(settings, horizon=args.horizon)
-    settings = replace(settings, solver="fatrop")
+    if settings.solver == "ipopt":
+        raise SystemExit("bench_nmpc measures a fast solver against plain IPOPT: set nmpc.solver to tree_ip or fatrop")
     t0 = time.perf_counter()
     load_start = os.getloadavg()
 
@@ -224,6 +240,7 @@ def main(argv: list[str] | None = None) -> dict:
     base = run_baseline(model, settings, ctrl, cases)
     base_stats = _stats(base["seconds"])
     result = {
+        "solver": settings.solver,
         "horizon": settings.horizon,
         "layout": settings.layout,
         "steps": len(fast["solve_s"]),
@@ -246,6 +263,17 @@ def main(argv: list[str] | None = None) -> dict:
         "agreement_max_abs_du_same_local_min": _same_min_max(base),
         "agreement_per_state": [{"du": d, "f_ipopt_minus_f_fast": f} for d, f in zip(base["du"], base["df"])],
     }
+    if settings.solver != "fatrop":
+        ref = run_baseline(model, settings, ctrl, cases, solver_name="fatrop")
+        ref_stats = _stats(ref["seconds"])
+        result.update({
+            "fatrop_median_s": ref_stats["median_s"], "fatrop_mean_s": ref_stats["mean_s"],
+            "fatrop_iterations_median": float(np.median(ref["iterations"])),
+            "fatrop_status_counts": dict(Counter(ref["status"])),
+            "speedup_vs_fatrop": ref_stats["median_s"] / fast_stats["median_s"],
+            "fatrop_agreement_max_abs_du_same_local_min": _same_min_max(ref),
+            "fatrop_agreement_states_over_1e-3": int(np.sum(np.asarray(ref["du"]) > 1e-3)),
+        })
     if args.dompc_steps > 0:
         dm = run_dompc(model, settings, config, args.dompc_steps)
         dm_stats = _stats(dm["seconds"])
@@ -274,6 +302,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 if __name__ == "__main__":
     res = main()
-    keys = ("median_s", "mean_s", "p95_s", "iterations_median", "baseline_ipopt_median_s", "dompc_median_s",
-            "speedup_vs_dompc", "speedup_vs_ipopt", "agreement_max_abs_du")
+    keys = ("solver", "median_s", "mean_s", "p95_s", "iterations_median", "baseline_ipopt_median_s", "fatrop_median_s",
+            "dompc_median_s", "speedup_vs_dompc", "speedup_vs_ipopt", "speedup_vs_fatrop", "agreement_max_abs_du")
     print({k: res.get(k) for k in keys})

@@ -19,10 +19,18 @@ With ``layout: series`` (the default) fatrop solves the same NLP with the four s
 recursion then costs about half as much per iteration. The controller still exchanges guesses and
 solutions in the stacked convention above (:class:`SeriesSolver` maps them with one gather each way).
 
-Solvers: ``fatrop`` (default) runs on a compiled library of this very NLP with exact derivatives assembled
-from per-(stage, scenario) SX blocks (:mod:`towkite.nmpc_compiled`; compiled once per formulation, about
-1.5 s at N = 80, cached in ``~/.cache/towkite`` or ``$TOWKITE_CACHE_DIR``). ``ipopt`` is the plain baseline:
-the same NLP expanded to SX, CasADi's AD, IPOPT's default options.
+Solvers (``nmpc.solver``):
+
+* ``tree_ip`` (default) is :mod:`towkite.tree_ip`: IPOPT's interior-point algorithm written for this tree
+  (four chains sharing u_0, a tree Riccati recursion, exact derivatives from generated per-stage code). Closed
+  loop at N = 80: about 10 ms per solve, 3.4 times less than fatrop, with the same closed-loop thrust
+  (config/README.md, "Solvers").
+* ``fatrop`` runs on a compiled library of this very NLP with exact derivatives assembled from
+  per-(stage, scenario) SX blocks (:mod:`towkite.nmpc_compiled`).
+* ``ipopt`` is the plain baseline: the same NLP expanded to SX, CasADi's AD, IPOPT's default options.
+
+The compiled libraries are built once per formulation (1–2 s at N = 80) and cached in ``~/.cache/towkite`` or
+``$TOWKITE_CACHE_DIR``.
 """
 
 from __future__ import annotations
@@ -42,6 +50,8 @@ N_SCEN = 4
 NXS = N_SCEN * N_X + N_SCEN  # stage state size (16)
 NUS = 2 * N_SCEN  # stage input size (8)
 N_PARAM = 5  # [theta, phi, psi] estimate, u_prev, eta
+#: NLP solvers of the controller (NMPCSettings.solver).
+SOLVERS = ("tree_ip", "fatrop", "ipopt")
 #: fatrop options that NMPCSettings sets from keys of its own (option -> config key).
 FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bound_push", "max_iter": "max_iter"}
 
@@ -67,26 +77,27 @@ class NMPCSettings:
     w_s : float
         Height-slack weight, per m².
     solver : str
-        ``"fatrop"`` (structure exploiting) or ``"ipopt"`` (plain baseline).
+        ``"tree_ip"`` (default: :mod:`towkite.tree_ip`), ``"fatrop"`` (general structure-exploiting OCP solver)
+        or ``"ipopt"`` (plain baseline).
     max_iter : int
         Iteration limit of the solver.
     tol : float
-        Convergence tolerance of IPOPT (the plain baseline), and of fatrop when ``fatrop_tol`` is None.
+        Convergence tolerance of IPOPT (the plain baseline), and of tree_ip and fatrop when ``fatrop_tol`` is None.
     fatrop_tol : float or None
-        fatrop's convergence tolerance (its scaled KKT error). 1e-4 keeps |Δu0| against a tight IPOPT
+        Convergence tolerance (scaled KKT error) of tree_ip and fatrop. 1e-4 keeps |Δu0| against a tight IPOPT
         solve below 1e-4 on the paper problem (measured, ``make bench``) at about half the iterations of 1e-6.
     mu_init : float
-        fatrop's initial barrier parameter (default 3e-2; fatrop's own default is 1e-1). Tuned on replayed
+        Initial barrier parameter of tree_ip and fatrop (default 3e-2; fatrop's own default is 1e-1). Tuned on replayed
         closed-loop EKF estimates of the paper problem (config/README.md): 1e-4 or 3e-5, best on the nominal
         full-state benchmark (10–12 iterations), failed in 5–28 % of noisy closed-loop calls; 3e-2 in 0–1 %
         at about 18 iterations per solve.
     bound_push : float
-        fatrop's ``bound_push`` (and how far inside the bounds the initial slacks are put, relative to
+        ``bound_push`` of tree_ip (IPOPT's rule) and fatrop (and how far inside the bounds the initial slacks are put, relative to
         max(1, |bound|)). fatrop cannot warm-start multipliers (its bound multipliers start at 1 on every
         solve), and slacks pushed well inside the bounds suit those multipliers: 5e-2 takes 8.8 iterations
         on average on the 60 states above where fatrop's default 1e-2 takes 10.1 (with ``mu_init`` 3e-5).
     compiled : bool
-        fatrop only: evaluate the NLP and its exact derivatives from a compiled library of per-stage
+        fatrop only (tree_ip is always compiled): evaluate the NLP and its exact derivatives from a compiled library of per-stage
         blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
         (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
     fatrop_extra : tuple of (str, value) pairs
@@ -111,7 +122,7 @@ class NMPCSettings:
     w_F: float = 1.0e-4
     w_u: float = 0.5
     w_s: float = 1.0e3
-    solver: str = "fatrop"
+    solver: str = "tree_ip"
     max_iter: int = 200
     tol: float = 1.0e-6
     fatrop_tol: float | None = 1.0e-4
@@ -134,10 +145,13 @@ class NMPCSettings:
                 raise ValueError(f"nmpc.{key} must lie in (0, 1), got {value!r}")
         if self.max_iter < 1:
             raise ValueError(f"nmpc.max_iter must be >= 1, got {self.max_iter!r}")
-        if self.solver not in ("fatrop", "ipopt"):
-            raise ValueError(f"nmpc.solver must be 'fatrop' or 'ipopt', got {self.solver!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"nmpc.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.layout not in ("stacked", "series"):
             raise ValueError(f"nmpc.layout must be 'stacked' or 'series', got {self.layout!r}")
+        if self.fatrop_extra and self.solver != "fatrop":
+            raise ValueError(f"nmpc.fatrop_extra applies to nmpc.solver: fatrop only (the solver is {self.solver!r}); "
+                             "remove it or set nmpc.solver: fatrop")
         for key, value in self.fatrop_extra:
             if key in FATROP_OWN_KEYS:
                 raise ValueError(f"nmpc.fatrop_extra.{key}: set it with nmpc.{FATROP_OWN_KEYS[key]} instead")
@@ -430,9 +444,18 @@ class MultiStageNMPC:
         self.settings = settings
         self.eta = float(eta)
         self.problem = build_nlp(model, settings)
-        #: The compiled NLP library (None when the solver runs on CasADi's SX expansion).
+        #: The compiled library: tree_ip's solver or fatrop's NLP (None when the solver runs on CasADi's SX expansion).
         self.library = None
-        if settings.solver == "fatrop" and settings.compiled:
+        if settings.solver == "tree_ip":
+            from towkite.nmpc_compiled import compiler
+            from towkite.tree_ip import TreeIPSolver
+
+            if compiler() is None:
+                raise RuntimeError("nmpc.solver: tree_ip needs a C compiler (gcc, cc or $CC) to build its library; "
+                                   "install gcc or set nmpc.solver: ipopt")
+            self.solver = TreeIPSolver(self.problem, settings, model)
+            self.library = self.solver.library
+        elif settings.solver == "fatrop" and settings.compiled:
             from towkite.nmpc_compiled import compiler
 
             if compiler() is None:

@@ -494,15 +494,15 @@ def generate_source(functions: dict[str, ca.Function]) -> str:
     return gen.dump()
 
 
-def library_key(source: str, cc: str | None = None) -> str:
+def library_key(source: str, cc: str | None = None, flags: tuple[str, ...] = CFLAGS) -> str:
     """Cache key: SHA-256 of the C source, the compiler's name and the flags."""
     h = hashlib.sha256(source.encode())
-    h.update(("\0" + os.path.basename(cc or "") + "\0" + " ".join(CFLAGS)).encode())
+    h.update(("\0" + os.path.basename(cc or "") + "\0" + " ".join(flags)).encode())
     return h.hexdigest()
 
 
-def compile_library(source: str, root: Path | None = None) -> CompiledNLP:
-    """Compile ``source`` into ``<root>/<sha256>/nlp.so``, or reuse the cached library.
+def compile_library(source: str, root: Path | None = None, flags: tuple[str, ...] = CFLAGS) -> CompiledNLP:
+    """Compile ``source`` with ``flags`` into ``<root>/<sha256>/nlp.so``, or reuse the cached library.
 
     Raises
     ------
@@ -511,7 +511,7 @@ def compile_library(source: str, root: Path | None = None) -> CompiledNLP:
     """
     global COMPILE_COUNT
     cc = compiler()
-    key = library_key(source, cc)
+    key = library_key(source, cc, flags)
     folder = (root or cache_dir()) / key
     lib = folder / "nlp.so"
     if lib.is_file():
@@ -525,7 +525,7 @@ def compile_library(source: str, root: Path | None = None) -> CompiledNLP:
     tmp_so = tmp_c[:-2] + ".so"
     start = time.perf_counter()
     try:
-        proc = subprocess.run([cc, *CFLAGS, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
+        proc = subprocess.run([cc, *flags, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the NLP library failed ({cc}): {proc.stderr[-2000:]}")
         os.replace(tmp_c, folder / "nlp.c")

@@ -54,7 +54,7 @@ properties:
       w_F: {type: number, minimum: 0}
       w_u: {type: number, minimum: 0}
       w_s: {type: number, minimum: 0}
-      solver: {enum: [fatrop, ipopt]}
+      solver: {enum: [tree_ip, fatrop, ipopt]}
       max_iter: {type: integer, minimum: 1, maximum: 10000}
       tol: {type: number, exclusiveMinimum: 0, maximum: 0.1}
       fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1}]}

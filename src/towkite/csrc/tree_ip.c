@@ -1,0 +1,724 @@
+/*
+ * tree_ip.c: a primal-dual interior-point method for the kite's scenario-tree OCP (towkite.tree_ip).
+ *
+ * The generated stage functions (ts_stage, ts_val, ts_term, ts_tval) are prepended to this file by
+ * towkite.tree_ip; their signatures and outputs are documented there. The problem, per scenario s = 0..3:
+ *
+ *   min  sum_s sum_{k<N} l(xi^s_k, v^s_k) + l_N(xi^s_N)
+ *   s.t. xi^s_{k+1} = f_s(xi^s_k, v^s_k)                        (dynamics, multipliers pi^s_{k+1})
+ *        c_s(xi^s_k, v^s_k) >= 0, written c - t = 0, t >= 0     (soft height row, multiplier y^s_k)
+ *        simple bounds on xi (k >= 1) and v                      (bound multipliers zl, zu)
+ *        xi^s_0 fixed; u^s_0 = u_0 shared by all s (robust horizon 1)
+ *
+ * xi = [theta, phi, psi, u_prev], v = [u, sigma]. The algorithm is the one of IPOPT (Waechter & Biegler 2006)
+ * that fatrop also implements: monotone barrier updates, fraction to the boundary, a filter line search,
+ * inertia correction by a diagonal shift. The Newton step is a tree Riccati recursion: each scenario's
+ * chain is eliminated backwards to its stage 1 and the shared root (u_0, sigma^0..3_0) is a 5 x 5 solve.
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define NS 4
+#define NXI 4
+#define NV 2
+#define NZ 6
+#define NROOT (1 + NS)
+#define FILTER_MAX 512
+
+typedef struct {
+  int N;
+  /* problem data */
+  double d[NS][2];          /* (E0, v0) per scenario */
+  double xlo[3], xhi[3];    /* kite-state bounds (stages k >= 1) */
+  double umax;              /* |u| <= umax */
+  double eta;               /* height backoff [m] */
+  /* options */
+  double tol, mu_init, bound_push;
+  int max_iter;
+  /* casadi work */
+  const casadi_real *arg[16];
+  casadi_real *res[16];
+  casadi_int *iw;
+  casadi_real *w;
+  /* iterate: stage-major arrays of NS * (N + 1) stages */
+  double *z;       /* [st][NZ] = (xi, v) */
+  double *t;       /* [st] slack of the height row */
+  double *y;       /* [st] its multiplier */
+  double *zl, *zu; /* [st][NZ] bound multipliers */
+  double *pi;      /* [st][NXI] costate of the dynamics into stage k */
+  /* derivatives at the iterate */
+  double *f, *J, *l, *gl, *c, *gc, *H;
+  /* Newton system */
+  double *Q, *q, *P, *p, *K, *kap;
+  double root[NROOT * NROOT], rroot[NROOT];
+  /* step */
+  double *dz, *dt, *dy, *dzl, *dzu, *pin;
+  /* trial */
+  double *z_t, *t_t, *f_t, *l_t, *c_t;
+  /* filter */
+  int nfilter;
+  double filter[FILTER_MAX][2];
+  double theta_min, theta_max;
+  double delta_last;
+} tip_t;
+
+#define ST(m, s, k) ((s) * ((m)->N + 1) + (k))
+
+/* ---- bounds of the stage variables ---------------------------------------------------------- */
+
+/* lower / upper bound of stage variable i at (s, k); returns 0 if unbounded. */
+/* u_0's bound is counted once per scenario: the barrier problems are then those of the stacked NLP, whose four
+   copies u^s_0 (tied by non-anticipativity) each carry it, as fatrop and IPOPT solve it. */
+static int has_lo(const tip_t *m, int s, int k, int i) {
+  (void)s;
+  if (k == 0) return i == 4 || i == 5;
+  if (k == m->N) return i < 3;
+  return i < 3 || i == 4 || i == 5;
+}
+static int has_hi(const tip_t *m, int s, int k, int i) {
+  (void)s;
+  if (k == 0) return i == 4;
+  if (k == m->N) return i < 3;
+  return i < 3 || i == 4;
+}
+static double lo_of(const tip_t *m, int i) { return i < 3 ? m->xlo[i] : (i == 4 ? -m->umax : 0.0); }
+static double hi_of(const tip_t *m, int i) { return i < 3 ? m->xhi[i] : m->umax; }
+/* whether stage variable i at stage k is a decision variable (xi_0 is fixed, stage N has no v). */
+static int is_var(const tip_t *m, int k, int i) {
+  if (k == 0) return i >= 4;
+  if (k == m->N) return i < 4;
+  return 1;
+}
+
+/* ---- function evaluations --------------------------------------------------------------------- */
+
+static void eval_stage(tip_t *m, int s, int k) {
+  int st = ST(m, s, k);
+  double par[2] = {m->eta, k >= 1 ? 1.0 : 0.0};
+  m->arg[0] = m->z + NZ * st; m->arg[1] = m->z + NZ * st + NXI; m->arg[2] = m->d[s]; m->arg[3] = par;
+  m->arg[4] = m->pi + NXI * ST(m, s, k + 1); m->arg[5] = m->y + st;
+  m->res[0] = m->f + NXI * st; m->res[1] = m->J + NXI * NZ * st; m->res[2] = m->l + st;
+  m->res[3] = m->gl + NZ * st; m->res[4] = m->c + st; m->res[5] = m->gc + NZ * st; m->res[6] = m->H + NZ * NZ * st;
+  ts_stage(m->arg, m->res, m->iw, m->w, 0);
+}
+
+static void eval_term(tip_t *m, int s) {
+  int st = ST(m, s, m->N);
+  m->arg[0] = m->z + NZ * st; m->arg[1] = m->d[s];
+  m->res[0] = m->l + st; m->res[1] = m->gl + NZ * st; m->res[2] = m->H + NZ * NZ * st;
+  ts_term(m->arg, m->res, m->iw, m->w, 0);
+}
+
+/* values (f, l, c) at the trial point z_t into f_t, l_t, c_t */
+static void eval_values(tip_t *m) {
+  for (int s = 0; s < NS; s++) {
+    for (int k = 0; k < m->N; k++) {
+      int st = ST(m, s, k);
+      double par[2] = {m->eta, k >= 1 ? 1.0 : 0.0};
+      m->arg[0] = m->z_t + NZ * st; m->arg[1] = m->z_t + NZ * st + NXI; m->arg[2] = m->d[s]; m->arg[3] = par;
+      m->res[0] = m->f_t + NXI * st; m->res[1] = m->l_t + st; m->res[2] = m->c_t + st;
+      ts_val(m->arg, m->res, m->iw, m->w, 0);
+    }
+    int st = ST(m, s, m->N);
+    m->arg[0] = m->z_t + NZ * st; m->arg[1] = m->d[s];
+    m->res[0] = m->l_t + st;
+    ts_tval(m->arg, m->res, m->iw, m->w, 0);
+  }
+}
+
+/* ---- merit quantities -------------------------------------------------------------------------- */
+
+/* barrier objective and l1 constraint violation of (z, t) with values (f, l, c) */
+static void merit(const tip_t *m, const double *z, const double *t, const double *f, const double *l,
+                  const double *c, double mu, double *phi, double *theta) {
+  double ph = 0.0, th = 0.0;
+  for (int s = 0; s < NS; s++) {
+    for (int k = 0; k <= m->N; k++) {
+      int st = ST(m, s, k);
+      ph += l[st];
+      for (int i = 0; i < NZ; i++) {
+        if (has_lo(m, s, k, i)) ph -= mu * log(z[NZ * st + i] - lo_of(m, i));
+        if (has_hi(m, s, k, i)) ph -= mu * log(hi_of(m, i) - z[NZ * st + i]);
+      }
+      if (k < m->N) {
+        ph -= mu * log(t[st]);
+        th += fabs(c[st] - t[st]);
+        for (int r = 0; r < NXI; r++) th += fabs(f[NXI * st + r] - z[NZ * ST(m, s, k + 1) + r]);
+      }
+    }
+  }
+  *phi = ph;
+  *theta = th;
+}
+
+/* ---- KKT error ------------------------------------------------------------------------------- */
+
+typedef struct { double primal, dual, compl_mu, compl0, sd, sc; } kkt_t;
+
+static kkt_t kkt_error(const tip_t *m, double mu) {
+  kkt_t e = {0, 0, 0, 0, 1, 1};
+  double sum_mult = 0.0, sum_bound = 0.0;
+  long n_mult = 0, n_bound = 0;
+  double ru0 = 0.0; /* dual residual of the shared u_0 */
+  for (int s = 0; s < NS; s++) {
+    for (int k = 0; k <= m->N; k++) {
+      int st = ST(m, s, k);
+      const double *z = m->z + NZ * st;
+      for (int i = 0; i < NZ; i++) {
+        if (!is_var(m, k, i)) continue;
+        double r = m->gl[NZ * st + i];
+        if (has_lo(m, s, k, i)) r -= m->zl[NZ * st + i];
+        if (has_hi(m, s, k, i)) r += m->zu[NZ * st + i];
+        if (k < m->N) {
+          for (int rr = 0; rr < NXI; rr++) r += m->J[NXI * NZ * st + NXI * i + rr] * m->pi[NXI * ST(m, s, k + 1) + rr];
+          r -= m->gc[NZ * st + i] * m->y[st];
+        }
+        if (i < NXI) r -= m->pi[NXI * st + i];
+        if (k == 0 && i == 4) { ru0 += r; continue; }
+        if (fabs(r) > e.dual) e.dual = fabs(r);
+      }
+      for (int i = 0; i < NZ; i++) {
+        if (has_lo(m, s, k, i)) {
+          double pr = (z[i] - lo_of(m, i)) * m->zl[NZ * st + i];
+          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu)); e.compl0 = fmax(e.compl0, fabs(pr));
+          sum_bound += m->zl[NZ * st + i]; n_bound++;
+        }
+        if (has_hi(m, s, k, i)) {
+          double pr = (hi_of(m, i) - z[i]) * m->zu[NZ * st + i];
+          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu)); e.compl0 = fmax(e.compl0, fabs(pr));
+          sum_bound += m->zu[NZ * st + i]; n_bound++;
+        }
+      }
+      if (k < m->N) {
+        double pr = m->t[st] * m->y[st];
+        e.compl_mu = fmax(e.compl_mu, fabs(pr - mu)); e.compl0 = fmax(e.compl0, fabs(pr));
+        sum_bound += m->y[st]; n_bound++;
+        e.primal = fmax(e.primal, fabs(m->c[st] - m->t[st]));
+        for (int r = 0; r < NXI; r++) {
+          e.primal = fmax(e.primal, fabs(m->f[NXI * st + r] - m->z[NZ * ST(m, s, k + 1) + r]));
+          sum_mult += fabs(m->pi[NXI * ST(m, s, k + 1) + r]); n_mult++;
+        }
+      }
+    }
+  }
+  e.dual = fmax(e.dual, fabs(ru0));
+  const double smax = 100.0;
+  e.sd = fmax(smax, (sum_mult + sum_bound) / (double)(n_mult + n_bound)) / smax;
+  e.sc = fmax(smax, sum_bound / (double)n_bound) / smax;
+  return e;
+}
+
+static double err_of(kkt_t e, int barrier) {
+  return fmax(fmax(e.dual / e.sd, e.primal), (barrier ? e.compl_mu : e.compl0) / e.sc);
+}
+
+/* ---- Newton step: condensed stage QPs and the tree Riccati recursion -------------------------- */
+
+/* stage QP (Q, q) at (s, k) with the barrier terms of bounds and the height row, regularised by delta */
+static void build_stage_qp(tip_t *m, int s, int k, double mu, double delta) {
+  int st = ST(m, s, k);
+  double *Q = m->Q + NZ * NZ * st, *q = m->q + NZ * st;
+  const double *z = m->z + NZ * st;
+  memcpy(Q, m->H + NZ * NZ * st, sizeof(double) * NZ * NZ);
+  memcpy(q, m->gl + NZ * st, sizeof(double) * NZ);
+  for (int i = 0; i < NZ; i++) {
+    if (!is_var(m, k, i)) continue;
+    Q[i + NZ * i] += delta;
+    if (has_lo(m, s, k, i)) {
+      double sl = z[i] - lo_of(m, i);
+      Q[i + NZ * i] += m->zl[NZ * st + i] / sl;
+      q[i] -= mu / sl;
+    }
+    if (has_hi(m, s, k, i)) {
+      double su = hi_of(m, i) - z[i];
+      Q[i + NZ * i] += m->zu[NZ * st + i] / su;
+      q[i] += mu / su;
+    }
+  }
+  if (k < m->N) {
+    const double *g = m->gc + NZ * st;
+    double sig = m->y[st] / m->t[st], rp = m->c[st] - m->t[st];
+    double w = mu / m->t[st] - sig * rp;
+    for (int i = 0; i < NZ; i++) {
+      q[i] -= g[i] * w;
+      for (int j = 0; j < NZ; j++) Q[i + NZ * j] += sig * g[i] * g[j];
+    }
+  }
+}
+
+/* Cholesky factorisation of an n x n column-major SPD matrix in place (lower); 0 if not positive definite */
+static int chol(double *A, int n) {
+  for (int j = 0; j < n; j++) {
+    double dj = A[j + n * j];
+    for (int k = 0; k < j; k++) dj -= A[j + n * k] * A[j + n * k];
+    if (!(dj > 1e-14)) return 0;
+    dj = sqrt(dj);
+    A[j + n * j] = dj;
+    for (int i = j + 1; i < n; i++) {
+      double a = A[i + n * j];
+      for (int k = 0; k < j; k++) a -= A[i + n * k] * A[j + n * k];
+      A[i + n * j] = a / dj;
+    }
+  }
+  return 1;
+}
+
+/* solve L L^T x = b in place */
+static void chol_solve(const double *L, int n, double *b) {
+  for (int i = 0; i < n; i++) {
+    for (int k = 0; k < i; k++) b[i] -= L[i + n * k] * b[k];
+    b[i] /= L[i + n * i];
+  }
+  for (int i = n - 1; i >= 0; i--) {
+    for (int k = i + 1; k < n; k++) b[i] -= L[k + n * i] * b[k];
+    b[i] /= L[i + n * i];
+  }
+}
+
+/* backward recursion of chain s down to stage 1; returns 0 on wrong inertia.
+   Leaves P_k, p_k (k = 1..N) and K_k, kap_k (k = 1..N-1). */
+static int riccati_chain(tip_t *m, int s) {
+  int N = m->N;
+  int stN = ST(m, s, N);
+  double *PN = m->P + NXI * NXI * stN, *pN = m->p + NXI * stN;
+  for (int i = 0; i < NXI; i++) {
+    pN[i] = m->q[NZ * stN + i];
+    for (int j = 0; j < NXI; j++) PN[i + NXI * j] = m->Q[NZ * NZ * stN + i + NZ * j];
+  }
+  for (int k = N - 1; k >= 1; k--) {
+    int st = ST(m, s, k), sn = ST(m, s, k + 1);
+    const double *J = m->J + NXI * NZ * st, *Pn = m->P + NXI * NXI * sn, *pn = m->p + NXI * sn;
+    const double *Q = m->Q + NZ * NZ * st, *q = m->q + NZ * st;
+    double b[NXI], Pbp[NXI], PJ[NXI * NZ], M[NZ * NZ], mv[NZ];
+    for (int r = 0; r < NXI; r++) b[r] = m->f[NXI * st + r] - m->z[NZ * sn + r];
+    for (int r = 0; r < NXI; r++) {
+      double a = pn[r];
+      for (int c2 = 0; c2 < NXI; c2++) a += Pn[r + NXI * c2] * b[c2];
+      Pbp[r] = a;
+    }
+    for (int j = 0; j < NZ; j++)
+      for (int r = 0; r < NXI; r++) {
+        double a = 0.0;
+        for (int c2 = 0; c2 < NXI; c2++) a += Pn[r + NXI * c2] * J[c2 + NXI * j];
+        PJ[r + NXI * j] = a;
+      }
+    for (int j = 0; j < NZ; j++) {
+      for (int i = j; i < NZ; i++) {
+        double a = Q[i + NZ * j];
+        for (int r = 0; r < NXI; r++) a += J[r + NXI * i] * PJ[r + NXI * j];
+        M[i + NZ * j] = a;
+        M[j + NZ * i] = a;
+      }
+      double a = q[j];
+      for (int r = 0; r < NXI; r++) a += J[r + NXI * j] * Pbp[r];
+      mv[j] = a;
+    }
+    /* eliminate v = (z4, z5): Mvv = M[4:6, 4:6] */
+    double L00 = M[4 + NZ * 4], L10 = M[5 + NZ * 4], L11 = M[5 + NZ * 5];
+    if (!(L00 > 1e-14)) return 0;
+    L00 = sqrt(L00);
+    L10 /= L00;
+    L11 -= L10 * L10;
+    if (!(L11 > 1e-14)) return 0;
+    L11 = sqrt(L11);
+    double *K = m->K + NV * NXI * st, *kap = m->kap + NV * st;
+    /* K = -Mvv^{-1} Mvx (columns j = 0..3), kap = -Mvv^{-1} mv_v */
+    for (int j = 0; j <= NXI; j++) {
+      double r0 = j < NXI ? M[4 + NZ * j] : mv[4], r1 = j < NXI ? M[5 + NZ * j] : mv[5];
+      double y0 = r0 / L00, y1 = (r1 - L10 * y0) / L11;
+      double x1 = y1 / L11, x0 = (y0 - L10 * x1) / L00;
+      if (j < NXI) { K[0 + NV * j] = -x0; K[1 + NV * j] = -x1; }
+      else { kap[0] = -x0; kap[1] = -x1; }
+    }
+    double *P = m->P + NXI * NXI * st, *p = m->p + NXI * st;
+    for (int j = 0; j < NXI; j++) {
+      for (int i = 0; i < NXI; i++)
+        P[i + NXI * j] = M[i + NZ * j] + M[i + NZ * 4] * K[0 + NV * j] + M[i + NZ * 5] * K[1 + NV * j];
+      p[j] = mv[j] + M[j + NZ * 4] * kap[0] + M[j + NZ * 5] * kap[1];
+    }
+    for (int j = 0; j < NXI; j++)
+      for (int i = j + 1; i < NXI; i++) {
+        double a = 0.5 * (P[i + NXI * j] + P[j + NXI * i]);
+        P[i + NXI * j] = a; P[j + NXI * i] = a;
+      }
+  }
+  return 1;
+}
+
+/* the full Newton step for the condensed system; returns 0 on wrong inertia */
+static int newton_step(tip_t *m, double mu, double delta) {
+  int N = m->N;
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k <= N; k++) build_stage_qp(m, s, k, mu, delta);
+  for (int s = 0; s < NS; s++)
+    if (!riccati_chain(m, s)) return 0;
+  /* root: r = (du0, dsigma^0..3_0) */
+  memset(m->root, 0, sizeof(m->root));
+  memset(m->rroot, 0, sizeof(m->rroot));
+  for (int s = 0; s < NS; s++) {
+    int st = ST(m, s, 0), s1 = ST(m, s, 1);
+    const double *J = m->J + NXI * NZ * st, *P1 = m->P + NXI * NXI * s1, *p1 = m->p + NXI * s1;
+    const double *Q = m->Q + NZ * NZ * st, *q = m->q + NZ * st;
+    double b[NXI], Pbp[NXI], M[NV * NV], mv[NV];
+    for (int r = 0; r < NXI; r++) b[r] = m->f[NXI * st + r] - m->z[NZ * s1 + r];
+    for (int r = 0; r < NXI; r++) {
+      double a = p1[r];
+      for (int c2 = 0; c2 < NXI; c2++) a += P1[r + NXI * c2] * b[c2];
+      Pbp[r] = a;
+    }
+    for (int a = 0; a < NV; a++) {
+      for (int bb = 0; bb < NV; bb++) {
+        double acc = Q[(4 + a) + NZ * (4 + bb)];
+        for (int r = 0; r < NXI; r++)
+          for (int c2 = 0; c2 < NXI; c2++)
+            acc += J[r + NXI * (4 + a)] * P1[r + NXI * c2] * J[c2 + NXI * (4 + bb)];
+        M[a + NV * bb] = acc;
+      }
+      double acc = q[4 + a];
+      for (int r = 0; r < NXI; r++) acc += J[r + NXI * (4 + a)] * Pbp[r];
+      mv[a] = acc;
+    }
+    m->root[0] += M[0];
+    m->root[(1 + s) + NROOT * 0] += M[1];
+    m->root[0 + NROOT * (1 + s)] += M[NV];
+    m->root[(1 + s) + NROOT * (1 + s)] += M[1 + NV];
+    m->rroot[0] += mv[0];
+    m->rroot[1 + s] += mv[1];
+  }
+  double R[NROOT * NROOT], r[NROOT];
+  memcpy(R, m->root, sizeof(R));
+  if (!chol(R, NROOT)) return 0;
+  for (int i = 0; i < NROOT; i++) r[i] = -m->rroot[i];
+  chol_solve(R, NROOT, r);
+  /* forward */
+  for (int s = 0; s < NS; s++) {
+    int st = ST(m, s, 0);
+    double *dz0 = m->dz + NZ * st;
+    memset(dz0, 0, sizeof(double) * NXI);
+    dz0[4] = r[0];
+    dz0[5] = r[1 + s];
+    for (int k = 0; k < N; k++) {
+      int sk = ST(m, s, k), sn = ST(m, s, k + 1);
+      const double *J = m->J + NXI * NZ * sk;
+      double *dzk = m->dz + NZ * sk, *dzn = m->dz + NZ * sn;
+      if (k >= 1) {
+        const double *K = m->K + NV * NXI * sk, *kap = m->kap + NV * sk;
+        for (int a = 0; a < NV; a++) {
+          double acc = kap[a];
+          for (int j = 0; j < NXI; j++) acc += K[a + NV * j] * dzk[j];
+          dzk[4 + a] = acc;
+        }
+      }
+      for (int rr = 0; rr < NXI; rr++) {
+        double acc = m->f[NXI * sk + rr] - m->z[NZ * sn + rr];
+        for (int j = 0; j < NZ; j++) acc += J[rr + NXI * j] * dzk[j];
+        dzn[rr] = acc;
+      }
+      if (k + 1 == N) { dzn[4] = 0.0; dzn[5] = 0.0; }
+    }
+    for (int k = 1; k <= N; k++) {
+      int sk = ST(m, s, k);
+      const double *P = m->P + NXI * NXI * sk, *p = m->p + NXI * sk, *dzk = m->dz + NZ * sk;
+      for (int i = 0; i < NXI; i++) {
+        double acc = p[i];
+        for (int j = 0; j < NXI; j++) acc += P[i + NXI * j] * dzk[j];
+        m->pin[NXI * sk + i] = acc;
+      }
+    }
+  }
+  /* slack, multiplier and bound-multiplier steps */
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k <= N; k++) {
+      int st = ST(m, s, k);
+      const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
+      for (int i = 0; i < NZ; i++) {
+        m->dzl[NZ * st + i] = 0.0;
+        m->dzu[NZ * st + i] = 0.0;
+        if (has_lo(m, s, k, i)) {
+          double sl = z[i] - lo_of(m, i), zl = m->zl[NZ * st + i];
+          m->dzl[NZ * st + i] = mu / sl - zl - zl / sl * dz[i];
+        }
+        if (has_hi(m, s, k, i)) {
+          double su = hi_of(m, i) - z[i], zu = m->zu[NZ * st + i];
+          m->dzu[NZ * st + i] = mu / su - zu + zu / su * dz[i];
+        }
+      }
+      if (k < N) {
+        const double *g = m->gc + NZ * st;
+        double gd = 0.0;
+        for (int i = 0; i < NZ; i++) gd += g[i] * dz[i];
+        double dtt = gd + (m->c[st] - m->t[st]);
+        m->dt[st] = dtt;
+        m->dy[st] = mu / m->t[st] - m->y[st] - m->y[st] / m->t[st] * dtt;
+      }
+    }
+  return 1;
+}
+
+/* ---- line search helpers ----------------------------------------------------------------------- */
+
+/* largest alpha in (0, 1] keeping primal slacks (bounds, t) >= (1 - tau) of their value */
+static double max_primal_step(const tip_t *m, double tau) {
+  double a = 1.0;
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k <= m->N; k++) {
+      int st = ST(m, s, k);
+      const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
+      for (int i = 0; i < NZ; i++) {
+        if (has_lo(m, s, k, i) && dz[i] < 0) a = fmin(a, -tau * (z[i] - lo_of(m, i)) / dz[i]);
+        if (has_hi(m, s, k, i) && dz[i] > 0) a = fmin(a, tau * (hi_of(m, i) - z[i]) / dz[i]);
+      }
+      if (k < m->N && m->dt[st] < 0) a = fmin(a, -tau * m->t[st] / m->dt[st]);
+    }
+  return a;
+}
+
+static double max_dual_step(const tip_t *m, double tau) {
+  double a = 1.0;
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k <= m->N; k++) {
+      int st = ST(m, s, k);
+      for (int i = 0; i < NZ; i++) {
+        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0) a = fmin(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
+        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0) a = fmin(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
+      }
+      if (k < m->N && m->dy[st] < 0) a = fmin(a, -tau * m->y[st] / m->dy[st]);
+    }
+  return a;
+}
+
+/* directional derivative of the barrier objective along the step */
+static double barrier_slope(const tip_t *m, double mu) {
+  double D = 0.0;
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k <= m->N; k++) {
+      int st = ST(m, s, k);
+      const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
+      for (int i = 0; i < NZ; i++) {
+        if (!is_var(m, k, i)) continue;
+        double g = m->gl[NZ * st + i];
+        if (has_lo(m, s, k, i)) g -= mu / (z[i] - lo_of(m, i));
+        if (has_hi(m, s, k, i)) g += mu / (hi_of(m, i) - z[i]);
+        D += g * dz[i];
+      }
+      if (k < m->N) D -= mu / m->t[st] * m->dt[st];
+    }
+  return D;
+}
+
+static int in_filter(const tip_t *m, double theta, double phi) {
+  for (int j = 0; j < m->nfilter; j++)
+    if (theta >= m->filter[j][0] && phi >= m->filter[j][1]) return 1;
+  return 0;
+}
+
+static void add_filter(tip_t *m, double theta, double phi) {
+  if (m->nfilter < FILTER_MAX) {
+    m->filter[m->nfilter][0] = theta;
+    m->filter[m->nfilter][1] = phi;
+    m->nfilter++;
+  }
+}
+
+/* ---- public interface -------------------------------------------------------------------------- */
+
+#define ALLOC(ptr, n) do { (ptr) = calloc((size_t)(n), sizeof(*(ptr))); if (!(ptr)) return NULL; } while (0)
+
+CASADI_SYMBOL_EXPORT void *tip_create(int N) {
+  tip_t *m = calloc(1, sizeof(tip_t));
+  if (!m) return NULL;
+  m->N = N;
+  int nst = NS * (N + 1);
+  casadi_int sz_arg, sz_res, sz_iw, sz_w, max_iw = 0, max_w = 0;
+  ts_stage_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
+  ts_val_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
+  ts_term_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
+  ts_tval_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
+  ALLOC(m->iw, max_iw + 1); ALLOC(m->w, max_w + 1);
+  ALLOC(m->z, NZ * nst); ALLOC(m->t, nst); ALLOC(m->y, nst); ALLOC(m->zl, NZ * nst); ALLOC(m->zu, NZ * nst);
+  ALLOC(m->pi, NXI * nst);
+  ALLOC(m->f, NXI * nst); ALLOC(m->J, NXI * NZ * nst); ALLOC(m->l, nst); ALLOC(m->gl, NZ * nst);
+  ALLOC(m->c, nst); ALLOC(m->gc, NZ * nst); ALLOC(m->H, NZ * NZ * nst);
+  ALLOC(m->Q, NZ * NZ * nst); ALLOC(m->q, NZ * nst); ALLOC(m->P, NXI * NXI * nst); ALLOC(m->p, NXI * nst);
+  ALLOC(m->K, NV * NXI * nst); ALLOC(m->kap, NV * nst);
+  ALLOC(m->dz, NZ * nst); ALLOC(m->dt, nst); ALLOC(m->dy, nst); ALLOC(m->dzl, NZ * nst); ALLOC(m->dzu, NZ * nst);
+  ALLOC(m->pin, NXI * nst);
+  ALLOC(m->z_t, NZ * nst); ALLOC(m->t_t, nst); ALLOC(m->f_t, NXI * nst); ALLOC(m->l_t, nst); ALLOC(m->c_t, nst);
+  return m;
+}
+
+CASADI_SYMBOL_EXPORT void tip_free(void *mem) {
+  tip_t *m = mem;
+  if (!m) return;
+  double *arrays[] = {m->z, m->t, m->y, m->zl, m->zu, m->pi, m->f, m->J, m->l, m->gl, m->c, m->gc, m->H,
+                      m->Q, m->q, m->P, m->p, m->K, m->kap, m->dz, m->dt, m->dy, m->dzl, m->dzu, m->pin,
+                      m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w};
+  for (size_t i = 0; i < sizeof(arrays) / sizeof(arrays[0]); i++) free(arrays[i]);
+  free(m->iw);
+  free(m);
+}
+
+/* Push a value inside its bounds as IPOPT's initialisation does (bound_push = bound_frac = kappa). */
+static double push_inside(double x, int lo_on, double lo, int hi_on, double hi, double kappa) {
+  double plo = kappa * fmax(1.0, fabs(lo)), phi = kappa * fmax(1.0, fabs(hi));
+  if (lo_on && hi_on) {
+    plo = fmin(plo, kappa * (hi - lo));
+    phi = fmin(phi, kappa * (hi - lo));
+  }
+  if (lo_on && x < lo + plo) x = lo + plo;
+  if (hi_on && x > hi - phi) x = hi - phi;
+  return x;
+}
+
+/*
+ * Solve from the primal guess z (NS x (N+1) x NZ, stage-major; z[s][0][0:4] = xi_0 fixed, z[s][0][4] the guess
+ * of u_0, replaced by its mean over s) and write the solution back into z.
+ * data: [E0_s, v0_s (NS pairs), xlo(3), xhi(3), umax, eta]; opts: [tol, mu_init, bound_push, max_iter].
+ * stats out: [status, iterations, objective, final mu, kkt error, inertia corrections, line-search backtracks].
+ * status: 0 solved, 1 iteration limit, 2 line search failed, 3 non-finite values.
+ */
+CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, const double *opts, double *stats) {
+  tip_t *m = mem;
+  int N = m->N, nst = NS * (N + 1);
+  for (int s = 0; s < NS; s++) { m->d[s][0] = data[2 * s]; m->d[s][1] = data[2 * s + 1]; }
+  for (int i = 0; i < 3; i++) { m->xlo[i] = data[2 * NS + i]; m->xhi[i] = data[2 * NS + 3 + i]; }
+  m->umax = data[2 * NS + 6];
+  m->eta = data[2 * NS + 7];
+  m->tol = opts[0]; m->mu_init = opts[1]; m->bound_push = opts[2]; m->max_iter = (int)opts[3];
+  const double kappa = m->bound_push;
+
+  /* primal initialisation */
+  memcpy(m->z, z_io, sizeof(double) * NZ * nst);
+  double u0 = 0.0;
+  for (int s = 0; s < NS; s++) u0 += m->z[NZ * ST(m, s, 0) + 4];
+  u0 /= NS;
+  for (int s = 0; s < NS; s++) {
+    m->z[NZ * ST(m, s, 0) + 4] = u0;
+    for (int k = 0; k <= N; k++) {
+      double *z = m->z + NZ * ST(m, s, k);
+      for (int i = 0; i < NZ; i++) {
+        int lo = has_lo(m, s, k, i), hi = has_hi(m, s, k, i);
+        if (lo || hi) z[i] = push_inside(z[i], lo, lo_of(m, i), hi, hi_of(m, i), kappa);
+      }
+      if (k == N) { z[4] = 0.0; z[5] = 0.0; }
+    }
+  }
+  for (int i = 0; i < NZ * nst; i++) { m->zl[i] = 1.0; m->zu[i] = 1.0; }
+  for (int i = 0; i < NXI * nst; i++) m->pi[i] = 0.0;
+  for (int i = 0; i < nst; i++) m->y[i] = 1.0;
+  /* slacks of the height rows at max(c, push) */
+  memcpy(m->z_t, m->z, sizeof(double) * NZ * nst);
+  eval_values(m);
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k < N; k++) {
+      int st = ST(m, s, k);
+      m->t[st] = fmax(m->c_t[st], kappa);
+    }
+
+  double mu = m->mu_init;
+  double tau = fmax(0.99, 1.0 - mu);
+  int status = 1, iter = 0, inertia_count = 0, backtracks = 0;
+  double delta = 0.0;
+  m->delta_last = 0.0;
+  m->nfilter = 0;
+  kkt_t e = {0};
+  for (;; iter++) {
+    for (int s = 0; s < NS; s++) {
+      for (int k = 0; k < N; k++) eval_stage(m, s, k);
+      eval_term(m, s);
+    }
+    e = kkt_error(m, mu);
+    if (!isfinite(e.dual) || !isfinite(e.primal)) { status = 3; break; }
+    if (err_of(e, 0) <= m->tol) { status = 0; break; }
+    if (iter >= m->max_iter) { status = 1; break; }
+    /* monotone barrier update (possibly several in one iteration) */
+    for (kkt_t eb = e; err_of(eb, 1) <= 10.0 * mu && mu > m->tol / 10.0; eb = kkt_error(m, mu)) {
+      mu = fmax(m->tol / 10.0, fmin(0.2 * mu, pow(mu, 1.5)));
+      tau = fmax(0.99, 1.0 - mu);
+      m->nfilter = 0;
+    }
+    double phi0, theta0;
+    merit(m, m->z, m->t, m->f, m->l, m->c, mu, &phi0, &theta0);
+    if (iter == 0) {
+      m->theta_max = 1e4 * fmax(1.0, theta0);
+      m->theta_min = 1e-4 * fmax(1.0, theta0);
+    }
+    /* Newton step with inertia correction */
+    delta = 0.0;
+    if (!newton_step(m, mu, 0.0)) {
+      delta = m->delta_last == 0.0 ? 1e-4 : fmax(1e-20, m->delta_last / 3.0);
+      while (!newton_step(m, mu, delta)) {
+        delta *= m->delta_last == 0.0 ? 100.0 : 8.0;
+        inertia_count++;
+        if (delta > 1e40) { status = 3; goto done; }
+      }
+      m->delta_last = delta;
+      inertia_count++;
+    }
+    double alpha = max_primal_step(m, tau), alpha_z = max_dual_step(m, tau);
+    double D = barrier_slope(m, mu);
+    const double gtheta = 1e-5, gphi = 1e-8, s_phi = 2.3, s_theta = 1.1, eta_phi = 1e-8;
+    double alpha_min = 0.05 * gtheta;
+    if (D < 0) {
+      alpha_min = fmin(gtheta, gphi * theta0 / (-D));
+      if (theta0 <= m->theta_min) alpha_min = fmin(alpha_min, pow(theta0, s_theta) / pow(-D, s_phi));
+      alpha_min *= 0.05;
+    }
+    alpha_min = fmax(alpha_min, 1e-12);
+    int accepted = 0;
+    while (!accepted) {
+      for (int i = 0; i < NZ * nst; i++) m->z_t[i] = m->z[i] + alpha * m->dz[i];
+      for (int i = 0; i < nst; i++) m->t_t[i] = m->t[i] + alpha * m->dt[i];
+      eval_values(m);
+      double phi_t, theta_t;
+      merit(m, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, mu, &phi_t, &theta_t);
+      if (isfinite(phi_t) && theta_t <= m->theta_max && !in_filter(m, theta_t, phi_t)) {
+        int switching = D < 0 && alpha * pow(-D, s_phi) > pow(theta0, s_theta);
+        if (theta0 <= m->theta_min && switching) {
+          accepted = phi_t <= phi0 + eta_phi * alpha * D;
+        } else {
+          accepted = theta_t <= (1.0 - gtheta) * theta0 || phi_t <= phi0 - gphi * theta0;
+          if (accepted) add_filter(m, (1.0 - gtheta) * theta0, phi0 - gphi * theta0);
+        }
+      }
+      if (!accepted) {
+        alpha *= 0.5;
+        backtracks++;
+        if (alpha < alpha_min) { status = 2; goto done; }
+      }
+    }
+    /* take the step */
+    memcpy(m->z, m->z_t, sizeof(double) * NZ * nst);
+    memcpy(m->t, m->t_t, sizeof(double) * nst);
+    for (int i = 0; i < NXI * nst; i++) m->pi[i] += alpha * (m->pin[i] - m->pi[i]);
+    for (int s = 0; s < NS; s++)
+      for (int k = 0; k <= N; k++) {
+        int st = ST(m, s, k);
+        const double *z = m->z + NZ * st;
+        for (int i = 0; i < NZ; i++) {
+          if (has_lo(m, s, k, i)) {
+            double v = m->zl[NZ * st + i] + alpha_z * m->dzl[NZ * st + i], sl = z[i] - lo_of(m, i);
+            m->zl[NZ * st + i] = fmax(fmin(v, 1e10 * mu / sl), mu / (1e10 * sl));
+          }
+          if (has_hi(m, s, k, i)) {
+            double v = m->zu[NZ * st + i] + alpha_z * m->dzu[NZ * st + i], su = hi_of(m, i) - z[i];
+            m->zu[NZ * st + i] = fmax(fmin(v, 1e10 * mu / su), mu / (1e10 * su));
+          }
+        }
+        if (k < N) {
+          double v = m->y[st] + alpha_z * m->dy[st];
+          m->y[st] = fmax(fmin(v, 1e10 * mu / m->t[st]), mu / (1e10 * m->t[st]));
+        }
+      }
+    /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) */
+    for (int s = 1; s < NS; s++) m->z[NZ * ST(m, s, 0) + 4] = m->z[NZ * ST(m, 0, 0) + 4];
+  }
+done:;
+  double obj = 0.0;
+  for (int i = 0; i < nst; i++) obj += m->l[i];
+  memcpy(z_io, m->z, sizeof(double) * NZ * nst);
+  stats[0] = status; stats[1] = iter; stats[2] = obj; stats[3] = mu; stats[4] = err_of(e, 0);
+  stats[5] = inertia_count; stats[6] = backtracks;
+  return status;
+}

@@ -1,0 +1,177 @@
+"""A tree-structured interior-point solver for the multi-stage NLP (``nmpc.solver: tree_ip``).
+
+The NLP of :mod:`towkite.nmpc` has a scenario tree with robust horizon 1: four chains of N stages that share
+their first input. This module solves it with a small C solver, ``csrc/tree_ip.c``, that knows that shape:
+
+* **Variables per chain and stage:** ``xi = [θ, φ, ψ, u_prev]`` and ``v = [u, σ]``. ``xi_0`` is fixed to the
+  estimate, and the root input ``u_0`` is one variable shared by the four chains. The stacked formulation
+  ties its four copies by non-anticipativity instead; both have the same solutions.
+* **Algorithm:** IPOPT's primal-dual interior-point method, the one fatrop also implements. It uses
+  monotone barrier updates from ``mu_init``, fraction to the boundary, a filter line search and inertia
+  correction by a diagonal shift. It solves to fatrop's tolerance ``fatrop_tol``, and its ``bound_push``
+  initialisation is IPOPT's.
+* **Newton step:** a tree Riccati recursion. Each chain is eliminated backwards with 4 × 4 cost-to-go
+  matrices and 2 × 2 input blocks; the root ``(u_0, σ^1..4_0)`` is a 5 × 5 solve. Fixed-size loops in
+  plain C replace a general OCP solver's block algebra.
+* **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
+  Hessian), generated into the same C file.
+
+The library is compiled once per formulation and cached like the NLP library of
+:mod:`towkite.nmpc_compiled`. The solver is called like an ``nlpsol``: stacked guess in, stacked solution
+out, and ``stats()`` with ``return_status``, ``success`` and ``iter_count``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
+
+#: Sizes of a chain stage: xi = [x (3), u_prev], v = [u, σ].
+N_XI, N_V = N_X + 1, 2
+N_Z = N_XI + N_V
+#: The C solver's return codes and the status names recorded for them.
+STATUS_NAMES = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded", 2: "Line_Search_Failed",
+                3: "Non_Finite_Or_Singular"}
+SOURCE = Path(__file__).with_name("csrc") / "tree_ip.c"
+#: Compiler flags of the solver library (no -march: the same floating-point results on every x86-64).
+CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno")
+
+
+def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
+    """The SX functions the C solver calls, in the order it expects them.
+
+    ``ts_stage(xi, v, d, par, lam, y) -> (f, J, l, gl, c, gc, H)``: next chain state ``f``, its Jacobian
+    ``J = ∂f/∂(xi, v)`` (4 × 6), stage cost ``l`` and its gradient, the soft-height row
+    ``c = h(x_next) + σ − h_min − η`` (≥ 0) and its gradient, and the Hessian of ``l + lamᵀ f − y c``.
+    ``d = (E0, v0)`` is the scenario; ``par = (η [m], 1 if the stage's thrust term counts else 0)``.
+    ``ts_val(xi, v, d, par) -> (f, l, c)`` is the same without derivatives; ``ts_term(z, d) -> (l, gl, H)``
+    and ``ts_tval(z, d) -> l`` are the thrust term at stage N on ``z = [xi, v]`` (v unused there).
+    """
+    from towkite.nmpc import N_SCEN
+
+    F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="tree_rk4")
+    xi, v, d = ca.SX.sym("xi", N_XI), ca.SX.sym("v", N_V), ca.SX.sym("d", 2)
+    par, lam, y = ca.SX.sym("par", 2), ca.SX.sym("lam", N_XI), ca.SX.sym("y")
+    x, u_prev, u, sigma = xi[:N_X], xi[N_X], v[0], v[1]
+    weight = 1.0 / N_SCEN
+    x_next = F(x, u, d[0], d[1])
+    f = ca.vertcat(x_next, u)
+    thrust = -weight * settings.w_F * model.thrust(x, u_prev, d[0], d[1])
+    l = weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * sigma**2) + par[1] * thrust
+    c = model.height(x_next) + sigma - model.params.h_min - par[0]
+    z = ca.vertcat(xi, v)
+    hess = ca.hessian(l + ca.dot(lam, f) - y * c, z)[0]
+    dense = ca.densify
+    stage = ca.Function("ts_stage", [xi, v, d, par, lam, y],
+                        [f, dense(ca.jacobian(f, z)), l, dense(ca.gradient(l, z)), c, dense(ca.gradient(c, z)),
+                         dense(hess)])
+    value = ca.Function("ts_val", [xi, v, d, par], [f, l, c])
+    zN = ca.SX.sym("z", N_Z)
+    lN = -weight * settings.w_F * model.thrust(zN[:N_X], zN[N_X], d[0], d[1])
+    term = ca.Function("ts_term", [zN, d], [lN, dense(ca.gradient(lN, zN)), dense(ca.hessian(lN, zN)[0])])
+    term_value = ca.Function("ts_tval", [zN, d], [lN])
+    return [stage, value, term, term_value]
+
+
+def generate_source(model: KiteModel, settings) -> str:
+    """C source of the solver library: the generated stage functions followed by ``csrc/tree_ip.c``."""
+    gen = ca.CodeGenerator("towkite_tree_ip.c", {"with_header": False, "verbose": False})
+    for fn in stage_functions(model, settings):
+        gen.add(fn)
+    return gen.dump() + "\n" + SOURCE.read_text()
+
+
+def stacked_index(horizon: int) -> np.ndarray:
+    """Index into the stacked decision vector of every entry of the solver's ``z`` (-1: no such variable).
+
+    ``z`` has shape (4, N + 1, 6), chain-major; see :class:`towkite.nmpc.OCPLayout` for the stacked one.
+    """
+    from towkite.nmpc import N_SCEN, NUS, NXS
+
+    nz = NXS + NUS
+    idx = np.full((N_SCEN, horizon + 1, N_Z), -1, dtype=np.int64)
+    for s in range(N_SCEN):
+        for k in range(horizon + 1):
+            idx[s, k, :N_X] = k * nz + N_X * s + np.arange(N_X)
+            idx[s, k, N_X] = k * nz + N_SCEN * N_X + s
+            if k < horizon:
+                idx[s, k, N_XI] = k * nz + NXS + s
+                idx[s, k, N_XI + 1] = k * nz + NXS + N_SCEN + s
+    return idx.ravel()
+
+
+class TreeIPSolver:
+    """The C tree interior-point solver, called like the stacked problem's ``nlpsol``.
+
+    Parameters
+    ----------
+    problem : towkite.nmpc.MultiStageNLP
+        The stacked NLP: its bounds are checked on every call (the solver has them built in).
+    settings : towkite.nmpc.NMPCSettings
+        Horizon, weights, scenarios, ``fatrop_tol``/``tol``, ``mu_init``, ``bound_push``, ``max_iter``.
+    model : towkite.model.KiteModel
+        The kite model.
+    """
+
+    def __init__(self, problem, settings, model: KiteModel) -> None:
+        from towkite.nmpc_compiled import compile_library
+
+        self.problem, self.settings = problem, settings
+        self.library = compile_library(generate_source(model, settings), flags=CFLAGS)
+        lib = ctypes.CDLL(str(self.library.path))
+        lib.tip_create.restype = ctypes.c_void_p
+        lib.tip_create.argtypes = [ctypes.c_int]
+        lib.tip_free.argtypes = [ctypes.c_void_p]
+        dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+        lib.tip_solve.argtypes = [ctypes.c_void_p, dbl, dbl, dbl, dbl]
+        lib.tip_solve.restype = ctypes.c_int
+        self._lib = lib
+        self._mem = lib.tip_create(settings.horizon)
+        if not self._mem:
+            raise MemoryError("tree_ip: could not allocate the solver workspace")
+        self._index = stacked_index(settings.horizon)
+        self._used = self._index >= 0
+        self._z = np.zeros(self._index.size)
+        scen = np.asarray(settings.scenarios, dtype=float).ravel()
+        self._data = np.r_[scen, STATE_LOWER, STATE_UPPER, model.params.u_max, 0.0]
+        tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
+        self._opts = np.array([tol, settings.mu_init, settings.bound_push, float(settings.max_iter)])
+        self._stats_out = np.zeros(7)
+        self._stats: dict = {}
+
+    def __del__(self) -> None:
+        mem, lib = getattr(self, "_mem", None), getattr(self, "_lib", None)
+        if mem and lib is not None:
+            lib.tip_free(mem)
+            self._mem = None
+
+    def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
+        pr = self.problem
+        for given, own, name in ((lbx, pr.lbw, "lbx"), (ubx, pr.ubw, "ubx"), (lbg, pr.lbg, "lbg"), (ubg, pr.ubg, "ubg")):
+            if not np.array_equal(np.asarray(given, dtype=float).ravel(), own):
+                raise ValueError(f"tree_ip solves the problem's own bounds only ({name} differs)")
+        w0 = np.asarray(x0, dtype=float).ravel()
+        p = np.asarray(p, dtype=float).ravel()
+        z = self._z
+        z[:] = 0.0
+        z[self._used] = w0[self._index[self._used]]
+        z3 = z.reshape(-1, self.settings.horizon + 1, N_Z)
+        z3[:, 0, :N_X] = p[:N_X]
+        z3[:, 0, N_X] = p[N_X]
+        self._data[-1] = p[N_X + 1]
+        code = self._lib.tip_solve(self._mem, z, self._data, self._opts, self._stats_out)
+        w = np.empty(pr.layout.n_w)
+        w[self._index[self._used]] = z[self._used]
+        out = self._stats_out
+        self._stats = {"return_status": STATUS_NAMES.get(code, f"code_{code}"), "success": code == 0,
+                       "iter_count": int(out[1]), "objective": float(out[2]), "mu_final": float(out[3]),
+                       "kkt_error": float(out[4]), "inertia_corrections": int(out[5]), "backtracks": int(out[6])}
+        return {"x": w, "f": out[2]}
+
+    def stats(self) -> dict:
+        return dict(self._stats)

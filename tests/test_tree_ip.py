@@ -1,0 +1,155 @@
+"""The tree interior-point solver (towkite.tree_ip): its stage functions are the stacked NLP's, its
+solutions meet the tolerance and equal the NLP's cost, it is deterministic, cached and checks its input.
+
+The closed-loop properties it shares with fatrop (constraints, non-anticipativity, η, agreement with plain
+IPOPT, failures falling back) are tested for both solvers in tests/test_nmpc.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from towkite import nmpc_compiled
+from towkite.model import KiteModel
+from towkite.nmpc import N_SCEN, MultiStageNMPC, NMPCSettings
+from towkite.tree_ip import N_XI, N_Z, TreeIPSolver, stacked_index, stage_functions
+
+N_TEST = 20
+X_HAT = np.array([0.55, -0.15, 0.6])
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("towkite-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TOWKITE_CACHE_DIR", str(root))
+    yield root
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return KiteModel()
+
+
+@pytest.fixture(scope="module")
+def settings():
+    return NMPCSettings(horizon=N_TEST, solver="tree_ip")
+
+
+@pytest.fixture(scope="module")
+def ctrl(cache, model, settings):
+    return MultiStageNMPC(model, settings)
+
+
+def test_stacked_index_is_a_permutation_of_the_stacked_vector(ctrl):
+    idx = stacked_index(N_TEST)
+    used = idx[idx >= 0]
+    assert np.array_equal(np.sort(used), np.arange(ctrl.problem.layout.n_w))
+    # exactly the stage-N inputs are absent (4 chains x [u, σ])
+    assert np.sum(idx < 0) == N_SCEN * 2
+
+
+def test_stage_functions_add_up_to_the_stacked_nlp(ctrl, model, settings):
+    """Σ stage costs = the NLP cost, f = the stage dynamics, c = −(path row); H = ∇²(l + λᵀf − y c)
+    (checked against finite differences of the gradient l + Jᵀλ − y ∇c)."""
+    stage, value, term, _ = stage_functions(model, settings)
+    pr = ctrl.problem
+    rng = np.random.default_rng(7)
+    w = 0.5 + 0.3 * rng.uniform(-1, 1, pr.layout.n_w)
+    eta = 1.5
+    p = np.r_[0.6, 0.1, 0.2, 0.5, eta]
+    f_nlp = float(ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])(w, p))
+    z = w[stacked_index(N_TEST).clip(min=0)].reshape(N_SCEN, N_TEST + 1, N_Z)
+    total = 0.0
+    for s, d in enumerate(settings.scenarios):
+        for k in range(N_TEST):
+            f, l, c = (np.asarray(o).ravel() for o in value(z[s, k, :N_XI], z[s, k, N_XI:], d, [eta, float(k >= 1)]))
+            total += l[0]
+            np.testing.assert_allclose(f[:3], np.asarray(pr.stages.dynamics(pr.layout.states(w)[k],
+                                       pr.layout.inputs(w)[k])).ravel()[3 * s:3 * s + 3], atol=1e-12)
+            assert f[3] == z[s, k, N_XI] and c.size == 1
+        total += float(term(z[s, N_TEST], d)[0])
+    assert total == pytest.approx(f_nlp, rel=1e-12)
+    # the path rows of stage 1 in the stacked NLP: h_min + η − h − σ ≤ 0, i.e. −c
+    path = np.asarray(pr.stages.path(pr.layout.states(w)[1], pr.layout.inputs(w)[1], eta)).ravel()
+    for s, d in enumerate(settings.scenarios):
+        c = float(value(z[s, 1, :N_XI], z[s, 1, N_XI:], d, [eta, 1.0])[2])
+        assert c == pytest.approx(-path[s], abs=1e-9)
+    # Hessian of the stage Lagrangian against finite differences of its gradient
+    s, k, lam, y = 2, 3, rng.normal(size=N_XI), 0.8
+    par = [eta, 1.0]
+
+    def lagrangian_gradient(zz):
+        out = stage(zz[:N_XI], zz[N_XI:], settings.scenarios[s], par, lam, y)
+        J, gl, gc = (np.asarray(out[i]) for i in (1, 3, 5))
+        return gl.ravel() + J.T @ lam - y * gc.ravel()
+
+    z0 = z[s, k].copy()
+    H = np.asarray(stage(z0[:N_XI], z0[N_XI:], settings.scenarios[s], par, lam, y)[6])
+    step = 1e-6
+    fd = np.column_stack([(lagrangian_gradient(z0 + step * e) - lagrangian_gradient(z0 - step * e)) / (2 * step)
+                          for e in np.eye(N_Z)])
+    np.testing.assert_allclose(H, fd, atol=1e-5 * max(1.0, np.abs(H).max()))
+
+
+def test_solution_meets_the_tolerance_and_reports_the_nlp_cost(ctrl, settings):
+    pr = ctrl.problem
+    w, status, stats = ctrl.solve(X_HAT, 0.2, ctrl.cold_guess(X_HAT, 0.2))
+    assert status == "ok" and stats["return_status"] == "Solve_Succeeded"
+    assert stats["kkt_error"] <= settings.fatrop_tol
+    assert 0 < stats["iter_count"] < settings.max_iter
+    f_nlp = float(ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])(w, np.r_[X_HAT, 0.2, ctrl.eta]))
+    assert stats["objective"] == pytest.approx(f_nlp, rel=1e-10)
+
+
+def test_solves_are_deterministic(cache, model, settings, ctrl):
+    guess = ctrl.cold_guess(X_HAT, -0.1)
+    w1 = ctrl.solve(X_HAT, -0.1, guess)[0]
+    w2 = ctrl.solve(X_HAT, -0.1, guess)[0]
+    other = MultiStageNMPC(model, settings)
+    w3 = other.solve(X_HAT, -0.1, guess)[0]
+    assert np.array_equal(w1, w2) and np.array_equal(w1, w3)
+
+
+def test_warm_start_from_the_shifted_plan_needs_fewer_iterations(ctrl):
+    x, u = X_HAT, 0.0
+    w, status, cold = ctrl.solve(x, u, ctrl.cold_guess(x, u))
+    assert status == "ok"
+    u0 = float(w[ctrl.problem.layout.u_slice(0)][0])
+    x_next = np.asarray(ctrl.problem.stages.dynamics(ctrl.problem.layout.states(w)[0],
+                                                        ctrl.problem.layout.inputs(w)[0])).ravel()[:3]
+    _, status, warm = ctrl.solve(x_next, u0, ctrl.shifted_guess(w, x_next, u0))
+    assert status == "ok" and warm["iter_count"] < cold["iter_count"]
+
+
+def test_other_bounds_are_refused(ctrl):
+    pr = ctrl.problem
+    lbx = pr.lbw.copy()
+    lbx[ctrl.problem.layout.u_slice(0).start] -= 1.0  # u^1_0 >= -11 instead of -10
+    with pytest.raises(ValueError, match="lbx differs"):
+        ctrl.solver(x0=ctrl.cold_guess(X_HAT, 0.0), p=np.r_[X_HAT, 0.0, 0.0], lbx=lbx, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+
+
+def test_library_is_compiled_once_per_formulation(cache, model, settings, ctrl):
+    count = nmpc_compiled.COMPILE_COUNT
+    again = TreeIPSolver(ctrl.problem, settings, model)
+    assert again.library.path == ctrl.library.path and not again.library.compiled
+    assert nmpc_compiled.COMPILE_COUNT == count
+    assert ctrl.library.path.parent.parent == cache
+    changed = MultiStageNMPC(model, replace(settings, w_u=0.6))
+    assert changed.library.key != ctrl.library.key
+
+
+def test_settings_and_environment_errors_name_the_fix(cache, model, settings, monkeypatch):
+    with pytest.raises(ValueError, match="solver: fatrop only"):
+        replace(settings, fatrop_extra=(("tiny_step_tol", 1e-9),))
+    with pytest.raises(ValueError, match="tree_ip, fatrop, ipopt"):
+        replace(settings, solver="qpoases")
+    monkeypatch.setattr(nmpc_compiled, "compiler", lambda: None)
+    with pytest.raises(RuntimeError, match="tree_ip needs a C compiler"):
+        MultiStageNMPC(model, settings)
