@@ -325,3 +325,70 @@ def test_campaign_spec_rejects_bad_values_naming_the_key(change, key):
            "draw_set": "test", "shards": 1, **change}
     with pytest.raises(ValueError, match=rf"campaigns\.bad\.{key}"):
         CampaignSpec.from_config("bad", cfg)
+
+
+# ---------------------------------------------------------------------------- fast path = straightforward path
+
+class _PlainPlant(KitePlant):
+    """The plant stepped by the plain CasADi call (argument conversion per call), as before the buffers."""
+
+    def step(self, x, u, k):
+        from towkite.plant import plant_step_function
+
+        if not hasattr(self, "_plain"):
+            self._plain = plant_step_function(self.model, self.t_e, SUBSTEPS)
+        return np.asarray(self._plain(x, u, self.E0, self.time(k), self._wind_vec), dtype=float).ravel()
+
+
+class _PlainEKF:
+    """The EKF written the straightforward way: the plain CasADi call (argument conversion per call) and
+    filterpy's Kalman update."""
+
+    def __init__(self, model, t_e, Q, R, P0, x0):
+        from towkite.ekf import ekf_transition_jacobian
+
+        self._fF = ekf_transition_jacobian(model, t_e)
+        self.x, self.P = np.asarray(x0, dtype=float).copy(), np.diag(P0)
+        self.Q, self.R = np.diag(Q), np.diag(R)
+
+    def predict(self, u):
+        x_next, F = self._fF(self.x, u)
+        self.x = np.asarray(x_next, dtype=float).ravel()
+        F = np.asarray(F, dtype=float)
+        self.P = F @ self.P @ F.T + self.Q
+
+    def update(self, y):
+        from filterpy.kalman import update
+
+        from towkite.ekf import H_MEASURE
+
+        self.x, self.P = update(self.x, self.P, np.asarray(y, dtype=float).reshape(2), self.R, H_MEASURE)
+
+
+@pytest.mark.parametrize("controller", ["stub", "network"])
+def test_closed_loop_equals_the_straightforward_implementation_bit_for_bit(monkeypatch, controller):
+    """A 70 s run with the buffered plant and EKF against the plain CasADi calls: every column
+    except the wall-clock ``solve_s`` identical to the last bit (the estimate feeds back through the
+    controller, so a difference anywhere would grow instead of hiding)."""
+    from towkite.codegen import random_weights
+    from towkite.nn_controller import NetworkController
+
+    model = KiteModel()
+    draw = draw_run(SMOKE["seed"], "test", 2, DrawBoxes.from_config(SMOKE["draws"]))
+    timing = LoopTiming.from_seconds(T_E, 70.0, 0.15)
+    x0_hat = initial_estimate(draw, EKF_CFG["P0"], EKF_CFG["E0_init"], EKF_CFG["v0_init"])
+    weights = random_weights(seed=3)
+
+    def run(ekf_class):
+        ctrl = StubController(fail_call=-1, acceptable_call=-1) if controller == "stub" else NetworkController(weights)
+        ekf = ekf_class(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], x0_hat)
+        return simulate_run(model, draw, HostFeedback(ekf, ctrl), timing, 0.01, SUBSTEPS,
+                            {"campaign": "unit", "eta": 0.0, "controller": controller})
+
+    fast = run(KiteEKF)
+    monkeypatch.setattr("towkite.closed_loop.KitePlant", _PlainPlant)
+    plain = run(_PlainEKF)
+    assert fast["u"].nunique() > 100  # the controller really steers
+    pd.testing.assert_frame_equal(fast.drop(columns="solve_s"), plain.drop(columns="solve_s"), check_exact=True)
+    for col in ("theta", "phi", "psi", "theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat", "u"):
+        assert fast[col].to_numpy().tobytes() == plain[col].to_numpy().tobytes(), col

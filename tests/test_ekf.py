@@ -258,3 +258,69 @@ def test_non_finite_initial_estimate_raises():
 def test_jacobian_is_a_casadi_function_of_the_model():
     fF = ekf_transition_jacobian(KiteModel(), T_E)
     assert isinstance(fF, ca.Function) and fF.size_out(1) == (N_AUG, N_AUG)
+
+
+# --------------------------------------------------------------------------------------------------
+# the fast path against the straightforward one (plain CasADi call + filterpy's update)
+# --------------------------------------------------------------------------------------------------
+
+class FilterpyReference:
+    """The EKF written the straightforward way: the plain CasADi call and filterpy's ExtendedKalmanFilter."""
+
+    def __init__(self, model, t_e, Q, R, P0, x0):
+        from filterpy.kalman import ExtendedKalmanFilter
+
+        self.fF = ekf_transition_jacobian(model, t_e)
+        self.f = ExtendedKalmanFilter(dim_x=N_AUG, dim_z=2)
+        self.f.x, self.f.P = np.asarray(x0, dtype=float).copy(), np.diag(P0)
+        self.f.Q, self.f.R = np.diag(Q), np.diag(R)
+
+    def predict(self, u):
+        x_next, F = self.fF(self.f.x, u)
+        self.f.x = np.asarray(x_next, dtype=float).ravel()
+        F = np.asarray(F, dtype=float)
+        self.f.P = F @ self.f.P @ F.T + self.f.Q
+
+    def update(self, y):
+        self.f.update(np.asarray(y, dtype=float).reshape(2), HJacobian=lambda _x: H_MEASURE, Hx=lambda x: H_MEASURE @ x)
+
+
+def test_filter_equals_filterpy_and_the_plain_casadi_call():
+    """1,400 predict/update steps of a flown kite (the paper's Q, R, P0) against filterpy's
+    ExtendedKalmanFilter on the plain CasADi call: x̂ and P equal to 1e-12 (the function form of filterpy's
+    update multiplies H P Hᵀ in another order, so the last bits may differ)."""
+    rng = np.random.default_rng(5)
+    model = KiteModel()
+    plant = KitePlant(model, T_E, 10, 5.3, Wind(10.5, 0.8, 0.12, 2.0))
+    x = np.array([0.6, 0.2, -0.4])
+    x0_hat = np.r_[x + 0.1 * rng.standard_normal(3), 5.0, 10.0]
+    fast = KiteEKF(model, T_E, Q_PAPER, R_PAPER, P0_PAPER, x0_hat)
+    ref = FilterpyReference(model, T_E, Q_PAPER, R_PAPER, P0_PAPER, x0_hat)
+    side, u = 1, 0.0
+    for k in range(1400):
+        if k > 0:
+            fast.predict(u)
+            ref.predict(u)
+            np.testing.assert_allclose(fast.x, ref.f.x, rtol=0, atol=1e-12, err_msg=f"predict {k}")
+            np.testing.assert_allclose(fast.P, ref.f.P, rtol=0, atol=1e-12, err_msg=f"predict {k}")
+        y = measure(x, 0.01 * rng.standard_normal(2))
+        fast.update(y)
+        ref.update(y)
+        np.testing.assert_allclose(fast.x, ref.f.x, rtol=0, atol=1e-12, err_msg=f"update {k}")
+        np.testing.assert_allclose(fast.P, ref.f.P, rtol=0, atol=1e-12, err_msg=f"update {k}")
+        u, side = _figure_eight(fast.x, side)
+        u += 1e-3 * rng.standard_normal()  # inputs off any grid
+        x = plant.step(x, u, k)
+
+
+def test_filters_of_one_model_share_the_compiled_map_but_not_their_state():
+    model = KiteModel()
+    a = KiteEKF(model, T_E, Q_PAPER, R_PAPER, P0_PAPER, X0_HAT)
+    b = KiteEKF(model, T_E, Q_PAPER, R_PAPER, P0_PAPER, X0_HAT + 0.01)
+    assert a._fF is b._fF  # built once per model and t_e
+    a.predict(1.0)
+    b.predict(1.0)
+    assert not np.array_equal(a.x, b.x)
+    x_before = a.x.copy()
+    b.predict(-3.0)  # b's evaluation must not touch a's estimate (separate buffers, copied results)
+    np.testing.assert_array_equal(a.x, x_before)

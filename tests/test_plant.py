@@ -128,3 +128,31 @@ def test_plant_rejects_zero_substeps_and_flags_non_finite_state():
     plant = KitePlant(KiteModel(), T_E, SUBSTEPS, 5.0, WIND)
     with pytest.raises(FloatingPointError):
         plant.step(np.array([0.0, 0.0, 1.0]), 0.0, 0)  # sin θ = 0: φ̇ is singular
+
+
+def test_plants_share_the_step_function_but_not_their_buffers():
+    """The RK4 function is built once per model (runs of a shard share it); each plant binds its own buffers,
+    so two plants stepped in turn give what each gives alone, and what the plain CasADi call gives."""
+    model = KiteModel()
+    a = KitePlant(model, T_E, SUBSTEPS, 4.5, WIND)
+    b = KitePlant(model, T_E, SUBSTEPS, 5.5, Wind(9.0, 0.3, 0.07, 0.2))
+    assert a._step is b._step
+    assert KitePlant(model, T_E, SUBSTEPS + 1, 4.5, WIND)._step is not a._step
+    plain = plant_step_function(model, T_E, SUBSTEPS)
+    xa = xb = np.array([0.6, 0.1, 0.3])
+    for k in range(50):
+        ua, ub = 3.0 * math.sin(0.2 * k), -2.0
+        xa_ref = np.asarray(plain(xa, ua, 4.5, k * T_E, a._wind_vec), dtype=float).ravel()
+        xa, xb = a.step(xa, ua, k), b.step(xb, ub, k)
+        assert xa.tobytes() == xa_ref.tobytes()
+    alone = KitePlant(model, T_E, SUBSTEPS, 5.5, Wind(9.0, 0.3, 0.07, 0.2))
+    x = np.array([0.6, 0.1, 0.3])
+    for k in range(50):
+        x = alone.step(x, -2.0, k)
+    np.testing.assert_array_equal(x, xb)
+
+
+def test_non_finite_plant_state_raises():
+    plant = KitePlant(KiteModel(), T_E, SUBSTEPS, 5.0, WIND)
+    with pytest.raises(FloatingPointError, match="step 3"):
+        plant.step(np.array([np.nan, 0.1, 0.3]), 1.0, 3)

@@ -6,10 +6,12 @@ Time advances by integer step counters: step ``k`` covers [k t_e, (k + 1) t_e).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from towkite.casadi_buffer import BufferedFunction
 from towkite.model import N_X, KiteModel
 
 
@@ -66,6 +68,17 @@ def plant_step_function(model: KiteModel, t_e: float, substeps: int) -> ca.Funct
     return ca.Function("plant_step", [x, u, E0, t0, wind], [xk], ["x", "u", "E0", "t0", "wind"], ["x_next"])
 
 
+@lru_cache(maxsize=16)
+def _shared_plant_step(model: KiteModel, t_e: float, substeps: int) -> ca.Function:
+    """:func:`plant_step_function`, built once per model object, step [s] and substeps.
+
+    Building it takes ~8 ms (the symbolic 10-substep RK4), about an eighth of a 1,400-step run since the
+    step itself is evaluated on buffers; every run of a shard shares one model object, so one build
+    serves them all. The function is immutable; each :class:`KitePlant` binds its own buffers to it.
+    """
+    return plant_step_function(model, t_e, substeps)
+
+
 class KitePlant:
     """The simulated true kite of one run.
 
@@ -88,17 +101,33 @@ class KitePlant:
         self.t_e = t_e
         self.E0 = float(E0)
         self.wind = wind
-        self._step = plant_step_function(model, t_e, substeps)
+        if substeps < 1:
+            raise ValueError(f"sim.plant_substeps must be >= 1, got {substeps!r}")
+        self._step = _shared_plant_step(model, float(t_e), substeps)
         self._wind_vec = np.array([wind.v_m, wind.v_A, wind.v_f, wind.v_off])
+        self._buffered = BufferedFunction(self._step)
+        # inputs of plant_step_function: x, u, E0, t0, wind; E0 and the wind are fixed for the run
+        self._x_in, self._u_in, e0_in, self._t0_in, wind_in = self._buffered.args
+        e0_in[0] = self.E0
+        wind_in[:] = self._wind_vec
+        self._x_out = self._buffered.res[0]
 
     def time(self, k: int) -> float:
         """Time of step ``k`` [s]."""
         return k * self.t_e
 
     def step(self, x: np.ndarray, u: float, k: int) -> np.ndarray:
-        """State at step ``k + 1`` from state ``x`` at step ``k`` with input ``u`` held [rad]."""
-        x_next = np.asarray(self._step(x, u, self.E0, self.time(k), self._wind_vec), dtype=float).ravel()
-        if not np.all(np.isfinite(x_next)):
+        """State at step ``k + 1`` from state ``x`` at step ``k`` with input ``u`` held [rad].
+
+        Evaluates :func:`plant_step_function` on bound buffers (:class:`towkite.casadi_buffer.BufferedFunction`):
+        the same numbers as ``step_function(x, u, E0, k t_e, wind)``, without the argument conversions.
+        """
+        self._x_in[:] = x
+        self._u_in[0] = u
+        self._t0_in[0] = self.time(k)
+        self._buffered()
+        x_next = self._x_out.copy()
+        if not np.isfinite(x_next).all():
             raise FloatingPointError(f"plant state became non-finite at step {k}: x={x.tolist()}, u={u}")
         return x_next
 

@@ -1,0 +1,143 @@
+"""The host's frame receiver on a real loopback TCP link, without QEMU: frames trickling in byte by byte,
+split anywhere, mixed with noise, and the low-water mark (SO_RCVLOWAT) that saves wake-ups.
+
+The receiver asks the kernel to wake it only when the bytes it needs for its next decision are there
+(QemuTarget._wake_after); these tests check that it never waits for bytes that are not coming and that it
+parses exactly what it parsed when it woke for every chunk.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import towkite.hil as hil
+from towkite.hil import MSG_CALIB_REPLY, MSG_NACK, MSG_STEP_REPLY, QemuTarget, encode_frame
+
+TIMEOUT_S = 3.0
+
+
+@pytest.fixture
+def link(tmp_path, monkeypatch):
+    """``(target, peer)``: a QemuTarget whose socket is connected to ``peer`` (no QEMU process)."""
+    monkeypatch.setattr(hil, "require_tool", lambda name: "/bin/true")
+    elf = tmp_path / "fake.elf"
+    elf.write_bytes(b"\x7fELF")
+    target = QemuTarget(elf, timeout_s=TIMEOUT_S, spin_s=0.0)
+    server = socket.create_server(("127.0.0.1", 0))
+    client = socket.create_connection(server.getsockname())
+    peer, _ = server.accept()
+    server.close()
+    client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    client.settimeout(TIMEOUT_S)
+    peer.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    target.sock = client
+    yield target, peer
+    client.close()
+    peer.close()
+
+
+def _send_in_pieces(peer: socket.socket, data: bytes, cuts: list[int], pause_s: float = 0.002) -> threading.Thread:
+    """Send ``data`` from a thread, cut at the offsets ``cuts``, pausing between pieces (like QEMU's byte writes)."""
+    def run():
+        start = 0
+        for end in [*cuts, len(data)]:
+            peer.sendall(data[start:end])
+            start = end
+            time.sleep(pause_s)
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread
+
+
+def _step_reply(k: int) -> bytes:
+    payload = struct.pack("<IBff5fIIIHHHH", k, 0, 1.5, -0.5, *np.linspace(0.1, 0.5, 5), 10, 20, 30, 0, 0, 0, 0)
+    return encode_frame(MSG_STEP_REPLY, payload)
+
+
+def _nack(reason: int = 3) -> bytes:
+    return encode_frame(MSG_NACK, struct.pack("<BBHHHH", reason, 0x01, 0, 0, 1, 0))
+
+
+def _counted_fills(target: QemuTarget) -> list[int]:
+    """Record the byte count each wait asks for (patched on the instance)."""
+    asked: list[int] = []
+    fill = target._fill
+
+    def counting(context, n_bytes=1):
+        asked.append(n_bytes)
+        fill(context, n_bytes)
+    target._fill = counting
+    return asked
+
+
+def test_a_reply_written_a_byte_at_a_time_takes_two_waits(link):
+    target, peer = link
+    frame = _step_reply(7)
+    asked = _counted_fills(target)
+    thread = _send_in_pieces(peer, frame, list(range(1, len(frame))), pause_s=0.0005)
+    msg_type, payload = target.receive("step 7")
+    thread.join()
+    assert msg_type == MSG_STEP_REPLY and payload == frame[4:-2]
+    assert asked[0] == 4 and asked[-1] <= len(frame) - 4  # the header, then (at most) the rest
+    assert len(asked) <= 3, asked  # without the low-water mark: one wait per byte that arrives alone
+
+
+def test_a_frame_that_ends_the_stream_is_returned_at_once(link):
+    """Nothing follows the frame: the receiver must not wait for a byte beyond it (it would time out)."""
+    target, peer = link
+    for frame in (_nack(), encode_frame(MSG_CALIB_REPLY, struct.pack("<II", 5, 8)), _step_reply(0)):
+        thread = _send_in_pieces(peer, frame, [1, 3, 4, 9])
+        t0 = time.monotonic()
+        msg_type, payload = target.receive("frame")
+        thread.join()
+        assert time.monotonic() - t0 < TIMEOUT_S / 3
+        assert (msg_type, payload) == (frame[2], frame[4:-2])
+
+
+def test_noise_and_damaged_frames_are_skipped_and_counted_as_before(link):
+    """Junk, a lone sync byte, a bad header and a bad CRC ahead of two good frames, cut at random places:
+    the frames and the counters are those of the same bytes parsed in one piece (no waiting at all)."""
+    target, peer = link
+    bad_crc = bytearray(_step_reply(1))
+    bad_crc[-1] ^= 0xFF
+    stream = (b"\x00\x13\xA5" + b"\xA5\x5A\x81\x07" + bytes(bad_crc) + b"\xA5" + _nack(1) + b"\x42\xA5\x5A"
+              + _step_reply(2))
+    reference = QemuTarget.__new__(QemuTarget)
+    reference.counters, reference._buf = hil.HostCounters(), bytearray(stream)
+    expected = [reference.receive("ref") for _ in range(2)]
+    rng = np.random.default_rng(0)
+    for trial in range(5):
+        target.counters, target._buf = hil.HostCounters(), bytearray()
+        cuts = sorted(rng.choice(np.arange(1, len(stream)), size=12, replace=False).tolist())
+        thread = _send_in_pieces(peer, stream, cuts, pause_s=0.001)
+        got = [target.receive(f"trial {trial}") for _ in range(2)]
+        thread.join()
+        assert got == expected
+        assert target.counters == reference.counters
+        assert target._buf == reference._buf == bytearray()
+    assert reference.counters.bad_crc == 1 and reference.counters.bad_header >= 1
+
+
+def test_a_half_frame_times_out_naming_the_request(link):
+    target, peer = link
+    target.sock.settimeout(0.3)
+    target.timeout_s = 0.3
+    peer.sendall(_step_reply(3)[:20])
+    with pytest.raises(hil.HilTimeout, match="step 3"):
+        target.receive("step 3")
+    peer.sendall(_step_reply(3)[20:])  # the rest arrives late: the frame is still recognised
+    assert target.receive("late step 3")[0] == MSG_STEP_REPLY
+
+
+def test_a_closed_link_is_reported_even_below_the_low_water_mark(link):
+    target, peer = link
+    peer.sendall(_step_reply(4)[:10])
+    peer.shutdown(socket.SHUT_WR)
+    with pytest.raises(hil.HilTargetDied, match="closed the link"):
+        target.receive("step 4")
