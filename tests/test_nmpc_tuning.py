@@ -39,8 +39,11 @@ def test_variants_parse_into_settings_and_bad_ones_are_named():
     extra = parse_variant("fatrop_extra.barrier_tol_factor=100", fatrop).fatrop_extra
     assert extra == (("barrier_tol_factor", 100),)
     assert parse_variant("fatrop_extra.tiny_step_tol=1e-9", fatrop).fatrop_extra == (("tiny_step_tol", 1e-9),)
-    with pytest.raises(ValueError, match="solver: fatrop only"):
-        parse_variant("fatrop_extra.tiny_step_tol=1e-9", replace(base, solver="tree_ip"))
+    on_tree = parse_variant("fatrop_extra.tiny_step_tol=1e-9", replace(base, solver="tree_ip"))
+    assert on_tree.solver == "fatrop"  # fatrop's options run fatrop
+    assert parse_variant("solver=fatrop", base).solver == "fatrop"
+    with pytest.raises(ValueError, match="nmpc.solver must be one of"):
+        parse_variant("solver=snopt", base)
     assert parse_variant("max_iter=50", base).max_iter == 50
     with pytest.raises(ValueError, match="not a number"):
         parse_variant("mu_init=small", base)

@@ -430,6 +430,12 @@ def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
     typ = R.build_document({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, cfg, {}, root=str(tmp_path))
     speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
     assert "12\\.30" in speed and "nmpc\\.json and" not in speed  # read only when an input
+    assert "fatrop on the same guesses" not in speed  # an older bench file without the fatrop reference
+    (tmp_path / "nmpc.json").write_text(json.dumps({"solver": "tree_ip", "median_s": 0.01, "fatrop_median_s": 0.033}))
+    typ = R.build_document({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, cfg, {}, root=str(tmp_path))
+    speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
+    assert "NMPC solve \\(tree\\_ip\\)\\, median" in speed and "fatrop on the same guesses" in speed
+    assert "[speed-up over fatrop], [3\\.3×]" in speed
 
 
 def test_report_uses_the_verification_defaults():

@@ -36,6 +36,7 @@ from towkite.nmpc import MultiStageNMPC, NMPCSettings, fatrop_options, solve_sta
 
 #: Variants measured by default (config/README.md, "Where a solve's time goes").
 DEFAULT_VARIANTS = (
+    "solver=fatrop",
     "mu_init=1e-2",
     "mu_init=3e-3",
     "fatrop_tol=1e-3",
@@ -89,10 +90,15 @@ def record_problems(config: dict, campaigns: tuple[str, ...] = ("train_eta0", "e
 
 
 def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
-    """``key=value`` (an ``nmpc`` key) or ``fatrop_extra.<option>=value`` applied to ``base``."""
+    """``key=value`` (an ``nmpc`` key, e.g. ``solver=fatrop``) or ``fatrop_extra.<option>=value`` applied to ``base``.
+
+    A ``fatrop_extra`` variant runs fatrop (``solver`` set to ``fatrop``), the solver its options are for.
+    """
     key, sep, raw = text.partition("=")
     if not sep:
         raise ValueError(f"variant {text!r}: write key=value, e.g. mu_init=1e-2 or fatrop_extra.barrier_tol_factor=100")
+    if key == "solver":
+        return replace(base, solver=raw.strip())
     value = yaml.safe_load(raw)
     if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
         try:
@@ -102,7 +108,7 @@ def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
     if key.startswith("fatrop_extra."):
         extra = dict(base.fatrop_extra)
         extra[key.split(".", 1)[1]] = value
-        return replace(base, fatrop_extra=tuple(sorted(extra.items())))
+        return replace(base, solver="fatrop", fatrop_extra=tuple(sorted(extra.items())))
     if key not in NMPCSettings.__dataclass_fields__:
         raise ValueError(f"variant {text!r}: {key!r} is not an nmpc setting")
     current = getattr(base, key)  # keep the field's type (an int stays an int); fatrop_tol may be None
@@ -252,7 +258,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="config/config.yaml")
-    ap.add_argument("--variant", action="append", help="key=value or fatrop_extra.<option>=value (repeatable)")
+    ap.add_argument("--variant", action="append",
+                    help="key=value (e.g. solver=fatrop) or fatrop_extra.<option>=value, run on fatrop (repeatable)")
     ap.add_argument("--runs", type=int, default=2, help="runs recorded per campaign")
     ap.add_argument("--duration", type=float, default=25.0, help="seconds recorded per run")
     ap.add_argument("--reps", type=int, default=2, help="timed passes per variant (the fastest counts)")

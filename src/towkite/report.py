@@ -761,13 +761,18 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
     nmpc = _read_json(inputs.get("nmpc_bench"))
     nnb = _read_json(inputs.get("nn_bench"))
     if nmpc is not None:
-        known = [("median_s", "NMPC solve, median [ms]"), ("mean_s", "NMPC solve, mean [ms]"),
-                 ("p95_s", "NMPC solve, 95th percentile [ms]"),
+        solver = str(nmpc.get("solver", "fatrop"))
+        known = [("median_s", f"NMPC solve ({solver}), median [ms]"), ("mean_s", f"NMPC solve ({solver}), mean [ms]"),
+                 ("p95_s", f"NMPC solve ({solver}), 95th percentile [ms]"),
+                 ("fatrop_median_s", "fatrop on the same guesses, median [ms]"),
                  ("baseline_ipopt_median_s", "plain IPOPT baseline, median [ms]"),
                  ("dompc_median_s", "do-mpc, median [ms]")]
-        rows = [[esc(label), num(1000.0 * float(nmpc[k]), 4) if nmpc.get(k) is not None else "–"] for k, label in known]
+        rows = [[esc(label), num(1000.0 * float(nmpc[k]), 4) if nmpc.get(k) is not None else "–"] for k, label in known
+                if k != "fatrop_median_s" or k in nmpc]
         if nmpc.get("agreement_max_abs_du") is not None:
             rows.append(["largest input difference between the solvers", num(nmpc["agreement_max_abs_du"])])
+        if nmpc.get("median_s") and nmpc.get("fatrop_median_s"):
+            rows.append(["speed-up over fatrop", esc(f"{nmpc['fatrop_median_s'] / nmpc['median_s']:.1f}×")])
         if nmpc.get("median_s") and nmpc.get("baseline_ipopt_median_s"):
             rows.append(["speed-up over plain IPOPT", esc(f"{nmpc['baseline_ipopt_median_s'] / nmpc['median_s']:.1f}×")])
         if nmpc.get("median_s") and nmpc.get("dompc_median_s"):
