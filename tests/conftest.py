@@ -17,6 +17,11 @@ Fixtures
 ``run_snakemake`` (session scope)
     A callable ``run_snakemake(workdir, *args, check=True, timeout=600) -> CompletedProcess`` running the
     venv's ``snakemake`` with ``args`` in ``workdir`` (stdout and stderr merged into ``.stdout``).
+``cache`` (module scope)
+    An empty compiled-library cache (``TOWKITE_CACHE_DIR``) for the module's tests, so that they compile
+    the NMPC libraries themselves and may count compilations.
+``model`` (module scope)
+    The paper's :class:`towkite.model.KiteModel`.
 """
 
 from __future__ import annotations
@@ -99,3 +104,19 @@ def smoke_run(tmp_path_factory) -> Path:
         pytest.fail(f"smoke pipeline failed in {root} (exit {proc.returncode}); tail of the output:\n"
                     f"{proc.stdout[-6000:]}")
     return root
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("towkite-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TOWKITE_CACHE_DIR", str(root))
+    yield root
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def model():
+    from towkite.model import KiteModel
+
+    return KiteModel()

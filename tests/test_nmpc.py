@@ -14,27 +14,13 @@ import numpy as np
 import pytest
 
 from towkite import nmpc_compiled
-from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
+from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
 from towkite.nmpc import (
     N_SCEN, NUS, NXS, MultiStageNMPC, NMPCSettings, create_solver, solve_status,
 )
 
 N_TEST = 20
 STATES = [np.array([0.6, 0.1, 0.3]), np.array([0.5, -0.2, -0.8]), np.array([0.7, 0.25, 1.0])]
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    root = tmp_path_factory.mktemp("towkite-cache")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("TOWKITE_CACHE_DIR", str(root))
-    yield root
-    mp.undo()
-
-
-@pytest.fixture(scope="module")
-def model():
-    return KiteModel()
 
 
 @pytest.fixture(scope="module")

@@ -14,26 +14,11 @@ import numpy as np
 import pytest
 
 from towkite import nmpc_compiled
-from towkite.model import KiteModel
 from towkite.nmpc import N_SCEN, MultiStageNMPC, NMPCSettings
 from towkite.tree_ip import N_XI, N_Z, TreeIPSolver, stacked_index, stage_functions
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    root = tmp_path_factory.mktemp("towkite-cache")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("TOWKITE_CACHE_DIR", str(root))
-    yield root
-    mp.undo()
-
-
-@pytest.fixture(scope="module")
-def model():
-    return KiteModel()
 
 
 @pytest.fixture(scope="module")
