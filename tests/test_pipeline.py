@@ -33,6 +33,10 @@ DESIGN_COLUMNS = [
 TIMING_COLUMNS = ["solve_s"]
 CAMPAIGN = "test_rnmpc_eta0"
 TARGET = f"results/campaigns/{CAMPAIGN}.parquet"
+#: Runs of the sharding and interruption tests: 150 of the smoke's 3 s runs, so that a shard of 50 computes for
+#: seconds (the interruption must land between shards; a few runs finish faster than Snakemake starts a job).
+SHARDED = {"runs": 150}
+PER_SHARD = SHARDED["runs"] // 3
 
 
 def job_counts(output: str) -> dict[str, int]:
@@ -141,9 +145,9 @@ def _run_campaign(root: Path, config: str, cores: int = 2) -> subprocess.Complet
 
 @pytest.fixture(scope="module")
 def one_shard(tmp_path_factory) -> pd.DataFrame:
-    """The smoke's test_rnmpc_eta0 with 3 runs in 1 shard (simulate + merge of that campaign only)."""
+    """The smoke's test_rnmpc_eta0 with :data:`SHARDED` runs in 1 shard (simulate + merge of that campaign only)."""
     root = copy_workflow(tmp_path_factory.mktemp("one_shard"))
-    proc = _run_campaign(root, write_config(root, "one", runs=3, shards=1))
+    proc = _run_campaign(root, write_config(root, "one", **SHARDED, shards=1))
     assert job_counts(proc.stdout).get("simulate") == 1
     return pd.read_parquet(root / TARGET)
 
@@ -151,22 +155,22 @@ def one_shard(tmp_path_factory) -> pd.DataFrame:
 @pytest.fixture(scope="module")
 def three_shards(tmp_path_factory) -> tuple[Path, pd.DataFrame]:
     root = copy_workflow(tmp_path_factory.mktemp("three_shards"))
-    proc = _run_campaign(root, write_config(root, "three", runs=3, shards=3))
+    proc = _run_campaign(root, write_config(root, "three", **SHARDED, shards=3))
     assert job_counts(proc.stdout).get("simulate") == 3
     return root, pd.read_parquet(root / TARGET)
 
 
 def test_same_campaign_in_1_and_3_shards_gives_identical_runs(one_shard, three_shards):
     root, merged3 = three_shards
-    assert list(one_shard.columns) == DESIGN_COLUMNS and len(one_shard) == 3 * 60
+    assert list(one_shard.columns) == DESIGN_COLUMNS and len(one_shard) == SHARDED["runs"] * 60
     pd.testing.assert_frame_equal(without_timing(one_shard), without_timing(merged3), check_exact=True)
-    for shard in range(3):  # each shard holds exactly its run
+    for shard in range(3):  # each shard holds exactly its runs
         part = pd.read_parquet(root / f"results/campaigns/{CAMPAIGN}/shard-{shard}.parquet")
-        assert part["run"].unique().tolist() == [shard]
+        assert part["run"].unique().tolist() == list(range(shard * PER_SHARD, (shard + 1) * PER_SHARD))
 
 
 def test_runs_do_not_depend_on_the_campaign_size(one_shard, smoke_run):
-    """Runs 0 and 1 of the 3-run campaign equal the smoke's 2-run, 2-shard campaign (same draw set)."""
+    """Runs 0 and 1 of the 150-run campaign equal the smoke's 2-run, 2-shard campaign (same draw set)."""
     smoke = pd.read_parquet(smoke_run / TARGET)
     pd.testing.assert_frame_equal(without_timing(one_shard[one_shard["run"] < 2]), without_timing(smoke),
                                   check_exact=True)
@@ -215,7 +219,7 @@ def test_interrupted_run_resumes_with_only_the_missing_shards(tmp_path, one_shar
     uninterrupted run's (timing column solve_s aside).
     """
     root = copy_workflow(tmp_path / "wf")
-    config = write_config(root, "three", runs=3, shards=3)
+    config = write_config(root, "three", **SHARDED, shards=3)
     log_path = root / "interrupted.log"
     log = log_path.open("w")
     proc = subprocess.Popen(
