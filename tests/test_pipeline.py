@@ -34,7 +34,7 @@ TIMING_COLUMNS = ["solve_s"]
 CAMPAIGN = "test_rnmpc_eta0"
 TARGET = f"results/campaigns/{CAMPAIGN}.parquet"
 #: Runs of the sharding and interruption tests: 150 of the smoke's 3 s runs, so that a shard of 50 computes for
-#: seconds (the interruption must land between shards; a few runs finish faster than Snakemake starts a job).
+#: seconds and the interruption lands between shards with a margin on a loaded machine.
 SHARDED = {"runs": 150}
 PER_SHARD = SHARDED["runs"] // 3
 
@@ -225,6 +225,9 @@ def test_interrupted_run_resumes_with_only_the_missing_shards(tmp_path, one_shar
     proc = subprocess.Popen(
         [snakemake_executable(), TARGET, "--cores", "1", "--configfile", config],
         cwd=root, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        # Ctrl-C's default action even when the test runner was started with SIGINT ignored (a background job
+        # of a non-interactive shell, nohup): an inherited SIG_IGN would make Snakemake deaf to the interruption
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
     def reached() -> bool:
