@@ -231,6 +231,12 @@ class OCPLayout:
         start = k * (NXS + NUS) + NXS
         return slice(start, start + NUS)
 
+    def scenario_index(self, k: int, s: int) -> np.ndarray:
+        """Indices in ``w`` of scenario ``s``'s variables at stage ``k``: [x (3), u_prev, u, σ] (u, σ: -1 at k = N)."""
+        base = k * (NXS + NUS)
+        u = [base + NXS + s, base + NXS + N_SCEN + s] if k < self.horizon else [-1, -1]
+        return np.array([*(base + N_X * s + np.arange(N_X)), base + N_SCEN * N_X + s, *u], dtype=np.int64)
+
     def states(self, w: np.ndarray) -> np.ndarray:
         """Stage states, shape (N + 1, 16)."""
         return np.stack([w[self.x_slice(k)] for k in range(self.horizon + 1)])

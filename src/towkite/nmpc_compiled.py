@@ -169,7 +169,7 @@ class SeriesLayout:
 
     def __post_init__(self) -> None:
         from towkite.model import N_X
-        from towkite.nmpc import N_SCEN, NUS, NXS
+        from towkite.nmpc import N_SCEN, NXS, OCPLayout
 
         N = self.horizon
         K = N_SCEN * (N + 1)
@@ -181,21 +181,20 @@ class SeriesLayout:
         self.K, self.nx, self.nu, self.x_off, self.u_off = K, nx, nu, off[:-1], off[:-1] + nx
         self.n_w = int(off[-1])
         # stacked index of each series variable (carries read U_0[0] = u^1_0)
-        nz = NXS + NUS
+        stacked = OCPLayout(N)
         src = np.empty(self.n_w, dtype=np.int64)
         for s in range(N_SCEN):
             for k in range(N + 1):
                 j = s * (N + 1) + k
                 xo = self.x_off[j]
-                src[xo:xo + N_X] = k * nz + N_X * s + np.arange(N_X)
-                src[xo + N_X] = k * nz + N_SCEN * N_X + s
+                idx = stacked.scenario_index(k, s)
+                src[xo:xo + N_X + 1] = idx[:N_X + 1]
                 if nx[j] > N_X + 1:
                     src[xo + N_X + 1] = NXS  # U_0[0]
                 if nu[j]:
-                    src[self.u_off[j]] = k * nz + NXS + s
-                    src[self.u_off[j] + 1] = k * nz + NXS + N_SCEN + s
+                    src[self.u_off[j]:self.u_off[j] + 2] = idx[N_X + 1:]
         self.src = src
-        n_stacked = N * nz + NXS
+        n_stacked = stacked.n_w
         dst = np.full(n_stacked, -1, dtype=np.int64)
         is_carry = np.zeros(self.n_w, dtype=bool)
         for j in range(K):

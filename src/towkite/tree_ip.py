@@ -91,18 +91,10 @@ def stacked_index(horizon: int) -> np.ndarray:
 
     ``z`` has shape (4, N + 1, 6), chain-major; see :class:`towkite.nmpc.OCPLayout` for the stacked one.
     """
-    from towkite.nmpc import N_SCEN, NUS, NXS
+    from towkite.nmpc import N_SCEN, OCPLayout
 
-    nz = NXS + NUS
-    idx = np.full((N_SCEN, horizon + 1, N_Z), -1, dtype=np.int64)
-    for s in range(N_SCEN):
-        for k in range(horizon + 1):
-            idx[s, k, :N_X] = k * nz + N_X * s + np.arange(N_X)
-            idx[s, k, N_X] = k * nz + N_SCEN * N_X + s
-            if k < horizon:
-                idx[s, k, N_XI] = k * nz + NXS + s
-                idx[s, k, N_XI + 1] = k * nz + NXS + N_SCEN + s
-    return idx.ravel()
+    layout = OCPLayout(horizon)
+    return np.concatenate([layout.scenario_index(k, s) for s in range(N_SCEN) for k in range(horizon + 1)])
 
 
 class TreeIPSolver:
