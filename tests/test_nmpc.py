@@ -325,3 +325,13 @@ def test_after_a_fallback_the_next_call_starts_cold(cache, model, settings):
     ctrl.control(x_hat, out.u)
     assert len(spy.guesses) == 1
     np.testing.assert_array_equal(spy.guesses[0], ctrl.cold_guess(x_hat, out.u))
+
+
+def test_series_solver_refuses_other_constraint_bounds(ctrl):
+    """The series OCP has rows of its own: it maps only the stacked problem's own constraint bounds."""
+    pr = ctrl.problem
+    ubg = pr.ubg.copy()
+    ubg[-1] += 1.0  # a soft-height row with 1 m of extra room
+    x_hat = STATES[0]
+    with pytest.raises(ValueError, match=r"series layout solves the problem's own bounds only \(ubg differs\)"):
+        ctrl.solver(x0=ctrl.cold_guess(x_hat, 0.0), p=np.r_[x_hat, 0.0, 0.0], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=ubg)

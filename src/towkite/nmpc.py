@@ -390,6 +390,17 @@ def create_compiled_solver(problem: MultiStageNLP, settings: NMPCSettings, model
     return ca.nlpsol(name, "fatrop", lib.function("nlp"), opts), lib
 
 
+def require_own_bounds(problem: MultiStageNLP, solver: str, **bounds) -> None:
+    """Raise ValueError unless every given bound (``lbx``, ``ubx``, ``lbg``, ``ubg``) is ``problem``'s own.
+
+    For solvers that build the bounds in (they map or know them) and accept the nlpsol call only for its form.
+    """
+    own = {"lbx": problem.lbw, "ubx": problem.ubw, "lbg": problem.lbg, "ubg": problem.ubg}
+    for name, given in bounds.items():
+        if not np.array_equal(np.asarray(given, dtype=float).ravel(), own[name]):
+            raise ValueError(f"{solver} solves the problem's own bounds only ({name} differs)")
+
+
 class SeriesSolver:
     """fatrop on the scenario-series OCP, called like the stacked ``nlpsol``.
 
@@ -404,16 +415,14 @@ class SeriesSolver:
 
         self.layout, _, structure = series_structure(settings)
         self._lbg, self._ubg = series_constraint_bounds(settings)
-        self._stacked_lbg, self._stacked_ubg = problem.lbg, problem.ubg
+        self.problem = problem
         opts = {"print_time": False, "structure_detection": "manual", **structure, "calc_lam_p": False,
                 "fatrop": fatrop_options(settings)}
         self.solver = ca.nlpsol(name, "fatrop", lib.function("nlp"), opts)
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
         lay = self.layout
-        if not (np.array_equal(np.asarray(lbg).ravel(), self._stacked_lbg)
-                and np.array_equal(np.asarray(ubg).ravel(), self._stacked_ubg)):
-            raise ValueError("the series layout solves the problem's own constraint bounds only")
+        require_own_bounds(self.problem, "the series layout", lbg=lbg, ubg=ubg)
         lo, hi = lay.bounds(np.asarray(lbx, dtype=float).ravel(), np.asarray(ubx, dtype=float).ravel())
         res = self.solver(x0=lay.from_stacked(np.asarray(x0, dtype=float).ravel()), p=p, lbx=lo, ubx=hi,
                           lbg=self._lbg, ubg=self._ubg)

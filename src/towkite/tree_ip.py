@@ -143,10 +143,10 @@ class TreeIPSolver:
             self._mem = None
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
+        from towkite.nmpc import require_own_bounds
+
         pr = self.problem
-        for given, own, name in ((lbx, pr.lbw, "lbx"), (ubx, pr.ubw, "ubx"), (lbg, pr.lbg, "lbg"), (ubg, pr.ubg, "ubg")):
-            if not np.array_equal(np.asarray(given, dtype=float).ravel(), own):
-                raise ValueError(f"tree_ip solves the problem's own bounds only ({name} differs)")
+        require_own_bounds(pr, "tree_ip", lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         w0 = np.asarray(x0, dtype=float).ravel()
         p = np.asarray(p, dtype=float).ravel()
         z = self._z
