@@ -117,7 +117,8 @@ def test_other_bounds_are_refused(ctrl):
     lbx = pr.lbw.copy()
     lbx[ctrl.problem.layout.u_slice(0).start] -= 1.0  # u^1_0 >= -11 instead of -10
     with pytest.raises(ValueError, match="lbx differs"):
-        ctrl.solver(x0=ctrl.cold_guess(X_HAT, 0.0), p=np.r_[X_HAT, 0.0, 0.0], lbx=lbx, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+        ctrl.solver(x0=ctrl.cold_guess(X_HAT, 0.0), p=np.r_[X_HAT, 0.0, 0.0], lbx=lbx, ubx=pr.ubw, lbg=pr.lbg,
+                    ubg=pr.ubg)
 
 
 def test_library_is_compiled_once_per_formulation(cache, model, settings, ctrl):

@@ -23,8 +23,8 @@ Solvers (``nmpc.solver``):
 
 * ``tree_ip`` (default) is :mod:`towkite.tree_ip`: IPOPT's interior-point algorithm written for this tree
   (four chains sharing u_0, a tree Riccati recursion, exact derivatives from generated per-stage code). Closed
-  loop at N = 80: about 10 ms per solve, 3.4 times less than fatrop, with the same closed-loop thrust
-  (config/README.md, "Solvers").
+  loop at N = 80: about 10 ms per solve against fatrop's 37 ms, with the same closed-loop thrust within the
+  spread of the runs (config/README.md, "The solver, tree_ip").
 * ``fatrop`` runs on a compiled library of this very NLP with exact derivatives assembled from
   per-(stage, scenario) SX blocks (:mod:`towkite.nmpc_compiled`).
 * ``ipopt`` is the plain baseline: the same NLP expanded to SX, CasADi's AD, IPOPT's default options.
@@ -87,18 +87,19 @@ class NMPCSettings:
         Convergence tolerance (scaled KKT error) of tree_ip and fatrop. 1e-4 keeps |Δu0| against a tight IPOPT
         solve below 1e-4 on the paper problem (measured, ``make bench``) at about half the iterations of 1e-6.
     mu_init : float
-        Initial barrier parameter of tree_ip and fatrop (default 3e-2; fatrop's own default is 1e-1). Tuned on replayed
-        closed-loop EKF estimates of the paper problem (config/README.md): 1e-4 or 3e-5, best on the nominal
+        Initial barrier parameter of tree_ip and fatrop (default 3e-2; fatrop's own default is 1e-1). Tuned on
+        replayed closed-loop EKF estimates of the paper problem (config/README.md): 1e-4 or 3e-5, best on the nominal
         full-state benchmark (10–12 iterations), failed in 5–28 % of noisy closed-loop calls; 3e-2 in 0–1 %
         at about 18 iterations per solve.
     bound_push : float
-        ``bound_push`` of tree_ip (IPOPT's rule) and fatrop (and how far inside the bounds the initial slacks are put, relative to
-        max(1, |bound|)). fatrop cannot warm-start multipliers (its bound multipliers start at 1 on every
-        solve), and slacks pushed well inside the bounds suit those multipliers: 5e-2 takes 8.8 iterations
-        on average on the 60 states above where fatrop's default 1e-2 takes 10.1 (with ``mu_init`` 3e-5).
+        ``bound_push`` of tree_ip (IPOPT's rule) and fatrop (and how far inside the bounds the initial slacks
+        are put, relative to max(1, |bound|)). fatrop cannot warm-start multipliers (its bound multipliers
+        start at 1 on every solve), and slacks pushed well inside the bounds suit those multipliers: 5e-2 takes
+        8.8 iterations on average on the 60 states above where fatrop's default 1e-2 takes 10.1 (with
+        ``mu_init`` 3e-5).
     compiled : bool
-        fatrop only (tree_ip is always compiled): evaluate the NLP and its exact derivatives from a compiled library of per-stage
-        blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
+        fatrop only (tree_ip is always compiled): evaluate the NLP and its exact derivatives from a compiled
+        library of per-stage blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
         (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
     fatrop_extra : tuple of (str, value) pairs
         Further fatrop options passed verbatim (config: a mapping, e.g. ``{mu_linear_decrease_factor: 0.1}``);
@@ -232,7 +233,10 @@ class OCPLayout:
         return slice(start, start + NUS)
 
     def scenario_index(self, k: int, s: int) -> np.ndarray:
-        """Indices in ``w`` of scenario ``s``'s variables at stage ``k``: [x (3), u_prev, u, σ] (u, σ: -1 at k = N)."""
+        """Indices in ``w`` of scenario ``s``'s variables at stage ``k``: [x (3), u_prev, u, σ].
+
+        u and σ are -1 at k = N (the last stage has no input).
+        """
         base = k * (NXS + NUS)
         u = [base + NXS + s, base + NXS + N_SCEN + s] if k < self.horizon else [-1, -1]
         return np.array([*(base + N_X * s + np.arange(N_X)), base + N_SCEN * N_X + s, *u], dtype=np.int64)
