@@ -191,17 +191,12 @@ def _same_min_max(base: dict) -> float | None:
 def fresh_compile_seconds(model: KiteModel, settings: NMPCSettings) -> dict:
     """Code generation and compile time of the solver's library (tree_ip) or NLP library (fatrop) in an
     empty temporary cache."""
-    from towkite.nmpc_compiled import compile_library, compiled_nlp
+    from towkite.nmpc_compiled import compiled_nlp
+    from towkite.tree_ip import compiled_library
 
     with tempfile.TemporaryDirectory(prefix="towkite-bench-") as tmp:
         if settings.solver == "tree_ip":
-            from towkite import tree_ip
-
-            start = time.perf_counter()
-            source = tree_ip.generate_source(model, settings)
-            codegen_s = time.perf_counter() - start
-            lib = compile_library(source, root=Path(tmp), flags=tree_ip.CFLAGS)
-            lib.codegen_s = codegen_s
+            lib = compiled_library(model, settings, root=Path(tmp))
         else:
             lib, _ = compiled_nlp(model, settings, root=Path(tmp))
         return {"codegen_s": lib.codegen_s, "compile_s": lib.compile_s, "source_bytes": lib.source_bytes,

@@ -160,6 +160,11 @@ class NMPCSettings:
                 raise ValueError(f"nmpc.fatrop_extra.{key} must be a finite number or a boolean, got {value!r}")
 
     @property
+    def interior_point_tol(self) -> float:
+        """Convergence tolerance of tree_ip and fatrop: ``fatrop_tol``, or ``tol`` when it is None."""
+        return self.tol if self.fatrop_tol is None else self.fatrop_tol
+
+    @property
     def scenarios(self) -> list[tuple[float, float]]:
         """The four (E0, v0) branches of the tree."""
         return [(e, v) for e in self.E0_scenarios for v in self.v0_scenarios]
@@ -370,8 +375,7 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "r
 
 def fatrop_options(settings: NMPCSettings) -> dict:
     """Options handed to fatrop."""
-    tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
-    return {"print_level": 0, "tol": tol, "max_iter": settings.max_iter, "mu_init": settings.mu_init,
+    return {"print_level": 0, "tol": settings.interior_point_tol, "max_iter": settings.max_iter, "mu_init": settings.mu_init,
             "bound_push": settings.bound_push, **dict(settings.fatrop_extra)}
 
 

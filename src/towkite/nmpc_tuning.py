@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from towkite.nmpc import MultiStageNMPC, NMPCSettings, fatrop_options, solve_status
+from towkite.nmpc import MultiStageNMPC, NMPCSettings, solve_status
 
 #: Variants measured by default (config/README.md, "Where a solve's time goes").
 DEFAULT_VARIANTS = (
@@ -169,8 +169,8 @@ class DualWarmStartIpopt(MultiStageNMPC):
         import casadi as ca
 
         super().__init__(model, replace(settings, solver="ipopt"), eta)
-        fatrop = fatrop_options(settings)  # the same tolerance and iteration limit as the fatrop controller
-        opts = {"print_level": 0, "sb": "yes", "tol": fatrop["tol"], "max_iter": fatrop["max_iter"],
+        # the same tolerance and iteration limit as the interior-point controllers
+        opts = {"print_level": 0, "sb": "yes", "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
                 "mu_init": float(mu_init)}
         if warm_duals:
             opts.update({"warm_start_init_point": "yes", **{f"warm_start_{k}": 1e-6 for k in (

@@ -86,6 +86,23 @@ def generate_source(model: KiteModel, settings) -> str:
     return gen.dump() + "\n" + SOURCE.read_text()
 
 
+def compiled_library(model: KiteModel, settings, root: Path | None = None):
+    """Generate and compile (or load from the cache under ``root``) the solver library of a formulation.
+
+    Returns the :class:`towkite.nmpc_compiled.CompiledNLP`, with the code-generation time in ``codegen_s`` [s].
+    """
+    import time
+
+    from towkite.nmpc_compiled import compile_library
+
+    start = time.perf_counter()
+    source = generate_source(model, settings)
+    codegen_s = time.perf_counter() - start
+    lib = compile_library(source, root, flags=CFLAGS)
+    lib.codegen_s = codegen_s
+    return lib
+
+
 def stacked_index(horizon: int) -> np.ndarray:
     """Index into the stacked decision vector of every entry of the solver's ``z`` (-1: no such variable).
 
@@ -111,10 +128,8 @@ class TreeIPSolver:
     """
 
     def __init__(self, problem, settings, model: KiteModel) -> None:
-        from towkite.nmpc_compiled import compile_library
-
         self.problem, self.settings = problem, settings
-        self.library = compile_library(generate_source(model, settings), flags=CFLAGS)
+        self.library = compiled_library(model, settings)
         lib = ctypes.CDLL(str(self.library.path))
         lib.tip_create.restype = ctypes.c_void_p
         lib.tip_create.argtypes = [ctypes.c_int]
@@ -126,13 +141,13 @@ class TreeIPSolver:
         self._mem = lib.tip_create(settings.horizon)
         if not self._mem:
             raise MemoryError("tree_ip: could not allocate the solver workspace")
-        self._index = stacked_index(settings.horizon)
-        self._used = self._index >= 0
-        self._z = np.zeros(self._index.size)
+        index = stacked_index(settings.horizon)
+        self._used = index >= 0  # entries of z that are variables (stage N has no input)
+        self._source = index[self._used]  # their places in the stacked vector
+        self._z = np.zeros(index.size)
         scen = np.asarray(settings.scenarios, dtype=float).ravel()
         self._data = np.r_[scen, STATE_LOWER, STATE_UPPER, model.params.u_max, 0.0]
-        tol = settings.tol if settings.fatrop_tol is None else settings.fatrop_tol
-        self._opts = np.array([tol, settings.mu_init, settings.bound_push, float(settings.max_iter)])
+        self._opts = np.array([settings.interior_point_tol, settings.mu_init, settings.bound_push, float(settings.max_iter)])
         self._stats_out = np.zeros(7)
         self._stats: dict = {}
 
@@ -151,14 +166,14 @@ class TreeIPSolver:
         p = np.asarray(p, dtype=float).ravel()
         z = self._z
         z[:] = 0.0
-        z[self._used] = w0[self._index[self._used]]
+        z[self._used] = w0[self._source]
         z3 = z.reshape(-1, self.settings.horizon + 1, N_Z)
         z3[:, 0, :N_X] = p[:N_X]
         z3[:, 0, N_X] = p[N_X]
         self._data[-1] = p[N_X + 1]
         code = self._lib.tip_solve(self._mem, z, self._data, self._opts, self._stats_out)
         w = np.empty(pr.layout.n_w)
-        w[self._index[self._used]] = z[self._used]
+        w[self._source] = z[self._used]
         out = self._stats_out
         self._stats = {"return_status": STATUS_NAMES.get(code, f"code_{code}"), "success": code == 0,
                        "iter_count": int(out[1]), "objective": float(out[2]), "mu_final": float(out[3]),
