@@ -40,8 +40,8 @@ test: setup
 
 ## Benchmarks: JSON under results/bench/ (not tests).
 bench: setup
-	$(BIN)/python -m towkite.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
-	$(BIN)/python -m towkite.bench_nn --config config/config.yaml --out results/bench/nn.json \
+	$(BIN)/python -m towkite.tools.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
+	$(BIN)/python -m towkite.tools.bench_nn --config config/config.yaml --out results/bench/nn.json \
 	  $$( [ -f results/models/nn_eta0/model.pt ] && echo --model results/models/nn_eta0/model.pt )
 
 clean:

@@ -91,7 +91,7 @@ verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep
     - {epsilon: 0.001, delta: 0.05}
     - {epsilon: 0.01, delta: 0.01}
 
-train:                      # issue 3, paper §III eq. (7), §VI-B: the network approximation (towkite.nn)
+train:                      # issue 3, paper §III eq. (7), §VI-B: the network approximation (towkite.policy.training)
   layers: 6                 # L hidden layers (int >= 1)
   width: 10                 # M tanh neurons per hidden layer (int >= 1)
   features: x3              # default input (measured, config/README.md): x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev
@@ -122,7 +122,7 @@ firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
     campaign: nn_eta_tc150  # host campaign whose runs are replayed (its model's firmware.elf/firmware_q.elf)
     runs: [0, 1, 2]         # run indices replayed (each a whole run, step for step)
 
-report:                     # issue 6: the PDF (towkite.report; defaults in towkite.report.DEFAULTS)
+report:                     # issue 6: the PDF (towkite.report.document; defaults in towkite.report.document.DEFAULTS)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
   feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from towkite.casadi_buffer import BufferedFunction, dense_scatter
-from towkite.ekf import ekf_transition_jacobian
+from towkite.sim.ekf import ekf_transition_jacobian
 from towkite.model import KiteModel
-from towkite.plant import plant_step_function
+from towkite.sim.plant import plant_step_function
 
 T_E = 0.05
 N_SAMPLES = 300

@@ -12,12 +12,12 @@ import yaml
 
 import towkite.campaign as campaign_mod
 from towkite.campaign import CampaignSpec, simulate_shard
-from towkite.closed_loop import COLUMNS, HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.control import ControlOutcome
-from towkite.draws import DrawBoxes, draw_run
-from towkite.ekf import KiteEKF
+from towkite.sim.closed_loop import COLUMNS, HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.sim.control import ControlOutcome
+from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.ekf import KiteEKF
 from towkite.model import KiteModel, wrap_angle
-from towkite.plant import KitePlant
+from towkite.sim.plant import KitePlant
 
 from conftest import REPO
 
@@ -333,7 +333,7 @@ class _PlainPlant(KitePlant):
     """The plant stepped by the plain CasADi call (argument conversion per call), as before the buffers."""
 
     def step(self, x, u, k):
-        from towkite.plant import plant_step_function
+        from towkite.sim.plant import plant_step_function
 
         if not hasattr(self, "_plain"):
             self._plain = plant_step_function(self.model, self.t_e, SUBSTEPS)
@@ -345,7 +345,7 @@ class _PlainEKF:
     filterpy's Kalman update."""
 
     def __init__(self, model, t_e, Q, R, P0, x0):
-        from towkite.ekf import ekf_transition_jacobian
+        from towkite.sim.ekf import ekf_transition_jacobian
 
         self._fF = ekf_transition_jacobian(model, t_e)
         self.x, self.P = np.asarray(x0, dtype=float).copy(), np.diag(P0)
@@ -360,7 +360,7 @@ class _PlainEKF:
     def update(self, y):
         from filterpy.kalman import update
 
-        from towkite.ekf import H_MEASURE
+        from towkite.sim.ekf import H_MEASURE
 
         self.x, self.P = update(self.x, self.P, np.asarray(y, dtype=float).reshape(2), self.R, H_MEASURE)
 
@@ -370,8 +370,8 @@ def test_closed_loop_equals_the_straightforward_implementation_bit_for_bit(monke
     """A 70 s run with the buffered plant and EKF against the plain CasADi calls: every column
     except the wall-clock ``solve_s`` identical to the last bit (the estimate feeds back through the
     controller, so a difference anywhere would grow instead of hiding)."""
-    from towkite.codegen import random_weights
-    from towkite.nn_controller import NetworkController
+    from towkite.embedded.codegen import random_weights
+    from towkite.policy.controller import NetworkController
 
     model = KiteModel()
     draw = draw_run(SMOKE["seed"], "test", 2, DrawBoxes.from_config(SMOKE["draws"]))
@@ -386,7 +386,7 @@ def test_closed_loop_equals_the_straightforward_implementation_bit_for_bit(monke
                             {"campaign": "unit", "eta": 0.0, "controller": controller})
 
     fast = run(KiteEKF)
-    monkeypatch.setattr("towkite.closed_loop.KitePlant", _PlainPlant)
+    monkeypatch.setattr("towkite.sim.closed_loop.KitePlant", _PlainPlant)
     plain = run(_PlainEKF)
     assert fast["u"].nunique() > 100  # the controller really steers
     pd.testing.assert_frame_equal(fast.drop(columns="solve_s"), plain.drop(columns="solve_s"), check_exact=True)

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-from towkite.codegen import (N_TRI, check_single_precision, ekf_functions, folded_layers, mlp_forward,
+from towkite.embedded.codegen import (N_TRI, check_single_precision, ekf_functions, folded_layers, mlp_forward,
                              mlp_forward_q, pack_tri, random_weights, to_single_precision, unpack_tri,
                              write_network_header)
-from towkite.ekf import KiteEKF, ekf_transition_jacobian
-from towkite.firmware_build import PAPER_EKF, HostFirmware, build_host_library, prepare_sources
-from towkite.hil import crc16
+from towkite.sim.ekf import KiteEKF, ekf_transition_jacobian
+from towkite.embedded.firmware import PAPER_EKF, HostFirmware, build_host_library, prepare_sources
+from towkite.embedded.hil import crc16
 from towkite.model import KiteModel
-from towkite.nn_controller import validate_weights
+from towkite.policy.controller import validate_weights
 
 EKF_Q, EKF_R, EKF_P0, T_E = PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], PAPER_EKF["t_e"]
 

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.dataset import build_pairs, feature_matrix, feature_set_name, split_by_run
+from towkite.policy.dataset import build_pairs, feature_matrix, feature_set_name, split_by_run
 
 
 def campaign_frame(n_runs: int = 6, steps: int = 30, t_c_steps: int = 3, seed: int = 0) -> pd.DataFrame:
@@ -81,7 +81,7 @@ def test_unknown_features_and_missing_columns():
 
 
 def test_training_settings_merge_model_overrides():
-    from towkite.dataset import training_campaign_path, training_settings
+    from towkite.policy.dataset import training_campaign_path, training_settings
 
     config = {"campaigns": {"train_eta0": {}}, "train": {"layers": 6, "features": "x3u", "lr": 1e-3},
               "models": {"m3": {"campaign": "train_eta0", "features": "x3", "lr": 5e-3}}}
@@ -100,8 +100,8 @@ def test_shipped_configs_give_valid_training_settings(name):
 
     import yaml
 
-    from towkite.dataset import training_campaign_path, training_settings
-    from towkite.nn import TrainConfig
+    from towkite.policy.dataset import training_campaign_path, training_settings
+    from towkite.policy.training import TrainConfig
 
     config = yaml.safe_load((Path(__file__).parents[1] / "config" / name).read_text())
     assert config["models"], "no models configured"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from towkite.draws import DrawBoxes, draw_run, draw_set_key
+from towkite.sim.draws import DrawBoxes, draw_run, draw_set_key
 from towkite.model import KiteModel
 
 from conftest import REPO

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from towkite.ekf import H_MEASURE, N_AUG, KiteEKF, ekf_transition, ekf_transition_jacobian
+from towkite.sim.ekf import H_MEASURE, N_AUG, KiteEKF, ekf_transition, ekf_transition_jacobian
 from towkite.model import KiteModel, wrap_angle
-from towkite.plant import KitePlant, Wind, measure
+from towkite.sim.plant import KitePlant, Wind, measure
 
 T_E = 0.05
 # Paper §V.

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from conftest import copy_workflow, snakemake
 
-from towkite.codegen import random_weights
-from towkite.firmware_build import (FIRMWARE_DIR, FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, FirmwareBuildError,
+from towkite.embedded.codegen import random_weights
+from towkite.embedded.firmware import (FIRMWARE_DIR, FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, FirmwareBuildError,
                                     build_firmware, firmware_size, meets_targets, prepare_sources)
-from towkite.hil import INSTALL_HINT, HilFeedback, StepReply, ToolMissing, environment_check, require_tool
+from towkite.embedded.hil import INSTALL_HINT, HilFeedback, StepReply, ToolMissing, environment_check, require_tool
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -93,7 +93,7 @@ def _campaign(**kw):
 
 
 def test_hil_twin_pairs_come_from_the_config():
-    from towkite.hil import hil_twin_pairs
+    from towkite.embedded.hil import hil_twin_pairs
 
     camps = {"nn_a": _campaign(), "nn_a_noise": _campaign(noise_std=0.03), "other": _campaign(),
              "hil_nn_a": _campaign(source="hil"), "hil_nnq_a": _campaign(source="hil", controller="nnq"),
@@ -113,7 +113,7 @@ def test_closed_loop_comparison_on_a_tiny_table():
     import numpy as np
     import pandas as pd
 
-    from towkite.hil import closed_loop_comparison
+    from towkite.embedded.hil import closed_loop_comparison
 
     host = pd.DataFrame({"run": [0, 0, 1, 1], "thrust_kN": [200.0, 210.0, 190.0, 200.0],
                          "height_m": [120.0, 101.0, 99.0, 130.0]})
@@ -220,7 +220,7 @@ def test_hil_feedback_records_the_firmware_status_and_the_configured_clock():
 
 
 def test_importing_hil_leaves_the_environment_alone():
-    code = ("import os, towkite.hil as h; "
+    code = ("import os, towkite.embedded.hil as h; "
             "print('QEMU_AUDIO_DRV' in os.environ, h.QemuTarget.environment()['QEMU_AUDIO_DRV'])")
     env = {k: v for k, v in os.environ.items() if k != "QEMU_AUDIO_DRV"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout

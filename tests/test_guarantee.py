@@ -1,4 +1,4 @@
-"""Tests of towkite.guarantee: Clopper–Pearson bound, runs needed, guarantee.json."""
+"""Tests of towkite.verify.guarantee: Clopper–Pearson bound, runs needed, guarantee.json."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from towkite.guarantee import build_guarantee, clopper_pearson_lower, guarantee_from_files, runs_needed
+from towkite.verify.guarantee import build_guarantee, clopper_pearson_lower, guarantee_from_files, runs_needed
 
 T_E = 0.05
 

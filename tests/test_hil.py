@@ -1,8 +1,8 @@
 """The firmware under QEMU: protocol robustness, QEMU lifecycle, a short HIL closed loop, replay agreement.
 
-The closed loops are the campaigns' own: :func:`towkite.closed_loop.simulate_run` with the firmware's
-:class:`~towkite.hil.HilFeedback` or the host's :class:`~towkite.closed_loop.HostFeedback` +
-:class:`~towkite.nn_controller.NetworkController`. The firmware fixtures run twice: on [θ̂, φ̂, ψ̂] (x3) and on
+The closed loops are the campaigns' own: :func:`towkite.sim.closed_loop.simulate_run` with the firmware's
+:class:`~towkite.embedded.hil.HilFeedback` or the host's :class:`~towkite.sim.closed_loop.HostFeedback` +
+:class:`~towkite.policy.controller.NetworkController`. The firmware fixtures run twice: on [θ̂, φ̂, ψ̂] (x3) and on
 [θ̂, φ̂, ψ̂, u_prev] (x3u, the deployed features).
 """
 
@@ -15,16 +15,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.codegen import folded_layers, random_weights
-from towkite.draws import DrawBoxes, draw_run
-from towkite.ekf import KiteEKF
-from towkite.firmware_build import (PAPER_EKF, SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS,
+from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.embedded.codegen import folded_layers, random_weights
+from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.ekf import KiteEKF
+from towkite.embedded.firmware import (PAPER_EKF, SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS,
                                     build_firmware, measure_timing, meets_targets, prepare_sources)
-from towkite.hil import (INSTALL_HINT, MSG_STEP, HilError, HilSession, HilTargetDied, HilTimeout, encode_step,
+from towkite.embedded.hil import (INSTALL_HINT, MSG_STEP, HilError, HilSession, HilTargetDied, HilTimeout, encode_step,
                          replay_run, run_rows)
 from towkite.model import KiteModel
-from towkite.nn_controller import NetworkController
+from towkite.policy.controller import NetworkController
 
 pytestmark = pytest.mark.skipif(
     shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
@@ -234,7 +234,7 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
 
     import yaml
 
-    import towkite.hil
+    import towkite.embedded.hil
     from towkite.campaign import simulate_shard
 
     seen = {}
@@ -244,7 +244,7 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
             seen.update(kwargs)
             raise RuntimeError("recorded")
 
-    monkeypatch.setattr(towkite.hil, "HilSession", Recorder)
+    monkeypatch.setattr(towkite.embedded.hil, "HilSession", Recorder)
     root = pathlib.Path(__file__).resolve().parents[1]
     for name in ("config.yaml", "smoke.yaml"):
         cfg = yaml.safe_load((root / "config" / name).read_text())

@@ -16,8 +16,8 @@ import time
 import numpy as np
 import pytest
 
-import towkite.hil as hil
-from towkite.hil import MSG_CALIB_REPLY, MSG_NACK, MSG_STEP_REPLY, QemuTarget, encode_frame
+import towkite.embedded.hil as hil
+from towkite.embedded.hil import MSG_CALIB_REPLY, MSG_NACK, MSG_STEP_REPLY, QemuTarget, encode_frame
 
 TIMEOUT_S = 3.0
 

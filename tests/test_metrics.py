@@ -1,11 +1,11 @@
-"""Table II metrics and the long-form Table II (towkite.metrics)."""
+"""Table II metrics and the long-form Table II (towkite.report.table2)."""
 
 import json
 
 import pandas as pd
 import pytest
 
-from towkite.metrics import (TABLE2_COLUMNS, Table2Row, campaign_metrics, format_cell, method_of, paper_eta_kind,
+from towkite.report.table2 import (TABLE2_COLUMNS, Table2Row, campaign_metrics, format_cell, method_of, paper_eta_kind,
                              table2, table2_entries, table2_from_files, table2_markdown)
 
 

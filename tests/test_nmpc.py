@@ -13,9 +13,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from towkite import nmpc_compiled
+from towkite.nmpc import compiled as nmpc_compiled
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
-from towkite.nmpc import (
+from towkite.nmpc.controller import (
     N_SCEN, NUS, NXS, MultiStageNMPC, NMPCSettings, create_solver, solve_status,
 )
 
@@ -91,7 +91,7 @@ def test_compiled_nlp_equals_plain_nlp(stacked, model, settings):
 def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     """The series library: its cost at the mapped point equals the stacked NLP's, its derivatives equal
     CasADi's AD of its own values, and its constraints vanish at the mapped stacked solution."""
-    from towkite.nmpc_compiled import build_nlp_functions, series_constraint_bounds, series_structure
+    from towkite.nmpc.compiled import build_nlp_functions, series_constraint_bounds, series_structure
 
     lib = ctrl.library
     lay, maps, structure = series_structure(settings)

@@ -1,4 +1,4 @@
-"""Solver variants on replayed NMPC problems (towkite.nmpc_tuning) and extra fatrop options (nmpc.fatrop_extra)."""
+"""Solver variants on replayed NMPC problems (towkite.tools.nmpc_tuning) and extra fatrop options (nmpc.fatrop_extra)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 import yaml
 
 from towkite.campaign import kite_model
-from towkite.nmpc import MultiStageNMPC, NMPCSettings
-from towkite.nmpc_tuning import parse_variant, record_problems, replay
+from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings
+from towkite.tools.nmpc_tuning import parse_variant, record_problems, replay
 
 SMOKE = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
 
@@ -75,8 +75,8 @@ def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
 
 
 def test_dual_warm_start_shifts_every_multiplier_by_one_stage():
-    from towkite.nmpc import N_SCEN, NXS
-    from towkite.nmpc_tuning import DualWarmStartIpopt
+    from towkite.nmpc.controller import N_SCEN, NXS
+    from towkite.tools.nmpc_tuning import DualWarmStartIpopt
 
     settings = NMPCSettings.from_config(SMOKE["nmpc"])
     ctrl = DualWarmStartIpopt(kite_model(SMOKE), settings, mu_init=1e-4, warm_duals=True)

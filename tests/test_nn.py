@@ -1,4 +1,4 @@
-"""Network training, export, loading and the numpy controller (towkite.nn, towkite.nn_controller)."""
+"""Network training, export, loading and the numpy controller (towkite.policy.training, towkite.policy.controller)."""
 
 import json
 
@@ -7,9 +7,9 @@ import pandas as pd
 import pytest
 import torch
 
-from towkite.dataset import build_pairs, split_by_run
-from towkite.nn import MLP, TrainConfig, load_model, save_artifacts, train_model
-from towkite.nn_controller import NetworkController, load_weights
+from towkite.policy.dataset import build_pairs, split_by_run
+from towkite.policy.training import MLP, TrainConfig, load_model, save_artifacts, train_model
+from towkite.policy.controller import NetworkController, load_weights
 
 torch.set_num_threads(1)
 

@@ -10,7 +10,7 @@ import yaml
 from scipy.integrate import solve_ivp
 
 from towkite.model import KiteModel
-from towkite.plant import KitePlant, Wind, measure, plant_step_function
+from towkite.sim.plant import KitePlant, Wind, measure, plant_step_function
 
 from conftest import REPO
 

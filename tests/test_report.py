@@ -1,5 +1,5 @@
 """The report stage (issue 6): PDF sections and Table II numbers, byte-identical rebuilds, missing inputs,
-pipeline.json, Snakemake's HTML report, partial reruns, and the unit pieces of towkite.report."""
+pipeline.json, Snakemake's HTML report, partial reruns, and the unit pieces of towkite.report.document."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import pandas as pd
 import pytest
 import yaml
 
-from towkite import report as R
-from towkite.metrics import PAPER_TABLE2, format_cell, paper_match
-from towkite.pipeline_bench import stage_of, summarize
+from towkite.report import document as R
+from towkite.report.table2 import PAPER_TABLE2, format_cell, paper_match
+from towkite.report.pipeline_bench import stage_of, summarize
 
 pypdf = pytest.importorskip("pypdf")
 
@@ -377,10 +377,10 @@ def test_changing_train_settings_retrains_without_any_nmpc_solve(smoke_copy, run
 
 @pytest.mark.slow
 def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(smoke_copy, run_snakemake):
-    """The codegen script only imports towkite.codegen, so the module is a declared input: an edit regenerates
+    """The codegen script only imports towkite.embedded.codegen, so the module is a declared input: an edit regenerates
     the C, rebuilds the ELFs and re-runs the HIL columns, and nothing upstream of the networks."""
     cfg = _config(smoke_copy)
-    generator = smoke_copy / "src" / "towkite" / "codegen.py"
+    generator = smoke_copy / "src" / "towkite" / "embedded" / "codegen.py"
     source = generator.read_bytes()
     generator.write_bytes(source + b"# edited\n")  # content: Snakemake skips a newer mtime with the same checksum
     try:
@@ -414,7 +414,7 @@ def test_esc_and_markdown_roundtrip(tmp_path):
 
 def _minimal(tmp_path: Path, rows=()) -> tuple[dict, dict]:
     """A config and inputs build_document can run on: a table2.csv and nothing else."""
-    from towkite.metrics import TABLE2_COLUMNS
+    from towkite.report.table2 import TABLE2_COLUMNS
     pd.DataFrame(list(rows), columns=TABLE2_COLUMNS).to_csv(tmp_path / "table2.csv", index=False)
     cfg = {"kite": {"h_min": 100.0}, "sim": {"t_e": 0.05}, "nmpc": {"horizon": 20, "solver": "fatrop"},
            "campaigns": {}}
@@ -439,7 +439,7 @@ def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
 
 
 def test_report_uses_the_verification_defaults():
-    """No verification section: the guarantee campaigns default as in towkite.verify (review item 2)."""
+    """No verification section: the guarantee campaigns default as in towkite.verify.psat (review item 2)."""
     camps = {c: {} for c in ("eta_sweep", "guarantee_nn_eta", "test_rnmpc_eta")}
     inputs = R.report_inputs({"campaigns": camps}, exists=lambda p: False)
     assert inputs["guarantee"] == "results/verification/guarantee.json"

@@ -1,4 +1,4 @@
-"""The tree interior-point solver (towkite.tree_ip): its stage functions are the stacked NLP's, its
+"""The tree interior-point solver (towkite.nmpc.tree_ip): its stage functions are the stacked NLP's, its
 solutions meet the tolerance and equal the NLP's cost, it is deterministic, cached and checks its input.
 
 The closed-loop properties it shares with fatrop (constraints, non-anticipativity, η, agreement with plain
@@ -13,9 +13,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from towkite import nmpc_compiled
-from towkite.nmpc import N_SCEN, MultiStageNMPC, NMPCSettings
-from towkite.tree_ip import N_XI, N_Z, TreeIPSolver, stacked_index, stage_functions
+from towkite.nmpc import compiled as nmpc_compiled
+from towkite.nmpc.controller import N_SCEN, MultiStageNMPC, NMPCSettings
+from towkite.nmpc.tree_ip import N_XI, N_Z, TreeIPSolver, stacked_index, stage_functions
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])

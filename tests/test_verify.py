@@ -1,4 +1,4 @@
-"""Tests of towkite.verify: labels, η_sat / backoff, p_sat curves, psat.json, read_backoff."""
+"""Tests of towkite.verify.psat: labels, η_sat / backoff, p_sat curves, psat.json, read_backoff."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.verify import (
+from towkite.verify.psat import (
     VERIFICATION_DEFAULTS,
     build_psat_report,
     compute_backoff,
@@ -243,7 +243,7 @@ def test_psat_png_is_deterministic_without_metadata(tmp_path):
     assert data[:4] == b"\x89PNG" and data == b.read_bytes()
     assert b"Software" not in data and b"matplotlib" not in data
     assert not [p for p in a.parent.iterdir() if p.name != "psat.png"]  # no temp file left
-    import towkite.figures as F
+    import towkite.report.figures as F
     assert not hasattr(F, "fig_eta_sweep")  # one rendering of the η-sweep
 
 

@@ -2,7 +2,7 @@
  * exponent per column, the generator matching each feature's fraction bits to it), Q15 hidden activations,
  * int16 weights with per-layer exponents,
  * 64-bit accumulation (SMLAL), a Q15 tanh table with linear interpolation. Mirrors
- * towkite.codegen.mlp_forward_q bit for bit.
+ * towkite.embedded.codegen.mlp_forward_q bit for bit.
  *
  * The generator lists the layers in NNQ_LAYERS with their sizes, offsets and shifts as constants, so each
  * layer below is specialised at compile time: the dot products unroll and the 64-bit shifts are by

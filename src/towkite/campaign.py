@@ -1,7 +1,7 @@
 """Campaigns: a named set of closed-loop runs (controller, η, t_c, noise, runs, duration, draw set).
 
 A shard of a campaign is a contiguous block of its runs; the runs themselves depend only on the draw set
-and the run index (``towkite.draws``), never on the sharding.
+and the run index (``towkite.sim.draws``), never on the sharding.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import logging
 import numpy as np
 import pandas as pd
 
-from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.draws import DrawBoxes, draw_run
-from towkite.ekf import KiteEKF
+from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.ekf import KiteEKF
 from towkite.model import KiteModel, KiteParameters
 
 LOG = logging.getLogger(__name__)
@@ -131,11 +131,11 @@ def kite_model(config: dict) -> KiteModel:
 
 def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights: str | Path | None):
     if spec.controller == "rnmpc":
-        from towkite.nmpc import MultiStageNMPC, NMPCSettings
+        from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings
 
         settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
         return MultiStageNMPC(model, settings)
-    from towkite.nn_controller import NetworkController
+    from towkite.policy.controller import NetworkController
 
     if weights is None:
         raise ValueError(f"campaign {spec.name} needs the weights.json of model {spec.model}")
@@ -173,7 +173,7 @@ def simulate_shard(
     if spec.source == "hil":
         if elf is None:
             raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
-        from towkite.hil import HilSession
+        from towkite.embedded.hil import HilSession
 
         fw = config["firmware"]
         poll = float(fw.get("reply_poll_s", 0.0))

@@ -16,7 +16,7 @@ FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn
 rule codegen:
     input:
         weights="results/models/{model}/weights.json",
-        generator="src/towkite/codegen.py",  # a changed generator regenerates the C (the script only imports it)
+        generator="src/towkite/embedded/codegen.py",  # a changed generator regenerates the C (the script only imports it)
     output:
         expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
     params:
@@ -109,7 +109,7 @@ ALL_TARGETS.extend(
 
 # HIL agreement: replay of host runs on the firmware (numerics) and every HIL campaign against its host twin
 # (closed loop, Table II thrust). The pairs come from the config (campaigns with source: hil).
-from towkite.hil import hil_twin_pairs
+from towkite.embedded.hil import hil_twin_pairs
 
 HIL_PAIRS = hil_twin_pairs(config["campaigns"])
 FW_AGREE = FW_CFG.get("agreement")

@@ -1,9 +1,9 @@
 # Deep-learning approximation of the robust NMPC (DESIGN §2 stages 3–4): rules `train` and `table2`.
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
-# The config helpers live in the package (towkite.dataset, towkite.metrics), where they are tested.
+# The config helpers live in the package (towkite.policy.dataset, towkite.report.table2), where they are tested.
 
-from towkite.dataset import training_campaign_path, training_settings
-from towkite.metrics import table2_entries
+from towkite.policy.dataset import training_campaign_path, training_settings
+from towkite.report.table2 import table2_entries
 
 _TABLE2_ENTRIES = table2_entries(config)
 

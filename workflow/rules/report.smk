@@ -1,12 +1,12 @@
 # Stage 10 (DESIGN §2; issue 6): figures, per-stage wall time, the PDF report.
 # Included by the Snakefile after the other rule files; common.smk provides `config`, `CAMPAIGNS`, `ALL_TARGETS`.
-# Inputs are listed from the config and the rules only (towkite.report.report_inputs); an optional artifact of
+# Inputs are listed from the config and the rules only (towkite.report.document.report_inputs); an optional artifact of
 # another stage (results/bench/nmpc.json, results/bench/nn.json, results/hil/agreement.json) is an input when a
 # rule of this workflow makes it or when `report.require` lists it -- never because the file happens to exist
 # (the bench files come from `make bench`; the report says so when they are not inputs).
 
 
-from towkite.report import figure_inputs, figure_outputs, report_inputs, report_settings
+from towkite.report.document import figure_inputs, figure_outputs, report_inputs, report_settings
 from towkite.provenance import config_hash
 
 _REPORT = report_settings(config)
@@ -55,7 +55,7 @@ rule report:
     """The typst report: Table II beside the paper's, the figures, backoff, embedded, speed, provenance."""
     input:
         # evaluated when the DAG is built, after every rule file is parsed: an optional artifact is an input
-        # when any rule makes it or report.require lists it (see towkite.report.report_inputs)
+        # when any rule makes it or report.require lists it (see towkite.report.document.report_inputs)
         unpack(lambda wc: report_inputs(config, producible=lambda p: any(
             r.is_producer(p) for r in workflow.rules if r.name not in ("all", "report")))),
     output:

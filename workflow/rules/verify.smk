@@ -1,11 +1,11 @@
 # Stage 6 (fit_psat) and the guarantee for deployed controllers (DESIGN §2; issue 4).
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
 # Nothing here reads results while the DAG is built: η is read inside the jobs that need it
-# (towkite.verify.read_backoff), so a dry run from clean plans everything.
+# (towkite.verify.psat.read_backoff), so a dry run from clean plans everything.
 
 import sys as _sys
 
-from towkite.verify import PSAT_JSON, verification_settings
+from towkite.verify.psat import PSAT_JSON, verification_settings
 
 VERIFICATION = verification_settings(config)
 _CAMPAIGNS = config.get("campaigns") or {}

@@ -2,7 +2,7 @@
 
 import logging
 
-from towkite.report import make_figures
+from towkite.report.document import make_figures
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
 logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,

@@ -3,7 +3,7 @@
 import logging
 from pathlib import Path
 
-from towkite.codegen import generate
+from towkite.embedded.codegen import generate
 from towkite.model import KiteModel, KiteParameters
 
 sm = snakemake  # noqa: F821

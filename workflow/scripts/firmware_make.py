@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 
 from towkite.artifacts import write_json_atomic
-from towkite.firmware_build import (FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, build_firmware, firmware_size,
+from towkite.embedded.firmware import (FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, build_firmware, firmware_size,
                                     meets_targets)
-from towkite.hil import HilSession
+from towkite.embedded.hil import HilSession
 
 sm = snakemake  # noqa: F821
 logging.basicConfig(filename=sm.log[0], level=logging.INFO, format="%(asctime)s %(message)s")

@@ -6,13 +6,13 @@ import os
 import numpy as np
 
 from towkite.artifacts import write_json_atomic
-from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.draws import DrawBoxes, draw_run
-from towkite.ekf import KiteEKF
-from towkite.firmware_build import TIMING_MEASURED_KEYS, TIMING_TARGETS_MS, measure_timing, meets_targets
-from towkite.hil import HilSession
+from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.ekf import KiteEKF
+from towkite.embedded.firmware import TIMING_MEASURED_KEYS, TIMING_TARGETS_MS, measure_timing, meets_targets
+from towkite.embedded.hil import HilSession
 from towkite.model import KiteModel, KiteParameters
-from towkite.nn_controller import NetworkController
+from towkite.policy.controller import NetworkController
 
 sm = snakemake  # noqa: F821
 logging.basicConfig(filename=sm.log[0], level=logging.INFO, format="%(asctime)s %(message)s")

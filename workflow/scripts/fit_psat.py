@@ -2,7 +2,7 @@
 
 import logging
 
-from towkite.verify import fit_psat_from_files
+from towkite.verify.psat import fit_psat_from_files
 
 snakemake = globals()["snakemake"]  # provided by Snakemake's script directive
 logging.basicConfig(filename=snakemake.log[0], filemode="w", level=logging.INFO,

@@ -7,10 +7,10 @@ import numpy as np
 import pandas as pd
 
 from towkite.artifacts import write_json_atomic
-from towkite.closed_loop import initial_estimate
-from towkite.draws import DrawBoxes, draw_run
-from towkite.firmware_build import meets_targets
-from towkite.hil import (X_HAT_COLUMNS, X_HAT_UNITS, HilSession, closed_loop_comparison, replay_run,
+from towkite.sim.closed_loop import initial_estimate
+from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.embedded.firmware import meets_targets
+from towkite.embedded.hil import (X_HAT_COLUMNS, X_HAT_UNITS, HilSession, closed_loop_comparison, replay_run,
                          run_rows)
 
 sm = snakemake  # noqa: F821

@@ -4,7 +4,7 @@ import json
 import logging
 
 from towkite.artifacts import write_text_atomic
-from towkite.pipeline_bench import discover, summarize
+from towkite.report.pipeline_bench import discover, summarize
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
 logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,

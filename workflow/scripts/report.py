@@ -4,7 +4,7 @@ import logging
 import os
 
 from towkite.provenance import collect
-from towkite.report import make_report
+from towkite.report.document import make_report
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
 logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,

@@ -8,7 +8,7 @@ from towkite.campaign import simulate_shard
 logging.basicConfig(filename=snakemake.log[0], level=logging.INFO, format="%(asctime)s %(message)s")
 backoff = None
 if "psat" in snakemake.input.keys():
-    from towkite.verify import read_backoff
+    from towkite.verify.psat import read_backoff
 
     backoff = read_backoff(snakemake.input.psat)
     logging.info("verified backoff eta = %s m from %s", backoff, snakemake.input.psat)

@@ -3,7 +3,7 @@
 import logging
 
 from towkite.artifacts import write_text_atomic
-from towkite.metrics import table2_from_files, table2_markdown
+from towkite.report.table2 import table2_from_files, table2_markdown
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
 

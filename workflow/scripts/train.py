@@ -1,4 +1,4 @@
-"""Snakemake script of rule ``train``: campaign Parquet → results/models/<model>/ (thin; see towkite.nn)."""
+"""Snakemake script of rule ``train``: campaign Parquet → results/models/<model>/ (thin; see towkite.policy.training)."""
 
 import logging
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from towkite.nn import TrainConfig, train_and_save
+from towkite.policy.training import TrainConfig, train_and_save
 
 smk = snakemake  # noqa: F821  (injected by Snakemake)
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from towkite.plant import Wind
+from towkite.sim.plant import Wind
 
 
 @dataclass(frozen=True)

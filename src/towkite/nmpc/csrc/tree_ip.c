@@ -1,8 +1,8 @@
 /*
- * tree_ip.c: a primal-dual interior-point method for the kite's scenario-tree OCP (towkite.tree_ip).
+ * tree_ip.c: a primal-dual interior-point method for the kite's scenario-tree OCP (towkite.nmpc.tree_ip).
  *
  * The generated stage functions (ts_stage, ts_val, ts_term, ts_tval) are prepended to this file by
- * towkite.tree_ip; their signatures and outputs are documented there. The problem, per scenario s = 0..3:
+ * towkite.nmpc.tree_ip; their signatures and outputs are documented there. The problem, per scenario s = 0..3:
  *
  *   min  sum_s sum_{k<N} l(xi^s_k, v^s_k) + l_N(xi^s_N)
  *   s.t. xi^s_{k+1} = f_s(xi^s_k, v^s_k)                        (dynamics, multipliers pi^s_{k+1})

@@ -6,7 +6,7 @@ bytes depend only on the data (no ``Software``/date metadata), so the report is 
 * :func:`fig_trajectory` — the paper's Fig. 2: the kite's path with the backoff η, RNMPC and network, one run;
 * :func:`fig_timeseries` — the paper's Fig. 3: thrust, input and wind over time for one parameter setting.
 
-The η-sweep figure has one rendering, :func:`towkite.verify.plot_psat` (``psat.png``, saved with
+The η-sweep figure has one rendering, :func:`towkite.verify.psat.plot_psat` (``psat.png``, saved with
 :func:`save_png`); rule ``figures`` copies it to ``results/figures/eta_sweep.png``.
 """
 
@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from towkite.artifacts import replace_atomic  # noqa: E402
+from towkite.plotting import save_png  # noqa: E402
 
 #: Columns the trajectory figures read from a campaign table (DESIGN §3).
 TRAJECTORY_COLUMNS = ["run", "t", "theta", "phi", "u", "v0", "thrust_kN", "height_m", "eta", "controller"]
@@ -31,15 +31,6 @@ _STYLE = {
     "rnmpc": {"color": "tab:blue", "lw": 1.4, "label": "robust NMPC"},
     "nn": {"color": "tab:orange", "lw": 1.1, "ls": "--", "label": "network"},
 }
-_DPI = 150
-
-
-def save_png(fig: plt.Figure, path: str | os.PathLike) -> Path:
-    """Write ``fig`` to ``path`` as a PNG without metadata (deterministic bytes) and close it."""
-    try:
-        return replace_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=_DPI, metadata={"Software": None}))
-    finally:
-        plt.close(fig)
 
 
 def select_run(frame: pd.DataFrame, run: int, name: str) -> pd.DataFrame:

@@ -1,10 +1,10 @@
 """Benchmark of the network controller in the closed loop → ``results/bench/nn.json``.
 
 Measures, in one run and on the same network: the per-step evaluation time of the numpy
-:class:`~towkite.nn_controller.NetworkController` and of the torch forward pass, and the wall time of one
+:class:`~towkite.policy.controller.NetworkController` and of the torch forward pass, and the wall time of one
 70 s closed-loop run (plant + EKF + network) with each. Usage::
 
-    python -m towkite.bench_nn --config config/config.yaml --model results/models/nn_eta0/model.pt
+    python -m towkite.tools.bench_nn --config config/config.yaml --model results/models/nn_eta0/model.pt
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
-from towkite.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.control import ControlOutcome
-from towkite.draws import DrawBoxes, draw_run
-from towkite.ekf import KiteEKF
-from towkite.nn import MLP, export_weights, load_model
-from towkite.nn_controller import NetworkController
+from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.sim.control import ControlOutcome
+from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.ekf import KiteEKF
+from towkite.policy.training import MLP, export_weights, load_model
+from towkite.policy.controller import NetworkController
 
 
 class TorchController:

@@ -14,9 +14,9 @@ compared problem by problem with the recorded solutions:
 A replay is not the variant's own closed loop (its guesses would come from its own solutions), so it measures the
 solver on identical problems; closed-loop effects need a campaign. Usage::
 
-    python -m towkite.nmpc_tuning --config config/config.yaml            # the default variants
-    python -m towkite.nmpc_tuning --variant mu_init=1e-2 --variant fatrop_extra.barrier_tol_factor=100
-    python -m towkite.nmpc_tuning --dual-warm-start      # + closed loops of IPOPT with cold / warm duals
+    python -m towkite.tools.nmpc_tuning --config config/config.yaml            # the default variants
+    python -m towkite.tools.nmpc_tuning --variant mu_init=1e-2 --variant fatrop_extra.barrier_tol_factor=100
+    python -m towkite.tools.nmpc_tuning --dual-warm-start      # + closed loops of IPOPT with cold / warm duals
 
 writes ``results/bench/nmpc_tuning.json``.
 """
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from towkite.nmpc import MultiStageNMPC, NMPCSettings, solve_status
+from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings, solve_status
 
 #: Variants measured by default (config/README.md, "Where a solve's time goes").
 DEFAULT_VARIANTS = (
@@ -191,7 +191,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
 
         Stage 0's gap and path rows take stage 1's; its initial-condition and non-anticipativity rows keep theirs.
         """
-        from towkite.nmpc import N_SCEN, NXS
+        from towkite.nmpc.controller import N_SCEN, NXS
 
         lay = self.problem.layout
         lam_x = lay.shifted(lam_x)
@@ -227,8 +227,8 @@ def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs:
                                variants=DUAL_WARM_START_VARIANTS) -> dict:
     """Closed loops of :class:`DualWarmStartIpopt` (cold or warm duals, each ``mu_init``): iterations and thrust."""
     from towkite.campaign import CampaignSpec, _simulate_runs, kite_model
-    from towkite.closed_loop import HostFeedback
-    from towkite.ekf import KiteEKF
+    from towkite.sim.closed_loop import HostFeedback
+    from towkite.sim.ekf import KiteEKF
 
     cfg = json.loads(json.dumps(config))
     cfg["campaigns"][campaign].update(runs=int(runs), duration=float(duration), shards=1)

@@ -1,6 +1,6 @@
 """A tree-structured interior-point solver for the multi-stage NLP (``nmpc.solver: tree_ip``).
 
-The NLP of :mod:`towkite.nmpc` has a scenario tree with robust horizon 1: four chains of N stages that share
+The NLP of :mod:`towkite.nmpc.controller` has a scenario tree with robust horizon 1: four chains of N stages that share
 their first input. This module solves it with a small C solver, ``csrc/tree_ip.c``, that knows that shape:
 
 * **Variables per chain and stage:** ``xi = [θ, φ, ψ, u_prev]`` and ``v = [u, σ]``. ``xi_0`` is fixed to the
@@ -17,7 +17,7 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   Hessian), generated into the same C file.
 
 The library is compiled once per formulation and cached like the NLP library of
-:mod:`towkite.nmpc_compiled`. The solver is called like an ``nlpsol``: stacked guess in, stacked solution
+:mod:`towkite.nmpc.compiled`. The solver is called like an ``nlpsol``: stacked guess in, stacked solution
 out, and ``stats()`` with ``return_status``, ``success`` and ``iter_count``.
 """
 
@@ -52,7 +52,7 @@ def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
     ``ts_val(xi, v, d, par) -> (f, l, c)`` is the same without derivatives; ``ts_term(z, d) -> (l, gl, H)``
     and ``ts_tval(z, d) -> l`` are the thrust term at stage N on ``z = [xi, v]`` (v unused there).
     """
-    from towkite.nmpc import N_SCEN
+    from towkite.nmpc.controller import N_SCEN
 
     F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="tree_rk4")
     xi, v, d = ca.SX.sym("xi", N_XI), ca.SX.sym("v", N_V), ca.SX.sym("d", 2)
@@ -89,11 +89,11 @@ def generate_source(model: KiteModel, settings) -> str:
 def compiled_library(model: KiteModel, settings, root: Path | None = None):
     """Generate and compile (or load from the cache under ``root``) the solver library of a formulation.
 
-    Returns the :class:`towkite.nmpc_compiled.CompiledNLP`, with the code-generation time in ``codegen_s`` [s].
+    Returns the :class:`towkite.nmpc.compiled.CompiledNLP`, with the code-generation time in ``codegen_s`` [s].
     """
     import time
 
-    from towkite.nmpc_compiled import compile_library
+    from towkite.nmpc.compiled import compile_library
 
     start = time.perf_counter()
     source = generate_source(model, settings)
@@ -106,9 +106,9 @@ def compiled_library(model: KiteModel, settings, root: Path | None = None):
 def stacked_index(horizon: int) -> np.ndarray:
     """Index into the stacked decision vector of every entry of the solver's ``z`` (-1: no such variable).
 
-    ``z`` has shape (4, N + 1, 6), chain-major; see :class:`towkite.nmpc.OCPLayout` for the stacked one.
+    ``z`` has shape (4, N + 1, 6), chain-major; see :class:`towkite.nmpc.controller.OCPLayout` for the stacked one.
     """
-    from towkite.nmpc import N_SCEN, OCPLayout
+    from towkite.nmpc.controller import N_SCEN, OCPLayout
 
     layout = OCPLayout(horizon)
     return np.concatenate([layout.scenario_index(k, s) for s in range(N_SCEN) for k in range(horizon + 1)])
@@ -119,9 +119,9 @@ class TreeIPSolver:
 
     Parameters
     ----------
-    problem : towkite.nmpc.MultiStageNLP
+    problem : towkite.nmpc.controller.MultiStageNLP
         The stacked NLP: its bounds are checked on every call (the solver has them built in).
-    settings : towkite.nmpc.NMPCSettings
+    settings : towkite.nmpc.controller.NMPCSettings
         Horizon, weights, scenarios, ``fatrop_tol``/``tol``, ``mu_init``, ``bound_push``, ``max_iter``.
     model : towkite.model.KiteModel
         The kite model.
@@ -158,7 +158,7 @@ class TreeIPSolver:
             self._mem = None
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
-        from towkite.nmpc import require_own_bounds
+        from towkite.nmpc.controller import require_own_bounds
 
         pr = self.problem
         require_own_bounds(pr, "tree_ip", lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)

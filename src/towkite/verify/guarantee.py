@@ -22,7 +22,7 @@ import pandas as pd
 from scipy import stats
 
 from towkite.artifacts import write_text_atomic
-from towkite.verify import infer_step, label_runs, read_campaign
+from towkite.verify.psat import infer_step, label_runs, read_campaign
 
 logger = logging.getLogger(__name__)
 

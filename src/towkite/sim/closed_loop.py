@@ -10,11 +10,11 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from towkite.control import Controller, FeedbackOutput
-from towkite.draws import RunDraw
-from towkite.ekf import KiteEKF
+from towkite.sim.control import Controller, FeedbackOutput
+from towkite.sim.draws import RunDraw
+from towkite.sim.ekf import KiteEKF
 from towkite.model import KiteModel
-from towkite.plant import KitePlant, measure
+from towkite.sim.plant import KitePlant, measure
 
 #: Column order of a trajectory table (DESIGN §3).
 COLUMNS = [
@@ -60,7 +60,7 @@ class LoopTiming:
 
 
 class HostFeedback:
-    """EKF plus a controller on the host (implements :class:`towkite.control.OutputFeedback`).
+    """EKF plus a controller on the host (implements :class:`towkite.sim.control.OutputFeedback`).
 
     At step k > 0 the EKF predicts with the input applied on the previous step, then updates with y_k.
     When the controller is due it runs on the updated estimate with u_prev = the input applied last;

@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from towkite.sim.metrics import campaign_metrics
+
 #: Methods of the long-form table: robust NMPC, network (float), network as quantised/embedded.
 METHODS = ("rnmpc", "nn", "nnq")
 #: Where the closed loop ran.
@@ -50,39 +52,6 @@ PAPER_TABLE2: tuple[dict[str, Any], ...] = (
 )
 #: Measurement-noise standard deviation of all the paper's Table II columns [rad].
 PAPER_NOISE_STD = 0.01
-
-
-def campaign_metrics(frame: pd.DataFrame, h_min: float = 100.0) -> dict[str, float | int]:
-    """Table II metrics of one campaign.
-
-    Parameters
-    ----------
-    frame : pandas.DataFrame
-        All rows of all runs (columns ``run``, ``thrust_kN`` [kN], ``height_m`` [m]).
-    h_min : float
-        Minimum height [m].
-
-    Returns
-    -------
-    dict
-        ``thrust_avg_kN`` [kN], ``violation_avg_m`` [m], ``violation_max_m`` [m], ``runs``.
-    """
-    missing = [c for c in ("run", "thrust_kN", "height_m") if c not in frame.columns]
-    if missing:
-        raise ValueError(f"campaign table lacks columns {missing}; see DESIGN §3")
-    if len(frame) == 0:
-        raise ValueError("campaign table has no rows")
-    thrust = frame["thrust_kN"].to_numpy(dtype=np.float64)
-    height = frame["height_m"].to_numpy(dtype=np.float64)
-    if not (np.isfinite(thrust).all() and np.isfinite(height).all()):
-        raise ValueError("non-finite thrust_kN or height_m in the campaign table")
-    violation = np.maximum(0.0, h_min - height)
-    return {
-        "thrust_avg_kN": float(thrust.mean()),
-        "violation_avg_m": float(violation.mean()),
-        "violation_max_m": float(violation.max()),
-        "runs": int(frame["run"].nunique()),
-    }
 
 
 def method_of(controller: str) -> str:
@@ -270,8 +239,8 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0
         ``weights`` (path of the network's weights.json, for its features), and optional ``eta`` (the
         campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against the table).
     """
-    from towkite.dataset import feature_set_name
-    from towkite.nn_controller import load_weights
+    from towkite.policy.dataset import feature_set_name
+    from towkite.policy.controller import load_weights
 
     specs = []
     for entry in entries:

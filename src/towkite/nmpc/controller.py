@@ -15,18 +15,18 @@ Variables are declared stage by stage (X_0, U_0, X_1, …, X_N) and each gap-clo
 path constraints of its stage, which is the layout that fatrop's structure detection needs.
 
 With ``layout: series`` (the default) fatrop solves the same NLP with the four scenarios one after another
-(4 (N + 1) stages of 5 states and 2 inputs, :class:`towkite.nmpc_compiled.SeriesLayout`); its Riccati
+(4 (N + 1) stages of 5 states and 2 inputs, :class:`towkite.nmpc.compiled.SeriesLayout`); its Riccati
 recursion then costs about half as much per iteration. The controller still exchanges guesses and
 solutions in the stacked convention above (:class:`SeriesSolver` maps them with one gather each way).
 
 Solvers (``nmpc.solver``):
 
-* ``tree_ip`` (default) is :mod:`towkite.tree_ip`: IPOPT's interior-point algorithm written for this tree
+* ``tree_ip`` (default) is :mod:`towkite.nmpc.tree_ip`: IPOPT's interior-point algorithm written for this tree
   (four chains sharing u_0, a tree Riccati recursion, exact derivatives from generated per-stage code). Closed
   loop at N = 80: about 10 ms per solve against fatrop's 37 ms, with the same closed-loop thrust within the
   spread of the runs (config/README.md, "The solver, tree_ip").
 * ``fatrop`` runs on a compiled library of this very NLP with exact derivatives assembled from
-  per-(stage, scenario) SX blocks (:mod:`towkite.nmpc_compiled`).
+  per-(stage, scenario) SX blocks (:mod:`towkite.nmpc.compiled`).
 * ``ipopt`` is the plain baseline: the same NLP expanded to SX, CasADi's AD, IPOPT's default options.
 
 The compiled libraries are built once per formulation (1–2 s at N = 80) and cached in ``~/.cache/towkite`` or
@@ -43,7 +43,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from towkite.control import ControlOutcome
+from towkite.sim.control import ControlOutcome
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
 
 N_SCEN = 4
@@ -77,7 +77,7 @@ class NMPCSettings:
     w_s : float
         Height-slack weight, per m².
     solver : str
-        ``"tree_ip"`` (default: :mod:`towkite.tree_ip`), ``"fatrop"`` (general structure-exploiting OCP solver)
+        ``"tree_ip"`` (default: :mod:`towkite.nmpc.tree_ip`), ``"fatrop"`` (general structure-exploiting OCP solver)
         or ``"ipopt"`` (plain baseline).
     max_iter : int
         Iteration limit of the solver.
@@ -99,16 +99,16 @@ class NMPCSettings:
         ``mu_init`` 3e-5).
     compiled : bool
         fatrop only (tree_ip is always compiled): evaluate the NLP and its exact derivatives from a compiled
-        library of per-stage blocks (:mod:`towkite.nmpc_compiled`, cached per formulation). False: CasADi's SX expansion
+        library of per-stage blocks (:mod:`towkite.nmpc.compiled`, cached per formulation). False: CasADi's SX expansion
         (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
     fatrop_extra : tuple of (str, value) pairs
         Further fatrop options passed verbatim (config: a mapping, e.g. ``{mu_linear_decrease_factor: 0.1}``);
         options with a key of their own here (``tol``, ``mu_init``, ``bound_push``, ``max_iter``) are refused.
-        Empty by default; ``python -m towkite.nmpc_tuning`` measures such variants on replayed problems.
+        Empty by default; ``python -m towkite.tools.nmpc_tuning`` measures such variants on replayed problems.
     layout : str
         fatrop only: how the four scenarios form one OCP. ``"stacked"``: side by side, 81 stages of 16
         states and 8 inputs. ``"series"``: one after another, 4 (N + 1) stages of 5 states
-        ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc_compiled.SeriesLayout`; the
+        ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc.compiled.SeriesLayout`; the
         same NLP up to the carried u^1_0 and the order of variables and constraints), whose Riccati steps
         are cheaper: fatrop's step computation halves, the same iterates (default ``series``; closed loop at
         N = 80, load ≈ 4: median 15–20 ms against 21–24 ms stacked). Needs the compiled library (without
@@ -357,7 +357,7 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str = "r
     """An ``nlpsol`` for ``problem`` with the configured solver (fatrop or ipopt).
 
     fatrop with ``settings.compiled`` (and ``model`` given) runs on the compiled NLP library of
-    :mod:`towkite.nmpc_compiled` (same NLP, exact derivatives from per-stage blocks); otherwise the
+    :mod:`towkite.nmpc.compiled` (same NLP, exact derivatives from per-stage blocks); otherwise the
     NLP is expanded to SX and CasADi differentiates it (the plain IPOPT baseline).
     """
     if settings.solver == "fatrop" and settings.compiled and model is not None:
@@ -386,7 +386,7 @@ def create_compiled_solver(problem: MultiStageNLP, settings: NMPCSettings, model
     ``settings.layout == "series"`` returns a :class:`SeriesSolver` (same call and ``stats()`` as an
     ``nlpsol``, arguments and solution in the stacked convention of ``problem``).
     """
-    from towkite.nmpc_compiled import compiled_nlp
+    from towkite.nmpc.compiled import compiled_nlp
 
     lib, _ = compiled_nlp(model, settings)
     if settings.layout == "series":
@@ -419,7 +419,7 @@ class SeriesSolver:
     """
 
     def __init__(self, problem: MultiStageNLP, settings: NMPCSettings, lib, name: str = "rnmpc") -> None:
-        from towkite.nmpc_compiled import series_constraint_bounds, series_structure
+        from towkite.nmpc.compiled import series_constraint_bounds, series_structure
 
         self.layout, _, structure = series_structure(settings)
         self._lbg, self._ubg = series_constraint_bounds(settings)
@@ -441,7 +441,7 @@ class SeriesSolver:
 
 
 class MultiStageNMPC:
-    """Robust multi-stage NMPC controller (implements :class:`towkite.control.Controller`).
+    """Robust multi-stage NMPC controller (implements :class:`towkite.sim.control.Controller`).
 
     Parameters
     ----------
@@ -470,8 +470,8 @@ class MultiStageNMPC:
         #: The compiled library: tree_ip's solver or fatrop's NLP (None when the solver runs on CasADi's SX expansion).
         self.library = None
         if settings.solver == "tree_ip":
-            from towkite.nmpc_compiled import compiler
-            from towkite.tree_ip import TreeIPSolver
+            from towkite.nmpc.compiled import compiler
+            from towkite.nmpc.tree_ip import TreeIPSolver
 
             if compiler() is None:
                 raise RuntimeError("nmpc.solver: tree_ip needs a C compiler (gcc, cc or $CC) to build its library; "
@@ -479,7 +479,7 @@ class MultiStageNMPC:
             self.solver = TreeIPSolver(self.problem, settings, model)
             self.library = self.solver.library
         elif settings.solver == "fatrop" and settings.compiled:
-            from towkite.nmpc_compiled import compiler
+            from towkite.nmpc.compiled import compiler
 
             if compiler() is None:
                 warnings.warn("no C compiler found: the NMPC falls back to CasADi's SX expansion (about 15x "

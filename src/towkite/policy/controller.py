@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from towkite.control import ControlOutcome
+from towkite.sim.control import ControlOutcome
 
 #: Value of the ``format`` key of weights.json.
 WEIGHTS_FORMAT = "towkite-mlp-1"
 
-#: Allowed feature lists (DESIGN §1 "NN input"); kept in step with ``towkite.dataset.FEATURE_SETS``.
+#: Allowed feature lists (DESIGN §1 "NN input"); kept in step with ``towkite.policy.dataset.FEATURE_SETS``.
 _FEATURE_LISTS = (
     ["theta_hat", "phi_hat", "psi_hat"],
     ["theta_hat", "phi_hat", "psi_hat", "u_prev"],
@@ -136,7 +136,7 @@ def load_weights(path: str | Path) -> dict:
 
 
 class NetworkController:
-    """Controller (protocol of ``towkite.control``) evaluating the exported network.
+    """Controller (protocol of ``towkite.sim.control``) evaluating the exported network.
 
     Parameters
     ----------

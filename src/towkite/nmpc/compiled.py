@@ -1,6 +1,6 @@
 """Compiled exact derivatives of the multi-stage NLP, assembled from tiny per-stage SX blocks.
 
-The NLP of :mod:`towkite.nmpc` is stage-wise: stage k's constraints and cost depend only on
+The NLP of :mod:`towkite.nmpc.controller` is stage-wise: stage k's constraints and cost depend only on
 ``z_k = [X_k, U_k]`` (24 values) and, linearly through the gap-closing constraint, on ``X_{k+1}``.
 So every derivative the interior-point solver needs is a block-diagonal (Hessian) or block-banded
 (Jacobian) assembly of per-stage blocks:
@@ -160,7 +160,7 @@ class SeriesLayout:
     stage first (x_next − F, u_prev_next − u, carry), then the stage's own rows (initial condition of chain 1
     or non-anticipativity, then the soft-height row).
 
-    Besides its own sizes it maps the stacked decision vector of :class:`towkite.nmpc.OCPLayout` onto this one
+    Besides its own sizes it maps the stacked decision vector of :class:`towkite.nmpc.controller.OCPLayout` onto this one
     (``from_stacked``: a gather; every carry reads u^1_0) and back (``to_stacked``), so the rest of the
     controller keeps the stacked convention.
     """
@@ -169,7 +169,7 @@ class SeriesLayout:
 
     def __post_init__(self) -> None:
         from towkite.model import N_X
-        from towkite.nmpc import N_SCEN, NXS, OCPLayout
+        from towkite.nmpc.controller import N_SCEN, NXS, OCPLayout
 
         N = self.horizon
         K = N_SCEN * (N + 1)
@@ -224,7 +224,7 @@ class SeriesLayout:
 def _block_functions(model, settings) -> dict:
     """SX functions of one (stage, scenario) block and of the terminal block, and their sparsities."""
     from towkite.model import N_X
-    from towkite.nmpc import N_SCEN
+    from towkite.nmpc.controller import N_SCEN
 
     weight = 1.0 / N_SCEN
     F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
@@ -287,7 +287,7 @@ class _Maps:
 
 def _stacked_maps(settings) -> _Maps:
     from towkite.model import N_X
-    from towkite.nmpc import N_SCEN, NUS, NXS
+    from towkite.nmpc.controller import N_SCEN, NUS, NXS
 
     N = settings.horizon
     nz = NXS + NUS
@@ -322,7 +322,7 @@ def _stacked_maps(settings) -> _Maps:
 def series_structure(settings) -> tuple[SeriesLayout, _Maps, dict]:
     """Layout, block maps and fatrop's manual structure (``N``, ``nx``, ``nu``, ``ng``) of the series OCP."""
     from towkite.model import N_X
-    from towkite.nmpc import N_SCEN
+    from towkite.nmpc.controller import N_SCEN
 
     N = settings.horizon
     lay = SeriesLayout(N)
@@ -388,7 +388,7 @@ def series_constraint_bounds(settings) -> tuple[np.ndarray, np.ndarray]:
 
 def _assemble(blk: dict, maps: _Maps, settings) -> dict[str, ca.Function]:
     """The NLP functions of a layout from the mapped blocks and the linear rows."""
-    from towkite.nmpc import N_PARAM, N_SCEN
+    from towkite.nmpc.controller import N_PARAM, N_SCEN
 
     scen = settings.scenarios
     n_w, n_g = maps.n_w, maps.n_g
@@ -469,7 +469,7 @@ def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
     """The six NLP functions (MX over mapped SX scenario blocks) of the multi-stage OCP in ``settings.layout``.
 
     ``stacked``: the decision vector, the constraint order and the cost are exactly those of
-    :func:`towkite.nmpc.build_nlp` (a test checks values and derivatives against it). ``series``: the
+    :func:`towkite.nmpc.controller.build_nlp` (a test checks values and derivatives against it). ``series``: the
     scenario-series OCP of :class:`SeriesLayout` (the same NLP up to the carried u^1_0 and the order of
     variables and constraints; a test checks its cost against the stacked one and that both give the same
     solution). The four scenarios are decoupled within a stage, so the blocks are per (stage, scenario):

@@ -19,10 +19,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from towkite.hil import (CPI_ASSUMED, TARGET_CLOCK_HZ, HilSession, ToolMissing, instructions_to_ms,
+from towkite.embedded.hil import (CPI_ASSUMED, TARGET_CLOCK_HZ, HilSession, ToolMissing, instructions_to_ms,
                          require_tool)
 
-FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
+FIRMWARE_DIR = Path(__file__).resolve().parents[3] / "firmware"
 HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
 
 #: The paper's real-time check is made at t_c = 50 ms (§VI-D: 20.14 ms slack), whatever t_e or t_c the
@@ -51,7 +51,7 @@ def build_firmware(gen_dir: Path | str, build_dir: Path | str, nn: str = "float"
     Parameters
     ----------
     gen_dir : path
-        Directory of the generated sources (:func:`towkite.codegen.generate`).
+        Directory of the generated sources (:func:`towkite.embedded.codegen.generate`).
     build_dir : path
         Build directory, outside ``firmware/``; the ELF is ``<build_dir>/<target>.elf``.
     nn : {"float", "q15"}
@@ -232,7 +232,7 @@ def measure_timing(elf: Path | str, elf_q: Path | str | None, y: np.ndarray, x0:
     dict
         The content of ``timing.json`` (maxima over the run, medians beside them).
     """
-    from towkite.hil import replay
+    from towkite.embedded.hil import replay
 
     ctrl = (np.arange(len(y)) % int(control_every)) == 0
     res: dict[str, Any] = {"cpi_assumed": float(cpi), "clock_hz": float(clock_hz), "icount_shift": int(icount_shift),
@@ -315,7 +315,7 @@ PAPER_EKF = {"Q": [0.001, 0.001, 0.05, 0.005, 1.0], "R": [0.01, 0.01], "P0": [0.
 def prepare_sources(root: Path | str, weights: dict[str, Any], ekf: dict[str, Any] | None = None) -> Path:
     """Write ``weights`` to ``root/weights.json`` and generate the firmware sources into ``root/gen``."""
     from towkite.artifacts import write_json_atomic
-    from towkite.codegen import generate
+    from towkite.embedded.codegen import generate
     from towkite.model import KiteModel
 
     ekf = ekf or PAPER_EKF

@@ -3,10 +3,10 @@
 One run measures, on the paper problem of the config (N = 80 unless ``--horizon``):
 
 * the configured solver (``nmpc.solver``, tree_ip by default) over ``--steps`` consecutive warm-started
-  closed-loop steps: nominal plant (:class:`towkite.plant.KitePlant`, E0 = 5, constant v0 = 10 m/s),
+  closed-loop steps: nominal plant (:class:`towkite.sim.plant.KitePlant`, E0 = 5, constant v0 = 10 m/s),
   full-state feedback, zero-order hold over t_c; the first (cold) call is excluded from the figures;
 * two references from the same warm guesses at the first ``--agreement-states`` closed-loop states: the
-  plain baseline (IPOPT on the SX-expanded NLP, its default options as in :func:`towkite.nmpc.create_solver`)
+  plain baseline (IPOPT on the SX-expanded NLP, its default options as in :func:`towkite.nmpc.controller.create_solver`)
   and fatrop on its compiled NLP library (when the configured solver is another), with the largest
   |u0 difference| to the configured solver there (same NLP, same guess);
 * do-mpc 5.1 on the same model, horizon, four scenarios (robust horizon 1), cost and soft height
@@ -15,7 +15,7 @@ One run measures, on the paper problem of the config (N = 80 unless ``--horizon`
 
 Usage::
 
-    python -m towkite.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
+    python -m towkite.tools.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ import yaml
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
 from towkite.model import KiteModel
-from towkite.nmpc import MultiStageNMPC, NMPCSettings, create_solver, solve_status
-from towkite.plant import KitePlant, Wind
+from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings, create_solver, solve_status
+from towkite.sim.plant import KitePlant, Wind
 
 X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the DESIGN §1 initial-state box
 E0_NOMINAL, V0_NOMINAL = 5.0, 10.0
@@ -191,8 +191,8 @@ def _same_min_max(base: dict) -> float | None:
 def fresh_compile_seconds(model: KiteModel, settings: NMPCSettings) -> dict:
     """Code generation and compile time of the solver's library (tree_ip) or NLP library (fatrop) in an
     empty temporary cache."""
-    from towkite.nmpc_compiled import compiled_nlp
-    from towkite.tree_ip import compiled_library
+    from towkite.nmpc.compiled import compiled_nlp
+    from towkite.nmpc.tree_ip import compiled_library
 
     with tempfile.TemporaryDirectory(prefix="towkite-bench-") as tmp:
         if settings.solver == "tree_ip":

@@ -1,6 +1,6 @@
 """Interfaces between the closed loop and what estimates and controls.
 
-The closed loop (``towkite.closed_loop``) drives an :class:`OutputFeedback` once per plant step t_e:
+The closed loop (``towkite.sim.closed_loop``) drives an :class:`OutputFeedback` once per plant step t_e:
 it hands over the measurement and whether the controller is due, and applies the returned input with
 zero-order hold until the next step. The host implementation is an EKF plus a :class:`Controller`
 (NMPC or network); the hardware-in-the-loop implementation is firmware under QEMU.

@@ -9,7 +9,7 @@ Artifacts of :func:`train_and_save` under ``results/models/<name>/``:
 
 * ``model.pt``     — ``{"format", "n_in", "layers", "width", "features", "wrap_psi", "u_max", "state_dict"}``,
   loaded by :func:`load_model` with ``torch.load(..., weights_only=True)``;
-* ``weights.json`` — the ``towkite-mlp-1`` contract of :mod:`towkite.nn_controller` (C generator input);
+* ``weights.json`` — the ``towkite-mlp-1`` contract of :mod:`towkite.policy.controller` (C generator input);
 * ``metrics.json`` — train/validation MSE [u²] and max abs error [u] of the clipped output, sizes, epochs;
 * ``loss.png``     — the scaled training and validation loss per epoch.
 
@@ -32,8 +32,8 @@ import pandas as pd
 import torch
 
 from towkite.artifacts import replace_atomic
-from towkite.dataset import Pairs, build_pairs, feature_columns, split_by_run
-from towkite.nn_controller import WEIGHTS_FORMAT, validate_weights
+from towkite.policy.dataset import Pairs, build_pairs, feature_columns, split_by_run
+from towkite.policy.controller import WEIGHTS_FORMAT, validate_weights
 
 LOG = logging.getLogger(__name__)
 
@@ -317,7 +317,7 @@ def model_state(model: MLP) -> dict:
 
 
 def export_weights(model: MLP) -> dict:
-    """The weights.json content (``towkite-mlp-1``) of ``model``; see :mod:`towkite.nn_controller`."""
+    """The weights.json content (``towkite-mlp-1``) of ``model``; see :mod:`towkite.policy.controller`."""
     layers = [*model.hidden, model.out]
     weights = {
         "format": WEIGHTS_FORMAT,
@@ -425,7 +425,7 @@ def train_and_save(frame: pd.DataFrame, cfg: TrainConfig, out_dir: str | Path, l
     out_dir : str or pathlib.Path
         ``results/models/<name>/``.
     log_every : int
-        Log the losses every this many epochs (to the ``towkite.nn`` logger).
+        Log the losses every this many epochs (to the ``towkite.policy.training`` logger).
 
     Returns
     -------

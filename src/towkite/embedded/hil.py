@@ -33,7 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from towkite.control import FeedbackOutput
+from towkite.sim.control import FeedbackOutput
 
 INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
                 "qemu-system-arm")
@@ -471,7 +471,7 @@ def instructions_to_ms(instructions: float, clock_hz: float = TARGET_CLOCK_HZ, c
 
 @dataclass
 class HilFeedback:
-    """The firmware as an :class:`towkite.control.OutputFeedback` (EKF + network on target).
+    """The firmware as an :class:`towkite.sim.control.OutputFeedback` (EKF + network on target).
 
     ``solve_s`` is the network's time on the configured chip (instruction count × ``cpi`` / ``clock_hz``,
     config ``firmware.cpi_assumed`` and ``firmware.clock_mhz``), not the host's wall time. ``status`` is the
@@ -646,7 +646,7 @@ def closed_loop_comparison(hil_frame, host_frame, h_min: float) -> dict[str, flo
 
     ``thrust_rel_diff`` = |thrust_hil − thrust_host| / thrust_host of the mean ``thrust_kN`` over all rows.
     """
-    from towkite.metrics import campaign_metrics
+    from towkite.sim.metrics import campaign_metrics
 
     if sorted(hil_frame["run"].unique()) != sorted(host_frame["run"].unique()):
         raise ValueError("HIL and host campaigns cover different runs: "

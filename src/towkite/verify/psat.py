@@ -12,7 +12,7 @@ From an η-sweep campaign (one run per η drawn from U[0, 10]) this module
 4. writes ``psat.json`` and ``psat.png`` atomically (:func:`fit_psat_from_files`), and reads the chosen
    η back inside downstream jobs (:func:`read_backoff`).
 
-The confidence bound for deployed controllers lives in :mod:`towkite.guarantee`.
+The confidence bound for deployed controllers lives in :mod:`towkite.verify.guarantee`.
 """
 
 from __future__ import annotations
@@ -552,10 +552,10 @@ def plot_psat(report: Mapping[str, Any], path: str | os.PathLike) -> None:
     """Both p_sat curves over the labelled runs, η_sat and η marked; robustness below.
 
     The one rendering of the η-sweep: ``psat.png``, which rule ``figures`` copies to
-    ``results/figures/eta_sweep.png`` for the report. Written atomically by :func:`towkite.figures.save_png`
+    ``results/figures/eta_sweep.png`` for the report. Written atomically by :func:`towkite.plotting.save_png`
     (no PNG metadata, so the bytes depend only on ``report``).
     """
-    from towkite.figures import plt, save_png
+    from towkite.plotting import plt, save_png
 
     lab = pd.DataFrame(report["labels"])
     fig, (ax, axr) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True, layout="constrained",
