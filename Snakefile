@@ -8,7 +8,12 @@ import os
 # per core in every job and spin them against the other jobs' cores.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-configfile: "config/config.yaml"
+# A `--configfile` is the whole config: it is validated on its own, never merged over the paper-scale one (a key it
+# leaves out is an error naming the key, not a silent paper-scale value). Without one, config/config.yaml is the
+# config. `--config key=value` overrides apply on top either way.
+if not workflow.overwrite_configfiles:
+
+    configfile: "config/config.yaml"
 
 
 include: "workflow/rules/common.smk"

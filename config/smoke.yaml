@@ -36,29 +36,29 @@ draws:
   phi0: [-0.3, 0.3]
   psi0: [-1.0, 1.0]
 campaigns:
-  train_eta0:                 {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta0, shards: 2, role: train}
-  test_rnmpc_eta0:            {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2}
-  nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 4, duration: 2.0, draw_set: eta_sweep, shards: 2, role: sweep}
-  test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2}
-  train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta, shards: 2, role: train}
-  nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta_tc100:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta_tc50:                {controller: nn, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: guarantee, shards: 2, role: guarantee}
-  hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nn_eta0_tc100:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nn_eta0_tc50:           {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
-  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1}
+  train_eta0:                 {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta0, shards: 2, role: train, source: host}
+  test_rnmpc_eta0:            {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 4, duration: 2.0, draw_set: eta_sweep, shards: 2, role: sweep, source: host}
+  test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2, role: test, source: host}
+  train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta, shards: 2, role: train, source: host}
+  nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc100:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc50:                {controller: nn, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: guarantee, shards: 2, role: guarantee, source: host}
+  hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta0_tc100:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta0_tc50:           {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
 
 verification:
   sweep_campaign: eta_sweep
@@ -98,3 +98,6 @@ report:                     # issue 6: the PDF (towkite.report.document; default
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement
+  readme: config/README.md   # the decisions table of the report comes from this file
+  readme_skip_sections: [Keys]
+  title: "Reproduction: learning-based approximation of robust NMPC with state estimation for a towing kite"

@@ -262,7 +262,8 @@ def stub_campaign(monkeypatch):
 
     monkeypatch.setattr(campaign_mod, "_make_controller", fake)
     cfg = copy.deepcopy(SMOKE)
-    base = {"controller": "rnmpc", "t_c": 0.15, "noise_std": 0.01, "runs": 5, "duration": 1.5, "draw_set": "test"}
+    base = {"controller": "rnmpc", "t_c": 0.15, "noise_std": 0.01, "runs": 5, "duration": 1.5, "draw_set": "test",
+            "role": "test", "source": "host"}
     cfg["campaigns"] = {
         "one": {**base, "eta": 0.0, "shards": 1},
         "three": {**base, "eta": 0.0, "shards": 3},
@@ -275,7 +276,7 @@ def test_shards_partition_the_runs():
     for runs in (1, 2, 5, 60, 100):
         for shards in range(1, min(runs, 12) + 1):
             spec = CampaignSpec(name="c", controller="rnmpc", eta=0.0, t_c=0.15, noise_std=0.01, runs=runs,
-                                duration=1.0, draw_set="d", shards=shards)
+                                duration=1.0, draw_set="d", shards=shards, role="test", source="host")
             got = [r for s in range(shards) for r in spec.shard_runs(s)]
             assert got == list(range(runs))
             sizes = [len(spec.shard_runs(s)) for s in range(shards)]
@@ -322,7 +323,7 @@ def test_eta_drawn_per_run_reaches_controller_and_rows(stub_campaign):
 ])
 def test_campaign_spec_rejects_bad_values_naming_the_key(change, key):
     cfg = {"controller": "rnmpc", "eta": 0.0, "t_c": 0.15, "noise_std": 0.01, "runs": 5, "duration": 3.0,
-           "draw_set": "test", "shards": 1, **change}
+           "draw_set": "test", "shards": 1, "role": "test", "source": "host", **change}
     with pytest.raises(ValueError, match=rf"campaigns\.bad\.{key}"):
         CampaignSpec.from_config("bad", cfg)
 

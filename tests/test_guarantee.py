@@ -28,13 +28,13 @@ def test_cp_all_satisfied_closed_form(n):
 
 
 def test_cp_known_values_and_edges():
-    assert clopper_pearson_lower(60, 60) == pytest.approx(0.95130, abs=1e-5)  # 60 clean runs: only 95.1 %
-    assert clopper_pearson_lower(1000, 1000) == pytest.approx(0.997009, abs=1e-6)
-    assert clopper_pearson_lower(0, 10) == 0.0
+    assert clopper_pearson_lower(60, 60, 0.95) == pytest.approx(0.95130, abs=1e-5)  # 60 clean runs: only 95.1 %
+    assert clopper_pearson_lower(1000, 1000, 0.95) == pytest.approx(0.997009, abs=1e-6)
+    assert clopper_pearson_lower(0, 10, 0.95) == 0.0
     assert clopper_pearson_lower(9, 10, 0.99) < clopper_pearson_lower(9, 10, 0.95)
     for k, n in ((11, 10), (-1, 5), (0, 0)):
         with pytest.raises(ValueError, match="0 <= k <= n"):
-            clopper_pearson_lower(k, n)
+            clopper_pearson_lower(k, n, 0.95)
     with pytest.raises(ValueError, match="confidence"):
         clopper_pearson_lower(5, 10, 1.0)
 
@@ -66,8 +66,12 @@ def _campaign(n_runs, violating, duration=4.0, eta=5.0, late=False):
     return pd.concat(rows, ignore_index=True)
 
 
+#: The bound's settings every call states (no hidden defaults).
+CP = {"h_min": 100.0, "confidence": 0.95, "pairs": [{"epsilon": 0.01, "delta": 0.05}]}
+
+
 def test_build_guarantee_whole_run():
-    rep = build_guarantee({"a": _campaign(60, set()), "b": _campaign(20, {3}, late=True)},
+    rep = build_guarantee({"a": _campaign(60, set()), "b": _campaign(20, {3}, late=True)}, h_min=100.0, confidence=0.95,
                           pairs=[{"epsilon": 0.01, "delta": 0.05}], t_e=T_E,
                           expected_steps={"a": STEPS, "b": STEPS})
     a, b = rep["campaigns"]["a"], rep["campaigns"]["b"]
@@ -78,31 +82,31 @@ def test_build_guarantee_whole_run():
     assert a["controller"] == "nn" and a["eta"] == 5.0 and a["duration_s"] == pytest.approx(4.0)
     assert rep["runs_needed"] == [{"epsilon": 0.01, "delta": 0.05, "confidence": 0.95, "runs": 299}]
     with pytest.raises(ValueError, match="config says runs = 61"):
-        build_guarantee({"a": _campaign(60, set())}, expected_runs={"a": 61}, expected_steps={"a": STEPS})
+        build_guarantee({"a": _campaign(60, set())}, **CP, expected_runs={"a": 61}, expected_steps={"a": STEPS})
 
 
 def test_truncated_run_is_an_error_naming_campaign_and_run():
-    """A run cut short (its violating tail lost) must not count as a whole satisfied run (review item 3)."""
+    """A run cut short (its violating tail lost) must not count as a whole satisfied run."""
     df = _campaign(10, set())
     df = df[~((df["run"] == 7) & (df["t"] > 2.0))]  # run 7 stops at t = 2 s of 4 s
     with pytest.raises(ValueError, match=r"campaign 'g'.*run 7: 41 rows.*80 steps.*truncated"):
-        build_guarantee({"g": df}, t_e=T_E, expected_steps={"g": STEPS})
+        build_guarantee({"g": df}, **CP, t_e=T_E, expected_steps={"g": STEPS})
     # the run length is never inferred from the rows: every campaign needs its configured steps
     with pytest.raises(ValueError, match=r"\['g'\].*duration / t_e"):
-        build_guarantee({"g": _campaign(10, set())}, t_e=T_E)
+        build_guarantee({"g": _campaign(10, set())}, **CP, t_e=T_E)
     with pytest.raises(ValueError, match=r"campaign 'g', run 0.*80 steps"):
-        build_guarantee({"g": _campaign(10, set(), duration=5.0)}, t_e=T_E, expected_steps={"g": STEPS})
+        build_guarantee({"g": _campaign(10, set(), duration=5.0)}, **CP, t_e=T_E, expected_steps={"g": STEPS})
 
 
 def test_guarantee_from_files(tmp_path):
     p = tmp_path / "c.parquet"
     _campaign(30, {0, 1}).to_parquet(p)
     out = tmp_path / "v" / "guarantee.json"
-    guarantee_from_files({"c": p}, out, t_e=T_E, expected_steps={"c": STEPS})
+    guarantee_from_files({"c": p}, out, **CP, t_e=T_E, expected_steps={"c": STEPS})
     rep = json.loads(out.read_text())
     c = rep["campaigns"]["c"]
     assert {"runs", "satisfied", "confidence", "p_sat_lower"} <= set(c)
     assert c["satisfied"] == 28 and math.isclose(c["p_sat_lower"], stats.beta.ppf(0.05, 28, 3))
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        guarantee_from_files({"x": tmp_path / "missing.parquet"}, out, expected_steps={"x": STEPS})
+        guarantee_from_files({"x": tmp_path / "missing.parquet"}, out, **CP, expected_steps={"x": STEPS})
     assert not [q for q in out.parent.iterdir() if q.name.startswith(".")]  # no temp files left

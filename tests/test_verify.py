@@ -1,4 +1,4 @@
-"""Tests of towkite.verify.psat: labels, η_sat / backoff, p_sat curves, psat.json, read_backoff."""
+"""Tests of towkite.verify: labels, η_sat / backoff, p_sat curves, psat.json, read_backoff, the rules."""
 
 from __future__ import annotations
 
@@ -9,19 +9,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.verify.psat import (
-    VERIFICATION_DEFAULTS,
-    build_psat_report,
-    compute_backoff,
-    eta_curve_grid,
-    fit_psat_from_files,
-    fit_psat_curves,
-    label_runs,
-    plot_psat,
-    read_backoff,
-    round_up_to_grid,
-    verification_settings,
-)
+import yaml
+
+from conftest import REPO
+from towkite.verify.backoff import compute_backoff, read_backoff, round_up_to_grid
+from towkite.verify.labels import label_runs
+from towkite.verify.psat import build_psat_report, eta_curve_grid, fit_psat_curves, fit_psat_from_files, plot_psat
+from towkite.verify.settings import VerificationSettings
+
+#: The paper config's verification section: every key present, as the schema requires.
+PAPER_VERIFICATION = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["verification"]
 
 T_E = 0.05
 
@@ -54,8 +51,7 @@ def threshold_etas(n=100, seed=3):
 
 
 def settings(**kw):
-    s = verification_settings({"verification": {**kw}})
-    return s
+    return VerificationSettings.from_config({**PAPER_VERIFICATION, **kw}).psat_params()
 
 
 # ------------------------------------------------------------------------------------------- labels
@@ -74,50 +70,50 @@ def test_labels_window_and_robustness():
 
 def test_whole_run_labels_need_the_configured_length():
     """With window_s=None the run length comes from the config (n_steps), never from the rows: a truncated run
-    (here: cut before its late violation) is an error naming the campaign and the run (review item 3)."""
+    (here: cut before its late violation) is an error naming the campaign and the run."""
     df = make_sweep([1.0, 2.0, 3.0], [False, False, False], duration=40.0, late_dip=35.0)
     cut = df[~((df["run"] == 1) & (df["t"] >= 30.0))]
     with pytest.raises(ValueError, match=r"campaign 'g_nn', run 1: 600 rows .* 800 steps .* truncated"):
-        label_runs(cut, window_s=None, t_e=T_E, n_steps=800, campaign="g_nn")
+        label_runs(cut, h_min=100.0, window_s=None, t_e=T_E, n_steps=800, campaign="g_nn")
     with pytest.raises(ValueError, match=r"needs n_steps"):
-        label_runs(cut, window_s=None, t_e=T_E)
+        label_runs(cut, h_min=100.0, window_s=None, t_e=T_E)
     with pytest.raises(ValueError, match=r"run 0: 800 rows .* 600 steps"):  # longer than configured: also wrong
-        label_runs(df, window_s=None, t_e=T_E, n_steps=600)
+        label_runs(df, h_min=100.0, window_s=None, t_e=T_E, n_steps=600)
     # a windowed label checks the configured length too when it is given
     with pytest.raises(ValueError, match=r"campaign 'eta_sweep', run 1"):
-        label_runs(cut, window_s=20.0, t_e=T_E, n_steps=800, campaign="eta_sweep")
-    assert list(label_runs(cut, window_s=20.0, t_e=T_E)["gamma"]) == [1, 1, 1]
+        label_runs(cut, h_min=100.0, window_s=20.0, t_e=T_E, n_steps=800, campaign="eta_sweep")
+    assert list(label_runs(cut, h_min=100.0, window_s=20.0, t_e=T_E)["gamma"]) == [1, 1, 1]
 
 
 def test_window_is_half_open_in_steps():
     df = make_sweep([1.0], [False], duration=10.0)
     # a violation exactly at t = window_s lies outside [0, window_s)
     df.loc[np.isclose(df["t"], 5.0), "height_m"] = 50.0
-    assert label_runs(df, window_s=5.0, t_e=T_E)["gamma"].iloc[0] == 1
-    assert label_runs(df, window_s=5.05, t_e=T_E)["gamma"].iloc[0] == -1
+    assert label_runs(df, h_min=100.0, window_s=5.0, t_e=T_E)["gamma"].iloc[0] == 1
+    assert label_runs(df, h_min=100.0, window_s=5.05, t_e=T_E)["gamma"].iloc[0] == -1
 
 
 def test_window_longer_than_run_raises_naming_key():
     df = make_sweep([1.0, 2.0], [False, False], duration=20.0)
-    label_runs(df, window_s=20.0, t_e=T_E)  # exactly the run: fine
+    label_runs(df, h_min=100.0, window_s=20.0, t_e=T_E)  # exactly the run: fine
     with pytest.raises(ValueError, match=r"verification\.window_s = 30.0 s is longer than run 0"):
-        label_runs(df, window_s=30.0, t_e=T_E)
+        label_runs(df, h_min=100.0, window_s=30.0, t_e=T_E)
     with pytest.raises(ValueError, match=r"verification\.window_s"):
-        label_runs(df, window_s=-1.0, t_e=T_E)
+        label_runs(df, h_min=100.0, window_s=-1.0, t_e=T_E)
 
 
 def test_label_input_checks():
     df = make_sweep([1.0, 2.0], [False, False], duration=5.0)
     with pytest.raises(ValueError, match="missing or duplicate"):
-        label_runs(df.drop(index=10), window_s=5.0, t_e=T_E)
+        label_runs(df.drop(index=10), h_min=100.0, window_s=5.0, t_e=T_E)
     bad = df.copy()
     bad.loc[3, "eta"] = 7.0
     with pytest.raises(ValueError, match="'eta' is not one finite value"):
-        label_runs(bad, window_s=5.0, t_e=T_E)
+        label_runs(bad, h_min=100.0, window_s=5.0, t_e=T_E)
     with pytest.raises(ValueError, match="lacks column"):
-        label_runs(df.drop(columns="height_m"), window_s=5.0)
+        label_runs(df.drop(columns="height_m"), h_min=100.0, window_s=5.0)
     # t_e inferred from the data
-    assert (label_runs(df, window_s=5.0)["n_rows"] == 100).all()
+    assert (label_runs(df, h_min=100.0, window_s=5.0)["n_rows"] == 100).all()
 
 
 # ------------------------------------------------------------------------------------------ backoff
@@ -134,7 +130,7 @@ def test_round_up_float_multiples():
 def test_threshold_recovered_exactly():
     etas = threshold_etas()
     df = make_sweep(etas, etas < 3.7, duration=31.0)
-    lab = label_runs(df, window_s=30.0, t_e=T_E)
+    lab = label_runs(df, h_min=100.0, window_s=30.0, t_e=T_E)
     b = compute_backoff(lab, 0.5)
     assert b.eta_sat == 3.69 == etas[etas < 3.7].max()
     assert b.eta == 4.0
@@ -144,17 +140,17 @@ def test_threshold_recovered_exactly():
 
 def test_no_satisfied_run_raises_clear_error():
     df = make_sweep([1.0, 5.0, 9.0], [True, True, True], duration=5.0, dip_at=2.0)
-    lab = label_runs(df, window_s=5.0, t_e=T_E)
+    lab = label_runs(df, h_min=100.0, window_s=5.0, t_e=T_E)
     with pytest.raises(ValueError, match="no run of the η-sweep satisfied.*sweep range is too small"):
-        compute_backoff(lab)
+        compute_backoff(lab, 0.5)
     with pytest.raises(ValueError, match="no run of the η-sweep satisfied"):
-        build_psat_report(lab, settings(window_s=5.0))
+        build_psat_report(lab, settings(window_s=5.0), h_min=100.0)
 
 
 def test_no_violated_run_gives_zero_and_half_with_message():
     etas = np.linspace(0.0, 10.0, 21)
-    lab = label_runs(make_sweep(etas, np.zeros(21, bool), duration=5.0), window_s=5.0, t_e=T_E)
-    rep = build_psat_report(lab, settings(window_s=5.0))
+    lab = label_runs(make_sweep(etas, np.zeros(21, bool), duration=5.0), h_min=100.0, window_s=5.0, t_e=T_E)
+    rep = build_psat_report(lab, settings(window_s=5.0), h_min=100.0)
     assert rep["eta_sat"] == 0.0 and rep["eta"] == 0.5 and rep["no_violation"] is True
     assert any("no run violated" in m for m in rep["messages"])
     for kind in ("svm", "gp"):  # one class: no curve, a reason, no crash
@@ -165,7 +161,7 @@ def test_no_violated_run_gives_zero_and_half_with_message():
 def test_extrapolation_is_flagged():
     lab = pd.DataFrame({"run": [0, 1, 2], "eta": [1.0, 2.0, 9.0], "gamma": [1, 1, -1],
                         "robustness": [1.0, 1.0, -1.0]})
-    b = compute_backoff(lab)
+    b = compute_backoff(lab, 0.5)
     assert b.eta_sat == 9.0 and b.eta == 9.5
     assert any("extrapolation" in m for m in b.messages)
 
@@ -197,7 +193,7 @@ def test_psat_curves_rise_on_noisy_labels():
     etas = rng.uniform(0.0, 10.0, 150)
     p_true = 1.0 / (1.0 + np.exp(-(etas - 4.0) / 0.7))
     gamma = np.where(rng.uniform(size=etas.size) < p_true, 1, -1)
-    grid = eta_curve_grid()
+    grid = eta_curve_grid(0.0, 10.0, 0.05)
     curves = fit_psat_curves(etas, gamma, grid, random_state=0)
     for kind in ("svm", "gp"):
         _check_rising(curves[kind], grid)
@@ -224,7 +220,7 @@ def test_fit_psat_from_files_and_read_backoff(tmp_path):
     assert not [p for p in js.parent.iterdir() if p.name.startswith(".")]  # no temp files left
     assert read_backoff(js) == 4.0
 
-    fit_psat_from_files(src, js, png, settings(eta_override=5.0), t_e=T_E)
+    fit_psat_from_files(src, js, png, settings(eta_override=5.0), h_min=100.0, t_e=T_E)
     rep = json.loads(js.read_text())
     assert (rep["eta"], rep["eta_computed"], rep["eta_override"], rep["eta_source"]) == (5.0, 4.0, 5.0, "override")
     assert read_backoff(js) == 5.0
@@ -232,10 +228,10 @@ def test_fit_psat_from_files_and_read_backoff(tmp_path):
 
 def test_psat_png_is_deterministic_without_metadata(tmp_path):
     """psat.png is written by figures.save_png: the same report gives the same bytes, with no Software chunk
-    (review item 5; it is also the report's η-sweep figure, copied by rule figures)."""
+    (it is also the report's η-sweep figure, copied by rule figures)."""
     etas = threshold_etas(40, seed=2)
-    labels = label_runs(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), window_s=5.0, t_e=T_E)
-    rep = build_psat_report(labels, settings(window_s=5.0))
+    labels = label_runs(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), h_min=100.0, window_s=5.0, t_e=T_E)
+    rep = build_psat_report(labels, settings(window_s=5.0), h_min=100.0)
     a, b = tmp_path / "a" / "psat.png", tmp_path / "b" / "psat.png"
     plot_psat(rep, a)
     plot_psat(rep, b)
@@ -277,17 +273,13 @@ def test_read_backoff_errors(tmp_path):
         read_backoff(bad)
 
 
-def test_settings_checks():
-    s = verification_settings({})
-    assert s["window_s"] == 70.0 and s["eta_grid_m"] == 0.5 and s["eta_override"] is None
-    assert set(s) == set(VERIFICATION_DEFAULTS)
-    for bad, key in ((dict(window_s=0), "verification.window_s"), (dict(eta_override=-1), "eta_override"),
-                     (dict(confidence=1.0), "verification.confidence"), (dict(typo=1), "unknown key"),
-                     (dict(curve={"eta_min": 5, "eta_max": 1}), "eta_min"),
-                     (dict(runs_needed=[{"epsilon": 0, "delta": 0.05}]), r"runs_needed\[0\]\.epsilon")):
-        with pytest.raises(ValueError, match=key):
-            verification_settings({"verification": bad})
-    assert math.isclose(verification_settings({"verification": {"eta_override": 5}})["eta_override"], 5.0)
+def test_settings_from_the_config_section():
+    s = VerificationSettings.from_config(PAPER_VERIFICATION)
+    assert s.window_s == PAPER_VERIFICATION["window_s"] and s.eta_override is None
+    assert set(s.psat_params()) == {"window_s", "eta_grid_m", "eta_override", "curve", "random_state"}
+    assert VerificationSettings.from_config({**PAPER_VERIFICATION, "eta_override": 5}).eta_override == 5.0
+    with pytest.raises(ValueError, match="eta_min"):
+        VerificationSettings.from_config({**PAPER_VERIFICATION, "curve": {"eta_min": 5, "eta_max": 1, "step": 0.1}})
 
 
 # ------------------------------------------------------------------------------------ snakemake rules
@@ -302,28 +294,29 @@ def _snakemake(workdir, *args):
 
 
 def test_rules_end_to_end(tmp_path):
-    """verify.smk included by a minimal Snakefile: dry run from clean, real run, rerun on a changed sweep."""
+    """verify.smk (with common.smk) on a valid config: dry run from clean, real run, rerun on a changed sweep."""
     import time
-    from pathlib import Path
 
-    import yaml
-
-    rules = Path(__file__).resolve().parents[1] / "workflow" / "rules" / "verify.smk"
-    campaigns = {"eta_sweep": {"runs": 40, "duration": 6.0}, "g_nn": {"runs": 30, "duration": 6.0},
-                 "g_rnmpc": {"runs": 12, "duration": 6.0}}
-    cfg = {"kite": {"h_min": 100.0}, "sim": {"t_e": T_E}, "campaigns": campaigns,
-           "verification": {"window_s": 5.0, "guarantee_campaigns": ["g_nn", "g_rnmpc"],
-                            "runs_needed": [{"epsilon": 0.01, "delta": 0.05}]}}
+    cfg = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
+    for name, runs in (("eta_sweep", 40), ("guarantee_nn_eta", 30), ("test_rnmpc_eta", 12)):
+        cfg["campaigns"][name].update(runs=runs, duration=6.0, shards=1)
+    for name, spec in cfg["campaigns"].items():  # the Table II campaigns stay paired
+        if spec["role"] == "test":
+            spec.update(runs=12, duration=6.0, shards=1)
+    cfg["verification"].update(window_s=5.0, guarantee_campaigns=["guarantee_nn_eta", "test_rnmpc_eta"],
+                               runs_needed=[{"epsilon": 0.01, "delta": 0.05}])
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    rules = REPO / "workflow" / "rules"
     (tmp_path / "Snakefile").write_text(
-        f'configfile: "config.yaml"\nALL_TARGETS = []\ninclude: "{rules}"\n'
+        f'configfile: "config.yaml"\ninclude: "{rules / "common.smk"}"\ninclude: "{rules / "verify.smk"}"\n'
         "rule all:\n    input: ALL_TARGETS\n    default_target: True\n")
     camp = tmp_path / "results" / "campaigns"
     camp.mkdir(parents=True)
     etas = threshold_etas(40, seed=8)
     make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0).to_parquet(camp / "eta_sweep.parquet")
-    make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0).to_parquet(camp / "g_nn.parquet")
-    make_sweep(np.full(12, 4.0), np.arange(12) == 3, duration=6.0, dip_at=5.8).to_parquet(camp / "g_rnmpc.parquet")
+    make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0).to_parquet(camp / "guarantee_nn_eta.parquet")
+    make_sweep(np.full(12, 4.0), np.arange(12) == 3, duration=6.0, dip_at=5.8).to_parquet(
+        camp / "test_rnmpc_eta.parquet")
 
     dry = _snakemake(tmp_path, "-n")
     assert dry.returncode == 0, dry.stderr
@@ -334,7 +327,8 @@ def test_rules_end_to_end(tmp_path):
     out = tmp_path / "results" / "verification"
     assert read_backoff(out / "psat.json") == 4.0
     g = json.loads((out / "guarantee.json").read_text())
-    assert g["campaigns"]["g_nn"]["satisfied"] == 30 and g["campaigns"]["g_rnmpc"]["satisfied"] == 11
+    assert g["campaigns"]["guarantee_nn_eta"]["satisfied"] == 30
+    assert g["campaigns"]["test_rnmpc_eta"]["satisfied"] == 11
     assert g["runs_needed"][0]["runs"] == 299
     assert (tmp_path / "results/logs/fit_psat.log").exists()
     assert (tmp_path / "results/benchmarks/guarantee.tsv").exists()
@@ -350,8 +344,8 @@ def test_rules_end_to_end(tmp_path):
 
     # the rules pass the configured run length (duration / t_e): a truncated run fails, naming campaign and run
     g = make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0)
-    g[~((g["run"] == 4) & (g["t"] > 3.0))].to_parquet(camp / "g_nn.parquet")
+    g[~((g["run"] == 4) & (g["t"] > 3.0))].to_parquet(camp / "guarantee_nn_eta.parquet")
     failed = _snakemake(tmp_path, "results/verification/guarantee.json")
     assert failed.returncode != 0
     log = (tmp_path / "results/logs/guarantee.log").read_text()
-    assert "campaign 'g_nn', run 4" in log and "120 steps" in log, log[-2000:]
+    assert "campaign 'guarantee_nn_eta', run 4" in log and "120 steps" in log, log[-2000:]

@@ -6,19 +6,18 @@ and the run index (``towkite.sim.draws``), never on the sharding.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import logging
-
 import numpy as np
 import pandas as pd
 
+from towkite.model import KiteModel, KiteParameters
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
-from towkite.model import KiteModel, KiteParameters
 
 LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
@@ -38,7 +37,7 @@ class CampaignSpec:
     controller : str
         ``rnmpc`` (multi-stage NMPC) or ``nn`` (trained network, host).
     eta : float or str or dict
-        Backoff η [m]: a number, ``"backoff"`` (read from ``results/verification/psat.json`` inside the job),
+        Backoff η [m]: a number, ``"backoff"`` (the verified η, read from ``psat.json`` inside the job),
         or ``{"uniform": [lo, hi]}`` drawn per run.
     t_c : float
         Controller sampling time [s].
@@ -53,7 +52,7 @@ class CampaignSpec:
     shards : int
         Number of shards (Snakemake jobs).
     model : str or None
-        Network name for ``nn``/``nnq`` campaigns (``results/models/<model>/weights.json``).
+        Network name for ``nn``/``nnq`` campaigns (a key of the config's ``models``).
     role : str
         ``train``, ``test`` (a Table II column), ``sweep`` or ``guarantee``.
     source : str
@@ -69,9 +68,9 @@ class CampaignSpec:
     duration: float
     draw_set: str
     shards: int
+    role: str
+    source: str
     model: str | None = None
-    role: str = "test"
-    source: str = "host"
 
     @classmethod
     def from_config(cls, name: str, cfg: dict) -> "CampaignSpec":
@@ -99,10 +98,12 @@ class CampaignSpec:
         if isinstance(self.eta, dict):
             lo, hi = self.eta.get("uniform", (None, None))
             if lo is None or not 0 <= lo <= hi:
-                raise ValueError(f"{key}.eta as a draw must be {{uniform: [lo, hi]}} with 0 <= lo <= hi, got {self.eta}")
+                raise ValueError(f"{key}.eta as a draw must be {{uniform: [lo, hi]}} with 0 <= lo <= hi, "
+                                 f"got {self.eta}")
         elif isinstance(self.eta, str):
             if self.eta != BACKOFF:
-                raise ValueError(f"{key}.eta must be a number >= 0, 'backoff' or {{uniform: [lo, hi]}}, got {self.eta!r}")
+                raise ValueError(f"{key}.eta must be a number >= 0, 'backoff' or {{uniform: [lo, hi]}}, "
+                                 f"got {self.eta!r}")
         elif not (np.isfinite(self.eta) and self.eta >= 0):
             raise ValueError(f"{key}.eta must be >= 0 m, got {self.eta!r}")
 
@@ -150,7 +151,7 @@ def simulate_shard(
     backoff: float | None = None,
     elf: str | Path | None = None,
 ) -> pd.DataFrame:
-    """Simulate the runs of one shard of ``campaign`` and return their rows (DESIGN §3).
+    """Simulate the runs of one shard of ``campaign`` and return their rows (the data contract, docs/design.md).
 
     Parameters
     ----------
@@ -176,9 +177,10 @@ def simulate_shard(
         from towkite.embedded.hil import HilSession
 
         fw = config["firmware"]
-        poll = float(fw.get("reply_poll_s", 0.0))
+        poll = float(fw["reply_poll_s"])
         if not 0.0 <= poll < float(fw["timeout_s"]):
-            raise ValueError(f"firmware.reply_poll_s must be in [0, firmware.timeout_s = {fw['timeout_s']}) s, got {poll!r}")
+            raise ValueError(f"firmware.reply_poll_s must be in [0, firmware.timeout_s = {fw['timeout_s']}) s, "
+                             f"got {poll!r}")
         with HilSession(elf, icount_shift=fw["icount_shift"], timeout_s=fw["timeout_s"],
                         clock_hz=float(fw["clock_mhz"]) * 1e6, cpi=float(fw["cpi_assumed"]), spin_s=poll) as session:
             return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff)
@@ -193,7 +195,8 @@ def simulate_shard(
     return _simulate_runs(config, spec, shard, host_feedback, backoff, controller)
 
 
-def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, backoff, controller=None) -> pd.DataFrame:
+def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, backoff,
+                   controller=None) -> pd.DataFrame:
     model = kite_model(config)
     boxes = DrawBoxes.from_config(config["draws"])
     timing = LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c)
@@ -214,7 +217,8 @@ def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, 
         ))
     retries = getattr(controller, "cold_retries", 0)
     if retries:
-        LOG.info("%s shard %d: %d warm-started solves failed and were retried from the cold guess", spec.name, shard, retries)
+        LOG.info("%s shard %d: %d warm-started solves failed and were retried from the cold guess", spec.name, shard,
+                 retries)
     return pd.concat(frames, ignore_index=True)
 
 
@@ -222,7 +226,7 @@ def check_campaigns(campaigns: dict[str, CampaignSpec], t_e: float) -> None:
     """Checks across campaigns, run while the DAG is built.
 
     Every campaign's ``t_c`` and ``duration`` must be multiples of ``t_e``, and the Table II test campaigns
-    must be paired: one draw set, one run count and one duration for all of them (DESIGN §2).
+    must be paired: one draw set, one run count and one duration for all of them.
     """
     for name, spec in campaigns.items():
         try:

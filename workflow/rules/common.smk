@@ -2,11 +2,12 @@
 # This file is the one home of the paths under results/ and of the firmware sources' location; the library
 # gets them as arguments and never spells them.
 
-from snakemake.utils import validate
-
 from towkite.campaign import CampaignSpec, check_campaigns
+from towkite.configuration import check_references, validate_config
 
-validate(config, schema="../schemas/config.schema.yaml")
+# The closed schema, strictly (integers are integers, numbers are finite), then every name the config refers to.
+validate_config(config, workflow.source_path("../schemas/config.schema.yaml"))
+check_references(config)
 
 #: Campaign specs, checked once while the DAG is built (a bad value fails naming its key).
 CAMPAIGNS = {name: CampaignSpec.from_config(name, cfg) for name, cfg in config["campaigns"].items()}

@@ -1,8 +1,7 @@
-# Stages 1-2 (DESIGN §2): closed-loop shards of a campaign, merged into one table.
+# Closed-loop campaigns: the runs of one shard (rule simulate), merged into one table per campaign (rule merge).
+# Included after common.smk, which provides the validated `config`, CAMPAIGNS, the path helpers and ALL_TARGETS.
 
 from towkite.campaign import BACKOFF
-
-PSAT_FILE = "results/verification/psat.json"
 
 
 wildcard_constraints:
@@ -10,20 +9,21 @@ wildcard_constraints:
     shard=r"\d+",
 
 
-def _simulate_inputs(wildcards):
+def simulate_inputs(wildcards):
+    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), psat.json (eta: backoff)."""
     spec = CAMPAIGNS[wildcards.campaign]
     inputs = {}
     if spec.source == "hil":
         image = "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf"
-        inputs["elf"] = f"results/firmware/{spec.model}/{image}"
+        inputs["elf"] = firmware_file(spec.model, image)
     elif spec.controller == "nn":
-        inputs["weights"] = f"results/models/{spec.model}/weights.json"
+        inputs["weights"] = model_file(spec.model, "weights.json")
     if spec.eta == BACKOFF:
-        inputs["psat"] = PSAT_FILE
+        inputs["psat"] = PSAT_JSON
     return inputs
 
 
-def _simulate_params(wildcards):
+def simulate_params(wildcards):
     """Every config value a shard depends on, so that changing one reruns exactly the affected shards.
 
     The NMPC settings matter to RNMPC campaigns only: retuning the network leaves them alone, and changing
@@ -35,22 +35,22 @@ def _simulate_params(wildcards):
         shared["nmpc"] = config["nmpc"]
     if spec.source == "hil":
         shared["firmware"] = {k: v for k, v in config["firmware"].items()
-                              if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed")}
+                              if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")}
     return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
 
 
 rule simulate:
-    """Closed-loop runs of one shard: plant + noise + EKF + controller (DESIGN §3 rows)."""
+    """Closed-loop runs of one shard: plant + noise + EKF + controller (rows of the data contract)."""
     input:
-        unpack(_simulate_inputs),
+        unpack(simulate_inputs),
     output:
-        "results/campaigns/{campaign}/shard-{shard}.parquet",
+        campaign_shard("{campaign}", "{shard}"),
     params:
-        settings=_simulate_params,
+        settings=simulate_params,
     log:
-        "results/logs/simulate/{campaign}/shard-{shard}.log",
+        log_file("simulate", "{campaign}", "shard-{shard}"),
     benchmark:
-        "results/benchmarks/simulate/{campaign}/shard-{shard}.tsv"
+        benchmark_file("simulate", "{campaign}", "shard-{shard}")
     threads: 1
     script:
         "../scripts/simulate.py"
@@ -59,18 +59,15 @@ rule simulate:
 rule merge:
     """Shards -> one campaign table, ordered by run and time."""
     input:
-        lambda wc: expand(
-            "results/campaigns/{campaign}/shard-{shard}.parquet",
-            campaign=wc.campaign, shard=range(CAMPAIGNS[wc.campaign].shards),
-        ),
+        lambda wc: [campaign_shard(wc.campaign, s) for s in range(CAMPAIGNS[wc.campaign].shards)],
     output:
-        report("results/campaigns/{campaign}.parquet", category="Campaigns"),
+        report(campaign_table("{campaign}"), category="Campaigns"),
     log:
-        "results/logs/merge/{campaign}.log",
+        log_file("merge", "{campaign}"),
     benchmark:
-        "results/benchmarks/merge/{campaign}.tsv"
+        benchmark_file("merge", "{campaign}")
     script:
         "../scripts/merge.py"
 
 
-ALL_TARGETS.extend(expand("results/campaigns/{campaign}.parquet", campaign=CAMPAIGNS))
+ALL_TARGETS.extend(campaign_table(c) for c in CAMPAIGNS)

@@ -1,15 +1,33 @@
 $schema: "https://json-schema.org/draft/2020-12/schema"
-description: Configuration of the towing-kite reproduction (documented key by key in config/README.md).
+description: >-
+  Configuration of the towing-kite reproduction, documented key by key in config/README.md. Closed: every
+  section lists its keys, every key is required (there are no hidden defaults), an unknown key is an error.
+  towkite.configuration checks it with a strict type checker: an "integer" is an integer (2.0 is not), a
+  "number" is finite (NaN and inf are not numbers).
 type: object
-required: [seed, kite, sim, ekf, nmpc, draws, campaigns]
+required: [seed, kite, sim, ekf, nmpc, draws, campaigns, train, models, verification, firmware, report]
 additionalProperties: false
-definitions:
+$defs:
   interval:
     type: array
     items: {type: number}
     minItems: 2
     maxItems: 2
   positive: {type: number, exclusiveMinimum: 0}
+  name: {type: string, pattern: "^[A-Za-z0-9_-]+$"}
+  probability: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+  train_keys:
+    type: object
+    properties:
+      layers: {type: integer, minimum: 1, maximum: 64}
+      width: {type: integer, minimum: 1, maximum: 1024}
+      features: {enum: [x3, x3u]}
+      lr: {type: number, exclusiveMinimum: 0, maximum: 1}
+      batch_size: {type: integer, minimum: 1}
+      max_epochs: {type: integer, minimum: 1}
+      patience: {type: integer, minimum: 1}
+      val_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      seed: {type: integer, minimum: 0}
 properties:
   seed: {type: integer, minimum: 0}
   kite:
@@ -17,13 +35,13 @@ properties:
     additionalProperties: false
     required: [area, tether_length, c_tilde, beta, rho, h_min, u_max]
     properties:
-      area: {$ref: "#/definitions/positive"}
-      tether_length: {$ref: "#/definitions/positive"}
+      area: {$ref: "#/$defs/positive"}
+      tether_length: {$ref: "#/$defs/positive"}
       c_tilde: {type: number, minimum: 0, maximum: 0.2}
       beta: {type: number, minimum: -1.5707963267948966, maximum: 1.5707963267948966}
-      rho: {$ref: "#/definitions/positive"}
+      rho: {$ref: "#/$defs/positive"}
       h_min: {type: number, minimum: 0}
-      u_max: {$ref: "#/definitions/positive"}
+      u_max: {$ref: "#/$defs/positive"}
   sim:
     type: object
     additionalProperties: false
@@ -36,21 +54,22 @@ properties:
     additionalProperties: false
     required: [Q, R, P0, E0_init, v0_init]
     properties:
-      Q: {type: array, items: {$ref: "#/definitions/positive"}, minItems: 5, maxItems: 5}
-      R: {type: array, items: {$ref: "#/definitions/positive"}, minItems: 2, maxItems: 2}
-      P0: {type: array, items: {$ref: "#/definitions/positive"}, minItems: 5, maxItems: 5}
-      E0_init: {$ref: "#/definitions/positive"}
-      v0_init: {$ref: "#/definitions/positive"}
+      Q: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 5, maxItems: 5}
+      R: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 2, maxItems: 2}
+      P0: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 5, maxItems: 5}
+      E0_init: {$ref: "#/$defs/positive"}
+      v0_init: {$ref: "#/$defs/positive"}
   nmpc:
     type: object
     additionalProperties: false
-    required: [horizon, t_c, rk4_substeps, E0_scenarios, v0_scenarios, w_F, w_u, w_s, solver, max_iter, tol]
+    required: [horizon, t_c, rk4_substeps, E0_scenarios, v0_scenarios, w_F, w_u, w_s, solver, max_iter, tol,
+               fatrop_tol, mu_init, compiled, bound_push, layout]
     properties:
       horizon: {type: integer, minimum: 1, maximum: 400}
-      t_c: {type: number, exclusiveMinimum: 0}
+      t_c: {type: number, exclusiveMinimum: 0, maximum: 10}
       rk4_substeps: {type: integer, minimum: 1, maximum: 20}
-      E0_scenarios: {type: array, items: {$ref: "#/definitions/positive"}, minItems: 2, maxItems: 2}
-      v0_scenarios: {type: array, items: {$ref: "#/definitions/positive"}, minItems: 2, maxItems: 2}
+      E0_scenarios: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 2, maxItems: 2}
+      v0_scenarios: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 2, maxItems: 2}
       w_F: {type: number, minimum: 0}
       w_u: {type: number, minimum: 0}
       w_s: {type: number, minimum: 0}
@@ -62,20 +81,21 @@ properties:
       compiled: {type: boolean}
       bound_push: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       layout: {enum: [stacked, series]}
+      # optional: further fatrop options passed verbatim (solver: fatrop only); absent = none
       fatrop_extra: {type: object, additionalProperties: {type: [number, boolean]}}
   draws:
     type: object
     additionalProperties: false
     required: [E0, v_m, v_A, v_f, v_off, theta0, phi0, psi0]
     properties:
-      E0: {$ref: "#/definitions/interval"}
-      v_m: {$ref: "#/definitions/interval"}
-      v_A: {$ref: "#/definitions/interval"}
-      v_f: {$ref: "#/definitions/interval"}
-      v_off: {$ref: "#/definitions/interval"}
-      theta0: {$ref: "#/definitions/interval"}
-      phi0: {$ref: "#/definitions/interval"}
-      psi0: {$ref: "#/definitions/interval"}
+      E0: {$ref: "#/$defs/interval"}
+      v_m: {$ref: "#/$defs/interval"}
+      v_A: {$ref: "#/$defs/interval"}
+      v_f: {$ref: "#/$defs/interval"}
+      v_off: {$ref: "#/$defs/interval"}
+      theta0: {$ref: "#/$defs/interval"}
+      phi0: {$ref: "#/$defs/interval"}
+      psi0: {$ref: "#/$defs/interval"}
   campaigns:
     type: object
     minProperties: 1
@@ -83,10 +103,10 @@ properties:
     additionalProperties:
       type: object
       additionalProperties: false
-      required: [controller, eta, t_c, noise_std, runs, duration, draw_set, shards]
+      required: [controller, eta, t_c, noise_std, runs, duration, draw_set, shards, role, source]
       properties:
         controller: {enum: [rnmpc, nn, nnq]}
-        model: {type: string}
+        model: {$ref: "#/$defs/name"}
         role: {enum: [train, test, sweep, guarantee]}
         source: {enum: [host, hil]}
         eta:
@@ -96,45 +116,108 @@ properties:
             - type: object
               additionalProperties: false
               required: [uniform]
-              properties: {uniform: {$ref: "#/definitions/interval"}}
+              properties: {uniform: {$ref: "#/$defs/interval"}}
         t_c: {type: number, exclusiveMinimum: 0, maximum: 10}
         noise_std: {type: number, minimum: 0, maximum: 1}
         runs: {type: integer, minimum: 1, maximum: 100000}
         duration: {type: number, exclusiveMinimum: 0, maximum: 3600}
-        draw_set: {type: string, minLength: 1}
+        draw_set: {$ref: "#/$defs/name"}
         shards: {type: integer, minimum: 1, maximum: 10000}
+      # a network campaign names its network; an NMPC campaign has none
+      if: {properties: {controller: {enum: [nn, nnq]}}}
+      then: {required: [model]}
+      else: {not: {required: [model]}}
   train:
-    type: object
-    additionalProperties: false
-    properties:
-      layers: {type: integer, minimum: 1, maximum: 64}
-      width: {type: integer, minimum: 1, maximum: 1024}
-      features: {enum: [x3, x3u]}
-      lr: {$ref: "#/definitions/positive"}
-      batch_size: {type: integer, minimum: 1}
-      max_epochs: {type: integer, minimum: 1}
-      patience: {type: integer, minimum: 1}
-      val_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
-      seed: {type: integer, minimum: 0}
+    $ref: "#/$defs/train_keys"
+    required: [layers, width, features, lr, batch_size, max_epochs, patience, val_fraction, seed]
+    unevaluatedProperties: false
   models:
     type: object
     propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
     additionalProperties:
-      type: object
+      # the training campaign, and any `train` key to override for this network
+      $ref: "#/$defs/train_keys"
       required: [campaign]
       properties:
-        campaign: {type: string}
+        campaign: {$ref: "#/$defs/name"}
+      unevaluatedProperties: false
   verification:
     type: object
+    additionalProperties: false
+    required: [sweep_campaign, window_s, eta_grid_m, eta_override, curve, random_state, guarantee_campaigns,
+               confidence, runs_needed]
     properties:
-      sweep_campaign: {type: string, minLength: 1}
-      window_s: {$ref: "#/definitions/positive"}
-      eta_grid_m: {$ref: "#/definitions/positive"}
-      eta_override: {oneOf: [{type: "null"}, {type: number, minimum: 0}]}
-      confidence: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+      sweep_campaign: {$ref: "#/$defs/name"}
+      window_s: {$ref: "#/$defs/positive"}
+      eta_grid_m: {$ref: "#/$defs/positive"}
+      eta_override: {oneOf: [{type: "null"}, {type: number, minimum: 0, maximum: 100}]}
+      curve:
+        type: object
+        additionalProperties: false
+        required: [eta_min, eta_max, step]
+        properties:
+          eta_min: {type: number, minimum: 0}
+          eta_max: {type: number, minimum: 0}
+          step: {$ref: "#/$defs/positive"}
+      random_state: {type: integer, minimum: 0}
+      guarantee_campaigns: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
+      confidence: {$ref: "#/$defs/probability"}
+      runs_needed:
+        type: array
+        items:
+          type: object
+          additionalProperties: false
+          required: [epsilon, delta]
+          properties:
+            epsilon: {$ref: "#/$defs/probability"}
+            delta: {$ref: "#/$defs/probability"}
   firmware:
     type: object
+    additionalProperties: false
+    required: [models, primary_model, icount_shift, stack_reserve, timeout_s, reply_poll_s, check_steps,
+               timing_steps, cpi_assumed, clock_mhz, agreement]
     properties:
-      reply_poll_s: {type: number, minimum: 0}
+      models: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
+      primary_model: {$ref: "#/$defs/name"}
+      icount_shift: {type: integer, minimum: 0, maximum: 10}
+      stack_reserve: {type: integer, minimum: 256, maximum: 65536}
+      timeout_s: {type: number, exclusiveMinimum: 0, maximum: 600}
+      reply_poll_s: {type: number, minimum: 0, maximum: 1}
+      check_steps: {type: integer, minimum: 1}
+      timing_steps: {type: integer, minimum: 1}
+      cpi_assumed: {type: number, exclusiveMinimum: 0, maximum: 10}
+      clock_mhz: {type: number, exclusiveMinimum: 0, maximum: 10000}
+      agreement:
+        type: object
+        additionalProperties: false
+        required: [campaign, runs]
+        properties:
+          campaign: {$ref: "#/$defs/name"}
+          runs: {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
   report:
     type: object
+    additionalProperties: false
+    required: [figure_campaigns, figure_run, feature_comparison, noise, speed_campaign, require, readme,
+               readme_skip_sections, title]
+    properties:
+      figure_campaigns:
+        type: object
+        additionalProperties: false
+        required: [rnmpc, nn]
+        properties: {rnmpc: {$ref: "#/$defs/name"}, nn: {$ref: "#/$defs/name"}}
+      figure_run: {type: integer, minimum: 0}
+      feature_comparison:
+        type: object
+        additionalProperties: false
+        required: [x3, x3u]
+        properties: {x3: {$ref: "#/$defs/name"}, x3u: {$ref: "#/$defs/name"}}
+      noise:
+        type: object
+        additionalProperties: false
+        required: [base, low, high]
+        properties: {base: {$ref: "#/$defs/name"}, low: {$ref: "#/$defs/name"}, high: {$ref: "#/$defs/name"}}
+      speed_campaign: {$ref: "#/$defs/name"}
+      require: {type: array, items: {enum: [nmpc_bench, nn_bench, hil_agreement]}, uniqueItems: true}
+      readme: {type: string, minLength: 1}
+      readme_skip_sections: {type: array, items: {type: string}}
+      title: {type: string, minLength: 1}

@@ -27,7 +27,7 @@ import pandas as pd
 
 from towkite.artifacts import replace_atomic, write_bytes_atomic, write_text_atomic
 from towkite.report.table2 import PAPER_NOISE_STD, PAPER_TABLE2, format_cell, paper_match
-from towkite.verify.psat import verification_settings
+from towkite.verify.settings import VerificationSettings
 
 #: Numbers the paper prints in its text (Lucia et al., §VI-C/D) — reference values, never results of ours.
 PAPER_VALUES: dict[str, Any] = {
@@ -143,7 +143,7 @@ def figure_outputs(config: Mapping[str, Any]) -> dict[str, str]:
     if fc.get("rnmpc") in camps and fc.get("nn") in camps:
         out["fig_trajectory"] = "results/figures/fig2_trajectory.png"
         out["fig_timeseries"] = "results/figures/fig3_timeseries.png"
-    if verification_settings(config)["sweep_campaign"] in camps:
+    if VerificationSettings.from_config(config["verification"]).sweep_campaign in camps:
         out["fig_eta_sweep"] = "results/figures/eta_sweep.png"  # a copy of psat.png (one rendering)
     for model in config.get("models") or {}:
         out[f"fig_loss_{model}"] = f"results/figures/loss_{model}.png"
@@ -182,7 +182,7 @@ def report_inputs(config: Mapping[str, Any], producible: Callable[[str], bool] =
     """
     s = report_settings(config)
     camps = _campaigns(config)
-    ver = verification_settings(config)
+    ver = vars(VerificationSettings.from_config(config["verification"]))
     inp: dict[str, str] = {"table2": "results/tables/table2.csv", "pipeline": "results/bench/pipeline.json"}
     inp.update(figure_outputs(config))
     if ver["sweep_campaign"] in camps:

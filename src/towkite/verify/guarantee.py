@@ -1,4 +1,4 @@
-"""A confidence bound for what is deployed (beyond the paper; issue 4, item 6).
+"""A confidence bound for what is deployed (beyond the paper).
 
 The paper checks 60 runs and reports that none violated. Here each run of a campaign is one Bernoulli
 trial — γ_h = +1 iff h ≥ h_min over the *whole* run — and we report the exact one-sided
@@ -22,7 +22,7 @@ import pandas as pd
 from scipy import stats
 
 from towkite.artifacts import write_text_atomic
-from towkite.verify.psat import infer_step, label_runs, read_campaign
+from towkite.verify.labels import infer_step, label_runs, read_campaign
 
 logger = logging.getLogger(__name__)
 
@@ -34,7 +34,7 @@ def _check_prob(name: str, value: float) -> float:
     return v
 
 
-def clopper_pearson_lower(k: int, n: int, confidence: float = 0.95) -> float:
+def clopper_pearson_lower(k: int, n: int, confidence: float) -> float:
     """Exact one-sided lower confidence bound on a success probability.
 
     Parameters
@@ -99,8 +99,8 @@ def _settings_of(df: pd.DataFrame, col: str) -> Any:
 
 def campaign_guarantee(
     df: pd.DataFrame,
-    h_min: float = 100.0,
-    confidence: float = 0.95,
+    h_min: float,
+    confidence: float,
     t_e: float | None = None,
     expected_runs: int | None = None,
     *,
@@ -161,9 +161,9 @@ def campaign_guarantee(
 
 def build_guarantee(
     tables: Mapping[str, pd.DataFrame],
-    h_min: float = 100.0,
-    confidence: float = 0.95,
-    pairs: Sequence[Mapping[str, float]] = ({"epsilon": 0.01, "delta": 0.05},),
+    h_min: float,
+    confidence: float,
+    pairs: Sequence[Mapping[str, float]],
     t_e: float | None = None,
     expected_runs: Mapping[str, int] | None = None,
     expected_steps: Mapping[str, int] | None = None,
@@ -214,9 +214,9 @@ def build_guarantee(
 def guarantee_from_files(
     campaign_paths: Mapping[str, str | os.PathLike],
     json_path: str | os.PathLike,
-    h_min: float = 100.0,
-    confidence: float = 0.95,
-    pairs: Sequence[Mapping[str, float]] = ({"epsilon": 0.01, "delta": 0.05},),
+    h_min: float,
+    confidence: float,
+    pairs: Sequence[Mapping[str, float]],
     t_e: float | None = None,
     expected_runs: Mapping[str, int] | None = None,
     expected_steps: Mapping[str, int] | None = None,

@@ -1,0 +1,131 @@
+"""Checks of a whole pipeline config, made while the DAG is built: the schema, strictly, and the cross-references.
+
+The schema (``workflow/schemas/config.schema.yaml``) is closed and lists every key as required. It is checked
+with a type checker stricter than JSON Schema's: an ``integer`` is a Python ``int`` (``2.0`` is refused, where
+JSON Schema would take it), and a ``number`` is finite (NaN and inf are refused; a range check alone lets NaN
+through, since every comparison with NaN is false). Every error names the key, the value and the fix.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+
+__all__ = ["ConfigError", "validate_config", "check_references"]
+
+
+class ConfigError(ValueError):
+    """A config that the pipeline refuses; the message names the key(s) and the fix."""
+
+
+def _is_integer(_checker: Any, value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(_checker: Any, value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+_TYPES = jsonschema.Draft202012Validator.TYPE_CHECKER.redefine_many({"integer": _is_integer, "number": _is_number})
+_StrictValidator = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=_TYPES)
+
+
+def _key(path: Iterable[Any]) -> str:
+    parts = [f"[{p}]" if isinstance(p, int) else str(p) for p in path]
+    return ".".join(parts).replace(".[", "[") or "<top level>"
+
+
+def _explain(err: jsonschema.ValidationError) -> str:
+    key = _key(err.absolute_path)
+    value = err.instance
+    if err.validator == "required":
+        missing = err.message.split("'")[1] if "'" in err.message else err.message
+        where = f"{key}." if err.absolute_path else ""
+        return (f"{where}{missing} is missing: every key is required (no hidden defaults); copy it from "
+                "config/config.yaml and adjust it")
+    if err.validator in ("additionalProperties", "unevaluatedProperties"):
+        return f"{key}: {err.message}; remove or rename the key (the section's keys are listed in config/README.md)"
+    if err.validator == "type" and err.validator_value in ("integer", "number") or (
+            err.validator == "type" and "integer" in err.validator_value):
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
+        if err.validator_value == "integer" and isinstance(value, float):
+            return f"{key} = {value!r} must be an integer; write it without a decimal point ({value:.0f})"
+    if err.validator in ("oneOf", "anyOf") and isinstance(value, float) and not math.isfinite(value):
+        return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
+    if err.validator == "not" and err.validator_value == {"required": ["model"]}:
+        return f"{key}.model: only a network campaign (controller nn or nnq) names a model; remove the key"
+    return f"{key} = {value!r}: {err.message}; see config/README.md for the allowed values"
+
+
+def validate_config(config: Mapping[str, Any], schema_path: str | Path) -> None:
+    """Check ``config`` against the closed schema with the strict type checker.
+
+    Parameters
+    ----------
+    config : mapping
+        The whole pipeline config.
+    schema_path : path
+        The schema file (YAML).
+
+    Raises
+    ------
+    ConfigError
+        Listing every violation, each naming the key, its value and the fix.
+    """
+    schema = yaml.safe_load(Path(schema_path).read_text(encoding="utf-8"))
+    errors = sorted(_StrictValidator(schema).iter_errors(config), key=lambda e: [str(p) for p in e.absolute_path])
+    if errors:
+        lines = "\n".join(f"  - {_explain(e)}" for e in errors)
+        raise ConfigError(f"the config does not match {schema_path}:\n{lines}")
+
+
+def check_references(config: Mapping[str, Any]) -> None:
+    """Every campaign or model name the config refers to exists, with the referring key named.
+
+    Parameters
+    ----------
+    config : mapping
+        A config that passed :func:`validate_config`.
+
+    Raises
+    ------
+    ConfigError
+        Listing every dangling reference and the names that exist.
+    """
+    campaigns, models = config["campaigns"], config["models"]
+    problems: list[str] = []
+
+    def need(kind: str, names: Mapping[str, Any], key: str, name: str) -> None:
+        if name not in names:
+            problems.append(f"{key} = {name!r} is not a key of `{kind}` (defined: {', '.join(sorted(names))})")
+
+    for name, spec in campaigns.items():
+        if "model" in spec:
+            need("models", models, f"campaigns.{name}.model", spec["model"])
+    for name, spec in models.items():
+        need("campaigns", campaigns, f"models.{name}.campaign", spec["campaign"])
+    ver = config["verification"]
+    need("campaigns", campaigns, "verification.sweep_campaign", ver["sweep_campaign"])
+    for i, name in enumerate(ver["guarantee_campaigns"]):
+        need("campaigns", campaigns, f"verification.guarantee_campaigns[{i}]", name)
+    fw = config["firmware"]
+    for i, name in enumerate(fw["models"]):
+        need("models", models, f"firmware.models[{i}]", name)
+    if fw["primary_model"] not in fw["models"]:
+        problems.append(f"firmware.primary_model = {fw['primary_model']!r} is not listed in firmware.models "
+                        f"({fw['models']})")
+    need("campaigns", campaigns, "firmware.agreement.campaign", fw["agreement"]["campaign"])
+    rep = config["report"]
+    for group in ("figure_campaigns", "feature_comparison", "noise"):
+        for k, name in rep[group].items():
+            need("campaigns", campaigns, f"report.{group}.{k}", name)
+    need("campaigns", campaigns, "report.speed_campaign", rep["speed_campaign"])
+    if problems:
+        lines = "\n".join(f"  - {p}" for p in problems)
+        raise ConfigError(f"the config refers to names it does not define:\n{lines}\nfix the name or define it")
