@@ -2,7 +2,7 @@
 # Every key is documented in config/README.md; the schema is workflow/schemas/config.schema.yaml.
 seed: 20190318              # root of every random draw (with the draw-set name and the run index)
 
-kite:                       # DESIGN §1 and Table I
+kite:                       # Table I; area and tether length: docs/design.md
   area: 300.0               # A [m^2]
   tether_length: 400.0      # L_T [m]
   c_tilde: 0.028
@@ -22,7 +22,7 @@ ekf:                        # paper §V
   E0_init: 5.0
   v0_init: 10.0
 
-nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
+nmpc:                       # paper eq. (8), (14), (15)
   horizon: 80
   t_c: 0.15                 # [s]
   rk4_substeps: 1           # RK4 substeps per t_c (one-step error < 2e-7 rad vs an accurate integration, tested)
@@ -40,7 +40,7 @@ nmpc:                       # paper eq. (8), (14), (15); DESIGN §1
   bound_push: 5.0e-2           # tree_ip / fatrop bound_push
   layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
 
-draws:                      # DESIGN §1: the boxes random draws come from
+draws:                      # the boxes random draws come from
   E0: [4.0, 6.0]
   v_m: [8.0, 12.0]
   v_A: [0.0, 1.0]
@@ -75,7 +75,7 @@ campaigns:
   hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
 
-verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep window" and "backoff rounding"
+verification:               # paper §IV-B/§VI-C; the window and the rounding: config/README.md
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md)
@@ -91,7 +91,7 @@ verification:               # issue 4, paper §IV-B/§VI-C, DESIGN §1 "η-sweep
     - {epsilon: 0.001, delta: 0.05}
     - {epsilon: 0.01, delta: 0.01}
 
-train:                      # issue 3, paper §III eq. (7), §VI-B: the network approximation (towkite.policy.training)
+train:                      # paper §III eq. (7), §VI-B: the network approximation (towkite.policy.training)
   layers: 6                 # L hidden layers (int >= 1)
   width: 10                 # M tanh neurons per hidden layer (int >= 1)
   features: x3              # default input (measured, config/README.md): x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev
@@ -107,7 +107,7 @@ models:                     # results/models/<name>/ ← train on the campaign; 
   nn_eta0_x3u: {campaign: train_eta0, features: x3u}
   nn_eta:      {campaign: train_eta, features: x3}
 
-firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
+firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
   models: [nn_eta0, nn_eta]  # networks to build firmware for (results/models/<name>/weights.json)
   primary_model: nn_eta     # the deployed (backoff) network, copied to results/firmware/size.json and timing.json
   icount_shift: 6           # QEMU -icount shift: 2^6 ns per instruction (1.6 SysTick ticks each)
@@ -122,7 +122,7 @@ firmware:                   # issue 5: generated C, Cortex-M3 firmware, QEMU HIL
     campaign: nn_eta_tc150  # host campaign whose runs are replayed (its model's firmware.elf/firmware_q.elf)
     runs: [0, 1, 2]         # run indices replayed (each a whole run, step for step)
 
-report:                     # issue 6: the PDF (towkite.report.document; defaults in towkite.report.document.DEFAULTS)
+report:                     # the PDF (towkite.report)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
   feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign

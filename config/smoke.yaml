@@ -91,7 +91,7 @@ firmware:
   clock_mhz: 89.0
   agreement: {campaign: nn_eta_tc150, runs: [0, 1]}
 
-report:                     # issue 6: the PDF (towkite.report.document; defaults in towkite.report.document.DEFAULTS)
+report:                     # the PDF (towkite.report)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
   feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign

@@ -21,7 +21,8 @@ from towkite.sim.plant import KitePlant
 
 from conftest import REPO
 
-#: DESIGN §3, in the order of its table (written out here, not imported, so a drift in COLUMNS shows).
+#: The data contract (docs/design.md), in the order of its table (written out here, not imported, so a drift in
+#: COLUMNS shows).
 DESIGN_COLUMNS = [
     "campaign", "run", "t",
     "theta", "phi", "psi",
@@ -163,7 +164,7 @@ def test_u_prev_is_the_input_applied_before_the_latest_call(run70):
     u, u_prev = frame["u"].to_numpy(), frame["u_prev"].to_numpy()
     ctrl = frame["ctrl"].to_numpy()
     call_rows = np.flatnonzero(ctrl)
-    # first call: u_prev = 0 (DESIGN §1); later calls: the input applied on the step before the call
+    # first call: u_prev = 0; later calls: the input applied on the step before the call
     assert u_prev[0] == 0.0 and stub.calls[0]["u_prev"] == 0.0
     np.testing.assert_array_equal(u_prev[call_rows[1:]], u[call_rows[1:] - 1])
     # what the controller was given is what the row records

@@ -1,4 +1,4 @@
-"""Per-run random draws from (seed, draw set, run index) only (DESIGN §2)."""
+"""Per-run random draws from (seed, draw set, run index) only, never from the sharding."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The Snakemake pipeline end to end: smoke artifacts, dry run of the paper config, config validation,
-shard invariance and recovery from an interrupted run (issue 2, "Tests" and "Reliability").
+shard invariance and recovery from an interrupted run.
 
 Every run happens in a temporary copy of the workflow (``conftest.copy_workflow``); the paper config is
 only ever dry-run.
@@ -24,7 +24,7 @@ from conftest import copy_workflow, snakemake, snakemake_executable
 
 pytestmark = pytest.mark.slow
 
-#: DESIGN §3, in the order of its table.
+#: The data contract (docs/design.md), in the order of its table.
 DESIGN_COLUMNS = [
     "campaign", "run", "t", "theta", "phi", "psi", "theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat",
     "y_theta", "y_phi", "u", "u_prev", "ctrl", "E0", "v0", "v_m", "v_A", "v_f", "v_off", "eta", "t_c",
@@ -307,7 +307,7 @@ def test_corrupt_parquet_is_named_with_its_rule(tmp_path):
 
 
 def test_smoke_table2_equals_a_recomputation_from_the_campaign_parquets(smoke_run):
-    """Every Table II number of the smoke run, recomputed here from the merged campaign tables (DESIGN §3)."""
+    """Every Table II number of the smoke run, recomputed here from the merged campaign tables."""
     smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
     h_min = smoke["kite"]["h_min"]
     table = pd.read_csv(smoke_run / "results" / "tables" / "table2.csv")

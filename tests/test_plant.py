@@ -17,7 +17,7 @@ from conftest import REPO
 T_E = 0.05
 #: Substeps of the configured plant (config.yaml and smoke.yaml, sim.plant_substeps).
 SUBSTEPS = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["sim"]["plant_substeps"]
-#: Issue 2, item 5: per 0.05 s step, state error below 1e-8 rad against a reference integration.
+#: Per 0.05 s step, the plant's state error stays below 1e-8 rad against a reference integration.
 TOL_RAD = 1e-8
 
 # The fastest wind of Table I (v_A = 1 m/s, v_f = 0.15 Hz, v_m = 12 m/s) so that the time variation

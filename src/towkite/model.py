@@ -18,7 +18,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class KiteParameters:
-    """Known constants of the kite (Table I and DESIGN §1).
+    """Known constants of the kite (Table I; area and tether length as in docs/design.md).
 
     Attributes
     ----------
@@ -53,7 +53,7 @@ class KiteParameters:
                 raise ValueError(f"KiteParameters.{name} must be positive, got {value!r}")
 
 
-#: Bounds of the kite states used by the NMPC [rad] (DESIGN §1: ψ in [-π, π]).
+#: Bounds of the kite states used by the NMPC [rad] (ψ in [-π, π], see docs/design.md).
 STATE_LOWER = np.array([0.0, -np.pi / 2, -np.pi])
 STATE_UPPER = np.array([np.pi / 2, np.pi / 2, np.pi])
 N_X = 3

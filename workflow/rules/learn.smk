@@ -1,4 +1,4 @@
-# Deep-learning approximation of the robust NMPC (DESIGN §2 stages 3–4): rules `train` and `table2`.
+# Deep-learning approximation of the robust NMPC: rule `train`.
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
 # The config helpers live in the package (towkite.policy.dataset, towkite.report.table2), where they are tested.
 

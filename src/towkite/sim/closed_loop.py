@@ -1,6 +1,6 @@
 """Closed loop of one run: plant and output feedback every t_e, controller every t_c (zero-order hold).
 
-Rows follow the data contract of DESIGN §3, one per plant step.
+Rows follow the data contract of docs/design.md, one per plant step.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from towkite.sim.ekf import KiteEKF
 from towkite.model import KiteModel
 from towkite.sim.plant import KitePlant, measure
 
-#: Column order of a trajectory table (DESIGN §3).
+#: Column order of a trajectory table (the data contract, docs/design.md).
 COLUMNS = [
     "campaign", "run", "t", "theta", "phi", "psi", "theta_hat", "phi_hat", "psi_hat", "E0_hat", "v0_hat",
     "y_theta", "y_phi", "u", "u_prev", "ctrl", "E0", "v0", "v_m", "v_A", "v_f", "v_off", "eta", "t_c",
@@ -26,7 +26,7 @@ COLUMNS = [
 
 @dataclass(frozen=True)
 class LoopTiming:
-    """Time grid of a run: integer step counters only (DESIGN §1, time grid).
+    """Time grid of a run: integer step counters only (never ``t % t_c``).
 
     Attributes
     ----------
@@ -86,7 +86,7 @@ class HostFeedback:
 
 
 def initial_estimate(draw: RunDraw, P0: np.ndarray, E0_init: float, v0_init: float) -> np.ndarray:
-    """EKF start: true angles plus N(0, P0[:3]) noise, E0 and v0 at their nominal values (DESIGN §1)."""
+    """EKF start: true angles plus N(0, P0[:3]) noise, E0 and v0 at their nominal values."""
     return np.r_[draw.x0 + np.sqrt(np.asarray(P0, dtype=float)[:3]) * draw.ekf_x0_noise, E0_init, v0_init]
 
 
@@ -99,7 +99,7 @@ def simulate_run(
     plant_substeps: int,
     meta: dict,
 ) -> pd.DataFrame:
-    """Simulate one closed-loop run and return its rows (DESIGN §3).
+    """Simulate one closed-loop run and return its rows (the data contract, docs/design.md).
 
     Parameters
     ----------

@@ -2,7 +2,7 @@
 
 The draws never depend on the shard, the controller or the campaign, so a campaign gives identical runs
 in one shard or in ten, and every campaign on the same draw set sees the same wind, glide ratio, initial
-state and measurement noise (paired comparisons, DESIGN §2).
+state and measurement noise (paired comparisons).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Extended Kalman filter on the augmented state [θ, φ, ψ, E0, v0] (paper §V, DESIGN §1).
+"""Extended Kalman filter on the augmented state [θ, φ, ψ, E0, v0] (paper §V).
 
 Discrete time: the prediction is one RK4 step over t_e with the input held, E0 and v0 are random walks,
 and the paper's Q is the per-step covariance of the discrete process noise. Jacobians are exact, from
