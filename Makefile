@@ -7,14 +7,14 @@ CORES  ?= 2
 APT_PACKAGES := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup toolchain reproduce smoke test bench clean
+.PHONY: setup toolchain reproduce smoke lint test bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test,bench,cluster]'
+	$(BIN)/python -m pip install --quiet -e '.[test,bench,cluster,lint]'
 	touch $@
 
 toolchain:
@@ -34,8 +34,12 @@ reproduce: setup
 smoke: setup
 	$(BIN)/snakemake --cores $(CORES) --configfile config/smoke.yaml
 
-## The test suite (runs the smoke pipeline inside the tests).
-test: setup
+## The linters (ruff, import-linter, snakefmt, snakemake --lint): .ci/lint.
+lint: setup
+	BIN=$(BIN) bash .ci/lint
+
+## The linters, then the test suite (runs the smoke pipeline inside the tests).
+test: setup lint
 	$(BIN)/python -m pytest -q
 
 ## Benchmarks: JSON under results/bench/ (not tests).

@@ -1,9 +1,12 @@
-# Shared by every rule file: config validation, the list of default targets, and where every artifact lives.
+# Config validation, the default targets and where every artifact lives; the Snakefile includes it first.
 # This file is the one home of the paths under results/ and of the firmware sources' location; the library
 # gets them as arguments and never spells them.
 
-from towkite.campaign import CampaignSpec, check_campaigns
+import os
+
+from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
+from towkite.verify.settings import VerificationSettings
 
 # The closed schema, strictly (integers are integers, numbers are finite), then every name the config refers to.
 validate_config(config, workflow.source_path("../schemas/config.schema.yaml"))
@@ -12,6 +15,9 @@ check_references(config)
 #: Campaign specs, checked once while the DAG is built (a bad value fails naming its key).
 CAMPAIGNS = {name: CampaignSpec.from_config(name, cfg) for name, cfg in config["campaigns"].items()}
 check_campaigns(CAMPAIGNS, config["sim"]["t_e"])
+
+#: The verification section as a typed settings object.
+VERIFICATION = VerificationSettings.from_config(config["verification"])
 
 #: Final targets of `rule all`; each rule file extends it with what it makes.
 ALL_TARGETS = []
@@ -43,12 +49,12 @@ def firmware_file(model, name):
 
 def log_file(rule, *detail):
     """The log of a job: results/logs/<rule>[/<detail>...].log."""
-    return "/".join([f"{RESULTS}/logs", rule, *detail]) + ".log"
+    return os.path.join(RESULTS, "logs", rule, *detail) + ".log"
 
 
 def benchmark_file(rule, *detail):
     """Snakemake's benchmark of a job: results/benchmarks/<rule>[/<detail>...].tsv (read by pipeline_bench)."""
-    return "/".join([f"{RESULTS}/benchmarks", rule, *detail]) + ".tsv"
+    return os.path.join(RESULTS, "benchmarks", rule, *detail) + ".tsv"
 
 
 BENCHMARKS = f"{RESULTS}/benchmarks"
@@ -68,3 +74,39 @@ HIL_ROUND_TRIP = f"{RESULTS}/bench/hil_round_trip_{{model}}.json"
 REPORT_PDF = f"{RESULTS}/report/report.pdf"
 REPORT_TYP = f"{RESULTS}/report/report.typ"
 REPORT_JSON = f"{RESULTS}/report/report.json"
+
+
+# ----------------------------------------------------------------------------------- input functions
+def simulate_inputs(wildcards):
+    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), psat.json (eta: backoff)."""
+    spec = CAMPAIGNS[wildcards.campaign]
+    inputs = {}
+    if spec.source == "hil":
+        image = "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf"
+        inputs["elf"] = firmware_file(spec.model, image)
+    elif spec.controller == "nn":
+        inputs["weights"] = model_file(spec.model, "weights.json")
+    if spec.eta == BACKOFF:
+        inputs["psat"] = PSAT_JSON
+    return inputs
+
+
+def simulate_params(wildcards):
+    """Every config value a shard depends on, so that changing one reruns exactly the affected shards.
+
+    The NMPC settings matter to RNMPC campaigns only: retuning the network leaves them alone, and changing
+    the NMPC leaves the network campaigns alone (their dependence on it goes through the trained weights).
+    """
+    spec = CAMPAIGNS[wildcards.campaign]
+    shared = {key: config[key] for key in ("seed", "kite", "sim", "ekf", "draws")}
+    if spec.controller == "rnmpc":
+        shared["nmpc"] = config["nmpc"]
+    if spec.source == "hil":
+        shared["firmware"] = {k: v for k, v in config["firmware"].items()
+                              if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")}
+    return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
+
+
+def steps_per_run(campaign):
+    """duration / t_e of a configured campaign: the length every run of its table must have."""
+    return int(round(float(config["campaigns"][campaign]["duration"]) / float(config["sim"]["t_e"])))

@@ -1,42 +1,10 @@
 # Closed-loop campaigns: the runs of one shard (rule simulate), merged into one table per campaign (rule merge).
 # Included after common.smk, which provides the validated `config`, CAMPAIGNS, the path helpers and ALL_TARGETS.
 
-from towkite.campaign import BACKOFF
-
 
 wildcard_constraints:
     campaign=r"[A-Za-z0-9_\-]+",
     shard=r"\d+",
-
-
-def simulate_inputs(wildcards):
-    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), psat.json (eta: backoff)."""
-    spec = CAMPAIGNS[wildcards.campaign]
-    inputs = {}
-    if spec.source == "hil":
-        image = "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf"
-        inputs["elf"] = firmware_file(spec.model, image)
-    elif spec.controller == "nn":
-        inputs["weights"] = model_file(spec.model, "weights.json")
-    if spec.eta == BACKOFF:
-        inputs["psat"] = PSAT_JSON
-    return inputs
-
-
-def simulate_params(wildcards):
-    """Every config value a shard depends on, so that changing one reruns exactly the affected shards.
-
-    The NMPC settings matter to RNMPC campaigns only: retuning the network leaves them alone, and changing
-    the NMPC leaves the network campaigns alone (their dependence on it goes through the trained weights).
-    """
-    spec = CAMPAIGNS[wildcards.campaign]
-    shared = {key: config[key] for key in ("seed", "kite", "sim", "ekf", "draws")}
-    if spec.controller == "rnmpc":
-        shared["nmpc"] = config["nmpc"]
-    if spec.source == "hil":
-        shared["firmware"] = {k: v for k, v in config["firmware"].items()
-                              if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")}
-    return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
 
 
 rule simulate:

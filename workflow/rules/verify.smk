@@ -3,16 +3,6 @@
 # Nothing here reads results while the DAG is built: η is read inside the jobs that need it
 # (towkite.verify.backoff.read_backoff), so a dry run from clean plans everything.
 
-from towkite.verify.settings import VerificationSettings
-
-VERIFICATION = VerificationSettings.from_config(config["verification"])
-
-
-def steps_per_run(campaign):
-    """duration / t_e of a configured campaign: the length every run of its table must have."""
-    return int(round(float(config["campaigns"][campaign]["duration"]) / float(config["sim"]["t_e"])))
-
-
 rule fit_psat:
     input:
         campaign=campaign_table(VERIFICATION.sweep_campaign),
