@@ -75,6 +75,10 @@ campaigns:
   hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
 
+failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
+  max_rate: 0.01            # fraction of its controller calls
+  max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
+
 verification:               # paper §IV-B/§VI-C; the window and the rounding: config/README.md
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;

@@ -60,6 +60,10 @@ campaigns:
   hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
 
+failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
+  max_rate: 0.01            # fraction of its controller calls
+  max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
+
 verification:
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration

@@ -26,15 +26,62 @@ def _temp_beside(path: Path) -> Path:
     return Path(tmp)
 
 
-def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike) -> None:
-    """Write ``frame`` to ``path`` via a temporary file in the same folder and an atomic rename."""
+def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike,
+                         metadata: dict[str, Any] | None = None) -> None:
+    """Write ``frame`` to ``path`` via a temporary file in the same folder and an atomic rename.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        The table (its index is not written).
+    path : path
+        Destination.
+    metadata : dict, optional
+        Key-value metadata of the Parquet file: each value is stored as JSON under its key (read back with
+        :func:`read_parquet_metadata`).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     path = Path(path)
     tmp = _temp_beside(path)
     try:
-        frame.to_parquet(tmp, index=False)
+        table = pa.Table.from_pandas(frame, preserve_index=False)
+        if metadata:
+            extra = {k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode() for k, v in metadata.items()}
+            table = table.replace_schema_metadata({**(table.schema.metadata or {}), **extra})
+        pq.write_table(table, tmp)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def read_parquet_metadata(path: str | os.PathLike, key: str) -> Any | None:
+    """The JSON value stored under ``key`` in a Parquet file's key-value metadata, or None if absent.
+
+    Raises
+    ------
+    FileNotFoundError
+        The file does not exist.
+    ValueError
+        The file is not a readable Parquet file, or the value is not JSON.
+    """
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except Exception as exc:  # pyarrow raises several types for damaged files
+        raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun") from exc
+    raw = meta.get(key.encode())
+    if raw is None:
+        return None
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: metadata {key!r} is not JSON ({exc}); delete the file and rerun") from exc
 
 
 def write_json_atomic(data: Any, path: str | os.PathLike) -> None:

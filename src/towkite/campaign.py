@@ -113,6 +113,12 @@ class CampaignSpec:
             raise ValueError(f"shard {shard} out of range for campaign {self.name} with {self.shards} shards")
         return range(shard * self.runs // self.shards, (shard + 1) * self.runs // self.shards)
 
+    def eta_flown(self, backoff: float | None) -> float | None:
+        """The η every run of the campaign flies [m], or None when it is drawn per run."""
+        if isinstance(self.eta, dict):
+            return None
+        return self.run_eta(0.0, backoff)
+
     def run_eta(self, eta_unit: float, backoff: float | None) -> float:
         """η of a run [m] from the run's U[0, 1) draw or the verified backoff."""
         if isinstance(self.eta, dict):

@@ -30,6 +30,9 @@ rule merge:
         lambda wc: [campaign_shard(wc.campaign, s) for s in range(CAMPAIGNS[wc.campaign].shards)],
     output:
         report(campaign_table("{campaign}"), category="Campaigns"),
+    params:
+        spec=lambda wc: config["campaigns"][wc.campaign],
+        failure_budget=config["failure_budget"],
     log:
         log_file("merge", "{campaign}"),
     benchmark:

@@ -12,6 +12,8 @@ rule fit_psat:
     params:
         # only the keys fit_psat uses, so editing the guarantee settings does not rerun it
         settings=VERIFICATION.psat_params(),
+        campaign=VERIFICATION.sweep_campaign,
+        spec=config["campaigns"][VERIFICATION.sweep_campaign],
         h_min=config["kite"]["h_min"],
         t_e=config["sim"]["t_e"],
         # steps per run of the sweep (duration / t_e): a truncated run is an error naming it
@@ -31,6 +33,7 @@ rule guarantee:
         json=GUARANTEE_JSON,
     params:
         names=list(VERIFICATION.guarantee_campaigns),
+        specs={c: config["campaigns"][c] for c in VERIFICATION.guarantee_campaigns},
         expected_runs={c: config["campaigns"][c]["runs"] for c in VERIFICATION.guarantee_campaigns},
         # steps per run = duration / t_e from the config: γ_h is over the whole run, whose length must not
         # be inferred from the (possibly truncated) rows

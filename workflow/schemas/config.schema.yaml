@@ -5,7 +5,8 @@ description: >-
   towkite.configuration checks it with a strict type checker: an "integer" is an integer (2.0 is not), a
   "number" is finite (NaN and inf are not numbers).
 type: object
-required: [seed, kite, sim, ekf, nmpc, draws, campaigns, train, models, verification, firmware, report]
+required: [seed, kite, sim, ekf, nmpc, draws, campaigns, failure_budget, train, models, verification, firmware,
+           report]
 additionalProperties: false
 $defs:
   interval:
@@ -127,6 +128,13 @@ properties:
       if: {properties: {controller: {enum: [nn, nnq]}}}
       then: {required: [model]}
       else: {not: {required: [model]}}
+  failure_budget:
+    type: object
+    additionalProperties: false
+    required: [max_rate, max_count]
+    properties:
+      max_rate: {type: number, minimum: 0, maximum: 1}
+      max_count: {type: integer, minimum: 0}
   train:
     $ref: "#/$defs/train_keys"
     required: [layers, width, features, lr, batch_size, max_epochs, patience, val_fraction, seed]

@@ -1,9 +1,11 @@
 """Rule fit_psat: label the η-sweep, fit p_sat(η) (SVM, GP), choose the backoff η."""
 
 from towkite.scripting import rule_logger
+from towkite.sim.records import check_record
 from towkite.verify.psat import fit_psat_from_files
 
 rule_logger(snakemake)
+check_record(snakemake.input.campaign, snakemake.params.campaign, snakemake.params.spec)
 fit_psat_from_files(
     snakemake.input.campaign,
     snakemake.output.json,

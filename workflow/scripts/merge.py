@@ -1,12 +1,28 @@
-"""Rule merge: shards -> one campaign table, ordered by run and time."""
+"""Rule merge: shards -> one campaign table, ordered by run and time, within the failure budget."""
 
 import pandas as pd
 
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 from towkite.scripting import rule_logger
+from towkite.sim.records import RECORD_KEY, check_failure_budget, check_record
 
 log = rule_logger(snakemake)
-frames = [read_parquet_checked(path, rule="simulate") for path in snakemake.input]
+name, spec, budget = snakemake.wildcards.campaign, snakemake.params.spec, snakemake.params.failure_budget
+frames, records = [], []
+for path in snakemake.input:
+    records.append(check_record(path, name, spec))
+    frames.append(read_parquet_checked(path, rule="simulate"))
+shards = sorted(r["shard"] for r in records)
+if shards != list(range(len(records))):
+    raise ValueError(f"campaign {name!r}: the shards' records say shards {shards}, expected 0..{len(records) - 1}")
+for key in ("eta_used", "network_sha256"):
+    if len({str(r[key]) for r in records}) != 1:
+        raise ValueError(f"campaign {name!r}: the shards disagree on {key} ({sorted({str(r[key]) for r in records})}); "
+                         f"rebuild them with `snakemake --forcerun simulate` on the campaign")
 merged = pd.concat(frames, ignore_index=True).sort_values(["run", "t"], kind="stable").reset_index(drop=True)
-log.info("%d shards, %d runs, %d rows", len(frames), merged["run"].nunique(), len(merged))
-write_parquet_atomic(merged, snakemake.output[0])
+counts = check_failure_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]))
+log.info("%d shards, %d runs, %d rows; %d of %d controller calls failed (%.3f %%)", len(frames),
+         merged["run"].nunique(), len(merged), counts["failed"], counts["calls"], 100 * counts["rate"])
+record = {k: v for k, v in records[0].items() if k not in ("shard", "shards")}
+record["failures"] = counts
+write_parquet_atomic(merged, snakemake.output[0], metadata={RECORD_KEY: record})

@@ -1,26 +1,29 @@
-"""Rule simulate: the closed-loop runs of one shard of a campaign."""
+"""Rule simulate: the closed-loop runs of one shard of a campaign, with the record of what it flew."""
 
 from towkite.artifacts import write_parquet_atomic
-from towkite.campaign import simulate_shard
+from towkite.campaign import CampaignSpec, simulate_shard
 from towkite.scripting import rule_logger
+from towkite.sim.records import RECORD_KEY, campaign_record, failure_counts, file_sha256
 from towkite.verify.backoff import read_backoff
 
 log = rule_logger(snakemake)
 inputs = snakemake.input
-backoff = None
-if "psat" in inputs.keys():
-    backoff = read_backoff(inputs.psat)
-    log.info("verified backoff eta = %s m from %s", backoff, inputs.psat)
+campaign, shard = snakemake.wildcards.campaign, int(snakemake.wildcards.shard)
 # the rule's params hold every config value a shard depends on: the campaign's spec and the shared sections
-campaign = snakemake.wildcards.campaign
 settings = snakemake.params.settings
 config = {**settings["shared"], "campaigns": {campaign: settings["spec"]}}
-frame = simulate_shard(
-    config, campaign, int(snakemake.wildcards.shard),
-    inputs.weights if "weights" in inputs.keys() else None, backoff, inputs.elf if "elf" in inputs.keys() else None,
-)
-status = frame.loc[frame["ctrl"], "status"]
-failed = int((~status.isin(["ok", "acceptable"])).sum())
-log.info("%d rows, %d controller calls, %d failed solves (recorded with their fallback)", len(frame), len(status),
-         failed)
-write_parquet_atomic(frame, snakemake.output[0])
+backoff = read_backoff(inputs.psat) if "psat" in inputs.keys() else None
+if backoff is not None:
+    log.info("verified backoff eta = %s m from %s", backoff, inputs.psat)
+weights = inputs.weights if "weights" in inputs.keys() else None
+elf = inputs.elf if "elf" in inputs.keys() else None
+frame = simulate_shard(config, campaign, shard, weights, backoff, elf)
+
+network = weights or elf
+spec = CampaignSpec.from_config(campaign, settings["spec"])
+record = campaign_record(campaign, settings["spec"], spec.eta_flown(backoff), file_sha256(network) if network else None)
+record.update(shard=shard, shards=spec.shards)
+counts = failure_counts(frame)
+log.info("%d rows, %d controller calls, %d failed (recorded with their fallback)", len(frame), counts["calls"],
+         counts["failed"])
+write_parquet_atomic(frame, snakemake.output[0], metadata={RECORD_KEY: record})

@@ -10,10 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from towkite.model import KiteModel
 from towkite.sim.control import Controller, FeedbackOutput
 from towkite.sim.draws import RunDraw
 from towkite.sim.ekf import KiteEKF
-from towkite.model import KiteModel
 from towkite.sim.plant import KitePlant, measure
 
 #: Column order of a trajectory table (the data contract, docs/design.md).

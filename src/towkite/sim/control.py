@@ -13,6 +13,10 @@ from typing import Protocol
 
 import numpy as np
 
+#: Statuses of a controller call whose input was the controller's own; every other status is a failure,
+#: recorded as ``"<failure>|fallback:<what was applied>"``.
+OK_STATUSES: tuple[str, ...] = ("ok", "acceptable")
+
 
 @dataclass(frozen=True)
 class ControlOutcome:

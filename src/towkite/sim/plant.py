@@ -131,7 +131,8 @@ class KitePlant:
             raise FloatingPointError(f"plant state became non-finite at step {k}: x={x.tolist()}, u={u}")
         return x_next
 
-    def thrust_and_height(self, states: np.ndarray, inputs: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def thrust_and_height(self, states: np.ndarray, inputs: np.ndarray,
+                          steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True thrust [N] and height [m] along a trajectory, in one batched evaluation.
 
         Parameters

@@ -16,6 +16,8 @@ from towkite.verify.checks import positive as _positive
 
 #: The rule that writes ``psat.json`` (named in error messages).
 PSAT_RULE = "fit_psat"
+#: The largest backoff a campaign may fly [m] (the schema's bound on a campaign's ``eta``).
+ETA_MAX_M = 100.0
 
 
 def round_up_to_grid(eta_sat: float, grid: float) -> float:
@@ -141,4 +143,14 @@ def read_backoff(psat_json_path: str | os.PathLike) -> float:
     eta = data.get("eta") if isinstance(data, dict) else None
     if isinstance(eta, bool) or not isinstance(eta, (int, float)) or not math.isfinite(eta) or eta < 0:
         raise ValueError(f"backoff file {path} has no finite 'eta' >= 0 (got {eta!r}); {hint}")
+    if eta > ETA_MAX_M:
+        raise ValueError(f"backoff file {path}: eta = {eta!r} m is above the largest backoff a campaign may fly "
+                         f"({ETA_MAX_M:g} m); {hint}")
+    # the file's own record: eta is the computed backoff, or the configured override
+    source = data.get("eta_source")
+    recorded = {"computed": data.get("eta_computed"), "override": data.get("eta_override")}.get(source)
+    if not isinstance(recorded, (int, float)) or isinstance(recorded, bool) or abs(float(recorded) - eta) > _TOL:
+        raise ValueError(f"backoff file {path}: eta = {eta!r} m does not match its own record (eta_source = "
+                         f"{source!r}, eta_computed = {data.get('eta_computed')!r}, eta_override = "
+                         f"{data.get('eta_override')!r}): the file was edited or damaged; delete it and rerun; {hint}")
     return float(eta)

@@ -1,0 +1,173 @@
+"""What a campaign table says about itself: the resolved spec it was made with, and its failed controller calls.
+
+Every shard and merged campaign table carries, in its Parquet key-value metadata under :data:`RECORD_KEY`, the
+campaign's settings as the job resolved them: the configured spec, the η actually flown (the verified backoff
+of an ``eta: backoff`` campaign), and the SHA-256 of the network it flew (``weights.json`` on the host, the
+firmware image under HIL). A consumer states what it expects of a table — the campaign's config entry, and
+where it knows them the backoff and the network's hash — and :func:`check_record` refuses a table that was made
+for something else (a file copied over another, a stale table after a config change). Only the campaign's own
+settings are recorded, not a hash of the whole config, so a partial rerun keeps every other table valid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from towkite.artifacts import read_parquet_metadata
+from towkite.sim.control import OK_STATUSES
+
+__all__ = ["RECORD_KEY", "SPEC_FIELDS", "campaign_record", "read_record", "check_record", "file_sha256",
+           "failure_counts", "check_failure_budget", "FailureBudgetExceeded"]
+
+#: Key of the record in a table's Parquet metadata.
+RECORD_KEY = "towkite.campaign"
+#: The campaign settings a record holds (the keys of a ``campaigns.<name>`` config entry).
+SPEC_FIELDS = ("controller", "model", "source", "role", "eta", "t_c", "noise_std", "runs", "duration", "draw_set")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def campaign_record(name: str, spec: Mapping[str, Any], eta_used: float | None,
+                    network_sha256: str | None) -> dict[str, Any]:
+    """The record a campaign table carries.
+
+    Parameters
+    ----------
+    name : str
+        Campaign name.
+    spec : mapping
+        The campaign's config entry (``campaigns.<name>``).
+    eta_used : float or None
+        The η every run flew [m], or None when it is drawn per run (the η-sweep).
+    network_sha256 : str or None
+        SHA-256 of the network's ``weights.json`` (host) or firmware image (HIL); None for the NMPC.
+    """
+    return {"campaign": name, "spec": {k: spec.get(k) for k in SPEC_FIELDS}, "eta_used": eta_used,
+            "network_sha256": network_sha256}
+
+
+def read_record(path: str | os.PathLike) -> dict[str, Any]:
+    """The record of a campaign table.
+
+    Raises
+    ------
+    ValueError
+        The table carries no record (made by something else, or before records existed).
+    """
+    record = read_parquet_metadata(path, RECORD_KEY)
+    if record is None:
+        raise ValueError(f"{path} carries no campaign record ({RECORD_KEY!r} metadata): it was not written by "
+                         f"rule simulate/merge of this pipeline; rebuild it with `snakemake --force {path}`")
+    return record
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return math.isclose(float(a), float(b), rel_tol=0.0, abs_tol=1e-12)
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def check_record(path: str | os.PathLike, name: str, spec: Mapping[str, Any], *, eta_used: float | None = None,
+                 network_sha256: str | None = None) -> dict[str, Any]:
+    """Refuse a campaign table whose record does not match what the config asks of it.
+
+    Parameters
+    ----------
+    path : path
+        The table.
+    name : str
+        The campaign it should be.
+    spec : mapping
+        The campaign's config entry.
+    eta_used : float, optional
+        The backoff the table should have flown [m] (for ``eta: backoff`` campaigns, when known).
+    network_sha256 : str, optional
+        The hash of the network it should have flown, when known.
+
+    Returns
+    -------
+    dict
+        The record.
+
+    Raises
+    ------
+    ValueError
+        Naming the file, each setting that differs (recorded against expected) and the fix.
+    """
+    record = read_record(path)
+    problems = []
+    if record.get("campaign") != name:
+        problems.append(f"campaign: recorded {record.get('campaign')!r}, expected {name!r}")
+    recorded = record.get("spec") or {}
+    for key in SPEC_FIELDS:
+        if not _same(recorded.get(key), spec.get(key)):
+            problems.append(f"{key}: recorded {recorded.get(key)!r}, the config says {spec.get(key)!r}")
+    if eta_used is not None and not _same(record.get("eta_used"), float(eta_used)):
+        problems.append(f"eta flown: recorded {record.get('eta_used')!r} m, the verified backoff is {eta_used!r} m")
+    if network_sha256 is not None and record.get("network_sha256") != network_sha256:
+        problems.append(f"network: recorded sha256 {str(record.get('network_sha256'))[:12]}…, "
+                        f"the current one is {network_sha256[:12]}…")
+    if problems:
+        raise ValueError(f"{path} is not the table campaign {name!r} asks for:\n  - " + "\n  - ".join(problems)
+                         + f"\nrebuild it with `snakemake --force {path}` (a table copied over another, or made "
+                         "before the config changed)")
+    return record
+
+
+def failure_counts(frame: pd.DataFrame) -> dict[str, int]:
+    """Controller calls of a campaign table by outcome: ``calls``, ``failed``, and ``by_status`` for each status.
+
+    A failed call is one whose status is not in :data:`towkite.sim.control.OK_STATUSES`; its fallback is named in
+    the status (``"<failure>|fallback:<what>"``).
+    """
+    status = frame.loc[frame["ctrl"].to_numpy(dtype=bool), "status"].astype(str)
+    counts = status.value_counts().sort_index()
+    failed = int((~status.isin(OK_STATUSES)).sum())
+    return {"calls": int(status.size), "failed": failed, "by_status": {str(k): int(v) for k, v in counts.items()}}
+
+
+class FailureBudgetExceeded(ValueError):
+    """A campaign whose controller failed (and fell back) more often than the configured budget allows."""
+
+
+def check_failure_budget(frame: pd.DataFrame, name: str, max_rate: float, max_count: int) -> dict[str, Any]:
+    """Fail a campaign whose failed calls exceed both ``max_rate`` (a fraction) and ``max_count``.
+
+    Both must be exceeded, so that a single fallback in a 40-call smoke campaign (2.5 %) does not fail it, and a
+    handful in a large campaign does not either.
+
+    Returns
+    -------
+    dict
+        :func:`failure_counts` plus ``rate``.
+
+    Raises
+    ------
+    FailureBudgetExceeded
+        Naming the campaign, the counts by status and the config keys of the budget.
+    """
+    counts = failure_counts(frame)
+    rate = counts["failed"] / counts["calls"] if counts["calls"] else 0.0
+    counts["rate"] = float(rate)
+    if counts["failed"] > max_count and rate > max_rate:
+        by = ", ".join(f"{k or '<none>'}: {v}" for k, v in counts["by_status"].items())
+        raise FailureBudgetExceeded(
+            f"campaign {name!r}: {counts['failed']} of {counts['calls']} controller calls failed "
+            f"({100 * rate:.2f} %), over the budget of failure_budget.max_rate = {max_rate:g} and "
+            f"failure_budget.max_count = {max_count}; calls by status: {by}. Each failure is recorded with its "
+            "fallback in the status column: look at the shard logs, fix the controller, or raise the budget")
+    return counts
