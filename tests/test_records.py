@@ -11,8 +11,15 @@ import yaml
 
 from conftest import REPO
 from towkite.artifacts import write_parquet_atomic
-from towkite.sim.records import (RECORD_KEY, FailureBudgetExceeded, campaign_record, check_failure_budget,
-                                 check_record, failure_counts, read_record)
+from towkite.sim.records import (
+    RECORD_KEY,
+    FailureBudgetExceeded,
+    campaign_record,
+    check_failure_budget,
+    check_record,
+    failure_counts,
+    read_record,
+)
 from towkite.verify.backoff import read_backoff
 
 SMOKE = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
