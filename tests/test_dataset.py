@@ -4,11 +4,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.policy.dataset import build_pairs, feature_matrix, feature_set_name, split_by_run
+from towkite.policy.dataset import build_pairs, feature_matrix, split_by_run
+from towkite.policy.network import feature_set_name
 
 
 def campaign_frame(n_runs: int = 6, steps: int = 30, t_c_steps: int = 3, seed: int = 0) -> pd.DataFrame:
-    """A small DESIGN §3-like table: controller every ``t_c_steps`` rows, ψ̂ partly outside [-π, π)."""
+    """A small campaign table (docs/design.md): controller every ``t_c_steps`` rows, ψ̂ partly outside [-π, π)."""
     rng = np.random.default_rng(seed)
     n = n_runs * steps
     k = np.tile(np.arange(steps), n_runs)
@@ -81,17 +82,17 @@ def test_unknown_features_and_missing_columns():
 
 
 def test_training_settings_merge_model_overrides():
-    from towkite.policy.dataset import training_campaign_path, training_settings
+    from towkite.policy.dataset import training_campaign, training_settings
 
     config = {"campaigns": {"train_eta0": {}}, "train": {"layers": 6, "features": "x3u", "lr": 1e-3},
               "models": {"m3": {"campaign": "train_eta0", "features": "x3", "lr": 5e-3}}}
     assert training_settings(config, "m3") == {"layers": 6, "features": "x3", "lr": 5e-3}
-    assert training_campaign_path(config, "m3") == "results/campaigns/train_eta0.parquet"
+    assert training_campaign(config, "m3") == "train_eta0"
     with pytest.raises(ValueError, match="'nope' is not in config\\['models'\\]"):
         training_settings(config, "nope")
     config["models"]["bad"] = {"campaign": "missing"}
     with pytest.raises(ValueError, match="'missing'"):
-        training_campaign_path(config, "bad")
+        training_campaign(config, "bad")
 
 
 @pytest.mark.parametrize("name", ["config.yaml", "smoke.yaml"])
@@ -100,11 +101,11 @@ def test_shipped_configs_give_valid_training_settings(name):
 
     import yaml
 
-    from towkite.policy.dataset import training_campaign_path, training_settings
+    from towkite.policy.dataset import training_campaign, training_settings
     from towkite.policy.training import TrainConfig
 
     config = yaml.safe_load((Path(__file__).parents[1] / "config" / name).read_text())
     assert config["models"], "no models configured"
     for model in config["models"]:
-        training_campaign_path(config, model)
+        training_campaign(config, model)
         TrainConfig.from_mapping({**training_settings(config, model), "u_max": config["kite"]["u_max"]})

@@ -1,4 +1,4 @@
-"""Network training, export, loading and the numpy controller (towkite.policy.training, towkite.policy.controller)."""
+"""The network: its definition, training, export, loading and the numpy controller (towkite.policy)."""
 
 import json
 
@@ -7,9 +7,11 @@ import pandas as pd
 import pytest
 import torch
 
+from towkite.model import wrap_angle
+from towkite.policy.controller import NetworkController
 from towkite.policy.dataset import build_pairs, split_by_run
+from towkite.policy.network import feature_vector, folded_layers, forward, load_weights, random_weights
 from towkite.policy.training import MLP, TrainConfig, load_model, save_artifacts, train_model
-from towkite.policy.controller import NetworkController, load_weights
 
 torch.set_num_threads(1)
 
@@ -30,7 +32,7 @@ def synthetic_frame(n_runs: int = 8, per_run: int = 250, seed: int = 0) -> pd.Da
 
 
 FAST = TrainConfig(features="x3", layers=6, width=10, lr=1e-2, batch_size=128, max_epochs=80,
-                   patience=20, val_fraction=0.25, seed=1)
+                   patience=20, val_fraction=0.25, seed=1, u_max=10.0)
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +60,8 @@ def test_metrics_json_matches_recomputation(trained):
     assert m["val_mse_u2"] == pytest.approx(np.mean(err**2), rel=1e-9)
     assert m["val_max_abs_error"] == pytest.approx(np.max(np.abs(err)), rel=1e-9)
     assert m["features"] == "x3" and m["n_excluded_failed"] == 0
-    assert {"model.pt", "weights.json", "metrics.json", "loss.png"} <= {p.name for p in paths["model.pt"].parent.iterdir()}
+    written = {p.name for p in paths["model.pt"].parent.iterdir()}
+    assert {"model.pt", "weights.json", "metrics.json", "loss.png"} <= written
     assert not [p for p in paths["model.pt"].parent.iterdir() if ".tmp" in p.name]
 
 
@@ -80,7 +83,8 @@ def test_export_round_trip_torch_vs_numpy(trained):
 
 def test_training_is_deterministic():
     pairs = build_pairs(synthetic_frame(n_runs=4, per_run=50), "x3u")
-    cfg = TrainConfig(features="x3u", layers=2, width=5, max_epochs=3, patience=3, batch_size=16, seed=7, val_fraction=0.25)
+    cfg = TrainConfig(features="x3u", layers=2, width=5, lr=1e-3, max_epochs=3, patience=3, batch_size=16, seed=7,
+                      val_fraction=0.25, u_max=10.0)
     a, b = train_model(pairs, cfg), train_model(pairs, cfg)
     for (ka, va), (kb, vb) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
         assert ka == kb and torch.equal(va, vb)
@@ -149,8 +153,38 @@ def test_truncated_weights_json_names_the_file(tmp_path, trained):
 
 
 def test_config_checks():
+    settings = {"layers": 6, "width": 10, "features": "x3u", "lr": 1e-3, "batch_size": 256, "max_epochs": 2000,
+                "patience": 100, "val_fraction": 0.2, "seed": 0, "u_max": 10.0}
     with pytest.raises(ValueError, match="train.layers"):
-        TrainConfig(layers=0)
+        TrainConfig(**{**settings, "layers": 0})
     with pytest.raises(ValueError, match="unknown training settings"):
         TrainConfig.from_mapping({"layers": 6, "widht": 10})
-    assert TrainConfig.from_mapping({"campaign": "train_eta0", "features": "x3"}).features == "x3"
+    with pytest.raises(ValueError, match=r"missing training settings \['u_max'\]"):
+        TrainConfig.from_mapping({k: v for k, v in settings.items() if k != "u_max"})
+    assert TrainConfig.from_mapping({**settings, "campaign": "train_eta0", "features": "x3"}).features == "x3"
+
+
+@pytest.mark.parametrize("with_u_prev", [False, True], ids=["x3", "x3u"])
+def test_folded_layers_are_the_forward_pass(with_u_prev):
+    """The folded network (per-call controller, generated C) is the contract's forward pass to rounding."""
+    w = random_weights(with_u_prev=with_u_prev, seed=4)
+    rng = np.random.default_rng(2)
+    x = np.column_stack([rng.uniform(0.2, 1.4, 300), rng.uniform(-1.5, 1.5, 300), rng.uniform(-np.pi, np.pi, 300),
+                         rng.uniform(-10, 10, 300)])[:, : len(w["features"])]
+    z = x
+    layers = folded_layers(w)
+    for W, b in layers[:-1]:
+        z = np.tanh(z @ W.T + b)
+    W, b = layers[-1]
+    np.testing.assert_allclose((z @ W.T + b)[:, 0], forward(w, x, clip=False), atol=1e-12, rtol=0)
+    ctrl = NetworkController(w)
+    per_call = [ctrl.control(np.r_[xi[:3], 5.0, 10.0], xi[3] if with_u_prev else 0.0).u for xi in x]
+    np.testing.assert_allclose(per_call, forward(w, x, clip=True), atol=1e-12, rtol=0)
+
+
+def test_feature_vector_wraps_psi_with_wrap_angle():
+    x_hat = np.array([0.5, -0.2, 7.5, 5.0, 10.0])
+    np.testing.assert_array_equal(feature_vector(("theta_hat", "phi_hat", "psi_hat", "u_prev"), True, x_hat, 3.0),
+                                  [0.5, -0.2, wrap_angle(7.5), 3.0])
+    np.testing.assert_array_equal(feature_vector(("theta_hat", "phi_hat", "psi_hat"), False, x_hat, 3.0),
+                                  [0.5, -0.2, 7.5])

@@ -2,7 +2,7 @@
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
 # The config helpers live in the package (towkite.policy.dataset, towkite.report.table2), where they are tested.
 
-from towkite.policy.dataset import training_campaign_path, training_settings
+from towkite.policy.dataset import training_campaign, training_settings
 from towkite.report.table2 import table2_entries
 
 _TABLE2_ENTRIES = table2_entries(config)
@@ -15,19 +15,19 @@ wildcard_constraints:
 rule train:
     """Torch MLP (L x M tanh) on the controller rows of a campaign; early stopping on a split by run."""
     input:
-        campaign=lambda wc: training_campaign_path(config, wc.model),
+        campaign=lambda wc: campaign_table(training_campaign(config, wc.model)),
     output:
-        model="results/models/{model}/model.pt",
-        weights="results/models/{model}/weights.json",
-        metrics="results/models/{model}/metrics.json",
-        loss=report("results/models/{model}/loss.png", category="Training", subcategory="{model}"),
+        model=model_file("{model}", "model.pt"),
+        weights=model_file("{model}", "weights.json"),
+        metrics=model_file("{model}", "metrics.json"),
+        loss=report(model_file("{model}", "loss.png"), category="Training", subcategory="{model}"),
     params:
         train=lambda wc: training_settings(config, wc.model),
         u_max=config["kite"]["u_max"],
     log:
-        "results/logs/train/{model}.log",
+        log_file("train", "{model}"),
     benchmark:
-        "results/benchmarks/train/{model}.tsv"
+        benchmark_file("train", "{model}")
     threads: 1
     script:
         "../scripts/train.py"

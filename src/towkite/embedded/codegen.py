@@ -47,7 +47,7 @@ import numpy as np
 from towkite.artifacts import write_text_atomic
 from towkite.sim.ekf import N_AUG, ekf_transition_jacobian
 from towkite.model import KiteModel
-from towkite.policy.controller import WEIGHTS_FORMAT, load_weights, validate_weights
+from towkite.policy.network import WEIGHTS_FORMAT, load_weights, validate_weights
 
 FEATURE_NAMES = ("theta_hat", "phi_hat", "psi_hat", "u_prev")
 #: Packed lower triangle, column by column: index of P[i, j] (i >= j).

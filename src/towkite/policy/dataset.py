@@ -1,12 +1,9 @@
 """Training pairs for the network approximation from the controller-step rows of a campaign.
 
 Paper §III and §VI-B: every pair of a state estimate and the robust NMPC's applied input is a training
-point. DESIGN §1 ("NN input") adds the option of feeding the input applied last as well:
-
-* ``"x3"``  — ``[theta_hat, phi_hat, wrap(psi_hat)]`` (the paper's input);
-* ``"x3u"`` — the same plus ``u_prev`` (the optimum depends on it through the move penalty w_u).
-
-ψ̂ is wrapped into [-π, π) because the NMPC solves with the wrapped ψ̂ (DESIGN §1, bounds on ψ).
+point. The inputs are a feature set of :mod:`towkite.policy.network` (``x3`` = [θ̂, φ̂, wrap(ψ̂)], the paper's;
+``x3u`` = the same plus ``u_prev``, on which the optimum depends through the move penalty w_u), ψ̂ wrapped into
+[-π, π) because the NMPC solves with the wrapped ψ̂ (the bounds on ψ in docs/design.md).
 Rows whose solve failed (status other than ``ok`` / ``acceptable``) are excluded and counted; the applied
 input there is a fallback, not the optimum. The train/validation split is by run, so no trajectory
 contributes to both.
@@ -19,37 +16,16 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from towkite.model import wrap_angle
+from towkite.policy.network import feature_columns, wrapped_rows
 
-#: Input columns of each feature set, in network-input order.
-FEATURE_SETS: dict[str, tuple[str, ...]] = {
-    "x3": ("theta_hat", "phi_hat", "psi_hat"),
-    "x3u": ("theta_hat", "phi_hat", "psi_hat", "u_prev"),
-}
+#: ψ̂ of the pairs is wrapped into [-π, π); the networks trained on them say so in weights.json (``wrap_psi``).
+WRAP_PSI = True
 
 #: Solver statuses whose applied input is a (possibly approximate) optimum.
 OK_STATUSES: tuple[str, ...] = ("ok", "acceptable")
 
 #: The Parquet columns the dataset needs besides the features.
 _REQUIRED = ("run", "ctrl", "status", "u")
-
-
-def feature_columns(features: str) -> tuple[str, ...]:
-    """Column names of the feature set ``features`` (``"x3"`` or ``"x3u"``)."""
-    try:
-        return FEATURE_SETS[features]
-    except KeyError:
-        raise ValueError(
-            f"unknown feature set {features!r}; use one of {sorted(FEATURE_SETS)}"
-        ) from None
-
-
-def feature_set_name(columns: list[str] | tuple[str, ...]) -> str:
-    """Inverse of :func:`feature_columns`: the name of a feature-column list."""
-    for name, cols in FEATURE_SETS.items():
-        if tuple(columns) == cols:
-            return name
-    raise ValueError(f"feature columns {list(columns)!r} match no feature set of {FEATURE_SETS}")
 
 
 def feature_matrix(frame: pd.DataFrame, features: str) -> np.ndarray:
@@ -72,9 +48,7 @@ def feature_matrix(frame: pd.DataFrame, features: str) -> np.ndarray:
     missing = [c for c in cols if c not in frame.columns]
     if missing:
         raise ValueError(f"campaign table lacks feature columns {missing} needed by {features!r}")
-    x = frame.loc[:, list(cols)].to_numpy(dtype=np.float64, copy=True)
-    x[:, 2] = wrap_angle(x[:, 2])
-    return x
+    return wrapped_rows(frame.loc[:, list(cols)].to_numpy(dtype=np.float64), WRAP_PSI)
 
 
 @dataclass(frozen=True)
@@ -112,7 +86,7 @@ class Pairs:
 
 
 def build_pairs(frame: pd.DataFrame, features: str) -> Pairs:
-    """Training pairs from the controller-step rows of a campaign table (DESIGN §3).
+    """Training pairs from the controller-step rows of a campaign table (the data contract in docs/design.md).
 
     Parameters
     ----------
@@ -130,7 +104,7 @@ def build_pairs(frame: pd.DataFrame, features: str) -> Pairs:
     feature_columns(features)
     missing = [c for c in _REQUIRED if c not in frame.columns]
     if missing:
-        raise ValueError(f"campaign table lacks columns {missing}; see DESIGN §3 for the data contract")
+        raise ValueError(f"campaign table lacks columns {missing}; see the data contract in docs/design.md")
     ctrl = frame[frame["ctrl"].astype(bool)]
     good = ctrl["status"].isin(OK_STATUSES).to_numpy()
     n_failed = int((~good).sum())
@@ -186,12 +160,12 @@ def model_spec(config: dict, model: str) -> dict:
     return models[model]
 
 
-def training_campaign_path(config: dict, model: str) -> str:
-    """``results/campaigns/<campaign>.parquet`` of the campaign ``model`` is trained on."""
+def training_campaign(config: dict, model: str) -> str:
+    """Name of the campaign ``model`` is trained on (a key of ``config["campaigns"]``)."""
     campaign = model_spec(config, model)["campaign"]
     if campaign not in (config.get("campaigns") or {}):
         raise ValueError(f"model {model!r} trains on campaign {campaign!r}, which is not in config['campaigns']")
-    return f"results/campaigns/{campaign}.parquet"
+    return campaign
 
 
 def training_settings(config: dict, model: str) -> dict:

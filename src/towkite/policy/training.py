@@ -5,11 +5,12 @@ inputs and outputs with the mean squared error of eq. (7), Adam, mini-batches an
 validation loss (the best weights are restored). Training runs in float64 so that the exported
 ``weights.json`` reproduces the torch model to rounding.
 
-Artifacts of :func:`train_and_save` under ``results/models/<name>/``:
+Artifacts of :func:`train_and_save`, in the model's directory:
 
 * ``model.pt``     — ``{"format", "n_in", "layers", "width", "features", "wrap_psi", "u_max", "state_dict"}``,
   loaded by :func:`load_model` with ``torch.load(..., weights_only=True)``;
-* ``weights.json`` — the ``towkite-mlp-1`` contract of :mod:`towkite.policy.controller` (C generator input);
+* ``weights.json`` — the ``towkite-mlp-1`` contract of :mod:`towkite.policy.network` (read by the controller
+  and the C generator);
 * ``metrics.json`` — train/validation MSE [u²] and max abs error [u] of the clipped output, sizes, epochs;
 * ``loss.png``     — the scaled training and validation loss per epoch.
 
@@ -32,8 +33,8 @@ import pandas as pd
 import torch
 
 from towkite.artifacts import replace_atomic
-from towkite.policy.dataset import Pairs, build_pairs, feature_columns, split_by_run
-from towkite.policy.controller import WEIGHTS_FORMAT, validate_weights
+from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, split_by_run
+from towkite.policy.network import WEIGHTS_FORMAT, feature_columns, make_weights
 
 LOG = logging.getLogger(__name__)
 
@@ -45,7 +46,7 @@ _DTYPE = torch.float64
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Settings of one training (config ``train:`` merged with the ``models.<name>`` overrides).
+    """Settings of one training (config ``train:`` merged with the ``models.<name>`` overrides); all required.
 
     Attributes
     ----------
@@ -71,16 +72,16 @@ class TrainConfig:
         Input bound for the clipped output > 0 (config ``kite.u_max``).
     """
 
-    layers: int = 6
-    width: int = 10
-    features: str = "x3u"
-    lr: float = 1e-3
-    batch_size: int = 256
-    max_epochs: int = 2000
-    patience: int = 100
-    val_fraction: float = 0.2
-    seed: int = 0
-    u_max: float = 10.0
+    layers: int
+    width: int
+    features: str
+    lr: float
+    batch_size: int
+    max_epochs: int
+    patience: int
+    val_fraction: float
+    seed: int
+    u_max: float
 
     def __post_init__(self) -> None:
         feature_columns(self.features)
@@ -99,11 +100,15 @@ class TrainConfig:
 
     @classmethod
     def from_mapping(cls, settings: Mapping[str, Any]) -> "TrainConfig":
-        """Build from a config mapping; unknown keys raise ``ValueError`` (``campaign`` is ignored)."""
+        """Build from a config mapping; unknown or missing keys raise ``ValueError`` (``campaign`` is ignored)."""
         known = {f.name for f in fields(cls)}
         extra = set(settings) - known - {"campaign"}
         if extra:
             raise ValueError(f"unknown training settings {sorted(extra)}; known: {sorted(known)}")
+        missing = known - set(settings)
+        if missing:
+            raise ValueError(f"missing training settings {sorted(missing)}: set them under train: (or the model's "
+                             "entry in models:) of the config; u_max comes from kite.u_max")
         return cls(**{k: v for k, v in settings.items() if k in known})
 
 
@@ -209,7 +214,8 @@ def _errors(model: MLP, pairs: Pairs) -> tuple[float, float]:
     return float(np.mean(err**2)), float(np.max(np.abs(err)))
 
 
-def train_model(pairs: Pairs, cfg: TrainConfig, progress: Callable[[int, float, float], None] | None = None) -> TrainResult:
+def train_model(pairs: Pairs, cfg: TrainConfig,
+                progress: Callable[[int, float, float], None] | None = None) -> TrainResult:
     """Fit an :class:`MLP` to ``pairs`` with a split by run and early stopping.
 
     Parameters
@@ -310,32 +316,21 @@ def model_state(model: MLP) -> dict:
         "layers": model.layers,
         "width": model.width,
         "features": list(model.features),
-        "wrap_psi": True,
+        "wrap_psi": WRAP_PSI,
         "u_max": model.u_max,
         "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
     }
 
 
 def export_weights(model: MLP) -> dict:
-    """The weights.json content (``towkite-mlp-1``) of ``model``; see :mod:`towkite.policy.controller`."""
-    layers = [*model.hidden, model.out]
-    weights = {
-        "format": WEIGHTS_FORMAT,
-        "features": list(model.features),
-        "wrap_psi": True,
-        "activation": "tanh",
-        "input_mean": model.input_mean.tolist(),
-        "input_std": model.input_std.tolist(),
-        "output_mean": float(model.output_mean),
-        "output_std": float(model.output_std),
-        "u_max": model.u_max,
-        "layers": [{"W": layer.weight.detach().tolist(), "b": layer.bias.detach().tolist()} for layer in layers],
-    }
-    return validate_weights(weights, "<exported weights>")
+    """The weights.json content (``towkite-mlp-1``, :mod:`towkite.policy.network`) of ``model``."""
+    layers = [(layer.weight.detach(), layer.bias.detach()) for layer in [*model.hidden, model.out]]
+    return make_weights(model.features, WRAP_PSI, model.input_mean, model.input_std, float(model.output_mean),
+                        float(model.output_std), model.u_max, layers)
 
 
 def _retrain_hint(path: Path) -> str:
-    return f"retrain with `snakemake --cores 1 --force results/models/{path.parent.name or '<name>'}/model.pt`"
+    return f"retrain with `snakemake --cores 1 --force {path}`"
 
 
 def _short(err: Exception) -> str:
@@ -419,11 +414,11 @@ def train_and_save(frame: pd.DataFrame, cfg: TrainConfig, out_dir: str | Path, l
     Parameters
     ----------
     frame : pandas.DataFrame
-        Campaign rows (DESIGN §3).
+        Campaign rows (the data contract in docs/design.md).
     cfg : TrainConfig
         Settings.
     out_dir : str or pathlib.Path
-        ``results/models/<name>/``.
+        The model's directory (created).
     log_every : int
         Log the losses every this many epochs (to the ``towkite.policy.training`` logger).
 

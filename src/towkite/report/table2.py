@@ -239,8 +239,7 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0
         ``weights`` (path of the network's weights.json, for its features), and optional ``eta`` (the
         campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against the table).
     """
-    from towkite.policy.dataset import feature_set_name
-    from towkite.policy.controller import load_weights
+    from towkite.policy.network import feature_set_name, load_weights
 
     specs = []
     for entry in entries:
