@@ -370,8 +370,8 @@ def test_closed_loop_equals_the_straightforward_implementation_bit_for_bit(monke
     """A 70 s run with the buffered plant and EKF against the plain CasADi calls: every column
     except the wall-clock ``solve_s`` identical to the last bit (the estimate feeds back through the
     controller, so a difference anywhere would grow instead of hiding)."""
-    from towkite.embedded.codegen import random_weights
     from towkite.policy.controller import NetworkController
+    from towkite.policy.network import random_weights
 
     model = KiteModel()
     draw = draw_run(SMOKE["seed"], "test", 2, DrawBoxes.from_config(SMOKE["draws"]))

@@ -13,14 +13,21 @@ import numpy as np
 import pytest
 import torch
 
-from towkite.embedded.codegen import (N_TRI, check_single_precision, ekf_functions, folded_layers, mlp_forward,
-                             mlp_forward_q, pack_tri, random_weights, to_single_precision, unpack_tri,
-                             write_network_header)
-from towkite.sim.ekf import KiteEKF, ekf_transition_jacobian
+from towkite.embedded.ekf_codegen import (
+    N_TRI,
+    check_single_precision,
+    ekf_functions,
+    pack_tri,
+    to_single_precision,
+    unpack_tri,
+)
 from towkite.embedded.firmware import PAPER_EKF, HostFirmware, build_host_library, prepare_sources
 from towkite.embedded.hil import crc16
+from towkite.embedded.network_codegen import write_network_header
+from towkite.embedded.quantize import mlp_forward_q
 from towkite.model import KiteModel
-from towkite.policy.controller import validate_weights
+from towkite.policy.network import folded_layers, forward, random_weights, validate_weights
+from towkite.sim.ekf import KiteEKF, ekf_transition_jacobian
 
 EKF_Q, EKF_R, EKF_P0, T_E = PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], PAPER_EKF["t_e"]
 
@@ -124,7 +131,7 @@ def test_float_network_equals_torch_on_10000_inputs(host_fw, weights):
     F = random_features(10_000, seed=11, n_in=len(weights["features"]))
     with torch.no_grad():
         ref = torch_reference(weights)(torch.tensor(F)).numpy()
-    np.testing.assert_allclose(mlp_forward(weights, F), ref, atol=1e-12)
+    np.testing.assert_allclose(forward(weights, F, clip=True), ref, atol=1e-12)
     c = host_fw.nn(F)
     assert np.max(np.abs(c - ref)) <= 1e-4, np.max(np.abs(c - ref))
 
@@ -138,11 +145,11 @@ def test_fixed_point_network_matches_its_integer_model_and_stays_near_float(host
     F = random_features(2000, seed=5, n_in=len(weights["features"]))
     q = host_fw.nn(F, fixed=True)
     np.testing.assert_allclose(q, mlp_forward_q(weights, F), atol=2e-6)
-    assert np.max(np.abs(q - mlp_forward(weights, F))) < 0.05
+    assert np.max(np.abs(q - forward(weights, F, clip=True))) < 0.05
 
 
 def test_generator_rejects_bad_networks(tmp_path, weights):
-    """The generator checks a network with the one weights.json contract (nn_controller.validate_weights)."""
+    """The generator checks a network with the one weights.json contract (towkite.policy.network)."""
     bad = copy.deepcopy(weights)
     bad["format"] = "keras"
     with pytest.raises(ValueError, match="format"):

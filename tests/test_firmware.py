@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import copy_workflow, snakemake
 
-from towkite.embedded.codegen import random_weights
+from towkite.policy.network import random_weights
 from towkite.embedded.firmware import (FIRMWARE_DIR, FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, FirmwareBuildError,
                                     build_firmware, firmware_size, meets_targets, prepare_sources)
 from towkite.embedded.hil import INSTALL_HINT, HilFeedback, StepReply, ToolMissing, environment_check, require_tool

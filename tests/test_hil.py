@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.embedded.codegen import folded_layers, random_weights
+from towkite.policy.network import folded_layers, random_weights
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
 from towkite.embedded.firmware import (PAPER_EKF, SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS,

@@ -16,7 +16,10 @@ FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn
 rule codegen:
     input:
         weights="results/models/{model}/weights.json",
-        generator="src/towkite/embedded/codegen.py",  # a changed generator regenerates the C (the script only imports it)
+        # the generator's modules (the script only imports them): an edit of any regenerates the C
+        generator=["src/towkite/embedded/codegen.py", "src/towkite/embedded/ekf_codegen.py",
+                   "src/towkite/embedded/network_codegen.py", "src/towkite/embedded/quantize.py",
+                   "src/towkite/embedded/c_text.py", "src/towkite/policy/network.py"],
     output:
         expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
     params:
