@@ -17,3 +17,21 @@ def test_atomic_writes_respect_the_umask_not_mkstemps_0600(tmp_path):
         os.umask(old)
     for name in ("a.parquet", "a.json"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644
+
+
+def test_read_json_checked_names_the_file_and_the_fix(tmp_path):
+    import pytest
+
+    from towkite.artifacts import read_json_checked
+
+    good = tmp_path / "timing.json"
+    good.write_text('{"ekf_ms": 1.2}')
+    assert read_json_checked(good, "firmware_timing", required=("ekf_ms",)) == {"ekf_ms": 1.2}
+    for text, match in (("", "is empty"), ("{oops", "is not valid JSON"), ('{"ekf_ms": NaN}', "holds NaN"),
+                        ("{}", r"lacks \['ekf_ms'\]")):
+        good.write_text(text)
+        with pytest.raises(ValueError, match=match) as err:
+            read_json_checked(good, "firmware_timing", required=("ekf_ms",))
+        assert str(good) in str(err.value) and "rerun rule 'firmware_timing'" in str(err.value)
+    with pytest.raises(FileNotFoundError, match="made by rule 'guarantee'"):
+        read_json_checked(tmp_path / "missing.json", "guarantee")

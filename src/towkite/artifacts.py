@@ -137,3 +137,44 @@ def read_parquet_checked(path: str | os.PathLike, rule: str = "merge") -> pd.Dat
         return pd.read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}'") from exc
+
+
+def read_json_checked(path: str | os.PathLike, rule: str, required: tuple[str, ...] = ()) -> Any:
+    """Read a JSON artifact; a missing, empty, corrupt or incomplete file raises an error naming it and its rule.
+
+    Parameters
+    ----------
+    path : path
+        The artifact.
+    rule : str
+        The rule that makes it (named in the fix).
+    required : tuple of str
+        Top-level keys the file must have (it must then be a JSON object).
+
+    Raises
+    ------
+    FileNotFoundError
+        The file does not exist.
+    ValueError
+        The file is empty or not valid JSON, holds NaN or inf, or lacks a required key.
+    """
+    path = Path(path)
+    fix = f"delete it and rerun rule '{rule}' (snakemake --force {path})"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist; it is made by rule '{rule}' (snakemake {path})")
+    text = path.read_text(encoding="utf-8")
+    if not text.strip():
+        raise ValueError(f"{path} is empty; {fix}")
+
+    def _refuse_constant(name: str) -> Any:
+        raise ValueError(f"{path} holds {name}, which is not JSON; {fix}")
+
+    try:
+        data = json.loads(text, parse_constant=_refuse_constant)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc}); {fix}") from None
+    if required:
+        missing = [k for k in required if not isinstance(data, dict) or k not in data]
+        if missing:
+            raise ValueError(f"{path} lacks {missing}; {fix}")
+    return data

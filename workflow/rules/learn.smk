@@ -23,6 +23,8 @@ rule train:
         loss=report(model_file("{model}", "loss.png"), category="Training", subcategory="{model}"),
     params:
         train=lambda wc: training_settings(config, wc.model),
+        campaign=lambda wc: training_campaign(config, wc.model),
+        spec=lambda wc: config["campaigns"][training_campaign(config, wc.model)],
         u_max=config["kite"]["u_max"],
     log:
         log_file("train", "{model}"),

@@ -7,9 +7,11 @@ import torch
 
 from towkite.policy.training import TrainConfig, train_and_save
 from towkite.scripting import rule_logger
+from towkite.sim.records import check_record
 
-smk = snakemake  # noqa: F821  (injected by Snakemake)
+smk = snakemake
 log = rule_logger(smk)
+check_record(smk.input.campaign, smk.params.campaign, smk.params.spec)  # a table made for this campaign
 torch.set_num_threads(max(1, int(smk.threads)))
 cfg = TrainConfig.from_mapping({**smk.params.train, "u_max": float(smk.params.u_max)})
 log.info("model %s from %s with %s", smk.wildcards.model, smk.input.campaign, cfg)
