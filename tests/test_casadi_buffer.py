@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from towkite.casadi_buffer import BufferedFunction, dense_scatter
-from towkite.sim.ekf import ekf_transition_jacobian
 from towkite.model import KiteModel
+from towkite.sim.ekf import ekf_transition_jacobian
 from towkite.sim.plant import plant_step_function
 
 T_E = 0.05

@@ -11,15 +11,14 @@ import pytest
 import yaml
 
 import towkite.campaign as campaign_mod
+from conftest import REPO
 from towkite.campaign import CampaignSpec, simulate_shard
+from towkite.model import KiteModel, wrap_angle
 from towkite.sim.closed_loop import COLUMNS, HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.control import ControlOutcome
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
-from towkite.model import KiteModel, wrap_angle
 from towkite.sim.plant import KitePlant
-
-from conftest import REPO
 
 #: The data contract (docs/design.md), in the order of its table (written out here, not imported, so a drift in
 #: COLUMNS shows).

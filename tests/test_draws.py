@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 import yaml
 
-from towkite.sim.draws import DrawBoxes, draw_run, draw_set_key
-from towkite.model import KiteModel
-
 from conftest import REPO
+from towkite.model import KiteModel
+from towkite.sim.draws import DrawBoxes, draw_run, draw_set_key
 
 CONFIGS = {name: yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text()) for name in ("config", "smoke")}
 BOXES = DrawBoxes.from_config(CONFIGS["config"]["draws"])
@@ -39,7 +38,8 @@ def test_draws_do_not_depend_on_call_order():
 
 def test_different_runs_sets_and_seeds_differ():
     ref = draw_run(SEED, "test", 0, BOXES)
-    others = [draw_run(SEED, "test", 1, BOXES), draw_run(SEED, "train_eta0", 0, BOXES), draw_run(SEED + 1, "test", 0, BOXES)]
+    others = [draw_run(SEED, "test", 1, BOXES), draw_run(SEED, "train_eta0", 0, BOXES),
+              draw_run(SEED + 1, "test", 0, BOXES)]
     for other in others:
         assert other.E0 != ref.E0
         assert other.wind != ref.wind

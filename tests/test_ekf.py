@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from towkite.sim.ekf import H_MEASURE, N_AUG, KiteEKF, ekf_transition, ekf_transition_jacobian
 from towkite.model import KiteModel, wrap_angle
+from towkite.sim.ekf import H_MEASURE, N_AUG, KiteEKF, ekf_transition, ekf_transition_jacobian
 from towkite.sim.plant import KitePlant, Wind, measure
 
 T_E = 0.05
@@ -42,6 +42,7 @@ def _nees_runs(Q_true, Q_filter, seed0=1000):
         rng = np.random.default_rng(seed0 + m)
         x = X0_HAT + np.sqrt(P0_PAPER) * rng.standard_normal(N_AUG)  # truth drawn from the filter's prior
         ekf = KiteEKF(model, T_E, Q_filter, R_PAPER, P0_PAPER, X0_HAT)
+        u_last = 0.0  # the input of the step before; first used at k = 1
         for k in range(K_STEPS):
             u = 5.0 * np.sin(0.3 * k)  # exercises the input path (u enters E = E0 − c̃u²)
             if k > 0:

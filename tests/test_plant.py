@@ -9,10 +9,9 @@ import pytest
 import yaml
 from scipy.integrate import solve_ivp
 
+from conftest import REPO
 from towkite.model import KiteModel
 from towkite.sim.plant import KitePlant, Wind, measure, plant_step_function
-
-from conftest import REPO
 
 T_E = 0.05
 #: Substeps of the configured plant (config.yaml and smoke.yaml, sim.plant_substeps).

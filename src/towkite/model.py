@@ -93,7 +93,7 @@ class KiteModel:
     def ode(self) -> ca.Function:
         """Right-hand side of eq. (11a)–(11c)."""
         x, u, E0, v0 = self._symbols
-        theta, phi, psi = x[0], x[1], x[2]
+        theta, psi = x[0], x[2]  # φ does not enter the right-hand side
         L = self.params.tether_length
         E = self.glide_ratio(u, E0)
         v_a = v0 * E * ca.cos(theta)
