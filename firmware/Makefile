@@ -4,7 +4,7 @@
 #        [STACK_RESERVE=bytes] [TARGET=name] [EXTRA_CFLAGS=...]
 #
 # GEN_DIR holds the generated ekf_model.c/.h, ekf_params.h, nn_config.h, nn_weights.h, nn_weights_q.h
-# (towkite.codegen). The ELF is $(BUILD_DIR)/$(TARGET).elf.
+# (towkite.embedded.codegen). The ELF is $(BUILD_DIR)/$(TARGET).elf.
 
 FW_DIR := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
 

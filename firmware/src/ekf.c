@@ -4,6 +4,7 @@
 
 #include "ekf_model.h"
 #include "ekf_params.h"
+#include "finite.h"
 
 /* The estimate as an unevaluated sum x_hi + x_lo of two floats (|x_lo| <= ulp(x_hi) / 2): the generated
  * functions return increments, which are added with an error-free two-sum, so the stored state keeps about
@@ -17,17 +18,6 @@ static const float p0_tri[EKF_N_TRI] = EKF_P0_TRI;
 #define MAX2(a, b) ((a) > (b) ? (a) : (b))
 static casadi_real work_w[MAX2(EKF_PRED_SZ_W, EKF_UPD_SZ_W)];
 static casadi_int work_iw[MAX2(EKF_PRED_SZ_IW, EKF_UPD_SZ_IW)];
-
-static int all_finite(const float *v, int n)
-{
-    for (int i = 0; i < n; i++) {
-        float d = v[i] - v[i];
-        if (d != d) { /* NaN or infinity */
-            return 0;
-        }
-    }
-    return 1;
-}
 
 /* (hi, lo) += d for n components: Knuth's two-sum of hi + d (exact, any magnitudes), the old lo added to its
  * error, then a fast two-sum renormalises so that hi = fl(hi + lo). Needs round-to-nearest and no
@@ -76,7 +66,7 @@ int ekf_update(const float y[2])
     memcpy(hi, x_hi, sizeof hi);
     memcpy(lo, x_lo, sizeof lo);
     add_compensated(hi, lo, dx, EKF_N_AUG);
-    if (!all_finite(hi, EKF_N_AUG) || !all_finite(lo, EKF_N_AUG) || !all_finite(p_next, EKF_N_TRI)) {
+    if (!f32_all_finite(hi, EKF_N_AUG) || !f32_all_finite(lo, EKF_N_AUG) || !f32_all_finite(p_next, EKF_N_TRI)) {
         return -1;
     }
     memcpy(x_hi, hi, sizeof x_hi);

@@ -2,6 +2,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "ekf.h"
+#include "finite.h"
 #include "node.h"
 #include "protocol.h"
 #include "semihost.h"
@@ -64,12 +66,6 @@ static void send_stats(uint8_t type)
     (void)send(type, p, LEN_STATS_REPLY);
 }
 
-static int finite(float v)
-{
-    const float d = v - v;
-    return d == d;
-}
-
 static void handle_step(const uint8_t *payload, uint32_t t_frame0)
 {
     const uint32_t k = get_u32(payload);
@@ -89,7 +85,7 @@ static void handle_step(const uint8_t *payload, uint32_t t_frame0)
         nack(NACK_SEQUENCE, MSG_STEP);
         return;
     }
-    if (!finite(y[0]) || !finite(y[1])) {
+    if (!f32_finite(y[0]) || !f32_finite(y[1])) {
         err_value++;
         nack(NACK_BAD_VALUE, MSG_STEP);
         return;
@@ -106,7 +102,7 @@ static void handle_step(const uint8_t *payload, uint32_t t_frame0)
     p[4] = STEP_STATUS_OK;
     put_f32(p + 5, out.u);
     put_f32(p + 9, out.u_prev);
-    for (int i = 0; i < 5; i++) {
+    for (int i = 0; i < EKF_NX; i++) {
         put_f32(p + 13 + 4 * i, out.x_hat[i]);
     }
     put_u32(p + 33, out.ticks_ekf);
@@ -126,13 +122,13 @@ static void handle_frame(uint32_t t_frame0)
         handle_step(rx.payload, t_frame0);
         break;
     case MSG_RESET: {
-        float x0[5];
-        for (int i = 0; i < 5; i++) {
+        float x0[EKF_NX];
+        for (int i = 0; i < EKF_NX; i++) {
             x0[i] = get_f32(rx.payload + 4 * i);
         }
         int ok = 1;
-        for (int i = 0; i < 5; i++) {
-            ok = ok && finite(x0[i]);
+        for (int i = 0; i < EKF_NX; i++) {
+            ok = ok && f32_finite(x0[i]);
         }
         if (!ok) {
             err_value++;

@@ -3,7 +3,6 @@
 #define NN_H
 
 #include <stdint.h>
-#include <string.h>
 
 #define NN_OK 0
 #define NN_ERR_NOT_FINITE (-1) /* a feature or the result is NaN or infinite: *u is left unchanged */
@@ -15,13 +14,5 @@ int nn_forward_f32(const float *features, float *u);
 int nn_forward_q15(const float *features, float *u);
 /* The tanh used by nn_forward_f32 (exposed for tests); NaN in, NaN out. */
 float nn_tanhf(float x);
-
-/* 1 if x is NaN or infinite, from its bits (no soft-float call). */
-static inline int nn_not_finite(float x)
-{
-    uint32_t bits;
-    memcpy(&bits, &x, 4);
-    return (bits & 0x7FFFFFFFu) >= 0x7F800000u;
-}
 
 #endif

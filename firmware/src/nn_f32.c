@@ -2,6 +2,7 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "finite.h"
 #include "nn.h"
 #include "nn_tanh_table.h"
 #include "nn_weights.h"
@@ -60,7 +61,7 @@ int nn_forward_f32(const float *features, float *u_out)
     const float *b = nn_b;
 
     for (int i = 0; i < NN_N_IN; i++) {
-        if (nn_not_finite(features[i])) {
+        if (f32_bits_not_finite(features[i])) {
             return NN_ERR_NOT_FINITE;
         }
         in[i] = features[i];
@@ -83,7 +84,7 @@ int nn_forward_f32(const float *features, float *u_out)
         out = t;
     }
     float u = in[0];
-    if (nn_not_finite(u)) { /* an overflow inside the network (inf - inf) gave NaN */
+    if (f32_bits_not_finite(u)) { /* an overflow inside the network (inf - inf) gave NaN */
         return NN_ERR_NOT_FINITE;
     }
     if (u > NN_U_MAX) {

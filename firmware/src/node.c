@@ -9,7 +9,7 @@
 static float u_applied;
 static float u_before_call;
 
-void node_reset(const float x0[5])
+void node_reset(const float x0[EKF_NX])
 {
     ekf_reset(x0);
     u_applied = 0.0f;
