@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,11 +18,13 @@ from towkite.embedded.codegen import (N_TRI, check_single_precision, ekf_functio
                              mlp_forward_q, pack_tri, random_weights, to_single_precision, unpack_tri,
                              write_network_header)
 from towkite.sim.ekf import KiteEKF, ekf_transition_jacobian
-from towkite.embedded.firmware import PAPER_EKF, HostFirmware, build_host_library, prepare_sources
-from towkite.embedded.hil import crc16
+from towkite.embedded.firmware import HostFirmware, build_host_library, prepare_sources
+from towkite.embedded.protocol import crc16
 from towkite.model import KiteModel
+from towkite.paper import EKF as PAPER_EKF
 from towkite.policy.controller import validate_weights
 
+FIRMWARE_SRC = Path(__file__).resolve().parents[1] / "firmware"
 EKF_Q, EKF_R, EKF_P0, T_E = PAPER_EKF["Q"], PAPER_EKF["R"], PAPER_EKF["P0"], PAPER_EKF["t_e"]
 
 
@@ -32,14 +35,14 @@ def weights(request) -> dict:
 
 @pytest.fixture(scope="module")
 def gen_dir(tmp_path_factory, weights):
-    return prepare_sources(tmp_path_factory.mktemp("codegen"), weights)
+    return prepare_sources(tmp_path_factory.mktemp("codegen"), weights, PAPER_EKF)
 
 
 @pytest.fixture(scope="module")
 def host_fw(tmp_path_factory, gen_dir) -> HostFirmware:
     if shutil.which("gcc") is None:
         pytest.skip("host gcc not installed")
-    return HostFirmware(build_host_library(gen_dir, tmp_path_factory.mktemp("hostlib")))
+    return HostFirmware(build_host_library(FIRMWARE_SRC, gen_dir, tmp_path_factory.mktemp("hostlib")))
 
 
 def torch_reference(w: dict) -> torch.nn.Module:

@@ -14,14 +14,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import copy_workflow, snakemake
 
+from conftest import copy_workflow, snakemake
+from towkite import paper
 from towkite.embedded.codegen import random_weights
-from towkite.embedded.firmware import (FIRMWARE_DIR, FOOTPRINT_TARGET_BYTES, PAPER_FOOTPRINT_BYTES, FirmwareBuildError,
-                                    build_firmware, firmware_size, meets_targets, prepare_sources)
-from towkite.embedded.hil import INSTALL_HINT, HilFeedback, StepReply, ToolMissing, environment_check, require_tool
+from towkite.embedded.firmware import (
+    FOOTPRINT_TARGET_BYTES,
+    FirmwareBuildError,
+    build_firmware,
+    build_host_library,
+    firmware_size,
+    prepare_sources,
+)
+from towkite.embedded.protocol import StepReply
+from towkite.embedded.qemu import INSTALL_HINT, ToolMissing, environment_check, require_tool
+from towkite.embedded.session import HilFeedback
+from towkite.embedded.targets import meets_targets
 
 REPO = Path(__file__).resolve().parents[1]
+#: The firmware's sources, given to every build explicitly (the library does not locate them).
+FIRMWARE_DIR = REPO / "firmware"
 
 needs_arm = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
                                reason=f"arm-none-eabi-gcc not installed ({INSTALL_HINT})")
@@ -30,7 +42,7 @@ needs_arm = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
 @pytest.fixture(scope="module")
 def gen_dir(tmp_path_factory):
     # The larger input set [θ̂, φ̂, ψ̂, u_prev] (x3u); test_hil and test_codegen build both feature sets.
-    return prepare_sources(tmp_path_factory.mktemp("fwgen"), random_weights(with_u_prev=True, seed=3))
+    return prepare_sources(tmp_path_factory.mktemp("fwgen"), random_weights(with_u_prev=True, seed=3), paper.EKF)
 
 
 @needs_arm
@@ -54,7 +66,7 @@ def test_build_is_warning_free_and_fits(tmp_path, gen_dir, nn):
 
 @needs_arm
 def test_no_double_precision_code_on_target(tmp_path, gen_dir):
-    elf = build_firmware(gen_dir, tmp_path, nn="float")
+    elf = build_firmware(FIRMWARE_DIR, gen_dir, tmp_path, nn="float", stack_reserve=4096)
     nm = subprocess.run([shutil.which("arm-none-eabi-nm"), str(elf)], capture_output=True, text=True).stdout
     for sym in ("__aeabi_dadd", "__aeabi_dmul", "__aeabi_ddiv", "__aeabi_f2d", " sin\n", " cos\n"):
         assert sym not in nm, f"double-precision routine {sym.strip()} linked into the firmware"
@@ -63,15 +75,28 @@ def test_no_double_precision_code_on_target(tmp_path, gen_dir):
 @needs_arm
 def test_linker_rejects_a_build_over_the_ram_limit(tmp_path, gen_dir):
     with pytest.raises(FirmwareBuildError, match="RAM' overflowed"):
-        build_firmware(gen_dir, tmp_path, extra_cflags="-DBIG_STATIC_BUFFER=100000")
+        build_firmware(FIRMWARE_DIR, gen_dir, tmp_path, nn="float", stack_reserve=4096,
+                       extra_cflags="-DBIG_STATIC_BUFFER=100000")
     with pytest.raises(FirmwareBuildError, match="RAM' overflowed"):
-        build_firmware(gen_dir, tmp_path, stack_reserve=97 * 1024, target="big_stack")
+        build_firmware(FIRMWARE_DIR, gen_dir, tmp_path, nn="float", stack_reserve=97 * 1024, target="big_stack")
 
 
 @needs_arm
 def test_build_dir_inside_source_tree_is_refused(gen_dir):
     with pytest.raises(FirmwareBuildError, match="outside the source tree"):
-        build_firmware(gen_dir, FIRMWARE_DIR / "build")
+        build_firmware(FIRMWARE_DIR, gen_dir, FIRMWARE_DIR / "build", nn="float", stack_reserve=4096)
+
+
+def test_firmware_sources_come_as_an_argument(tmp_path, gen_dir):
+    """The library never locates firmware/ itself (an installed package has no such directory): a directory
+    that is not the firmware's sources is refused, naming the workflow's FIRMWARE_SRC."""
+    for build in (lambda d: build_firmware(d, gen_dir, tmp_path / "b", nn="float", stack_reserve=4096),
+                  lambda d: build_host_library(d, gen_dir, tmp_path / "lib")):
+        with pytest.raises(FileNotFoundError, match="FIRMWARE_SRC"):
+            build(tmp_path)
+    import towkite.embedded.firmware as fw
+
+    assert "__file__" not in Path(fw.__file__).read_text()
 
 
 def test_missing_tool_says_what_to_install(monkeypatch):
@@ -93,7 +118,7 @@ def _campaign(**kw):
 
 
 def test_hil_twin_pairs_come_from_the_config():
-    from towkite.embedded.hil import hil_twin_pairs
+    from towkite.embedded.agreement import hil_twin_pairs
 
     camps = {"nn_a": _campaign(), "nn_a_noise": _campaign(noise_std=0.03), "other": _campaign(),
              "hil_nn_a": _campaign(source="hil"), "hil_nnq_a": _campaign(source="hil", controller="nnq"),
@@ -113,7 +138,7 @@ def test_closed_loop_comparison_on_a_tiny_table():
     import numpy as np
     import pandas as pd
 
-    from towkite.embedded.hil import closed_loop_comparison
+    from towkite.embedded.agreement import closed_loop_comparison
 
     host = pd.DataFrame({"run": [0, 0, 1, 1], "thrust_kN": [200.0, 210.0, 190.0, 200.0],
                          "height_m": [120.0, 101.0, 99.0, 130.0]})
@@ -166,19 +191,24 @@ def test_firmware_rule_lists_every_firmware_source(tmp_path):
     assert {"firmware/Makefile", "firmware/linker.ld"} <= listed
 
 
-def test_hil_agreement_takes_its_settings_as_rule_params():
-    """hil_agreement.py reads no ``sm.config`` (a config change would not rerun it); every ``sm.params.X``
-    it reads is a param of rule hil_agreement."""
-    script = (REPO / "workflow" / "scripts" / "hil_agreement.py").read_text()
-    tree = ast.parse(script)
+@pytest.mark.parametrize("script, rule, needed", [
+    ("hil_agreement", "hil_agreement", {"pairs", "table_campaigns", "replay_campaign", "replay_spec", "replay_runs",
+                                        "hil", "draws", "seed", "ekf", "h_min"}),
+    ("firmware_timing", "firmware_timing", {"hil", "timing_steps", "kite", "ekf", "sim", "seed", "draws"}),
+    ("firmware_make", "firmware", {"firmware_src", "stack_reserve", "check_steps", "hil", "ekf"}),
+])
+def test_firmware_scripts_take_their_settings_as_rule_params(script, rule, needed):
+    """The stage's scripts read no ``sm.config`` (a config change would not rerun them); every ``sm.params.X``
+    a script reads is a param of its rule."""
+    tree = ast.parse((REPO / "workflow" / "scripts" / f"{script}.py").read_text())
     attrs = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
-    assert not [n for n in attrs if n.attr == "config"], "hil_agreement.py reads sm.config"
+    assert not [n for n in attrs if n.attr == "config"], f"{script}.py reads sm.config"
     used = {n.attr for n in attrs if isinstance(n.value, ast.Attribute) and n.value.attr == "params"}
     rules = (REPO / "workflow" / "rules" / "firmware.smk").read_text()
-    block = rules[rules.index("rule hil_agreement:"):]
+    block = rules[rules.index(f"rule {rule}:"):]
     params = block.split("params:", 1)[1].split("log:", 1)[0]
     declared = set(re.findall(r"^\s*(\w+)=", params, flags=re.M))
-    assert {"agreement", "draws", "seed", "ekf", "kite"} <= used
+    assert needed <= used
     assert used <= declared, sorted(used - declared)
 
 
@@ -193,7 +223,7 @@ def test_meets_targets_flags_and_warns_about_a_missed_target(caplog):
     text = caplog.text
     assert "TARGET MISSED in timing.json: b_ms = 2.0" in text and "d_ms = not measured" in text
     assert "a_ms" not in text
-    assert FOOTPRINT_TARGET_BYTES == 16_000 and PAPER_FOOTPRINT_BYTES == 51_320  # 1 kB = 1000 B throughout
+    assert FOOTPRINT_TARGET_BYTES == 16_000 and paper.FOOTPRINT_BYTES == 51_320  # 1 kB = 1000 B throughout
     assert meets_targets({"total_bytes": 15_999}, {"total_bytes": FOOTPRINT_TARGET_BYTES}, "size.json") == \
         {"total_bytes": True}
 
@@ -213,14 +243,16 @@ def test_hil_feedback_records_the_firmware_status_and_the_configured_clock():
     out = fb.step(np.array([0.6, 0.1]), 0, True)
     assert out.status == "ok" and out.solve_s == pytest.approx(3200 / 1.6 * 2.0 / 50e6)
     assert fb.step(np.array([0.6, 0.1]), 1, False).status == ""
-    repeat = HilFeedback(_StubTarget(1), ticks_per_instruction=1.6)
+    repeat = HilFeedback(_StubTarget(1), ticks_per_instruction=1.6, clock_hz=paper.CLOCK_HZ, cpi=1.25)
     assert repeat.step(np.array([0.6, 0.1]), 0, True).status == "repeat"
     assert repeat.step(np.array([0.6, 0.1]), 1, False).status == "repeat"
-    assert HilFeedback(_StubTarget(7), 1.6).step(np.array([0.6, 0.1]), 0, True).status == "status 7"
+    other = HilFeedback(_StubTarget(7), 1.6, paper.CLOCK_HZ, 1.25)
+    assert other.step(np.array([0.6, 0.1]), 0, True).status == "status 7"
 
 
 def test_importing_hil_leaves_the_environment_alone():
-    code = ("import os, towkite.embedded.hil as h; "
+    code = ("import os, towkite.embedded.agreement, towkite.embedded.timing, towkite.embedded.firmware, "
+            "towkite.embedded.qemu as h; "
             "print('QEMU_AUDIO_DRV' in os.environ, h.QemuTarget.environment()['QEMU_AUDIO_DRV'])")
     env = {k: v for k, v in os.environ.items() if k != "QEMU_AUDIO_DRV"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout

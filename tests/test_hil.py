@@ -1,35 +1,46 @@
 """The firmware under QEMU: protocol robustness, QEMU lifecycle, a short HIL closed loop, replay agreement.
 
 The closed loops are the campaigns' own: :func:`towkite.sim.closed_loop.simulate_run` with the firmware's
-:class:`~towkite.embedded.hil.HilFeedback` or the host's :class:`~towkite.sim.closed_loop.HostFeedback` +
+:class:`~towkite.embedded.session.HilFeedback` or the host's :class:`~towkite.sim.closed_loop.HostFeedback` +
 :class:`~towkite.policy.controller.NetworkController`. The firmware fixtures run twice: on [θ̂, φ̂, ψ̂] (x3) and on
 [θ̂, φ̂, ψ̂, u_prev] (x3u, the deployed features).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import struct
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite import paper
+from towkite.embedded.agreement import replay_run, run_rows
 from towkite.embedded.codegen import folded_layers, random_weights
+from towkite.embedded.firmware import build_firmware, prepare_sources
+from towkite.embedded.protocol import MSG_STEP, encode_step
+from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout
+from towkite.embedded.session import HilSession, HilSettings
+from towkite.embedded.targets import meets_targets
+from towkite.embedded.timing import SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS, measure_timing
+from towkite.model import KiteModel
+from towkite.paper import EKF as PAPER_EKF
+from towkite.policy.controller import NetworkController
+from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
-from towkite.embedded.firmware import (PAPER_EKF, SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS,
-                                    build_firmware, measure_timing, meets_targets, prepare_sources)
-from towkite.embedded.hil import (INSTALL_HINT, MSG_STEP, HilError, HilSession, HilTargetDied, HilTimeout, encode_step,
-                         replay_run, run_rows)
-from towkite.model import KiteModel
-from towkite.policy.controller import NetworkController
 
 pytestmark = pytest.mark.skipif(
     shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
     reason=f"cross toolchain or QEMU missing ({INSTALL_HINT})")
 
+FIRMWARE_SRC = Path(__file__).resolve().parents[1] / "firmware"
+#: The sessions of these tests: the configs' icount shift, timeout and chip (89 MHz, 1.25 cycles per instruction),
+#: replies polled (test_polled_and_blocking_replies_give_the_same_closed_loop compares with a blocking wait).
+SETTINGS = HilSettings(icount_shift=6, timeout_s=5.0, spin_s=REPLY_POLL_S, clock_hz=paper.CLOCK_HZ, cpi=1.25)
 X_HAT0 = np.array([0.56, 0.14, 0.32, 5.0, 10.0])
 #: The smoke config's draw boxes (config/smoke.yaml ``draws``).
 BOXES = DrawBoxes(E0=(4.0, 6.0), v_m=(8.0, 12.0), v_A=(0.0, 1.0), v_f=(0.05, 0.15), v_off=(0.0, 2 * np.pi),
@@ -58,14 +69,14 @@ def weights(request):
 @pytest.fixture(scope="module")
 def elfs(tmp_path_factory, weights):
     root = tmp_path_factory.mktemp("hil")
-    gen = prepare_sources(root, weights)
-    return {"float": build_firmware(gen, root / "build", nn="float", jobs=2),
-            "q15": build_firmware(gen, root / "build", nn="q15", jobs=2)}
+    gen = prepare_sources(root, weights, PAPER_EKF)
+    return {nn: build_firmware(FIRMWARE_SRC, gen, root / "build", nn=nn, stack_reserve=4096, jobs=2)
+            for nn in ("float", "q15")}
 
 
 @pytest.fixture(scope="module")
 def session(elfs):
-    with HilSession(elfs["float"]) as s:
+    with SETTINGS.session(elfs["float"]) as s:
         yield s
 
 
@@ -129,7 +140,7 @@ def test_timeout_names_the_step(session):
 
 
 def test_dead_qemu_is_detected_and_reaped(elfs):
-    s = HilSession(elfs["float"])
+    s = SETTINGS.session(elfs["float"])
     with pytest.raises(HilTargetDied, match="QEMU"):
         with s:
             proc = s.target.proc
@@ -141,7 +152,7 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
 
 def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):
     """3 s of kite time in closed loop through the firmware; then the host run of the same draw replayed
-    open loop on the firmware, within the issue's targets (|Δu| ≤ 1e-3, |Δx̂| ≤ 1e-4)."""
+    open loop on the firmware, within the agreement targets (|Δu| ≤ 1e-3, |Δx̂| ≤ 1e-4)."""
     steps, every = 60, 3
     draw, x0_hat = draw_and_estimate(0)
     fb = session.feedback(x0_hat)
@@ -165,16 +176,16 @@ def test_polled_and_blocking_replies_give_the_same_closed_loop(session, elfs):
     draw, x0_hat = draw_and_estimate(1)
     timing = LoopTiming(PAPER_EKF["t_e"], 30, 3)
     polled = simulate_run(KiteModel(), draw, session.feedback(x0_hat), timing, 0.01, 10, META)
-    with HilSession(elfs["float"], spin_s=0.0) as blocking_session:
+    with dataclasses.replace(SETTINGS, spin_s=0.0).session(elfs["float"]) as blocking_session:
         blocking = simulate_run(KiteModel(), draw, blocking_session.feedback(x0_hat), timing, 0.01, 10, META)
     pd.testing.assert_frame_equal(polled.drop(columns="solve_s"), blocking.drop(columns="solve_s"))
     with pytest.raises(ValueError, match="spin_s"):
-        HilSession(elfs["float"], timeout_s=1.0, spin_s=1.0)
+        HilSession(elfs["float"], icount_shift=6, timeout_s=1.0, spin_s=1.0, clock_hz=paper.CLOCK_HZ, cpi=1.25)
 
 
 def test_fixed_point_firmware_runs_near_the_float_network(elfs, weights):
     draw, x0_hat = draw_and_estimate(1)
-    with HilSession(elfs["q15"]) as s:
+    with SETTINGS.session(elfs["q15"]) as s:
         fb = s.feedback(x0_hat)
         hil = simulate_run(KiteModel(), draw, fb, LoopTiming(PAPER_EKF["t_e"], 20, 1), 0.01, 10, META)
         assert s.target.stats().nn_fixed
@@ -185,7 +196,7 @@ def test_fixed_point_firmware_runs_near_the_float_network(elfs, weights):
 
 
 def test_replay_run_compares_a_recorded_table_row_by_row(session):
-    """The agreement of rule hil_agreement on a tiny DESIGN §3 table: identical for the firmware's own run."""
+    """The agreement of rule hil_agreement on a tiny campaign table: identical for the firmware's own run."""
     draw, x0_hat = draw_and_estimate(4)
     fb = session.feedback(x0_hat)
     table = simulate_run(KiteModel(), draw, fb, LoopTiming(PAPER_EKF["t_e"], 12, 3), 0.01, 10, META)
@@ -218,7 +229,8 @@ def test_network_nan_is_answered_with_nack_bad_value(session, weights):
 
 def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
     y = np.column_stack([0.6 + 0.01 * np.arange(6), 0.1 - 0.01 * np.arange(6)])
-    timing = measure_timing(elfs["float"], elfs["q15"], y, X_HAT0, control_every=1, clock_hz=50e6, cpi=2.0)
+    timing = measure_timing(elfs["float"], elfs["q15"], y, X_HAT0, control_every=1,
+                            settings=dataclasses.replace(SETTINGS, clock_hz=50e6, cpi=2.0))
     assert timing["slack_period_ms"] == SLACK_PERIOD_MS == 50.0
     busy = timing["ekf_ms_at_89MHz"] + timing["nn_ms_at_89MHz"] + timing["frame_ms_at_89MHz"]
     assert timing["slack_ms_at_50ms"] == pytest.approx(50.0 - busy)
@@ -234,7 +246,7 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
 
     import yaml
 
-    import towkite.embedded.hil
+    import towkite.embedded.session
     from towkite.campaign import simulate_shard
 
     seen = {}
@@ -244,7 +256,7 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
             seen.update(kwargs)
             raise RuntimeError("recorded")
 
-    monkeypatch.setattr(towkite.embedded.hil, "HilSession", Recorder)
+    monkeypatch.setattr(towkite.embedded.session, "HilSession", Recorder)
     root = pathlib.Path(__file__).resolve().parents[1]
     for name in ("config.yaml", "smoke.yaml"):
         cfg = yaml.safe_load((root / "config" / name).read_text())

@@ -16,8 +16,9 @@ import time
 import numpy as np
 import pytest
 
-import towkite.embedded.hil as hil
-from towkite.embedded.hil import MSG_CALIB_REPLY, MSG_NACK, MSG_STEP_REPLY, QemuTarget, encode_frame
+import towkite.embedded.qemu as qemu
+from towkite.embedded.protocol import MSG_CALIB_REPLY, MSG_NACK, MSG_STEP_REPLY, HostCounters, encode_frame
+from towkite.embedded.qemu import QemuTarget
 
 TIMEOUT_S = 3.0
 
@@ -25,10 +26,10 @@ TIMEOUT_S = 3.0
 @pytest.fixture
 def link(tmp_path, monkeypatch):
     """``(target, peer)``: a QemuTarget whose socket is connected to ``peer`` (no QEMU process)."""
-    monkeypatch.setattr(hil, "require_tool", lambda name: "/bin/true")
+    monkeypatch.setattr(qemu, "require_tool", lambda name: "/bin/true")
     elf = tmp_path / "fake.elf"
     elf.write_bytes(b"\x7fELF")
-    target = QemuTarget(elf, timeout_s=TIMEOUT_S, spin_s=0.0)
+    target = QemuTarget(elf, icount_shift=6, timeout_s=TIMEOUT_S, spin_s=0.0)
     server = socket.create_server(("127.0.0.1", 0))
     client = socket.create_connection(server.getsockname())
     peer, _ = server.accept()
@@ -109,11 +110,11 @@ def test_noise_and_damaged_frames_are_skipped_and_counted_as_before(link):
     stream = (b"\x00\x13\xA5" + b"\xA5\x5A\x81\x07" + bytes(bad_crc) + b"\xA5" + _nack(1) + b"\x42\xA5\x5A"
               + _step_reply(2))
     reference = QemuTarget.__new__(QemuTarget)
-    reference.counters, reference._buf = hil.HostCounters(), bytearray(stream)
+    reference.counters, reference._buf = HostCounters(), bytearray(stream)
     expected = [reference.receive("ref") for _ in range(2)]
     rng = np.random.default_rng(0)
     for trial in range(5):
-        target.counters, target._buf = hil.HostCounters(), bytearray()
+        target.counters, target._buf = HostCounters(), bytearray()
         cuts = sorted(rng.choice(np.arange(1, len(stream)), size=12, replace=False).tolist())
         thread = _send_in_pieces(peer, stream, cuts, pause_s=0.001)
         got = [target.receive(f"trial {trial}") for _ in range(2)]
@@ -129,7 +130,7 @@ def test_a_half_frame_times_out_naming_the_request(link):
     target.sock.settimeout(0.3)
     target.timeout_s = 0.3
     peer.sendall(_step_reply(3)[:20])
-    with pytest.raises(hil.HilTimeout, match="step 3"):
+    with pytest.raises(qemu.HilTimeout, match="step 3"):
         target.receive("step 3")
     peer.sendall(_step_reply(3)[20:])  # the rest arrives late: the frame is still recognised
     assert target.receive("late step 3")[0] == MSG_STEP_REPLY
@@ -139,5 +140,6 @@ def test_a_closed_link_is_reported_even_below_the_low_water_mark(link):
     target, peer = link
     peer.sendall(_step_reply(4)[:10])
     peer.shutdown(socket.SHUT_WR)
-    with pytest.raises(hil.HilTargetDied, match="closed the link"):
+    with pytest.raises(qemu.HilTargetDied, match="closed the link"):
         target.receive("step 4")
+

@@ -1,6 +1,6 @@
 /* Framing of the host link: SYNC0 SYNC1 type len payload[len] crc16_lo crc16_hi.
  * The CRC-16/CCITT-FALSE covers type, len and payload. Integers and floats are little endian.
- * towkite.embedded.hil mirrors every constant here. */
+ * towkite.embedded.protocol defines the same constants. */
 #ifndef PROTOCOL_H
 #define PROTOCOL_H
 

@@ -6,19 +6,18 @@ and the run index (``towkite.sim.draws``), never on the sharding.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import logging
-
 import numpy as np
 import pandas as pd
 
+from towkite.model import KiteModel, KiteParameters
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
-from towkite.model import KiteModel, KiteParameters
 
 LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
@@ -173,7 +172,7 @@ def simulate_shard(
     if spec.source == "hil":
         if elf is None:
             raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
-        from towkite.embedded.hil import HilSession
+        from towkite.embedded.session import HilSession
 
         fw = config["firmware"]
         poll = float(fw.get("reply_poll_s", 0.0))

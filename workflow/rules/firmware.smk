@@ -1,10 +1,16 @@
-# Firmware stage (DESIGN §2, step 8–9; issue 5): generated C → Cortex-M3 ELFs → footprint and time on target.
-# Included by the Snakefile after common.smk, which provides the validated `config` and `ALL_TARGETS`.
+# Firmware stage: generated C -> Cortex-M3 ELFs -> footprint and time on target; the firmware in the loop
+# against the host (docs/design.md, "Stages"). Included by the Snakefile after common.smk, which provides the
+# validated `config`, `ALL_TARGETS` and every path under results/ (and FIRMWARE_SRC, the firmware's sources).
 
 import glob as _glob
 
+from towkite.embedded.agreement import hil_twin_pairs
+from towkite.embedded.session import HilSettings
+
 FW_CFG = config["firmware"]
 FW_MODELS = list(FW_CFG["models"])
+#: What every HIL session of this stage reads from the config (towkite.embedded.session.HilSettings).
+FW_HIL = {k: FW_CFG[k] for k in HilSettings.CONFIG_KEYS}
 
 wildcard_constraints:
     model=r"[A-Za-z0-9_\-]+",
@@ -15,79 +21,81 @@ FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn
 
 rule codegen:
     input:
-        weights="results/models/{model}/weights.json",
+        weights=model_file("{model}", "weights.json"),
         generator="src/towkite/embedded/codegen.py",  # a changed generator regenerates the C (the script only imports it)
     output:
-        expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
+        expand(firmware_file("{{model}}", "gen/{name}"), name=FW_GEN_FILES),
     params:
         kite=config["kite"],
         ekf=config["ekf"],
         t_e=config["sim"]["t_e"],
     log:
-        "results/logs/codegen/{model}.log",
+        log_file("codegen", "{model}"),
     benchmark:
-        "results/benchmarks/codegen/{model}.tsv"
+        benchmark_file("codegen", "{model}")
     script:
         "../scripts/firmware_codegen.py"
 
 
 rule firmware:
     input:
-        expand("results/firmware/{{model}}/gen/{name}", name=FW_GEN_FILES),
-        makefile="firmware/Makefile",
-        linker="firmware/linker.ld",
-        src=sorted(_glob.glob("firmware/src/*.[ch]")),
+        gen=expand(firmware_file("{{model}}", "gen/{name}"), name=FW_GEN_FILES),
+        makefile=f"{FIRMWARE_SRC}/Makefile",
+        linker=f"{FIRMWARE_SRC}/linker.ld",
+        src=sorted(_glob.glob(f"{FIRMWARE_SRC}/src/*.[ch]")),
     output:
-        elf="results/firmware/{model}/firmware.elf",
-        elf_q="results/firmware/{model}/firmware_q.elf",
-        size_json="results/firmware/{model}/size.json",
+        elf=firmware_file("{model}", "firmware.elf"),
+        elf_q=firmware_file("{model}", "firmware_q.elf"),
+        size_json=firmware_file("{model}", "size.json"),
     params:
+        firmware_src=FIRMWARE_SRC,
         stack_reserve=FW_CFG["stack_reserve"],
-        icount_shift=FW_CFG["icount_shift"],
         check_steps=FW_CFG["check_steps"],
+        hil=FW_HIL,
         ekf=config["ekf"],
     log:
-        "results/logs/firmware/{model}.log",
+        log_file("firmware", "{model}"),
     benchmark:
-        "results/benchmarks/firmware/{model}.tsv"
+        benchmark_file("firmware", "{model}")
     script:
         "../scripts/firmware_make.py"
 
 
 rule firmware_timing:
     input:
-        elf="results/firmware/{model}/firmware.elf",
-        elf_q="results/firmware/{model}/firmware_q.elf",
-        weights="results/models/{model}/weights.json",
+        elf=firmware_file("{model}", "firmware.elf"),
+        elf_q=firmware_file("{model}", "firmware_q.elf"),
+        weights=model_file("{model}", "weights.json"),
     output:
-        timing="results/firmware/{model}/timing.json",
-        bench="results/bench/hil_round_trip_{model}.json",
+        timing=firmware_file("{model}", "timing.json"),
+        bench=HIL_ROUND_TRIP,
     params:
-        firmware=FW_CFG,
+        hil=FW_HIL,
+        timing_steps=FW_CFG["timing_steps"],
         kite=config["kite"],
         ekf=config["ekf"],
         sim=config["sim"],
         seed=config["seed"],
         draws=config["draws"],
     log:
-        "results/logs/firmware_timing/{model}.log",
+        log_file("firmware_timing", "{model}"),
     benchmark:
-        "results/benchmarks/firmware_timing/{model}.tsv"
+        benchmark_file("firmware_timing", "{model}")
     script:
         "../scripts/firmware_timing.py"
 
 
 rule firmware_summary:
     input:
-        size_json=f"results/firmware/{FW_CFG['primary_model']}/size.json",
-        timing=f"results/firmware/{FW_CFG['primary_model']}/timing.json",
+        size_json=firmware_file(FW_CFG["primary_model"], "size.json"),
+        timing=firmware_file(FW_CFG["primary_model"], "timing.json"),
     output:
-        size_json="results/firmware/size.json",
-        timing="results/firmware/timing.json",
+        size_json=FIRMWARE_SIZE,
+        timing=FIRMWARE_TIMING,
     log:
-        "results/logs/firmware_summary.log",
+        log_file("firmware_summary"),
     benchmark:
-        "results/benchmarks/firmware_summary.tsv"
+        benchmark_file("firmware_summary")
     run:
         # An atomic copy (temporary file beside the target, then a rename): never a half-written summary.
         from pathlib import Path
@@ -101,45 +109,46 @@ rule firmware_summary:
 
 
 ALL_TARGETS.extend(
-    expand("results/firmware/{model}/{name}", model=FW_MODELS,
-           name=["firmware.elf", "firmware_q.elf", "size.json", "timing.json"])
-    + ["results/firmware/size.json", "results/firmware/timing.json"]
+    [firmware_file(m, name) for m in FW_MODELS
+     for name in ("firmware.elf", "firmware_q.elf", "size.json", "timing.json")]
+    + [FIRMWARE_SIZE, FIRMWARE_TIMING]
 )
 
 
 # HIL agreement: replay of host runs on the firmware (numerics) and every HIL campaign against its host twin
 # (closed loop, Table II thrust). The pairs come from the config (campaigns with source: hil).
-from towkite.embedded.hil import hil_twin_pairs
-
 HIL_PAIRS = hil_twin_pairs(config["campaigns"])
 FW_AGREE = FW_CFG.get("agreement")
 
 if FW_AGREE and HIL_PAIRS:
-    _AGREE_MODEL = config["campaigns"][FW_AGREE["campaign"]]["model"]
+    _AGREE_CAMPAIGN = FW_AGREE["campaign"]
+    _AGREE_MODEL = config["campaigns"][_AGREE_CAMPAIGN]["model"]
+    #: The campaigns whose tables the agreement reads, in the order of its input `tables`.
+    _AGREE_TABLES = sorted({_AGREE_CAMPAIGN} | {p[k] for p in HIL_PAIRS for k in ("hil", "host")})
 
     rule hil_agreement:
         input:
-            tables=sorted({f"results/campaigns/{p[k]}.parquet" for p in HIL_PAIRS for k in ("hil", "host")}),
-            replay=f"results/campaigns/{FW_AGREE['campaign']}.parquet",
-            elf=f"results/firmware/{_AGREE_MODEL}/firmware.elf",
-            elf_q=f"results/firmware/{_AGREE_MODEL}/firmware_q.elf",
+            tables=[campaign_table(c) for c in _AGREE_TABLES],
+            elf=firmware_file(_AGREE_MODEL, "firmware.elf"),
+            elf_q=firmware_file(_AGREE_MODEL, "firmware_q.elf"),
         output:
-            "results/hil/agreement.json",
+            HIL_AGREEMENT,
         params:
             pairs=HIL_PAIRS,
-            agreement=FW_AGREE,
-            icount_shift=FW_CFG["icount_shift"],
-            timeout_s=FW_CFG["timeout_s"],
-            replay_campaign=config["campaigns"][FW_AGREE["campaign"]],
+            table_campaigns=_AGREE_TABLES,
+            replay_campaign=_AGREE_CAMPAIGN,
+            replay_spec=config["campaigns"][_AGREE_CAMPAIGN],
+            replay_runs=FW_AGREE["runs"],
+            hil=FW_HIL,
             draws=config["draws"],
             seed=config["seed"],
             ekf=config["ekf"],
-            kite=config["kite"],
+            h_min=config["kite"]["h_min"],
         log:
-            "results/logs/hil_agreement.log",
+            log_file("hil_agreement"),
         benchmark:
-            "results/benchmarks/hil_agreement.tsv"
+            benchmark_file("hil_agreement")
         script:
             "../scripts/hil_agreement.py"
 
-    ALL_TARGETS.append("results/hil/agreement.json")
+    ALL_TARGETS.append(HIL_AGREEMENT)

@@ -1,41 +1,41 @@
-"""Building the firmware (make + arm-none-eabi-gcc), its footprint, a host build for tests, timing on target.
+"""Building the firmware: the cross build (make + arm-none-eabi-gcc), its footprint, and a host build for tests.
 
-``build_firmware`` calls ``firmware/Makefile``; ``firmware_size`` reads ``arm-none-eabi-size -A``;
-``build_host_library`` compiles the same EKF/network C with the host's gcc into a shared library that
-:class:`HostFirmware` drives through ctypes (the numerical tests use it); ``measure_timing`` runs a
-short closed loop under QEMU and converts SysTick counts into instructions and milliseconds;
-``meets_targets`` checks measured figures against the issue's targets.
+``build_firmware`` calls the firmware's ``Makefile``; ``firmware_size`` reads ``arm-none-eabi-size -A``;
+``footprint`` builds both images of a network and measures them, with the stack high-water mark of a short
+run on target (rule ``firmware``); ``build_host_library`` compiles the same EKF/network C with the host's gcc
+into a shared library that :class:`HostFirmware` drives through ctypes (the numerical tests use it).
+
+The firmware sources (``src/``, ``Makefile``, ``linker.ld``) are not part of the package: every function that
+compiles them takes their directory, ``source_dir``, as an argument (the workflow's ``FIRMWARE_SRC``).
 """
 
 from __future__ import annotations
 
 import ctypes
 import logging
-import math
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from towkite.embedded.hil import (CPI_ASSUMED, TARGET_CLOCK_HZ, HilSession, ToolMissing, instructions_to_ms,
-                         require_tool)
+from towkite import paper
+from towkite.embedded.protocol import STATE_DIM
+from towkite.embedded.qemu import ToolMissing, require_tool
+from towkite.embedded.session import HilSettings
+from towkite.embedded.targets import meets_targets
 
-FIRMWARE_DIR = Path(__file__).resolve().parents[3] / "firmware"
+__all__ = ["build_firmware", "firmware_size", "stack_high_water", "footprint", "build_host_library",
+           "HostFirmware", "prepare_sources", "FirmwareBuildError", "ToolMissing", "HOST_SOURCES",
+           "FOOTPRINT_TARGET_BYTES", "STACK_CHECK_X0"]
+
+#: The firmware's C sources compiled into the host library (with the generated ``ekf_model.c``).
 HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
-
-#: The paper's real-time check is made at t_c = 50 ms (§VI-D: 20.14 ms slack), whatever t_e or t_c the
-#: config runs: ``slack_ms_at_50ms`` = SLACK_PERIOD_MS − (EKF + network + frame handling).
-SLACK_PERIOD_MS = 50.0
-#: Footprint target (issue 5: ≤ 16 kB) in bytes. Convention: 1 kB = 1000 B, as in the report and the
-#: paper's 51.32 kB (``paper_total_bytes`` = 51,320 B).
+#: Footprint target (≤ 16 kB) in bytes. Convention: 1 kB = 1000 B, as in the report and the paper's 51.32 kB
+#: (``paper_total_bytes`` = :data:`towkite.paper.FOOTPRINT_BYTES`).
 FOOTPRINT_TARGET_BYTES = 16_000
-#: Paper's footprint (§VI-D: 51.32 kB) in bytes.
-PAPER_FOOTPRINT_BYTES = 51_320
-#: Time-on-target targets [ms at the configured clock]: key of ``timing.json``'s ``targets`` → measured key.
-TIMING_TARGETS_MS = {"ekf_ms": 1.5, "nn_ms": 1.0, "nnq_ms": 0.1}
-TIMING_MEASURED_KEYS = {"ekf_ms": "ekf_ms_at_89MHz", "nn_ms": "nn_ms_at_89MHz", "nnq_ms": "nnq_ms_at_89MHz"}
+#: Start of the stack check's run: θ, φ, ψ [rad]; E0 and v0 come from the config's ``ekf`` initial values.
+STACK_CHECK_X0 = (0.6, 0.0, 0.0)
 
 _log = logging.getLogger(__name__)
 
@@ -44,20 +44,23 @@ class FirmwareBuildError(RuntimeError):
     """``make`` failed; the message carries its output."""
 
 
-def build_firmware(gen_dir: Path | str, build_dir: Path | str, nn: str = "float", stack_reserve: int = 4096,
-                   extra_cflags: str = "", target: str | None = None, jobs: int = 1) -> Path:
+def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path | str, *, nn: str,
+                   stack_reserve: int, extra_cflags: str = "", target: str | None = None, jobs: int = 1) -> Path:
     """Build the firmware ELF.
 
     Parameters
     ----------
+    source_dir : path
+        The firmware's source directory (``Makefile``, ``linker.ld``, ``src/``).
     gen_dir : path
         Directory of the generated sources (:func:`towkite.embedded.codegen.generate`).
     build_dir : path
-        Build directory, outside ``firmware/``; the ELF is ``<build_dir>/<target>.elf``.
+        Build directory, outside ``source_dir``; the ELF is ``<build_dir>/<target>.elf``.
     nn : {"float", "q15"}
         Network build: float32 or Q15 fixed point.
     stack_reserve : int
-        Stack reserve [bytes] the linker sets aside (and checks against the 96 kB RAM).
+        Stack reserve [bytes] the linker sets aside (and checks against the 96 kB RAM); config
+        ``firmware.stack_reserve``.
     extra_cflags : str
         Extra compiler flags (tests use ``-DBIG_STATIC_BUFFER=...``).
     target : str, optional
@@ -74,6 +77,8 @@ def build_firmware(gen_dir: Path | str, build_dir: Path | str, nn: str = "float"
     ------
     ToolMissing
         If the cross compiler or make is not installed.
+    FileNotFoundError
+        If ``source_dir`` has no ``Makefile``.
     FirmwareBuildError
         If make fails (for instance a region overflow at link time).
     """
@@ -81,17 +86,28 @@ def build_firmware(gen_dir: Path | str, build_dir: Path | str, nn: str = "float"
         raise ValueError(f"nn must be 'float' or 'q15', got {nn!r}")
     if int(stack_reserve) < 1024:
         raise ValueError(f"stack_reserve must be at least 1024 bytes, got {stack_reserve!r}")
+    source_dir = _source_dir(source_dir)
     require_tool("arm-none-eabi-gcc")
     make = require_tool("make")
     build_dir = Path(build_dir).resolve()
     target = target or ("firmware" if nn == "float" else "firmware_q")
-    cmd = [make, "-C", str(FIRMWARE_DIR), f"-j{int(jobs)}", f"GEN_DIR={Path(gen_dir).resolve()}",
+    cmd = [make, "-C", str(source_dir), f"-j{int(jobs)}", f"GEN_DIR={Path(gen_dir).resolve()}",
            f"BUILD_DIR={build_dir}", f"NN={nn}", f"STACK_RESERVE={int(stack_reserve)}", f"TARGET={target}",
            f"EXTRA_CFLAGS={extra_cflags}"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise FirmwareBuildError(f"firmware build failed ({' '.join(cmd)}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+        raise FirmwareBuildError(f"firmware build failed ({' '.join(cmd)}):\n{proc.stdout[-3000:]}\n"
+                                 f"{proc.stderr[-3000:]}")
     return build_dir / f"{target}.elf"
+
+
+def _source_dir(source_dir: Path | str) -> Path:
+    """``source_dir`` resolved, or FileNotFoundError if it is not the firmware's source directory."""
+    path = Path(source_dir).resolve()
+    if not (path / "Makefile").is_file() or not (path / "src").is_dir():
+        raise FileNotFoundError(f"{path} is not the firmware source directory (it needs Makefile and src/; the "
+                                f"workflow passes FIRMWARE_SRC of workflow/rules/common.smk)")
+    return path
 
 
 def firmware_size(elf: Path | str) -> dict[str, int]:
@@ -120,21 +136,91 @@ def firmware_size(elf: Path | str) -> dict[str, int]:
             "flash_bytes": flash, "ram_static_bytes": ram, "total_bytes": flash + ram}
 
 
-def build_host_library(gen_dir: Path | str, out_dir: Path | str) -> Path:
+def stack_high_water(elf: Path | str, settings: HilSettings, x0: Sequence[float], steps: int) -> int:
+    """Stack high-water mark [B] after a short open-loop run through every code path on target.
+
+    The run starts at ``x0`` (5,) and takes ``steps`` steps with the controller every step on the measurements
+    θ = 0.6 + 0.01 sin k, φ = 0.01 k [rad].
+    """
+    with settings.session(elf) as s:
+        fb = s.feedback(x0)
+        for k in range(int(steps)):
+            fb.step(np.array([0.6 + 0.01 * np.sin(k), 0.01 * k]), k, True)
+        return int(s.target.stats().stack_high_water)
+
+
+def footprint(*, source_dir: Path | str, gen_dir: Path | str, elf: Path | str, elf_q: Path | str,
+              stack_reserve: int, settings: HilSettings, check_steps: int, ekf: Mapping[str, Any],
+              artifact: str) -> dict[str, Any]:
+    """Build both images of a network and measure them: the content of a model's ``size.json``.
+
+    Parameters
+    ----------
+    source_dir : path
+        The firmware's source directory.
+    gen_dir : path
+        The network's generated sources.
+    elf, elf_q : path
+        Where the float and the Q15 image must land (``<dir>/firmware.elf``, ``<dir>/firmware_q.elf``: the
+        build directory is their directory).
+    stack_reserve : int
+        Stack reserve [B] (config ``firmware.stack_reserve``).
+    settings : HilSettings
+        How QEMU runs the stack check (config ``firmware``).
+    check_steps : int
+        Steps of the stack check (config ``firmware.check_steps``, see :func:`stack_high_water`).
+    ekf : mapping
+        The config's ``ekf`` section: ``E0_init`` and ``v0_init`` complete :data:`STACK_CHECK_X0`.
+    artifact : str
+        Name of the output, for the warning of a missed target.
+
+    Returns
+    -------
+    dict
+        :func:`firmware_size` of the float image with its ``stack_high_water``, the same of the Q15 image under
+        ``q15``, the kB convention, the target and the paper's footprint [B] and ``meets_targets`` (a missed
+        target is recorded and warned about, not fatal).
+    """
+    sizes = {}
+    x0 = np.array([*STACK_CHECK_X0, ekf["E0_init"], ekf["v0_init"]])
+    for nn, elf_out in (("float", elf), ("q15", elf_q)):
+        elf_out = Path(elf_out).resolve()
+        built = build_firmware(source_dir, gen_dir, elf_out.parent, nn=nn, stack_reserve=int(stack_reserve),
+                               target=elf_out.stem)
+        size = firmware_size(built)
+        size["stack_high_water"] = stack_high_water(built, settings, x0, check_steps)
+        _log.info("%s: %s", nn, size)
+        sizes[nn] = size
+    result = dict(sizes["float"])
+    result["q15"] = sizes["q15"]
+    # Bytes throughout; the report's kB are 1000 B (the 16 kB target = 16,000 B, the paper's 51.32 kB).
+    result["kB_convention"] = "1 kB = 1000 B"
+    result["target_total_bytes"] = FOOTPRINT_TARGET_BYTES
+    result["paper_total_bytes"] = paper.FOOTPRINT_BYTES
+    result["meets_targets"] = meets_targets(
+        {"total_bytes": result["total_bytes"], "q15_total_bytes": result["q15"]["total_bytes"]},
+        {"total_bytes": FOOTPRINT_TARGET_BYTES, "q15_total_bytes": FOOTPRINT_TARGET_BYTES}, artifact)
+    return result
+
+
+def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Path | str) -> Path:
     """Compile the firmware's EKF, network and step logic with the host gcc into ``libtowkite_fw.so``.
 
     The flags keep IEEE single precision without contraction (``-ffp-contract=off``), so + − × ÷ round
     as libgcc's soft float does on the chip; only the maths library (sinf, cosf, tanf) differs.
+    ``source_dir`` is the firmware's source directory, ``gen_dir`` the generated sources.
     """
     gcc = require_tool("gcc")
+    src = _source_dir(source_dir) / "src"
     gen_dir = Path(gen_dir).resolve()
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     lib = out_dir / "libtowkite_fw.so"
-    srcs = [str(FIRMWARE_DIR / "src" / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")]
+    srcs = [str(src / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")]
     cmd = [gcc, "-shared", "-fPIC", "-O2", "-std=c11", "-ffp-contract=off", "-fno-fast-math",
            "-fsingle-precision-constant", "-Wdouble-promotion", "-Werror=double-promotion", "-DHOST_BUILD",
-           "-DNN_FIXED=0", "-include", str(FIRMWARE_DIR / "src" / "fastmath.h"), f"-I{FIRMWARE_DIR / 'src'}", f"-I{gen_dir}", "-o", str(lib), *srcs, "-lm"]
+           "-DNN_FIXED=0", "-include", str(src / "fastmath.h"), f"-I{src}", f"-I{gen_dir}", "-o", str(lib),
+           *srcs, "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FirmwareBuildError(f"host build failed:\n{proc.stderr[-3000:]}")
@@ -142,7 +228,7 @@ def build_host_library(gen_dir: Path | str, out_dir: Path | str) -> Path:
 
 
 class _NodeOut(ctypes.Structure):
-    _fields_ = [("u", ctypes.c_float), ("u_prev", ctypes.c_float), ("x_hat", ctypes.c_float * 5),
+    _fields_ = [("u", ctypes.c_float), ("u_prev", ctypes.c_float), ("x_hat", ctypes.c_float * STATE_DIM),
                 ("ticks_ekf", ctypes.c_uint32), ("ticks_nn", ctypes.c_uint32)]
 
 
@@ -217,108 +303,15 @@ class HostFirmware:
         return np.array([p[i] for i in range(15)], dtype=float)
 
 
-def measure_timing(elf: Path | str, elf_q: Path | str | None, y: np.ndarray, x0: Sequence[float],
-                   control_every: int = 1, icount_shift: int = 6, clock_hz: float = TARGET_CLOCK_HZ,
-                   cpi: float = CPI_ASSUMED) -> dict[str, Any]:
-    """Instruction counts of the EKF, the network(s) and the frame handling on the target.
+def prepare_sources(root: Path | str, weights: dict[str, Any], ekf: Mapping[str, Any]) -> Path:
+    """Write ``weights`` to ``root/weights.json`` and generate the firmware sources into ``root/gen``.
 
-    The firmware is fed the measurement sequence ``y`` (n, 2) open loop with the controller every
-    ``control_every`` steps. Counts are SysTick ticks under ``-icount shift`` divided by the measured
-    ticks per instruction; times assume ``cpi`` cycles per instruction at ``clock_hz``. The slack is the
-    paper's real-time check at t_c = :data:`SLACK_PERIOD_MS` (50 ms), independent of the loop's t_e.
-
-    Returns
-    -------
-    dict
-        The content of ``timing.json`` (maxima over the run, medians beside them).
+    ``ekf`` holds ``t_e`` [s] and the tuning ``Q``, ``R``, ``P0`` (e.g. :data:`towkite.paper.EKF`).
     """
-    from towkite.embedded.hil import replay
-
-    ctrl = (np.arange(len(y)) % int(control_every)) == 0
-    res: dict[str, Any] = {"cpi_assumed": float(cpi), "clock_hz": float(clock_hz), "icount_shift": int(icount_shift),
-                           "steps": int(len(y)), "control_every": int(control_every),
-                           "slack_period_ms": SLACK_PERIOD_MS}
-    for tag, path in (("nn", elf), ("nnq", elf_q)):
-        if path is None:
-            continue
-        with HilSession(path, icount_shift=icount_shift, clock_hz=clock_hz, cpi=cpi) as s:
-            out = replay(s, x0, y, ctrl)
-            stats = s.target.stats()
-            tpi = s.ticks_per_instruction
-        ekf = out["ticks_ekf"] / tpi
-        nn = out["ticks_nn"][ctrl] / tpi
-        frame = out["ticks_frame"][1:] / tpi if len(y) > 1 else out["ticks_frame"] / tpi
-        res[f"{tag}_instructions"] = int(round(float(np.max(nn))))
-        res[f"{tag}_instructions_median"] = int(round(float(np.median(nn))))
-        res[f"{tag}_ms_at_89MHz"] = instructions_to_ms(np.max(nn), clock_hz, cpi)
-        res[f"{tag}_stack_high_water"] = int(stats.stack_high_water)
-        if tag == "nn":
-            res["ticks_per_instruction"] = float(tpi)
-            res["ekf_instructions"] = int(round(float(np.max(ekf))))
-            res["ekf_instructions_median"] = int(round(float(np.median(ekf))))
-            res["ekf_ms_at_89MHz"] = instructions_to_ms(np.max(ekf), clock_hz, cpi)
-            res["frame_instructions"] = int(round(float(np.max(frame))))
-            res["frame_ms_at_89MHz"] = instructions_to_ms(np.max(frame), clock_hz, cpi)
-        busy = res["ekf_ms_at_89MHz"] + res[f"{tag}_ms_at_89MHz"] + res["frame_ms_at_89MHz"]
-        res["slack_ms_at_50ms" if tag == "nn" else "slack_ms_at_50ms_q"] = float(SLACK_PERIOD_MS - busy)
-    return res
-
-
-def meets_targets(measured: Mapping[str, Any], targets: Mapping[str, float], artifact: str,
-                  keys: Mapping[str, str] | None = None, logger: logging.Logger | None = None) -> dict[str, bool]:
-    """``{name: measured ≤ target}`` for every target; a missed or unmeasured one is logged as a warning.
-
-    Parameters
-    ----------
-    measured : mapping
-        The artifact's figures.
-    targets : mapping
-        Target (upper bound) of each figure, by name.
-    artifact : str
-        The artifact's name for the warning (e.g. ``results/firmware/timing.json``).
-    keys : mapping, optional
-        Key of ``measured`` for a target name (default: the name itself).
-    logger : logging.Logger, optional
-        Where the warnings go (default: this module's logger).
-
-    Returns
-    -------
-    dict of bool
-        ``False`` for a figure above its target, missing or NaN. The pipeline does not fail on a miss.
-    """
-    log = logger or _log
-    keys = keys or {}
-    met = {}
-    for name, target in targets.items():
-        key = keys.get(name, name)
-        value = measured.get(key)
-        ok = isinstance(value, (int, float)) and not math.isnan(float(value)) and float(value) <= float(target)
-        met[name] = bool(ok)
-        if not ok:
-            what = "not measured" if value is None else f"{value!r}"
-            msg = f"TARGET MISSED in {artifact}: {key} = {what}, target <= {target!r}"
-            log.warning(msg)
-            print(f"WARNING: {msg}", file=sys.stderr)
-    return met
-
-
-__all__ = ["build_firmware", "firmware_size", "build_host_library", "HostFirmware", "measure_timing",
-           "FirmwareBuildError", "ToolMissing", "FIRMWARE_DIR", "SLACK_PERIOD_MS", "FOOTPRINT_TARGET_BYTES",
-           "PAPER_FOOTPRINT_BYTES", "TIMING_TARGETS_MS", "TIMING_MEASURED_KEYS", "meets_targets"]
-
-
-#: The paper's EKF settings (config ``ekf:``), used by the firmware tests and benchmarks.
-PAPER_EKF = {"Q": [0.001, 0.001, 0.05, 0.005, 1.0], "R": [0.01, 0.01], "P0": [0.01, 0.01, 0.01, 0.1, 0.2],
-             "t_e": 0.05}
-
-
-def prepare_sources(root: Path | str, weights: dict[str, Any], ekf: dict[str, Any] | None = None) -> Path:
-    """Write ``weights`` to ``root/weights.json`` and generate the firmware sources into ``root/gen``."""
     from towkite.artifacts import write_json_atomic
     from towkite.embedded.codegen import generate
     from towkite.model import KiteModel
 
-    ekf = ekf or PAPER_EKF
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     write_json_atomic(weights, root / "weights.json")

@@ -1,0 +1,366 @@
+"""The firmware under QEMU (mps2-an385, Cortex-M3): the emulator process, its serial link, the tools it needs.
+
+QEMU connects the emulated CMSDK UART0 to a loopback TCP socket; :class:`QemuTarget` starts QEMU on a free
+port, talks to the firmware in the frames of :mod:`towkite.embedded.protocol` and always reaps the process.
+A reply that does not come is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from towkite.embedded.protocol import (
+    MSG_CALIB_REPLY,
+    MSG_NACK,
+    MSG_RESET_ACK,
+    MSG_SHUTDOWN,
+    MSG_STATS,
+    MSG_STATS_REPLY,
+    MSG_STEP_REPLY,
+    NACK_BAD_CRC,
+    STATE_DIM,
+    HostCounters,
+    StepReply,
+    TargetStats,
+    decode_calibration,
+    decode_nack,
+    decode_stats,
+    decode_step_reply,
+    encode_calibration,
+    encode_frame,
+    encode_reset,
+    encode_step,
+    take_frame,
+)
+
+__all__ = ["INSTALL_HINT", "MPS2_SYSCLK_HZ", "REPLY_POLL_S", "START_TIMEOUT_S", "HilError", "HilTimeout",
+           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "free_port", "QemuTarget"]
+
+#: How to install the cross toolchain and the emulator (Debian/Ubuntu).
+INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
+                "qemu-system-arm")
+#: Processor clock of QEMU's mps2-an385 (SysTick counts it) [Hz].
+MPS2_SYSCLK_HZ = 25_000_000
+#: A reply poll [s] long enough to keep an idle waiting core awake through one step (``QemuTarget.spin_s``);
+#: the host round-trip benchmark uses it to measure the protocol's latency rather than a core's wake-up.
+REPLY_POLL_S = 0.005
+#: Time allowed for QEMU to open its serial port [s].
+START_TIMEOUT_S = 10.0
+
+
+class HilError(RuntimeError):
+    """The target did not answer as the protocol requires."""
+
+
+class HilTimeout(HilError):
+    """No reply within the timeout."""
+
+
+class HilTargetDied(HilError):
+    """QEMU exited or closed the link."""
+
+
+class ToolMissing(RuntimeError):
+    """The cross toolchain or QEMU is not installed."""
+
+
+def require_tool(name: str) -> str:
+    """Path of the executable ``name``, or :class:`ToolMissing` saying what to install."""
+    path = shutil.which(name)
+    if path is None:
+        raise ToolMissing(f"'{name}' was not found on PATH. Install the firmware toolchain and emulator with:\n"
+                          f"  {INSTALL_HINT}")
+    return path
+
+
+def environment_check() -> None:
+    """Raise :class:`ToolMissing` naming the package to install if the toolchain or QEMU is absent."""
+    for tool in ("arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm"):
+        require_tool(tool)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class QemuTarget:
+    """QEMU running one firmware ELF with UART0 on a loopback TCP port; a context manager.
+
+    Parameters
+    ----------
+    elf : path
+        Firmware image.
+    icount_shift : int
+        ``-icount shift=N``: every instruction advances virtual time by 2^N ns (deterministic counts).
+    timeout_s : float
+        Reply timeout of one request [s].
+    spin_s : float
+        How long a reply is polled for, without sleeping, before the blocking wait [s]; 0 disables it, in
+        [0, timeout_s). On a virtual machine an idle core takes long to wake, and polling keeps the waiting
+        core awake for the fraction of a millisecond a step takes; on a loaded machine the poll takes the core
+        QEMU needs (config ``firmware.reply_poll_s``; config/README.md has the measurements).
+    start_timeout_s : float
+        Time allowed for QEMU to open its port [s].
+    """
+
+    def __init__(self, elf: Path | str, *, icount_shift: int, timeout_s: float, spin_s: float,
+                 start_timeout_s: float = START_TIMEOUT_S) -> None:
+        self.elf = Path(elf)
+        if not self.elf.is_file():
+            raise FileNotFoundError(f"firmware image {self.elf} does not exist (build it with the 'firmware' rule)")
+        if not 0 <= int(icount_shift) <= 10:
+            raise ValueError(f"icount_shift must be in [0, 10], got {icount_shift!r}")
+        self.icount_shift = int(icount_shift)
+        self.timeout_s = float(timeout_s)
+        self.start_timeout_s = float(start_timeout_s)
+        if not 0.0 <= float(spin_s) < self.timeout_s:
+            raise ValueError(f"spin_s must be in [0, timeout_s = {self.timeout_s}) s, got {spin_s!r}")
+        self.spin_s = float(spin_s)
+        self.qemu = require_tool("qemu-system-arm")
+        self.proc: subprocess.Popen | None = None
+        self.sock: socket.socket | None = None
+        self.counters = HostCounters()
+        self._buf = bytearray()
+        self._rcvlowat = 1  # the socket's SO_RCVLOWAT; None once the platform refused to set it
+        self._stderr = None
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    @staticmethod
+    def environment() -> dict[str, str]:
+        """QEMU's environment: ours, with no audio backend unless one is set (QEMU_AUDIO_DRV=none)."""
+        env = dict(os.environ)
+        env.setdefault("QEMU_AUDIO_DRV", "none")
+        return env
+
+    def command(self, port: int) -> list[str]:
+        """The QEMU command line for ``port``."""
+        return [self.qemu, "-M", "mps2-an385", "-display", "none", "-monitor", "none",
+                "-semihosting-config", "enable=on,target=native", "-icount", f"shift={self.icount_shift}",
+                "-serial", f"tcp:127.0.0.1:{port},server=on,wait=on,nodelay=on", "-kernel", str(self.elf)]
+
+    def __enter__(self) -> QemuTarget:
+        try:
+            self.start()
+        except BaseException:
+            self.close(graceful=False)
+            raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(graceful=exc_type is None)
+
+    def start(self) -> None:
+        """Start QEMU on a free port and connect (retrying if the port was taken meanwhile)."""
+        last = ""
+        for _attempt in range(3):
+            port = free_port()
+            self._stderr = tempfile.TemporaryFile()
+            self.proc = subprocess.Popen(self.command(port), stdin=subprocess.DEVNULL, stdout=self._stderr,
+                                         stderr=self._stderr, env=self.environment())
+            deadline = time.monotonic() + self.start_timeout_s
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    break
+                try:
+                    sock = socket.create_connection(("127.0.0.1", port), timeout=0.5)
+                except OSError:
+                    time.sleep(0.02)
+                    continue
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.settimeout(self.timeout_s)
+                self.sock = sock
+                self._rcvlowat = 1
+                return
+            last = self.stderr_text()
+            self._reap(kill=True)
+        raise HilTargetDied(f"QEMU did not open its serial port; stderr:\n{last}")
+
+    def stderr_text(self) -> str:
+        """What QEMU has written to stdout/stderr so far."""
+        if self._stderr is None:
+            return ""
+        try:
+            self._stderr.seek(0)
+            return self._stderr.read().decode(errors="replace")[-4000:]
+        except (OSError, ValueError):
+            return ""
+
+    def _reap(self, kill: bool) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(OSError):
+                self.sock.close()
+            self.sock = None
+        if self.proc is not None:
+            if kill and self.proc.poll() is None:
+                self.proc.kill()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self.proc = None
+
+    def close(self, graceful: bool = True) -> TargetStats | None:
+        """Stop the target: ask it to end QEMU (graceful), then kill what is left. Always reaps QEMU."""
+        stats = None
+        if graceful and self.proc is not None and self.sock is not None and self.proc.poll() is None:
+            try:
+                stats = self.shutdown()
+                self.proc.wait(timeout=5)
+            except (HilError, OSError, subprocess.TimeoutExpired):
+                pass
+        self._reap(kill=True)
+        if self._stderr is not None:
+            self._stderr.close()
+            self._stderr = None
+        return stats
+
+    # -- frames ---------------------------------------------------------------------------------
+    def send_raw(self, data: bytes) -> None:
+        """Write bytes to the target as they are (tests use it to send corrupted frames)."""
+        assert self.sock is not None, "target not started"
+        try:
+            self.sock.sendall(data)
+        except OSError as e:
+            raise self._died(f"sending failed ({e})") from e
+
+    def _died(self, what: str) -> HilTargetDied:
+        code = self.proc.poll() if self.proc is not None else None
+        return HilTargetDied(f"{what}; QEMU exit code {code}; stderr:\n{self.stderr_text()}")
+
+    def _poll(self) -> bytes | None:
+        """Bytes that arrive within ``spin_s``, polled without sleeping; None if none did."""
+        deadline = time.perf_counter() + self.spin_s
+        self.sock.setblocking(False)  # a socket with a timeout would wait in poll() before each recv
+        try:
+            while time.perf_counter() < deadline:
+                try:
+                    return self.sock.recv(4096)
+                except BlockingIOError:
+                    continue
+            return None
+        finally:
+            self.sock.settimeout(self.timeout_s)
+
+    def _wake_after(self, n_bytes: int) -> None:
+        """Let a blocking wait return only once ``n_bytes`` (≥ 1) are readable (``SO_RCVLOWAT``).
+
+        The firmware writes its reply a byte at a time and QEMU sends every byte as its own TCP segment
+        (``nodelay``), so without a low-water mark each byte of a step reply can wake the host; with it the
+        host wakes about twice per reply (the header, then the rest). The bytes, hence the replies, are the
+        same. ``receive`` asks only for the bytes it needs before its next decision, so no frame waits for
+        bytes that are not coming, and a closed link or a timeout is reported as before. Where the option
+        cannot be set, nothing changes.
+
+        Parameters
+        ----------
+        n_bytes : int
+            Bytes [B] that must be readable before a blocking ``recv`` returns.
+        """
+        if self._rcvlowat is None or self._rcvlowat == n_bytes:
+            return
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, n_bytes)
+            self._rcvlowat = n_bytes
+        except (OSError, AttributeError):
+            self._rcvlowat = None
+
+    def _fill(self, context: str, n_bytes: int = 1) -> None:
+        """Append what arrives to the receive buffer.
+
+        Parameters
+        ----------
+        context : str
+            What the reply is for, named in a timeout or link error.
+        n_bytes : int
+            Bytes [B] the caller needs before it can decide anything; the wait returns once that many have
+            arrived (fewer only when the link closes).
+        """
+        assert self.sock is not None
+        self._wake_after(max(1, int(n_bytes)))
+        try:
+            chunk = self._poll() if self.spin_s > 0 else None
+            if chunk is None:
+                chunk = self.sock.recv(4096)
+        except socket.timeout as e:
+            code = self.proc.poll() if self.proc is not None else None
+            if code is not None:
+                raise self._died(f"no reply to {context}: QEMU exited") from e
+            raise HilTimeout(f"no reply to {context} within {self.timeout_s} s (QEMU still running, "
+                             f"pid {self.proc.pid if self.proc else '?'}); stderr:\n{self.stderr_text()}") from e
+        except OSError as e:
+            raise self._died(f"link broke waiting for {context} ({e})") from e
+        if not chunk:
+            raise self._died(f"QEMU closed the link waiting for {context}")
+        self._buf += chunk
+
+    def receive(self, context: str) -> tuple[int, bytes]:
+        """Next valid frame ``(type, payload)``; invalid frames are counted and skipped."""
+        while True:
+            got = take_frame(self._buf, self.counters)
+            if isinstance(got, tuple):
+                return got
+            self._fill(context, got)
+
+    def request(self, frame: bytes, expect: int, context: str, retries: int = 2) -> bytes:
+        """Send ``frame`` and return the payload of the ``expect`` reply; a NACK for a bad CRC is retried."""
+        for attempt in range(retries + 1):
+            self.send_raw(frame)
+            msg_type, payload = self.receive(context)
+            if msg_type == expect:
+                return payload
+            if msg_type == MSG_NACK:
+                self.counters.nacks += 1
+                nack = decode_nack(payload)
+                if nack.reason == NACK_BAD_CRC and attempt < retries:
+                    self.counters.retries += 1
+                    continue
+                raise HilError(f"target rejected {context}: {nack.describe()}")
+            raise HilError(f"unexpected reply type 0x{msg_type:02x} to {context}")
+        raise HilError(f"{context}: no valid reply after {retries} retries")
+
+    # -- messages -------------------------------------------------------------------------------
+    def reset(self, x0: Sequence[float]) -> TargetStats:
+        """Start a run: the firmware's filter at ``x0 = [θ, φ, ψ, E0, v0]``, u = u_prev = 0."""
+        x0 = np.asarray(x0, dtype=float).reshape(STATE_DIM)
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be finite, got {x0.tolist()}")
+        return decode_stats(self.request(encode_reset(x0), MSG_RESET_ACK, "reset"))
+
+    def step(self, k: int, y: Sequence[float], control_now: bool) -> StepReply:
+        """Process step ``k`` with measurement ``y`` on the target."""
+        reply = decode_step_reply(self.request(encode_step(k, y, control_now), MSG_STEP_REPLY, f"step {k}"))
+        if reply.k != k:
+            raise HilError(f"reply to step {k} carries step {reply.k}")
+        return reply
+
+    def stats(self) -> TargetStats:
+        """Error counters and stack high-water mark of the target."""
+        return decode_stats(self.request(encode_frame(MSG_STATS), MSG_STATS_REPLY, "stats"))
+
+    def calibrate(self, n: int = 20000) -> float:
+        """SysTick ticks per instruction, from two loops of 2n and 4n instructions."""
+        t1 = decode_calibration(self.request(encode_calibration(n), MSG_CALIB_REPLY, "calibration"))[1]
+        t2 = decode_calibration(self.request(encode_calibration(2 * n), MSG_CALIB_REPLY, "calibration"))[1]
+        return (t2 - t1) / (2.0 * n)
+
+    def shutdown(self) -> TargetStats:
+        """Ask the firmware to end QEMU (semihosting exit); returns its last counters."""
+        return decode_stats(self.request(encode_frame(MSG_SHUTDOWN), MSG_STATS_REPLY, "shutdown"))
+
+    def ticks_per_instruction_nominal(self) -> float:
+        """SysTick ticks per instruction implied by the icount shift and the 25 MHz clock."""
+        return MPS2_SYSCLK_HZ * 2.0**self.icount_shift / 1e9
