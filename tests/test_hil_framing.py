@@ -1,5 +1,6 @@
-"""The host's frame receiver on a real loopback TCP link, without QEMU: frames trickling in byte by byte,
-split anywhere, mixed with noise, and the low-water mark (SO_RCVLOWAT) that saves wake-ups.
+"""The wire protocol without QEMU: the firmware's protocol.h against towkite.embedded.protocol, and the host's
+frame receiver on a real loopback TCP link, with frames trickling in byte by byte, split anywhere, mixed with
+noise, and the low-water mark (SO_RCVLOWAT) that saves wake-ups.
 
 The receiver asks the kernel to wake it only when the bytes it needs for its next decision are there
 (QemuTarget._wake_after); these tests check that it never waits for bytes that are not coming and that it
@@ -8,15 +9,18 @@ parses exactly what it parsed when it woke for every chunk.
 
 from __future__ import annotations
 
+import re
 import socket
 import struct
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import towkite.embedded.qemu as qemu
+from towkite.embedded import protocol
 from towkite.embedded.protocol import MSG_CALIB_REPLY, MSG_NACK, MSG_STEP_REPLY, HostCounters, encode_frame
 from towkite.embedded.qemu import QemuTarget
 
@@ -143,3 +147,79 @@ def test_a_closed_link_is_reported_even_below_the_low_water_mark(link):
     with pytest.raises(qemu.HilTargetDied, match="closed the link"):
         target.receive("step 4")
 
+
+# --- protocol.h against towkite.embedded.protocol ---------------------------------------------------------
+
+FIRMWARE_SRC = Path(__file__).resolve().parents[1] / "firmware" / "src"
+
+
+def _defines(text: str) -> dict[str, int]:
+    """The integer ``#define``s of a C header, aliases (``#define A B``) resolved."""
+    found = dict(re.findall(r"^#define\s+(\w+)\s+(\S+)", text, flags=re.M))
+    values = {}
+    for name, value in found.items():
+        value = found.get(value, value)
+        m = re.fullmatch(r"(0x[0-9A-Fa-f]+|\d+)u?", value)
+        if m:
+            values[name] = int(m[1], 0)
+    return values
+
+
+def _layouts(text: str) -> dict[str, list[tuple[str, str, int]]]:
+    """``LEN_X`` -> fields ``(name, kind, count)`` of each ``/* payload: ... */`` comment above ``#define LEN_X``."""
+    layouts = {}
+    for body, name in re.findall(r"/\* payload: (.*?)\*/\s*#define (LEN_\w+) ", text, flags=re.S):
+        fields, kind = [], None
+        for token in re.sub(r"\n\s*\*", " ", body).split(","):
+            words = token.split()
+            if len(words) == 2:
+                kind = words[0]
+            m = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", words[-1])
+            assert kind is not None and m, f"protocol.h: cannot read payload field {token!r} of {name}"
+            fields.append((m[1], kind, int(m[2] or 1)))
+        layouts[name] = fields
+    return layouts
+
+
+def test_protocol_header_states_the_python_protocol():
+    """Every message type, NACK reason, status, flag, frame constant and payload layout of protocol.h equals
+    towkite.embedded.protocol's, and the payload lengths are the layouts' sizes."""
+    text = (FIRMWARE_SRC / "protocol.h").read_text()
+    d = _defines(text)
+    assert bytes([d["PROTO_SYNC0"], d["PROTO_SYNC1"]]) == protocol.SYNC
+    assert d["PROTO_MAX_PAYLOAD"] == protocol.MAX_PAYLOAD and d["PROTO_OVERHEAD"] == protocol.FRAME_OVERHEAD
+    assert {k: v for k, v in d.items() if k.startswith("MSG_")} == protocol.MESSAGE_TYPES
+    assert {k: v for k, v in d.items() if k.startswith("NACK_")} == protocol.NACK_CODES
+    assert (d["STEP_FLAG_CONTROL"], d["STEP_STATUS_OK"], d["STEP_STATUS_REPEAT"]) == \
+        (protocol.STEP_FLAG_CONTROL, protocol.STEP_STATUS_OK, protocol.STEP_STATUS_REPEAT)
+    with_payload = {name: t for name, t in protocol.MESSAGE_TYPES.items() if protocol.PAYLOADS[t].size}
+    assert {k for k in d if k.startswith("LEN_")} == {"LEN_" + name[4:] for name in with_payload}
+    layouts = _layouts(text)
+    for name, t in with_payload.items():
+        py = [(f.name, f.kind, f.count) for f in protocol.PAYLOADS[t].fields]
+        length = "LEN_" + name[4:]
+        assert d[length] == protocol.PAYLOADS[t].size, name
+        if length in layouts:
+            assert layouts[length] == py, name
+    assert set(layouts) == {"LEN_" + n[4:] for n in with_payload} - {"LEN_RESET_ACK"}  # an alias of LEN_STATS_REPLY
+    ekf = _defines((FIRMWARE_SRC / "ekf.h").read_text())
+    assert ekf["EKF_NX"] == protocol.STATE_DIM
+
+
+def test_firmware_accepts_the_request_lengths_of_the_python_protocol():
+    """proto_request_length (protocol.c), the firmware's header check, gives each request type the length
+    towkite.embedded.protocol sends, and refuses every other type."""
+    text = (FIRMWARE_SRC / "protocol.c").read_text()
+    body = text[text.index("int proto_request_length"):]
+    body = body[: body.index("\n}\n")]
+    d = _defines((FIRMWARE_SRC / "protocol.h").read_text())
+    lengths, pending = {}, []
+    for case, ret in re.findall(r"case (\w+):|return (?:\(int\))?(-?\w+);", body):
+        if case:
+            pending.append(case)
+        else:
+            for c in pending:
+                lengths[d[c]] = int(ret) if ret.lstrip("-").isdigit() else d[ret]
+            pending = []
+    assert lengths == protocol.REQUEST_LEN
+    assert "default:\n        return -1;" in body

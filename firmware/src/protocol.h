@@ -1,6 +1,8 @@
-/* Framing of the host link: SYNC0 SYNC1 type len payload[len] crc16_lo crc16_hi.
- * The CRC-16/CCITT-FALSE covers type, len and payload. Integers and floats are little endian.
- * towkite.embedded.protocol defines the same constants. */
+/* The host link's wire protocol, C side. Frames: SYNC0 SYNC1 type len payload[len] crc16_lo crc16_hi, the
+ * CRC-16/CCITT-FALSE over type, len and payload; integers and floats little endian, payloads packed.
+ * towkite.embedded.protocol is the definition; tests/test_hil_framing.py checks every constant and payload
+ * layout of this header against it. A layout reads "payload: type name[count], ...", a name without a type
+ * having the type of the name before it. */
 #ifndef PROTOCOL_H
 #define PROTOCOL_H
 
@@ -13,11 +15,11 @@
 #define PROTO_OVERHEAD 6u
 
 /* host -> target */
-#define MSG_STEP 0x01u     /* u32 k, u8 flags (bit0: control now), f32 y_theta, f32 y_phi */
-#define MSG_RESET 0x02u    /* f32 x0[5] */
+#define MSG_STEP 0x01u     /* one estimator step, the controller too if flags has STEP_FLAG_CONTROL */
+#define MSG_RESET 0x02u    /* start a run from x0 */
 #define MSG_SHUTDOWN 0x03u /* empty: the target ends QEMU through semihosting */
 #define MSG_STATS 0x04u    /* empty */
-#define MSG_CALIB 0x05u    /* u32 n: run a 2n-instruction loop and report its ticks */
+#define MSG_CALIB 0x05u    /* run a 2n-instruction loop and report its ticks */
 /* target -> host */
 #define MSG_STEP_REPLY 0x81u
 #define MSG_RESET_ACK 0x82u
@@ -25,17 +27,22 @@
 #define MSG_CALIB_REPLY 0x85u
 #define MSG_NACK 0xEEu
 
+/* payload: u32 k, u8 flags, f32 y_theta, f32 y_phi */
 #define LEN_STEP 13u
+/* payload: f32 x0[5] */
 #define LEN_RESET 20u
+/* payload: u32 n */
 #define LEN_CALIB 4u
-/* u32 k, u8 status, f32 u, f32 u_prev, f32 x_hat[5], u32 ticks_ekf, u32 ticks_nn, u32 ticks_frame,
- * u16 err_crc, u16 err_header, u16 err_seq, u16 err_value */
+/* payload: u32 k, u8 status, f32 u, f32 u_prev, f32 x_hat[5], u32 ticks_ekf, ticks_nn, ticks_frame,
+ *          u16 err_crc, err_header, err_seq, err_value */
 #define LEN_STEP_REPLY 53u
-/* u16 err_crc, err_header, err_seq, err_value, u32 sync_skipped, u32 stack_high_water, u32 stack_reserve,
- * u32 uart_overruns, u8 nn_fixed */
+/* payload: u16 err_crc, err_header, err_seq, err_value, u32 sync_skipped, stack_high_water, stack_reserve,
+ *          uart_overruns, u8 nn_fixed */
 #define LEN_STATS_REPLY 25u
+#define LEN_RESET_ACK LEN_STATS_REPLY /* the same payload */
+/* payload: u32 n, u32 ticks */
 #define LEN_CALIB_REPLY 8u
-/* u8 reason, u8 type, u16 err_crc, err_header, err_seq, err_value */
+/* payload: u8 reason, u8 type, u16 err_crc, err_header, err_seq, err_value */
 #define LEN_NACK 10u
 
 #define NACK_BAD_CRC 1u
