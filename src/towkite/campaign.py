@@ -180,7 +180,7 @@ def simulate_shard(
     if spec.source == "hil":
         if elf is None:
             raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
-        from towkite.embedded.hil import HilSession
+        from towkite.embedded.session import HilSession
 
         fw = config["firmware"]
         poll = float(fw["reply_poll_s"])
