@@ -1,5 +1,6 @@
 """The tree interior-point solver (towkite.nmpc.tree_ip): its stage functions are the stacked NLP's, its
-solutions meet the tolerance and equal the NLP's cost, it is deterministic, cached and checks its input.
+solutions meet the tolerance and equal the NLP's cost, it is deterministic, cached and checks its input, and its
+C interface names its statuses and frees a partial allocation.
 
 The closed-loop properties it shares with fatrop (constraints, non-anticipativity, η, agreement with plain
 IPOPT, failures falling back) are tested for both solvers in tests/test_nmpc.py.
@@ -7,6 +8,9 @@ IPOPT, failures falling back) are tested for both solvers in tests/test_nmpc.py.
 
 from __future__ import annotations
 
+import ctypes
+import subprocess
+import sys
 from dataclasses import replace
 
 import casadi as ca
@@ -15,7 +19,7 @@ import pytest
 
 from towkite.nmpc import compiled as nmpc_compiled
 from towkite.nmpc.controller import N_SCEN, MultiStageNMPC, NMPCSettings
-from towkite.nmpc.tree_ip import N_XI, N_Z, TreeIPSolver, stacked_index, stage_functions
+from towkite.nmpc.tree_ip import N_XI, N_Z, SOLVED, TreeIPSolver, _bind, stacked_index, stage_functions
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])
@@ -53,8 +57,9 @@ def test_stage_functions_add_up_to_the_stacked_nlp(ctrl, model, settings):
     total = 0.0
     for s, d in enumerate(settings.scenarios):
         for k in range(N_TEST):
-            f, l, c = (np.asarray(o).ravel() for o in value(z[s, k, :N_XI], z[s, k, N_XI:], d, [eta, float(k >= 1)]))
-            total += l[0]
+            f, cost, c = (np.asarray(o).ravel()
+                          for o in value(z[s, k, :N_XI], z[s, k, N_XI:], d, [eta, float(k >= 1)]))
+            total += cost[0]
             np.testing.assert_allclose(f[:3], np.asarray(pr.stages.dynamics(pr.layout.states(w)[k],
                                        pr.layout.inputs(w)[k])).ravel()[3 * s:3 * s + 3], atol=1e-12)
             assert f[3] == z[s, k, N_XI] and c.size == 1
@@ -139,3 +144,58 @@ def test_settings_and_environment_errors_name_the_fix(cache, model, settings, mo
     monkeypatch.setattr(nmpc_compiled, "compiler", lambda: None)
     with pytest.raises(RuntimeError, match="tree_ip needs a C compiler"):
         MultiStageNMPC(model, settings)
+
+
+def test_status_names_come_from_the_c_table(ctrl, model, settings):
+    assert ctrl.solver.status_names == {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded",
+                                        2: "Line_Search_Failed", 3: "Non_Finite_Or_Singular", 4: "Out_Of_Memory",
+                                        5: "Invalid_Horizon"}
+    assert ctrl.solver.status_names[SOLVED] == "Solve_Succeeded"
+    lib = _bind(ctrl.library.path)
+    assert lib.tip_status_name(len(ctrl.solver.status_names)) is None and lib.tip_status_name(-1) is None
+    limited = TreeIPSolver(ctrl.problem, replace(settings, max_iter=1), model)
+    pr = ctrl.problem
+    limited(x0=ctrl.cold_guess(X_HAT, 0.0), p=np.r_[X_HAT, 0.0, 0.0], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
+    stats = limited.stats()
+    assert stats["return_status"] == "Maximum_Iterations_Exceeded" and not stats["success"]
+    assert stats["iter_count"] == 1
+
+
+def test_workspace_creation_reports_its_failures(ctrl):
+    lib = _bind(ctrl.library.path)
+    mem = ctypes.c_void_p(1)
+    assert ctrl.solver.status_names[lib.tip_create(0, ctypes.byref(mem))] == "Invalid_Horizon"
+    assert not mem
+    assert lib.tip_create(N_TEST, ctypes.byref(mem)) == SOLVED and mem
+    lib.tip_free(mem)
+
+
+#: Run in a fresh interpreter: the address space is limited to 64 MB above its current size, so the workspace of a
+#: horizon of 10^5 (about 700 MB: the first few of its arrays fit, a later one does not) fails part-way, ten times.
+_PARTIAL_ALLOCATION = """
+import ctypes, resource, sys
+from towkite.nmpc.tree_ip import _bind
+lib = _bind(sys.argv[1])
+def vm_size():
+    return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize:")) * 1024
+limit = vm_size() + 64 * 2**20
+resource.setrlimit(resource.RLIMIT_AS, (limit, resource.getrlimit(resource.RLIMIT_AS)[1]))
+before = vm_size()
+for _ in range(10):
+    mem = ctypes.c_void_p()
+    code = lib.tip_create(100000, ctypes.byref(mem))
+    assert lib.tip_status_name(code) == b"Out_Of_Memory" and not mem, (code, mem)
+grown = vm_size() - before
+assert grown < 2**20, f"the address space grew by {grown} bytes over ten failed creations"
+mem = ctypes.c_void_p()
+assert lib.tip_create(20, ctypes.byref(mem)) == 0 and mem
+lib.tip_free(mem)
+print("ok")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+def test_a_partial_allocation_failure_frees_what_was_allocated(ctrl):
+    proc = subprocess.run([sys.executable, "-c", _PARTIAL_ALLOCATION, str(ctrl.library.path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]

@@ -17,8 +17,10 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   Hessian), generated into the same C file.
 
 The library is compiled once per formulation and cached like the NLP library of
-:mod:`towkite.nmpc.compiled`. The solver is called like an ``nlpsol``: stacked guess in, stacked solution
-out, and ``stats()`` with ``return_status``, ``success`` and ``iter_count``.
+:mod:`towkite.nmpc.compiled`. Its interface is three C structs (:class:`SolveData`, :class:`SolveOptions`,
+:class:`SolveStats` mirror them) and the status codes of one C table, whose names the library reports. The solver
+is called like an ``nlpsol``: stacked guess in, stacked solution out, and ``stats()`` with ``return_status``,
+``success`` and ``iter_count``.
 """
 
 from __future__ import annotations
@@ -34,12 +36,40 @@ from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
 #: Sizes of a chain stage: xi = [x (3), u_prev], v = [u, σ].
 N_XI, N_V = N_X + 1, 2
 N_Z = N_XI + N_V
-#: The C solver's return codes and the status names recorded for them.
-STATUS_NAMES = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded", 2: "Line_Search_Failed",
-                3: "Non_Finite_Or_Singular"}
+#: The C status code of a converged solve (TIP_SOLVED, the first entry of the C status table).
+SOLVED = 0
 SOURCE = Path(__file__).with_name("csrc") / "tree_ip.c"
 #: Compiler flags of the solver library (no -march: the same floating-point results on every x86-64).
 CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno")
+#: Scenarios of the tree (towkite.nmpc.controller.N_SCEN, which imports this module).
+_N_SCEN = 4
+
+
+class SolveData(ctypes.Structure):
+    """``tip_data_t``: the problem data of a solve."""
+
+    _fields_ = [
+        ("scenario", (ctypes.c_double * 2) * _N_SCEN),  # (E0 [-], v0 [m/s]) per scenario
+        ("x_lower", ctypes.c_double * N_X),  # kite-state bounds on the stages k >= 1 [rad]
+        ("x_upper", ctypes.c_double * N_X),
+        ("u_max", ctypes.c_double),  # |u| <= u_max
+        ("eta", ctypes.c_double),  # height backoff [m]
+    ]
+
+
+class SolveOptions(ctypes.Structure):
+    """``tip_options_t``: the options of a solve."""
+
+    _fields_ = [("tol", ctypes.c_double), ("mu_init", ctypes.c_double), ("bound_push", ctypes.c_double),
+                ("max_iter", ctypes.c_int)]
+
+
+class SolveStats(ctypes.Structure):
+    """``tip_stats_t``: the outcome of a solve."""
+
+    _fields_ = [("status", ctypes.c_int), ("iterations", ctypes.c_int), ("objective", ctypes.c_double),
+                ("mu_final", ctypes.c_double), ("kkt_error", ctypes.c_double),
+                ("inertia_corrections", ctypes.c_int), ("backtracks", ctypes.c_int)]
 
 
 def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
@@ -62,15 +92,15 @@ def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
     x_next = F(x, u, d[0], d[1])
     f = ca.vertcat(x_next, u)
     thrust = -weight * settings.w_F * model.thrust(x, u_prev, d[0], d[1])
-    l = weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * sigma**2) + par[1] * thrust
+    cost = weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * sigma**2) + par[1] * thrust
     c = model.height(x_next) + sigma - model.params.h_min - par[0]
     z = ca.vertcat(xi, v)
-    hess = ca.hessian(l + ca.dot(lam, f) - y * c, z)[0]
+    hess = ca.hessian(cost + ca.dot(lam, f) - y * c, z)[0]
     dense = ca.densify
     stage = ca.Function("ts_stage", [xi, v, d, par, lam, y],
-                        [f, dense(ca.jacobian(f, z)), l, dense(ca.gradient(l, z)), c, dense(ca.gradient(c, z)),
+                        [f, dense(ca.jacobian(f, z)), cost, dense(ca.gradient(cost, z)), c, dense(ca.gradient(c, z)),
                          dense(hess)])
-    value = ca.Function("ts_val", [xi, v, d, par], [f, l, c])
+    value = ca.Function("ts_val", [xi, v, d, par], [f, cost, c])
     zN = ca.SX.sym("z", N_Z)
     lN = -weight * settings.w_F * model.thrust(zN[:N_X], zN[N_X], d[0], d[1])
     term = ca.Function("ts_term", [zN, d], [lN, dense(ca.gradient(lN, zN)), dense(ca.hessian(lN, zN)[0])])
@@ -114,6 +144,33 @@ def stacked_index(horizon: int) -> np.ndarray:
     return np.concatenate([layout.scenario_index(k, s) for s in range(N_SCEN) for k in range(horizon + 1)])
 
 
+def _bind(path: Path) -> ctypes.CDLL:
+    """The library at ``path`` with the signatures of its entry points, its structs checked against ours."""
+    lib = ctypes.CDLL(str(path))
+    lib.tip_status_count.restype = ctypes.c_int
+    lib.tip_status_count.argtypes = []
+    lib.tip_status_name.restype = ctypes.c_char_p
+    lib.tip_status_name.argtypes = [ctypes.c_int]
+    size = ctypes.POINTER(ctypes.c_size_t)
+    lib.tip_struct_sizes.restype = None
+    lib.tip_struct_sizes.argtypes = [size, size, size]
+    lib.tip_create.restype = ctypes.c_int
+    lib.tip_create.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_void_p)]
+    lib.tip_free.restype = None
+    lib.tip_free.argtypes = [ctypes.c_void_p]
+    dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    lib.tip_solve.restype = ctypes.c_int
+    lib.tip_solve.argtypes = [ctypes.c_void_p, dbl, ctypes.POINTER(SolveData), ctypes.POINTER(SolveOptions),
+                              ctypes.POINTER(SolveStats)]
+    sizes = [ctypes.c_size_t() for _ in range(3)]
+    lib.tip_struct_sizes(*(ctypes.byref(s) for s in sizes))
+    for struct, c_size in zip((SolveData, SolveOptions, SolveStats), sizes):
+        if ctypes.sizeof(struct) != c_size.value:
+            raise RuntimeError(f"tree_ip: {struct.__name__} has {ctypes.sizeof(struct)} bytes but the library "
+                               f"{path} expects {c_size.value}; csrc/tree_ip.c and tree_ip.py disagree")
+    return lib
+
+
 class TreeIPSolver:
     """The C tree interior-point solver, called like the stacked problem's ``nlpsol``.
 
@@ -130,25 +187,30 @@ class TreeIPSolver:
     def __init__(self, problem, settings, model: KiteModel) -> None:
         self.problem, self.settings = problem, settings
         self.library = compiled_library(model, settings)
-        lib = ctypes.CDLL(str(self.library.path))
-        lib.tip_create.restype = ctypes.c_void_p
-        lib.tip_create.argtypes = [ctypes.c_int]
-        lib.tip_free.argtypes = [ctypes.c_void_p]
-        dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-        lib.tip_solve.argtypes = [ctypes.c_void_p, dbl, dbl, dbl, dbl]
-        lib.tip_solve.restype = ctypes.c_int
+        lib = _bind(self.library.path)
         self._lib = lib
-        self._mem = lib.tip_create(settings.horizon)
-        if not self._mem:
-            raise MemoryError("tree_ip: could not allocate the solver workspace")
+        #: Recorded name of each C status code (the library's status table).
+        self.status_names = {code: lib.tip_status_name(code).decode() for code in range(lib.tip_status_count())}
+        mem = ctypes.c_void_p()
+        code = lib.tip_create(settings.horizon, ctypes.byref(mem))
+        if code != SOLVED:
+            raise RuntimeError(f"tree_ip: could not create the solver workspace for nmpc.horizon = "
+                               f"{settings.horizon} ({self.status_names.get(code, code)})")
+        self._mem = mem
         index = stacked_index(settings.horizon)
         self._used = index >= 0  # entries of z that are variables (stage N has no input)
         self._source = index[self._used]  # their places in the stacked vector
         self._z = np.zeros(index.size)
-        scen = np.asarray(settings.scenarios, dtype=float).ravel()
-        self._data = np.r_[scen, STATE_LOWER, STATE_UPPER, model.params.u_max, 0.0]
-        self._opts = np.array([settings.interior_point_tol, settings.mu_init, settings.bound_push, float(settings.max_iter)])
-        self._stats_out = np.zeros(7)
+        self._data = SolveData()
+        for s, (E0, v0) in enumerate(settings.scenarios):
+            self._data.scenario[s][0], self._data.scenario[s][1] = E0, v0
+        self._data.x_lower[:] = [float(b) for b in STATE_LOWER]
+        self._data.x_upper[:] = [float(b) for b in STATE_UPPER]
+        self._data.u_max = model.params.u_max
+        self._options = SolveOptions(tol=settings.interior_point_tol, mu_init=settings.mu_init,
+                                     bound_push=settings.bound_push, max_iter=settings.max_iter)
+        self._out = SolveStats()
+        self._refs = (ctypes.byref(self._data), ctypes.byref(self._options), ctypes.byref(self._out))
         self._stats: dict = {}
 
     def __del__(self) -> None:
@@ -170,15 +232,16 @@ class TreeIPSolver:
         z3 = z.reshape(-1, self.settings.horizon + 1, N_Z)
         z3[:, 0, :N_X] = p[:N_X]
         z3[:, 0, N_X] = p[N_X]
-        self._data[-1] = p[N_X + 1]
-        code = self._lib.tip_solve(self._mem, z, self._data, self._opts, self._stats_out)
+        self._data.eta = p[N_X + 1]
+        out = self._out
+        code = self._lib.tip_solve(self._mem, z, *self._refs)
         w = np.empty(pr.layout.n_w)
         w[self._source] = z[self._used]
-        out = self._stats_out
-        self._stats = {"return_status": STATUS_NAMES.get(code, f"code_{code}"), "success": code == 0,
-                       "iter_count": int(out[1]), "objective": float(out[2]), "mu_final": float(out[3]),
-                       "kkt_error": float(out[4]), "inertia_corrections": int(out[5]), "backtracks": int(out[6])}
-        return {"x": w, "f": out[2]}
+        self._stats = {"return_status": self.status_names.get(code, f"code_{code}"), "success": code == SOLVED,
+                       "iter_count": out.iterations, "objective": out.objective, "mu_final": out.mu_final,
+                       "kkt_error": out.kkt_error, "inertia_corrections": out.inertia_corrections,
+                       "backtracks": out.backtracks}
+        return {"x": w, "f": out.objective}
 
     def stats(self) -> dict:
         return dict(self._stats)

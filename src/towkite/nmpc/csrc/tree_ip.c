@@ -14,28 +14,77 @@
  * that fatrop also implements: monotone barrier updates, fraction to the boundary, a filter line search,
  * inertia correction by a diagonal shift. The Newton step is a tree Riccati recursion: each scenario's
  * chain is eliminated backwards to its stage 1 and the shared root (u_0, sigma^0..3_0) is a 5 x 5 solve.
+ *
+ * Interface (its structs are mirrored by ctypes structures in towkite.nmpc.tree_ip; tip_struct_sizes lets the
+ * caller check them): tip_create and tip_free own the workspace; tip_solve takes a tip_data_t and a tip_options_t
+ * and fills a tip_stats_t. tip_create and tip_solve return a tip_status_t, whose recorded name tip_status_name gives.
  */
 #include <math.h>
+#include <stddef.h>
 #include <stdlib.h>
 #include <string.h>
 
-#define NS 4
-#define NXI 4
-#define NV 2
-#define NZ 6
+#define NS 4 /* scenarios */
+
+/* Slots of a stage vector z = (xi, v): the chain state xi = (theta, phi, psi, u_prev), the input v = (u, sigma). */
+enum { Z_THETA, Z_PHI, Z_PSI, Z_UPREV, Z_U, Z_SIGMA, NZ };
+enum {
+  NX = Z_UPREV, /* kite states (theta, phi, psi), the slots 0 .. NX - 1 */
+  NXI = Z_U,    /* chain-state slots; v starts here */
+  NV = NZ - NXI /* input slots */
+};
+/* Slots of v = z + NXI. */
+enum { V_U = Z_U - NXI, V_SIGMA = Z_SIGMA - NXI };
+/* Slots of the root step r = (du_0, dsigma^0..3_0). */
+#define ROOT_U 0
+#define ROOT_SIGMA(s) (1 + (s))
 #define NROOT (1 + NS)
 #define FILTER_MAX 512
 
+/* The status codes and the names recorded for them: the one table of both (TIP_SOLVED first, 0). */
+#define TIP_STATUS_TABLE(X)                       \
+  X(TIP_SOLVED, "Solve_Succeeded")                \
+  X(TIP_MAX_ITER, "Maximum_Iterations_Exceeded")  \
+  X(TIP_LINE_SEARCH_FAILED, "Line_Search_Failed") \
+  X(TIP_NON_FINITE, "Non_Finite_Or_Singular")     \
+  X(TIP_OUT_OF_MEMORY, "Out_Of_Memory")           \
+  X(TIP_INVALID_HORIZON, "Invalid_Horizon")
+#define TIP_STATUS_ENUM(code, name) code,
+#define TIP_STATUS_NAME(code, name) name,
+typedef enum { TIP_STATUS_TABLE(TIP_STATUS_ENUM) TIP_STATUS_COUNT } tip_status_t;
+static const char *const tip_status_names[] = {TIP_STATUS_TABLE(TIP_STATUS_NAME)};
+
+/* Problem data of a solve. */
+typedef struct {
+  double scenario[NS][2];          /* (E0 [-], v0 [m/s]) per scenario */
+  double x_lower[NX], x_upper[NX]; /* kite-state bounds on the stages k >= 1 [rad] */
+  double u_max;                    /* |u| <= u_max */
+  double eta;                      /* height backoff [m] */
+} tip_data_t;
+
+/* Options of a solve. */
+typedef struct {
+  double tol;        /* convergence tolerance of the scaled KKT error */
+  double mu_init;    /* initial barrier parameter */
+  double bound_push; /* IPOPT's bound_push (= bound_frac) of the initial point and slacks */
+  int max_iter;      /* iteration limit */
+} tip_options_t;
+
+/* Outcome of a solve. */
+typedef struct {
+  int status;              /* a tip_status_t */
+  int iterations;          /* iterations taken */
+  double objective;        /* cost at the solution */
+  double mu_final;         /* barrier parameter at the end */
+  double kkt_error;        /* scaled KKT error at the end */
+  int inertia_corrections; /* Newton systems regularised for their inertia */
+  int backtracks;          /* line-search step halvings */
+} tip_stats_t;
+
 typedef struct {
   int N;
-  /* problem data */
-  double d[NS][2];          /* (E0, v0) per scenario */
-  double xlo[3], xhi[3];    /* kite-state bounds (stages k >= 1) */
-  double umax;              /* |u| <= umax */
-  double eta;               /* height backoff [m] */
-  /* options */
-  double tol, mu_init, bound_push;
-  int max_iter;
+  tip_data_t data;
+  tip_options_t opt;
   /* casadi work */
   const casadi_real *arg[16];
   casadi_real *res[16];
@@ -72,22 +121,22 @@ typedef struct {
    copies u^s_0 (tied by non-anticipativity) each carry it, as fatrop and IPOPT solve it. */
 static int has_lo(const tip_t *m, int s, int k, int i) {
   (void)s;
-  if (k == 0) return i == 4 || i == 5;
-  if (k == m->N) return i < 3;
-  return i < 3 || i == 4 || i == 5;
+  if (k == 0) return i == Z_U || i == Z_SIGMA;
+  if (k == m->N) return i < NX;
+  return i < NX || i == Z_U || i == Z_SIGMA;
 }
 static int has_hi(const tip_t *m, int s, int k, int i) {
   (void)s;
-  if (k == 0) return i == 4;
-  if (k == m->N) return i < 3;
-  return i < 3 || i == 4;
+  if (k == 0) return i == Z_U;
+  if (k == m->N) return i < NX;
+  return i < NX || i == Z_U;
 }
-static double lo_of(const tip_t *m, int i) { return i < 3 ? m->xlo[i] : (i == 4 ? -m->umax : 0.0); }
-static double hi_of(const tip_t *m, int i) { return i < 3 ? m->xhi[i] : m->umax; }
+static double lo_of(const tip_t *m, int i) { return i < NX ? m->data.x_lower[i] : (i == Z_U ? -m->data.u_max : 0.0); }
+static double hi_of(const tip_t *m, int i) { return i < NX ? m->data.x_upper[i] : m->data.u_max; }
 /* whether stage variable i at stage k is a decision variable (xi_0 is fixed, stage N has no v). */
 static int is_var(const tip_t *m, int k, int i) {
-  if (k == 0) return i >= 4;
-  if (k == m->N) return i < 4;
+  if (k == 0) return i >= NXI;
+  if (k == m->N) return i < NXI;
   return 1;
 }
 
@@ -95,18 +144,30 @@ static int is_var(const tip_t *m, int k, int i) {
 
 static void eval_stage(tip_t *m, int s, int k) {
   int st = ST(m, s, k);
-  double par[2] = {m->eta, k >= 1 ? 1.0 : 0.0};
-  m->arg[0] = m->z + NZ * st; m->arg[1] = m->z + NZ * st + NXI; m->arg[2] = m->d[s]; m->arg[3] = par;
-  m->arg[4] = m->pi + NXI * ST(m, s, k + 1); m->arg[5] = m->y + st;
-  m->res[0] = m->f + NXI * st; m->res[1] = m->J + NXI * NZ * st; m->res[2] = m->l + st;
-  m->res[3] = m->gl + NZ * st; m->res[4] = m->c + st; m->res[5] = m->gc + NZ * st; m->res[6] = m->H + NZ * NZ * st;
+  double par[2] = {m->data.eta, k >= 1 ? 1.0 : 0.0};
+  m->arg[0] = m->z + NZ * st;
+  m->arg[1] = m->z + NZ * st + NXI;
+  m->arg[2] = m->data.scenario[s];
+  m->arg[3] = par;
+  m->arg[4] = m->pi + NXI * ST(m, s, k + 1);
+  m->arg[5] = m->y + st;
+  m->res[0] = m->f + NXI * st;
+  m->res[1] = m->J + NXI * NZ * st;
+  m->res[2] = m->l + st;
+  m->res[3] = m->gl + NZ * st;
+  m->res[4] = m->c + st;
+  m->res[5] = m->gc + NZ * st;
+  m->res[6] = m->H + NZ * NZ * st;
   ts_stage(m->arg, m->res, m->iw, m->w, 0);
 }
 
 static void eval_term(tip_t *m, int s) {
   int st = ST(m, s, m->N);
-  m->arg[0] = m->z + NZ * st; m->arg[1] = m->d[s];
-  m->res[0] = m->l + st; m->res[1] = m->gl + NZ * st; m->res[2] = m->H + NZ * NZ * st;
+  m->arg[0] = m->z + NZ * st;
+  m->arg[1] = m->data.scenario[s];
+  m->res[0] = m->l + st;
+  m->res[1] = m->gl + NZ * st;
+  m->res[2] = m->H + NZ * NZ * st;
   ts_term(m->arg, m->res, m->iw, m->w, 0);
 }
 
@@ -115,13 +176,19 @@ static void eval_values(tip_t *m) {
   for (int s = 0; s < NS; s++) {
     for (int k = 0; k < m->N; k++) {
       int st = ST(m, s, k);
-      double par[2] = {m->eta, k >= 1 ? 1.0 : 0.0};
-      m->arg[0] = m->z_t + NZ * st; m->arg[1] = m->z_t + NZ * st + NXI; m->arg[2] = m->d[s]; m->arg[3] = par;
-      m->res[0] = m->f_t + NXI * st; m->res[1] = m->l_t + st; m->res[2] = m->c_t + st;
+      double par[2] = {m->data.eta, k >= 1 ? 1.0 : 0.0};
+      m->arg[0] = m->z_t + NZ * st;
+      m->arg[1] = m->z_t + NZ * st + NXI;
+      m->arg[2] = m->data.scenario[s];
+      m->arg[3] = par;
+      m->res[0] = m->f_t + NXI * st;
+      m->res[1] = m->l_t + st;
+      m->res[2] = m->c_t + st;
       ts_val(m->arg, m->res, m->iw, m->w, 0);
     }
     int st = ST(m, s, m->N);
-    m->arg[0] = m->z_t + NZ * st; m->arg[1] = m->d[s];
+    m->arg[0] = m->z_t + NZ * st;
+    m->arg[1] = m->data.scenario[s];
     m->res[0] = m->l_t + st;
     ts_tval(m->arg, m->res, m->iw, m->w, 0);
   }
@@ -130,8 +197,8 @@ static void eval_values(tip_t *m) {
 /* ---- merit quantities -------------------------------------------------------------------------- */
 
 /* barrier objective and l1 constraint violation of (z, t) with values (f, l, c) */
-static void merit(const tip_t *m, const double *z, const double *t, const double *f, const double *l,
-                  const double *c, double mu, double *phi, double *theta) {
+static void merit(const tip_t *m, const double *z, const double *t, const double *f, const double *l, const double *c,
+                  double mu, double *phi, double *theta) {
   double ph = 0.0, th = 0.0;
   for (int s = 0; s < NS; s++) {
     for (int k = 0; k <= m->N; k++) {
@@ -154,7 +221,9 @@ static void merit(const tip_t *m, const double *z, const double *t, const double
 
 /* ---- KKT error ------------------------------------------------------------------------------- */
 
-typedef struct { double primal, dual, compl_mu, compl0, sd, sc; } kkt_t;
+typedef struct {
+  double primal, dual, compl_mu, compl0, sd, sc;
+} kkt_t;
 
 static kkt_t kkt_error(const tip_t *m, double mu) {
   kkt_t e = {0, 0, 0, 0, 1, 1};
@@ -175,29 +244,39 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
           r -= m->gc[NZ * st + i] * m->y[st];
         }
         if (i < NXI) r -= m->pi[NXI * st + i];
-        if (k == 0 && i == 4) { ru0 += r; continue; }
+        if (k == 0 && i == Z_U) {
+          ru0 += r;
+          continue;
+        }
         if (fabs(r) > e.dual) e.dual = fabs(r);
       }
       for (int i = 0; i < NZ; i++) {
         if (has_lo(m, s, k, i)) {
           double pr = (z[i] - lo_of(m, i)) * m->zl[NZ * st + i];
-          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu)); e.compl0 = fmax(e.compl0, fabs(pr));
-          sum_bound += m->zl[NZ * st + i]; n_bound++;
+          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
+          e.compl0 = fmax(e.compl0, fabs(pr));
+          sum_bound += m->zl[NZ * st + i];
+          n_bound++;
         }
         if (has_hi(m, s, k, i)) {
           double pr = (hi_of(m, i) - z[i]) * m->zu[NZ * st + i];
-          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu)); e.compl0 = fmax(e.compl0, fabs(pr));
-          sum_bound += m->zu[NZ * st + i]; n_bound++;
+          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
+          e.compl0 = fmax(e.compl0, fabs(pr));
+          sum_bound += m->zu[NZ * st + i];
+          n_bound++;
         }
       }
       if (k < m->N) {
         double pr = m->t[st] * m->y[st];
-        e.compl_mu = fmax(e.compl_mu, fabs(pr - mu)); e.compl0 = fmax(e.compl0, fabs(pr));
-        sum_bound += m->y[st]; n_bound++;
+        e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
+        e.compl0 = fmax(e.compl0, fabs(pr));
+        sum_bound += m->y[st];
+        n_bound++;
         e.primal = fmax(e.primal, fabs(m->c[st] - m->t[st]));
         for (int r = 0; r < NXI; r++) {
           e.primal = fmax(e.primal, fabs(m->f[NXI * st + r] - m->z[NZ * ST(m, s, k + 1) + r]));
-          sum_mult += fabs(m->pi[NXI * ST(m, s, k + 1) + r]); n_mult++;
+          sum_mult += fabs(m->pi[NXI * ST(m, s, k + 1) + r]);
+          n_mult++;
         }
       }
     }
@@ -314,8 +393,8 @@ static int riccati_chain(tip_t *m, int s) {
       for (int r = 0; r < NXI; r++) a += J[r + NXI * j] * Pbp[r];
       mv[j] = a;
     }
-    /* eliminate v = (z4, z5): Mvv = M[4:6, 4:6] */
-    double L00 = M[4 + NZ * 4], L10 = M[5 + NZ * 4], L11 = M[5 + NZ * 5];
+    /* eliminate v = (u, sigma): Mvv = M[NXI:NZ, NXI:NZ] */
+    double L00 = M[Z_U + NZ * Z_U], L10 = M[Z_SIGMA + NZ * Z_U], L11 = M[Z_SIGMA + NZ * Z_SIGMA];
     if (!(L00 > 1e-14)) return 0;
     L00 = sqrt(L00);
     L10 /= L00;
@@ -325,22 +404,28 @@ static int riccati_chain(tip_t *m, int s) {
     double *K = m->K + NV * NXI * st, *kap = m->kap + NV * st;
     /* K = -Mvv^{-1} Mvx (columns j = 0..3), kap = -Mvv^{-1} mv_v */
     for (int j = 0; j <= NXI; j++) {
-      double r0 = j < NXI ? M[4 + NZ * j] : mv[4], r1 = j < NXI ? M[5 + NZ * j] : mv[5];
+      double r0 = j < NXI ? M[Z_U + NZ * j] : mv[Z_U], r1 = j < NXI ? M[Z_SIGMA + NZ * j] : mv[Z_SIGMA];
       double y0 = r0 / L00, y1 = (r1 - L10 * y0) / L11;
       double x1 = y1 / L11, x0 = (y0 - L10 * x1) / L00;
-      if (j < NXI) { K[0 + NV * j] = -x0; K[1 + NV * j] = -x1; }
-      else { kap[0] = -x0; kap[1] = -x1; }
+      if (j < NXI) {
+        K[V_U + NV * j] = -x0;
+        K[V_SIGMA + NV * j] = -x1;
+      } else {
+        kap[V_U] = -x0;
+        kap[V_SIGMA] = -x1;
+      }
     }
     double *P = m->P + NXI * NXI * st, *p = m->p + NXI * st;
     for (int j = 0; j < NXI; j++) {
       for (int i = 0; i < NXI; i++)
-        P[i + NXI * j] = M[i + NZ * j] + M[i + NZ * 4] * K[0 + NV * j] + M[i + NZ * 5] * K[1 + NV * j];
-      p[j] = mv[j] + M[j + NZ * 4] * kap[0] + M[j + NZ * 5] * kap[1];
+        P[i + NXI * j] = M[i + NZ * j] + M[i + NZ * Z_U] * K[V_U + NV * j] + M[i + NZ * Z_SIGMA] * K[V_SIGMA + NV * j];
+      p[j] = mv[j] + M[j + NZ * Z_U] * kap[V_U] + M[j + NZ * Z_SIGMA] * kap[V_SIGMA];
     }
     for (int j = 0; j < NXI; j++)
       for (int i = j + 1; i < NXI; i++) {
         double a = 0.5 * (P[i + NXI * j] + P[j + NXI * i]);
-        P[i + NXI * j] = a; P[j + NXI * i] = a;
+        P[i + NXI * j] = a;
+        P[j + NXI * i] = a;
       }
   }
   return 1;
@@ -369,22 +454,21 @@ static int newton_step(tip_t *m, double mu, double delta) {
     }
     for (int a = 0; a < NV; a++) {
       for (int bb = 0; bb < NV; bb++) {
-        double acc = Q[(4 + a) + NZ * (4 + bb)];
+        double acc = Q[(NXI + a) + NZ * (NXI + bb)];
         for (int r = 0; r < NXI; r++)
-          for (int c2 = 0; c2 < NXI; c2++)
-            acc += J[r + NXI * (4 + a)] * P1[r + NXI * c2] * J[c2 + NXI * (4 + bb)];
+          for (int c2 = 0; c2 < NXI; c2++) acc += J[r + NXI * (NXI + a)] * P1[r + NXI * c2] * J[c2 + NXI * (NXI + bb)];
         M[a + NV * bb] = acc;
       }
-      double acc = q[4 + a];
-      for (int r = 0; r < NXI; r++) acc += J[r + NXI * (4 + a)] * Pbp[r];
+      double acc = q[NXI + a];
+      for (int r = 0; r < NXI; r++) acc += J[r + NXI * (NXI + a)] * Pbp[r];
       mv[a] = acc;
     }
-    m->root[0] += M[0];
-    m->root[(1 + s) + NROOT * 0] += M[1];
-    m->root[0 + NROOT * (1 + s)] += M[NV];
-    m->root[(1 + s) + NROOT * (1 + s)] += M[1 + NV];
-    m->rroot[0] += mv[0];
-    m->rroot[1 + s] += mv[1];
+    m->root[ROOT_U + NROOT * ROOT_U] += M[V_U + NV * V_U];
+    m->root[ROOT_SIGMA(s) + NROOT * ROOT_U] += M[V_SIGMA + NV * V_U];
+    m->root[ROOT_U + NROOT * ROOT_SIGMA(s)] += M[V_U + NV * V_SIGMA];
+    m->root[ROOT_SIGMA(s) + NROOT * ROOT_SIGMA(s)] += M[V_SIGMA + NV * V_SIGMA];
+    m->rroot[ROOT_U] += mv[V_U];
+    m->rroot[ROOT_SIGMA(s)] += mv[V_SIGMA];
   }
   double R[NROOT * NROOT], r[NROOT];
   memcpy(R, m->root, sizeof(R));
@@ -396,8 +480,8 @@ static int newton_step(tip_t *m, double mu, double delta) {
     int st = ST(m, s, 0);
     double *dz0 = m->dz + NZ * st;
     memset(dz0, 0, sizeof(double) * NXI);
-    dz0[4] = r[0];
-    dz0[5] = r[1 + s];
+    dz0[Z_U] = r[ROOT_U];
+    dz0[Z_SIGMA] = r[ROOT_SIGMA(s)];
     for (int k = 0; k < N; k++) {
       int sk = ST(m, s, k), sn = ST(m, s, k + 1);
       const double *J = m->J + NXI * NZ * sk;
@@ -407,7 +491,7 @@ static int newton_step(tip_t *m, double mu, double delta) {
         for (int a = 0; a < NV; a++) {
           double acc = kap[a];
           for (int j = 0; j < NXI; j++) acc += K[a + NV * j] * dzk[j];
-          dzk[4 + a] = acc;
+          dzk[NXI + a] = acc;
         }
       }
       for (int rr = 0; rr < NXI; rr++) {
@@ -415,7 +499,10 @@ static int newton_step(tip_t *m, double mu, double delta) {
         for (int j = 0; j < NZ; j++) acc += J[rr + NXI * j] * dzk[j];
         dzn[rr] = acc;
       }
-      if (k + 1 == N) { dzn[4] = 0.0; dzn[5] = 0.0; }
+      if (k + 1 == N) {
+        dzn[Z_U] = 0.0;
+        dzn[Z_SIGMA] = 0.0;
+      }
     }
     for (int k = 1; k <= N; k++) {
       int sk = ST(m, s, k);
@@ -523,40 +610,95 @@ static void add_filter(tip_t *m, double theta, double phi) {
 
 /* ---- public interface -------------------------------------------------------------------------- */
 
-#define ALLOC(ptr, n) do { (ptr) = calloc((size_t)(n), sizeof(*(ptr))); if (!(ptr)) return NULL; } while (0)
+CASADI_SYMBOL_EXPORT int tip_status_count(void) { return TIP_STATUS_COUNT; }
 
-CASADI_SYMBOL_EXPORT void *tip_create(int N) {
-  tip_t *m = calloc(1, sizeof(tip_t));
-  if (!m) return NULL;
-  m->N = N;
-  int nst = NS * (N + 1);
-  casadi_int sz_arg, sz_res, sz_iw, sz_w, max_iw = 0, max_w = 0;
-  ts_stage_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
-  ts_val_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
-  ts_term_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
-  ts_tval_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw > max_iw) max_iw = sz_iw; if (sz_w > max_w) max_w = sz_w;
-  ALLOC(m->iw, max_iw + 1); ALLOC(m->w, max_w + 1);
-  ALLOC(m->z, NZ * nst); ALLOC(m->t, nst); ALLOC(m->y, nst); ALLOC(m->zl, NZ * nst); ALLOC(m->zu, NZ * nst);
-  ALLOC(m->pi, NXI * nst);
-  ALLOC(m->f, NXI * nst); ALLOC(m->J, NXI * NZ * nst); ALLOC(m->l, nst); ALLOC(m->gl, NZ * nst);
-  ALLOC(m->c, nst); ALLOC(m->gc, NZ * nst); ALLOC(m->H, NZ * NZ * nst);
-  ALLOC(m->Q, NZ * NZ * nst); ALLOC(m->q, NZ * nst); ALLOC(m->P, NXI * NXI * nst); ALLOC(m->p, NXI * nst);
-  ALLOC(m->K, NV * NXI * nst); ALLOC(m->kap, NV * nst);
-  ALLOC(m->dz, NZ * nst); ALLOC(m->dt, nst); ALLOC(m->dy, nst); ALLOC(m->dzl, NZ * nst); ALLOC(m->dzu, NZ * nst);
-  ALLOC(m->pin, NXI * nst);
-  ALLOC(m->z_t, NZ * nst); ALLOC(m->t_t, nst); ALLOC(m->f_t, NXI * nst); ALLOC(m->l_t, nst); ALLOC(m->c_t, nst);
-  return m;
+/* The recorded name of status code `code`, NULL if there is no such code. */
+CASADI_SYMBOL_EXPORT const char *tip_status_name(int code) {
+  return code >= 0 && code < TIP_STATUS_COUNT ? tip_status_names[code] : NULL;
 }
 
-CASADI_SYMBOL_EXPORT void tip_free(void *mem) {
-  tip_t *m = mem;
+/* Sizes of the interface structs [bytes], for the caller to check its mirror of them. */
+CASADI_SYMBOL_EXPORT void tip_struct_sizes(size_t *data, size_t *options, size_t *stats) {
+  *data = sizeof(tip_data_t);
+  *options = sizeof(tip_options_t);
+  *stats = sizeof(tip_stats_t);
+}
+
+CASADI_SYMBOL_EXPORT void tip_free(tip_t *m) {
   if (!m) return;
-  double *arrays[] = {m->z, m->t, m->y, m->zl, m->zu, m->pi, m->f, m->J, m->l, m->gl, m->c, m->gc, m->H,
-                      m->Q, m->q, m->P, m->p, m->K, m->kap, m->dz, m->dt, m->dy, m->dzl, m->dzu, m->pin,
-                      m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w};
+  double *arrays[] = {m->z,   m->t,   m->y,   m->zl,  m->zu,  m->pi,  m->f,   m->J,   m->l,  m->gl, m->c,
+                      m->gc,  m->H,   m->Q,   m->q,   m->P,   m->p,   m->K,   m->kap, m->dz, m->dt, m->dy,
+                      m->dzl, m->dzu, m->pin, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w};
   for (size_t i = 0; i < sizeof(arrays) / sizeof(arrays[0]); i++) free(arrays[i]);
   free(m->iw);
   free(m);
+}
+
+/* Allocate n zeroed entries into ptr; on failure jump to the label fail. */
+#define ALLOC(ptr, n)                            \
+  do {                                           \
+    (ptr) = calloc((size_t)(n), sizeof(*(ptr))); \
+    if (!(ptr)) goto fail;                       \
+  } while (0)
+
+static void max_work(int (*work)(casadi_int *, casadi_int *, casadi_int *, casadi_int *), casadi_int *max_iw,
+                     casadi_int *max_w) {
+  casadi_int sz_arg, sz_res, sz_iw, sz_w;
+  work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  if (sz_iw > *max_iw) *max_iw = sz_iw;
+  if (sz_w > *max_w) *max_w = sz_w;
+}
+
+/* The workspace of horizon N into *out (NULL on failure; nothing stays allocated then). */
+CASADI_SYMBOL_EXPORT int tip_create(int N, tip_t **out) {
+  *out = NULL;
+  if (N < 1) return TIP_INVALID_HORIZON;
+  tip_t *m = calloc(1, sizeof(tip_t));
+  if (!m) return TIP_OUT_OF_MEMORY;
+  m->N = N;
+  size_t nst = (size_t)NS * ((size_t)N + 1); /* the array sizes below are computed in size_t */
+  casadi_int max_iw = 0, max_w = 0;
+  max_work(ts_stage_work, &max_iw, &max_w);
+  max_work(ts_val_work, &max_iw, &max_w);
+  max_work(ts_term_work, &max_iw, &max_w);
+  max_work(ts_tval_work, &max_iw, &max_w);
+  ALLOC(m->iw, max_iw + 1);
+  ALLOC(m->w, max_w + 1);
+  ALLOC(m->z, NZ * nst);
+  ALLOC(m->t, nst);
+  ALLOC(m->y, nst);
+  ALLOC(m->zl, NZ * nst);
+  ALLOC(m->zu, NZ * nst);
+  ALLOC(m->pi, NXI * nst);
+  ALLOC(m->f, NXI * nst);
+  ALLOC(m->J, NXI * NZ * nst);
+  ALLOC(m->l, nst);
+  ALLOC(m->gl, NZ * nst);
+  ALLOC(m->c, nst);
+  ALLOC(m->gc, NZ * nst);
+  ALLOC(m->H, NZ * NZ * nst);
+  ALLOC(m->Q, NZ * NZ * nst);
+  ALLOC(m->q, NZ * nst);
+  ALLOC(m->P, NXI * NXI * nst);
+  ALLOC(m->p, NXI * nst);
+  ALLOC(m->K, NV * NXI * nst);
+  ALLOC(m->kap, NV * nst);
+  ALLOC(m->dz, NZ * nst);
+  ALLOC(m->dt, nst);
+  ALLOC(m->dy, nst);
+  ALLOC(m->dzl, NZ * nst);
+  ALLOC(m->dzu, NZ * nst);
+  ALLOC(m->pin, NXI * nst);
+  ALLOC(m->z_t, NZ * nst);
+  ALLOC(m->t_t, nst);
+  ALLOC(m->f_t, NXI * nst);
+  ALLOC(m->l_t, nst);
+  ALLOC(m->c_t, nst);
+  *out = m;
+  return TIP_SOLVED;
+fail:
+  tip_free(m);
+  return TIP_OUT_OF_MEMORY;
 }
 
 /* Push a value inside its bounds as IPOPT's initialisation does (bound_push = bound_frac = kappa). */
@@ -572,39 +714,40 @@ static double push_inside(double x, int lo_on, double lo, int hi_on, double hi, 
 }
 
 /*
- * Solve from the primal guess z (NS x (N+1) x NZ, stage-major; z[s][0][0:4] = xi_0 fixed, z[s][0][4] the guess
- * of u_0, replaced by its mean over s) and write the solution back into z.
- * data: [E0_s, v0_s (NS pairs), xlo(3), xhi(3), umax, eta]; opts: [tol, mu_init, bound_push, max_iter].
- * stats out: [status, iterations, objective, final mu, kkt error, inertia corrections, line-search backtracks].
- * status: 0 solved, 1 iteration limit, 2 line search failed, 3 non-finite values.
+ * Solve from the primal guess z_io (NS x (N+1) x NZ, stage-major; z[s][0][0:NXI] = xi_0 fixed, z[s][0][Z_U] the
+ * guess of u_0, replaced by its mean over s) and write the solution back into z_io; the outcome goes to *stats,
+ * its status (TIP_SOLVED, TIP_MAX_ITER, TIP_LINE_SEARCH_FAILED or TIP_NON_FINITE) is also returned.
  */
-CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, const double *opts, double *stats) {
-  tip_t *m = mem;
+CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *data, const tip_options_t *opt,
+                                   tip_stats_t *stats) {
   int N = m->N, nst = NS * (N + 1);
-  for (int s = 0; s < NS; s++) { m->d[s][0] = data[2 * s]; m->d[s][1] = data[2 * s + 1]; }
-  for (int i = 0; i < 3; i++) { m->xlo[i] = data[2 * NS + i]; m->xhi[i] = data[2 * NS + 3 + i]; }
-  m->umax = data[2 * NS + 6];
-  m->eta = data[2 * NS + 7];
-  m->tol = opts[0]; m->mu_init = opts[1]; m->bound_push = opts[2]; m->max_iter = (int)opts[3];
-  const double kappa = m->bound_push;
+  m->data = *data;
+  m->opt = *opt;
+  const double kappa = m->opt.bound_push;
 
   /* primal initialisation */
   memcpy(m->z, z_io, sizeof(double) * NZ * nst);
   double u0 = 0.0;
-  for (int s = 0; s < NS; s++) u0 += m->z[NZ * ST(m, s, 0) + 4];
+  for (int s = 0; s < NS; s++) u0 += m->z[NZ * ST(m, s, 0) + Z_U];
   u0 /= NS;
   for (int s = 0; s < NS; s++) {
-    m->z[NZ * ST(m, s, 0) + 4] = u0;
+    m->z[NZ * ST(m, s, 0) + Z_U] = u0;
     for (int k = 0; k <= N; k++) {
       double *z = m->z + NZ * ST(m, s, k);
       for (int i = 0; i < NZ; i++) {
         int lo = has_lo(m, s, k, i), hi = has_hi(m, s, k, i);
         if (lo || hi) z[i] = push_inside(z[i], lo, lo_of(m, i), hi, hi_of(m, i), kappa);
       }
-      if (k == N) { z[4] = 0.0; z[5] = 0.0; }
+      if (k == N) {
+        z[Z_U] = 0.0;
+        z[Z_SIGMA] = 0.0;
+      }
     }
   }
-  for (int i = 0; i < NZ * nst; i++) { m->zl[i] = 1.0; m->zu[i] = 1.0; }
+  for (int i = 0; i < NZ * nst; i++) {
+    m->zl[i] = 1.0;
+    m->zu[i] = 1.0;
+  }
   for (int i = 0; i < NXI * nst; i++) m->pi[i] = 0.0;
   for (int i = 0; i < nst; i++) m->y[i] = 1.0;
   /* slacks of the height rows at max(c, push) */
@@ -616,9 +759,10 @@ CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, 
       m->t[st] = fmax(m->c_t[st], kappa);
     }
 
-  double mu = m->mu_init;
+  double mu = m->opt.mu_init;
   double tau = fmax(0.99, 1.0 - mu);
-  int status = 1, iter = 0, inertia_count = 0, backtracks = 0;
+  tip_status_t status = TIP_MAX_ITER;
+  int iter = 0, inertia_count = 0, backtracks = 0;
   double delta = 0.0;
   m->delta_last = 0.0;
   m->nfilter = 0;
@@ -629,12 +773,21 @@ CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, 
       eval_term(m, s);
     }
     e = kkt_error(m, mu);
-    if (!isfinite(e.dual) || !isfinite(e.primal)) { status = 3; break; }
-    if (err_of(e, 0) <= m->tol) { status = 0; break; }
-    if (iter >= m->max_iter) { status = 1; break; }
+    if (!isfinite(e.dual) || !isfinite(e.primal)) {
+      status = TIP_NON_FINITE;
+      break;
+    }
+    if (err_of(e, 0) <= m->opt.tol) {
+      status = TIP_SOLVED;
+      break;
+    }
+    if (iter >= m->opt.max_iter) {
+      status = TIP_MAX_ITER;
+      break;
+    }
     /* monotone barrier update (possibly several in one iteration) */
-    for (kkt_t eb = e; err_of(eb, 1) <= 10.0 * mu && mu > m->tol / 10.0; eb = kkt_error(m, mu)) {
-      mu = fmax(m->tol / 10.0, fmin(0.2 * mu, pow(mu, 1.5)));
+    for (kkt_t eb = e; err_of(eb, 1) <= 10.0 * mu && mu > m->opt.tol / 10.0; eb = kkt_error(m, mu)) {
+      mu = fmax(m->opt.tol / 10.0, fmin(0.2 * mu, pow(mu, 1.5)));
       tau = fmax(0.99, 1.0 - mu);
       m->nfilter = 0;
     }
@@ -651,7 +804,10 @@ CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, 
       while (!newton_step(m, mu, delta)) {
         delta *= m->delta_last == 0.0 ? 100.0 : 8.0;
         inertia_count++;
-        if (delta > 1e40) { status = 3; goto done; }
+        if (delta > 1e40) {
+          status = TIP_NON_FINITE;
+          goto done;
+        }
       }
       m->delta_last = delta;
       inertia_count++;
@@ -685,7 +841,10 @@ CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, 
       if (!accepted) {
         alpha *= 0.5;
         backtracks++;
-        if (alpha < alpha_min) { status = 2; goto done; }
+        if (alpha < alpha_min) {
+          status = TIP_LINE_SEARCH_FAILED;
+          goto done;
+        }
       }
     }
     /* take the step */
@@ -712,13 +871,18 @@ CASADI_SYMBOL_EXPORT int tip_solve(void *mem, double *z_io, const double *data, 
         }
       }
     /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) */
-    for (int s = 1; s < NS; s++) m->z[NZ * ST(m, s, 0) + 4] = m->z[NZ * ST(m, 0, 0) + 4];
+    for (int s = 1; s < NS; s++) m->z[NZ * ST(m, s, 0) + Z_U] = m->z[NZ * ST(m, 0, 0) + Z_U];
   }
 done:;
   double obj = 0.0;
   for (int i = 0; i < nst; i++) obj += m->l[i];
   memcpy(z_io, m->z, sizeof(double) * NZ * nst);
-  stats[0] = status; stats[1] = iter; stats[2] = obj; stats[3] = mu; stats[4] = err_of(e, 0);
-  stats[5] = inertia_count; stats[6] = backtracks;
+  stats->status = status;
+  stats->iterations = iter;
+  stats->objective = obj;
+  stats->mu_final = mu;
+  stats->kkt_error = err_of(e, 0);
+  stats->inertia_corrections = inertia_count;
+  stats->backtracks = backtracks;
   return status;
 }
