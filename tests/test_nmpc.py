@@ -13,11 +13,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from towkite.nmpc import compiled as nmpc_compiled
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
-from towkite.nmpc.controller import (
-    N_SCEN, NUS, NXS, MultiStageNMPC, NMPCSettings, create_solver, solve_status,
-)
+from towkite.nmpc import build, fatrop
+from towkite.nmpc.controller import MultiStageNMPC, solve_status
+from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings
+from towkite.nmpc.solver import create_solver
 
 N_TEST = 20
 STATES = [np.array([0.6, 0.1, 0.3]), np.array([0.5, -0.2, -0.8]), np.array([0.7, 0.25, 1.0])]
@@ -54,8 +54,10 @@ def stacked(cache, model, settings):
 
 
 @pytest.fixture(scope="module")
-def ipopt(ctrl, settings):
-    return create_solver(ctrl.problem, replace(settings, solver="ipopt"), name="plain_ipopt")
+def ipopt(ctrl, model, settings):
+    solver, library = create_solver(ctrl.problem, replace(settings, solver="ipopt"), model, name="plain_ipopt")
+    assert library is None
+    return solver
 
 
 def _solve_from(solver, ctrl, x, u_prev, guess, eta=0.0):
@@ -91,10 +93,8 @@ def test_compiled_nlp_equals_plain_nlp(stacked, model, settings):
 def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     """The series library: its cost at the mapped point equals the stacked NLP's, its derivatives equal
     CasADi's AD of its own values, and its constraints vanish at the mapped stacked solution."""
-    from towkite.nmpc.compiled import build_nlp_functions, series_constraint_bounds, series_structure
-
     lib = ctrl.library
-    lay, maps, structure = series_structure(settings)
+    lay, maps, structure = fatrop.series_structure(settings)
     assert lay.K == N_SCEN * (N_TEST + 1) and len(structure["nx"]) == lay.K
     assert sum(structure["nx"][1:]) + sum(structure["ng"]) == maps.n_g
     rng = np.random.default_rng(4)
@@ -107,7 +107,7 @@ def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     f1, _ = lib.function("nlp")(z, p)
     assert float(f1) == pytest.approx(f_stacked, rel=1e-12)
     # derivatives of the library against AD of the (uncompiled) series functions
-    funcs = build_nlp_functions(model, settings)
+    funcs = fatrop.build_nlp_functions(model, settings)
     x, pp, lf, lg = ca.MX.sym("x", lay.n_w), ca.MX.sym("p", 5), ca.MX.sym("lf"), ca.MX.sym("lg", maps.n_g)
     f, g = funcs["nlp"](x, pp)
     hess, grad = ca.hessian(lf * f + ca.dot(lg, g), x)
@@ -124,7 +124,7 @@ def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     w_opt, status = ctrl.solve(x_hat, u_prev, ctrl.cold_guess(x_hat, u_prev))[:2]
     assert status == "ok"
     _, g_opt = lib.function("nlp")(lay.from_stacked(w_opt), np.r_[x_hat, u_prev, 0.0])
-    lbg, ubg = series_constraint_bounds(settings)
+    lbg, ubg = fatrop.series_constraint_bounds(settings)
     g_opt = np.asarray(g_opt).ravel()
     assert np.all(g_opt >= lbg - 1e-6) and np.all(g_opt <= ubg + 1e-6)
 
@@ -239,19 +239,19 @@ def test_forced_failure_falls_back(cache, model, fast):
 def test_library_cache_is_reused(cache, model, settings, ctrl):
     lib = ctrl.library
     mtime = lib.path.stat().st_mtime_ns
-    count = nmpc_compiled.COMPILE_COUNT
+    count = build.COMPILE_COUNT
     again = MultiStageNMPC(model, settings)
     assert again.library.key == lib.key and again.library.path == lib.path
     assert not again.library.compiled
-    assert nmpc_compiled.COMPILE_COUNT == count
+    assert build.COMPILE_COUNT == count
     assert lib.path.stat().st_mtime_ns == mtime
     assert lib.path.parent.parent == cache
 
 
 def test_changed_formulation_changes_cache_key(model, settings):
     def key(s):
-        src = nmpc_compiled.generate_source(nmpc_compiled.build_nlp_functions(model, s))
-        return nmpc_compiled.library_key(src, "gcc")
+        src = fatrop.generate_source(fatrop.build_nlp_functions(model, s))
+        return build.library_key(src, "gcc", fatrop.CFLAGS)
 
     base = key(replace(settings, horizon=4))
     assert key(replace(settings, horizon=4)) == base  # deterministic
@@ -334,4 +334,15 @@ def test_series_solver_refuses_other_constraint_bounds(ctrl):
     ubg[-1] += 1.0  # a soft-height row with 1 m of extra room
     x_hat = STATES[0]
     with pytest.raises(ValueError, match=r"series layout solves the problem's own bounds only \(ubg differs\)"):
-        ctrl.solver(x0=ctrl.cold_guess(x_hat, 0.0), p=np.r_[x_hat, 0.0, 0.0], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=ubg)
+        ctrl.solver(x0=ctrl.cold_guess(x_hat, 0.0), p=np.r_[x_hat, 0.0, 0.0], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg,
+                    ubg=ubg)
+
+
+def test_fatrop_without_a_compiler_falls_back_to_the_sx_expansion(cache, model, settings, monkeypatch):
+    monkeypatch.setattr(build, "compiler", lambda: None)
+    with pytest.warns(RuntimeWarning, match="no C compiler found") as record:
+        ctrl = MultiStageNMPC(model, settings)
+    assert record[0].filename == __file__  # the warning points at the controller's constructor call
+    assert ctrl.library is None
+    x_hat = STATES[0]
+    assert ctrl.solve(x_hat, 0.0, ctrl.cold_guess(x_hat, 0.0))[1] == "ok"

@@ -1,4 +1,5 @@
-"""Solver variants on replayed NMPC problems (towkite.tools.nmpc_tuning) and extra fatrop options (nmpc.fatrop_extra)."""
+"""Solver variants on replayed NMPC problems (towkite.tools.nmpc_tuning) and extra fatrop options
+(nmpc.fatrop_extra)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,9 @@ import pytest
 import yaml
 
 from towkite.campaign import kite_model
-from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings
-from towkite.tools.nmpc_tuning import parse_variant, record_problems, replay
+from towkite.nmpc.controller import MultiStageNMPC
+from towkite.nmpc.problem import N_SCEN, NXS, NMPCSettings
+from towkite.tools.nmpc_tuning import DualWarmStartIpopt, parse_variant, record_problems, replay
 
 SMOKE = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
 
@@ -24,10 +26,10 @@ def problems():
 def test_replay_with_the_recording_settings_reproduces_the_recording(problems):
     assert len(problems) == 10  # 1.5 s at t_c = 0.15 s
     base = NMPCSettings.from_config(SMOKE["nmpc"])
-    same = replay(kite_model(SMOKE), base, problems)
+    same = replay(kite_model(SMOKE), base, problems, reps=1)
     assert same["objective_diff_mean"] == 0.0 and same["abs_du0_max"] == 0.0
     assert same["failures"] == sum(p.status != "ok" for p in problems)
-    loose = replay(kite_model(SMOKE), parse_variant("fatrop_tol=1e-2", base), problems)
+    loose = replay(kite_model(SMOKE), parse_variant("fatrop_tol=1e-2", base), problems, reps=1)
     assert loose["iterations_mean"] < same["iterations_mean"]
     assert loose["abs_du0_max"] > 0.0
 
@@ -55,7 +57,8 @@ def test_variants_parse_into_settings_and_bad_ones_are_named():
 
 def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
     cfg = {**SMOKE["nmpc"], "solver": "fatrop"}
-    settings = NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_linear_decrease_factor": 0.6, "mu_superlinear_decrease_power": 1.1}})
+    settings = NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_linear_decrease_factor": 0.6,
+                                                                  "mu_superlinear_decrease_power": 1.1}})
     x, u_prev = np.array([0.6, 0.1, 0.3]), 0.0
     plain = MultiStageNMPC(kite_model(SMOKE), NMPCSettings.from_config(cfg))
     tuned = MultiStageNMPC(kite_model(SMOKE), settings)
@@ -75,13 +78,11 @@ def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
 
 
 def test_dual_warm_start_shifts_every_multiplier_by_one_stage():
-    from towkite.nmpc.controller import N_SCEN, NXS
-    from towkite.tools.nmpc_tuning import DualWarmStartIpopt
-
     settings = NMPCSettings.from_config(SMOKE["nmpc"])
     ctrl = DualWarmStartIpopt(kite_model(SMOKE), settings, mu_init=1e-4, warm_duals=True)
     lay, N = ctrl.problem.layout, settings.horizon
-    stage_of_w = lay.pack(np.repeat(np.arange(N + 1.0)[:, None], NXS, 1), np.repeat(np.arange(N * 1.0)[:, None], 2 * N_SCEN, 1))
+    stage_of_w = lay.pack(np.repeat(np.arange(N + 1.0)[:, None], NXS, 1),
+                          np.repeat(np.arange(N * 1.0)[:, None], 2 * N_SCEN, 1))
     n0, nk = 2 * NXS + 2 * N_SCEN - 1, NXS + N_SCEN
     stage_of_g = np.r_[np.zeros(n0), np.repeat(np.arange(1.0, N), nk)]
     assert len(stage_of_g) == len(ctrl.problem.lbg)

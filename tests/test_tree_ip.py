@@ -17,8 +17,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from towkite.nmpc import compiled as nmpc_compiled
-from towkite.nmpc.controller import N_SCEN, MultiStageNMPC, NMPCSettings
+from towkite.nmpc import build
+from towkite.nmpc.controller import MultiStageNMPC
+from towkite.nmpc.problem import N_SCEN, NMPCSettings
 from towkite.nmpc.tree_ip import N_XI, N_Z, SOLVED, TreeIPSolver, _bind, stacked_index, stage_functions
 
 N_TEST = 20
@@ -127,10 +128,10 @@ def test_other_bounds_are_refused(ctrl):
 
 
 def test_library_is_compiled_once_per_formulation(cache, model, settings, ctrl):
-    count = nmpc_compiled.COMPILE_COUNT
+    count = build.COMPILE_COUNT
     again = TreeIPSolver(ctrl.problem, settings, model)
     assert again.library.path == ctrl.library.path and not again.library.compiled
-    assert nmpc_compiled.COMPILE_COUNT == count
+    assert build.COMPILE_COUNT == count
     assert ctrl.library.path.parent.parent == cache
     changed = MultiStageNMPC(model, replace(settings, w_u=0.6))
     assert changed.library.key != ctrl.library.key
@@ -141,7 +142,7 @@ def test_settings_and_environment_errors_name_the_fix(cache, model, settings, mo
         replace(settings, fatrop_extra=(("tiny_step_tol", 1e-9),))
     with pytest.raises(ValueError, match="tree_ip, fatrop, ipopt"):
         replace(settings, solver="qpoases")
-    monkeypatch.setattr(nmpc_compiled, "compiler", lambda: None)
+    monkeypatch.setattr(build, "compiler", lambda: None)
     with pytest.raises(RuntimeError, match="tree_ip needs a C compiler"):
         MultiStageNMPC(model, settings)
 

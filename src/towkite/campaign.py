@@ -131,7 +131,8 @@ def kite_model(config: dict) -> KiteModel:
 
 def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights: str | Path | None):
     if spec.controller == "rnmpc":
-        from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings
+        from towkite.nmpc.controller import MultiStageNMPC
+        from towkite.nmpc.problem import NMPCSettings
 
         settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
         return MultiStageNMPC(model, settings)

@@ -1,6 +1,6 @@
 """A tree-structured interior-point solver for the multi-stage NLP (``nmpc.solver: tree_ip``).
 
-The NLP of :mod:`towkite.nmpc.controller` has a scenario tree with robust horizon 1: four chains of N stages that share
+The NLP of :mod:`towkite.nmpc.problem` has a scenario tree with robust horizon 1: four chains of N stages that share
 their first input. This module solves it with a small C solver, ``csrc/tree_ip.c``, that knows that shape:
 
 * **Variables per chain and stage:** ``xi = [θ, φ, ψ, u_prev]`` and ``v = [u, σ]``. ``xi_0`` is fixed to the
@@ -8,7 +8,7 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   ties its four copies by non-anticipativity instead; both have the same solutions.
 * **Algorithm:** IPOPT's primal-dual interior-point method, the one fatrop also implements. It uses
   monotone barrier updates from ``mu_init``, fraction to the boundary, a filter line search and inertia
-  correction by a diagonal shift. It solves to fatrop's tolerance ``fatrop_tol``, and its ``bound_push``
+  correction by a diagonal shift. It solves to ``NMPCSettings.interior_point_tol``, and its ``bound_push``
   initialisation is IPOPT's.
 * **Newton step:** a tree Riccati recursion. Each chain is eliminated backwards with 4 × 4 cost-to-go
   matrices and 2 × 2 input blocks; the root ``(u_0, σ^1..4_0)`` is a 5 × 5 solve. Fixed-size loops in
@@ -16,11 +16,10 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
 * **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
   Hessian), generated into the same C file.
 
-The library is compiled once per formulation and cached like the NLP library of
-:mod:`towkite.nmpc.compiled`. Its interface is three C structs (:class:`SolveData`, :class:`SolveOptions`,
-:class:`SolveStats` mirror them) and the status codes of one C table, whose names the library reports. The solver
-is called like an ``nlpsol``: stacked guess in, stacked solution out, and ``stats()`` with ``return_status``,
-``success`` and ``iter_count``.
+The library is compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. Its interface is three
+C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
+C table, whose names the library reports. The solver is called like an ``nlpsol``: stacked guess in, stacked
+solution out, and ``stats()`` with ``return_status``, ``success`` and ``iter_count``.
 """
 
 from __future__ import annotations
@@ -32,6 +31,8 @@ import casadi as ca
 import numpy as np
 
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
+from towkite.nmpc.build import CompiledLibrary, generated_library
+from towkite.nmpc.problem import N_SCEN, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
 
 #: Sizes of a chain stage: xi = [x (3), u_prev], v = [u, σ].
 N_XI, N_V = N_X + 1, 2
@@ -41,15 +42,13 @@ SOLVED = 0
 SOURCE = Path(__file__).with_name("csrc") / "tree_ip.c"
 #: Compiler flags of the solver library (no -march: the same floating-point results on every x86-64).
 CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno")
-#: Scenarios of the tree (towkite.nmpc.controller.N_SCEN, which imports this module).
-_N_SCEN = 4
 
 
 class SolveData(ctypes.Structure):
     """``tip_data_t``: the problem data of a solve."""
 
     _fields_ = [
-        ("scenario", (ctypes.c_double * 2) * _N_SCEN),  # (E0 [-], v0 [m/s]) per scenario
+        ("scenario", (ctypes.c_double * 2) * N_SCEN),  # (E0 [-], v0 [m/s]) per scenario
         ("x_lower", ctypes.c_double * N_X),  # kite-state bounds on the stages k >= 1 [rad]
         ("x_upper", ctypes.c_double * N_X),
         ("u_max", ctypes.c_double),  # |u| <= u_max
@@ -72,7 +71,7 @@ class SolveStats(ctypes.Structure):
                 ("inertia_corrections", ctypes.c_int), ("backtracks", ctypes.c_int)]
 
 
-def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
+def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Function]:
     """The SX functions the C solver calls, in the order it expects them.
 
     ``ts_stage(xi, v, d, par, lam, y) -> (f, J, l, gl, c, gc, H)``: next chain state ``f``, its Jacobian
@@ -82,8 +81,6 @@ def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
     ``ts_val(xi, v, d, par) -> (f, l, c)`` is the same without derivatives; ``ts_term(z, d) -> (l, gl, H)``
     and ``ts_tval(z, d) -> l`` are the thrust term at stage N on ``z = [xi, v]`` (v unused there).
     """
-    from towkite.nmpc.controller import N_SCEN
-
     F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="tree_rk4")
     xi, v, d = ca.SX.sym("xi", N_XI), ca.SX.sym("v", N_V), ca.SX.sym("d", 2)
     par, lam, y = ca.SX.sym("par", 2), ca.SX.sym("lam", N_XI), ca.SX.sym("y")
@@ -108,7 +105,7 @@ def stage_functions(model: KiteModel, settings) -> list[ca.Function]:
     return [stage, value, term, term_value]
 
 
-def generate_source(model: KiteModel, settings) -> str:
+def generate_source(model: KiteModel, settings: NMPCSettings) -> str:
     """C source of the solver library: the generated stage functions followed by ``csrc/tree_ip.c``."""
     gen = ca.CodeGenerator("towkite_tree_ip.c", {"with_header": False, "verbose": False})
     for fn in stage_functions(model, settings):
@@ -116,30 +113,16 @@ def generate_source(model: KiteModel, settings) -> str:
     return gen.dump() + "\n" + SOURCE.read_text()
 
 
-def compiled_library(model: KiteModel, settings, root: Path | None = None):
-    """Generate and compile (or load from the cache under ``root``) the solver library of a formulation.
-
-    Returns the :class:`towkite.nmpc.compiled.CompiledNLP`, with the code-generation time in ``codegen_s`` [s].
-    """
-    import time
-
-    from towkite.nmpc.compiled import compile_library
-
-    start = time.perf_counter()
-    source = generate_source(model, settings)
-    codegen_s = time.perf_counter() - start
-    lib = compile_library(source, root, flags=CFLAGS)
-    lib.codegen_s = codegen_s
-    return lib
+def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:
+    """Generate and compile (or load from the cache under ``root``, None: the user cache) the solver library."""
+    return generated_library(lambda: generate_source(model, settings), CFLAGS, root)
 
 
 def stacked_index(horizon: int) -> np.ndarray:
     """Index into the stacked decision vector of every entry of the solver's ``z`` (-1: no such variable).
 
-    ``z`` has shape (4, N + 1, 6), chain-major; see :class:`towkite.nmpc.controller.OCPLayout` for the stacked one.
+    ``z`` has shape (4, N + 1, 6), chain-major; see :class:`towkite.nmpc.problem.OCPLayout` for the stacked one.
     """
-    from towkite.nmpc.controller import N_SCEN, OCPLayout
-
     layout = OCPLayout(horizon)
     return np.concatenate([layout.scenario_index(k, s) for s in range(N_SCEN) for k in range(horizon + 1)])
 
@@ -176,15 +159,15 @@ class TreeIPSolver:
 
     Parameters
     ----------
-    problem : towkite.nmpc.controller.MultiStageNLP
+    problem : towkite.nmpc.problem.MultiStageNLP
         The stacked NLP: its bounds are checked on every call (the solver has them built in).
-    settings : towkite.nmpc.controller.NMPCSettings
-        Horizon, weights, scenarios, ``fatrop_tol``/``tol``, ``mu_init``, ``bound_push``, ``max_iter``.
+    settings : towkite.nmpc.problem.NMPCSettings
+        Horizon, weights, scenarios, ``interior_point_tol``, ``mu_init``, ``bound_push``, ``max_iter``.
     model : towkite.model.KiteModel
         The kite model.
     """
 
-    def __init__(self, problem, settings, model: KiteModel) -> None:
+    def __init__(self, problem: MultiStageNLP, settings: NMPCSettings, model: KiteModel) -> None:
         self.problem, self.settings = problem, settings
         self.library = compiled_library(model, settings)
         lib = _bind(self.library.path)
@@ -220,8 +203,6 @@ class TreeIPSolver:
             self._mem = None
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
-        from towkite.nmpc.controller import require_own_bounds
-
         pr = self.problem
         require_own_bounds(pr, "tree_ip", lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         w0 = np.asarray(x0, dtype=float).ravel()

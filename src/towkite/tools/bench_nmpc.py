@@ -6,12 +6,12 @@ One run measures, on the paper problem of the config (N = 80 unless ``--horizon`
   closed-loop steps: nominal plant (:class:`towkite.sim.plant.KitePlant`, E0 = 5, constant v0 = 10 m/s),
   full-state feedback, zero-order hold over t_c; the first (cold) call is excluded from the figures;
 * two references from the same warm guesses at the first ``--agreement-states`` closed-loop states: the
-  plain baseline (IPOPT on the SX-expanded NLP, its default options as in :func:`towkite.nmpc.controller.create_solver`)
+  plain baseline (IPOPT on the SX-expanded NLP, its default options as in :func:`towkite.nmpc.solver.ipopt_solver`)
   and fatrop on its compiled NLP library (when the configured solver is another), with the largest
   |u0 difference| to the configured solver there (same NLP, same guess);
 * do-mpc 5.1 on the same model, horizon, four scenarios (robust horizon 1), cost and soft height
   constraint with its default collocation, over ``--dompc-steps`` closed-loop steps (a speed reference);
-* the compile time of the NLP library (fresh, in a temporary cache) and machine information.
+* the compile time of the solver's library (fresh, in a temporary cache) and machine information.
 
 Usage::
 
@@ -28,13 +28,17 @@ from collections import Counter
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
-from towkite.model import KiteModel
-from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings, create_solver, solve_status
+from towkite.model import STATE_LOWER, STATE_UPPER, KiteModel
+from towkite.nmpc.controller import MultiStageNMPC, solve_status
+from towkite.nmpc.problem import NMPCSettings
+from towkite.nmpc.solver import create_solver, solver_library
+from towkite.provenance import machine_info, package_versions
 from towkite.sim.plant import KitePlant, Wind
 
 X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the DESIGN §1 initial-state box
@@ -62,8 +66,6 @@ def nominal_plant(model: KiteModel, config: dict) -> tuple[KitePlant, int]:
 def _objective(ctrl: MultiStageNMPC, x: np.ndarray, u_prev: float, w: np.ndarray) -> float:
     """Cost of the plan ``w`` in the NLP at (x̂, u_prev)."""
     if not hasattr(ctrl, "_bench_cost"):
-        import casadi as ca
-
         nlp = ctrl.problem.nlp
         ctrl._bench_cost = ca.Function("bench_cost", [nlp["x"], nlp["p"]], [nlp["f"]])
     return float(ctrl._bench_cost(w, np.r_[x, u_prev, ctrl.eta]))
@@ -102,10 +104,8 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
                  solver_name: str = "ipopt") -> dict:
     """A reference solver (plain IPOPT, or fatrop) on the same NLP from the same guesses; timings and |Δu0|
     against the fast solver."""
-    if solver_name == "ipopt":
-        solver = create_solver(ctrl.problem, replace(settings, solver="ipopt"), name="baseline_ipopt")
-    else:
-        solver = MultiStageNMPC(model, replace(settings, solver=solver_name)).solver
+    solver, _ = create_solver(ctrl.problem, replace(settings, solver=solver_name), model,
+                              name=f"baseline_{solver_name}")
     pr = ctrl.problem
     seconds, du, iters, statuses, df = [], [], [], [], []
     for x, u_prev, guess, u0_fast, f_fast in cases:
@@ -124,10 +124,7 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
 
 def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int, eta: float = 0.0) -> dict:
     """do-mpc on the same problem (its default orthogonal collocation), closed loop, per-step wall time."""
-    import casadi as ca
-    import do_mpc
-
-    from towkite.model import STATE_LOWER, STATE_UPPER
+    import do_mpc  # the optional extra "bench"
 
     m = do_mpc.model.Model("continuous")
     th = m.set_variable("_x", "theta")
@@ -189,16 +186,9 @@ def _same_min_max(base: dict) -> float | None:
 
 
 def fresh_compile_seconds(model: KiteModel, settings: NMPCSettings) -> dict:
-    """Code generation and compile time of the solver's library (tree_ip) or NLP library (fatrop) in an
-    empty temporary cache."""
-    from towkite.nmpc.compiled import compiled_nlp
-    from towkite.nmpc.tree_ip import compiled_library
-
+    """Code generation and compile time of the library the configured solver runs on, in an empty temporary cache."""
     with tempfile.TemporaryDirectory(prefix="towkite-bench-") as tmp:
-        if settings.solver == "tree_ip":
-            lib = compiled_library(model, settings, root=Path(tmp))
-        else:
-            lib, _ = compiled_nlp(model, settings, root=Path(tmp))
+        lib = solver_library(model, settings, root=Path(tmp))
         return {"codegen_s": lib.codegen_s, "compile_s": lib.compile_s, "source_bytes": lib.source_bytes,
                 "key": lib.key}
 
@@ -222,9 +212,6 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit("bench_nmpc measures a fast solver against plain IPOPT: set nmpc.solver to tree_ip or fatrop")
     t0 = time.perf_counter()
     load_start = os.getloadavg()
-
-    from towkite.provenance import machine_info, package_versions
-
     compile_info = fresh_compile_seconds(model, settings)
     build_start = time.perf_counter()
     fast = run_fast(model, settings, config, args.steps)

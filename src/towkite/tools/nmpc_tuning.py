@@ -29,10 +29,18 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import yaml
 
-from towkite.nmpc.controller import MultiStageNMPC, NMPCSettings, solve_status
+from towkite.artifacts import write_json_atomic
+from towkite.campaign import CampaignSpec, _simulate_runs, kite_model, simulate_shard
+from towkite.model import KiteModel
+from towkite.nmpc.controller import MultiStageNMPC, solve_status
+from towkite.nmpc.problem import N_SCEN, NXS, NMPCSettings
+from towkite.provenance import machine_info
+from towkite.sim.closed_loop import HostFeedback
+from towkite.sim.ekf import KiteEKF
 
 #: Variants measured by default (config/README.md, "Where a solve's time goes").
 DEFAULT_VARIANTS = (
@@ -64,8 +72,6 @@ class Problem:
 def record_problems(config: dict, campaigns: tuple[str, ...] = ("train_eta0", "eta_sweep"), runs: int = 2,
                     duration: float = 25.0) -> list[Problem]:
     """Run the first ``runs`` runs (``duration`` s each) of ``campaigns`` and record every NMPC problem solved."""
-    from towkite.campaign import simulate_shard
-
     recorded: list[Problem] = []
     solve = MultiStageNMPC.solve
 
@@ -115,14 +121,12 @@ def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
     return replace(base, **{key: value if current is None else type(current)(value)})
 
 
-def replay(model, settings: NMPCSettings, problems: list[Problem], reps: int = 1) -> dict:
+def replay(model: KiteModel, settings: NMPCSettings, problems: list[Problem], reps: int = 1) -> dict:
     """Solve every problem from its recorded guess with ``settings`` and compare with the recorded solutions.
 
     With the recording's own settings the replay reproduces the recording exactly (the solver is deterministic):
     zero objective difference and |Δu₀| = 0.
     """
-    import casadi as ca
-
     ctrl = MultiStageNMPC(model, settings)
     pr = ctrl.problem
     f_of = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
@@ -146,7 +150,8 @@ def replay(model, settings: NMPCSettings, problems: list[Problem], reps: int = 1
     df = (f - f_rec)[both_ok]
     return {
         "cpu_ms_per_solve": round(best / len(problems) * 1e3, 3),
-        "iterations_mean": float(it.mean()), "iterations_median": float(np.median(it)), "iterations_max": int(it.max()),
+        "iterations_mean": float(it.mean()), "iterations_median": float(np.median(it)),
+        "iterations_max": int(it.max()),
         "failures": int(sum(s != "ok" for s in statuses)),
         "compared": int(both_ok.sum()),  # problems solved by the variant and by the recording (objective, minima)
         "objective_diff_mean": float(df.mean()),
@@ -165,9 +170,8 @@ class DualWarmStartIpopt(MultiStageNMPC):
     guess, are passed as ``lam_x0`` / ``lam_g0`` with ``warm_start_init_point`` and small pushes.
     """
 
-    def __init__(self, model, settings: NMPCSettings, mu_init: float, warm_duals: bool, eta: float = 0.0) -> None:
-        import casadi as ca
-
+    def __init__(self, model: KiteModel, settings: NMPCSettings, mu_init: float, warm_duals: bool,
+                 eta: float = 0.0) -> None:
         super().__init__(model, replace(settings, solver="ipopt"), eta)
         # the same tolerance and iteration limit as the interior-point controllers
         opts = {"print_level": 0, "sb": "yes", "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
@@ -191,8 +195,6 @@ class DualWarmStartIpopt(MultiStageNMPC):
 
         Stage 0's gap and path rows take stage 1's; its initial-condition and non-anticipativity rows keep theirs.
         """
-        from towkite.nmpc.controller import N_SCEN, NXS
-
         lay = self.problem.layout
         lam_x = lay.shifted(lam_x)
         n0, nk, N = 2 * NXS + 2 * N_SCEN - 1, NXS + N_SCEN, lay.horizon
@@ -215,7 +217,8 @@ class DualWarmStartIpopt(MultiStageNMPC):
         w = np.asarray(result["x"], dtype=float).ravel()
         status = solve_status(stats, self.settings.max_iter)
         if status == "ok":
-            self.duals = (np.asarray(result["lam_x"], dtype=float).ravel(), np.asarray(result["lam_g"], dtype=float).ravel())
+            self.duals = (np.asarray(result["lam_x"], dtype=float).ravel(),
+                          np.asarray(result["lam_g"], dtype=float).ravel())
         return w, status, stats
 
 
@@ -226,10 +229,6 @@ DUAL_WARM_START_VARIANTS = ((False, 3e-2), (True, 1e-2), (True, 1e-4), (False, 1
 def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs: int = 2, duration: float = 20.0,
                                variants=DUAL_WARM_START_VARIANTS) -> dict:
     """Closed loops of :class:`DualWarmStartIpopt` (cold or warm duals, each ``mu_init``): iterations and thrust."""
-    from towkite.campaign import CampaignSpec, _simulate_runs, kite_model
-    from towkite.sim.closed_loop import HostFeedback
-    from towkite.sim.ekf import KiteEKF
-
     cfg = json.loads(json.dumps(config))
     cfg["campaigns"][campaign].update(runs=int(runs), duration=float(duration), shards=1)
     spec = CampaignSpec.from_config(campaign, cfg["campaigns"][campaign])
@@ -245,17 +244,14 @@ def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs:
         calls = frame.loc[frame["ctrl"], "status"]
         out[f"{'warm' if warm else 'cold'}_duals_mu_init_{mu:g}"] = {
             "warm_duals": warm, "mu_init": mu, "iterations_mean": float(np.mean(ctrl.iterations)),
-            "iterations_median": float(np.median(ctrl.iterations)), "cpu_ms_per_call": round(cpu / len(calls) * 1e3, 2),
+            "iterations_median": float(np.median(ctrl.iterations)),
+            "cpu_ms_per_call": round(cpu / len(calls) * 1e3, 2),
             "thrust_avg_kN": float(frame["thrust_kN"].mean()), "height_min_m": float(frame["height_m"].min()),
             "failed_calls": int((~calls.isin(["ok", "acceptable"])).sum()), "calls": int(len(calls))}
     return {"campaign": campaign, "runs": int(runs), "duration_s": float(duration), "solver": "ipopt", "variants": out}
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from towkite.artifacts import write_json_atomic
-    from towkite.campaign import kite_model
-    from towkite.provenance import machine_info
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="config/config.yaml")
     ap.add_argument("--variant", action="append",
@@ -272,13 +268,15 @@ def main(argv: list[str] | None = None) -> dict:
     variants = {text: parse_variant(text, base) for text in (args.variant or DEFAULT_VARIANTS)}
     problems = record_problems(config, runs=args.runs, duration=args.duration)
     model = kite_model(config)
-    result = {"config": args.config, "problems": len(problems), "recorded_failures": sum(p.status != "ok" for p in problems),
+    result = {"config": args.config, "problems": len(problems),
+              "recorded_failures": sum(p.status != "ok" for p in problems),
               "baseline": replay(model, base, problems, args.reps), "variants": {},
               "objective_margin": OBJECTIVE_MARGIN, "machine": machine_info()}
     for text, settings in variants.items():
         result["variants"][text] = replay(model, settings, problems, args.reps)
         base_ms = result["baseline"]["cpu_ms_per_solve"]
-        result["variants"][text]["cpu_ratio_to_baseline"] = round(result["variants"][text]["cpu_ms_per_solve"] / base_ms, 3)
+        variant = result["variants"][text]
+        variant["cpu_ratio_to_baseline"] = round(variant["cpu_ms_per_solve"] / base_ms, 3)
     if args.dual_warm_start:
         result["dual_warm_start"] = dual_warm_start_experiment(config)
     write_json_atomic(result, args.out)

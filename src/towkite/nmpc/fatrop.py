@@ -1,100 +1,41 @@
-"""Compiled exact derivatives of the multi-stage NLP, assembled from tiny per-stage SX blocks.
+"""fatrop on the multi-stage NLP: its compiled per-stage library, the scenario-series layout and the solver calls.
 
-The NLP of :mod:`towkite.nmpc.controller` is stage-wise: stage k's constraints and cost depend only on
+The NLP of :mod:`towkite.nmpc.problem` is stage-wise: stage k's constraints and cost depend only on
 ``z_k = [X_k, U_k]`` (24 values) and, linearly through the gap-closing constraint, on ``X_{k+1}``.
 So every derivative the interior-point solver needs is a block-diagonal (Hessian) or block-banded
-(Jacobian) assembly of per-stage blocks:
-
-* ``stage0``: constraints of stage 0 (gap, initial condition, non-anticipativity, path; 39 rows),
-* ``stage``: the generic stage k = 1 … N−1 (gap, path; 20 rows), mapped over the horizon,
-* ``terminal``: the thrust term at X_N.
+(Jacobian) assembly of per-stage blocks, one per (stage, scenario) plus the thrust term at X_N.
 
 Each block has an SX function for its values, its Jacobian nonzeros, its cost gradient and its
 stage-Lagrangian gradient and Hessian nonzeros (each small). MX functions ``nlp``, ``nlp_f``,
-``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g`` and ``nlp_hess_l`` map them over the horizon and scatter
+``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g``, ``nlp_grad`` and ``nlp_hess_l`` map them over the horizon and scatter
 their nonzeros into the global sparse matrices (one gather of nonzeros plus a sparsity cast each).
-These six functions are code-generated into one small C file (the mapped stage functions become
-loops), compiled once into a shared library and cached in a user folder keyed on the SHA-256 of
-the C source, so any change of the formulation compiles a new library and an unchanged one is
-reused by every process. ``nlpsol`` is then given ``external("nlp", lib)``: CasADi's
-``External::factory`` loads the derivative functions from the same library by their canonical
-names (``nlp_jac_g(x, p) -> (g, jac_g_x)``, ``nlp_hess_l(x, p, lam_f, lam_g) -> (grad_gamma_x,
-hess_gamma_x_x)``, …) instead of differentiating the NLP itself.
+These functions are code-generated into one small C file (the mapped stage functions become
+loops) and compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. ``nlpsol`` is then
+given ``external("nlp", lib)``: CasADi's ``External::factory`` loads the derivative functions from the same
+library by their canonical names (``nlp_jac_g(x, p) -> (g, jac_g_x)``, ``nlp_hess_l(x, p, lam_f, lam_g) ->
+(grad_gamma_x, hess_gamma_x_x)``, …) instead of differentiating the NLP itself.
 
-Cache folder: ``$TOWKITE_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/towkite`` or
-``~/.cache/towkite``; one sub-folder per key (SHA-256 of the source, compiler name and flags) holding ``nlp.c`` and ``nlp.so``. The library
-is written to a temporary name and renamed atomically, so concurrent jobs never load a partial file.
+With ``layout: series`` fatrop solves the same NLP with the four scenarios one after another
+(:class:`SeriesLayout`); :class:`SeriesSolver` keeps the stacked convention of the guesses and solutions.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from towkite.model import N_X, KiteModel
+from towkite.nmpc.build import CompiledLibrary, generated_library
+from towkite.nmpc.problem import N_PARAM, N_SCEN, NUS, NXS, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
+
 #: Functions of the generated library (and the names nlpsol's factory asks for).
 NLP_FUNCTIONS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l")
 
-#: Compiler flags: -O2 keeps the compile of the N = 80 library to a few seconds.
+#: Compiler flags of the NLP library: -O2 keeps the compile of the N = 80 library to a few seconds.
 CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno")
-
-#: Number of libraries compiled by this process (tests check that a second construction reuses the cache).
-COMPILE_COUNT = 0
-
-
-def cache_dir() -> Path:
-    """Root of the compiled-library cache (``$TOWKITE_CACHE_DIR``, else the user cache folder)."""
-    env = os.environ.get("TOWKITE_CACHE_DIR")
-    if env:
-        return Path(env).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "towkite"
-
-
-def compiler() -> str | None:
-    """The C compiler used (``$CC``, else gcc, else cc), or None if none is installed."""
-    for cand in (os.environ.get("CC"), "gcc", "cc"):
-        if cand and shutil.which(cand):
-            return cand
-    return None
-
-
-@dataclass
-class CompiledNLP:
-    """A compiled NLP library.
-
-    Attributes
-    ----------
-    path : pathlib.Path
-        The shared library.
-    key : str
-        SHA-256 of the generated C source (the cache key).
-    compiled : bool
-        Whether this call compiled it (False: loaded from the cache).
-    codegen_s, compile_s : float
-        Wall time of code generation and of the compiler [s] (0 when loaded from the cache).
-    source_bytes : int
-        Size of the generated C source.
-    """
-
-    path: Path
-    key: str
-    compiled: bool
-    codegen_s: float
-    compile_s: float
-    source_bytes: int
-
-    def function(self, name: str = "nlp") -> ca.Function:
-        """Load one function of the library."""
-        return ca.external(name, str(self.path))
 
 
 def _nz_triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
@@ -160,17 +101,14 @@ class SeriesLayout:
     stage first (x_next − F, u_prev_next − u, carry), then the stage's own rows (initial condition of chain 1
     or non-anticipativity, then the soft-height row).
 
-    Besides its own sizes it maps the stacked decision vector of :class:`towkite.nmpc.controller.OCPLayout` onto this one
-    (``from_stacked``: a gather; every carry reads u^1_0) and back (``to_stacked``), so the rest of the
+    Besides its own sizes it maps the stacked decision vector of :class:`towkite.nmpc.problem.OCPLayout` onto this
+    one (``from_stacked``: a gather; every carry reads u^1_0) and back (``to_stacked``), so the rest of the
     controller keeps the stacked convention.
     """
 
     horizon: int
 
     def __post_init__(self) -> None:
-        from towkite.model import N_X
-        from towkite.nmpc.controller import N_SCEN, NXS, OCPLayout
-
         N = self.horizon
         K = N_SCEN * (N + 1)
         nx = np.full(K, N_X + 2, dtype=np.int64)
@@ -221,11 +159,8 @@ class SeriesLayout:
         return lo, hi
 
 
-def _block_functions(model, settings) -> dict:
+def _block_functions(model: KiteModel, settings: NMPCSettings) -> dict:
     """SX functions of one (stage, scenario) block and of the terminal block, and their sparsities."""
-    from towkite.model import N_X
-    from towkite.nmpc.controller import N_SCEN
-
     weight = 1.0 / N_SCEN
     F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
     h_min = model.params.h_min
@@ -285,10 +220,7 @@ class _Maps:
     p_vals: np.ndarray
 
 
-def _stacked_maps(settings) -> _Maps:
-    from towkite.model import N_X
-    from towkite.nmpc.controller import N_SCEN, NUS, NXS
-
+def _stacked_maps(settings: NMPCSettings) -> _Maps:
     N = settings.horizon
     nz = NXS + NUS
     n_w = N * nz + NXS
@@ -319,11 +251,8 @@ def _stacked_maps(settings) -> _Maps:
                  a_rows, a_cols, a_vals, p_rows, p_cols, np.ones(NXS))
 
 
-def series_structure(settings) -> tuple[SeriesLayout, _Maps, dict]:
+def series_structure(settings: NMPCSettings) -> tuple[SeriesLayout, _Maps, dict]:
     """Layout, block maps and fatrop's manual structure (``N``, ``nx``, ``nu``, ``ng``) of the series OCP."""
-    from towkite.model import N_X
-    from towkite.nmpc.controller import N_SCEN
-
     N = settings.horizon
     lay = SeriesLayout(N)
     K, nx, nu = lay.K, lay.nx, lay.nu
@@ -339,8 +268,11 @@ def series_structure(settings) -> tuple[SeriesLayout, _Maps, dict]:
     def lin(target, cols, vals, pcols=()):
         i = len(lin_target)
         lin_target.append(target)
-        a_r.extend([i] * len(cols)); a_c.extend(cols); a_v.extend(vals)
-        p_r.extend([i] * len(pcols)); p_c.extend(pcols)
+        a_r.extend([i] * len(cols))
+        a_c.extend(cols)
+        a_v.extend(vals)
+        p_r.extend([i] * len(pcols))
+        p_c.extend(pcols)
 
     blocks = {"v": [], "vn": [], "g": [], "k": [], "s": []}
     vt = []
@@ -354,7 +286,8 @@ def series_structure(settings) -> tuple[SeriesLayout, _Maps, dict]:
                 blocks["v"].append([xo, xo + 1, xo + 2, xo + N_X, uo, uo + 1])
                 blocks["vn"].append([xn, xn + 1, xn + 2, xn + N_X])
                 blocks["g"].append([r0, r0 + 1, r0 + 2, r0 + N_X, r0 + n_gap[j] + ng[j] - 1])
-                blocks["k"].append(k); blocks["s"].append(s)
+                blocks["k"].append(k)
+                blocks["s"].append(s)
                 if nx[j + 1] > N_X + 1:  # carry gap row: carry_{k+1} − (u^1_0 | carry_k)
                     lin(r0 + N_X + 1, [xn + N_X + 1, uo if (s == 0 and k == 0) else carry], [1.0, -1.0])
                 if s == 0 and k == 0:  # initial condition [x, u_prev] − [x̂, u_prev]
@@ -378,7 +311,7 @@ def series_structure(settings) -> tuple[SeriesLayout, _Maps, dict]:
     return lay, maps, structure
 
 
-def series_constraint_bounds(settings) -> tuple[np.ndarray, np.ndarray]:
+def series_constraint_bounds(settings: NMPCSettings) -> tuple[np.ndarray, np.ndarray]:
     """Constraint bounds of the series OCP: equalities, the soft-height rows ≤ 0."""
     _, maps, _ = series_structure(settings)
     lbg, ubg = np.zeros(maps.n_g), np.zeros(maps.n_g)
@@ -386,10 +319,8 @@ def series_constraint_bounds(settings) -> tuple[np.ndarray, np.ndarray]:
     return lbg, ubg
 
 
-def _assemble(blk: dict, maps: _Maps, settings) -> dict[str, ca.Function]:
+def _assemble(blk: dict, maps: _Maps, settings: NMPCSettings) -> dict[str, ca.Function]:
     """The NLP functions of a layout from the mapped blocks and the linear rows."""
-    from towkite.nmpc.controller import N_PARAM, N_SCEN
-
     scen = settings.scenarios
     n_w, n_g = maps.n_w, maps.n_g
     v_idx, vn_idx, g_idx, vt_idx = maps.v_idx, maps.vn_idx, maps.g_idx, maps.vt_idx
@@ -465,11 +396,11 @@ def _assemble(blk: dict, maps: _Maps, settings) -> dict[str, ca.Function]:
     }
 
 
-def build_nlp_functions(model, settings) -> dict[str, ca.Function]:
-    """The six NLP functions (MX over mapped SX scenario blocks) of the multi-stage OCP in ``settings.layout``.
+def build_nlp_functions(model: KiteModel, settings: NMPCSettings) -> dict[str, ca.Function]:
+    """The NLP functions (MX over mapped SX scenario blocks, :data:`NLP_FUNCTIONS`) in ``settings.layout``.
 
     ``stacked``: the decision vector, the constraint order and the cost are exactly those of
-    :func:`towkite.nmpc.controller.build_nlp` (a test checks values and derivatives against it). ``series``: the
+    :func:`towkite.nmpc.problem.build_nlp` (a test checks values and derivatives against it). ``series``: the
     scenario-series OCP of :class:`SeriesLayout` (the same NLP up to the carried u^1_0 and the order of
     variables and constraints; a test checks its cost against the stacked one and that both give the same
     solution). The four scenarios are decoupled within a stage, so the blocks are per (stage, scenario):
@@ -493,56 +424,57 @@ def generate_source(functions: dict[str, ca.Function]) -> str:
     return gen.dump()
 
 
-def library_key(source: str, cc: str | None = None, flags: tuple[str, ...] = CFLAGS) -> str:
-    """Cache key: SHA-256 of the C source, the compiler's name and the flags."""
-    h = hashlib.sha256(source.encode())
-    h.update(("\0" + os.path.basename(cc or "") + "\0" + " ".join(flags)).encode())
-    return h.hexdigest()
 
 
-def compile_library(source: str, root: Path | None = None, flags: tuple[str, ...] = CFLAGS) -> CompiledNLP:
-    """Compile ``source`` with ``flags`` into ``<root>/<sha256>/nlp.so``, or reuse the cached library.
+def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:
+    """Build, code-generate and compile (or load from the cache under ``root``) the NLP library of a formulation."""
+    return generated_library(lambda: generate_source(build_nlp_functions(model, settings)), CFLAGS, root)
 
-    Raises
-    ------
-    RuntimeError
-        If no C compiler is installed or the compiler fails (with its message).
+
+def fatrop_options(settings: NMPCSettings) -> dict:
+    """Options handed to fatrop."""
+    return {"print_level": 0, "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
+            "mu_init": settings.mu_init, "bound_push": settings.bound_push, **dict(settings.fatrop_extra)}
+
+
+def expanded_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str) -> ca.Function:
+    """fatrop on ``problem``'s NLP expanded to SX, derivatives by CasADi's AD (no compiler needed)."""
+    opts = {"expand": True, "print_time": False, "structure_detection": "auto", "equality": problem.equality,
+            "fatrop": fatrop_options(settings)}
+    return ca.nlpsol(name, "fatrop", problem.nlp, opts)
+
+
+def stacked_solver(problem: MultiStageNLP, settings: NMPCSettings, lib: CompiledLibrary, name: str) -> ca.Function:
+    """fatrop on the compiled library ``lib`` of the stacked layout (an ``nlpsol``)."""
+    opts = {"print_time": False, "structure_detection": "auto", "equality": problem.equality, "calc_lam_p": False,
+            "fatrop": fatrop_options(settings)}
+    return ca.nlpsol(name, "fatrop", lib.function("nlp"), opts)
+
+
+class SeriesSolver:
+    """fatrop on the compiled library ``lib`` of the scenario-series OCP, called like the stacked ``nlpsol``.
+
+    ``x0``, ``lbx``, ``ubx`` and the returned ``x`` are stacked decision vectors (:class:`OCPLayout`); they are
+    mapped onto the series vector by one gather each (every carry starts at u^1_0 of the guess). ``lbg`` and
+    ``ubg`` must be the stacked problem's own constraint bounds (the series OCP has its own rows, with the same
+    meaning); anything else raises.
     """
-    global COMPILE_COUNT
-    cc = compiler()
-    key = library_key(source, cc, flags)
-    folder = (root or cache_dir()) / key
-    lib = folder / "nlp.so"
-    if lib.is_file():
-        return CompiledNLP(lib, key, False, 0.0, 0.0, len(source))
-    if cc is None:
-        raise RuntimeError("no C compiler (gcc/cc, or $CC) found to build the NMPC's NLP library")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp_c = tempfile.mkstemp(suffix=".c", prefix=".nlp-", dir=folder)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(source)
-    tmp_so = tmp_c[:-2] + ".so"
-    start = time.perf_counter()
-    try:
-        proc = subprocess.run([cc, *flags, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"compiling the NLP library failed ({cc}): {proc.stderr[-2000:]}")
-        os.replace(tmp_c, folder / "nlp.c")
-        os.replace(tmp_so, lib)  # atomic: a concurrent loader sees no partial library
-    finally:
-        for leftover in (tmp_c, tmp_so):
-            if os.path.exists(leftover):
-                os.remove(leftover)
-    COMPILE_COUNT += 1
-    return CompiledNLP(lib, key, True, 0.0, time.perf_counter() - start, len(source))
 
+    def __init__(self, problem: MultiStageNLP, settings: NMPCSettings, lib: CompiledLibrary, name: str) -> None:
+        self.layout, _, structure = series_structure(settings)
+        self._lbg, self._ubg = series_constraint_bounds(settings)
+        self.problem = problem
+        opts = {"print_time": False, "structure_detection": "manual", **structure, "calc_lam_p": False,
+                "fatrop": fatrop_options(settings)}
+        self.solver = ca.nlpsol(name, "fatrop", lib.function("nlp"), opts)
 
-def compiled_nlp(model, settings, root: Path | None = None) -> tuple[CompiledNLP, dict[str, ca.Function]]:
-    """Build, code-generate and compile (or load from the cache) the NLP library of a formulation."""
-    start = time.perf_counter()
-    funcs = build_nlp_functions(model, settings)
-    source = generate_source(funcs)
-    codegen_s = time.perf_counter() - start
-    lib = compile_library(source, root)
-    lib.codegen_s = codegen_s
-    return lib, funcs
+    def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
+        lay = self.layout
+        require_own_bounds(self.problem, "the series layout", lbg=lbg, ubg=ubg)
+        lo, hi = lay.bounds(np.asarray(lbx, dtype=float).ravel(), np.asarray(ubx, dtype=float).ravel())
+        res = self.solver(x0=lay.from_stacked(np.asarray(x0, dtype=float).ravel()), p=p, lbx=lo, ubx=hi,
+                          lbg=self._lbg, ubg=self._ubg)
+        return {"x": lay.to_stacked(np.asarray(res["x"]).ravel()), "f": res["f"]}
+
+    def stats(self) -> dict:
+        return self.solver.stats()
