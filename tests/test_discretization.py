@@ -1,4 +1,4 @@
-"""The NMPC's prediction model (RK4 over t_c) against an accurate integration (DESIGN §1)."""
+"""The NMPC's prediction model (RK4 over t_c) against an accurate integration."""
 
 import numpy as np
 import yaml

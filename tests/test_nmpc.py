@@ -2,16 +2,19 @@
 solvers (tree_ip and fatrop) agree with plain IPOPT, the stacked and series layouts give the same solution,
 failures fall back, and the compiled library is cached per formulation.
 
-Short horizon (N = 20) to keep the file fast; the paper horizon is measured by ``make bench``.
+The paper's settings (config/config.yaml) at a short horizon (N = 20) to keep the file fast; the paper horizon is
+measured by ``make bench``.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
+import yaml
 
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
 from towkite.nmpc import build, fatrop
@@ -21,12 +24,13 @@ from towkite.nmpc.solver import create_solver
 
 N_TEST = 20
 STATES = [np.array([0.6, 0.1, 0.3]), np.array([0.5, -0.2, -0.8]), np.array([0.7, 0.25, 1.0])]
+PAPER_NMPC = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["nmpc"]
 
 
 @pytest.fixture(scope="module")
 def settings():
     """fatrop's settings: the layout and library tests are about its compiled NLP."""
-    return NMPCSettings(horizon=N_TEST, solver="fatrop")
+    return NMPCSettings.from_config({**PAPER_NMPC, "horizon": N_TEST, "solver": "fatrop"})
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +67,7 @@ def ipopt(ctrl, model, settings):
 def _solve_from(solver, ctrl, x, u_prev, guess, eta=0.0):
     pr = ctrl.problem
     res = solver(x0=guess, p=np.r_[x, u_prev, eta], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
-    return np.asarray(res["x"]).ravel(), solve_status(solver.stats())
+    return np.asarray(res["x"]).ravel(), solve_status(solver.stats(), ctrl.settings.max_iter)
 
 
 def test_compiled_nlp_equals_plain_nlp(stacked, model, settings):
@@ -266,22 +270,31 @@ def test_solve_status_mapping():
     assert solve_status({"return_status": 1, "success": False, "iter_count": 201}, max_iter=200) == "MaxIterExceeded"
     assert solve_status({"return_status": 1, "success": False, "iter_count": 17}, max_iter=200) == "fatrop_failed"
     assert solve_status({"return_status": 0, "success": False, "iter_count": 3}, max_iter=200) == "fatrop_failed"
-    assert solve_status({"return_status": "Solve_Succeeded", "success": True}) == "ok"
-    assert solve_status({"return_status": "Solved_To_Acceptable_Level", "success": True}) == "acceptable"
-    assert solve_status({"return_status": "Maximum_Iterations_Exceeded", "success": False}) == \
+    assert solve_status({"return_status": "Solve_Succeeded", "success": True}, max_iter=200) == "ok"
+    assert solve_status({"return_status": "Solved_To_Acceptable_Level", "success": True}, max_iter=200) == "acceptable"
+    assert solve_status({"return_status": "Maximum_Iterations_Exceeded", "success": False}, max_iter=200) == \
         "Maximum_Iterations_Exceeded"
 
 
-def test_settings_are_checked():
+def test_settings_are_checked(settings):
     with pytest.raises(ValueError, match="mu_init"):
-        NMPCSettings(mu_init=0.0)
+        replace(settings, mu_init=0.0)
     with pytest.raises(ValueError, match="fatrop_tol"):
-        NMPCSettings(fatrop_tol=2.0)
+        replace(settings, fatrop_tol=2.0)
     with pytest.raises(ValueError, match="bound_push"):
-        NMPCSettings(bound_push=0.0)
+        replace(settings, bound_push=0.0)
     with pytest.raises(ValueError, match="nmpc.layout"):
-        NMPCSettings(layout="diagonal")
+        replace(settings, layout="diagonal")
     assert NXS == 16 and NUS == 8
+
+
+def test_settings_from_config_name_missing_and_unknown_keys():
+    assert NMPCSettings.from_config(PAPER_NMPC).fatrop_extra == ()  # the one optional key
+    without = {k: v for k, v in PAPER_NMPC.items() if k not in ("layout", "mu_init")}
+    with pytest.raises(ValueError, match="config section nmpc lacks mu_init, layout"):
+        NMPCSettings.from_config(without)
+    with pytest.raises(ValueError, match="unknown keys horizon_s"):
+        NMPCSettings.from_config({**PAPER_NMPC, "horizon_s": 12.0})
 
 
 

@@ -12,10 +12,12 @@ import ctypes
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
+import yaml
 
 from towkite.nmpc import build
 from towkite.nmpc.controller import MultiStageNMPC
@@ -24,11 +26,13 @@ from towkite.nmpc.tree_ip import N_XI, N_Z, SOLVED, TreeIPSolver, _bind, stacked
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])
+PAPER_NMPC = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["nmpc"]
 
 
 @pytest.fixture(scope="module")
 def settings():
-    return NMPCSettings(horizon=N_TEST, solver="tree_ip")
+    """The paper's settings at a short horizon."""
+    return NMPCSettings.from_config({**PAPER_NMPC, "horizon": N_TEST, "solver": "tree_ip"})
 
 
 @pytest.fixture(scope="module")

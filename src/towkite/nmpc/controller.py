@@ -132,8 +132,7 @@ class MultiStageNMPC:
 
         A solve warm-started from the shifted previous plan that does not converge is retried once from the
         cold guess; only if that fails too is the fallback applied, and the next call then starts cold
-        (a stale plan is a poor starting point for an interior-point method: measured on replayed
-        closed-loop estimates, it turns one failure into a cascade).
+        (config/README.md, "warm start", gives the reason).
         """
         start = time.perf_counter()
         x = np.asarray(x_hat, dtype=float)[:N_X].copy()
@@ -171,21 +170,21 @@ class MultiStageNMPC:
         return u_next, "prev_plan"
 
 
-def solve_status(stats: dict, max_iter: int | None = None) -> str:
+def solve_status(stats: dict, max_iter: int) -> str:
     """Map solver stats to ``ok``, ``acceptable`` or the solver's own failure name.
 
-    IPOPT reports strings (``Solve_Succeeded``, ``Solved_To_Acceptable_Level``, ``Maximum_Iterations_Exceeded``,
-    …). fatrop 1.1.8 through CasADi 3.8.2 reports only an integer, 0 for success and 1 for any other outcome
-    (``fatrop_ocp_c_solve``), so a fatrop failure is named ``MaxIterExceeded`` when the iteration count
-    reached ``max_iter`` and ``fatrop_failed`` otherwise; fatrop never reports ``acceptable`` this way.
-    Everything that is not a success is a failure (the caller applies a fallback).
+    IPOPT and tree_ip report strings (``Solve_Succeeded``, ``Solved_To_Acceptable_Level``,
+    ``Maximum_Iterations_Exceeded``, …). fatrop 1.1.8 through CasADi 3.8.2 reports only an integer, 0 for success
+    and 1 for any other outcome (``fatrop_ocp_c_solve``), so a fatrop failure is named ``MaxIterExceeded`` when the
+    iteration count reached ``max_iter`` (the solve's iteration limit) and ``fatrop_failed`` otherwise; fatrop never
+    reports ``acceptable`` this way. Everything that is not a success is a failure (the caller applies a fallback).
     """
     raw = stats.get("return_status", "unknown")
     if isinstance(raw, (int, np.integer)) and not isinstance(raw, bool):
         if raw == 0 and stats.get("success", False):
             return "ok"
         iterations = stats.get("iter_count")
-        if max_iter is not None and iterations is not None and iterations >= max_iter:
+        if iterations is not None and iterations >= max_iter:
             return "MaxIterExceeded"
         return "fatrop_failed"
     raw = str(raw)

@@ -34,7 +34,7 @@ from towkite.nmpc.problem import N_PARAM, N_SCEN, NUS, NXS, MultiStageNLP, NMPCS
 #: Functions of the generated library (and the names nlpsol's factory asks for).
 NLP_FUNCTIONS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l")
 
-#: Compiler flags of the NLP library: -O2 keeps the compile of the N = 80 library to a few seconds.
+#: Compiler flags of the NLP library (-O2: a short compile; config/README.md, nmpc, on the flags).
 CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno")
 
 
@@ -411,8 +411,7 @@ def build_nlp_functions(model: KiteModel, settings: NMPCSettings) -> dict[str, c
     condition, non-anticipativity (and in series the carry and the jumps between chains) are linear rows
     ``A w − P p``, assembled directly.
     """
-    layout = getattr(settings, "layout", "stacked")
-    maps = series_structure(settings)[1] if layout == "series" else _stacked_maps(settings)
+    maps = series_structure(settings)[1] if settings.layout == "series" else _stacked_maps(settings)
     return _assemble(_block_functions(model, settings), maps, settings)
 
 

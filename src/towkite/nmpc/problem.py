@@ -31,86 +31,81 @@ NUS = 2 * N_SCEN  # stage input size (8)
 N_PARAM = 5  # [theta, phi, psi] estimate, u_prev, eta
 #: NLP solvers of the controller (NMPCSettings.solver).
 SOLVERS = ("tree_ip", "fatrop", "ipopt")
+#: How fatrop sees the four scenarios (NMPCSettings.layout).
+LAYOUTS = ("stacked", "series")
 #: fatrop options that NMPCSettings sets from keys of its own (option -> config key).
 FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bound_push", "max_iter": "max_iter"}
 
 
 @dataclass(frozen=True)
 class NMPCSettings:
-    """Settings of the multi-stage NMPC (config section ``nmpc``).
+    """Settings of the multi-stage NMPC (config section ``nmpc``; config/README.md explains each value).
 
     Attributes
     ----------
     horizon : int
-        Prediction horizon N [steps].
+        Prediction horizon N [steps], ≥ 1.
     t_c : float
-        Controller sampling time [s].
+        Controller sampling time [s], > 0.
     rk4_substeps : int
         RK4 substeps per t_c in the prediction model.
     E0_scenarios, v0_scenarios : tuple of float
-        Extreme values of E0 [-] and v0 [m/s]; the tree has their 4 combinations.
+        Extreme values of E0 [-] and v0 [m/s], two each; the tree has their 4 combinations.
     w_F : float
         Thrust weight, per N.
     w_u : float
-        Input-change weight.
+        Input-change weight, per unit of u squared.
     w_s : float
         Height-slack weight, per m².
     solver : str
-        ``"tree_ip"`` (default: :mod:`towkite.nmpc.tree_ip`), ``"fatrop"`` (general structure-exploiting OCP solver)
-        or ``"ipopt"`` (plain baseline).
+        One of :data:`SOLVERS`: ``"tree_ip"`` (:mod:`towkite.nmpc.tree_ip`), ``"fatrop"`` (general
+        structure-exploiting OCP solver, :mod:`towkite.nmpc.fatrop`) or ``"ipopt"`` (plain baseline).
     max_iter : int
-        Iteration limit of the solver.
+        Iteration limit of the solver, ≥ 1.
     tol : float
-        Convergence tolerance of IPOPT (the plain baseline), and of tree_ip and fatrop when ``fatrop_tol`` is None.
+        Convergence tolerance of IPOPT (the plain baseline), and of tree_ip and fatrop when ``fatrop_tol`` is None;
+        in (0, 1).
     fatrop_tol : float or None
-        Convergence tolerance (scaled KKT error) of tree_ip and fatrop. 1e-4 keeps |Δu0| against a tight IPOPT
-        solve below 1e-4 on the paper problem (measured, ``make bench``) at about half the iterations of 1e-6.
+        Convergence tolerance (scaled KKT error) of tree_ip and fatrop, in (0, 1); None: ``tol``.
     mu_init : float
-        Initial barrier parameter of tree_ip and fatrop (default 3e-2; fatrop's own default is 1e-1). Tuned on
-        replayed closed-loop EKF estimates of the paper problem (config/README.md): 1e-4 or 3e-5, best on the nominal
-        full-state benchmark (10–12 iterations), failed in 5–28 % of noisy closed-loop calls; 3e-2 in 0–1 %
-        at about 18 iterations per solve.
+        Initial barrier parameter of tree_ip and fatrop, in (0, 1).
     bound_push : float
-        ``bound_push`` of tree_ip (IPOPT's rule) and fatrop (and how far inside the bounds the initial slacks
-        are put, relative to max(1, |bound|)). fatrop cannot warm-start multipliers (its bound multipliers
-        start at 1 on every solve), and slacks pushed well inside the bounds suit those multipliers: 5e-2 takes
-        8.8 iterations on average on the 60 states above where fatrop's default 1e-2 takes 10.1 (with
-        ``mu_init`` 3e-5).
+        ``bound_push`` of tree_ip (IPOPT's rule) and fatrop, in (0, 1): how far inside the bounds the initial
+        point and slacks are put, relative to max(1, |bound|).
     compiled : bool
         fatrop only (tree_ip is always compiled): evaluate the NLP and its exact derivatives from a compiled
-        library of per-stage blocks (:mod:`towkite.nmpc.fatrop`, cached per formulation). False: CasADi's SX expansion
-        (slow, no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
-    fatrop_extra : tuple of (str, value) pairs
-        Further fatrop options passed verbatim (config: a mapping, e.g. ``{mu_linear_decrease_factor: 0.1}``);
-        options with a key of their own here (``tol``, ``mu_init``, ``bound_push``, ``max_iter``) are refused.
-        Empty by default; ``python -m towkite.tools.nmpc_tuning`` measures such variants on replayed problems.
+        library of per-stage blocks (:mod:`towkite.nmpc.fatrop`, cached per formulation). False: CasADi's SX
+        expansion (no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
     layout : str
-        fatrop only: how the four scenarios form one OCP. ``"stacked"``: side by side, 81 stages of 16
-        states and 8 inputs. ``"series"``: one after another, 4 (N + 1) stages of 5 states
-        ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc.fatrop.SeriesLayout`; the
-        same NLP up to the carried u^1_0 and the order of variables and constraints), whose Riccati steps
-        are cheaper: fatrop's step computation halves, the same iterates (default ``series``; closed loop at
-        N = 80, load ≈ 4: median 15–20 ms against 21–24 ms stacked). Needs the compiled library (without
-        a compiler the stacked SX expansion is used); solutions are exchanged in the stacked convention.
+        fatrop only, one of :data:`LAYOUTS`: how the four scenarios form one OCP. ``"stacked"``: side by side,
+        N + 1 stages of 16 states and 8 inputs. ``"series"``: one after another, 4 (N + 1) stages of 5 states
+        ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc.fatrop.SeriesLayout`; the same NLP
+        up to the carried u^1_0 and the order of variables and constraints), with cheaper Riccati steps. Needs
+        the compiled library (without a compiler the stacked SX expansion is used).
+    fatrop_extra : tuple of (str, value) pairs
+        Further fatrop options passed verbatim (config: an optional mapping, e.g.
+        ``{mu_linear_decrease_factor: 0.1}``; absent: none); only with ``solver: fatrop``. Options with a key of
+        their own here (:data:`FATROP_OWN_KEYS`) are refused. ``python -m towkite.tools.nmpc_tuning`` measures
+        such variants on replayed problems.
     """
 
-    horizon: int = 80
-    t_c: float = 0.15
-    rk4_substeps: int = 2
-    E0_scenarios: tuple[float, ...] = (4.0, 6.0)
-    v0_scenarios: tuple[float, ...] = (7.0, 13.0)
-    w_F: float = 1.0e-4
-    w_u: float = 0.5
-    w_s: float = 1.0e3
-    solver: str = "tree_ip"
-    max_iter: int = 200
-    tol: float = 1.0e-6
-    fatrop_tol: float | None = 1.0e-4
-    mu_init: float = 3.0e-2
-    bound_push: float = 5.0e-2
-    compiled: bool = True
-    layout: str = "series"
-    fatrop_extra: tuple[tuple[str, float | int | bool], ...] = ()
+    horizon: int
+    t_c: float
+    rk4_substeps: int
+    E0_scenarios: tuple[float, ...]
+    v0_scenarios: tuple[float, ...]
+    w_F: float
+    w_u: float
+    w_s: float
+    solver: str
+    max_iter: int
+    tol: float
+    fatrop_tol: float | None
+    mu_init: float
+    bound_push: float
+    compiled: bool
+    layout: str
+    fatrop_extra: tuple[tuple[str, float | int | bool], ...]
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -127,7 +122,7 @@ class NMPCSettings:
             raise ValueError(f"nmpc.max_iter must be >= 1, got {self.max_iter!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"nmpc.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        if self.layout not in ("stacked", "series"):
+        if self.layout not in LAYOUTS:
             raise ValueError(f"nmpc.layout must be 'stacked' or 'series', got {self.layout!r}")
         if self.fatrop_extra and self.solver != "fatrop":
             raise ValueError(f"nmpc.fatrop_extra applies to nmpc.solver: fatrop only (the solver is {self.solver!r}); "
@@ -150,13 +145,23 @@ class NMPCSettings:
 
     @classmethod
     def from_config(cls, cfg: dict) -> "NMPCSettings":
-        """Settings from the config section ``nmpc`` (unknown keys are rejected)."""
+        """Settings from the config section ``nmpc``.
+
+        Every key but ``fatrop_extra`` is required; unknown keys are rejected.
+        """
         cfg = dict(cfg)
+        cfg["fatrop_extra"] = tuple(sorted(dict(cfg.get("fatrop_extra") or {}).items()))
+        keys = list(cls.__dataclass_fields__)
+        missing = [key for key in keys if key not in cfg]
+        if missing:
+            raise ValueError(f"config section nmpc lacks {', '.join(missing)}; set them there "
+                             "(config/config.yaml has every key, config/README.md explains them)")
+        unknown = sorted(set(cfg) - set(keys))
+        if unknown:
+            raise ValueError(f"config section nmpc has unknown keys {', '.join(unknown)}; "
+                             f"the keys are {', '.join(keys)}")
         for key in ("E0_scenarios", "v0_scenarios"):
-            if key in cfg:
-                cfg[key] = tuple(float(v) for v in cfg[key])
-        if "fatrop_extra" in cfg:
-            cfg["fatrop_extra"] = tuple(sorted(dict(cfg["fatrop_extra"] or {}).items()))
+            cfg[key] = tuple(float(v) for v in cfg[key])
         return cls(**cfg)
 
 

@@ -60,8 +60,8 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteMod
         if not settings.compiled:
             return fatrop.expanded_solver(problem, settings, name), None
         if build.compiler() is None:
-            warnings.warn("no C compiler found: the NMPC falls back to CasADi's SX expansion (about 15x "
-                          "slower); install gcc for the compiled NLP library", RuntimeWarning, stacklevel=3)
+            warnings.warn("no C compiler found: fatrop falls back to CasADi's SX expansion of the NLP (much slower); "
+                          "install gcc for the compiled NLP library", RuntimeWarning, stacklevel=3)
             return fatrop.expanded_solver(problem, settings, name), None
         lib = fatrop.compiled_library(model, settings)
         if settings.layout == "series":

@@ -1,6 +1,6 @@
-"""Benchmark of the multi-stage NMPC solve → ``results/bench/nmpc.json`` (issue 2, "Speed").
+"""Benchmark of the multi-stage NMPC solve: solve times, iterations and agreement, written to a JSON file.
 
-One run measures, on the paper problem of the config (N = 80 unless ``--horizon``):
+One run measures, on the problem of the config (its ``nmpc.horizon`` unless ``--horizon``):
 
 * the configured solver (``nmpc.solver``, tree_ip by default) over ``--steps`` consecutive warm-started
   closed-loop steps: nominal plant (:class:`towkite.sim.plant.KitePlant`, E0 = 5, constant v0 = 10 m/s),
@@ -13,9 +13,9 @@ One run measures, on the paper problem of the config (N = 80 unless ``--horizon`
   constraint with its default collocation, over ``--dompc-steps`` closed-loop steps (a speed reference);
 * the compile time of the solver's library (fresh, in a temporary cache) and machine information.
 
-Usage::
+Usage (``make bench`` runs it on the paper config)::
 
-    python -m towkite.tools.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
+    python -m towkite.tools.bench_nmpc --config config/config.yaml --out nmpc.json
 """
 
 from __future__ import annotations
@@ -41,8 +41,10 @@ from towkite.nmpc.solver import create_solver, solver_library
 from towkite.provenance import machine_info, package_versions
 from towkite.sim.plant import KitePlant, Wind
 
-X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the DESIGN §1 initial-state box
+X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the initial-state box of the draws (config draws.theta0 ...)
 E0_NOMINAL, V0_NOMINAL = 5.0, 10.0
+#: Two solves reached the same local minimum when their objectives differ by at most this (cost units).
+SAME_MINIMUM_DF = 1e-2
 
 
 def _stats(seconds: list[float]) -> dict:
@@ -101,11 +103,12 @@ def run_fast(model: KiteModel, settings: NMPCSettings, config: dict, steps: int)
 
 
 def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC, cases: list,
-                 solver_name: str = "ipopt") -> dict:
-    """A reference solver (plain IPOPT, or fatrop) on the same NLP from the same guesses; timings and |Δu0|
-    against the fast solver."""
-    solver, _ = create_solver(ctrl.problem, replace(settings, solver=solver_name), model,
-                              name=f"baseline_{solver_name}")
+                 solver_name: str) -> dict:
+    """A reference solver (``solver_name``: plain IPOPT, or fatrop) on the same NLP from the same guesses; timings
+    and |Δu0| against the fast solver."""
+    extra = settings.fatrop_extra if solver_name == "fatrop" else ()
+    reference = replace(settings, solver=solver_name, fatrop_extra=extra)
+    solver, _ = create_solver(ctrl.problem, reference, model, name=f"baseline_{solver_name}")
     pr = ctrl.problem
     seconds, du, iters, statuses, df = [], [], [], [], []
     for x, u_prev, guess, u0_fast, f_fast in cases:
@@ -122,8 +125,9 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
     return {"seconds": seconds, "du": du, "iterations": iters, "status": statuses, "df": df}
 
 
-def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int, eta: float = 0.0) -> dict:
-    """do-mpc on the same problem (its default orthogonal collocation), closed loop, per-step wall time."""
+def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int, eta: float) -> dict:
+    """do-mpc on the same problem at backoff ``eta`` [m] (its default orthogonal collocation), closed loop, per-step
+    wall time."""
     import do_mpc  # the optional extra "bench"
 
     m = do_mpc.model.Model("continuous")
@@ -178,10 +182,10 @@ def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int
 def _same_min_max(base: dict) -> float | None:
     """Largest |Δu0| over the states where both solvers reached the same local minimum.
 
-    Same minimum: objectives within 0.01 (cost units; |f| ≈ 2e3, and the solver tolerances leave |Δf| ≈ 1e-3).
+    Same minimum: objectives within :data:`SAME_MINIMUM_DF` (config/README.md, nmpc, explains the margin).
     """
     du, df = np.asarray(base["du"]), np.asarray(base["df"])
-    same = np.abs(df) <= 1e-2
+    same = np.abs(df) <= SAME_MINIMUM_DF
     return float(du[same].max()) if same.any() else None
 
 
@@ -219,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
     lib = ctrl.library
     fast_stats = _stats(fast["solve_s"])
     cases = fast["cases"][: args.agreement_states]
-    base = run_baseline(model, settings, ctrl, cases)
+    base = run_baseline(model, settings, ctrl, cases, "ipopt")
     base_stats = _stats(base["seconds"])
     result = {
         "solver": settings.solver,
@@ -257,7 +261,7 @@ def main(argv: list[str] | None = None) -> dict:
             "fatrop_agreement_states_over_1e-3": int(np.sum(np.asarray(ref["du"]) > 1e-3)),
         })
     if args.dompc_steps > 0:
-        dm = run_dompc(model, settings, config, args.dompc_steps)
+        dm = run_dompc(model, settings, config, args.dompc_steps, ctrl.eta)
         dm_stats = _stats(dm["seconds"])
         result.update({"dompc_median_s": dm_stats["median_s"], "dompc_mean_s": dm_stats["mean_s"],
                        "dompc_steps": dm_stats["n"], "dompc_status_counts": dict(Counter(dm["status"])),

@@ -12,13 +12,13 @@ compared problem by problem with the recorded solutions:
 * |Δu₀|, the change of the applied input [rad/s].
 
 A replay is not the variant's own closed loop (its guesses would come from its own solutions), so it measures the
-solver on identical problems; closed-loop effects need a campaign. Usage::
+solver on identical problems; closed-loop effects need a campaign. Usage (``--out``: the JSON file written)::
 
-    python -m towkite.tools.nmpc_tuning --config config/config.yaml            # the default variants
-    python -m towkite.tools.nmpc_tuning --variant mu_init=1e-2 --variant fatrop_extra.barrier_tol_factor=100
-    python -m towkite.tools.nmpc_tuning --dual-warm-start      # + closed loops of IPOPT with cold / warm duals
-
-writes ``results/bench/nmpc_tuning.json``.
+    python -m towkite.tools.nmpc_tuning --config config/config.yaml --out tuning.json       # the default variants
+    python -m towkite.tools.nmpc_tuning --config config/config.yaml --out tuning.json \
+        --variant mu_init=1e-2 --variant fatrop_extra.barrier_tol_factor=100
+    python -m towkite.tools.nmpc_tuning --config config/config.yaml --out tuning.json \
+        --dual-warm-start                                        # + closed loops of IPOPT with cold / warm duals
 """
 
 from __future__ import annotations
@@ -42,7 +42,10 @@ from towkite.provenance import machine_info
 from towkite.sim.closed_loop import HostFeedback
 from towkite.sim.ekf import KiteEKF
 
-#: Variants measured by default (config/README.md, "Where a solve's time goes").
+#: Campaigns whose first runs are recorded.
+RECORDED_CAMPAIGNS = ("train_eta0", "eta_sweep")
+
+#: Variants measured by default (config/README.md, nmpc, "fatrop: where a solve's time goes").
 DEFAULT_VARIANTS = (
     "solver=fatrop",
     "mu_init=1e-2",
@@ -69,8 +72,7 @@ class Problem:
     status: str
 
 
-def record_problems(config: dict, campaigns: tuple[str, ...] = ("train_eta0", "eta_sweep"), runs: int = 2,
-                    duration: float = 25.0) -> list[Problem]:
+def record_problems(config: dict, *, campaigns: tuple[str, ...], runs: int, duration: float) -> list[Problem]:
     """Run the first ``runs`` runs (``duration`` s each) of ``campaigns`` and record every NMPC problem solved."""
     recorded: list[Problem] = []
     solve = MultiStageNMPC.solve
@@ -121,11 +123,11 @@ def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
     return replace(base, **{key: value if current is None else type(current)(value)})
 
 
-def replay(model: KiteModel, settings: NMPCSettings, problems: list[Problem], reps: int = 1) -> dict:
+def replay(model: KiteModel, settings: NMPCSettings, problems: list[Problem], reps: int) -> dict:
     """Solve every problem from its recorded guess with ``settings`` and compare with the recorded solutions.
 
-    With the recording's own settings the replay reproduces the recording exactly (the solver is deterministic):
-    zero objective difference and |Δu₀| = 0.
+    The CPU time is the best of ``reps`` passes. With the recording's own settings the replay reproduces the
+    recording exactly (the solver is deterministic): zero objective difference and |Δu₀| = 0.
     """
     ctrl = MultiStageNMPC(model, settings)
     pr = ctrl.problem
@@ -172,7 +174,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
 
     def __init__(self, model: KiteModel, settings: NMPCSettings, mu_init: float, warm_duals: bool,
                  eta: float = 0.0) -> None:
-        super().__init__(model, replace(settings, solver="ipopt"), eta)
+        super().__init__(model, replace(settings, solver="ipopt", fatrop_extra=()), eta)
         # the same tolerance and iteration limit as the interior-point controllers
         opts = {"print_level": 0, "sb": "yes", "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
                 "mu_init": float(mu_init)}
@@ -226,9 +228,10 @@ class DualWarmStartIpopt(MultiStageNMPC):
 DUAL_WARM_START_VARIANTS = ((False, 3e-2), (True, 1e-2), (True, 1e-4), (False, 1e-4))
 
 
-def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs: int = 2, duration: float = 20.0,
-                               variants=DUAL_WARM_START_VARIANTS) -> dict:
-    """Closed loops of :class:`DualWarmStartIpopt` (cold or warm duals, each ``mu_init``): iterations and thrust."""
+def dual_warm_start_experiment(config: dict, *, campaign: str, runs: int, duration: float,
+                               variants: tuple[tuple[bool, float], ...]) -> dict:
+    """Closed loops of :class:`DualWarmStartIpopt` over the first ``runs`` runs (``duration`` s each) of
+    ``campaign``, one per (warm duals, ``mu_init``) pair of ``variants``: iterations and thrust."""
     cfg = json.loads(json.dumps(config))
     cfg["campaigns"][campaign].update(runs=int(runs), duration=float(duration), shards=1)
     spec = CampaignSpec.from_config(campaign, cfg["campaigns"][campaign])
@@ -253,7 +256,8 @@ def dual_warm_start_experiment(config: dict, campaign: str = "train_eta0", runs:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", default="config/config.yaml")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--out", required=True, help="the JSON file written")
     ap.add_argument("--variant", action="append",
                     help="key=value (e.g. solver=fatrop) or fatrop_extra.<option>=value, run on fatrop (repeatable)")
     ap.add_argument("--runs", type=int, default=2, help="runs recorded per campaign")
@@ -261,12 +265,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--reps", type=int, default=2, help="timed passes per variant (the fastest counts)")
     ap.add_argument("--dual-warm-start", action="store_true",
                     help="also run the closed-loop IPOPT experiment: cold against shifted warm-started duals")
-    ap.add_argument("--out", default="results/bench/nmpc_tuning.json")
+    ap.add_argument("--dual-campaign", default="train_eta0", help="campaign of the dual warm-start closed loops")
+    ap.add_argument("--dual-runs", type=int, default=2, help="runs of the dual warm-start closed loops")
+    ap.add_argument("--dual-duration", type=float, default=20.0, help="seconds per dual warm-start closed loop")
     args = ap.parse_args(argv)
     config = yaml.safe_load(Path(args.config).read_text())
     base = NMPCSettings.from_config(config["nmpc"])
     variants = {text: parse_variant(text, base) for text in (args.variant or DEFAULT_VARIANTS)}
-    problems = record_problems(config, runs=args.runs, duration=args.duration)
+    problems = record_problems(config, campaigns=RECORDED_CAMPAIGNS, runs=args.runs, duration=args.duration)
     model = kite_model(config)
     result = {"config": args.config, "problems": len(problems),
               "recorded_failures": sum(p.status != "ok" for p in problems),
@@ -278,7 +284,9 @@ def main(argv: list[str] | None = None) -> dict:
         variant = result["variants"][text]
         variant["cpu_ratio_to_baseline"] = round(variant["cpu_ms_per_solve"] / base_ms, 3)
     if args.dual_warm_start:
-        result["dual_warm_start"] = dual_warm_start_experiment(config)
+        result["dual_warm_start"] = dual_warm_start_experiment(
+            config, campaign=args.dual_campaign, runs=args.dual_runs, duration=args.dual_duration,
+            variants=DUAL_WARM_START_VARIANTS)
     write_json_atomic(result, args.out)
     print(json.dumps({k: v for k, v in result.items() if k != "machine"}, indent=1))
     return result
