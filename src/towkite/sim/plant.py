@@ -72,9 +72,9 @@ def plant_step_function(model: KiteModel, t_e: float, substeps: int) -> ca.Funct
 def _shared_plant_step(model: KiteModel, t_e: float, substeps: int) -> ca.Function:
     """:func:`plant_step_function`, built once per model object, step [s] and substeps.
 
-    Building it takes ~8 ms (the symbolic 10-substep RK4), about an eighth of a 1,400-step run since the
-    step itself is evaluated on buffers; every run of a shard shares one model object, so one build
-    serves them all. The function is immutable; each :class:`KitePlant` binds its own buffers to it.
+    Building the symbolic RK4 costs a noticeable fraction of a run (the step itself is evaluated on buffers);
+    every run of a shard shares one model object, so one build serves them all. The function is immutable;
+    each :class:`KitePlant` binds its own buffers to it.
     """
     return plant_step_function(model, t_e, substeps)
 
