@@ -283,11 +283,13 @@ def test_failed_parquet_write_leaves_old_file_and_no_temporary(tmp_path, monkeyp
     old = pd.DataFrame({"a": [1, 2, 3]})
     write_parquet_atomic(old, target)
 
-    def dying_to_parquet(self, path, *args, **kwargs):
+    def dying_write_table(table, path, *args, **kwargs):
         Path(path).write_bytes(b"PAR1" + b"\0" * 96)
         raise KeyboardInterrupt  # what SIGINT raises inside the job
 
-    monkeypatch.setattr(pd.DataFrame, "to_parquet", dying_to_parquet)
+    import pyarrow.parquet
+
+    monkeypatch.setattr(pyarrow.parquet, "write_table", dying_write_table)
     with pytest.raises(KeyboardInterrupt):
         write_parquet_atomic(pd.DataFrame({"a": [9]}), target)
     monkeypatch.undo()

@@ -10,6 +10,8 @@ import pytest
 import yaml
 
 from conftest import REPO
+from towkite.artifacts import write_parquet_atomic
+from towkite.sim.records import RECORD_KEY, campaign_record
 from towkite.verify.backoff import compute_backoff, read_backoff, round_up_to_grid
 from towkite.verify.labels import label_runs
 from towkite.verify.psat import build_psat_report, eta_curve_grid, fit_psat_curves, fit_psat_from_files, plot_psat
@@ -311,10 +313,14 @@ def test_rules_end_to_end(tmp_path):
     camp = tmp_path / "results" / "campaigns"
     camp.mkdir(parents=True)
     etas = threshold_etas(40, seed=8)
-    make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0).to_parquet(camp / "eta_sweep.parquet")
-    make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0).to_parquet(camp / "guarantee_nn_eta.parquet")
-    make_sweep(np.full(12, 4.0), np.arange(12) == 3, duration=6.0, dip_at=5.8).to_parquet(
-        camp / "test_rnmpc_eta.parquet")
+
+    def write(frame, name):  # a table with the record rule simulate/merge gives it
+        record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, None)
+        write_parquet_atomic(frame, camp / f"{name}.parquet", metadata={RECORD_KEY: record})
+
+    write(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), "eta_sweep")
+    write(make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0), "guarantee_nn_eta")
+    write(make_sweep(np.full(12, 4.0), np.arange(12) == 3, duration=6.0, dip_at=5.8), "test_rnmpc_eta")
 
     dry = _snakemake(tmp_path, "-n")
     assert dry.returncode == 0, dry.stderr
@@ -334,7 +340,7 @@ def test_rules_end_to_end(tmp_path):
     assert "Nothing to be done" in _snakemake(tmp_path, "-n").stdout + _snakemake(tmp_path, "-n").stderr
     # a changed sweep (new content) reruns fit_psat but not the guarantee
     time.sleep(1.1)
-    make_sweep(etas + 0.2, etas < 3.7, duration=6.0, dip_at=2.0).to_parquet(camp / "eta_sweep.parquet")
+    write(make_sweep(etas + 0.2, etas < 3.7, duration=6.0, dip_at=2.0), "eta_sweep")
     again = _snakemake(tmp_path, "-n")
     assert again.returncode == 0, again.stderr
     jobs = again.stdout.split("Job stats:")[1].split("Reasons:")[0] if "Job stats:" in again.stdout else again.stdout
@@ -342,7 +348,7 @@ def test_rules_end_to_end(tmp_path):
 
     # the rules pass the configured run length (duration / t_e): a truncated run fails, naming campaign and run
     g = make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0)
-    g[~((g["run"] == 4) & (g["t"] > 3.0))].to_parquet(camp / "guarantee_nn_eta.parquet")
+    write(g[~((g["run"] == 4) & (g["t"] > 3.0))], "guarantee_nn_eta")
     failed = _snakemake(tmp_path, "results/verification/guarantee.json")
     assert failed.returncode != 0
     log = (tmp_path / "results/logs/guarantee.log").read_text()
