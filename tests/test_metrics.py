@@ -5,8 +5,20 @@ import json
 import pandas as pd
 import pytest
 
-from towkite.report.table2 import (TABLE2_COLUMNS, Table2Row, campaign_metrics, format_cell, method_of, paper_eta_kind,
-                             table2, table2_entries, table2_from_files, table2_markdown)
+from towkite.report.table2 import (
+    TABLE2_COLUMNS,
+    Table2Row,
+    format_cell,
+    method_of,
+    paper_eta_kind,
+    table2,
+    table2_entries,
+    table2_from_files,
+    table2_markdown,
+)
+from towkite.sim.metrics import campaign_metrics
+
+H_MIN = 100.0
 
 
 def tiny(controller="rnmpc", eta=0.0, t_c=0.15, noise_std=0.01, heights=(101.0, 99.0, 97.5, 100.0),
@@ -17,7 +29,7 @@ def tiny(controller="rnmpc", eta=0.0, t_c=0.15, noise_std=0.01, heights=(101.0, 
 
 
 def test_metrics_equal_hand_computation():
-    m = campaign_metrics(tiny())
+    m = campaign_metrics(tiny(), H_MIN)
     assert m["thrust_avg_kN"] == pytest.approx((200 + 210 + 220 + 250) / 4)
     # violations: 0, 1, 2.5, 0
     assert m["violation_avg_m"] == pytest.approx(3.5 / 4)
@@ -28,7 +40,7 @@ def test_metrics_equal_hand_computation():
 
 
 def test_no_violation_gives_zero():
-    m = campaign_metrics(tiny(heights=(120.0, 130.0, 100.0, 140.0)))
+    m = campaign_metrics(tiny(heights=(120.0, 130.0, 100.0, 140.0)), H_MIN)
     assert m["violation_avg_m"] == 0.0 and m["violation_max_m"] == 0.0
 
 
@@ -42,7 +54,7 @@ def test_table2_fills_paper_values_only_for_matching_rows():
         Table2Row("nnq_eta0", tiny("nnq"), "hil", "x3u", eta_spec=0.0),                    # method not in the paper
         Table2Row("rnmpc_eta2", tiny("rnmpc", eta=2.0), eta_spec=2.0),   # a fixed η > 0 is not the backoff column
     ]
-    t = table2(specs)
+    t = table2(specs, H_MIN)
     assert list(t.columns) == TABLE2_COLUMNS
     by = t.set_index("campaign")
     assert by.loc["test_rnmpc_eta0", "paper_thrust_avg_kN"] == 224.44
@@ -63,16 +75,16 @@ def test_table2_fills_paper_values_only_for_matching_rows():
 
 def test_method_and_settings_come_from_columns_not_names():
     # a campaign named like an RNMPC one but run with the network
-    row = table2([Table2Row("test_rnmpc_eta0", tiny("nn", t_c=0.05), "host", "x3", eta_spec=0.0)]).iloc[0]
+    row = table2([Table2Row("test_rnmpc_eta0", tiny("nn", t_c=0.05), "host", "x3", eta_spec=0.0)], H_MIN).iloc[0]
     assert row["method"] == "nn" and row["t_c_ms"] == 50 and row["paper_thrust_avg_kN"] == 227.05
     with pytest.raises(ValueError, match="controller 'mpc'"):
         method_of("mpc")
     mixed = tiny()
     mixed.loc[0, "eta"] = 1.0
     with pytest.raises(ValueError, match="'eta' should hold one value"):
-        table2([Table2Row("c", mixed)])
+        table2([Table2Row("c", mixed)], H_MIN)
     with pytest.raises(ValueError, match="features"):
-        table2([Table2Row("c", tiny("nn"))])
+        table2([Table2Row("c", tiny("nn"))], H_MIN)
 
 
 def test_table2_from_files_reads_parquet_and_weights(tmp_path):
@@ -87,7 +99,8 @@ def test_table2_from_files_reads_parquet_and_weights(tmp_path):
         "output_std": 1.0, "u_max": 10.0,
         "layers": [{"W": [[0, 0, 0]], "b": [0]}, {"W": [[1]], "b": [0]}]}))
     t = table2_from_files([{"campaign": "a", "parquet": rnmpc, "eta": 0.0, "runs": 2, "steps_per_run": 2},
-                           {"campaign": "b", "parquet": nn, "source": "hil", "weights": weights, "eta": "backoff"}])
+                           {"campaign": "b", "parquet": nn, "source": "hil", "weights": weights, "eta": "backoff"}],
+                          H_MIN)
     assert list(t["features"]) == ["", "x3"] and list(t["source"]) == ["host", "hil"]
     assert list(t["paper_eta"]) == ["zero", "backoff"]
     assert t["paper_thrust_avg_kN"].tolist() == [224.44, 221.59]  # paper columns from the entries' η
@@ -105,23 +118,25 @@ def test_table2_entries_from_config():
                                        "runs": 60, "duration": 70.0},
                             "sweep": {"controller": "rnmpc", "eta": {"uniform": [0, 10]}, "runs": 4,
                                       "duration": 2.0, "role": "sweep"}}}
-    assert table2_entries(config) == [
-        {"campaign": "test_rnmpc_eta0", "parquet": "results/campaigns/test_rnmpc_eta0.parquet",
+    entries = table2_entries(config["campaigns"], config["sim"]["t_e"], lambda c: f"tables/{c}.parquet",
+                             lambda m: f"nets/{m}/weights.json")
+    assert entries == [
+        {"campaign": "test_rnmpc_eta0", "parquet": "tables/test_rnmpc_eta0.parquet",
          "source": "host", "weights": None, "eta": 0.0, "runs": 60, "steps_per_run": 1400},
-        {"campaign": "nn_hil", "parquet": "results/campaigns/nn_hil.parquet", "source": "hil",
-         "weights": "results/models/nn_eta0/weights.json", "eta": "backoff", "runs": 60, "steps_per_run": 1400},
+        {"campaign": "nn_hil", "parquet": "tables/nn_hil.parquet", "source": "hil",
+         "weights": "nets/nn_eta0/weights.json", "eta": "backoff", "runs": 60, "steps_per_run": 1400},
     ]
 
 
 def test_paper_column_comes_from_the_campaign_spec_not_the_table_eta():
     """verification.eta_override: 0 gives the backoff campaigns η = 0 in their tables; they must still fill the
-    paper's η = 5 columns, and not collide with the η = 0 campaigns (review item 4)."""
+    paper's η = 5 columns, and not collide with the η = 0 campaigns."""
     specs = [
         Table2Row("test_rnmpc_eta0", tiny("rnmpc", thrust=(1.0,) * 4), eta_spec=0.0),
         Table2Row("test_rnmpc_eta", tiny("rnmpc", eta=0.0, thrust=(2.0,) * 4), eta_spec="backoff"),
         Table2Row("nn_eta_tc150", tiny("nn", eta=0.0), "host", "x3u", eta_spec="backoff"),
     ]
-    by = table2(specs).set_index("campaign")
+    by = table2(specs, H_MIN).set_index("campaign")
     assert by.loc["test_rnmpc_eta0", "paper_eta"] == "zero"
     assert by.loc["test_rnmpc_eta0", "paper_thrust_avg_kN"] == 224.44
     assert by.loc["test_rnmpc_eta", "paper_eta"] == "backoff"
@@ -135,12 +150,12 @@ def test_paper_column_comes_from_the_campaign_spec_not_the_table_eta():
 
 def test_run_count_and_rows_per_run_checked_against_the_config():
     ok = Table2Row("c", tiny(), eta_spec=0.0, runs=2, steps_per_run=2)
-    assert table2([ok]).iloc[0]["runs"] == 2
+    assert table2([ok], H_MIN).iloc[0]["runs"] == 2
     with pytest.raises(ValueError, match=r"campaign 'c': table has 2 runs, the config says runs = 3"):
-        table2([Table2Row("c", tiny(), eta_spec=0.0, runs=3, steps_per_run=2)])
+        table2([Table2Row("c", tiny(), eta_spec=0.0, runs=3, steps_per_run=2)], H_MIN)
     truncated = tiny().iloc[:3]  # run 1 lost its last row
     with pytest.raises(ValueError, match=r"campaign 'short': rows per run should be 2 .*run 1: 1"):
-        table2([Table2Row("short", truncated, eta_spec=0.0, runs=2, steps_per_run=2)])
+        table2([Table2Row("short", truncated, eta_spec=0.0, runs=2, steps_per_run=2)], H_MIN)
 
 
 def test_format_cell_is_public():

@@ -15,7 +15,8 @@ import pytest
 import yaml
 
 from towkite.report import document as R
-from towkite.report.table2 import PAPER_TABLE2, format_cell, paper_match
+from towkite.paper import TABLE2 as PAPER_TABLE2
+from towkite.report.table2 import format_cell, paper_match
 from towkite.report.pipeline_bench import stage_of, summarize
 
 pypdf = pytest.importorskip("pypdf")

@@ -1,11 +1,8 @@
-# Deep-learning approximation of the robust NMPC (DESIGN §2 stages 3–4): rules `train` and `table2`.
+# Deep-learning approximation of the robust NMPC (DESIGN §2 stages 3–4): rule `train` (`table2` is in report.smk).
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
-# The config helpers live in the package (towkite.policy.dataset, towkite.report.table2), where they are tested.
+# The config helpers live in the package (towkite.policy.dataset), where they are tested.
 
 from towkite.policy.dataset import training_campaign_path, training_settings
-from towkite.report.table2 import table2_entries
-
-_TABLE2_ENTRIES = table2_entries(config)
 
 
 wildcard_constraints:
@@ -33,24 +30,4 @@ rule train:
         "../scripts/train.py"
 
 
-rule table2:
-    """Table II metrics per campaign, long form with the paper's values (DESIGN §1 "Table II rows")."""
-    input:
-        campaigns=[e["parquet"] for e in _TABLE2_ENTRIES],
-        weights=sorted({e["weights"] for e in _TABLE2_ENTRIES if e["weights"]}),
-    output:
-        csv="results/tables/table2.csv",
-        md="results/tables/table2.md",
-    params:
-        entries=_TABLE2_ENTRIES,
-        h_min=config["kite"]["h_min"],
-    log:
-        "results/logs/table2.log",
-    benchmark:
-        "results/benchmarks/table2.tsv"
-    script:
-        "../scripts/table2.py"
-
-
 ALL_TARGETS.extend(expand("results/models/{model}/weights.json", model=config.get("models") or {}))
-ALL_TARGETS.extend(["results/tables/table2.csv", "results/tables/table2.md"])

@@ -7,12 +7,34 @@
 
 
 from towkite.report.document import figure_inputs, figure_outputs, report_inputs, report_settings
+from towkite.report.table2 import table2_entries
 from towkite.provenance import config_hash
 
 _REPORT = report_settings(config)
+_TABLE2_ENTRIES = table2_entries(config["campaigns"], config["sim"]["t_e"], campaign_table,
+                                 lambda model: model_file(model, "weights.json"))
 localrules: figures, pipeline_bench, report
 
 _OWN_TARGETS = ["results/bench/pipeline.json", "results/report/report.pdf", "results/report/report.typ"]
+
+
+rule table2:
+    """Table II metrics per test campaign, long form with the paper's values."""
+    input:
+        campaigns=[e["parquet"] for e in _TABLE2_ENTRIES],
+        weights=sorted({e["weights"] for e in _TABLE2_ENTRIES if e["weights"]}),
+    output:
+        csv=TABLE2_CSV,
+        md=TABLE2_MD,
+    params:
+        entries=_TABLE2_ENTRIES,
+        h_min=config["kite"]["h_min"],
+    log:
+        log_file("table2"),
+    benchmark:
+        benchmark_file("table2")
+    script:
+        "../scripts/table2.py"
 
 
 rule figures:
@@ -71,5 +93,6 @@ rule report:
         "../scripts/report.py"
 
 
+ALL_TARGETS.extend([TABLE2_CSV, TABLE2_MD])
 ALL_TARGETS.extend(figure_outputs(config).values())
 ALL_TARGETS.extend(_OWN_TARGETS)

@@ -26,7 +26,9 @@ import numpy as np
 import pandas as pd
 
 from towkite.artifacts import replace_atomic, write_bytes_atomic, write_text_atomic
-from towkite.report.table2 import PAPER_NOISE_STD, PAPER_TABLE2, format_cell, paper_match
+from towkite.paper import NOISE_STD as PAPER_NOISE_STD
+from towkite.paper import TABLE2 as PAPER_TABLE2
+from towkite.report.table2 import format_cell, paper_match
 from towkite.verify.psat import verification_settings
 
 #: Numbers the paper prints in its text (Lucia et al., §VI-C/D) — reference values, never results of ours.
@@ -72,7 +74,7 @@ OPTIONAL: dict[str, tuple[str, str]] = {
 
 #: The rule that makes each input (by name or name prefix), for error messages.
 STAGES: dict[str, str] = {
-    "table2": "rule `table2` (workflow/rules/learn.smk)",
+    "table2": "rule `table2` (workflow/rules/report.smk)",
     "psat": "rule `fit_psat` (workflow/rules/verify.smk)",
     "psat_png": "rule `fit_psat` (workflow/rules/verify.smk)",
     "guarantee": "rule `guarantee` (workflow/rules/verify.smk)",

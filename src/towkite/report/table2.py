@@ -1,11 +1,11 @@
-"""Table II metrics per campaign and the long-form Table II (DESIGN §1 "Table II rows", §3).
+"""Table II metrics per campaign and the long-form Table II (one row per test campaign).
 
 Metrics over all rows of all runs of a campaign: thrust (avg.) = mean ``thrust_kN``; violation =
 max(0, h_min − ``height_m``); violation (avg.) = its mean; violation (max.) = its maximum.
 
 The table's method, η, t_c, noise level and features come from the campaign table's own columns
 (``controller``, ``eta``, ``t_c``, ``noise_std``) and the network's weights.json — never from names.
-The paper's values (:data:`PAPER_TABLE2`) are filled in where a row matches one of its eight columns; which
+The paper's values (:data:`towkite.paper.TABLE2`) are filled in where a row matches one of its eight columns; which
 η column (η = 0 or the paper's backoff η = 5) a campaign belongs to is decided by its config spec
 (``eta: 0`` or ``eta: backoff``, :func:`paper_eta_kind`), never by the η value in its table, so a backoff
 pinned to 0 by ``verification.eta_override`` cannot land in the η = 0 columns. The displayed ``eta`` is
@@ -15,14 +15,14 @@ still the table's.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
+from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.sim.metrics import campaign_metrics
 
 #: Methods of the long-form table: robust NMPC, network (float), network as quantised/embedded.
@@ -36,22 +36,6 @@ TABLE2_COLUMNS = [
     "thrust_avg_kN", "violation_avg_m", "violation_max_m", "runs",
     "paper_eta", "paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m",
 ]
-
-#: The paper's Table II (Lucia et al.), its eight columns, all at measurement noise σ = 0.01 rad.
-#: ``eta`` is ``"zero"`` (η = 0) or ``"backoff"`` (the paper's η = 5; matched by any η > 0).
-#: Values: thrust avg. [kN], violation avg. [m], violation max. [m].
-PAPER_TABLE2: tuple[dict[str, Any], ...] = (
-    {"method": "rnmpc", "eta": "zero", "t_c_ms": 150, "thrust_avg_kN": 224.44, "violation_avg_m": 2.621e-3, "violation_max_m": 2.499},
-    {"method": "nn", "eta": "zero", "t_c_ms": 150, "thrust_avg_kN": 226.85, "violation_avg_m": 1.001e-3, "violation_max_m": 1.177},
-    {"method": "nn", "eta": "zero", "t_c_ms": 100, "thrust_avg_kN": 226.97, "violation_avg_m": 1.669e-3, "violation_max_m": 1.799},
-    {"method": "nn", "eta": "zero", "t_c_ms": 50, "thrust_avg_kN": 227.05, "violation_avg_m": 1.110e-3, "violation_max_m": 2.419},
-    {"method": "rnmpc", "eta": "backoff", "t_c_ms": 150, "thrust_avg_kN": 221.59, "violation_avg_m": 0.0, "violation_max_m": 0.0},
-    {"method": "nn", "eta": "backoff", "t_c_ms": 150, "thrust_avg_kN": 221.59, "violation_avg_m": 0.0, "violation_max_m": 0.0},
-    {"method": "nn", "eta": "backoff", "t_c_ms": 100, "thrust_avg_kN": 222.19, "violation_avg_m": 0.0, "violation_max_m": 0.0},
-    {"method": "nn", "eta": "backoff", "t_c_ms": 50, "thrust_avg_kN": 223.05, "violation_avg_m": 0.0, "violation_max_m": 0.0},
-)
-#: Measurement-noise standard deviation of all the paper's Table II columns [rad].
-PAPER_NOISE_STD = 0.01
 
 
 def method_of(controller: str) -> str:
@@ -67,7 +51,7 @@ def method_of(controller: str) -> str:
 
 def _single(frame: pd.DataFrame, column: str, campaign: str) -> Any:
     if column not in frame.columns:
-        raise ValueError(f"campaign {campaign!r}: table lacks column {column!r}; see DESIGN §3")
+        raise ValueError(f"campaign {campaign!r}: table lacks column {column!r} (the campaign table of docs/design.md)")
     values = frame[column].dropna().unique()
     if len(values) != 1:
         raise ValueError(f"campaign {campaign!r}: column {column!r} should hold one value, has {list(values)[:5]}")
@@ -92,9 +76,9 @@ def paper_match(method: str, eta_kind: str | None, t_c_ms: int, noise_std: float
     """
     if eta_kind not in ("zero", "backoff"):
         return None
-    if not math.isclose(noise_std, PAPER_NOISE_STD, rel_tol=1e-6):
+    if not math.isclose(noise_std, NOISE_STD, rel_tol=1e-6):
         return None
-    for col in PAPER_TABLE2:
+    for col in TABLE2:
         if col["method"] == method and col["eta"] == eta_kind and col["t_c_ms"] == t_c_ms:
             return col
     return None
@@ -109,7 +93,7 @@ class Table2Row:
     campaign : str
         Campaign name.
     frame : pandas.DataFrame
-        Its rows (DESIGN §3).
+        Its rows (the campaign table of docs/design.md).
     source : str
         ``"host"`` or ``"hil"``; a ``source`` column in ``frame`` takes precedence.
     features : str or None
@@ -136,7 +120,7 @@ def check_run_counts(frame: pd.DataFrame, campaign: str, runs: int | None, steps
     """Raise ``ValueError`` naming ``campaign`` if its table does not have ``runs`` runs of ``steps_per_run``
     rows each (the config's ``runs`` and ``duration / t_e``); ``None`` skips that check."""
     if "run" not in frame.columns:
-        raise ValueError(f"campaign {campaign!r}: table lacks column 'run'; see DESIGN §3")
+        raise ValueError(f"campaign {campaign!r}: table lacks column 'run' (the campaign table of docs/design.md)")
     sizes = frame.groupby("run").size()
     if runs is not None and len(sizes) != int(runs):
         raise ValueError(f"campaign {campaign!r}: table has {len(sizes)} runs, the config says runs = {runs}; "
@@ -150,8 +134,8 @@ def check_run_counts(frame: pd.DataFrame, campaign: str, runs: int | None, steps
                              "rebuild the campaign")
 
 
-def table2_row(spec: Table2Row, h_min: float = 100.0) -> dict[str, Any]:
-    """One long-form Table II row (see :data:`TABLE2_COLUMNS`)."""
+def table2_row(spec: Table2Row, h_min: float) -> dict[str, Any]:
+    """One long-form Table II row (see :data:`TABLE2_COLUMNS`); violations below ``h_min`` [m]."""
     frame = spec.frame
     check_run_counts(frame, spec.campaign, spec.runs, spec.steps_per_run)
     method = method_of(_single(frame, "controller", spec.campaign))
@@ -181,8 +165,8 @@ def table2_row(spec: Table2Row, h_min: float = 100.0) -> dict[str, Any]:
     return row
 
 
-def table2(rows_spec: Iterable[Table2Row], h_min: float = 100.0) -> pd.DataFrame:
-    """The long-form Table II: one row per campaign, columns :data:`TABLE2_COLUMNS`."""
+def table2(rows_spec: Iterable[Table2Row], h_min: float) -> pd.DataFrame:
+    """The long-form Table II: one row per campaign, columns :data:`TABLE2_COLUMNS`; ``h_min`` [m]."""
     rows = [table2_row(spec, h_min) for spec in rows_spec]
     return pd.DataFrame(rows, columns=TABLE2_COLUMNS)
 
@@ -213,8 +197,8 @@ def table2_markdown(table: pd.DataFrame) -> str:
         "eta": "η [m]", "t_c_ms": "t_c [ms]", "noise_std": "σ [rad]",
         "thrust_avg_kN": "thrust avg. [kN]", "violation_avg_m": "viol. avg. [m]",
         "violation_max_m": "viol. max. [m]", "runs": "runs",
-        "paper_eta": "paper η column", "paper_thrust_avg_kN": "paper thrust [kN]", "paper_violation_avg_m": "paper viol. avg. [m]",
-        "paper_violation_max_m": "paper viol. max. [m]",
+        "paper_eta": "paper η column", "paper_thrust_avg_kN": "paper thrust [kN]",
+        "paper_violation_avg_m": "paper viol. avg. [m]", "paper_violation_max_m": "paper viol. max. [m]",
     }
     cols = list(table.columns)
     lines = [
@@ -223,13 +207,14 @@ def table2_markdown(table: pd.DataFrame) -> str:
     ]
     for _, r in table.iterrows():
         lines.append("| " + " | ".join(format_cell(r[c], c) for c in cols) + " |")
-    note = ("\nPaper values: Lucia et al., Table II (σ = 0.01 rad; their backoff column η = 5 m is matched by the "
+    note = (f"\nPaper values: Lucia et al., Table II (σ = {NOISE_STD:g} rad; their backoff column "
+            f"η = {TEXT['eta_m']:g} m is matched by the "
             "campaigns with `eta: backoff` in the config, their η = 0 columns by `eta: 0`). "
             "Violation = max(0, h_min − h) over all rows of all runs.\n")
     return "\n".join(lines) + "\n" + note
 
 
-def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0) -> pd.DataFrame:
+def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float) -> pd.DataFrame:
     """:func:`table2` from files.
 
     Parameters
@@ -239,8 +224,8 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0
         ``weights`` (path of the network's weights.json, for its features), and optional ``eta`` (the
         campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against the table).
     """
-    from towkite.policy.dataset import feature_set_name
     from towkite.policy.controller import load_weights
+    from towkite.policy.dataset import feature_set_name
 
     specs = []
     for entry in entries:
@@ -254,30 +239,41 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float = 100.0
     return table2(specs, h_min)
 
 
-def table2_entries(config: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Inputs of rule ``table2``: one entry per test campaign of ``config["campaigns"]``.
+def table2_entries(campaigns: Mapping[str, Mapping[str, Any]], t_e: float,
+                   campaign_table: Callable[[str], str], weights_file: Callable[[str], str]) -> list[dict[str, Any]]:
+    """The entries of :func:`table2_from_files`: one per test campaign, in config order.
 
     Campaigns whose ``role`` is ``train``, ``sweep`` or ``guarantee`` are not Table II columns.
 
-    Each entry has ``campaign``, ``parquet`` (``results/campaigns/<campaign>.parquet``), ``source``
-    (the campaign's ``source`` key, default ``"host"``), ``weights`` (the weights.json of the campaign's
-    ``model`` key, or ``None``), ``eta`` (the campaign's ``eta`` key: decides the paper column),
-    ``runs`` and ``steps_per_run`` (``duration / t_e``, with ``config["sim"]["t_e"]``), as
-    :func:`table2_from_files` takes them.
+    Parameters
+    ----------
+    campaigns : mapping
+        The config's ``campaigns`` section.
+    t_e : float
+        The estimator step [s] (config ``sim.t_e``): ``steps_per_run`` = ``duration / t_e``.
+    campaign_table, weights_file : callable
+        The path of a campaign's merged table from its name, and of a network's weights.json from the model's
+        name (the workflow's path helpers).
+
+    Returns
+    -------
+    list of dict
+        Each with ``campaign``, ``parquet``, ``source`` (the campaign's ``source`` key, default ``"host"``),
+        ``weights`` (of the campaign's ``model``, or ``None``), ``eta`` (the campaign's ``eta`` key: decides
+        the paper column), ``runs`` and ``steps_per_run``.
     """
     entries = []
-    t_e = float(config["sim"]["t_e"])
-    for name, spec in (config.get("campaigns") or {}).items():
+    for name, spec in campaigns.items():
         if spec.get("role", "test") != "test":
             continue
         model = spec.get("model")
         entries.append({
             "campaign": name,
-            "parquet": f"results/campaigns/{name}.parquet",
+            "parquet": campaign_table(name),
             "source": spec.get("source", "host"),
-            "weights": f"results/models/{model}/weights.json" if model else None,
+            "weights": weights_file(model) if model else None,
             "eta": spec["eta"],
             "runs": int(spec["runs"]),
-            "steps_per_run": int(round(float(spec["duration"]) / t_e)),
+            "steps_per_run": int(round(float(spec["duration"]) / float(t_e))),
         })
     return entries
