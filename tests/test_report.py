@@ -17,7 +17,7 @@ import yaml
 from towkite.report import document as R
 from towkite.paper import TABLE2 as PAPER_TABLE2
 from towkite.report.table2 import format_cell, paper_match
-from towkite.report.pipeline_bench import stage_of, summarize
+from towkite.report.pipeline_bench import rule_of, summarize
 
 pypdf = pytest.importorskip("pypdf")
 
@@ -331,8 +331,9 @@ def test_pipeline_json(smoke_run):
         assert stage in pipe["stages"], stage
     assert pipe["busy_s"] == pytest.approx(sum(v["s"] for v in pipe["stages"].values()), abs=0.01)
     cfg = _config(smoke_run)
+    assert pipe["campaign_rule"] == "simulate"
     assert pipe["stages"]["simulate"]["jobs"] == sum(c["shards"] for c in cfg["campaigns"].values())
-    assert set(pipe["simulate_campaigns"]) == set(cfg["campaigns"])
+    assert set(pipe["campaigns"]) == set(cfg["campaigns"])
     assert "report" not in pipe["stages"] and "pipeline_bench" not in pipe["stages"]
 
 
@@ -497,13 +498,16 @@ def test_pipeline_bench_summary(tmp_path):
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(header + f"{s}\t0:00:0{int(s)}\t1\t1\t1\t1\t0\t0\t50\t{s / 2}\n")
         os.utime(p, (1000.0 + 10 * i, 1000.0 + 10 * i))
-    assert stage_of(root / "simulate/a/shard-0.tsv", root) == ("simulate", "a/shard-0")
-    out = summarize([str(root / r) for r in files], cores=2, root=root)
+    assert rule_of(root / "simulate/a/shard-0.tsv", root) == ("simulate", "a/shard-0")
+    stages = {"simulate": "simulate", "train": "train", "fit_psat": "fit_psat"}
+    out = summarize([str(root / r) for r in files], 2, root, stages, "simulate")
     assert out["stages"]["simulate"] == {"s": 6.0, "cpu_s": 3.0, "jobs": 3}
-    assert out["simulate_campaigns"]["a"] == {"s": 5.0, "jobs": 2}
+    assert out["campaigns"]["a"] == {"s": 5.0, "jobs": 2}
     assert out["busy_s"] == out["total_s"] == 10.5
     assert out["wall_s"] == pytest.approx(1040.0 - (1000.0 - 2.0))
     assert out["cores"] == 2
+    with pytest.raises(ValueError, match=r"rule 'train' has no stage"):
+        summarize([str(root / "train/m.tsv")], 2, root, {"simulate": "simulate"}, "simulate")
 
 
 def test_provenance_has_no_time():

@@ -10,6 +10,11 @@ from towkite.report.document import figure_inputs, figure_outputs, report_inputs
 from towkite.report.table2 import table2_entries
 from towkite.provenance import config_hash
 
+#: Rules whose benchmark files pipeline.json does not count: the report runs after it.
+_UNTIMED_RULES = ("report",)
+#: The rule whose benchmark files are <campaign>/<shard>: pipeline.json also sums it per campaign.
+_CAMPAIGN_RULE = "simulate"
+
 _REPORT = report_settings(config)
 _TABLE2_ENTRIES = table2_entries(config["campaigns"], config["sim"]["t_e"], campaign_table,
                                  lambda model: model_file(model, "weights.json"))
@@ -60,12 +65,15 @@ rule pipeline_bench:
         # every final target of the other stages, so every benchmark file of the DAG exists before this job
         lambda wc: sorted({t for t in ALL_TARGETS if t not in _OWN_TARGETS}),
     output:
-        json=report("results/bench/pipeline.json", category="Speed", caption="../report/pipeline.rst"),
+        json=report(PIPELINE_BENCH, category="Speed", caption="../report/pipeline.rst"),
     params:
-        root="results/benchmarks",
-        exclude=["pipeline_bench", "report"],
+        root=BENCHMARKS,
+        # rule -> stage: every rule with a benchmark file (evaluated once all rule files are parsed)
+        stages=lambda wc: {r.name: r.name for r in workflow.rules
+                           if r.benchmark is not None and r.name not in _UNTIMED_RULES},
+        campaign_rule=_CAMPAIGN_RULE,
     log:
-        "results/logs/pipeline_bench.log",
+        log_file("pipeline_bench"),
     # threads = the run's cores: the job reads them as snakemake.threads (threads, unlike params, do not
     # trigger a rerun, so a later `--cores 1` invocation does not redo this summary of the earlier run)
     threads: lambda wc: int(workflow._cores or 1)

@@ -811,9 +811,9 @@ def build_document(inputs: Mapping[str, str], config: Mapping[str, Any], provena
         rows = [[esc(k), num(v["jobs"]), num(v["s"], 4), num(v.get("cpu_s"), 4)] for k, v in pipe["stages"].items()]
         rows.append(["*total*", num(pipe.get("jobs")), num(pipe.get("busy_s"), 4), "–"])
         add(table(["stage", "jobs", "seconds", "CPU seconds"], rows, columns="(auto,) * 4"))
-        if pipe.get("simulate_campaigns"):
-            rows = [[esc(k), num(v["jobs"]), num(v["s"], 4)] for k, v in pipe["simulate_campaigns"].items()]
-            add("\n*simulate, per campaign:*\n\n")
+        if pipe.get("campaigns"):
+            rows = [[esc(k), num(v["jobs"]), num(v["s"], 4)] for k, v in pipe["campaigns"].items()]
+            add(f"\n*{esc(pipe['campaign_rule'])}, per campaign:*\n\n")
             add(table(["campaign", "shards", "seconds"], rows, columns="(auto,) * 3"))
 
     # 10 --------------------------------------------------------------------------------------------------
