@@ -1,9 +1,9 @@
-"""The report stage (issue 6): PDF sections and Table II numbers, byte-identical rebuilds, missing inputs,
-pipeline.json, Snakemake's HTML report, partial reruns, and the unit pieces of towkite.report.document."""
+"""The report stage: report.json against the artifacts (Table II against table2.csv), the PDF's sections and
+byte-identical rebuilds, the inputs the workflow names, pipeline.json, Snakemake's HTML report, partial reruns,
+and the unit pieces of towkite.report."""
 
 from __future__ import annotations
 
-import ast
 import json
 import os
 import re
@@ -14,10 +14,15 @@ import pandas as pd
 import pytest
 import yaml
 
+from towkite.paper import TABLE2
+from towkite.report import data as D
 from towkite.report import document as R
-from towkite.paper import TABLE2 as PAPER_TABLE2
-from towkite.report.table2 import format_cell, paper_match
+from towkite.report.figures import make_figures
+from towkite.report.markdown import markdown_blocks, runs_text
+from towkite.report.numbers import count, fixed, paper_value, percent, plain, sig, signed_percent
 from towkite.report.pipeline_bench import rule_of, summarize
+from towkite.report.settings import report_settings
+from towkite.report.table2 import TABLE2_COLUMNS, paper_match
 
 pypdf = pytest.importorskip("pypdf")
 
@@ -35,6 +40,17 @@ def _text(pdf: Path) -> str:
     return re.sub(r"\s+", " ", " ".join(page.extract_text() for page in reader.pages))
 
 
+def _report_json(root: Path) -> dict:
+    return json.loads((root / "results" / "report" / "report.json").read_text(encoding="utf-8"))
+
+
+def _logged(root: Path) -> dict[str, dict]:
+    """What the report job was given (logged by workflow/scripts/report.py, one JSON object per line)."""
+    log = (root / "results" / "logs" / "report.log").read_text(encoding="utf-8")
+    return {key: json.loads(re.search(rf" {key}: (\{{.*\}})$", log, re.M).group(1))
+            for key in ("inputs", "settings", "context", "producers")}
+
+
 @pytest.fixture(scope="module")
 def smoke_copy(smoke_run, tmp_path_factory) -> Path:
     """A private copy of the finished smoke run (results and .snakemake metadata, mtimes kept)."""
@@ -48,215 +64,175 @@ def pdf_text(smoke_run) -> str:
     return _text(smoke_run / "results" / "report" / "report.pdf")
 
 
-# ----------------------------------------------------------------------------------------------- end to end
-@pytest.mark.slow
-def test_pdf_has_every_section(pdf_text):
-    for heading in R.SECTIONS:
-        assert heading in pdf_text, f"section {heading!r} missing from the PDF text"
+# ------------------------------------------------------------------------------------ Table II in report.json
+_LONG = {"campaign": "campaign", "method": "method", "source": "source", "features": "features", "eta": "eta",
+         "t_c_ms": "t_c_ms", "noise_std": "noise_std", "thrust": "thrust_avg_kN", "violation_avg": "violation_avg_m",
+         "violation_max": "violation_max_m", "runs": "runs"}
 
 
-# ---------------------------------------------------------------------------------- report.typ table parser
-def _typst_tables(src: str) -> list[list[str]]:
-    """The cells (raw markup) of every ``table(...)`` in a typst source, in order."""
-    tables, pos = [], 0
-    while True:
-        start = src.find("table(", pos)
-        if start < 0:
-            return tables
-        i, paren, cells = start + len("table("), 1, []
-        while paren:
-            ch = src[i]
-            if ch == "[":  # a cell: collect up to its matching bracket, skipping escaped characters
-                depth, j = 1, i + 1
-                while depth:
-                    if src[j] == "\\":
-                        j += 2
-                        continue
-                    depth += {"[": 1, "]": -1}.get(src[j], 0)
-                    j += 1
-                cells.append(src[i + 1:j - 1])
-                i = j
-                continue
-            paren += {"(": 1, ")": -1}.get(ch, 0)
-            i += 1
-        tables.append(cells)
-        pos = i
+def _expected_row(r: dict) -> dict[str, str]:
+    fmt = {"campaign": str, "method": str, "source": str, "features": lambda v: v or "–", "eta": plain,
+           "t_c_ms": plain, "noise_std": plain, "thrust": D.thrust_text, "violation_avg": D.violation_text,
+           "violation_max": D.violation_text, "runs": count}
+    return {key: fmt[key](r[col]) for key, col in _LONG.items()}
 
 
-def _plain_lines(markup: str) -> list[str]:
-    """Typst markup of a cell → its text lines: escapes resolved, ``#f(..)[..]`` calls and ``*`` dropped,
-    ``\\ `` (a line break) splitting lines."""
-    out, i, n = [""], 0, len(markup)
-    while i < n:
-        ch = markup[i]
-        if ch == "\\":
-            nxt = markup[i + 1] if i + 1 < n else " "
-            if nxt == " ":
-                out.append("")
-            else:
-                out[-1] += nxt
-            i += 2
-        elif ch == "#":  # a function call: skip its name and (args); its [body] stays as text
-            i += 1
-            while i < n and (markup[i].isalnum() or markup[i] in "_."):
-                i += 1
-            if i < n and markup[i] == "(":
-                depth = 0
-                while True:
-                    depth += {"(": 1, ")": -1}.get(markup[i], 0)
-                    i += 1
-                    if depth == 0:
-                        break
-        elif ch in "[]*":
-            i += 1
-            if ch == "]" and i < n and markup[i] == ";":
-                i += 1
-        else:
-            out[-1] += ch
-            i += 1
-    return [line.strip() for line in out]
-
-
-def _read_table2(path: Path) -> pd.DataFrame:
-    tab = pd.read_csv(path, keep_default_na=False, na_values=[""])
-    tab["features"] = tab["features"].fillna("")
-    return tab
-
-
-_LONG_KEYS = ["campaign", "method", "source", "features", "eta", "t_c_ms", "noise_std", "thrust_avg_kN",
-              "violation_avg_m", "violation_max_m", "runs"]
-
-
-def _check_table2_cells(typ: str, tab: pd.DataFrame) -> None:
-    """Every cell of both Table II renderings in ``typ`` equals table2.csv formatted by ``format_cell``:
-    the long table row by row, and the paper-layout table column by column (ours, host twin, paper)."""
-    tables = _typst_tables(typ)
-    by_campaign = {r["campaign"]: r for r in tab.to_dict("records")}
-    # the long form: header + one row of 11 cells per csv row, in csv order
-    long = next(t for t in tables if [_plain_lines(c)[0] for c in t[:2]] == ["campaign", "method"])
-    body = [[" ".join(_plain_lines(c)) for c in long[i:i + 11]] for i in range(11, len(long), 11)]
-    expected = [[format_cell(r[k], k) for k in _LONG_KEYS] for r in tab.to_dict("records")]
-    assert len(body) == len(expected) > 0
-    for got, want in zip(body, expected):
-        assert got == want, (want[0], got, want)
-    # the paper layout: 9 columns (label + the paper's eight), rows keyed by their label
-    paper = next(t for t in tables if _plain_lines(t[0])[0] == "Method")
-    rows = {_plain_lines(paper[i])[0]: [_plain_lines(c) for c in paper[i + 1:i + 9]]
-            for i in range(9, len(paper), 9)}
-    row = {key: next(v for k, v in rows.items() if k.startswith(prefix)) for key, prefix in (
-        ("eta", "Backoff"), ("thrust_avg_kN", "Thrust"), ("violation_avg_m", "Violation (avg.)"),
-        ("violation_max_m", "Violation (max.)"), ("runs", "Runs"), ("source", "Source"), ("campaign", "Campaign"))}
-    for i, col in enumerate(PAPER_TABLE2):
-        camp = row["campaign"][i][0]
+def _check_table2(section: dict, tab: pd.DataFrame) -> None:
+    """Every cell of both Table II renderings in report.json equals table2.csv as the report formats it: the
+    long table row by row, and the paper-layout table column by column (ours, host twin, paper)."""
+    records = tab.to_dict("records")
+    assert section["rows"] == [_expected_row(r) for r in records]
+    by_campaign = {r["campaign"]: r for r in records}
+    assert len(section["columns"]) == len(TABLE2) == 8
+    for i, (got, col) in enumerate(zip(section["columns"], TABLE2)):
+        camp = got["campaign"]
         assert camp in by_campaign, f"paper column {i + 1}: no campaign ({camp!r})"
         ours = by_campaign[camp]
         method = "nn" if ours["method"] == "nnq" else ours["method"]
-        kind = ours["paper_eta"] if isinstance(ours["paper_eta"], str) else None
-        assert paper_match(method, kind, int(ours["t_c_ms"]), float(ours["noise_std"])) is col, (i, camp)
-        host = None
-        if len(row["thrust_avg_kN"][i]) == 3:  # a HIL column shows its host twin in the middle line
-            assert ours["source"] == "hil"
-            host = [r for r in by_campaign.values() if r["source"] == "host" and r["method"] == col["method"]
-                    and r["paper_eta"] == ours["paper_eta"] and r["t_c_ms"] == ours["t_c_ms"]
-                    and r["noise_std"] == ours["noise_std"]]
-            assert host, camp
-        for key in ("thrust_avg_kN", "violation_avg_m", "violation_max_m"):
-            lines = row[key][i]
-            assert lines[0] == format_cell(ours[key], key), (camp, key, lines)
-            assert lines[-1] == format_cell(col[key], key), (camp, key, lines)
-            if host:
-                assert lines[1] in {f"host {format_cell(h[key], key)}" for h in host}, (camp, key, lines)
-        assert row["eta"][i] == [format_cell(float(ours["eta"]), "eta"), "0" if col["eta"] == "zero" else "5"]
-        assert row["runs"][i] == [format_cell(ours["runs"], "runs"), "60"]
-        assert row["source"][i][0].startswith(ours["source"].upper())
+        assert paper_match(method, ours["paper_eta"] or None, int(ours["t_c_ms"]), float(ours["noise_std"])) is col
+        host = by_campaign.get(got["host_campaign"]) if got["host_campaign"] else None
+        if host is not None:
+            assert ours["source"] == "hil" and host["source"] == "host" and host["method"] == col["method"]
+            assert (host["paper_eta"], host["t_c_ms"], host["noise_std"]) == \
+                (ours["paper_eta"], ours["t_c_ms"], ours["noise_std"])
+        for key, column in (("thrust", "thrust_avg_kN"), ("violation_avg", "violation_avg_m"),
+                            ("violation_max", "violation_max_m")):
+            fmt = D.thrust_text if key == "thrust" else D.violation_text
+            paper_fmt = paper_value if key == "thrust" else D.paper_violation_text
+            assert got[key]["ours"] == fmt(ours[column]), (camp, key, got[key])
+            assert got[key]["paper"] == paper_fmt(col[column]), (camp, key, got[key])
+            assert got[key]["host"] == (fmt(host[column]) if host is not None else None), (camp, key, got[key])
+        assert got["eta"] == {"ours": plain(ours["eta"]), "paper": "0" if col["eta"] == "zero" else "5"}
+        assert got["runs"] == {"ours": count(ours["runs"]), "paper": "60"}
+        assert got["source"] == ("HIL" if ours["source"] == "hil" else "host")
+        assert got["t_c_ms"] == plain(col["t_c_ms"])
 
 
-def test_table2_cell_check_catches_a_wrong_cell():
-    """The per-cell check is not a substring test: one wrong violation cell (all others 0) fails it."""
+def _synthetic_table2() -> pd.DataFrame:
     recs = []
-    for camp, method, src, eta, kind, tc in (("r0", "rnmpc", "host", 0.0, "zero", 150), ("n0", "nn", "host", 0.0, "zero", 150),
-                                             ("n0b", "nn", "host", 0.0, "zero", 100), ("n0c", "nn", "host", 0.0, "zero", 50),
-                                             ("hil0", "nn", "hil", 0.0, "zero", 150),
-                                             ("r5", "rnmpc", "host", 0.0, "backoff", 150), ("n5", "nn", "host", 0.0, "backoff", 150),
-                                             ("n5b", "nn", "host", 0.0, "backoff", 100), ("n5c", "nn", "host", 0.0, "backoff", 50)):
+    for camp, method, src, kind, tc in (("r0", "rnmpc", "host", "zero", 150), ("n0", "nn", "host", "zero", 150),
+                                        ("n0b", "nn", "host", "zero", 100), ("n0c", "nn", "host", "zero", 50),
+                                        ("hil0", "nn", "hil", "zero", 150), ("r5", "rnmpc", "host", "backoff", 150),
+                                        ("n5", "nn", "host", "backoff", 150), ("n5b", "nn", "host", "backoff", 100),
+                                        ("n5c", "nn", "host", "backoff", 50)):
         recs.append({"campaign": camp, "method": method, "source": src, "features": "" if method == "rnmpc" else "x3u",
-                     "eta": eta, "t_c_ms": tc, "noise_std": 0.01, "thrust_avg_kN": 220.0 + tc / 100,
+                     "eta": 0.0, "t_c_ms": tc, "noise_std": 0.01, "thrust_avg_kN": 220.0 + tc / 100,
                      "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 60, "paper_eta": kind})
-    tab = pd.DataFrame(recs)
-    typ = R.table2_typst(tab, "x3u") + R.long_table_typst(tab)
-    _check_table2_cells(typ, tab)
+    return pd.DataFrame(recs)
+
+
+def test_table2_check_catches_a_wrong_cell():
+    """The per-cell check is not a substring test: one wrong violation cell (all others 0) fails it."""
+    tab = _synthetic_table2()
+    section = D.table2_data(tab, "x3u", 100.0)
+    _check_table2(section, tab)
+    assert section["columns"][1]["host_campaign"] == "n0" and section["hil_columns"] == [2]
     bad = tab.copy()
-    bad.loc[bad["campaign"] == "n5", "violation_max_m"] = 0.001  # the PDF shows 0.000, the csv says 0.001
+    bad.loc[bad["campaign"] == "n5", "violation_max_m"] = 0.001  # the report shows 0, the csv says 0.001
     with pytest.raises(AssertionError):
-        _check_table2_cells(typ, bad)
+        _check_table2(section, bad)
 
 
 @pytest.mark.slow
-def test_pdf_table2_numbers_equal_table2_csv(smoke_run, pdf_text):
-    tab = _read_table2(smoke_run / "results" / "tables" / "table2.csv")
-    typ = (smoke_run / "results" / "report" / "report.typ").read_text(encoding="utf-8")
-    _check_table2_cells(typ, tab)
-    # and the compiled PDF shows each row's numbers (the typst source above is what it was compiled from)
-    for r in tab.to_dict("records"):
-        cells = [format_cell(r[k], k) for k in _LONG_KEYS[4:]]
-        assert re.search(r"\s*".join(re.escape(c) for c in cells), pdf_text), (r["campaign"], cells)
-    cfg = _config(smoke_run)
-    cols = R.table2_columns(tab, cfg.get("train", {}).get("features"))
-    assert len(cols) == len(PAPER_TABLE2) == 8
-    for col in cols:
-        assert col["ours"] is not None, f"no campaign for paper column {col['paper']}"
+def test_report_json_table2_equals_table2_csv(smoke_run, pdf_text):
+    tab = D.read_table2(smoke_run / "results" / "tables" / "table2.csv")
+    report = _report_json(smoke_run)
+    _check_table2(report["table2"], tab)
+    # and the compiled PDF shows each row's numbers, in order
+    for row in report["table2"]["rows"]:
+        cells = [row[k] for k in ("eta", "t_c_ms", "noise_std", "thrust", "violation_avg", "violation_max", "runs")]
+        assert re.search(r"\s*".join(re.escape(c) for c in cells), pdf_text), (row["campaign"], cells)
     # HIL network rows are preferred over host rows when the config has them
     hil = {(r["method"], r["paper_eta"], r["t_c_ms"]) for r in tab.to_dict("records") if r["source"] == "hil"}
-    for col in cols:
-        key = ("nn", col["paper"]["eta"], col["paper"]["t_c_ms"])
-        if col["paper"]["method"] == "nn" and key in hil:
-            assert col["ours"]["source"] == "hil" and col["host"] is not None
+    for got, col in zip(report["table2"]["columns"], TABLE2):
+        if col["method"] == "nn" and ("nn", col["eta"], col["t_c_ms"]) in hil:
+            assert got["source"] == "HIL" and got["host_campaign"] is not None
+
+
+# ----------------------------------------------------------------------------------------------- end to end
+@pytest.mark.slow
+def test_pdf_has_every_section(smoke_run, pdf_text):
+    assert _report_json(smoke_run)["headings"] == D.SECTIONS
+    for heading in D.SECTIONS.values():
+        assert heading in pdf_text, f"section {heading!r} missing from the PDF text"
+
+
+@pytest.mark.slow
+def test_report_json_reads_the_artifacts(smoke_run, pdf_text):
+    """Sections state what the artifacts say, at the report's precision, and the PDF prints them."""
+    res = smoke_run / "results"
+    report = _report_json(smoke_run)
+    cfg = _config(smoke_run)
+    size = json.loads((res / "firmware" / "size.json").read_text())
+    timing = json.loads((res / "firmware" / "timing.json").read_text())
+    emb = report["embedded"]
+    assert emb["size"]["total_kB"] == sig(size["total_bytes"] / 1000, 3) and emb["size"]["paper_total_kB"] == "51.32"
+    assert emb["timing"]["ekf_ms"] == sig(timing["ekf_ms_at_89MHz"], 3)
+    assert emb["timing"]["nn_ms"] == sig(timing["nn_ms_at_89MHz"], 3)
+    assert emb["timing"]["cpi"] == plain(cfg["firmware"]["cpi_assumed"]) and emb["timing"]["clock_MHz"] == "89"
+    assert emb["timing"]["machine"] == "mps2-an385"
+    assert emb["timing"]["icount_shift"] == plain(cfg["firmware"]["icount_shift"])
+    for text in ("mps2-an385", f"{emb['size']['total_kB']}", "Cortex-M3", "89 MHz", "-icount"):
+        assert text in pdf_text, text
+    psat = json.loads((res / "verification" / "psat.json").read_text())
+    assert report["backoff"]["eta_m"] == plain(psat["eta"]) and report["backoff"]["runs"] == count(psat["n_runs"])
+    guar = json.loads((res / "verification" / "guarantee.json").read_text())
+    assert [r["campaign"] for r in report["guarantee"]["rows"]] == list(guar["campaigns"])
+    assert report["guarantee"]["paper_lower"] == "0.951" and report["guarantee"]["paper_violation_upper"] == "4.9 %"
+    assert [m["model"] for m in report["training"]["models"]] == list(cfg["models"])
+    assert report["overview"]["campaigns"] == count(len(cfg["campaigns"]))
+    assert [r["campaign"] for r in report["overview"]["table"]] == list(cfg["campaigns"])
+    assert report["decisions"]["blocks"], "config/README.md's decisions are missing"
+    assert "DESIGN §" not in json.dumps({k: v for k, v in report.items() if k != "decisions"}, ensure_ascii=False)
+    # no raw dump: the HIL agreement is a sentence and a table of the closed-loop pairs
+    agreement = json.loads((res / "hil" / "agreement.json").read_text())
+    assert [p["hil"] for p in emb["hil"]["pairs"]] == [p["hil"] for p in agreement["closed_loop_pairs"]]
+    assert "replay_dx_note" not in pdf_text and "closed_loop_pairs" not in pdf_text
 
 
 @pytest.mark.slow
 def test_figures_kept_under_results_figures(smoke_run):
     cfg = _config(smoke_run)
-    outs = R.figure_outputs(cfg)
-    assert {"fig_trajectory", "fig_timeseries", "fig_eta_sweep"} <= set(outs)
-    for path in outs.values():
-        data = (smoke_run / path).read_bytes()
+    figures = smoke_run / "results" / "figures"
+    names = ["fig2_trajectory.png", "fig3_timeseries.png", "eta_sweep.png"] + [f"loss_{m}.png" for m in cfg["models"]]
+    assert sorted(p.name for p in figures.iterdir()) == sorted(names)
+    for name in names:
+        data = (figures / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
-        if not path.startswith("results/figures/loss_"):  # loss.png copies keep train's own PNG as written
-            assert b"Software" not in data, path  # no metadata: bytes depend on the data only
+        if not name.startswith("loss_"):  # loss.png copies keep train's own PNG as written
+            assert b"Software" not in data, name  # no metadata: bytes depend on the data only
     # one rendering of the η-sweep: the report's figure is psat.png, byte for byte
     psat_png = (smoke_run / "results" / "verification" / "psat.png").read_bytes()
-    assert (smoke_run / outs["fig_eta_sweep"]).read_bytes() == psat_png
+    assert (figures / "eta_sweep.png").read_bytes() == psat_png
+    report = _report_json(smoke_run)
+    assert report["trajectory"]["image"] == "/results/figures/fig2_trajectory.png"
+    assert report["backoff"]["image"] == "/results/figures/eta_sweep.png"
 
 
 @pytest.mark.slow
 def test_report_pdf_byte_identical_on_rerun(smoke_copy, run_snakemake):
-    pdf = smoke_copy / "results" / "report" / "report.pdf"
-    first = pdf.read_bytes()
+    out = smoke_copy / "results" / "report"
+    first = {name: (out / name).read_bytes() for name in ("report.pdf", "report.json", "report.typ")}
     run_snakemake(smoke_copy, "--cores", "1", "--configfile", "config/smoke.yaml", "--forcerun", "report",
                   "results/report/report.pdf")
-    second = pdf.read_bytes()
-    assert first == second, "report.pdf differs between two runs on the same inputs"
-    # and built a third time directly from the library, into another file
-    cfg = _config(smoke_copy)
-    inputs = {k: str(smoke_copy / v) for k, v in _report_job_inputs(smoke_copy).items()}
-    from towkite.provenance import collect
-    out = smoke_copy / "results" / "report" / "again.pdf"
-    R.make_report(inputs, cfg, out, smoke_copy / "results" / "report" / "again.typ", collect(cfg, smoke_copy),
-                  root=smoke_copy)
-    assert out.read_bytes() == first
-
-
-def _report_job_inputs(root: Path) -> dict[str, str]:
-    """The named inputs Snakemake gave the report job (logged by workflow/scripts/report.py)."""
-    log = (root / "results" / "logs" / "report.log").read_text(encoding="utf-8")
-    return ast.literal_eval(re.search(r"inputs: (\{.*\})", log).group(1))
+    for name, data in first.items():
+        assert (out / name).read_bytes() == data, f"{name} differs between two runs on the same inputs"
+    # and built a third time directly from the library, into other files, from what the job was given
+    job = _logged(smoke_copy)
+    inputs = {k: str(smoke_copy / v) for k, v in job["inputs"].items()}
+    prov = R.report_provenance(json.loads(first["report.json"])["provenance"]["config_sha256"], smoke_copy)
+    again = {"json": out / "again.json", "typ": out / "again.typ", "pdf": out / "again.pdf"}
+    R.make_report(inputs, job["settings"], D.ReportContext(**job["context"]), prov, again, smoke_copy,
+                  job["producers"])
+    assert again["pdf"].read_bytes() == first["report.pdf"]
+    assert again["typ"].read_bytes() == first["report.typ"] == R.template_path().read_bytes()
 
 
 @pytest.mark.slow
 def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake):
-    """A bench file left by `make bench` neither becomes a report input nor reruns the report (review item 1);
-    the optional artifacts the report got are those a rule makes (here the HIL agreement)."""
-    got = _report_job_inputs(smoke_copy)
+    """A bench file left by `make bench` neither becomes a report input nor reruns the report; the optional
+    artifacts the report got are those a rule makes (here the HIL agreement)."""
+    got = _logged(smoke_copy)["inputs"]
     assert "hil_agreement" in got and "nmpc_bench" not in got and "nn_bench" not in got
     bench = smoke_copy / "results" / "bench"
     strays = [bench / "nmpc.json", bench / "nn.json"]
@@ -264,62 +240,73 @@ def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake
         for p in strays:
             p.write_text(json.dumps({"median_s": 0.001}))
         # the report job as planned: its input list (forced, so the dry run prints it) has no bench file
-        proc = run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
-                             "--configfile", "config/smoke.yaml", "--forcerun", "report")
-        planned = re.search(r"rule report:\n\s+input: (.*)\n", proc.stdout)
-        assert planned, proc.stdout[-3000:]
-        planned = {x.strip() for x in planned.group(1).split(",")}
+        planned = _planned_inputs(run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
+                                                "--configfile", "config/smoke.yaml", "--forcerun", "report"))
         assert "results/hil/agreement.json" in planned
         assert not {"results/bench/nmpc.json", "results/bench/nn.json"} & planned, sorted(planned)
         proc = run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
                              "--configfile", "config/smoke.yaml")
         assert "Nothing to be done" in proc.stdout, proc.stdout[-3000:]
-        assert set(R.report_inputs(_config(smoke_copy), exists=lambda p: True)) == \
-            set(R.report_inputs(_config(smoke_copy), exists=lambda p: p == "config/README.md"))
     finally:
         for p in strays:
             p.unlink(missing_ok=True)
-    typ = (smoke_copy / "results" / "report" / "report.typ").read_text(encoding="utf-8")
-    assert '#raw("make bench")' in typ
+    speed = _report_json(smoke_copy)["speed"]
+    assert speed["nmpc"] is None and speed["nn"] is None
+    assert speed["absent"] == [{"name": "nmpc_bench", "command": "make bench"},
+                               {"name": "nn_bench", "command": "make bench"}]
+
+
+def _planned_inputs(proc) -> set[str]:
+    planned = re.search(r"rule report:\n\s+input: (.*)\n", proc.stdout)
+    assert planned, proc.stdout[-3000:]
+    return {x.strip() for x in planned.group(1).split(",")}
+
+
+@pytest.mark.slow
+def test_required_input_and_verification_defaults(smoke_copy, run_snakemake):
+    """`report.require` makes an optional artifact an input; without a `verification:` section the report's
+    psat and guarantee inputs follow towkite.verify.psat's defaults."""
+    cfg = _config(smoke_copy)
+    cfg.pop("verification")
+    cfg["report"]["require"] = ["nmpc_bench"]
+    (smoke_copy / "config" / "smoke_require.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    stray = smoke_copy / "results" / "bench" / "nmpc.json"
+    stray.write_text(json.dumps({"median_s": 0.001}))
+    try:
+        planned = _planned_inputs(run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
+                                                "--configfile", "config/smoke_require.yaml", "--forcerun", "report"))
+    finally:
+        stray.unlink()
+    assert {"results/bench/nmpc.json", "results/verification/psat.json",
+            "results/verification/guarantee.json"} <= planned, sorted(planned)
 
 
 @pytest.mark.slow
 def test_report_has_no_time_stamp(smoke_run):
-    typ = (smoke_run / "results" / "report" / "report.typ").read_text(encoding="utf-8")
+    out = smoke_run / "results" / "report"
+    typ = (out / "report.typ").read_text(encoding="utf-8")
     assert "date: none" in typ
-    assert not re.search(r"20\d\d-\d\d-\d\d[ T]\d\d:\d\d", typ)
-    assert b"/CreationDate" not in (smoke_run / "results" / "report" / "report.pdf").read_bytes()
+    for text in (typ, (out / "report.json").read_text(encoding="utf-8")):
+        assert not re.search(r"20\d\d-\d\d-\d\d[ T]\d\d:\d\d", text)
+    assert b"/CreationDate" not in (out / "report.pdf").read_bytes()
 
 
 @pytest.mark.slow
 def test_missing_input_names_its_stage(smoke_copy):
-    cfg = _config(smoke_copy)
-    inputs = {k: str(smoke_copy / v) for k, v in R.report_inputs(cfg).items()}
-    inputs["psat"] = str(smoke_copy / "results" / "verification" / "nope.json")
-    with pytest.raises(R.MissingArtifactError, match=r"fit_psat"):
-        R.make_report(inputs, cfg, smoke_copy / "x.pdf", smoke_copy / "x.typ", {}, root=smoke_copy)
-    inputs = {k: str(smoke_copy / v) for k, v in R.report_inputs(cfg).items()}
-    inputs["table2"] = str(smoke_copy / "missing.csv")
+    """The producers the workflow hands the job name the rule (and its file) that makes each input."""
+    job = _logged(smoke_copy)
+    assert job["producers"]["psat"] == "rule `fit_psat` (workflow/rules/verify.smk)"
+    assert job["producers"]["table2"] == "rule `table2` (workflow/rules/report.smk)"
+    inputs = {k: str(smoke_copy / v) for k, v in job["inputs"].items()}
+    outputs = {k: smoke_copy / f"x.{k}" for k in ("json", "typ", "pdf")}
+    ctx = D.ReportContext(**job["context"])
+    with pytest.raises(R.MissingArtifactError, match=r"nope\.json \(input 'psat'\): made by rule `fit_psat`"):
+        R.make_report({**inputs, "psat": str(smoke_copy / "nope.json")}, job["settings"], ctx, {}, outputs,
+                      smoke_copy, job["producers"])
     with pytest.raises(FileNotFoundError, match=r"rule `table2`"):
-        R.make_report(inputs, cfg, smoke_copy / "x.pdf", smoke_copy / "x.typ", {}, root=smoke_copy)
-
-
-def test_required_optional_artifact_is_an_input_and_named():
-    cfg = {"campaigns": {}, "report": {"require": ["hil_agreement"]}}
-    inputs = R.report_inputs(cfg, exists=lambda p: False)
-    assert inputs["hil_agreement"] == "results/hil/agreement.json"
-    assert "nmpc_bench" not in inputs
-    # existing files do not change the input set: only rules (producible) and report.require do
-    assert set(R.report_inputs({"campaigns": {}}, exists=lambda p: True)) == \
-        set(R.report_inputs({"campaigns": {}}, exists=lambda p: p == "config/README.md"))
-    assert not {"nmpc_bench", "nn_bench", "hil_agreement"} & set(R.report_inputs({"campaigns": {}}, exists=lambda p: True))
-    inputs = R.report_inputs({"campaigns": {}}, producible=lambda p: p == "results/bench/nmpc.json",
-                             exists=lambda p: False)
-    assert "nmpc_bench" in inputs and "hil_agreement" not in inputs
-    with pytest.raises(R.MissingArtifactError, match="HIL stage"):
-        R.check_inputs({"hil_agreement": "/nonexistent/agreement.json"})
-    with pytest.raises(ValueError, match="unknown key"):
-        R.report_settings({"report": {"colour": 1}})
+        R.make_report({**inputs, "table2": str(smoke_copy / "missing.csv")}, job["settings"], ctx, {}, outputs,
+                      smoke_copy, job["producers"])
+    assert not any(p.exists() for p in outputs.values())
 
 
 @pytest.mark.slow
@@ -379,8 +366,8 @@ def test_changing_train_settings_retrains_without_any_nmpc_solve(smoke_copy, run
 
 @pytest.mark.slow
 def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(smoke_copy, run_snakemake):
-    """The codegen script only imports towkite.embedded.codegen, so the module is a declared input: an edit regenerates
-    the C, rebuilds the ELFs and re-runs the HIL columns, and nothing upstream of the networks."""
+    """The codegen script only imports towkite.embedded.codegen, so the module is a declared input: an edit
+    regenerates the C, rebuilds the ELFs and re-runs the HIL columns, and nothing upstream of the networks."""
     cfg = _config(smoke_copy)
     generator = smoke_copy / "src" / "towkite" / "embedded" / "codegen.py"
     source = generator.read_bytes()
@@ -397,126 +384,6 @@ def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(s
     hil = {n for n, c in cfg["campaigns"].items() if c.get("source") == "hil"}
     assert simulated == hil, f"re-simulated {sorted(simulated)}, expected the HIL campaigns {sorted(hil)}"
     assert "train" not in rules and "fit_psat" not in rules
-
-
-# ------------------------------------------------------------------------------------------------ units
-def test_esc_and_markdown_roundtrip(tmp_path):
-    md = ("# Title\n\nText with `code_x`, **bold** and a [link](https://example.org/a_b).\n\n## Decisions\n\n"
-          "| item | value | why |\n|---|---|---|\n| a_b | 1 \\| 2 | #x $y$ <z> @w |\n\n- one\n- two_2\n\n"
-          "## Keys\n\nskipped text\n")
-    body = R.md_to_typst(md, level_offset=0, skip_sections=["Keys"])
-    assert "skipped" not in body
-    src = "#set document(date: none)\n" + body
-    (tmp_path / "a.typ").write_text(src, encoding="utf-8")
-    R.compile_pdf(tmp_path / "a.typ", tmp_path / "a.pdf", tmp_path)
-    text = _text(tmp_path / "a.pdf")
-    for piece in ("Decisions", "code_x", "bold", "link", "a_b", "1 | 2", "#x $y$ <z> @w", "two_2"):
-        assert piece in text, piece
-
-
-def _minimal(tmp_path: Path, rows=()) -> tuple[dict, dict]:
-    """A config and inputs build_document can run on: a table2.csv and nothing else."""
-    from towkite.report.table2 import TABLE2_COLUMNS
-    pd.DataFrame(list(rows), columns=TABLE2_COLUMNS).to_csv(tmp_path / "table2.csv", index=False)
-    cfg = {"kite": {"h_min": 100.0}, "sim": {"t_e": 0.05}, "nmpc": {"horizon": 20, "solver": "fatrop"},
-           "campaigns": {}}
-    return cfg, {"table2": str(tmp_path / "table2.csv")}
-
-
-def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
-    cfg, inputs = _minimal(tmp_path)
-    (tmp_path / "nmpc.json").write_text(json.dumps({"median_s": 0.0123}))
-    typ = R.build_document(inputs, cfg, {}, root=str(tmp_path))
-    speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
-    assert '#raw("make bench")' in speed and "12.3" not in speed
-    typ = R.build_document({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, cfg, {}, root=str(tmp_path))
-    speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
-    assert "12\\.30" in speed and "nmpc\\.json and" not in speed  # read only when an input
-    assert "fatrop on the same guesses" not in speed  # an older bench file without the fatrop reference
-    (tmp_path / "nmpc.json").write_text(json.dumps({"solver": "tree_ip", "median_s": 0.01, "fatrop_median_s": 0.033}))
-    typ = R.build_document({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, cfg, {}, root=str(tmp_path))
-    speed = typ[typ.index("= Speed"):typ.index("= Provenance")]
-    assert "NMPC solve \\(tree\\_ip\\)\\, median" in speed and "fatrop on the same guesses" in speed
-    assert "[speed-up over fatrop], [3\\.3×]" in speed
-
-
-def test_report_uses_the_verification_defaults():
-    """No verification section: the guarantee campaigns default as in towkite.verify.psat (review item 2)."""
-    camps = {c: {} for c in ("eta_sweep", "guarantee_nn_eta", "test_rnmpc_eta")}
-    inputs = R.report_inputs({"campaigns": camps}, exists=lambda p: False)
-    assert inputs["guarantee"] == "results/verification/guarantee.json"
-    assert inputs["psat"] == "results/verification/psat.json"
-    assert R.figure_inputs({"campaigns": camps})["psat_png"] == "results/verification/psat.png"
-    assert "guarantee" not in R.report_inputs({"campaigns": {"guarantee_nn_eta": {}}}, exists=lambda p: False)
-    with pytest.raises(ValueError, match="unknown key"):
-        R.report_inputs({"campaigns": camps, "verification": {"guarantee_campaign": []}})
-
-
-def test_inconsistent_guarantee_json_raises_value_error(tmp_path):
-    cfg, inputs = _minimal(tmp_path)
-    (tmp_path / "g.json").write_text(json.dumps({"confidence": 0.95, "campaigns": {},
-                                                 "runs_needed": [{"epsilon": 0.01, "delta": 0.05, "runs": 300}]}))
-    with pytest.raises(ValueError, match=r"runs_needed\[0\] = 300 disagrees .* 299"):
-        R.build_document({**inputs, "guarantee": str(tmp_path / "g.json")}, cfg, {}, root=str(tmp_path))
-
-
-def test_make_figures_copies_psat_png(tmp_path):
-    src = tmp_path / "psat.png"
-    src.write_bytes(b"\x89PNG-bytes")
-    out = tmp_path / "figs" / "eta_sweep.png"
-    R.make_figures({"psat_png": str(src)}, {"fig_eta_sweep": str(out)}, {"kite": {"h_min": 100.0}})
-    assert out.read_bytes() == src.read_bytes()
-    assert sorted(p.name for p in out.parent.iterdir()) == ["eta_sweep.png"]
-
-
-def test_table2_columns_prefers_hil_and_features():
-    rows = []
-    for src, method, feat, camp in (("host", "nn", "x3", "x3"), ("host", "nn", "x3u", "x3u"),
-                                     ("hil", "nnq", "x3u", "q"), ("hil", "nn", "x3u", "hil")):
-        rows.append({"campaign": camp, "method": method, "source": src, "features": feat, "eta": 0.0,
-                     "paper_eta": "zero", "t_c_ms": 150, "noise_std": 0.01, "thrust_avg_kN": 1.0,
-                     "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 2})
-    cols = R.table2_columns(pd.DataFrame(rows), "x3u")
-    assert cols[1]["ours"]["campaign"] == "hil" and cols[1]["host"]["campaign"] == "x3u"
-    assert cols[0]["ours"] is None
-    cols = R.table2_columns(pd.DataFrame(rows[:2]), "x3u")
-    assert cols[1]["ours"]["campaign"] == "x3u" and cols[1]["host"] is None
-    # the paper column comes from paper_eta, not from η: a backoff pinned to η = 0 fills the η = 5 column
-    pinned = [{**rows[1], "campaign": "b", "paper_eta": "backoff"}, {**rows[1], "campaign": "z"}]
-    cols = R.table2_columns(pd.DataFrame(pinned), "x3u")
-    assert cols[1]["ours"]["campaign"] == "z" and cols[5]["ours"]["campaign"] == "b"
-
-
-def test_pipeline_bench_summary(tmp_path):
-    root = tmp_path / "results" / "benchmarks"
-    header = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
-    files = {"simulate/a/shard-0.tsv": 2.0, "simulate/a/shard-1.tsv": 3.0, "simulate/b/shard-0.tsv": 1.0,
-             "train/m.tsv": 4.0, "fit_psat.tsv": 0.5}
-    import os
-    for i, (rel, s) in enumerate(files.items()):
-        p = root / rel
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(header + f"{s}\t0:00:0{int(s)}\t1\t1\t1\t1\t0\t0\t50\t{s / 2}\n")
-        os.utime(p, (1000.0 + 10 * i, 1000.0 + 10 * i))
-    assert rule_of(root / "simulate/a/shard-0.tsv", root) == ("simulate", "a/shard-0")
-    stages = {"simulate": "simulate", "train": "train", "fit_psat": "fit_psat"}
-    out = summarize([str(root / r) for r in files], 2, root, stages, "simulate")
-    assert out["stages"]["simulate"] == {"s": 6.0, "cpu_s": 3.0, "jobs": 3}
-    assert out["campaigns"]["a"] == {"s": 5.0, "jobs": 2}
-    assert out["busy_s"] == out["total_s"] == 10.5
-    assert out["wall_s"] == pytest.approx(1040.0 - (1000.0 - 2.0))
-    assert out["cores"] == 2
-    with pytest.raises(ValueError, match=r"rule 'train' has no stage"):
-        summarize([str(root / "train/m.tsv")], 2, root, {"simulate": "simulate"}, "simulate")
-
-
-def test_provenance_has_no_time():
-    from towkite.provenance import collect, config_hash
-    cfg = {"b": 1, "a": [1, 2]}
-    assert config_hash(cfg) == config_hash({"a": [1, 2], "b": 1})
-    prov = collect(cfg)
-    assert set(prov) == {"git", "config_sha256", "packages", "machine"}
-    assert not re.search(r"\d\d:\d\d:\d\d", json.dumps(prov))
 
 
 @pytest.mark.slow
@@ -555,3 +422,148 @@ def test_changed_nmpc_settings_rerun_every_rnmpc_shard(smoke_run, tmp_path_facto
     planned = {(w["campaign"], int(w["shard"])) for r, w in jobs if r == "simulate"}
     rnmpc = {(n, i) for n, c in cfg["campaigns"].items() if c["controller"] == "rnmpc" for i in range(c["shards"])}
     assert rnmpc <= planned, sorted(rnmpc - planned)
+
+
+# ------------------------------------------------------------------------------------------------ units
+def test_numbers_carry_their_precision():
+    assert sig(15.188, 3) == "15.2" and sig(0.7766, 3) == "0.777" and sig(48.055, 3) == "48.1"
+    assert sig(1.126e-6, 2) == "1.1 × 10⁻⁶" and sig(0.0013, 2, small=1e-2) == "1.3 × 10⁻³"
+    assert sig(0.0, 2) == "0" and sig(None, 2) == "–" and sig(float("nan"), 2) == "–" and sig(16.8, 2) == "17"
+    assert fixed(242.86, 1) == "242.9" and fixed(-0.01, 1) == "0.0"
+    assert count(80957) == "80,957" and plain(0.5) == "0.5" and plain(150.0) == "150" and plain(0.001) == "0.001"
+    assert percent(1 - 0.951, 2) == "4.9 %"
+    assert signed_percent(-2.7, 1) == "−2.7 %" and signed_percent(0.4, 1) == "+0.4 %"
+    assert paper_value(224.44) == "224.44" and paper_value(2.499) == "2.499" and paper_value(51.32) == "51.32"
+    assert D.paper_violation_text(2.621e-3) == "2.621 × 10⁻³" and D.violation_text(1.33e-2) == "0.013"
+    assert D.thrust_text(242.86) == "242.9"
+
+
+def test_markdown_blocks():
+    md = ("# Title\n\nText with `code_x`, **bold** and a [link](https://example.org/a_b).\n\n## Decisions\n\n"
+          "| item | value | why |\n|---|---|---|\n| a_b | 1 \\| 2 | #x $y$ <z> @w |\n\n- one\n- two_2\n\n"
+          "## Keys\n\nskipped text\n\n### sub\n\nalso skipped\n\n## After\n\nkept\n")
+    blocks = markdown_blocks(md, ["Keys"])
+    assert [next(iter(b)) for b in blocks] == ["par", "heading", "table", "list", "heading", "par"]
+    assert blocks[0]["par"] == ["Text with ", {"code": "code_x"}, ", ", {"strong": "bold"}, " and a ",
+                                {"link": "https://example.org/a_b", "text": "link"}, "."]
+    assert blocks[1] == {"heading": ["Decisions"], "level": 1}
+    assert [runs_text(c) for c in blocks[2]["table"]["rows"][0]] == ["a_b", "1 | 2", "#x $y$ <z> @w"]
+    assert [runs_text(r) for r in blocks[3]["list"]] == ["one", "two_2"] and not blocks[3]["ordered"]
+    assert "skipped" not in json.dumps(blocks) and runs_text(blocks[5]["par"]) == "kept"
+
+
+def _minimal(tmp_path: Path) -> tuple[dict, dict, D.ReportContext]:
+    """Settings, inputs and context build_report_data can run on: a table2.csv and nothing else."""
+    pd.DataFrame([], columns=TABLE2_COLUMNS).to_csv(tmp_path / "table2.csv", index=False)
+    ctx = D.ReportContext(campaigns={}, models=[], t_e=0.05, h_min=100.0, horizon=20, solver="fatrop", layers=6,
+                          width=10, features="x3", firmware_model=None, readme="config/README.md",
+                          absent={"nmpc_bench": "make bench"})
+    return report_settings({}, ("nmpc_bench", "nn_bench")), {"table2": str(tmp_path / "table2.csv")}, ctx
+
+
+def test_minimal_report_compiles(tmp_path):
+    """Every section but Table II may be missing: the template says so, and the PDF builds."""
+    settings, inputs, ctx = _minimal(tmp_path)
+    outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
+    data = R.make_report(inputs, settings, ctx, {}, outputs, tmp_path, {})
+    assert data["trajectory"] is None and data["backoff"] is None and data["embedded"]["size"] is None
+    assert json.loads(outputs["json"].read_text(encoding="utf-8")) == data
+    text = _text(outputs["pdf"])
+    for piece in ("was not found", "No η-sweep in this config", "builds no firmware", "make bench"):
+        assert piece in text, piece
+
+
+def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
+    settings, inputs, ctx = _minimal(tmp_path)
+    (tmp_path / "nmpc.json").write_text(json.dumps({"median_s": 0.0123}))
+    speed = D.build_report_data(inputs, settings, ctx, {}, tmp_path)["speed"]
+    assert speed["nmpc"] is None and speed["absent"] == [{"name": "nmpc_bench", "command": "make bench"}]
+    ctx_bench = D.ReportContext(**{**ctx.__dict__, "absent": {}})
+    speed = D.build_report_data({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, settings, ctx_bench, {},
+                                tmp_path)["speed"]
+    assert speed["nmpc"]["median_ms"] == "12.3" and speed["absent"] == []  # read only when an input
+    assert speed["nmpc"]["fatrop_median_ms"] is None  # an older bench file without the fatrop reference
+    (tmp_path / "nmpc.json").write_text(json.dumps({"solver": "tree_ip", "median_s": 0.01, "fatrop_median_s": 0.033}))
+    speed = D.build_report_data({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, settings, ctx_bench, {},
+                                tmp_path)["speed"]
+    assert speed["nmpc"]["solver"] == "tree_ip" and speed["nmpc"]["fatrop_median_ms"] == "33.0"
+    assert speed["nmpc"]["speedup_fatrop"] == "3.3×"
+
+
+def test_inconsistent_guarantee_json_raises_value_error(tmp_path):
+    settings, inputs, ctx = _minimal(tmp_path)
+    (tmp_path / "g.json").write_text(json.dumps({"confidence": 0.95, "campaigns": {},
+                                                 "runs_needed": [{"epsilon": 0.01, "delta": 0.05, "runs": 300}]}))
+    with pytest.raises(ValueError, match=r"300 runs for epsilon = 0.01, delta = 0.05 disagrees .* 299"):
+        D.build_report_data({**inputs, "guarantee": str(tmp_path / "g.json")}, settings, ctx, {}, tmp_path)
+
+
+def test_settings_and_missing_inputs_are_named():
+    with pytest.raises(ValueError, match="unknown key"):
+        report_settings({"report": {"colour": 1}}, ())
+    with pytest.raises(ValueError, match=r"report.require: \['nn_bench'\] are none of the optional inputs"):
+        report_settings({"report": {"require": ["nn_bench"]}}, ("hil_agreement",))
+    assert report_settings({}, ())["figure_run"] == 0
+    with pytest.raises(R.MissingArtifactError, match=r"agreement.json \(input 'hil_agreement'\): made by the HIL"):
+        R.check_inputs({"hil_agreement": "/nonexistent/agreement.json"}, {"hil_agreement": "the HIL stage"})
+    with pytest.raises(R.MissingArtifactError, match=r"made by the workflow \(snakemake /nonexistent/a.json\)"):
+        R.check_inputs({"x": "/nonexistent/a.json"}, {})
+
+
+def test_make_figures_copies_psat_png(tmp_path):
+    src = tmp_path / "psat.png"
+    src.write_bytes(b"\x89PNG-bytes")
+    out = tmp_path / "figs" / "eta_sweep.png"
+    make_figures({"psat_png": str(src)}, {"fig_eta_sweep": str(out)}, {"fig_eta_sweep": "psat_png"}, {}, 0, 100.0)
+    assert out.read_bytes() == src.read_bytes()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["eta_sweep.png"]
+
+
+def test_table2_columns_prefers_hil_and_features():
+    rows = []
+    for src, method, feat, camp in (("host", "nn", "x3", "x3"), ("host", "nn", "x3u", "x3u"),
+                                     ("hil", "nnq", "x3u", "q"), ("hil", "nn", "x3u", "hil")):
+        rows.append({"campaign": camp, "method": method, "source": src, "features": feat, "eta": 0.0,
+                     "paper_eta": "zero", "t_c_ms": 150, "noise_std": 0.01, "thrust_avg_kN": 1.0,
+                     "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 2})
+    cols = D.table2_columns(pd.DataFrame(rows), "x3u")
+    assert cols[1]["ours"]["campaign"] == "hil" and cols[1]["host"]["campaign"] == "x3u"
+    assert cols[0]["ours"] is None
+    cols = D.table2_columns(pd.DataFrame(rows[:2]), "x3u")
+    assert cols[1]["ours"]["campaign"] == "x3u" and cols[1]["host"] is None
+    # the paper column comes from paper_eta, not from η: a backoff pinned to η = 0 fills the η = 5 column
+    pinned = [{**rows[1], "campaign": "b", "paper_eta": "backoff"}, {**rows[1], "campaign": "z"}]
+    cols = D.table2_columns(pd.DataFrame(pinned), "x3u")
+    assert cols[1]["ours"]["campaign"] == "z" and cols[5]["ours"]["campaign"] == "b"
+
+
+def test_pipeline_bench_summary(tmp_path):
+    root = tmp_path / "bench"
+    header = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
+    files = {"simulate/a/shard-0.tsv": 2.0, "simulate/a/shard-1.tsv": 3.0, "simulate/b/shard-0.tsv": 1.0,
+             "train/m.tsv": 4.0, "fit_psat.tsv": 0.5}
+    for i, (rel, s) in enumerate(files.items()):
+        p = root / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(header + f"{s}\t0:00:0{int(s)}\t1\t1\t1\t1\t0\t0\t50\t{s / 2}\n")
+        os.utime(p, (1000.0 + 10 * i, 1000.0 + 10 * i))
+    assert rule_of(root / "simulate/a/shard-0.tsv", root) == ("simulate", "a/shard-0")
+    stages = {"simulate": "simulate", "train": "train", "fit_psat": "fit_psat"}
+    out = summarize([str(root / r) for r in files], 2, root, stages, "simulate")
+    assert out["stages"]["simulate"] == {"s": 6.0, "cpu_s": 3.0, "jobs": 3}
+    assert out["campaigns"]["a"] == {"s": 5.0, "jobs": 2}
+    assert out["busy_s"] == out["total_s"] == 10.5
+    assert out["wall_s"] == pytest.approx(1040.0 - (1000.0 - 2.0))
+    assert out["cores"] == 2
+    with pytest.raises(ValueError, match=r"rule 'train' has no stage"):
+        summarize([str(root / "train/m.tsv")], 2, root, {"simulate": "simulate"}, "simulate")
+
+
+def test_provenance_has_no_time():
+    from towkite.provenance import collect, config_hash
+    cfg = {"b": 1, "a": [1, 2]}
+    assert config_hash(cfg) == config_hash({"a": [1, 2], "b": 1})
+    prov = collect(cfg)
+    assert set(prov) == {"git", "config_sha256", "packages", "machine"}
+    assert not re.search(r"\d\d:\d\d:\d\d", json.dumps(prov))
+    assert set(R.report_provenance("abc", ".")) == set(prov)

@@ -1,26 +1,135 @@
-# Stage 10 (DESIGN §2; issue 6): figures, per-stage wall time, the PDF report.
-# Included by the Snakefile after the other rule files; common.smk provides `config`, `CAMPAIGNS`, `ALL_TARGETS`.
-# Inputs are listed from the config and the rules only (towkite.report.document.report_inputs); an optional artifact of
-# another stage (results/bench/nmpc.json, results/bench/nn.json, results/hil/agreement.json) is an input when a
-# rule of this workflow makes it or when `report.require` lists it -- never because the file happens to exist
-# (the bench files come from `make bench`; the report says so when they are not inputs).
+# The report stage: Table II, the figures, per-stage wall time, report.json and the PDF.
+# Included by the Snakefile after the other rule files; common.smk provides `config`, `ALL_TARGETS` and the paths.
+# This file names the report's inputs (the names are listed in towkite.report.data) from the config and the rules
+# only: an optional artifact of another stage is an input when a rule of this workflow makes it or `report.require`
+# lists it -- never because the file happens to exist (the bench files come from `make bench`; the report says so
+# when they are not inputs).
 
+import os as _os
 
-from towkite.report.document import figure_inputs, figure_outputs, report_inputs, report_settings
-from towkite.report.table2 import table2_entries
 from towkite.provenance import config_hash
+from towkite.report.document import template_path
+from towkite.report.settings import report_settings
+from towkite.report.table2 import table2_entries
+from towkite.verify.psat import verification_settings
 
+#: Optional inputs of the report: name -> (path, what makes it when no rule of this workflow does).
+REPORT_OPTIONAL = {
+    "nmpc_bench": (NMPC_BENCH, "make bench"),
+    "nn_bench": (NN_BENCH, "make bench"),
+    "hil_agreement": (HIL_AGREEMENT, "rule `hil_agreement` (workflow/rules/firmware.smk), which runs when the "
+                      "config has HIL campaigns and firmware.agreement"),
+}
+#: The decisions the paper leaves open, a source file of the repository.
+README_MD = "config/README.md"
 #: Rules whose benchmark files pipeline.json does not count: the report runs after it.
 _UNTIMED_RULES = ("report",)
 #: The rule whose benchmark files are <campaign>/<shard>: pipeline.json also sums it per campaign.
 _CAMPAIGN_RULE = "simulate"
 
-_REPORT = report_settings(config)
-_TABLE2_ENTRIES = table2_entries(config["campaigns"], config["sim"]["t_e"], campaign_table,
+REPORT = report_settings(config, REPORT_OPTIONAL)
+_VERIFICATION = verification_settings(config)
+_CAMPAIGN_CONFIG = config["campaigns"]
+_MODELS = list(config.get("models") or {})
+_FIGURE_CAMPAIGNS = REPORT["figure_campaigns"]
+_TABLE2_ENTRIES = table2_entries(_CAMPAIGN_CONFIG, config["sim"]["t_e"], campaign_table,
                                  lambda model: model_file(model, "weights.json"))
+
 localrules: figures, pipeline_bench, report
 
-_OWN_TARGETS = ["results/bench/pipeline.json", "results/report/report.pdf", "results/report/report.typ"]
+
+def _figure_outputs():
+    """Outputs of rule `figures`: only those the config can feed."""
+    out = {}
+    if all(_FIGURE_CAMPAIGNS.get(k) in _CAMPAIGN_CONFIG for k in ("rnmpc", "nn")):
+        out["fig_trajectory"] = f"{FIGURES}/fig2_trajectory.png"
+        out["fig_timeseries"] = f"{FIGURES}/fig3_timeseries.png"
+    if _VERIFICATION["sweep_campaign"] in _CAMPAIGN_CONFIG:
+        out["fig_eta_sweep"] = f"{FIGURES}/eta_sweep.png"  # a copy of psat.png (one rendering)
+    for model in _MODELS:
+        out[f"fig_loss_{model}"] = f"{FIGURES}/loss_{model}.png"
+    return out
+
+
+FIGURE_OUTPUTS = _figure_outputs()
+#: Figures copied byte for byte: output name -> input name of rule `figures`.
+_FIGURE_COPIES = {name: ("psat_png" if name == "fig_eta_sweep" else "loss_" + name[len("fig_loss_"):])
+                  for name in FIGURE_OUTPUTS if name == "fig_eta_sweep" or name.startswith("fig_loss_")}
+
+
+def _figure_inputs():
+    inputs = {}
+    if "fig_trajectory" in FIGURE_OUTPUTS:
+        inputs["camp_rnmpc"] = campaign_table(_FIGURE_CAMPAIGNS["rnmpc"])
+        inputs["camp_nn"] = campaign_table(_FIGURE_CAMPAIGNS["nn"])
+    if "fig_eta_sweep" in FIGURE_OUTPUTS:
+        inputs["psat_png"] = PSAT_PNG
+    for model in _MODELS:
+        inputs[f"loss_{model}"] = model_file(model, "loss.png")
+    return inputs
+
+
+def _made_by_a_rule(path):
+    return any(r.is_producer(path) for r in workflow.rules if r.name not in ("all", "report"))
+
+
+def _report_inputs(wildcards):
+    """Named inputs of rule `report`. Evaluated when the DAG is built, after every rule file is parsed."""
+    camps = _CAMPAIGN_CONFIG
+    inputs = {"table2": TABLE2_CSV, "pipeline": PIPELINE_BENCH, "template": _os.path.relpath(template_path())}
+    inputs.update(FIGURE_OUTPUTS)
+    if _VERIFICATION["sweep_campaign"] in camps:
+        inputs["psat"] = PSAT_JSON
+    guarantee = _VERIFICATION["guarantee_campaigns"]
+    if guarantee and all(c in camps for c in guarantee):
+        inputs["guarantee"] = GUARANTEE_JSON
+    for model in _MODELS:
+        inputs[f"metrics_{model}"] = model_file(model, "metrics.json")
+    for key in ("rnmpc", "nn"):
+        if _FIGURE_CAMPAIGNS.get(key) in camps:
+            inputs[f"camp_{key}"] = campaign_table(_FIGURE_CAMPAIGNS[key])
+    if REPORT["speed_campaign"] in camps:
+        inputs["camp_speed"] = campaign_table(REPORT["speed_campaign"])
+    if config.get("firmware"):
+        inputs["fw_size"] = FIRMWARE_SIZE
+        inputs["fw_timing"] = FIRMWARE_TIMING
+        inputs["fw_round_trip"] = HIL_ROUND_TRIP.format(model=config["firmware"]["primary_model"])
+    for name, (path, _how) in REPORT_OPTIONAL.items():
+        if name in REPORT["require"] or _made_by_a_rule(path):
+            inputs[name] = path
+    if _os.path.exists(README_MD):
+        inputs["readme"] = README_MD
+    return inputs
+
+
+def _producers(wildcards, input):
+    """What makes each input of rule `report`, for the message of a missing one."""
+    out = {}
+    for name, path in input.items():
+        rules = [r for r in workflow.rules if r.name not in ("all", "report") and r.is_producer(path)]
+        if rules:
+            out[name] = f"rule `{rules[0].name}` ({_os.path.relpath(rules[0].snakefile)})"
+        elif name in REPORT_OPTIONAL:
+            out[name] = REPORT_OPTIONAL[name][1]
+        else:
+            out[name] = "the repository (a source file, not an artifact)"
+    return out
+
+
+def _report_context(wildcards, input):
+    """The config facts the report states (towkite.report.data.ReportContext)."""
+    firmware = config.get("firmware") or {}
+    return {
+        "campaigns": _CAMPAIGN_CONFIG, "models": _MODELS, "t_e": config["sim"]["t_e"],
+        "h_min": config["kite"]["h_min"], "horizon": config["nmpc"]["horizon"], "solver": config["nmpc"]["solver"],
+        "layers": config["train"]["layers"], "width": config["train"]["width"],
+        "features": config["train"]["features"], "firmware_model": firmware.get("primary_model"),
+        "readme": README_MD,
+        "absent": {name: how for name, (_path, how) in REPORT_OPTIONAL.items() if name not in input.keys()},
+    }
+
+
+_OWN_TARGETS = [PIPELINE_BENCH, REPORT_PDF, REPORT_TYP, REPORT_JSON]
 
 
 rule table2:
@@ -43,24 +152,26 @@ rule table2:
 
 
 rule figures:
-    """Fig. 2, Fig. 3, the η-sweep and the training curves as PNGs under results/figures/."""
+    """Fig. 2, Fig. 3, the η-sweep and the training curves as PNGs in one folder."""
     input:
-        **figure_inputs(config),
+        **_figure_inputs(),
     output:
-        **{k: report(v, category="Figures", caption="../report/figure.rst") for k, v in figure_outputs(config).items()},
+        **{k: report(v, category="Figures", caption="../report/figure.rst") for k, v in FIGURE_OUTPUTS.items()},
     params:
-        settings={k: _REPORT[k] for k in ("figure_campaigns", "figure_run")},
+        campaigns=_FIGURE_CAMPAIGNS,
+        run=REPORT["figure_run"],
+        copies=_FIGURE_COPIES,
         h_min=config["kite"]["h_min"],
     log:
-        "results/logs/figures.log",
+        log_file("figures"),
     benchmark:
-        "results/benchmarks/figures.tsv"
+        benchmark_file("figures")
     script:
         "../scripts/figures.py"
 
 
 rule pipeline_bench:
-    """Seconds per stage from the benchmark TSVs, wall time of the run and cores -> results/bench/pipeline.json."""
+    """Seconds per stage from the benchmark TSVs, wall time of the run and cores -> pipeline.json."""
     input:
         # every final target of the other stages, so every benchmark file of the DAG exists before this job
         lambda wc: sorted({t for t in ALL_TARGETS if t not in _OWN_TARGETS}),
@@ -82,25 +193,26 @@ rule pipeline_bench:
 
 
 rule report:
-    """The typst report: Table II beside the paper's, the figures, backoff, embedded, speed, provenance."""
+    """report.json from the artifacts, laid out by the package's typst template into the PDF."""
     input:
-        # evaluated when the DAG is built, after every rule file is parsed: an optional artifact is an input
-        # when any rule makes it or report.require lists it (see towkite.report.document.report_inputs)
-        unpack(lambda wc: report_inputs(config, producible=lambda p: any(
-            r.is_producer(p) for r in workflow.rules if r.name not in ("all", "report")))),
+        unpack(_report_inputs),
     output:
-        pdf=report("results/report/report.pdf", category="Report", caption="../report/report.rst"),
-        typ="results/report/report.typ",
+        json=REPORT_JSON,
+        typ=REPORT_TYP,
+        pdf=report(REPORT_PDF, category="Report", caption="../report/report.rst"),
     params:
+        settings={k: v for k, v in REPORT.items() if k != "require"},
+        context=_report_context,
+        producers=_producers,
         config_sha256=config_hash(config),
     log:
-        "results/logs/report.log",
+        log_file("report"),
     benchmark:
-        "results/benchmarks/report.tsv"
+        benchmark_file("report")
     script:
         "../scripts/report.py"
 
 
 ALL_TARGETS.extend([TABLE2_CSV, TABLE2_MD])
-ALL_TARGETS.extend(figure_outputs(config).values())
+ALL_TARGETS.extend(FIGURE_OUTPUTS.values())
 ALL_TARGETS.extend(_OWN_TARGETS)

@@ -1,11 +1,11 @@
-"""Snakemake script of rule ``figures``: campaign tables, psat.json, loss.png → results/figures/*.png."""
+"""Snakemake script of rule ``figures``: Fig. 2 and Fig. 3 from the campaign tables, copies of psat.png and loss.png."""
 
-import logging
+from towkite.report.figures import make_figures
+from towkite.scripting import rule_logger
 
-from towkite.report.document import make_figures
-
-smk = snakemake  # noqa: F821  (injected by Snakemake)
-logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,
-                    format="%(name)s %(levelname)s %(message)s")
-make_figures(dict(smk.input.items()), dict(smk.output.items()), smk.config)
-logging.getLogger(__name__).info("wrote %s", list(smk.output))
+smk = snakemake
+log = rule_logger(smk)
+params = smk.params
+make_figures(dict(smk.input.items()), dict(smk.output.items()), params.copies, params.campaigns, int(params.run),
+             float(params.h_min))
+log.info("wrote %s", list(smk.output))

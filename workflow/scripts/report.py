@@ -1,15 +1,21 @@
-"""Snakemake script of rule ``report``: the artifacts → results/report/report.typ → report.pdf (typst)."""
+"""Snakemake script of rule ``report``: the artifacts → report.json, the template as report.typ → report.pdf."""
 
-import logging
+import json
 import os
 
-from towkite.provenance import collect
-from towkite.report.document import make_report
+from towkite.report.data import ReportContext
+from towkite.report.document import make_report, report_provenance
+from towkite.scripting import rule_logger
 
-smk = snakemake  # noqa: F821  (injected by Snakemake)
-logging.basicConfig(filename=smk.log[0], filemode="w", level=logging.INFO,
-                    format="%(name)s %(levelname)s %(message)s")
+smk = snakemake
+log = rule_logger(smk)
+params = smk.params
+inputs = dict(smk.input.items())
+# one JSON object per line, so that the job can be replayed from its log
+for name, value in (("inputs", inputs), ("settings", params.settings), ("context", params.context),
+                    ("producers", params.producers)):
+    log.info("%s: %s", name, json.dumps(value))
 root = os.getcwd()
-prov = collect(smk.config, repo_dir=root)
-make_report(dict(smk.input.items()), smk.config, smk.output.pdf, smk.output.typ, prov, root=root)
-logging.getLogger(__name__).info("inputs: %s", dict(smk.input.items()))
+make_report(inputs, params.settings, ReportContext(**params.context), report_provenance(params.config_sha256, root),
+            {"json": smk.output.json, "typ": smk.output.typ, "pdf": smk.output.pdf}, root, params.producers)
+log.info("wrote %s", list(smk.output))

@@ -1,1 +1,3 @@
-"""report"""
+"""The report layer: Table II (:mod:`.table2`), the figures (:mod:`.figures`), the pipeline's wall time
+(:mod:`.pipeline_bench`), and the PDF as data (:mod:`.data`, ``report.json``) laid out by a typst template
+(:mod:`.document`, ``templates/report.typ``)."""

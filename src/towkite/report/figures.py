@@ -1,4 +1,4 @@
-"""Figures of the report (issue 6), redrawn from the campaign tables and the verification artifacts.
+"""Figures of the report, redrawn from the campaign tables, and the copies that put every figure in one folder.
 
 Every figure uses matplotlib's Agg backend and ``layout="constrained"``, and is saved as a PNG whose
 bytes depend only on the data (no ``Software``/date metadata), so the report is reproducible byte for byte.
@@ -7,12 +7,14 @@ bytes depend only on the data (no ``Software``/date metadata), so the report is 
 * :func:`fig_timeseries` — the paper's Fig. 3: thrust, input and wind over time for one parameter setting.
 
 The η-sweep figure has one rendering, :func:`towkite.verify.psat.plot_psat` (``psat.png``, saved with
-:func:`save_png`); rule ``figures`` copies it to ``results/figures/eta_sweep.png``.
+:func:`save_png`); :func:`make_figures` copies it, and every network's ``loss.png``, beside the two above.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
+from collections.abc import Mapping
 from pathlib import Path
 
 import matplotlib
@@ -22,9 +24,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from towkite.artifacts import replace_atomic  # noqa: E402
 from towkite.plotting import save_png  # noqa: E402
 
-#: Columns the trajectory figures read from a campaign table (DESIGN §3).
+#: Columns the trajectory figures read from a campaign table (the campaign table of docs/design.md).
 TRAJECTORY_COLUMNS = ["run", "t", "theta", "phi", "u", "v0", "thrust_kN", "height_m", "eta", "controller"]
 
 _STYLE = {
@@ -37,7 +40,7 @@ def select_run(frame: pd.DataFrame, run: int, name: str) -> pd.DataFrame:
     """Rows of run ``run`` of a campaign table, ordered by time; ``ValueError`` naming the campaign if absent."""
     missing = [c for c in TRAJECTORY_COLUMNS if c not in frame.columns]
     if missing:
-        raise ValueError(f"campaign {name!r}: table lacks columns {missing}; see DESIGN §3")
+        raise ValueError(f"campaign {name!r}: table lacks columns {missing} (docs/design.md)")
     sel = frame[frame["run"] == run].sort_values("t")
     if sel.empty:
         runs = sorted(frame["run"].unique().tolist())
@@ -49,7 +52,7 @@ def _eta_of(*frames: pd.DataFrame) -> float:
     return float(frames[0]["eta"].iloc[0])
 
 
-def fig_trajectory(rnmpc: pd.DataFrame, nn: pd.DataFrame, path: str | os.PathLike, *, h_min: float = 100.0,
+def fig_trajectory(rnmpc: pd.DataFrame, nn: pd.DataFrame, path: str | os.PathLike, *, h_min: float,
                    title: str | None = None) -> Path:
     """The paper's Fig. 2: (a) θ over φ, (b) height over φ with h_min and h_min + η, RNMPC and network.
 
@@ -103,3 +106,31 @@ def fig_timeseries(rnmpc: pd.DataFrame, nn: pd.DataFrame, path: str | os.PathLik
     if title:
         fig.suptitle(title, fontsize=9)
     return save_png(fig, path)
+
+
+def make_figures(inputs: Mapping[str, str], outputs: Mapping[str, str], copies: Mapping[str, str],
+                 campaigns: Mapping[str, str], run: int, h_min: float) -> None:
+    """Rule ``figures``: Fig. 2 and Fig. 3 from one run of two campaigns, and copies of finished PNGs.
+
+    Parameters
+    ----------
+    inputs, outputs : mapping
+        Named paths. When ``outputs`` has ``fig_trajectory`` and ``fig_timeseries``, ``inputs`` has the
+        campaign tables ``camp_rnmpc`` and ``camp_nn``.
+    copies : mapping
+        Output name → input name of a figure copied byte for byte (the η-sweep's psat.png, each loss.png).
+    campaigns : mapping
+        ``rnmpc`` and ``nn``: the names of the two campaigns (for error messages).
+    run : int
+        The run drawn.
+    h_min : float
+        Minimum height [m].
+    """
+    if "fig_trajectory" in outputs or "fig_timeseries" in outputs:
+        rn = select_run(pd.read_parquet(inputs["camp_rnmpc"], columns=TRAJECTORY_COLUMNS), run, campaigns["rnmpc"])
+        nn = select_run(pd.read_parquet(inputs["camp_nn"], columns=TRAJECTORY_COLUMNS), run, campaigns["nn"])
+        fig_trajectory(rn, nn, outputs["fig_trajectory"], h_min=h_min)
+        fig_timeseries(rn, nn, outputs["fig_timeseries"])
+    for out_name, in_name in copies.items():
+        src = inputs[in_name]
+        replace_atomic(outputs[out_name], lambda tmp, src=src: shutil.copyfile(src, tmp))
