@@ -421,7 +421,7 @@ the machine is where the times of @speed were measured.
 )))
 
 #let per = calc.ceil(pv.packages.len() / 3)
-#grid(columns: (1fr,) * 3, column-gutter: 10pt,
+#block(breakable: false, grid(columns: (1fr,) * 3, column-gutter: 10pt,
   ..range(3).map(i => tbl(("package", "version"),
     pv.packages.slice(calc.min(i * per, pv.packages.len()), calc.min((i + 1) * per, pv.packages.len()))
-      .map(r => (r.package, r.version)), columns: (1fr, auto), size: 7.5pt)))
+      .map(r => (r.package, r.version)), columns: (1fr, auto), size: 7.5pt))))
