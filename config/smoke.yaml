@@ -102,6 +102,5 @@ report:                     # the PDF (towkite.report)
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement
-  readme: config/README.md   # the decisions table of the report comes from this file
   readme_skip_sections: [Keys]
   title: "Reproduction: learning-based approximation of robust NMPC with state estimation for a towing kite"

@@ -110,3 +110,89 @@ def simulate_params(wildcards):
 def steps_per_run(campaign):
     """duration / t_e of a configured campaign: the length every run of its table must have."""
     return int(round(float(config["campaigns"][campaign]["duration"]) / float(config["sim"]["t_e"])))
+
+
+# ----------------------------------------------------------------------- the report's inputs (report.smk)
+def _figure_outputs():
+    """Outputs of rule `figures`: only those the config can feed."""
+    out = {}
+    if all(_FIGURE_CAMPAIGNS.get(k) in _CAMPAIGN_CONFIG for k in ("rnmpc", "nn")):
+        out["fig_trajectory"] = f"{FIGURES}/fig2_trajectory.png"
+        out["fig_timeseries"] = f"{FIGURES}/fig3_timeseries.png"
+    if VERIFICATION.sweep_campaign in _CAMPAIGN_CONFIG:
+        out["fig_eta_sweep"] = f"{FIGURES}/eta_sweep.png"  # a copy of psat.png (one rendering)
+    for model in _MODELS:
+        out[f"fig_loss_{model}"] = f"{FIGURES}/loss_{model}.png"
+    return out
+
+
+def _figure_inputs():
+    inputs = {}
+    if "fig_trajectory" in FIGURE_OUTPUTS:
+        inputs["camp_rnmpc"] = campaign_table(_FIGURE_CAMPAIGNS["rnmpc"])
+        inputs["camp_nn"] = campaign_table(_FIGURE_CAMPAIGNS["nn"])
+    if "fig_eta_sweep" in FIGURE_OUTPUTS:
+        inputs["psat_png"] = PSAT_PNG
+    for model in _MODELS:
+        inputs[f"loss_{model}"] = model_file(model, "loss.png")
+    return inputs
+
+
+def _made_by_a_rule(path):
+    return any(r.is_producer(path) for r in workflow.rules if r.name not in ("all", "report"))
+
+
+def _report_inputs(wildcards):
+    """Named inputs of rule `report`. Evaluated when the DAG is built, after every rule file is parsed."""
+    camps = _CAMPAIGN_CONFIG
+    inputs = {"table2": TABLE2_CSV, "pipeline": PIPELINE_BENCH, "template": _os.path.relpath(template_path())}
+    inputs.update(FIGURE_OUTPUTS)
+    if VERIFICATION.sweep_campaign in camps:
+        inputs["psat"] = PSAT_JSON
+    guarantee = VERIFICATION.guarantee_campaigns
+    if guarantee and all(c in camps for c in guarantee):
+        inputs["guarantee"] = GUARANTEE_JSON
+    for model in _MODELS:
+        inputs[f"metrics_{model}"] = model_file(model, "metrics.json")
+    for key in ("rnmpc", "nn"):
+        if _FIGURE_CAMPAIGNS.get(key) in camps:
+            inputs[f"camp_{key}"] = campaign_table(_FIGURE_CAMPAIGNS[key])
+    if REPORT["speed_campaign"] in camps:
+        inputs["camp_speed"] = campaign_table(REPORT["speed_campaign"])
+    if config.get("firmware"):
+        inputs["fw_size"] = FIRMWARE_SIZE
+        inputs["fw_timing"] = FIRMWARE_TIMING
+        inputs["fw_round_trip"] = HIL_ROUND_TRIP.format(model=config["firmware"]["primary_model"])
+    for name, (path, _how) in REPORT_OPTIONAL.items():
+        if name in REPORT["require"] or _made_by_a_rule(path):
+            inputs[name] = path
+    if _os.path.exists(README_MD):
+        inputs["readme"] = README_MD
+    return inputs
+
+
+def _producers(wildcards, input):
+    """What makes each input of rule `report`, for the message of a missing one."""
+    out = {}
+    for name, path in input.items():
+        rules = [r for r in workflow.rules if r.name not in ("all", "report") and r.is_producer(path)]
+        if rules:
+            out[name] = f"rule `{rules[0].name}` ({_os.path.relpath(rules[0].snakefile)})"
+        elif name in REPORT_OPTIONAL:
+            out[name] = REPORT_OPTIONAL[name][1]
+        else:
+            out[name] = "the repository (a source file, not an artifact)"
+    return out
+
+
+def _report_context(wildcards, input):
+    """The config facts the report states (towkite.report.data.ReportContext)."""
+    firmware = config.get("firmware") or {}
+    return {
+        "campaigns": _CAMPAIGN_CONFIG, "models": _MODELS, "t_e": config["sim"]["t_e"],
+        "h_min": config["kite"]["h_min"], "horizon": config["nmpc"]["horizon"], "solver": config["nmpc"]["solver"],
+        "layers": config["train"]["layers"], "width": config["train"]["width"],
+        "features": config["train"]["features"], "firmware_model": firmware.get("primary_model"),
+        "readme": README_MD,
+        "absent": {name: how for name, (_path, how) in REPORT_OPTIONAL.items() if name not in input.keys()},
+    }

@@ -205,7 +205,7 @@ properties:
   report:
     type: object
     additionalProperties: false
-    required: [figure_campaigns, figure_run, feature_comparison, noise, speed_campaign, require, readme,
+    required: [figure_campaigns, figure_run, feature_comparison, noise, speed_campaign, require,
                readme_skip_sections, title]
     properties:
       figure_campaigns:
@@ -226,6 +226,5 @@ properties:
         properties: {base: {$ref: "#/$defs/name"}, low: {$ref: "#/$defs/name"}, high: {$ref: "#/$defs/name"}}
       speed_campaign: {$ref: "#/$defs/name"}
       require: {type: array, items: {enum: [nmpc_bench, nn_bench, hil_agreement]}, uniqueItems: true}
-      readme: {type: string, minLength: 1}
       readme_skip_sections: {type: array, items: {type: string}}
       title: {type: string, minLength: 1}
