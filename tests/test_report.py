@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 import yaml
 
+from conftest import REPO
 from towkite.paper import TABLE2
 from towkite.report import data as D
 from towkite.report import document as R
@@ -23,8 +24,6 @@ from towkite.report.numbers import count, fixed, paper_value, percent, plain, si
 from towkite.report.pipeline_bench import rule_of, summarize
 from towkite.report.settings import report_settings
 from towkite.report.table2 import TABLE2_COLUMNS, paper_match
-
-from conftest import REPO
 
 pypdf = pytest.importorskip("pypdf")
 

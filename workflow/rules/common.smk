@@ -102,8 +102,11 @@ def simulate_params(wildcards):
     if spec.controller == "rnmpc":
         shared["nmpc"] = config["nmpc"]
     if spec.source == "hil":
-        shared["firmware"] = {k: v for k, v in config["firmware"].items()
-                              if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")}
+        shared["firmware"] = {
+            k: v
+            for k, v in config["firmware"].items()
+            if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")
+        }
     return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
 
 
@@ -189,10 +192,16 @@ def _report_context(wildcards, input):
     """The config facts the report states (towkite.report.data.ReportContext)."""
     firmware = config.get("firmware") or {}
     return {
-        "campaigns": _CAMPAIGN_CONFIG, "models": _MODELS, "t_e": config["sim"]["t_e"],
-        "h_min": config["kite"]["h_min"], "horizon": config["nmpc"]["horizon"], "solver": config["nmpc"]["solver"],
-        "layers": config["train"]["layers"], "width": config["train"]["width"],
-        "features": config["train"]["features"], "firmware_model": firmware.get("primary_model"),
+        "campaigns": _CAMPAIGN_CONFIG,
+        "models": _MODELS,
+        "t_e": config["sim"]["t_e"],
+        "h_min": config["kite"]["h_min"],
+        "horizon": config["nmpc"]["horizon"],
+        "solver": config["nmpc"]["solver"],
+        "layers": config["train"]["layers"],
+        "width": config["train"]["width"],
+        "features": config["train"]["features"],
+        "firmware_model": firmware.get("primary_model"),
         "readme": README_MD,
         "absent": {name: how for name, (_path, how) in REPORT_OPTIONAL.items() if name not in input.keys()},
     }

@@ -18,16 +18,16 @@ rule train:
         weights=model_file("{model}", "weights.json"),
         metrics=model_file("{model}", "metrics.json"),
         loss=report(model_file("{model}", "loss.png"), category="Training", subcategory="{model}"),
-    params:
-        train=lambda wc: training_settings(config, wc.model),
-        campaign=lambda wc: training_campaign(config, wc.model),
-        spec=lambda wc: config["campaigns"][training_campaign(config, wc.model)],
-        u_max=config["kite"]["u_max"],
     log:
         log_file("train", "{model}"),
     benchmark:
         benchmark_file("train", "{model}")
     threads: 1
+    params:
+        train=lambda wc: training_settings(config, wc.model),
+        campaign=lambda wc: training_campaign(config, wc.model),
+        spec=lambda wc: config["campaigns"][training_campaign(config, wc.model)],
+        u_max=config["kite"]["u_max"],
     script:
         "../scripts/train.py"
 

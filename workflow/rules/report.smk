@@ -16,8 +16,11 @@ from towkite.report.table2 import table2_entries
 REPORT_OPTIONAL = {
     "nmpc_bench": (NMPC_BENCH, "make bench"),
     "nn_bench": (NN_BENCH, "make bench"),
-    "hil_agreement": (HIL_AGREEMENT, "rule `hil_agreement` (workflow/rules/firmware.smk), which runs when the "
-                      "config has HIL campaigns and firmware.agreement"),
+    "hil_agreement": (
+        HIL_AGREEMENT,
+        "rule `hil_agreement` (workflow/rules/firmware.smk), which runs when the "
+        "config has HIL campaigns and firmware.agreement",
+    ),
 }
 #: The decisions the paper leaves open, a source file of the repository.
 README_MD = "config/README.md"
@@ -30,16 +33,24 @@ REPORT = report_settings(config["report"], REPORT_OPTIONAL)
 _CAMPAIGN_CONFIG = config["campaigns"]
 _MODELS = list(config.get("models") or {})
 _FIGURE_CAMPAIGNS = REPORT["figure_campaigns"]
-_TABLE2_ENTRIES = table2_entries(_CAMPAIGN_CONFIG, config["sim"]["t_e"], campaign_table,
-                                 lambda model: model_file(model, "weights.json"))
+_TABLE2_ENTRIES = table2_entries(
+    _CAMPAIGN_CONFIG, config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
+)
 
-localrules: figures, pipeline_bench, report
+
+localrules:
+    figures,
+    pipeline_bench,
+    report,
 
 
 FIGURE_OUTPUTS = _figure_outputs()
 #: Figures copied byte for byte: output name -> input name of rule `figures`.
-_FIGURE_COPIES = {name: ("psat_png" if name == "fig_eta_sweep" else "loss_" + name[len("fig_loss_"):])
-                  for name in FIGURE_OUTPUTS if name == "fig_eta_sweep" or name.startswith("fig_loss_")}
+_FIGURE_COPIES = {
+    name: ("psat_png" if name == "fig_eta_sweep" else "loss_" + name[len("fig_loss_") :])
+    for name in FIGURE_OUTPUTS
+    if name == "fig_eta_sweep" or name.startswith("fig_loss_")
+}
 
 
 _OWN_TARGETS = [PIPELINE_BENCH, REPORT_PDF, REPORT_TYP, REPORT_JSON]
@@ -53,13 +64,13 @@ rule table2:
     output:
         csv=TABLE2_CSV,
         md=TABLE2_MD,
-    params:
-        entries=_TABLE2_ENTRIES,
-        h_min=config["kite"]["h_min"],
     log:
         log_file("table2"),
     benchmark:
         benchmark_file("table2")
+    params:
+        entries=_TABLE2_ENTRIES,
+        h_min=config["kite"]["h_min"],
     script:
         "../scripts/table2.py"
 
@@ -70,15 +81,15 @@ rule figures:
         **_figure_inputs(),
     output:
         **{k: report(v, category="Figures", caption="../report/figure.rst") for k, v in FIGURE_OUTPUTS.items()},
+    log:
+        log_file("figures"),
+    benchmark:
+        benchmark_file("figures")
     params:
         campaigns=_FIGURE_CAMPAIGNS,
         run=REPORT["figure_run"],
         copies=_FIGURE_COPIES,
         h_min=config["kite"]["h_min"],
-    log:
-        log_file("figures"),
-    benchmark:
-        benchmark_file("figures")
     script:
         "../scripts/figures.py"
 
@@ -90,17 +101,18 @@ rule pipeline_bench:
         lambda wc: sorted({t for t in ALL_TARGETS if t not in _OWN_TARGETS}),
     output:
         json=report(PIPELINE_BENCH, category="Speed", caption="../report/pipeline.rst"),
-    params:
-        root=BENCHMARKS,
-        # rule -> stage: every rule with a benchmark file (evaluated once all rule files are parsed)
-        stages=lambda wc: {r.name: r.name for r in workflow.rules
-                           if r.benchmark is not None and r.name not in _UNTIMED_RULES},
-        campaign_rule=_CAMPAIGN_RULE,
     log:
         log_file("pipeline_bench"),
     # threads = the run's cores: the job reads them as snakemake.threads (threads, unlike params, do not
     # trigger a rerun, so a later `--cores 1` invocation does not redo this summary of the earlier run)
     threads: lambda wc: int(workflow._cores or 1)
+    params:
+        root=BENCHMARKS,
+        # rule -> stage: every rule with a benchmark file (evaluated once all rule files are parsed)
+        stages=lambda wc: {
+            r.name: r.name for r in workflow.rules if r.benchmark is not None and r.name not in _UNTIMED_RULES
+        },
+        campaign_rule=_CAMPAIGN_RULE,
     script:
         "../scripts/pipeline_bench.py"
 
@@ -113,15 +125,15 @@ rule report:
         json=REPORT_JSON,
         typ=REPORT_TYP,
         pdf=report(REPORT_PDF, category="Report", caption="../report/report.rst"),
+    log:
+        log_file("report"),
+    benchmark:
+        benchmark_file("report")
     params:
         settings={k: v for k, v in REPORT.items() if k != "require"},
         context=_report_context,
         producers=_producers,
         config_sha256=config_hash(config),
-    log:
-        log_file("report"),
-    benchmark:
-        benchmark_file("report")
     script:
         "../scripts/report.py"
 

@@ -13,13 +13,13 @@ rule simulate:
         unpack(simulate_inputs),
     output:
         campaign_shard("{campaign}", "{shard}"),
-    params:
-        settings=simulate_params,
     log:
         log_file("simulate", "{campaign}", "shard-{shard}"),
     benchmark:
         benchmark_file("simulate", "{campaign}", "shard-{shard}")
     threads: 1
+    params:
+        settings=simulate_params,
     script:
         "../scripts/simulate.py"
 
@@ -30,13 +30,13 @@ rule merge:
         lambda wc: [campaign_shard(wc.campaign, s) for s in range(CAMPAIGNS[wc.campaign].shards)],
     output:
         report(campaign_table("{campaign}"), category="Campaigns"),
-    params:
-        spec=lambda wc: config["campaigns"][wc.campaign],
-        failure_budget=config["failure_budget"],
     log:
         log_file("merge", "{campaign}"),
     benchmark:
         benchmark_file("merge", "{campaign}")
+    params:
+        spec=lambda wc: config["campaigns"][wc.campaign],
+        failure_budget=config["failure_budget"],
     script:
         "../scripts/merge.py"
 

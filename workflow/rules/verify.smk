@@ -3,12 +3,17 @@
 # Nothing here reads results while the DAG is built: η is read inside the jobs that need it
 # (towkite.verify.backoff.read_backoff), so a dry run from clean plans everything.
 
+
 rule fit_psat:
     input:
         campaign=campaign_table(VERIFICATION.sweep_campaign),
     output:
         json=PSAT_JSON,
         png=report(PSAT_PNG, category="Verification", subcategory="backoff"),
+    log:
+        log_file("fit_psat"),
+    benchmark:
+        benchmark_file("fit_psat")
     params:
         # only the keys fit_psat uses, so editing the guarantee settings does not rerun it
         settings=VERIFICATION.psat_params(),
@@ -18,10 +23,6 @@ rule fit_psat:
         t_e=config["sim"]["t_e"],
         # steps per run of the sweep (duration / t_e): a truncated run is an error naming it
         n_steps=steps_per_run(VERIFICATION.sweep_campaign),
-    log:
-        log_file("fit_psat"),
-    benchmark:
-        benchmark_file("fit_psat")
     script:
         "../scripts/fit_psat.py"
 
@@ -31,6 +32,10 @@ rule guarantee:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
     output:
         json=GUARANTEE_JSON,
+    log:
+        log_file("guarantee"),
+    benchmark:
+        benchmark_file("guarantee")
     params:
         names=list(VERIFICATION.guarantee_campaigns),
         specs={c: config["campaigns"][c] for c in VERIFICATION.guarantee_campaigns},
@@ -42,10 +47,6 @@ rule guarantee:
         pairs=list(VERIFICATION.runs_needed),
         h_min=config["kite"]["h_min"],
         t_e=config["sim"]["t_e"],
-    log:
-        log_file("guarantee"),
-    benchmark:
-        benchmark_file("guarantee")
     script:
         "../scripts/guarantee.py"
 

@@ -20,12 +20,12 @@ import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
+from towkite.policy.controller import NetworkController
+from towkite.policy.training import MLP, export_weights, load_model
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.control import ControlOutcome
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
-from towkite.policy.training import MLP, export_weights, load_model
-from towkite.policy.controller import NetworkController
 
 
 class TorchController:
