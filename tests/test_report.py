@@ -184,7 +184,7 @@ def test_report_json_reads_the_artifacts(smoke_run, pdf_text):
     assert report["overview"]["campaigns"] == count(len(cfg["campaigns"]))
     assert [r["campaign"] for r in report["overview"]["table"]] == list(cfg["campaigns"])
     assert report["decisions"]["blocks"], "config/README.md's decisions are missing"
-    assert "DESIGN §" not in json.dumps({k: v for k, v in report.items() if k != "decisions"}, ensure_ascii=False)
+    assert "DESIGN \u00a7" not in json.dumps(report, ensure_ascii=False)  # no reference to a document outside
     # no raw dump: the HIL agreement is a sentence and a table of the closed-loop pairs
     agreement = json.loads((res / "hil" / "agreement.json").read_text())
     assert [p["hil"] for p in emb["hil"]["pairs"]] == [p["hil"] for p in agreement["closed_loop_pairs"]]

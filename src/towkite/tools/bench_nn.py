@@ -1,10 +1,10 @@
-"""Benchmark of the network controller in the closed loop → ``results/bench/nn.json``.
+"""Benchmark of the network controller in the closed loop → a JSON file (``make bench`` writes it under results).
 
 Measures, in one run and on the same network: the per-step evaluation time of the numpy
 :class:`~towkite.policy.controller.NetworkController` and of the torch forward pass, and the wall time of one
 70 s closed-loop run (plant + EKF + network) with each. Usage::
 
-    python -m towkite.tools.bench_nn --config config/config.yaml --model results/models/nn_eta0/model.pt
+    python -m towkite.tools.bench_nn --config config/config.yaml --out nn.json --model <a trained model.pt>
 """
 
 from __future__ import annotations
@@ -72,9 +72,9 @@ def _run_seconds(config: dict, controller, duration: float, t_c: float, repeats:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default="config/config.yaml")
+    parser.add_argument("--config", required=True, help="the pipeline config (e.g. config/config.yaml)")
     parser.add_argument("--model", default=None, help="a trained model.pt; default: an untrained 6 x 10 network")
-    parser.add_argument("--out", default="results/bench/nn.json")
+    parser.add_argument("--out", required=True, help="the JSON file written")
     parser.add_argument("--calls", type=int, default=5000)
     parser.add_argument("--runs", type=int, default=3)
     args = parser.parse_args(argv)

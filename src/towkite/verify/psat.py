@@ -222,7 +222,7 @@ def plot_psat(report: Mapping[str, Any], path: str | os.PathLike) -> None:
     """Both p_sat curves over the labelled runs, η_sat and η marked; robustness below.
 
     The one rendering of the η-sweep: ``psat.png``, which rule ``figures`` copies to
-    ``results/figures/eta_sweep.png`` for the report. Written atomically by :func:`towkite.plotting.save_png`
+    the report's η-sweep figure. Written atomically by :func:`towkite.plotting.save_png`
     (no PNG metadata, so the bytes depend only on ``report``).
     """
     from towkite.plotting import plt, save_png
@@ -272,7 +272,7 @@ def fit_psat_from_files(
     Parameters
     ----------
     campaign_path : path
-        Merged η-sweep table (``results/campaigns/<sweep>.parquet``).
+        Merged η-sweep table (one campaign table, the data contract in docs/design.md).
     json_path, png_path : path
         Outputs.
     settings : mapping
