@@ -5,6 +5,7 @@ import json
 import pandas as pd
 import pytest
 
+from towkite.artifacts import write_parquet_atomic
 from towkite.report.table2 import (
     TABLE2_COLUMNS,
     Table2Row,
@@ -17,6 +18,7 @@ from towkite.report.table2 import (
     table2_markdown,
 )
 from towkite.sim.metrics import campaign_metrics
+from towkite.sim.records import RECORD_KEY, campaign_record, file_sha256
 
 H_MIN = 100.0
 
@@ -25,7 +27,20 @@ def tiny(controller="rnmpc", eta=0.0, t_c=0.15, noise_std=0.01, heights=(101.0, 
          thrust=(200.0, 210.0, 220.0, 250.0)) -> pd.DataFrame:
     """Two runs of two rows each."""
     return pd.DataFrame({"run": [0, 0, 1, 1], "thrust_kN": thrust, "height_m": heights,
-                         "controller": controller, "eta": eta, "t_c": t_c, "noise_std": noise_std})
+                         "controller": controller, "eta": eta, "t_c": t_c, "noise_std": noise_std,
+                         "ctrl": [True, False, True, False], "status": ["ok", "", "ok", ""]})
+
+
+def _spec(controller, eta, source="host", model=None):
+    spec = {"controller": controller, "eta": eta, "t_c": 0.15, "noise_std": 0.01, "runs": 2, "duration": 0.1,
+            "draw_set": "test", "shards": 1, "role": "test", "source": source}
+    return {**spec, "model": model} if model else spec
+
+
+def _write(frame, path, name, spec, eta_used=None, weights=None):
+    """A table as rule merge writes it: with its record."""
+    sha = file_sha256(weights) if weights else None
+    write_parquet_atomic(frame, path, metadata={RECORD_KEY: campaign_record(name, spec, eta_used, sha)})
 
 
 def test_metrics_equal_hand_computation():
@@ -89,8 +104,9 @@ def test_method_and_settings_come_from_columns_not_names():
 
 def test_table2_from_files_reads_parquet_and_weights(tmp_path):
     rnmpc, nn = tmp_path / "a.parquet", tmp_path / "b.parquet"
-    tiny("rnmpc").to_parquet(rnmpc)
-    tiny("nn").to_parquet(nn)
+    spec_a, spec_b = _spec("rnmpc", 0.0), _spec("nn", "backoff", source="hil", model="nn_m")
+    _write(tiny("rnmpc"), rnmpc, "a", spec_a)
+    _write(tiny("nn", eta=1.5), nn, "b", spec_b, eta_used=1.5)
     weights = tmp_path / "nn_m" / "weights.json"
     weights.parent.mkdir()
     weights.write_text(json.dumps({
@@ -98,13 +114,15 @@ def test_table2_from_files_reads_parquet_and_weights(tmp_path):
         "activation": "tanh", "input_mean": [0, 0, 0], "input_std": [1, 1, 1], "output_mean": 0.0,
         "output_std": 1.0, "u_max": 10.0,
         "layers": [{"W": [[0, 0, 0]], "b": [0]}, {"W": [[1]], "b": [0]}]}))
-    t = table2_from_files([{"campaign": "a", "parquet": rnmpc, "eta": 0.0, "runs": 2, "steps_per_run": 2},
-                           {"campaign": "b", "parquet": nn, "source": "hil", "weights": weights, "eta": "backoff"}],
-                          H_MIN)
+    entries = [{"campaign": "a", "parquet": rnmpc, "spec": spec_a, "eta": 0.0, "runs": 2, "steps_per_run": 2},
+               {"campaign": "b", "parquet": nn, "spec": spec_b, "source": "hil", "weights": weights,
+                "eta": "backoff"}]
+    t = table2_from_files(entries, H_MIN, backoff=1.5)
     assert list(t["features"]) == ["", "x3"] and list(t["source"]) == ["host", "hil"]
     assert list(t["paper_eta"]) == ["zero", "backoff"]
     assert t["paper_thrust_avg_kN"].tolist() == [224.44, 221.59]  # paper columns from the entries' η
     assert t["thrust_avg_kN"].tolist() == [220.0, 220.0]
+    assert t["calls"].tolist() == [2, 2] and t["failed_calls"].tolist() == [0, 0]
     out = tmp_path / "t.csv"
     t.to_csv(out, index=False)
     back = pd.read_csv(out)
@@ -113,18 +131,21 @@ def test_table2_from_files_reads_parquet_and_weights(tmp_path):
 
 def test_table2_entries_from_config():
     config = {"sim": {"t_e": 0.05},
-              "campaigns": {"test_rnmpc_eta0": {"controller": "rnmpc", "eta": 0.0, "runs": 60, "duration": 70.0},
+              "campaigns": {"test_rnmpc_eta0": {"controller": "rnmpc", "eta": 0.0, "runs": 60, "duration": 70.0,
+                                                "role": "test", "source": "host"},
                             "nn_hil": {"controller": "nn", "model": "nn_eta0", "source": "hil", "eta": "backoff",
-                                       "runs": 60, "duration": 70.0},
+                                       "runs": 60, "duration": 70.0, "role": "test"},
                             "sweep": {"controller": "rnmpc", "eta": {"uniform": [0, 10]}, "runs": 4,
-                                      "duration": 2.0, "role": "sweep"}}}
+                                      "duration": 2.0, "role": "sweep", "source": "host"}}}
     entries = table2_entries(config["campaigns"], config["sim"]["t_e"], lambda c: f"tables/{c}.parquet",
                              lambda m: f"nets/{m}/weights.json")
     assert entries == [
         {"campaign": "test_rnmpc_eta0", "parquet": "tables/test_rnmpc_eta0.parquet",
+         "spec": config["campaigns"]["test_rnmpc_eta0"],
          "source": "host", "weights": None, "eta": 0.0, "runs": 60, "steps_per_run": 1400},
-        {"campaign": "nn_hil", "parquet": "tables/nn_hil.parquet", "source": "hil",
-         "weights": "nets/nn_eta0/weights.json", "eta": "backoff", "runs": 60, "steps_per_run": 1400},
+        {"campaign": "nn_hil", "parquet": "tables/nn_hil.parquet", "spec": config["campaigns"]["nn_hil"],
+         "source": "hil", "weights": "nets/nn_eta0/weights.json", "eta": "backoff", "runs": 60,
+         "steps_per_run": 1400},
     ]
 
 
@@ -156,6 +177,27 @@ def test_run_count_and_rows_per_run_checked_against_the_config():
     truncated = tiny().iloc[:3]  # run 1 lost its last row
     with pytest.raises(ValueError, match=r"campaign 'short': rows per run should be 2 .*run 1: 1"):
         table2([Table2Row("short", truncated, eta_spec=0.0, runs=2, steps_per_run=2)], H_MIN)
+
+
+def test_table2_refuses_a_table_made_for_another_campaign(tmp_path):
+    """Another campaign's table copied over nn_eta0's, or a backoff table that flew an older η: refused by name."""
+    a, b = tmp_path / "nn_eta0_tc150.parquet", tmp_path / "nn_eta_tc150.parquet"
+    spec_0, spec_eta = _spec("rnmpc", 0.0), _spec("rnmpc", "backoff")
+    _write(tiny("rnmpc", eta=0.5), b, "nn_eta_tc150", spec_eta, eta_used=0.5)
+    a.write_bytes(b.read_bytes())  # the copy
+    entry = {"campaign": "nn_eta0_tc150", "parquet": a, "spec": spec_0, "eta": 0.0, "runs": 2, "steps_per_run": 2}
+    with pytest.raises(ValueError, match=r"nn_eta0_tc150.parquet is not the table campaign 'nn_eta0_tc150'"):
+        table2_from_files([entry], H_MIN)
+    stale = {"campaign": "nn_eta_tc150", "parquet": b, "spec": spec_eta, "eta": "backoff"}
+    with pytest.raises(ValueError, match=r"eta flown: recorded 0.5 m, the verified backoff is 1.0 m"):
+        table2_from_files([stale], H_MIN, backoff=1.0)
+
+
+def test_failed_calls_are_counted_per_row():
+    frame = tiny()
+    frame.loc[2, "status"] = "Line_Search_Failed|fallback:prev_plan"
+    row = table2([Table2Row("c", frame, eta_spec=0.0)], H_MIN).iloc[0]
+    assert (row["calls"], row["failed_calls"], row["fallback_rate"]) == (2, 1, 0.5)
 
 
 def test_format_cell_is_public():

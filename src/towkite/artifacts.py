@@ -139,15 +139,15 @@ def read_parquet_checked(path: str | os.PathLike, rule: str = "merge") -> pd.Dat
         raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}'") from exc
 
 
-def read_json_checked(path: str | os.PathLike, rule: str, required: tuple[str, ...] = ()) -> Any:
-    """Read a JSON artifact; a missing, empty, corrupt or incomplete file raises an error naming it and its rule.
+def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, ...] = ()) -> Any:
+    """Read a JSON artifact; a missing, empty, corrupt or incomplete file raises an error naming it and its maker.
 
     Parameters
     ----------
     path : path
         The artifact.
-    rule : str
-        The rule that makes it (named in the fix).
+    maker : str
+        What makes it, named in the fix (e.g. ``"rule 'fit_psat'"`` or ``"make bench"``).
     required : tuple of str
         Top-level keys the file must have (it must then be a JSON object).
 
@@ -159,9 +159,9 @@ def read_json_checked(path: str | os.PathLike, rule: str, required: tuple[str, .
         The file is empty or not valid JSON, holds NaN or inf, or lacks a required key.
     """
     path = Path(path)
-    fix = f"delete it and rerun rule '{rule}' (snakemake --force {path})"
+    fix = f"delete it and rerun {maker}"
     if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist; it is made by rule '{rule}' (snakemake {path})")
+        raise FileNotFoundError(f"{path} does not exist; it is made by {maker}")
     text = path.read_text(encoding="utf-8")
     if not text.strip():
         raise ValueError(f"{path} is empty; {fix}")

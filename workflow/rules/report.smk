@@ -61,6 +61,8 @@ rule table2:
     input:
         campaigns=[e["parquet"] for e in _TABLE2_ENTRIES],
         weights=sorted({e["weights"] for e in _TABLE2_ENTRIES if e["weights"]}),
+        # the verified backoff, which every eta: backoff table must have flown
+        psat=[PSAT_JSON] if any(e["spec"]["eta"] == "backoff" for e in _TABLE2_ENTRIES) else [],
     output:
         csv=TABLE2_CSV,
         md=TABLE2_MD,

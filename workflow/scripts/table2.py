@@ -3,10 +3,12 @@
 from towkite.artifacts import write_text_atomic
 from towkite.report.table2 import table2_from_files, table2_markdown
 from towkite.scripting import rule_logger
+from towkite.verify.backoff import read_backoff
 
 smk = snakemake
 log = rule_logger(smk)
-table = table2_from_files(smk.params.entries, h_min=float(smk.params.h_min))
+backoff = read_backoff(smk.input.psat) if "psat" in smk.input.keys() else None
+table = table2_from_files(smk.params.entries, h_min=float(smk.params.h_min), backoff=backoff)
 log.info("Table II rows:\n%s", table.to_string())
 
 # atomic: a failed write leaves neither a half-written file nor a temporary one behind

@@ -196,6 +196,14 @@ def table2_columns(tab: pd.DataFrame, preferred_features: str) -> list[dict[str,
     return cols
 
 
+def fallback_text(row: Mapping[str, Any]) -> str:
+    """The failed controller calls of a Table II row (each recorded with its fallback): "0.11 % (31 of 28,020)"."""
+    calls, failed = int(row["calls"]), int(row["failed_calls"])
+    if calls == 0:
+        return "–"
+    return f"{sig(100.0 * failed / calls, 2) if failed else '0'} % ({count(failed)} of {count(calls)})"
+
+
 def paper_violation_text(v: Any) -> str:
     """A violation of the paper [m]: its digits, below 0.01 m with a power of ten."""
     return paper_value(v, small=1e-2)
@@ -224,6 +232,7 @@ def table2_data(tab: pd.DataFrame, features: str, h_min: float) -> dict[str, Any
             "eta": {"ours": plain(ours["eta"]) if ours else "–",
                     "paper": "0" if paper["eta"] == "zero" else plain(TEXT["eta_m"])},
             "runs": {"ours": count(ours["runs"]) if ours else "–", "paper": count(TEXT["test_runs"])},
+            "fallback": fallback_text(ours) if ours else "–",
         }
         for key, (column, ours_fmt, paper_fmt) in _METRICS.items():
             entry[key] = {"ours": ours_fmt(ours[column]) if ours else "–",
@@ -233,7 +242,8 @@ def table2_data(tab: pd.DataFrame, features: str, h_min: float) -> dict[str, Any
              "features": r["features"] or "–", "eta": plain(r["eta"]), "t_c_ms": plain(r["t_c_ms"]),
              "noise_std": plain(r["noise_std"]), "thrust": thrust_text(r["thrust_avg_kN"]),
              "violation_avg": violation_text(r["violation_avg_m"]),
-             "violation_max": violation_text(r["violation_max_m"]), "runs": count(r["runs"])}
+             "violation_max": violation_text(r["violation_max_m"]), "runs": count(r["runs"]),
+             "fallback": fallback_text(r)}
             for r in tab.to_dict("records")]
     return {"columns": columns,
             "hil_columns": [i + 1 for i, c in enumerate(columns) if c["source"].startswith("HIL")],

@@ -15,7 +15,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from towkite.artifacts import write_bytes_atomic, write_text_atomic
+from towkite.artifacts import read_json_checked, write_bytes_atomic, write_text_atomic
 from towkite.provenance import git_info, machine_info, package_versions
 from towkite.report.data import ReportContext, build_report_data
 
@@ -36,7 +36,7 @@ def template_path() -> Path:
 
 
 def check_inputs(inputs: Mapping[str, str], producers: Mapping[str, str]) -> None:
-    """Raise :class:`MissingArtifactError` listing every missing input and what makes it.
+    """Raise :class:`MissingArtifactError` listing every missing input and what makes it; check the JSON ones.
 
     Parameters
     ----------
@@ -45,12 +45,22 @@ def check_inputs(inputs: Mapping[str, str], producers: Mapping[str, str]) -> Non
     producers : mapping
         Input name → what makes it (a rule of the workflow, a command); an input not listed is named by its
         path only.
+
+    Raises
+    ------
+    MissingArtifactError
+        Every missing input, with what makes it.
+    ValueError
+        A JSON input that is empty, not JSON or holds NaN/inf, naming the file and what makes it.
     """
     missing = [(n, p) for n, p in inputs.items() if not os.path.exists(p)]
     if missing:
         lines = [f"  {p} (input '{n}'): made by {producers.get(n, f'the workflow (snakemake {p})')}"
                  for n, p in missing]
         raise MissingArtifactError("report: missing input(s); run what makes each:\n" + "\n".join(lines))
+    for name, path in inputs.items():  # an empty, corrupt or NaN-holding JSON input is named, never half-read
+        if str(path).endswith(".json"):
+            read_json_checked(path, producers.get(name, f"the workflow (snakemake --force {path})"))
 
 
 def report_provenance(config_sha256: str, repo_dir: str | os.PathLike) -> dict[str, Any]:

@@ -24,6 +24,7 @@ import pandas as pd
 
 from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.sim.metrics import campaign_metrics
+from towkite.sim.records import check_record, failure_counts, file_sha256
 
 #: Methods of the long-form table: robust NMPC, network (float), network as quantised/embedded.
 METHODS = ("rnmpc", "nn", "nnq")
@@ -33,7 +34,7 @@ SOURCES = ("host", "hil")
 #: Columns of the long-form Table II, in order.
 TABLE2_COLUMNS = [
     "campaign", "method", "source", "features", "eta", "t_c_ms", "noise_std",
-    "thrust_avg_kN", "violation_avg_m", "violation_max_m", "runs",
+    "thrust_avg_kN", "violation_avg_m", "violation_max_m", "runs", "calls", "failed_calls", "fallback_rate",
     "paper_eta", "paper_thrust_avg_kN", "paper_violation_avg_m", "paper_violation_max_m",
 ]
 
@@ -157,6 +158,9 @@ def table2_row(spec: Table2Row, h_min: float) -> dict[str, Any]:
         "noise_std": noise_std,
         **campaign_metrics(frame, h_min),
     }
+    failures = failure_counts(frame)  # each failed call fell back (its status names the fallback)
+    row.update(calls=failures["calls"], failed_calls=failures["failed"],
+               fallback_rate=failures["failed"] / failures["calls"] if failures["calls"] else 0.0)
     eta_kind = paper_eta_kind(spec.eta_spec)
     row["paper_eta"] = eta_kind or ""
     paper = paper_match(method, eta_kind, t_c_ms, noise_std)
@@ -214,23 +218,40 @@ def table2_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n" + note
 
 
-def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float) -> pd.DataFrame:
-    """:func:`table2` from files.
+def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
+                      backoff: float | None = None) -> pd.DataFrame:
+    """:func:`table2` from files, each table checked against what the config asks of it.
 
     Parameters
     ----------
     entries : iterable of mapping
-        Each with ``campaign``, ``parquet`` (path), optional ``source`` (default ``"host"``), optional
-        ``weights`` (path of the network's weights.json, for its features), and optional ``eta`` (the
-        campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against the table).
+        From :func:`table2_entries`: ``campaign``, ``parquet`` (path), ``spec`` (the campaign's config entry),
+        ``source``, ``weights`` (path of the network's weights.json, for its features and its hash, or None),
+        ``eta`` (the campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against
+        the table).
+    h_min : float
+        Minimum height [m].
+    backoff : float, optional
+        The verified backoff [m] (``psat.json``): every ``eta: backoff`` table must have flown it.
+
+    Raises
+    ------
+    ValueError
+        A table whose record does not match its campaign (see :func:`towkite.sim.records.check_record`).
     """
     from towkite.policy.network import feature_set_name, load_weights
 
     specs = []
     for entry in entries:
         features = None
-        if entry.get("weights"):
-            features = feature_set_name(load_weights(entry["weights"])["features"])
+        weights = entry.get("weights")
+        if weights:
+            features = feature_set_name(load_weights(weights)["features"])
+        spec = entry["spec"]
+        check_record(entry["parquet"], entry["campaign"], spec,
+                     eta_used=backoff if spec["eta"] == "backoff" else None,
+                     # on the host the table flew weights.json itself; under HIL, the firmware built from it
+                     network_sha256=file_sha256(weights) if weights and spec["source"] == "host" else None)
         frame = pd.read_parquet(Path(entry["parquet"]), columns=None)
         specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features,
                                eta_spec=entry.get("eta"), runs=entry.get("runs"),
@@ -257,19 +278,20 @@ def table2_entries(campaigns: Mapping[str, Mapping[str, Any]], t_e: float,
     Returns
     -------
     list of dict
-        Each with ``campaign``, ``parquet``, ``source`` (the campaign's ``source`` key, default ``"host"``),
-        ``weights`` (of the campaign's ``model``, or ``None``), ``eta`` (the campaign's ``eta`` key: decides
+        Each with ``campaign``, ``parquet``, ``spec`` (the config entry), ``source`` (the campaign's ``source``
+        key), ``weights`` (of the campaign's ``model``, or ``None``), ``eta`` (the campaign's ``eta`` key: decides
         the paper column), ``runs`` and ``steps_per_run``.
     """
     entries = []
     for name, spec in campaigns.items():
-        if spec.get("role", "test") != "test":
+        if spec["role"] != "test":
             continue
         model = spec.get("model")
         entries.append({
             "campaign": name,
             "parquet": campaign_table(name),
-            "source": spec.get("source", "host"),
+            "spec": dict(spec),
+            "source": spec["source"],
             "weights": weights_file(model) if model else None,
             "eta": spec["eta"],
             "runs": int(spec["runs"]),

@@ -127,6 +127,7 @@ only by their controller. Thrust is given to 0.1 kN, violations to two significa
   [Violation (max.) [m]], ..t.columns.map(c => metric(c, "violation_max")),
   table.hline(stroke: 0.3pt + luma(170)),
   [Runs], ..t.columns.map(c => cells(c.runs.ours, grey(c.runs.paper))),
+  [Failed solves (fallback)], ..t.columns.map(c => text(size: 6.5pt, c.fallback)),
   [Source], ..t.columns.map(c => c.source),
   [Campaign], ..t.columns.map(c => text(size: 5.5pt, opt(c.campaign))),
   table.hline(stroke: 0.8pt),
@@ -144,11 +145,13 @@ the η this run's sweep chose (@backoff).
 
 #figure(
   tbl(("campaign", "method", "source", "input", [η [m]], [t#sub[c] [ms]], [σ [rad]], [thrust [kN]],
-       [viol. avg. [m]], [viol. max. [m]], "runs"),
+       [viol. avg. [m]], [viol. max. [m]], "runs", "failed solves"),
       t.rows.map(r => (text(size: 6.5pt, r.campaign), r.method, r.source, r.features, r.eta, r.t_c_ms,
-                       r.noise_std, r.thrust, r.violation_avg, r.violation_max, r.runs)), size: 7pt, left: 4),
+                       r.noise_std, r.thrust, r.violation_avg, r.violation_max, r.runs,
+                       text(size: 6pt, r.fallback))), size: 7pt, left: 4),
   caption: [Every test campaign of this run (`table2.csv`), including those that match no column of the
-    paper (other noise levels, the fixed-point network `nnq`).],
+    paper (other noise levels, the fixed-point network `nnq`). A failed solve is one whose controller call did
+    not converge; its input came from the fallback its status names (the previous plan, or u#sub[prev]).],
 )
 
 // ------------------------------------------------------------------------------------- 4, 5 figures
