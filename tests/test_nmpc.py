@@ -1,6 +1,7 @@
 """Multi-stage NMPC: the compiled NLP equals the plain one, the solution satisfies the OCP, the fast
 solvers (tree_ip and fatrop) agree with plain IPOPT, the stacked and series layouts give the same solution,
-failures fall back, and the compiled library is cached per formulation.
+failures fall back, inputs no solver can be handed never reach one (in a child process with a watchdog, so that a
+solver that never returns fails the test), and the compiled library is cached per formulation.
 
 The paper's settings (config/config.yaml) at a short horizon (N = 20) to keep the file fast; the paper horizon is
 measured by ``make bench``.
@@ -8,6 +9,9 @@ measured by ``make bench``.
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +23,7 @@ import yaml
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
 from towkite.nmpc import build, fatrop
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
-from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings
+from towkite.nmpc.problem import N_SCEN, NUS, NXS, SOLVERS, NMPCSettings
 from towkite.nmpc.solver import create_solver
 
 N_TEST = 20
@@ -359,3 +363,100 @@ def test_fatrop_without_a_compiler_falls_back_to_the_sx_expansion(cache, model, 
     assert ctrl.library is None
     x_hat = STATES[0]
     assert ctrl.solve(x_hat, 0.0, ctrl.cold_guess(x_hat, 0.0))[1] == "ok"
+
+
+#: Run in a fresh interpreter, because a solver handed a bad estimate may never return and no signal interrupts its C
+#: code: builds the controller of the settings argv[1] (JSON, an ``nmpc`` section), then makes the calls argv[3] (JSON:
+#: ``[x_hat, u_prev]`` pairs, or ``"reset"``) under a watchdog that ends the process after argv[2] seconds. Prints per
+#: call its status, input and solver calls, whether its first guess was the cold guess, and the previous plan's next
+#: input before the call (the ``prev_plan`` fallback); or the ValueError it raised.
+_GUARDED_CALLS = """
+import faulthandler, json, sys
+import numpy as np
+from towkite.model import N_X, KiteModel, wrap_angle
+from towkite.nmpc.controller import MultiStageNMPC
+from towkite.nmpc.problem import N_SCEN, NMPCSettings
+
+cfg, limit, calls = json.loads(sys.argv[1]), float(sys.argv[2]), json.loads(sys.argv[3])
+ctrl = MultiStageNMPC(KiteModel(), NMPCSettings.from_config(cfg), eta=0.0)
+
+
+class Counted:
+    def __init__(self, solver):
+        self.solver, self.calls = solver, 0
+
+    def __call__(self, **kwargs):
+        self.calls += 1
+        return self.solver(**kwargs)
+
+    def stats(self):
+        return self.solver.stats()
+
+
+ctrl.solver = counted = Counted(ctrl.solver)
+solve, guesses = ctrl.solve, []
+
+
+def spy(x, u_prev, guess):
+    guesses.append(guess.copy())
+    return solve(x, u_prev, guess)
+
+
+ctrl.solve = spy
+faulthandler.dump_traceback_later(limit, exit=True)
+out = []
+for call in calls:
+    if call == "reset":
+        ctrl.reset()
+        continue
+    x_hat, u_prev = np.array(call[0], dtype=float), call[1]
+    before, guesses[:] = counted.calls, []
+    lay = ctrl.problem.layout
+    plan_next = None if ctrl._previous is None else float(np.mean(ctrl._previous[lay.u_slice(1)][:N_SCEN]))
+    try:
+        o = ctrl.control(x_hat, u_prev)
+    except ValueError as err:
+        out.append({"error": str(err), "solves": counted.calls - before})
+        continue
+    x = np.r_[x_hat[:2], wrap_angle(x_hat[2])] if np.all(np.isfinite(x_hat[:N_X])) else None
+    cold = bool(guesses) and np.array_equal(guesses[0], ctrl.cold_guess(x, u_prev))
+    out.append({"status": o.status, "u": o.u, "solves": counted.calls - before, "cold": cold,
+                "plan_next": plan_next})
+faulthandler.cancel_dump_traceback_later()
+print(json.dumps(out))
+"""
+#: How long the calls of one guarded child may take [s] (a few solves at N = 20 take well under a second).
+GUARD_S = 30.0
+
+
+def _guarded_calls(solver: str, calls: list) -> list[dict]:
+    """The outcomes of ``calls`` on a fresh controller with ``solver`` (see ``_GUARDED_CALLS``); a hang fails."""
+    cfg = {**PAPER_NMPC, "horizon": N_TEST, "solver": solver}
+    proc = subprocess.run([sys.executable, "-c", _GUARDED_CALLS, json.dumps(cfg), str(GUARD_S), json.dumps(calls)],
+                          capture_output=True, text=True, timeout=GUARD_S + 300)
+    assert proc.returncode == 0, (f"the calls on {solver} did not return within {GUARD_S} s or failed "
+                                  f"(exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _estimate(theta: float = 0.6, phi: float = 0.1, psi: float = 0.3, E0: float = 5.0, v0: float = 10.0) -> list:
+    """An EKF estimate [θ̂, φ̂, ψ̂, Ê0, v̂0] as the closed loop hands it to the controller."""
+    return [theta, phi, psi, E0, v0]
+
+
+@pytest.fixture(scope="module")
+def compiled(ctrl, tree):
+    """The libraries of tree_ip and fatrop at these settings in the module's cache (the guarded children load them)."""
+    return ctrl, tree
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_non_finite_u_prev_is_the_callers_error(compiled, solver):
+    """NaN or ±inf u_prev raises a ValueError naming u_prev and its value before any solver is called."""
+    values = [float("nan"), float("inf"), float("-inf")]
+    results = _guarded_calls(solver, [[_estimate(), u] for u in values] + [[_estimate(), 0.0]])
+    for u, result in zip(values, results):
+        assert "error" in result, f"u_prev = {u}: {result}"
+        assert f"u_prev = {u!r}" in result["error"] and "caller" in result["error"]
+        assert result["solves"] == 0
+    assert results[-1]["status"] == "ok"

@@ -133,8 +133,15 @@ class MultiStageNMPC:
         A solve warm-started from the shifted previous plan that does not converge is retried once from the
         cold guess; only if that fails too is the fallback applied, and the next call then starts cold
         (config/README.md, "warm start", gives the reason).
+
+        Raises
+        ------
+        ValueError
+            If ``u_prev`` is NaN or infinite (a bug of the caller, which passes the input it applied last), before
+            any solver is called.
         """
         start = time.perf_counter()
+        u_prev = finite_u_prev(u_prev)
         x = np.asarray(x_hat, dtype=float)[:N_X].copy()
         if not np.all(np.isfinite(x)):
             raise ValueError(f"NMPC called with a non-finite state estimate {x.tolist()}")
@@ -168,6 +175,16 @@ class MultiStageNMPC:
         u_next = float(np.mean(self._previous[layout.u_slice(1)][:N_SCEN]))
         self._previous = layout.shifted(self._previous)
         return u_next, "prev_plan"
+
+
+def finite_u_prev(u_prev: float) -> float:
+    """``u_prev`` as a float; ValueError if it is NaN or infinite (the caller's bug, named in the message)."""
+    value = float(u_prev)
+    if not np.isfinite(value):
+        raise ValueError(f"MultiStageNMPC.control: u_prev = {value!r} is not finite; u_prev is the input the caller "
+                         "applied last (the closed loop's previous controller output, 0 before the first call), so a "
+                         "non-finite one is the caller's bug: find where it came from")
+    return value
 
 
 def solve_status(stats: dict, max_iter: int) -> str:
