@@ -460,3 +460,41 @@ def test_a_non_finite_u_prev_is_the_callers_error(compiled, solver):
         assert f"u_prev = {u!r}" in result["error"] and "caller" in result["error"]
         assert result["solves"] == 0
     assert results[-1]["status"] == "ok"
+
+
+@pytest.mark.parametrize("theta", [1e10, float("nan")], ids=["1e10", "nan"])
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_an_estimate_outside_the_state_box_falls_back_without_a_solve(compiled, model, solver, theta):
+    """θ̂ = 1e10 or NaN: the fallback with a status of its own, no solver called, and the next call starts cold."""
+    bad, good = _estimate(theta=theta), _estimate()
+    first, solved, second, after = _guarded_calls(solver, [[bad, 0.4], [good, 0.0], [bad, 0.1], [good, 0.2]])
+    assert first == {"status": "Estimate_Out_Of_Bounds|fallback:u_prev", "u": 0.4, "solves": 0, "cold": False,
+                     "plan_next": None}
+    assert solved["status"] == "ok" and solved["cold"]  # the call after the fallback starts cold
+    assert second["status"] == "Estimate_Out_Of_Bounds|fallback:prev_plan" and second["solves"] == 0
+    assert second["u"] == second["plan_next"] and abs(second["u"]) <= model.params.u_max
+    assert after["status"] == "ok" and after["cold"] and after["solves"] == 1
+
+
+def test_the_state_box_is_checked_after_psi_is_wrapped(compiled):
+    """ψ̂ outside [−π, π) is wrapped, then solved; θ̂ or φ̂ outside the box, ψ̂ = inf or a NaN Ê0 is a fallback."""
+    inside = [_estimate(psi=0.3 + 4 * np.pi), _estimate(psi=-0.3 - 6 * np.pi)]
+    outside = [_estimate(theta=-1e-9), _estimate(theta=np.pi / 2 + 1e-9), _estimate(phi=2.0),
+               _estimate(phi=-np.pi / 2 - 1e-9), _estimate(psi=float("inf")), _estimate(E0=float("nan")),
+               _estimate(v0=float("-inf"))]
+    results = _guarded_calls("tree_ip", [c for x in inside + outside for c in ("reset", [x, 0.25])])
+    for x, result in zip(inside, results[:len(inside)]):
+        assert result["status"] == "ok" and result["solves"] == 1, (x, result)
+    for x, result in zip(outside, results[len(inside):]):
+        assert result == {"status": "Estimate_Out_Of_Bounds|fallback:u_prev", "u": 0.25, "solves": 0, "cold": False,
+                          "plan_next": None}, x
+
+
+def test_solve_refuses_what_control_hands_no_solver(tree):
+    """Called directly, solve raises for an estimate outside the box (ψ̂ unwrapped included) or a non-finite u_prev."""
+    guess = tree.cold_guess(STATES[0], 0.0)
+    for x_hat in ([1e10, 0.1, 0.3], [0.6, float("nan"), 0.3], [0.6, 0.1, 4.0]):
+        with pytest.raises(ValueError, match=r"solve: x_hat = .* lies outside the NMPC's state box"):
+            tree.solve(np.array(x_hat), 0.0, guess)
+    with pytest.raises(ValueError, match=r"solve: u_prev = nan is not finite"):
+        tree.solve(STATES[0], float("nan"), guess)

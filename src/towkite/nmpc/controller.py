@@ -13,10 +13,13 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from towkite.model import N_X, KiteModel, wrap_angle
+from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
 from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings, build_nlp
 from towkite.nmpc.solver import create_solver
-from towkite.sim.control import ControlOutcome
+from towkite.sim.control import OK_STATUSES, ControlOutcome
+
+#: Status of a call whose estimate lies outside the state box or is not finite (no solver is handed it).
+ESTIMATE_OUT_OF_BOUNDS = "Estimate_Out_Of_Bounds"
 
 
 class MultiStageNMPC:
@@ -36,9 +39,11 @@ class MultiStageNMPC:
     The first call starts from a cold guess: each scenario simulated from x̂ with u = u_prev and slacks
     at their smallest feasible value. Later calls warm start from the previous solution shifted by one
     stage (last stage repeated). ψ̂ is wrapped into [-π, π) before a solve, which is exact because ψ
-    enters the dynamics only through sin ψ and cos ψ. A solve that does not succeed is never applied:
-    its status is recorded with the fallback, the previous plan's next input (the scenario-weighted
-    mean of the stage-1 inputs), or u_prev if there is no previous plan.
+    enters the dynamics only through sin ψ and cos ψ. An estimate outside the state box after that
+    (``towkite.model.STATE_LOWER``/``STATE_UPPER``), or with a non-finite entry, is handed to no solver
+    (status ``Estimate_Out_Of_Bounds``). A call that fails so or whose solve does not succeed never applies a
+    solver's input: its status is recorded with the fallback, the previous plan's next input (the
+    scenario-weighted mean of the stage-1 inputs), or u_prev if there is no previous plan.
     """
 
     def __init__(self, model: KiteModel, settings: NMPCSettings, eta: float = 0.0) -> None:
@@ -109,7 +114,19 @@ class MultiStageNMPC:
         return layout.pack(states, inputs)
 
     def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray) -> tuple[np.ndarray, str, dict]:
-        """Solve from ``guess``; returns (solution, status, solver stats)."""
+        """Solve from ``guess`` at the estimate ``x_hat`` = [θ̂, φ̂, ψ̂] (ψ̂ wrapped); returns (solution, status, stats).
+
+        Raises
+        ------
+        ValueError
+            If ``x_hat`` lies outside the state box or ``u_prev`` is not finite (no solver is handed either:
+            :meth:`control` records such an estimate as ``Estimate_Out_Of_Bounds``).
+        """
+        u_prev = finite_u_prev(u_prev, "solve")
+        if not in_state_box(x_hat):
+            raise ValueError(f"MultiStageNMPC.solve: x_hat = {np.asarray(x_hat).tolist()} lies outside the NMPC's "
+                             f"state box [{STATE_LOWER.tolist()}, {STATE_UPPER.tolist()}] (towkite.model, ψ wrapped "
+                             "into [-π, π)); control() records such an estimate as a fallback, solve() refuses it")
         pr = self.problem
         p = np.r_[x_hat, u_prev, self.eta]
         try:
@@ -123,36 +140,33 @@ class MultiStageNMPC:
         stats = self.solver.stats()
         w = np.asarray(result["x"], dtype=float).ravel()
         status = solve_status(stats, self.settings.max_iter)
-        if status in ("ok", "acceptable") and not np.all(np.isfinite(w)):
+        if status in OK_STATUSES and not np.all(np.isfinite(w)):
             status = "non_finite_solution"
         return w, status, stats
 
     def control(self, x_hat: np.ndarray, u_prev: float) -> ControlOutcome:
         """Solve the multi-stage NLP at the estimate and return the first input (Controller protocol).
 
-        A solve warm-started from the shifted previous plan that does not converge is retried once from the
-        cold guess; only if that fails too is the fallback applied, and the next call then starts cold
-        (config/README.md, "warm start", gives the reason).
+        ψ̂ is wrapped into [-π, π); an estimate that then lies outside the state box (or has a non-finite
+        entry, Ê0 and v̂0 included) is handed to no solver: the call is a failure with the status
+        ``Estimate_Out_Of_Bounds`` and its fallback. A solve warm-started from the shifted previous plan that does
+        not converge is retried once from the cold guess; only if that fails too is the fallback applied. After
+        any failure the next call starts cold (config/README.md, "warm start", gives the reason).
 
         Raises
         ------
         ValueError
-            If ``u_prev`` is NaN or infinite (a bug of the caller, which passes the input it applied last), before
-            any solver is called.
+            If ``u_prev`` is NaN or infinite (a bug of the caller, which passes the input it applied last), or
+            ``x_hat`` has fewer than three entries; before any solver is called.
         """
         start = time.perf_counter()
-        u_prev = finite_u_prev(u_prev)
-        x = np.asarray(x_hat, dtype=float)[:N_X].copy()
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"NMPC called with a non-finite state estimate {x.tolist()}")
-        x[2] = wrap_angle(x[2])
-        warm = self._previous is not None and not self._cold_next
-        guess = self.shifted_guess(self._previous, x, u_prev) if warm else self.cold_guess(x, u_prev)
-        w, status, _ = self.solve(x, u_prev, guess)
-        if warm and status not in ("ok", "acceptable"):
-            self.cold_retries += 1
-            w, status, _ = self.solve(x, u_prev, self.cold_guess(x, u_prev))
-        if status in ("ok", "acceptable"):
+        u_prev = finite_u_prev(u_prev, "control")
+        x = wrapped_estimate(x_hat)
+        if x is None:
+            w, status = None, ESTIMATE_OUT_OF_BOUNDS
+        else:
+            w, status = self._solve_with_retry(x, u_prev)
+        if status in OK_STATUSES:
             self._previous = w
             self._cold_next = False
             self.last_solution = w
@@ -164,8 +178,18 @@ class MultiStageNMPC:
         u = float(np.clip(u, -self.model.params.u_max, self.model.params.u_max))
         return ControlOutcome(u=u, status=status, solve_s=time.perf_counter() - start)
 
+    def _solve_with_retry(self, x: np.ndarray, u_prev: float) -> tuple[np.ndarray, str]:
+        """Solve warm (after a success) or cold; a failed warm solve is retried once from the cold guess."""
+        warm = self._previous is not None and not self._cold_next
+        guess = self.shifted_guess(self._previous, x, u_prev) if warm else self.cold_guess(x, u_prev)
+        w, status, _ = self.solve(x, u_prev, guess)
+        if warm and status not in OK_STATUSES:
+            self.cold_retries += 1
+            w, status, _ = self.solve(x, u_prev, self.cold_guess(x, u_prev))
+        return w, status
+
     def fallback(self, u_prev: float) -> tuple[float, str]:
-        """Input applied after a failed solve and its name: the previous plan's next input, else u_prev.
+        """Input applied after a failed call and its name: the previous plan's next input, else u_prev.
 
         The previous plan is shifted so that a second failure in a row applies the plan's following input.
         """
@@ -177,11 +201,42 @@ class MultiStageNMPC:
         return u_next, "prev_plan"
 
 
-def finite_u_prev(u_prev: float) -> float:
-    """``u_prev`` as a float; ValueError if it is NaN or infinite (the caller's bug, named in the message)."""
+def in_state_box(x: np.ndarray) -> bool:
+    """Whether [θ, φ, ψ] lies in the NMPC's state box (``STATE_LOWER`` to ``STATE_UPPER``, bounds included).
+
+    False for any NaN entry. ψ is not wrapped here.
+    """
+    x = np.asarray(x, dtype=float)
+    return x.shape == (N_X,) and bool(np.all((x >= STATE_LOWER) & (x <= STATE_UPPER)))
+
+
+def wrapped_estimate(x_hat: np.ndarray) -> np.ndarray | None:
+    """[θ̂, φ̂, ψ̂] of the estimate with ψ̂ wrapped into [-π, π), or None if the NMPC must not solve at it.
+
+    None when any entry of ``x_hat`` (the unused Ê0, v̂0 included) is not finite, or when the wrapped state lies
+    outside the state box (:func:`in_state_box`).
+
+    Raises
+    ------
+    ValueError
+        If ``x_hat`` is not a vector of at least three entries.
+    """
+    x_hat = np.asarray(x_hat, dtype=float)
+    if x_hat.ndim != 1 or x_hat.size < N_X:
+        raise ValueError(f"MultiStageNMPC.control: x_hat must be the estimate [θ, φ, ψ, …] (a vector of at least "
+                         f"{N_X} entries), got shape {x_hat.shape}")
+    if not np.all(np.isfinite(x_hat)):
+        return None
+    x = x_hat[:N_X].copy()
+    x[2] = wrap_angle(x[2])
+    return x if in_state_box(x) else None
+
+
+def finite_u_prev(u_prev: float, method: str) -> float:
+    """``u_prev`` as a float; ValueError naming ``MultiStageNMPC.<method>`` if it is NaN or infinite."""
     value = float(u_prev)
     if not np.isfinite(value):
-        raise ValueError(f"MultiStageNMPC.control: u_prev = {value!r} is not finite; u_prev is the input the caller "
+        raise ValueError(f"MultiStageNMPC.{method}: u_prev = {value!r} is not finite; u_prev is the input the caller "
                          "applied last (the closed loop's previous controller output, 0 before the first call), so a "
                          "non-finite one is the caller's bug: find where it came from")
     return value
