@@ -40,7 +40,7 @@ def settings():
 @pytest.fixture(scope="module")
 def tree(cache, model, settings):
     """The controller on the tree interior-point solver (the default)."""
-    return MultiStageNMPC(model, replace(settings, solver="tree_ip"))
+    return MultiStageNMPC(model, replace(settings, solver="tree_ip"), eta=0.0)
 
 
 @pytest.fixture(scope="module", params=["tree_ip", "fatrop"])
@@ -53,12 +53,12 @@ def fast(request, ctrl, tree):
 def ctrl(cache, model, settings):
     """The controller with the default layout (series)."""
     assert settings.layout == "series"
-    return MultiStageNMPC(model, settings)
+    return MultiStageNMPC(model, settings, eta=0.0)
 
 
 @pytest.fixture(scope="module")
 def stacked(cache, model, settings):
-    return MultiStageNMPC(model, replace(settings, layout="stacked"))
+    return MultiStageNMPC(model, replace(settings, layout="stacked"), eta=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -225,7 +225,7 @@ def test_fast_solver_matches_plain_ipopt(fast, ipopt):
 
 def test_forced_failure_falls_back(cache, model, fast):
     ctrl = fast
-    failing = MultiStageNMPC(model, replace(fast.settings, max_iter=1))
+    failing = MultiStageNMPC(model, replace(fast.settings, max_iter=1), eta=0.0)
     x_hat = STATES[0]
     out = failing.control(x_hat, 0.4)  # no previous plan: u_prev is held
     assert out.status.endswith("|fallback:u_prev") and out.status.split("|")[0] not in ("ok", "acceptable")
@@ -248,7 +248,7 @@ def test_library_cache_is_reused(cache, model, settings, ctrl):
     lib = ctrl.library
     mtime = lib.path.stat().st_mtime_ns
     count = build.COMPILE_COUNT
-    again = MultiStageNMPC(model, settings)
+    again = MultiStageNMPC(model, settings, eta=0.0)
     assert again.library.key == lib.key and again.library.path == lib.path
     assert not again.library.compiled
     assert build.COMPILE_COUNT == count
@@ -320,7 +320,7 @@ def _wrapped(x: np.ndarray) -> np.ndarray:
 
 
 def test_failed_warm_solve_is_retried_from_the_cold_guess(cache, model, settings):
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)
     x_hat = _wrapped(STATES[0])
     u1 = ctrl.control(x_hat, 0.0).u
     ctrl.solve = spy = _SolveSpy(ctrl, fail=1)
@@ -332,7 +332,7 @@ def test_failed_warm_solve_is_retried_from_the_cold_guess(cache, model, settings
 
 
 def test_after_a_fallback_the_next_call_starts_cold(cache, model, settings):
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)
     x_hat = _wrapped(STATES[1])
     u1 = ctrl.control(x_hat, 0.0).u
     ctrl.solve = spy = _SolveSpy(ctrl, fail=2)  # warm try and cold retry both fail
@@ -358,7 +358,7 @@ def test_series_solver_refuses_other_constraint_bounds(ctrl):
 def test_fatrop_without_a_compiler_falls_back_to_the_sx_expansion(cache, model, settings, monkeypatch):
     monkeypatch.setattr(build, "compiler", lambda: None)
     with pytest.warns(RuntimeWarning, match="no C compiler found") as record:
-        ctrl = MultiStageNMPC(model, settings)
+        ctrl = MultiStageNMPC(model, settings, eta=0.0)
     assert record[0].filename == __file__  # the warning points at the controller's constructor call
     assert ctrl.library is None
     x_hat = STATES[0]
@@ -498,3 +498,19 @@ def test_solve_refuses_what_control_hands_no_solver(tree):
             tree.solve(np.array(x_hat), 0.0, guess)
     with pytest.raises(ValueError, match=r"solve: u_prev = nan is not finite"):
         tree.solve(STATES[0], float("nan"), guess)
+
+
+def test_eta_is_required_at_construction(cache, model, settings):
+    with pytest.raises(TypeError, match="eta"):
+        MultiStageNMPC(model, settings)
+
+
+def test_the_campaign_builds_the_nmpc_at_its_spec_eta(cache, model):
+    """A campaign of one η builds the controller at it; one of a drawn or verified η at 0 (each run sets its own)."""
+    from towkite.campaign import CampaignSpec, _make_controller
+
+    smoke = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
+    base = smoke["campaigns"]["test_rnmpc_eta0"]
+    for eta, built in ((3.0, 3.0), (0.0, 0.0), ("backoff", 0.0), ({"uniform": [1.0, 2.0]}, 0.0)):
+        spec = CampaignSpec.from_config("rnmpc_eta", {**base, "eta": eta})
+        assert _make_controller(spec, smoke, model, None).eta == built, eta

@@ -60,8 +60,8 @@ def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
     settings = NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_linear_decrease_factor": 0.6,
                                                                   "mu_superlinear_decrease_power": 1.1}})
     x, u_prev = np.array([0.6, 0.1, 0.3]), 0.0
-    plain = MultiStageNMPC(kite_model(SMOKE), NMPCSettings.from_config(cfg))
-    tuned = MultiStageNMPC(kite_model(SMOKE), settings)
+    plain = MultiStageNMPC(kite_model(SMOKE), NMPCSettings.from_config(cfg), eta=0.0)
+    tuned = MultiStageNMPC(kite_model(SMOKE), settings, eta=0.0)
     guess = plain.cold_guess(x, u_prev)
     w_plain, status_plain, _ = plain.solve(x, u_prev, guess)
     w_tuned, status_tuned, _ = tuned.solve(x, u_prev, guess)
@@ -72,7 +72,7 @@ def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
         NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_init": 1e-3}})
     with pytest.raises(ValueError, match="finite number"):
         replace(settings, fatrop_extra=(("kappa_soc", float("nan")),))
-    wrong = MultiStageNMPC(kite_model(SMOKE), replace(settings, fatrop_extra=(("no_such_option", 1.0),)))
+    wrong = MultiStageNMPC(kite_model(SMOKE), replace(settings, fatrop_extra=(("no_such_option", 1.0),)), eta=0.0)
     with pytest.raises(ValueError, match=r"nmpc\.fatrop_extra: .*no_such_option"):
         wrong.control(x, u_prev)
 

@@ -37,7 +37,7 @@ def settings():
 
 @pytest.fixture(scope="module")
 def ctrl(cache, model, settings):
-    return MultiStageNMPC(model, settings)
+    return MultiStageNMPC(model, settings, eta=0.0)
 
 
 def test_stacked_index_is_a_permutation_of_the_stacked_vector(ctrl):
@@ -106,7 +106,7 @@ def test_solves_are_deterministic(cache, model, settings, ctrl):
     guess = ctrl.cold_guess(X_HAT, -0.1)
     w1 = ctrl.solve(X_HAT, -0.1, guess)[0]
     w2 = ctrl.solve(X_HAT, -0.1, guess)[0]
-    other = MultiStageNMPC(model, settings)
+    other = MultiStageNMPC(model, settings, eta=0.0)
     w3 = other.solve(X_HAT, -0.1, guess)[0]
     assert np.array_equal(w1, w2) and np.array_equal(w1, w3)
 
@@ -137,7 +137,7 @@ def test_library_is_compiled_once_per_formulation(cache, model, settings, ctrl):
     assert again.library.path == ctrl.library.path and not again.library.compiled
     assert build.COMPILE_COUNT == count
     assert ctrl.library.path.parent.parent == cache
-    changed = MultiStageNMPC(model, replace(settings, w_u=0.6))
+    changed = MultiStageNMPC(model, replace(settings, w_u=0.6), eta=0.0)
     assert changed.library.key != ctrl.library.key
 
 
@@ -148,7 +148,7 @@ def test_settings_and_environment_errors_name_the_fix(cache, model, settings, mo
         replace(settings, solver="qpoases")
     monkeypatch.setattr(build, "compiler", lambda: None)
     with pytest.raises(RuntimeError, match="tree_ip needs a C compiler"):
-        MultiStageNMPC(model, settings)
+        MultiStageNMPC(model, settings, eta=0.0)
 
 
 def test_status_names_come_from_the_c_table(ctrl, model, settings):

@@ -142,7 +142,9 @@ def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights
         from towkite.nmpc.problem import NMPCSettings
 
         settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
-        return MultiStageNMPC(model, settings)
+        # the campaign's η when it has one; a drawn or verified η is set before each run (_simulate_runs)
+        eta = 0.0 if isinstance(spec.eta, (str, dict)) else float(spec.eta)
+        return MultiStageNMPC(model, settings, eta=eta)
     from towkite.policy.controller import NetworkController
 
     if weights is None:

@@ -32,7 +32,8 @@ class MultiStageNMPC:
     settings : NMPCSettings
         Horizon, weights, scenarios and solver.
     eta : float
-        Height backoff η [m] (a runtime parameter: changing it needs no rebuild).
+        Height backoff η [m], keyword only and required (a runtime parameter: setting :attr:`eta` later needs no
+        rebuild).
 
     Notes
     -----
@@ -46,7 +47,7 @@ class MultiStageNMPC:
     scenario-weighted mean of the stage-1 inputs), or u_prev if there is no previous plan.
     """
 
-    def __init__(self, model: KiteModel, settings: NMPCSettings, eta: float = 0.0) -> None:
+    def __init__(self, model: KiteModel, settings: NMPCSettings, *, eta: float) -> None:
         self.model = model
         self.settings = settings
         self.eta = float(eta)

@@ -75,7 +75,7 @@ def _objective(ctrl: MultiStageNMPC, x: np.ndarray, u_prev: float, w: np.ndarray
 
 def run_fast(model: KiteModel, settings: NMPCSettings, config: dict, steps: int) -> dict:
     """Closed loop with the fast solver; records timings, iterations, statuses and the (state, guess) pairs."""
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)
     plant, per = nominal_plant(model, config)
     x, u_prev, k = X_START.copy(), 0.0, 0
     rec = {"solve_s": [], "iterations": [], "status": [], "cases": []}

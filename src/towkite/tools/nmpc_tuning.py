@@ -129,7 +129,7 @@ def replay(model: KiteModel, settings: NMPCSettings, problems: list[Problem], re
     The CPU time is the best of ``reps`` passes. With the recording's own settings the replay reproduces the
     recording exactly (the solver is deterministic): zero objective difference and |Δu₀| = 0.
     """
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)  # each problem sets its own η
     pr = ctrl.problem
     f_of = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
     best = np.inf
@@ -174,7 +174,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
 
     def __init__(self, model: KiteModel, settings: NMPCSettings, mu_init: float, warm_duals: bool,
                  eta: float = 0.0) -> None:
-        super().__init__(model, replace(settings, solver="ipopt", fatrop_extra=()), eta)
+        super().__init__(model, replace(settings, solver="ipopt", fatrop_extra=()), eta=eta)
         # the same tolerance and iteration limit as the interior-point controllers
         opts = {"print_level": 0, "sb": "yes", "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
                 "mu_init": float(mu_init)}
