@@ -1,6 +1,7 @@
 """Multi-stage NMPC: the compiled NLP equals the plain one, the solution satisfies the OCP, the fast
 solvers (tree_ip and fatrop) agree with plain IPOPT, the stacked and series layouts give the same solution,
-failures fall back, and the compiled library is cached per formulation.
+failures fall back, inputs no solver can be handed never reach one (in a child process with a watchdog, so that a
+solver that never returns fails the test), and the compiled library is cached per formulation.
 
 The paper's settings (config/config.yaml) at a short horizon (N = 20) to keep the file fast; the paper horizon is
 measured by ``make bench``.
@@ -8,6 +9,9 @@ measured by ``make bench``.
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +23,7 @@ import yaml
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
 from towkite.nmpc import build, fatrop
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
-from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings
+from towkite.nmpc.problem import N_SCEN, NUS, NXS, SOLVERS, NMPCSettings
 from towkite.nmpc.solver import create_solver
 
 N_TEST = 20
@@ -36,7 +40,7 @@ def settings():
 @pytest.fixture(scope="module")
 def tree(cache, model, settings):
     """The controller on the tree interior-point solver (the default)."""
-    return MultiStageNMPC(model, replace(settings, solver="tree_ip"))
+    return MultiStageNMPC(model, replace(settings, solver="tree_ip"), eta=0.0)
 
 
 @pytest.fixture(scope="module", params=["tree_ip", "fatrop"])
@@ -49,12 +53,12 @@ def fast(request, ctrl, tree):
 def ctrl(cache, model, settings):
     """The controller with the default layout (series)."""
     assert settings.layout == "series"
-    return MultiStageNMPC(model, settings)
+    return MultiStageNMPC(model, settings, eta=0.0)
 
 
 @pytest.fixture(scope="module")
 def stacked(cache, model, settings):
-    return MultiStageNMPC(model, replace(settings, layout="stacked"))
+    return MultiStageNMPC(model, replace(settings, layout="stacked"), eta=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +225,7 @@ def test_fast_solver_matches_plain_ipopt(fast, ipopt):
 
 def test_forced_failure_falls_back(cache, model, fast):
     ctrl = fast
-    failing = MultiStageNMPC(model, replace(fast.settings, max_iter=1))
+    failing = MultiStageNMPC(model, replace(fast.settings, max_iter=1), eta=0.0)
     x_hat = STATES[0]
     out = failing.control(x_hat, 0.4)  # no previous plan: u_prev is held
     assert out.status.endswith("|fallback:u_prev") and out.status.split("|")[0] not in ("ok", "acceptable")
@@ -244,7 +248,7 @@ def test_library_cache_is_reused(cache, model, settings, ctrl):
     lib = ctrl.library
     mtime = lib.path.stat().st_mtime_ns
     count = build.COMPILE_COUNT
-    again = MultiStageNMPC(model, settings)
+    again = MultiStageNMPC(model, settings, eta=0.0)
     assert again.library.key == lib.key and again.library.path == lib.path
     assert not again.library.compiled
     assert build.COMPILE_COUNT == count
@@ -316,7 +320,7 @@ def _wrapped(x: np.ndarray) -> np.ndarray:
 
 
 def test_failed_warm_solve_is_retried_from_the_cold_guess(cache, model, settings):
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)
     x_hat = _wrapped(STATES[0])
     u1 = ctrl.control(x_hat, 0.0).u
     ctrl.solve = spy = _SolveSpy(ctrl, fail=1)
@@ -328,7 +332,7 @@ def test_failed_warm_solve_is_retried_from_the_cold_guess(cache, model, settings
 
 
 def test_after_a_fallback_the_next_call_starts_cold(cache, model, settings):
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)
     x_hat = _wrapped(STATES[1])
     u1 = ctrl.control(x_hat, 0.0).u
     ctrl.solve = spy = _SolveSpy(ctrl, fail=2)  # warm try and cold retry both fail
@@ -354,8 +358,159 @@ def test_series_solver_refuses_other_constraint_bounds(ctrl):
 def test_fatrop_without_a_compiler_falls_back_to_the_sx_expansion(cache, model, settings, monkeypatch):
     monkeypatch.setattr(build, "compiler", lambda: None)
     with pytest.warns(RuntimeWarning, match="no C compiler found") as record:
-        ctrl = MultiStageNMPC(model, settings)
+        ctrl = MultiStageNMPC(model, settings, eta=0.0)
     assert record[0].filename == __file__  # the warning points at the controller's constructor call
     assert ctrl.library is None
     x_hat = STATES[0]
     assert ctrl.solve(x_hat, 0.0, ctrl.cold_guess(x_hat, 0.0))[1] == "ok"
+
+
+#: Run in a fresh interpreter, because a solver handed a bad estimate may never return and no signal interrupts its C
+#: code: builds the controller of the settings argv[1] (JSON, an ``nmpc`` section), then makes the calls argv[3] (JSON:
+#: ``[x_hat, u_prev]`` pairs, or ``"reset"``) under a watchdog that ends the process after argv[2] seconds. Prints per
+#: call its status, input and solver calls, whether its first guess was the cold guess, and the previous plan's next
+#: input before the call (the ``prev_plan`` fallback); or the ValueError it raised.
+_GUARDED_CALLS = """
+import faulthandler, json, sys
+import numpy as np
+from towkite.model import N_X, KiteModel, wrap_angle
+from towkite.nmpc.controller import MultiStageNMPC
+from towkite.nmpc.problem import N_SCEN, NMPCSettings
+
+cfg, limit, calls = json.loads(sys.argv[1]), float(sys.argv[2]), json.loads(sys.argv[3])
+ctrl = MultiStageNMPC(KiteModel(), NMPCSettings.from_config(cfg), eta=0.0)
+
+
+class Counted:
+    def __init__(self, solver):
+        self.solver, self.calls = solver, 0
+
+    def __call__(self, **kwargs):
+        self.calls += 1
+        return self.solver(**kwargs)
+
+    def stats(self):
+        return self.solver.stats()
+
+
+ctrl.solver = counted = Counted(ctrl.solver)
+solve, guesses = ctrl.solve, []
+
+
+def spy(x, u_prev, guess):
+    guesses.append(guess.copy())
+    return solve(x, u_prev, guess)
+
+
+ctrl.solve = spy
+faulthandler.dump_traceback_later(limit, exit=True)
+out = []
+for call in calls:
+    if call == "reset":
+        ctrl.reset()
+        continue
+    x_hat, u_prev = np.array(call[0], dtype=float), call[1]
+    before, guesses[:] = counted.calls, []
+    lay = ctrl.problem.layout
+    plan_next = None if ctrl._previous is None else float(np.mean(ctrl._previous[lay.u_slice(1)][:N_SCEN]))
+    try:
+        o = ctrl.control(x_hat, u_prev)
+    except ValueError as err:
+        out.append({"error": str(err), "solves": counted.calls - before})
+        continue
+    x = np.r_[x_hat[:2], wrap_angle(x_hat[2])] if np.all(np.isfinite(x_hat[:N_X])) else None
+    cold = bool(guesses) and np.array_equal(guesses[0], ctrl.cold_guess(x, u_prev))
+    out.append({"status": o.status, "u": o.u, "solves": counted.calls - before, "cold": cold,
+                "plan_next": plan_next})
+faulthandler.cancel_dump_traceback_later()
+print(json.dumps(out))
+"""
+#: How long the calls of one guarded child may take [s] (a few solves at N = 20 take well under a second).
+GUARD_S = 30.0
+
+
+def _guarded_calls(solver: str, calls: list) -> list[dict]:
+    """The outcomes of ``calls`` on a fresh controller with ``solver`` (see ``_GUARDED_CALLS``); a hang fails."""
+    cfg = {**PAPER_NMPC, "horizon": N_TEST, "solver": solver}
+    proc = subprocess.run([sys.executable, "-c", _GUARDED_CALLS, json.dumps(cfg), str(GUARD_S), json.dumps(calls)],
+                          capture_output=True, text=True, timeout=GUARD_S + 300)
+    assert proc.returncode == 0, (f"the calls on {solver} did not return within {GUARD_S} s or failed "
+                                  f"(exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _estimate(theta: float = 0.6, phi: float = 0.1, psi: float = 0.3, E0: float = 5.0, v0: float = 10.0) -> list:
+    """An EKF estimate [θ̂, φ̂, ψ̂, Ê0, v̂0] as the closed loop hands it to the controller."""
+    return [theta, phi, psi, E0, v0]
+
+
+@pytest.fixture(scope="module")
+def compiled(ctrl, tree):
+    """The libraries of tree_ip and fatrop at these settings in the module's cache (the guarded children load them)."""
+    return ctrl, tree
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_non_finite_u_prev_is_the_callers_error(compiled, solver):
+    """NaN or ±inf u_prev raises a ValueError naming u_prev and its value before any solver is called."""
+    values = [float("nan"), float("inf"), float("-inf")]
+    results = _guarded_calls(solver, [[_estimate(), u] for u in values] + [[_estimate(), 0.0]])
+    for u, result in zip(values, results):
+        assert "error" in result, f"u_prev = {u}: {result}"
+        assert f"u_prev = {u!r}" in result["error"] and "caller" in result["error"]
+        assert result["solves"] == 0
+    assert results[-1]["status"] == "ok"
+
+
+@pytest.mark.parametrize("theta", [1e10, float("nan")], ids=["1e10", "nan"])
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_an_estimate_outside_the_state_box_falls_back_without_a_solve(compiled, model, solver, theta):
+    """θ̂ = 1e10 or NaN: the fallback with a status of its own, no solver called, and the next call starts cold."""
+    bad, good = _estimate(theta=theta), _estimate()
+    first, solved, second, after = _guarded_calls(solver, [[bad, 0.4], [good, 0.0], [bad, 0.1], [good, 0.2]])
+    assert first == {"status": "Estimate_Out_Of_Bounds|fallback:u_prev", "u": 0.4, "solves": 0, "cold": False,
+                     "plan_next": None}
+    assert solved["status"] == "ok" and solved["cold"]  # the call after the fallback starts cold
+    assert second["status"] == "Estimate_Out_Of_Bounds|fallback:prev_plan" and second["solves"] == 0
+    assert second["u"] == second["plan_next"] and abs(second["u"]) <= model.params.u_max
+    assert after["status"] == "ok" and after["cold"] and after["solves"] == 1
+
+
+def test_the_state_box_is_checked_after_psi_is_wrapped(compiled):
+    """ψ̂ outside [−π, π) is wrapped, then solved; θ̂ or φ̂ outside the box, ψ̂ = inf or a NaN Ê0 is a fallback."""
+    inside = [_estimate(psi=0.3 + 4 * np.pi), _estimate(psi=-0.3 - 6 * np.pi)]
+    outside = [_estimate(theta=-1e-9), _estimate(theta=np.pi / 2 + 1e-9), _estimate(phi=2.0),
+               _estimate(phi=-np.pi / 2 - 1e-9), _estimate(psi=float("inf")), _estimate(E0=float("nan")),
+               _estimate(v0=float("-inf"))]
+    results = _guarded_calls("tree_ip", [c for x in inside + outside for c in ("reset", [x, 0.25])])
+    for x, result in zip(inside, results[:len(inside)]):
+        assert result["status"] == "ok" and result["solves"] == 1, (x, result)
+    for x, result in zip(outside, results[len(inside):]):
+        assert result == {"status": "Estimate_Out_Of_Bounds|fallback:u_prev", "u": 0.25, "solves": 0, "cold": False,
+                          "plan_next": None}, x
+
+
+def test_solve_refuses_what_control_hands_no_solver(tree):
+    """Called directly, solve raises for an estimate outside the box (ψ̂ unwrapped included) or a non-finite u_prev."""
+    guess = tree.cold_guess(STATES[0], 0.0)
+    for x_hat in ([1e10, 0.1, 0.3], [0.6, float("nan"), 0.3], [0.6, 0.1, 4.0]):
+        with pytest.raises(ValueError, match=r"solve: x_hat = .* lies outside the NMPC's state box"):
+            tree.solve(np.array(x_hat), 0.0, guess)
+    with pytest.raises(ValueError, match=r"solve: u_prev = nan is not finite"):
+        tree.solve(STATES[0], float("nan"), guess)
+
+
+def test_eta_is_required_at_construction(cache, model, settings):
+    with pytest.raises(TypeError, match="eta"):
+        MultiStageNMPC(model, settings)
+
+
+def test_the_campaign_builds_the_nmpc_at_its_spec_eta(cache, model):
+    """A campaign of one η builds the controller at it; one of a drawn or verified η at 0 (each run sets its own)."""
+    from towkite.campaign import CampaignSpec, _make_controller
+
+    smoke = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
+    base = smoke["campaigns"]["test_rnmpc_eta0"]
+    for eta, built in ((3.0, 3.0), (0.0, 0.0), ("backoff", 0.0), ({"uniform": [1.0, 2.0]}, 0.0)):
+        spec = CampaignSpec.from_config("rnmpc_eta", {**base, "eta": eta})
+        assert _make_controller(spec, smoke, model, None).eta == built, eta
