@@ -74,9 +74,9 @@ def _counted_fills(target: QemuTarget) -> list[int]:
     asked: list[int] = []
     fill = target._fill
 
-    def counting(context, n_bytes=1):
+    def counting(context, n_bytes, deadline):
         asked.append(n_bytes)
-        fill(context, n_bytes)
+        fill(context, n_bytes, deadline)
     target._fill = counting
     return asked
 
@@ -138,6 +138,50 @@ def test_a_half_frame_times_out_naming_the_request(link):
         target.receive("step 3")
     peer.sendall(_step_reply(3)[20:])  # the rest arrives late: the frame is still recognised
     assert target.receive("late step 3")[0] == MSG_STEP_REPLY
+
+
+def test_a_flood_that_never_forms_a_frame_times_out_at_the_deadline(tmp_path, monkeypatch):
+    """A target that keeps sending bytes but never a valid frame (sync pairs with bad headers, junk): every
+    chunk that arrives must not restart the wait. The request's timeout is one deadline for the whole reply,
+    so the receiver gives up within about ``timeout_s`` (not when the flood ends), naming the target and the
+    deadline. The flood is bounded (FLOOD_S) and runs on a local socket pair."""
+    monkeypatch.setattr(qemu, "require_tool", lambda name: "/bin/true")
+    elf = tmp_path / "flooding.elf"
+    elf.write_bytes(b"\x7fELF")
+    timeout_s, flood_s = 0.5, 6.0
+    target = QemuTarget(elf, icount_shift=6, timeout_s=timeout_s, spin_s=0.0)
+    host, peer = socket.socketpair()
+    host.settimeout(timeout_s)
+    peer.settimeout(0.05)  # a full buffer must not block the flood for ever once the host stops reading
+    target.sock = host
+    stop = threading.Event()
+    noise = b"\xA5\x5A\x81\x07" + bytes(range(60))  # a reply type with a wrong length, then no sync pair
+
+    def flood():
+        end = time.monotonic() + flood_s
+        while not stop.is_set() and time.monotonic() < end:
+            try:
+                peer.sendall(noise)
+            except OSError:
+                pass
+            time.sleep(0.0005)
+
+    thread = threading.Thread(target=flood)
+    thread.start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(qemu.HilTimeout) as err:
+            target.receive("step 3")
+        elapsed = time.monotonic() - t0
+    finally:
+        stop.set()
+        thread.join()
+        host.close()
+        peer.close()
+    assert elapsed < timeout_s + 0.5, f"the flood held the receiver for {elapsed:.2f} s (deadline {timeout_s} s)"
+    message = str(err.value)
+    assert "step 3" in message and str(elf) in message and f"{timeout_s} s" in message, message
+    assert target.counters.bad_header > 0 and target.counters.sync_skipped > 0
 
 
 def test_a_closed_link_is_reported_even_below_the_low_water_mark(link):

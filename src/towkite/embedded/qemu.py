@@ -2,7 +2,8 @@
 
 QEMU connects the emulated CMSDK UART0 to a loopback TCP socket; :class:`QemuTarget` starts QEMU on a free
 port, talks to the firmware in the frames of :mod:`towkite.embedded.protocol` and always reaps the process.
-A reply that does not come is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
+A reply that is not complete within its request's deadline (``timeout_s``, however many bytes arrive
+meanwhile) is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ class QemuTarget:
     icount_shift : int
         ``-icount shift=N``: every instruction advances virtual time by 2^N ns (deterministic counts).
     timeout_s : float
-        Reply timeout of one request [s].
+        Deadline of one request [s]: its valid reply must be complete within ``timeout_s`` of sending it,
+        however many bytes arrive meanwhile (retries included).
     spin_s : float
         How long a reply is polled for, without sleeping, before the blocking wait [s]; 0 disables it, in
         [0, timeout_s). On a virtual machine an idle core takes long to wake, and polling keeps the waiting
@@ -241,12 +243,12 @@ class QemuTarget:
         code = self.proc.poll() if self.proc is not None else None
         return HilTargetDied(f"{what}; QEMU exit code {code}; stderr:\n{self.stderr_text()}")
 
-    def _poll(self) -> bytes | None:
-        """Bytes that arrive within ``spin_s``, polled without sleeping; None if none did."""
-        deadline = time.perf_counter() + self.spin_s
+    def _poll(self, deadline: float) -> bytes | None:
+        """Bytes that arrive within ``spin_s`` (and before ``deadline``), polled without sleeping; None if none did."""
+        end = min(time.monotonic() + self.spin_s, deadline)
         self.sock.setblocking(False)  # a socket with a timeout would wait in poll() before each recv
         try:
-            while time.perf_counter() < deadline:
+            while time.monotonic() < end:
                 try:
                     return self.sock.recv(4096)
                 except BlockingIOError:
@@ -278,8 +280,20 @@ class QemuTarget:
         except (OSError, AttributeError):
             self._rcvlowat = None
 
-    def _fill(self, context: str, n_bytes: int = 1) -> None:
-        """Append what arrives to the receive buffer.
+    def _timeout(self, context: str) -> HilError:
+        """The error of a reply that did not complete before its deadline: the target, the deadline, the counts."""
+        code = self.proc.poll() if self.proc is not None else None
+        if code is not None:
+            return self._died(f"no reply to {context}: QEMU exited")
+        c = self.counters
+        qemu = f"QEMU pid {self.proc.pid}, still running" if self.proc is not None else "no QEMU process"
+        return HilTimeout(
+            f"no valid reply to {context} from the firmware {self.elf} ({qemu}) within the request deadline of "
+            f"{self.timeout_s} s (firmware.timeout_s); host counters so far: {c.sync_skipped} bytes skipped hunting "
+            f"for a sync pair, {c.bad_header} bad headers, {c.bad_crc} bad CRCs; stderr:\n{self.stderr_text()}")
+
+    def _fill(self, context: str, n_bytes: int, deadline: float) -> None:
+        """Append what arrives to the receive buffer, waiting at most until ``deadline``.
 
         Parameters
         ----------
@@ -288,38 +302,63 @@ class QemuTarget:
         n_bytes : int
             Bytes [B] the caller needs before it can decide anything; the wait returns once that many have
             arrived (fewer only when the link closes).
+        deadline : float
+            :func:`time.monotonic` time [s] by which the reply must be complete; past it, :class:`HilTimeout`.
         """
         assert self.sock is not None
         self._wake_after(max(1, int(n_bytes)))
         try:
-            chunk = self._poll() if self.spin_s > 0 else None
+            chunk = self._poll(deadline) if self.spin_s > 0 else None
             if chunk is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise self._timeout(context)
+                self.sock.settimeout(remaining)
                 chunk = self.sock.recv(4096)
         except socket.timeout as e:
-            code = self.proc.poll() if self.proc is not None else None
-            if code is not None:
-                raise self._died(f"no reply to {context}: QEMU exited") from e
-            raise HilTimeout(f"no reply to {context} within {self.timeout_s} s (QEMU still running, "
-                             f"pid {self.proc.pid if self.proc else '?'}); stderr:\n{self.stderr_text()}") from e
+            raise self._timeout(context) from e
         except OSError as e:
             raise self._died(f"link broke waiting for {context} ({e})") from e
         if not chunk:
             raise self._died(f"QEMU closed the link waiting for {context}")
         self._buf += chunk
 
-    def receive(self, context: str) -> tuple[int, bytes]:
-        """Next valid frame ``(type, payload)``; invalid frames are counted and skipped."""
+    def receive(self, context: str, deadline: float | None = None) -> tuple[int, bytes]:
+        """Next valid frame ``(type, payload)``; invalid frames are counted and skipped.
+
+        Parameters
+        ----------
+        context : str
+            What the reply is for, named in a timeout or link error.
+        deadline : float, optional
+            :func:`time.monotonic` time [s] by which a valid frame must have arrived (default: ``timeout_s`` from
+            now). It bounds the whole wait: bytes that keep arriving without completing a valid frame do not
+            extend it.
+
+        Raises
+        ------
+        HilTimeout
+            No valid frame before the deadline.
+        HilTargetDied
+            QEMU exited or closed the link.
+        """
         while True:
             got = take_frame(self._buf, self.counters)
             if isinstance(got, tuple):
                 return got
-            self._fill(context, got)
+            if deadline is None:  # set at the first wait: a frame already buffered needs none
+                deadline = time.monotonic() + self.timeout_s
+            self._fill(context, got, deadline)
 
     def request(self, frame: bytes, expect: int, context: str, retries: int = 2) -> bytes:
-        """Send ``frame`` and return the payload of the ``expect`` reply; a NACK for a bad CRC is retried."""
+        """Send ``frame`` and return the payload of the ``expect`` reply; a NACK for a bad CRC is retried.
+
+        The request, retries included, has one deadline: ``timeout_s`` from the first send.
+        """
+        deadline = time.monotonic() + self.timeout_s
         for attempt in range(retries + 1):
             self.send_raw(frame)
-            msg_type, payload = self.receive(context)
+            msg_type, payload = self.receive(context, deadline)
             if msg_type == expect:
                 return payload
             if msg_type == MSG_NACK:
