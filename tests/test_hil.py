@@ -8,20 +8,29 @@ The closed loops are the campaigns' own: :func:`towkite.sim.closed_loop.simulate
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
+import os
 import shutil
+import signal
+import socket
 import struct
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+import towkite
 from towkite import paper
 from towkite.embedded.agreement import replay_run, run_rows
 from towkite.embedded.firmware import build_firmware, prepare_sources
 from towkite.embedded.protocol import MSG_STEP, encode_step
-from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout
+from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout, QemuTarget
 from towkite.embedded.session import HilSession, HilSettings
 from towkite.embedded.targets import meets_targets
 from towkite.embedded.timing import SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS, measure_timing
@@ -148,6 +157,83 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
             proc.wait()
             s.target.reset(X_HAT0)
     assert s.target.proc is None and proc.poll() is not None
+
+
+def _listening(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+    except OSError:
+        return False
+    return True
+
+
+def _child_subreaper(on: bool) -> None:
+    """Make this process adopt its orphaned descendants (Linux ``PR_SET_CHILD_SUBREAPER``), so that the test
+    can wait for an orphaned QEMU itself and leaves no zombie behind."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    assert libc.prctl(36, 1 if on else 0, 0, 0, 0) == 0, os.strerror(ctypes.get_errno())
+
+
+def _wait_exit(pid: int, timeout_s: float) -> int | None:
+    """Wait status of the adopted process ``pid`` once it has exited within ``timeout_s``, else None."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return status
+        time.sleep(0.05)
+    return None
+
+
+#: A host process that starts QEMU on ``argv[1]``, prints QEMU's pid and port, and waits to be killed.
+_HOST_SCRIPT = """
+import sys, time
+from towkite.embedded.qemu import QemuTarget
+t = QemuTarget(sys.argv[1], icount_shift=6, timeout_s=5.0, spin_s=0.0)
+t.start()
+print(t.proc.pid, t.port, flush=True)
+time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="QEMU's death with its host uses Linux prctl")
+def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
+    """SIGKILL of the host (the HIL job) must not leave QEMU running and listening on its port; a normal close
+    reaps QEMU (no zombie left)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    _child_subreaper(True)
+    qemu_pid = None
+    try:
+        host = subprocess.Popen([sys.executable, "-c", _HOST_SCRIPT, str(elfs["float"])], stdout=subprocess.PIPE,
+                                text=True, env=env)
+        try:
+            line = host.stdout.readline()  # QEMU's start is bounded by START_TIMEOUT_S
+            assert line, f"the host process printed nothing (exit code {host.poll()})"
+            qemu_pid, port = (int(v) for v in line.split())
+            os.kill(host.pid, signal.SIGKILL)
+            host.wait(timeout=10)
+        finally:
+            if host.poll() is None:
+                host.kill()
+                host.wait()
+        status = _wait_exit(qemu_pid, 5.0)  # QEMU is an orphan now, adopted by this process
+        assert status is not None, f"QEMU (pid {qemu_pid}) outlived its SIGKILLed host by 5 s"
+        assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
+        assert not _listening(port), f"something still listens on QEMU's port {port}"
+        qemu_pid = None
+    finally:
+        if qemu_pid is not None:  # the orphan this test made
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(qemu_pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(qemu_pid, 0)
+        _child_subreaper(False)
+    with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0) as t:
+        pid = t.proc.pid
+        t.reset(X_HAT0)
+    assert t.proc is None and not Path(f"/proc/{pid}").exists()
 
 
 def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):

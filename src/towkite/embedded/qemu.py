@@ -9,14 +9,17 @@ meanwhile) is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import shutil
+import signal
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -45,7 +48,8 @@ from towkite.embedded.protocol import (
 )
 
 __all__ = ["INSTALL_HINT", "MPS2_SYSCLK_HZ", "REPLY_POLL_S", "START_TIMEOUT_S", "HilError", "HilTimeout",
-           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "free_port", "QemuTarget"]
+           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "free_port", "die_with_host",
+           "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
 INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
@@ -97,6 +101,37 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: prctl(2) option: the signal a process receives when the thread that started it exits (Linux).
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_host() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes the child receive SIGKILL when its host exits (Linux; None elsewhere).
+
+    The child asks the kernel, by ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, to be killed when the thread that
+    started it exits, however the host ends (SIGKILL included, when no ``finally`` runs); a host that died
+    before the call is detected by the child's parent pid and the child kills itself. The libc function is
+    looked up in the host, so the child only calls it. On other systems there is no such signal and the
+    function returns None (a killed host may then leave QEMU running). If prctl refuses, the child raises
+    OSError and ``Popen`` fails.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    host = os.getpid()
+
+    def preexec() -> None:
+        if prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(err)}")
+        if os.getppid() != host:  # the host died between fork and prctl: no signal will come
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return preexec
+
+
 class QemuTarget:
     """QEMU running one firmware ELF with UART0 on a loopback TCP port; a context manager.
 
@@ -116,6 +151,12 @@ class QemuTarget:
         QEMU needs (config ``firmware.reply_poll_s``; config/README.md has the measurements).
     start_timeout_s : float
         Time allowed for QEMU to open its port [s].
+
+    Notes
+    -----
+    QEMU dies with its host: :meth:`close` (and leaving the ``with`` block) reaps it, and a host killed
+    outright takes it along (:func:`die_with_host`). The kernel ties QEMU to the thread that started it, so a
+    target is started by the thread that uses it for its whole life (the main thread, in the pipeline).
     """
 
     def __init__(self, elf: Path | str, *, icount_shift: int, timeout_s: float, spin_s: float,
@@ -133,6 +174,7 @@ class QemuTarget:
         self.spin_s = float(spin_s)
         self.qemu = require_tool("qemu-system-arm")
         self.proc: subprocess.Popen | None = None
+        self.port: int | None = None
         self.sock: socket.socket | None = None
         self.counters = HostCounters()
         self._buf = bytearray()
@@ -165,13 +207,19 @@ class QemuTarget:
         self.close(graceful=exc_type is None)
 
     def start(self) -> None:
-        """Start QEMU on a free port and connect (retrying if the port was taken meanwhile)."""
+        """Start QEMU on a free port (``port``) and connect (retrying if the port was taken meanwhile).
+
+        QEMU receives SIGKILL if this process (the thread calling ``start``) ends without closing it.
+        """
         last = ""
         for _attempt in range(3):
             port = free_port()
+            if self._stderr is not None:
+                self._stderr.close()
             self._stderr = tempfile.TemporaryFile()
             self.proc = subprocess.Popen(self.command(port), stdin=subprocess.DEVNULL, stdout=self._stderr,
-                                         stderr=self._stderr, env=self.environment())
+                                         stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host())
+            self.port = port
             deadline = time.monotonic() + self.start_timeout_s
             while time.monotonic() < deadline:
                 if self.proc.poll() is not None:
