@@ -29,7 +29,14 @@ import towkite
 from towkite import paper
 from towkite.embedded.agreement import replay_run, run_rows
 from towkite.embedded.firmware import build_firmware, prepare_sources
-from towkite.embedded.protocol import MSG_STEP, encode_step
+from towkite.embedded.protocol import (
+    MSG_NACK,
+    MSG_STEP,
+    NACK_OUT_OF_RANGE,
+    STEP_Y_ABS_MAX_RAD,
+    decode_nack,
+    encode_step,
+)
 from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout, QemuTarget
 from towkite.embedded.session import HilSession, HilSettings
 from towkite.embedded.targets import meets_targets
@@ -311,6 +318,37 @@ def test_network_nan_is_answered_with_nack_bad_value(session, weights):
     assert t.stats().err_value == before + 1
     t.reset(X_HAT0)
     assert np.isfinite(t.step(0, [0.6, 0.1], True).u)
+
+
+def test_out_of_range_measurement_is_refused_and_the_run_continues_bit_for_bit(session):
+    """y = 1e30 rad is finite but no angle: mid-run the target answers NACK_OUT_OF_RANGE, counts it, leaves its
+    state untouched, and the run continues as if the frame had never come (u, u_prev, x̂ bit for bit)."""
+    t = session.target
+    ys = np.column_stack([0.55 + 0.01 * np.arange(9), 0.15 - 0.02 * np.arange(9)])
+
+    def run(bad: dict[int, list[float]]):
+        t.reset(X_HAT0)
+        out = []
+        for k, y in enumerate(ys):
+            if k in bad:
+                t.send_raw(encode_step(k, bad[k], k % 3 == 0))
+                msg_type, payload = t.receive(f"bad step {k}")
+                assert msg_type == MSG_NACK, hex(msg_type)
+                nack = decode_nack(payload)
+                assert (nack.reason, nack.type) == (NACK_OUT_OF_RANGE, MSG_STEP), nack
+                with pytest.raises(HilError, match=r"measurement out of range \(\|y\| > 1000 rad\)"):
+                    t.step(k, bad[k], k % 3 == 0)
+            r = t.step(k, y, k % 3 == 0)
+            out.append((r.u, r.u_prev, r.x_hat))
+        return out
+
+    clean = run({})
+    before = t.stats().err_value
+    dirty = run({4: [1e30, ys[4, 1]], 6: [ys[6, 0], -(STEP_Y_ABS_MAX_RAD + 1.0)]})
+    assert t.stats().err_value == before + 4  # two bad frames, each sent raw and through step()
+    for k, (a, b) in enumerate(zip(clean, dirty)):
+        assert a[0] == b[0] and a[1] == b[1], k
+        np.testing.assert_array_equal(a[2], b[2], err_msg=f"step {k}")
 
 
 def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):

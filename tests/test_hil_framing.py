@@ -226,8 +226,8 @@ def _layouts(text: str) -> dict[str, list[tuple[str, str, int]]]:
 
 
 def test_protocol_header_states_the_python_protocol():
-    """Every message type, NACK reason, status, flag, frame constant and payload layout of protocol.h equals
-    towkite.embedded.protocol's, and the payload lengths are the layouts' sizes."""
+    """Every message type, NACK reason, status, flag, frame constant, the measurement bound and payload layout of
+    protocol.h equals towkite.embedded.protocol's, and the payload lengths are the layouts' sizes."""
     text = (FIRMWARE_SRC / "protocol.h").read_text()
     d = _defines(text)
     assert bytes([d["PROTO_SYNC0"], d["PROTO_SYNC1"]]) == protocol.SYNC
@@ -246,6 +246,8 @@ def test_protocol_header_states_the_python_protocol():
         if length in layouts:
             assert layouts[length] == py, name
     assert set(layouts) == {"LEN_" + n[4:] for n in with_payload} - {"LEN_RESET_ACK"}  # an alias of LEN_STATS_REPLY
+    y_max = re.search(r"^#define STEP_Y_ABS_MAX\s+(\S+?)f?$", text, flags=re.M)
+    assert y_max and float(y_max[1]) == protocol.STEP_Y_ABS_MAX_RAD, "protocol.h STEP_Y_ABS_MAX"
     ekf = _defines((FIRMWARE_SRC / "ekf.h").read_text())
     assert ekf["EKF_NX"] == protocol.STATE_DIM
 

@@ -29,6 +29,12 @@ static int have_last;
 static uint8_t last_reply[LEN_STEP_REPLY];
 static uint32_t last_send_ticks;
 
+/* 1 if a finite measurement component is within +-STEP_Y_ABS_MAX. */
+static int y_in_range(float v)
+{
+    return v <= STEP_Y_ABS_MAX && v >= -STEP_Y_ABS_MAX;
+}
+
 static uint32_t send(uint8_t type, const uint8_t *payload, uint8_t len)
 {
     const uint32_t t0 = systick_now();
@@ -88,6 +94,11 @@ static void handle_step(const uint8_t *payload, uint32_t t_frame0)
     if (!f32_finite(y[0]) || !f32_finite(y[1])) {
         err_value++;
         nack(NACK_BAD_VALUE, MSG_STEP);
+        return;
+    }
+    if (!y_in_range(y[0]) || !y_in_range(y[1])) {
+        err_value++;
+        nack(NACK_OUT_OF_RANGE, MSG_STEP);
         return;
     }
     node_out out;

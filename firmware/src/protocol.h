@@ -50,6 +50,11 @@
 #define NACK_SEQUENCE 3u   /* step index neither the next one nor a repeat of the last one */
 #define NACK_NOT_READY 4u  /* STEP before RESET */
 #define NACK_BAD_VALUE 5u  /* non-finite measurement or state */
+#define NACK_OUT_OF_RANGE 6u /* a STEP's |y| beyond STEP_Y_ABS_MAX */
+
+/* Largest |y| [rad] of a STEP's measurement (towkite.embedded.protocol.STEP_Y_ABS_MAX_RAD says why 1000 rad).
+ * A STEP beyond it, like a non-finite one, is refused before it touches the filter, and counted in err_value. */
+#define STEP_Y_ABS_MAX 1000.0f
 
 #define STEP_FLAG_CONTROL 0x01u
 #define STEP_STATUS_OK 0u

@@ -7,7 +7,9 @@ floats). ``firmware/src/protocol.h`` states the same constants and payload layou
 
 A frame that fails its CRC or header check is rejected and counted on both sides and never acted on; the
 firmware answers a bad request with a NACK, and a repeated step index makes it resend its last reply
-unchanged (status :data:`STEP_STATUS_REPEAT`), so the host can retry safely.
+unchanged (status :data:`STEP_STATUS_REPEAT`), so the host can retry safely. A STEP whose measurement is not
+finite, or beyond :data:`STEP_Y_ABS_MAX_RAD`, is refused before it touches the filter (NACK_BAD_VALUE,
+NACK_OUT_OF_RANGE, both counted in ``err_value``): the next valid STEP continues the run as if it had not come.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ __all__ = [
     "SYNC", "MAX_PAYLOAD", "HEADER_LEN", "FRAME_OVERHEAD", "STATE_DIM",
     "MSG_STEP", "MSG_RESET", "MSG_SHUTDOWN", "MSG_STATS", "MSG_CALIB",
     "MSG_STEP_REPLY", "MSG_RESET_ACK", "MSG_STATS_REPLY", "MSG_CALIB_REPLY", "MSG_NACK", "MESSAGE_TYPES",
-    "NACK_BAD_CRC", "NACK_BAD_HEADER", "NACK_SEQUENCE", "NACK_NOT_READY", "NACK_BAD_VALUE", "NACK_CODES",
-    "NACK_REASONS", "STEP_FLAG_CONTROL", "STEP_STATUS_OK", "STEP_STATUS_REPEAT", "STEP_STATUS",
+    "STEP_Y_ABS_MAX_RAD", "NACK_BAD_CRC", "NACK_BAD_HEADER", "NACK_SEQUENCE", "NACK_NOT_READY", "NACK_BAD_VALUE",
+    "NACK_OUT_OF_RANGE", "NACK_CODES", "NACK_REASONS", "STEP_FLAG_CONTROL", "STEP_STATUS_OK", "STEP_STATUS_REPEAT",
+    "STEP_STATUS",
     "Field", "Layout", "PAYLOADS", "REQUEST_LEN", "REPLY_LEN",
     "StepReply", "TargetStats", "Nack", "HostCounters",
     "crc16", "encode_frame", "encode_step", "encode_reset", "encode_calibration",
@@ -53,14 +56,24 @@ MESSAGE_TYPES = {"MSG_STEP": MSG_STEP, "MSG_RESET": MSG_RESET, "MSG_SHUTDOWN": M
                  "MSG_RESET_ACK": MSG_RESET_ACK, "MSG_STATS_REPLY": MSG_STATS_REPLY,
                  "MSG_CALIB_REPLY": MSG_CALIB_REPLY, "MSG_NACK": MSG_NACK}
 
+#: Largest |y| [rad] of a STEP's measurement the firmware accepts (protocol.h STEP_Y_ABS_MAX). y = [θ, φ] are
+#: tether angles: θ ∈ (0, π/2) and φ within the wind window while the kite flies, plus noise of a few 0.01 rad;
+#: φ is not wrapped, so a looping kite carries it to tens of rad over a 70 s run. 1000 rad (~160 turns) is far
+#: beyond any of that, and keeps the angles an update can move the estimate to well inside the range where the
+#: firmware's sin/cos are accurate (|x| < 8000, fastmath.c). A larger |y| is no measurement (garbage, a unit
+#: error): accepted, it would be finite and poison the filter until the next RESET.
+STEP_Y_ABS_MAX_RAD = 1000.0
+
 #: Reasons of a NACK (its first payload byte).
-NACK_BAD_CRC, NACK_BAD_HEADER, NACK_SEQUENCE, NACK_NOT_READY, NACK_BAD_VALUE = 1, 2, 3, 4, 5
+NACK_BAD_CRC, NACK_BAD_HEADER, NACK_SEQUENCE, NACK_NOT_READY, NACK_BAD_VALUE, NACK_OUT_OF_RANGE = 1, 2, 3, 4, 5, 6
 #: Every NACK reason by its name in protocol.h.
 NACK_CODES = {"NACK_BAD_CRC": NACK_BAD_CRC, "NACK_BAD_HEADER": NACK_BAD_HEADER, "NACK_SEQUENCE": NACK_SEQUENCE,
-              "NACK_NOT_READY": NACK_NOT_READY, "NACK_BAD_VALUE": NACK_BAD_VALUE}
+              "NACK_NOT_READY": NACK_NOT_READY, "NACK_BAD_VALUE": NACK_BAD_VALUE,
+              "NACK_OUT_OF_RANGE": NACK_OUT_OF_RANGE}
 #: What each NACK reason means, as the host's error messages say it.
 NACK_REASONS = {NACK_BAD_CRC: "bad CRC", NACK_BAD_HEADER: "bad header", NACK_SEQUENCE: "step out of sequence",
-                NACK_NOT_READY: "step before reset", NACK_BAD_VALUE: "non-finite value"}
+                NACK_NOT_READY: "step before reset", NACK_BAD_VALUE: "non-finite value",
+                NACK_OUT_OF_RANGE: f"measurement out of range (|y| > {STEP_Y_ABS_MAX_RAD:g} rad)"}
 
 #: Bit of a STEP request's ``flags``: the controller is due on this step.
 STEP_FLAG_CONTROL = 0x01
