@@ -365,7 +365,8 @@ def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
 
 def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
     """``firmware.reply_poll_s`` reaches the HIL session of a campaign (0 in both configs: pipeline jobs share the
-    cores, and a polling host takes the core QEMU needs); a value outside [0, timeout_s) names the key."""
+    cores, and a polling host takes the core QEMU needs); a value outside [0, timeout_s) names the key. The
+    session's settings are :meth:`HilSettings.from_config`'s, and a missing key is named with its section."""
     import pathlib
 
     import yaml
@@ -389,6 +390,12 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
         with pytest.raises(RuntimeError, match="recorded"):
             simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)
         assert seen["spin_s"] == 0.002
+        expected = dataclasses.asdict(HilSettings.from_config(cfg["firmware"]))
+        assert seen == expected  # the campaign's session is the one of HilSettings.from_config
         cfg["firmware"]["reply_poll_s"] = cfg["firmware"]["timeout_s"]
         with pytest.raises(ValueError, match=r"firmware\.reply_poll_s"):
+            simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)
+        cfg["firmware"]["reply_poll_s"] = 0.0
+        del cfg["firmware"]["cpi_assumed"]
+        with pytest.raises(KeyError, match=r"firmware\.cpi_assumed"):
             simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)

@@ -180,15 +180,9 @@ def simulate_shard(
     if spec.source == "hil":
         if elf is None:
             raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
-        from towkite.embedded.session import HilSession
+        from towkite.embedded.session import HilSettings
 
-        fw = config["firmware"]
-        poll = float(fw["reply_poll_s"])
-        if not 0.0 <= poll < float(fw["timeout_s"]):
-            raise ValueError(f"firmware.reply_poll_s must be in [0, firmware.timeout_s = {fw['timeout_s']}) s, "
-                             f"got {poll!r}")
-        with HilSession(elf, icount_shift=fw["icount_shift"], timeout_s=fw["timeout_s"],
-                        clock_hz=float(fw["clock_mhz"]) * 1e6, cpi=float(fw["cpi_assumed"]), spin_s=poll) as session:
+        with HilSettings.from_config(config["firmware"]).session(elf) as session:
             return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff)
     model = kite_model(config)
     ekf_cfg = config["ekf"]
