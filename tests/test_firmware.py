@@ -150,6 +150,54 @@ def test_closed_loop_comparison_on_a_tiny_table():
         closed_loop_comparison(hil[hil["run"] == 0], host, 100.0)
 
 
+def _tables_with_records(tmp_path, specs, records):
+    """A tiny campaign table per campaign of ``specs``, carrying ``records[name]`` (None: no record at all)."""
+    import pandas as pd
+
+    from towkite.artifacts import write_parquet_atomic
+    from towkite.sim.records import RECORD_KEY
+
+    tables = {}
+    for name in specs:
+        path = tmp_path / f"{name}.parquet"
+        frame = pd.DataFrame({"run": [0], "t": [0.0], "thrust_kN": [200.0], "height_m": [120.0]})
+        record = records.get(name)
+        write_parquet_atomic(frame, path, metadata={RECORD_KEY: record} if record is not None else None)
+        tables[name] = path
+    return tables
+
+
+def test_hil_agreement_refuses_a_table_made_for_another_campaign(tmp_path):
+    """Every table the agreement reads is checked against its campaign's config entry before the firmware
+    runs: a table without a record, or copied over another campaign's, fails naming the file."""
+    from towkite.embedded.agreement import check_tables, hil_agreement
+    from towkite.embedded.session import HilSettings
+    from towkite.sim.records import campaign_record
+
+    specs = {"nn_a": _campaign(source="host", role="test"), "hil_nn_a": _campaign(source="hil", role="test")}
+    pairs = [{"hil": "hil_nn_a", "host": "nn_a", "controller": "nn"}]
+    settings = HilSettings(icount_shift=6, timeout_s=5.0, spin_s=0.0, clock_hz=paper.CLOCK_HZ, cpi=1.25)
+    good = {n: campaign_record(n, specs[n], 0.0, "0" * 64) for n in specs}
+
+    def agree(records):
+        return hil_agreement(pairs=pairs, tables=_tables_with_records(tmp_path, specs, records), specs=specs,
+                             replay_campaign="nn_a", replay_runs=[0], elf=tmp_path / "missing.elf",
+                             elf_q=tmp_path / "missing_q.elf", settings=settings, seed=1, draws={}, ekf={},
+                             h_min=100.0, artifact="agreement.json")
+
+    with pytest.raises(ValueError, match=r"hil_nn_a\.parquet carries no campaign record"):
+        agree({"nn_a": good["nn_a"]})
+    copied = {"nn_a": good["nn_a"], "hil_nn_a": good["nn_a"]}  # the host table copied over the HIL one
+    with pytest.raises(ValueError, match=r"(?s)hil_nn_a\.parquet is not the table campaign 'hil_nn_a'.*"
+                                         r"source: recorded 'host'"):
+        agree(copied)
+    with pytest.raises(ValueError, match=r"config entry of campaigns \['hil_nn_a'\]"):
+        hil_agreement(pairs=pairs, tables=_tables_with_records(tmp_path, specs, good), specs={"nn_a": specs["nn_a"]},
+                      replay_campaign="nn_a", replay_runs=[0], elf="x.elf", elf_q="y.elf", settings=settings,
+                      seed=1, draws={}, ekf={}, h_min=100.0, artifact="agreement.json")
+    check_tables(_tables_with_records(tmp_path, specs, good), specs, list(specs))  # tables made for their campaigns
+
+
 # --- rebuilds: sources, Makefile and flags -------------------------------------------------------------
 
 def _make(gen_dir, build_dir, *extra):
@@ -192,7 +240,7 @@ def test_firmware_rule_lists_every_firmware_source(tmp_path):
 
 
 @pytest.mark.parametrize("script, rule, needed", [
-    ("hil_agreement", "hil_agreement", {"pairs", "table_campaigns", "replay_campaign", "replay_spec", "replay_runs",
+    ("hil_agreement", "hil_agreement", {"pairs", "table_campaigns", "specs", "replay_campaign", "replay_runs",
                                         "hil", "draws", "seed", "ekf", "h_min"}),
     ("firmware_timing", "firmware_timing", {"hil", "timing_steps", "kite", "ekf", "sim", "seed", "draws"}),
     ("firmware_make", "firmware", {"firmware_src", "stack_reserve", "check_steps", "hil", "ekf"}),

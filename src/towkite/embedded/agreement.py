@@ -7,7 +7,8 @@ Two checks make ``hil/agreement.json`` (:func:`hil_agreement`):
 * closed loop: Table II thrust and violations of every HIL campaign against its host twin, the host ``nn``
   campaign on the same draws (:func:`hil_twin_pairs`, :func:`closed_loop_comparison`).
 
-The tables are campaign tables as the data contract in docs/design.md defines them.
+The tables are campaign tables as the data contract in docs/design.md defines them, each checked against its
+campaign's config entry (its record, :mod:`towkite.sim.records`) before anything is read from it.
 """
 
 from __future__ import annotations
@@ -23,9 +24,10 @@ from towkite.embedded.session import HilSession, HilSettings, replay
 from towkite.embedded.targets import meets_targets
 from towkite.sim.closed_loop import initial_estimate
 from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.records import check_record
 
 __all__ = ["X_HAT_COLUMNS", "X_HAT_UNITS", "TWIN_FIELDS", "AGREEMENT_TARGETS", "hil_twin_pairs",
-           "closed_loop_comparison", "run_rows", "replay_run", "hil_agreement"]
+           "closed_loop_comparison", "run_rows", "replay_run", "check_tables", "hil_agreement"]
 
 _log = logging.getLogger(__name__)
 
@@ -133,8 +135,38 @@ def replay_run(session: HilSession, rows: pd.DataFrame, x0_hat: Sequence[float])
             "argmax_dx_state": X_HAT_COLUMNS[int(np.argmax(per))], "steps": int(len(rows))}
 
 
+def check_tables(tables: Mapping[str, Path | str], specs: Mapping[str, Mapping[str, Any]],
+                 names: Sequence[str]) -> None:
+    """Refuse a campaign table that was not made for its campaign (:func:`towkite.sim.records.check_record`).
+
+    Parameters
+    ----------
+    tables : mapping
+        Campaign name → path of its merged table.
+    specs : mapping
+        Campaign name → its config entry (``campaigns.<name>``).
+    names : sequence of str
+        The campaigns whose tables are checked.
+
+    Raises
+    ------
+    ValueError
+        A campaign without a table or a config entry, or a table whose record differs from its entry (naming
+        the file, each difference and the fix).
+    """
+    missing = sorted({n for n in names if n not in tables})
+    if missing:
+        raise ValueError(f"hil_agreement needs the tables of campaigns {missing}; given {sorted(tables)}")
+    unspecified = sorted({n for n in names if n not in specs})
+    if unspecified:
+        raise ValueError(f"hil_agreement needs the config entry of campaigns {unspecified} to check their tables; "
+                         f"given {sorted(specs)} (rule hil_agreement's params.specs)")
+    for name in sorted(set(names)):
+        check_record(tables[name], name, specs[name])
+
+
 def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Path | str],
-                  replay_campaign: str, replay_spec: Mapping[str, Any], replay_runs: Sequence[int],
+                  specs: Mapping[str, Mapping[str, Any]], replay_campaign: str, replay_runs: Sequence[int],
                   elf: Path | str, elf_q: Path | str, settings: HilSettings, seed: int,
                   draws: Mapping[str, Any], ekf: Mapping[str, Any], h_min: float, artifact: str) -> dict[str, Any]:
     """The content of ``agreement.json``: replay numerics and closed-loop thrust against the host.
@@ -145,10 +177,11 @@ def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Pa
         HIL campaigns and their host twins (:func:`hil_twin_pairs`).
     tables : mapping
         Campaign name → path of its merged table, for every campaign of ``pairs`` and ``replay_campaign``.
+    specs : mapping
+        Campaign name → config entry, for the same campaigns: each table is checked against it
+        (:func:`check_tables`) before the firmware runs; the replayed campaign's gives ``model`` and ``draw_set``.
     replay_campaign : str
         The host campaign whose runs are replayed (config ``firmware.agreement.campaign``).
-    replay_spec : mapping
-        Its config (``model``, ``draw_set``).
     replay_runs : sequence of int
         The runs replayed (config ``firmware.agreement.runs``).
     elf, elf_q : path
@@ -172,10 +205,8 @@ def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Pa
         ``targets``, the replay figures (``replay_*``, ``replay_q_*``), the closed-loop pairs and worst case
         (``closed_loop_*``) and ``meets_targets`` (a missed target is recorded and warned about, not fatal).
     """
-    needed = [replay_campaign] + [p[k] for p in pairs for k in ("hil", "host")]
-    missing = sorted({n for n in needed if n not in tables})
-    if missing:
-        raise ValueError(f"hil_agreement needs the tables of campaigns {missing}; given {sorted(tables)}")
+    check_tables(tables, specs, [replay_campaign] + [p[k] for p in pairs for k in ("hil", "host")])
+    replay_spec = specs[replay_campaign]
     result: dict[str, Any] = {"targets": dict(AGREEMENT_TARGETS)}
 
     # 1. Replay: the firmware fed the host run's own measurements open loop, step for step.
