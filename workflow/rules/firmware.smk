@@ -3,6 +3,7 @@
 # validated `config`, `ALL_TARGETS` and every path under results/ (and FIRMWARE_SRC, the firmware's sources).
 
 import glob as _glob
+import os
 
 from towkite.embedded.agreement import hil_twin_pairs
 from towkite.embedded.session import HilSettings
@@ -51,7 +52,7 @@ rule firmware:
         elf_q=firmware_file("{model}", "firmware_q.elf"),
         size_json=firmware_file("{model}", "size.json"),
     params:
-        firmware_src=FIRMWARE_SRC,
+        firmware_src=lambda wildcards, input: os.path.dirname(input.makefile),  # FIRMWARE_SRC
         stack_reserve=FW_CFG["stack_reserve"],
         check_steps=FW_CFG["check_steps"],
         hil=FW_HIL,
@@ -89,6 +90,7 @@ rule firmware_timing:
 
 
 rule firmware_summary:
+    """The primary model's size.json and timing.json, checked (towkite.embedded.summary) and copied as they are."""
     input:
         size_json=firmware_file(FW_CFG["primary_model"], "size.json"),
         timing=firmware_file(FW_CFG["primary_model"], "timing.json"),
@@ -99,16 +101,8 @@ rule firmware_summary:
         log_file("firmware_summary"),
     benchmark:
         benchmark_file("firmware_summary")
-    run:
-        # An atomic copy (temporary file beside the target, then a rename): never a half-written summary.
-        from pathlib import Path
-
-        from towkite.artifacts import write_text_atomic
-
-        with open(log[0], "w") as fh:
-            for src, dst in ((input.size_json, output.size_json), (input.timing, output.timing)):
-                write_text_atomic(Path(src).read_text(encoding="utf-8"), dst)
-                print(f"copied {src} -> {dst}", file=fh)
+    script:
+        "../scripts/firmware_summary.py"
 
 
 ALL_TARGETS.extend(

@@ -27,13 +27,17 @@ from towkite.embedded.targets import meets_targets
 
 __all__ = ["build_firmware", "firmware_size", "stack_high_water", "footprint", "build_host_library",
            "HostFirmware", "prepare_sources", "FirmwareBuildError", "ToolMissing", "HOST_SOURCES",
-           "FOOTPRINT_TARGET_BYTES", "STACK_CHECK_X0"]
+           "FOOTPRINT_TARGET_BYTES", "SIZE_FIGURES", "STACK_CHECK_X0"]
 
 #: The firmware's C sources compiled into the host library (with the generated ``ekf_model.c``).
 HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
 #: Footprint target (≤ 16 kB) in bytes. Convention: 1 kB = 1000 B, as in the report and the paper's 51.32 kB
 #: (``paper_total_bytes`` = :data:`towkite.paper.FOOTPRINT_BYTES`).
 FOOTPRINT_TARGET_BYTES = 16_000
+#: The figures of ``size.json`` (and of its ``q15`` part) its readers rely on [B], each a finite number ≥ 0
+#: (:mod:`towkite.embedded.summary`).
+SIZE_FIGURES = ("text", "data", "bss", "stack_reserve", "flash_bytes", "ram_static_bytes", "total_bytes",
+                "stack_high_water")
 #: Start of the stack check's run: θ, φ, ψ [rad]; E0 and v0 come from the config's ``ekf`` initial values.
 STACK_CHECK_X0 = (0.6, 0.0, 0.0)
 

@@ -26,7 +26,7 @@ from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, 
 from towkite.sim.draws import DrawBoxes, RunDraw, draw_run
 from towkite.sim.ekf import KiteEKF
 
-__all__ = ["SLACK_PERIOD_MS", "TIMING_TARGETS_MS", "TIMING_MEASURED_KEYS", "ROUND_TRIP_TARGET_MS",
+__all__ = ["SLACK_PERIOD_MS", "TIMING_TARGETS_MS", "TIMING_MEASURED_KEYS", "TIMING_FIGURES", "ROUND_TRIP_TARGET_MS",
            "TIMING_DRAW_SET", "measure_timing", "round_trip_benchmark", "firmware_timing"]
 
 #: The paper's real-time check is made at t_c = 50 ms, whatever t_e or t_c the config runs:
@@ -35,6 +35,10 @@ SLACK_PERIOD_MS = paper.SLACK_PERIOD_MS
 #: Time-on-target targets [ms at the configured clock]: key of ``timing.json``'s ``targets`` → measured key.
 TIMING_TARGETS_MS = {"ekf_ms": 1.5, "nn_ms": 1.0, "nnq_ms": 0.1}
 TIMING_MEASURED_KEYS = {"ekf_ms": "ekf_ms_at_89MHz", "nn_ms": "nn_ms_at_89MHz", "nnq_ms": "nnq_ms_at_89MHz"}
+#: The figures of ``timing.json`` its readers rely on, each a finite number (:mod:`towkite.embedded.summary`).
+TIMING_FIGURES = ("clock_hz", "cpi_assumed", "ticks_per_instruction", "ekf_instructions", "ekf_ms_at_89MHz",
+                  "nn_instructions", "nn_ms_at_89MHz", "nnq_instructions", "nnq_ms_at_89MHz", "frame_ms_at_89MHz",
+                  "slack_ms_at_50ms")
 #: Target of the host's median round trip per HIL step [ms].
 ROUND_TRIP_TARGET_MS = 1.0
 #: The draw set of the timing run (one run of its own, drawn as the campaigns draw theirs).
