@@ -40,7 +40,13 @@ from towkite.embedded.protocol import (
 from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout, QemuTarget
 from towkite.embedded.session import HilSession, HilSettings
 from towkite.embedded.targets import meets_targets
-from towkite.embedded.timing import SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS, measure_timing
+from towkite.embedded.timing import (
+    SLACK_PERIOD_MS,
+    TIMING_FIGURES,
+    TIMING_MEASURED_KEYS,
+    TIMING_TARGETS_MS,
+    measure_timing,
+)
 from towkite.model import KiteModel
 from towkite.paper import EKF as PAPER_EKF
 from towkite.policy.controller import NetworkController
@@ -356,6 +362,7 @@ def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
     timing = measure_timing(elfs["float"], elfs["q15"], y, X_HAT0, control_every=1,
                             settings=dataclasses.replace(SETTINGS, clock_hz=50e6, cpi=2.0))
     assert timing["slack_period_ms"] == SLACK_PERIOD_MS == 50.0
+    assert set(TIMING_FIGURES) <= set(timing)  # what firmware_summary requires of timing.json
     busy = timing["ekf_ms_at_89MHz"] + timing["nn_ms_at_89MHz"] + timing["frame_ms_at_89MHz"]
     assert timing["slack_ms_at_50ms"] == pytest.approx(50.0 - busy)
     assert timing["nn_ms_at_89MHz"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
