@@ -355,6 +355,12 @@ def test_out_of_range_measurement_is_refused_and_the_run_continues_bit_for_bit(s
     for k, (a, b) in enumerate(zip(clean, dirty)):
         assert a[0] == b[0] and a[1] == b[1], k
         np.testing.assert_array_equal(a[2], b[2], err_msg=f"step {k}")
+    # the bound itself is a measurement, the next float32 above it is not
+    above = float(np.nextafter(np.float32(STEP_Y_ABS_MAX_RAD), np.float32(np.inf)))
+    t.reset(X_HAT0)
+    with pytest.raises(HilError, match="out of range"):
+        t.step(0, [0.55, -above], False)
+    assert t.step(0, [STEP_Y_ABS_MAX_RAD, -STEP_Y_ABS_MAX_RAD], False).k == 0
 
 
 def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):

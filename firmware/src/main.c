@@ -29,10 +29,15 @@ static int have_last;
 static uint8_t last_reply[LEN_STEP_REPLY];
 static uint32_t last_send_ticks;
 
-/* 1 if a finite measurement component is within +-STEP_Y_ABS_MAX. */
+/* 1 if |v| <= STEP_Y_ABS_MAX, from the bits without a soft-float call: the magnitudes of IEEE floats order as
+ * their bit patterns without the sign (NaN and infinity lie above any finite bound). */
 static int y_in_range(float v)
 {
-    return v <= STEP_Y_ABS_MAX && v >= -STEP_Y_ABS_MAX;
+    const float bound = STEP_Y_ABS_MAX;
+    uint32_t bits, max;
+    memcpy(&bits, &v, 4);
+    memcpy(&max, &bound, 4);
+    return (bits & 0x7FFFFFFFu) <= max;
 }
 
 static uint32_t send(uint8_t type, const uint8_t *payload, uint8_t len)
