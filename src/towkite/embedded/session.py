@@ -41,7 +41,8 @@ class HilSettings:
     icount_shift : int
         QEMU's ``-icount shift`` (config ``firmware.icount_shift``), see :class:`QemuTarget`.
     timeout_s : float
-        Reply timeout of one request [s] (``firmware.timeout_s``).
+        Deadline of one request [s]: its whole valid reply, retries included (``firmware.timeout_s``), see
+        :class:`QemuTarget`.
     spin_s : float
         Reply poll before the blocking wait [s] (``firmware.reply_poll_s``), see :class:`QemuTarget`.
     clock_hz : float
