@@ -8,23 +8,45 @@ The closed loops are the campaigns' own: :func:`towkite.sim.closed_loop.simulate
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
+import os
 import shutil
+import signal
+import socket
 import struct
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+import towkite
 from towkite import paper
 from towkite.embedded.agreement import replay_run, run_rows
 from towkite.embedded.firmware import build_firmware, prepare_sources
-from towkite.embedded.protocol import MSG_STEP, encode_step
-from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout
+from towkite.embedded.protocol import (
+    MSG_NACK,
+    MSG_STEP,
+    NACK_OUT_OF_RANGE,
+    STEP_Y_ABS_MAX_RAD,
+    decode_nack,
+    encode_step,
+)
+from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout, QemuTarget
 from towkite.embedded.session import HilSession, HilSettings
 from towkite.embedded.targets import meets_targets
-from towkite.embedded.timing import SLACK_PERIOD_MS, TIMING_MEASURED_KEYS, TIMING_TARGETS_MS, measure_timing
+from towkite.embedded.timing import (
+    SLACK_PERIOD_MS,
+    TIMING_FIGURES,
+    TIMING_MEASURED_KEYS,
+    TIMING_TARGETS_MS,
+    measure_timing,
+)
 from towkite.model import KiteModel
 from towkite.paper import EKF as PAPER_EKF
 from towkite.policy.controller import NetworkController
@@ -150,6 +172,83 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
     assert s.target.proc is None and proc.poll() is not None
 
 
+def _listening(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+    except OSError:
+        return False
+    return True
+
+
+def _child_subreaper(on: bool) -> None:
+    """Make this process adopt its orphaned descendants (Linux ``PR_SET_CHILD_SUBREAPER``), so that the test
+    can wait for an orphaned QEMU itself and leaves no zombie behind."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    assert libc.prctl(36, 1 if on else 0, 0, 0, 0) == 0, os.strerror(ctypes.get_errno())
+
+
+def _wait_exit(pid: int, timeout_s: float) -> int | None:
+    """Wait status of the adopted process ``pid`` once it has exited within ``timeout_s``, else None."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return status
+        time.sleep(0.05)
+    return None
+
+
+#: A host process that starts QEMU on ``argv[1]``, prints QEMU's pid and port, and waits to be killed.
+_HOST_SCRIPT = """
+import sys, time
+from towkite.embedded.qemu import QemuTarget
+t = QemuTarget(sys.argv[1], icount_shift=6, timeout_s=5.0, spin_s=0.0)
+t.start()
+print(t.proc.pid, t.port, flush=True)
+time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="QEMU's death with its host uses Linux prctl")
+def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
+    """SIGKILL of the host (the HIL job) must not leave QEMU running and listening on its port; a normal close
+    reaps QEMU (no zombie left)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    _child_subreaper(True)
+    qemu_pid = None
+    try:
+        host = subprocess.Popen([sys.executable, "-c", _HOST_SCRIPT, str(elfs["float"])], stdout=subprocess.PIPE,
+                                text=True, env=env)
+        try:
+            line = host.stdout.readline()  # QEMU's start is bounded by START_TIMEOUT_S
+            assert line, f"the host process printed nothing (exit code {host.poll()})"
+            qemu_pid, port = (int(v) for v in line.split())
+            os.kill(host.pid, signal.SIGKILL)
+            host.wait(timeout=10)
+        finally:
+            if host.poll() is None:
+                host.kill()
+                host.wait()
+        status = _wait_exit(qemu_pid, 5.0)  # QEMU is an orphan now, adopted by this process
+        assert status is not None, f"QEMU (pid {qemu_pid}) outlived its SIGKILLed host by 5 s"
+        assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
+        assert not _listening(port), f"something still listens on QEMU's port {port}"
+        qemu_pid = None
+    finally:
+        if qemu_pid is not None:  # the orphan this test made
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(qemu_pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(qemu_pid, 0)
+        _child_subreaper(False)
+    with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0) as t:
+        pid = t.proc.pid
+        t.reset(X_HAT0)
+    assert t.proc is None and not Path(f"/proc/{pid}").exists()
+
+
 def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):
     """3 s of kite time in closed loop through the firmware; then the host run of the same draw replayed
     open loop on the firmware, within the agreement targets (|Δu| ≤ 1e-3, |Δx̂| ≤ 1e-4)."""
@@ -227,11 +326,49 @@ def test_network_nan_is_answered_with_nack_bad_value(session, weights):
     assert np.isfinite(t.step(0, [0.6, 0.1], True).u)
 
 
+def test_out_of_range_measurement_is_refused_and_the_run_continues_bit_for_bit(session):
+    """y = 1e30 rad is finite but no angle: mid-run the target answers NACK_OUT_OF_RANGE, counts it, leaves its
+    state untouched, and the run continues as if the frame had never come (u, u_prev, x̂ bit for bit)."""
+    t = session.target
+    ys = np.column_stack([0.55 + 0.01 * np.arange(9), 0.15 - 0.02 * np.arange(9)])
+
+    def run(bad: dict[int, list[float]]):
+        t.reset(X_HAT0)
+        out = []
+        for k, y in enumerate(ys):
+            if k in bad:
+                t.send_raw(encode_step(k, bad[k], k % 3 == 0))
+                msg_type, payload = t.receive(f"bad step {k}")
+                assert msg_type == MSG_NACK, hex(msg_type)
+                nack = decode_nack(payload)
+                assert (nack.reason, nack.type) == (NACK_OUT_OF_RANGE, MSG_STEP), nack
+                with pytest.raises(HilError, match=r"measurement out of range \(\|y\| > 1000 rad\)"):
+                    t.step(k, bad[k], k % 3 == 0)
+            r = t.step(k, y, k % 3 == 0)
+            out.append((r.u, r.u_prev, r.x_hat))
+        return out
+
+    clean = run({})
+    before = t.stats().err_value
+    dirty = run({4: [1e30, ys[4, 1]], 6: [ys[6, 0], -(STEP_Y_ABS_MAX_RAD + 1.0)]})
+    assert t.stats().err_value == before + 4  # two bad frames, each sent raw and through step()
+    for k, (a, b) in enumerate(zip(clean, dirty)):
+        assert a[0] == b[0] and a[1] == b[1], k
+        np.testing.assert_array_equal(a[2], b[2], err_msg=f"step {k}")
+    # the bound itself is a measurement, the next float32 above it is not
+    above = float(np.nextafter(np.float32(STEP_Y_ABS_MAX_RAD), np.float32(np.inf)))
+    t.reset(X_HAT0)
+    with pytest.raises(HilError, match="out of range"):
+        t.step(0, [0.55, -above], False)
+    assert t.step(0, [STEP_Y_ABS_MAX_RAD, -STEP_Y_ABS_MAX_RAD], False).k == 0
+
+
 def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
     y = np.column_stack([0.6 + 0.01 * np.arange(6), 0.1 - 0.01 * np.arange(6)])
     timing = measure_timing(elfs["float"], elfs["q15"], y, X_HAT0, control_every=1,
                             settings=dataclasses.replace(SETTINGS, clock_hz=50e6, cpi=2.0))
     assert timing["slack_period_ms"] == SLACK_PERIOD_MS == 50.0
+    assert set(TIMING_FIGURES) <= set(timing)  # what firmware_summary requires of timing.json
     busy = timing["ekf_ms_at_89MHz"] + timing["nn_ms_at_89MHz"] + timing["frame_ms_at_89MHz"]
     assert timing["slack_ms_at_50ms"] == pytest.approx(50.0 - busy)
     assert timing["nn_ms_at_89MHz"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
@@ -241,7 +378,8 @@ def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
 
 def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
     """``firmware.reply_poll_s`` reaches the HIL session of a campaign (0 in both configs: pipeline jobs share the
-    cores, and a polling host takes the core QEMU needs); a value outside [0, timeout_s) names the key."""
+    cores, and a polling host takes the core QEMU needs); a value outside [0, timeout_s) names the key. The
+    session's settings are :meth:`HilSettings.from_config`'s, and a missing key is named with its section."""
     import pathlib
 
     import yaml
@@ -265,6 +403,12 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
         with pytest.raises(RuntimeError, match="recorded"):
             simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)
         assert seen["spin_s"] == 0.002
+        expected = dataclasses.asdict(HilSettings.from_config(cfg["firmware"]))
+        assert seen == expected  # the campaign's session is the one of HilSettings.from_config
         cfg["firmware"]["reply_poll_s"] = cfg["firmware"]["timeout_s"]
         with pytest.raises(ValueError, match=r"firmware\.reply_poll_s"):
+            simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)
+        cfg["firmware"]["reply_poll_s"] = 0.0
+        del cfg["firmware"]["cpi_assumed"]
+        with pytest.raises(KeyError, match=r"firmware\.cpi_assumed"):
             simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)

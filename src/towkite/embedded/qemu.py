@@ -2,20 +2,24 @@
 
 QEMU connects the emulated CMSDK UART0 to a loopback TCP socket; :class:`QemuTarget` starts QEMU on a free
 port, talks to the firmware in the frames of :mod:`towkite.embedded.protocol` and always reaps the process.
-A reply that does not come is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
+A reply that is not complete within its request's deadline (``timeout_s``, however many bytes arrive
+meanwhile) is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import shutil
+import signal
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -44,7 +48,8 @@ from towkite.embedded.protocol import (
 )
 
 __all__ = ["INSTALL_HINT", "MPS2_SYSCLK_HZ", "REPLY_POLL_S", "START_TIMEOUT_S", "HilError", "HilTimeout",
-           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "free_port", "QemuTarget"]
+           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "free_port", "die_with_host",
+           "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
 INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
@@ -96,6 +101,37 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: prctl(2) option: the signal a process receives when the thread that started it exits (Linux).
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_host() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes the child receive SIGKILL when its host exits (Linux; None elsewhere).
+
+    The child asks the kernel, by ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, to be killed when the thread that
+    started it exits, however the host ends (SIGKILL included, when no ``finally`` runs); a host that died
+    before the call is detected by the child's parent pid and the child kills itself. The libc function is
+    looked up in the host, so the child only calls it. On other systems there is no such signal and the
+    function returns None (a killed host may then leave QEMU running). If prctl refuses, the child raises
+    OSError and ``Popen`` fails.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    host = os.getpid()
+
+    def preexec() -> None:
+        if prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(err)}")
+        if os.getppid() != host:  # the host died between fork and prctl: no signal will come
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return preexec
+
+
 class QemuTarget:
     """QEMU running one firmware ELF with UART0 on a loopback TCP port; a context manager.
 
@@ -106,7 +142,8 @@ class QemuTarget:
     icount_shift : int
         ``-icount shift=N``: every instruction advances virtual time by 2^N ns (deterministic counts).
     timeout_s : float
-        Reply timeout of one request [s].
+        Deadline of one request [s]: its valid reply must be complete within ``timeout_s`` of sending it,
+        however many bytes arrive meanwhile (retries included).
     spin_s : float
         How long a reply is polled for, without sleeping, before the blocking wait [s]; 0 disables it, in
         [0, timeout_s). On a virtual machine an idle core takes long to wake, and polling keeps the waiting
@@ -114,6 +151,12 @@ class QemuTarget:
         QEMU needs (config ``firmware.reply_poll_s``; config/README.md has the measurements).
     start_timeout_s : float
         Time allowed for QEMU to open its port [s].
+
+    Notes
+    -----
+    QEMU dies with its host: :meth:`close` (and leaving the ``with`` block) reaps it, and a host killed
+    outright takes it along (:func:`die_with_host`). The kernel ties QEMU to the thread that started it, so a
+    target is started by the thread that uses it for its whole life (the main thread, in the pipeline).
     """
 
     def __init__(self, elf: Path | str, *, icount_shift: int, timeout_s: float, spin_s: float,
@@ -131,6 +174,7 @@ class QemuTarget:
         self.spin_s = float(spin_s)
         self.qemu = require_tool("qemu-system-arm")
         self.proc: subprocess.Popen | None = None
+        self.port: int | None = None
         self.sock: socket.socket | None = None
         self.counters = HostCounters()
         self._buf = bytearray()
@@ -163,13 +207,19 @@ class QemuTarget:
         self.close(graceful=exc_type is None)
 
     def start(self) -> None:
-        """Start QEMU on a free port and connect (retrying if the port was taken meanwhile)."""
+        """Start QEMU on a free port (``port``) and connect (retrying if the port was taken meanwhile).
+
+        QEMU receives SIGKILL if this process (the thread calling ``start``) ends without closing it.
+        """
         last = ""
         for _attempt in range(3):
             port = free_port()
+            if self._stderr is not None:
+                self._stderr.close()
             self._stderr = tempfile.TemporaryFile()
             self.proc = subprocess.Popen(self.command(port), stdin=subprocess.DEVNULL, stdout=self._stderr,
-                                         stderr=self._stderr, env=self.environment())
+                                         stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host())
+            self.port = port
             deadline = time.monotonic() + self.start_timeout_s
             while time.monotonic() < deadline:
                 if self.proc.poll() is not None:
@@ -241,12 +291,12 @@ class QemuTarget:
         code = self.proc.poll() if self.proc is not None else None
         return HilTargetDied(f"{what}; QEMU exit code {code}; stderr:\n{self.stderr_text()}")
 
-    def _poll(self) -> bytes | None:
-        """Bytes that arrive within ``spin_s``, polled without sleeping; None if none did."""
-        deadline = time.perf_counter() + self.spin_s
+    def _poll(self, deadline: float) -> bytes | None:
+        """Bytes that arrive within ``spin_s`` (and before ``deadline``), polled without sleeping; None if none did."""
+        end = min(time.monotonic() + self.spin_s, deadline)
         self.sock.setblocking(False)  # a socket with a timeout would wait in poll() before each recv
         try:
-            while time.perf_counter() < deadline:
+            while time.monotonic() < end:
                 try:
                     return self.sock.recv(4096)
                 except BlockingIOError:
@@ -278,8 +328,20 @@ class QemuTarget:
         except (OSError, AttributeError):
             self._rcvlowat = None
 
-    def _fill(self, context: str, n_bytes: int = 1) -> None:
-        """Append what arrives to the receive buffer.
+    def _timeout(self, context: str) -> HilError:
+        """The error of a reply that did not complete before its deadline: the target, the deadline, the counts."""
+        code = self.proc.poll() if self.proc is not None else None
+        if code is not None:
+            return self._died(f"no reply to {context}: QEMU exited")
+        c = self.counters
+        qemu = f"QEMU pid {self.proc.pid}, still running" if self.proc is not None else "no QEMU process"
+        return HilTimeout(
+            f"no valid reply to {context} from the firmware {self.elf} ({qemu}) within the request deadline of "
+            f"{self.timeout_s} s (firmware.timeout_s); host counters so far: {c.sync_skipped} bytes skipped hunting "
+            f"for a sync pair, {c.bad_header} bad headers, {c.bad_crc} bad CRCs; stderr:\n{self.stderr_text()}")
+
+    def _fill(self, context: str, n_bytes: int, deadline: float) -> None:
+        """Append what arrives to the receive buffer, waiting at most until ``deadline``.
 
         Parameters
         ----------
@@ -288,38 +350,63 @@ class QemuTarget:
         n_bytes : int
             Bytes [B] the caller needs before it can decide anything; the wait returns once that many have
             arrived (fewer only when the link closes).
+        deadline : float
+            :func:`time.monotonic` time [s] by which the reply must be complete; past it, :class:`HilTimeout`.
         """
         assert self.sock is not None
         self._wake_after(max(1, int(n_bytes)))
         try:
-            chunk = self._poll() if self.spin_s > 0 else None
+            chunk = self._poll(deadline) if self.spin_s > 0 else None
             if chunk is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise self._timeout(context)
+                self.sock.settimeout(remaining)
                 chunk = self.sock.recv(4096)
         except socket.timeout as e:
-            code = self.proc.poll() if self.proc is not None else None
-            if code is not None:
-                raise self._died(f"no reply to {context}: QEMU exited") from e
-            raise HilTimeout(f"no reply to {context} within {self.timeout_s} s (QEMU still running, "
-                             f"pid {self.proc.pid if self.proc else '?'}); stderr:\n{self.stderr_text()}") from e
+            raise self._timeout(context) from e
         except OSError as e:
             raise self._died(f"link broke waiting for {context} ({e})") from e
         if not chunk:
             raise self._died(f"QEMU closed the link waiting for {context}")
         self._buf += chunk
 
-    def receive(self, context: str) -> tuple[int, bytes]:
-        """Next valid frame ``(type, payload)``; invalid frames are counted and skipped."""
+    def receive(self, context: str, deadline: float | None = None) -> tuple[int, bytes]:
+        """Next valid frame ``(type, payload)``; invalid frames are counted and skipped.
+
+        Parameters
+        ----------
+        context : str
+            What the reply is for, named in a timeout or link error.
+        deadline : float, optional
+            :func:`time.monotonic` time [s] by which a valid frame must have arrived (default: ``timeout_s`` from
+            now). It bounds the whole wait: bytes that keep arriving without completing a valid frame do not
+            extend it.
+
+        Raises
+        ------
+        HilTimeout
+            No valid frame before the deadline.
+        HilTargetDied
+            QEMU exited or closed the link.
+        """
         while True:
             got = take_frame(self._buf, self.counters)
             if isinstance(got, tuple):
                 return got
-            self._fill(context, got)
+            if deadline is None:  # set at the first wait: a frame already buffered needs none
+                deadline = time.monotonic() + self.timeout_s
+            self._fill(context, got, deadline)
 
     def request(self, frame: bytes, expect: int, context: str, retries: int = 2) -> bytes:
-        """Send ``frame`` and return the payload of the ``expect`` reply; a NACK for a bad CRC is retried."""
+        """Send ``frame`` and return the payload of the ``expect`` reply; a NACK for a bad CRC is retried.
+
+        The request, retries included, has one deadline: ``timeout_s`` from the first send.
+        """
+        deadline = time.monotonic() + self.timeout_s
         for attempt in range(retries + 1):
             self.send_raw(frame)
-            msg_type, payload = self.receive(context)
+            msg_type, payload = self.receive(context, deadline)
             if msg_type == expect:
                 return payload
             if msg_type == MSG_NACK:
