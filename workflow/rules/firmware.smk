@@ -13,30 +13,44 @@ FW_MODELS = list(FW_CFG["models"])
 #: What every HIL session of this stage reads from the config (towkite.embedded.session.HilSettings).
 FW_HIL = {k: FW_CFG[k] for k in HilSettings.CONFIG_KEYS}
 
+
 wildcard_constraints:
     model=r"[A-Za-z0-9_\-]+",
 
-FW_GEN_FILES = ["ekf_model.c", "ekf_model.h", "ekf_params.h", "nn_config.h", "nn_weights.h", "nn_tanh_table.h",
-                "nn_weights_q.h"]
+
+FW_GEN_FILES = [
+    "ekf_model.c",
+    "ekf_model.h",
+    "ekf_params.h",
+    "nn_config.h",
+    "nn_weights.h",
+    "nn_tanh_table.h",
+    "nn_weights_q.h",
+]
 
 
 rule codegen:
     input:
         weights=model_file("{model}", "weights.json"),
         # the generator's modules (the script only imports them): an edit of any regenerates the C
-        generator=["src/towkite/embedded/codegen.py", "src/towkite/embedded/ekf_codegen.py",
-                   "src/towkite/embedded/network_codegen.py", "src/towkite/embedded/quantize.py",
-                   "src/towkite/embedded/c_text.py", "src/towkite/policy/network.py"],
+        generator=[
+            "src/towkite/embedded/codegen.py",
+            "src/towkite/embedded/ekf_codegen.py",
+            "src/towkite/embedded/network_codegen.py",
+            "src/towkite/embedded/quantize.py",
+            "src/towkite/embedded/c_text.py",
+            "src/towkite/policy/network.py",
+        ],
     output:
         expand(firmware_file("{{model}}", "gen/{name}"), name=FW_GEN_FILES),
-    params:
-        kite=config["kite"],
-        ekf=config["ekf"],
-        t_e=config["sim"]["t_e"],
     log:
         log_file("codegen", "{model}"),
     benchmark:
         benchmark_file("codegen", "{model}")
+    params:
+        kite=config["kite"],
+        ekf=config["ekf"],
+        t_e=config["sim"]["t_e"],
     script:
         "../scripts/firmware_codegen.py"
 
@@ -51,16 +65,16 @@ rule firmware:
         elf=firmware_file("{model}", "firmware.elf"),
         elf_q=firmware_file("{model}", "firmware_q.elf"),
         size_json=firmware_file("{model}", "size.json"),
+    log:
+        log_file("firmware", "{model}"),
+    benchmark:
+        benchmark_file("firmware", "{model}")
     params:
         firmware_src=lambda wildcards, input: os.path.dirname(input.makefile),  # FIRMWARE_SRC
         stack_reserve=FW_CFG["stack_reserve"],
         check_steps=FW_CFG["check_steps"],
         hil=FW_HIL,
         ekf=config["ekf"],
-    log:
-        log_file("firmware", "{model}"),
-    benchmark:
-        benchmark_file("firmware", "{model}")
     script:
         "../scripts/firmware_make.py"
 
@@ -73,6 +87,10 @@ rule firmware_timing:
     output:
         timing=firmware_file("{model}", "timing.json"),
         bench=HIL_ROUND_TRIP,
+    log:
+        log_file("firmware_timing", "{model}"),
+    benchmark:
+        benchmark_file("firmware_timing", "{model}")
     params:
         hil=FW_HIL,
         timing_steps=FW_CFG["timing_steps"],
@@ -81,10 +99,6 @@ rule firmware_timing:
         sim=config["sim"],
         seed=config["seed"],
         draws=config["draws"],
-    log:
-        log_file("firmware_timing", "{model}"),
-    benchmark:
-        benchmark_file("firmware_timing", "{model}")
     script:
         "../scripts/firmware_timing.py"
 
@@ -106,8 +120,11 @@ rule firmware_summary:
 
 
 ALL_TARGETS.extend(
-    [firmware_file(m, name) for m in FW_MODELS
-     for name in ("firmware.elf", "firmware_q.elf", "size.json", "timing.json")]
+    [
+        firmware_file(m, name)
+        for m in FW_MODELS
+        for name in ("firmware.elf", "firmware_q.elf", "size.json", "timing.json")
+    ]
     + [FIRMWARE_SIZE, FIRMWARE_TIMING]
 )
 
@@ -130,6 +147,10 @@ if FW_AGREE and HIL_PAIRS:
             elf_q=firmware_file(_AGREE_MODEL, "firmware_q.elf"),
         output:
             HIL_AGREEMENT,
+        log:
+            log_file("hil_agreement"),
+        benchmark:
+            benchmark_file("hil_agreement")
         params:
             pairs=HIL_PAIRS,
             table_campaigns=_AGREE_TABLES,
@@ -142,10 +163,6 @@ if FW_AGREE and HIL_PAIRS:
             seed=config["seed"],
             ekf=config["ekf"],
             h_min=config["kite"]["h_min"],
-        log:
-            log_file("hil_agreement"),
-        benchmark:
-            benchmark_file("hil_agreement")
         script:
             "../scripts/hil_agreement.py"
 
