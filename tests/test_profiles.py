@@ -1,4 +1,7 @@
-"""Snakemake profiles (issue 6, item 5): the local default keeps `--cores 2`; the SLURM profile parses and plans."""
+"""Snakemake profiles: the local default keeps `--cores 2`; the SLURM profile parses and plans.
+
+tests/test_slurm.py runs the SLURM profile on a real (single-node) cluster.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +21,16 @@ def test_profiles_are_yaml_with_the_expected_keys():
     assert slurm["executor"] == "slurm"
     assert slurm["set-threads"]["simulate"] == 1
     assert {"runtime", "mem_mb"} <= set(slurm["set-resources"]["simulate"])
+
+
+def test_slurm_profile_leaves_the_site_settings_out():
+    """No account or partition (the cluster's default partition is used), and no empty slurm_extra: the
+    plugin appends slurm_extra to the sbatch line verbatim, and sbatch takes a quoted '' for a script name."""
+    slurm = yaml.safe_load((REPO / "profiles" / "slurm" / "config.yaml").read_text())
+    resources = [slurm["default-resources"], *slurm["set-resources"].values()]
+    for keys in resources:
+        assert not {"slurm_account", "slurm_partition"} & set(keys), keys
+        assert str(keys.get("slurm_extra", "x")).strip("'\" ") != "", keys
 
 
 @pytest.mark.slow

@@ -1,7 +1,10 @@
-# SLURM profile (snakemake-executor-plugin-slurm): `snakemake --profile profiles/slurm`.
-# Every simulate shard is an independent 1-CPU job; the short bookkeeping rules run on the submit host.
-# Set the account/partition for your site, e.g. `--default-resources slurm_account=<acct> slurm_partition=<p>`
-# on the command line, or edit default-resources below.
+# SLURM profile (snakemake-executor-plugin-slurm): `snakemake --profile profiles/slurm` on the submit host.
+# Every job is its own sbatch job (every simulate shard a 1-CPU job) except the rules the workflow declares
+# local (figures, pipeline_bench, report), which run on the submit host.
+# Account and partition are not set here: the plugin then submits without an account (unless it can guess one)
+# to the cluster's default partition (the one `sinfo` marks with *). A site adds `slurm_account: <acct>` and
+# `slurm_partition: <p>` under default-resources below; a `--default-resources` on the command line would replace
+# the whole list, runtime and memory included. The README's "A cluster" has the rest (filesystem, tools, sacct).
 executor: slurm
 jobs: 200                      # jobs in the queue at once
 latency-wait: 60               # shared filesystem lag [s]
@@ -14,7 +17,6 @@ default-resources:
   runtime: 30                  # [min]
   mem_mb: 2000
   cpus_per_task: 1
-  slurm_extra: "''"
 set-threads:
   simulate: 1                  # one closed-loop shard = one core
   train: 2
@@ -29,7 +31,4 @@ set-resources:
     cpus_per_task: 2
   firmware_timing:
     runtime: 30
-    mem_mb: 2000
-  report:
-    runtime: 10
     mem_mb: 2000
