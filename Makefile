@@ -7,7 +7,7 @@ CORES  ?= 2
 APT_PACKAGES := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup toolchain reproduce smoke lint test bench clean
+.PHONY: setup toolchain slurm-toolchain reproduce smoke lint test bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,8 +38,12 @@ smoke: setup
 lint: setup
 	BIN=$(BIN) bash .ci/lint
 
-## The linters, then the test suite (runs the smoke pipeline inside the tests).
-test: setup lint
+## slurm-wlm and munge (apt-get) for the single-node cluster tests/test_slurm.py runs on, when missing.
+slurm-toolchain:
+	bash .ci/slurm install
+
+## The linters, then the test suite (runs the smoke pipeline inside the tests, and on a single-node SLURM).
+test: setup slurm-toolchain lint
 	$(BIN)/python -m pytest -q
 
 ## Benchmarks: JSON under results/bench/ (not tests).

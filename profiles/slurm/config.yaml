@@ -1,6 +1,6 @@
 # SLURM profile (snakemake-executor-plugin-slurm): `snakemake --profile profiles/slurm` on the submit host.
 # Every job is its own sbatch job (every simulate shard a 1-CPU job) except the rules the workflow declares
-# local (figures, pipeline_bench, report), which run on the submit host.
+# local (merge, table2, figures, pipeline_bench, report), which run on the submit host.
 # Account and partition are not set here: the plugin then submits without an account (unless it can guess one)
 # to the cluster's default partition (the one `sinfo` marks with *). A site adds `slurm_account: <acct>` and
 # `slurm_partition: <p>` under default-resources below; a `--default-resources` on the command line would replace
@@ -22,7 +22,7 @@ set-threads:
   train: 2
 set-resources:
   simulate:
-    runtime: 60                # a paper-scale shard: 5 runs x 70 s of NMPC at ~20 ms per solve, with margin
+    runtime: 60                # a paper-scale shard: 5 runs x 70 s of NMPC at ~10 ms per solve, with a wide margin
     mem_mb: 2000
     cpus_per_task: 1
   train:

@@ -38,10 +38,12 @@ _TABLE2_ENTRIES = table2_entries(
 )
 
 
+# quick jobs that read what the others made: on a cluster they run on the submit host
 localrules:
     figures,
     pipeline_bench,
     report,
+    table2,
 
 
 FIGURE_OUTPUTS = _figure_outputs()

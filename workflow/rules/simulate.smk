@@ -7,6 +7,11 @@ wildcard_constraints:
     shard=r"\d+",
 
 
+# merge only concatenates shards: on a cluster it runs on the submit host, not as a job of its own
+localrules:
+    merge,
+
+
 rule simulate:
     """Closed-loop runs of one shard: plant + noise + EKF + controller (rows of the data contract)."""
     input:
