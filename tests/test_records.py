@@ -94,3 +94,17 @@ def test_read_backoff_checks_eta_against_its_own_record(tmp_path):
         read_backoff(_psat(tmp_path, eta=3.0, eta_computed=0.5, eta_override=None, eta_source="computed"))
     with pytest.raises(ValueError, match="above the largest backoff"):
         read_backoff(_psat(tmp_path, eta=1e6, eta_computed=0.5, eta_override=None, eta_source="computed"))
+
+
+def test_the_figures_and_the_report_check_every_campaign_table_they_read(tmp_path):
+    from towkite.sim.records import check_records
+
+    good, swapped = tmp_path / "test_rnmpc_eta.parquet", tmp_path / "nn_eta_tc150.parquet"
+    _write(good, "test_rnmpc_eta", eta_used=0.5)
+    _write(swapped, "test_rnmpc_eta", eta_used=0.5)  # the RNMPC table copied over the network's
+    tables = {"camp_rnmpc": {"campaign": "test_rnmpc_eta", "spec": SMOKE["campaigns"]["test_rnmpc_eta"]},
+              "camp_nn": {"campaign": "nn_eta_tc150", "spec": SMOKE["campaigns"]["nn_eta_tc150"]},
+              "camp_speed": {"campaign": "test_rnmpc_eta0", "spec": SMOKE["campaigns"]["test_rnmpc_eta0"]}}
+    check_records({"camp_rnmpc": str(good)}, tables)  # camp_speed is not an input here: skipped
+    with pytest.raises(ValueError, match="is not the table campaign 'nn_eta_tc150' asks for"):
+        check_records({"camp_rnmpc": str(good), "camp_nn": str(swapped)}, tables)

@@ -141,6 +141,13 @@ def _figure_inputs():
     return inputs
 
 
+def report_tables():
+    """The campaign tables the figures and the report read: input name -> its campaign and config entry."""
+    names = {"camp_rnmpc": _FIGURE_CAMPAIGNS["rnmpc"], "camp_nn": _FIGURE_CAMPAIGNS["nn"],
+             "camp_speed": REPORT["speed_campaign"]}
+    return {k: {"campaign": c, "spec": _CAMPAIGN_CONFIG[c]} for k, c in names.items() if c in _CAMPAIGN_CONFIG}
+
+
 def _made_by_a_rule(path):
     return any(r.is_producer(path) for r in workflow.rules if r.name not in ("all", "report"))
 

@@ -90,6 +90,7 @@ rule figures:
     benchmark:
         benchmark_file("figures")
     params:
+        tables=report_tables(),
         campaigns=_FIGURE_CAMPAIGNS,
         run=REPORT["figure_run"],
         copies=_FIGURE_COPIES,
@@ -134,6 +135,7 @@ rule report:
     benchmark:
         benchmark_file("report")
     params:
+        tables=report_tables(),
         settings={k: v for k, v in REPORT.items() if k != "require"},
         context=_report_context,
         producers=_producers,

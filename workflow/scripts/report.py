@@ -6,10 +6,12 @@ import os
 from towkite.report.data import ReportContext
 from towkite.report.document import make_report, report_provenance
 from towkite.scripting import rule_logger
+from towkite.sim.records import check_records
 
 smk = snakemake
 log = rule_logger(smk)
 params = smk.params
+check_records(dict(smk.input.items()), params.tables)  # each table was made for its campaign
 inputs = dict(smk.input.items())
 # one JSON object per line, so that the job can be replayed from its log
 for name, value in (("inputs", inputs), ("settings", params.settings), ("context", params.context),

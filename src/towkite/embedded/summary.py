@@ -83,13 +83,13 @@ def publish_firmware_summary(*, size_json: str | os.PathLike, timing_json: str |
         A file that is missing, empty, not JSON, holds NaN or inf, lacks a figure or holds one that is not a finite
         number (see :func:`check_figures`), naming the file and its rule.
     """
-    size = read_json_checked(size_json, SIZE_RULE, required=(*SIZE_FIGURES, "q15"))
+    size = read_json_checked(size_json, f"rule {SIZE_RULE!r}", required=(*SIZE_FIGURES, "q15"))
     check_figures(size, size_json, SIZE_RULE, SIZE_FIGURES, non_negative=True)
     if not isinstance(size["q15"], dict):
         raise ValueError(f"{size_json}: q15 = {size['q15']!r} is not the Q15 image's figures; delete it and rerun "
                          f"rule '{SIZE_RULE}' (snakemake --force {size_json})")
     check_figures(size["q15"], size_json, SIZE_RULE, SIZE_FIGURES, non_negative=True, prefix="q15.")
-    timing = read_json_checked(timing_json, TIMING_RULE, required=TIMING_FIGURES)
+    timing = read_json_checked(timing_json, f"rule {TIMING_RULE!r}", required=TIMING_FIGURES)
     check_figures(timing, timing_json, TIMING_RULE, TIMING_FIGURES, positive=TIMING_POSITIVE)
     texts = [(Path(src).read_text(encoding="utf-8"), dst) for src, dst in ((size_json, size_out),
                                                                            (timing_json, timing_out))]

@@ -23,7 +23,8 @@ import pandas as pd
 from towkite.artifacts import read_parquet_metadata
 from towkite.sim.control import OK_STATUSES
 
-__all__ = ["RECORD_KEY", "SPEC_FIELDS", "campaign_record", "read_record", "check_record", "file_sha256",
+__all__ = ["RECORD_KEY", "SPEC_FIELDS", "campaign_record", "read_record", "check_record", "check_records",
+           "file_sha256",
            "failure_counts", "check_failure_budget", "FailureBudgetExceeded"]
 
 #: Key of the record in a table's Parquet metadata.
@@ -126,6 +127,22 @@ def check_record(path: str | os.PathLike, name: str, spec: Mapping[str, Any], *,
                          + f"\nrebuild it with `snakemake --force {path}` (a table copied over another, or made "
                          "before the config changed)")
     return record
+
+
+def check_records(inputs: Mapping[str, str], tables: Mapping[str, Mapping[str, Any]]) -> None:
+    """:func:`check_record` for every named input that is a campaign table.
+
+    Parameters
+    ----------
+    inputs : mapping
+        Input name → path (a rule's named inputs).
+    tables : mapping
+        Input name → ``{"campaign": name, "spec": config entry}`` for the inputs that are campaign tables; names
+        that are not inputs are skipped.
+    """
+    for name, table in tables.items():
+        if name in inputs:
+            check_record(inputs[name], table["campaign"], table["spec"])
 
 
 def failure_counts(frame: pd.DataFrame) -> dict[str, int]:
