@@ -7,7 +7,8 @@ from towkite.verify.backoff import read_backoff
 
 smk = snakemake
 log = rule_logger(smk)
-backoff = read_backoff(smk.input.psat) if "psat" in smk.input.keys() else None
+psat = list(smk.input.psat)  # psat.json when a test campaign flies the backoff, else nothing
+backoff = read_backoff(psat[0]) if psat else None
 table = table2_from_files(smk.params.entries, h_min=float(smk.params.h_min), backoff=backoff)
 log.info("Table II rows:\n%s", table.to_string())
 
