@@ -117,7 +117,7 @@ def steps_per_run(campaign):
 
 # ----------------------------------------------------------------------- the report's inputs (report.smk)
 def _figure_outputs():
-    """Outputs of rule `figures`: only those the config can feed."""
+    """Outputs of the figures rule, only those the config can feed."""
     out = {}
     if all(_FIGURE_CAMPAIGNS.get(k) in _CAMPAIGN_CONFIG for k in ("rnmpc", "nn")):
         out["fig_trajectory"] = f"{FIGURES}/fig2_trajectory.png"
@@ -143,8 +143,11 @@ def _figure_inputs():
 
 def report_tables():
     """The campaign tables the figures and the report read: input name -> its campaign and config entry."""
-    names = {"camp_rnmpc": _FIGURE_CAMPAIGNS["rnmpc"], "camp_nn": _FIGURE_CAMPAIGNS["nn"],
-             "camp_speed": REPORT["speed_campaign"]}
+    names = {
+        "camp_rnmpc": _FIGURE_CAMPAIGNS["rnmpc"],
+        "camp_nn": _FIGURE_CAMPAIGNS["nn"],
+        "camp_speed": REPORT["speed_campaign"],
+    }
     return {k: {"campaign": c, "spec": _CAMPAIGN_CONFIG[c]} for k, c in names.items() if c in _CAMPAIGN_CONFIG}
 
 

@@ -49,7 +49,7 @@ localrules:
 FIGURE_OUTPUTS = _figure_outputs()
 #: Figures copied byte for byte: output name -> input name of rule `figures`.
 _FIGURE_COPIES = {
-    name: ("psat_png" if name == "fig_eta_sweep" else "loss_" + name[len("fig_loss_") :])
+    name: ("psat_png" if name == "fig_eta_sweep" else f"loss_{name.removeprefix('fig_loss_')}")
     for name in FIGURE_OUTPUTS
     if name == "fig_eta_sweep" or name.startswith("fig_loss_")
 }
