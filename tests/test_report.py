@@ -75,7 +75,7 @@ def _expected_row(r: dict) -> dict[str, str]:
     fmt = {"campaign": str, "method": str, "source": str, "features": lambda v: v or "–", "eta": plain,
            "t_c_ms": plain, "noise_std": plain, "thrust": D.thrust_text, "violation_avg": D.violation_text,
            "violation_max": D.violation_text, "runs": count}
-    return {key: fmt[key](r[col]) for key, col in _LONG.items()}
+    return {**{key: fmt[key](r[col]) for key, col in _LONG.items()}, "fallback": D.fallback_text(r)}
 
 
 def _check_table2(section: dict, tab: pd.DataFrame) -> None:
@@ -105,6 +105,7 @@ def _check_table2(section: dict, tab: pd.DataFrame) -> None:
             assert got[key]["host"] == (fmt(host[column]) if host is not None else None), (camp, key, got[key])
         assert got["eta"] == {"ours": plain(ours["eta"]), "paper": "0" if col["eta"] == "zero" else "5"}
         assert got["runs"] == {"ours": count(ours["runs"]), "paper": "60"}
+        assert got["fallback"] == D.fallback_text(ours)
         assert got["source"] == ("HIL" if ours["source"] == "hil" else "host")
         assert got["t_c_ms"] == plain(col["t_c_ms"])
 
@@ -118,7 +119,8 @@ def _synthetic_table2() -> pd.DataFrame:
                                         ("n5c", "nn", "host", "backoff", 50)):
         recs.append({"campaign": camp, "method": method, "source": src, "features": "" if method == "rnmpc" else "x3u",
                      "eta": 0.0, "t_c_ms": tc, "noise_std": 0.01, "thrust_avg_kN": 220.0 + tc / 100,
-                     "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 60, "paper_eta": kind})
+                     "violation_avg_m": 0.0, "violation_max_m": 0.0, "runs": 60, "calls": 28020,
+                     "failed_calls": 31 if camp == "r0" else 0, "paper_eta": kind})
     return pd.DataFrame(recs)
 
 
@@ -127,6 +129,7 @@ def test_table2_check_catches_a_wrong_cell():
     tab = _synthetic_table2()
     section = D.table2_data(tab, "x3u", 100.0)
     _check_table2(section, tab)
+    assert section["columns"][0]["fallback"] == "0.11 % (31 of 28,020)"  # failed solves, each with its fallback
     assert section["columns"][1]["host_campaign"] == "n0" and section["hil_columns"] == [2]
     bad = tab.copy()
     bad.loc[bad["campaign"] == "n5", "violation_max_m"] = 0.001  # the report shows 0, the csv says 0.001
@@ -265,10 +268,9 @@ def _planned_inputs(proc) -> set[str]:
 
 @pytest.mark.slow
 def test_required_input_and_verification_defaults(smoke_copy, run_snakemake):
-    """`report.require` makes an optional artifact an input; without a `verification:` section the report's
-    psat and guarantee inputs follow towkite.verify.psat's defaults."""
+    """`report.require` makes an optional artifact an input; the psat and guarantee inputs follow the config's
+    verification section."""
     cfg = _config(smoke_copy)
-    cfg.pop("verification")
     cfg["report"]["require"] = ["nmpc_bench"]
     (smoke_copy / "config" / "smoke_require.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     stray = smoke_copy / "results" / "bench" / "nmpc.json"

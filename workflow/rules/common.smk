@@ -158,7 +158,9 @@ def _made_by_a_rule(path):
 def _report_inputs(wildcards):
     """Named inputs of rule `report`. Evaluated when the DAG is built, after every rule file is parsed."""
     camps = _CAMPAIGN_CONFIG
-    inputs = {"table2": TABLE2_CSV, "pipeline": PIPELINE_BENCH, "template": _os.path.relpath(template_path())}
+    # the template is package data: its absolute path, the same for every copy of the workflow that imports the
+    # same package (a path relative to the working directory would change with the copy and rerun the report)
+    inputs = {"table2": TABLE2_CSV, "pipeline": PIPELINE_BENCH, "template": str(template_path())}
     inputs.update(FIGURE_OUTPUTS)
     if VERIFICATION.sweep_campaign in camps:
         inputs["psat"] = PSAT_JSON

@@ -81,8 +81,8 @@ class RecordingNMPC(MultiStageNMPC):
     ``every`` None or 0 records no problems. The control law is :class:`MultiStageNMPC`'s, unchanged.
     """
 
-    def __init__(self, model: KiteModel, settings: NMPCSettings, every: int | None) -> None:
-        super().__init__(model, settings)
+    def __init__(self, model: KiteModel, settings: NMPCSettings, every: int | None, eta: float) -> None:
+        super().__init__(model, settings, eta=eta)
         self.every = int(every or 0)
         #: (iterations, CPU time [s], status) of every solve, in order.
         self.solves: list[tuple[int, float, str]] = []
@@ -199,7 +199,8 @@ def closed_loops(config: dict, spec: CampaignSpec, settings: NMPCSettings, *, ba
     model = kite_model(config)
     ekf, t_e = config["ekf"], config["sim"]["t_e"]
     h_min = float(config["kite"]["h_min"])
-    ctrl = RecordingNMPC(model, settings, every)
+    # built at the spec's η like a campaign's NMPC; the closed loop sets each run's η before it flies
+    ctrl = RecordingNMPC(model, settings, every, eta=spec.eta if isinstance(spec.eta, (int, float)) else 0.0)
 
     def feedback(draw, x0_hat):
         return HostFeedback(KiteEKF(model, t_e, ekf["Q"], ekf["R"], ekf["P0"], x0_hat), ctrl)
@@ -257,7 +258,7 @@ def replay_objectives(model: KiteModel, settings: NMPCSettings, problems: list[P
 
     With the recording's own settings the difference is exactly 0 (the solvers are deterministic).
     """
-    ctrl = MultiStageNMPC(model, settings)
+    ctrl = MultiStageNMPC(model, settings, eta=0.0)  # each replayed problem sets its own η
     pr = ctrl.problem
     f_of = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
     u0 = pr.layout.u_slice(0).start
