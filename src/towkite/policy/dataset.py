@@ -17,12 +17,11 @@ import numpy as np
 import pandas as pd
 
 from towkite.policy.network import feature_columns, wrapped_rows
+from towkite.sim.control import OK_STATUSES
 
 #: ψ̂ of the pairs is wrapped into [-π, π); the networks trained on them say so in weights.json (``wrap_psi``).
 WRAP_PSI = True
 
-#: Solver statuses whose applied input is a (possibly approximate) optimum.
-OK_STATUSES: tuple[str, ...] = ("ok", "acceptable")
 
 #: The Parquet columns the dataset needs besides the features.
 _REQUIRED = ("run", "ctrl", "status", "u")

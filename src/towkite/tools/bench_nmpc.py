@@ -39,6 +39,7 @@ from towkite.nmpc.controller import MultiStageNMPC, solve_status
 from towkite.nmpc.problem import NMPCSettings
 from towkite.nmpc.solver import create_solver, solver_library
 from towkite.provenance import machine_info, package_versions
+from towkite.sim.control import OK_STATUSES
 from towkite.sim.plant import KitePlant, Wind
 
 X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the initial-state box of the draws (config draws.theta0 ...)
@@ -90,7 +91,7 @@ def run_fast(model: KiteModel, settings: NMPCSettings, config: dict, steps: int)
             rec["solve_s"].append(out.solve_s)
             rec["iterations"].append(int(st.get("iter_count", -1)))
             rec["status"].append(out.status)
-            if warm and out.status in ("ok", "acceptable"):
+            if warm and out.status in OK_STATUSES:
                 u0 = float(ctrl.last_solution[ctrl.problem.layout.u_slice(0)][0])
                 f = _objective(ctrl, x_wrapped, u_prev, ctrl.last_solution)
                 rec["cases"].append((x_wrapped, u_prev, guess, u0, f))

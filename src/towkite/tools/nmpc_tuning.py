@@ -40,6 +40,7 @@ from towkite.nmpc.controller import MultiStageNMPC, solve_status
 from towkite.nmpc.problem import N_SCEN, NXS, NMPCSettings
 from towkite.provenance import machine_info
 from towkite.sim.closed_loop import HostFeedback
+from towkite.sim.control import OK_STATUSES
 from towkite.sim.ekf import KiteEKF
 
 #: Campaigns whose first runs are recorded.
@@ -250,7 +251,7 @@ def dual_warm_start_experiment(config: dict, *, campaign: str, runs: int, durati
             "iterations_median": float(np.median(ctrl.iterations)),
             "cpu_ms_per_call": round(cpu / len(calls) * 1e3, 2),
             "thrust_avg_kN": float(frame["thrust_kN"].mean()), "height_min_m": float(frame["height_m"].min()),
-            "failed_calls": int((~calls.isin(["ok", "acceptable"])).sum()), "calls": int(len(calls))}
+            "failed_calls": int((~calls.isin(OK_STATUSES)).sum()), "calls": int(len(calls))}
     return {"campaign": campaign, "runs": int(runs), "duration_s": float(duration), "solver": "ipopt", "variants": out}
 
 
