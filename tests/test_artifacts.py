@@ -28,7 +28,7 @@ def test_read_json_checked_names_the_file_and_the_fix(tmp_path):
     good.write_text('{"ekf_ms": 1.2}')
     assert read_json_checked(good, "rule 'firmware_timing'", required=("ekf_ms",)) == {"ekf_ms": 1.2}
     for text, match in (("", "is empty"), ("{oops", "is not valid JSON"), ('{"ekf_ms": NaN}', "holds NaN"),
-                        ("{}", r"lacks \['ekf_ms'\]")):
+                        ('{"ekf_ms": 1e999}', "overflows to inf"), ("{}", r"lacks \['ekf_ms'\]")):
         good.write_text(text)
         with pytest.raises(ValueError, match=match) as err:
             read_json_checked(good, "rule 'firmware_timing'", required=("ekf_ms",))

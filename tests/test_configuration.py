@@ -55,6 +55,10 @@ def test_a_missing_key_is_named(key):
     assert f"{key} is missing" in msg and "copy it from config/config.yaml" in msg
 
 
+def test_a_fraction_where_an_integer_belongs_is_not_rounded_in_the_message():
+    assert "seed = 2.5 must be a whole number" in refused(smoke(seed=2.5))
+
+
 @pytest.mark.parametrize("key, value", [("campaigns.train_eta0.shards", 2.0), ("campaigns.test_rnmpc_eta0.runs", 3.0),
                                         ("nmpc.horizon", 20.0), ("seed", 7.0), ("train.batch_size", True)])
 def test_integers_are_integers(key, value):
@@ -85,23 +89,26 @@ def test_an_unknown_key_is_named(section, key):
     assert f"'{key}' was unexpected" in msg and "remove or rename the key" in msg
 
 
-@pytest.mark.parametrize("key, value", [
-    ("verification.guarantee_campaigns", ["guarantee_nn_eta", "test_rnmpc_etaa"]),
-    ("verification.sweep_campaign", "eta_swep"),
-    ("report.figure_campaigns", {"rnmpc": "test_rnmpc_eta", "nn": "nn_eta_tc15"}),
-    ("report.speed_campaign", "test_rnmpc"),
-    ("report.noise", {"base": "nn_eta_tc150", "low": "nn_eta_tc150_noise01", "high": "nn_eta_tc150_noise030"}),
-    ("firmware.agreement", {"campaign": "nn_eta_tc15", "runs": [0]}),
-    ("firmware.primary_model", "nn_et"),
-    ("models.nn_eta0", {"campaign": "train_et0", "features": "x3"}),
-    ("campaigns.nn_eta0_tc150.model", "nn_eta00"),
+@pytest.mark.parametrize("key, value, named", [
+    ("verification.guarantee_campaigns", ["guarantee_nn_eta", "test_rnmpc_etaa"],
+     "verification.guarantee_campaigns[1] = 'test_rnmpc_etaa'"),
+    ("verification.sweep_campaign", "eta_swep", "verification.sweep_campaign = 'eta_swep'"),
+    ("report.figure_campaigns", {"rnmpc": "test_rnmpc_eta", "nn": "nn_eta_tc15"},
+     "report.figure_campaigns.nn = 'nn_eta_tc15'"),
+    ("report.speed_campaign", "test_rnmpc", "report.speed_campaign = 'test_rnmpc'"),
+    ("report.noise", {"base": "nn_eta_tc150", "low": "nn_eta_tc150_noise01", "high": "nn_eta_tc150_noise030"},
+     "report.noise.low = 'nn_eta_tc150_noise01'"),
+    ("firmware.agreement", {"campaign": "nn_eta_tc15", "runs": [0]}, "firmware.agreement.campaign = 'nn_eta_tc15'"),
+    ("firmware.primary_model", "nn_et", "firmware.primary_model = 'nn_et' is not listed in firmware.models"),
+    ("models.nn_eta0", {"campaign": "train_et0", "features": "x3"}, "models.nn_eta0.campaign = 'train_et0'"),
+    ("campaigns.nn_eta0_tc150.model", "nn_eta00", "campaigns.nn_eta0_tc150.model = 'nn_eta00'"),
 ])
-def test_a_dangling_reference_is_named(key, value):
+def test_a_dangling_reference_is_named(key, value, named):
     cfg = smoke(**{key: value})
     validate_config(cfg, SCHEMA)
     with pytest.raises(ConfigError, match="refers to names it does not define") as err:
         check_references(cfg)
-    assert key.split(".")[0] in str(err.value) and "fix the name or define it" in str(err.value)
+    assert named in str(err.value) and "fix the name or define it" in str(err.value)
 
 
 def test_a_model_only_on_network_campaigns():
@@ -122,11 +129,11 @@ def test_a_user_config_is_the_whole_config(workflow_copy, run_snakemake):
     # campaigns: {} no longer plans the paper's 203 jobs
     (wf / "config" / "empty.yaml").write_text(yaml.safe_dump(smoke(campaigns={})))
     proc = run_snakemake(wf, "-n", "--configfile", "config/empty.yaml", check=False)
-    assert proc.returncode != 0 and "campaigns" in proc.stdout, proc.stdout[-3000:]
+    assert proc.returncode != 0 and "campaigns = {}: {} should be non-empty" in proc.stdout, proc.stdout[-3000:]
 
     # the smoke config plans exactly its own campaigns; --config overrides still apply on top, and are checked
     proc = run_snakemake(wf, "-n", "--configfile", "config/smoke.yaml")
     shards = sum(c["shards"] for c in SMOKE["campaigns"].values())
     assert any(line.split()[:2] == ["simulate", str(shards)] for line in proc.stdout.splitlines()), proc.stdout[-3000:]
     proc = run_snakemake(wf, "-n", "--configfile", "config/smoke.yaml", "--config", "seed=1.5", check=False)
-    assert proc.returncode != 0 and "seed = 1.5 must be an integer" in proc.stdout, proc.stdout[-3000:]
+    assert proc.returncode != 0 and "seed = 1.5 must be a whole number" in proc.stdout, proc.stdout[-3000:]

@@ -46,7 +46,7 @@ def test_a_table_carries_its_record_and_a_swapped_one_is_refused(tmp_path):
         check_record(path, "nn_eta0_tc150", SMOKE["campaigns"]["nn_eta0_tc150"])
     msg = str(err.value)
     assert "campaign: recorded 'nn_eta_tc100'" in msg and "eta: recorded 'backoff'" in msg and "t_c" in msg
-    assert f"snakemake --force {path}" in msg
+    assert f"snakemake {path} --forcerun simulate" in msg
 
 
 def test_a_stale_backoff_or_network_is_refused(tmp_path):
@@ -92,6 +92,8 @@ def test_read_backoff_checks_eta_against_its_own_record(tmp_path):
     assert read_backoff(_psat(tmp_path, eta=5.0, eta_computed=0.5, eta_override=5.0, eta_source="override")) == 5.0
     with pytest.raises(ValueError, match="does not match its own record"):
         read_backoff(_psat(tmp_path, eta=3.0, eta_computed=0.5, eta_override=None, eta_source="computed"))
+    with pytest.raises(ValueError, match="does not match its own record"):  # a NaN record is no record
+        read_backoff(_psat(tmp_path, eta=3.0, eta_computed=float("nan"), eta_override=None, eta_source="computed"))
     with pytest.raises(ValueError, match="above the largest backoff"):
         read_backoff(_psat(tmp_path, eta=1e6, eta_computed=0.5, eta_override=None, eta_source="computed"))
 

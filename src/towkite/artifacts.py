@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -169,8 +170,14 @@ def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, 
     def _refuse_constant(name: str) -> Any:
         raise ValueError(f"{path} holds {name}, which is not JSON; {fix}")
 
+    def _finite_float(literal: str) -> float:
+        value = float(literal)
+        if not math.isfinite(value):
+            raise ValueError(f"{path} holds {literal}, which overflows to {value}; {fix}")
+        return value
+
     try:
-        data = json.loads(text, parse_constant=_refuse_constant)
+        data = json.loads(text, parse_constant=_refuse_constant, parse_float=_finite_float)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path} is not valid JSON ({exc}); {fix}") from None
     if required:

@@ -55,7 +55,9 @@ def _explain(err: jsonschema.ValidationError) -> str:
         if isinstance(value, float) and not math.isfinite(value):
             return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
         if err.validator_value == "integer" and isinstance(value, float):
-            return f"{key} = {value!r} must be an integer; write it without a decimal point ({value:.0f})"
+            if value.is_integer():
+                return f"{key} = {value!r} must be an integer; write it without a decimal point ({int(value)})"
+            return f"{key} = {value!r} must be a whole number (an integer)"
     if err.validator in ("oneOf", "anyOf") and isinstance(value, float) and not math.isfinite(value):
         return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
     if err.validator == "not" and err.validator_value == {"required": ["model"]}:

@@ -168,7 +168,7 @@ properties:
           eta_max: {type: number, minimum: 0}
           step: {$ref: "#/$defs/positive"}
       random_state: {type: integer, minimum: 0}
-      guarantee_campaigns: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
+      guarantee_campaigns: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       confidence: {$ref: "#/$defs/probability"}
       runs_needed:
         type: array

@@ -13,12 +13,15 @@ for path in snakemake.input:
     records.append(check_record(path, name, spec))
     frames.append(read_parquet_checked(path, rule="simulate"))
 shards = sorted(r["shard"] for r in records)
-if shards != list(range(len(records))):
-    raise ValueError(f"campaign {name!r}: the shards' records say shards {shards}, expected 0..{len(records) - 1}")
+counts = sorted({r["shards"] for r in records})
+if shards != list(range(len(records))) or counts != [spec["shards"]] or len(records) != spec["shards"]:
+    raise ValueError(f"campaign {name!r}: the shards' records say shards {shards} of {counts}, the config says "
+                     f"{spec['shards']} shards; rebuild them with "
+                     f"`snakemake {snakemake.output[0]} --forcerun simulate`")
 for key in ("eta_used", "network_sha256"):
     if len({str(r[key]) for r in records}) != 1:
         raise ValueError(f"campaign {name!r}: the shards disagree on {key} ({sorted({str(r[key]) for r in records})}); "
-                         f"rebuild them with `snakemake --forcerun simulate` on the campaign")
+                         f"rebuild them with `snakemake {snakemake.output[0]} --forcerun simulate`")
 merged = pd.concat(frames, ignore_index=True).sort_values(["run", "t"], kind="stable").reset_index(drop=True)
 counts = check_failure_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]))
 log.info("%d shards, %d runs, %d rows; %d of %d controller calls failed (%.3f %%)", len(frames),

@@ -183,7 +183,7 @@ def format_cell(value: Any, column: str) -> str:
         return value or "–"
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
-    if column in ("runs", "t_c_ms"):
+    if column in ("runs", "t_c_ms", "calls", "failed_calls"):
         return str(int(value))
     if column.endswith("thrust_avg_kN"):
         return f"{value:.2f}"
@@ -191,6 +191,8 @@ def format_cell(value: Any, column: str) -> str:
         return f"{value:.3e}"
     if column.endswith("violation_max_m"):
         return f"{value:.3f}"
+    if column == "fallback_rate":
+        return f"{100.0 * value:.2f} %"
     return f"{value:g}"
 
 
@@ -200,7 +202,8 @@ def table2_markdown(table: pd.DataFrame) -> str:
         "campaign": "campaign", "method": "method", "source": "source", "features": "features",
         "eta": "η [m]", "t_c_ms": "t_c [ms]", "noise_std": "σ [rad]",
         "thrust_avg_kN": "thrust avg. [kN]", "violation_avg_m": "viol. avg. [m]",
-        "violation_max_m": "viol. max. [m]", "runs": "runs",
+        "violation_max_m": "viol. max. [m]", "runs": "runs", "calls": "controller calls",
+        "failed_calls": "failed (fallback)", "fallback_rate": "failed share",
         "paper_eta": "paper η column", "paper_thrust_avg_kN": "paper thrust [kN]",
         "paper_violation_avg_m": "paper viol. avg. [m]", "paper_violation_max_m": "paper viol. max. [m]",
     }

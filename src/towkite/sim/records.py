@@ -124,8 +124,8 @@ def check_record(path: str | os.PathLike, name: str, spec: Mapping[str, Any], *,
                         f"the current one is {network_sha256[:12]}…")
     if problems:
         raise ValueError(f"{path} is not the table campaign {name!r} asks for:\n  - " + "\n  - ".join(problems)
-                         + f"\nrebuild it with `snakemake --force {path}` (a table copied over another, or made "
-                         "before the config changed)")
+                         + f"\nrebuild it from new shards with `snakemake {path} --forcerun simulate` (a table copied "
+                         "over another, or made before the config, the backoff or the network changed)")
     return record
 
 

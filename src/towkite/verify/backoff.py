@@ -149,7 +149,8 @@ def read_backoff(psat_json_path: str | os.PathLike) -> float:
     # the file's own record: eta is the computed backoff, or the configured override
     source = data.get("eta_source")
     recorded = {"computed": data.get("eta_computed"), "override": data.get("eta_override")}.get(source)
-    if not isinstance(recorded, (int, float)) or isinstance(recorded, bool) or abs(float(recorded) - eta) > _TOL:
+    if (not isinstance(recorded, (int, float)) or isinstance(recorded, bool) or not math.isfinite(recorded)
+            or abs(float(recorded) - eta) > _TOL):
         raise ValueError(f"backoff file {path}: eta = {eta!r} m does not match its own record (eta_source = "
                          f"{source!r}, eta_computed = {data.get('eta_computed')!r}, eta_override = "
                          f"{data.get('eta_override')!r}): the file was edited or damaged; delete it and rerun; {hint}")
