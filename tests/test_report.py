@@ -568,3 +568,25 @@ def test_provenance_has_no_time():
     assert set(prov) == {"git", "config_sha256", "packages", "machine"}
     assert not re.search(r"\d\d:\d\d:\d\d", json.dumps(prov))
     assert set(R.report_provenance("abc", ".")) == set(prov)
+
+
+def test_a_fitted_p_sat_curve_is_read_at_the_chosen_eta_and_at_the_level(tmp_path):
+    """psat.json's fitted curves hold the η grid and p_sat lists (a paper-scale sweep fits both; the smoke sweep,
+    with one class only, fits neither): the report reads each at the chosen η and where it reaches 0.99."""
+    grid = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5]
+    svm = {"eta": grid, "p_sat": [0.5, 0.8, 0.95, 0.98, 0.995, 0.999], "reason": None}
+    gp = {"eta": grid, "p_sat": [0.5, 0.6, 0.7, 0.8, 0.9, 0.95], "reason": None}
+    assert D.curve_summary(svm, 1.5) == {"fitted": True, "reason": None, "p_at_eta": "0.980", "eta_level_m": "2",
+                                         "level": "0.99"}
+    assert D.curve_summary(gp, 1.25)["p_at_eta"] == "0.750" and D.curve_summary(gp, 1.25)["eta_level_m"] is None
+    assert D.curve_summary({"eta": None, "p_sat": None, "reason": "only one class"}, 1.5)["reason"] == "only one class"
+    # and the whole report builds on such a psat.json
+    settings, inputs, ctx = _minimal(tmp_path)
+    psat = {"campaign": "eta_sweep", "n_runs": 100, "n_violated": 7, "window_s": 70.0, "eta_sat": 1.22, "eta": 1.5,
+            "eta_source": "computed", "eta_grid_m": 0.5, "no_violation": False, "svm": svm, "gp": gp}
+    (tmp_path / "psat.json").write_text(json.dumps(psat))
+    outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
+    data = R.make_report({**inputs, "psat": str(tmp_path / "psat.json")}, settings, ctx, {}, outputs, tmp_path, {})
+    assert [c["p_at_eta"] for c in data["backoff"]["curves"]] == ["0.980", "0.800"]
+    text = _text(outputs["pdf"])
+    assert "gives psat = 0.980 at the chosen η and reaches 0.99 at η = 2 m" in text.replace("p sat", "psat"), text

@@ -293,15 +293,31 @@ def _figures(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: Report
 
 
 # ------------------------------------------------------------------------------------------------ backoff
+#: The level of p_sat the report reads off each fitted curve (the certificates' target).
+P_SAT_LEVEL = 0.99
+
+
+def curve_summary(fit: Mapping[str, Any], eta: float) -> dict[str, Any]:
+    """What the report says of one fitted p_sat curve of ``psat.json``: its value at the chosen backoff ``eta`` [m]
+    and the smallest grid η [m] where it reaches :data:`P_SAT_LEVEL` (None: not within the curve's grid).
+
+    An unfitted curve (``p_sat`` None) gives its ``reason`` instead.
+    """
+    if fit.get("p_sat") is None:
+        return {"fitted": False, "reason": fit.get("reason") or "not fitted", "p_at_eta": None, "eta_level_m": None,
+                "level": plain(P_SAT_LEVEL)}
+    grid, p = np.asarray(fit["eta"], dtype=float), np.asarray(fit["p_sat"], dtype=float)
+    reached = np.flatnonzero(p >= P_SAT_LEVEL)
+    return {"fitted": True, "reason": None, "p_at_eta": fixed(float(np.interp(eta, grid, p)), 3),
+            "eta_level_m": plain(float(grid[reached[0]])) if reached.size else None, "level": plain(P_SAT_LEVEL)}
+
+
 def _backoff(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[str, Any] | None:
     psat = _read_json(inputs.get("psat"))
     if psat is None:
         return None
-    curves = []
-    for key, label in (("svm", "SVM"), ("gp", "GP")):
-        fit = psat.get(key) or {}
-        curves.append({"model": label, "eta_m": plain(fit.get("eta")) if fit.get("eta") is not None else None,
-                       "reason": fit.get("reason")})
+    curves = [dict(model=label, **curve_summary(psat.get(key) or {}, float(psat["eta"])))
+              for key, label in (("svm", "SVM"), ("gp", "GP"))]
     return {"image": _image(inputs.get("fig_eta_sweep"), root), "campaign": psat["campaign"],
             "runs": count(psat["n_runs"]), "violated": count(psat["n_violated"]),
             "window_s": plain(psat["window_s"]), "eta_sat_m": plain(psat["eta_sat"]), "eta_m": plain(psat["eta"]),

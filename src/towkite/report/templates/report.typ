@@ -206,8 +206,9 @@ the η this run's sweep chose (@backoff).
   #b.paper.eta_sat_m m); the backoff is η = #b.eta_m m (paper #b.paper.eta_m m; #b.eta_source).
   #if b.no_violation [With no violating run η#sub[sat] is 0 by convention and η is one grid step.]
   #for c in b.curves [
-    #if c.eta_m != none [The #c.model curve gives η = #c.eta_m m.] else [The #c.model curve was not
-      fitted: #c.reason.]
+    #if c.fitted [The #c.model curve gives p#sub[sat] = #c.p_at_eta at the chosen η#if c.eta_level_m != none [
+      and reaches #c.level at η = #c.eta_level_m m] else [ and does not reach #c.level within the swept range].
+    ] else [The #c.model curve was not fitted: #c.reason.]
   ]
 ]
 
