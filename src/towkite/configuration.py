@@ -50,16 +50,12 @@ def _explain(err: jsonschema.ValidationError) -> str:
                 "config/config.yaml and adjust it")
     if err.validator in ("additionalProperties", "unevaluatedProperties"):
         return f"{key}: {err.message}; remove or rename the key (the section's keys are listed in config/README.md)"
-    if err.validator == "type" and err.validator_value in ("integer", "number") or (
-            err.validator == "type" and "integer" in err.validator_value):
-        if isinstance(value, float) and not math.isfinite(value):
-            return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
-        if err.validator_value == "integer" and isinstance(value, float):
-            if value.is_integer():
-                return f"{key} = {value!r} must be an integer; write it without a decimal point ({int(value)})"
-            return f"{key} = {value!r} must be a whole number (an integer)"
-    if err.validator in ("oneOf", "anyOf") and isinstance(value, float) and not math.isfinite(value):
+    if err.validator in ("type", "oneOf", "anyOf") and isinstance(value, float) and not math.isfinite(value):
         return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
+    if err.validator == "type" and err.validator_value == "integer" and isinstance(value, float):
+        if value.is_integer():
+            return f"{key} = {value!r} must be an integer; write it without a decimal point ({int(value)})"
+        return f"{key} = {value!r} must be a whole number (an integer)"
     if err.validator == "not" and err.validator_value == {"required": ["model"]}:
         return f"{key}.model: only a network campaign (controller nn or nnq) names a model; remove the key"
     return f"{key} = {value!r}: {err.message}; see config/README.md for the allowed values"
