@@ -60,26 +60,46 @@ campaigns:
   eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: eta_sweep, shards: 20, role: sweep, source: host}
   test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12, role: test, source: host}
   train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 20, role: train, source: host}
-  nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc100:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc50:                {controller: nn, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: guarantee, shards: 10, role: guarantee, source: host}
+  # data aggregation: the network flies at the backoff, the robust NMPC labels every estimate it visits
+  dagger_1:                   {controller: nn, model: nn_eta, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: dagger_1, shards: 10, role: train, source: host}
+  dagger_2:                   {controller: nn, model: nn_eta_d1, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: dagger_2, shards: 10, role: train, source: host}
+  # each network step on one validation draw set (the report's progress table)
+  val_nn_eta:                 {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation, shards: 4, role: validation, source: host}
+  val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation, shards: 4, role: validation, source: host}
+  val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation, shards: 4, role: validation, source: host}
+  nn_eta_tc150:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
+  nn_eta_tc100:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
+  nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
+  # the certificates: the deployed network once, each on draws nothing else has seen
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host, shards: 10, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 300, duration: 70.0, draw_set: cert_hil, shards: 6, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nn_eta0_tc100:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nn_eta0_tc50:           {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
 
 failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
   max_rate: 0.01            # fraction of its controller calls
   max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
 
-verification:               # paper §IV-B/§VI-C; the window and the rounding: config/README.md
+verification:               # paper §IV-B/§VI-C; the rules, the window and the rounding: config/README.md
+  rule: certified           # the η the backoff campaigns fly: certified (below) or paper (largest violating η of the sweep)
+  certified:                # η = next grid step above (largest RNMPC dip + margin_m); towkite.verify.certified
+    dip_campaigns: [train_eta0, eta_sweep]   # RNMPC runs whose whole-run dips d = η - min(h - h_min) propose η
+    margin_m: 2.0           # the network's allowance on top of the largest RNMPC dip [m]
+    tail_quantile: 0.8      # the tail check: exceedances of this pooled dip quantile, low against high η
+  certificates:             # each once, on its own fresh draws; passes iff the 95 % Clopper-Pearson bound >= target
+    host: {campaign: cert_host, target: 0.99}
+    hil: {campaign: cert_hil, target: 0.99}
+    rnmpc: {campaign: test_rnmpc_eta, target: 0.99}
+  joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - 2 x 0.05 (Bonferroni)
+  spent_draw_sets: [guarantee]      # informed earlier design choices: no certificate may use them
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md)
@@ -87,7 +107,7 @@ verification:               # paper §IV-B/§VI-C; the window and the rounding: 
   eta_override: null        # null: use the computed η; a number [m] (e.g. 5.0, the paper's) pins it
   curve: {eta_min: 0.0, eta_max: 10.0, step: 0.05}   # η grid on which p_sat is evaluated [m]
   random_state: 0           # seeds the SVM's Platt-scaling CV and the GP optimizer restarts
-  guarantee_campaigns: [guarantee_nn_eta, test_rnmpc_eta]   # γ_h over the whole run, Clopper-Pearson
+  guarantee_campaigns: [nn_eta_tc150, test_rnmpc_eta]   # γ_h over the whole run, Clopper-Pearson (no certificate)
   confidence: 0.95          # 1 - δ of the lower bound on P(γ_h = +1)
   runs_needed:              # (ε, δ) pairs: runs needed, none failing, for P(γ_h=+1) >= 1-ε at 1-δ
     - {epsilon: 0.01, delta: 0.05}
@@ -110,10 +130,12 @@ models:                     # results/models/<name>/ ← train on the campaign; 
   nn_eta0:     {campaign: train_eta0, features: x3}
   nn_eta0_x3u: {campaign: train_eta0, features: x3u}
   nn_eta:      {campaign: train_eta, features: x3}
+  nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3}
+  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3}   # the deployed network
 
 firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
-  models: [nn_eta0, nn_eta]  # networks to build firmware for (results/models/<name>/weights.json)
-  primary_model: nn_eta     # the deployed (backoff) network, copied to results/firmware/size.json and timing.json
+  models: [nn_eta0, nn_eta_d2]  # networks to build firmware for (results/models/<name>/weights.json)
+  primary_model: nn_eta_d2  # the deployed (backoff) network, copied to results/firmware/size.json and timing.json
   icount_shift: 6           # QEMU -icount shift: 2^6 ns per instruction (1.6 SysTick ticks each)
   stack_reserve: 4096       # [bytes] stack set aside by the linker (checked against 96 kB RAM)
   timeout_s: 5.0            # host reply timeout per request [s]

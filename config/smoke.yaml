@@ -45,33 +45,47 @@ campaigns:
   eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 4, duration: 2.0, draw_set: eta_sweep, shards: 2, role: sweep, source: host}
   test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 2, role: test, source: host}
   train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: train_eta, shards: 2, role: train, source: host}
-  nn_eta_tc150:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  nn_eta_tc100:               {controller: nn, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  nn_eta_tc50:                {controller: nn, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  guarantee_nn_eta:           {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: guarantee, shards: 2, role: guarantee, source: host}
+  dagger_1:                   {controller: nn, model: nn_eta, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: dagger_1, shards: 1, role: train, source: host}
+  dagger_2:                   {controller: nn, model: nn_eta_d1, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: dagger_2, shards: 1, role: train, source: host}
+  val_nn_eta:                 {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation, shards: 1, role: validation, source: host}
+  val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation, shards: 1, role: validation, source: host}
+  val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation, shards: 1, role: validation, source: host}
+  nn_eta_tc150:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc100:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: cert_host, shards: 2, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_hil, shards: 1, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nn_eta0_tc100:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nn_eta0_tc50:           {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
-  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
-  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
-  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
-  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
+  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
 
 failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
   max_rate: 0.01            # fraction of its controller calls
   max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
 
 verification:
+  rule: certified
+  certified: {dip_campaigns: [train_eta0, eta_sweep], margin_m: 2.0, tail_quantile: 0.8}
+  certificates:             # at these sizes they are expected to fail (6 and 2 runs cannot reach 0.99)
+    host: {campaign: cert_host, target: 0.99}
+    hil: {campaign: cert_hil, target: 0.99}
+    rnmpc: {campaign: test_rnmpc_eta, target: 0.99}
+  joint_certificates: [host, hil]
+  spent_draw_sets: [guarantee]
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration
   eta_grid_m: 0.5
   eta_override: null
   curve: {eta_min: 0.0, eta_max: 10.0, step: 0.05}
   random_state: 0
-  guarantee_campaigns: [guarantee_nn_eta, test_rnmpc_eta]
+  guarantee_campaigns: [nn_eta_tc150, test_rnmpc_eta]
   confidence: 0.95
   runs_needed:
     - {epsilon: 0.01, delta: 0.05}
@@ -81,10 +95,12 @@ models:
   nn_eta0:     {campaign: train_eta0, features: x3}
   nn_eta0_x3u: {campaign: train_eta0, features: x3u}
   nn_eta:      {campaign: train_eta, features: x3}
+  nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3}
+  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3}
 
 firmware:
-  models: [nn_eta0, nn_eta]
-  primary_model: nn_eta
+  models: [nn_eta0, nn_eta_d2]
+  primary_model: nn_eta_d2
   icount_shift: 6
   stack_reserve: 4096
   timeout_s: 5.0

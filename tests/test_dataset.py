@@ -82,17 +82,19 @@ def test_unknown_features_and_missing_columns():
 
 
 def test_training_settings_merge_model_overrides():
-    from towkite.policy.dataset import training_campaign, training_settings
+    from towkite.policy.dataset import training_campaigns, training_settings
 
-    config = {"campaigns": {"train_eta0": {}}, "train": {"layers": 6, "features": "x3u", "lr": 1e-3},
-              "models": {"m3": {"campaign": "train_eta0", "features": "x3", "lr": 5e-3}}}
+    config = {"campaigns": {"train_eta0": {}, "dagger_1": {}}, "train": {"layers": 6, "features": "x3u", "lr": 1e-3},
+              "models": {"m3": {"campaign": "train_eta0", "features": "x3", "lr": 5e-3},
+                         "d1": {"campaign": ["train_eta0", "dagger_1"]}}}
     assert training_settings(config, "m3") == {"layers": 6, "features": "x3", "lr": 5e-3}
-    assert training_campaign(config, "m3") == "train_eta0"
+    assert training_campaigns(config, "m3") == ["train_eta0"]
+    assert training_campaigns(config, "d1") == ["train_eta0", "dagger_1"]
     with pytest.raises(ValueError, match="'nope' is not in config\\['models'\\]"):
         training_settings(config, "nope")
-    config["models"]["bad"] = {"campaign": "missing"}
+    config["models"]["bad"] = {"campaign": ["train_eta0", "missing"]}
     with pytest.raises(ValueError, match="'missing'"):
-        training_campaign(config, "bad")
+        training_campaigns(config, "bad")
 
 
 @pytest.mark.parametrize("name", ["config.yaml", "smoke.yaml"])
@@ -101,11 +103,11 @@ def test_shipped_configs_give_valid_training_settings(name):
 
     import yaml
 
-    from towkite.policy.dataset import training_campaign, training_settings
+    from towkite.policy.dataset import training_campaigns, training_settings
     from towkite.policy.training import TrainConfig
 
     config = yaml.safe_load((Path(__file__).parents[1] / "config" / name).read_text())
     assert config["models"], "no models configured"
     for model in config["models"]:
-        training_campaign(config, model)
+        training_campaigns(config, model)
         TrainConfig.from_mapping({**training_settings(config, model), "u_max": config["kite"]["u_max"]})

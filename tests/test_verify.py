@@ -51,7 +51,8 @@ def threshold_etas(n=100, seed=3):
 
 
 def settings(**kw):
-    return VerificationSettings.from_config({**PAPER_VERIFICATION, **kw}).psat_params()
+    """The paper config's p_sat settings; the paper's rule unless ``rule`` says otherwise."""
+    return VerificationSettings.from_config({**PAPER_VERIFICATION, "rule": "paper", **kw}).psat_params()
 
 
 # ------------------------------------------------------------------------------------------- labels
@@ -226,6 +227,36 @@ def test_fit_psat_from_files_and_read_backoff(tmp_path):
     assert read_backoff(js) == 5.0
 
 
+def test_the_certified_rule_takes_the_largest_dip_of_the_dip_campaigns(tmp_path):
+    """Both rules' η in psat.json; the certified one flows downstream: the largest whole-run dip of the dip
+    campaigns (the sweep and an η = 0 campaign) plus the margin, rounded up, whatever the sweep's paper η."""
+    etas = threshold_etas(60, seed=5)
+    sweep = make_sweep(etas, etas < 3.7, duration=70.0)
+    src = tmp_path / "eta_sweep.parquet"
+    sweep.to_parquet(src)
+    zero = make_sweep(np.zeros(8), np.ones(8, dtype=bool), duration=70.0).assign(campaign="train_eta0")
+    zero_path = tmp_path / "train_eta0.parquet"
+    zero.to_parquet(zero_path)
+    steps = int(round(70.0 / T_E))
+    js, png = tmp_path / "psat.json", tmp_path / "psat.png"
+    cfg = settings(rule="certified", certified={"dip_campaigns": ["train_eta0", "eta_sweep"], "margin_m": 2.0,
+                                                "tail_quantile": 0.8})
+    fit_psat_from_files(src, js, png, cfg, h_min=100.0, t_e=T_E, n_steps=steps,
+                        dip_tables={"train_eta0": (zero_path, steps), "eta_sweep": (src, steps)})
+    rep = json.loads(js.read_text())
+    labels = pd.concat([label_runs(t, h_min=100.0, window_s=None, t_e=T_E, n_steps=steps) for t in (zero, sweep)])
+    largest = float((labels["eta"] - labels["robustness"]).max())
+    assert rep["certified"]["largest_dip_m"] == pytest.approx(largest)
+    assert rep["certified"]["n_dips"] == 68 and len(rep["certified"]["dips"]) == 68
+    expected = (np.floor((largest + 2.0) / 0.5 + 1e-9) + 1) * 0.5
+    assert rep["eta_certified"] == pytest.approx(expected) and rep["eta"] == rep["eta_computed"] == rep["eta_certified"]
+    assert rep["eta_paper"] == 4.0 and rep["rule"] == "certified"
+    assert read_backoff(js) == pytest.approx(expected)
+    assert "tail_check" in rep["certified"] and rep["certified"]["tail_verdict"]
+    with pytest.raises(ValueError, match="needs the dip campaigns"):
+        fit_psat_from_files(src, js, png, cfg, h_min=100.0, t_e=T_E, n_steps=steps)
+
+
 def test_psat_png_is_deterministic_without_metadata(tmp_path):
     """psat.png is written by figures.save_png: the same report gives the same bytes, with no Software chunk
     (it is also the report's η-sweep figure, copied by rule figures)."""
@@ -276,7 +307,13 @@ def test_read_backoff_errors(tmp_path):
 def test_settings_from_the_config_section():
     s = VerificationSettings.from_config(PAPER_VERIFICATION)
     assert s.window_s == PAPER_VERIFICATION["window_s"] and s.eta_override is None
-    assert set(s.psat_params()) == {"window_s", "eta_grid_m", "eta_override", "curve", "random_state"}
+    assert set(s.psat_params()) == {"rule", "window_s", "eta_grid_m", "eta_override", "curve", "random_state",
+                                    "certified", "confidence"}
+    assert s.rule == "certified" and s.certified["dip_campaigns"] == ("train_eta0", "eta_sweep")
+    with pytest.raises(ValueError, match="verification.rule"):
+        VerificationSettings.from_config({**PAPER_VERIFICATION, "rule": "mine"})
+    with pytest.raises(ValueError, match="joint_certificates names"):
+        VerificationSettings.from_config({**PAPER_VERIFICATION, "joint_certificates": ["host", "qemu"]})
     assert VerificationSettings.from_config({**PAPER_VERIFICATION, "eta_override": 5}).eta_override == 5.0
     with pytest.raises(ValueError, match="eta_min"):
         VerificationSettings.from_config({**PAPER_VERIFICATION, "curve": {"eta_min": 5, "eta_max": 1, "step": 0.1}})
@@ -298,13 +335,16 @@ def test_rules_end_to_end(tmp_path):
     import time
 
     cfg = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
-    for name, runs in (("eta_sweep", 40), ("guarantee_nn_eta", 30), ("test_rnmpc_eta", 12)):
+    sizes = {"eta_sweep": 40, "cert_host": 30, "cert_hil": 10, "val_nn_eta": 5, "val_nn_eta_d1": 5,
+             "val_nn_eta_d2": 5}
+    for name, runs in sizes.items():
         cfg["campaigns"][name].update(runs=runs, duration=6.0, shards=1)
     for name, spec in cfg["campaigns"].items():  # the Table II campaigns stay paired
         if spec["role"] == "test":
             spec.update(runs=12, duration=6.0, shards=1)
-    cfg["verification"].update(window_s=5.0, guarantee_campaigns=["guarantee_nn_eta", "test_rnmpc_eta"],
-                               runs_needed=[{"epsilon": 0.01, "delta": 0.05}])
+    cfg["verification"].update(window_s=5.0, guarantee_campaigns=["nn_eta_tc150", "test_rnmpc_eta"],
+                               runs_needed=[{"epsilon": 0.01, "delta": 0.05}], rule="paper")
+    cfg["verification"]["certified"]["dip_campaigns"] = ["eta_sweep"]
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
     rules = REPO / "workflow" / "rules"
     (tmp_path / "Snakefile").write_text(
@@ -319,7 +359,11 @@ def test_rules_end_to_end(tmp_path):
         write_parquet_atomic(frame, camp / f"{name}.parquet", metadata={RECORD_KEY: record})
 
     write(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), "eta_sweep")
-    write(make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0), "guarantee_nn_eta")
+    write(make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0), "cert_host")
+    write(make_sweep(np.full(10, 4.0), np.arange(10) == 2, duration=6.0, dip_at=2.0), "cert_hil")
+    for name in ("val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"):
+        write(make_sweep(np.full(5, 4.0), np.zeros(5, bool), duration=6.0), name)
+    write(make_sweep(np.full(12, 4.0), np.zeros(12, bool), duration=6.0), "nn_eta_tc150")
     write(make_sweep(np.full(12, 4.0), np.arange(12) == 3, duration=6.0, dip_at=5.8), "test_rnmpc_eta")
 
     dry = _snakemake(tmp_path, "-n")
@@ -331,25 +375,30 @@ def test_rules_end_to_end(tmp_path):
     out = tmp_path / "results" / "verification"
     assert read_backoff(out / "psat.json") == 4.0
     g = json.loads((out / "guarantee.json").read_text())
-    assert g["campaigns"]["guarantee_nn_eta"]["satisfied"] == 30
+    assert g["campaigns"]["nn_eta_tc150"]["satisfied"] == 12
     assert g["campaigns"]["test_rnmpc_eta"]["satisfied"] == 11
     assert g["runs_needed"][0]["runs"] == 299
+    certs = {c["name"]: c for c in g["certificates"]}
+    assert (certs["host"]["satisfied"], certs["hil"]["satisfied"], certs["rnmpc"]["satisfied"]) == (30, 9, 11)
+    assert not any(c["passed"] for c in certs.values())  # 30, 10 and 12 runs cannot show 0.99
+    assert [p["campaign"] for p in g["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"]
+    assert g["joint"]["names"] == ["host", "hil"] and g["rule"]["eta_paper"] == 4.0
     assert (tmp_path / "results/logs/fit_psat.log").exists()
     assert (tmp_path / "results/benchmarks/guarantee.tsv").exists()
 
     assert "Nothing to be done" in _snakemake(tmp_path, "-n").stdout + _snakemake(tmp_path, "-n").stderr
-    # a changed sweep (new content) reruns fit_psat but not the guarantee
+    # a changed certificate table (new content) reruns the guarantee but not fit_psat
     time.sleep(1.1)
-    write(make_sweep(etas + 0.2, etas < 3.7, duration=6.0, dip_at=2.0), "eta_sweep")
+    write(make_sweep(np.full(30, 4.0), np.arange(30) == 0, duration=6.0, dip_at=2.0), "cert_host")
     again = _snakemake(tmp_path, "-n")
     assert again.returncode == 0, again.stderr
     jobs = again.stdout.split("Job stats:")[1].split("Reasons:")[0] if "Job stats:" in again.stdout else again.stdout
-    assert "fit_psat" in jobs and "guarantee " not in jobs, again.stdout
+    assert "guarantee" in jobs and "fit_psat" not in jobs, again.stdout
 
     # the rules pass the configured run length (duration / t_e): a truncated run fails, naming campaign and run
-    g = make_sweep(np.full(30, 4.0), np.zeros(30, bool), duration=6.0)
-    write(g[~((g["run"] == 4) & (g["t"] > 3.0))], "guarantee_nn_eta")
+    g = make_sweep(np.full(12, 4.0), np.zeros(12, bool), duration=6.0)
+    write(g[~((g["run"] == 4) & (g["t"] > 3.0))], "nn_eta_tc150")
     failed = _snakemake(tmp_path, "results/verification/guarantee.json")
     assert failed.returncode != 0
     log = (tmp_path / "results/logs/guarantee.log").read_text()
-    assert "campaign 'guarantee_nn_eta', run 4" in log and "120 steps" in log, log[-2000:]
+    assert "campaign 'nn_eta_tc150', run 4" in log and "120 steps" in log, log[-2000:]

@@ -16,14 +16,20 @@ import pandas as pd
 
 from towkite.model import KiteModel, KiteParameters
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.sim.control import LabelledController
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
 
 LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
 SOURCES = ("host", "hil")
-ROLES = ("train", "test", "sweep", "guarantee")
+ROLES = ("train", "test", "sweep", "guarantee", "validation", "certificate")
 BACKOFF = "backoff"
+#: Controllers that may label the estimates a network campaign visits (``label:``).
+LABELLERS = ("rnmpc",)
+#: Columns a labelled campaign adds after the data contract's: the labeller's input, status and wall time at
+#: every controller row (NaN, "" and 0 elsewhere).
+LABEL_COLUMNS = ("u_label", "label_status", "label_solve_s")
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,9 @@ class CampaignSpec:
         ``train``, ``test`` (a Table II column), ``sweep`` or ``guarantee``.
     source : str
         ``host`` (EKF and controller in Python) or ``hil`` (firmware under QEMU).
+    label : str or None
+        ``rnmpc``: the network flies and the robust NMPC labels every estimate it visits (the columns
+        :data:`LABEL_COLUMNS`; data aggregation for training). Host network campaigns only.
     """
 
     name: str
@@ -71,6 +80,7 @@ class CampaignSpec:
     role: str
     source: str
     model: str | None = None
+    label: str | None = None
 
     @classmethod
     def from_config(cls, name: str, cfg: dict) -> "CampaignSpec":
@@ -93,6 +103,10 @@ class CampaignSpec:
             raise ValueError(f"{key}: the fixed-point network (nnq) runs only on the firmware; set source: hil")
         if self.controller == "rnmpc" and self.source != "host":
             raise ValueError(f"{key}: the NMPC runs on the host only; set source: host")
+        if self.label is not None and (self.label not in LABELLERS or self.controller != "nn"
+                                       or self.source != "host"):
+            raise ValueError(f"{key}.label = {self.label!r}: only a host network campaign (controller: nn, "
+                             f"source: host) can be labelled, by one of {LABELLERS}; remove the key otherwise")
         if not 1 <= self.shards <= self.runs:
             raise ValueError(f"{key}.shards must be in [1, runs={self.runs}], got {self.shards}")
         if isinstance(self.eta, dict):
@@ -136,20 +150,27 @@ def kite_model(config: dict) -> KiteModel:
     return KiteModel(KiteParameters(**config["kite"]))
 
 
+def _make_nmpc(spec: CampaignSpec, config: dict, model: KiteModel):
+    from towkite.nmpc.controller import MultiStageNMPC
+    from towkite.nmpc.problem import NMPCSettings
+
+    settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
+    # the campaign's η when it has one; a drawn or verified η is set before each run (_simulate_runs)
+    eta = 0.0 if isinstance(spec.eta, (str, dict)) else float(spec.eta)
+    return MultiStageNMPC(model, settings, eta=eta)
+
+
 def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights: str | Path | None):
     if spec.controller == "rnmpc":
-        from towkite.nmpc.controller import MultiStageNMPC
-        from towkite.nmpc.problem import NMPCSettings
-
-        settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
-        # the campaign's η when it has one; a drawn or verified η is set before each run (_simulate_runs)
-        eta = 0.0 if isinstance(spec.eta, (str, dict)) else float(spec.eta)
-        return MultiStageNMPC(model, settings, eta=eta)
+        return _make_nmpc(spec, config, model)
     from towkite.policy.controller import NetworkController
 
     if weights is None:
         raise ValueError(f"campaign {spec.name} needs the weights.json of model {spec.model}")
-    return NetworkController(weights)
+    network = NetworkController(weights)
+    if spec.label == "rnmpc":
+        return LabelledController(network, _make_nmpc(spec, config, model))
+    return network
 
 
 def simulate_shard(
@@ -214,15 +235,33 @@ def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, 
         if hasattr(controller, "eta"):
             controller.eta = eta
         x0_hat = initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"])
-        frames.append(simulate_run(
+        frame = simulate_run(
             model, draw, make_feedback(draw, x0_hat), timing, spec.noise_std, config["sim"]["plant_substeps"],
             {"campaign": spec.name, "eta": eta, "controller": label},
-        ))
+        )
+        if isinstance(controller, LabelledController):
+            frame = _with_labels(frame, controller.take_labels(), spec.name, run)
+        frames.append(frame)
     retries = getattr(controller, "cold_retries", 0)
     if retries:
         LOG.info("%s shard %d: %d warm-started solves failed and were retried from the cold guess", spec.name, shard,
                  retries)
     return pd.concat(frames, ignore_index=True)
+
+
+def _with_labels(frame: pd.DataFrame, labels: list, campaign: str, run: int) -> pd.DataFrame:
+    """``frame`` with the :data:`LABEL_COLUMNS` filled at its controller rows from ``labels`` (one per call)."""
+    ctrl = frame["ctrl"].to_numpy(dtype=bool)
+    if len(labels) != int(ctrl.sum()):
+        raise RuntimeError(f"campaign {campaign} run {run}: {len(labels)} labels for {int(ctrl.sum())} controller "
+                           "calls; the labelled controller was called outside the closed loop")
+    u_label = np.full(len(frame), np.nan)
+    status = np.full(len(frame), "", dtype=object)
+    solve_s = np.zeros(len(frame))
+    u_label[ctrl] = [lab.u for lab in labels]
+    status[ctrl] = [lab.status for lab in labels]
+    solve_s[ctrl] = [lab.solve_s for lab in labels]
+    return frame.assign(u_label=u_label, label_status=status, label_solve_s=solve_s)
 
 
 def check_campaigns(campaigns: dict[str, CampaignSpec], t_e: float) -> None:

@@ -107,11 +107,20 @@ def check_references(config: Mapping[str, Any]) -> None:
         if "model" in spec:
             need("models", models, f"campaigns.{name}.model", spec["model"])
     for name, spec in models.items():
-        need("campaigns", campaigns, f"models.{name}.campaign", spec["campaign"])
+        named = spec["campaign"]
+        if isinstance(named, str):
+            need("campaigns", campaigns, f"models.{name}.campaign", named)
+        else:
+            for i, campaign in enumerate(named):
+                need("campaigns", campaigns, f"models.{name}.campaign[{i}]", campaign)
     ver = config["verification"]
     need("campaigns", campaigns, "verification.sweep_campaign", ver["sweep_campaign"])
     for i, name in enumerate(ver["guarantee_campaigns"]):
         need("campaigns", campaigns, f"verification.guarantee_campaigns[{i}]", name)
+    for i, name in enumerate(ver["certified"]["dip_campaigns"]):
+        need("campaigns", campaigns, f"verification.certified.dip_campaigns[{i}]", name)
+    for cert, entry in ver["certificates"].items():
+        need("campaigns", campaigns, f"verification.certificates.{cert}.campaign", entry["campaign"])
     fw = config["firmware"]
     for i, name in enumerate(fw["models"]):
         need("models", models, f"firmware.models[{i}]", name)

@@ -6,6 +6,7 @@ import os
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
+from towkite.verify.certificates import check_fresh_draws
 from towkite.verify.settings import VerificationSettings
 
 # The closed schema, strictly (integers are integers, numbers are finite), then every name the config refers to.
@@ -18,6 +19,11 @@ check_campaigns(CAMPAIGNS, config["sim"]["t_e"])
 
 #: The verification section as a typed settings object.
 VERIFICATION = VerificationSettings.from_config(config["verification"])
+#: The RNMPC campaigns whose dips propose the certified η, and the campaigns validating each network step.
+DIP_CAMPAIGNS = tuple(VERIFICATION.certified["dip_campaigns"])
+VALIDATION_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.role == "validation")
+# a certificate's draws must be fresh: no training, sweep, validation or dip campaign and no other certificate
+check_fresh_draws(VERIFICATION.certificates, config["campaigns"], DIP_CAMPAIGNS, VERIFICATION.spent_draw_sets)
 
 #: Final targets of `rule all`; each rule file extends it with what it makes.
 ALL_TARGETS = []
@@ -99,7 +105,7 @@ def simulate_params(wildcards):
     """
     spec = CAMPAIGNS[wildcards.campaign]
     shared = {key: config[key] for key in ("seed", "kite", "sim", "ekf", "draws")}
-    if spec.controller == "rnmpc":
+    if spec.controller == "rnmpc" or spec.label == "rnmpc":
         shared["nmpc"] = config["nmpc"]
     if spec.source == "hil":
         shared["firmware"] = {

@@ -2,7 +2,7 @@
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
 # The config helpers live in the package (towkite.policy.dataset), where they are tested.
 
-from towkite.policy.dataset import training_campaign, training_settings
+from towkite.policy.dataset import training_campaigns, training_settings
 
 
 wildcard_constraints:
@@ -10,9 +10,9 @@ wildcard_constraints:
 
 
 rule train:
-    """Torch MLP (L x M tanh) on the controller rows of a campaign; early stopping on a split by run."""
+    """Torch MLP (L x M tanh) on the controller rows of its campaigns; early stopping on a split by run."""
     input:
-        campaign=lambda wc: campaign_table(training_campaign(config, wc.model)),
+        campaigns=lambda wc: [campaign_table(c) for c in training_campaigns(config, wc.model)],
     output:
         model=model_file("{model}", "model.pt"),
         weights=model_file("{model}", "weights.json"),
@@ -25,8 +25,8 @@ rule train:
     threads: 1
     params:
         train=lambda wc: training_settings(config, wc.model),
-        campaign=lambda wc: training_campaign(config, wc.model),
-        spec=lambda wc: config["campaigns"][training_campaign(config, wc.model)],
+        campaigns=lambda wc: training_campaigns(config, wc.model),
+        specs=lambda wc: [config["campaigns"][c] for c in training_campaigns(config, wc.model)],
         u_max=config["kite"]["u_max"],
     script:
         "../scripts/train.py"

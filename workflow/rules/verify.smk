@@ -7,6 +7,8 @@
 rule fit_psat:
     input:
         campaign=campaign_table(VERIFICATION.sweep_campaign),
+        # the certified rule's RNMPC runs
+        dips=[campaign_table(c) for c in DIP_CAMPAIGNS],
     output:
         json=PSAT_JSON,
         png=report(PSAT_PNG, category="Verification", subcategory="backoff"),
@@ -23,6 +25,9 @@ rule fit_psat:
         t_e=config["sim"]["t_e"],
         # steps per run of the sweep (duration / t_e): a truncated run is an error naming it
         n_steps=steps_per_run(VERIFICATION.sweep_campaign),
+        dip_campaigns=list(DIP_CAMPAIGNS),
+        dip_specs={c: config["campaigns"][c] for c in DIP_CAMPAIGNS},
+        dip_steps={c: steps_per_run(c) for c in DIP_CAMPAIGNS},
     script:
         "../scripts/fit_psat.py"
 
@@ -30,6 +35,9 @@ rule fit_psat:
 rule guarantee:
     input:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
+        certificates=[campaign_table(e["campaign"]) for e in VERIFICATION.certificates.values()],
+        validation=[campaign_table(c) for c in VALIDATION_CAMPAIGNS],
+        psat=PSAT_JSON,
     output:
         json=GUARANTEE_JSON,
     log:
@@ -47,6 +55,17 @@ rule guarantee:
         pairs=list(VERIFICATION.runs_needed),
         h_min=config["kite"]["h_min"],
         t_e=config["sim"]["t_e"],
+        certificates={k: dict(v) for k, v in VERIFICATION.certificates.items()},
+        joint=list(VERIFICATION.joint_certificates),
+        validation=list(VALIDATION_CAMPAIGNS),
+        all_specs={
+            c: config["campaigns"][c]
+            for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})
+        },
+        all_steps={
+            c: steps_per_run(c)
+            for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})
+        },
     script:
         "../scripts/guarantee.py"
 

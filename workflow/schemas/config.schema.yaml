@@ -108,8 +108,10 @@ properties:
       properties:
         controller: {enum: [rnmpc, nn, nnq]}
         model: {$ref: "#/$defs/name"}
-        role: {enum: [train, test, sweep, guarantee]}
+        role: {enum: [train, test, sweep, guarantee, validation, certificate]}
         source: {enum: [host, hil]}
+        # the network flies and the robust NMPC labels every estimate it visits (data aggregation)
+        label: {enum: [rnmpc]}
         eta:
           oneOf:
             - {type: number, minimum: 0, maximum: 100}
@@ -147,14 +149,39 @@ properties:
       $ref: "#/$defs/train_keys"
       required: [campaign]
       properties:
-        campaign: {$ref: "#/$defs/name"}
+        campaign:
+          oneOf:
+            - {$ref: "#/$defs/name"}
+            - {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       unevaluatedProperties: false
   verification:
     type: object
     additionalProperties: false
-    required: [sweep_campaign, window_s, eta_grid_m, eta_override, curve, random_state, guarantee_campaigns,
-               confidence, runs_needed]
+    required: [rule, sweep_campaign, window_s, eta_grid_m, eta_override, curve, random_state, certified,
+               guarantee_campaigns, certificates, joint_certificates, spent_draw_sets, confidence, runs_needed]
     properties:
+      rule: {enum: [certified, paper]}
+      certified:
+        type: object
+        additionalProperties: false
+        required: [dip_campaigns, margin_m, tail_quantile]
+        properties:
+          dip_campaigns: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
+          margin_m: {type: number, minimum: 0, maximum: 50}
+          tail_quantile: {$ref: "#/$defs/probability"}
+      certificates:
+        type: object
+        minProperties: 1
+        propertyNames: {pattern: "^[A-Za-z0-9_-]+$"}
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          required: [campaign, target]
+          properties:
+            campaign: {$ref: "#/$defs/name"}
+            target: {$ref: "#/$defs/probability"}
+      joint_certificates: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
+      spent_draw_sets: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
       sweep_campaign: {$ref: "#/$defs/name"}
       window_s: {$ref: "#/$defs/positive"}
       eta_grid_m: {$ref: "#/$defs/positive"}

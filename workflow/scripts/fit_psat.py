@@ -6,6 +6,9 @@ from towkite.verify.psat import fit_psat_from_files
 
 rule_logger(snakemake)
 check_record(snakemake.input.campaign, snakemake.params.campaign, snakemake.params.spec)
+dip_names = list(snakemake.params.dip_campaigns)
+for name, path in zip(dip_names, snakemake.input.dips, strict=True):
+    check_record(path, name, snakemake.params.dip_specs[name])
 fit_psat_from_files(
     snakemake.input.campaign,
     snakemake.output.json,
@@ -14,4 +17,6 @@ fit_psat_from_files(
     h_min=float(snakemake.params.h_min),
     t_e=float(snakemake.params.t_e),
     n_steps=int(snakemake.params.n_steps),
+    dip_tables={name: (path, int(snakemake.params.dip_steps[name]))
+                for name, path in zip(dip_names, snakemake.input.dips, strict=True)},
 )

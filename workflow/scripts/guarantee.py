@@ -1,22 +1,47 @@
-"""Rule guarantee: Clopper–Pearson lower bound on P(γ_h = +1) per listed campaign, runs-needed table."""
+"""Rule guarantee: Clopper–Pearson bounds per listed campaign, the certificates and the network's progress."""
 
+from towkite.artifacts import read_json_checked
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record
+from towkite.verify.certificates import certification
 from towkite.verify.guarantee import guarantee_from_files
+from towkite.verify.labels import read_campaign
 
-rule_logger(snakemake)
-names, paths = list(snakemake.params.names), list(snakemake.input.campaigns)
+smk = snakemake
+log = rule_logger(smk)
+names, paths = list(smk.params.names), list(smk.input.campaigns)
 if len(names) != len(paths):
     raise ValueError(f"{len(names)} campaign names but {len(paths)} input tables")
 for name, path in zip(names, paths):
-    check_record(path, name, snakemake.params.specs[name])
+    check_record(path, name, smk.params.specs[name])
+cert_campaigns = [entry["campaign"] for entry in smk.params.certificates.values()]
+evaluated = dict(zip(cert_campaigns, smk.input.certificates, strict=True))
+evaluated.update(zip(smk.params.validation, smk.input.validation, strict=True))
+psat = read_json_checked(smk.input.psat, "rule fit_psat", required=("eta", "rule"))
+
+def _backoff(campaign):
+    # the η a backoff campaign must have flown: psat.json's
+    return float(psat["eta"]) if smk.params.all_specs[campaign]["eta"] == "backoff" else None
+
+
+records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c)) for c, path in evaluated.items()}
+tables = {c: read_campaign(path, ["run", "t", "height_m", "eta"]) for c, path in evaluated.items()}
+extra = certification(
+    smk.params.certificates, tables, records, smk.params.all_specs, smk.params.all_steps, smk.params.validation,
+    smk.params.joint, psat, h_min=float(smk.params.h_min), confidence=float(smk.params.confidence),
+    t_e=float(smk.params.t_e),
+)
+for cert in extra["certificates"]:
+    log.info("certificate %s: %d/%d satisfied, p_sat >= %.5f, %s", cert["name"], cert["satisfied"], cert["runs"],
+             cert["p_sat_lower"], "passed" if cert["passed"] else "FAILED")
 guarantee_from_files(
     dict(zip(names, paths)),
-    snakemake.output.json,
-    h_min=float(snakemake.params.h_min),
-    confidence=float(snakemake.params.confidence),
-    pairs=list(snakemake.params.pairs),
-    t_e=float(snakemake.params.t_e),
-    expected_runs=dict(snakemake.params.expected_runs),
-    expected_steps=dict(snakemake.params.expected_steps),
+    smk.output.json,
+    h_min=float(smk.params.h_min),
+    confidence=float(smk.params.confidence),
+    pairs=list(smk.params.pairs),
+    t_e=float(smk.params.t_e),
+    expected_runs=dict(smk.params.expected_runs),
+    expected_steps=dict(smk.params.expected_steps),
+    extra=extra,
 )

@@ -11,8 +11,10 @@ from towkite.sim.records import check_record
 
 smk = snakemake
 log = rule_logger(smk)
-check_record(smk.input.campaign, smk.params.campaign, smk.params.spec)  # a table made for this campaign
+for path, name, spec in zip(smk.input.campaigns, smk.params.campaigns, smk.params.specs, strict=True):
+    check_record(path, name, spec)  # a table made for this campaign
 torch.set_num_threads(max(1, int(smk.threads)))
 cfg = TrainConfig.from_mapping({**smk.params.train, "u_max": float(smk.params.u_max)})
-log.info("model %s from %s with %s", smk.wildcards.model, smk.input.campaign, cfg)
-train_and_save(pd.read_parquet(smk.input.campaign), cfg, Path(smk.output.model).parent)
+log.info("model %s from %s with %s", smk.wildcards.model, list(smk.input.campaigns), cfg)
+frames = [pd.read_parquet(path) for path in smk.input.campaigns]
+train_and_save(frames, cfg, Path(smk.output.model).parent)

@@ -45,7 +45,7 @@ AGREEMENT_TARGETS = {"replay_max_abs_du": 1e-3, "replay_max_abs_dx": 1e-4, "clos
 def hil_twin_pairs(campaigns: dict[str, dict]) -> list[dict[str, str]]:
     """Pairs (HIL campaign, host twin) of a config's ``campaigns`` section.
 
-    Every campaign with ``source: hil`` is paired with the host ``nn`` campaign of the same model, η, t_c,
+    Every Table II campaign (``role: test``) with ``source: hil`` is paired with the host ``nn`` campaign of the same model, η, t_c,
     noise, runs, duration and draw set (the fixed-point ``nnq`` columns compare with the float host network).
     Among several such campaigns the one named like the HIL campaign without ``hil_`` (``hil_nnq_X`` →
     ``nn_X``) is taken.
@@ -62,8 +62,8 @@ def hil_twin_pairs(campaigns: dict[str, dict]) -> list[dict[str, str]]:
     """
     pairs = []
     for name, cfg in campaigns.items():
-        if cfg.get("source", "host") != "hil":
-            continue
+        if cfg.get("source", "host") != "hil" or cfg.get("role") != "test":
+            continue  # a certificate flies draws of its own: it has no twin
         cands = [h for h, c in campaigns.items()
                  if c.get("source", "host") == "host" and c.get("controller") == "nn"
                  and all(c.get(f) == cfg.get(f) for f in TWIN_FIELDS)]

@@ -5,7 +5,8 @@ point. The inputs are a feature set of :mod:`towkite.policy.network` (``x3`` = [
 ``x3u`` = the same plus ``u_prev``, on which the optimum depends through the move penalty w_u), ψ̂ wrapped into
 [-π, π) because the NMPC solves with the wrapped ψ̂ (the bounds on ψ in docs/design.md).
 Rows whose solve failed (status other than ``ok`` / ``acceptable``) are excluded and counted; the applied
-input there is a fallback, not the optimum. The train/validation split is by run, so no trajectory
+input there is a fallback, not the optimum. A labelled campaign (the network flew, the NMPC labelled every
+estimate it visited: columns ``u_label`` and ``label_status``) contributes its labels, not the applied input. The train/validation split is by run, so no trajectory
 contributes to both.
 """
 
@@ -98,14 +99,16 @@ def build_pairs(frame: pd.DataFrame, features: str) -> Pairs:
     -------
     Pairs
         The pairs of the ``ctrl`` rows whose status is ``ok`` or ``acceptable``, with the number of
-        ``ctrl`` rows dropped for any other status.
+        ``ctrl`` rows dropped for any other status. In a labelled table (a ``u_label`` column) the target is
+        ``u_label`` and the status ``label_status``.
     """
     feature_columns(features)
     missing = [c for c in _REQUIRED if c not in frame.columns]
     if missing:
         raise ValueError(f"campaign table lacks columns {missing}; see the data contract in docs/design.md")
     ctrl = frame[frame["ctrl"].astype(bool)]
-    good = ctrl["status"].isin(OK_STATUSES).to_numpy()
+    target, status = ("u_label", "label_status") if "u_label" in ctrl.columns else ("u", "status")
+    good = ctrl[status].isin(OK_STATUSES).to_numpy()
     n_failed = int((~good).sum())
     rows = ctrl[good]
     if len(rows) == 0:
@@ -113,12 +116,26 @@ def build_pairs(frame: pd.DataFrame, features: str) -> Pairs:
             f"no usable controller rows: {len(ctrl)} ctrl rows, {n_failed} with a failed solve"
         )
     x = feature_matrix(rows, features)
-    u = rows["u"].to_numpy(dtype=np.float64, copy=True)
+    u = rows[target].to_numpy(dtype=np.float64, copy=True)
     if not (np.isfinite(x).all() and np.isfinite(u).all()):
         raise ValueError("non-finite feature or target values among the usable controller rows")
     campaign = rows["campaign"].astype(str) if "campaign" in rows.columns else pd.Series("", index=rows.index)
     group = (campaign + "/" + rows["run"].astype(str)).to_numpy()
     return Pairs(x, u, group, features, n_failed)
+
+
+def pool_pairs(parts: list[Pairs]) -> Pairs:
+    """The pairs of several campaigns as one set (their run keys name the campaign, so runs stay apart)."""
+    if not parts:
+        raise ValueError("no campaigns to train on; name at least one in models.<name>.campaign")
+    features = {p.features for p in parts}
+    if len(features) != 1:
+        raise ValueError(f"pairs of different feature sets {sorted(features)} cannot be pooled")
+    if len(parts) == 1:
+        return parts[0]
+    groups = np.concatenate([p.group for p in parts])
+    return Pairs(np.vstack([p.x for p in parts]), np.concatenate([p.u for p in parts]), groups, parts[0].features,
+                 sum(p.n_excluded_failed for p in parts))
 
 
 def split_by_run(group: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -159,12 +176,14 @@ def model_spec(config: dict, model: str) -> dict:
     return models[model]
 
 
-def training_campaign(config: dict, model: str) -> str:
-    """Name of the campaign ``model`` is trained on (a key of ``config["campaigns"]``)."""
-    campaign = model_spec(config, model)["campaign"]
-    if campaign not in (config.get("campaigns") or {}):
-        raise ValueError(f"model {model!r} trains on campaign {campaign!r}, which is not in config['campaigns']")
-    return campaign
+def training_campaigns(config: dict, model: str) -> list[str]:
+    """Names of the campaigns ``model`` is trained on (``models.<model>.campaign``: one name or a list)."""
+    named = model_spec(config, model)["campaign"]
+    campaigns = [named] if isinstance(named, str) else list(named)
+    for campaign in campaigns:
+        if campaign not in (config.get("campaigns") or {}):
+            raise ValueError(f"model {model!r} trains on campaign {campaign!r}, which is not in config['campaigns']")
+    return campaigns
 
 
 def training_settings(config: dict, model: str) -> dict:

@@ -33,7 +33,7 @@ import pandas as pd
 import torch
 
 from towkite.artifacts import replace_atomic
-from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, split_by_run
+from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, pool_pairs, split_by_run
 from towkite.policy.network import WEIGHTS_FORMAT, feature_columns, make_weights
 
 LOG = logging.getLogger(__name__)
@@ -408,13 +408,15 @@ def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
     return paths
 
 
-def train_and_save(frame: pd.DataFrame, cfg: TrainConfig, out_dir: str | Path, log_every: int = 50) -> dict:
-    """Campaign table → pairs → trained network → artifacts in ``out_dir``.
+def train_and_save(frames: pd.DataFrame | list[pd.DataFrame], cfg: TrainConfig, out_dir: str | Path,
+                   log_every: int = 50) -> dict:
+    """Campaign tables → pairs → trained network → artifacts in ``out_dir``.
 
     Parameters
     ----------
-    frame : pandas.DataFrame
-        Campaign rows (the data contract in docs/design.md).
+    frames : pandas.DataFrame or list of them
+        Campaign rows (the data contract in docs/design.md), one table or several (their pairs are pooled;
+        a labelled table contributes its labels, :func:`towkite.policy.dataset.build_pairs`).
     cfg : TrainConfig
         Settings.
     out_dir : str or pathlib.Path
@@ -427,7 +429,8 @@ def train_and_save(frame: pd.DataFrame, cfg: TrainConfig, out_dir: str | Path, l
     dict
         The metrics written to metrics.json.
     """
-    pairs = build_pairs(frame, cfg.features)
+    pairs = pool_pairs([build_pairs(frame, cfg.features) for frame in
+                        ([frames] if isinstance(frames, pd.DataFrame) else frames)])
     LOG.info("pairs: %d (%d runs), features %s, excluded failed solves: %d",
              len(pairs.u), len(np.unique(pairs.group)), list(pairs.columns), pairs.n_excluded_failed)
 

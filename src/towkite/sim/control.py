@@ -76,3 +76,77 @@ class OutputFeedback(Protocol):
     def step(self, y: np.ndarray, k: int, control_now: bool) -> FeedbackOutput:
         """Process measurement ``y`` [rad] of step ``k``; evaluate the controller if ``control_now``."""
         ...
+
+
+@dataclass(frozen=True)
+class Label:
+    """The labelling controller's answer at one call of a :class:`LabelledController`.
+
+    Attributes
+    ----------
+    u : float
+        The labeller's input for the estimate the actor was called on [-].
+    status : str
+        The labeller's status (a label whose status is not in :data:`OK_STATUSES` must not be trained on).
+    solve_s : float
+        The labeller's wall time [s].
+    """
+
+    u: float
+    status: str
+    solve_s: float
+
+
+class LabelledController:
+    """One controller flies, another labels every estimate it visits (data aggregation, DAgger).
+
+    :meth:`control` returns the ``actor``'s outcome, which is applied; the ``labeller`` is evaluated on the same
+    estimate and the same ``u_prev`` (the input the actor applied last) and its answer is kept, one
+    :class:`Label` per call, until :meth:`take_labels`. The labeller keeps its own warm start along the actor's
+    trajectory. ``reset`` and ``eta`` go to both (an actor without them ignores them).
+
+    Parameters
+    ----------
+    actor : Controller
+        The controller whose input is applied (the network).
+    labeller : Controller
+        The controller whose input is recorded (the robust NMPC).
+    """
+
+    def __init__(self, actor: Controller, labeller: Controller) -> None:
+        self.actor = actor
+        self.labeller = labeller
+        self._labels: list[Label] = []
+
+    @property
+    def eta(self) -> float:
+        """The labeller's backoff η [m]."""
+        return self.labeller.eta  # type: ignore[attr-defined]
+
+    @eta.setter
+    def eta(self, value: float) -> None:
+        self.labeller.eta = value  # type: ignore[attr-defined]
+
+    @property
+    def cold_retries(self) -> int:
+        """The labeller's count of warm-started solves retried from the cold guess."""
+        return int(getattr(self.labeller, "cold_retries", 0))
+
+    def reset(self) -> None:
+        """Forget the warm starts of both controllers and any labels not taken."""
+        for part in (self.actor, self.labeller):
+            if hasattr(part, "reset"):
+                part.reset()
+        self._labels.clear()
+
+    def control(self, x_hat: np.ndarray, u_prev: float) -> ControlOutcome:
+        """The actor's outcome for ``x_hat`` (shape (5,)) and ``u_prev``; the labeller's is kept as a label."""
+        outcome = self.actor.control(x_hat, u_prev)
+        label = self.labeller.control(x_hat.copy(), u_prev)
+        self._labels.append(Label(label.u, label.status, label.solve_s))
+        return outcome
+
+    def take_labels(self) -> list[Label]:
+        """The labels since the last call (or reset), in call order; the list is emptied."""
+        labels, self._labels = self._labels, []
+        return labels

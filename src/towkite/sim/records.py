@@ -30,7 +30,8 @@ __all__ = ["RECORD_KEY", "SPEC_FIELDS", "campaign_record", "read_record", "check
 #: Key of the record in a table's Parquet metadata.
 RECORD_KEY = "towkite.campaign"
 #: The campaign settings a record holds (the keys of a ``campaigns.<name>`` config entry).
-SPEC_FIELDS = ("controller", "model", "source", "role", "eta", "t_c", "noise_std", "runs", "duration", "draw_set")
+SPEC_FIELDS = ("controller", "model", "source", "role", "eta", "t_c", "noise_std", "runs", "duration", "draw_set",
+               "label")
 
 
 def file_sha256(path: str | os.PathLike) -> str:

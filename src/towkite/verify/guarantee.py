@@ -220,14 +220,16 @@ def guarantee_from_files(
     t_e: float | None = None,
     expected_runs: Mapping[str, int] | None = None,
     expected_steps: Mapping[str, int] | None = None,
+    extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Read the campaign Parquets, build the guarantee report and write ``json_path`` atomically.
 
     ``expected_steps`` (campaign → ``duration / t_e``) is required for every campaign (see
-    :func:`build_guarantee`).
+    :func:`build_guarantee`); ``extra`` holds further sections (the certificates) written with it.
     """
     cols = ["run", "t", "height_m", "eta", "controller", "t_c", "noise_std"]
     tables = {name: read_campaign(p, cols) for name, p in campaign_paths.items()}
-    report = build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs, expected_steps)
+    report = {**build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs, expected_steps),
+              **(extra or {})}
     write_text_atomic(json.dumps(report, indent=2, allow_nan=False) + "\n", json_path)
     return report

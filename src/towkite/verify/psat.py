@@ -23,6 +23,7 @@ import pandas as pd
 
 from towkite.artifacts import write_text_atomic
 from towkite.verify.backoff import compute_backoff
+from towkite.verify.certified import certified_backoff, run_dips, tail_dependence
 from towkite.verify.checks import TOL as _TOL
 from towkite.verify.checks import positive as _positive
 from towkite.verify.labels import label_runs, read_campaign
@@ -159,13 +160,32 @@ def build_psat_report(
     settings: Mapping[str, Any],
     h_min: float,
     campaign: str | None = None,
+    dip_runs: pd.DataFrame | None = None,
 ) -> dict[str, Any]:
     """Everything ``psat.json`` holds, from labelled runs and :func:`verification_settings` output.
+
+    Parameters
+    ----------
+    labels : pandas.DataFrame
+        The sweep's labelled runs (:func:`towkite.verify.labels.label_runs`).
+    settings : mapping
+        The p_sat settings (``towkite.verify.settings.VerificationSettings.psat_params``): ``rule``
+        (``certified`` or ``paper``: which η is ``eta_computed``), ``certified`` (``margin_m``,
+        ``tail_quantile``), ``confidence`` and the sweep's keys.
+    h_min : float
+        Minimal height [m].
+    campaign : str, optional
+        The sweep's name.
+    dip_runs : pandas.DataFrame, optional
+        Whole-run labels of the dip campaigns (columns ``campaign``, ``run``, ``eta``, ``robustness``); required
+        for the certified rule.
 
     Returns
     -------
     dict
-        ``eta_sat``, ``eta`` (the η used downstream: ``eta_override`` if set, else ``eta_computed``),
+        ``rule``, ``eta_paper`` and ``eta_certified`` (both rules' η), ``certified`` (the certified rule's
+        record, :mod:`towkite.verify.certified`), ``eta_sat`` (the paper's η_sat), ``eta`` (the η used
+        downstream: ``eta_override`` if set, else ``eta_computed``, the selected rule's η),
         ``eta_computed``, ``eta_override``, ``eta_source``, ``no_violation``, ``messages``, ``n_runs``,
         ``n_violated``, ``n_satisfied``, ``window_s``, ``h_min_m``, ``eta_grid_m``, ``campaign``,
         ``sweep_eta_range``, ``svm``, ``gp`` (see :func:`fit_psat_curves`) and ``labels``
@@ -177,14 +197,27 @@ def build_psat_report(
     curves = fit_psat_curves(labels["eta"].to_numpy(), labels["gamma"].to_numpy(), grid,
                              settings["random_state"])
     msgs = list(b.messages)
+    rule = settings["rule"]
+    certified = _certified_record(dip_runs, settings) if dip_runs is not None else None
+    if rule == "certified":
+        if certified is None:
+            raise ValueError("verification.rule = 'certified' needs the dip campaigns' runs "
+                             "(verification.certified.dip_campaigns)")
+        computed = certified["eta"]
+    elif rule == "paper":
+        computed = b.eta
+    else:
+        raise ValueError(f"verification.rule = {rule!r} must be 'certified' or 'paper'")
+    msgs.append(f"the paper's rule gives η = {b.eta:g} m" + (
+        f", the certified rule η = {certified['eta']:g} m" if certified else "") + f"; verification.rule = {rule}")
     override = settings.get("eta_override")
     if override is not None:
         eta_used, source = float(override), "override"
-        msgs.append(f"η pinned by verification.eta_override = {override:g} m (computed: {b.eta:g} m)")
+        msgs.append(f"η pinned by verification.eta_override = {override:g} m (computed: {computed:g} m)")
         if override <= b.eta_sat and not b.no_violation:
             msgs.append(f"warning: the override {override:g} m is not above η_sat = {b.eta_sat:g} m")
     else:
-        eta_used, source = b.eta, "computed"
+        eta_used, source = computed, "computed"
     lo, hi = float(labels["eta"].min()), float(labels["eta"].max())
     if eta_used > hi:
         msgs.append(f"warning: η = {eta_used:g} m lies above the largest swept η ({hi:g} m)")
@@ -194,9 +227,13 @@ def build_psat_report(
     d = asdict(b)
     return {
         "campaign": campaign,
+        "rule": rule,
+        "eta_paper": b.eta,
+        "eta_certified": certified["eta"] if certified else None,
+        "certified": certified,
         "eta_sat": b.eta_sat,
         "eta": eta_used,
-        "eta_computed": b.eta,
+        "eta_computed": computed,
         "eta_override": override,
         "eta_source": source,
         "no_violation": b.no_violation,
@@ -215,6 +252,27 @@ def build_psat_report(
              "gamma": int(r.gamma), "robustness": float(r.robustness)}
             for r in labels.itertuples(index=False)
         ],
+    }
+
+
+def _certified_record(dip_runs: pd.DataFrame, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The certified rule's η, its scenario statement, the tail check and the dips themselves."""
+    cfg = settings["certified"]
+    dips = run_dips(dip_runs["eta"].to_numpy(), dip_runs["robustness"].to_numpy())
+    eta = dip_runs["eta"].to_numpy(dtype=float)
+    rule = certified_backoff(dips, float(cfg["margin_m"]), float(settings["eta_grid_m"]),
+                             float(settings["confidence"]))
+    tail = tail_dependence(dips, eta, float(cfg["tail_quantile"]))
+    return {
+        **rule.as_dict(),
+        "statement": (f"P(an RNMPC run dips more than {rule.largest_dip_m:.2f} m) <= {rule.epsilon:.4f} at "
+                      f"{100 * rule.confidence:g}% confidence ({rule.n_dips} independent runs); η adds the "
+                      f"network's margin {rule.margin_m:g} m and rounds up to the grid"),
+        "tail_check": asdict(tail),
+        "tail_verdict": tail.verdict(),
+        "dip_campaigns": sorted(map(str, pd.unique(dip_runs["campaign"]))),
+        "dips": [{"campaign": str(c), "run": int(r), "eta": float(e), "dip_m": float(d)}
+                 for c, r, e, d in zip(dip_runs["campaign"], dip_runs["run"], eta, dips)],
     }
 
 
@@ -266,6 +324,7 @@ def fit_psat_from_files(
     h_min: float,
     t_e: float | None = None,
     n_steps: int | None = None,
+    dip_tables: Mapping[str, tuple[str | os.PathLike, int]] | None = None,
 ) -> dict[str, Any]:
     """Stage 6: label the η-sweep, fit p_sat, choose η, write ``psat.json`` and ``psat.png``.
 
@@ -285,6 +344,9 @@ def fit_psat_from_files(
     n_steps : int, optional
         Steps per run of the sweep campaign (its configured ``duration / t_e``); a truncated run is an
         error naming the campaign and the run (see :func:`label_runs`).
+    dip_tables : mapping, optional
+        The certified rule's dip campaigns: name → (table path, steps per run); their runs are labelled over the
+        whole run.
 
     Returns
     -------
@@ -294,7 +356,15 @@ def fit_psat_from_files(
     df = read_campaign(campaign_path, ["campaign", "run", "t", "height_m", "eta"])
     campaign = str(df["campaign"].iloc[0]) if "campaign" in df.columns and len(df) else Path(campaign_path).stem
     labels = label_runs(df, h_min=h_min, window_s=settings["window_s"], t_e=t_e, n_steps=n_steps, campaign=campaign)
-    report = build_psat_report(labels, settings, h_min=h_min, campaign=campaign)
+    dip_runs = None
+    if dip_tables:
+        parts = []
+        for name, (path, steps) in dip_tables.items():
+            rows = read_campaign(path, ["run", "t", "height_m", "eta"])
+            parts.append(label_runs(rows, h_min=h_min, window_s=None, t_e=t_e, n_steps=steps,
+                                    campaign=name).assign(campaign=name))
+        dip_runs = pd.concat(parts, ignore_index=True)
+    report = build_psat_report(labels, settings, h_min=h_min, campaign=campaign, dip_runs=dip_runs)
     for m in report["messages"]:
         logger.info("%s", m)
     logger.info("eta_sat = %g m, eta = %g m (%s), %d runs, %d violated", report["eta_sat"], report["eta"],

@@ -8,7 +8,10 @@ from typing import Any
 
 #: The keys of ``verification:`` that the η-sweep fit uses (rule ``fit_psat`` takes only these as params, so
 #: editing the guarantee's settings does not refit p_sat).
-PSAT_KEYS = ("window_s", "eta_grid_m", "eta_override", "curve", "random_state")
+PSAT_KEYS = ("rule", "window_s", "eta_grid_m", "eta_override", "curve", "random_state", "certified", "confidence")
+#: The backoff rules: ``certified`` (the largest RNMPC dip plus a margin, towkite.verify.certified) and ``paper``
+#: (the largest violating η of the sweep, towkite.verify.backoff).
+RULES = ("certified", "paper")
 
 
 @dataclass(frozen=True)
@@ -17,6 +20,17 @@ class VerificationSettings:
 
     Attributes
     ----------
+    rule : str
+        Which rule's η flows into the backoff campaigns, one of :data:`RULES`.
+    certified : mapping
+        The certified rule: ``dip_campaigns`` (RNMPC campaigns whose whole-run dips propose η), ``margin_m``
+        (the network's allowance [m]), ``tail_quantile`` (of the tail check).
+    certificates : mapping
+        Certificate name → ``{campaign, target}``.
+    joint_certificates : tuple of str
+        The certificates stated jointly (Bonferroni).
+    spent_draw_sets : tuple of str
+        Draw sets no certificate may use (they informed earlier design choices).
     sweep_campaign : str
         Campaign whose merged table is the η-sweep (one η per run).
     window_s : float
@@ -37,6 +51,11 @@ class VerificationSettings:
         ``{epsilon, delta}`` pairs of the runs-needed table.
     """
 
+    rule: str
+    certified: Mapping[str, Any]
+    certificates: Mapping[str, Mapping[str, Any]]
+    joint_certificates: tuple[str, ...]
+    spent_draw_sets: tuple[str, ...]
     sweep_campaign: str
     window_s: float
     eta_grid_m: float
@@ -61,7 +80,21 @@ class VerificationSettings:
             raise ValueError(f"verification.curve: eta_min = {curve['eta_min']!r} must be < "
                              f"eta_max = {curve['eta_max']!r}")
         override = section["eta_override"]
+        if section["rule"] not in RULES:
+            raise ValueError(f"verification.rule = {section['rule']!r} must be one of {RULES}")
+        certified = dict(section["certified"])
+        certified["dip_campaigns"] = tuple(certified["dip_campaigns"])
+        certificates = {name: dict(entry) for name, entry in section["certificates"].items()}
+        unknown = [n for n in section["joint_certificates"] if n not in certificates]
+        if unknown:
+            raise ValueError(f"verification.joint_certificates names {unknown}, which are not keys of "
+                             f"verification.certificates (defined: {sorted(certificates)})")
         return cls(
+            rule=section["rule"],
+            certified=certified,
+            certificates=certificates,
+            joint_certificates=tuple(section["joint_certificates"]),
+            spent_draw_sets=tuple(section["spent_draw_sets"]),
             sweep_campaign=section["sweep_campaign"],
             window_s=float(section["window_s"]),
             eta_grid_m=float(section["eta_grid_m"]),
@@ -76,5 +109,8 @@ class VerificationSettings:
 
     def psat_params(self) -> dict[str, Any]:
         """The settings of the p_sat fit (:data:`PSAT_KEYS`) as a plain mapping, for rule params."""
-        return {"window_s": self.window_s, "eta_grid_m": self.eta_grid_m, "eta_override": self.eta_override,
-                "curve": dict(self.curve), "random_state": self.random_state}
+        return {"rule": self.rule, "window_s": self.window_s, "eta_grid_m": self.eta_grid_m,
+                "eta_override": self.eta_override, "curve": dict(self.curve), "random_state": self.random_state,
+                "certified": {"margin_m": float(self.certified["margin_m"]),
+                              "tail_quantile": float(self.certified["tail_quantile"])},
+                "confidence": self.confidence}

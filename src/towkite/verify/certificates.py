@@ -1,0 +1,206 @@
+"""Certificates: the deployed controller's P(γ_h = +1) ≥ target at a stated confidence, once, on fresh draws.
+
+A certificate is one campaign evaluated once: each of its n runs is a Bernoulli trial (γ_h = +1 iff h ≥ h_min over
+the whole run) and it passes iff the exact one-sided Clopper–Pearson lower bound on p = P(γ_h = +1) at the
+configured confidence is at least its target (:func:`towkite.verify.guarantee.clopper_pearson_lower`). For a
+target of 0.99 at 95 % that is at most 4 violating runs of 1000, and none of 300.
+
+The bound holds only for runs whose draws informed nothing: :func:`check_fresh_draws` refuses, while the DAG is
+built, a certificate whose draw set a training, sweep, validation or dip campaign used, another certificate
+uses, or the config lists as spent (draws an earlier design choice was made on). Several certificates hold
+jointly with confidence at least 1 − Σ δ_i (Bonferroni; no independence needed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import pandas as pd
+
+from towkite.verify.guarantee import clopper_pearson_lower
+from towkite.verify.labels import label_runs
+
+#: Campaign roles whose draws inform the design (training data, the η-sweep, validation of the network steps).
+DESIGN_ROLES = ("train", "sweep", "validation")
+#: The fields of a certificate in ``guarantee.json``, in order.
+CERTIFICATE_FIELDS = ("name", "source", "controller", "model", "eta", "t_c", "noise_std", "duration_s",
+                      "draw_set", "runs", "satisfied", "confidence", "p_sat_lower", "target", "passed")
+
+
+def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: Mapping[str, Mapping[str, Any]],
+                      dip_campaigns: Iterable[str], spent: Iterable[str]) -> None:
+    """Refuse a certificate whose draws are not fresh.
+
+    Parameters
+    ----------
+    certificates : mapping
+        ``verification.certificates``: certificate name → ``{campaign, target}``.
+    campaigns : mapping
+        ``campaigns``: name → config entry (``draw_set``, ``role``).
+    dip_campaigns : iterable of str
+        The campaigns the certified rule's η is computed from.
+    spent : iterable of str
+        ``verification.spent_draw_sets``.
+
+    Raises
+    ------
+    ValueError
+        Naming the certificate, its draw set, who else used it, and the fix.
+    """
+    dips = set(dip_campaigns)
+    used: dict[str, list[str]] = {}
+    for name, spec in campaigns.items():
+        if spec["role"] in DESIGN_ROLES or name in dips:
+            used.setdefault(spec["draw_set"], []).append(f"campaign {name} (role {spec['role']})")
+    for draw_set in spent:
+        used.setdefault(draw_set, []).append("verification.spent_draw_sets (it informed earlier design choices)")
+    owner: dict[str, str] = {}
+    problems = []
+    for cert, entry in certificates.items():
+        draw_set = campaigns[entry["campaign"]]["draw_set"]
+        if draw_set in used:
+            problems.append(f"certificate {cert}: draw set {draw_set!r} is used by " + ", ".join(used[draw_set]))
+        if draw_set in owner:
+            problems.append(f"certificate {cert}: draw set {draw_set!r} is also certificate {owner[draw_set]}'s")
+        owner.setdefault(draw_set, cert)
+    if problems:
+        raise ValueError("a certificate needs draws that nothing else has seen:\n  - " + "\n  - ".join(problems)
+                         + "\ngive its campaign a draw set of its own (campaigns.<name>.draw_set, a new name)")
+
+
+def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_min: float, confidence: float,
+                target: float, n_steps: int, t_e: float, eta: float, campaign: str) -> dict[str, Any]:
+    """One certificate from its campaign's table.
+
+    Parameters
+    ----------
+    name : str
+        Certificate name (``host``, ``hil``, ``rnmpc``).
+    spec : mapping
+        The campaign's config entry.
+    table : pandas.DataFrame
+        Its rows (``run``, ``t``, ``height_m``, ``eta``).
+    h_min : float
+        Minimal height [m].
+    confidence : float
+        1 − δ.
+    target : float
+        The p_sat the bound must reach, in (0, 1).
+    n_steps : int
+        Steps of every run (duration / t_e).
+    t_e : float
+        Row step [s].
+    eta : float
+        The η the runs flew [m] (from the table's record).
+    campaign : str
+        Campaign name (for errors).
+
+    Returns
+    -------
+    dict
+        The :data:`CERTIFICATE_FIELDS`, ``passed`` = ``p_sat_lower >= target``.
+    """
+    if not 0.0 < target < 1.0:
+        raise ValueError(f"verification.certificates.{name}.target = {target!r} must lie strictly between 0 and 1")
+    labels = label_runs(table, h_min=h_min, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
+    n = int(len(labels))
+    if n != int(spec["runs"]):
+        raise ValueError(f"certificate {name}: campaign {campaign} has {n} runs, its config says {spec['runs']}; "
+                         "rebuild it (a certificate's run count is fixed before it runs)")
+    k = int((labels["gamma"] > 0).sum())
+    lower = clopper_pearson_lower(k, n, confidence)
+    values = {
+        "name": name, "source": spec["source"], "controller": spec["controller"], "model": spec.get("model"),
+        "eta": float(eta), "t_c": float(spec["t_c"]), "noise_std": float(spec["noise_std"]),
+        "duration_s": float(spec["duration"]), "draw_set": spec["draw_set"], "runs": n, "satisfied": k,
+        "confidence": float(confidence), "p_sat_lower": lower, "target": float(target),
+        "passed": bool(lower >= target),
+    }
+    return {key: values[key] for key in CERTIFICATE_FIELDS}
+
+
+def joint_claim(certificates: list[Mapping[str, Any]], names: Iterable[str]) -> dict[str, Any]:
+    """The certificates ``names`` together: all hold with confidence ≥ 1 − Σ δ_i (Bonferroni).
+
+    Returns
+    -------
+    dict
+        ``names``, ``confidence`` (1 − Σ δ_i, floored at 0), ``passed`` (all of them passed).
+    """
+    by_name = {c["name"]: c for c in certificates}
+    names = list(names)
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise ValueError(f"verification.joint_certificates names {missing}, which are not certificates "
+                         f"(defined: {sorted(by_name)})")
+    delta = sum(1.0 - float(by_name[n]["confidence"]) for n in names)
+    return {"names": names, "confidence": max(0.0, 1.0 - delta), "passed": all(by_name[n]["passed"] for n in names)}
+
+
+def certification(
+    certificates: Mapping[str, Mapping[str, Any]],
+    tables: Mapping[str, pd.DataFrame],
+    records: Mapping[str, Mapping[str, Any]],
+    specs: Mapping[str, Mapping[str, Any]],
+    steps: Mapping[str, int],
+    validation: Iterable[str],
+    joint: Iterable[str],
+    psat: Mapping[str, Any],
+    *,
+    h_min: float,
+    confidence: float,
+    t_e: float,
+) -> dict[str, Any]:
+    """The certification sections of ``guarantee.json``.
+
+    Parameters
+    ----------
+    certificates : mapping
+        ``verification.certificates`` (name → ``{campaign, target}``).
+    tables : mapping
+        Campaign → rows (``run``, ``t``, ``height_m``, ``eta``) of every certificate and validation campaign.
+    records : mapping
+        Campaign → the table's record (:func:`towkite.sim.records.read_record`): the η it flew.
+    specs, steps : mapping
+        Campaign → config entry, and → steps per run.
+    validation : iterable of str
+        The validation campaigns, one per network step, in order.
+    joint : iterable of str
+        ``verification.joint_certificates``.
+    psat : mapping
+        ``psat.json`` (the rule, both η and the RNMPC's largest dip).
+    h_min, confidence, t_e : float
+        Minimal height [m], 1 − δ, row step [s].
+
+    Returns
+    -------
+    dict
+        ``certificates`` (list, :data:`CERTIFICATE_FIELDS` each), ``joint`` (:func:`joint_claim`), ``progress``
+        (per validation campaign: model, η, runs, violated, worst dip, 99 % and 99.9 % dip quantiles [m], and
+        the dips), ``rule`` (the rule, both η, the RNMPC's largest dip).
+    """
+    from towkite.verify.certified import dip_summary, run_dips
+
+    certs = []
+    for name, entry in certificates.items():
+        campaign = entry["campaign"]
+        certs.append(certificate(name, specs[campaign], tables[campaign], h_min=h_min, confidence=confidence,
+                                 target=float(entry["target"]), n_steps=int(steps[campaign]), t_e=t_e,
+                                 eta=float(records[campaign]["eta_used"]), campaign=campaign))
+    progress = []
+    for campaign in validation:
+        labels = label_runs(tables[campaign], h_min=h_min, window_s=None, t_e=t_e, n_steps=int(steps[campaign]),
+                            campaign=campaign)
+        dips = run_dips(labels["eta"].to_numpy(), labels["robustness"].to_numpy())
+        progress.append({"campaign": campaign, "model": specs[campaign].get("model"),
+                         **dip_summary(dips, float(records[campaign]["eta_used"])),
+                         "dips_m": [float(d) for d in dips]})
+    certified = psat.get("certified") or {}
+    return {
+        "certificates": certs,
+        "joint": joint_claim(certs, joint),
+        "progress": progress,
+        "rule": {"rule": psat.get("rule"), "eta": psat.get("eta"), "eta_paper": psat.get("eta_paper"),
+                 "eta_certified": psat.get("eta_certified"), "rnmpc_largest_dip_m": certified.get("largest_dip_m")},
+    }

@@ -1,0 +1,201 @@
+"""The certified backoff rule, the certificates and data aggregation (towkite.verify.certified,
+towkite.verify.certificates, towkite.sim.control.LabelledController), against known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from towkite.policy.dataset import build_pairs, pool_pairs
+from towkite.sim.control import ControlOutcome, LabelledController
+from towkite.verify.certificates import CERTIFICATE_FIELDS, certificate, check_fresh_draws, joint_claim
+from towkite.verify.certified import certified_backoff, dip_summary, run_dips, scenario_epsilon, tail_dependence
+
+
+# ------------------------------------------------------------------------------------- the certified rule
+def test_scenario_epsilon_inverts_the_confidence_of_the_sample_maximum():
+    for n in (1, 60, 200, 3000):
+        eps = scenario_epsilon(n, 0.95)
+        assert (1 - eps) ** n == pytest.approx(0.05, rel=1e-12)
+    assert scenario_epsilon(200, 0.95) == pytest.approx(0.014867, abs=1e-6)
+    assert scenario_epsilon(3000, 0.95) == pytest.approx(9.981e-4, abs=1e-6)
+    with pytest.raises(ValueError, match="integer >= 1"):
+        scenario_epsilon(0, 0.95)
+
+
+def test_the_rules_eta_covers_the_stated_quantile_at_its_confidence():
+    """Synthetic dips of a known law (exponential, scale 0.7 m, shifted by -1 m): over 2000 seeded trials of
+    n = 200 dips, the exceedance probability of the largest dip is at most ε(200, 95 %) in 95 % of the trials.
+    Binomial(2000, 0.95) has mean 1900 and sd 9.7: [1867, 1931] is ±3.4 sd; a rule claiming too much (e.g. ε of
+    n = 400) or too little (ε of n = 100) falls outside."""
+    rng = np.random.default_rng(20190318)
+    n, trials, conf = 200, 2000, 0.95
+    eps = scenario_epsilon(n, conf)
+    covered = 0
+    for _ in range(trials):
+        dips = -1.0 + rng.exponential(0.7, size=n)
+        rule = certified_backoff(dips, margin_m=0.0, grid=1e-9, confidence=conf)
+        exceed = np.exp(-(rule.largest_dip_m + 1.0) / 0.7)  # P(d > d_max) under the true law
+        covered += exceed <= eps
+    assert 1867 <= covered <= 1931, covered
+    # the same trials judged against a twice smaller ε would cover only ~78 %
+    assert scenario_epsilon(2 * n, conf) < eps / 1.9
+
+
+def test_certified_backoff_rounds_the_largest_dip_plus_margin_up_to_the_grid():
+    rule = certified_backoff(np.array([0.1, 2.3, 1.0, -5.0]), margin_m=1.0, grid=0.5, confidence=0.95)
+    assert rule.largest_dip_m == pytest.approx(2.3) and rule.eta == pytest.approx(3.5)
+    assert rule.n_dips == 4 and rule.epsilon == pytest.approx(scenario_epsilon(4, 0.95))
+    # exactly on the grid: strictly above (as the paper's rule)
+    assert certified_backoff(np.array([2.5]), 1.0, 0.5, 0.95).eta == pytest.approx(4.0)
+    # no run came near the limit: the first grid step
+    assert certified_backoff(np.array([-30.0]), 1.0, 0.5, 0.95).eta == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="margin_m"):
+        certified_backoff(np.array([1.0]), -1.0, 0.5, 0.95)
+
+
+def test_run_dips_is_eta_minus_robustness():
+    assert run_dips(np.array([0.0, 5.0]), np.array([-2.0, 4.5])).tolist() == [2.0, 0.5]
+    with pytest.raises(ValueError, match="non-finite"):
+        run_dips(np.array([0.0]), np.array([np.nan]))
+
+
+def test_tail_check_finds_a_dependence_on_eta_and_none_where_there_is_none():
+    rng = np.random.default_rng(1)
+    eta = np.r_[np.zeros(100), rng.uniform(0, 10, 100)]
+    flat = tail_dependence(rng.normal(-3, 1, 200), eta, 0.8)
+    assert flat.fisher_pvalue > 0.05 and flat.ks_pvalue > 0.05
+    assert flat.verdict().startswith("no dependence")
+    grows = tail_dependence(rng.normal(-3, 1, 200) + 0.5 * eta, eta, 0.8)
+    assert grows.fisher_pvalue < 1e-6 and grows.verdict().startswith("the dips depend on η")
+    assert grows.low_eta_runs + grows.high_eta_runs == 200
+
+
+def test_dip_summary_counts_violations_against_the_eta_flown():
+    out = dip_summary(np.array([1.0, 4.2, 3.9, -2.0]), eta=4.0)
+    assert out["violated"] == 1 and out["worst_dip_m"] == pytest.approx(4.2) and out["runs"] == 4
+
+
+# ------------------------------------------------------------------------------------------ certificates
+def _table(n_runs: int, n_violating: int, steps: int = 5) -> pd.DataFrame:
+    rows = []
+    for run in range(n_runs):
+        low = 99.0 if run < n_violating else 104.0
+        rows += [{"run": run, "t": 0.05 * k, "height_m": 120.0 if k else low, "eta": 4.0} for k in range(steps)]
+    return pd.DataFrame(rows)
+
+
+SPEC = {"controller": "nn", "model": "deployed", "source": "host", "t_c": 0.15, "noise_std": 0.01,
+        "duration": 0.25, "draw_set": "cert_host", "runs": 1000, "eta": "backoff"}
+
+
+@pytest.mark.parametrize("runs, violating, passed", [(1000, 4, True), (1000, 5, False), (300, 0, True),
+                                                     (300, 1, False)])
+def test_a_certificate_passes_iff_its_clopper_pearson_bound_reaches_the_target(runs, violating, passed):
+    cert = certificate("host", {**SPEC, "runs": runs}, _table(runs, violating), h_min=100.0, confidence=0.95,
+                       target=0.99, n_steps=5, t_e=0.05, eta=4.0, campaign="cert_host")
+    k = runs - violating
+    expected = 0.05 ** (1 / runs) if k == runs else stats.beta.ppf(0.05, k, runs - k + 1)
+    assert cert["p_sat_lower"] == pytest.approx(expected, rel=1e-12)
+    assert cert["passed"] is passed and cert["satisfied"] == k and tuple(cert) == CERTIFICATE_FIELDS
+
+
+def test_a_certificate_refuses_a_table_of_another_run_count():
+    with pytest.raises(ValueError, match="fixed before it runs"):
+        certificate("host", SPEC, _table(999, 0), h_min=100.0, confidence=0.95, target=0.99, n_steps=5,
+                    t_e=0.05, eta=4.0, campaign="cert_host")
+
+
+def test_joint_claim_is_bonferroni():
+    certs = [{"name": "host", "confidence": 0.95, "passed": True}, {"name": "hil", "confidence": 0.95,
+                                                                    "passed": False}]
+    joint = joint_claim(certs, ["host", "hil"])
+    assert joint["confidence"] == pytest.approx(0.90) and joint["passed"] is False
+    with pytest.raises(ValueError, match="not certificates"):
+        joint_claim(certs, ["gone"])
+
+
+CAMPAIGNS = {
+    "train_eta0": {"draw_set": "train_eta0", "role": "train"},
+    "eta_sweep": {"draw_set": "eta_sweep", "role": "sweep"},
+    "val": {"draw_set": "validation", "role": "validation"},
+    "test_rnmpc_eta": {"draw_set": "test", "role": "test"},
+    "cert_host": {"draw_set": "cert_host", "role": "certificate"},
+    "cert_hil": {"draw_set": "cert_hil", "role": "certificate"},
+}
+CERTS = {"host": {"campaign": "cert_host", "target": 0.99}, "hil": {"campaign": "cert_hil", "target": 0.99},
+         "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.99}}
+
+
+def test_fresh_draws_are_accepted():
+    check_fresh_draws(CERTS, CAMPAIGNS, ["train_eta0", "eta_sweep"], ["guarantee"])
+
+
+@pytest.mark.parametrize("draw_set, used_by", [
+    ("train_eta0", "campaign train_eta0 (role train)"),
+    ("eta_sweep", "campaign eta_sweep (role sweep)"),
+    ("validation", "campaign val (role validation)"),
+    ("guarantee", "verification.spent_draw_sets"),
+    ("cert_hil", "certificate hil: draw set 'cert_hil' is also certificate host's"),
+])
+def test_a_certificate_refuses_draws_that_training_selection_or_another_certificate_used(draw_set, used_by):
+    campaigns = {**CAMPAIGNS, "cert_host": {"draw_set": draw_set, "role": "certificate"}}
+    with pytest.raises(ValueError, match="nothing else has seen") as err:
+        check_fresh_draws(CERTS, campaigns, ["train_eta0", "eta_sweep"], ["guarantee"])
+    assert used_by in str(err.value) and "a draw set of its own" in str(err.value)
+
+
+def test_a_dip_campaigns_draws_are_spent_whatever_its_role():
+    campaigns = {**CAMPAIGNS, "test_rnmpc_eta": {"draw_set": "test", "role": "test"}}
+    with pytest.raises(ValueError, match="campaign test_rnmpc_eta"):
+        check_fresh_draws(CERTS, campaigns, ["train_eta0", "test_rnmpc_eta"], [])
+
+
+# --------------------------------------------------------------------------------- data aggregation
+class _Fixed:
+    """A controller returning a fixed input and counting its calls."""
+
+    def __init__(self, u: float, status: str = "ok") -> None:
+        self.u, self.status, self.calls, self.eta, self.resets = u, status, [], 0.0, 0
+
+    def control(self, x_hat, u_prev):
+        self.calls.append((x_hat.copy(), u_prev))
+        return ControlOutcome(self.u, self.status, 1e-3)
+
+    def reset(self):
+        self.resets += 1
+
+
+def test_the_actor_flies_and_the_labeller_labels_the_same_estimate():
+    actor, labeller = _Fixed(1.5), _Fixed(-2.0, "Maximum_Iterations_Exceeded|fallback:prev_plan")
+    ctrl = LabelledController(actor, labeller)
+    ctrl.eta = 3.5
+    x = np.array([0.6, 0.1, 0.2, 5.0, 10.0])
+    out = ctrl.control(x, 0.25)
+    assert out.u == 1.5 and labeller.eta == 3.5
+    assert np.array_equal(labeller.calls[0][0], x) and labeller.calls[0][1] == 0.25
+    labels = ctrl.take_labels()
+    assert [(lab.u, lab.status) for lab in labels] == [(-2.0, "Maximum_Iterations_Exceeded|fallback:prev_plan")]
+    assert ctrl.take_labels() == []
+    ctrl.reset()
+    assert actor.resets == labeller.resets == 1
+
+
+def _frame(campaign: str, u, u_label=None, label_status=None):
+    n = len(u)
+    frame = pd.DataFrame({"campaign": campaign, "run": 0, "ctrl": True, "status": "ok", "u": u,
+                          "theta_hat": np.linspace(0.5, 0.6, n), "phi_hat": 0.0, "psi_hat": 0.1, "u_prev": 0.0})
+    if u_label is not None:
+        frame = frame.assign(u_label=u_label, label_status=label_status)
+    return frame
+
+
+def test_a_labelled_table_trains_on_its_labels_and_skips_failed_labels():
+    labelled = _frame("dagger_1", [9.0, 9.0, 9.0], [1.0, 2.0, 3.0], ["ok", "Infeasible|fallback:prev_plan", "ok"])
+    pairs = build_pairs(labelled, "x3")
+    assert pairs.u.tolist() == [1.0, 3.0] and pairs.n_excluded_failed == 1
+    pooled = pool_pairs([build_pairs(_frame("train_eta", [0.5, 0.6]), "x3"), pairs])
+    assert pooled.u.tolist() == [0.5, 0.6, 1.0, 3.0]
+    assert sorted(set(pooled.group)) == ["dagger_1/0", "train_eta/0"] and pooled.n_excluded_failed == 1
