@@ -130,8 +130,8 @@ models:                     # results/models/<name>/ ← train on the campaign; 
   nn_eta0:     {campaign: train_eta0, features: x3}
   nn_eta0_x3u: {campaign: train_eta0, features: x3u}
   nn_eta:      {campaign: train_eta, features: x3}
-  nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3}
-  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3}   # the deployed network
+  nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3, init: nn_eta, patience: 50}
+  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3, init: nn_eta_d1, patience: 50}   # the deployed network
 
 firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
   models: [nn_eta0, nn_eta_d2]  # networks to build firmware for (results/models/<name>/weights.json)

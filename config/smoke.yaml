@@ -95,8 +95,8 @@ models:
   nn_eta0:     {campaign: train_eta0, features: x3}
   nn_eta0_x3u: {campaign: train_eta0, features: x3u}
   nn_eta:      {campaign: train_eta, features: x3}
-  nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3}
-  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3}
+  nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3, init: nn_eta, patience: 50}
+  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3, init: nn_eta_d1, patience: 50}
 
 firmware:
   models: [nn_eta0, nn_eta_d2]

@@ -90,8 +90,13 @@ def test_an_unknown_key_is_named(section, key):
 
 
 @pytest.mark.parametrize("key, value, named", [
-    ("verification.guarantee_campaigns", ["guarantee_nn_eta", "test_rnmpc_etaa"],
+    ("verification.guarantee_campaigns", ["nn_eta_tc150", "test_rnmpc_etaa"],
      "verification.guarantee_campaigns[1] = 'test_rnmpc_etaa'"),
+    ("verification.certified", {"dip_campaigns": ["train_eta0", "eta_swep"], "margin_m": 2.0, "tail_quantile": 0.8},
+     "verification.certified.dip_campaigns[1] = 'eta_swep'"),
+    ("verification.certificates", {"host": {"campaign": "cert_hots", "target": 0.99}},
+     "verification.certificates.host.campaign = 'cert_hots'"),
+    ("models.nn_eta_d1", {"campaign": ["train_eta", "dager_1"]}, "models.nn_eta_d1.campaign[1] = 'dager_1'"),
     ("verification.sweep_campaign", "eta_swep", "verification.sweep_campaign = 'eta_swep'"),
     ("report.figure_campaigns", {"rnmpc": "test_rnmpc_eta", "nn": "nn_eta_tc15"},
      "report.figure_campaigns.nn = 'nn_eta_tc15'"),
@@ -109,6 +114,16 @@ def test_a_dangling_reference_is_named(key, value, named):
     with pytest.raises(ConfigError, match="refers to names it does not define") as err:
         check_references(cfg)
     assert named in str(err.value) and "fix the name or define it" in str(err.value)
+
+
+def test_only_a_host_network_campaign_is_labelled():
+    from towkite.campaign import CampaignSpec
+
+    for name in ("train_eta0", "hil_nn_eta_tc150"):
+        spec = {**SMOKE["campaigns"][name], "label": "rnmpc"}
+        with pytest.raises(ValueError, match="only a host network campaign"):
+            CampaignSpec.from_config(name, spec)
+    assert CampaignSpec.from_config("dagger_1", SMOKE["campaigns"]["dagger_1"]).label == "rnmpc"
 
 
 def test_a_model_only_on_network_campaigns():
@@ -137,3 +152,10 @@ def test_a_user_config_is_the_whole_config(workflow_copy, run_snakemake):
     assert any(line.split()[:2] == ["simulate", str(shards)] for line in proc.stdout.splitlines()), proc.stdout[-3000:]
     proc = run_snakemake(wf, "-n", "--configfile", "config/smoke.yaml", "--config", "seed=1.5", check=False)
     assert proc.returncode != 0 and "seed = 1.5 must be a whole number" in proc.stdout, proc.stdout[-3000:]
+
+    # a certificate on draws the training used is refused before any job runs
+    spent = smoke(**{"campaigns.cert_hil.draw_set": "train_eta"})
+    (wf / "config" / "spent.yaml").write_text(yaml.safe_dump(spent))
+    proc = run_snakemake(wf, "-n", "--configfile", "config/spent.yaml", check=False)
+    assert proc.returncode != 0, proc.stdout[-3000:]
+    assert "certificate hil: draw set 'train_eta' is used by campaign train_eta (role train)" in proc.stdout

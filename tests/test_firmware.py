@@ -270,7 +270,7 @@ def test_firmware_rule_lists_every_firmware_source(tmp_path):
     """``snakemake -n``: rule firmware's inputs include every C source and header of firmware/src, so an edit
     rebuilds the ELFs (and what depends on them)."""
     root = copy_workflow(tmp_path / "wf")
-    proc = snakemake(root, "results/firmware/nn_eta/firmware.elf", "-n", "--configfile", "config/smoke.yaml",
+    proc = snakemake(root, "results/firmware/nn_eta_d2/firmware.elf", "-n", "--configfile", "config/smoke.yaml",
                      timeout=300)
     block = proc.stdout[proc.stdout.index("rule firmware:"):]
     inputs = block.split("input:", 1)[1].split("\n", 1)[0]

@@ -91,6 +91,25 @@ def test_training_is_deterministic():
     assert a.val_loss == b.val_loss
 
 
+def test_training_from_an_initial_network_keeps_its_scalings_and_starts_from_its_fit(trained):
+    """``init``: the fine-tuned network starts where the initial one ended: its scalings are kept (not refitted
+    to the new pairs) and its first epoch's validation loss is that of a trained network, not of seeded weights."""
+    _, first, _ = trained
+    shifted = synthetic_frame(seed=3)
+    shifted["u"] = shifted["u"] + 0.5  # new labels: the same law, moved
+    pairs = build_pairs(shifted, "x3")
+    cfg = TrainConfig(**{**FAST.__dict__, "max_epochs": 5, "patience": 5})
+    tuned = train_model(pairs, cfg, init=first.model)
+    cold = train_model(pairs, cfg)
+    for name in ("input_mean", "input_std", "output_mean", "output_std"):
+        assert torch.equal(tuned.model.state_dict()[name], first.model.state_dict()[name])
+    assert not torch.equal(cold.model.state_dict()["output_mean"], first.model.state_dict()["output_mean"])
+    assert tuned.val_loss[0] < 0.2 * cold.val_loss[0], (tuned.val_loss[0], cold.val_loss[0])
+    wrong = TrainConfig(**{**FAST.__dict__, "width": 7})
+    with pytest.raises(ValueError, match="initial network"):
+        train_model(pairs, wrong, init=first.model)
+
+
 def constant_weights(value: float, features=("theta_hat", "phi_hat", "psi_hat", "u_prev")) -> dict:
     n_in = len(features)
     return {"format": "towkite-mlp-1", "features": list(features), "wrap_psi": True, "activation": "tanh",

@@ -107,6 +107,10 @@ def check_references(config: Mapping[str, Any]) -> None:
         if "model" in spec:
             need("models", models, f"campaigns.{name}.model", spec["model"])
     for name, spec in models.items():
+        if "init" in spec:
+            need("models", models, f"models.{name}.init", spec["init"])
+            if spec["init"] == name:
+                problems.append(f"models.{name}.init = {name!r}: a network cannot start from itself")
         named = spec["campaign"]
         if isinstance(named, str):
             need("campaigns", campaigns, f"models.{name}.campaign", named)

@@ -67,6 +67,7 @@ BENCHMARKS = f"{RESULTS}/benchmarks"
 PSAT_JSON = f"{RESULTS}/verification/psat.json"
 PSAT_PNG = f"{RESULTS}/verification/psat.png"
 GUARANTEE_JSON = f"{RESULTS}/verification/guarantee.json"
+DIPS_PNG = f"{RESULTS}/verification/dips.png"
 TABLE2_CSV = f"{RESULTS}/tables/table2.csv"
 TABLE2_MD = f"{RESULTS}/tables/table2.md"
 HIL_AGREEMENT = f"{RESULTS}/hil/agreement.json"
@@ -130,6 +131,7 @@ def _figure_outputs():
         out["fig_timeseries"] = f"{FIGURES}/fig3_timeseries.png"
     if VERIFICATION.sweep_campaign in _CAMPAIGN_CONFIG:
         out["fig_eta_sweep"] = f"{FIGURES}/eta_sweep.png"  # a copy of psat.png (one rendering)
+        out["fig_dips"] = f"{FIGURES}/dips.png"  # a copy of the guarantee's dips.png
     for model in _MODELS:
         out[f"fig_loss_{model}"] = f"{FIGURES}/loss_{model}.png"
     return out
@@ -142,6 +144,7 @@ def _figure_inputs():
         inputs["camp_nn"] = campaign_table(_FIGURE_CAMPAIGNS["nn"])
     if "fig_eta_sweep" in FIGURE_OUTPUTS:
         inputs["psat_png"] = PSAT_PNG
+        inputs["dips_png"] = DIPS_PNG
     for model in _MODELS:
         inputs[f"loss_{model}"] = model_file(model, "loss.png")
     return inputs

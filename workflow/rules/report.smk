@@ -49,9 +49,9 @@ localrules:
 FIGURE_OUTPUTS = _figure_outputs()
 #: Figures copied byte for byte: output name -> input name of rule `figures`.
 _FIGURE_COPIES = {
-    name: ("psat_png" if name == "fig_eta_sweep" else f"loss_{name.removeprefix('fig_loss_')}")
+    name: {"fig_eta_sweep": "psat_png", "fig_dips": "dips_png"}.get(name, f"loss_{name.removeprefix('fig_loss_')}")
     for name in FIGURE_OUTPUTS
-    if name == "fig_eta_sweep" or name.startswith("fig_loss_")
+    if name in ("fig_eta_sweep", "fig_dips") or name.startswith("fig_loss_")
 }
 
 

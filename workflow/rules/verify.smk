@@ -40,6 +40,7 @@ rule guarantee:
         psat=PSAT_JSON,
     output:
         json=GUARANTEE_JSON,
+        png=report(DIPS_PNG, category="Verification", subcategory="certificates"),
     log:
         log_file("guarantee"),
     benchmark:
@@ -70,4 +71,4 @@ rule guarantee:
         "../scripts/guarantee.py"
 
 
-ALL_TARGETS.extend([PSAT_JSON, PSAT_PNG, GUARANTEE_JSON])
+ALL_TARGETS.extend([PSAT_JSON, PSAT_PNG, GUARANTEE_JSON, DIPS_PNG])

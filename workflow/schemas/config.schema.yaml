@@ -153,6 +153,8 @@ properties:
           oneOf:
             - {$ref: "#/$defs/name"}
             - {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
+        # start from this trained network (a key of models): its weights and scalings
+        init: {$ref: "#/$defs/name"}
       unevaluatedProperties: false
   verification:
     type: object

@@ -3,7 +3,7 @@
 from towkite.artifacts import read_json_checked
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record
-from towkite.verify.certificates import certification
+from towkite.verify.certificates import certification, plot_dips
 from towkite.verify.guarantee import guarantee_from_files
 from towkite.verify.labels import read_campaign
 
@@ -34,6 +34,7 @@ extra = certification(
 for cert in extra["certificates"]:
     log.info("certificate %s: %d/%d satisfied, p_sat >= %.5f, %s", cert["name"], cert["satisfied"], cert["runs"],
              cert["p_sat_lower"], "passed" if cert["passed"] else "FAILED")
+plot_dips(psat, extra, smk.output.png)
 guarantee_from_files(
     dict(zip(names, paths)),
     smk.output.json,

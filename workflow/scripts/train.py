@@ -17,4 +17,7 @@ torch.set_num_threads(max(1, int(smk.threads)))
 cfg = TrainConfig.from_mapping({**smk.params.train, "u_max": float(smk.params.u_max)})
 log.info("model %s from %s with %s", smk.wildcards.model, list(smk.input.campaigns), cfg)
 frames = [pd.read_parquet(path) for path in smk.input.campaigns]
-train_and_save(frames, cfg, Path(smk.output.model).parent)
+init = smk.input.get("init")
+if init:
+    log.info("starting from %s", init)
+train_and_save(frames, cfg, Path(smk.output.model).parent, init=init)

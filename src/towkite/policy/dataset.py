@@ -187,6 +187,12 @@ def training_campaigns(config: dict, model: str) -> list[str]:
 
 
 def training_settings(config: dict, model: str) -> dict:
-    """``config["train"]`` merged with the per-model overrides (every key of the model but ``campaign``)."""
-    overrides = {k: v for k, v in model_spec(config, model).items() if k != "campaign"}
+    """``config["train"]`` merged with the per-model overrides (every key of the model but ``campaign`` and
+    ``init``)."""
+    overrides = {k: v for k, v in model_spec(config, model).items() if k not in ("campaign", "init")}
     return {**(config.get("train") or {}), **overrides}
+
+
+def initial_model(config: dict, model: str) -> str | None:
+    """The model ``model`` starts from (``models.<model>.init``), or None for seeded weights."""
+    return model_spec(config, model).get("init")

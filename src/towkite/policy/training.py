@@ -100,9 +100,10 @@ class TrainConfig:
 
     @classmethod
     def from_mapping(cls, settings: Mapping[str, Any]) -> "TrainConfig":
-        """Build from a config mapping; unknown or missing keys raise ``ValueError`` (``campaign`` is ignored)."""
+        """Build from a config mapping; unknown or missing keys raise ``ValueError`` (``campaign`` and ``init``,
+        the model's data and starting point, are ignored)."""
         known = {f.name for f in fields(cls)}
-        extra = set(settings) - known - {"campaign"}
+        extra = set(settings) - known - {"campaign", "init"}
         if extra:
             raise ValueError(f"unknown training settings {sorted(extra)}; known: {sorted(known)}")
         missing = known - set(settings)
@@ -215,7 +216,7 @@ def _errors(model: MLP, pairs: Pairs) -> tuple[float, float]:
 
 
 def train_model(pairs: Pairs, cfg: TrainConfig,
-                progress: Callable[[int, float, float], None] | None = None) -> TrainResult:
+                progress: Callable[[int, float, float], None] | None = None, init: MLP | None = None) -> TrainResult:
     """Fit an :class:`MLP` to ``pairs`` with a split by run and early stopping.
 
     Parameters
@@ -226,6 +227,10 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
         Settings.
     progress : callable, optional
         Called as ``progress(epoch, train_loss, val_loss)`` after every epoch.
+    init : MLP, optional
+        Start from this network (its weights and its input/output scalings, which are kept), e.g. the previous
+        step of data aggregation; it must have the architecture and features of ``cfg``. Without it the weights
+        are seeded and the scalings come from the training pairs.
 
     Returns
     -------
@@ -243,7 +248,13 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
         torch.manual_seed(cfg.seed)
         gen = torch.Generator().manual_seed(cfg.seed)
         model = MLP(pairs.x.shape[1], cfg.layers, cfg.width, pairs.columns, cfg.u_max)
-        model.set_scaling(tr.x, tr.u)
+        if init is None:
+            model.set_scaling(tr.x, tr.u)
+        else:
+            if (init.features, init.layers, init.width) != (model.features, model.layers, model.width):
+                raise ValueError(f"the initial network has features {list(init.features)}, {init.layers} x "
+                                 f"{init.width}; this model needs {list(model.features)}, {cfg.layers} x {cfg.width}")
+            model.load_state_dict(init.state_dict())
         with torch.no_grad():
             z_tr = model.scale_x(torch.as_tensor(tr.x))
             y_tr = model.scale_u(torch.as_tensor(tr.u))
@@ -302,6 +313,7 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
         "stopped_early": len(val_hist) < cfg.max_epochs,
         "features": cfg.features,
         "feature_columns": list(pairs.columns),
+        "initialised_from": None if init is None else "a trained network (models.<name>.init)",
         "config": asdict(cfg),
     }
     return TrainResult(model, train_hist, val_hist, best_epoch, metrics)
@@ -409,7 +421,7 @@ def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
 
 
 def train_and_save(frames: pd.DataFrame | list[pd.DataFrame], cfg: TrainConfig, out_dir: str | Path,
-                   log_every: int = 50) -> dict:
+                   log_every: int = 50, init: str | Path | None = None) -> dict:
     """Campaign tables → pairs → trained network → artifacts in ``out_dir``.
 
     Parameters
@@ -423,6 +435,8 @@ def train_and_save(frames: pd.DataFrame | list[pd.DataFrame], cfg: TrainConfig, 
         The model's directory (created).
     log_every : int
         Log the losses every this many epochs (to the ``towkite.policy.training`` logger).
+    init : path, optional
+        The model.pt of the network to start from (:func:`train_model`'s ``init``).
 
     Returns
     -------
@@ -438,7 +452,7 @@ def train_and_save(frames: pd.DataFrame | list[pd.DataFrame], cfg: TrainConfig, 
         if epoch == 1 or epoch % log_every == 0:
             LOG.info("epoch %5d  train %.4e  val %.4e", epoch, tr, va)
 
-    result = train_model(pairs, cfg, progress)
+    result = train_model(pairs, cfg, progress, None if init is None else load_model(init))
     LOG.info("best epoch %d of %d; metrics %s", result.best_epoch, len(result.val_loss),
              {k: v for k, v in result.metrics.items() if k != "config"})
     save_artifacts(result, out_dir)

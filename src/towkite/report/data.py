@@ -48,6 +48,7 @@ SECTIONS: dict[str, str] = {
     "trajectory": "Fig. 2: kite trajectory",
     "timeseries": "Fig. 3: thrust, input and wind",
     "backoff": "Backoff: eta-sweep and confidence bound",
+    "certification": "Certification of the deployed controller",
     "training": "Network training and feature choice",
     "noise": "Noise robustness",
     "embedded": "Embedded implementation",
@@ -353,6 +354,48 @@ def _guarantee(inputs: Mapping[str, str]) -> dict[str, Any] | None:
             "paper_lower": fixed(lower, 3), "paper_violation_upper": percent(1 - lower, 2)}
 
 
+def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[str, Any] | None:
+    """The certified rule, the network's progress per step and the certificates (psat.json, guarantee.json)."""
+    guar, psat = _read_json(inputs.get("guarantee")), _read_json(inputs.get("psat"))
+    if guar is None or psat is None or "certificates" not in guar:
+        return None
+    rule = psat.get("certified") or {}
+    tail = rule.get("tail_check") or {}
+    certs = [{"name": c["name"], "source": c["source"], "controller": c["controller"], "model": c["model"] or "",
+              "eta_m": plain(c["eta"]), "draw_set": c["draw_set"], "runs": count(c["runs"]),
+              "satisfied": count(c["satisfied"]), "violated": count(c["runs"] - c["satisfied"]),
+              "p_sat_lower": fixed(c["p_sat_lower"], 4), "target": plain(c["target"]),
+              "confidence": percent(c["confidence"], 2), "passed": bool(c["passed"])}
+             for c in guar["certificates"]]
+    largest = rule.get("largest_dip_m")
+    progress = [{"campaign": p["campaign"], "model": p["model"], "eta_m": plain(p["eta"]), "runs": count(p["runs"]),
+                 "violated": count(p["violated"]), "rate": percent(p["violated"] / p["runs"], 2),
+                 "worst_m": fixed(p["worst_dip_m"], 2), "q99_m": fixed(p["q99_m"], 2), "q999_m": fixed(p["q999_m"], 2),
+                 "q999_within": (None if largest is None else bool(p["q999_m"] <= largest + 1.0))}
+                for p in guar["progress"]]
+    joint = guar["joint"]
+    return {
+        "rule": psat["rule"], "eta_m": plain(psat["eta"]), "eta_source": psat["eta_source"],
+        "eta_paper_m": plain(psat["eta_paper"]),
+        "eta_certified_m": None if psat.get("eta_certified") is None else plain(psat["eta_certified"]),
+        "largest_dip_m": None if largest is None else fixed(largest, 2),
+        "margin_m": None if not rule else plain(rule["margin_m"]),
+        "n_dips": None if not rule else count(rule["n_dips"]),
+        "epsilon": None if not rule else sig(rule["epsilon"], 3),
+        "rule_confidence": None if not rule else percent(rule["confidence"], 2),
+        "dip_campaigns": ", ".join(rule.get("dip_campaigns") or []),
+        "tail_verdict": rule.get("tail_verdict"),
+        "ks_p": None if tail.get("ks_pvalue") is None else sig(tail["ks_pvalue"], 2),
+        "fisher_p": None if not tail else sig(tail["fisher_pvalue"], 2),
+        "tail_quantile": None if not tail else plain(tail["tail_quantile"]),
+        "image": _image(inputs.get("fig_dips"), root),
+        "progress": progress,
+        "certificates": certs,
+        "joint": {"names": ", ".join(joint["names"]), "confidence": percent(joint["confidence"], 2),
+                  "passed": bool(joint["passed"])},
+    }
+
+
 # ------------------------------------------------------------------------------------------------ training
 def _training(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: ReportContext,
               by_campaign: Mapping[str, Mapping[str, Any]], root: str | os.PathLike) -> dict[str, Any]:
@@ -590,6 +633,7 @@ def build_report_data(inputs: Mapping[str, str], settings: Mapping[str, Any], ct
         "timeseries": timeseries,
         "backoff": _backoff(inputs, root),
         "guarantee": _guarantee(inputs),
+        "certification": _certification(inputs, root),
         "training": _training(inputs, settings, ctx, by_campaign, root),
         "noise": _noise(settings, by_campaign),
         "embedded": _embedded(inputs, ctx),

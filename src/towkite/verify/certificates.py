@@ -204,3 +204,37 @@ def certification(
         "rule": {"rule": psat.get("rule"), "eta": psat.get("eta"), "eta_paper": psat.get("eta_paper"),
                  "eta_certified": psat.get("eta_certified"), "rnmpc_largest_dip_m": certified.get("largest_dip_m")},
     }
+
+
+def plot_dips(psat: Mapping[str, Any], sections: Mapping[str, Any], path: str) -> None:
+    """The dip distributions: P(dip > d) of the RNMPC's dip campaigns and of each network step, with the η flown.
+
+    A run violates h ≥ h_min iff its dip exceeds the η it flew, so where a curve crosses the η line is its
+    violation rate. Written atomically, without PNG metadata (:func:`towkite.plotting.save_png`).
+    """
+    import numpy as np
+
+    from towkite.plotting import plt, save_png
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
+
+    def survival(dips, **style):
+        d = np.sort(np.asarray(dips, dtype=float))
+        n = d.size
+        ax.step(d, 1.0 - np.arange(1, n + 1) / (n + 1), where="post", **style)
+
+    certified = psat.get("certified") or {}
+    if certified.get("dips"):
+        survival([r["dip_m"] for r in certified["dips"]], color="k", lw=1.6,
+                 label=f"robust NMPC, {len(certified['dips'])} runs ({', '.join(certified['dip_campaigns'])})")
+    for step in sections["progress"]:
+        survival(step["dips_m"], lw=1.1, label=f"{step['model']}, {step['runs']} runs ({step['campaign']})")
+    ax.axvline(float(psat["eta"]), color="tab:purple", ls="-.", lw=1.2, label=f"η flown = {psat['eta']:g} m")
+    if psat.get("eta_paper") is not None and psat.get("eta_paper") != psat["eta"]:
+        ax.axvline(float(psat["eta_paper"]), color="0.5", ls=":", lw=1.0,
+                   label=f"paper's rule η = {psat['eta_paper']:g} m")
+    ax.set_yscale("log")
+    ax.set_xlabel(r"dip $d = \eta - \min_t\,(h - h_\mathrm{min})$ [m]")
+    ax.set_ylabel("fraction of runs with a larger dip")
+    ax.legend(fontsize=7, loc="lower left")
+    save_png(fig, path)

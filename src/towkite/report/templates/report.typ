@@ -231,6 +231,56 @@ the η this run's sweep chose (@backoff).
     without a violation. ]
 ]
 
+// ---------------------------------------------------------------------------------- 6b certification
+#let cz = d.certification
+#if cz != none [
+= #H.certification <certification>
+  Beyond the paper, the deployed controller is certified: its probability p#sub[sat] of a run that keeps
+  h ≥ h#sub[min] throughout is bounded from below, at a stated confidence, by runs on draws that informed
+  nothing else.
+
+  *The rule.* A run's dip d = η − min#sub[t] (h − h#sub[min]) is how far it went below its own backed-off
+  limit; a run flying η violates iff d > η. #if cz.largest_dip_m != none [The largest dip of the
+  #cz.n_dips robust-NMPC runs of #raw(cz.dip_campaigns) is #cz.largest_dip_m m: for independent runs,
+  P(d > #cz.largest_dip_m m) ≤ #cz.epsilon at #cz.rule_confidence confidence (the scenario bound on a
+  sample maximum). The certified η adds a margin of #cz.margin_m m for the network's approximation error
+  and rounds up to the grid: η = #cz.eta_certified_m m. The paper's rule (the largest violating η of the
+  sweep, rounded up) gives #cz.eta_paper_m m. The statement assumes the dip does not depend on η; on the same
+  runs, η = 0 against swept η (Kolmogorov–Smirnov p = #cz.ks_p) and the exceedances of the pooled
+  #cz.tail_quantile quantile below and above the median η (Fisher p = #cz.fisher_p): #cz.tail_verdict.]
+  The rule in use is `#cz.rule`; η = #cz.eta_m m (#cz.eta_source). The rule proposes; the certificates
+  decide.
+
+  #if cz.image != none {
+    figure(image(cz.image, width: 80%), caption: [Dip distributions: the fraction of runs dipping more than d,
+      for the robust NMPC and each network step, with the η flown; a curve's height at the η line is its
+      violation rate.])
+  }
+
+  *The network, step by step.* Each step of data aggregation flies the current network while the robust
+  NMPC labels every estimate it visits, and retrains on the pooled labels. Each network flies the same
+  validation draws at the η flown; the target is a 99.9 % dip quantile within 1 m of the NMPC's largest dip.
+
+  #tbl(("campaign", "network", [η [m]], "runs", "violated", "rate", [worst dip [m]], [q#sub[0.99] [m]],
+        [q#sub[0.999] [m]], [within 1 m]),
+       cz.progress.map(p => (p.campaign, p.model, p.eta_m, p.runs, p.violated, p.rate, p.worst_m, p.q99_m,
+                             p.q999_m, if p.q999_within == none [—] else if p.q999_within [yes] else [no])),
+       size: 7.5pt, left: 2)
+
+  *The certificates.* Each is evaluated once, on a draw set of its own, and passes iff its exact one-sided
+  Clopper–Pearson bound reaches the target.
+
+  #tbl(("certificate", "source", "controller", "network", [η [m]], "draw set", "runs", "violated",
+        [p#sub[sat,lower]], "target", "confidence", "verdict"),
+       cz.certificates.map(c => (c.name, c.source, c.controller, c.model, c.eta_m, c.draw_set, c.runs,
+                                 c.violated, c.p_sat_lower, c.target, c.confidence,
+                                 if c.passed [*passed*] else [*failed*])), size: 7.5pt, left: 2)
+
+  Jointly (#cz.joint.names; Bonferroni, no independence needed) the certificates hold with confidence
+  ≥ #cz.joint.confidence: #if cz.joint.passed [all of them passed.] else [not all of them passed, so the
+  joint claim is not made.]
+]
+
 // --------------------------------------------------------------------------------------- 7 training
 = #H.training
 #let tr = d.training
