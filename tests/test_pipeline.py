@@ -8,6 +8,7 @@ only ever dry-run.
 from __future__ import annotations
 
 import base64
+import json
 import os
 import re
 import signal
@@ -325,3 +326,36 @@ def test_smoke_table2_equals_a_recomputation_from_the_campaign_parquets(smoke_ru
         assert row.violation_max_m == pytest.approx(violation.max(), rel=1e-12, abs=1e-12), row.campaign
         assert row.runs == frame["run"].nunique() == smoke["campaigns"][row.campaign]["runs"]
         assert row.t_c_ms == round(1e3 * smoke["campaigns"][row.campaign]["t_c"])
+
+
+def test_smoke_certification_stages_run_end_to_end(smoke_run):
+    """The certification stages at smoke size: the aggregation campaigns carry the NMPC's label at every controller
+    row, the aggregated networks start from the previous step, every validation step and certificate is in
+    guarantee.json (all certificates fail: a handful of runs cannot show 0.99), and psat.json holds both rules."""
+    smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
+    results = smoke_run / "results"
+    for name in ("dagger_1", "dagger_2"):
+        frame = pd.read_parquet(results / "campaigns" / f"{name}.parquet")
+        ctrl = frame[frame["ctrl"]]
+        assert np.isfinite(ctrl["u_label"]).all() and (ctrl["label_status"] != "").all()
+        assert frame.loc[~frame["ctrl"], "u_label"].isna().all()
+        assert not np.allclose(ctrl["u_label"], ctrl["u"])  # the NMPC's answer, not the network's
+    for model, init in (("nn_eta_d1", "nn_eta"), ("nn_eta_d2", "nn_eta_d1")):
+        log = (results / "logs" / "train" / f"{model}.log").read_text()
+        assert f"starting from results/models/{init}/model.pt" in log
+        metrics = json.loads((results / "models" / model / "metrics.json").read_text())
+        runs = sum(smoke["campaigns"][c]["runs"] for c in smoke["models"][model]["campaign"])
+        assert metrics["n_train_runs"] + metrics["n_val_runs"] == runs
+    psat = json.loads((results / "verification" / "psat.json").read_text())
+    assert psat["rule"] == "certified" and psat["eta"] == psat["eta_certified"]
+    assert {"eta_paper", "certified"} <= set(psat)
+    guarantee = json.loads((results / "verification" / "guarantee.json").read_text())
+    certs = {c["name"]: c for c in guarantee["certificates"]}
+    assert set(certs) == set(smoke["verification"]["certificates"])
+    for name, cert in certs.items():
+        campaign = smoke["campaigns"][smoke["verification"]["certificates"][name]["campaign"]]
+        assert (cert["runs"], cert["draw_set"], cert["source"]) == (campaign["runs"], campaign["draw_set"],
+                                                                    campaign["source"])
+        assert cert["eta"] == psat["eta"] and cert["passed"] is False
+    assert [p["campaign"] for p in guarantee["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"]
+    assert (results / "figures" / "dips.png").read_bytes() == (results / "verification" / "dips.png").read_bytes()

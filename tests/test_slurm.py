@@ -45,9 +45,11 @@ BYTE_IDENTICAL = (
     "results/tables/table2.csv",
     "results/verification/psat.json",
     "results/verification/guarantee.json",
+    "results/verification/dips.png",
     "results/hil/agreement.json",
 )
-TIMING_COLUMNS = ["solve_s"]
+#: Wall-time columns (the labelling NMPC's only in labelled campaigns).
+TIMING_COLUMNS = ["solve_s", "label_solve_s"]
 
 
 def _unavailable(reason: str) -> None:
@@ -134,7 +136,8 @@ def test_slurm_results_equal_the_local_run(slurm_run, smoke_run):
     for campaign in _smoke_config(root)["campaigns"]:
         rel = f"results/campaigns/{campaign}.parquet"
         ours, local = pd.read_parquet(root / rel), pd.read_parquet(smoke_run / rel)
-        pd.testing.assert_frame_equal(ours.drop(columns=TIMING_COLUMNS), local.drop(columns=TIMING_COLUMNS),
+        pd.testing.assert_frame_equal(ours.drop(columns=TIMING_COLUMNS, errors="ignore"),
+                                      local.drop(columns=TIMING_COLUMNS, errors="ignore"),
                                       check_exact=True, obj=rel)
     weights = sorted(p.relative_to(smoke_run).as_posix()
                      for p in (smoke_run / "results" / "models").glob("*/weights.json"))

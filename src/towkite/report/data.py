@@ -317,12 +317,15 @@ def _backoff(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[str, An
     psat = _read_json(inputs.get("psat"))
     if psat is None:
         return None
-    curves = [dict(model=label, **curve_summary(psat.get(key) or {}, float(psat["eta"])))
+    paper_eta = float(psat.get("eta_paper", psat["eta"]))
+    curves = [dict(model=label, **curve_summary(psat.get(key) or {}, float(psat["eta"])),
+                   p_at_paper_eta=curve_summary(psat.get(key) or {}, paper_eta)["p_at_eta"])
               for key, label in (("svm", "SVM"), ("gp", "GP"))]
     return {"image": _image(inputs.get("fig_eta_sweep"), root), "campaign": psat["campaign"],
             "runs": count(psat["n_runs"]), "violated": count(psat["n_violated"]),
             "window_s": plain(psat["window_s"]), "eta_sat_m": plain(psat["eta_sat"]), "eta_m": plain(psat["eta"]),
             "eta_source": psat["eta_source"], "grid_m": plain(psat["eta_grid_m"]),
+            "rule": psat.get("rule", "paper"), "eta_paper_m": plain(paper_eta),
             "no_violation": bool(psat["no_violation"]), "curves": curves,
             "paper": {"runs": count(TEXT["sweep_runs"]), "window_s": plain(TEXT["sweep_window_s"]),
                       "eta_sat_m": plain(TEXT["eta_sat_m"]), "eta_m": plain(TEXT["eta_m"])}}

@@ -90,7 +90,7 @@ probability of constraint satisfaction, and flew the networks in the loop on the
   #missing[#d.decisions.source was not found: the decisions are missing from this report.]
 ] else [
   The paper does not fix every detail a rerun needs. The choices made here, and the measurements behind
-  them, are kept in #raw(d.decisions.source); its decisions follow as written there.
+  them, are kept in #raw(d.decisions.source)\; its decisions follow as written there.
 
   #for b in d.decisions.blocks { md-block(b) }
 ]
@@ -203,10 +203,12 @@ the η this run's sweep chose (@backoff).
   }
 
   Of the #b.runs runs #b.violated violated the constraint. η#sub[sat] = #b.eta_sat_m m (paper
-  #b.paper.eta_sat_m m); the backoff is η = #b.eta_m m (paper #b.paper.eta_m m; #b.eta_source).
+  #b.paper.eta_sat_m m), so the paper's rule gives η = #b.eta_paper_m m (paper #b.paper.eta_m m). The backoff
+  flown is η = #b.eta_m m (rule #raw(b.rule), #b.eta_source).
   #if b.no_violation [With no violating run η#sub[sat] is 0 by convention and η is one grid step.]
   #for c in b.curves [
-    #if c.fitted [The #c.model curve gives p#sub[sat] = #c.p_at_eta at the chosen η#if c.eta_level_m != none [
+    #if c.fitted [The #c.model curve gives p#sub[sat] = #c.p_at_paper_eta at the paper's rule's η and
+      #c.p_at_eta at the η flown#if c.eta_level_m != none [
       and reaches #c.level at η = #c.eta_level_m m] else [ and does not reach #c.level within the swept range].
     ] else [The #c.model curve was not fitted: #c.reason.]
   ]
@@ -248,7 +250,7 @@ the η this run's sweep chose (@backoff).
   sweep, rounded up) gives #cz.eta_paper_m m. The statement assumes the dip does not depend on η; on the same
   runs, η = 0 against swept η (Kolmogorov–Smirnov p = #cz.ks_p) and the exceedances of the pooled
   #cz.tail_quantile quantile below and above the median η (Fisher p = #cz.fisher_p): #cz.tail_verdict.]
-  The rule in use is `#cz.rule`; η = #cz.eta_m m (#cz.eta_source). The rule proposes; the certificates
+  The rule in use is #raw(cz.rule), η = #cz.eta_m m (#cz.eta_source). The rule proposes; the certificates
   decide.
 
   #if cz.image != none {
@@ -276,7 +278,7 @@ the η this run's sweep chose (@backoff).
                                  c.violated, c.p_sat_lower, c.target, c.confidence,
                                  if c.passed [*passed*] else [*failed*])), size: 7.5pt, left: 2)
 
-  Jointly (#cz.joint.names; Bonferroni, no independence needed) the certificates hold with confidence
+  Jointly (#cz.joint.names, by Bonferroni's inequality, which needs no independence) the certificates hold with confidence
   ≥ #cz.joint.confidence: #if cz.joint.passed [all of them passed.] else [not all of them passed, so the
   joint claim is not made.]
 ]
