@@ -232,11 +232,12 @@ class OCPLayout:
 
     def states(self, w: np.ndarray) -> np.ndarray:
         """Stage states, shape (N + 1, 16)."""
-        return np.stack([w[self.x_slice(k)] for k in range(self.horizon + 1)])
+        w = np.asarray(w)
+        return np.vstack([self._stage_rows(w)[:, :NXS], w[self.horizon * (NXS + NUS):][None, :]])
 
     def inputs(self, w: np.ndarray) -> np.ndarray:
         """Stage inputs, shape (N, 8)."""
-        return np.stack([w[self.u_slice(k)] for k in range(self.horizon)])
+        return self._stage_rows(np.asarray(w))[:, NXS:].copy()
 
     def shifted(self, w: np.ndarray) -> np.ndarray:
         """``w`` moved one stage earlier, its last state and input repeated."""
@@ -246,11 +247,15 @@ class OCPLayout:
     def pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`states` / :meth:`inputs`."""
         w = np.empty(self.n_w)
-        for k in range(self.horizon):
-            w[self.x_slice(k)] = states[k]
-            w[self.u_slice(k)] = inputs[k]
-        w[self.x_slice(self.horizon)] = states[self.horizon]
+        rows = self._stage_rows(w)
+        rows[:, :NXS] = states[: self.horizon]
+        rows[:, NXS:] = inputs
+        w[self.horizon * (NXS + NUS):] = states[self.horizon]
         return w
+
+    def _stage_rows(self, w: np.ndarray) -> np.ndarray:
+        """View of ``w``'s stages 0..N-1 as rows [X_k, U_k], shape (N, 24) (a view: writing it writes ``w``)."""
+        return w[: self.horizon * (NXS + NUS)].reshape(self.horizon, NXS + NUS)
 
 
 @dataclass

@@ -94,14 +94,15 @@ def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Functio
     z = ca.vertcat(xi, v)
     hess = ca.hessian(cost + ca.dot(lam, f) - y * c, z)[0]
     dense = ca.densify
+    opts = {"cse": True}
     stage = ca.Function("ts_stage", [xi, v, d, par, lam, y],
                         [f, dense(ca.jacobian(f, z)), cost, dense(ca.gradient(cost, z)), c, dense(ca.gradient(c, z)),
-                         dense(hess)])
-    value = ca.Function("ts_val", [xi, v, d, par], [f, cost, c])
+                         dense(hess)], opts)
+    value = ca.Function("ts_val", [xi, v, d, par], [f, cost, c], opts)
     zN = ca.SX.sym("z", N_Z)
     lN = -weight * settings.w_F * model.thrust(zN[:N_X], zN[N_X], d[0], d[1])
-    term = ca.Function("ts_term", [zN, d], [lN, dense(ca.gradient(lN, zN)), dense(ca.hessian(lN, zN)[0])])
-    term_value = ca.Function("ts_tval", [zN, d], [lN])
+    term = ca.Function("ts_term", [zN, d], [lN, dense(ca.gradient(lN, zN)), dense(ca.hessian(lN, zN)[0])], opts)
+    term_value = ca.Function("ts_tval", [zN, d], [lN], opts)
     return [stage, value, term, term_value]
 
 

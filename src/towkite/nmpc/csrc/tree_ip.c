@@ -114,6 +114,18 @@ typedef struct {
 
 #define ST(m, s, k) ((s) * ((m)->N + 1) + (k))
 
+/* ---- scalar helpers --------------------------------------------------------------------------- */
+
+/* fmax / fmin of an accumulator `acc` (never NaN) and a value, inlined: a NaN `x` leaves `acc` as fmax and fmin do.
+   (Without -ffinite-math-only the compiler calls libm's fmax and fmin, which were ~4 % of a solve.) */
+static inline double acc_max(double acc, double x) { return x > acc ? x : acc; }
+static inline double acc_min(double acc, double x) { return x < acc ? x : acc; }
+/* fmax(fmin(v, hi), lo) for finite lo <= hi, inlined (a NaN v gives hi, as there) */
+static inline double clamp_to(double v, double lo, double hi) {
+  double a = v <= hi ? v : hi;
+  return a >= lo ? a : lo;
+}
+
 /* ---- bounds of the stage variables ---------------------------------------------------------- */
 
 /* lower / upper bound of stage variable i at (s, k); returns 0 if unbounded. */
@@ -253,35 +265,35 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
       for (int i = 0; i < NZ; i++) {
         if (has_lo(m, s, k, i)) {
           double pr = (z[i] - lo_of(m, i)) * m->zl[NZ * st + i];
-          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
-          e.compl0 = fmax(e.compl0, fabs(pr));
+          e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
+          e.compl0 = acc_max(e.compl0, fabs(pr));
           sum_bound += m->zl[NZ * st + i];
           n_bound++;
         }
         if (has_hi(m, s, k, i)) {
           double pr = (hi_of(m, i) - z[i]) * m->zu[NZ * st + i];
-          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
-          e.compl0 = fmax(e.compl0, fabs(pr));
+          e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
+          e.compl0 = acc_max(e.compl0, fabs(pr));
           sum_bound += m->zu[NZ * st + i];
           n_bound++;
         }
       }
       if (k < m->N) {
         double pr = m->t[st] * m->y[st];
-        e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
-        e.compl0 = fmax(e.compl0, fabs(pr));
+        e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
+        e.compl0 = acc_max(e.compl0, fabs(pr));
         sum_bound += m->y[st];
         n_bound++;
-        e.primal = fmax(e.primal, fabs(m->c[st] - m->t[st]));
+        e.primal = acc_max(e.primal, fabs(m->c[st] - m->t[st]));
         for (int r = 0; r < NXI; r++) {
-          e.primal = fmax(e.primal, fabs(m->f[NXI * st + r] - m->z[NZ * ST(m, s, k + 1) + r]));
+          e.primal = acc_max(e.primal, fabs(m->f[NXI * st + r] - m->z[NZ * ST(m, s, k + 1) + r]));
           sum_mult += fabs(m->pi[NXI * ST(m, s, k + 1) + r]);
           n_mult++;
         }
       }
     }
   }
-  e.dual = fmax(e.dual, fabs(ru0));
+  e.dual = acc_max(e.dual, fabs(ru0));
   const double smax = 100.0;
   e.sd = fmax(smax, (sum_mult + sum_bound) / (double)(n_mult + n_bound)) / smax;
   e.sc = fmax(smax, sum_bound / (double)n_bound) / smax;
@@ -553,10 +565,10 @@ static double max_primal_step(const tip_t *m, double tau) {
       int st = ST(m, s, k);
       const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i) && dz[i] < 0) a = fmin(a, -tau * (z[i] - lo_of(m, i)) / dz[i]);
-        if (has_hi(m, s, k, i) && dz[i] > 0) a = fmin(a, tau * (hi_of(m, i) - z[i]) / dz[i]);
+        if (has_lo(m, s, k, i) && dz[i] < 0) a = acc_min(a, -tau * (z[i] - lo_of(m, i)) / dz[i]);
+        if (has_hi(m, s, k, i) && dz[i] > 0) a = acc_min(a, tau * (hi_of(m, i) - z[i]) / dz[i]);
       }
-      if (k < m->N && m->dt[st] < 0) a = fmin(a, -tau * m->t[st] / m->dt[st]);
+      if (k < m->N && m->dt[st] < 0) a = acc_min(a, -tau * m->t[st] / m->dt[st]);
     }
   return a;
 }
@@ -567,10 +579,10 @@ static double max_dual_step(const tip_t *m, double tau) {
     for (int k = 0; k <= m->N; k++) {
       int st = ST(m, s, k);
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0) a = fmin(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
-        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0) a = fmin(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
+        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0) a = acc_min(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
+        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0) a = acc_min(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
       }
-      if (k < m->N && m->dy[st] < 0) a = fmin(a, -tau * m->y[st] / m->dy[st]);
+      if (k < m->N && m->dy[st] < 0) a = acc_min(a, -tau * m->y[st] / m->dy[st]);
     }
   return a;
 }
@@ -767,6 +779,7 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
   m->delta_last = 0.0;
   m->nfilter = 0;
   kkt_t e = {0};
+  double phi_acc = 0.0, theta_acc = 0.0, mu_acc = -1.0; /* merit of the last accepted trial, at mu_acc */
   for (;; iter++) {
     for (int s = 0; s < NS; s++) {
       for (int k = 0; k < N; k++) eval_stage(m, s, k);
@@ -791,8 +804,10 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       tau = fmax(0.99, 1.0 - mu);
       m->nfilter = 0;
     }
-    double phi0, theta0;
-    merit(m, m->z, m->t, m->f, m->l, m->c, mu, &phi0, &theta0);
+    double phi0 = phi_acc, theta0 = theta_acc;
+    /* the merit of the point the last line search accepted, unless mu changed since (ts_stage's f, l, c are
+       ts_val's to the bit: one expression graph) */
+    if (mu != mu_acc) merit(m, m->z, m->t, m->f, m->l, m->c, mu, &phi0, &theta0);
     if (iter == 0) {
       m->theta_max = 1e4 * fmax(1.0, theta0);
       m->theta_min = 1e-4 * fmax(1.0, theta0);
@@ -829,6 +844,9 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       eval_values(m);
       double phi_t, theta_t;
       merit(m, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, mu, &phi_t, &theta_t);
+      phi_acc = phi_t;
+      theta_acc = theta_t;
+      mu_acc = mu;
       if (isfinite(phi_t) && theta_t <= m->theta_max && !in_filter(m, theta_t, phi_t)) {
         int switching = D < 0 && alpha * pow(-D, s_phi) > pow(theta0, s_theta);
         if (theta0 <= m->theta_min && switching) {
@@ -858,16 +876,16 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
         for (int i = 0; i < NZ; i++) {
           if (has_lo(m, s, k, i)) {
             double v = m->zl[NZ * st + i] + alpha_z * m->dzl[NZ * st + i], sl = z[i] - lo_of(m, i);
-            m->zl[NZ * st + i] = fmax(fmin(v, 1e10 * mu / sl), mu / (1e10 * sl));
+            m->zl[NZ * st + i] = clamp_to(v, mu / (1e10 * sl), 1e10 * mu / sl);
           }
           if (has_hi(m, s, k, i)) {
             double v = m->zu[NZ * st + i] + alpha_z * m->dzu[NZ * st + i], su = hi_of(m, i) - z[i];
-            m->zu[NZ * st + i] = fmax(fmin(v, 1e10 * mu / su), mu / (1e10 * su));
+            m->zu[NZ * st + i] = clamp_to(v, mu / (1e10 * su), 1e10 * mu / su);
           }
         }
         if (k < N) {
           double v = m->y[st] + alpha_z * m->dy[st];
-          m->y[st] = fmax(fmin(v, 1e10 * mu / m->t[st]), mu / (1e10 * m->t[st]));
+          m->y[st] = clamp_to(v, mu / (1e10 * m->t[st]), 1e10 * mu / m->t[st]);
         }
       }
     /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) */
