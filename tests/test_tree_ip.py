@@ -204,3 +204,65 @@ def test_a_partial_allocation_failure_frees_what_was_allocated(ctrl):
     proc = subprocess.run([sys.executable, "-c", _PARTIAL_ALLOCATION, str(ctrl.library.path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
+
+
+@pytest.fixture(scope="module")
+def closed_loop_states(ctrl, model):
+    """Eight warm-started steps of ``make bench``'s nominal closed loop at N = 20: (x̂, u_prev, guess, u0, f) each."""
+    from towkite.tools.bench_nmpc import run_fast
+
+    config = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())
+    return run_fast(model, ctrl.settings, config, 8), config
+
+
+@pytest.mark.parametrize("mu_init", [None, 0.1])
+def test_agrees_with_ipopt_from_the_same_guess_on_benchmark_states(cache, model, ctrl, closed_loop_states, mu_init):
+    """On the benchmark's closed-loop states, IPOPT from tree_ip's guess: where both reach the same minimum
+    (|Δf| ≤ SAME_MINIMUM_DF), |Δu0| ≤ 1e-3; tree_ip's KKT error is at the tolerance on every state (the config's
+    ``mu_init`` and IPOPT's 0.1)."""
+    from towkite.nmpc.solver import create_solver
+    from towkite.tools.bench_nmpc import SAME_MINIMUM_DF
+
+    rec, _ = closed_loop_states
+    settings = ctrl.settings if mu_init is None else replace(ctrl.settings, mu_init=mu_init)
+    tree = TreeIPSolver(ctrl.problem, settings, model)
+    ipopt, _ = create_solver(ctrl.problem, replace(settings, solver="ipopt"), model, name="test_ipopt")
+    pr = ctrl.problem
+    cost = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
+    i0, same = pr.layout.u_slice(0).start, 0
+    assert len(rec["cases"]) == 8
+    for x, u_prev, guess, _, _ in rec["cases"]:
+        p = np.r_[x, u_prev, 0.0]
+        w_tree = np.asarray(tree(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)["x"]).ravel()
+        stats = tree.stats()
+        assert stats["success"] and stats["kkt_error"] <= settings.interior_point_tol
+        w_ref = np.asarray(ipopt(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)["x"]).ravel()
+        assert ipopt.stats()["success"]
+        if abs(float(cost(w_tree, p)) - float(cost(w_ref, p))) <= SAME_MINIMUM_DF:
+            same += 1
+            assert abs(w_tree[i0] - w_ref[i0]) <= 1e-3
+    assert same >= len(rec["cases"]) // 2
+
+
+def test_a_closed_loop_is_identical_across_reruns(cache, model, ctrl, closed_loop_states):
+    """A fresh controller flying the same closed loop computes the same inputs, iterations and plans, bit for bit."""
+    from towkite.tools.bench_nmpc import run_fast
+
+    first, config = closed_loop_states
+    again = run_fast(model, ctrl.settings, config, 8)
+    assert again["iterations"] == first["iterations"] and again["status"] == first["status"]
+    for a, b in zip(first["cases"], again["cases"], strict=True):
+        assert np.array_equal(a[2], b[2]) and a[3] == b[3] and a[4] == b[4]
+    assert np.array_equal(first["controller"].last_solution, again["controller"].last_solution)
+
+
+def test_a_failed_solve_is_recorded_with_its_fallback(cache, model, settings):
+    """A solve stopped by max_iter: the call reports the solver's status and the fallback it applied, the solver
+    its iterations, and the next call starts cold."""
+    failing = MultiStageNMPC(model, replace(settings, max_iter=2), eta=0.0)
+    out = failing.control(X_HAT, 0.3)
+    assert out.status == "Maximum_Iterations_Exceeded|fallback:u_prev" and out.u == 0.3
+    stats = failing.solver.stats()
+    assert not stats["success"] and stats["iter_count"] == 2 and stats["kkt_error"] > settings.fatrop_tol
+    assert failing._cold_next
+

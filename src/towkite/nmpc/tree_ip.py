@@ -14,7 +14,8 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   matrices and 2 × 2 input blocks; the root ``(u_0, σ^1..4_0)`` is a 5 × 5 solve. Fixed-size loops in
   plain C replace a general OCP solver's block algebra.
 * **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
-  Hessian), generated into the same C file.
+  Hessian), generated into the same C file with common subexpressions merged (``cse``: the same operations on the
+  same operands, so the same numbers).
 
 The library is compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. Its interface is three
 C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
