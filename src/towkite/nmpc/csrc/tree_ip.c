@@ -208,20 +208,35 @@ static void eval_values(tip_t *m) {
 
 /* ---- merit quantities -------------------------------------------------------------------------- */
 
-/* barrier objective and l1 constraint violation of (z, t) with values (f, l, c) */
+/* barrier objective and l1 constraint violation of (z, t) with values (f, l, c).
+   The barrier terms of a stage (up to ten slacks) take one log of their product; a stage whose product leaves
+   [1e-250, 1e250], or has a slack that is not positive, takes one log per slack. */
 static void merit(const tip_t *m, const double *z, const double *t, const double *f, const double *l, const double *c,
                   double mu, double *phi, double *theta) {
   double ph = 0.0, th = 0.0;
   for (int s = 0; s < NS; s++) {
     for (int k = 0; k <= m->N; k++) {
       int st = ST(m, s, k);
+      double slack[2 * NZ + 1];
+      int n = 0;
       ph += l[st];
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i)) ph -= mu * log(z[NZ * st + i] - lo_of(m, i));
-        if (has_hi(m, s, k, i)) ph -= mu * log(hi_of(m, i) - z[NZ * st + i]);
+        if (has_lo(m, s, k, i)) slack[n++] = z[NZ * st + i] - lo_of(m, i);
+        if (has_hi(m, s, k, i)) slack[n++] = hi_of(m, i) - z[NZ * st + i];
+      }
+      if (k < m->N) slack[n++] = t[st];
+      double prod = 1.0;
+      int positive = 1;
+      for (int j = 0; j < n; j++) {
+        positive &= slack[j] > 0.0;
+        prod *= slack[j];
+      }
+      if (positive && prod >= 1e-250 && prod <= 1e250) {
+        ph -= mu * log(prod);
+      } else {
+        for (int j = 0; j < n; j++) ph -= mu * log(slack[j]);
       }
       if (k < m->N) {
-        ph -= mu * log(t[st]);
         th += fabs(c[st] - t[st]);
         for (int r = 0; r < NXI; r++) th += fabs(f[NXI * st + r] - z[NZ * ST(m, s, k + 1) + r]);
       }
