@@ -22,7 +22,16 @@ import yaml
 from towkite.nmpc import build
 from towkite.nmpc.controller import MultiStageNMPC
 from towkite.nmpc.problem import N_SCEN, NMPCSettings
-from towkite.nmpc.tree_ip import N_XI, N_Z, SOLVED, TreeIPSolver, _bind, stacked_index, stage_functions
+from towkite.nmpc.tree_ip import (
+    N_XI,
+    N_Z,
+    SOLVED,
+    TreeIPSolver,
+    _bind,
+    require_jacobian_structure,
+    stacked_index,
+    stage_functions,
+)
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])
@@ -266,3 +275,13 @@ def test_a_failed_solve_is_recorded_with_its_fallback(cache, model, settings):
     assert not stats["success"] and stats["iter_count"] == 2 and stats["kkt_error"] > settings.fatrop_tol
     assert failing._cold_next
 
+
+
+def test_the_jacobian_structure_the_c_step_relies_on_is_checked():
+    """f = [x_next(x, u), u] passes; x_next depending on u_prev or σ, or a u_prev row that is not u's, is refused."""
+    z = ca.SX.sym("z", N_Z)
+    x, u_prev, u, sigma = z[:3], z[3], z[4], z[5]
+    require_jacobian_structure(ca.jacobian(ca.vertcat(ca.sin(x) * u, u), z))
+    for f in (ca.vertcat(x * u_prev, u), ca.vertcat(x + sigma, u), ca.vertcat(x * u, 2 * u), ca.vertcat(x, u_prev)):
+        with pytest.raises(RuntimeError, match=r"f = \[x_next\(x, u\), u\]"):
+            require_jacobian_structure(ca.jacobian(f, z))

@@ -93,11 +93,13 @@ def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Functio
     cost = weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * sigma**2) + par[1] * thrust
     c = model.height(x_next) + sigma - model.params.h_min - par[0]
     z = ca.vertcat(xi, v)
+    jac = ca.jacobian(f, z)
+    require_jacobian_structure(jac)
     hess = ca.hessian(cost + ca.dot(lam, f) - y * c, z)[0]
     dense = ca.densify
     opts = {"cse": True}
     stage = ca.Function("ts_stage", [xi, v, d, par, lam, y],
-                        [f, dense(ca.jacobian(f, z)), cost, dense(ca.gradient(cost, z)), c, dense(ca.gradient(c, z)),
+                        [f, dense(jac), cost, dense(ca.gradient(cost, z)), c, dense(ca.gradient(c, z)),
                          dense(hess)], opts)
     value = ca.Function("ts_val", [xi, v, d, par], [f, cost, c], opts)
     zN = ca.SX.sym("z", N_Z)
@@ -105,6 +107,21 @@ def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Functio
     term = ca.Function("ts_term", [zN, d], [lN, dense(ca.gradient(lN, zN)), dense(ca.hessian(lN, zN)[0])], opts)
     term_value = ca.Function("ts_tval", [zN, d], [lN], opts)
     return [stage, value, term, term_value]
+
+
+def require_jacobian_structure(jac: ca.SX) -> None:
+    """Raise RuntimeError unless ``jac`` = ∂f/∂(xi, v) (4 × 6) has the structure ``csrc/tree_ip.c`` relies on.
+
+    The C Riccati step skips the zero columns of u_prev and σ in the rows of the kite states and takes the row of
+    the next u_prev as the unit row of u (f = [x_next(x, u), u]).
+    """
+    zero_cols = jac[:N_X, [N_X, N_Z - 1]]
+    unit_row = ca.densify(jac[N_X, :])
+    if zero_cols.nnz() > 0 or not unit_row.is_constant() or \
+            not np.array_equal(np.array(ca.DM(unit_row)).ravel(), np.eye(N_Z)[N_XI]):
+        raise RuntimeError("tree_ip: the stage dynamics must be f = [x_next(x, u), u] (x_next independent of "
+                           "u_prev and σ): csrc/tree_ip.c's Riccati step skips those Jacobian entries; change its "
+                           "loops with the formulation")
 
 
 def generate_source(model: KiteModel, settings: NMPCSettings) -> str:

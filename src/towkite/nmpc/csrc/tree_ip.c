@@ -41,6 +41,13 @@ enum { V_U = Z_U - NXI, V_SIGMA = Z_SIGMA - NXI };
 #define NROOT (1 + NS)
 #define FILTER_MAX 512
 
+/* The structure of the dynamics' Jacobian J = d f / d z (NXI x NZ), f = (x_next(theta, phi, psi, u), u): the rows
+   of x_next depend on the kite states and u only (columns Z_UPREV and Z_SIGMA are zero), and the row of u_prev is
+   the unit row of Z_U (checked when the stage functions are generated, towkite.nmpc.tree_ip). The loops below skip
+   the zero terms and add the unit ones in the order of the full products, so they give the same numbers. */
+#define JAC_COLS 4
+static const int jac_col[JAC_COLS] = {Z_THETA, Z_PHI, Z_PSI, Z_U};
+
 /* The status codes and the names recorded for them: the one table of both (TIP_SOLVED first, 0). */
 #define TIP_STATUS_TABLE(X)                       \
   X(TIP_SOLVED, "Solve_Succeeded")                \
@@ -267,7 +274,11 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
         if (has_lo(m, s, k, i)) r -= m->zl[NZ * st + i];
         if (has_hi(m, s, k, i)) r += m->zu[NZ * st + i];
         if (k < m->N) {
-          for (int rr = 0; rr < NXI; rr++) r += m->J[NXI * NZ * st + NXI * i + rr] * m->pi[NXI * ST(m, s, k + 1) + rr];
+          if (i != Z_UPREV && i != Z_SIGMA) {
+            const double *pn = m->pi + NXI * ST(m, s, k + 1);
+            for (int rr = 0; rr < NX; rr++) r += m->J[NXI * NZ * st + NXI * i + rr] * pn[rr];
+            if (i == Z_U) r += pn[Z_UPREV];
+          }
           r -= m->gc[NZ * st + i] * m->y[st];
         }
         if (i < NXI) r -= m->pi[NXI * st + i];
@@ -403,21 +414,39 @@ static int riccati_chain(tip_t *m, int s) {
       for (int c2 = 0; c2 < NXI; c2++) a += Pn[r + NXI * c2] * b[c2];
       Pbp[r] = a;
     }
-    for (int j = 0; j < NZ; j++)
+    /* PJ = Pn J on the non-zero columns of J */
+    for (int c = 0; c < JAC_COLS; c++) {
+      int j = jac_col[c];
       for (int r = 0; r < NXI; r++) {
         double a = 0.0;
-        for (int c2 = 0; c2 < NXI; c2++) a += Pn[r + NXI * c2] * J[c2 + NXI * j];
+        for (int c2 = 0; c2 < NX; c2++) a += Pn[r + NXI * c2] * J[c2 + NXI * j];
+        if (j == Z_U) a += Pn[r + NXI * Z_UPREV];
         PJ[r + NXI * j] = a;
       }
-    for (int j = 0; j < NZ; j++) {
+    }
+    /* M = Q + J^T Pn J from Q's lower triangle (Q where a zero column of J is involved), mv = q + J^T Pbp */
+    for (int j = 0; j < NZ; j++)
       for (int i = j; i < NZ; i++) {
+        M[i + NZ * j] = Q[i + NZ * j];
+        M[j + NZ * i] = Q[i + NZ * j];
+      }
+    for (int c = 0; c < JAC_COLS; c++) {
+      int j = jac_col[c];
+      for (int ci = c; ci < JAC_COLS; ci++) {
+        int i = jac_col[ci];
         double a = Q[i + NZ * j];
-        for (int r = 0; r < NXI; r++) a += J[r + NXI * i] * PJ[r + NXI * j];
+        for (int r = 0; r < NX; r++) a += J[r + NXI * i] * PJ[r + NXI * j];
+        if (i == Z_U) a += PJ[Z_UPREV + NXI * j];
         M[i + NZ * j] = a;
         M[j + NZ * i] = a;
       }
+    }
+    for (int j = 0; j < NZ; j++) {
       double a = q[j];
-      for (int r = 0; r < NXI; r++) a += J[r + NXI * j] * Pbp[r];
+      if (j != Z_UPREV && j != Z_SIGMA) {
+        for (int r = 0; r < NX; r++) a += J[r + NXI * j] * Pbp[r];
+        if (j == Z_U) a += Pbp[Z_UPREV];
+      }
       mv[j] = a;
     }
     /* eliminate v = (u, sigma): Mvv = M[NXI:NZ, NXI:NZ] */
@@ -523,7 +552,10 @@ static int newton_step(tip_t *m, double mu, double delta) {
       }
       for (int rr = 0; rr < NXI; rr++) {
         double acc = m->f[NXI * sk + rr] - m->z[NZ * sn + rr];
-        for (int j = 0; j < NZ; j++) acc += J[rr + NXI * j] * dzk[j];
+        if (rr < NX)
+          for (int c = 0; c < JAC_COLS; c++) acc += J[rr + NXI * jac_col[c]] * dzk[jac_col[c]];
+        else
+          acc += dzk[Z_U];
         dzn[rr] = acc;
       }
       if (k + 1 == N) {
