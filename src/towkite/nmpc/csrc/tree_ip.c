@@ -41,6 +41,13 @@ enum { V_U = Z_U - NXI, V_SIGMA = Z_SIGMA - NXI };
 #define NROOT (1 + NS)
 #define FILTER_MAX 512
 
+/* The structure of the dynamics' Jacobian J = d f / d z (NXI x NZ), f = (x_next(theta, phi, psi, u), u): the rows
+   of x_next depend on the kite states and u only (columns Z_UPREV and Z_SIGMA are zero), and the row of u_prev is
+   the unit row of Z_U (checked when the stage functions are generated, towkite.nmpc.tree_ip). The loops below skip
+   the zero terms and add the unit ones in the order of the full products, so they give the same numbers. */
+#define JAC_COLS 4
+static const int jac_col[JAC_COLS] = {Z_THETA, Z_PHI, Z_PSI, Z_U};
+
 /* The status codes and the names recorded for them: the one table of both (TIP_SOLVED first, 0). */
 #define TIP_STATUS_TABLE(X)                       \
   X(TIP_SOLVED, "Solve_Succeeded")                \
@@ -113,6 +120,18 @@ typedef struct {
 } tip_t;
 
 #define ST(m, s, k) ((s) * ((m)->N + 1) + (k))
+
+/* ---- scalar helpers --------------------------------------------------------------------------- */
+
+/* fmax / fmin of an accumulator `acc` (never NaN) and a value, inlined: a NaN `x` leaves `acc` as fmax and fmin do.
+   (Without -ffinite-math-only the compiler calls libm's fmax and fmin, which were ~4 % of a solve.) */
+static inline double acc_max(double acc, double x) { return x > acc ? x : acc; }
+static inline double acc_min(double acc, double x) { return x < acc ? x : acc; }
+/* fmax(fmin(v, hi), lo) for finite lo <= hi, inlined (a NaN v gives hi, as there) */
+static inline double clamp_to(double v, double lo, double hi) {
+  double a = v <= hi ? v : hi;
+  return a >= lo ? a : lo;
+}
 
 /* ---- bounds of the stage variables ---------------------------------------------------------- */
 
@@ -196,20 +215,35 @@ static void eval_values(tip_t *m) {
 
 /* ---- merit quantities -------------------------------------------------------------------------- */
 
-/* barrier objective and l1 constraint violation of (z, t) with values (f, l, c) */
+/* barrier objective and l1 constraint violation of (z, t) with values (f, l, c).
+   The barrier terms of a stage (up to ten slacks) take one log of their product; a stage whose product leaves
+   [1e-250, 1e250], or has a slack that is not positive, takes one log per slack. */
 static void merit(const tip_t *m, const double *z, const double *t, const double *f, const double *l, const double *c,
                   double mu, double *phi, double *theta) {
   double ph = 0.0, th = 0.0;
   for (int s = 0; s < NS; s++) {
     for (int k = 0; k <= m->N; k++) {
       int st = ST(m, s, k);
+      double slack[2 * NZ + 1];
+      int n = 0;
       ph += l[st];
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i)) ph -= mu * log(z[NZ * st + i] - lo_of(m, i));
-        if (has_hi(m, s, k, i)) ph -= mu * log(hi_of(m, i) - z[NZ * st + i]);
+        if (has_lo(m, s, k, i)) slack[n++] = z[NZ * st + i] - lo_of(m, i);
+        if (has_hi(m, s, k, i)) slack[n++] = hi_of(m, i) - z[NZ * st + i];
+      }
+      if (k < m->N) slack[n++] = t[st];
+      double prod = 1.0;
+      int positive = 1;
+      for (int j = 0; j < n; j++) {
+        positive &= slack[j] > 0.0;
+        prod *= slack[j];
+      }
+      if (positive && prod >= 1e-250 && prod <= 1e250) {
+        ph -= mu * log(prod);
+      } else {
+        for (int j = 0; j < n; j++) ph -= mu * log(slack[j]);
       }
       if (k < m->N) {
-        ph -= mu * log(t[st]);
         th += fabs(c[st] - t[st]);
         for (int r = 0; r < NXI; r++) th += fabs(f[NXI * st + r] - z[NZ * ST(m, s, k + 1) + r]);
       }
@@ -240,7 +274,11 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
         if (has_lo(m, s, k, i)) r -= m->zl[NZ * st + i];
         if (has_hi(m, s, k, i)) r += m->zu[NZ * st + i];
         if (k < m->N) {
-          for (int rr = 0; rr < NXI; rr++) r += m->J[NXI * NZ * st + NXI * i + rr] * m->pi[NXI * ST(m, s, k + 1) + rr];
+          if (i != Z_UPREV && i != Z_SIGMA) {
+            const double *pn = m->pi + NXI * ST(m, s, k + 1);
+            for (int rr = 0; rr < NX; rr++) r += m->J[NXI * NZ * st + NXI * i + rr] * pn[rr];
+            if (i == Z_U) r += pn[Z_UPREV];
+          }
           r -= m->gc[NZ * st + i] * m->y[st];
         }
         if (i < NXI) r -= m->pi[NXI * st + i];
@@ -253,35 +291,35 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
       for (int i = 0; i < NZ; i++) {
         if (has_lo(m, s, k, i)) {
           double pr = (z[i] - lo_of(m, i)) * m->zl[NZ * st + i];
-          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
-          e.compl0 = fmax(e.compl0, fabs(pr));
+          e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
+          e.compl0 = acc_max(e.compl0, fabs(pr));
           sum_bound += m->zl[NZ * st + i];
           n_bound++;
         }
         if (has_hi(m, s, k, i)) {
           double pr = (hi_of(m, i) - z[i]) * m->zu[NZ * st + i];
-          e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
-          e.compl0 = fmax(e.compl0, fabs(pr));
+          e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
+          e.compl0 = acc_max(e.compl0, fabs(pr));
           sum_bound += m->zu[NZ * st + i];
           n_bound++;
         }
       }
       if (k < m->N) {
         double pr = m->t[st] * m->y[st];
-        e.compl_mu = fmax(e.compl_mu, fabs(pr - mu));
-        e.compl0 = fmax(e.compl0, fabs(pr));
+        e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
+        e.compl0 = acc_max(e.compl0, fabs(pr));
         sum_bound += m->y[st];
         n_bound++;
-        e.primal = fmax(e.primal, fabs(m->c[st] - m->t[st]));
+        e.primal = acc_max(e.primal, fabs(m->c[st] - m->t[st]));
         for (int r = 0; r < NXI; r++) {
-          e.primal = fmax(e.primal, fabs(m->f[NXI * st + r] - m->z[NZ * ST(m, s, k + 1) + r]));
+          e.primal = acc_max(e.primal, fabs(m->f[NXI * st + r] - m->z[NZ * ST(m, s, k + 1) + r]));
           sum_mult += fabs(m->pi[NXI * ST(m, s, k + 1) + r]);
           n_mult++;
         }
       }
     }
   }
-  e.dual = fmax(e.dual, fabs(ru0));
+  e.dual = acc_max(e.dual, fabs(ru0));
   const double smax = 100.0;
   e.sd = fmax(smax, (sum_mult + sum_bound) / (double)(n_mult + n_bound)) / smax;
   e.sc = fmax(smax, sum_bound / (double)n_bound) / smax;
@@ -376,21 +414,39 @@ static int riccati_chain(tip_t *m, int s) {
       for (int c2 = 0; c2 < NXI; c2++) a += Pn[r + NXI * c2] * b[c2];
       Pbp[r] = a;
     }
-    for (int j = 0; j < NZ; j++)
+    /* PJ = Pn J on the non-zero columns of J */
+    for (int c = 0; c < JAC_COLS; c++) {
+      int j = jac_col[c];
       for (int r = 0; r < NXI; r++) {
         double a = 0.0;
-        for (int c2 = 0; c2 < NXI; c2++) a += Pn[r + NXI * c2] * J[c2 + NXI * j];
+        for (int c2 = 0; c2 < NX; c2++) a += Pn[r + NXI * c2] * J[c2 + NXI * j];
+        if (j == Z_U) a += Pn[r + NXI * Z_UPREV];
         PJ[r + NXI * j] = a;
       }
-    for (int j = 0; j < NZ; j++) {
+    }
+    /* M = Q + J^T Pn J from Q's lower triangle (Q where a zero column of J is involved), mv = q + J^T Pbp */
+    for (int j = 0; j < NZ; j++)
       for (int i = j; i < NZ; i++) {
+        M[i + NZ * j] = Q[i + NZ * j];
+        M[j + NZ * i] = Q[i + NZ * j];
+      }
+    for (int c = 0; c < JAC_COLS; c++) {
+      int j = jac_col[c];
+      for (int ci = c; ci < JAC_COLS; ci++) {
+        int i = jac_col[ci];
         double a = Q[i + NZ * j];
-        for (int r = 0; r < NXI; r++) a += J[r + NXI * i] * PJ[r + NXI * j];
+        for (int r = 0; r < NX; r++) a += J[r + NXI * i] * PJ[r + NXI * j];
+        if (i == Z_U) a += PJ[Z_UPREV + NXI * j];
         M[i + NZ * j] = a;
         M[j + NZ * i] = a;
       }
+    }
+    for (int j = 0; j < NZ; j++) {
       double a = q[j];
-      for (int r = 0; r < NXI; r++) a += J[r + NXI * j] * Pbp[r];
+      if (j != Z_UPREV && j != Z_SIGMA) {
+        for (int r = 0; r < NX; r++) a += J[r + NXI * j] * Pbp[r];
+        if (j == Z_U) a += Pbp[Z_UPREV];
+      }
       mv[j] = a;
     }
     /* eliminate v = (u, sigma): Mvv = M[NXI:NZ, NXI:NZ] */
@@ -496,7 +552,10 @@ static int newton_step(tip_t *m, double mu, double delta) {
       }
       for (int rr = 0; rr < NXI; rr++) {
         double acc = m->f[NXI * sk + rr] - m->z[NZ * sn + rr];
-        for (int j = 0; j < NZ; j++) acc += J[rr + NXI * j] * dzk[j];
+        if (rr < NX)
+          for (int c = 0; c < JAC_COLS; c++) acc += J[rr + NXI * jac_col[c]] * dzk[jac_col[c]];
+        else
+          acc += dzk[Z_U];
         dzn[rr] = acc;
       }
       if (k + 1 == N) {
@@ -553,10 +612,10 @@ static double max_primal_step(const tip_t *m, double tau) {
       int st = ST(m, s, k);
       const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i) && dz[i] < 0) a = fmin(a, -tau * (z[i] - lo_of(m, i)) / dz[i]);
-        if (has_hi(m, s, k, i) && dz[i] > 0) a = fmin(a, tau * (hi_of(m, i) - z[i]) / dz[i]);
+        if (has_lo(m, s, k, i) && dz[i] < 0) a = acc_min(a, -tau * (z[i] - lo_of(m, i)) / dz[i]);
+        if (has_hi(m, s, k, i) && dz[i] > 0) a = acc_min(a, tau * (hi_of(m, i) - z[i]) / dz[i]);
       }
-      if (k < m->N && m->dt[st] < 0) a = fmin(a, -tau * m->t[st] / m->dt[st]);
+      if (k < m->N && m->dt[st] < 0) a = acc_min(a, -tau * m->t[st] / m->dt[st]);
     }
   return a;
 }
@@ -567,10 +626,10 @@ static double max_dual_step(const tip_t *m, double tau) {
     for (int k = 0; k <= m->N; k++) {
       int st = ST(m, s, k);
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0) a = fmin(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
-        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0) a = fmin(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
+        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0) a = acc_min(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
+        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0) a = acc_min(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
       }
-      if (k < m->N && m->dy[st] < 0) a = fmin(a, -tau * m->y[st] / m->dy[st]);
+      if (k < m->N && m->dy[st] < 0) a = acc_min(a, -tau * m->y[st] / m->dy[st]);
     }
   return a;
 }
@@ -767,6 +826,7 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
   m->delta_last = 0.0;
   m->nfilter = 0;
   kkt_t e = {0};
+  double phi_acc = 0.0, theta_acc = 0.0, mu_acc = -1.0; /* merit of the last accepted trial, at mu_acc */
   for (;; iter++) {
     for (int s = 0; s < NS; s++) {
       for (int k = 0; k < N; k++) eval_stage(m, s, k);
@@ -791,8 +851,10 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       tau = fmax(0.99, 1.0 - mu);
       m->nfilter = 0;
     }
-    double phi0, theta0;
-    merit(m, m->z, m->t, m->f, m->l, m->c, mu, &phi0, &theta0);
+    double phi0 = phi_acc, theta0 = theta_acc;
+    /* the merit of the point the last line search accepted, unless mu changed since (ts_stage's f, l, c are
+       ts_val's to the bit: one expression graph) */
+    if (mu != mu_acc) merit(m, m->z, m->t, m->f, m->l, m->c, mu, &phi0, &theta0);
     if (iter == 0) {
       m->theta_max = 1e4 * fmax(1.0, theta0);
       m->theta_min = 1e-4 * fmax(1.0, theta0);
@@ -829,6 +891,9 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       eval_values(m);
       double phi_t, theta_t;
       merit(m, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, mu, &phi_t, &theta_t);
+      phi_acc = phi_t;
+      theta_acc = theta_t;
+      mu_acc = mu;
       if (isfinite(phi_t) && theta_t <= m->theta_max && !in_filter(m, theta_t, phi_t)) {
         int switching = D < 0 && alpha * pow(-D, s_phi) > pow(theta0, s_theta);
         if (theta0 <= m->theta_min && switching) {
@@ -858,16 +923,16 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
         for (int i = 0; i < NZ; i++) {
           if (has_lo(m, s, k, i)) {
             double v = m->zl[NZ * st + i] + alpha_z * m->dzl[NZ * st + i], sl = z[i] - lo_of(m, i);
-            m->zl[NZ * st + i] = fmax(fmin(v, 1e10 * mu / sl), mu / (1e10 * sl));
+            m->zl[NZ * st + i] = clamp_to(v, mu / (1e10 * sl), 1e10 * mu / sl);
           }
           if (has_hi(m, s, k, i)) {
             double v = m->zu[NZ * st + i] + alpha_z * m->dzu[NZ * st + i], su = hi_of(m, i) - z[i];
-            m->zu[NZ * st + i] = fmax(fmin(v, 1e10 * mu / su), mu / (1e10 * su));
+            m->zu[NZ * st + i] = clamp_to(v, mu / (1e10 * su), 1e10 * mu / su);
           }
         }
         if (k < N) {
           double v = m->y[st] + alpha_z * m->dy[st];
-          m->y[st] = fmax(fmin(v, 1e10 * mu / m->t[st]), mu / (1e10 * m->t[st]));
+          m->y[st] = clamp_to(v, mu / (1e10 * m->t[st]), 1e10 * mu / m->t[st]);
         }
       }
     /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) */
