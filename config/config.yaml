@@ -35,7 +35,7 @@ nmpc:                       # paper eq. (8), (14), (15)
   max_iter: 200
   tol: 1.0e-6                # IPOPT tolerance (and fatrop's when fatrop_tol is null)
   fatrop_tol: 1.0e-4          # tree_ip and fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
-  mu_init: 3.0e-2             # tree_ip / fatrop initial barrier parameter (measured on closed-loop estimates, config/README.md)
+  mu_init: 0.1                # tree_ip / fatrop initial barrier parameter: IPOPT's; +3.9 % closed-loop thrust over 3e-2 (config/README.md)
   compiled: true              # fatrop: exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
   bound_push: 5.0e-2           # tree_ip / fatrop bound_push
   layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)

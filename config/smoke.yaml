@@ -22,7 +22,7 @@ nmpc:
   max_iter: 200
   tol: 1.0e-6
   fatrop_tol: 1.0e-4
-  mu_init: 3.0e-2
+  mu_init: 0.1
   compiled: true
   bound_push: 5.0e-2
   layout: series
