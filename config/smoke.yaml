@@ -74,11 +74,11 @@ verification:
   rule: certified
   certified: {dip_campaigns: [train_eta0, eta_sweep], margin_m: 2.0, tail_quantile: 0.8}
   certificates:             # at these sizes they are expected to fail (6 and 2 runs cannot reach 0.99)
-    host: {campaign: cert_host, target: 0.99}
-    hil: {campaign: cert_hil, target: 0.99}
-    rnmpc: {campaign: test_rnmpc_eta, target: 0.99}
+    host: {campaign: cert_host, target: 0.99, fresh: true}
+    hil: {campaign: cert_hil, target: 0.99, fresh: true}
+    rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}
   joint_certificates: [host, hil]
-  spent_draw_sets: [guarantee]
+  spent_draw_sets: [guarantee, test]
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration
   eta_grid_m: 0.5

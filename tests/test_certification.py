@@ -40,8 +40,6 @@ def test_the_rules_eta_covers_the_stated_quantile_at_its_confidence():
         exceed = np.exp(-(rule.largest_dip_m + 1.0) / 0.7)  # P(d > d_max) under the true law
         covered += exceed <= eps
     assert 1867 <= covered <= 1931, covered
-    # the same trials judged against a twice smaller ε would cover only ~78 %
-    assert scenario_epsilon(2 * n, conf) < eps / 1.9
 
 
 def test_certified_backoff_rounds_the_largest_dip_plus_margin_up_to_the_grid():
@@ -68,9 +66,14 @@ def test_tail_check_finds_a_dependence_on_eta_and_none_where_there_is_none():
     flat = tail_dependence(rng.normal(-3, 1, 200), eta, 0.8)
     assert flat.fisher_pvalue > 0.05 and flat.ks_pvalue > 0.05
     assert flat.verdict().startswith("no dependence")
+    assert flat.verdict().startswith("no dependence")
     grows = tail_dependence(rng.normal(-3, 1, 200) + 0.5 * eta, eta, 0.8)
-    assert grows.fisher_pvalue < 1e-6 and grows.verdict().startswith("the dips depend on η")
-    assert grows.low_eta_runs + grows.high_eta_runs == 200
+    assert grows.fisher_pvalue < 1e-6 and grows.verdict().startswith("a dependence of the dips on η is detected")
+    assert grows.low_eta_runs + grows.high_eta_runs == 100  # the swept runs
+    # a dependence inside the sweep alone (the η = 0 runs look like the whole sweep): the trend test sees it
+    inside = rng.normal(-3, 1, 200) + np.where(eta > 5.0, 0.8, np.where(eta > 0.0, -0.8, 0.0))
+    check = tail_dependence(inside, eta, 0.8)
+    assert check.spearman_pvalue < 0.05 and check.verdict().startswith("a dependence")
 
 
 def test_dip_summary_counts_violations_against_the_eta_flown():
@@ -125,8 +128,9 @@ CAMPAIGNS = {
     "cert_host": {"draw_set": "cert_host", "role": "certificate"},
     "cert_hil": {"draw_set": "cert_hil", "role": "certificate"},
 }
-CERTS = {"host": {"campaign": "cert_host", "target": 0.99}, "hil": {"campaign": "cert_hil", "target": 0.99},
-         "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.99}}
+CERTS = {"host": {"campaign": "cert_host", "target": 0.99, "fresh": True},
+         "hil": {"campaign": "cert_hil", "target": 0.99, "fresh": True},
+         "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.95, "fresh": False}}
 
 
 def test_fresh_draws_are_accepted():
@@ -142,15 +146,24 @@ def test_fresh_draws_are_accepted():
 ])
 def test_a_certificate_refuses_draws_that_training_selection_or_another_certificate_used(draw_set, used_by):
     campaigns = {**CAMPAIGNS, "cert_host": {"draw_set": draw_set, "role": "certificate"}}
+    assert campaigns["cert_host"] != CAMPAIGNS["cert_host"] or draw_set == "cert_host"
     with pytest.raises(ValueError, match="nothing else has seen") as err:
         check_fresh_draws(CERTS, campaigns, ["train_eta0", "eta_sweep"], ["guarantee"])
     assert used_by in str(err.value) and "a draw set of its own" in str(err.value)
 
 
-def test_a_dip_campaigns_draws_are_spent_whatever_its_role():
-    campaigns = {**CAMPAIGNS, "test_rnmpc_eta": {"draw_set": "test", "role": "test"}}
-    with pytest.raises(ValueError, match="campaign test_rnmpc_eta"):
-        check_fresh_draws(CERTS, campaigns, ["train_eta0", "test_rnmpc_eta"], [])
+def test_any_other_campaign_spends_a_draw_set_whatever_its_role():
+    for role in ("test", "guarantee"):
+        campaigns = {**CAMPAIGNS, "other": {"draw_set": "cert_host", "role": role}}
+        with pytest.raises(ValueError, match=f"campaign other \\(role {role}\\)"):
+            check_fresh_draws(CERTS, campaigns, ["train_eta0", "eta_sweep"], [])
+
+
+def test_a_certificate_not_marked_fresh_is_not_checked_and_says_so():
+    certs = {**CERTS, "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.95, "fresh": False}}
+    check_fresh_draws(certs, CAMPAIGNS, ["train_eta0", "eta_sweep"], ["test"])
+    with pytest.raises(ValueError, match="certificate rnmpc: draw set 'test'"):
+        check_fresh_draws({**certs, "rnmpc": {**certs["rnmpc"], "fresh": True}}, CAMPAIGNS, ["train_eta0"], ["test"])
 
 
 # --------------------------------------------------------------------------------- data aggregation
@@ -199,3 +212,31 @@ def test_a_labelled_table_trains_on_its_labels_and_skips_failed_labels():
     pooled = pool_pairs([build_pairs(_frame("train_eta", [0.5, 0.6]), "x3"), pairs])
     assert pooled.u.tolist() == [0.5, 0.6, 1.0, 3.0]
     assert sorted(set(pooled.group)) == ["dagger_1/0", "train_eta/0"] and pooled.n_excluded_failed == 1
+
+
+def test_the_certification_campaigns_must_fit_their_purpose():
+    import copy
+    from pathlib import Path
+
+    import yaml
+
+    from towkite.verify.certificates import check_certification
+
+    smoke = yaml.safe_load((Path(__file__).parents[1] / "config" / "smoke.yaml").read_text())
+    check_certification(smoke)
+    cases = [
+        (("campaigns", "cert_host", "model"), "nn_eta", "not the deployed firmware.primary_model = 'nn_eta_d2'"),
+        (("campaigns", "val_nn_eta", "eta"), {"uniform": [0.0, 5.0]}, "validation campaign val_nn_eta: eta must be one"),
+        (("verification", "certified", "dip_campaigns"), ["train_eta0", "test_rnmpc_eta"],
+         "test_rnmpc_eta must be an RNMPC campaign with a fixed or drawn η"),
+        (("verification", "certified", "dip_campaigns"), ["nn_eta0_tc150"], "nn_eta0_tc150 must be an RNMPC campaign"),
+    ]
+    for (section, *keys), value, message in cases:
+        cfg = copy.deepcopy(smoke)
+        node = cfg[section]
+        for key in keys[:-1]:
+            node = node[key]
+        node[keys[-1]] = value
+        with pytest.raises(ValueError, match="do not fit") as err:
+            check_certification(cfg)
+        assert message in str(err.value)

@@ -60,11 +60,25 @@ def test_split_by_run_shares_no_run_and_is_seeded():
     train, val = split_by_run(pairs.group, 0.3, seed=3)
     assert not (train & val).any() and (train | val).all()
     assert set(pairs.group[train]).isdisjoint(pairs.group[val])
-    assert len(set(pairs.group[val])) == 3
+    assert 1 <= len(set(pairs.group[val])) <= 9
     again, _ = split_by_run(pairs.group, 0.3, seed=3)
     np.testing.assert_array_equal(train, again)
     other, _ = split_by_run(pairs.group, 0.3, seed=4)
     assert not np.array_equal(train, other)
+
+
+def test_a_run_keeps_its_side_in_a_larger_pool():
+    """Data aggregation pools a network's runs with new ones: no run may change sides, or the fine-tuned network
+    would be validated on runs its starting point trained on."""
+    base = np.array([f"train_eta/{r}" for r in range(100)])
+    pooled = np.r_[base, [f"dagger_1/{r}" for r in range(50)]]
+    _, val_base = split_by_run(base, 0.2, seed=1)
+    _, val_pooled = split_by_run(pooled, 0.2, seed=1)
+    np.testing.assert_array_equal(val_pooled[:100], val_base)
+    assert 10 <= val_base.sum() <= 30 and 20 <= val_pooled.sum() <= 45  # Binomial(100 / 150, 0.2), ±2.5 sd
+    # every side holds at least one run, even where the draw would leave one empty
+    train, val = split_by_run(np.array(["a", "b"]), 0.01, seed=0)
+    assert train.any() and val.any()
 
 
 @pytest.mark.parametrize("fraction", [0.0, 1.0, -0.1])

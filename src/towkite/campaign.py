@@ -60,7 +60,8 @@ class CampaignSpec:
     model : str or None
         Network name for ``nn``/``nnq`` campaigns (a key of the config's ``models``).
     role : str
-        ``train``, ``test`` (a Table II column), ``sweep`` or ``guarantee``.
+        ``train``, ``test`` (a Table II column), ``sweep``, ``guarantee`` (a plain bound), ``validation`` (a network
+        step on the validation draws) or ``certificate``.
     source : str
         ``host`` (EKF and controller in Python) or ``hil`` (firmware under QEMU).
     label : str or None

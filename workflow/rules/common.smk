@@ -6,7 +6,7 @@ import os
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
-from towkite.verify.certificates import check_fresh_draws
+from towkite.verify.certificates import check_certification, check_fresh_draws
 from towkite.verify.settings import VerificationSettings
 
 # The closed schema, strictly (integers are integers, numbers are finite), then every name the config refers to.
@@ -24,6 +24,7 @@ DIP_CAMPAIGNS = tuple(VERIFICATION.certified["dip_campaigns"])
 VALIDATION_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.role == "validation")
 # a certificate's draws must be fresh: no training, sweep, validation or dip campaign and no other certificate
 check_fresh_draws(VERIFICATION.certificates, config["campaigns"], DIP_CAMPAIGNS, VERIFICATION.spent_draw_sets)
+check_certification(config)
 
 #: Final targets of `rule all`; each rule file extends it with what it makes.
 ALL_TARGETS = []
@@ -115,6 +116,14 @@ def simulate_params(wildcards):
             if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")
         }
     return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
+
+
+def network_of(campaign):
+    """The file a network campaign's table records the SHA-256 of: weights.json (host) or the firmware image (HIL)."""
+    spec = CAMPAIGNS[campaign]
+    if spec.source == "hil":
+        return firmware_file(spec.model, "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf")
+    return model_file(spec.model, "weights.json") if spec.controller == "nn" else None
 
 
 def steps_per_run(campaign):

@@ -17,7 +17,8 @@ rule fit_psat:
     benchmark:
         benchmark_file("fit_psat")
     params:
-        # only the keys fit_psat uses, so editing the guarantee settings does not rerun it
+        # only the keys fit_psat uses, so editing the guarantee's own settings does not rerun it (confidence and the
+        # certified rule's keys are among them: psat.json states the rule's confidence and tail check)
         settings=VERIFICATION.psat_params(),
         campaign=VERIFICATION.sweep_campaign,
         spec=config["campaigns"][VERIFICATION.sweep_campaign],
@@ -38,6 +39,8 @@ rule guarantee:
         certificates=[campaign_table(e["campaign"]) for e in VERIFICATION.certificates.values()],
         validation=[campaign_table(c) for c in VALIDATION_CAMPAIGNS],
         psat=PSAT_JSON,
+        # the networks the certificates flew: each table must record their hash
+        networks=sorted({network_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
     output:
         json=GUARANTEE_JSON,
         png=report(DIPS_PNG, category="Verification", subcategory="certificates"),
@@ -59,6 +62,7 @@ rule guarantee:
         certificates={k: dict(v) for k, v in VERIFICATION.certificates.items()},
         joint=list(VERIFICATION.joint_certificates),
         validation=list(VALIDATION_CAMPAIGNS),
+        networks={e["campaign"]: network_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
         all_specs={
             c: config["campaigns"][c]
             for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})

@@ -178,11 +178,13 @@ properties:
         additionalProperties:
           type: object
           additionalProperties: false
-          required: [campaign, target]
+          required: [campaign, target, fresh]
           properties:
             campaign: {$ref: "#/$defs/name"}
             target: {$ref: "#/$defs/probability"}
-      joint_certificates: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
+            # false: a bound on runs whose draws informed earlier choices (reported, not a fresh certificate)
+            fresh: {type: boolean}
+      joint_certificates: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       spent_draw_sets: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
       sweep_campaign: {$ref: "#/$defs/name"}
       window_s: {$ref: "#/$defs/positive"}

@@ -2,7 +2,7 @@
 
 from towkite.artifacts import read_json_checked
 from towkite.scripting import rule_logger
-from towkite.sim.records import check_record
+from towkite.sim.records import check_record, file_sha256
 from towkite.verify.certificates import certification, plot_dips
 from towkite.verify.guarantee import guarantee_from_files
 from towkite.verify.labels import read_campaign
@@ -24,7 +24,14 @@ def _backoff(campaign):
     return float(psat["eta"]) if smk.params.all_specs[campaign]["eta"] == "backoff" else None
 
 
-records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c)) for c, path in evaluated.items()}
+def _network(campaign):
+    # the hash the table must record: of the network the certificate is about
+    path = smk.params.networks.get(campaign)
+    return file_sha256(path) if path else None
+
+
+records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=_network(c))
+           for c, path in evaluated.items()}
 tables = {c: read_campaign(path, ["run", "t", "height_m", "eta"]) for c, path in evaluated.items()}
 extra = certification(
     smk.params.certificates, tables, records, smk.params.all_specs, smk.params.all_steps, smk.params.validation,

@@ -28,4 +28,8 @@ log.info("%d shards, %d runs, %d rows; %d of %d controller calls failed (%.3f %%
          merged["run"].nunique(), len(merged), counts["failed"], counts["calls"], 100 * counts["rate"])
 record = {k: v for k, v in records[0].items() if k not in ("shard", "shards")}
 record["failures"] = counts
+if "label_status" in merged.columns:  # a labelled campaign: its NMPC labels fail within the same budget
+    labels = check_failure_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]), "label_status")
+    log.info("%d of %d label solves failed (left out of training)", labels["failed"], labels["calls"])
+    record["label_failures"] = labels
 write_parquet_atomic(merged, snakemake.output[0], metadata={RECORD_KEY: record})

@@ -12,6 +12,7 @@ contributes to both.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,16 +140,21 @@ def pool_pairs(parts: list[Pairs]) -> Pairs:
 
 
 def split_by_run(group: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded train/validation split of whole runs.
+    """Seeded train/validation split of whole runs, each run's side fixed by its key alone.
+
+    A run goes to validation iff a uniform number drawn from its key and ``seed`` (SHA-256) is below
+    ``val_fraction``, so a run keeps its side in every pool it is part of: a network trained on a pool and one
+    fine-tuned from it on a larger pool (data aggregation) are never validated on each other's training runs.
+    If that leaves a side empty, the run with the smallest (largest) number is moved to it.
 
     Parameters
     ----------
     group : numpy.ndarray, shape (n,)
         Run key of each pair.
     val_fraction : float
-        Fraction of the runs for validation, in (0, 1); at least one run goes to each side.
+        Expected fraction of the runs for validation, in (0, 1); at least one run goes to each side.
     seed : int
-        Seed of the permutation of the runs.
+        Seed of the draw.
 
     Returns
     -------
@@ -160,10 +166,14 @@ def split_by_run(group: np.ndarray, val_fraction: float, seed: int) -> tuple[np.
     runs = np.unique(group)
     if len(runs) < 2:
         raise ValueError(f"a split by run needs at least 2 runs, got {len(runs)}; simulate more runs")
-    n_val = int(np.clip(round(val_fraction * len(runs)), 1, len(runs) - 1))
-    rng = np.random.default_rng(seed)
-    val_runs = rng.permutation(runs)[:n_val]
-    val = np.isin(group, val_runs)
+    draw = np.array([int.from_bytes(hashlib.sha256(f"{seed}:{run}".encode()).digest()[:8], "big") / 2.0**64
+                     for run in runs])
+    val_runs = set(runs[draw < val_fraction])
+    if not val_runs:
+        val_runs = {runs[np.argmin(draw)]}
+    elif len(val_runs) == len(runs):
+        val_runs.discard(runs[np.argmax(draw)])
+    val = np.isin(group, list(val_runs))
     return ~val, val
 
 

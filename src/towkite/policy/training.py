@@ -20,6 +20,7 @@ Every file is written to a temporary name in the same directory and moved into p
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import logging
 import math
@@ -313,7 +314,7 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
         "stopped_early": len(val_hist) < cfg.max_epochs,
         "features": cfg.features,
         "feature_columns": list(pairs.columns),
-        "initialised_from": None if init is None else "a trained network (models.<name>.init)",
+        "initialised_from": None,  # train_and_save records the starting network
         "config": asdict(cfg),
     }
     return TrainResult(model, train_hist, val_hist, best_epoch, metrics)
@@ -453,6 +454,9 @@ def train_and_save(frames: pd.DataFrame | list[pd.DataFrame], cfg: TrainConfig, 
             LOG.info("epoch %5d  train %.4e  val %.4e", epoch, tr, va)
 
     result = train_model(pairs, cfg, progress, None if init is None else load_model(init))
+    if init is not None:  # which network it started from, by content
+        result.metrics["initialised_from"] = {"file": Path(init).name, "model": Path(init).parent.name,
+                                              "sha256": hashlib.sha256(Path(init).read_bytes()).hexdigest()}
     LOG.info("best epoch %d of %d; metrics %s", result.best_epoch, len(result.val_loss),
              {k: v for k, v in result.metrics.items() if k != "config"})
     save_artifacts(result, out_dir)

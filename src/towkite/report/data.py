@@ -150,9 +150,10 @@ def _overview(ctx: ReportContext) -> dict[str, Any]:
     rows, solves, runs = [], 0, 0
     for name, c in ctx.campaigns.items():
         calls = int(round(float(c["duration"]) / float(c["t_c"]))) * int(c["runs"])
-        solves += calls if c["controller"] == "rnmpc" else 0
+        solves += calls if c["controller"] == "rnmpc" or c.get("label") == "rnmpc" else 0  # labelled: one per call
         runs += int(c["runs"])
-        rows.append({"campaign": name, "controller": c["controller"], "model": c.get("model") or "–",
+        controller = c["controller"] + (f" + {c['label']} labels" if c.get("label") else "")
+        rows.append({"campaign": name, "controller": controller, "model": c.get("model") or "–",
                      "eta": _eta_spec(c["eta"]), "t_c_ms": plain(1000.0 * float(c["t_c"])),
                      "noise_std": plain(c["noise_std"]), "runs": count(c["runs"]),
                      "duration_s": plain(c["duration"]), "role": c.get("role", "test"),
@@ -368,7 +369,7 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
               "eta_m": plain(c["eta"]), "draw_set": c["draw_set"], "runs": count(c["runs"]),
               "satisfied": count(c["satisfied"]), "violated": count(c["runs"] - c["satisfied"]),
               "p_sat_lower": fixed(c["p_sat_lower"], 4), "target": plain(c["target"]),
-              "confidence": percent(c["confidence"], 2), "passed": bool(c["passed"])}
+              "confidence": percent(c["confidence"], 2), "passed": bool(c["passed"]), "fresh": bool(c["fresh"])}
              for c in guar["certificates"]]
     largest = rule.get("largest_dip_m")
     progress = [{"campaign": p["campaign"], "model": p["model"], "eta_m": plain(p["eta"]), "runs": count(p["runs"]),

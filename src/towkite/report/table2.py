@@ -266,7 +266,8 @@ def table2_entries(campaigns: Mapping[str, Mapping[str, Any]], t_e: float,
                    campaign_table: Callable[[str], str], weights_file: Callable[[str], str]) -> list[dict[str, Any]]:
     """The entries of :func:`table2_from_files`: one per test campaign, in config order.
 
-    Campaigns whose ``role`` is ``train``, ``sweep`` or ``guarantee`` are not Table II columns.
+    Only ``role: test`` campaigns are Table II columns (not ``train``, ``sweep``, ``guarantee``, ``validation`` or
+    ``certificate``).
 
     Parameters
     ----------

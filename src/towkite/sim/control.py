@@ -141,8 +141,9 @@ class LabelledController:
 
     def control(self, x_hat: np.ndarray, u_prev: float) -> ControlOutcome:
         """The actor's outcome for ``x_hat`` (shape (5,)) and ``u_prev``; the labeller's is kept as a label."""
+        x_label = x_hat.copy()  # the labeller sees the estimate the actor was given, whatever the actor does to it
         outcome = self.actor.control(x_hat, u_prev)
-        label = self.labeller.control(x_hat.copy(), u_prev)
+        label = self.labeller.control(x_label, u_prev)
         self._labels.append(Label(label.u, label.status, label.solve_s))
         return outcome
 

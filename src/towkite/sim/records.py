@@ -146,13 +146,14 @@ def check_records(inputs: Mapping[str, str], tables: Mapping[str, Mapping[str, A
             check_record(inputs[name], table["campaign"], table["spec"])
 
 
-def failure_counts(frame: pd.DataFrame) -> dict[str, int]:
+def failure_counts(frame: pd.DataFrame, column: str = "status") -> dict[str, int]:
     """Controller calls of a campaign table by outcome: ``calls``, ``failed``, and ``by_status`` for each status.
 
     A failed call is one whose status is not in :data:`towkite.sim.control.OK_STATUSES`; its fallback is named in
-    the status (``"<failure>|fallback:<what>"``).
+    the status (``"<failure>|fallback:<what>"``). ``column`` is ``status`` (the controller that flew) or
+    ``label_status`` (the labelling NMPC of a labelled campaign).
     """
-    status = frame.loc[frame["ctrl"].to_numpy(dtype=bool), "status"].astype(str)
+    status = frame.loc[frame["ctrl"].to_numpy(dtype=bool), column].astype(str)
     counts = status.value_counts().sort_index()
     failed = int((~status.isin(OK_STATUSES)).sum())
     return {"calls": int(status.size), "failed": failed, "by_status": {str(k): int(v) for k, v in counts.items()}}
@@ -162,8 +163,10 @@ class FailureBudgetExceeded(ValueError):
     """A campaign whose controller failed (and fell back) more often than the configured budget allows."""
 
 
-def check_failure_budget(frame: pd.DataFrame, name: str, max_rate: float, max_count: int) -> dict[str, Any]:
-    """Fail a campaign whose failed calls exceed both ``max_rate`` (a fraction) and ``max_count``.
+def check_failure_budget(frame: pd.DataFrame, name: str, max_rate: float, max_count: int,
+                         column: str = "status") -> dict[str, Any]:
+    """Fail a campaign whose failed calls (in ``column``, see :func:`failure_counts`) exceed both ``max_rate`` (a
+    fraction) and ``max_count``.
 
     Both must be exceeded, so that a single fallback in a 40-call smoke campaign (2.5 %) does not fail it, and a
     handful in a large campaign does not either.
@@ -178,13 +181,14 @@ def check_failure_budget(frame: pd.DataFrame, name: str, max_rate: float, max_co
     FailureBudgetExceeded
         Naming the campaign, the counts by status and the config keys of the budget.
     """
-    counts = failure_counts(frame)
+    counts = failure_counts(frame, column)
     rate = counts["failed"] / counts["calls"] if counts["calls"] else 0.0
     counts["rate"] = float(rate)
     if counts["failed"] > max_count and rate > max_rate:
         by = ", ".join(f"{k or '<none>'}: {v}" for k, v in counts["by_status"].items())
         raise FailureBudgetExceeded(
-            f"campaign {name!r}: {counts['failed']} of {counts['calls']} controller calls failed "
+            f"campaign {name!r}: {counts['failed']} of {counts['calls']} "
+            f"{'controller calls' if column == 'status' else 'labelling NMPC solves'} failed "
             f"({100 * rate:.2f} %), over the budget of failure_budget.max_rate = {max_rate:g} and "
             f"failure_budget.max_count = {max_count}; calls by status: {by}. Each failure is recorded with its "
             "fallback in the status column: look at the shard logs, fix the controller, or raise the budget")

@@ -25,17 +25,23 @@ from towkite.verify.labels import label_runs
 DESIGN_ROLES = ("train", "sweep", "validation")
 #: The fields of a certificate in ``guarantee.json``, in order.
 CERTIFICATE_FIELDS = ("name", "source", "controller", "model", "eta", "t_c", "noise_std", "duration_s",
-                      "draw_set", "runs", "satisfied", "confidence", "p_sat_lower", "target", "passed")
+                      "draw_set", "runs", "satisfied", "confidence", "p_sat_lower", "target", "passed", "fresh",
+                      "network_sha256")
 
 
 def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: Mapping[str, Mapping[str, Any]],
                       dip_campaigns: Iterable[str], spent: Iterable[str]) -> None:
     """Refuse a certificate whose draws are not fresh.
 
+    A draw set is used by every campaign on it that is not itself a certificate's (training, the sweep, the
+    validation steps, Table II's columns, the plain bounds), by the dip campaigns, and by ``spent``. A certificate
+    marked ``fresh: false`` (a bound reported on runs that exist anyway, e.g. the RNMPC's Table II runs) is not
+    checked, and says so in ``guarantee.json``.
+
     Parameters
     ----------
     certificates : mapping
-        ``verification.certificates``: certificate name → ``{campaign, target}``.
+        ``verification.certificates``: certificate name → ``{campaign, target, fresh}``.
     campaigns : mapping
         ``campaigns``: name → config entry (``draw_set``, ``role``).
     dip_campaigns : iterable of str
@@ -48,16 +54,18 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
     ValueError
         Naming the certificate, its draw set, who else used it, and the fix.
     """
-    dips = set(dip_campaigns)
+    own = {entry["campaign"] for entry in certificates.values() if entry["fresh"]}
     used: dict[str, list[str]] = {}
     for name, spec in campaigns.items():
-        if spec["role"] in DESIGN_ROLES or name in dips:
+        if name not in own or name in set(dip_campaigns):
             used.setdefault(spec["draw_set"], []).append(f"campaign {name} (role {spec['role']})")
     for draw_set in spent:
         used.setdefault(draw_set, []).append("verification.spent_draw_sets (it informed earlier design choices)")
     owner: dict[str, str] = {}
     problems = []
     for cert, entry in certificates.items():
+        if not entry["fresh"]:
+            continue
         draw_set = campaigns[entry["campaign"]]["draw_set"]
         if draw_set in used:
             problems.append(f"certificate {cert}: draw set {draw_set!r} is used by " + ", ".join(used[draw_set]))
@@ -69,8 +77,46 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
                          + "\ngive its campaign a draw set of its own (campaigns.<name>.draw_set, a new name)")
 
 
+def check_certification(config: Mapping[str, Any]) -> None:
+    """The certification's campaigns fit their purpose; checked while the DAG is built.
+
+    - a dip campaign is a host RNMPC campaign flying a fixed or drawn η (not the backoff it proposes);
+    - a certificate or validation campaign flies one η (a number or the backoff), not a per-run draw;
+    - a network certificate flies the deployed network, ``firmware.primary_model``.
+
+    Raises
+    ------
+    ValueError
+        Naming every campaign that does not, and the fix.
+    """
+    campaigns, ver = config["campaigns"], config["verification"]
+    deployed = config["firmware"]["primary_model"]
+    problems = []
+    for name in ver["certified"]["dip_campaigns"]:
+        spec = campaigns[name]
+        if spec["controller"] != "rnmpc" or spec["eta"] == "backoff":
+            problems.append(f"verification.certified.dip_campaigns: {name} must be an RNMPC campaign with a fixed or "
+                            f"drawn η (got controller {spec['controller']!r}, eta {spec['eta']!r})")
+    checked = {entry["campaign"]: f"certificate {cert}" for cert, entry in ver["certificates"].items()}
+    checked.update({n: "validation campaign" for n, c in campaigns.items() if c["role"] == "validation"})
+    for name, what in checked.items():
+        spec = campaigns[name]
+        if isinstance(spec["eta"], Mapping):
+            problems.append(f"{what} {name}: eta must be one η for every run (a number or backoff), "
+                            f"got {spec['eta']!r}")
+    for cert, entry in ver["certificates"].items():
+        spec = campaigns[entry["campaign"]]
+        if spec["controller"] in ("nn", "nnq") and spec.get("model") != deployed:
+            problems.append(f"certificate {cert}: campaign {entry['campaign']} flies model {spec.get('model')!r}, "
+                            f"not the deployed firmware.primary_model = {deployed!r}")
+    if problems:
+        raise ValueError("the certification's campaigns do not fit:\n  - " + "\n  - ".join(problems)
+                         + "\nfix the campaigns (campaigns.<name>) or the lists that name them (verification)")
+
+
 def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_min: float, confidence: float,
-                target: float, n_steps: int, t_e: float, eta: float, campaign: str) -> dict[str, Any]:
+                target: float, n_steps: int, t_e: float, eta: float, campaign: str, fresh: bool = True,
+                network_sha256: str | None = None) -> dict[str, Any]:
     """One certificate from its campaign's table.
 
     Parameters
@@ -95,6 +141,10 @@ def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_mi
         The η the runs flew [m] (from the table's record).
     campaign : str
         Campaign name (for errors).
+    fresh : bool
+        Whether its draws were checked fresh (:func:`check_fresh_draws`).
+    network_sha256 : str, optional
+        SHA-256 of the network it flew (weights.json on the host, the firmware image under HIL).
 
     Returns
     -------
@@ -115,7 +165,7 @@ def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_mi
         "eta": float(eta), "t_c": float(spec["t_c"]), "noise_std": float(spec["noise_std"]),
         "duration_s": float(spec["duration"]), "draw_set": spec["draw_set"], "runs": n, "satisfied": k,
         "confidence": float(confidence), "p_sat_lower": lower, "target": float(target),
-        "passed": bool(lower >= target),
+        "passed": bool(lower >= target), "fresh": bool(fresh), "network_sha256": network_sha256,
     }
     return {key: values[key] for key in CERTIFICATE_FIELDS}
 
@@ -161,7 +211,8 @@ def certification(
     tables : mapping
         Campaign → rows (``run``, ``t``, ``height_m``, ``eta``) of every certificate and validation campaign.
     records : mapping
-        Campaign → the table's record (:func:`towkite.sim.records.read_record`): the η it flew.
+        Campaign → the table's record (:func:`towkite.sim.records.read_record`): the η it flew and the network's
+        SHA-256.
     specs, steps : mapping
         Campaign → config entry, and → steps per run.
     validation : iterable of str
@@ -187,7 +238,8 @@ def certification(
         campaign = entry["campaign"]
         certs.append(certificate(name, specs[campaign], tables[campaign], h_min=h_min, confidence=confidence,
                                  target=float(entry["target"]), n_steps=int(steps[campaign]), t_e=t_e,
-                                 eta=float(records[campaign]["eta_used"]), campaign=campaign))
+                                 eta=float(records[campaign]["eta_used"]), campaign=campaign,
+                                 fresh=bool(entry["fresh"]), network_sha256=records[campaign].get("network_sha256")))
     progress = []
     for campaign in validation:
         labels = label_runs(tables[campaign], h_min=h_min, window_s=None, t_e=t_e, n_steps=int(steps[campaign]),

@@ -11,7 +11,8 @@ continuous distribution, P(d > d_max) ≤ ε holds with confidence 1 − (1 − 
 exceedance probability of the sample maximum is Beta(1, n)); :func:`scenario_epsilon` inverts that for ε. The
 margin is the allowance for the network's approximation error: the network's dips are not the NMPC's. The
 statement needs the dip's distribution not to depend on η; :func:`tail_dependence` checks that on the same
-runs (η = 0 runs against the swept ones, and the upper tail of low against high η). The rule proposes; the
+runs (η = 0 runs against the swept ones; among the swept runs, the upper tail at low against high η and a
+rank trend). The rule proposes; the
 certificates (:mod:`towkite.verify.certificates`), on draws nothing else has used, decide.
 """
 
@@ -62,7 +63,7 @@ def scenario_epsilon(n: int, confidence: float) -> float:
 
 @dataclass(frozen=True)
 class TailCheck:
-    """Does the dip's distribution depend on η? Two tests on the dip campaigns' runs.
+    """Does the dip's distribution depend on η? Three tests on the dip campaigns' runs.
 
     Attributes
     ----------
@@ -70,15 +71,16 @@ class TailCheck:
         Two-sample Kolmogorov–Smirnov p-value, runs flown at η = 0 against runs flown at η > 0 (None without
         both groups).
     tail_quantile : float
-        The pooled quantile whose exceedances the second test counts.
+        The pooled quantile whose exceedances the Fisher test counts.
     tail_threshold_m : float
         That quantile of the pooled dips [m].
     low_eta_exceed, low_eta_runs, high_eta_exceed, high_eta_runs : int
-        Exceedances and runs with η below / at or above the median η.
+        Exceedances and runs among the swept runs (η > 0; all runs when none is at η = 0) below / at or above
+        their median η.
     fisher_pvalue : float
-        Two-sided Fisher exact p-value of those counts (the upper tail of low against high η).
+        Two-sided Fisher exact p-value of those counts: the upper tail at low against high η.
     spearman_rho, spearman_pvalue : float
-        Rank correlation of dip and η (a correlation only, for reference).
+        Rank correlation of dip and η among the same swept runs (a trend test).
     """
 
     ks_pvalue: float | None
@@ -93,12 +95,12 @@ class TailCheck:
     spearman_pvalue: float
 
     def verdict(self, level: float = 0.05) -> str:
-        """A sentence: whether either test finds a dependence on η at ``level``."""
-        pvals = [p for p in (self.ks_pvalue, self.fisher_pvalue) if p is not None]
+        """A sentence: whether any of the three tests detects a dependence on η at ``level``."""
+        pvals = [p for p in (self.ks_pvalue, self.fisher_pvalue, self.spearman_pvalue) if p is not None]
         if min(pvals) < level:
-            return (f"the dips depend on η (a p-value below {level:g}): the rule's statement, made for the η-free "
-                    "dip distribution, is weakened; the certificates decide")
-        return f"no dependence of the dips on η found at the {level:g} level (both tests)"
+            return (f"a dependence of the dips on η is detected (a p-value below {level:g}): the rule's statement, "
+                    "made for an η-free dip distribution, is weakened; the certificates decide")
+        return f"no dependence of the dips on η detected at the {level:g} level (three tests)"
 
 
 def tail_dependence(dips: np.ndarray, eta: np.ndarray, tail_quantile: float) -> TailCheck:
@@ -111,24 +113,24 @@ def tail_dependence(dips: np.ndarray, eta: np.ndarray, tail_quantile: float) -> 
     eta : numpy.ndarray, shape (n,)
         η each run flew [m].
     tail_quantile : float
-        In (0, 1): exceedances of this pooled quantile are compared below and above the median η.
+        In (0, 1): exceedances of this pooled quantile are compared below and above the swept runs' median η.
     """
     dips, eta = np.asarray(dips, dtype=float), np.asarray(eta, dtype=float)
     if dips.shape != eta.shape or dips.size < 4:
         raise ValueError(f"need at least 4 dips with one η each, got {dips.shape} dips and {eta.shape} η")
     if not 0.0 < tail_quantile < 1.0:
         raise ValueError(f"verification.certified.tail_quantile = {tail_quantile!r} must lie in (0, 1)")
-    zero, swept = dips[eta == 0.0], dips[eta > 0.0]
-    ks = float(stats.ks_2samp(zero, swept).pvalue) if zero.size and swept.size else None
+    zero, swept = eta == 0.0, eta > 0.0
+    ks = float(stats.ks_2samp(dips[zero], dips[swept]).pvalue) if zero.any() and swept.any() else None
     threshold = float(np.quantile(dips, tail_quantile))
-    low = eta < np.median(eta)
-    if not low.any() or low.all():  # every η equal (or half of them at the median): split by rank instead
-        low = np.argsort(np.argsort(eta, kind="stable"), kind="stable") < dips.size // 2
-    exceed = dips > threshold
+    among = swept if swept.sum() >= 4 else np.ones(dips.size, dtype=bool)
+    d, e = dips[among], eta[among]
+    low = np.argsort(np.argsort(e, kind="stable"), kind="stable") < d.size // 2  # below the median η, by rank
+    exceed = d > threshold
     table = [[int((exceed & low).sum()), int((~exceed & low).sum())],
              [int((exceed & ~low).sum()), int((~exceed & ~low).sum())]]
     fisher = float(stats.fisher_exact(table).pvalue)
-    rho = stats.spearmanr(eta, dips)
+    rho = stats.spearmanr(e, d)
     rho_value = float(rho.statistic) if np.isfinite(rho.statistic) else 0.0
     rho_p = float(rho.pvalue) if np.isfinite(rho.pvalue) else 1.0
     return TailCheck(ks_pvalue=ks, tail_quantile=float(tail_quantile), tail_threshold_m=threshold,

@@ -79,9 +79,10 @@ probability of constraint satisfaction, and flew the networks in the loop on the
        "source"),
       o.table.map(r => (text(size: 7pt, r.campaign), r.controller, text(size: 7pt, r.model), r.eta, r.t_c_ms,
                         r.noise_std, r.runs, r.duration_s, r.role, r.source)), size: 7.5pt, left: 3),
-  caption: [The campaigns of this run. Role: `train` (a network's data), `test` (a Table II column),
-    `sweep` (the η-sweep) or `guarantee` (the confidence bound). Source: `host` (EKF and controller in
-    Python) or `hil` (the firmware under QEMU in the loop). T is the length of one run.],
+  caption: [The campaigns of this run. Role: `train` (a network's data; a labelled one is flown by a network
+    and labelled by the NMPC), `test` (a Table II column), `sweep` (the η-sweep), `guarantee` (a plain confidence
+    bound), `validation` (a network step on the validation draws) or `certificate`. Source: `host` (EKF and
+    controller in Python) or `hil` (the firmware under QEMU in the loop). T is the length of one run.],
 )
 
 // --------------------------------------------------------------------------------------- 2 decisions
@@ -269,14 +270,15 @@ the η this run's sweep chose (@backoff).
                              p.q999_m, if p.q999_within == none [—] else if p.q999_within [yes] else [no])),
        size: 7.5pt, left: 2)
 
-  *The certificates.* Each is evaluated once, on a draw set of its own, and passes iff its exact one-sided
-  Clopper–Pearson bound reaches the target.
+  *The certificates.* Each is evaluated once and passes iff its exact one-sided Clopper–Pearson bound reaches
+  the target. A fresh one flies a draw set nothing else has used; one that is not fresh reports a bound on runs
+  whose draws informed earlier choices (the robust NMPC's Table II runs: 60 runs cannot show more than 0.951).
 
-  #tbl(("certificate", "source", "controller", "network", [η [m]], "draw set", "runs", "violated",
+  #tbl(("certificate", "source", "controller", "network", [η [m]], "draw set", "fresh", "runs", "violated",
         [p#sub[sat,lower]], "target", "confidence", "verdict"),
-       cz.certificates.map(c => (c.name, c.source, c.controller, c.model, c.eta_m, c.draw_set, c.runs,
-                                 c.violated, c.p_sat_lower, c.target, c.confidence,
-                                 if c.passed [*passed*] else [*failed*])), size: 7.5pt, left: 2)
+       cz.certificates.map(c => (c.name, c.source, c.controller, c.model, c.eta_m, c.draw_set,
+                                 if c.fresh [yes] else [no], c.runs, c.violated, c.p_sat_lower, c.target,
+                                 c.confidence, if c.passed [*passed*] else [*failed*])), size: 7pt, left: 2)
 
   Jointly (#cz.joint.names, by Bonferroni's inequality, which needs no independence) the certificates hold with confidence
   ≥ #cz.joint.confidence: #if cz.joint.passed [all of them passed.] else [not all of them passed, so the
