@@ -226,7 +226,8 @@ def test_the_certification_campaigns_must_fit_their_purpose():
     check_certification(smoke)
     cases = [
         (("campaigns", "cert_host", "model"), "nn_eta", "not the deployed firmware.primary_model = 'nn_eta_d2'"),
-        (("campaigns", "val_nn_eta", "eta"), {"uniform": [0.0, 5.0]}, "validation campaign val_nn_eta: eta must be one"),
+        (("campaigns", "val_nn_eta", "eta"), {"uniform": [0.0, 5.0]},
+         "validation campaign val_nn_eta: eta must be one"),
         (("verification", "certified", "dip_campaigns"), ["train_eta0", "test_rnmpc_eta"],
          "test_rnmpc_eta must be an RNMPC campaign with a fixed or drawn η"),
         (("verification", "certified", "dip_campaigns"), ["nn_eta0_tc150"], "nn_eta0_tc150 must be an RNMPC campaign"),

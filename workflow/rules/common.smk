@@ -6,6 +6,7 @@ import os
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
+from towkite.policy.dataset import initial_model, training_campaigns
 from towkite.verify.certificates import check_certification, check_fresh_draws
 from towkite.verify.settings import VerificationSettings
 
@@ -124,6 +125,15 @@ def network_of(campaign):
     if spec.source == "hil":
         return firmware_file(spec.model, "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf")
     return model_file(spec.model, "weights.json") if spec.controller == "nn" else None
+
+
+def train_inputs(wildcards):
+    """The model's training campaigns, and the model.pt it starts from when it has an ``init``."""
+    inputs = {"campaigns": [campaign_table(c) for c in training_campaigns(config, wildcards.model)]}
+    init = initial_model(config, wildcards.model)
+    if init:
+        inputs["init"] = model_file(init, "model.pt")
+    return inputs
 
 
 def steps_per_run(campaign):

@@ -2,20 +2,11 @@
 # Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
 # The config helpers live in the package (towkite.policy.dataset), where they are tested.
 
-from towkite.policy.dataset import initial_model, training_campaigns, training_settings
+from towkite.policy.dataset import training_campaigns, training_settings
 
 
 wildcard_constraints:
     model=r"[A-Za-z0-9_\-]+",
-
-
-def train_inputs(wildcards):
-    """The model's training campaigns, and the model.pt it starts from when it has an ``init``."""
-    inputs = {"campaigns": [campaign_table(c) for c in training_campaigns(config, wildcards.model)]}
-    init = initial_model(config, wildcards.model)
-    if init:
-        inputs["init"] = model_file(init, "model.pt")
-    return inputs
 
 
 rule train:

@@ -45,8 +45,9 @@ AGREEMENT_TARGETS = {"replay_max_abs_du": 1e-3, "replay_max_abs_dx": 1e-4, "clos
 def hil_twin_pairs(campaigns: dict[str, dict]) -> list[dict[str, str]]:
     """Pairs (HIL campaign, host twin) of a config's ``campaigns`` section.
 
-    Every Table II campaign (``role: test``) with ``source: hil`` is paired with the host ``nn`` campaign of the same model, η, t_c,
-    noise, runs, duration and draw set (the fixed-point ``nnq`` columns compare with the float host network).
+    Every Table II campaign (``role: test``) with ``source: hil`` is paired with the host ``nn`` campaign of the
+    same model, η, t_c, noise, runs, duration and draw set (the fixed-point ``nnq`` columns compare with the float
+    host network).
     Among several such campaigns the one named like the HIL campaign without ``hil_`` (``hil_nnq_X`` →
     ``nn_X``) is taken.
 

@@ -6,8 +6,8 @@ point. The inputs are a feature set of :mod:`towkite.policy.network` (``x3`` = [
 [-π, π) because the NMPC solves with the wrapped ψ̂ (the bounds on ψ in docs/design.md).
 Rows whose solve failed (status other than ``ok`` / ``acceptable``) are excluded and counted; the applied
 input there is a fallback, not the optimum. A labelled campaign (the network flew, the NMPC labelled every
-estimate it visited: columns ``u_label`` and ``label_status``) contributes its labels, not the applied input. The train/validation split is by run, so no trajectory
-contributes to both.
+estimate it visited: columns ``u_label`` and ``label_status``) contributes its labels, not the applied input.
+The train/validation split is by run, so no trajectory contributes to both.
 """
 
 from __future__ import annotations
