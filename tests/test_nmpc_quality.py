@@ -23,7 +23,7 @@ from towkite.tools.nmpc_quality import (
 
 SMOKE_PATH = Path(__file__).resolve().parents[1] / "config" / "smoke.yaml"
 SMOKE = yaml.safe_load(SMOKE_PATH.read_text())
-VARIANT = "mu_init=0.1,bound_push=1e-2"
+VARIANT = "mu_init=0.03,bound_push=1e-2"  # the default is IPOPT's 0.1: the variant is the earlier 3e-2
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_the_json_has_every_variant_run_summary_and_replay(result):
     assert "paired" not in result["summary"][DEFAULT]
     paired = result["summary"][IPOPT]["paired"]["thrust_diff_pct"]
     assert paired["n"] == 1 and paired["low"] is None  # one run: no interval
-    assert result["variants"][VARIANT]["settings"]["mu_init"] == 0.1
+    assert result["variants"][VARIANT]["settings"]["mu_init"] == 0.03
 
 
 def test_paired_runs_share_their_draws(result):
@@ -70,7 +70,9 @@ def test_ipopt_differs_from_the_default_in_the_solver_options_only_as_listed(res
     diff = result["variants"][IPOPT]["differs_from_default"]
     assert diff["solver"] == ["tree_ip", "ipopt"]
     assert diff["tol"] == [SMOKE["nmpc"]["fatrop_tol"], SMOKE["nmpc"]["tol"]]
-    assert diff["mu_init"] == [SMOKE["nmpc"]["mu_init"], 0.1] and diff["bound_push"][1] == 0.01
+    # IPOPT's μ₀ is 0.1: a difference only where the config's is another
+    assert diff.get("mu_init") == (None if SMOKE["nmpc"]["mu_init"] == 0.1 else [SMOKE["nmpc"]["mu_init"], 0.1])
+    assert diff["bound_push"][1] == 0.01
     assert diff["nlp_scaling_method"] == ["none", "gradient-based"]
     assert "max_iter" not in diff  # both run to nmpc.max_iter
     assert result["variants"][IPOPT]["ipopt_defaults_replaced"]["max_iter"] == {"ipopt_default": 3000,
@@ -93,9 +95,9 @@ def test_paired_interval_is_the_student_t_interval():
 def test_variants_parse_and_their_option_differences_are_named():
     base = NMPCSettings.from_config(SMOKE["nmpc"])
     both = parse_variants(VARIANT, base)
-    assert (both.mu_init, both.bound_push, both.solver) == (0.1, 1e-2, "tree_ip")
+    assert (both.mu_init, both.bound_push, both.solver) == (0.03, 1e-2, "tree_ip")
     assert option_differences(solver_options(both), solver_options(base)) == {
-        "mu_init": [base.mu_init, 0.1], "bound_push": [base.bound_push, 0.01], "bound_frac": [base.bound_push, 0.01]}
+        "mu_init": [base.mu_init, 0.03], "bound_push": [base.bound_push, 0.01], "bound_frac": [base.bound_push, 0.01]}
     with pytest.raises(ValueError, match="not an nmpc setting"):
         parse_variants("mu_init=0.1,nope=1", base)
     with pytest.raises(ValueError, match="given twice"):

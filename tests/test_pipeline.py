@@ -23,6 +23,8 @@ import yaml
 
 from conftest import copy_workflow, snakemake, snakemake_executable
 
+from towkite.campaign import LABEL_COLUMNS
+
 pytestmark = pytest.mark.slow
 
 #: The data contract (docs/design.md), in the order of its table.
@@ -80,7 +82,8 @@ def test_smoke_campaign_parquets_have_design_columns(smoke_run):
     for path in merged:
         spec = smoke["campaigns"][path.stem]
         frame = pd.read_parquet(path)
-        assert list(frame.columns) == DESIGN_COLUMNS, path.name
+        columns = DESIGN_COLUMNS + (list(LABEL_COLUMNS) if spec.get("label") else [])
+        assert list(frame.columns) == columns, path.name
         steps = round(spec["duration"] / t_e)
         every = round(spec["t_c"] / t_e)
         assert len(frame) == spec["runs"] * steps, path.name
@@ -92,7 +95,7 @@ def test_smoke_campaign_parquets_have_design_columns(smoke_run):
         shards = sorted((smoke_run / "results" / "campaigns" / path.stem).glob("shard-*.parquet"))
         assert len(shards) == spec["shards"], path.name
         for shard in shards:
-            assert list(pd.read_parquet(shard).columns) == DESIGN_COLUMNS, shard
+            assert list(pd.read_parquet(shard).columns) == columns, shard
     assert not [p for p in (smoke_run / "results").rglob("*") if ".tmp" in p.name]
 
 

@@ -198,7 +198,8 @@ def test_report_json_reads_the_artifacts(smoke_run, pdf_text):
 def test_figures_kept_under_results_figures(smoke_run):
     cfg = _config(smoke_run)
     figures = smoke_run / "results" / "figures"
-    names = ["fig2_trajectory.png", "fig3_timeseries.png", "eta_sweep.png"] + [f"loss_{m}.png" for m in cfg["models"]]
+    names = ["fig2_trajectory.png", "fig3_timeseries.png", "eta_sweep.png", "dips.png"] + [
+        f"loss_{m}.png" for m in cfg["models"]]
     assert sorted(p.name for p in figures.iterdir()) == sorted(names)
     for name in names:
         data = (figures / name).read_bytes()
@@ -583,10 +584,15 @@ def test_a_fitted_p_sat_curve_is_read_at_the_chosen_eta_and_at_the_level(tmp_pat
     # and the whole report builds on such a psat.json
     settings, inputs, ctx = _minimal(tmp_path)
     psat = {"campaign": "eta_sweep", "n_runs": 100, "n_violated": 7, "window_s": 70.0, "eta_sat": 1.22, "eta": 1.5,
-            "eta_source": "computed", "eta_grid_m": 0.5, "no_violation": False, "svm": svm, "gp": gp}
+            "eta_source": "computed", "eta_grid_m": 0.5, "no_violation": False, "svm": svm, "gp": gp,
+            "rule": "certified", "eta_paper": 1.25}
     (tmp_path / "psat.json").write_text(json.dumps(psat))
     outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
     data = R.make_report({**inputs, "psat": str(tmp_path / "psat.json")}, settings, ctx, {}, outputs, tmp_path, {})
     assert [c["p_at_eta"] for c in data["backoff"]["curves"]] == ["0.980", "0.800"]
-    text = _text(outputs["pdf"])
-    assert "gives psat = 0.980 at the chosen η and reaches 0.99 at η = 2 m" in text.replace("p sat", "psat"), text
+    at_paper = D.curve_summary(svm, 1.25)["p_at_eta"]
+    assert [c["p_at_paper_eta"] for c in data["backoff"]["curves"]] == [at_paper, "0.750"]
+    text = _text(outputs["pdf"]).replace("p sat", "psat").replace("\u2019", "'")
+    assert (f"gives psat = {at_paper} at the paper's rule's η and 0.980 at the η flown and reaches 0.99 at η = 2 m"
+            in text), text
+    assert "the paper's rule gives η = 1.25 m" in text and "(rule certified, computed)" in text, text

@@ -11,7 +11,7 @@ import yaml
 
 from conftest import REPO
 from towkite.artifacts import write_parquet_atomic
-from towkite.sim.records import RECORD_KEY, campaign_record
+from towkite.sim.records import RECORD_KEY, campaign_record, file_sha256
 from towkite.verify.backoff import compute_backoff, read_backoff, round_up_to_grid
 from towkite.verify.labels import label_runs
 from towkite.verify.psat import build_psat_report, eta_curve_grid, fit_psat_curves, fit_psat_from_files, plot_psat
@@ -353,9 +353,17 @@ def test_rules_end_to_end(tmp_path):
     camp = tmp_path / "results" / "campaigns"
     camp.mkdir(parents=True)
     etas = threshold_etas(40, seed=8)
+    # the deployed network's weights and firmware image, whose hashes the certificate tables must record
+    model = cfg["firmware"]["primary_model"]
+    weights = tmp_path / "results" / "models" / model / "weights.json"
+    elf = tmp_path / "results" / "firmware" / model / "firmware.elf"
+    for path, data in ((weights, b'{"weights": 1}'), (elf, b"ELF image")):
+        path.parent.mkdir(parents=True)
+        path.write_bytes(data)
+    hashes = {"cert_host": file_sha256(weights), "cert_hil": file_sha256(elf)}
 
     def write(frame, name):  # a table with the record rule simulate/merge gives it
-        record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, None)
+        record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, hashes.get(name))
         write_parquet_atomic(frame, camp / f"{name}.parquet", metadata={RECORD_KEY: record})
 
     write(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), "eta_sweep")
@@ -381,6 +389,9 @@ def test_rules_end_to_end(tmp_path):
     certs = {c["name"]: c for c in g["certificates"]}
     assert (certs["host"]["satisfied"], certs["hil"]["satisfied"], certs["rnmpc"]["satisfied"]) == (30, 9, 11)
     assert not any(c["passed"] for c in certs.values())  # 30, 10 and 12 runs cannot show 0.99
+    # each network certificate names the weights it flew, on the host or generated into the firmware
+    assert certs["host"]["network_sha256"] == certs["hil"]["network_sha256"] == file_sha256(weights)
+    assert certs["rnmpc"]["network_sha256"] is None and certs["rnmpc"]["fresh"] is False
     assert [p["campaign"] for p in g["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"]
     assert g["joint"]["names"] == ["host", "hil"] and g["rule"]["eta_paper"] == 4.0
     assert (tmp_path / "results/logs/fit_psat.log").exists()

@@ -136,6 +136,12 @@ def train_inputs(wildcards):
     return inputs
 
 
+def weights_of(campaign):
+    """The weights.json of a network campaign's model (host or firmware), None for the NMPC."""
+    spec = CAMPAIGNS[campaign]
+    return model_file(spec.model, "weights.json") if spec.model else None
+
+
 def steps_per_run(campaign):
     """duration / t_e of a configured campaign: the length every run of its table must have."""
     return int(round(float(config["campaigns"][campaign]["duration"]) / float(config["sim"]["t_e"])))

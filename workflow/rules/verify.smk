@@ -39,8 +39,10 @@ rule guarantee:
         certificates=[campaign_table(e["campaign"]) for e in VERIFICATION.certificates.values()],
         validation=[campaign_table(c) for c in VALIDATION_CAMPAIGNS],
         psat=PSAT_JSON,
-        # the networks the certificates flew: each table must record their hash
+        # the networks the certificates flew: each table must record their hash; and their weights.json, whose hash
+        # the certificate states (a firmware image's bytes depend on the checkout's path through its debug info)
         networks=sorted({network_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
+        weights=sorted({weights_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
     output:
         json=GUARANTEE_JSON,
         png=report(DIPS_PNG, category="Verification", subcategory="certificates"),
@@ -63,6 +65,7 @@ rule guarantee:
         joint=list(VERIFICATION.joint_certificates),
         validation=list(VALIDATION_CAMPAIGNS),
         networks={e["campaign"]: network_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
+        weights={e["campaign"]: weights_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
         all_specs={
             c: config["campaigns"][c]
             for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})

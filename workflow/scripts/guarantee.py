@@ -32,6 +32,9 @@ def _network(campaign):
 
 records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=_network(c))
            for c, path in evaluated.items()}
+# a certificate names its network by its weights.json (the same bytes in every checkout)
+for campaign, weights in smk.params.weights.items():
+    records[campaign] = {**records[campaign], "network_sha256": file_sha256(weights) if weights else None}
 tables = {c: read_campaign(path, ["run", "t", "height_m", "eta"]) for c, path in evaluated.items()}
 extra = certification(
     smk.params.certificates, tables, records, smk.params.all_specs, smk.params.all_steps, smk.params.validation,

@@ -63,7 +63,7 @@ def hil_twin_pairs(campaigns: dict[str, dict]) -> list[dict[str, str]]:
     """
     pairs = []
     for name, cfg in campaigns.items():
-        if cfg.get("source", "host") != "hil" or cfg.get("role") != "test":
+        if cfg.get("source", "host") != "hil" or cfg.get("role", "test") != "test":
             continue  # a certificate flies draws of its own: it has no twin
         cands = [h for h, c in campaigns.items()
                  if c.get("source", "host") == "host" and c.get("controller") == "nn"

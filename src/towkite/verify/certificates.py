@@ -144,7 +144,7 @@ def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_mi
     fresh : bool
         Whether its draws were checked fresh (:func:`check_fresh_draws`).
     network_sha256 : str, optional
-        SHA-256 of the network it flew (weights.json on the host, the firmware image under HIL).
+        SHA-256 of the weights.json of the network it flew (on the host, or generated into the firmware).
 
     Returns
     -------
