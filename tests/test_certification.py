@@ -241,3 +241,27 @@ def test_the_certification_campaigns_must_fit_their_purpose():
         with pytest.raises(ValueError, match="do not fit") as err:
             check_certification(cfg)
         assert message in str(err.value)
+
+
+def test_failed_labels_count_against_the_failure_budget():
+    from towkite.sim.records import FailureBudgetExceeded, check_failure_budget
+
+    frame = pd.DataFrame({"ctrl": [True] * 10, "status": ["ok"] * 10,
+                          "label_status": ["ok"] * 7 + ["Infeasible|fallback:prev_plan"] * 3})
+    assert check_failure_budget(frame, "dagger_1", 0.01, 5)["failed"] == 0  # the network's own calls
+    assert check_failure_budget(frame, "dagger_1", 0.01, 5, "label_status")["failed"] == 3
+    with pytest.raises(FailureBudgetExceeded, match="3 of 10 labelling NMPC solves failed"):
+        check_failure_budget(frame, "dagger_1", 0.01, 2, "label_status")
+
+
+def test_labels_attach_to_the_controller_rows_and_a_missing_one_is_an_error():
+    from towkite.campaign import _with_labels
+    from towkite.sim.control import Label
+
+    frame = pd.DataFrame({"ctrl": [True, False, False, True, False, False], "u": 0.0})
+    labels = [Label(1.0, "ok", 0.01), Label(-2.0, "Infeasible|fallback:prev_plan", 0.02)]
+    out = _with_labels(frame, labels, "dagger_1", 0)
+    assert out["u_label"].tolist()[::3] == [1.0, -2.0] and out["u_label"].isna().sum() == 4
+    assert out["label_status"].tolist() == ["ok", "", "", "Infeasible|fallback:prev_plan", "", ""]
+    with pytest.raises(RuntimeError, match="1 labels for 2 controller calls"):
+        _with_labels(frame, labels[:1], "dagger_1", 0)

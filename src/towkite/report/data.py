@@ -358,6 +358,11 @@ def _guarantee(inputs: Mapping[str, str]) -> dict[str, Any] | None:
             "paper_lower": fixed(lower, 3), "paper_violation_upper": percent(1 - lower, 2)}
 
 
+#: The network's target on the validation draws: its 99.9 % dip quantile at most this far above the RNMPC's largest
+#: dip [m] (the report's "within" column).
+DIP_TARGET_M = 1.0
+
+
 def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[str, Any] | None:
     """The certified rule, the network's progress per step and the certificates (psat.json, guarantee.json)."""
     guar, psat = _read_json(inputs.get("guarantee")), _read_json(inputs.get("psat"))
@@ -375,7 +380,7 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
     progress = [{"campaign": p["campaign"], "model": p["model"], "eta_m": plain(p["eta"]), "runs": count(p["runs"]),
                  "violated": count(p["violated"]), "rate": percent(p["violated"] / p["runs"], 2),
                  "worst_m": fixed(p["worst_dip_m"], 2), "q99_m": fixed(p["q99_m"], 2), "q999_m": fixed(p["q999_m"], 2),
-                 "q999_within": (None if largest is None else bool(p["q999_m"] <= largest + 1.0))}
+                 "q999_within": (None if largest is None else bool(p["q999_m"] <= largest + DIP_TARGET_M))}
                 for p in guar["progress"]]
     joint = guar["joint"]
     return {
@@ -392,6 +397,7 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
         "ks_p": None if tail.get("ks_pvalue") is None else sig(tail["ks_pvalue"], 2),
         "fisher_p": None if not tail else sig(tail["fisher_pvalue"], 2),
         "tail_quantile": None if not tail else plain(tail["tail_quantile"]),
+        "dip_target_m": plain(DIP_TARGET_M),
         "image": _image(inputs.get("fig_dips"), root),
         "progress": progress,
         "certificates": certs,
