@@ -22,7 +22,6 @@ import pytest
 import yaml
 
 from conftest import copy_workflow, snakemake, snakemake_executable
-
 from towkite.campaign import LABEL_COLUMNS
 
 pytestmark = pytest.mark.slow
