@@ -16,8 +16,10 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
+from towkite.verify.certified import dip_summary, run_dips
 from towkite.verify.guarantee import clopper_pearson_lower
 from towkite.verify.labels import label_runs
 
@@ -55,9 +57,10 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
         Naming the certificate, its draw set, who else used it, and the fix.
     """
     own = {entry["campaign"] for entry in certificates.values() if entry["fresh"]}
+    dips = set(dip_campaigns)
     used: dict[str, list[str]] = {}
     for name, spec in campaigns.items():
-        if name not in own or name in set(dip_campaigns):
+        if name not in own or name in dips:
             used.setdefault(spec["draw_set"], []).append(f"campaign {name} (role {spec['role']})")
     for draw_set in spent:
         used.setdefault(draw_set, []).append("verification.spent_draw_sets (it informed earlier design choices)")
@@ -231,8 +234,6 @@ def certification(
         (per validation campaign: model, η, runs, violated, worst dip, 99 % and 99.9 % dip quantiles [m], and
         the dips), ``rule`` (the rule, both η, the RNMPC's largest dip).
     """
-    from towkite.verify.certified import dip_summary, run_dips
-
     certs = []
     for name, entry in certificates.items():
         campaign = entry["campaign"]
@@ -264,8 +265,6 @@ def plot_dips(psat: Mapping[str, Any], sections: Mapping[str, Any], path: str) -
     A run violates h ≥ h_min iff its dip exceeds the η it flew, so where a curve crosses the η line is its
     violation rate. Written atomically, without PNG metadata (:func:`towkite.plotting.save_png`).
     """
-    import numpy as np
-
     from towkite.plotting import plt, save_png
 
     fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
