@@ -12,7 +12,7 @@ import yaml
 
 import towkite.campaign as campaign_mod
 from conftest import REPO
-from towkite.campaign import CampaignSpec, simulate_shard
+from towkite.campaign import CampaignSpec, check_campaigns, simulate_shard, worst_runs
 from towkite.model import KiteModel, wrap_angle
 from towkite.sim.closed_loop import COLUMNS, HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.control import ControlOutcome
@@ -312,6 +312,44 @@ def test_eta_drawn_per_run_reaches_controller_and_rows(stub_campaign):
         assert eta.nunique() == 1 and eta.iloc[0] == pytest.approx(expected, rel=1e-15)
     # the controller of shard 0 (runs 0, 1) ran each run with that run's η (set after its reset)
     assert made[0].etas_seen == [frame.loc[frame["run"] == r, "eta"].iloc[0] for r in (0, 1)]
+
+
+def test_worst_runs_ranks_by_dip_with_ties_by_run_index():
+    # dips d = η − (min h − 100): run 0 → 1.0, run 1 → 3.0, run 2 → 3.0, run 3 → −5.0 (η differs per run)
+    table = pd.DataFrame({"run": [0, 0, 1, 1, 2, 3], "eta": [2.0, 2.0, 0.0, 0.0, 5.0, 0.0],
+                          "height_m": [120.0, 101.0, 97.0, 150.0, 102.0, 105.0]})
+    assert worst_runs(table, 1, 100.0) == [1]  # tie 1 / 2 at 3.0 m: the smaller index
+    assert worst_runs(table, 2, 100.0) == [1, 2]
+    assert worst_runs(table, 3, 100.0) == [0, 1, 2]
+    with pytest.raises(ValueError, match="cannot select 5 runs from a table of 4"):
+        worst_runs(table, 5, 100.0)
+
+
+def test_selected_runs_refly_the_source_runs_bit_for_bit(stub_campaign):
+    cfg, _ = stub_campaign
+    cfg["campaigns"]["picked"] = {**cfg["campaigns"]["three"], "runs": 2, "shards": 2, "select": "three"}
+    source = pd.concat([simulate_shard(cfg, "three", s) for s in range(3)], ignore_index=True)
+    picked = pd.concat([simulate_shard(cfg, "picked", s, runs=[1, 4]) for s in range(2)], ignore_index=True)
+    assert sorted(picked["run"].unique()) == [1, 4]
+    again = source[source["run"].isin([1, 4])].reset_index(drop=True)
+    pd.testing.assert_frame_equal(picked.drop(columns="campaign"), again.drop(columns="campaign"), check_exact=True)
+    with pytest.raises(ValueError, match="needs its 2 selected run indices"):
+        simulate_shard(cfg, "picked", 0)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"select": "nowhere"}, "must name another campaign"),
+    ({"select": "swept"}, "must share its eta"),
+    ({"runs": 5, "shards": 1, "draw_set": "other"}, "must share its draw_set"),
+    ({"runs": 9}, "selects 9 runs but three has 5"),
+])
+def test_a_selection_must_refly_its_source_under_its_conditions(stub_campaign, change, message):
+    cfg, _ = stub_campaign
+    entries = {**cfg["campaigns"], "picked": {**cfg["campaigns"]["three"], "runs": 2, "shards": 1, "select": "three",
+                                              **change}}
+    specs = {name: CampaignSpec.from_config(name, entry) for name, entry in entries.items()}
+    with pytest.raises(ValueError, match=rf"campaigns\.picked\.select.*{message}"):
+        check_campaigns(specs, cfg["sim"]["t_e"])
 
 
 @pytest.mark.parametrize("change, key", [

@@ -514,3 +514,20 @@ def test_the_campaign_builds_the_nmpc_at_its_spec_eta(cache, model):
     for eta, built in ((3.0, 3.0), (0.0, 0.0), ("backoff", 0.0), ({"uniform": [1.0, 2.0]}, 0.0)):
         spec = CampaignSpec.from_config("rnmpc_eta", {**base, "eta": eta})
         assert _make_controller(spec, smoke, model, None).eta == built, eta
+
+
+def test_rnmpc_campaign_runs_do_not_depend_on_sharding():
+    """The real NMPC, reset per run, gives the same rows whether three runs share a shard or not (so the shard
+    counts of the config are free to trade job overhead against load balance)."""
+    import pandas as pd
+
+    from towkite.campaign import simulate_shard
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
+    base = {**cfg["campaigns"]["train_eta0"], "runs": 3, "duration": 4.5}
+    cfg["campaigns"] = {"one": {**base, "shards": 1}, "three": {**base, "shards": 3}}
+    one = simulate_shard(cfg, "one", 0)
+    three = pd.concat([simulate_shard(cfg, "three", s) for s in range(3)], ignore_index=True)
+    columns = [c for c in one.columns if c not in ("campaign", "solve_s")]
+    assert sorted(one["run"].unique()) == [0, 1, 2] and (one["status"] == "ok").any()
+    pd.testing.assert_frame_equal(one[columns], three[columns], check_exact=True)

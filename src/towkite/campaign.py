@@ -67,6 +67,11 @@ class CampaignSpec:
     label : str or None
         ``rnmpc``: the network flies and the robust NMPC labels every estimate it visits (the columns
         :data:`LABEL_COLUMNS`; data aggregation for training). Host network campaigns only.
+    select : str or None
+        Name of another campaign: this one flies the ``runs`` runs of it with the largest dips
+        d = η − min_t (h − h_min) (:func:`worst_runs`), with their run indices, so their draws. It must share the
+        draw set, η, t_c, noise and duration (:func:`check_campaigns`); the aggregation steps label where the
+        network they retrain came closest to the limit.
     """
 
     name: str
@@ -82,6 +87,7 @@ class CampaignSpec:
     source: str
     model: str | None = None
     label: str | None = None
+    select: str | None = None
 
     @classmethod
     def from_config(cls, name: str, cfg: dict) -> "CampaignSpec":
@@ -123,7 +129,10 @@ class CampaignSpec:
             raise ValueError(f"{key}.eta must be >= 0 m, got {self.eta!r}")
 
     def shard_runs(self, shard: int) -> range:
-        """Run indices of ``shard`` (contiguous blocks of near-equal size)."""
+        """Positions of ``shard``'s runs among the campaign's (contiguous blocks of near-equal size).
+
+        The positions are the run indices unless the campaign selects its runs from another (``select``).
+        """
         if not 0 <= shard < self.shards:
             raise ValueError(f"shard {shard} out of range for campaign {self.name} with {self.shards} shards")
         return range(shard * self.runs // self.shards, (shard + 1) * self.runs // self.shards)
@@ -174,6 +183,35 @@ def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights
     return network
 
 
+def worst_runs(table: pd.DataFrame, count: int, h_min: float) -> list[int]:
+    """The run indices of the ``count`` runs of a campaign table with the largest dips, in ascending order.
+
+    Parameters
+    ----------
+    table : DataFrame
+        A merged campaign table (columns ``run``, ``eta`` [m], ``height_m`` [m]).
+    count : int
+        Runs to return, 1 ≤ count ≤ the table's runs.
+    h_min : float
+        Height limit [m].
+
+    Returns
+    -------
+    list of int
+        The runs ranked by the dip d = η − (min_t h − h_min) [m], largest first, ties broken by the smaller run
+        index; the first ``count`` of them, sorted.
+    """
+    per_run = table.groupby("run", sort=True).agg(eta=("eta", "first"), h=("height_m", "min"))
+    if not 1 <= count <= len(per_run):
+        raise ValueError(f"cannot select {count} runs from a table of {len(per_run)}; set the selecting campaign's "
+                         f"runs to at most {len(per_run)}")
+    dips = per_run["eta"].to_numpy(float) - (per_run["h"].to_numpy(float) - h_min)
+    if not np.isfinite(dips).all():
+        raise ValueError("non-finite height or η in the table the runs are selected from; rebuild it")
+    order = np.lexsort((per_run.index.to_numpy(), -dips))
+    return sorted(int(r) for r in per_run.index.to_numpy()[order[:count]])
+
+
 def simulate_shard(
     config: dict,
     campaign: str,
@@ -181,6 +219,7 @@ def simulate_shard(
     weights: str | Path | None = None,
     backoff: float | None = None,
     elf: str | Path | None = None,
+    runs: list[int] | None = None,
 ) -> pd.DataFrame:
     """Simulate the runs of one shard of ``campaign`` and return their rows (the data contract, docs/design.md).
 
@@ -198,17 +237,23 @@ def simulate_shard(
         Verified backoff η [m] for campaigns with ``eta: backoff``.
     elf : path, optional
         Firmware image for ``source: hil`` campaigns (the EKF and the network run on it under QEMU).
+    runs : list of int, optional
+        The campaign's run indices when it selects them (``select``, :func:`worst_runs`); 0 … runs − 1 otherwise.
     """
     if campaign not in config["campaigns"]:
         raise ValueError(f"unknown campaign {campaign!r}; the config defines {sorted(config['campaigns'])}")
     spec = CampaignSpec.from_config(campaign, config["campaigns"][campaign])
+    if (runs is None) != (spec.select is None) or (runs is not None and len(runs) != spec.runs):
+        raise ValueError(f"campaign {campaign}: select = {spec.select!r} needs its {spec.runs} selected run indices, "
+                         f"got {None if runs is None else len(runs)}")
     if spec.source == "hil":
         if elf is None:
             raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
         from towkite.embedded.session import HilSettings
 
         with HilSettings.from_config(config["firmware"]).session(elf) as session:
-            return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff)
+            return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff,
+                                  runs=runs)
     model = kite_model(config)
     ekf_cfg = config["ekf"]
     t_e = config["sim"]["t_e"]
@@ -217,18 +262,19 @@ def simulate_shard(
     def host_feedback(draw, x0_hat):
         return HostFeedback(KiteEKF(model, t_e, ekf_cfg["Q"], ekf_cfg["R"], ekf_cfg["P0"], x0_hat), controller)
 
-    return _simulate_runs(config, spec, shard, host_feedback, backoff, controller)
+    return _simulate_runs(config, spec, shard, host_feedback, backoff, controller, runs)
 
 
 def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, backoff,
-                   controller=None) -> pd.DataFrame:
+                   controller=None, runs: list[int] | None = None) -> pd.DataFrame:
     model = kite_model(config)
     boxes = DrawBoxes.from_config(config["draws"])
     timing = LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c)
     ekf_cfg = config["ekf"]
     label = spec.controller if spec.controller == "rnmpc" else f"{spec.controller}:{spec.model}"
     frames = []
-    for run in spec.shard_runs(shard):
+    for position in spec.shard_runs(shard):
+        run = position if runs is None else int(runs[position])
         draw = draw_run(config["seed"], spec.draw_set, run, boxes)
         eta = spec.run_eta(draw.eta_unit, backoff)
         if hasattr(controller, "reset"):
@@ -268,14 +314,17 @@ def _with_labels(frame: pd.DataFrame, labels: list, campaign: str, run: int) -> 
 def check_campaigns(campaigns: dict[str, CampaignSpec], t_e: float) -> None:
     """Checks across campaigns, run while the DAG is built.
 
-    Every campaign's ``t_c`` and ``duration`` must be multiples of ``t_e``, and the Table II test campaigns
-    must be paired: one draw set, one run count and one duration for all of them.
+    Every campaign's ``t_c`` and ``duration`` must be multiples of ``t_e``; a campaign that selects its runs
+    from another must fly that campaign's draws at its conditions; the Table II test campaigns must be paired:
+    one draw set, one run count and one duration for all of them.
     """
     for name, spec in campaigns.items():
         try:
             LoopTiming.from_seconds(t_e, spec.duration, spec.t_c)
         except ValueError as err:
             raise ValueError(f"campaigns.{name}: {err}") from None
+        if spec.select is not None:
+            _check_selection(name, spec, campaigns)
     tests = {name: (spec.draw_set, spec.runs, spec.duration) for name, spec in campaigns.items() if spec.role == "test"}
     if len(set(tests.values())) > 1:
         listing = ", ".join(f"{n}: draw_set={d}, runs={r}, duration={T}" for n, (d, r, T) in sorted(tests.items()))
@@ -283,3 +332,22 @@ def check_campaigns(campaigns: dict[str, CampaignSpec], t_e: float) -> None:
             "the Table II test campaigns (role: test) must share draw_set, runs and duration so that every column "
             f"sees the same draws; got {listing}"
         )
+
+
+def _check_selection(name: str, spec: CampaignSpec, campaigns: dict[str, CampaignSpec]) -> None:
+    key = f"campaigns.{name}.select"
+    source = campaigns.get(spec.select)
+    if source is None or spec.select == name:
+        raise ValueError(f"{key} = {spec.select!r} must name another campaign; the config defines {sorted(campaigns)}")
+    if source.select is not None:
+        raise ValueError(f"{key}: campaign {spec.select} selects its own runs; select from a campaign that flies "
+                         "all of its draws")
+    fields = ("draw_set", "eta", "t_c", "noise_std", "duration")
+    differ = [f"{f} ({getattr(spec, f)!r} against {getattr(source, f)!r})" for f in fields
+              if getattr(spec, f) != getattr(source, f)]
+    if differ:
+        raise ValueError(f"{key}: a selected run re-flies a run of {spec.select}, so {name} must share its "
+                         f"{', '.join(differ)}")
+    if spec.runs > source.runs:
+        raise ValueError(f"{key}: {name} selects {spec.runs} runs but {spec.select} has {source.runs}; lower "
+                         f"campaigns.{name}.runs")

@@ -87,7 +87,8 @@ REPORT_JSON = f"{RESULTS}/report/report.json"
 
 # ----------------------------------------------------------------------------------- input functions
 def simulate_inputs(wildcards):
-    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), psat.json (eta: backoff)."""
+    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), psat.json (eta: backoff),
+    and the table of the campaign it selects its runs from (select)."""
     spec = CAMPAIGNS[wildcards.campaign]
     inputs = {}
     if spec.source == "hil":
@@ -97,6 +98,8 @@ def simulate_inputs(wildcards):
         inputs["weights"] = model_file(spec.model, "weights.json")
     if spec.eta == BACKOFF:
         inputs["psat"] = PSAT_JSON
+    if spec.select is not None:
+        inputs["select_from"] = campaign_table(spec.select)
     return inputs
 
 

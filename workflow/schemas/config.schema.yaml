@@ -112,6 +112,8 @@ properties:
         source: {enum: [host, hil]}
         # the network flies and the robust NMPC labels every estimate it visits (data aggregation)
         label: {enum: [rnmpc]}
+        # fly the `runs` runs of that campaign with the largest dips (its draws, its conditions)
+        select: {$ref: "#/$defs/name"}
         eta:
           oneOf:
             - {type: number, minimum: 0, maximum: 100}

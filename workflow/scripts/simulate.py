@@ -1,7 +1,7 @@
 """Rule simulate: the closed-loop runs of one shard of a campaign, with the record of what it flew."""
 
-from towkite.artifacts import write_parquet_atomic
-from towkite.campaign import CampaignSpec, simulate_shard
+from towkite.artifacts import read_parquet_checked, write_parquet_atomic
+from towkite.campaign import CampaignSpec, simulate_shard, worst_runs
 from towkite.scripting import rule_logger
 from towkite.sim.records import RECORD_KEY, campaign_record, failure_counts, file_sha256
 from towkite.verify.backoff import read_backoff
@@ -17,12 +17,19 @@ if backoff is not None:
     log.info("verified backoff eta = %s m from %s", backoff, inputs.psat)
 weights = inputs.weights if "weights" in inputs.keys() else None
 elf = inputs.elf if "elf" in inputs.keys() else None
-frame = simulate_shard(config, campaign, shard, weights, backoff, elf)
+spec = CampaignSpec.from_config(campaign, settings["spec"])
+runs = None
+if spec.select is not None:  # re-fly the runs of another campaign that came closest to the limit
+    table = read_parquet_checked(inputs.select_from)
+    runs = worst_runs(table, spec.runs, float(config["kite"]["h_min"]))
+    log.info("the %d runs of %s with the largest dips: %s", spec.runs, spec.select, runs)
+frame = simulate_shard(config, campaign, shard, weights, backoff, elf, runs)
 
 network = weights or elf
-spec = CampaignSpec.from_config(campaign, settings["spec"])
 record = campaign_record(campaign, settings["spec"], spec.eta_flown(backoff), file_sha256(network) if network else None)
 record.update(shard=shard, shards=spec.shards)
+if runs is not None:
+    record["selected_runs"] = runs
 counts = failure_counts(frame)
 log.info("%d rows, %d controller calls, %d failed (recorded with their fallback)", len(frame), counts["calls"],
          counts["failed"])
