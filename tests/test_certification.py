@@ -231,6 +231,12 @@ def test_the_certification_campaigns_must_fit_their_purpose():
         (("verification", "certified", "dip_campaigns"), ["train_eta0", "test_rnmpc_eta"],
          "test_rnmpc_eta must be an RNMPC campaign with a fixed or drawn η"),
         (("verification", "certified", "dip_campaigns"), ["nn_eta0_tc150"], "nn_eta0_tc150 must be an RNMPC campaign"),
+        # nn_eta_d2 was fine-tuned (through nn_eta_d1) on dagger_2, which re-flies runs of the `validation` draws
+        (("campaigns", "val_nn_eta_d2", "draw_set"), "validation",
+         "validation campaign val_nn_eta_d2: network nn_eta_d2 was trained on draw set 'validation' (campaign "
+         "dagger_2)"),
+        (("campaigns", "val_nn_eta_d1", "draw_set"), "dagger_1",
+         "network nn_eta_d1 was trained on draw set 'dagger_1'"),
     ]
     for (section, *keys), value, message in cases:
         cfg = copy.deepcopy(smoke)

@@ -339,6 +339,9 @@ def test_rules_end_to_end(tmp_path):
              "val_nn_eta_d2": 5}
     for name, runs in sizes.items():
         cfg["campaigns"][name].update(runs=runs, duration=6.0, shards=1)
+    for spec in cfg["campaigns"].values():  # a selection re-flies its source's runs, so it keeps their duration
+        if spec.get("select") in sizes:
+            spec.update(duration=6.0)
     for name, spec in cfg["campaigns"].items():  # the Table II campaigns stay paired
         if spec["role"] == "test":
             spec.update(runs=12, duration=6.0, shards=1)

@@ -377,7 +377,8 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
               "confidence": percent(c["confidence"], 2), "passed": bool(c["passed"]), "fresh": bool(c["fresh"])}
              for c in guar["certificates"]]
     largest = rule.get("largest_dip_m")
-    progress = [{"campaign": p["campaign"], "model": p["model"], "eta_m": plain(p["eta"]), "runs": count(p["runs"]),
+    progress = [{"campaign": p["campaign"], "model": p["model"], "draw_set": p.get("draw_set") or "–",
+                 "eta_m": plain(p["eta"]), "runs": count(p["runs"]),
                  "violated": count(p["violated"]), "rate": percent(p["violated"] / p["runs"], 2),
                  "worst_m": fixed(p["worst_dip_m"], 2), "q99_m": fixed(p["q99_m"], 2), "q999_m": fixed(p["q999_m"], 2),
                  "q999_within": (None if largest is None else bool(p["q999_m"] <= largest + DIP_TARGET_M))}

@@ -85,7 +85,10 @@ def check_certification(config: Mapping[str, Any]) -> None:
 
     - a dip campaign is a host RNMPC campaign flying a fixed or drawn η (not the backoff it proposes);
     - a certificate or validation campaign flies one η (a number or the backoff), not a per-run draw;
-    - a network certificate flies the deployed network, ``firmware.primary_model``.
+    - a network certificate flies the deployed network, ``firmware.primary_model``;
+    - a validation campaign flies draws its network was not trained on: none of the draw sets of the training
+      campaigns of its model and of the models it was fine-tuned from (``init``), so that a step which selects its
+      runs from one validation is judged on another.
 
     Raises
     ------
@@ -112,9 +115,30 @@ def check_certification(config: Mapping[str, Any]) -> None:
         if spec["controller"] in ("nn", "nnq") and spec.get("model") != deployed:
             problems.append(f"certificate {cert}: campaign {entry['campaign']} flies model {spec.get('model')!r}, "
                             f"not the deployed firmware.primary_model = {deployed!r}")
+    for name, spec in campaigns.items():
+        if spec["role"] == "validation" and spec.get("model"):
+            trained = training_draw_sets(config, spec["model"])
+            if spec["draw_set"] in trained:
+                problems.append(f"validation campaign {name}: network {spec['model']} was trained on draw set "
+                                f"{spec['draw_set']!r} (campaign {trained[spec['draw_set']]}); give the validation "
+                                "a draw set of its own")
     if problems:
         raise ValueError("the certification's campaigns do not fit:\n  - " + "\n  - ".join(problems)
                          + "\nfix the campaigns (campaigns.<name>) or the lists that name them (verification)")
+
+
+def training_draw_sets(config: Mapping[str, Any], model: str) -> dict[str, str]:
+    """Draw set → the campaign that trained ``model`` on it, through the models it was fine-tuned from (``init``)."""
+    seen: dict[str, str] = {}
+    visited: set[str] = set()
+    while model and model not in visited:  # a circle of init is the training rules' error, not this check's
+        visited.add(model)
+        entry = config["models"][model]
+        names = entry["campaign"] if isinstance(entry["campaign"], list) else [entry["campaign"]]
+        for campaign in names:
+            seen.setdefault(config["campaigns"][campaign]["draw_set"], campaign)
+        model = entry.get("init")
+    return seen
 
 
 def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_min: float, confidence: float,
@@ -231,7 +255,7 @@ def certification(
     -------
     dict
         ``certificates`` (list, :data:`CERTIFICATE_FIELDS` each), ``joint`` (:func:`joint_claim`), ``progress``
-        (per validation campaign: model, η, runs, violated, worst dip, 99 % and 99.9 % dip quantiles [m], and
+        (per validation campaign: model, draw set, η, runs, violated, worst dip, 99 % and 99.9 % dip quantiles [m], and
         the dips), ``rule`` (the rule, both η, the RNMPC's largest dip).
     """
     certs = []
@@ -247,6 +271,7 @@ def certification(
                             campaign=campaign)
         dips = run_dips(labels["eta"].to_numpy(), labels["robustness"].to_numpy())
         progress.append({"campaign": campaign, "model": specs[campaign].get("model"),
+                         "draw_set": specs[campaign].get("draw_set"),
                          **dip_summary(dips, float(records[campaign]["eta_used"])),
                          "dips_m": [float(d) for d in dips]})
     certified = psat.get("certified") or {}

@@ -261,13 +261,14 @@ the η this run's sweep chose (@backoff).
   }
 
   *The network, step by step.* Each step of data aggregation flies the current network while the robust
-  NMPC labels every estimate it visits, and retrains on the pooled labels. Each network flies the same
-  validation draws at the η flown; the target is a 99.9 % dip quantile within #cz.dip_target_m m of the NMPC's
-  largest dip.
+  NMPC labels every estimate it visits, and retrains on the pooled labels; a step whose runs are selected
+  re-flies the runs of the previous network's validation that dipped deepest. Each network is validated at the
+  η flown on draws it was not trained on; the target is a 99.9 % dip quantile within #cz.dip_target_m m of the
+  NMPC's largest dip.
 
-  #tbl(("campaign", "network", [η [m]], "runs", "violated", "rate", [worst dip [m]], [q#sub[0.99] [m]],
-        [q#sub[0.999] [m]], [within #cz.dip_target_m m]),
-       cz.progress.map(p => (p.campaign, p.model, p.eta_m, p.runs, p.violated, p.rate, p.worst_m, p.q99_m,
+  #tbl(("campaign", "network", "draw set", [η [m]], "runs", "violated", "rate", [worst dip [m]],
+        [q#sub[0.99] [m]], [q#sub[0.999] [m]], [within #cz.dip_target_m m]),
+       cz.progress.map(p => (p.campaign, p.model, p.draw_set, p.eta_m, p.runs, p.violated, p.rate, p.worst_m, p.q99_m,
                              p.q999_m, if p.q999_within == none [—] else if p.q999_within [yes] else [no])),
        size: 7.5pt, left: 2)
 
