@@ -51,33 +51,32 @@ draws:                      # the boxes random draws come from
   psi0: [-1.0, 1.0]
 
 campaigns:
-  train_eta0:                 {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta0, shards: 20, role: train, source: host}
-  test_rnmpc_eta0:            {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12, role: test, source: host}
-  nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: eta_sweep, shards: 20, role: sweep, source: host}
-  test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 12, role: test, source: host}
-  train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 20, role: train, source: host}
-  # data aggregation: the network flies at the backoff, the robust NMPC labels every estimate it visits
-  dagger_1:                   {controller: nn, model: nn_eta, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: dagger_1, shards: 10, role: train, source: host}
-  dagger_2:                   {controller: nn, model: nn_eta_d1, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: dagger_2, shards: 10, role: train, source: host}
-  # each network step on one validation draw set (the report's progress table)
-  val_nn_eta:                 {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation, shards: 4, role: validation, source: host}
-  val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation, shards: 4, role: validation, source: host}
-  val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation, shards: 4, role: validation, source: host}
-  nn_eta_tc150:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc100:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
-  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test, source: host}
+  train_eta0:                 {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta0, shards: 10, role: train, source: host}
+  test_rnmpc_eta0:            {controller: rnmpc, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 6, role: test, source: host}
+  nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: eta_sweep, shards: 10, role: sweep, source: host}
+  test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 6, role: test, source: host}
+  train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 10, role: train, source: host}
+  # data aggregation: the network flies at the backoff, the robust NMPC labels every estimate it visits;
+  # step 1 on random draws, step 2 on the 50 runs of 4000 where the step-1 network dipped deepest (select)
+  dagger_1:                   {controller: nn, model: nn_eta, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: dagger_1, shards: 4, role: train, source: host}
+  dagger_2:                   {controller: nn, model: nn_eta_d1, label: rnmpc, select: val_nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: validation, shards: 4, role: train, source: host}
+  # each network step on validation draws (the report's progress table); val_nn_eta_d1 is also step 2's pool
+  val_nn_eta:                 {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 500, duration: 70.0, draw_set: validation, shards: 2, role: validation, source: host}
+  val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 4000, duration: 70.0, draw_set: validation, shards: 8, role: validation, source: host}
+  val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation_2, shards: 2, role: validation, source: host}
+  nn_eta_tc150:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc100:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   # the certificates: the deployed network once, each on draws nothing else has seen
-  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host, shards: 10, role: certificate, source: host}
-  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 300, duration: 70.0, draw_set: cert_hil, shards: 6, role: certificate}
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host_2, shards: 4, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 300, duration: 70.0, draw_set: cert_hil_2, shards: 6, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta0_tc100:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta0_tc50:           {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
@@ -99,7 +98,7 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
     hil: {campaign: cert_hil, target: 0.99, fresh: true}
     rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}   # Table II's 60 runs: at best 0.951, reported
   joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - 2 x 0.05 (Bonferroni)
-  spent_draw_sets: [guarantee, test]   # informed earlier design choices: no fresh certificate may use them
+  spent_draw_sets: [guarantee, test, cert_host, cert_hil]   # informed design choices (config/README.md): no fresh certificate may use them
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md)
