@@ -257,8 +257,10 @@ def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake
             p.unlink(missing_ok=True)
     speed = _report_json(smoke_copy)["speed"]
     assert speed["nmpc"] is None and speed["nn"] is None
-    assert speed["absent"] == [{"name": "nmpc_bench", "command": "make bench"},
-                               {"name": "nn_bench", "command": "make bench"}]
+    assert speed["absent"][:2] == [{"name": "nmpc_bench", "command": "make bench"},
+                                   {"name": "nn_bench", "command": "make bench"}]
+    assert speed["absent"][2]["name"] == "nmpc_quality" and "towkite.tools.nmpc_quality" in speed["absent"][2]["command"]
+    assert speed["quality"] is None
 
 
 def _planned_inputs(proc) -> set[str]:
@@ -492,6 +494,36 @@ def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
                                 tmp_path)["speed"]
     assert speed["nmpc"]["solver"] == "tree_ip" and speed["nmpc"]["fatrop_median_ms"] == "33.0"
     assert speed["nmpc"]["speedup_fatrop"] == "3.3×"
+
+
+def _quality_file(path: Path) -> Path:
+    """A small nmpc_quality.json: the default and one variant, 4 paired runs, the replayed objectives."""
+    def variant(thrust, more=None, lower=None):
+        out = {"runs": 4, "thrust_avg_kN": thrust, "violation_max_m": 1.25, "fallbacks": 2, "failed_solves": 7,
+               "iterations_mean": 20.66, "cpu_ms_per_solve": 8.94}
+        if more is not None:
+            out["paired"] = {"thrust_diff_pct": {"mean": 3.878, "low": 1.766, "high": 5.991}, "runs_more_thrust": more}
+        return out
+    q = {"complete": False, "loop": {"campaign": "test_rnmpc_eta0", "runs": [0, 1, 2, 3], "duration_s": 70.0},
+         "confidence": 0.95, "objective_margin": 1.0,
+         "summary": {"default": variant(214.236), "mu_init=0.1": variant(222.767, more=4)},
+         "objectives": {"default": {"compared": 0}, "mu_init=0.1": {"compared": 460, "lower_fraction": 0.2174}}}
+    path.write_text(json.dumps(q))
+    return path
+
+
+def test_speed_section_shows_the_quality_table(tmp_path):
+    settings, inputs, ctx = _minimal(tmp_path)
+    inputs = {**inputs, "nmpc_quality": str(_quality_file(tmp_path / "nmpc_quality.json"))}
+    outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
+    data = R.make_report(inputs, settings, ctx, {}, outputs, tmp_path, {})
+    quality = data["speed"]["quality"]
+    assert quality["runs"] == "4" and not quality["complete"]
+    default, variant = quality["rows"]
+    assert default["diff"] == "—" and default["lower"] == "—" and default["thrust"] == "214.24"
+    assert variant["diff"] == "+3.9 % [+1.8, +6.0]" and variant["more"] == "4 of 4" and variant["lower"] == "21.7 %"
+    text = _text(outputs["pdf"])
+    assert "Closed-loop quality" in text and "mu_init=0.1" in text and "stopped before its last" in text
 
 
 def test_inconsistent_guarantee_json_raises_value_error(tmp_path):

@@ -16,6 +16,10 @@ from towkite.report.table2 import table2_entries
 REPORT_OPTIONAL = {
     "nmpc_bench": (NMPC_BENCH, "make bench"),
     "nn_bench": (NN_BENCH, "make bench"),
+    "nmpc_quality": (
+        NMPC_QUALITY,
+        "python -m towkite.tools.nmpc_quality --config config/config.yaml --out " + NMPC_QUALITY,
+    ),
     "hil_agreement": (
         HIL_AGREEMENT,
         "rule `hil_agreement` (workflow/rules/firmware.smk), which runs when the "

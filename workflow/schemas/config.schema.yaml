@@ -258,6 +258,6 @@ properties:
         required: [base, low, high]
         properties: {base: {$ref: "#/$defs/name"}, low: {$ref: "#/$defs/name"}, high: {$ref: "#/$defs/name"}}
       speed_campaign: {$ref: "#/$defs/name"}
-      require: {type: array, items: {enum: [nmpc_bench, nn_bench, hil_agreement]}, uniqueItems: true}
+      require: {type: array, items: {enum: [nmpc_bench, nn_bench, nmpc_quality, hil_agreement]}, uniqueItems: true}
       readme_skip_sections: {type: array, items: {type: string}}
       title: {type: string, minLength: 1}

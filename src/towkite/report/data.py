@@ -13,7 +13,7 @@ The artifacts arrive as a mapping of named inputs, made by the workflow:
 * ``fig_trajectory``, ``fig_timeseries``, ``fig_eta_sweep`` — the figures;
 * ``camp_rnmpc``, ``camp_nn`` — the figure campaigns' tables; ``camp_speed`` — the in-loop NMPC timing;
 * ``fw_size``, ``fw_timing``, ``fw_round_trip`` — the firmware's footprint, time on target and HIL round trip;
-* ``hil_agreement``, ``nmpc_bench``, ``nn_bench`` — optional: present only when the workflow declares them;
+* ``hil_agreement``, ``nmpc_bench``, ``nn_bench``, ``nmpc_quality`` — optional: present only when the workflow declares them;
 * ``readme`` — config/README.md, the decisions table.
 
 Every input but ``table2`` may be absent; its section then says what is missing.
@@ -540,13 +540,38 @@ def _ratio(num: Any, den: Any) -> str | None:
     return f"{sig(float(num) / float(den), 2)}×"
 
 
+def _quality(q: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The closed-loop quality table of ``towkite.tools.nmpc_quality``: one row per solver variant, the paired
+    thrust difference against its ``default`` with the t-interval, and the replayed objectives."""
+    if q is None:
+        return None
+    rows = []
+    for name, v in q["summary"].items():
+        paired = (v.get("paired") or {}).get("thrust_diff_pct")
+        obj = (q.get("objectives") or {}).get(name) or {}
+        rows.append({
+            "variant": name, "thrust": fixed(v["thrust_avg_kN"], 2),
+            "diff": "—" if paired is None else
+            f"{paired['mean']:+.1f} % [{paired['low']:+.1f}, {paired['high']:+.1f}]",
+            "more": "—" if paired is None else f"{(v['paired'] or {}).get('runs_more_thrust', '–')} of {v['runs']}",
+            "violation_max": fixed(v["violation_max_m"], 2), "fallbacks": count(v["fallbacks"]),
+            "failed": count(v["failed_solves"]), "iterations": fixed(v["iterations_mean"], 1),
+            "cpu_ms": fixed(v["cpu_ms_per_solve"], 1),
+            "lower": "—" if not obj.get("compared") else percent(obj["lower_fraction"], 3)})
+    loop = q.get("loop") or {}
+    return {"rows": rows, "complete": bool(q.get("complete", True)), "runs": count(len(loop.get("runs") or [])),
+            "campaign": loop.get("campaign", "–"), "duration_s": plain(loop.get("duration_s", "–")),
+            "confidence": percent(q.get("confidence", 0.95), 2), "margin": plain(q.get("objective_margin", 1.0))}
+
+
 def _speed(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: ReportContext) -> dict[str, Any]:
     nmpc = _read_json(inputs.get("nmpc_bench"))
     nnb = _read_json(inputs.get("nn_bench"))
     pipe = _read_json(inputs.get("pipeline"))
     out: dict[str, Any] = {"nmpc": None, "nn": None, "pipeline": None,
                            "absent": [{"name": n, "command": how} for n, how in ctx.absent.items()
-                                      if n in ("nmpc_bench", "nn_bench")]}
+                                      if n in ("nmpc_bench", "nn_bench", "nmpc_quality")],
+                           "quality": _quality(_read_json(inputs.get("nmpc_quality")))}
     if nmpc is not None:
         median = nmpc.get("median_s")
 

@@ -435,6 +435,19 @@ The times in this section are wall times on the machine of the run (@provenance)
   ).filter(r => r.at(1) != none)
   #tbl(("quantity", "value"), rows, columns: (auto, auto))
 ]
+#let qu = s.quality
+#if qu != none [
+  *Closed-loop quality of the solver settings* (`towkite.tools.nmpc_quality`: #qu.runs paired runs of
+  #raw(qu.campaign)'s draws × #qu.duration_s s, every variant flying the same draws; the difference is the
+  paired mean against `default` with its #qu.confidence t-interval; "lower" is the share of replayed states where
+  the variant ends more than #qu.margin below the recorded objective#if not qu.complete [; the run was
+  stopped before its last variants]):
+
+  #tbl(("variant", [thrust [kN]], "Δ thrust", "more thrust", [viol. max. [m]], "fallbacks", "failed solves",
+        "iterations", [CPU per solve [ms]], "lower"),
+       qu.rows.map(r => (r.variant, r.thrust, r.diff, r.more, r.violation_max, r.fallbacks, r.failed,
+                         r.iterations, r.cpu_ms, r.lower)), size: 7pt, left: 1)
+]
 #if s.absent.len() > 0 [
   The benchmarks #s.absent.map(a => raw(a.name)).join(" and ") are not inputs of this report. Make them with
   #s.absent.map(a => raw(a.command)).dedup().join(" and ") and list them in `report.require` to include them: a
