@@ -259,7 +259,8 @@ def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake
     assert speed["nmpc"] is None and speed["nn"] is None
     assert speed["absent"][:2] == [{"name": "nmpc_bench", "command": "make bench"},
                                    {"name": "nn_bench", "command": "make bench"}]
-    assert speed["absent"][2]["name"] == "nmpc_quality" and "towkite.tools.nmpc_quality" in speed["absent"][2]["command"]
+    quality_absent = speed["absent"][2]
+    assert quality_absent["name"] == "nmpc_quality" and "towkite.tools.nmpc_quality" in quality_absent["command"]
     assert speed["quality"] is None
 
 

@@ -18,7 +18,7 @@ REPORT_OPTIONAL = {
     "nn_bench": (NN_BENCH, "make bench"),
     "nmpc_quality": (
         NMPC_QUALITY,
-        "python -m towkite.tools.nmpc_quality --config config/config.yaml --out " + NMPC_QUALITY,
+        f"python -m towkite.tools.nmpc_quality --config config/config.yaml --out {NMPC_QUALITY}",
     ),
     "hil_agreement": (
         HIL_AGREEMENT,

@@ -13,7 +13,8 @@ The artifacts arrive as a mapping of named inputs, made by the workflow:
 * ``fig_trajectory``, ``fig_timeseries``, ``fig_eta_sweep`` — the figures;
 * ``camp_rnmpc``, ``camp_nn`` — the figure campaigns' tables; ``camp_speed`` — the in-loop NMPC timing;
 * ``fw_size``, ``fw_timing``, ``fw_round_trip`` — the firmware's footprint, time on target and HIL round trip;
-* ``hil_agreement``, ``nmpc_bench``, ``nn_bench``, ``nmpc_quality`` — optional: present only when the workflow declares them;
+* ``hil_agreement``, ``nmpc_bench``, ``nn_bench``, ``nmpc_quality`` — optional: present only when the workflow
+  declares them;
 * ``readme`` — config/README.md, the decisions table.
 
 Every input but ``table2`` may be absent; its section then says what is missing.
@@ -547,13 +548,14 @@ def _quality(q: Mapping[str, Any] | None) -> dict[str, Any] | None:
         return None
     rows = []
     for name, v in q["summary"].items():
-        paired = (v.get("paired") or {}).get("thrust_diff_pct")
+        pairs = v.get("paired") or {}
+        paired = pairs.get("thrust_diff_pct")
         obj = (q.get("objectives") or {}).get(name) or {}
         rows.append({
             "variant": name, "thrust": fixed(v["thrust_avg_kN"], 2),
             "diff": "—" if paired is None else
             f"{paired['mean']:+.1f} % [{paired['low']:+.1f}, {paired['high']:+.1f}]",
-            "more": "—" if paired is None else f"{(v['paired'] or {}).get('runs_more_thrust', '–')} of {v['runs']}",
+            "more": "—" if paired is None else f"{pairs.get('runs_more_thrust', '–')} of {v['runs']}",
             "violation_max": fixed(v["violation_max_m"], 2), "fallbacks": count(v["fallbacks"]),
             "failed": count(v["failed_solves"]), "iterations": fixed(v["iterations_mean"], 1),
             "cpu_ms": fixed(v["cpu_ms_per_solve"], 1),
