@@ -309,6 +309,11 @@ def test_corrupt_parquet_is_named_with_its_rule(tmp_path):
         read_parquet_checked(bad, rule="simulate")
     with pytest.raises(FileNotFoundError, match="shard-7.parquet"):
         read_parquet_checked(tmp_path / "shard-7.parquet", rule="simulate")
+    good = tmp_path / "table.parquet"
+    pd.DataFrame({"run": [0, 1], "eta": [1.0, 2.0], "height_m": [99.0, 120.0]}).to_parquet(good)
+    assert list(read_parquet_checked(good, columns=("run", "height_m")).columns) == ["run", "height_m"]
+    with pytest.raises(ValueError, match=r"table\.parquet has no column u_label; .* rule 'merge'"):
+        read_parquet_checked(good, columns=("run", "u_label"))
 
 
 def test_smoke_table2_equals_a_recomputation_from_the_campaign_parquets(smoke_run):

@@ -6,6 +6,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
 
@@ -129,15 +130,25 @@ def write_bytes_atomic(data: bytes, path: str | os.PathLike) -> None:
     replace_atomic(path, lambda tmp: tmp.write_bytes(data))
 
 
-def read_parquet_checked(path: str | os.PathLike, rule: str = "merge") -> pd.DataFrame:
-    """Read a Parquet artifact; a missing or corrupt file raises an error naming it and its rule."""
+def read_parquet_checked(path: str | os.PathLike, rule: str = "merge",
+                         columns: Sequence[str] | None = None) -> pd.DataFrame:
+    """Read a Parquet artifact (all its columns, or only ``columns``); a missing or corrupt file, or a missing
+    column, raises an error naming it and its rule."""
+    import pyarrow.parquet as pq
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist; it is made by rule '{rule}' (snakemake {path})")
     try:
-        return pd.read_parquet(path)
+        names = pq.read_schema(path).names
+        frame = pd.read_parquet(path, columns=None if columns is None else [c for c in columns if c in names])
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}'") from exc
+    missing = [c for c in columns or () if c not in names]
+    if missing:
+        raise ValueError(f"{path} has no column {', '.join(missing)}; it was made by another version of rule "
+                         f"'{rule}': rerun it (snakemake {path} --forcerun {rule})")
+    return frame
 
 
 def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, ...] = ()) -> Any:

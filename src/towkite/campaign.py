@@ -30,6 +30,8 @@ LABELLERS = ("rnmpc",)
 #: Columns a labelled campaign adds after the data contract's: the labeller's input, status and wall time at
 #: every controller row (NaN, "" and 0 elsewhere).
 LABEL_COLUMNS = ("u_label", "label_status", "label_solve_s")
+#: Columns of a campaign table that :func:`worst_runs` ranks its runs by.
+SELECTION_COLUMNS = ("run", "eta", "height_m")
 
 
 @dataclass(frozen=True)
@@ -189,7 +191,7 @@ def worst_runs(table: pd.DataFrame, count: int, h_min: float) -> list[int]:
     Parameters
     ----------
     table : DataFrame
-        A merged campaign table (columns ``run``, ``eta`` [m], ``height_m`` [m]).
+        A merged campaign table, or its :data:`SELECTION_COLUMNS` (``run``, ``eta`` [m], ``height_m`` [m]).
     count : int
         Runs to return, 1 ≤ count ≤ the table's runs.
     h_min : float

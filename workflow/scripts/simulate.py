@@ -1,7 +1,7 @@
 """Rule simulate: the closed-loop runs of one shard of a campaign, with the record of what it flew."""
 
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
-from towkite.campaign import CampaignSpec, simulate_shard, worst_runs
+from towkite.campaign import SELECTION_COLUMNS, CampaignSpec, simulate_shard, worst_runs
 from towkite.scripting import rule_logger
 from towkite.sim.records import RECORD_KEY, campaign_record, failure_counts, file_sha256
 from towkite.verify.backoff import read_backoff
@@ -20,7 +20,7 @@ elf = inputs.elf if "elf" in inputs.keys() else None
 spec = CampaignSpec.from_config(campaign, settings["spec"])
 runs = None
 if spec.select is not None:  # re-fly the runs of another campaign that came closest to the limit
-    table = read_parquet_checked(inputs.select_from)
+    table = read_parquet_checked(inputs.select_from, columns=SELECTION_COLUMNS)  # 3 of ~30 columns: 0.1 s, not 10 s
     runs = worst_runs(table, spec.runs, float(config["kite"]["h_min"]))
     log.info("the %d runs of %s with the largest dips: %s", spec.runs, spec.select, runs)
 frame = simulate_shard(config, campaign, shard, weights, backoff, elf, runs)
