@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from towkite.policy.dataset import initial_model, training_campaigns
 from towkite.verify.certified import dip_summary, run_dips
 from towkite.verify.guarantee import clopper_pearson_lower
 from towkite.verify.labels import label_runs
@@ -133,11 +134,9 @@ def training_draw_sets(config: Mapping[str, Any], model: str) -> dict[str, str]:
     visited: set[str] = set()
     while model and model not in visited:  # a circle of init is the training rules' error, not this check's
         visited.add(model)
-        entry = config["models"][model]
-        names = entry["campaign"] if isinstance(entry["campaign"], list) else [entry["campaign"]]
-        for campaign in names:
+        for campaign in training_campaigns(config, model):
             seen.setdefault(config["campaigns"][campaign]["draw_set"], campaign)
-        model = entry.get("init")
+        model = initial_model(config, model)
     return seen
 
 
