@@ -34,7 +34,7 @@ PAPER_NMPC = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "c
 @pytest.fixture(scope="module")
 def settings():
     """fatrop's settings: the layout and library tests are about its compiled NLP."""
-    return NMPCSettings.from_config({**PAPER_NMPC, "horizon": N_TEST, "solver": "fatrop"})
+    return NMPCSettings.from_config({**PAPER_NMPC, "horizon": N_TEST, "solver": "fatrop", "warm_start": "primal"})
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def stacked(cache, model, settings):
 
 @pytest.fixture(scope="module")
 def ipopt(ctrl, model, settings):
-    solver, library = create_solver(ctrl.problem, replace(settings, solver="ipopt"), model, name="plain_ipopt")
+    solver, library = create_solver(ctrl.problem, settings.with_solver("ipopt"), model, name="plain_ipopt")
     assert library is None
     return solver
 
@@ -289,6 +289,14 @@ def test_settings_are_checked(settings):
         replace(settings, bound_push=0.0)
     with pytest.raises(ValueError, match="nmpc.layout"):
         replace(settings, layout="diagonal")
+    with pytest.raises(ValueError, match="nmpc.warm_start must be one of primal, primal_dual"):
+        replace(settings, warm_start="dual")
+    with pytest.raises(ValueError, match="primal_dual needs nmpc.solver: tree_ip .* set nmpc.warm_start: primal"):
+        replace(settings, solver="fatrop", warm_start="primal_dual")
+    tree = replace(settings, solver="tree_ip", warm_start="primal_dual", fatrop_extra=())
+    assert tree.with_solver("fatrop").warm_start == "primal" and tree.with_solver("tree_ip") == tree
+    extra = replace(settings, solver="fatrop", warm_start="primal", fatrop_extra=(("tiny_step_tol", 1e-9),))
+    assert extra.with_solver("ipopt").fatrop_extra == () and extra.with_solver("fatrop") == extra
     assert NXS == 16 and NUS == 8
 
 
@@ -308,9 +316,9 @@ class _SolveSpy:
     def __init__(self, ctrl, fail: int) -> None:
         self.real, self.fail, self.guesses = ctrl.solve, fail, []
 
-    def __call__(self, x, u_prev, guess):
+    def __call__(self, x, u_prev, guess, *, warm_duals=False):
         self.guesses.append(guess.copy())
-        w, status, stats = self.real(x, u_prev, guess)
+        w, status, stats = self.real(x, u_prev, guess, warm_duals=warm_duals)
         return (w, "MaxIterExceeded", stats) if len(self.guesses) <= self.fail else (w, status, stats)
 
 
@@ -397,9 +405,9 @@ ctrl.solver = counted = Counted(ctrl.solver)
 solve, guesses = ctrl.solve, []
 
 
-def spy(x, u_prev, guess):
+def spy(x, u_prev, guess, *, warm_duals=False):
     guesses.append(guess.copy())
-    return solve(x, u_prev, guess)
+    return solve(x, u_prev, guess, warm_duals=warm_duals)
 
 
 ctrl.solve = spy
@@ -431,7 +439,8 @@ GUARD_S = 30.0
 
 def _guarded_calls(solver: str, calls: list) -> list[dict]:
     """The outcomes of ``calls`` on a fresh controller with ``solver`` (see ``_GUARDED_CALLS``); a hang fails."""
-    cfg = {**PAPER_NMPC, "horizon": N_TEST, "solver": solver}
+    cfg = {**PAPER_NMPC, "horizon": N_TEST, "solver": solver,
+           "warm_start": PAPER_NMPC["warm_start"] if solver == "tree_ip" else "primal"}
     proc = subprocess.run([sys.executable, "-c", _GUARDED_CALLS, json.dumps(cfg), str(GUARD_S), json.dumps(calls)],
                           capture_output=True, text=True, timeout=GUARD_S + 300)
     assert proc.returncode == 0, (f"the calls on {solver} did not return within {GUARD_S} s or failed "

@@ -37,7 +37,7 @@ def test_replay_with_the_recording_settings_reproduces_the_recording(problems):
 def test_variants_parse_into_settings_and_bad_ones_are_named():
     base = NMPCSettings.from_config(SMOKE["nmpc"])
     assert parse_variant("mu_init=1e-2", base).mu_init == 1e-2
-    fatrop = replace(base, solver="fatrop")
+    fatrop = base.with_solver("fatrop")
     extra = parse_variant("fatrop_extra.barrier_tol_factor=100", fatrop).fatrop_extra
     assert extra == (("barrier_tol_factor", 100),)
     assert parse_variant("fatrop_extra.tiny_step_tol=1e-9", fatrop).fatrop_extra == (("tiny_step_tol", 1e-9),)
@@ -56,7 +56,7 @@ def test_variants_parse_into_settings_and_bad_ones_are_named():
 
 
 def test_fatrop_extra_reaches_fatrop_and_its_own_keys_are_refused():
-    cfg = {**SMOKE["nmpc"], "solver": "fatrop"}
+    cfg = {**SMOKE["nmpc"], "solver": "fatrop", "warm_start": "primal"}
     settings = NMPCSettings.from_config({**cfg, "fatrop_extra": {"mu_linear_decrease_factor": 0.6,
                                                                   "mu_superlinear_decrease_power": 1.1}})
     x, u_prev = np.array([0.6, 0.1, 0.3]), 0.0

@@ -224,27 +224,32 @@ def closed_loop_states(ctrl, model):
     return run_fast(model, ctrl.settings, config, 8), config
 
 
-@pytest.mark.parametrize("mu_init", [None, 0.1])
-def test_agrees_with_ipopt_from_the_same_guess_on_benchmark_states(cache, model, ctrl, closed_loop_states, mu_init):
+@pytest.mark.parametrize(("mu_init", "warm_start"), [(None, "primal"), (0.1, "primal"), (None, "primal_dual")])
+def test_agrees_with_ipopt_from_the_same_guess_on_benchmark_states(cache, model, ctrl, closed_loop_states, mu_init,
+                                                                  warm_start):
     """On the benchmark's closed-loop states, IPOPT from tree_ip's guess: where both reach the same minimum
     (|Δf| ≤ SAME_MINIMUM_DF), |Δu0| ≤ 1e-3; tree_ip's KKT error is at the tolerance on every state (the config's
-    ``mu_init`` and IPOPT's 0.1)."""
+    ``mu_init`` and IPOPT's 0.1; with ``primal_dual`` every state after the first starts from the multipliers of
+    the one before, as in closed loop)."""
     from towkite.nmpc.solver import create_solver
     from towkite.tools.bench_nmpc import SAME_MINIMUM_DF
 
     rec, _ = closed_loop_states
-    settings = ctrl.settings if mu_init is None else replace(ctrl.settings, mu_init=mu_init)
+    settings = replace(ctrl.settings, warm_start=warm_start)
+    settings = settings if mu_init is None else replace(settings, mu_init=mu_init)
     tree = TreeIPSolver(ctrl.problem, settings, model)
-    ipopt, _ = create_solver(ctrl.problem, replace(settings, solver="ipopt"), model, name="test_ipopt")
+    ipopt, _ = create_solver(ctrl.problem, settings.with_solver("ipopt"), model, name="test_ipopt")
     pr = ctrl.problem
     cost = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
     i0, same = pr.layout.u_slice(0).start, 0
     assert len(rec["cases"]) == 8
-    for x, u_prev, guess, _, _ in rec["cases"]:
+    for i, (x, u_prev, guess, _, _) in enumerate(rec["cases"]):
         p = np.r_[x, u_prev, 0.0]
+        tree.warm_duals_next = True
         w_tree = np.asarray(tree(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)["x"]).ravel()
         stats = tree.stats()
         assert stats["success"] and stats["kkt_error"] <= settings.interior_point_tol
+        assert stats["warm_duals"] == (warm_start == "primal_dual" and i > 0)
         w_ref = np.asarray(ipopt(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)["x"]).ravel()
         assert ipopt.stats()["success"]
         if abs(float(cost(w_tree, p)) - float(cost(w_ref, p))) <= SAME_MINIMUM_DF:
@@ -263,6 +268,58 @@ def test_a_closed_loop_is_identical_across_reruns(cache, model, ctrl, closed_loo
     for a, b in zip(first["cases"], again["cases"], strict=True):
         assert np.array_equal(a[2], b[2]) and a[3] == b[3] and a[4] == b[4]
     assert np.array_equal(first["controller"].last_solution, again["controller"].last_solution)
+
+
+def _replayed(tree: TreeIPSolver, ctrl: MultiStageNMPC, cases: list) -> list[tuple[np.ndarray, dict]]:
+    """Each case solved in turn from its guess, each asking for the stored multipliers; (solution, stats) each."""
+    pr, out = ctrl.problem, []
+    for x, u_prev, guess, _, _ in cases:
+        tree.warm_duals_next = True
+        w = np.asarray(tree(x0=guess, p=np.r_[x, u_prev, 0.0], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg,
+                            ubg=pr.ubg)["x"]).ravel()
+        out.append((w, tree.stats()))
+    return out
+
+
+def test_warm_multipliers_shorten_the_first_barrier_problem(cache, model, ctrl, closed_loop_states):
+    """The benchmark's warm guesses solved in turn: the first solve, with no multipliers stored, is the primal one bit
+    for bit; after it, ``primal_dual`` spends fewer iterations at ``mu_init`` and fewer in all."""
+    rec, _ = closed_loop_states
+    runs = {ws: _replayed(TreeIPSolver(ctrl.problem, replace(ctrl.settings, warm_start=ws), model), ctrl, rec["cases"])
+            for ws in ("primal", "primal_dual")}
+    (w_p, st_p), (w_d, st_d) = runs["primal"][0], runs["primal_dual"][0]
+    assert np.array_equal(w_p, w_d) and st_p["iter_count"] == st_d["iter_count"] and not st_d["warm_duals"]
+    first = {ws: sum(st["mu_init_iterations"] for _, st in r[1:]) for ws, r in runs.items()}
+    total = {ws: sum(st["iter_count"] for _, st in r[1:]) for ws, r in runs.items()}
+    assert all(st["warm_duals"] and st["success"] for _, st in runs["primal_dual"][1:])
+    assert first["primal_dual"] < first["primal"] and total["primal_dual"] < total["primal"], (first, total)
+
+
+def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, closed_loop_states):
+    """A failed solve stores none; forgetting them makes the next solve the primal one; a state taken with
+    ``warm_state`` and restored repeats a solve bit for bit; a state of another horizon is refused."""
+    rec, _ = closed_loop_states
+    settings = replace(ctrl.settings, warm_start="primal_dual")
+    tree = TreeIPSolver(ctrl.problem, settings, model)
+    cases = rec["cases"]
+    assert tree.warm_state() is None
+    _replayed(tree, ctrl, cases[:1])
+    state = tree.warm_state()
+    assert state is not None and np.all(np.isfinite(state))
+    (w1, st1), = _replayed(tree, ctrl, cases[1:2])
+    tree.restore_warm_state(state)
+    (w2, st2), = _replayed(tree, ctrl, cases[1:2])
+    assert st1["warm_duals"] and np.array_equal(w1, w2) and st1["iter_count"] == st2["iter_count"]
+    tree.restore_warm_state(None)
+    (w3, st3), = _replayed(tree, ctrl, cases[1:2])
+    plain = TreeIPSolver(ctrl.problem, replace(settings, warm_start="primal"), model)
+    (w4, _), = _replayed(plain, ctrl, cases[1:2])
+    assert not st3["warm_duals"] and np.array_equal(w3, w4)
+    failing = TreeIPSolver(ctrl.problem, replace(settings, max_iter=2), model)
+    _replayed(failing, ctrl, cases[:1])
+    assert not failing.stats()["success"] and failing.warm_state() is None
+    with pytest.raises(ValueError, match="another horizon"):
+        tree.restore_warm_state(state[:-1])
 
 
 def test_a_failed_solve_is_recorded_with_its_fallback(cache, model, settings):

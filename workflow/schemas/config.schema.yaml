@@ -64,7 +64,7 @@ properties:
     type: object
     additionalProperties: false
     required: [horizon, t_c, rk4_substeps, E0_scenarios, v0_scenarios, w_F, w_u, w_s, solver, max_iter, tol,
-               fatrop_tol, mu_init, compiled, bound_push, layout]
+               fatrop_tol, mu_init, compiled, bound_push, layout, warm_start]
     properties:
       horizon: {type: integer, minimum: 1, maximum: 400}
       t_c: {type: number, exclusiveMinimum: 0, maximum: 10}
@@ -82,6 +82,7 @@ properties:
       compiled: {type: boolean}
       bound_push: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       layout: {enum: [stacked, series]}
+      warm_start: {enum: [primal, primal_dual]}
       # optional: further fatrop options passed verbatim (solver: fatrop only); absent = none
       fatrop_extra: {type: object, additionalProperties: {type: [number, boolean]}}
   draws:

@@ -39,7 +39,8 @@ class MultiStageNMPC:
     -----
     The first call starts from a cold guess: each scenario simulated from x̂ with u = u_prev and slacks
     at their smallest feasible value. Later calls warm start from the previous solution shifted by one
-    stage (last stage repeated). ψ̂ is wrapped into [-π, π) before a solve, which is exact because ψ
+    stage (last stage repeated), with ``nmpc.warm_start: primal_dual`` also from tree_ip's stored multipliers
+    (:meth:`solve`, ``warm_duals``). ψ̂ is wrapped into [-π, π) before a solve, which is exact because ψ
     enters the dynamics only through sin ψ and cos ψ. An estimate outside the state box after that
     (``towkite.model.STATE_LOWER``/``STATE_UPPER``), or with a non-finite entry, is handed to no solver
     (status ``Estimate_Out_Of_Bounds``). A call that fails so or whose solve does not succeed never applies a
@@ -75,6 +76,18 @@ class MultiStageNMPC:
         """Forget the previous plan (the next call cold-starts)."""
         self._previous = None
         self._cold_next = False
+
+    def solver_warm_state(self) -> np.ndarray | None:
+        """What the solver carries from one solve to the next besides the guess (tree_ip's stored multipliers with
+        ``warm_start: primal_dual``), or None; :meth:`restore_solver_warm_state` puts it back (replays use this)."""
+        state = getattr(self.solver, "warm_state", None)
+        return None if state is None else state()
+
+    def restore_solver_warm_state(self, state: np.ndarray | None) -> None:
+        """Give the solver the state :meth:`solver_warm_state` returned (None: none); a no-op for solvers without."""
+        restore = getattr(self.solver, "restore_warm_state", None)
+        if restore is not None:
+            restore(state)
 
     @cached_property
     def _stage_dynamics(self) -> ca.Function:
@@ -114,8 +127,13 @@ class MultiStageNMPC:
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         return layout.pack(states, inputs)
 
-    def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray) -> tuple[np.ndarray, str, dict]:
+    def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray, *,
+              warm_duals: bool = False) -> tuple[np.ndarray, str, dict]:
         """Solve from ``guess`` at the estimate ``x_hat`` = [θ̂, φ̂, ψ̂] (ψ̂ wrapped); returns (solution, status, stats).
+
+        With ``warm_duals`` (and ``nmpc.warm_start: primal_dual``, tree_ip) the solve starts from the multipliers the
+        solver stored at its last successful solve, shifted by one stage; otherwise from the solver's own initial
+        multipliers, so the result depends on the arguments only. :meth:`control` sets it for a warm-started call.
 
         Raises
         ------
@@ -130,6 +148,8 @@ class MultiStageNMPC:
                              "into [-π, π)); control() records such an estimate as a fallback, solve() refuses it")
         pr = self.problem
         p = np.r_[x_hat, u_prev, self.eta]
+        if warm_duals and hasattr(self.solver, "warm_duals_next"):
+            self.solver.warm_duals_next = True
         try:
             result = self.solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
         except RuntimeError as err:
@@ -183,7 +203,7 @@ class MultiStageNMPC:
         """Solve warm (after a success) or cold; a failed warm solve is retried once from the cold guess."""
         warm = self._previous is not None and not self._cold_next
         guess = self.shifted_guess(self._previous, x, u_prev) if warm else self.cold_guess(x, u_prev)
-        w, status, _ = self.solve(x, u_prev, guess)
+        w, status, _ = self.solve(x, u_prev, guess, warm_duals=warm)
         if warm and status not in OK_STATUSES:
             self.cold_retries += 1
             w, status, _ = self.solve(x, u_prev, self.cold_guess(x, u_prev))

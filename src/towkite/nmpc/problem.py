@@ -18,7 +18,7 @@ path constraints of its stage, which is the layout that fatrop's structure detec
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -33,6 +33,8 @@ N_PARAM = 5  # [theta, phi, psi] estimate, u_prev, eta
 SOLVERS = ("tree_ip", "fatrop", "ipopt")
 #: How fatrop sees the four scenarios (NMPCSettings.layout).
 LAYOUTS = ("stacked", "series")
+#: What a warm-started solve starts from (``nmpc.warm_start``); ``primal_dual`` is tree_ip's only.
+WARM_STARTS = ("primal", "primal_dual")
 #: fatrop options that NMPCSettings sets from keys of its own (option -> config key).
 FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bound_push", "max_iter": "max_iter"}
 
@@ -82,6 +84,12 @@ class NMPCSettings:
         ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc.fatrop.SeriesLayout`; the same NLP
         up to the carried u^1_0 and the order of variables and constraints), with cheaper Riccati steps. Needs
         the compiled library (without a compiler the stacked SX expansion is used).
+    warm_start : str
+        One of :data:`WARM_STARTS`: what a warm-started solve starts from. Both take the previous solution
+        shifted by one stage as the primal guess. ``"primal"``: with the solver's own initial multipliers (IPOPT's
+        rule; every solver). ``"primal_dual"`` (tree_ip only): with the multipliers at which the previous solve
+        left its first barrier problem (``mu_init``), shifted by one stage (:mod:`towkite.nmpc.tree_ip`). A cold
+        start or a cold retry starts from the cold guess and the solver's own multipliers with either.
     fatrop_extra : tuple of (str, value) pairs
         Further fatrop options passed verbatim (config: an optional mapping, e.g.
         ``{mu_linear_decrease_factor: 0.1}``; absent: none); only with ``solver: fatrop``. Options with a key of
@@ -105,6 +113,7 @@ class NMPCSettings:
     bound_push: float
     compiled: bool
     layout: str
+    warm_start: str
     fatrop_extra: tuple[tuple[str, float | int | bool], ...]
 
     def __post_init__(self) -> None:
@@ -124,6 +133,11 @@ class NMPCSettings:
             raise ValueError(f"nmpc.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"nmpc.layout must be 'stacked' or 'series', got {self.layout!r}")
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(f"nmpc.warm_start must be one of {', '.join(WARM_STARTS)}, got {self.warm_start!r}")
+        if self.warm_start == "primal_dual" and self.solver != "tree_ip":
+            raise ValueError(f"nmpc.warm_start: primal_dual needs nmpc.solver: tree_ip (the solver is {self.solver!r}, "
+                             "which keeps no multipliers between solves); set nmpc.warm_start: primal")
         if self.fatrop_extra and self.solver != "fatrop":
             raise ValueError(f"nmpc.fatrop_extra applies to nmpc.solver: fatrop only (the solver is {self.solver!r}); "
                              "remove it or set nmpc.solver: fatrop")
@@ -132,6 +146,15 @@ class NMPCSettings:
                 raise ValueError(f"nmpc.fatrop_extra.{key}: set it with nmpc.{FATROP_OWN_KEYS[key]} instead")
             if isinstance(value, str) or not np.isfinite(float(value)):
                 raise ValueError(f"nmpc.fatrop_extra.{key} must be a finite number or a boolean, got {value!r}")
+
+    def with_solver(self, solver: str) -> "NMPCSettings":
+        """These settings for ``solver``: the same problem, with the options another solver has no use for reset.
+
+        ``fatrop_extra`` is kept for fatrop only, and ``warm_start: primal_dual`` (tree_ip's) becomes ``primal``
+        for the others, so a reference solver can run beside the configured one on the same problem.
+        """
+        return replace(self, solver=solver, fatrop_extra=self.fatrop_extra if solver == "fatrop" else (),
+                       warm_start=self.warm_start if solver == "tree_ip" else "primal")
 
     @property
     def interior_point_tol(self) -> float:

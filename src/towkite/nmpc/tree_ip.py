@@ -13,6 +13,13 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
 * **Newton step:** a tree Riccati recursion. Each chain is eliminated backwards with 4 × 4 cost-to-go
   matrices and 2 × 2 input blocks; the root ``(u_0, σ^1..4_0)`` is a 5 × 5 solve. Fixed-size loops in
   plain C replace a general OCP solver's block algebra.
+* **Warm multipliers** (``nmpc.warm_start: primal_dual``): the workspace keeps the bound multipliers, height-row
+  multipliers and costates at which the last successful solve left its first barrier problem (μ = ``mu_init``).
+  A solve asked to (``warm_duals_next``, set by the controller for a warm-started call) starts from them shifted by
+  one stage instead of IPOPT's initial ones; the primal guess is the caller's either way. That first barrier
+  problem is what finds the better minima, and warm multipliers solve it in about 3 iterations instead of 7.6
+  (config/README.md, "Warm multipliers"). :meth:`TreeIPSolver.warm_state` and
+  :meth:`TreeIPSolver.restore_warm_state` copy them out and back, so a replay starts where the recording did.
 * **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
   Hessian), generated into the same C file with common subexpressions merged (``cse``: the same operations on the
   same operands, so the same numbers).
@@ -61,7 +68,7 @@ class SolveOptions(ctypes.Structure):
     """``tip_options_t``: the options of a solve."""
 
     _fields_ = [("tol", ctypes.c_double), ("mu_init", ctypes.c_double), ("bound_push", ctypes.c_double),
-                ("max_iter", ctypes.c_int)]
+                ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int)]
 
 
 class SolveStats(ctypes.Structure):
@@ -69,7 +76,8 @@ class SolveStats(ctypes.Structure):
 
     _fields_ = [("status", ctypes.c_int), ("iterations", ctypes.c_int), ("objective", ctypes.c_double),
                 ("mu_final", ctypes.c_double), ("kkt_error", ctypes.c_double),
-                ("inertia_corrections", ctypes.c_int), ("backtracks", ctypes.c_int)]
+                ("inertia_corrections", ctypes.c_int), ("backtracks", ctypes.c_int), ("warm_duals", ctypes.c_int),
+                ("mu_init_iterations", ctypes.c_int)]
 
 
 def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Function]:
@@ -159,6 +167,15 @@ def _bind(path: Path) -> ctypes.CDLL:
     lib.tip_create.restype = ctypes.c_int
     lib.tip_create.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_void_p)]
     lib.tip_free.restype = None
+    lib.tip_forget_duals.restype = None
+    lib.tip_forget_duals.argtypes = [ctypes.c_void_p]
+    lib.tip_duals_size.restype = ctypes.c_int
+    lib.tip_duals_size.argtypes = [ctypes.c_void_p]
+    lib.tip_get_duals.restype = ctypes.c_int
+    lib.tip_get_duals.argtypes = [ctypes.c_void_p, np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")]
+    lib.tip_set_duals.restype = None
+    lib.tip_set_duals.argtypes = [ctypes.c_void_p, np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS"),
+                                  ctypes.c_int]
     lib.tip_free.argtypes = [ctypes.c_void_p]
     dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
     lib.tip_solve.restype = ctypes.c_int
@@ -210,8 +227,12 @@ class TreeIPSolver:
         self._data.x_upper[:] = [float(b) for b in STATE_UPPER]
         self._data.u_max = model.params.u_max
         self._options = SolveOptions(tol=settings.interior_point_tol, mu_init=settings.mu_init,
-                                     bound_push=settings.bound_push, max_iter=settings.max_iter)
+                                     bound_push=settings.bound_push, max_iter=settings.max_iter,
+                                     warm_duals=0)
         self._out = SolveStats()
+        #: Set True to start the next solve from the stored multipliers (``warm_start: primal_dual``; reset by the
+        #: solve). :meth:`towkite.nmpc.controller.MultiStageNMPC.solve` sets it for a warm-started call.
+        self.warm_duals_next = False
         self._refs = (ctypes.byref(self._data), ctypes.byref(self._options), ctypes.byref(self._out))
         self._stats: dict = {}
 
@@ -234,14 +255,37 @@ class TreeIPSolver:
         z3[:, 0, N_X] = p[N_X]
         self._data.eta = p[N_X + 1]
         out = self._out
+        self._options.warm_duals = int(self.warm_duals_next and self.settings.warm_start == "primal_dual")
+        self.warm_duals_next = False
         code = self._lib.tip_solve(self._mem, z, *self._refs)
         w = np.empty(pr.layout.n_w)
         w[self._source] = z[self._used]
         self._stats = {"return_status": self.status_names.get(code, f"code_{code}"), "success": code == SOLVED,
                        "iter_count": out.iterations, "objective": out.objective, "mu_final": out.mu_final,
                        "kkt_error": out.kkt_error, "inertia_corrections": out.inertia_corrections,
-                       "backtracks": out.backtracks}
+                       "backtracks": out.backtracks, "warm_duals": bool(out.warm_duals),
+                       "mu_init_iterations": out.mu_init_iterations}
         return {"x": w, "f": out.objective}
+
+    def forget_warm_start(self) -> None:
+        """Forget the stored multipliers (``warm_start: primal_dual``): the next solve starts from IPOPT's."""
+        self._lib.tip_forget_duals(self._mem)
+
+    def warm_state(self) -> np.ndarray | None:
+        """A copy of the stored multipliers the next ``primal_dual`` solve would start from; None if none are stored."""
+        out = np.empty(self._lib.tip_duals_size(self._mem))
+        return out if self._lib.tip_get_duals(self._mem, out) else None
+
+    def restore_warm_state(self, state: np.ndarray | None) -> None:
+        """Store ``state`` (from :meth:`warm_state`) as the multipliers of the next solve; None forgets them."""
+        if state is None:
+            self.forget_warm_start()
+            return
+        state = np.ascontiguousarray(state, dtype=float)
+        if state.size != self._lib.tip_duals_size(self._mem):
+            raise ValueError(f"tree_ip: a warm state of {state.size} values for a workspace of "
+                             f"{self._lib.tip_duals_size(self._mem)}: it comes from another horizon")
+        self._lib.tip_set_duals(self._mem, state, 1)
 
     def stats(self) -> dict:
         return dict(self._stats)

@@ -107,8 +107,7 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
                  solver_name: str) -> dict:
     """A reference solver (``solver_name``: plain IPOPT, or fatrop) on the same NLP from the same guesses; timings
     and |Δu0| against the fast solver."""
-    extra = settings.fatrop_extra if solver_name == "fatrop" else ()
-    reference = replace(settings, solver=solver_name, fatrop_extra=extra)
+    reference = settings.with_solver(solver_name)
     solver, _ = create_solver(ctrl.problem, reference, model, name=f"baseline_{solver_name}")
     pr = ctrl.problem
     seconds, du, iters, statuses, df = [], [], [], [], []

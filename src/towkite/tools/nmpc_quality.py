@@ -89,13 +89,15 @@ class RecordingNMPC(MultiStageNMPC):
         #: The recorded problems (every ``every``-th solve, starting with the first).
         self.problems: list[Problem] = []
 
-    def solve(self, x_hat, u_prev, guess):
+    def solve(self, x_hat, u_prev, guess, *, warm_duals=False):
+        record = self.every and len(self.solves) % self.every == 0
+        warm_state = self.solver_warm_state() if record and warm_duals else None
         start = time.process_time()
-        w, status, solver_stats = super().solve(x_hat, u_prev, guess)
+        w, status, solver_stats = super().solve(x_hat, u_prev, guess, warm_duals=warm_duals)
         cpu = time.process_time() - start
-        if self.every and len(self.solves) % self.every == 0:
+        if record:
             self.problems.append(Problem(np.array(x_hat, dtype=float), float(u_prev), float(self.eta),
-                                         np.array(guess, dtype=float), np.array(w, dtype=float), status))
+                                         np.array(guess, dtype=float), np.array(w, dtype=float), status, warm_state))
         self.solves.append((int(solver_stats.get("iter_count", -1)), cpu, status))
         return w, status, solver_stats
 
@@ -118,7 +120,7 @@ def solver_options(settings: NMPCSettings) -> dict:
     if settings.solver == "ipopt":
         return {"solver": "ipopt", "tol": settings.tol, "max_iter": settings.max_iter, **IPOPT_DEFAULTS}
     common = {"solver": settings.solver, "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
-              "mu_init": settings.mu_init, "bound_push": settings.bound_push}
+              "mu_init": settings.mu_init, "bound_push": settings.bound_push, "warm_start": settings.warm_start}
     if settings.solver == "tree_ip":
         return {**common, "bound_frac": settings.bound_push, "mu_strategy": "monotone", "nlp_scaling_method": "none",
                 "acceptable_tol": None}
@@ -265,8 +267,10 @@ def replay_objectives(model: KiteModel, settings: NMPCSettings, problems: list[P
     diffs, du0, f_rec, iterations, failures, cpu = [], [], [], [], 0, 0.0
     for prob in problems:
         ctrl.eta = prob.eta
+        ctrl.restore_solver_warm_state(prob.warm_state)  # the multipliers it was solved from (primal_dual)
         start = time.process_time()
-        w, status, solver_stats = ctrl.solve(prob.x_hat, prob.u_prev, prob.guess)
+        w, status, solver_stats = ctrl.solve(prob.x_hat, prob.u_prev, prob.guess,
+                                             warm_duals=prob.warm_state is not None)
         cpu += time.process_time() - start
         iterations.append(int(solver_stats.get("iter_count", -1)))
         if status not in OK_STATUSES:
@@ -298,9 +302,11 @@ def replay_objectives(model: KiteModel, settings: NMPCSettings, problems: list[P
     return out
 
 
-def variant_settings(base: NMPCSettings, texts: list[str]) -> dict[str, NMPCSettings]:
-    """The variants by name: the default, plain IPOPT, then one per ``--variant`` text."""
-    variants = {DEFAULT: base, IPOPT: replace(base, solver="ipopt", fatrop_extra=())}
+def variant_settings(base: NMPCSettings, texts: list[str], ipopt: bool = True) -> dict[str, NMPCSettings]:
+    """The variants by name: the default, plain IPOPT (unless ``ipopt`` is False), then one per ``--variant`` text."""
+    variants = {DEFAULT: base}
+    if ipopt:
+        variants[IPOPT] = base.with_solver("ipopt")
     for text in texts:
         if text in variants:
             raise ValueError(f"--variant {text!r} is given twice or shadows a built-in variant")
@@ -320,6 +326,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--backoff", type=float, default=None, help="η [m] for a campaign with eta: backoff")
     ap.add_argument("--variant", action="append", default=[],
                     help="key=value[,key=value...] of nmpc settings applied to the config's (repeatable)")
+    ap.add_argument("--no-ipopt", action="store_true",
+                    help="leave out plain IPOPT (its closed loops cost ~0.2-0.4 s per solve)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.every < 1:
@@ -327,7 +335,7 @@ def main(argv: list[str] | None = None) -> dict:
     config = yaml.safe_load(Path(args.config).read_text())
     spec = loop_spec(config, args.campaign, args.runs, args.duration)
     base = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
-    variants = variant_settings(base, args.variant)
+    variants = variant_settings(base, args.variant, ipopt=not args.no_ipopt)
     model = kite_model(config)
     reference_options = solver_options(base)
     result = {
@@ -342,9 +350,10 @@ def main(argv: list[str] | None = None) -> dict:
                      for name, s in variants.items()},
         "runs": {}, "summary": {}, "objectives": {}, "machine": machine_info(),
     }
-    result["variants"][IPOPT]["ipopt_defaults_replaced"] = {
-        k: {"ipopt_default": v, "used": result["variants"][IPOPT]["solver_options"][k]}
-        for k, v in IPOPT_REPLACED_DEFAULTS.items()}
+    if IPOPT in variants:
+        result["variants"][IPOPT]["ipopt_defaults_replaced"] = {
+            k: {"ipopt_default": v, "used": result["variants"][IPOPT]["solver_options"][k]}
+            for k, v in IPOPT_REPLACED_DEFAULTS.items()}
 
     def closed_loop(name: str, every: int | None = None) -> list[Problem]:
         LOG.info("closed loops of %s", name)

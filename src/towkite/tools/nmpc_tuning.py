@@ -63,7 +63,11 @@ OBJECTIVE_MARGIN = 1.0
 
 @dataclass
 class Problem:
-    """One recorded NMPC problem: its parameters, the warm-start guess it was solved from, and its solution."""
+    """One recorded NMPC problem: its parameters, the warm start it was solved from, and its solution.
+
+    ``warm_state`` is what the solver carried into the solve besides the guess (tree_ip's stored multipliers with
+    ``warm_start: primal_dual``; None otherwise): a replay restores it, so it solves from the same start.
+    """
 
     x_hat: np.ndarray
     u_prev: float
@@ -71,6 +75,7 @@ class Problem:
     guess: np.ndarray
     solution: np.ndarray
     status: str
+    warm_state: np.ndarray | None = None
 
 
 def record_problems(config: dict, *, campaigns: tuple[str, ...], runs: int, duration: float) -> list[Problem]:
@@ -78,10 +83,11 @@ def record_problems(config: dict, *, campaigns: tuple[str, ...], runs: int, dura
     recorded: list[Problem] = []
     solve = MultiStageNMPC.solve
 
-    def recording_solve(self, x_hat, u_prev, guess):
-        w, status, stats = solve(self, x_hat, u_prev, guess)
+    def recording_solve(self, x_hat, u_prev, guess, *, warm_duals=False):
+        warm_state = self.solver_warm_state() if warm_duals else None
+        w, status, stats = solve(self, x_hat, u_prev, guess, warm_duals=warm_duals)
         recorded.append(Problem(np.array(x_hat, dtype=float), float(u_prev), float(self.eta),
-                                np.array(guess, dtype=float), np.array(w, dtype=float), status))
+                                np.array(guess, dtype=float), np.array(w, dtype=float), status, warm_state))
         return w, status, stats
 
     cfg = json.loads(json.dumps(config))
@@ -107,7 +113,9 @@ def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
     if not sep:
         raise ValueError(f"variant {text!r}: write key=value, e.g. mu_init=1e-2 or fatrop_extra.barrier_tol_factor=100")
     if key == "solver":
-        return replace(base, solver=raw.strip())
+        return base.with_solver(raw.strip())
+    if key in ("warm_start", "layout"):
+        return replace(base, **{key: raw.strip()})
     value = yaml.safe_load(raw)
     if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
         try:
@@ -117,7 +125,7 @@ def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
     if key.startswith("fatrop_extra."):
         extra = dict(base.fatrop_extra)
         extra[key.split(".", 1)[1]] = value
-        return replace(base, solver="fatrop", fatrop_extra=tuple(sorted(extra.items())))
+        return replace(base.with_solver("fatrop"), fatrop_extra=tuple(sorted(extra.items())))
     if key not in NMPCSettings.__dataclass_fields__:
         raise ValueError(f"variant {text!r}: {key!r} is not an nmpc setting")
     current = getattr(base, key)  # keep the field's type (an int stays an int); fatrop_tol may be None
@@ -139,7 +147,8 @@ def replay(model: KiteModel, settings: NMPCSettings, problems: list[Problem], re
         start = time.process_time()
         for prob in problems:
             ctrl.eta = prob.eta
-            w, status, stats = ctrl.solve(prob.x_hat, prob.u_prev, prob.guess)
+            ctrl.restore_solver_warm_state(prob.warm_state)
+            w, status, stats = ctrl.solve(prob.x_hat, prob.u_prev, prob.guess, warm_duals=prob.warm_state is not None)
             iterations.append(int(stats.get("iter_count", -1)))
             statuses.append(status)
             solutions.append(w)
@@ -175,7 +184,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
 
     def __init__(self, model: KiteModel, settings: NMPCSettings, mu_init: float, warm_duals: bool,
                  eta: float = 0.0) -> None:
-        super().__init__(model, replace(settings, solver="ipopt", fatrop_extra=()), eta=eta)
+        super().__init__(model, settings.with_solver("ipopt"), eta=eta)
         # the same tolerance and iteration limit as the interior-point controllers
         opts = {"print_level": 0, "sb": "yes", "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
                 "mu_init": float(mu_init)}
@@ -208,7 +217,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
         stage0[:NXS], stage0[-N_SCEN:] = rows[0][:NXS], rows[0][NXS:]
         return lam_x, np.concatenate([stage0, *rows[1:], rows[-1]])
 
-    def solve(self, x_hat, u_prev, guess):
+    def solve(self, x_hat, u_prev, guess, *, warm_duals=False):  # IPOPT: its own dual warm start below
         pr = self.problem
         duals = {}
         if self.warm_duals and self.duals is not None and self._previous is not None:

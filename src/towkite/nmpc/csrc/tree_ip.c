@@ -14,6 +14,8 @@
  * that fatrop also implements: monotone barrier updates, fraction to the boundary, a filter line search,
  * inertia correction by a diagonal shift. The Newton step is a tree Riccati recursion: each scenario's
  * chain is eliminated backwards to its stage 1 and the shared root (u_0, sigma^0..3_0) is a 5 x 5 solve.
+ * A successful solve keeps the multipliers (y, zl, zu, pi) at which it left its first barrier problem; a solve with
+ * options.warm_duals starts from them shifted by one stage instead of IPOPT's initial multipliers.
  *
  * Interface (its structs are mirrored by ctypes structures in towkite.nmpc.tree_ip; tip_struct_sizes lets the
  * caller check them): tip_create and tip_free own the workspace; tip_solve takes a tip_data_t and a tip_options_t
@@ -75,6 +77,7 @@ typedef struct {
   double mu_init;    /* initial barrier parameter */
   double bound_push; /* IPOPT's bound_push (= bound_frac) of the initial point and slacks */
   int max_iter;      /* iteration limit */
+  int warm_duals;    /* 1: start the multipliers from the stored ones (tip_solve), when they are stored */
 } tip_options_t;
 
 /* Outcome of a solve. */
@@ -86,6 +89,8 @@ typedef struct {
   double kkt_error;        /* scaled KKT error at the end */
   int inertia_corrections; /* Newton systems regularised for their inertia */
   int backtracks;          /* line-search step halvings */
+  int warm_duals;          /* 1: this solve started from the stored multipliers */
+  int mu_init_iterations;  /* iterations spent on the first barrier problem (at mu_init) */
 } tip_stats_t;
 
 typedef struct {
@@ -117,6 +122,9 @@ typedef struct {
   double filter[FILTER_MAX][2];
   double theta_min, theta_max;
   double delta_last;
+  /* multipliers at which the last successful solve left its first barrier problem (valid if duals_ok) */
+  int duals_ok;
+  double *d_y, *d_zl, *d_zu, *d_pi;
 } tip_t;
 
 #define ST(m, s, k) ((s) * ((m)->N + 1) + (k))
@@ -626,8 +634,10 @@ static double max_dual_step(const tip_t *m, double tau) {
     for (int k = 0; k <= m->N; k++) {
       int st = ST(m, s, k);
       for (int i = 0; i < NZ; i++) {
-        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0) a = acc_min(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
-        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0) a = acc_min(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
+        if (has_lo(m, s, k, i) && m->dzl[NZ * st + i] < 0)
+          a = acc_min(a, -tau * m->zl[NZ * st + i] / m->dzl[NZ * st + i]);
+        if (has_hi(m, s, k, i) && m->dzu[NZ * st + i] < 0)
+          a = acc_min(a, -tau * m->zu[NZ * st + i] / m->dzu[NZ * st + i]);
       }
       if (k < m->N && m->dy[st] < 0) a = acc_min(a, -tau * m->y[st] / m->dy[st]);
     }
@@ -676,6 +686,32 @@ CASADI_SYMBOL_EXPORT const char *tip_status_name(int code) {
   return code >= 0 && code < TIP_STATUS_COUNT ? tip_status_names[code] : NULL;
 }
 
+/* Forget the stored multipliers: the next solve starts from IPOPT's initial multipliers. */
+CASADI_SYMBOL_EXPORT void tip_forget_duals(tip_t *m) { m->duals_ok = 0; }
+
+/* Number of doubles of the stored multipliers: y, zl, zu, pi (stage-major, as in tip_t). */
+CASADI_SYMBOL_EXPORT int tip_duals_size(const tip_t *m) { return (1 + 2 * NZ + NXI) * NS * (m->N + 1); }
+
+/* Copy the stored multipliers out (tip_duals_size doubles); returns whether they are valid (duals_ok). */
+CASADI_SYMBOL_EXPORT int tip_get_duals(const tip_t *m, double *out) {
+  size_t nst = (size_t)NS * ((size_t)m->N + 1);
+  memcpy(out, m->d_y, sizeof(double) * nst);
+  memcpy(out + nst, m->d_zl, sizeof(double) * NZ * nst);
+  memcpy(out + (1 + NZ) * nst, m->d_zu, sizeof(double) * NZ * nst);
+  memcpy(out + (1 + 2 * NZ) * nst, m->d_pi, sizeof(double) * NXI * nst);
+  return m->duals_ok;
+}
+
+/* Replace the stored multipliers by in (tip_duals_size doubles, as tip_get_duals writes them), valid if ok. */
+CASADI_SYMBOL_EXPORT void tip_set_duals(tip_t *m, const double *in, int ok) {
+  size_t nst = (size_t)NS * ((size_t)m->N + 1);
+  memcpy(m->d_y, in, sizeof(double) * nst);
+  memcpy(m->d_zl, in + nst, sizeof(double) * NZ * nst);
+  memcpy(m->d_zu, in + (1 + NZ) * nst, sizeof(double) * NZ * nst);
+  memcpy(m->d_pi, in + (1 + 2 * NZ) * nst, sizeof(double) * NXI * nst);
+  m->duals_ok = ok;
+}
+
 /* Sizes of the interface structs [bytes], for the caller to check its mirror of them. */
 CASADI_SYMBOL_EXPORT void tip_struct_sizes(size_t *data, size_t *options, size_t *stats) {
   *data = sizeof(tip_data_t);
@@ -685,9 +721,9 @@ CASADI_SYMBOL_EXPORT void tip_struct_sizes(size_t *data, size_t *options, size_t
 
 CASADI_SYMBOL_EXPORT void tip_free(tip_t *m) {
   if (!m) return;
-  double *arrays[] = {m->z,   m->t,   m->y,   m->zl,  m->zu,  m->pi,  m->f,   m->J,   m->l,  m->gl, m->c,
-                      m->gc,  m->H,   m->Q,   m->q,   m->P,   m->p,   m->K,   m->kap, m->dz, m->dt, m->dy,
-                      m->dzl, m->dzu, m->pin, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w};
+  double *arrays[] = {m->z,   m->t,   m->y,   m->zl,  m->zu,  m->pi,  m->f,   m->J,   m->l,    m->gl,   m->c,   m->gc,
+                      m->H,   m->Q,   m->q,   m->P,   m->p,   m->K,   m->kap, m->dz,  m->dt,   m->dy,   m->dzl, m->dzu,
+                      m->pin, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w,   m->d_y, m->d_zl, m->d_zu, m->d_pi};
   for (size_t i = 0; i < sizeof(arrays) / sizeof(arrays[0]); i++) free(arrays[i]);
   free(m->iw);
   free(m);
@@ -753,6 +789,10 @@ CASADI_SYMBOL_EXPORT int tip_create(int N, tip_t **out) {
   ALLOC(m->f_t, NXI * nst);
   ALLOC(m->l_t, nst);
   ALLOC(m->c_t, nst);
+  ALLOC(m->d_y, nst);
+  ALLOC(m->d_zl, NZ * nst);
+  ALLOC(m->d_zu, NZ * nst);
+  ALLOC(m->d_pi, NXI * nst);
   *out = m;
   return TIP_SOLVED;
 fail:
@@ -770,6 +810,37 @@ static double push_inside(double x, int lo_on, double lo, int hi_on, double hi, 
   if (lo_on && x < lo + plo) x = lo + plo;
   if (hi_on && x > hi - phi) x = hi - phi;
   return x;
+}
+
+/* The stored multipliers shifted by one stage into the iterate: stage k takes stage k + 1's bound multipliers,
+   height-row multiplier and costate; the last stage keeps its own, and so do the inputs of stage N - 1 and its
+   height row (stage N has none). */
+static void shift_stored_duals(tip_t *m) {
+  int N = m->N;
+  for (int s = 0; s < NS; s++) {
+    int s0 = ST(m, s, 0), last = ST(m, s, N - 1), term = ST(m, s, N);
+    memcpy(m->zl + NZ * s0, m->d_zl + NZ * (s0 + 1), sizeof(double) * NZ * N);
+    memcpy(m->zu + NZ * s0, m->d_zu + NZ * (s0 + 1), sizeof(double) * NZ * N);
+    memcpy(m->pi + NXI * s0, m->d_pi + NXI * (s0 + 1), sizeof(double) * NXI * N);
+    memcpy(m->y + s0, m->d_y + s0 + 1, sizeof(double) * (N - 1));
+    for (int i = NXI; i < NZ; i++) {
+      m->zl[NZ * last + i] = m->d_zl[NZ * last + i];
+      m->zu[NZ * last + i] = m->d_zu[NZ * last + i];
+    }
+    m->y[last] = m->d_y[last];
+    memcpy(m->zl + NZ * term, m->d_zl + NZ * term, sizeof(double) * NZ);
+    memcpy(m->zu + NZ * term, m->d_zu + NZ * term, sizeof(double) * NZ);
+    memcpy(m->pi + NXI * term, m->d_pi + NXI * term, sizeof(double) * NXI);
+  }
+}
+
+/* Store the multipliers of the iterate for the next solve (warm_duals). */
+static void store_duals(tip_t *m) {
+  int nst = NS * (m->N + 1);
+  memcpy(m->d_y, m->y, sizeof(double) * nst);
+  memcpy(m->d_zl, m->zl, sizeof(double) * NZ * nst);
+  memcpy(m->d_zu, m->zu, sizeof(double) * NZ * nst);
+  memcpy(m->d_pi, m->pi, sizeof(double) * NXI * nst);
 }
 
 /*
@@ -809,6 +880,8 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
   }
   for (int i = 0; i < NXI * nst; i++) m->pi[i] = 0.0;
   for (int i = 0; i < nst; i++) m->y[i] = 1.0;
+  int warm_duals = m->opt.warm_duals && m->duals_ok;
+  if (warm_duals) shift_stored_duals(m);
   /* slacks of the height rows at max(c, push) */
   memcpy(m->z_t, m->z, sizeof(double) * NZ * nst);
   eval_values(m);
@@ -826,6 +899,8 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
   m->delta_last = 0.0;
   m->nfilter = 0;
   kkt_t e = {0};
+  int left_first = -1; /* iteration at which the first barrier problem was left, -1: not yet */
+  m->duals_ok = 0;
   double phi_acc = 0.0, theta_acc = 0.0, mu_acc = -1.0; /* merit of the last accepted trial, at mu_acc */
   for (;; iter++) {
     for (int s = 0; s < NS; s++) {
@@ -847,6 +922,10 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
     }
     /* monotone barrier update (possibly several in one iteration) */
     for (kkt_t eb = e; err_of(eb, 1) <= 10.0 * mu && mu > m->opt.tol / 10.0; eb = kkt_error(m, mu)) {
+      if (left_first < 0) { /* leaving the first barrier problem: its multipliers warm-start the next solve */
+        store_duals(m);
+        left_first = iter;
+      }
       mu = fmax(m->opt.tol / 10.0, fmin(0.2 * mu, pow(mu, 1.5)));
       tau = fmax(0.99, 1.0 - mu);
       m->nfilter = 0;
@@ -949,5 +1028,8 @@ done:;
   stats->kkt_error = err_of(e, 0);
   stats->inertia_corrections = inertia_count;
   stats->backtracks = backtracks;
+  stats->warm_duals = warm_duals;
+  stats->mu_init_iterations = left_first < 0 ? iter : left_first;
+  m->duals_ok = status == TIP_SOLVED && left_first >= 0;
   return status;
 }
