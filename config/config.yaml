@@ -39,7 +39,7 @@ nmpc:                       # paper eq. (8), (14), (15)
   compiled: true              # fatrop: exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
   bound_push: 5.0e-2           # tree_ip / fatrop bound_push
   layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
-  warm_start: primal_dual     # tree_ip: primal guess plus the multipliers of the previous first barrier problem (config/README.md)
+  warm_start: primal          # tree_ip: primal, or primal_dual (warm multipliers: 23 % fewer iterations; not the default, config/README.md)
 
 draws:                      # the boxes random draws come from
   E0: [4.0, 6.0]

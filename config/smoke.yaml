@@ -26,7 +26,7 @@ nmpc:
   compiled: true
   bound_push: 5.0e-2
   layout: series
-  warm_start: primal_dual
+  warm_start: primal
 draws:
   E0: [4.0, 6.0]
   v_m: [8.0, 12.0]
