@@ -167,17 +167,16 @@ def _bind(path: Path) -> ctypes.CDLL:
     lib.tip_create.restype = ctypes.c_int
     lib.tip_create.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_void_p)]
     lib.tip_free.restype = None
+    lib.tip_free.argtypes = [ctypes.c_void_p]
+    dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
     lib.tip_forget_duals.restype = None
     lib.tip_forget_duals.argtypes = [ctypes.c_void_p]
     lib.tip_duals_size.restype = ctypes.c_int
     lib.tip_duals_size.argtypes = [ctypes.c_void_p]
     lib.tip_get_duals.restype = ctypes.c_int
-    lib.tip_get_duals.argtypes = [ctypes.c_void_p, np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")]
+    lib.tip_get_duals.argtypes = [ctypes.c_void_p, dbl]
     lib.tip_set_duals.restype = None
-    lib.tip_set_duals.argtypes = [ctypes.c_void_p, np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS"),
-                                  ctypes.c_int]
-    lib.tip_free.argtypes = [ctypes.c_void_p]
-    dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    lib.tip_set_duals.argtypes = [ctypes.c_void_p, dbl, ctypes.c_int]
     lib.tip_solve.restype = ctypes.c_int
     lib.tip_solve.argtypes = [ctypes.c_void_p, dbl, ctypes.POINTER(SolveData), ctypes.POINTER(SolveOptions),
                               ctypes.POINTER(SolveStats)]
