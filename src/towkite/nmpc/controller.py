@@ -78,8 +78,8 @@ class MultiStageNMPC:
         self._cold_next = False
 
     def solver_warm_state(self) -> np.ndarray | None:
-        """What the solver carries from one solve to the next besides the guess (tree_ip's stored multipliers with
-        ``warm_start: primal_dual``), or None; :meth:`restore_solver_warm_state` puts it back (replays use this)."""
+        """What the solver carries from one solve to the next besides the guess (tree_ip's stored multipliers, which
+        a ``primal_dual`` solve starts from), or None; :meth:`restore_solver_warm_state` puts it back (replays)."""
         state = getattr(self.solver, "warm_state", None)
         return None if state is None else state()
 

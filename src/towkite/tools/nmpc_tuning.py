@@ -65,8 +65,9 @@ OBJECTIVE_MARGIN = 1.0
 class Problem:
     """One recorded NMPC problem: its parameters, the warm start it was solved from, and its solution.
 
-    ``warm_state`` is what the solver carried into the solve besides the guess (tree_ip's stored multipliers with
-    ``warm_start: primal_dual``; None otherwise): a replay restores it, so it solves from the same start.
+    ``warm_state`` is what the solver carried into a warm-started solve besides the guess (tree_ip's stored
+    multipliers, which a ``primal_dual`` solve starts from; None for a cold solve or another solver): a replay
+    restores it, so a ``primal_dual`` variant solves from the same start.
     """
 
     x_hat: np.ndarray
