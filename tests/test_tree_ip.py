@@ -295,6 +295,34 @@ def test_warm_multipliers_shorten_the_first_barrier_problem(cache, model, ctrl, 
     assert first["primal_dual"] < first["primal"] and total["primal_dual"] < total["primal"], (first, total)
 
 
+@pytest.mark.parametrize("warm_start", ["primal", "primal_dual"])
+def test_derivatives_of_the_accepted_trial_are_reused_without_changing_a_bit(cache, model, ctrl, closed_loop_states,
+                                                                             warm_start):
+    """The benchmark's warm guesses solved in turn with ``trial_derivatives`` on and off: the same solutions,
+    iterations, objectives and stored multipliers to the bit.
+
+    Off, each iteration evaluates the derivatives at its iterate and the values at each trial point. On, only the
+    backtracked trials (and the initial slacks) are evaluated for their values alone, and the derivatives are
+    evaluated again only where a first trial was rejected."""
+    rec, _ = closed_loop_states
+    runs = {}
+    for reuse in (False, True):
+        tree = TreeIPSolver(ctrl.problem, replace(ctrl.settings, warm_start=warm_start), model)
+        tree.trial_derivatives = reuse
+        runs[reuse] = (_replayed(tree, ctrl, rec["cases"]), tree.warm_state())
+    (off, duals_off), (on, duals_on) = runs[False], runs[True]
+    for (w_off, st_off), (w_on, st_on) in zip(off, on, strict=True):
+        assert np.array_equal(w_off, w_on)
+        for key in ("iter_count", "objective", "kkt_error", "backtracks", "inertia_corrections", "mu_init_iterations"):
+            assert st_off[key] == st_on[key], key
+        iters, backtracks = st_on["iter_count"], st_on["backtracks"]
+        assert st_off["derivative_passes"] == iters + 1 and st_off["value_passes"] == 1 + iters + backtracks
+        assert st_on["value_passes"] == 1 + backtracks
+        assert iters + 1 <= st_on["derivative_passes"] <= iters + 1 + backtracks
+    assert np.array_equal(duals_off, duals_on)
+    assert sum(st["value_passes"] for _, st in on) < 0.3 * sum(st["value_passes"] for _, st in off)
+
+
 def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, closed_loop_states):
     """A failed solve stores none; forgetting them makes the next solve the primal one; a state taken with
     ``warm_state`` and restored repeats a solve bit for bit; a state of another horizon is refused."""

@@ -22,7 +22,11 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   :meth:`TreeIPSolver.restore_warm_state` copy them out and back, so a replay starts where the recording did.
 * **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
   Hessian), generated into the same C file with common subexpressions merged (``cse``: the same operations on the
-  same operands, so the same numbers).
+  same operands, so the same numbers). The first trial point of each line search is evaluated with its derivatives
+  (and the multipliers the step gives it) instead of its values alone; it is accepted in most iterations, and then the
+  next iteration starts from those derivatives instead of evaluating them again. The iterates are the same to the
+  bit either way (:attr:`TreeIPSolver.trial_derivatives`); ``derivative_passes`` and ``value_passes`` in
+  ``stats()`` count the evaluations of all stages with and without derivatives.
 
 The library is compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. Its interface is three
 C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
@@ -68,7 +72,7 @@ class SolveOptions(ctypes.Structure):
     """``tip_options_t``: the options of a solve."""
 
     _fields_ = [("tol", ctypes.c_double), ("mu_init", ctypes.c_double), ("bound_push", ctypes.c_double),
-                ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int)]
+                ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int), ("trial_derivatives", ctypes.c_int)]
 
 
 class SolveStats(ctypes.Structure):
@@ -77,7 +81,8 @@ class SolveStats(ctypes.Structure):
     _fields_ = [("status", ctypes.c_int), ("iterations", ctypes.c_int), ("objective", ctypes.c_double),
                 ("mu_final", ctypes.c_double), ("kkt_error", ctypes.c_double),
                 ("inertia_corrections", ctypes.c_int), ("backtracks", ctypes.c_int), ("warm_duals", ctypes.c_int),
-                ("mu_init_iterations", ctypes.c_int)]
+                ("mu_init_iterations", ctypes.c_int), ("derivative_passes", ctypes.c_int),
+                ("value_passes", ctypes.c_int)]
 
 
 def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Function]:
@@ -227,11 +232,15 @@ class TreeIPSolver:
         self._data.u_max = model.params.u_max
         self._options = SolveOptions(tol=settings.interior_point_tol, mu_init=settings.mu_init,
                                      bound_push=settings.bound_push, max_iter=settings.max_iter,
-                                     warm_duals=0)
+                                     warm_duals=0, trial_derivatives=1)
         self._out = SolveStats()
         #: Set True to start the next solve from the stored multipliers (``warm_start: primal_dual``; reset by the
         #: solve). :meth:`towkite.nmpc.controller.MultiStageNMPC.solve` sets it for a warm-started call.
         self.warm_duals_next = False
+        #: Evaluate the first trial of each line search with its derivatives and reuse them when it is accepted
+        #: (True). False evaluates values only, as the solver did before; the iterates are the same to the bit
+        #: (tested), so it exists for that test.
+        self.trial_derivatives = True
         self._refs = (ctypes.byref(self._data), ctypes.byref(self._options), ctypes.byref(self._out))
         self._stats: dict = {}
 
@@ -256,6 +265,7 @@ class TreeIPSolver:
         out = self._out
         self._options.warm_duals = int(self.warm_duals_next and self.settings.warm_start == "primal_dual")
         self.warm_duals_next = False
+        self._options.trial_derivatives = int(self.trial_derivatives)
         code = self._lib.tip_solve(self._mem, z, *self._refs)
         w = np.empty(pr.layout.n_w)
         w[self._source] = z[self._used]
@@ -263,7 +273,8 @@ class TreeIPSolver:
                        "iter_count": out.iterations, "objective": out.objective, "mu_final": out.mu_final,
                        "kkt_error": out.kkt_error, "inertia_corrections": out.inertia_corrections,
                        "backtracks": out.backtracks, "warm_duals": bool(out.warm_duals),
-                       "mu_init_iterations": out.mu_init_iterations}
+                       "mu_init_iterations": out.mu_init_iterations, "derivative_passes": out.derivative_passes,
+                       "value_passes": out.value_passes}
         return {"x": w, "f": out.objective}
 
     def forget_warm_start(self) -> None:

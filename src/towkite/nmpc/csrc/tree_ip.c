@@ -78,6 +78,8 @@ typedef struct {
   double bound_push; /* IPOPT's bound_push (= bound_frac) of the initial point and slacks */
   int max_iter;      /* iteration limit */
   int warm_duals;    /* 1: start the multipliers from the stored ones (tip_solve), when they are stored */
+  int trial_derivatives; /* 1: the first trial of a line search is evaluated with its derivatives, which the next
+                            iteration reuses if it is accepted; 0: values only (the same iterates, to the bit) */
 } tip_options_t;
 
 /* Outcome of a solve. */
@@ -91,6 +93,8 @@ typedef struct {
   int backtracks;          /* line-search step halvings */
   int warm_duals;          /* 1: this solve started from the stored multipliers */
   int mu_init_iterations;  /* iterations spent on the first barrier problem (at mu_init) */
+  int derivative_passes;   /* evaluations of every stage's values and derivatives */
+  int value_passes;        /* evaluations of every stage's values alone (the initial slacks, trial points) */
 } tip_stats_t;
 
 typedef struct {
@@ -115,8 +119,10 @@ typedef struct {
   double root[NROOT * NROOT], rroot[NROOT];
   /* step */
   double *dz, *dt, *dy, *dzl, *dzu, *pin;
-  /* trial */
+  /* trial: point, multipliers, values, and the derivatives of a trial evaluated with them (the first of a line
+     search: accepted, they are the next iterate's) */
   double *z_t, *t_t, *f_t, *l_t, *c_t;
+  double *pi_t, *y_t, *J_t, *gl_t, *gc_t, *H_t;
   /* filter */
   int nfilter;
   double filter[FILTER_MAX][2];
@@ -169,33 +175,46 @@ static int is_var(const tip_t *m, int k, int i) {
 
 /* ---- function evaluations --------------------------------------------------------------------- */
 
-static void eval_stage(tip_t *m, int s, int k) {
-  int st = ST(m, s, k);
-  double par[2] = {m->data.eta, k >= 1 ? 1.0 : 0.0};
-  m->arg[0] = m->z + NZ * st;
-  m->arg[1] = m->z + NZ * st + NXI;
-  m->arg[2] = m->data.scenario[s];
-  m->arg[3] = par;
-  m->arg[4] = m->pi + NXI * ST(m, s, k + 1);
-  m->arg[5] = m->y + st;
-  m->res[0] = m->f + NXI * st;
-  m->res[1] = m->J + NXI * NZ * st;
-  m->res[2] = m->l + st;
-  m->res[3] = m->gl + NZ * st;
-  m->res[4] = m->c + st;
-  m->res[5] = m->gc + NZ * st;
-  m->res[6] = m->H + NZ * NZ * st;
-  ts_stage(m->arg, m->res, m->iw, m->w, 0);
+/* values and derivatives of every stage at (z, pi, y) into f, J, l, gl, c, gc, H: the iterate's (trial 0) or the
+   trial's (trial 1: z_t, pi_t, y_t into f_t, J_t, l_t, gl_t, c_t, gc_t, H_t) */
+static void eval_derivatives(tip_t *m, int trial) {
+  const double *z = trial ? m->z_t : m->z, *pi = trial ? m->pi_t : m->pi, *y = trial ? m->y_t : m->y;
+  double *f = trial ? m->f_t : m->f, *J = trial ? m->J_t : m->J, *l = trial ? m->l_t : m->l;
+  double *gl = trial ? m->gl_t : m->gl, *c = trial ? m->c_t : m->c, *gc = trial ? m->gc_t : m->gc;
+  double *H = trial ? m->H_t : m->H;
+  for (int s = 0; s < NS; s++) {
+    for (int k = 0; k < m->N; k++) {
+      int st = ST(m, s, k);
+      double par[2] = {m->data.eta, k >= 1 ? 1.0 : 0.0};
+      m->arg[0] = z + NZ * st;
+      m->arg[1] = z + NZ * st + NXI;
+      m->arg[2] = m->data.scenario[s];
+      m->arg[3] = par;
+      m->arg[4] = pi + NXI * ST(m, s, k + 1);
+      m->arg[5] = y + st;
+      m->res[0] = f + NXI * st;
+      m->res[1] = J + NXI * NZ * st;
+      m->res[2] = l + st;
+      m->res[3] = gl + NZ * st;
+      m->res[4] = c + st;
+      m->res[5] = gc + NZ * st;
+      m->res[6] = H + NZ * NZ * st;
+      ts_stage(m->arg, m->res, m->iw, m->w, 0);
+    }
+    int st = ST(m, s, m->N);
+    m->arg[0] = z + NZ * st;
+    m->arg[1] = m->data.scenario[s];
+    m->res[0] = l + st;
+    m->res[1] = gl + NZ * st;
+    m->res[2] = H + NZ * NZ * st;
+    ts_term(m->arg, m->res, m->iw, m->w, 0);
+  }
 }
 
-static void eval_term(tip_t *m, int s) {
-  int st = ST(m, s, m->N);
-  m->arg[0] = m->z + NZ * st;
-  m->arg[1] = m->data.scenario[s];
-  m->res[0] = m->l + st;
-  m->res[1] = m->gl + NZ * st;
-  m->res[2] = m->H + NZ * NZ * st;
-  ts_term(m->arg, m->res, m->iw, m->w, 0);
+static void swap_arrays(double **a, double **b) {
+  double *tmp = *a;
+  *a = *b;
+  *b = tmp;
 }
 
 /* values (f, l, c) at the trial point z_t into f_t, l_t, c_t */
@@ -498,10 +517,10 @@ static int riccati_chain(tip_t *m, int s) {
 /* the full Newton step for the condensed system; returns 0 on wrong inertia */
 static int newton_step(tip_t *m, double mu, double delta) {
   int N = m->N;
-  for (int s = 0; s < NS; s++)
+  for (int s = 0; s < NS; s++) { /* chain by chain: a wrong inertia stops before the next chain is built */
     for (int k = 0; k <= N; k++) build_stage_qp(m, s, k, mu, delta);
-  for (int s = 0; s < NS; s++)
     if (!riccati_chain(m, s)) return 0;
+  }
   /* root: r = (du0, dsigma^0..3_0) */
   memset(m->root, 0, sizeof(m->root));
   memset(m->rroot, 0, sizeof(m->rroot));
@@ -723,7 +742,8 @@ CASADI_SYMBOL_EXPORT void tip_free(tip_t *m) {
   if (!m) return;
   double *arrays[] = {m->z,   m->t,   m->y,   m->zl,  m->zu,  m->pi,  m->f,   m->J,   m->l,    m->gl,   m->c,   m->gc,
                       m->H,   m->Q,   m->q,   m->P,   m->p,   m->K,   m->kap, m->dz,  m->dt,   m->dy,   m->dzl, m->dzu,
-                      m->pin, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w,   m->d_y, m->d_zl, m->d_zu, m->d_pi};
+                      m->pin, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w,   m->d_y, m->d_zl, m->d_zu, m->d_pi,
+                      m->pi_t, m->y_t, m->J_t, m->gl_t, m->gc_t, m->H_t};
   for (size_t i = 0; i < sizeof(arrays) / sizeof(arrays[0]); i++) free(arrays[i]);
   free(m->iw);
   free(m);
@@ -789,6 +809,12 @@ CASADI_SYMBOL_EXPORT int tip_create(int N, tip_t **out) {
   ALLOC(m->f_t, NXI * nst);
   ALLOC(m->l_t, nst);
   ALLOC(m->c_t, nst);
+  ALLOC(m->pi_t, NXI * nst);
+  ALLOC(m->y_t, nst);
+  ALLOC(m->J_t, NXI * NZ * nst);
+  ALLOC(m->gl_t, NZ * nst);
+  ALLOC(m->gc_t, NZ * nst);
+  ALLOC(m->H_t, NZ * NZ * nst);
   ALLOC(m->d_y, nst);
   ALLOC(m->d_zl, NZ * nst);
   ALLOC(m->d_zu, NZ * nst);
@@ -902,11 +928,14 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
   int left_first = -1; /* iteration at which the first barrier problem was left, -1: not yet */
   m->duals_ok = 0;
   double phi_acc = 0.0, theta_acc = 0.0, mu_acc = -1.0; /* merit of the last accepted trial, at mu_acc */
+  int have_derivatives = 0; /* the iterate's derivatives are those of the accepted trial */
+  int passes = 0, value_passes = 1; /* the initial slacks' */
   for (;; iter++) {
-    for (int s = 0; s < NS; s++) {
-      for (int k = 0; k < N; k++) eval_stage(m, s, k);
-      eval_term(m, s);
+    if (!have_derivatives) {
+      eval_derivatives(m, 0);
+      passes++;
     }
+    have_derivatives = 0;
     e = kkt_error(m, mu);
     if (!isfinite(e.dual) || !isfinite(e.primal)) {
       status = TIP_NON_FINITE;
@@ -963,11 +992,29 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       alpha_min *= 0.05;
     }
     alpha_min = fmax(alpha_min, 1e-12);
-    int accepted = 0;
+    int accepted = 0, full_trial = m->opt.trial_derivatives;
     while (!accepted) {
       for (int i = 0; i < NZ * nst; i++) m->z_t[i] = m->z[i] + alpha * m->dz[i];
       for (int i = 0; i < nst; i++) m->t_t[i] = m->t[i] + alpha * m->dt[i];
-      eval_values(m);
+      /* the trial's costates and height-row multipliers, as the step below takes them */
+      for (int i = 0; i < NXI * nst; i++) m->pi_t[i] = m->pi[i] + alpha * (m->pin[i] - m->pi[i]);
+      for (int s = 0; s < NS; s++) {
+        for (int k = 0; k < N; k++) {
+          int st = ST(m, s, k);
+          double v = m->y[st] + alpha_z * m->dy[st];
+          m->y_t[st] = clamp_to(v, mu / (1e10 * m->t_t[st]), 1e10 * mu / m->t_t[st]);
+        }
+        m->y_t[ST(m, s, N)] = m->y[ST(m, s, N)]; /* stage N has no height row */
+      }
+      /* the first trial of a line search is usually accepted: evaluate its derivatives with its values (ts_stage's
+         f, l, c are ts_val's to the bit), and the next iteration need not */
+      if (full_trial) {
+        eval_derivatives(m, 1);
+        passes++;
+      } else {
+        eval_values(m);
+        value_passes++;
+      }
       double phi_t, theta_t;
       merit(m, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, mu, &phi_t, &theta_t);
       phi_acc = phi_t;
@@ -983,6 +1030,7 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
         }
       }
       if (!accepted) {
+        full_trial = 0;
         alpha *= 0.5;
         backtracks++;
         if (alpha < alpha_min) {
@@ -992,9 +1040,16 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       }
     }
     /* take the step */
-    memcpy(m->z, m->z_t, sizeof(double) * NZ * nst);
-    memcpy(m->t, m->t_t, sizeof(double) * nst);
-    for (int i = 0; i < NXI * nst; i++) m->pi[i] += alpha * (m->pin[i] - m->pi[i]);
+    swap_arrays(&m->z, &m->z_t);
+    swap_arrays(&m->t, &m->t_t);
+    swap_arrays(&m->pi, &m->pi_t);
+    swap_arrays(&m->y, &m->y_t);
+    if (full_trial) {
+      double **now[] = {&m->f, &m->J, &m->l, &m->gl, &m->c, &m->gc, &m->H};
+      double **trial[] = {&m->f_t, &m->J_t, &m->l_t, &m->gl_t, &m->c_t, &m->gc_t, &m->H_t};
+      for (int i = 0; i < 7; i++) swap_arrays(now[i], trial[i]);
+      have_derivatives = 1;
+    }
     for (int s = 0; s < NS; s++)
       for (int k = 0; k <= N; k++) {
         int st = ST(m, s, k);
@@ -1008,10 +1063,6 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
             double v = m->zu[NZ * st + i] + alpha_z * m->dzu[NZ * st + i], su = hi_of(m, i) - z[i];
             m->zu[NZ * st + i] = clamp_to(v, mu / (1e10 * su), 1e10 * mu / su);
           }
-        }
-        if (k < N) {
-          double v = m->y[st] + alpha_z * m->dy[st];
-          m->y[st] = clamp_to(v, mu / (1e10 * m->t[st]), 1e10 * mu / m->t[st]);
         }
       }
     /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) */
@@ -1030,6 +1081,8 @@ done:;
   stats->backtracks = backtracks;
   stats->warm_duals = warm_duals;
   stats->mu_init_iterations = left_first < 0 ? iter : left_first;
+  stats->derivative_passes = passes;
+  stats->value_passes = value_passes;
   m->duals_ok = status == TIP_SOLVED && left_first >= 0;
   return status;
 }
