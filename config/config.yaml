@@ -39,7 +39,7 @@ nmpc:                       # paper eq. (8), (14), (15)
   compiled: true              # fatrop: exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
   bound_push: 5.0e-2           # tree_ip / fatrop bound_push
   layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
-  warm_start: primal          # tree_ip: primal, or primal_dual (warm multipliers: 23 % fewer iterations; not the default, config/README.md)
+  warm_start: primal_dual     # tree_ip: primal_dual (warm multipliers: 23 % fewer iterations, config/README.md) or primal
 
 draws:                      # the boxes random draws come from
   E0: [4.0, 6.0]
@@ -75,8 +75,8 @@ campaigns:
   nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   # the certificates: the deployed network once, each on draws nothing else has seen
-  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host_2, shards: 4, role: certificate, source: host}
-  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 300, duration: 70.0, draw_set: cert_hil_2, shards: 6, role: certificate}
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host_3, shards: 4, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 300, duration: 70.0, draw_set: cert_hil_3, shards: 6, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
@@ -87,6 +87,8 @@ campaigns:
 failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
   max_rate: 0.01            # fraction of its controller calls
   max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
+  lost_run_window_s: 10.0   # labels of a lost run (the network took the kite out of the NMPC's box) from this long
+                            # before the loss on are counted apart, outside the budget [s] (config/README.md)
 
 verification:               # paper §IV-B/§VI-C; the rules, the window and the rounding: config/README.md
   rule: certified           # the η the backoff campaigns fly: certified (below) or paper (largest violating η of the sweep)
@@ -99,7 +101,7 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
     hil: {campaign: cert_hil, target: 0.99, fresh: true}
     rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}   # Table II's 60 runs: at best 0.951, reported
   joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - 2 x 0.05 (Bonferroni)
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil]   # informed design choices (config/README.md): no fresh certificate may use them
+  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2]   # informed design choices (config/README.md): no fresh certificate may use them
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md)

@@ -26,7 +26,7 @@ nmpc:
   compiled: true
   bound_push: 5.0e-2
   layout: series
-  warm_start: primal
+  warm_start: primal_dual
 draws:
   E0: [4.0, 6.0]
   v_m: [8.0, 12.0]
@@ -56,8 +56,8 @@ campaigns:
   nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: cert_host_2, shards: 2, role: certificate, source: host}
-  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_hil_2, shards: 1, role: certificate}
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: cert_host_3, shards: 2, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_hil_3, shards: 1, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
@@ -68,6 +68,8 @@ campaigns:
 failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
   max_rate: 0.01            # fraction of its controller calls
   max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
+  lost_run_window_s: 10.0   # labels of a lost run (the network took the kite out of the NMPC's box) from this long
+                            # before the loss on are counted apart, outside the budget [s] (config/README.md)
 
 verification:
   rule: certified
@@ -77,7 +79,7 @@ verification:
     hil: {campaign: cert_hil, target: 0.99, fresh: true}
     rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}
   joint_certificates: [host, hil]
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil]
+  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2]
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration
   eta_grid_m: 0.5

@@ -260,6 +260,38 @@ def test_failed_labels_count_against_the_failure_budget():
         check_failure_budget(frame, "dagger_1", 0.01, 2, "label_status")
 
 
+def _labelled_runs(statuses_by_run: dict[int, list[str]], t_c: float = 1.0) -> pd.DataFrame:
+    frames = [pd.DataFrame({"run": run, "t": np.arange(len(st)) * t_c, "ctrl": True, "status": "ok",
+                            "label_status": st}) for run, st in statuses_by_run.items()]
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_labels_of_a_lost_run_near_its_loss_are_outside_the_label_budget():
+    """A run the network flew out of the NMPC's state box is lost: its labels from the window before the first
+    out-of-box one on are counted apart; a failure earlier in it, or in a run that stayed in the box, counts."""
+    from towkite.sim.records import FailureBudgetExceeded, check_label_budget, lost_label_rows
+
+    oob, fail = "Estimate_Out_Of_Bounds|fallback:prev_plan", "Line_Search_Failed|fallback:prev_plan"
+    # run 1: fine until t = 20 s, 3 failed labels at t = 20..22, out of the box from t = 23 s on
+    lost_run = ["ok"] * 20 + [fail] * 3 + [oob] * 7
+    frame = _labelled_runs({0: ["ok"] * 30, 1: lost_run})
+    marked = lost_label_rows(frame, 5.0)
+    assert marked.sum() == 12 and set(frame.loc[marked, "run"]) == {1}
+    assert frame.loc[marked, "t"].min() == 18.0  # 23 s - 5 s
+    counts = check_label_budget(frame, "dagger_2", 0.01, 2, 5.0)
+    assert counts["failed"] == 0 and counts["calls"] == 48
+    assert counts["lost"] == {"runs": 1, "window_s": 5.0, "calls": 12, "failed": 10,
+                              "by_status": {oob: 7, fail: 3, "ok": 2}}
+    # the window is shorter than the failures' lead: they count, and the budget fails
+    with pytest.raises(FailureBudgetExceeded, match="3 of 53 labelling NMPC solves failed"):
+        check_label_budget(frame, "dagger_2", 0.01, 2, 0.5)
+    # the same failures in a run that never left the box count
+    kept = _labelled_runs({0: ["ok"] * 30, 1: ["ok"] * 20 + [fail] * 3 + ["ok"] * 7})
+    assert not lost_label_rows(kept, 5.0).any()
+    with pytest.raises(FailureBudgetExceeded, match="3 of 60 labelling NMPC solves failed"):
+        check_label_budget(kept, "dagger_1", 0.01, 2, 5.0)
+
+
 def test_labels_attach_to_the_controller_rows_and_a_missing_one_is_an_error():
     from towkite.campaign import _with_labels
     from towkite.sim.control import Label

@@ -49,10 +49,18 @@ def test_both_shipped_configs_pass():
 
 
 @pytest.mark.parametrize("key", ["nmpc.horizon", "campaigns.train_eta0.runs", "firmware.timeout_s",
-                                 "report.speed_campaign", "verification.window_s", "train.lr", "models"])
+                                 "report.speed_campaign", "verification.window_s", "train.lr", "models",
+                                 "failure_budget.lost_run_window_s"])
 def test_a_missing_key_is_named(key):
     msg = refused(smoke(**{key: None}))
     assert f"{key} is missing" in msg and "copy it from config/config.yaml" in msg
+
+
+@pytest.mark.parametrize("key, value, limit", [("failure_budget.lost_run_window_s", -1.0, "less than the minimum of 0"),
+                                               ("failure_budget.max_rate", 1.5, "greater than the maximum of 1")])
+def test_a_failure_budget_out_of_range_is_named(key, value, limit):
+    msg = refused(smoke(**{key: value}))
+    assert f"{key} = {value}" in msg and limit in msg
 
 
 def test_a_fraction_where_an_integer_belongs_is_not_rounded_in_the_message():

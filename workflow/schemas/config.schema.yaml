@@ -136,10 +136,11 @@ properties:
   failure_budget:
     type: object
     additionalProperties: false
-    required: [max_rate, max_count]
+    required: [max_rate, max_count, lost_run_window_s]
     properties:
       max_rate: {type: number, minimum: 0, maximum: 1}
       max_count: {type: integer, minimum: 0}
+      lost_run_window_s: {type: number, minimum: 0}
   train:
     $ref: "#/$defs/train_keys"
     required: [layers, width, features, lr, batch_size, max_epochs, patience, val_fraction, seed]

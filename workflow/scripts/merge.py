@@ -4,7 +4,7 @@ import pandas as pd
 
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 from towkite.scripting import rule_logger
-from towkite.sim.records import RECORD_KEY, check_failure_budget, check_record
+from towkite.sim.records import RECORD_KEY, check_failure_budget, check_label_budget, check_record
 
 log = rule_logger(snakemake)
 name, spec, budget = snakemake.wildcards.campaign, snakemake.params.spec, snakemake.params.failure_budget
@@ -29,7 +29,11 @@ log.info("%d shards, %d runs, %d rows; %d of %d controller calls failed (%.3f %%
 record = {k: v for k, v in records[0].items() if k not in ("shard", "shards")}
 record["failures"] = counts
 if "label_status" in merged.columns:  # a labelled campaign: its NMPC labels fail within the same budget
-    labels = check_failure_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]), "label_status")
-    log.info("%d of %d label solves failed (left out of training)", labels["failed"], labels["calls"])
+    labels = check_label_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]),
+                                float(budget["lost_run_window_s"]))
+    lost = labels["lost"]
+    log.info("%d of %d label solves failed; %d runs were lost (the kite left the NMPC's state box): %d of their %d "
+             "labels from %g s before the loss on failed, outside the budget; failed labels are left out of training",
+             labels["failed"], labels["calls"], lost["runs"], lost["failed"], lost["calls"], lost["window_s"])
     record["label_failures"] = labels
 write_parquet_atomic(merged, snakemake.output[0], metadata={RECORD_KEY: record})

@@ -16,10 +16,7 @@ import numpy as np
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
 from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings, build_nlp
 from towkite.nmpc.solver import create_solver
-from towkite.sim.control import OK_STATUSES, ControlOutcome
-
-#: Status of a call whose estimate lies outside the state box or is not finite (no solver is handed it).
-ESTIMATE_OUT_OF_BOUNDS = "Estimate_Out_Of_Bounds"
+from towkite.sim.control import ESTIMATE_OUT_OF_BOUNDS, OK_STATUSES, ControlOutcome
 
 
 class MultiStageNMPC:

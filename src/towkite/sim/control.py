@@ -16,6 +16,8 @@ import numpy as np
 #: Statuses of a controller call whose input was the controller's own; every other status is a failure,
 #: recorded as ``"<failure>|fallback:<what was applied>"``.
 OK_STATUSES: tuple[str, ...] = ("ok", "acceptable")
+#: Status of a call whose estimate lies outside the controller's state box or is not finite (no solver is handed it).
+ESTIMATE_OUT_OF_BOUNDS = "Estimate_Out_Of_Bounds"
 
 
 @dataclass(frozen=True)

@@ -21,11 +21,11 @@ from typing import Any
 import pandas as pd
 
 from towkite.artifacts import read_parquet_metadata
-from towkite.sim.control import OK_STATUSES
+from towkite.sim.control import ESTIMATE_OUT_OF_BOUNDS, OK_STATUSES
 
 __all__ = ["RECORD_KEY", "SPEC_FIELDS", "campaign_record", "read_record", "check_record", "check_records",
            "file_sha256",
-           "failure_counts", "check_failure_budget", "FailureBudgetExceeded"]
+           "failure_counts", "check_failure_budget", "FailureBudgetExceeded", "lost_label_rows", "check_label_budget"]
 
 #: Key of the record in a table's Parquet metadata.
 RECORD_KEY = "towkite.campaign"
@@ -192,4 +192,50 @@ def check_failure_budget(frame: pd.DataFrame, name: str, max_rate: float, max_co
             f"({100 * rate:.2f} %), over the budget of failure_budget.max_rate = {max_rate:g} and "
             f"failure_budget.max_count = {max_count}; calls by status: {by}. Each failure is recorded with its "
             "fallback in the status column: look at the shard logs, fix the controller, or raise the budget")
+    return counts
+
+
+def lost_label_rows(frame: pd.DataFrame, window_s: float) -> pd.Series:
+    """Rows of a labelled campaign table that lie outside its label budget: those of lost runs near their loss.
+
+    A run is lost when the network took the kite out of the labelling NMPC's state box: a controller row's
+    ``label_status`` is :data:`towkite.sim.control.ESTIMATE_OUT_OF_BOUNDS`. From then on the NMPC is handed no
+    estimate it could solve, and in the seconds before it it is asked to save a kite that cannot be saved. Its rows
+    from ``window_s`` [s] before its first such row on are marked.
+
+    Returns
+    -------
+    pandas.Series
+        Boolean, aligned with ``frame``: True for the marked rows.
+    """
+    ctrl = frame["ctrl"].to_numpy(dtype=bool)
+    out = frame["label_status"].astype(str).str.startswith(ESTIMATE_OUT_OF_BOUNDS).to_numpy() & ctrl
+    exit_t = frame.loc[out].groupby("run")["t"].min()
+    start = frame["run"].map(exit_t - window_s)
+    return (frame["t"] >= start).fillna(False).astype(bool)
+
+
+def check_label_budget(frame: pd.DataFrame, name: str, max_rate: float, max_count: int,
+                       lost_window_s: float) -> dict[str, Any]:
+    """:func:`check_failure_budget` of a labelled campaign's NMPC labels, its lost runs near their loss left out.
+
+    The labels of :func:`lost_label_rows` stay in the table (their failed ones are not trained on, as every failed
+    label); they are counted apart under ``lost``. A labeller that fails where the kite can still be flown fails
+    the budget as before.
+
+    Returns
+    -------
+    dict
+        :func:`check_failure_budget`'s counts of the labels within the budget, plus ``lost``: ``runs``, ``window_s``
+        and the :func:`failure_counts` of the labels left out.
+
+    Raises
+    ------
+    FailureBudgetExceeded
+        As :func:`check_failure_budget`, for the labels within the budget.
+    """
+    lost = lost_label_rows(frame, lost_window_s).to_numpy()
+    counts = check_failure_budget(frame.loc[~lost], name, max_rate, max_count, "label_status")
+    counts["lost"] = {"runs": int(frame.loc[lost, "run"].nunique()), "window_s": float(lost_window_s),
+                      **failure_counts(frame.loc[lost], "label_status")}
     return counts
