@@ -995,6 +995,9 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
     int accepted = 0, full_trial = m->opt.trial_derivatives;
     while (!accepted) {
       for (int i = 0; i < NZ * nst; i++) m->z_t[i] = m->z[i] + alpha * m->dz[i];
+      /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) before the trial is
+         evaluated, so that its values and derivatives are those of the point the step takes */
+      for (int s = 1; s < NS; s++) m->z_t[NZ * ST(m, s, 0) + Z_U] = m->z_t[NZ * ST(m, 0, 0) + Z_U];
       for (int i = 0; i < nst; i++) m->t_t[i] = m->t[i] + alpha * m->dt[i];
       /* the trial's costates and height-row multipliers, as the step below takes them */
       for (int i = 0; i < NXI * nst; i++) m->pi_t[i] = m->pi[i] + alpha * (m->pin[i] - m->pi[i]);
@@ -1065,8 +1068,6 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
           }
         }
       }
-    /* keep the shared u_0 copies equal (their steps are equal; this removes rounding drift) */
-    for (int s = 1; s < NS; s++) m->z[NZ * ST(m, s, 0) + Z_U] = m->z[NZ * ST(m, 0, 0) + Z_U];
   }
 done:;
   double obj = 0.0;
