@@ -211,8 +211,8 @@ def lost_label_rows(frame: pd.DataFrame, window_s: float) -> pd.Series:
     ctrl = frame["ctrl"].to_numpy(dtype=bool)
     out = frame["label_status"].astype(str).str.startswith(ESTIMATE_OUT_OF_BOUNDS).to_numpy() & ctrl
     exit_t = frame.loc[out].groupby("run")["t"].min()
-    start = frame["run"].map(exit_t - window_s)
-    return (frame["t"] >= start).fillna(False).astype(bool)
+    start = frame["run"].map(exit_t - window_s)  # NaN for a run that was not lost: never marked
+    return frame["t"] >= start
 
 
 def check_label_budget(frame: pd.DataFrame, name: str, max_rate: float, max_count: int,
