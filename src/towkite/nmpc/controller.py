@@ -98,12 +98,10 @@ class MultiStageNMPC:
         inputs = np.zeros((N, NUS))
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         inputs[:, :N_SCEN] = u_prev
-        h_min = self.model.params.h_min
+        floor = self.model.params.h_min + self.eta
         for k in range(N):
             states[k + 1] = np.asarray(self._stage_dynamics(states[k], inputs[k])).ravel()
-            for s in range(N_SCEN):
-                h = float(self.model.height(states[k + 1][3 * s : 3 * s + 3]))
-                inputs[k, N_SCEN + s] = max(0.0, h_min + self.eta - h)
+            inputs[k, N_SCEN:] = _positive_part(floor - self._scenario_heights(states[k + 1]))
         return layout.pack(states, inputs)
 
     def shifted_guess(self, previous: np.ndarray, x_hat: np.ndarray, u_prev: float) -> np.ndarray:
@@ -117,12 +115,15 @@ class MultiStageNMPC:
         states = np.vstack([states[1:], states[-1:]])
         inputs = np.vstack([inputs[1:], inputs[-1:]])
         states[-1] = np.asarray(self._stage_dynamics(states[-2], inputs[-1])).ravel()
-        h_min = self.model.params.h_min
-        for s in range(N_SCEN):
-            h = float(self.model.height(states[-1][3 * s : 3 * s + 3]))
-            inputs[-1, N_SCEN + s] = max(0.0, h_min + self.eta - h)
+        inputs[-1, N_SCEN:] = _positive_part(self.model.params.h_min + self.eta - self._scenario_heights(states[-1]))
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         return layout.pack(states, inputs)
+
+    def _scenario_heights(self, stage_states: np.ndarray) -> np.ndarray:
+        """Heights [m] of the scenarios' kites in one stage's states (θ, φ, ψ of each scenario, then the u_prev
+        copies), shape (N_SCEN,): one call of the height function on the scenarios' columns."""
+        kites = np.asarray(stage_states[: N_X * N_SCEN]).reshape(N_SCEN, N_X).T
+        return np.asarray(self.model.height(kites)).ravel()
 
     def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray, *,
               warm_duals: bool = False) -> tuple[np.ndarray, str, dict]:
@@ -217,6 +218,11 @@ class MultiStageNMPC:
         u_next = float(np.mean(self._previous[layout.u_slice(1)][:N_SCEN]))
         self._previous = layout.shifted(self._previous)
         return u_next, "prev_plan"
+
+
+def _positive_part(a: np.ndarray) -> np.ndarray:
+    """``max(0.0, a_i)`` of each entry, as Python's ``max`` gives it (0.0 for NaN and for -0.0)."""
+    return np.where(a > 0.0, a, 0.0)
 
 
 def in_state_box(x: np.ndarray) -> bool:

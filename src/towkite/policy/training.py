@@ -269,14 +269,18 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
         for epoch in range(1, cfg.max_epochs + 1):
             model.train()
             perm = torch.randperm(n, generator=gen)
-            total = 0.0
+            z_ep, y_ep = z_tr[perm], y_tr[perm]  # the epoch's order once; its batches are slices (no copies)
+            losses = []
             for start in range(0, n, cfg.batch_size):
-                idx = perm[start : start + cfg.batch_size]
                 opt.zero_grad(set_to_none=True)
-                loss = torch.mean((model.forward_scaled(z_tr[idx]) - y_tr[idx]) ** 2)  # eq. (7), scaled
+                loss = torch.mean((model.forward_scaled(z_ep[start : start + cfg.batch_size])
+                                   - y_ep[start : start + cfg.batch_size]) ** 2)  # eq. (7), scaled
                 loss.backward()
                 opt.step()
-                total += loss.item() * len(idx)
+                losses.append(loss.detach())
+            total = 0.0  # summed as before, batch by batch, after the epoch (no .item() between steps)
+            for start, batch_loss in zip(range(0, n, cfg.batch_size), losses):
+                total += batch_loss.item() * (min(n, start + cfg.batch_size) - start)
             model.eval()
             with torch.no_grad():
                 val = float(torch.mean((model.forward_scaled(z_va) - y_va) ** 2))
