@@ -314,6 +314,28 @@ def test_filter_equals_filterpy_and_the_plain_casadi_call():
         x = plant.step(x, u, k)
 
 
+def test_update_is_filterpys_function_to_the_bit():
+    """The written-out update against ``filterpy.kalman.update`` on 300 steps of a flown kite: x̂ and P equal
+    bit for bit (the same numpy calls on the same operands), and the prediction reuses its F buffer cleanly."""
+    from filterpy.kalman import update as filterpy_update
+
+    rng = np.random.default_rng(11)
+    model = KiteModel()
+    plant = KitePlant(model, T_E, 10, 5.3, Wind(10.5, 0.8, 0.12, 2.0))
+    x = np.array([0.6, 0.2, -0.4])
+    ekf = KiteEKF(model, T_E, Q_PAPER, R_PAPER, P0_PAPER, np.r_[x + 0.1 * rng.standard_normal(3), 5.0, 10.0])
+    side, u = 1, 0.0
+    for k in range(300):
+        if k > 0:
+            ekf.predict(u)
+        y = measure(x, 0.01 * rng.standard_normal(2))
+        x_ref, P_ref = filterpy_update(ekf.x.copy(), ekf.P.copy(), y, np.diag(R_PAPER), H_MEASURE)
+        ekf.update(y)
+        assert np.array_equal(ekf.x, x_ref) and np.array_equal(ekf.P, P_ref), f"update {k}"
+        u, side = _figure_eight(ekf.x, side)
+        x = plant.step(x, u, k)
+
+
 def test_filters_of_one_model_share_the_compiled_map_but_not_their_state():
     model = KiteModel()
     a = KiteEKF(model, T_E, Q_PAPER, R_PAPER, P0_PAPER, X0_HAT)

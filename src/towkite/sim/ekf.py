@@ -4,20 +4,22 @@ Discrete time: the prediction is one RK4 step over t_e with the input held, E0 a
 and the paper's Q is the per-step covariance of the discrete process noise. Jacobians are exact, from
 the one CasADi model. The same discrete map and Jacobian feed the generated C EKF of the firmware.
 
-The update is filterpy's function ``filterpy.kalman.update`` (Joseph form), the same algorithm as its
-``ExtendedKalmanFilter.update`` without the class's per-call bookkeeping (deep copies of the measurement and
-posterior, lambdas); the prediction evaluates the CasADi map on bound buffers (:mod:`towkite.casadi_buffer`).
-Measured: predict + update 68 → 27 µs per step; the estimates equal the class-based filter's to 1e-12
-(``tests/test_ekf.py``).
+The update is filterpy's ``filterpy.kalman.update`` (Joseph form) written out: the same numpy calls on the same
+operands in the same order, so the same numbers to the bit (``tests/test_ekf.py`` compares it with filterpy's
+function), without that function's per-call argument handling (reshapes, scalar checks, a new identity matrix), which
+was over a third of a host closed-loop step. The prediction evaluates the CasADi map on bound buffers
+(:mod:`towkite.casadi_buffer`) into a dense F allocated once. Measured: predict + update 68 µs per step with
+filterpy's class, 27 µs with its function, and the closed-loop step −26 % again written out (config/README.md); the
+estimates equal the class-based filter's to 1e-12 (``tests/test_ekf.py``).
 """
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-from filterpy.kalman import update as kalman_update
 
 from towkite.casadi_buffer import BufferedFunction, dense_scatter
 from towkite.model import KiteModel
@@ -25,6 +27,8 @@ from towkite.model import KiteModel
 N_AUG = 5
 #: Measurement matrix: y = [θ, φ] + w.
 H_MEASURE = np.array([[1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0]])
+_H_T = H_MEASURE.T  # the transposed view filterpy's update forms on every call
+_EYE = np.eye(N_AUG)  # the identity it builds on every call (read only)
 EKF_RK4_SUBSTEPS = 1
 
 
@@ -85,6 +89,8 @@ class KiteEKF:
         self._xa_in, self._u_in = self._buffered.args
         self._x_out, self._F_nonzeros = self._buffered.res
         self._F_index = dense_scatter(self._fF.sparsity_out(1))
+        self._F = np.zeros((N_AUG, N_AUG))  # dense and C-ordered, as numpy.asarray(DM) of the plain call; the
+        # prediction writes the same entries every step, the others stay +0.0
         self._x = x0.copy()
         self._P = np.diag(P0)
         self._Q = np.diag(Q)
@@ -106,7 +112,7 @@ class KiteEKF:
         self._u_in[0] = u
         self._buffered()
         self._x = self._x_out.copy()
-        F = np.zeros((N_AUG, N_AUG))  # dense and C-ordered, as numpy.asarray(DM) of the plain call
+        F = self._F
         F[self._F_index] = self._F_nonzeros
         self._P = F @ self._P @ F.T + self._Q
 
@@ -119,6 +125,13 @@ class KiteEKF:
             If ``y`` holds a NaN or an infinity.
         """
         y = np.asarray(y, dtype=float).reshape(2)
-        if not np.all(np.isfinite(y)):
+        if not (math.isfinite(y[0]) and math.isfinite(y[1])):
             raise ValueError(f"EKF measurement must be finite, got y = {y.tolist()}")
-        self._x, self._P = kalman_update(self._x, self._P, y, self._R, H_MEASURE)
+        x, P, R, H = self._x, self._P, self._R, H_MEASURE
+        # filterpy.kalman.update(x, P, y, R, H), line for line
+        residual = y - np.dot(H, x)
+        S = np.dot(np.dot(H, P), _H_T) + R
+        K = np.dot(np.dot(P, _H_T), np.linalg.inv(S))
+        I_KH = _EYE - np.dot(K, H)
+        self._x = x + np.dot(K, residual)
+        self._P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)

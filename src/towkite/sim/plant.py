@@ -5,6 +5,8 @@ Time advances by integer step counters: step ``k`` covers [k t_e, (k + 1) t_e).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -124,10 +126,10 @@ class KitePlant:
         """
         self._x_in[:] = x
         self._u_in[0] = u
-        self._t0_in[0] = self.time(k)
+        self._t0_in[0] = k * self.t_e  # self.time(k)
         self._buffered()
         x_next = self._x_out.copy()
-        if not np.isfinite(x_next).all():
+        if not (math.isfinite(x_next[0]) and math.isfinite(x_next[1]) and math.isfinite(x_next[2])):
             raise FloatingPointError(f"plant state became non-finite at step {k}: x={x.tolist()}, u={u}")
         return x_next
 
