@@ -172,11 +172,14 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
     assert s.target.proc is None and proc.poll() is not None
 
 
-def _listening(port: int) -> bool:
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-    except OSError:
-        return False
+def _listening(address: str) -> bool:
+    """Whether something accepts connections on the Unix socket ``address``."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.5)
+        try:
+            sock.connect(address)
+        except OSError:
+            return False
     return True
 
 
@@ -199,20 +202,20 @@ def _wait_exit(pid: int, timeout_s: float) -> int | None:
     return None
 
 
-#: A host process that starts QEMU on ``argv[1]``, prints QEMU's pid and port, and waits to be killed.
+#: A host process that starts QEMU on ``argv[1]``, prints QEMU's pid and socket path, and waits to be killed.
 _HOST_SCRIPT = """
 import sys, time
 from towkite.embedded.qemu import QemuTarget
 t = QemuTarget(sys.argv[1], icount_shift=6, timeout_s=5.0, spin_s=0.0)
 t.start()
-print(t.proc.pid, t.port, flush=True)
+print(t.proc.pid, t.address, flush=True)
 time.sleep(120)
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="QEMU's death with its host uses Linux prctl")
 def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
-    """SIGKILL of the host (the HIL job) must not leave QEMU running and listening on its port; a normal close
+    """SIGKILL of the host (the HIL job) must not leave QEMU running or its socket behind; a normal close
     reaps QEMU (no zombie left)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
@@ -224,7 +227,9 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
         try:
             line = host.stdout.readline()  # QEMU's start is bounded by START_TIMEOUT_S
             assert line, f"the host process printed nothing (exit code {host.poll()})"
-            qemu_pid, port = (int(v) for v in line.split())
+            pid_text, address = line.split()
+            qemu_pid = int(pid_text)
+            assert not os.path.exists(address), f"the socket {address} outlived the connection to it"
             os.kill(host.pid, signal.SIGKILL)
             host.wait(timeout=10)
         finally:
@@ -234,7 +239,7 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
         status = _wait_exit(qemu_pid, 5.0)  # QEMU is an orphan now, adopted by this process
         assert status is not None, f"QEMU (pid {qemu_pid}) outlived its SIGKILLed host by 5 s"
         assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
-        assert not _listening(port), f"something still listens on QEMU's port {port}"
+        assert not _listening(address), f"something still listens on QEMU's socket {address}"
         qemu_pid = None
     finally:
         if qemu_pid is not None:  # the orphan this test made

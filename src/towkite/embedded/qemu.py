@@ -1,7 +1,8 @@
 """The firmware under QEMU (mps2-an385, Cortex-M3): the emulator process, its serial link, the tools it needs.
 
-QEMU connects the emulated CMSDK UART0 to a loopback TCP socket; :class:`QemuTarget` starts QEMU on a free
-port, talks to the firmware in the frames of :mod:`towkite.embedded.protocol` and always reaps the process.
+QEMU connects the emulated CMSDK UART0 to a Unix-domain stream socket; :class:`QemuTarget` starts QEMU, connects,
+talks to the firmware in the frames of :mod:`towkite.embedded.protocol` and always reaps the process. (A Unix
+socket rather than loopback TCP: the same bytes at about 9 % less QEMU CPU per closed-loop step, config/README.md.)
 A reply that is not complete within its request's deadline (``timeout_s``, however many bytes arrive
 meanwhile) is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
 """
@@ -48,7 +49,7 @@ from towkite.embedded.protocol import (
 )
 
 __all__ = ["INSTALL_HINT", "MPS2_SYSCLK_HZ", "REPLY_POLL_S", "START_TIMEOUT_S", "HilError", "HilTimeout",
-           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "free_port", "die_with_host",
+           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "die_with_host",
            "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
@@ -94,13 +95,6 @@ def environment_check() -> None:
         require_tool(tool)
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 #: prctl(2) option: the signal a process receives when the thread that started it exits (Linux).
 _PR_SET_PDEATHSIG = 1
 
@@ -133,7 +127,7 @@ def die_with_host() -> Callable[[], None] | None:
 
 
 class QemuTarget:
-    """QEMU running one firmware ELF with UART0 on a loopback TCP port; a context manager.
+    """QEMU running one firmware ELF with UART0 on a Unix-domain socket; a context manager.
 
     Parameters
     ----------
@@ -150,7 +144,7 @@ class QemuTarget:
         core awake for the fraction of a millisecond a step takes; on a loaded machine the poll takes the core
         QEMU needs (config ``firmware.reply_poll_s``; config/README.md has the measurements).
     start_timeout_s : float
-        Time allowed for QEMU to open its port [s].
+        Time allowed for QEMU to open its socket [s].
 
     Notes
     -----
@@ -174,7 +168,7 @@ class QemuTarget:
         self.spin_s = float(spin_s)
         self.qemu = require_tool("qemu-system-arm")
         self.proc: subprocess.Popen | None = None
-        self.port: int | None = None
+        self.address: str | None = None  # path of the socket QEMU served UART0 on (removed once connected)
         self.sock: socket.socket | None = None
         self.counters = HostCounters()
         self._buf = bytearray()
@@ -189,11 +183,11 @@ class QemuTarget:
         env.setdefault("QEMU_AUDIO_DRV", "none")
         return env
 
-    def command(self, port: int) -> list[str]:
-        """The QEMU command line for ``port``."""
+    def command(self, address: str) -> list[str]:
+        """The QEMU command line with UART0 served on the Unix socket ``address`` (a path)."""
         return [self.qemu, "-M", "mps2-an385", "-display", "none", "-monitor", "none",
                 "-semihosting-config", "enable=on,target=native", "-icount", f"shift={self.icount_shift}",
-                "-serial", f"tcp:127.0.0.1:{port},server=on,wait=on,nodelay=on", "-kernel", str(self.elf)]
+                "-serial", f"unix:{address},server=on,wait=on", "-kernel", str(self.elf)]
 
     def __enter__(self) -> QemuTarget:
         try:
@@ -207,36 +201,38 @@ class QemuTarget:
         self.close(graceful=exc_type is None)
 
     def start(self) -> None:
-        """Start QEMU on a free port (``port``) and connect (retrying if the port was taken meanwhile).
+        """Start QEMU serving UART0 on a socket in a new temporary directory, and connect.
 
-        QEMU receives SIGKILL if this process (the thread calling ``start``) ends without closing it.
+        The socket's path is removed once connected (the connection stays), so nothing is left behind however
+        the host ends later. QEMU receives SIGKILL if this process (the thread calling ``start``) ends without
+        closing it.
         """
-        last = ""
-        for _attempt in range(3):
-            port = free_port()
-            if self._stderr is not None:
-                self._stderr.close()
+        folder = tempfile.mkdtemp(prefix="towkite-hil-")
+        address = os.path.join(folder, "uart0")
+        try:
             self._stderr = tempfile.TemporaryFile()
-            self.proc = subprocess.Popen(self.command(port), stdin=subprocess.DEVNULL, stdout=self._stderr,
+            self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
                                          stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host())
-            self.port = port
+            self.address = address
             deadline = time.monotonic() + self.start_timeout_s
-            while time.monotonic() < deadline:
-                if self.proc.poll() is not None:
-                    break
+            while time.monotonic() < deadline and self.proc.poll() is None:
+                sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                 try:
-                    sock = socket.create_connection(("127.0.0.1", port), timeout=0.5)
+                    sock.settimeout(0.5)
+                    sock.connect(address)
                 except OSError:
+                    sock.close()
                     time.sleep(0.02)
                     continue
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 sock.settimeout(self.timeout_s)
                 self.sock = sock
                 self._rcvlowat = 1
                 return
             last = self.stderr_text()
             self._reap(kill=True)
-        raise HilTargetDied(f"QEMU did not open its serial port; stderr:\n{last}")
+            raise HilTargetDied(f"QEMU did not open its serial socket {address}; stderr:\n{last}")
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
 
     def stderr_text(self) -> str:
         """What QEMU has written to stdout/stderr so far."""
@@ -308,8 +304,8 @@ class QemuTarget:
     def _wake_after(self, n_bytes: int) -> None:
         """Let a blocking wait return only once ``n_bytes`` (≥ 1) are readable (``SO_RCVLOWAT``).
 
-        The firmware writes its reply a byte at a time and QEMU sends every byte as its own TCP segment
-        (``nodelay``), so without a low-water mark each byte of a step reply can wake the host; with it the
+        The firmware writes its reply a byte at a time and QEMU writes every byte to the socket as it comes, so
+        without a low-water mark each byte of a step reply can wake the host; with it the
         host wakes about twice per reply (the header, then the rest). The bytes, hence the replies, are the
         same. ``receive`` asks only for the bytes it needs before its next decision, so no frame waits for
         bytes that are not coming, and a closed link or a timeout is reported as before. Where the option

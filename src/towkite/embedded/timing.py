@@ -128,7 +128,7 @@ def round_trip_benchmark(elf: Path | str, settings: HilSettings, model: KiteMode
              "target_ms_median": ROUND_TRIP_TARGET_MS, "controller_every_step": True,
              "qemu_cpu_ms_per_step": float((cpu1 - cpu0) / len(rt) * 1e3),
              "load_average_1min": float(os.getloadavg()[0]), "cpu_count": int(os.cpu_count() or 0),
-             "qemu_args": " ".join(s.target.command(0)[1:-2]).replace(":0,", ":PORT,"),
+             "qemu_args": " ".join(s.target.command("SOCKET")[1:-2]),
              "guest_rx_wait": "wfi (UART RX interrupt pending, masked by PRIMASK)"}
     bench["meets_targets"] = meets_targets(bench, {"round_trip_ms_median": ROUND_TRIP_TARGET_MS}, artifact)
     return bench
