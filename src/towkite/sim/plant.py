@@ -6,7 +6,6 @@ Time advances by integer step counters: step ``k`` covers [k t_e, (k + 1) t_e).
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from functools import lru_cache
 
