@@ -98,10 +98,9 @@ class MultiStageNMPC:
         inputs = np.zeros((N, NUS))
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         inputs[:, :N_SCEN] = u_prev
-        floor = self.model.params.h_min + self.eta
         for k in range(N):
             states[k + 1] = np.asarray(self._stage_dynamics(states[k], inputs[k])).ravel()
-            inputs[k, N_SCEN:] = _positive_part(floor - self._scenario_heights(states[k + 1]))
+            inputs[k, N_SCEN:] = self._smallest_slacks(states[k + 1])
         return layout.pack(states, inputs)
 
     def shifted_guess(self, previous: np.ndarray, x_hat: np.ndarray, u_prev: float) -> np.ndarray:
@@ -115,15 +114,17 @@ class MultiStageNMPC:
         states = np.vstack([states[1:], states[-1:]])
         inputs = np.vstack([inputs[1:], inputs[-1:]])
         states[-1] = np.asarray(self._stage_dynamics(states[-2], inputs[-1])).ravel()
-        inputs[-1, N_SCEN:] = _positive_part(self.model.params.h_min + self.eta - self._scenario_heights(states[-1]))
+        inputs[-1, N_SCEN:] = self._smallest_slacks(states[-1])
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         return layout.pack(states, inputs)
 
-    def _scenario_heights(self, stage_states: np.ndarray) -> np.ndarray:
-        """Heights [m] of the scenarios' kites in one stage's states (θ, φ, ψ of each scenario, then the u_prev
-        copies), shape (N_SCEN,): one call of the height function on the scenarios' columns."""
-        kites = np.asarray(stage_states[: N_X * N_SCEN]).reshape(N_SCEN, N_X).T
-        return np.asarray(self.model.height(kites)).ravel()
+    def _smallest_slacks(self, next_states: np.ndarray) -> np.ndarray:
+        """The smallest feasible height slacks σ [m] of the inputs leading to ``next_states`` (θ, φ, ψ of each
+        scenario, then the u_prev copies): max(0, h_min + η − h) per scenario, shape (N_SCEN,), the heights from
+        one call of the height function on the scenarios' columns."""
+        kites = np.asarray(next_states[: N_X * N_SCEN]).reshape(N_SCEN, N_X).T
+        heights = np.asarray(self.model.height(kites)).ravel()
+        return _positive_part(self.model.params.h_min + self.eta - heights)
 
     def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray, *,
               warm_duals: bool = False) -> tuple[np.ndarray, str, dict]:

@@ -7,10 +7,9 @@ the one CasADi model. The same discrete map and Jacobian feed the generated C EK
 The update is filterpy's ``filterpy.kalman.update`` (Joseph form) written out: the same numpy calls on the same
 operands in the same order, so the same numbers to the bit (``tests/test_ekf.py`` compares it with filterpy's
 function), without that function's per-call argument handling (reshapes, scalar checks, a new identity matrix), which
-was over a third of a host closed-loop step. The prediction evaluates the CasADi map on bound buffers
-(:mod:`towkite.casadi_buffer`) into a dense F allocated once. Measured: predict + update 68 µs per step with
-filterpy's class, 27 µs with its function, and the closed-loop step −26 % again written out (config/README.md); the
-estimates equal the class-based filter's to 1e-12 (``tests/test_ekf.py``).
+was over a third of a host closed-loop step (config/README.md has the measurements). The prediction evaluates the
+CasADi map on bound buffers (:mod:`towkite.casadi_buffer`) into a dense F allocated once. The estimates equal
+filterpy's class-based filter's to 1e-12 (``tests/test_ekf.py``).
 """
 
 from __future__ import annotations

@@ -125,7 +125,7 @@ class KitePlant:
         """
         self._x_in[:] = x
         self._u_in[0] = u
-        self._t0_in[0] = k * self.t_e  # self.time(k)
+        self._t0_in[0] = self.time(k)
         self._buffered()
         x_next = self._x_out.copy()
         if not (math.isfinite(x_next[0]) and math.isfinite(x_next[1]) and math.isfinite(x_next[2])):
