@@ -210,6 +210,8 @@ class QemuTarget:
         folder = tempfile.mkdtemp(prefix="towkite-hil-")
         address = os.path.join(folder, "uart0")
         try:
+            if self._stderr is not None:  # a target started again keeps no stale stderr file
+                self._stderr.close()
             self._stderr = tempfile.TemporaryFile()
             self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
                                          stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host())
