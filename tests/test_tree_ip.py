@@ -323,6 +323,22 @@ def test_derivatives_of_the_accepted_trial_are_reused_without_changing_a_bit(cac
     assert sum(st["value_passes"] for _, st in on) < 0.3 * sum(st["value_passes"] for _, st in off)
 
 
+def test_stages_evaluated_in_lanes_give_the_same_solves_to_the_bit(cache, model, ctrl, closed_loop_states):
+    """The benchmark's warm guesses solved in turn with ``lane_evaluation`` off (one CasADi call per stage) and on
+    (stage k of the four chains in one call): the same solutions, statistics and stored multipliers to the bit."""
+    rec, _ = closed_loop_states
+    runs = {}
+    for lanes in (False, True):
+        tree = TreeIPSolver(ctrl.problem, ctrl.settings, model)
+        tree.lane_evaluation = lanes
+        runs[lanes] = (_replayed(tree, ctrl, rec["cases"]), tree.warm_state())
+    (off, duals_off), (on, duals_on) = runs[False], runs[True]
+    for (w_off, st_off), (w_on, st_on) in zip(off, on, strict=True):
+        assert np.array_equal(w_off.view(np.int64), w_on.view(np.int64))
+        assert st_off == st_on
+    assert np.array_equal(duals_off.view(np.int64), duals_on.view(np.int64))
+
+
 def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, closed_loop_states):
     """A failed solve stores none; forgetting them makes the next solve the primal one; a state taken with
     ``warm_state`` and restored repeats a solve bit for bit; a state of another horizon is refused."""

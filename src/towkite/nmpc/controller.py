@@ -10,9 +10,9 @@ from __future__ import annotations
 import time
 from functools import cached_property
 
-import casadi as ca
 import numpy as np
 
+from towkite.casadi_buffer import BufferedFunction
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
 from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings, build_nlp
 from towkite.nmpc.solver import create_solver
@@ -87,8 +87,22 @@ class MultiStageNMPC:
             restore(state)
 
     @cached_property
-    def _stage_dynamics(self) -> ca.Function:
-        return self.problem.stages.dynamics
+    def _dynamics(self) -> BufferedFunction:
+        """The stacked stage dynamics (X, U) -> X_next on bound buffers."""
+        return BufferedFunction(self.problem.stages.dynamics)
+
+    @cached_property
+    def _heights(self) -> BufferedFunction:
+        """The height function on the four scenarios' kite states at once (a 3 × 4 input) on bound buffers."""
+        return BufferedFunction(self.model.height.map(N_SCEN))
+
+    def _next_states(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """X_next of the stacked stage (X, U) = (``states``, ``inputs``), a new array."""
+        dynamics = self._dynamics
+        dynamics.args[0][:] = states
+        dynamics.args[1][:] = inputs
+        dynamics()
+        return dynamics.res[0].copy()
 
     def cold_guess(self, x_hat: np.ndarray, u_prev: float) -> np.ndarray:
         """Each scenario simulated from ``x_hat`` with ``u = u_prev``; slacks at their minimum."""
@@ -99,7 +113,7 @@ class MultiStageNMPC:
         states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
         inputs[:, :N_SCEN] = u_prev
         for k in range(N):
-            states[k + 1] = np.asarray(self._stage_dynamics(states[k], inputs[k])).ravel()
+            states[k + 1] = self._next_states(states[k], inputs[k])
             inputs[k, N_SCEN:] = self._smallest_slacks(states[k + 1])
         return layout.pack(states, inputs)
 
@@ -110,21 +124,26 @@ class MultiStageNMPC:
         the tail is dynamically consistent, with its slack at the smallest feasible value).
         """
         layout = self.problem.layout
-        states, inputs = layout.states(previous), layout.inputs(previous)
-        states = np.vstack([states[1:], states[-1:]])
-        inputs = np.vstack([inputs[1:], inputs[-1:]])
-        states[-1] = np.asarray(self._stage_dynamics(states[-2], inputs[-1])).ravel()
-        inputs[-1, N_SCEN:] = self._smallest_slacks(states[-1])
-        states[0] = np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)]
-        return layout.pack(states, inputs)
+        stage = NXS + NUS  # a stage's (x_k, u_k) in the stacked vector
+        last_u = layout.u_slice(layout.horizon - 1)
+        guess = np.empty(layout.n_w)
+        guess[: layout.n_w - stage] = previous[stage:]  # (x_k, u_k) <- (x_k+1, u_k+1); x_N-1 <- x_N
+        guess[last_u] = previous[last_u]  # u_N-1 repeated
+        x_last = self._next_states(previous[layout.x_slice(layout.horizon)], previous[last_u])
+        guess[layout.x_slice(layout.horizon)] = x_last
+        guess[last_u.start + N_SCEN: last_u.stop] = self._smallest_slacks(x_last)
+        guess[:N_X * N_SCEN] = np.tile(x_hat, N_SCEN)
+        guess[N_X * N_SCEN: NXS] = u_prev
+        return guess
 
     def _smallest_slacks(self, next_states: np.ndarray) -> np.ndarray:
         """The smallest feasible height slacks σ [m] of the inputs leading to ``next_states`` (θ, φ, ψ of each
         scenario, then the u_prev copies): max(0, h_min + η − h) per scenario, shape (N_SCEN,), the heights from
-        one call of the height function on the scenarios' columns."""
-        kites = np.asarray(next_states[: N_X * N_SCEN]).reshape(N_SCEN, N_X).T
-        heights = np.asarray(self.model.height(kites)).ravel()
-        return _positive_part(self.model.params.h_min + self.eta - heights)
+        one evaluation of the height function on the scenarios' kite states."""
+        heights = self._heights
+        heights.args[0][:] = next_states[: N_X * N_SCEN]  # column s of the 3 × 4 input is scenario s
+        heights()
+        return _positive_part(self.model.params.h_min + self.eta - heights.res[0])
 
     def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray, *,
               warm_duals: bool = False) -> tuple[np.ndarray, str, dict]:

@@ -27,6 +27,13 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   next iteration starts from those derivatives instead of evaluating them again. The iterates are the same to the
   bit either way (:attr:`TreeIPSolver.trial_derivatives`); ``derivative_passes`` and ``value_passes`` in
   ``stats()`` count the evaluations of all stages with and without derivatives.
+* **Lanes:** stage k of the four chains is evaluated in one call, a chain per SIMD lane: ``ts_stage_lanes`` and
+  ``ts_val_lanes`` are ``ts_stage`` and ``ts_val`` emitted over a four-double vector type by
+  :mod:`towkite.nmpc.lanes`, and the chains' Riccati recursions run together the same way. Each lane does the
+  operations of the scalar code on its own numbers, so the iterates are the same to the bit
+  (:attr:`TreeIPSolver.lane_evaluation` switches back to one call per stage and chain; tested). The library is
+  compiled with ``-ffp-contract=off``, and the lane functions for AVX and for the x86-64 baseline; the loader picks
+  one (the same numbers either way).
 
 The library is compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. Its interface is three
 C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
@@ -44,6 +51,7 @@ import numpy as np
 
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
 from towkite.nmpc.build import CompiledLibrary, generated_library
+from towkite.nmpc.lanes import lane_preamble, lane_source
 from towkite.nmpc.problem import N_SCEN, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
 
 #: Sizes of a chain stage: xi = [x (3), u_prev], v = [u, σ].
@@ -53,7 +61,7 @@ N_Z = N_XI + N_V
 SOLVED = 0
 SOURCE = Path(__file__).with_name("csrc") / "tree_ip.c"
 #: Compiler flags of the solver library (no -march: the same floating-point results on every x86-64).
-CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno")
+CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno", "-ffp-contract=off")
 
 
 class SolveData(ctypes.Structure):
@@ -72,7 +80,8 @@ class SolveOptions(ctypes.Structure):
     """``tip_options_t``: the options of a solve."""
 
     _fields_ = [("tol", ctypes.c_double), ("mu_init", ctypes.c_double), ("bound_push", ctypes.c_double),
-                ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int), ("trial_derivatives", ctypes.c_int)]
+                ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int), ("trial_derivatives", ctypes.c_int),
+                ("lanes", ctypes.c_int)]
 
 
 class SolveStats(ctypes.Structure):
@@ -140,9 +149,13 @@ def require_jacobian_structure(jac: ca.SX) -> None:
 def generate_source(model: KiteModel, settings: NMPCSettings) -> str:
     """C source of the solver library: the generated stage functions followed by ``csrc/tree_ip.c``."""
     gen = ca.CodeGenerator("towkite_tree_ip.c", {"with_header": False, "verbose": False})
-    for fn in stage_functions(model, settings):
+    functions = stage_functions(model, settings)
+    for fn in functions:
         gen.add(fn)
-    return gen.dump() + "\n" + SOURCE.read_text()
+    stage, value = functions[:2]
+    lanes = [lane_preamble(N_SCEN), lane_source(stage, "ts_stage_lanes", N_SCEN),
+             lane_source(value, "ts_val_lanes", N_SCEN)]
+    return gen.dump() + "\n" + "\n".join(lanes) + "\n" + SOURCE.read_text()
 
 
 def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:
@@ -232,7 +245,7 @@ class TreeIPSolver:
         self._data.u_max = model.params.u_max
         self._options = SolveOptions(tol=settings.interior_point_tol, mu_init=settings.mu_init,
                                      bound_push=settings.bound_push, max_iter=settings.max_iter,
-                                     warm_duals=0, trial_derivatives=1)
+                                     warm_duals=0, trial_derivatives=1, lanes=1)
         self._out = SolveStats()
         #: Set True to start the next solve from the stored multipliers (``warm_start: primal_dual``; reset by the
         #: solve). :meth:`towkite.nmpc.controller.MultiStageNMPC.solve` sets it for a warm-started call.
@@ -241,6 +254,9 @@ class TreeIPSolver:
         #: (True). False evaluates values only, as the solver did before; the iterates are the same to the bit
         #: (tested), so it exists for that test.
         self.trial_derivatives = True
+        #: Evaluate stage k of the four chains in one call, a chain per SIMD lane (True), or one CasADi call per
+        #: stage (False); the numbers are the same to the bit (tested), so it exists for that test.
+        self.lane_evaluation = True
         self._refs = (ctypes.byref(self._data), ctypes.byref(self._options), ctypes.byref(self._out))
         self._stats: dict = {}
 
@@ -266,6 +282,7 @@ class TreeIPSolver:
         self._options.warm_duals = int(self.warm_duals_next and self.settings.warm_start == "primal_dual")
         self.warm_duals_next = False
         self._options.trial_derivatives = int(self.trial_derivatives)
+        self._options.lanes = int(self.lane_evaluation)
         code = self._lib.tip_solve(self._mem, z, *self._refs)
         w = np.empty(pr.layout.n_w)
         w[self._source] = z[self._used]

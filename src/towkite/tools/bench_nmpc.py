@@ -46,6 +46,11 @@ X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the initial-state box of th
 E0_NOMINAL, V0_NOMINAL = 5.0, 10.0
 #: Two solves reached the same local minimum when their objectives differ by at most this (cost units).
 SAME_MINIMUM_DF = 1e-2
+#: What the paper problem's solve should reach on a 2-core laptop (config/README.md, "The solver, tree_ip"): median
+#: and mean wall time per closed-loop solve [s], speed-ups over fatrop and do-mpc measured in the same run, and
+#: |Δu₀| against the references where both reach the same minimum.
+TARGETS = {"median_s": 0.003, "mean_s": 0.004, "speedup_vs_fatrop": 7.0, "speedup_vs_dompc": 50.0,
+           "agreement_max_abs_du": 1e-3}
 
 
 def _stats(seconds: list[float]) -> dict:
@@ -269,7 +274,10 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         result.update({"dompc_median_s": None, "speedup_vs_dompc": None})
     result.update({
-        "targets": {"median_s": 0.015, "mean_s": 0.020, "speedup_vs_dompc": 15.0, "agreement_max_abs_du": 1e-3},
+        "targets": TARGETS,
+        "meets_targets": {key: (result.get(key) is not None
+                                and (result[key] <= bound if key.endswith("_s") else result[key] >= bound))
+                          for key, bound in TARGETS.items() if key != "agreement_max_abs_du"},
         "library": {"path": str(lib.path) if lib else None, "key": lib.key if lib else None,
                     "loaded_from_cache": (not lib.compiled) if lib else None},
         "compile": compile_info,
