@@ -318,6 +318,17 @@ def test_meets_targets_flags_and_warns_about_a_missed_target(caplog):
         {"total_bytes": True}
 
 
+def test_meets_targets_takes_lower_bounds_for_the_names_it_is_told(caplog):
+    """A speed-up is met from above; the other names of the same call stay upper bounds."""
+    with caplog.at_level(logging.WARNING):
+        met = meets_targets({"speedup": 6.9, "faster": 7.0, "median_s": 0.002},
+                            {"speedup": 7.0, "faster": 7.0, "median_s": 0.003}, "nmpc.json",
+                            at_least=frozenset({"speedup", "faster"}))
+    assert met == {"speedup": False, "faster": True, "median_s": True}
+    assert "TARGET MISSED in nmpc.json: speedup = 6.9, target >= 7.0" in caplog.text
+    assert "faster" not in caplog.text and "median_s" not in caplog.text
+
+
 # --- HilFeedback without a target: reply status and the network's time on the configured chip -----------
 
 class _StubTarget:

@@ -34,6 +34,7 @@ import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
+from towkite.embedded.targets import meets_targets
 from towkite.model import STATE_LOWER, STATE_UPPER, KiteModel
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
 from towkite.nmpc.problem import NMPCSettings
@@ -51,6 +52,10 @@ SAME_MINIMUM_DF = 1e-2
 #: |Δu₀| against the references where both reach the same minimum.
 TARGETS = {"median_s": 0.003, "mean_s": 0.004, "speedup_vs_fatrop": 7.0, "speedup_vs_dompc": 50.0,
            "agreement_max_abs_du": 1e-3}
+#: The targets ``meets_targets`` checks (the agreement is reported per state, not as one figure), and the speed-ups
+#: among them, which are lower bounds.
+SPEED_TARGETS = {key: value for key, value in TARGETS.items() if key != "agreement_max_abs_du"}
+SPEEDUPS = ("speedup_vs_fatrop", "speedup_vs_dompc")
 
 
 def _stats(seconds: list[float]) -> dict:
@@ -275,9 +280,7 @@ def main(argv: list[str] | None = None) -> dict:
         result.update({"dompc_median_s": None, "speedup_vs_dompc": None})
     result.update({
         "targets": TARGETS,
-        "meets_targets": {key: (result.get(key) is not None
-                                and (result[key] <= bound if key.endswith("_s") else result[key] >= bound))
-                          for key, bound in TARGETS.items() if key != "agreement_max_abs_du"},
+        "meets_targets": meets_targets(result, SPEED_TARGETS, args.out, at_least=frozenset(SPEEDUPS)),
         "library": {"path": str(lib.path) if lib else None, "key": lib.key if lib else None,
                     "loaded_from_cache": (not lib.compiled) if lib else None},
         "compile": compile_info,
