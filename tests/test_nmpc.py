@@ -23,7 +23,7 @@ import yaml
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
 from towkite.nmpc import build, fatrop
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
-from towkite.nmpc.problem import N_SCEN, NUS, NXS, SOLVERS, NMPCSettings
+from towkite.nmpc.problem import N_SCEN, NUS, NXS, SOLVERS, NMPCSettings, OCPLayout
 from towkite.nmpc.solver import create_solver
 
 N_TEST = 20
@@ -135,6 +135,18 @@ def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     lbg, ubg = fatrop.series_constraint_bounds(settings)
     g_opt = np.asarray(g_opt).ravel()
     assert np.all(g_opt >= lbg - 1e-6) and np.all(g_opt <= ubg + 1e-6)
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 20])
+def test_shifted_moves_every_stage_one_earlier_and_repeats_the_last(horizon):
+    """shifted(w): states 0..N-1 are w's states 1..N, state N is w's state N; inputs 0..N-2 are w's inputs 1..N-1,
+    input N-1 is w's input N-1."""
+    layout = OCPLayout(horizon)
+    w = np.random.default_rng(horizon).normal(size=layout.n_w)
+    states, inputs = layout.states(w), layout.inputs(w)
+    shifted = layout.shifted(w)
+    assert np.array_equal(layout.states(shifted), np.vstack([states[1:], states[-1:]]))
+    assert np.array_equal(layout.inputs(shifted), np.vstack([inputs[1:], inputs[-1:]]))
 
 
 def test_layouts_give_the_same_solution(ctrl, stacked):

@@ -124,13 +124,10 @@ class MultiStageNMPC:
         the tail is dynamically consistent, with its slack at the smallest feasible value).
         """
         layout = self.problem.layout
-        stage = NXS + NUS  # a stage's (x_k, u_k) in the stacked vector
-        last_u = layout.u_slice(layout.horizon - 1)
-        guess = np.empty(layout.n_w)
-        guess[: layout.n_w - stage] = previous[stage:]  # (x_k, u_k) <- (x_k+1, u_k+1); x_N-1 <- x_N
-        guess[last_u] = previous[last_u]  # u_N-1 repeated
-        x_last = self._next_states(previous[layout.x_slice(layout.horizon)], previous[last_u])
-        guess[layout.x_slice(layout.horizon)] = x_last
+        last_u, last_x = layout.u_slice(layout.horizon - 1), layout.x_slice(layout.horizon)
+        guess = layout.shifted(previous)
+        x_last = self._next_states(guess[last_x], guess[last_u])
+        guess[last_x] = x_last
         guess[last_u.start + N_SCEN: last_u.stop] = self._smallest_slacks(x_last)
         guess[:N_X * N_SCEN] = np.tile(x_hat, N_SCEN)
         guess[N_X * N_SCEN: NXS] = u_prev

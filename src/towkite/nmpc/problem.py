@@ -263,9 +263,14 @@ class OCPLayout:
         return self._stage_rows(np.asarray(w))[:, NXS:].copy()
 
     def shifted(self, w: np.ndarray) -> np.ndarray:
-        """``w`` moved one stage earlier, its last state and input repeated."""
-        states, inputs = self.states(w), self.inputs(w)
-        return self.pack(np.vstack([states[1:], states[-1:]]), np.vstack([inputs[1:], inputs[-1:]]))
+        """``w`` moved one stage earlier, its last state and input repeated (a new array)."""
+        w = np.asarray(w)
+        stage, last_u, last_x = NXS + NUS, self.u_slice(self.horizon - 1), self.x_slice(self.horizon)
+        out = np.empty(self.n_w, dtype=w.dtype)
+        out[: self.n_w - stage] = w[stage:]  # (x_k, u_k) <- (x_k+1, u_k+1), and x_N-1 <- x_N
+        out[last_u] = w[last_u]
+        out[last_x] = w[last_x]
+        return out
 
     def pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`states` / :meth:`inputs`."""

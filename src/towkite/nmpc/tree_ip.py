@@ -147,7 +147,8 @@ def require_jacobian_structure(jac: ca.SX) -> None:
 
 
 def generate_source(model: KiteModel, settings: NMPCSettings) -> str:
-    """C source of the solver library: the generated stage functions followed by ``csrc/tree_ip.c``."""
+    """C source of the solver library: the generated stage functions, their lane versions (:mod:`towkite.nmpc.lanes`)
+    and ``csrc/tree_ip.c``."""
     gen = ca.CodeGenerator("towkite_tree_ip.c", {"with_header": False, "verbose": False})
     functions = stage_functions(model, settings)
     for fn in functions:

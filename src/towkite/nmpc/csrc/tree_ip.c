@@ -572,6 +572,7 @@ static int riccati_chain(tip_t *m, int s) {
 
 /* riccati_chain for the four chains at once, chain s in lane s: the same operations on each lane's numbers, so the
    same P, p, K, kap to the bit. Returns 0 if any chain has the wrong inertia (riccati_chain of that chain would). */
+_Static_assert(sizeof(tip_lanes) == NS * sizeof(double), "tip_lanes must hold one double per scenario chain");
 #define LANE_LOAD(base, idx) ((tip_lanes){(base)[0][idx], (base)[1][idx], (base)[2][idx], (base)[3][idx]})
 #define LANE_STORE(base, idx, v)                                       \
   do {                                                                 \
