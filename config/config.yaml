@@ -142,6 +142,7 @@ firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
   stack_reserve: 4096       # [bytes] stack set aside by the linker (checked against 96 kB RAM)
   timeout_s: 5.0            # host reply timeout per request [s]
   reply_poll_s: 0.0         # HIL campaigns: poll a reply this long before blocking [s]; 0 = block (config/README.md)
+  campaign_link: semihost   # HIL campaigns' serial link: semihost (the emulator's pipes, same numbers, ~4x cheaper) or uart
   check_steps: 40           # steps of the post-build run measuring the stack high-water mark
   timing_steps: 200         # steps of the timing run (controller every step: t_c = t_e)
   cpi_assumed: 1.25         # cycles per instruction for the ms figures

@@ -106,6 +106,7 @@ firmware:
   stack_reserve: 4096
   timeout_s: 5.0
   reply_poll_s: 0.0
+  campaign_link: semihost
   check_steps: 10
   timing_steps: 20
   cpi_assumed: 1.25

@@ -49,7 +49,15 @@ LDFLAGS := $(ARCH) -T$(FW_DIR)/linker.ld -nostartfiles -specs=nano.specs -specs=
            -Wl,-Map=$(OBJ_DIR)/$(TARGET).map
 LDLIBS := -lm
 
-SRCS := startup.c main.c node.c ekf.c controller.c protocol.c crc16.c uart.c systick.c stack.c semihost.c fastmath.c
+LINK ?= uart
+ifeq ($(LINK),uart)
+  LINK_SRC := uart.c
+else ifeq ($(LINK),semihost)
+  LINK_SRC := link_semihost.c
+else
+  $(error LINK must be uart or semihost, got '$(LINK)')
+endif
+SRCS := startup.c main.c node.c ekf.c controller.c protocol.c crc16.c $(LINK_SRC) systick.c stack.c semihost.c fastmath.c
 ifeq ($(NN_FIXED),1)
   SRCS += nn_q15.c
 else

@@ -28,7 +28,7 @@ import pytest
 import towkite
 from towkite import paper
 from towkite.embedded.agreement import replay_run, run_rows
-from towkite.embedded.firmware import build_firmware, prepare_sources
+from towkite.embedded.firmware import FirmwareBuildError, build_firmware, prepare_sources, semihost_images
 from towkite.embedded.protocol import (
     MSG_NACK,
     MSG_STEP,
@@ -94,6 +94,17 @@ def elfs(tmp_path_factory, weights):
     gen = prepare_sources(root, weights, PAPER_EKF)
     return {nn: build_firmware(FIRMWARE_SRC, gen, root / "build", nn=nn, stack_reserve=4096, jobs=2)
             for nn in ("float", "q15")}
+
+
+@pytest.fixture(scope="module")
+def semihost_elfs(tmp_path_factory, weights, elfs):
+    """The semihosting-link twins of ``elfs`` (LINK=semihost), as the firmware rule builds and checks them."""
+    root = tmp_path_factory.mktemp("hil_semihost")
+    gen = prepare_sources(root, weights, PAPER_EKF)
+    twins = {nn: root / "build" / f"{Path(elf).stem}_semihost.elf" for nn, elf in elfs.items()}
+    semihost_images(source_dir=FIRMWARE_SRC, gen_dir=gen, images={nn: (elfs[nn], twins[nn]) for nn in elfs},
+                    stack_reserve=4096, settings=SETTINGS, check_steps=10, ekf={"E0_init": 5.0, "v0_init": 10.0})
+    return twins
 
 
 @pytest.fixture(scope="module")
@@ -170,6 +181,76 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
             proc.wait()
             s.target.reset(X_HAT0)
     assert s.target.proc is None and proc.poll() is not None
+
+
+#: One SysTick tick of the network's count as ``solve_s`` [s] (1.6 ticks per instruction at shift 6, 1.25 cycles
+#: per instruction at 89 MHz). On the UART link the counter's phase at a step depends on how long the core slept
+#: waiting for bytes, so the same step's count moves by a few ticks from one session to the next (up to 2.4 ticks
+#: seen); the semihosting link never sleeps, and its counts repeat exactly.
+ONE_TICK_S = 1.25 / (1.6 * paper.CLOCK_HZ)
+
+
+@pytest.mark.parametrize("nn", ["float", "q15"])
+def test_semihosting_link_flies_the_uart_links_closed_loop(elfs, semihost_elfs, nn):
+    """The HIL campaigns' link: a closed loop over semihosting pipes gives the UART link's table (every input and
+    estimate to the bit, the network's time within the UART link's jitter of a few SysTick ticks), and the same table,
+    time included, again."""
+    draw, x0_hat = draw_and_estimate(2)
+    timing = LoopTiming(PAPER_EKF["t_e"], 45, 3)
+
+    def fly(elf, link):
+        with SETTINGS.session(elf, link=link) as s:
+            assert s.target.link == link and s.target.connected
+            return simulate_run(KiteModel(), draw, s.feedback(x0_hat), timing, 0.01, 10, META)
+
+    uart, semihost = fly(elfs[nn], "uart"), fly(semihost_elfs[nn], "semihost")
+    pd.testing.assert_frame_equal(uart.drop(columns="solve_s"), semihost.drop(columns="solve_s"), check_exact=True)
+    assert np.abs(uart["solve_s"] - semihost["solve_s"]).max() <= 5 * ONE_TICK_S
+    assert (semihost.loc[semihost["ctrl"], "solve_s"] > 0).all()
+    pd.testing.assert_frame_equal(semihost, fly(semihost_elfs[nn], "semihost"), check_exact=True)
+
+
+def test_an_image_run_on_the_wrong_link_is_named(elfs, semihost_elfs):
+    """A UART image started on the semihosting link never opens its pipes; a semihosting image on the UART link
+    finds none and exits: both errors say which link the image needs."""
+    with pytest.raises(HilTargetDied, match=r"did not open its semihosting pipes.*LINK=semihost"):
+        with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0, start_timeout_s=1.0,
+                        link="semihost"):
+            pass
+    with pytest.raises(HilTargetDied, match=r"semihosting-link image.*link='semihost'"):
+        with SETTINGS.session(semihost_elfs["float"]) as s:
+            s.target.reset(X_HAT0)
+    with pytest.raises(ValueError, match="link must be one of"):
+        QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0, link="spi")
+
+
+def test_semihosting_link_times_out_and_detects_a_dead_qemu(semihost_elfs):
+    """On the pipes as on the socket: half a frame times out naming the request, and a killed QEMU is reported
+    and reaped; a corrupted frame is refused with a NACK."""
+    with QemuTarget(semihost_elfs["float"], icount_shift=6, timeout_s=0.3, spin_s=0.0, link="semihost") as t:
+        t.reset(X_HAT0)
+        good = encode_step(0, [0.55, 0.15], True)
+        t.send_raw(good[:6])
+        with pytest.raises(HilTimeout, match="step 0"):
+            t.receive("step 0")
+        t.send_raw(good[6:-1] + bytes([good[-1] ^ 0xFF]))  # the rest, with a wrong CRC byte
+        assert t.receive("bad CRC")[0] == MSG_NACK
+        assert t.step(0, [0.55, 0.15], True).k == 0
+        proc = t.proc
+        proc.kill()
+        proc.wait()
+        with pytest.raises(HilTargetDied, match="QEMU"):
+            t.step(1, [0.55, 0.15], True)
+    assert t.proc is None and not t.connected
+
+
+def test_a_twin_that_answers_differently_fails_the_build(tmp_path, elfs):
+    """The firmware rule's check: a semihosting image checked against the UART image of another network fails."""
+    gen = prepare_sources(tmp_path, random_weights(with_u_prev=False, seed=11), PAPER_EKF)
+    with pytest.raises(FirmwareBuildError, match="must carry the same numbers"):
+        semihost_images(source_dir=FIRMWARE_SRC, gen_dir=gen,
+                        images={"float": (elfs["float"], tmp_path / "build" / "other_semihost.elf")},
+                        stack_reserve=4096, settings=SETTINGS, check_steps=3, ekf={"E0_init": 5.0, "v0_init": 10.0})
 
 
 def _listening(address: str) -> bool:
@@ -408,8 +489,9 @@ def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
         with pytest.raises(RuntimeError, match="recorded"):
             simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)
         assert seen["spin_s"] == 0.002
-        expected = dataclasses.asdict(HilSettings.from_config(cfg["firmware"]))
-        assert seen == expected  # the campaign's session is the one of HilSettings.from_config
+        expected = {**dataclasses.asdict(HilSettings.from_config(cfg["firmware"])), "link": "semihost"}
+        assert cfg["firmware"]["campaign_link"] == "semihost"
+        assert seen == expected  # the campaign's session is the one of HilSettings.from_config, on its link
         cfg["firmware"]["reply_poll_s"] = cfg["firmware"]["timeout_s"]
         with pytest.raises(ValueError, match=r"firmware\.reply_poll_s"):
             simulate_shard(cfg, "hil_nn_eta_tc150", 0, elf="fw.elf", backoff=1.0)

@@ -1,4 +1,4 @@
-/* Polled driver of the CMSDK APB UART0. */
+/* The serial link: UART0, polled (uart.c), or with LINK=semihost the emulator's pipes (link_semihost.c). */
 #ifndef UART_H
 #define UART_H
 

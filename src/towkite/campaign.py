@@ -238,7 +238,8 @@ def simulate_shard(
     backoff : float, optional
         Verified backoff η [m] for campaigns with ``eta: backoff``.
     elf : path, optional
-        Firmware image for ``source: hil`` campaigns (the EKF and the network run on it under QEMU).
+        Firmware image for ``source: hil`` campaigns (the EKF and the network run on it under QEMU), built for the
+        link of config ``firmware.campaign_link`` (``uart`` when the key is absent).
     runs : list of int, optional
         The campaign's run indices when it selects them (``select``, :func:`worst_runs`); 0 … runs − 1 otherwise.
     """
@@ -253,7 +254,8 @@ def simulate_shard(
             raise ValueError(f"campaign {campaign} runs on the firmware but no firmware image was given")
         from towkite.embedded.session import HilSettings
 
-        with HilSettings.from_config(config["firmware"]).session(elf) as session:
+        link = config["firmware"].get("campaign_link", "uart")
+        with HilSettings.from_config(config["firmware"]).session(elf, link=link) as session:
             return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff,
                                   runs=runs)
     model = kite_model(config)

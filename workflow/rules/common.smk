@@ -51,8 +51,17 @@ def model_file(model, name):
 
 
 def firmware_file(model, name):
-    """An artifact of a network's firmware: firmware.elf, firmware_q.elf, size.json, timing.json, gen/<file>."""
+    """An artifact of a network's firmware: firmware.elf, firmware_q.elf (the UART images a chip runs), their
+    semihosting-link twins firmware_semihost.elf, firmware_q_semihost.elf (emulator only), size.json, timing.json,
+    gen/<file>."""
     return f"{RESULTS}/firmware/{model}/{name}"
+
+
+def campaign_image(spec):
+    """The firmware image a HIL campaign flies: the network's build (float or Q15) for config firmware.campaign_link."""
+    network = "firmware_q" if spec.controller == "nnq" else "firmware"
+    suffix = "_semihost" if config["firmware"]["campaign_link"] == "semihost" else ""
+    return firmware_file(spec.model, f"{network}{suffix}.elf")
 
 
 def log_file(rule, *detail):
@@ -93,8 +102,7 @@ def simulate_inputs(wildcards):
     spec = CAMPAIGNS[wildcards.campaign]
     inputs = {}
     if spec.source == "hil":
-        image = "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf"
-        inputs["elf"] = firmware_file(spec.model, image)
+        inputs["elf"] = campaign_image(spec)
     elif spec.controller == "nn":
         inputs["weights"] = model_file(spec.model, "weights.json")
     if spec.eta == BACKOFF:
@@ -118,7 +126,7 @@ def simulate_params(wildcards):
         shared["firmware"] = {
             k: v
             for k, v in config["firmware"].items()
-            if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s")
+            if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s", "campaign_link")
         }
     return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
 
@@ -127,7 +135,7 @@ def network_of(campaign):
     """The file a network campaign's table records the SHA-256 of: weights.json (host) or the firmware image (HIL)."""
     spec = CAMPAIGNS[campaign]
     if spec.source == "hil":
-        return firmware_file(spec.model, "firmware_q.elf" if spec.controller == "nnq" else "firmware.elf")
+        return campaign_image(spec)
     return model_file(spec.model, "weights.json") if spec.controller == "nn" else None
 
 

@@ -64,6 +64,8 @@ rule firmware:
     output:
         elf=firmware_file("{model}", "firmware.elf"),
         elf_q=firmware_file("{model}", "firmware_q.elf"),
+        elf_semihost=firmware_file("{model}", "firmware_semihost.elf"),
+        elf_q_semihost=firmware_file("{model}", "firmware_q_semihost.elf"),
         size_json=firmware_file("{model}", "size.json"),
     log:
         log_file("firmware", "{model}"),
@@ -123,7 +125,14 @@ ALL_TARGETS.extend(
     [
         firmware_file(m, name)
         for m in FW_MODELS
-        for name in ("firmware.elf", "firmware_q.elf", "size.json", "timing.json")
+        for name in (
+            "firmware.elf",
+            "firmware_q.elf",
+            "firmware_semihost.elf",
+            "firmware_q_semihost.elf",
+            "size.json",
+            "timing.json",
+        )
     ]
     + [FIRMWARE_SIZE, FIRMWARE_TIMING]
 )

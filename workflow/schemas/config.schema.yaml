@@ -217,8 +217,8 @@ properties:
   firmware:
     type: object
     additionalProperties: false
-    required: [models, primary_model, icount_shift, stack_reserve, timeout_s, reply_poll_s, check_steps,
-               timing_steps, cpi_assumed, clock_mhz, agreement]
+    required: [models, primary_model, icount_shift, stack_reserve, timeout_s, reply_poll_s, campaign_link,
+               check_steps, timing_steps, cpi_assumed, clock_mhz, agreement]
     properties:
       models: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       primary_model: {$ref: "#/$defs/name"}
@@ -226,6 +226,7 @@ properties:
       stack_reserve: {type: integer, minimum: 256, maximum: 65536}
       timeout_s: {type: number, exclusiveMinimum: 0, maximum: 600}
       reply_poll_s: {type: number, minimum: 0, maximum: 1}
+      campaign_link: {enum: [uart, semihost]}
       check_steps: {type: integer, minimum: 1}
       timing_steps: {type: integer, minimum: 1}
       cpi_assumed: {type: number, exclusiveMinimum: 0, maximum: 10}

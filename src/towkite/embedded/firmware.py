@@ -21,13 +21,13 @@ import numpy as np
 
 from towkite import paper
 from towkite.embedded.protocol import STATE_DIM
-from towkite.embedded.qemu import ToolMissing, require_tool
+from towkite.embedded.qemu import LINKS, ToolMissing, require_tool
 from towkite.embedded.session import HilSettings
 from towkite.embedded.targets import meets_targets
 
-__all__ = ["build_firmware", "firmware_size", "stack_high_water", "footprint", "build_host_library",
-           "HostFirmware", "prepare_sources", "FirmwareBuildError", "ToolMissing", "HOST_SOURCES",
-           "FOOTPRINT_TARGET_BYTES", "SIZE_FIGURES", "STACK_CHECK_X0"]
+__all__ = ["build_firmware", "firmware_size", "stack_high_water", "footprint", "semihost_images",
+           "build_host_library", "HostFirmware", "prepare_sources", "FirmwareBuildError", "ToolMissing", "HOST_SOURCES",
+           "FOOTPRINT_TARGET_BYTES", "SIZE_FIGURES", "STACK_CHECK_X0", "TWIN_TICKS_TOLERANCE"]
 
 #: The firmware's C sources compiled into the host library (with the generated ``ekf_model.c``).
 HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
@@ -40,6 +40,10 @@ SIZE_FIGURES = ("text", "data", "bss", "stack_reserve", "flash_bytes", "ram_stat
                 "stack_high_water")
 #: Start of the stack check's run: θ, φ, ψ [rad]; E0 and v0 come from the config's ``ekf`` initial values.
 STACK_CHECK_X0 = (0.6, 0.0, 0.0)
+#: How far [SysTick ticks] a semihosting image's EKF and network counts may lie from its UART twin's: the UART
+#: link's counts move by a few ticks between sessions (the counter's phase after the core's sleeps); different
+#: code differs by many instructions (1.6 ticks each).
+TWIN_TICKS_TOLERANCE = 4
 
 _log = logging.getLogger(__name__)
 
@@ -49,7 +53,8 @@ class FirmwareBuildError(RuntimeError):
 
 
 def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path | str, *, nn: str,
-                   stack_reserve: int, extra_cflags: str = "", target: str | None = None, jobs: int = 1) -> Path:
+                   stack_reserve: int, extra_cflags: str = "", target: str | None = None, jobs: int = 1,
+                   link: str = "uart") -> Path:
     """Build the firmware ELF.
 
     Parameters
@@ -68,9 +73,12 @@ def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path 
     extra_cflags : str
         Extra compiler flags (tests use ``-DBIG_STATIC_BUFFER=...``).
     target : str, optional
-        ELF name without suffix (default ``firmware`` or ``firmware_q``).
+        ELF name without suffix (default ``firmware`` or ``firmware_q``, with ``_semihost`` on that link).
     jobs : int
         Parallel make jobs.
+    link : {"uart", "semihost"}
+        The serial link (:data:`towkite.embedded.qemu.LINKS`): UART0, what a chip runs, or semihosting pipes, for
+        the emulator only (the same frames at a fraction of QEMU's CPU; see :mod:`towkite.embedded.qemu`).
 
     Returns
     -------
@@ -88,16 +96,18 @@ def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path 
     """
     if nn not in ("float", "q15"):
         raise ValueError(f"nn must be 'float' or 'q15', got {nn!r}")
+    if link not in LINKS:
+        raise ValueError(f"link must be one of {LINKS}, got {link!r}")
     if int(stack_reserve) < 1024:
         raise ValueError(f"stack_reserve must be at least 1024 bytes, got {stack_reserve!r}")
     source_dir = _source_dir(source_dir)
     require_tool("arm-none-eabi-gcc")
     make = require_tool("make")
     build_dir = Path(build_dir).resolve()
-    target = target or ("firmware" if nn == "float" else "firmware_q")
+    target = target or ("firmware" if nn == "float" else "firmware_q") + ("_semihost" if link == "semihost" else "")
     cmd = [make, "-C", str(source_dir), f"-j{int(jobs)}", f"GEN_DIR={Path(gen_dir).resolve()}",
            f"BUILD_DIR={build_dir}", f"NN={nn}", f"STACK_RESERVE={int(stack_reserve)}", f"TARGET={target}",
-           f"EXTRA_CFLAGS={extra_cflags}"]
+           f"EXTRA_CFLAGS={extra_cflags}", f"LINK={link}"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FirmwareBuildError(f"firmware build failed ({' '.join(cmd)}):\n{proc.stdout[-3000:]}\n"
@@ -205,6 +215,67 @@ def footprint(*, source_dir: Path | str, gen_dir: Path | str, elf: Path | str, e
         {"total_bytes": result["total_bytes"], "q15_total_bytes": result["q15"]["total_bytes"]},
         {"total_bytes": FOOTPRINT_TARGET_BYTES, "q15_total_bytes": FOOTPRINT_TARGET_BYTES}, artifact)
     return result
+
+
+def semihost_images(*, source_dir: Path | str, gen_dir: Path | str, images: Mapping[str, tuple[Path | str, Path | str]],
+                    stack_reserve: int, settings: HilSettings, check_steps: int, ekf: Mapping[str, Any]) -> None:
+    """Build the semihosting-link twins of UART images and check that both links give the same replies.
+
+    Parameters
+    ----------
+    source_dir, gen_dir : path
+        As for :func:`build_firmware`.
+    images : mapping
+        ``nn`` (``"float"``, ``"q15"``) to ``(uart_elf, semihost_elf)``: a built UART image and where its twin must
+        land (the build directory is its directory).
+    stack_reserve : int
+        Stack reserve [B] (config ``firmware.stack_reserve``).
+    settings : HilSettings
+        How QEMU runs the check (config ``firmware``).
+    check_steps : int
+        Steps of the check, the run of :func:`stack_high_water` (config ``firmware.check_steps``).
+    ekf : mapping
+        The config's ``ekf`` section (the run's start, as in :func:`footprint`).
+
+    Raises
+    ------
+    FirmwareBuildError
+        If a twin's replies differ from its UART image's in the step, status, inputs or estimate, or its tick counts
+        by more than :data:`TWIN_TICKS_TOLERANCE`.
+    """
+    x0 = np.array([*STACK_CHECK_X0, ekf["E0_init"], ekf["v0_init"]])
+    for nn, (uart_elf, twin) in images.items():
+        twin = Path(twin).resolve()
+        built = build_firmware(source_dir, gen_dir, twin.parent, nn=nn, stack_reserve=int(stack_reserve),
+                               target=twin.stem, link="semihost")
+        (uart, uart_ticks), (semihost, semihost_ticks) = (
+            _check_replies(elf, settings, x0, check_steps, link)
+            for elf, link in ((uart_elf, "uart"), (built, "semihost")))
+        differ = [k for k, (a, b) in enumerate(zip(uart, semihost)) if a != b]
+        if differ or len(uart) != len(semihost):
+            step = differ[0] if differ else min(len(uart), len(semihost))
+            raise FirmwareBuildError(f"the semihosting image {built} answers step {step} of the check run unlike its "
+                                     f"UART twin {uart_elf} ({semihost[step:step + 1]} against {uart[step:step + 1]}): "
+                                     "the links must carry the same numbers; rebuild both from the same sources")
+        off = int(np.abs(uart_ticks - semihost_ticks).max(initial=0))
+        if off > TWIN_TICKS_TOLERANCE:
+            raise FirmwareBuildError(f"the semihosting image {built} counts up to {off} SysTick ticks more or fewer "
+                                     f"for its EKF or network than its UART twin {uart_elf}; the same code must "
+                                     f"take the same instructions (within {TWIN_TICKS_TOLERANCE} ticks of phase)")
+        _log.info("%s: %s answers the %d check steps as %s (ticks within %d)", nn, built.name, check_steps,
+                  Path(uart_elf).name, off)
+
+
+def _check_replies(elf: Path | str, settings: HilSettings, x0: np.ndarray, steps: int,
+                   link: str) -> tuple[list[tuple], np.ndarray]:
+    """The replies of :func:`stack_high_water`'s run on ``link``: their step, status, inputs and estimate, and the
+    EKF's and the network's tick counts, shape (steps, 2)."""
+    with settings.session(elf, link=link) as s:
+        fb = s.feedback(x0)
+        for k in range(int(steps)):
+            fb.step(np.array([0.6 + 0.01 * np.sin(k), 0.01 * k]), k, True)
+    numbers = [(r.k, r.status, r.u, r.u_prev, tuple(r.x_hat.tolist())) for r in fb.replies]
+    return numbers, np.array([(r.ticks_ekf, r.ticks_nn) for r in fb.replies], dtype=np.int64).reshape(-1, 2)
 
 
 def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Path | str) -> Path:

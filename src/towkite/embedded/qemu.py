@@ -1,8 +1,17 @@
 """The firmware under QEMU (mps2-an385, Cortex-M3): the emulator process, its serial link, the tools it needs.
 
-QEMU connects the emulated CMSDK UART0 to a Unix-domain stream socket; :class:`QemuTarget` starts QEMU, connects,
-talks to the firmware in the frames of :mod:`towkite.embedded.protocol` and always reaps the process. (A Unix
-socket rather than loopback TCP: the same bytes at about 9 % less QEMU CPU per closed-loop step, config/README.md.)
+:class:`QemuTarget` starts QEMU, connects, talks to the firmware in the frames of :mod:`towkite.embedded.protocol`
+and always reaps the process. The frames travel over one of two links (:data:`LINKS`), which carry the same bytes:
+
+* ``uart``: the emulated CMSDK UART0 on a Unix-domain stream socket, the link of the images a chip runs
+  (``firmware.elf``, ``firmware_q.elf``). A Unix socket rather than loopback TCP: the same bytes at about 9 % less
+  QEMU CPU per closed-loop step (config/README.md). The UART holds one received byte, so every byte is a round
+  trip between QEMU's I/O thread and its CPU thread.
+* ``semihost``: ARM semihosting reads and writes of two named pipes in QEMU's working directory, a whole frame per
+  system call, for the images built with ``LINK=semihost`` (``firmware_semihost.elf``, ``firmware_q_semihost.elf``;
+  emulator only: on a chip without a debugger a semihosting call faults). The firmware's EKF and network are the
+  same code, so the replies are the same numbers; HIL campaigns fly this link (config ``firmware.campaign_link``).
+
 A reply that is not complete within its request's deadline (``timeout_s``, however many bytes arrive
 meanwhile) is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
 """
@@ -12,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
+import select
 import shutil
 import signal
 import socket
@@ -48,9 +58,9 @@ from towkite.embedded.protocol import (
     take_frame,
 )
 
-__all__ = ["INSTALL_HINT", "MPS2_SYSCLK_HZ", "REPLY_POLL_S", "START_TIMEOUT_S", "HilError", "HilTimeout",
-           "HilTargetDied", "ToolMissing", "require_tool", "environment_check", "die_with_host",
-           "QemuTarget"]
+__all__ = ["INSTALL_HINT", "LINKS", "SEMIHOST_PIPES", "SEMIHOST_EXIT_NO_PIPES", "MPS2_SYSCLK_HZ", "REPLY_POLL_S",
+           "START_TIMEOUT_S", "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "require_tool",
+           "environment_check", "die_with_host", "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
 INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
@@ -62,6 +72,12 @@ MPS2_SYSCLK_HZ = 25_000_000
 REPLY_POLL_S = 0.005
 #: Time allowed for QEMU to open its serial port [s].
 START_TIMEOUT_S = 10.0
+#: The serial links a target can be reached over (see the module docstring).
+LINKS = ("uart", "semihost")
+#: The named pipes of the semihosting link, host to target and target to host, as link_semihost.c opens them.
+SEMIHOST_PIPES = ("h2t", "t2h")
+#: Exit status of a semihosting-link image that found no pipes to open (link_semihost.c): run on the UART link.
+SEMIHOST_EXIT_NO_PIPES = 2
 
 
 class HilError(RuntimeError):
@@ -127,12 +143,12 @@ def die_with_host() -> Callable[[], None] | None:
 
 
 class QemuTarget:
-    """QEMU running one firmware ELF with UART0 on a Unix-domain socket; a context manager.
+    """QEMU running one firmware ELF, reached over its serial link; a context manager.
 
     Parameters
     ----------
     elf : path
-        Firmware image.
+        Firmware image, built for ``link``.
     icount_shift : int
         ``-icount shift=N``: every instruction advances virtual time by 2^N ns (deterministic counts).
     timeout_s : float
@@ -144,7 +160,10 @@ class QemuTarget:
         core awake for the fraction of a millisecond a step takes; on a loaded machine the poll takes the core
         QEMU needs (config ``firmware.reply_poll_s``; config/README.md has the measurements).
     start_timeout_s : float
-        Time allowed for QEMU to open its socket [s].
+        Time allowed for QEMU to open its socket, or the firmware its pipes [s].
+    link : {"uart", "semihost"}
+        The image's serial link (:data:`LINKS`): UART0 on a Unix socket, or semihosting on two named pipes. An
+        image run on the other link is reported as such when it starts.
 
     Notes
     -----
@@ -154,7 +173,10 @@ class QemuTarget:
     """
 
     def __init__(self, elf: Path | str, *, icount_shift: int, timeout_s: float, spin_s: float,
-                 start_timeout_s: float = START_TIMEOUT_S) -> None:
+                 start_timeout_s: float = START_TIMEOUT_S, link: str = "uart") -> None:
+        if link not in LINKS:
+            raise ValueError(f"link must be one of {LINKS}, got {link!r}")
+        self.link = link
         self.elf = Path(elf)
         if not self.elf.is_file():
             raise FileNotFoundError(f"firmware image {self.elf} does not exist (build it with the 'firmware' rule)")
@@ -170,6 +192,7 @@ class QemuTarget:
         self.proc: subprocess.Popen | None = None
         self.address: str | None = None  # path of the socket QEMU served UART0 on (removed once connected)
         self.sock: socket.socket | None = None
+        self._pipes: tuple[int, int] | None = None  # semihosting link: (write to target, read from target) fds
         self.counters = HostCounters()
         self._buf = bytearray()
         self._rcvlowat = 1  # the socket's SO_RCVLOWAT; None once the platform refused to set it
@@ -184,10 +207,17 @@ class QemuTarget:
         return env
 
     def command(self, address: str) -> list[str]:
-        """The QEMU command line with UART0 served on the Unix socket ``address`` (a path)."""
+        """The QEMU command line: UART0 served on the Unix socket ``address`` (a path), or unconnected on the
+        semihosting link (whose pipes lie in QEMU's working directory)."""
+        serial = f"unix:{address},server=on,wait=on" if self.link == "uart" else "null"
         return [self.qemu, "-M", "mps2-an385", "-display", "none", "-monitor", "none",
                 "-semihosting-config", "enable=on,target=native", "-icount", f"shift={self.icount_shift}",
-                "-serial", f"unix:{address},server=on,wait=on", "-kernel", str(self.elf)]
+                "-serial", serial, "-kernel", str(self.elf.resolve())]
+
+    @property
+    def connected(self) -> bool:
+        """Whether the link to the target is open."""
+        return self.sock is not None or self._pipes is not None
 
     def __enter__(self) -> QemuTarget:
         try:
@@ -201,9 +231,9 @@ class QemuTarget:
         self.close(graceful=exc_type is None)
 
     def start(self) -> None:
-        """Start QEMU serving UART0 on a socket in a new temporary directory, and connect.
+        """Start QEMU in a new temporary directory serving its link there (a socket or two pipes), and connect.
 
-        The socket's path is removed once connected (the connection stays), so nothing is left behind however
+        The directory is removed once connected (the connection stays), so nothing is left behind however
         the host ends later. QEMU receives SIGKILL if this process (the thread calling ``start``) ends without
         closing it.
         """
@@ -213,10 +243,17 @@ class QemuTarget:
             if self._stderr is not None:  # a target started again keeps no stale stderr file
                 self._stderr.close()
             self._stderr = tempfile.TemporaryFile()
+            if self.link == "semihost":
+                for name in SEMIHOST_PIPES:
+                    os.mkfifo(os.path.join(folder, name))
             self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
-                                         stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host())
+                                         stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host(),
+                                         cwd=folder)
             self.address = address
             deadline = time.monotonic() + self.start_timeout_s
+            if self.link == "semihost":
+                self._open_pipes(folder, deadline)
+                return
             while time.monotonic() < deadline and self.proc.poll() is None:
                 sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                 try:
@@ -230,11 +267,37 @@ class QemuTarget:
                 self.sock = sock
                 self._rcvlowat = 1
                 return
-            last = self.stderr_text()
+            last, code = self.stderr_text(), self.proc.poll()
             self._reap(kill=True)
-            raise HilTargetDied(f"QEMU did not open its serial socket {address}; stderr:\n{last}")
+            raise HilTargetDied(f"QEMU did not open its serial socket {address}{self._link_hint(code)}; "
+                                f"stderr:\n{last}")
         finally:
             shutil.rmtree(folder, ignore_errors=True)
+
+    def _open_pipes(self, folder: str, deadline: float) -> None:
+        """Connect to the semihosting link: our ends of the pipes, once the firmware has opened its own.
+
+        The read end opens at once (non-blocking); the write end only once the firmware holds the pipe open for
+        reading, which it does at boot (link_semihost.c), so a firmware that never does is an error by
+        ``deadline``.
+        """
+        to_target, from_target = (os.path.join(folder, name) for name in SEMIHOST_PIPES)
+        read_fd = os.open(from_target, os.O_RDONLY | os.O_NONBLOCK)
+        while self.proc is not None and self.proc.poll() is None and time.monotonic() < deadline:
+            try:
+                write_fd = os.open(to_target, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:  # ENXIO: no reader yet
+                time.sleep(0.005)
+                continue
+            self._pipes = (write_fd, read_fd)
+            return
+        os.close(read_fd)
+        last, code = self.stderr_text(), self.proc.poll() if self.proc is not None else None
+        self._reap(kill=True)
+        state = "QEMU is still running" if code is None else f"QEMU exit code {code}"
+        raise HilTargetDied(f"the firmware {self.elf} did not open its semihosting pipes within "
+                            f"{self.start_timeout_s} s ({state}): is it a UART-link image? Semihosting-link images "
+                            f"are built with LINK=semihost (firmware_semihost.elf); stderr:\n{last}")
 
     def stderr_text(self) -> str:
         """What QEMU has written to stdout/stderr so far."""
@@ -251,6 +314,11 @@ class QemuTarget:
             with contextlib.suppress(OSError):
                 self.sock.close()
             self.sock = None
+        if self._pipes is not None:
+            for fd in self._pipes:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+            self._pipes = None
         if self.proc is not None:
             if kill and self.proc.poll() is None:
                 self.proc.kill()
@@ -264,7 +332,7 @@ class QemuTarget:
     def close(self, graceful: bool = True) -> TargetStats | None:
         """Stop the target: ask it to end QEMU (graceful), then kill what is left. Always reaps QEMU."""
         stats = None
-        if graceful and self.proc is not None and self.sock is not None and self.proc.poll() is None:
+        if graceful and self.proc is not None and self.connected and self.proc.poll() is None:
             try:
                 stats = self.shutdown()
                 self.proc.wait(timeout=5)
@@ -279,15 +347,31 @@ class QemuTarget:
     # -- frames ---------------------------------------------------------------------------------
     def send_raw(self, data: bytes) -> None:
         """Write bytes to the target as they are (tests use it to send corrupted frames)."""
-        assert self.sock is not None, "target not started"
+        assert self.connected, "target not started"
         try:
-            self.sock.sendall(data)
+            if self._pipes is None:
+                self.sock.sendall(data)
+                return
+            view = memoryview(data)
+            while view:  # a frame is far below the pipe's capacity: one write, unless the firmware stopped reading
+                sent = os.write(self._pipes[0], view)
+                view = view[sent:]
         except OSError as e:
             raise self._died(f"sending failed ({e})") from e
 
     def _died(self, what: str) -> HilTargetDied:
-        code = self.proc.poll() if self.proc is not None else None
-        return HilTargetDied(f"{what}; QEMU exit code {code}; stderr:\n{self.stderr_text()}")
+        code = None
+        if self.proc is not None:  # a broken link is usually QEMU exiting: give it a moment to report its status
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                code = self.proc.wait(timeout=0.5)
+        return HilTargetDied(f"{what}; QEMU exit code {code}{self._link_hint(code)}; stderr:\n{self.stderr_text()}")
+
+    def _link_hint(self, code: int | None) -> str:
+        """What an exit ``code`` says about the image's link ("" when nothing)."""
+        if code == SEMIHOST_EXIT_NO_PIPES and self.link == "uart":
+            return (f" (exit code {code}: {self.elf} is a semihosting-link image, built with LINK=semihost; run it "
+                    "with link='semihost')")
+        return ""
 
     def _poll(self, deadline: float) -> bytes | None:
         """Bytes that arrive within ``spin_s`` (and before ``deadline``), polled without sleeping; None if none did."""
@@ -351,6 +435,9 @@ class QemuTarget:
         deadline : float
             :func:`time.monotonic` time [s] by which the reply must be complete; past it, :class:`HilTimeout`.
         """
+        if self._pipes is not None:
+            self._fill_from_pipe(context, deadline)
+            return
         assert self.sock is not None
         self._wake_after(max(1, int(n_bytes)))
         try:
@@ -363,6 +450,32 @@ class QemuTarget:
                 chunk = self.sock.recv(4096)
         except socket.timeout as e:
             raise self._timeout(context) from e
+        except OSError as e:
+            raise self._died(f"link broke waiting for {context} ({e})") from e
+        if not chunk:
+            raise self._died(f"QEMU closed the link waiting for {context}")
+        self._buf += chunk
+
+    def _fill_from_pipe(self, context: str, deadline: float) -> None:
+        """:meth:`_fill` on the semihosting link: what the firmware has written, waited for until ``deadline``.
+
+        The firmware writes a frame in one call, so one read takes a whole reply. With ``spin_s`` > 0 the pipe
+        is polled that long without sleeping first, as on the socket.
+        """
+        read_fd = self._pipes[1]
+        spin_end = min(time.monotonic() + self.spin_s, deadline)
+        try:
+            while True:
+                now = time.monotonic()
+                if now >= deadline:
+                    raise self._timeout(context)
+                if now >= spin_end and not select.select([read_fd], [], [], deadline - now)[0]:
+                    raise self._timeout(context)
+                try:
+                    chunk = os.read(read_fd, 4096)  # the fd is non-blocking: nothing yet is BlockingIOError
+                    break
+                except BlockingIOError:
+                    continue
         except OSError as e:
             raise self._died(f"link broke waiting for {context} ({e})") from e
         if not chunk:

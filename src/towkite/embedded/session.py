@@ -73,10 +73,11 @@ class HilSettings:
         return cls(icount_shift=int(firmware["icount_shift"]), timeout_s=timeout, spin_s=poll,
                    clock_hz=float(firmware["clock_mhz"]) * 1e6, cpi=float(firmware["cpi_assumed"]))
 
-    def session(self, elf: Path | str) -> HilSession:
-        """A :class:`HilSession` of ``elf`` with these settings (not started: use it in a ``with``)."""
+    def session(self, elf: Path | str, link: str = "uart") -> HilSession:
+        """A :class:`HilSession` of ``elf``, an image of ``link`` (:data:`~towkite.embedded.qemu.LINKS`), with
+        these settings (not started: use it in a ``with``)."""
         return HilSession(elf, icount_shift=self.icount_shift, timeout_s=self.timeout_s, spin_s=self.spin_s,
-                          clock_hz=self.clock_hz, cpi=self.cpi)
+                          clock_hz=self.clock_hz, cpi=self.cpi, link=link)
 
 
 @dataclass
@@ -127,13 +128,15 @@ class HilSession:
     clock_hz, cpi
         Clock [Hz] and cycles per instruction converting the network's instruction count into ``solve_s``
         (config ``firmware.clock_mhz`` × 1e6 and ``firmware.cpi_assumed``).
+    link : {"uart", "semihost"}
+        The image's serial link, see :class:`~towkite.embedded.qemu.QemuTarget`.
     """
 
     def __init__(self, elf: Path | str, *, icount_shift: int, timeout_s: float, spin_s: float, clock_hz: float,
-                 cpi: float) -> None:
+                 cpi: float, link: str = "uart") -> None:
         if not (float(clock_hz) > 0 and float(cpi) > 0):
             raise ValueError(f"clock_hz and cpi must be positive, got {clock_hz!r} and {cpi!r}")
-        self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s, spin_s=spin_s)
+        self.target = QemuTarget(elf, icount_shift=icount_shift, timeout_s=timeout_s, spin_s=spin_s, link=link)
         self.clock_hz = float(clock_hz)
         self.cpi = float(cpi)
         self.ticks_per_instruction = float("nan")
