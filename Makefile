@@ -51,6 +51,8 @@ bench: setup
 	$(BIN)/python -m towkite.tools.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
 	$(BIN)/python -m towkite.tools.bench_nn --config config/config.yaml --out results/bench/nn.json \
 	  $$( [ -f results/models/nn_eta0/model.pt ] && echo --model results/models/nn_eta0/model.pt )
+	$(BIN)/python -m towkite.tools.bench_hil --config config/config.yaml --out results/bench/hil_link.json \
+	  $$( [ -f results/models/nn_eta_d2/weights.json ] && echo --weights results/models/nn_eta_d2/weights.json )
 
 clean:
 	rm -rf results .snakemake

@@ -253,6 +253,26 @@ def test_a_twin_that_answers_differently_fails_the_build(tmp_path, elfs):
                         stack_reserve=4096, settings=SETTINGS, check_steps=3, ekf={"E0_init": 5.0, "v0_init": 10.0})
 
 
+def test_link_benchmark_flies_both_links_and_finds_the_same_loop(tmp_path):
+    """``make bench``'s HIL link benchmark: the same runs on both links, alternating; the JSON records both and
+    whether the tables agree (they must: the tool fails otherwise)."""
+    import json
+
+    from towkite.tools.bench_hil import main as bench_hil
+
+    out = tmp_path / "hil_link.json"
+    smoke = Path(__file__).resolve().parents[1] / "config" / "smoke.yaml"
+    bench_hil(["--config", str(smoke), "--out", str(out), "--runs", "2", "--duration", "1.5"])
+    result = json.loads(out.read_text())
+    assert result["tables_agree_but_timing"] is True
+    assert result["settings"]["steps_per_run"] == 30 and result["settings"]["runs_per_link"] == 2
+    for link in ("uart", "semihost"):
+        figures = result["links"][link]
+        assert len(figures["run_wall_s"]) == 2 and min(figures["run_wall_s"]) > 0 and figures["cpu_per_step_us"] > 0
+    assert result["wall_ratio_uart_over_semihost"] == pytest.approx(
+        result["links"]["uart"]["wall_per_step_us"] / result["links"]["semihost"]["wall_per_step_us"])
+
+
 def _listening(address: str) -> bool:
     """Whether something accepts connections on the Unix socket ``address``."""
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:

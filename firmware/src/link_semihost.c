@@ -43,8 +43,8 @@ static int32_t open_pipe(const char *name, uint32_t len, uint32_t mode)
     return fd;
 }
 
-/* The write end first: the host holds the read end open before it starts QEMU, so this open returns at once, and
- * the host can tell the firmware is ready when its own write end opens (the firmware's read open waits for it). */
+/* The write end first: it waits only for the read end the host opens right after starting QEMU. The host's write
+ * end opens once the firmware waits in its read open, so when the host can send, the firmware can answer. */
 void uart_init(void)
 {
     fd_out = open_pipe(target_to_host, sizeof target_to_host - 1u, MODE_WB);
