@@ -356,10 +356,12 @@ def test_rules_end_to_end(tmp_path):
     camp = tmp_path / "results" / "campaigns"
     camp.mkdir(parents=True)
     etas = threshold_etas(40, seed=8)
-    # the deployed network's weights and firmware image, whose hashes the certificate tables must record
+    # the deployed network's weights and the firmware image the HIL campaigns fly (the config's campaign_link),
+    # whose hashes the certificate tables must record
     model = cfg["firmware"]["primary_model"]
     weights = tmp_path / "results" / "models" / model / "weights.json"
-    elf = tmp_path / "results" / "firmware" / model / "firmware.elf"
+    image = {"semihost": "firmware_semihost.elf", "uart": "firmware.elf"}[cfg["firmware"]["campaign_link"]]
+    elf = tmp_path / "results" / "firmware" / model / image
     for path, data in ((weights, b'{"weights": 1}'), (elf, b"ELF image")):
         path.parent.mkdir(parents=True)
         path.write_bytes(data)
