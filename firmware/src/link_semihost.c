@@ -24,7 +24,8 @@ static int32_t fd_in = -1, fd_out = -1;
 static uint8_t rx_buf[2u * 64u];
 static uint32_t rx_len, rx_pos;
 
-/* Semihosting operation `op` with its parameter block; returns what the host put in r0. */
+/* Semihosting operation `op` with its parameter block; returns what the host put in r0. (semihost_exit in
+ * semihost.c makes the same trap; it keeps its own copy so that the UART images are unchanged by this link.) */
 static int32_t semihost_call(uint32_t op, uint32_t *block)
 {
     register uint32_t r0 __asm("r0") = op;

@@ -190,7 +190,7 @@ class QemuTarget:
         self.spin_s = float(spin_s)
         self.qemu = require_tool("qemu-system-arm")
         self.proc: subprocess.Popen | None = None
-        self.address: str | None = None  # path of the socket QEMU served UART0 on (removed once connected)
+        self.address: str | None = None  # path of the socket QEMU served UART0 on (removed once connected; UART link)
         self.sock: socket.socket | None = None
         self._pipes: tuple[int, int] | None = None  # semihosting link: (write to target, read from target) fds
         self.counters = HostCounters()
@@ -249,7 +249,7 @@ class QemuTarget:
             self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
                                          stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host(),
                                          cwd=folder)
-            self.address = address
+            self.address = address if self.link == "uart" else None
             deadline = time.monotonic() + self.start_timeout_s
             if self.link == "semihost":
                 self._open_pipes(folder, deadline)
