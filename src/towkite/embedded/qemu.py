@@ -391,8 +391,10 @@ class QemuTarget:
         """Let a blocking wait return only once ``n_bytes`` (≥ 1) are readable (``SO_RCVLOWAT``).
 
         The firmware writes its reply a byte at a time and QEMU writes every byte to the socket as it comes, so
-        without a low-water mark each byte of a step reply can wake the host; with it the
-        host wakes about twice per reply (the header, then the rest). The bytes, hence the replies, are the
+        without a low-water mark each byte of a step reply can wake the host. The mark holds for a blocking
+        ``recv``, but the socket has a timeout, so Python polls before each ``recv``, and a Unix socket's poll
+        ignores the mark: on the UART link the host still made about 8 ``recv`` calls per closed-loop step
+        (cProfile over 2 runs × 70 s), not the two a TCP socket would give. The bytes, hence the replies, are the
         same. ``receive`` asks only for the bytes it needs before its next decision, so no frame waits for
         bytes that are not coming, and a closed link or a timeout is reported as before. Where the option
         cannot be set, nothing changes.
