@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from towkite.nmpc.build import compile_library
+from towkite.compiled import compile_library
 from towkite.nmpc.lanes import lane_preamble, lane_source
 from towkite.nmpc.tree_ip import CFLAGS
 

@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 import yaml
 
+from towkite import compiled as compiled_libraries
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
-from towkite.nmpc import build, fatrop
+from towkite.nmpc import fatrop
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
 from towkite.nmpc.problem import N_SCEN, NUS, NXS, SOLVERS, NMPCSettings, OCPLayout
 from towkite.nmpc.solver import create_solver
@@ -259,11 +260,11 @@ def test_forced_failure_falls_back(cache, model, fast):
 def test_library_cache_is_reused(cache, model, settings, ctrl):
     lib = ctrl.library
     mtime = lib.path.stat().st_mtime_ns
-    count = build.COMPILE_COUNT
+    count = compiled_libraries.COMPILE_COUNT
     again = MultiStageNMPC(model, settings, eta=0.0)
     assert again.library.key == lib.key and again.library.path == lib.path
     assert not again.library.compiled
-    assert build.COMPILE_COUNT == count
+    assert compiled_libraries.COMPILE_COUNT == count
     assert lib.path.stat().st_mtime_ns == mtime
     assert lib.path.parent.parent == cache
 
@@ -271,7 +272,7 @@ def test_library_cache_is_reused(cache, model, settings, ctrl):
 def test_changed_formulation_changes_cache_key(model, settings):
     def key(s):
         src = fatrop.generate_source(fatrop.build_nlp_functions(model, s))
-        return build.library_key(src, "gcc", fatrop.CFLAGS)
+        return compiled_libraries.library_key(src, "gcc", fatrop.CFLAGS)
 
     base = key(replace(settings, horizon=4))
     assert key(replace(settings, horizon=4)) == base  # deterministic
@@ -376,7 +377,7 @@ def test_series_solver_refuses_other_constraint_bounds(ctrl):
 
 
 def test_fatrop_without_a_compiler_falls_back_to_the_sx_expansion(cache, model, settings, monkeypatch):
-    monkeypatch.setattr(build, "compiler", lambda: None)
+    monkeypatch.setattr(compiled_libraries, "compiler", lambda: None)
     with pytest.warns(RuntimeWarning, match="no C compiler found") as record:
         ctrl = MultiStageNMPC(model, settings, eta=0.0)
     assert record[0].filename == __file__  # the warning points at the controller's constructor call

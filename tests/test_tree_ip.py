@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
-from towkite.nmpc import build
+from towkite import compiled
 from towkite.nmpc.controller import MultiStageNMPC
 from towkite.nmpc.problem import N_SCEN, NMPCSettings
 from towkite.nmpc.tree_ip import (
@@ -141,10 +141,10 @@ def test_other_bounds_are_refused(ctrl):
 
 
 def test_library_is_compiled_once_per_formulation(cache, model, settings, ctrl):
-    count = build.COMPILE_COUNT
+    count = compiled.COMPILE_COUNT
     again = TreeIPSolver(ctrl.problem, settings, model)
     assert again.library.path == ctrl.library.path and not again.library.compiled
-    assert build.COMPILE_COUNT == count
+    assert compiled.COMPILE_COUNT == count
     assert ctrl.library.path.parent.parent == cache
     changed = MultiStageNMPC(model, replace(settings, w_u=0.6), eta=0.0)
     assert changed.library.key != ctrl.library.key
@@ -155,7 +155,7 @@ def test_settings_and_environment_errors_name_the_fix(cache, model, settings, mo
         replace(settings, fatrop_extra=(("tiny_step_tol", 1e-9),))
     with pytest.raises(ValueError, match="tree_ip, fatrop, ipopt"):
         replace(settings, solver="qpoases")
-    monkeypatch.setattr(build, "compiler", lambda: None)
+    monkeypatch.setattr(compiled, "compiler", lambda: None)
     with pytest.raises(RuntimeError, match="tree_ip needs a C compiler"):
         MultiStageNMPC(model, settings, eta=0.0)
 

@@ -17,8 +17,9 @@ import pandas as pd
 from towkite.model import KiteModel, KiteParameters
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
 from towkite.sim.control import LabelledController
-from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.draws import DrawBoxes, RunDraw, draw_run
 from towkite.sim.ekf import KiteEKF
+from towkite.sim.lockstep import simulate_runs_lockstep
 
 LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
@@ -263,29 +264,61 @@ def simulate_shard(
     t_e = config["sim"]["t_e"]
     controller = _make_controller(spec, config, model, weights)
 
+    from towkite.policy.controller import NetworkController
+
+    if isinstance(controller, NetworkController):  # a labelled network campaign is a LabelledController
+        return _simulate_runs_lockstep(config, spec, shard, model, controller, backoff, runs)
+
     def host_feedback(draw, x0_hat):
         return HostFeedback(KiteEKF(model, t_e, ekf_cfg["Q"], ekf_cfg["R"], ekf_cfg["P0"], x0_hat), controller)
 
     return _simulate_runs(config, spec, shard, host_feedback, backoff, controller, runs)
 
 
-def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, backoff,
-                   controller=None, runs: list[int] | None = None) -> pd.DataFrame:
-    model = kite_model(config)
+def _shard_draws(config: dict, spec: CampaignSpec, shard: int, backoff,
+                 runs: list[int] | None) -> list[tuple[RunDraw, float, np.ndarray]]:
+    """Each run of the shard: its draw, its η [m] and its initial estimate, in run order."""
     boxes = DrawBoxes.from_config(config["draws"])
-    timing = LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c)
     ekf_cfg = config["ekf"]
-    label = spec.controller if spec.controller == "rnmpc" else f"{spec.controller}:{spec.model}"
-    frames = []
+    out = []
     for position in spec.shard_runs(shard):
         run = position if runs is None else int(runs[position])
         draw = draw_run(config["seed"], spec.draw_set, run, boxes)
-        eta = spec.run_eta(draw.eta_unit, backoff)
+        x0_hat = initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"])
+        out.append((draw, spec.run_eta(draw.eta_unit, backoff), x0_hat))
+    return out
+
+
+def _controller_label(spec: CampaignSpec) -> str:
+    return spec.controller if spec.controller == "rnmpc" else f"{spec.controller}:{spec.model}"
+
+
+def _simulate_runs_lockstep(config: dict, spec: CampaignSpec, shard: int, model: KiteModel, network, backoff,
+                            runs: list[int] | None) -> pd.DataFrame:
+    """A host network campaign's shard with its runs in lockstep (:mod:`towkite.sim.lockstep`): the same rows."""
+    shard_draws = _shard_draws(config, spec, shard, backoff, runs)
+    label = _controller_label(spec)
+    frames = simulate_runs_lockstep(
+        model, [d for d, _, _ in shard_draws], np.stack([x for _, _, x in shard_draws]), network,
+        config["ekf"], LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c), spec.noise_std,
+        config["sim"]["plant_substeps"], [{"campaign": spec.name, "eta": eta, "controller": label}
+                                          for _, eta, _ in shard_draws],
+    )
+    return pd.concat(frames, ignore_index=True)
+
+
+def _simulate_runs(config: dict, spec: CampaignSpec, shard: int, make_feedback, backoff,
+                   controller=None, runs: list[int] | None = None) -> pd.DataFrame:
+    model = kite_model(config)
+    timing = LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c)
+    label = _controller_label(spec)
+    frames = []
+    for draw, eta, x0_hat in _shard_draws(config, spec, shard, backoff, runs):
+        run = draw.run
         if hasattr(controller, "reset"):
             controller.reset()
         if hasattr(controller, "eta"):
             controller.eta = eta
-        x0_hat = initial_estimate(draw, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"])
         frame = simulate_run(
             model, draw, make_feedback(draw, x0_hat), timing, spec.noise_std, config["sim"]["plant_substeps"],
             {"campaign": spec.name, "eta": eta, "controller": label},

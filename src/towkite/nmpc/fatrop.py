@@ -10,7 +10,7 @@ stage-Lagrangian gradient and Hessian nonzeros (each small). MX functions ``nlp`
 ``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g``, ``nlp_grad`` and ``nlp_hess_l`` map them over the horizon and scatter
 their nonzeros into the global sparse matrices (one gather of nonzeros plus a sparsity cast each).
 These functions are code-generated into one small C file (the mapped stage functions become
-loops) and compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. ``nlpsol`` is then
+loops) and compiled once per formulation into the cache of :mod:`towkite.compiled`. ``nlpsol`` is then
 given ``external("nlp", lib)``: CasADi's ``External::factory`` loads the derivative functions from the same
 library by their canonical names (``nlp_jac_g(x, p) -> (g, jac_g_x)``, ``nlp_hess_l(x, p, lam_f, lam_g) ->
 (grad_gamma_x, hess_gamma_x_x)``, …) instead of differentiating the NLP itself.
@@ -27,8 +27,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from towkite.compiled import CompiledLibrary, generated_library
 from towkite.model import N_X, KiteModel
-from towkite.nmpc.build import CompiledLibrary, generated_library
 from towkite.nmpc.problem import N_PARAM, N_SCEN, NUS, NXS, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
 
 #: Functions of the generated library (and the names nlpsol's factory asks for).

@@ -18,9 +18,10 @@ from typing import Protocol
 
 import casadi as ca
 
+from towkite import compiled
+from towkite.compiled import CompiledLibrary
 from towkite.model import KiteModel
-from towkite.nmpc import build, fatrop, tree_ip
-from towkite.nmpc.build import CompiledLibrary
+from towkite.nmpc import fatrop, tree_ip
 from towkite.nmpc.problem import MultiStageNLP, NMPCSettings
 
 
@@ -51,7 +52,7 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteMod
         For ``tree_ip`` when no C compiler is installed.
     """
     if settings.solver == "tree_ip":
-        if build.compiler() is None:
+        if compiled.compiler() is None:
             raise RuntimeError("nmpc.solver: tree_ip needs a C compiler (gcc, cc or $CC) to build its library; "
                                "install gcc or set nmpc.solver: ipopt")
         solver = tree_ip.TreeIPSolver(problem, settings, model)
@@ -59,7 +60,7 @@ def create_solver(problem: MultiStageNLP, settings: NMPCSettings, model: KiteMod
     if settings.solver == "fatrop":
         if not settings.compiled:
             return fatrop.expanded_solver(problem, settings, name), None
-        if build.compiler() is None:
+        if compiled.compiler() is None:
             warnings.warn("no C compiler found: fatrop falls back to CasADi's SX expansion of the NLP (much slower); "
                           "install gcc for the compiled NLP library", RuntimeWarning, stacklevel=3)
             return fatrop.expanded_solver(problem, settings, name), None

@@ -35,7 +35,7 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   compiled with ``-ffp-contract=off``, and the lane functions for AVX and for the x86-64 baseline; the loader picks
   one (the same numbers either way).
 
-The library is compiled once per formulation into the cache of :mod:`towkite.nmpc.build`. Its interface is three
+The library is compiled once per formulation into the cache of :mod:`towkite.compiled`. Its interface is three
 C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
 C table, whose names the library reports. The solver is called like an ``nlpsol``: stacked guess in, stacked
 solution out, and ``stats()`` with ``return_status``, ``success`` and ``iter_count``.
@@ -49,8 +49,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from towkite.compiled import CompiledLibrary, generated_library
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
-from towkite.nmpc.build import CompiledLibrary, generated_library
 from towkite.nmpc.lanes import lane_preamble, lane_source
 from towkite.nmpc.problem import N_SCEN, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
 

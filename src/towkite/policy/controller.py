@@ -14,7 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-from towkite.policy.network import feature_vector, folded_layers, forward, load_weights, validate_weights, wrapped_rows
+from towkite.model import wrap_angle
+from towkite.policy.network import (
+    PSI_INDEX,
+    feature_vector,
+    folded_layers,
+    forward,
+    load_weights,
+    validate_weights,
+    wrapped_rows,
+)
 from towkite.sim.control import ControlOutcome
 
 
@@ -77,6 +86,48 @@ class NetworkController:
         u_max = self.u_max
         u = u_max if u > u_max else (-u_max if u < -u_max else u)
         return ControlOutcome(u, "ok", time.perf_counter() - t0)
+
+    def control_bank(self, x_hat: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """:meth:`control`'s inputs for several runs at once, each run's to the bit.
+
+        Parameters
+        ----------
+        x_hat : numpy.ndarray, shape (runs, 5)
+            Estimates [θ̂, φ̂, ψ̂, Ê0, v̂0].
+        u_prev : numpy.ndarray, shape (runs,)
+            Inputs applied last [-].
+
+        Returns
+        -------
+        numpy.ndarray, shape (runs,)
+            ``clip(N(x̂), -u_max, u_max)`` per run.
+
+        Notes
+        -----
+        Each layer is numpy's ``matmul`` of the layer's matrix with a stack of vectors, which makes the
+        matrix-vector BLAS call of :meth:`control` once per run; a single matrix-matrix product over the runs would
+        round differently. ``tests/test_lockstep.py`` compares the two paths bit for bit.
+        """
+        x_hat = np.asarray(x_hat, dtype=float)
+        runs = len(x_hat)
+        z = np.ones((runs, self.n_in + 1))
+        z[:, 0] = x_hat[:, 0]
+        z[:, 1] = x_hat[:, 1]
+        z[:, PSI_INDEX] = wrap_angle(x_hat[:, PSI_INDEX]) if self.wrap_psi else x_hat[:, PSI_INDEX]
+        if self.n_in == 4:
+            z[:, 3] = u_prev
+        for a, _, _ in self._hidden:
+            head = np.tanh(np.matmul(a, z[:, :, None])[:, :, 0])
+            z = np.ones((runs, head.shape[1] + 1))
+            z[:, :-1] = head
+        u = np.matmul(z[:, None, :], self._last_row[:, None])[:, 0, 0]
+        bad = np.flatnonzero(~np.isfinite(u))
+        if len(bad):
+            r = int(bad[0])
+            raise ValueError(f"network output is {u[r]} for the estimate {list(map(float, x_hat[r]))} and u_prev = "
+                             f"{float(np.asarray(u_prev)[r])} (run {r} of the bank); a non-finite estimate or a "
+                             "corrupt weights.json")
+        return np.minimum(np.maximum(u, -self.u_max), self.u_max)
 
     # -- batched path --------------------------------------------------------------------------
     def forward(self, features: np.ndarray, clip: bool = True) -> np.ndarray:

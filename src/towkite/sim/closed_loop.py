@@ -141,8 +141,38 @@ def simulate_run(
         solve_s[k], status[k] = out.solve_s, out.status
         x = plant.step(x, out.u, k)
     thrust_n, height = plant.thrust_and_height(state, u, np.arange(n))
+    return run_frame(draw, timing, noise_std, meta, state, est, ys, u, u_prev, ctrl, solve_s, status, thrust_n,
+                     height)
+
+
+def run_frame(draw: RunDraw, timing: LoopTiming, noise_std: float, meta: dict, state: np.ndarray, est: np.ndarray,
+              ys: np.ndarray, u: np.ndarray, u_prev: np.ndarray, ctrl: np.ndarray, solve_s: np.ndarray,
+              status: list[str], thrust_n: np.ndarray, height: np.ndarray) -> pd.DataFrame:
+    """The rows of one simulated run (the data contract, docs/design.md) from its per-step records.
+
+    Parameters
+    ----------
+    draw, timing, noise_std, meta
+        As for :func:`simulate_run`.
+    state : numpy.ndarray, shape (n, 3)
+        True states [rad].
+    est : numpy.ndarray, shape (n, 5)
+        Estimates after each update.
+    ys : numpy.ndarray, shape (n, 2)
+        Measurements [rad].
+    u, u_prev : numpy.ndarray, shape (n,)
+        Applied input and the input applied before the latest controller call [-].
+    ctrl : numpy.ndarray of bool, shape (n,)
+        Controller rows.
+    solve_s : numpy.ndarray, shape (n,)
+        Controller wall time [s] (0 between calls).
+    status : list of str
+        Controller status per row ("" between calls).
+    thrust_n, height : numpy.ndarray, shape (n,)
+        True thrust [N] and height [m] along the states.
+    """
     thrust = thrust_n / 1e3
-    t = np.arange(n) * timing.t_e
+    t = np.arange(timing.n_steps) * timing.t_e
     frame = pd.DataFrame({
         "campaign": meta["campaign"], "run": draw.run, "t": t,
         "theta": state[:, 0], "phi": state[:, 1], "psi": state[:, 2],

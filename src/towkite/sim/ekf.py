@@ -20,6 +20,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from towkite import compiled
 from towkite.casadi_buffer import BufferedFunction, dense_scatter
 from towkite.model import KiteModel
 
@@ -53,6 +54,14 @@ def ekf_transition_jacobian(model: KiteModel, t_e: float) -> ca.Function:
 def _shared_transition_jacobian(model: KiteModel, t_e: float) -> ca.Function:
     """:func:`ekf_transition_jacobian`, built once per model object and step ``t_e`` [s] (immutable, shared)."""
     return ekf_transition_jacobian(model, t_e)
+
+
+@lru_cache(maxsize=16)
+def _bank_transition_jacobian(model: KiteModel, t_e: float) -> ca.Function:
+    """:func:`_shared_transition_jacobian` compiled to C (:func:`towkite.compiled.compiled_function`: the same
+    numbers); without a C compiler the SX function itself (the warning is the plant bank's)."""
+    function = _shared_transition_jacobian(model, t_e)
+    return function if compiled.compiler() is None else compiled.compiled_function(function)
 
 
 class KiteEKF:
@@ -134,3 +143,96 @@ class KiteEKF:
         I_KH = _EYE - np.dot(K, H)
         self._x = x + np.dot(K, residual)
         self._P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)
+
+
+class KiteEKFBank:
+    """The EKFs of several runs, stepped together: each run's estimate that of its own :class:`KiteEKF`, to the bit.
+
+    The transition is ``ekf_fF.map(R)`` (CasADi's serial map: the single function's instructions once per run,
+    compiled to C by :func:`towkite.compiled.compiled_function`, which performs the same operations), and
+    every numpy product of :class:`KiteEKF` becomes the same product on a stack of matrices. numpy's ``matmul``
+    evaluates a stack one matrix at a time with the BLAS call it makes for a single pair, so each run's numbers are
+    those of its own filter (``tests/test_lockstep.py`` compares them bit for bit).
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    t_e : float
+        Filter step [s].
+    Q : array_like, shape (5,)
+        Diagonal of the per-step process-noise covariance.
+    R : array_like, shape (2,)
+        Diagonal of the measurement-noise covariance [rad²].
+    P0 : array_like, shape (5,)
+        Diagonal of the initial estimate covariance.
+    x0 : array_like, shape (runs, 5)
+        Initial estimate of each run [θ, φ, ψ, E0, v0].
+    """
+
+    def __init__(self, model: KiteModel, t_e: float, Q, R, P0, x0) -> None:
+        x0 = np.array(x0, dtype=float, ndmin=2)
+        if x0.ndim != 2 or x0.shape[1] != N_AUG or len(x0) == 0:
+            raise ValueError(f"EKF bank initial estimates must have shape (runs, {N_AUG}), got {x0.shape}")
+        first = KiteEKF(model, t_e, Q, R, P0, x0[0])  # checks Q, R, P0 and the first estimate
+        bad = np.flatnonzero(~np.isfinite(x0).all(axis=1))
+        if len(bad):
+            raise ValueError(f"EKF initial estimate of run {int(bad[0])} of the bank must be finite, "
+                             f"got {x0[bad[0]].tolist()}")
+        self.runs = len(x0)
+        fF = _bank_transition_jacobian(model, float(t_e))
+        self._buffered = BufferedFunction(fF.map(self.runs))
+        xa_in, self._u_in = self._buffered.args
+        self._xa_in = xa_in.reshape(self.runs, N_AUG)
+        x_out, F_nonzeros = self._buffered.res
+        self._x_out = x_out.reshape(self.runs, N_AUG)
+        self._F_nonzeros = F_nonzeros.reshape(self.runs, -1)  # run r's Jacobian nonzeros, in the single order
+        rows, cols = dense_scatter(fF.sparsity_out(1))
+        self._F_index = (slice(None), rows, cols)
+        self._F = np.zeros((self.runs, N_AUG, N_AUG))
+        self._x = x0.copy()
+        self._P = np.repeat(first.P[None], self.runs, axis=0)
+        self._Q, self._R = first._Q, first._R
+
+    @property
+    def x(self) -> np.ndarray:
+        """Current estimates, shape (runs, 5)."""
+        return self._x
+
+    @property
+    def P(self) -> np.ndarray:
+        """Current estimate covariances, shape (runs, 5, 5)."""
+        return self._P
+
+    def predict(self, u: np.ndarray) -> None:
+        """:meth:`KiteEKF.predict` of every run, run r with input ``u[r]`` (shape (runs,))."""
+        self._xa_in[:] = self._x
+        self._u_in[:] = u
+        self._buffered()
+        self._x = self._x_out.copy()
+        F = self._F
+        F[self._F_index] = self._F_nonzeros
+        self._P = F @ self._P @ F.transpose(0, 2, 1) + self._Q
+
+    def update(self, y: np.ndarray) -> None:
+        """:meth:`KiteEKF.update` of every run, run r with measurement ``y[r]`` (shape (runs, 2)) [rad].
+
+        Raises
+        ------
+        ValueError
+            If a measurement holds a NaN or an infinity; the message names the first such run.
+        """
+        y = np.asarray(y, dtype=float).reshape(self.runs, 2)
+        bad = np.flatnonzero(~np.isfinite(y).all(axis=1))
+        if len(bad):
+            raise ValueError(f"EKF measurement of run {int(bad[0])} of the bank must be finite, "
+                             f"got y = {y[bad[0]].tolist()}")
+        x, P, R, H = self._x, self._P, self._R, H_MEASURE
+        # KiteEKF.update on stacks: the same products, a matrix (or vector) at a time
+        residual = y - np.matmul(H, x[:, :, None])[:, :, 0]
+        S = np.matmul(np.matmul(H, P), _H_T) + R
+        K = np.matmul(np.matmul(P, _H_T), np.linalg.inv(S))
+        I_KH = _EYE - np.matmul(K, H)
+        self._x = x + np.matmul(K, residual[:, :, None])[:, :, 0]
+        self._P = np.matmul(np.matmul(I_KH, P), I_KH.transpose(0, 2, 1)) + np.matmul(np.matmul(K, R),
+                                                                                     K.transpose(0, 2, 1))

@@ -5,6 +5,7 @@ Time advances by integer step counters: step ``k`` covers [k t_e, (k + 1) t_e).
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -12,8 +13,11 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from towkite import compiled
 from towkite.casadi_buffer import BufferedFunction
 from towkite.model import N_X, KiteModel
+
+LOG = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,20 @@ def _shared_plant_step(model: KiteModel, t_e: float, substeps: int) -> ca.Functi
     each :class:`KitePlant` binds its own buffers to it.
     """
     return plant_step_function(model, t_e, substeps)
+
+
+@lru_cache(maxsize=16)
+def _bank_plant_step(model: KiteModel, t_e: float, substeps: int) -> ca.Function:
+    """:func:`_shared_plant_step` compiled to C (:func:`towkite.compiled.compiled_function`: the same numbers).
+
+    Without a C compiler it is the SX function itself, with a warning: slower, the same numbers.
+    """
+    function = _shared_plant_step(model, t_e, substeps)
+    if compiled.compiler() is None:
+        LOG.warning("no C compiler found: the plant of runs in lockstep is evaluated by CasADi's virtual machine, "
+                    "about 3x slower (the same numbers); install gcc or set $CC")
+        return function
+    return compiled.compiled_function(function)
 
 
 class KitePlant:
@@ -145,11 +163,91 @@ class KitePlant:
         steps : numpy.ndarray, shape (n,)
             Step indices (time = step · t_e).
         """
-        n = len(states)
         v0 = np.asarray(self.wind.speed(np.asarray(steps) * self.t_e), dtype=float)
-        thrust = self.model.thrust.map(n)(states.T, np.asarray(inputs, dtype=float)[None, :], self.E0, v0[None, :])
-        height = self.model.height.map(n)(states.T)
-        return np.asarray(thrust, dtype=float).ravel(), np.asarray(height, dtype=float).ravel()
+        return true_thrust_and_height(self.model, states, inputs, np.full(len(states), self.E0), v0)
+
+
+def true_thrust_and_height(model: KiteModel, states: np.ndarray, inputs: np.ndarray, E0: np.ndarray,
+                           v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Thrust [N] and height [m] at n points, in one mapped evaluation (each point's numbers do not depend on n).
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    states : numpy.ndarray, shape (n, 3)
+        States [rad].
+    inputs : numpy.ndarray, shape (n,)
+        Inputs [-].
+    E0 : numpy.ndarray, shape (n,)
+        Glide ratio at each point [-].
+    v0 : numpy.ndarray, shape (n,)
+        Wind speed at each point [m/s].
+    """
+    n = len(states)
+    thrust = model.thrust.map(n)(np.asarray(states).T, np.asarray(inputs, dtype=float)[None, :],
+                                 np.asarray(E0, dtype=float)[None, :], np.asarray(v0, dtype=float)[None, :])
+    height = model.height.map(n)(np.asarray(states).T)
+    return np.asarray(thrust, dtype=float).ravel(), np.asarray(height, dtype=float).ravel()
+
+
+class KitePlantBank:
+    """The true kites of several runs, stepped together: each run's states those of its own :class:`KitePlant`.
+
+    One evaluation of ``plant_step.map(R)`` (CasADi's serial map runs the single function's instructions once per
+    run, on that run's numbers) replaces R calls, so the per-call overhead is paid once per step, not once per run;
+    the function is compiled to C (:func:`towkite.compiled.compiled_function`), which performs the same operations.
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    t_e : float
+        Plant step [s].
+    substeps : int
+        RK4 substeps per step.
+    E0 : array_like, shape (R,)
+        True glide ratio of each run [-].
+    winds : sequence of Wind
+        True wind of each run (R of them).
+    """
+
+    def __init__(self, model: KiteModel, t_e: float, substeps: int, E0, winds) -> None:
+        E0 = np.asarray(E0, dtype=float)
+        if E0.ndim != 1 or len(E0) != len(winds) or len(winds) == 0:
+            raise ValueError(f"a plant bank needs one E0 per wind, got {E0.shape} E0 values for {len(winds)} winds")
+        if substeps < 1:
+            raise ValueError(f"sim.plant_substeps must be >= 1, got {substeps!r}")
+        self.t_e = t_e
+        self.runs = len(E0)
+        self._buffered = BufferedFunction(_bank_plant_step(model, float(t_e), substeps).map(self.runs))
+        # the mapped inputs are the single inputs side by side: run r's entries are contiguous, in run order
+        x_in, u_in, e0_in, t0_in, wind_in = self._buffered.args
+        self._x_in = x_in.reshape(self.runs, N_X)
+        self._u_in, self._t0_in = u_in, t0_in
+        e0_in[:] = E0
+        wind_in.reshape(self.runs, 4)[:] = [[w.v_m, w.v_A, w.v_f, w.v_off] for w in winds]
+        self._x_out = self._buffered.res[0].reshape(self.runs, N_X)
+
+    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """States at step ``k + 1`` (shape (R, 3)) from states ``x`` (R, 3) at step ``k`` with inputs ``u`` (R,).
+
+        Raises
+        ------
+        FloatingPointError
+            If a run's state becomes non-finite; the message names the first such run (its position in the bank).
+        """
+        self._x_in[:] = x
+        self._u_in[:] = u
+        self._t0_in[:] = k * self.t_e
+        self._buffered()
+        x_next = self._x_out.copy()
+        finite = np.isfinite(x_next).all(axis=1)
+        if not finite.all():
+            r = int(np.flatnonzero(~finite)[0])
+            raise FloatingPointError(f"plant state of run {r} of the bank became non-finite at step {k}: "
+                                     f"x={x[r].tolist()}, u={float(u[r])}")
+        return x_next
 
 
 def measure(x: np.ndarray, noise: np.ndarray) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 Measures, in one run and on the same network: the per-step evaluation time of the numpy
 :class:`~towkite.policy.controller.NetworkController` and of the torch forward pass, and the wall time of one
-70 s closed-loop run (plant + EKF + network) with each. Usage::
+70 s closed-loop run (plant + EKF + network) with each; then the same ``--bank-runs`` runs of 70 s flown one at a
+time and in lockstep (:mod:`towkite.sim.lockstep`, as the host network campaigns fly), their time per run and step
+and whether their rows agree (every column but ``solve_s``, bit for bit). Usage::
 
     python -m towkite.tools.bench_nn --config config/config.yaml --out nn.json --model <a trained model.pt>
 """
@@ -26,6 +28,7 @@ from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, 
 from towkite.sim.control import ControlOutcome
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
+from towkite.sim.lockstep import BANK_RUNS, simulate_runs_lockstep
 
 
 class TorchController:
@@ -70,6 +73,36 @@ def _run_seconds(config: dict, controller, duration: float, t_c: float, repeats:
     return float(np.median(times))
 
 
+def _lockstep_against_one_at_a_time(config: dict, controller: NetworkController, runs: int, duration: float,
+                                    t_c: float) -> dict:
+    """Wall time per run and step of ``runs`` runs flown one at a time and in lockstep, and whether they agree."""
+    model = kite_model(config)
+    boxes = DrawBoxes.from_config(config["draws"])
+    ekf_cfg = config["ekf"]
+    timing = LoopTiming.from_seconds(config["sim"]["t_e"], duration, t_c)
+    draws = [draw_run(config["seed"], "bench", run, boxes) for run in range(runs)]
+    x0_hats = np.stack([initial_estimate(d, ekf_cfg["P0"], ekf_cfg["E0_init"], ekf_cfg["v0_init"]) for d in draws])
+    meta = {"campaign": "bench", "eta": 0.0, "controller": "nn"}
+    substeps = config["sim"]["plant_substeps"]
+    simulate_runs_lockstep(model, draws[:1], x0_hats[:1], controller, ekf_cfg, timing, 0.01, substeps, [meta])
+    start = time.perf_counter()  # after a first call, so that the compiled plant and EKF are loaded
+    bank = simulate_runs_lockstep(model, draws, x0_hats, controller, ekf_cfg, timing, 0.01, substeps, [meta] * runs)
+    lockstep_s = time.perf_counter() - start
+    start = time.perf_counter()
+    single = [simulate_run(model, d, HostFeedback(KiteEKF(model, timing.t_e, ekf_cfg["Q"], ekf_cfg["R"],
+                                                          ekf_cfg["P0"], x0), controller),
+                           timing, 0.01, substeps, meta) for d, x0 in zip(draws, x0_hats)]
+    single_s = time.perf_counter() - start
+    same = all(a.drop(columns="solve_s").equals(b.drop(columns="solve_s")) for a, b in zip(single, bank))
+    steps = runs * timing.n_steps
+    return {
+        "runs": runs, "duration_s": duration, "t_c_s": t_c, "bank_runs": BANK_RUNS,
+        "lockstep_wall_s": lockstep_s, "one_at_a_time_wall_s": single_s,
+        "lockstep_per_run_step_s": lockstep_s / steps, "one_at_a_time_per_run_step_s": single_s / steps,
+        "speedup": single_s / lockstep_s, "rows_identical_but_solve_s": bool(same),
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, help="the pipeline config (e.g. config/config.yaml)")
@@ -77,6 +110,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", required=True, help="the JSON file written")
     parser.add_argument("--calls", type=int, default=5000)
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--bank-runs", type=int, default=256, help="runs of the lockstep comparison (0: skip)")
     args = parser.parse_args(argv)
     config = yaml.safe_load(Path(args.config).read_text())
     torch.set_num_threads(1)
@@ -108,6 +142,8 @@ def main(argv: list[str] | None = None) -> dict:
         "torch_run_70s_wall_s": run_torch,
         "run_speedup_vs_torch": run_torch / run_np,
         "run_settings": {"duration_s": 70.0, "t_c_s": 0.15, "t_e_s": config["sim"]["t_e"], "repeats": args.runs},
+        "lockstep": (_lockstep_against_one_at_a_time(config, numpy_ctrl, args.bank_runs, 70.0, 0.15)
+                     if args.bank_runs > 0 else None),
         "targets": {"per_step_median_s": 20e-6, "run_70s_wall_s": 0.5},
         "machine": {"processor": platform.processor() or platform.machine(), "python": platform.python_version()},
     }

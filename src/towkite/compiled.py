@@ -1,4 +1,7 @@
-"""A cache of compiled C libraries, keyed on their source: each formulation is compiled once per machine.
+"""A cache of compiled C libraries, keyed on their source: each one is compiled once per machine.
+
+The NMPC's solvers (:mod:`towkite.nmpc.tree_ip`, :mod:`towkite.nmpc.fatrop`) and the plant step and EKF transition
+of the lockstep runs (:func:`compiled_function`, used by :mod:`towkite.sim.lockstep`) are such libraries.
 
 A library lives in ``<root>/<key>/lib.so`` next to its source ``lib.c``, where the key is the SHA-256 of the
 source, the compiler's name and the flags (:func:`library_key`), so any change of the generated code compiles a new
@@ -98,7 +101,8 @@ def compile_library(source: str, flags: tuple[str, ...], root: Path | None = Non
     if lib.is_file():
         return CompiledLibrary(lib, key, False, 0.0, 0.0, len(source))
     if cc is None:
-        raise RuntimeError("no C compiler (gcc/cc, or $CC) found to build the NMPC's library; install gcc")
+        raise RuntimeError("no C compiler (gcc/cc, or $CC) found to build a compiled library (the NMPC's solver, the "
+                           "lockstep plant and EKF); install gcc, or set $CC")
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp_c = tempfile.mkstemp(suffix=".c", prefix=".lib-", dir=folder)
     with os.fdopen(fd, "w") as fh:
@@ -125,3 +129,35 @@ def generated_library(generate: Callable[[], str], flags: tuple[str, ...], root:
     source = generate()
     codegen_s = time.perf_counter() - start
     return replace(compile_library(source, flags, root), codegen_s=codegen_s)
+
+
+#: Flags of :func:`compiled_function`'s libraries: no contraction into fused multiply-adds and no reordering, so the
+#: compiled function performs the SX instructions CasADi's virtual machine performs, one IEEE operation each.
+VM_EQUAL_CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno", "-ffp-contract=off")
+
+
+def compiled_function(function: ca.Function, root: Path | None = None) -> ca.Function:
+    """``function`` generated as C, compiled into the cache and loaded: the same numbers, several times faster.
+
+    Each SX instruction becomes one C operation and the library is compiled with :data:`VM_EQUAL_CFLAGS`, so the
+    results equal those of CasADi's SX virtual machine to the bit (``sin``, ``cos`` and the others are the same
+    libm calls); ``tests/test_lockstep.py`` checks it on the plant step and the EKF transition.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        An SX function.
+    root : pathlib.Path, optional
+        Cache root (default :func:`cache_dir`).
+
+    Raises
+    ------
+    RuntimeError
+        If no C compiler is installed or it fails (:func:`compile_library`).
+    """
+    def generate() -> str:
+        cg = ca.CodeGenerator("lib.c", {"with_header": False})
+        cg.add(function)
+        return cg.dump()
+
+    return generated_library(generate, VM_EQUAL_CFLAGS, root).function(function.name())
