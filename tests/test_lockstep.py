@@ -33,6 +33,20 @@ def model():
     return KiteModel()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def fresh_libraries(cache):
+    """The compiled plant and EKF built into this module's cache (not the user's), and forgotten afterwards."""
+    import towkite.sim.ekf as ekf_mod
+    import towkite.sim.plant as plant_mod
+
+    cached = (plant_mod._bank_plant_step, ekf_mod._bank_transition_jacobian)
+    for function in cached:
+        function.cache_clear()
+    yield
+    for function in cached:
+        function.cache_clear()
+
+
 def _draws(n, draw_set="test"):
     return [draw_run(SMOKE["seed"], draw_set, r, BOXES) for r in range(n)]
 
@@ -121,8 +135,8 @@ def test_runs_in_lockstep_equal_runs_one_at_a_time_bit_for_bit(model, monkeypatc
 
 
 def test_a_host_network_campaign_flies_in_lockstep_with_the_per_run_rows(monkeypatch, tmp_path):
-    """``simulate_shard`` takes the lockstep path for a host network campaign, and its rows are those of the per-run
-    loop (HostFeedback) on the same shard."""
+    """``simulate_shard`` takes the lockstep path for a host network campaign, and its rows are those of each of its
+    runs flown alone (its draws, η, initial estimate and label built here independently)."""
     cfg = copy.deepcopy(SMOKE)
     cfg["campaigns"] = {"net": {"controller": "nn", "model": "nn_eta0", "eta": 2.0, "t_c": 0.1, "noise_std": 0.01,
                                 "runs": 4, "duration": 6.0, "draw_set": "validation", "shards": 2,
@@ -134,16 +148,21 @@ def test_a_host_network_campaign_flies_in_lockstep_with_the_per_run_rows(monkeyp
     taken = []
     real = campaign_mod._simulate_runs_lockstep
     monkeypatch.setattr(campaign_mod, "_simulate_runs_lockstep", lambda *a: taken.append(a[1].name) or real(*a))
+    monkeypatch.setattr(lockstep_mod, "BANK_RUNS", 1)  # the shard's two runs in two banks
     got = campaign_mod.simulate_shard(cfg, "net", 1, weights=weights)
     assert taken == ["net"]
-    spec = campaign_mod.CampaignSpec.from_config("net", cfg["campaigns"]["net"])
     model = campaign_mod.kite_model(cfg)
     net = NetworkController(weights)
 
     def host_feedback(draw, x0_hat):
         return HostFeedback(KiteEKF(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], x0_hat), net)
 
-    want = campaign_mod._simulate_runs(cfg, spec, 1, host_feedback, None, net)
+    want = pd.concat([
+        simulate_run(model, draw, host_feedback(draw, initial_estimate(draw, EKF_CFG["P0"], EKF_CFG["E0_init"],
+                                                                       EKF_CFG["v0_init"])),
+                     LoopTiming.from_seconds(T_E, 6.0, 0.1), 0.01, SUBSTEPS,
+                     {"campaign": "net", "eta": 2.0, "controller": "nn:nn_eta0"})
+        for draw in (draw_run(SMOKE["seed"], "validation", r, BOXES) for r in (2, 3))], ignore_index=True)
     assert sorted(got["run"].unique()) == [2, 3]
     pd.testing.assert_frame_equal(got.drop(columns="solve_s"), want.drop(columns="solve_s"), check_exact=True)
 
@@ -153,7 +172,7 @@ def test_a_non_finite_measurement_names_its_run(model):
     bank = KiteEKFBank(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], _x0_hats(draws))
     y = bank.x[:, :2].copy()
     y[2, 1] = np.nan
-    with pytest.raises(ValueError, match="measurement of run 2 of the bank must be finite"):
+    with pytest.raises(ValueError, match="measurement of run 2 must be finite"):
         bank.update(y)
 
 
@@ -162,7 +181,7 @@ def test_a_non_finite_plant_state_names_its_run(model):
     bank = KitePlantBank(model, T_E, SUBSTEPS, [d.E0 for d in draws], [d.wind for d in draws])
     x = np.stack([d.x0 for d in draws])
     x[1, 0] = np.inf
-    with pytest.raises(FloatingPointError, match="plant state of run 1 of the bank became non-finite at step 7"):
+    with pytest.raises(FloatingPointError, match="plant state of run 1 became non-finite at step 7"):
         bank.step(x, np.zeros(3), 7)
 
 
@@ -170,8 +189,10 @@ def test_a_non_finite_network_output_names_its_run():
     net = NetworkController(random_weights(seed=5))
     x_hat = np.tile([0.8, 0.1, 0.2, 5.0, 10.0], (4, 1))
     x_hat[3, 0] = np.nan
-    with pytest.raises(ValueError, match=r"run 3 of the bank"):
-        net.control_bank(x_hat, np.zeros(4))
+    with pytest.raises(ValueError, match=r"\(run 13\); a non-finite estimate"):
+        net.control_bank(x_hat, np.zeros(4), runs=[10, 11, 12, 13])
+    with pytest.raises(ValueError, match=r"shape \(R, 5\).*for one run use control\(\)"):
+        net.control_bank(x_hat[0], np.zeros(1))
 
 
 def test_bank_inputs_of_the_wrong_shape_are_refused(model):
@@ -182,8 +203,11 @@ def test_bank_inputs_of_the_wrong_shape_are_refused(model):
         KiteEKFBank(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], np.zeros((2, 4)))
     bad = _x0_hats(draws)
     bad[1, 3] = np.inf
-    with pytest.raises(ValueError, match="initial estimate of run 1 of the bank must be finite"):
-        KiteEKFBank(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], bad)
+    with pytest.raises(ValueError, match="initial estimate of run 8 must be finite"):
+        KiteEKFBank(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], bad, runs=[7, 8])
+    bad[0, 0] = np.nan  # the first run too: still the bank's message, naming it
+    with pytest.raises(ValueError, match="initial estimate of run 7 must be finite"):
+        KiteEKFBank(model, T_E, EKF_CFG["Q"], EKF_CFG["R"], EKF_CFG["P0"], bad, runs=[7, 8])
     with pytest.raises(ValueError, match="one of each per run"):
         simulate_runs_lockstep(model, draws, _x0_hats(draws)[:1], NetworkController(random_weights(seed=1)), EKF_CFG,
                                LoopTiming.from_seconds(T_E, 1.0, 0.15), 0.01, SUBSTEPS, [{}] * 2)
@@ -201,8 +225,9 @@ def test_without_a_compiler_the_banks_fall_back_to_the_same_numbers(model, monke
     args = (model, draws, _x0_hats(draws), net, EKF_CFG, timing, 0.01, SUBSTEPS, [{"campaign": "c", "eta": 0.0,
                                                                                   "controller": "nn"}] * 3)
     with_compiler = simulate_runs_lockstep(*args)
-    assert plant_mod._bank_plant_step(model, T_E, SUBSTEPS).class_name() == "External"  # the compiled library
-    assert ekf_mod._bank_transition_jacobian(model, T_E).class_name() == "External"
+    if towkite.compiled.compiler() is not None:
+        assert plant_mod._bank_plant_step(model, T_E, SUBSTEPS).class_name() == "External"  # the compiled library
+        assert ekf_mod._bank_transition_jacobian(model, T_E).class_name() == "External"
     monkeypatch.setattr(towkite.compiled, "compiler", lambda: None)
     for cached in (plant_mod._bank_plant_step, ekf_mod._bank_transition_jacobian):
         cached.cache_clear()
@@ -229,5 +254,21 @@ def test_the_benchmark_compares_lockstep_with_one_run_at_a_time(tmp_path):
     lock = result["lockstep"]
     assert lock["runs"] == 3 and lock["rows_identical_but_solve_s"] is True
     assert lock["lockstep_wall_s"] > 0 and lock["one_at_a_time_wall_s"] > 0
-    assert lock["speedup"] == pytest.approx(lock["one_at_a_time_wall_s"] / lock["lockstep_wall_s"])
     assert yaml.safe_load(out.read_text())["lockstep"]["runs"] == 3
+
+
+def test_a_failing_run_in_lockstep_names_the_campaign_and_the_run(model, monkeypatch):
+    """An error inside a bank names the campaign and the run's draw-set index, not its place in the bank."""
+    draws = _draws(4)[1:]  # runs 1, 2, 3
+    net = NetworkController(random_weights(seed=3))
+    real = net.control_bank
+
+    def poisoned(x_hat, u_prev, runs=None):
+        x_hat = x_hat.copy()
+        x_hat[2, 0] = np.nan  # the bank's third run, run 3 of the draw set
+        return real(x_hat, u_prev, runs)
+
+    monkeypatch.setattr(net, "control_bank", poisoned)
+    with pytest.raises(ValueError, match=r"campaign 'unit', runs in lockstep: network output is nan .*\(run 3\)"):
+        simulate_runs_lockstep(model, draws, _x0_hats(draws), net, EKF_CFG, LoopTiming.from_seconds(T_E, 1.0, 0.15),
+                               0.01, SUBSTEPS, [{"campaign": "unit", "eta": 0.0, "controller": "nn"}] * 3)

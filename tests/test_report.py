@@ -187,6 +187,9 @@ def test_report_json_reads_the_artifacts(smoke_run, pdf_text):
     assert report["overview"]["campaigns"] == count(len(cfg["campaigns"]))
     assert [r["campaign"] for r in report["overview"]["table"]] == list(cfg["campaigns"])
     assert report["decisions"]["blocks"], "config/README.md's decisions are missing"
+    # in-loop controller times: the NMPC's speed campaign only (a host network campaign's solve_s is a lockstep share)
+    speed_campaign = cfg["report"]["speed_campaign"]
+    assert [t["campaign"] for t in report["speed"]["controller_times"]] == [speed_campaign]
     assert "DESIGN \u00a7" not in json.dumps(report, ensure_ascii=False)  # no reference to a document outside
     # no raw dump: the HIL agreement is a sentence and a table of the closed-loop pairs
     agreement = json.loads((res / "hil" / "agreement.json").read_text())

@@ -87,20 +87,27 @@ class NetworkController:
         u = u_max if u > u_max else (-u_max if u < -u_max else u)
         return ControlOutcome(u, "ok", time.perf_counter() - t0)
 
-    def control_bank(self, x_hat: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """:meth:`control`'s inputs for several runs at once, each run's to the bit.
+    def control_bank(self, x_hat: np.ndarray, u_prev: np.ndarray, runs=None) -> np.ndarray:
+        """The inputs :meth:`control` returns, for several runs at once and each run's to the bit.
 
         Parameters
         ----------
-        x_hat : numpy.ndarray, shape (runs, 5)
+        x_hat : numpy.ndarray, shape (R, 5)
             Estimates [θ̂, φ̂, ψ̂, Ê0, v̂0].
-        u_prev : numpy.ndarray, shape (runs,)
+        u_prev : numpy.ndarray, shape (R,)
             Inputs applied last [-].
+        runs : sequence of int, optional
+            The runs' indices, which an error message names (default 0 … R − 1).
 
         Returns
         -------
-        numpy.ndarray, shape (runs,)
-            ``clip(N(x̂), -u_max, u_max)`` per run.
+        numpy.ndarray, shape (R,)
+            u = clip(N(x̂), -u_max, u_max) per run [-].
+
+        Raises
+        ------
+        ValueError
+            If the shapes do not match, or the output of a run is not finite (the message names the run).
 
         Notes
         -----
@@ -109,8 +116,12 @@ class NetworkController:
         round differently. ``tests/test_lockstep.py`` compares the two paths bit for bit.
         """
         x_hat = np.asarray(x_hat, dtype=float)
-        runs = len(x_hat)
-        z = np.ones((runs, self.n_in + 1))
+        u_prev = np.asarray(u_prev, dtype=float)
+        if x_hat.ndim != 2 or x_hat.shape[1] < 3 or u_prev.shape != (len(x_hat),):
+            raise ValueError(f"control_bank takes estimates of shape (R, 5) and u_prev of shape (R,), got "
+                             f"{x_hat.shape} and {u_prev.shape}; for one run use control()")
+        n = len(x_hat)
+        z = np.ones((n, self.n_in + 1))
         z[:, 0] = x_hat[:, 0]
         z[:, 1] = x_hat[:, 1]
         z[:, PSI_INDEX] = wrap_angle(x_hat[:, PSI_INDEX]) if self.wrap_psi else x_hat[:, PSI_INDEX]
@@ -118,15 +129,15 @@ class NetworkController:
             z[:, 3] = u_prev
         for a, _, _ in self._hidden:
             head = np.tanh(np.matmul(a, z[:, :, None])[:, :, 0])
-            z = np.ones((runs, head.shape[1] + 1))
+            z = np.ones((n, head.shape[1] + 1))
             z[:, :-1] = head
         u = np.matmul(z[:, None, :], self._last_row[:, None])[:, 0, 0]
         bad = np.flatnonzero(~np.isfinite(u))
         if len(bad):
             r = int(bad[0])
+            run = r if runs is None else int(runs[r])
             raise ValueError(f"network output is {u[r]} for the estimate {list(map(float, x_hat[r]))} and u_prev = "
-                             f"{float(np.asarray(u_prev)[r])} (run {r} of the bank); a non-finite estimate or a "
-                             "corrupt weights.json")
+                             f"{float(u_prev[r])} (run {run}); a non-finite estimate or a corrupt weights.json")
         return np.minimum(np.maximum(u, -self.u_max), self.u_max)
 
     # -- batched path --------------------------------------------------------------------------

@@ -602,7 +602,9 @@ def _speed(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: ReportCo
                      "run_70s_wall_s": opt_s("run_70s_wall_s"), "torch_run_70s_wall_s": opt_s("torch_run_70s_wall_s"),
                      "speedup_torch": _ratio(nnb.get("torch_per_step_median_s"), nnb.get("per_step_median_s"))}
     times = []
-    for key, name in (("camp_speed", settings["speed_campaign"]), ("camp_nn", settings["figure_campaigns"]["nn"])):
+    # the NMPC's in-loop time only: a host network campaign flies its runs in lockstep, so its solve_s is each run's
+    # share of a bank's evaluation, not a call's time (the network's per-call time is the benchmark's, above)
+    for key, name in (("camp_speed", settings["speed_campaign"]),):
         if inputs.get(key):
             t = _controller_times(inputs[key], name)
             if t:

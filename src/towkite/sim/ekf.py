@@ -168,18 +168,21 @@ class KiteEKFBank:
         Diagonal of the initial estimate covariance.
     x0 : array_like, shape (runs, 5)
         Initial estimate of each run [θ, φ, ψ, E0, v0].
+    runs : sequence of int, optional
+        The runs' indices, which error messages name (default 0 … runs − 1).
     """
 
-    def __init__(self, model: KiteModel, t_e: float, Q, R, P0, x0) -> None:
+    def __init__(self, model: KiteModel, t_e: float, Q, R, P0, x0, runs=None) -> None:
         x0 = np.array(x0, dtype=float, ndmin=2)
         if x0.ndim != 2 or x0.shape[1] != N_AUG or len(x0) == 0:
             raise ValueError(f"EKF bank initial estimates must have shape (runs, {N_AUG}), got {x0.shape}")
-        first = KiteEKF(model, t_e, Q, R, P0, x0[0])  # checks Q, R, P0 and the first estimate
+        self.runs = len(x0)
+        self.run_ids = list(range(self.runs)) if runs is None else [int(r) for r in runs]
         bad = np.flatnonzero(~np.isfinite(x0).all(axis=1))
         if len(bad):
-            raise ValueError(f"EKF initial estimate of run {int(bad[0])} of the bank must be finite, "
+            raise ValueError(f"EKF initial estimate of run {self.run_ids[bad[0]]} must be finite, "
                              f"got {x0[bad[0]].tolist()}")
-        self.runs = len(x0)
+        first = KiteEKF(model, t_e, Q, R, P0, x0[0])  # checks Q, R and P0 as a single filter does
         fF = _bank_transition_jacobian(model, float(t_e))
         self._buffered = BufferedFunction(fF.map(self.runs))
         xa_in, self._u_in = self._buffered.args
@@ -225,7 +228,7 @@ class KiteEKFBank:
         y = np.asarray(y, dtype=float).reshape(self.runs, 2)
         bad = np.flatnonzero(~np.isfinite(y).all(axis=1))
         if len(bad):
-            raise ValueError(f"EKF measurement of run {int(bad[0])} of the bank must be finite, "
+            raise ValueError(f"EKF measurement of run {self.run_ids[bad[0]]} must be finite, "
                              f"got y = {y[bad[0]].tolist()}")
         x, P, R, H = self._x, self._P, self._R, H_MEASURE
         # KiteEKF.update on stacks: the same products, a matrix (or vector) at a time

@@ -68,6 +68,14 @@ def simulate_runs_lockstep(
     -------
     list of pandas.DataFrame
         One table per run, in the order of ``draws``.
+
+    Raises
+    ------
+    ValueError
+        If the arguments do not give one draw, estimate and setting per run, ``noise_std`` is negative, or a
+        measurement or network output turns non-finite (the message names the campaign and the run).
+    FloatingPointError
+        If a run's true state turns non-finite (the message names the campaign and the run).
     """
     if not noise_std >= 0:
         raise ValueError(f"noise_std must be >= 0 rad, got {noise_std!r}")
@@ -84,9 +92,18 @@ def simulate_runs_lockstep(
 
 def _simulate_bank(model, draws, x0_hats, network, ekf_settings, timing, noise_std, plant_substeps,
                    metas) -> list[pd.DataFrame]:
+    try:
+        return _fly_bank(model, draws, x0_hats, network, ekf_settings, timing, noise_std, plant_substeps, metas)
+    except (ValueError, FloatingPointError) as err:
+        raise type(err)(f"campaign {metas[0].get('campaign')!r}, runs in lockstep: {err}") from err
+
+
+def _fly_bank(model, draws, x0_hats, network, ekf_settings, timing, noise_std, plant_substeps,
+              metas) -> list[pd.DataFrame]:
     runs, n = len(draws), timing.n_steps
-    plant = KitePlantBank(model, timing.t_e, plant_substeps, [d.E0 for d in draws], [d.wind for d in draws])
-    ekf = KiteEKFBank(model, timing.t_e, ekf_settings["Q"], ekf_settings["R"], ekf_settings["P0"], x0_hats)
+    run_ids = [d.run for d in draws]
+    plant = KitePlantBank(model, timing.t_e, plant_substeps, [d.E0 for d in draws], [d.wind for d in draws], run_ids)
+    ekf = KiteEKFBank(model, timing.t_e, ekf_settings["Q"], ekf_settings["R"], ekf_settings["P0"], x0_hats, run_ids)
     noise = np.stack([noise_std * d.measurement_noise(n) for d in draws])  # (runs, n, 2)
     state = np.empty((runs, n, 3))
     est = np.empty((runs, n, 5))
@@ -104,9 +121,9 @@ def _simulate_bank(model, draws, x0_hats, network, ekf_settings, timing, noise_s
             ekf.predict(u_applied)
         ekf.update(y)
         if ctrl[k]:
-            u_prev_at_call = u_applied
+            u_prev_at_call = u_applied.copy()
             t0 = time.perf_counter()
-            u_applied = network.control_bank(ekf.x, u_prev_at_call)
+            u_applied = network.control_bank(ekf.x, u_prev_at_call, run_ids)
             solve_s[:, k] = (time.perf_counter() - t0) / runs
         state[:, k], est[:, k], ys[:, k] = x, ekf.x, y
         u[:, k], u_prev[:, k] = u_applied, u_prev_at_call

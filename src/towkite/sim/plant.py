@@ -183,6 +183,11 @@ def true_thrust_and_height(model: KiteModel, states: np.ndarray, inputs: np.ndar
         Glide ratio at each point [-].
     v0 : numpy.ndarray, shape (n,)
         Wind speed at each point [m/s].
+
+    Returns
+    -------
+    thrust, height : numpy.ndarray, shape (n,)
+        T_F [N] and h [m].
     """
     n = len(states)
     thrust = model.thrust.map(n)(np.asarray(states).T, np.asarray(inputs, dtype=float)[None, :],
@@ -210,9 +215,11 @@ class KitePlantBank:
         True glide ratio of each run [-].
     winds : sequence of Wind
         True wind of each run (R of them).
+    runs : sequence of int, optional
+        The runs' indices, which error messages name (default 0 … R − 1).
     """
 
-    def __init__(self, model: KiteModel, t_e: float, substeps: int, E0, winds) -> None:
+    def __init__(self, model: KiteModel, t_e: float, substeps: int, E0, winds, runs=None) -> None:
         E0 = np.asarray(E0, dtype=float)
         if E0.ndim != 1 or len(E0) != len(winds) or len(winds) == 0:
             raise ValueError(f"a plant bank needs one E0 per wind, got {E0.shape} E0 values for {len(winds)} winds")
@@ -220,6 +227,7 @@ class KitePlantBank:
             raise ValueError(f"sim.plant_substeps must be >= 1, got {substeps!r}")
         self.t_e = t_e
         self.runs = len(E0)
+        self.run_ids = list(range(self.runs)) if runs is None else [int(r) for r in runs]
         self._buffered = BufferedFunction(_bank_plant_step(model, float(t_e), substeps).map(self.runs))
         # the mapped inputs are the single inputs side by side: run r's entries are contiguous, in run order
         x_in, u_in, e0_in, t0_in, wind_in = self._buffered.args
@@ -235,7 +243,7 @@ class KitePlantBank:
         Raises
         ------
         FloatingPointError
-            If a run's state becomes non-finite; the message names the first such run (its position in the bank).
+            If a run's state becomes non-finite; the message names the first such run.
         """
         self._x_in[:] = x
         self._u_in[:] = u
@@ -245,7 +253,7 @@ class KitePlantBank:
         finite = np.isfinite(x_next).all(axis=1)
         if not finite.all():
             r = int(np.flatnonzero(~finite)[0])
-            raise FloatingPointError(f"plant state of run {r} of the bank became non-finite at step {k}: "
+            raise FloatingPointError(f"plant state of run {self.run_ids[r]} became non-finite at step {k}: "
                                      f"x={x[r].tolist()}, u={float(u[r])}")
         return x_next
 

@@ -455,7 +455,9 @@ The times in this section are wall times on the machine of the run (@provenance)
 ]
 
 #if s.controller_times.len() > 0 [
-  *Controller time inside the campaigns*: the wall time of every controller call (column `solve_s`).
+  *Controller time inside the campaigns*: the wall time of every call of the robust NMPC in the speed campaign
+  (column `solve_s`). The network's time per call is `make bench`'s (`results/bench/nn.json`): its host
+  campaigns step their runs together, so their `solve_s` is each run's share of one evaluation for all of them.
 
   #tbl(("campaign", "controller", "calls", [median [ms]], [mean [ms]], [95th perc. [ms]], [max. [ms]]),
        s.controller_times.map(r => (r.campaign, r.controller, r.calls, r.median_ms, r.mean_ms, r.p95_ms,
