@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import REPO
 from towkite import compiled
 from towkite.nmpc.controller import MultiStageNMPC
 from towkite.nmpc.problem import N_SCEN, NMPCSettings
@@ -386,3 +387,15 @@ def test_the_jacobian_structure_the_c_step_relies_on_is_checked():
     for f in (ca.vertcat(x * u_prev, u), ca.vertcat(x + sigma, u), ca.vertcat(x * u, 2 * u), ca.vertcat(x, u_prev)):
         with pytest.raises(RuntimeError, match=r"f = \[x_next\(x, u\), u\]"):
             require_jacobian_structure(ca.jacobian(f, z))
+
+
+def test_the_benchmark_refuses_an_empty_baseline(tmp_path, capsys):
+    """``bench_nmpc --agreement-states 0`` stops at once with a message, not with numpy's error on an empty array."""
+    from towkite.tools import bench_nmpc
+
+    with pytest.raises(SystemExit) as stop:
+        bench_nmpc.main(["--config", str(REPO / "config" / "smoke.yaml"), "--out", str(tmp_path / "b.json"),
+                         "--agreement-states", "0"])
+    assert stop.value.code == 2
+    assert "--agreement-states and --steps must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "b.json").exists()

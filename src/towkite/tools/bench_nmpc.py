@@ -216,6 +216,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--agreement-states", type=int, default=50, help="states solved by the IPOPT baseline too")
     ap.add_argument("--dompc-steps", type=int, default=30, help="do-mpc closed-loop steps (0: skip)")
     args = ap.parse_args(argv)
+    if args.agreement_states < 1 or args.steps < 1:
+        ap.error(f"--agreement-states and --steps must be >= 1 (got {args.agreement_states} and {args.steps}): the "
+                 "IPOPT and fatrop baselines and the speed ratios are measured on those states")
 
     config = yaml.safe_load(Path(args.config).read_text())
     model = kite_model(config)
