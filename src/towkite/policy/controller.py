@@ -14,9 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from towkite.model import wrap_angle
 from towkite.policy.network import (
-    PSI_INDEX,
     feature_vector,
     folded_layers,
     forward,
@@ -121,12 +119,8 @@ class NetworkController:
             raise ValueError(f"control_bank takes estimates of shape (R, 5) and u_prev of shape (R,), got "
                              f"{x_hat.shape} and {u_prev.shape}; for one run use control()")
         n = len(x_hat)
-        z = np.ones((n, self.n_in + 1))
-        z[:, 0] = x_hat[:, 0]
-        z[:, 1] = x_hat[:, 1]
-        z[:, PSI_INDEX] = wrap_angle(x_hat[:, PSI_INDEX]) if self.wrap_psi else x_hat[:, PSI_INDEX]
-        if self.n_in == 4:
-            z[:, 3] = u_prev
+        z = np.ones((n, self.n_in + 1))  # [features; 1], as control's buffer
+        z[:, :-1] = wrapped_rows(np.column_stack([x_hat[:, :3], u_prev])[:, :self.n_in], self.wrap_psi)
         for a, _, _ in self._hidden:
             head = np.tanh(np.matmul(a, z[:, :, None])[:, :, 0])
             z = np.ones((n, head.shape[1] + 1))

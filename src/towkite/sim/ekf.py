@@ -64,6 +64,25 @@ def _bank_transition_jacobian(model: KiteModel, t_e: float) -> ca.Function:
     return function if compiled.compiler() is None else compiled.compiled_function(function)
 
 
+def _covariances(Q, R, P0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The diagonal matrices of the EKF's ``Q`` (5), ``R`` (2) and ``P0`` (5) after checking their entries.
+
+    Raises
+    ------
+    ValueError
+        If one has the wrong number of entries or an entry that is not positive; the message names it.
+    """
+    out = []
+    for name, arr, n in (("Q", Q, N_AUG), ("R", R, 2), ("P0", P0, N_AUG)):
+        arr = np.asarray(arr, dtype=float)
+        if arr.shape != (n,):
+            raise ValueError(f"EKF {name} must have {n} entries, got shape {arr.shape}")
+        if np.any(arr <= 0):
+            raise ValueError(f"EKF {name} must be positive, got {arr.tolist()}")
+        out.append(np.diag(arr))
+    return out[0], out[1], out[2]
+
+
 class KiteEKF:
     """EKF for the kite with measurement of θ and φ (filterpy's Kalman update, see the module docstring).
 
@@ -84,12 +103,10 @@ class KiteEKF:
     """
 
     def __init__(self, model: KiteModel, t_e: float, Q, R, P0, x0) -> None:
-        Q, R, P0, x0 = (np.asarray(a, dtype=float) for a in (Q, R, P0, x0))
-        for name, arr, n in (("Q", Q, N_AUG), ("R", R, 2), ("P0", P0, N_AUG), ("x0", x0, N_AUG)):
-            if arr.shape != (n,):
-                raise ValueError(f"EKF {name} must have {n} entries, got shape {arr.shape}")
-            if name != "x0" and np.any(arr <= 0):
-                raise ValueError(f"EKF {name} must be positive, got {arr.tolist()}")
+        self._Q, self._R, P0 = _covariances(Q, R, P0)
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (N_AUG,):
+            raise ValueError(f"EKF x0 must have {N_AUG} entries, got shape {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"EKF initial estimate must be finite, got {x0.tolist()}")
         self._fF = _shared_transition_jacobian(model, float(t_e))
@@ -100,9 +117,7 @@ class KiteEKF:
         self._F = np.zeros((N_AUG, N_AUG))  # dense and C-ordered, as numpy.asarray(DM) of the plain call; the
         # prediction writes the same entries every step, the others stay +0.0
         self._x = x0.copy()
-        self._P = np.diag(P0)
-        self._Q = np.diag(Q)
-        self._R = np.diag(R)
+        self._P = P0
 
     @property
     def x(self) -> np.ndarray:
@@ -182,7 +197,7 @@ class KiteEKFBank:
         if len(bad):
             raise ValueError(f"EKF initial estimate of run {self.run_ids[bad[0]]} must be finite, "
                              f"got {x0[bad[0]].tolist()}")
-        first = KiteEKF(model, t_e, Q, R, P0, x0[0])  # checks Q, R and P0 as a single filter does
+        self._Q, self._R, P0 = _covariances(Q, R, P0)
         fF = _bank_transition_jacobian(model, float(t_e))
         self._buffered = BufferedFunction(fF.map(self.runs))
         xa_in, self._u_in = self._buffered.args
@@ -194,8 +209,7 @@ class KiteEKFBank:
         self._F_index = (slice(None), rows, cols)
         self._F = np.zeros((self.runs, N_AUG, N_AUG))
         self._x = x0.copy()
-        self._P = np.repeat(first.P[None], self.runs, axis=0)
-        self._Q, self._R = first._Q, first._R
+        self._P = np.repeat(P0[None], self.runs, axis=0)
 
     @property
     def x(self) -> np.ndarray:
