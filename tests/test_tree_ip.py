@@ -399,3 +399,37 @@ def test_the_benchmark_refuses_an_empty_baseline(tmp_path, capsys):
     assert stop.value.code == 2
     assert "--agreement-states and --steps must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "b.json").exists()
+
+
+def _clamped_multiplier(v: float, mu: float, s: float) -> float:
+    """IPOPT's safeguard with its two divisions, as ``clamp_to`` in csrc/tree_ip.c computes it (numpy's float64
+    operations are the same IEEE double operations)."""
+    v, mu, s = np.float64(v), np.float64(mu), np.float64(s)
+    with np.errstate(all="ignore"):  # s = 0 divides by zero in C too
+        lo, hi = mu / (1e10 * s), 1e10 * mu / s
+    a = v if v <= hi else hi
+    return a if a >= lo else lo
+
+
+def test_the_multiplier_safeguard_without_divisions_equals_the_clamp_to_the_bit(ctrl):
+    lib = _bind(ctrl.library.path)
+    rng = np.random.default_rng(7)
+    mus = 10.0 ** rng.uniform(-6, 0, 3000)
+    slacks = 10.0 ** rng.uniform(-12, 3, 3000)
+    # products v·s spread across both thresholds (2e-10 mu and 5e9 mu) and far outside them
+    ratios = np.concatenate([10.0 ** rng.uniform(-14, 14, 2000), 2e-10 * (1 + rng.uniform(-1e-14, 1e-14, 500)),
+                             5e9 * (1 + rng.uniform(-1e-14, 1e-14, 500)), 1e-10 * (1 + rng.uniform(-1e-14, 1e-14, 500)),
+                             1e10 * (1 + rng.uniform(-1e-14, 1e-14, 500))])
+    ratios = rng.permutation(ratios)[:3000]
+    cases = [(r * mu / s, mu, s) for r, mu, s in zip(ratios, mus, slacks)]
+    for mu, s in zip(mus[:500], slacks[:500]):  # multipliers within a few units in the last place of either bound
+        for bound in (mu / (1e10 * s), 1e10 * mu / s):
+            cases += [(bound + k * np.spacing(bound), mu, s) for k in range(-3, 4)]
+    cases += [(np.nan, 0.1, 1.0), (np.inf, 0.1, 1.0), (-1.0, 0.1, 1.0), (0.0, 0.1, 1.0), (1.0, 0.1, -1.0),
+              (1.0, 0.1, 0.0), (1e300, 0.1, 1e300), (1e-300, 0.1, 1e-300), (5e-324, 1e-5, 1.0)]
+    wrong = []
+    for v, mu, s in cases:
+        got, want = lib.tip_multiplier_safeguard(v, mu, s), _clamped_multiplier(v, mu, s)
+        if np.float64(got).tobytes() != np.float64(want).tobytes() and not (np.isnan(got) and np.isnan(want)):
+            wrong.append((v, mu, s, got, want))
+    assert not wrong, wrong[:5]

@@ -162,7 +162,7 @@ class MultiStageNMPC:
                              f"state box [{STATE_LOWER.tolist()}, {STATE_UPPER.tolist()}] (towkite.model, ψ wrapped "
                              "into [-π, π)); control() records such an estimate as a fallback, solve() refuses it")
         pr = self.problem
-        p = np.r_[x_hat, u_prev, self.eta]
+        p = np.concatenate((x_hat, (u_prev, self.eta)))
         if warm_duals and hasattr(self.solver, "warm_duals_next"):
             self.solver.warm_duals_next = True
         try:
@@ -211,7 +211,8 @@ class MultiStageNMPC:
             u, fallback = self.fallback(u_prev)
             status = f"{status}|fallback:{fallback}"
             self._cold_next = True
-        u = float(np.clip(u, -self.model.params.u_max, self.model.params.u_max))
+        u_max = self.model.params.u_max
+        u = min(max(float(u), -u_max), u_max)  # np.clip's value, NaN included, without its overhead
         return ControlOutcome(u=u, status=status, solve_s=time.perf_counter() - start)
 
     def _solve_with_retry(self, x: np.ndarray, u_prev: float) -> tuple[np.ndarray, str]:

@@ -376,5 +376,7 @@ def require_own_bounds(problem: MultiStageNLP, solver: str, **bounds) -> None:
     """
     own = {"lbx": problem.lbw, "ubx": problem.ubw, "lbg": problem.lbg, "ubg": problem.ubg}
     for name, given in bounds.items():
+        if given is own[name]:  # the controller passes the problem's own arrays: nothing to compare
+            continue
         if not np.array_equal(np.asarray(given, dtype=float).ravel(), own[name]):
             raise ValueError(f"{solver} solves the problem's own bounds only ({name} differs)")

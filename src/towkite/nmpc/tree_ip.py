@@ -188,6 +188,8 @@ def _bind(path: Path) -> ctypes.CDLL:
     lib.tip_free.restype = None
     lib.tip_free.argtypes = [ctypes.c_void_p]
     dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    lib.tip_multiplier_safeguard.restype = ctypes.c_double
+    lib.tip_multiplier_safeguard.argtypes = [ctypes.c_double] * 3
     lib.tip_forget_duals.restype = None
     lib.tip_forget_duals.argtypes = [ctypes.c_void_p]
     lib.tip_duals_size.restype = ctypes.c_int

@@ -77,11 +77,11 @@ typedef struct {
 
 /* Options of a solve. */
 typedef struct {
-  double tol;        /* convergence tolerance of the scaled KKT error */
-  double mu_init;    /* initial barrier parameter */
-  double bound_push; /* IPOPT's bound_push (= bound_frac) of the initial point and slacks */
-  int max_iter;      /* iteration limit */
-  int warm_duals;    /* 1: start the multipliers from the stored ones (tip_solve), when they are stored */
+  double tol;            /* convergence tolerance of the scaled KKT error */
+  double mu_init;        /* initial barrier parameter */
+  double bound_push;     /* IPOPT's bound_push (= bound_frac) of the initial point and slacks */
+  int max_iter;          /* iteration limit */
+  int warm_duals;        /* 1: start the multipliers from the stored ones (tip_solve), when they are stored */
   int trial_derivatives; /* 1: the first trial of a line search is evaluated with its derivatives, which the next
                             iteration reuses if it is accepted; 0: values only (the same iterates, to the bit) */
   int lanes;             /* 1: stage k of the four chains is evaluated in one call, a chain per SIMD lane
@@ -122,6 +122,14 @@ typedef struct {
   double *f, *J, *l, *gl, *c, *gc, *H;
   /* Newton system */
   double *Q, *q, *P, *p, *K, *kap;
+  /* the barrier terms of the Newton system's iterate and mu, kept by build_stage_qp for the step and the slope that
+     follow it: sig_l = zl / s_l, bar_l = mu / s_l of each lower bound with slack s_l (the same for upper bounds), and
+     sig_t = y / t, bar_t = mu / t of each height row */
+  double *sig_l, *bar_l, *sig_u, *bar_u, *sig_t, *bar_t;
+  /* the complementarity products (slack times multiplier) kkt_error found at the iterate, n_products of them, for
+     the same error at another mu (kkt_error_at) */
+  double *products;
+  long n_products;
   double root[NROOT * NROOT], rroot[NROOT];
   /* step */
   double *dz, *dt, *dy, *dzl, *dzu, *pin;
@@ -151,6 +159,15 @@ static inline double acc_min(double acc, double x) { return x < acc ? x : acc; }
 static inline double clamp_to(double v, double lo, double hi) {
   double a = v <= hi ? v : hi;
   return a >= lo ? a : lo;
+}
+/* IPOPT's safeguard of a multiplier v of a slack s: clamp_to(v, mu / (1e10 s), 1e10 mu / s). Where the product v s
+   lies in [2e-10 mu, 5e9 mu] (computed, so within a few rounding errors of the exact one), v is strictly inside both
+   computed bounds, so the result is v without the two divisions: a factor of two covers the rounding of the products
+   and quotients many times over, and a NaN or an out-of-range product takes the divisions. */
+static inline double multiplier_safeguard(double v, double mu, double s) {
+  double vs = v * s;
+  if (s > 0.0 && vs >= 2e-10 * mu && vs <= 5e9 * mu) return v;
+  return clamp_to(v, mu / (1e10 * s), 1e10 * mu / s);
 }
 
 /* ---- bounds of the stage variables ---------------------------------------------------------- */
@@ -342,7 +359,7 @@ typedef struct {
   double primal, dual, compl_mu, compl0, sd, sc;
 } kkt_t;
 
-static kkt_t kkt_error(const tip_t *m, double mu) {
+static kkt_t kkt_error(tip_t *m, double mu) {
   kkt_t e = {0, 0, 0, 0, 1, 1};
   double sum_mult = 0.0, sum_bound = 0.0;
   long n_mult = 0, n_bound = 0;
@@ -374,6 +391,7 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
       for (int i = 0; i < NZ; i++) {
         if (has_lo(m, s, k, i)) {
           double pr = (z[i] - lo_of(m, i)) * m->zl[NZ * st + i];
+          m->products[n_bound] = pr;
           e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
           e.compl0 = acc_max(e.compl0, fabs(pr));
           sum_bound += m->zl[NZ * st + i];
@@ -381,6 +399,7 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
         }
         if (has_hi(m, s, k, i)) {
           double pr = (hi_of(m, i) - z[i]) * m->zu[NZ * st + i];
+          m->products[n_bound] = pr;
           e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
           e.compl0 = acc_max(e.compl0, fabs(pr));
           sum_bound += m->zu[NZ * st + i];
@@ -389,6 +408,7 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
       }
       if (k < m->N) {
         double pr = m->t[st] * m->y[st];
+        m->products[n_bound] = pr;
         e.compl_mu = acc_max(e.compl_mu, fabs(pr - mu));
         e.compl0 = acc_max(e.compl0, fabs(pr));
         sum_bound += m->y[st];
@@ -406,6 +426,15 @@ static kkt_t kkt_error(const tip_t *m, double mu) {
   const double smax = 100.0;
   e.sd = fmax(smax, (sum_mult + sum_bound) / (double)(n_mult + n_bound)) / smax;
   e.sc = fmax(smax, sum_bound / (double)n_bound) / smax;
+  m->n_products = n_bound;
+  return e;
+}
+
+/* the KKT error e of kkt_error at the same iterate, with its barrier complementarity at mu instead (the products in
+   the order kkt_error met them: the same maximum) */
+static kkt_t kkt_error_at(const tip_t *m, kkt_t e, double mu) {
+  e.compl_mu = 0.0;
+  for (long j = 0; j < m->n_products; j++) e.compl_mu = acc_max(e.compl_mu, fabs(m->products[j] - mu));
   return e;
 }
 
@@ -415,36 +444,62 @@ static double err_of(kkt_t e, int barrier) {
 
 /* ---- Newton step: condensed stage QPs and the tree Riccati recursion -------------------------- */
 
-/* stage QP (Q, q) at (s, k) with the barrier terms of bounds and the height row, regularised by delta */
+/* diagonal entry i of the stage QP at (s, k) regularised by delta, from the barrier terms build_stage_qp kept: the
+   Hessian's entry, delta, the bound terms, then the height row's rank-one term, in the order of adding each term to a
+   copy of H */
+static double stage_qp_diagonal(const tip_t *m, int s, int k, int i, double delta) {
+  int st = ST(m, s, k);
+  double d = m->H[NZ * NZ * st + i + NZ * i];
+  if (is_var(m, k, i)) {
+    d += delta;
+    if (has_lo(m, s, k, i)) d += m->sig_l[NZ * st + i];
+    if (has_hi(m, s, k, i)) d += m->sig_u[NZ * st + i];
+  }
+  if (k < m->N) {
+    double g = m->gc[NZ * st + i];
+    d += m->sig_t[st] * g * g;
+  }
+  return d;
+}
+
+/* stage QP (Q, q) at (s, k) with the barrier terms of bounds and the height row, regularised by delta; keeps the
+   barrier terms (sig_l, bar_l, sig_u, bar_u, sig_t, bar_t) */
 static void build_stage_qp(tip_t *m, int s, int k, double mu, double delta) {
   int st = ST(m, s, k);
   double *Q = m->Q + NZ * NZ * st, *q = m->q + NZ * st;
-  const double *z = m->z + NZ * st;
-  memcpy(Q, m->H + NZ * NZ * st, sizeof(double) * NZ * NZ);
-  memcpy(q, m->gl + NZ * st, sizeof(double) * NZ);
+  const double *H = m->H + NZ * NZ * st, *gl = m->gl + NZ * st, *z = m->z + NZ * st;
   for (int i = 0; i < NZ; i++) {
+    q[i] = gl[i];
     if (!is_var(m, k, i)) continue;
-    Q[i + NZ * i] += delta;
     if (has_lo(m, s, k, i)) {
       double sl = z[i] - lo_of(m, i);
-      Q[i + NZ * i] += m->zl[NZ * st + i] / sl;
-      q[i] -= mu / sl;
+      m->sig_l[NZ * st + i] = m->zl[NZ * st + i] / sl;
+      m->bar_l[NZ * st + i] = mu / sl;
+      q[i] -= m->bar_l[NZ * st + i];
     }
     if (has_hi(m, s, k, i)) {
       double su = hi_of(m, i) - z[i];
-      Q[i + NZ * i] += m->zu[NZ * st + i] / su;
-      q[i] += mu / su;
+      m->sig_u[NZ * st + i] = m->zu[NZ * st + i] / su;
+      m->bar_u[NZ * st + i] = mu / su;
+      q[i] += m->bar_u[NZ * st + i];
     }
   }
   if (k < m->N) {
     const double *g = m->gc + NZ * st;
-    double sig = m->y[st] / m->t[st], rp = m->c[st] - m->t[st];
-    double w = mu / m->t[st] - sig * rp;
-    for (int i = 0; i < NZ; i++) {
-      q[i] -= g[i] * w;
-      for (int j = 0; j < NZ; j++) Q[i + NZ * j] += sig * g[i] * g[j];
-    }
+    double sig = m->y[st] / m->t[st], bar = mu / m->t[st], rp = m->c[st] - m->t[st];
+    m->sig_t[st] = sig;
+    m->bar_t[st] = bar;
+    double w = bar - sig * rp;
+    for (int i = 0; i < NZ; i++) q[i] -= g[i] * w;
+    for (int j = 0; j < NZ; j++)
+      for (int i = 0; i < NZ; i++)
+        if (i != j) Q[i + NZ * j] = H[i + NZ * j] + sig * g[i] * g[j];
+  } else {
+    for (int j = 0; j < NZ; j++)
+      for (int i = 0; i < NZ; i++)
+        if (i != j) Q[i + NZ * j] = H[i + NZ * j];
   }
+  for (int i = 0; i < NZ; i++) Q[i + NZ * i] = stage_qp_diagonal(m, s, k, i, delta);
 }
 
 /* Cholesky factorisation of an n x n column-major SPD matrix in place (lower); 0 if not positive definite */
@@ -574,10 +629,10 @@ static int riccati_chain(tip_t *m, int s) {
    same P, p, K, kap to the bit. Returns 0 if any chain has the wrong inertia (riccati_chain of that chain would). */
 _Static_assert(sizeof(tip_lanes) == NS * sizeof(double), "tip_lanes must hold one double per scenario chain");
 #define LANE_LOAD(base, idx) ((tip_lanes){(base)[0][idx], (base)[1][idx], (base)[2][idx], (base)[3][idx]})
-#define LANE_STORE(base, idx, v)                                       \
-  do {                                                                 \
-    tip_lanes v_ = (v);                                                \
-    for (int l_ = 0; l_ < NS; l_++) (base)[l_][idx] = v_[l_];          \
+#define LANE_STORE(base, idx, v)                              \
+  do {                                                        \
+    tip_lanes v_ = (v);                                       \
+    for (int l_ = 0; l_ < NS; l_++) (base)[l_][idx] = v_[l_]; \
   } while (0)
 static int lanes_positive(tip_lanes v) {
   int ok = 1;
@@ -701,18 +756,25 @@ TIP_LANES_CLONES static int riccati_lanes(tip_t *m) {
   return 1;
 }
 
-/* the full Newton step for the condensed system; returns 0 on wrong inertia */
-static int newton_step(tip_t *m, double mu, double delta) {
+/* the full Newton step for the condensed system; returns 0 on wrong inertia. With `rebuild` the stage QPs are
+   built at the iterate and mu; without, they are those of the previous call at the same iterate and mu (an inertia
+   correction), and only their diagonals change to the new delta. */
+static int newton_step(tip_t *m, double mu, double delta, int rebuild) {
   int N = m->N;
-  if (m->opt.lanes) { /* the four chains' QPs, then their recursions together */
-    for (int s = 0; s < NS; s++)
-      for (int k = 0; k <= N; k++) build_stage_qp(m, s, k, mu, delta);
+  for (int s = 0; s < NS; s++)
+    for (int k = 0; k <= N; k++) {
+      if (rebuild) {
+        build_stage_qp(m, s, k, mu, delta);
+      } else {
+        double *Q = m->Q + NZ * NZ * ST(m, s, k);
+        for (int i = 0; i < NZ; i++) Q[i + NZ * i] = stage_qp_diagonal(m, s, k, i, delta);
+      }
+    }
+  if (m->opt.lanes) { /* the four chains' recursions together */
     if (!riccati_lanes(m)) return 0;
   } else {
-    for (int s = 0; s < NS; s++) { /* chain by chain: a wrong inertia stops before the next chain is built */
-      for (int k = 0; k <= N; k++) build_stage_qp(m, s, k, mu, delta);
+    for (int s = 0; s < NS; s++)
       if (!riccati_chain(m, s)) return 0;
-    }
   }
   /* root: r = (du0, dsigma^0..3_0) */
   memset(m->root, 0, sizeof(m->root));
@@ -797,18 +859,14 @@ static int newton_step(tip_t *m, double mu, double delta) {
   for (int s = 0; s < NS; s++)
     for (int k = 0; k <= N; k++) {
       int st = ST(m, s, k);
-      const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
+      const double *dz = m->dz + NZ * st;
       for (int i = 0; i < NZ; i++) {
         m->dzl[NZ * st + i] = 0.0;
         m->dzu[NZ * st + i] = 0.0;
-        if (has_lo(m, s, k, i)) {
-          double sl = z[i] - lo_of(m, i), zl = m->zl[NZ * st + i];
-          m->dzl[NZ * st + i] = mu / sl - zl - zl / sl * dz[i];
-        }
-        if (has_hi(m, s, k, i)) {
-          double su = hi_of(m, i) - z[i], zu = m->zu[NZ * st + i];
-          m->dzu[NZ * st + i] = mu / su - zu + zu / su * dz[i];
-        }
+        if (has_lo(m, s, k, i))
+          m->dzl[NZ * st + i] = m->bar_l[NZ * st + i] - m->zl[NZ * st + i] - m->sig_l[NZ * st + i] * dz[i];
+        if (has_hi(m, s, k, i))
+          m->dzu[NZ * st + i] = m->bar_u[NZ * st + i] - m->zu[NZ * st + i] + m->sig_u[NZ * st + i] * dz[i];
       }
       if (k < N) {
         const double *g = m->gc + NZ * st;
@@ -816,7 +874,7 @@ static int newton_step(tip_t *m, double mu, double delta) {
         for (int i = 0; i < NZ; i++) gd += g[i] * dz[i];
         double dtt = gd + (m->c[st] - m->t[st]);
         m->dt[st] = dtt;
-        m->dy[st] = mu / m->t[st] - m->y[st] - m->y[st] / m->t[st] * dtt;
+        m->dy[st] = m->bar_t[st] - m->y[st] - m->sig_t[st] * dtt;
       }
     }
   return 1;
@@ -856,21 +914,22 @@ static double max_dual_step(const tip_t *m, double tau) {
   return a;
 }
 
-/* directional derivative of the barrier objective along the step */
-static double barrier_slope(const tip_t *m, double mu) {
+/* directional derivative of the barrier objective along the step (at the Newton system's iterate and mu, whose
+   barrier terms build_stage_qp kept) */
+static double barrier_slope(const tip_t *m) {
   double D = 0.0;
   for (int s = 0; s < NS; s++)
     for (int k = 0; k <= m->N; k++) {
       int st = ST(m, s, k);
-      const double *z = m->z + NZ * st, *dz = m->dz + NZ * st;
+      const double *dz = m->dz + NZ * st;
       for (int i = 0; i < NZ; i++) {
         if (!is_var(m, k, i)) continue;
         double g = m->gl[NZ * st + i];
-        if (has_lo(m, s, k, i)) g -= mu / (z[i] - lo_of(m, i));
-        if (has_hi(m, s, k, i)) g += mu / (hi_of(m, i) - z[i]);
+        if (has_lo(m, s, k, i)) g -= m->bar_l[NZ * st + i];
+        if (has_hi(m, s, k, i)) g += m->bar_u[NZ * st + i];
         D += g * dz[i];
       }
-      if (k < m->N) D -= mu / m->t[st] * m->dt[st];
+      if (k < m->N) D -= m->bar_t[st] * m->dt[st];
     }
   return D;
 }
@@ -896,6 +955,11 @@ CASADI_SYMBOL_EXPORT int tip_status_count(void) { return TIP_STATUS_COUNT; }
 /* The recorded name of status code `code`, NULL if there is no such code. */
 CASADI_SYMBOL_EXPORT const char *tip_status_name(int code) {
   return code >= 0 && code < TIP_STATUS_COUNT ? tip_status_names[code] : NULL;
+}
+
+/* multiplier_safeguard, for the test that checks it against clamp_to with the divisions. */
+CASADI_SYMBOL_EXPORT double tip_multiplier_safeguard(double v, double mu, double s) {
+  return multiplier_safeguard(v, mu, s);
 }
 
 /* Forget the stored multipliers: the next solve starts from IPOPT's initial multipliers. */
@@ -933,10 +997,11 @@ CASADI_SYMBOL_EXPORT void tip_struct_sizes(size_t *data, size_t *options, size_t
 
 CASADI_SYMBOL_EXPORT void tip_free(tip_t *m) {
   if (!m) return;
-  double *arrays[] = {m->z,   m->t,   m->y,   m->zl,  m->zu,  m->pi,  m->f,   m->J,   m->l,    m->gl,   m->c,   m->gc,
-                      m->H,   m->Q,   m->q,   m->P,   m->p,   m->K,   m->kap, m->dz,  m->dt,   m->dy,   m->dzl, m->dzu,
-                      m->pin, m->z_t, m->t_t, m->f_t, m->l_t, m->c_t, m->w,   m->d_y, m->d_zl, m->d_zu, m->d_pi,
-                      m->pi_t, m->y_t, m->J_t, m->gl_t, m->gc_t, m->H_t};
+  double *arrays[] = {m->z,   m->t,     m->y,     m->zl,    m->zu,    m->pi,    m->f,     m->J,       m->l,    m->gl,
+                      m->c,   m->gc,    m->H,     m->Q,     m->q,     m->P,     m->p,     m->K,       m->kap,  m->dz,
+                      m->dt,  m->dy,    m->dzl,   m->dzu,   m->pin,   m->z_t,   m->t_t,   m->f_t,     m->l_t,  m->c_t,
+                      m->w,   m->d_y,   m->d_zl,  m->d_zu,  m->d_pi,  m->pi_t,  m->y_t,   m->J_t,     m->gl_t, m->gc_t,
+                      m->H_t, m->sig_l, m->bar_l, m->sig_u, m->bar_u, m->sig_t, m->bar_t, m->products};
   for (size_t i = 0; i < sizeof(arrays) / sizeof(arrays[0]); i++) free(arrays[i]);
   free(m->iw);
   free(m);
@@ -991,6 +1056,13 @@ CASADI_SYMBOL_EXPORT int tip_create(int N, tip_t **out) {
   ALLOC(m->p, NXI * nst);
   ALLOC(m->K, NV * NXI * nst);
   ALLOC(m->kap, NV * nst);
+  ALLOC(m->sig_l, NZ * nst);
+  ALLOC(m->bar_l, NZ * nst);
+  ALLOC(m->sig_u, NZ * nst);
+  ALLOC(m->bar_u, NZ * nst);
+  ALLOC(m->sig_t, nst);
+  ALLOC(m->products, (2 * NZ + 1) * nst);
+  ALLOC(m->bar_t, nst);
   ALLOC(m->dz, NZ * nst);
   ALLOC(m->dt, nst);
   ALLOC(m->dy, nst);
@@ -1121,8 +1193,8 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
   int left_first = -1; /* iteration at which the first barrier problem was left, -1: not yet */
   m->duals_ok = 0;
   double phi_acc = 0.0, theta_acc = 0.0, mu_acc = -1.0; /* merit of the last accepted trial, at mu_acc */
-  int have_derivatives = 0; /* the iterate's derivatives are those of the accepted trial */
-  int passes = 0, value_passes = 1; /* the initial slacks' */
+  int have_derivatives = 0;                             /* the iterate's derivatives are those of the accepted trial */
+  int passes = 0, value_passes = 1;                     /* the initial slacks' */
   for (;; iter++) {
     if (!have_derivatives) {
       eval_derivatives(m, 0);
@@ -1143,7 +1215,7 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       break;
     }
     /* monotone barrier update (possibly several in one iteration) */
-    for (kkt_t eb = e; err_of(eb, 1) <= 10.0 * mu && mu > m->opt.tol / 10.0; eb = kkt_error(m, mu)) {
+    for (kkt_t eb = e; err_of(eb, 1) <= 10.0 * mu && mu > m->opt.tol / 10.0; eb = kkt_error_at(m, e, mu)) {
       if (left_first < 0) { /* leaving the first barrier problem: its multipliers warm-start the next solve */
         store_duals(m);
         left_first = iter;
@@ -1162,9 +1234,9 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
     }
     /* Newton step with inertia correction */
     delta = 0.0;
-    if (!newton_step(m, mu, 0.0)) {
+    if (!newton_step(m, mu, 0.0, 1)) {
       delta = m->delta_last == 0.0 ? 1e-4 : fmax(1e-20, m->delta_last / 3.0);
-      while (!newton_step(m, mu, delta)) {
+      while (!newton_step(m, mu, delta, 0)) {
         delta *= m->delta_last == 0.0 ? 100.0 : 8.0;
         inertia_count++;
         if (delta > 1e40) {
@@ -1176,7 +1248,7 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
       inertia_count++;
     }
     double alpha = max_primal_step(m, tau), alpha_z = max_dual_step(m, tau);
-    double D = barrier_slope(m, mu);
+    double D = barrier_slope(m);
     const double gtheta = 1e-5, gphi = 1e-8, s_phi = 2.3, s_theta = 1.1, eta_phi = 1e-8;
     double alpha_min = 0.05 * gtheta;
     if (D < 0) {
@@ -1198,7 +1270,7 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
         for (int k = 0; k < N; k++) {
           int st = ST(m, s, k);
           double v = m->y[st] + alpha_z * m->dy[st];
-          m->y_t[st] = clamp_to(v, mu / (1e10 * m->t_t[st]), 1e10 * mu / m->t_t[st]);
+          m->y_t[st] = multiplier_safeguard(v, mu, m->t_t[st]);
         }
         m->y_t[ST(m, s, N)] = m->y[ST(m, s, N)]; /* stage N has no height row */
       }
@@ -1253,11 +1325,11 @@ CASADI_SYMBOL_EXPORT int tip_solve(tip_t *m, double *z_io, const tip_data_t *dat
         for (int i = 0; i < NZ; i++) {
           if (has_lo(m, s, k, i)) {
             double v = m->zl[NZ * st + i] + alpha_z * m->dzl[NZ * st + i], sl = z[i] - lo_of(m, i);
-            m->zl[NZ * st + i] = clamp_to(v, mu / (1e10 * sl), 1e10 * mu / sl);
+            m->zl[NZ * st + i] = multiplier_safeguard(v, mu, sl);
           }
           if (has_hi(m, s, k, i)) {
             double v = m->zu[NZ * st + i] + alpha_z * m->dzu[NZ * st + i], su = hi_of(m, i) - z[i];
-            m->zu[NZ * st + i] = clamp_to(v, mu / (1e10 * su), 1e10 * mu / su);
+            m->zu[NZ * st + i] = multiplier_safeguard(v, mu, su);
           }
         }
       }
