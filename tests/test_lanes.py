@@ -66,3 +66,11 @@ def test_a_sparse_output_is_refused():
     x = ca.SX.sym("x", 2)
     with pytest.raises(ValueError, match="output 0 of f is sparse"):
         lane_source(ca.Function("f", [x], [ca.diag(x)]), "f_lanes", LANES)
+
+
+def test_the_preamble_leaves_provided_functions_to_the_caller_and_refuses_unknown_names():
+    full, provided = lane_preamble(LANES), lane_preamble(LANES, provided=("sin", "cos"))
+    assert "tip_lanes_sin(" in full and "tip_lanes_cos(" in full
+    assert "tip_lanes_sin(" not in provided and "tip_lanes_cos(" not in provided and "tip_lanes_tan(" in provided
+    with pytest.raises(ValueError, match=r"provided names \['exp'\]"):
+        lane_preamble(LANES, provided=("exp",))

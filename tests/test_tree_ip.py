@@ -433,3 +433,83 @@ def test_the_multiplier_safeguard_without_divisions_equals_the_clamp_to_the_bit(
         if np.float64(got).tobytes() != np.float64(want).tobytes() and not (np.isnan(got) and np.isnan(want)):
             wrong.append((v, mu, s, got, want))
     assert not wrong, wrong[:5]
+
+
+def _ulps(got: np.ndarray, exact: list) -> np.ndarray:
+    """|got − exact| in units of the last place of the double nearest to exact (exact: mpmath numbers)."""
+    import mpmath
+
+    out = np.empty(len(got))
+    for i, (g, e) in enumerate(zip(got, exact)):
+        nearest = float(e)
+        ulp = np.spacing(abs(nearest)) if nearest != 0.0 else 5e-324
+        out[i] = float(abs(mpmath.mpf(float(g)) - e) / mpmath.mpf(ulp))
+    return out
+
+
+@pytest.fixture(scope="module")
+def trig(ctrl):
+    """The library's scalar and lane sincos (csrc/tip_math.c) as numpy functions."""
+    lib = ctypes.CDLL(str(ctrl.library.path))
+    dbl = ctypes.POINTER(ctypes.c_double)
+    lib.tip_test_sincos.argtypes = [ctypes.c_double, dbl, dbl]
+    lib.tip_test_lanes_sincos.argtypes = [dbl, dbl, dbl]
+
+    def scalar(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s, c = np.empty(len(x)), np.empty(len(x))
+        for i, v in enumerate(x):
+            si, ci = ctypes.c_double(), ctypes.c_double()
+            lib.tip_test_sincos(float(v), ctypes.byref(si), ctypes.byref(ci))
+            s[i], c[i] = si.value, ci.value
+        return s, c
+
+    def lanes(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.ascontiguousarray(x, dtype=float).reshape(-1, N_SCEN)
+        s, c = np.empty_like(x), np.empty_like(x)
+        for row, srow, crow in zip(x, s, c):
+            lib.tip_test_lanes_sincos(row.ctypes.data_as(dbl), srow.ctypes.data_as(dbl), crow.ctypes.data_as(dbl))
+        return s.ravel(), c.ravel()
+
+    return scalar, lanes
+
+
+def _trig_arguments(rng: np.random.Generator) -> np.ndarray:
+    """Angles of the NMPC's range, wider ones up to the reduction's limit, tiny ones, and doubles within a few units in
+    the last place of multiples of π/2 (where the reduction cancels most)."""
+    multiples = np.pi / 2 * np.concatenate([np.arange(1, 9), rng.integers(9, 600_000, 40)])
+    near = (multiples[:, None] + np.arange(-3, 4)[None, :] * np.spacing(multiples)[:, None]).ravel()
+    return np.concatenate([rng.uniform(-4, 4, 2000), rng.uniform(-1e6, 1e6, 400),
+                           rng.choice([-1, 1], 400) * 10.0 ** rng.uniform(-300, 0, 400), near, -near,
+                           [0.0, -0.0, 5e-324, np.pi / 4, -np.pi / 4, 1e6, -1e6]])
+
+
+def test_the_library_sin_and_cos_are_within_one_unit_in_the_last_place(trig):
+    import mpmath
+
+    mpmath.mp.dps = 50
+    x = _trig_arguments(np.random.default_rng(11))
+    s, c = trig[0](x)
+    exact_s = [mpmath.sin(mpmath.mpf(float(v))) for v in x]
+    exact_c = [mpmath.cos(mpmath.mpf(float(v))) for v in x]
+    err_s, err_c = _ulps(s, exact_s), _ulps(c, exact_c)
+    # fdlibm's kernels: about 10 % of the results are not the nearest double, none is off by 1.5 units (1.28 at most
+    # on these arguments, where the result lies just below a power of two; glibc's 0.56)
+    assert err_s.max() < 1.5 and err_c.max() < 1.5, (x[err_s.argmax()], err_s.max(), x[err_c.argmax()], err_c.max())
+    assert np.median(err_s) < 0.3 and np.median(err_c) < 0.3
+    assert np.signbit(trig[0](np.array([-0.0]))[0][0]) and trig[0](np.array([-0.0]))[1][0] == 1.0
+
+
+def test_the_library_sin_and_cos_in_lanes_equal_the_scalar_ones_to_the_bit(trig):
+    rng = np.random.default_rng(12)
+    x = _trig_arguments(rng)
+    x = x[: len(x) // N_SCEN * N_SCEN]
+    # groups with a lane outside the reduction's range (libm's values there), NaN and infinities
+    odd = np.array([[0.3, 2e6, -1.0, np.nan], [np.inf, -np.inf, 1e300, -5.0], [1.0000001e6, 0.5, 2.5, -3.0]])
+    x = np.concatenate([rng.permutation(x), odd.ravel()])
+    scalar, lanes = trig[0](x), trig[1](x)
+    for got, want in zip(lanes, scalar):
+        assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    big = np.array([2e6, -1e300, np.inf, np.nan])
+    s, c = trig[0](big)
+    assert np.array_equal(s[:2], np.sin(big[:2])) and np.array_equal(c[:2], np.cos(big[:2]))
+    assert np.isnan(s[2:]).all() and np.isnan(c[2:]).all()

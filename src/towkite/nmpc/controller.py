@@ -129,7 +129,7 @@ class MultiStageNMPC:
         x_last = self._next_states(guess[last_x], guess[last_u])
         guess[last_x] = x_last
         guess[last_u.start + N_SCEN: last_u.stop] = self._smallest_slacks(x_last)
-        guess[:N_X * N_SCEN] = np.tile(x_hat, N_SCEN)
+        guess[:N_X * N_SCEN].reshape(N_SCEN, N_X)[:] = x_hat  # x̂ in each scenario's stage 0
         guess[N_X * N_SCEN: NXS] = u_prev
         return guess
 

@@ -3,7 +3,8 @@
 :func:`lane_source` turns the instruction list of a CasADi SX function into a C function over GCC vector types
 (``vector_size``): every arithmetic instruction becomes one operation on a vector of ``lanes`` doubles, which the
 compiler maps to SIMD instructions (two doubles per SSE2 instruction on any x86-64). ``sin``, ``cos``, ``tan`` and
-``sqrt`` are called once per lane on the lane's value. Each lane then computes exactly what CasADi's own C code
+``sqrt`` are called once per lane on the lane's value, unless the caller provides their lane versions
+(:func:`lane_preamble`). Each lane then computes exactly what CasADi's own C code
 computes for its arguments: the same IEEE operations on the same operands, in the same order for each value, so the
 same numbers to the bit (the library is compiled without ``-ffast-math`` and with ``-ffp-contract=off``, so no
 operation is fused or reordered). :mod:`towkite.nmpc.tree_ip` uses it to evaluate a stage of the four scenario
@@ -31,13 +32,25 @@ _BINARY = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
 _LIBM = {ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TAN: "tan", ca.OP_SQRT: "sqrt"}
 
 
-def lane_preamble(lanes: int) -> str:
-    """C definitions the functions of :func:`lane_source` need: the vector type and the per-lane libm calls."""
+def lane_preamble(lanes: int, provided: tuple[str, ...] = ()) -> str:
+    """C definitions the functions of :func:`lane_source` need: the vector type and the per-lane libm calls.
+
+    The lane version of each function named in ``provided`` (of ``sin``, ``cos``, ``tan``, ``sqrt``) is left to the
+    caller, who defines ``tip_lanes_<name>`` before the lane functions (:mod:`towkite.nmpc.tree_ip` its own sin and
+    cos, ``csrc/tip_math.c``).
+    """
     if lanes < 1:
         raise ValueError(f"lanes must be >= 1, got {lanes}")
-    parts = [f"typedef double {LANE_TYPE} __attribute__((vector_size({lanes} * sizeof(double))));",
+    unknown = set(provided) - set(_LIBM.values())
+    if unknown:
+        raise ValueError(f"lane_preamble: provided names {sorted(unknown)}, which are not among "
+                         f"{sorted(_LIBM.values())}")
+    parts = ["#include <math.h>",
+             f"typedef double {LANE_TYPE} __attribute__((vector_size({lanes} * sizeof(double))));",
              f"#define TIP_LANES_CLONES {CLONES}"]
     for fn in _LIBM.values():
+        if fn in provided:
+            continue
         each = ", ".join(f"{fn}(x[{lane}])" for lane in range(lanes))
         parts.append(f"static inline {LANE_TYPE} {LANE_TYPE}_{fn}({LANE_TYPE} x) {{ return ({LANE_TYPE}){{{each}}}; }}")
     return "\n".join(parts) + "\n"

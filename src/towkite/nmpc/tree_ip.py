@@ -60,6 +60,8 @@ N_Z = N_XI + N_V
 #: The C status code of a converged solve (TIP_SOLVED, the first entry of the C status table).
 SOLVED = 0
 SOURCE = Path(__file__).with_name("csrc") / "tree_ip.c"
+#: The library's sin and cos (scalar and on the lanes), prepended to the generated stage functions.
+MATH_SOURCE = Path(__file__).with_name("csrc") / "tip_math.c"
 #: Compiler flags of the solver library (no -march: the same floating-point results on every x86-64).
 CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno", "-ffp-contract=off")
 
@@ -147,16 +149,17 @@ def require_jacobian_structure(jac: ca.SX) -> None:
 
 
 def generate_source(model: KiteModel, settings: NMPCSettings) -> str:
-    """C source of the solver library: the generated stage functions, their lane versions (:mod:`towkite.nmpc.lanes`)
-    and ``csrc/tree_ip.c``."""
+    """C source of the solver library: the lane preamble, the library's sin and cos (``csrc/tip_math.c``), the generated
+    stage functions and their lane versions (:mod:`towkite.nmpc.lanes`), and ``csrc/tree_ip.c``."""
     gen = ca.CodeGenerator("towkite_tree_ip.c", {"with_header": False, "verbose": False})
     functions = stage_functions(model, settings)
     for fn in functions:
         gen.add(fn)
     stage, value = functions[:2]
-    lanes = [lane_preamble(N_SCEN), lane_source(stage, "ts_stage_lanes", N_SCEN),
-             lane_source(value, "ts_val_lanes", N_SCEN)]
-    return gen.dump() + "\n" + "\n".join(lanes) + "\n" + SOURCE.read_text()
+    lanes = [lane_source(stage, "ts_stage_lanes", N_SCEN), lane_source(value, "ts_val_lanes", N_SCEN)]
+    parts = [lane_preamble(N_SCEN, provided=("sin", "cos")), MATH_SOURCE.read_text(), gen.dump(), *lanes,
+             SOURCE.read_text()]
+    return "\n".join(parts)
 
 
 def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:

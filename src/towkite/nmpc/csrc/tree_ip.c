@@ -444,22 +444,25 @@ static double err_of(kkt_t e, int barrier) {
 
 /* ---- Newton step: condensed stage QPs and the tree Riccati recursion -------------------------- */
 
-/* diagonal entry i of the stage QP at (s, k) regularised by delta, from the barrier terms build_stage_qp kept: the
-   Hessian's entry, delta, the bound terms, then the height row's rank-one term, in the order of adding each term to a
-   copy of H */
-static double stage_qp_diagonal(const tip_t *m, int s, int k, int i, double delta) {
+/* the diagonal of the stage QP at (s, k) regularised by delta, from the barrier terms build_stage_qp kept: each
+   entry is the Hessian's, plus delta, the bound terms and the height row's rank-one term, in the order of adding each
+   term to a copy of H */
+static void set_stage_qp_diagonal(tip_t *m, int s, int k, double delta) {
   int st = ST(m, s, k);
-  double d = m->H[NZ * NZ * st + i + NZ * i];
-  if (is_var(m, k, i)) {
-    d += delta;
-    if (has_lo(m, s, k, i)) d += m->sig_l[NZ * st + i];
-    if (has_hi(m, s, k, i)) d += m->sig_u[NZ * st + i];
+  double *Q = m->Q + NZ * NZ * st;
+  for (int i = 0; i < NZ; i++) {
+    double d = m->H[NZ * NZ * st + i + NZ * i];
+    if (is_var(m, k, i)) {
+      d += delta;
+      if (has_lo(m, s, k, i)) d += m->sig_l[NZ * st + i];
+      if (has_hi(m, s, k, i)) d += m->sig_u[NZ * st + i];
+    }
+    if (k < m->N) {
+      double g = m->gc[NZ * st + i];
+      d += m->sig_t[st] * g * g;
+    }
+    Q[i + NZ * i] = d;
   }
-  if (k < m->N) {
-    double g = m->gc[NZ * st + i];
-    d += m->sig_t[st] * g * g;
-  }
-  return d;
 }
 
 /* stage QP (Q, q) at (s, k) with the barrier terms of bounds and the height row, regularised by delta; keeps the
@@ -499,7 +502,7 @@ static void build_stage_qp(tip_t *m, int s, int k, double mu, double delta) {
       for (int i = 0; i < NZ; i++)
         if (i != j) Q[i + NZ * j] = H[i + NZ * j];
   }
-  for (int i = 0; i < NZ; i++) Q[i + NZ * i] = stage_qp_diagonal(m, s, k, i, delta);
+  set_stage_qp_diagonal(m, s, k, delta);
 }
 
 /* Cholesky factorisation of an n x n column-major SPD matrix in place (lower); 0 if not positive definite */
@@ -763,12 +766,10 @@ static int newton_step(tip_t *m, double mu, double delta, int rebuild) {
   int N = m->N;
   for (int s = 0; s < NS; s++)
     for (int k = 0; k <= N; k++) {
-      if (rebuild) {
+      if (rebuild)
         build_stage_qp(m, s, k, mu, delta);
-      } else {
-        double *Q = m->Q + NZ * NZ * ST(m, s, k);
-        for (int i = 0; i < NZ; i++) Q[i + NZ * i] = stage_qp_diagonal(m, s, k, i, delta);
-      }
+      else
+        set_stage_qp_diagonal(m, s, k, delta);
     }
   if (m->opt.lanes) { /* the four chains' recursions together */
     if (!riccati_lanes(m)) return 0;
@@ -960,6 +961,16 @@ CASADI_SYMBOL_EXPORT const char *tip_status_name(int code) {
 /* multiplier_safeguard, for the test that checks it against clamp_to with the divisions. */
 CASADI_SYMBOL_EXPORT double tip_multiplier_safeguard(double v, double mu, double s) {
   return multiplier_safeguard(v, mu, s);
+}
+
+/* tip_sincos (csrc/tip_math.c) and tip_lanes_sincos on four arguments, for the tests that check them. */
+CASADI_SYMBOL_EXPORT void tip_test_sincos(double x, double *s, double *c) { tip_sincos(x, s, c); }
+CASADI_SYMBOL_EXPORT void tip_test_lanes_sincos(const double *x, double *s, double *c) {
+  tip_lanes xv, sv, cv;
+  memcpy(&xv, x, sizeof xv);
+  tip_lanes_sincos(xv, &sv, &cv);
+  memcpy(s, &sv, sizeof sv);
+  memcpy(c, &cv, sizeof cv);
 }
 
 /* Forget the stored multipliers: the next solve starts from IPOPT's initial multipliers. */
