@@ -75,8 +75,8 @@ campaigns:
   nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   # the certificates: the deployed network once, each on draws nothing else has seen
-  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host_3, shards: 4, role: certificate, source: host}
-  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 300, duration: 70.0, draw_set: cert_hil_3, shards: 6, role: certificate}
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host_5, shards: 4, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_hil_5, shards: 10, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
@@ -101,7 +101,7 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
     hil: {campaign: cert_hil, target: 0.99, fresh: true}
     rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}   # Table II's 60 runs: at best 0.951, reported
   joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - 2 x 0.05 (Bonferroni)
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_4, cert_hil_4]   # flown or seen before (config/README.md): no fresh certificate may use them
+  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_3, cert_hil_3, cert_host_4, cert_hil_4]   # flown or seen before (config/README.md): no fresh certificate may use them
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md)

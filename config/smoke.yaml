@@ -56,8 +56,8 @@ campaigns:
   nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
-  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: cert_host_3, shards: 2, role: certificate, source: host}
-  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_hil_3, shards: 1, role: certificate}
+  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: cert_host_5, shards: 2, role: certificate, source: host}
+  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_hil_5, shards: 1, role: certificate}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
@@ -79,7 +79,7 @@ verification:
     hil: {campaign: cert_hil, target: 0.99, fresh: true}
     rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}
   joint_certificates: [host, hil]
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_4, cert_hil_4]
+  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_3, cert_hil_3, cert_host_4, cert_hil_4]
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration
   eta_grid_m: 0.5

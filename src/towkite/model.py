@@ -91,15 +91,23 @@ class KiteModel:
 
     @cached_property
     def ode(self) -> ca.Function:
-        """Right-hand side of eq. (11a)–(11c)."""
+        """Right-hand side of eq. (11a)–(11c).
+
+        With ``v_a = v0 E cos θ`` the paper writes θ̇ = v_a/L (cos ψ − tan θ / E), φ̇ = −v_a/(L sin θ) sin ψ and
+        ψ̇ = v_a/L u + φ̇ cos θ. Here ``v_a/L`` is one product ``w = (v0/L) E cos θ`` and ``v_a tan θ/(L E)`` is its
+        exact simplification ``(v0/L) sin θ``: the same equations without tan and with one division (by sin θ)
+        where the paper's form has four. Divisions cost several multiplications in the NMPC's derivatives (the
+        Hessian of an RK4 step: 154 → 63 of them) and far more in the firmware's soft floats (config/README.md).
+        """
         x, u, E0, v0 = self._symbols
         theta, psi = x[0], x[2]  # φ does not enter the right-hand side
-        L = self.params.tether_length
+        v0_over_L = v0 * (1.0 / self.params.tether_length)
         E = self.glide_ratio(u, E0)
-        v_a = v0 * E * ca.cos(theta)
-        theta_dot = v_a / L * (ca.cos(psi) - ca.tan(theta) / E)
-        phi_dot = -v_a / (L * ca.sin(theta)) * ca.sin(psi)
-        psi_dot = v_a / L * u + phi_dot * ca.cos(theta)
+        cos_theta, sin_theta = ca.cos(theta), ca.sin(theta)
+        w = v0_over_L * E * cos_theta  # v_a / L [1/s]
+        theta_dot = w * ca.cos(psi) - v0_over_L * sin_theta
+        phi_dot = -w / sin_theta * ca.sin(psi)
+        psi_dot = w * u + phi_dot * cos_theta
         return ca.Function(
             "kite_ode", [x, u, E0, v0], [ca.vertcat(theta_dot, phi_dot, psi_dot)],
             ["x", "u", "E0", "v0"], ["xdot"],
