@@ -34,6 +34,10 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   (:attr:`TreeIPSolver.lane_evaluation` switches back to one call per stage and chain; tested). The library is
   compiled with ``-ffp-contract=off``, and the lane functions for AVX and for the x86-64 baseline; the loader picks
   one (the same numbers either way).
+* **sin and cos** of the stage functions, scalar and in lanes, are the library's own (``csrc/tip_math.c``: fdlibm's
+  reduction and kernels, below 1.5 units in the last place): the four lanes take one pass of vector operations, shared
+  by sin and cos of one argument, where glibc's were called once per lane and saved and restored the rounding mode
+  on each call. Made of IEEE additions and multiplications only, they give the same bits on every x86-64.
 
 The library is compiled once per formulation into the cache of :mod:`towkite.compiled`. Its interface is three
 C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
