@@ -57,7 +57,6 @@ campaigns:
   nn_eta0_tc150:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   nn_eta0_tc100:              {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   nn_eta0_tc50:               {controller: nn, model: nn_eta0, eta: 0.0, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
-  nn_eta0_x3u_tc150:          {controller: nn, model: nn_eta0_x3u, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   eta_sweep:                  {controller: rnmpc, eta: {uniform: [0.0, 10.0]}, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: eta_sweep, shards: 10, role: sweep, source: host}
   test_rnmpc_eta:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 6, role: test, source: host}
   train_eta:                  {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: train_eta, shards: 10, role: train, source: host}
@@ -130,7 +129,6 @@ train:                      # paper §III eq. (7), §VI-B: the network approxima
 
 models:                     # results/models/<name>/ ← train on the campaign; other keys override train:
   nn_eta0:     {campaign: train_eta0, features: x3}
-  nn_eta0_x3u: {campaign: train_eta0, features: x3u}
   nn_eta:      {campaign: train_eta, features: x3}
   nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3, init: nn_eta, patience: 50}
   nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3, init: nn_eta_d1, patience: 50}   # the deployed network
@@ -154,7 +152,7 @@ firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
 report:                     # the PDF (towkite.report)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
-  feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign
+  feature_comparison: null  # the x3 / x3u input study: null (settled, config/README.md `train`) or {x3: <campaign>, x3u: <campaign>}
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

@@ -116,7 +116,7 @@ firmware:
 report:                     # the PDF (towkite.report)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
-  feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # features -> closed-loop campaign
+  feature_comparison: {x3: nn_eta0_tc150, x3u: nn_eta0_x3u_tc150}  # the input study, null in the paper config: kept here so that its code stays tested
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

@@ -109,6 +109,8 @@ def test_an_unknown_key_is_named(section, key):
     ("report.figure_campaigns", {"rnmpc": "test_rnmpc_eta", "nn": "nn_eta_tc15"},
      "report.figure_campaigns.nn = 'nn_eta_tc15'"),
     ("report.speed_campaign", "test_rnmpc", "report.speed_campaign = 'test_rnmpc'"),
+    ("report.feature_comparison", {"x3": "nn_eta0_tc150", "x3u": "nn_eta0_x3u_tc15"},
+     "report.feature_comparison.x3u = 'nn_eta0_x3u_tc15'"),
     ("report.noise", {"base": "nn_eta_tc150", "low": "nn_eta_tc150_noise01", "high": "nn_eta_tc150_noise030"},
      "report.noise.low = 'nn_eta_tc150_noise01'"),
     ("firmware.agreement", {"campaign": "nn_eta_tc15", "runs": [0]}, "firmware.agreement.campaign = 'nn_eta_tc15'"),

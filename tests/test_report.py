@@ -483,6 +483,20 @@ def test_minimal_report_compiles(tmp_path):
         assert piece in text, piece
 
 
+def test_a_config_without_the_input_study_says_so_and_where_to_find_it(tmp_path):
+    """``report.feature_comparison: null`` (the paper config): no input table, a line naming the key and the README."""
+    settings, inputs, ctx = _minimal(tmp_path)
+    settings = report_settings({**SMOKE_REPORT, "feature_comparison": None}, ("nmpc_bench", "nn_bench"))
+    outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
+    data = R.make_report(inputs, settings, ctx, {}, outputs, tmp_path, {})
+    assert data["training"]["features"] == [] and data["training"]["feature_study"] is False
+    text = " ".join(_text(outputs["pdf"]).split())
+    assert "is not flown in this config" in text and "feature_comparison: null" in text
+    with_study = D.build_report_data(inputs, report_settings(SMOKE_REPORT, ("nmpc_bench", "nn_bench")), ctx, {},
+                                     tmp_path)["training"]
+    assert with_study["feature_study"] is True
+
+
 def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
     settings, inputs, ctx = _minimal(tmp_path)
     (tmp_path / "nmpc.json").write_text(json.dumps({"median_s": 0.0123}))

@@ -134,7 +134,7 @@ def check_references(config: Mapping[str, Any]) -> None:
     need("campaigns", campaigns, "firmware.agreement.campaign", fw["agreement"]["campaign"])
     rep = config["report"]
     for group in ("figure_campaigns", "feature_comparison", "noise"):
-        for k, name in rep[group].items():
+        for k, name in (rep[group] or {}).items():  # feature_comparison may be null
             need("campaigns", campaigns, f"report.{group}.{k}", name)
     need("campaigns", campaigns, "report.speed_campaign", rep["speed_campaign"])
     if problems:

@@ -250,11 +250,13 @@ properties:
         required: [rnmpc, nn]
         properties: {rnmpc: {$ref: "#/$defs/name"}, nn: {$ref: "#/$defs/name"}}
       figure_run: {type: integer, minimum: 0}
-      feature_comparison:
-        type: object
-        additionalProperties: false
-        required: [x3, x3u]
-        properties: {x3: {$ref: "#/$defs/name"}, x3u: {$ref: "#/$defs/name"}}
+      feature_comparison:   # null: no input study in this run
+        oneOf:
+          - {type: "null"}
+          - type: object
+            additionalProperties: false
+            required: [x3, x3u]
+            properties: {x3: {$ref: "#/$defs/name"}, x3u: {$ref: "#/$defs/name"}}
       noise:
         type: object
         additionalProperties: false

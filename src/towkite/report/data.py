@@ -421,7 +421,7 @@ def _training(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: Repor
     losses = [{"model": m, "image": _image(inputs[f"fig_loss_{m}"], root)} for m in ctx.models
               if inputs.get(f"fig_loss_{m}")]
     features = []
-    for feat, camp in settings["feature_comparison"].items():
+    for feat, camp in (settings["feature_comparison"] or {}).items():  # null: no input study in this run
         r = by_campaign.get(camp)
         if r is None:
             continue
@@ -433,7 +433,7 @@ def _training(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: Repor
                          "violation_avg": violation_text(r["violation_avg_m"]),
                          "violation_max": violation_text(r["violation_max_m"]), "runs": count(r["runs"])})
     return {"layers": plain(ctx.layers), "width": plain(ctx.width), "models": models, "loss_figures": losses,
-            "features": features}
+            "features": features, "feature_study": settings["feature_comparison"] is not None}
 
 
 def _noise(settings: Mapping[str, Any], by_campaign: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:

@@ -12,7 +12,8 @@ def report_settings(section: Mapping[str, Any], optional_inputs: Collection[str]
 
     Keys: ``figure_campaigns`` (``rnmpc`` and ``nn``: the campaigns drawn in Fig. 2 and Fig. 3, one run of each),
     ``figure_run`` (the run index drawn), ``feature_comparison`` (network input ``x3``/``x3u`` → the closed-loop
-    campaign flying it), ``noise`` (``base``, ``low``, ``high``: the campaigns of the noise study),
+    campaign flying it, or None: no input study in this run), ``noise`` (``base``, ``low``, ``high``: the campaigns
+    of the noise study),
     ``speed_campaign`` (the RNMPC campaign whose ``solve_s`` column gives the in-loop solve time), ``require``
     (optional inputs, named by the workflow, the report must have), ``readme_skip_sections`` (headings of
     config/README.md left out of the decisions section), ``title``.

@@ -315,6 +315,10 @@ input's units squared (u²).
         "runs"),
        tr.features.map(r => (r.features, r.campaign, r.model, r.val_mse, r.thrust, r.violation_avg,
                              r.violation_max, r.runs)), left: 3)
+] else if not tr.feature_study [
+  *Input of the network.* The network is fed the paper's [θ̂, φ̂, ψ̂] (`x3`). The study against `x3u` (plus the
+  previous input u#sub[prev]) is not flown in this config (`report.feature_comparison: null`); config/README.md,
+  under `train`, has its results and the lines that fly it again.
 ]
 
 // ------------------------------------------------------------------------------------------ 8 noise
