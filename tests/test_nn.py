@@ -11,7 +11,7 @@ from towkite.model import wrap_angle
 from towkite.policy.controller import NetworkController
 from towkite.policy.dataset import build_pairs, split_by_run
 from towkite.policy.network import feature_vector, folded_layers, forward, load_weights, random_weights
-from towkite.policy.training import MLP, TrainConfig, load_model, save_artifacts, train_model
+from towkite.policy.training import MLP, ScaledLossGradient, TrainConfig, load_model, save_artifacts, train_model
 
 torch.set_num_threads(1)
 
@@ -67,6 +67,14 @@ def test_metrics_json_matches_recomputation(trained):
     assert not [p for p in paths["model.pt"].parent.iterdir() if ".tmp" in p.name]
 
 
+def test_saved_artifacts_are_the_same_bytes_for_the_same_network(trained, tmp_path):
+    """model.pt and weights.json depend on the network only, not on the temporary name they were written under."""
+    _, result, paths = trained
+    again = save_artifacts(result, tmp_path / "again")
+    for name in ("model.pt", "weights.json", "metrics.json"):
+        assert again[name].read_bytes() == paths[name].read_bytes(), name
+
+
 def test_export_round_trip_torch_vs_numpy(trained):
     _, result, paths = trained
     rng = np.random.default_rng(5)
@@ -91,6 +99,45 @@ def test_training_is_deterministic():
     for (ka, va), (kb, vb) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
         assert ka == kb and torch.equal(va, vb)
     assert a.val_loss == b.val_loss
+
+
+@pytest.mark.parametrize("n_in, layers, width, batch", [(3, 6, 10, 128), (4, 2, 5, 7), (3, 1, 1, 1)])
+def test_written_out_gradients_equal_autograd_bit_for_bit(n_in, layers, width, batch):
+    """The training's backward pass without autograd: the loss and every gradient are autograd's to the bit,
+    and so are the weights after Adam steps on them (a whole run of steps, a last short batch included)."""
+    rng = np.random.default_rng(n_in + layers + batch)
+    n = 5 * batch + max(1, batch // 3)
+    x = rng.normal(size=(n, n_in))
+    u = np.tanh(x @ rng.normal(size=n_in)) + 0.01 * rng.normal(size=n)
+    torch.manual_seed(layers)
+    ref = MLP(n_in, layers, width, tuple("abcd"[:n_in]), 10.0)
+    ref.set_scaling(x, u)
+    ours = MLP(n_in, layers, width, tuple("abcd"[:n_in]), 10.0)
+    ours.load_state_dict(ref.state_dict())
+    start_weight = ref.out.weight.detach().clone()
+    z, y = ref.scale_x(torch.as_tensor(x)).detach(), ref.scale_u(torch.as_tensor(u)).detach()
+    opt_ref = torch.optim.Adam(ref.parameters(), lr=1e-2, fused=True)
+    params = list(ours.parameters())
+    opt_ours = torch.optim.Adam(params, lr=1e-2, fused=True)
+    loss_gradient = ScaledLossGradient(ours)
+    for _ in range(2):
+        for start in range(0, n, batch):
+            zb, yb = z[start : start + batch], y[start : start + batch]
+            opt_ref.zero_grad(set_to_none=True)
+            loss_ref = torch.mean((ref.forward_scaled(zb) - yb) ** 2)
+            loss_ref.backward()
+            loss, grads = loss_gradient(zb, yb)
+            assert torch.equal(loss, loss_ref.detach())
+            assert [g.shape for g in grads] == [p.shape for p in params]
+            for p, g in zip(ref.parameters(), grads, strict=True):
+                assert torch.equal(p.grad, g), (p.shape, float((p.grad - g).abs().max()))
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g
+            opt_ref.step()
+            opt_ours.step()
+    for (name, a), b in zip(ref.state_dict().items(), ours.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    assert not torch.equal(ours.out.weight, start_weight)  # the steps moved the weights
 
 
 def test_training_from_an_initial_network_keeps_its_scalings_and_starts_from_its_fit(trained):

@@ -111,7 +111,7 @@ def write_text_atomic(text: str, path: str | os.PathLike) -> None:
 def replace_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path:
     """Call ``writer(tmp)`` on a temporary file beside ``path``, then rename it onto ``path`` atomically.
 
-    For writers that need a file name (``torch.save``, ``fig.savefig``, ``DataFrame.to_csv``); the
+    For writers that need a file name (``fig.savefig``, ``DataFrame.to_csv``); the
     temporary name ends in ``.tmp``, so a writer that infers the format from the suffix must be told it.
     On any failure the temporary file is removed and ``path`` is left as it was.
     """

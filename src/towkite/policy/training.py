@@ -211,6 +211,62 @@ class TrainResult:
     metrics: dict = field(default_factory=dict)
 
 
+class ScaledLossGradient:
+    """The scaled mean squared error of eq. (7) on a mini-batch and its gradient, without autograd.
+
+    Parameters
+    ----------
+    model : MLP
+        The network whose parameters are differentiated; they are read at every call (the optimiser's
+        in-place updates are seen).
+
+    Notes
+    -----
+    The backward pass is written out with the kernels and the operand order that torch's autograd uses for
+    these operations (``linear`` = ``addmm(b, a, Wᵀ)``: dW = gᵀ a, db = Σ_rows g, da = g W; ``tanh``:
+    ``tanh_backward(g, a)``; the mean of the square: (2 d)·(1/n)), so the loss and the gradients equal
+    ``loss.backward()``'s bit for bit (tested) and the training its weights. At this size a training step is
+    interpreter and dispatch overhead, most of it the autograd graph: written out, an epoch takes 0.6 of the
+    time (config/README.md, ``train``).
+    """
+
+    def __init__(self, model: MLP) -> None:
+        layers = [*model.hidden, model.out]
+        self._weights = [layer.weight for layer in layers]
+        self._weights_t = [layer.weight.t() for layer in layers]  # views: they follow the in-place updates
+        self._biases = [layer.bias for layer in layers]
+
+    @torch.no_grad()
+    def __call__(self, z: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Loss and gradient at standardised inputs ``z`` (n, n_in) and targets ``y`` (n,).
+
+        Returns
+        -------
+        loss : torch.Tensor
+            ``mean((N_s(z) - y)^2)``, a 0-d tensor.
+        gradients : list of torch.Tensor
+            d loss / d p for every p of ``model.parameters()``, in that order and with its shape.
+        """
+        last = len(self._weights) - 1
+        acts = [z]
+        for k in range(last):
+            acts.append(torch.tanh(torch.addmm(self._biases[k], acts[-1], self._weights_t[k])))
+        d = torch.addmm(self._biases[last], acts[-1], self._weights_t[last]).squeeze(-1) - y
+        loss = torch.mean(d**2)
+        g = ((2.0 * d) * (1.0 / d.numel())).unsqueeze(-1)  # mean's 1/n times pow's 2 d, as autograd multiplies
+        grads: list[torch.Tensor] = [d] * (2 * last + 2)  # placeholders, each overwritten below
+        for k in range(last, -1, -1):
+            if k < last:
+                g = _TANH_BACKWARD(g, acts[k + 1])
+            grads[2 * k], grads[2 * k + 1] = torch.mm(g.t(), acts[k]), g.sum(0)
+            if k > 0:
+                g = torch.mm(g, self._weights[k])
+        return loss, grads
+
+
+_TANH_BACKWARD = torch.ops.aten.tanh_backward.default
+
+
 def _errors(model: MLP, pairs: Pairs) -> tuple[float, float]:
     err = model.predict(pairs.x) - pairs.u
     return float(np.mean(err**2)), float(np.max(np.abs(err)))
@@ -261,7 +317,8 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
             y_tr = model.scale_u(torch.as_tensor(tr.u))
             z_va = model.scale_x(torch.as_tensor(va.x))
             y_va = model.scale_u(torch.as_tensor(va.u))
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)  # one kernel per step: ~2x faster on CPU
+        params, loss_gradient = list(model.parameters()), ScaledLossGradient(model)
+        opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)  # one kernel per step: ~2x faster on CPU
         n = len(y_tr)
         best, best_epoch, best_state, wait = math.inf, 0, copy.deepcopy(model.state_dict()), 0
         train_hist: list[float] = []
@@ -272,12 +329,12 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
             z_ep, y_ep = z_tr[perm], y_tr[perm]  # the epoch's order once; its batches are slices (no copies)
             losses = []
             for start in range(0, n, cfg.batch_size):
-                opt.zero_grad(set_to_none=True)
-                loss = torch.mean((model.forward_scaled(z_ep[start : start + cfg.batch_size])
-                                   - y_ep[start : start + cfg.batch_size]) ** 2)  # eq. (7), scaled
-                loss.backward()
+                loss, grads = loss_gradient(z_ep[start : start + cfg.batch_size],
+                                            y_ep[start : start + cfg.batch_size])  # eq. (7), scaled
+                for param, grad in zip(params, grads, strict=True):
+                    param.grad = grad
                 opt.step()
-                losses.append(loss.detach())
+                losses.append(loss)
             total = 0.0  # summed as before, batch by batch, after the epoch (no .item() between steps)
             for start, batch_loss in zip(range(0, n, cfg.batch_size), losses):
                 total += batch_loss.item() * (min(n, start + cfg.batch_size) - start)
@@ -394,6 +451,14 @@ def _write_json(obj: Any) -> Callable[[Path], None]:
     return write
 
 
+def _save_torch(obj: Any) -> Callable[[Path], None]:
+    def write(tmp: Path) -> None:
+        with tmp.open("wb") as handle:  # a file object, not a name: the archive inside is then called "archive",
+            torch.save(obj, handle)  # not after the temporary file, and the same model gives the same bytes
+
+    return write
+
+
 def plot_loss(result: TrainResult, title: str = ""):
     """Figure of the scaled training/validation loss per epoch (log scale), best epoch marked."""
     from matplotlib.figure import Figure
@@ -416,7 +481,7 @@ def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png")}
-    replace_atomic(paths["model.pt"], lambda tmp: torch.save(model_state(result.model), tmp))
+    replace_atomic(paths["model.pt"], _save_torch(model_state(result.model)))
     replace_atomic(paths["weights.json"], _write_json(export_weights(result.model)))
     replace_atomic(paths["metrics.json"], _write_json(result.metrics))
     fig = plot_loss(result, title=f"{out.name}: {result.metrics.get('features', '')}, "
