@@ -16,7 +16,7 @@ from typing import Any
 import jsonschema
 import yaml
 
-__all__ = ["ConfigError", "validate_config", "check_references"]
+__all__ = ["ConfigError", "readme_anchor", "validate_config", "check_references"]
 
 
 class ConfigError(ValueError):
@@ -32,6 +32,36 @@ def _is_number(_checker: Any, value: Any) -> bool:
 
 
 _TYPES = jsonschema.Draft202012Validator.TYPE_CHECKER.redefine_many({"integer": _is_integer, "number": _is_number})
+#: Mappings whose keys the user names: config/README.md has one entry for all of a mapping's entries (``<name>``).
+_USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
+#: Groups whose fields are rows of the group's entry in config/README.md, not entries of their own.
+_GROUP_ENTRIES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
+                  ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
+                  ("nmpc", "fatrop_extra")}
+
+
+def readme_anchor(path: Iterable[Any]) -> str:
+    """The entry of a config key in the configuration reference: ``config/README.md#<anchor>``.
+
+    Its heading is the key's path with ``: `` between the levels (``nmpc: horizon`` → ``#nmpc-horizon``); a
+    user-chosen name is written ``<name>`` (``campaigns: <name>`` → ``#campaigns-name``, whose table has every
+    field of a campaign), a field of a small group is its group's entry, list indices are left out, and the empty
+    path is the ``Keys`` section. ``tests/test_docs.py`` checks that every key of the configs has its entry here.
+    """
+    parts: list[str] = []
+    for p in path:
+        if isinstance(p, int):
+            continue
+        if tuple(parts) in _USER_NAMED:
+            parts.append("name")
+            break
+        if tuple(parts) in _GROUP_ENTRIES:
+            break
+        parts.append(str(p))
+    anchor = "-".join(parts).lower() if parts else "keys"
+    return f"config/README.md#{anchor}"
+
+
 _StrictValidator = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=_TYPES)
 
 
@@ -49,7 +79,8 @@ def _explain(err: jsonschema.ValidationError) -> str:
         return (f"{where}{missing} is missing: every key is required (no hidden defaults); copy it from "
                 "config/config.yaml and adjust it")
     if err.validator in ("additionalProperties", "unevaluatedProperties"):
-        return f"{key}: {err.message}; remove or rename the key (the section's keys are listed in config/README.md)"
+        return (f"{key}: {err.message}; remove or rename the key (the section's keys are listed in "
+                f"{readme_anchor(err.absolute_path)})")
     if err.validator in ("type", "oneOf", "anyOf") and isinstance(value, float) and not math.isfinite(value):
         return f"{key} = {value!r}: numbers must be finite (NaN and inf are refused); set a finite value"
     if err.validator == "type" and err.validator_value == "integer" and isinstance(value, float):
@@ -58,7 +89,7 @@ def _explain(err: jsonschema.ValidationError) -> str:
         return f"{key} = {value!r} must be a whole number (an integer)"
     if err.validator == "not" and err.validator_value == {"required": ["model"]}:
         return f"{key}.model: only a network campaign (controller nn or nnq) names a model; remove the key"
-    return f"{key} = {value!r}: {err.message}; see config/README.md for the allowed values"
+    return f"{key} = {value!r}: {err.message}; see {readme_anchor(err.absolute_path)} for the allowed values"
 
 
 def validate_config(config: Mapping[str, Any], schema_path: str | Path) -> None:
