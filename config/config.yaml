@@ -1,5 +1,5 @@
 # Paper-scale configuration: `snakemake --cores 2` reproduces the whole paper with it.
-# Every key is documented in config/README.md; the schema is workflow/schemas/config.schema.yaml.
+# Every key is documented in config/README.md#keys; the schema is workflow/schemas/config.schema.yaml.
 seed: 20190318              # root of every random draw (with the draw-set name and the run index)
 
 kite:                       # Table I; area and tether length: docs/design.md
@@ -35,11 +35,11 @@ nmpc:                       # paper eq. (8), (14), (15)
   max_iter: 200
   tol: 1.0e-6                # IPOPT tolerance (and fatrop's when fatrop_tol is null)
   fatrop_tol: 1.0e-4          # tree_ip and fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
-  mu_init: 0.1                # tree_ip / fatrop initial barrier parameter: IPOPT's; +3.9 % closed-loop thrust over 3e-2 (config/README.md)
+  mu_init: 0.1                # tree_ip / fatrop initial barrier parameter: IPOPT's; +3.9 % closed-loop thrust over 3e-2 (config/README.md#nmpc-mu_init)
   compiled: true              # fatrop: exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
   bound_push: 5.0e-2           # tree_ip / fatrop bound_push
   layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
-  warm_start: primal_dual     # tree_ip: primal_dual (warm multipliers: 23 % fewer iterations, config/README.md) or primal
+  warm_start: primal_dual     # tree_ip: primal_dual (warm multipliers: 23 % fewer iterations, config/README.md#nmpc-warm_start) or primal
 
 draws:                      # the boxes random draws come from
   E0: [4.0, 6.0]
@@ -87,23 +87,23 @@ failure_budget:             # a campaign whose failed controller calls exceed bo
   max_rate: 0.01            # fraction of its controller calls
   max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
   lost_run_window_s: 10.0   # labels of a lost run (the network took the kite out of the NMPC's box) from this long
-                            # before the loss on are counted apart, outside the budget [s] (config/README.md)
+                            # before the loss on are counted apart, outside the budget [s] (config/README.md#failure_budget-lost_run_window_s)
 
-verification:               # paper §IV-B/§VI-C; the rules, the window and the rounding: config/README.md
+verification:               # paper §IV-B/§VI-C; the rules, the window and the rounding: config/README.md#verification
   rule: certified           # the η the backoff campaigns fly: certified (below) or paper (largest violating η of the sweep)
   certified:                # η = next grid step above (largest RNMPC dip + margin_m); towkite.verify.certified
     dip_campaigns: [train_eta0, eta_sweep]   # RNMPC runs whose whole-run dips d = η - min(h - h_min) propose η
-    margin_m: 2.5           # the network's allowance on top of the largest RNMPC dip [m] (config/README.md)
+    margin_m: 2.5           # the network's allowance on top of the largest RNMPC dip [m] (config/README.md#verification-certified-margin_m)
     tail_quantile: 0.8      # the tail check: exceedances of this pooled dip quantile, low against high η
   certificates:             # each once, on its own fresh draws; passes iff the 95 % Clopper-Pearson bound >= target
     host: {campaign: cert_host, target: 0.99, fresh: true}
     hil: {campaign: cert_hil, target: 0.99, fresh: true}
     rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}   # Table II's 60 runs: at best 0.951, reported
   joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - 2 x 0.05 (Bonferroni)
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_3, cert_hil_3, cert_host_4, cert_hil_4]   # flown or seen before (config/README.md): no fresh certificate may use them
+  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_3, cert_hil_3, cert_host_4, cert_hil_4]   # flown or seen before (config/README.md#verification-spent_draw_sets): no fresh certificate may use them
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
-                            # 70 s = the runs the backoff protects (30 s left violations: config/README.md)
+                            # 70 s = the runs the backoff protects (30 s left violations: config/README.md#verification-window_s)
   eta_grid_m: 0.5           # backoff η = smallest multiple strictly above η_sat [m] (4.7 -> 5.0)
   eta_override: null        # null: use the computed η; a number [m] (e.g. 5.0, the paper's) pins it
   curve: {eta_min: 0.0, eta_max: 10.0, step: 0.05}   # η grid on which p_sat is evaluated [m]
@@ -119,7 +119,7 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
 train:                      # paper §III eq. (7), §VI-B: the network approximation (towkite.policy.training)
   layers: 6                 # L hidden layers (int >= 1)
   width: 10                 # M tanh neurons per hidden layer (int >= 1)
-  features: x3              # default input (measured, config/README.md): x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev
+  features: x3              # default input (measured, config/README.md#train-features): x3 = [θ̂, φ̂, wrap(ψ̂)] (paper) or x3u = + u_prev
   lr: 1.0e-3                # Adam learning rate (> 0)
   batch_size: 128           # mini-batch size (int >= 1)
   max_epochs: 2000          # upper bound on the epochs (int >= 1)
@@ -139,7 +139,7 @@ firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
   icount_shift: 6           # QEMU -icount shift: 2^6 ns per instruction (1.6 SysTick ticks each)
   stack_reserve: 4096       # [bytes] stack set aside by the linker (checked against 96 kB RAM)
   timeout_s: 5.0            # host reply timeout per request [s]
-  reply_poll_s: 0.0         # HIL campaigns: poll a reply this long before blocking [s]; 0 = block (config/README.md)
+  reply_poll_s: 0.0         # HIL campaigns: poll a reply this long before blocking [s]; 0 = block (config/README.md#firmware-reply_poll_s)
   campaign_link: semihost   # HIL campaigns' serial link: semihost (the emulator's pipes, same numbers, ~4x cheaper) or uart
   check_steps: 40           # steps of the post-build run measuring the stack high-water mark
   timing_steps: 200         # steps of the timing run (controller every step: t_c = t_e)
@@ -152,7 +152,7 @@ firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
 report:                     # the PDF (towkite.report)
   figure_campaigns: {rnmpc: test_rnmpc_eta, nn: nn_eta_tc150}   # Fig. 2/3: same run of both, at the backoff η
   figure_run: 0             # run index drawn in Fig. 2/3
-  feature_comparison: null  # the x3 / x3u input study: null (settled, config/README.md `train`) or {x3: <campaign>, x3u: <campaign>}
+  feature_comparison: null  # the x3 / x3u input study: null (settled, config/README.md#report-feature_comparison) or {x3: <campaign>, x3u: <campaign>}
   noise: {base: nn_eta_tc150, low: nn_eta_tc150_noise001, high: nn_eta_tc150_noise030}
   speed_campaign: test_rnmpc_eta0   # campaign whose solve_s column gives the in-loop NMPC time
   require: []               # optional artifacts that must exist: nmpc_bench, nn_bench, hil_agreement

@@ -69,7 +69,7 @@ failure_budget:             # a campaign whose failed controller calls exceed bo
   max_rate: 0.01            # fraction of its controller calls
   max_count: 5              # calls (so one fallback in a 40-call smoke campaign passes)
   lost_run_window_s: 10.0   # labels of a lost run (the network took the kite out of the NMPC's box) from this long
-                            # before the loss on are counted apart, outside the budget [s] (config/README.md)
+                            # before the loss on are counted apart, outside the budget [s] (config/README.md#failure_budget-lost_run_window_s)
 
 verification:
   rule: certified

@@ -97,7 +97,8 @@ class KiteModel:
         ψ̇ = v_a/L u + φ̇ cos θ. Here ``v_a/L`` is one product ``w = (v0/L) E cos θ`` and ``v_a tan θ/(L E)`` is its
         exact simplification ``(v0/L) sin θ``: the same equations without tan and with one division (by sin θ)
         where the paper's form has four. Divisions cost several multiplications in the NMPC's derivatives (the
-        Hessian of an RK4 step: 154 → 63 of them) and far more in the firmware's soft floats (config/README.md).
+        Hessian of an RK4 step: 154 → 63 of them) and far more in the firmware's soft floats
+        (docs/measurements.md#2026-12-22-under-3-ms-a-solve).
         """
         x, u, E0, v0 = self._symbols
         theta, psi = x[0], x[2]  # φ does not enter the right-hand side

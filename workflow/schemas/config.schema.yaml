@@ -1,6 +1,6 @@
 $schema: "https://json-schema.org/draft/2020-12/schema"
 description: >-
-  Configuration of the towing-kite reproduction, documented key by key in config/README.md. Closed: every
+  Configuration of the towing-kite reproduction, documented key by key in config/README.md#keys. Closed: every
   section lists its keys, every key is required (there are no hidden defaults), an unknown key is an error.
   towkite.configuration checks it with a strict type checker: an "integer" is an integer (2.0 is not), a
   "number" is finite (NaN and inf are not numbers).

@@ -5,8 +5,8 @@ and always reaps the process. The frames travel over one of two links (:data:`LI
 
 * ``uart``: the emulated CMSDK UART0 on a Unix-domain stream socket, the link of the images a chip runs
   (``firmware.elf``, ``firmware_q.elf``). A Unix socket rather than loopback TCP: the same bytes at about 9 % less
-  QEMU CPU per closed-loop step (config/README.md). The UART holds one received byte, so every byte is a round
-  trip between QEMU's I/O thread and its CPU thread.
+  QEMU CPU per closed-loop step (docs/measurements.md#2026-12-18-cheaper-steps-outside-the-solver). The UART holds
+  one received byte, so every byte is a round trip between QEMU's I/O thread and its CPU thread.
 * ``semihost``: ARM semihosting reads and writes of two named pipes in QEMU's working directory, a whole frame per
   system call, for the images built with ``LINK=semihost`` (``firmware_semihost.elf``, ``firmware_q_semihost.elf``;
   emulator only: on a chip without a debugger a semihosting call faults). The firmware's EKF and network are the
@@ -158,7 +158,8 @@ class QemuTarget:
         How long a reply is polled for, without sleeping, before the blocking wait [s]; 0 disables it, in
         [0, timeout_s). On a virtual machine an idle core takes long to wake, and polling keeps the waiting
         core awake for the fraction of a millisecond a step takes; on a loaded machine the poll takes the core
-        QEMU needs (config ``firmware.reply_poll_s``; config/README.md has the measurements).
+        QEMU needs (config ``firmware.reply_poll_s``; the measurements:
+        docs/measurements.md#2026-12-14-hil-replies-polling-against-blocking).
     start_timeout_s : float
         Time allowed for QEMU to open its socket, or the firmware its pipes [s].
     link : {"uart", "semihost"}

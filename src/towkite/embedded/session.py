@@ -66,7 +66,7 @@ class HilSettings:
         missing = [k for k in cls.CONFIG_KEYS if k not in firmware]
         if missing:
             raise KeyError(f"config firmware section lacks {', '.join(f'firmware.{k}' for k in missing)} "
-                           f"(see config/README.md)")
+                           f"(see config/README.md#firmware)")
         poll, timeout = float(firmware["reply_poll_s"]), float(firmware["timeout_s"])
         if not 0.0 <= poll < timeout:
             raise ValueError(f"firmware.reply_poll_s must be in [0, firmware.timeout_s = {timeout}) s, got {poll!r}")

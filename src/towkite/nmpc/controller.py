@@ -187,7 +187,8 @@ class MultiStageNMPC:
         entry, Ê0 and v̂0 included) is handed to no solver: the call is a failure with the status
         ``Estimate_Out_Of_Bounds`` and its fallback. A solve warm-started from the shifted previous plan that does
         not converge is retried once from the cold guess; only if that fails too is the fallback applied. After
-        any failure the next call starts cold (config/README.md, "warm start", gives the reason).
+        any failure the next call starts cold (docs/measurements.md#2026-12-13-the-model-choices-measured
+        gives the reason).
 
         Raises
         ------

@@ -34,7 +34,8 @@ from towkite.nmpc.problem import N_PARAM, N_SCEN, NUS, NXS, MultiStageNLP, NMPCS
 #: Functions of the generated library (and the names nlpsol's factory asks for).
 NLP_FUNCTIONS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l")
 
-#: Compiler flags of the NLP library (-O2: a short compile; config/README.md, nmpc, on the flags).
+#: Compiler flags of the NLP library (-O2: a short compile; on the flags:
+#: docs/measurements.md#2026-12-14-fatrop-time-per-solve-and-tuning).
 CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno")
 
 

@@ -41,7 +41,7 @@ FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bou
 
 @dataclass(frozen=True)
 class NMPCSettings:
-    """Settings of the multi-stage NMPC (config section ``nmpc``; config/README.md explains each value).
+    """Settings of the multi-stage NMPC (config section ``nmpc``; config/README.md#nmpc explains each value).
 
     Attributes
     ----------
@@ -178,7 +178,7 @@ class NMPCSettings:
         missing = [key for key in keys if key not in cfg]
         if missing:
             raise ValueError(f"config section nmpc lacks {', '.join(missing)}; set them there "
-                             "(config/config.yaml has every key, config/README.md explains them)")
+                             "(config/config.yaml has every key, config/README.md#nmpc explains them)")
         unknown = sorted(set(cfg) - set(keys))
         if unknown:
             raise ValueError(f"config section nmpc has unknown keys {', '.join(unknown)}; "

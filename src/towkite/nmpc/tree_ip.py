@@ -18,7 +18,7 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   A solve asked to (``warm_duals_next``, set by the controller for a warm-started call) starts from them shifted by
   one stage instead of IPOPT's initial ones; the primal guess is the caller's either way. That first barrier
   problem is what finds the better minima, and warm multipliers solve it in about 3 iterations instead of 7.6
-  (config/README.md, "Warm multipliers"). :meth:`TreeIPSolver.warm_state` and
+  (docs/measurements.md#2026-12-18-warm-multipliers-warm_start-primal_dual). :meth:`TreeIPSolver.warm_state` and
   :meth:`TreeIPSolver.restore_warm_state` copy them out and back, so a replay starts where the recording did.
 * **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
   Hessian), generated into the same C file with common subexpressions merged (``cse``: the same operations on the

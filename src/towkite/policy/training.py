@@ -227,7 +227,7 @@ class ScaledLossGradient:
     ``tanh_backward(g, a)``; the mean of the square: (2 d)·(1/n)), so the loss and the gradients equal
     ``loss.backward()``'s bit for bit (tested) and the training its weights. At this size a training step is
     interpreter and dispatch overhead, most of it the autograd graph: written out, an epoch takes 0.6 of the
-    time (config/README.md, ``train``).
+    time (docs/measurements.md#2026-12-24-training-without-autograd-two-reproductions).
     """
 
     def __init__(self, model: MLP) -> None:

@@ -7,7 +7,8 @@ the one CasADi model. The same discrete map and Jacobian feed the generated C EK
 The update is filterpy's ``filterpy.kalman.update`` (Joseph form) written out: the same numpy calls on the same
 operands in the same order, so the same numbers to the bit (``tests/test_ekf.py`` compares it with filterpy's
 function), without that function's per-call argument handling (reshapes, scalar checks, a new identity matrix), which
-was over a third of a host closed-loop step (config/README.md has the measurements). The prediction evaluates the
+was over a third of a host closed-loop step (docs/measurements.md#2026-12-18-cheaper-steps-outside-the-solver has the
+measurements). The prediction evaluates the
 CasADi map on bound buffers (:mod:`towkite.casadi_buffer`) into a dense F allocated once. The estimates equal
 filterpy's class-based filter's to 1e-12 (``tests/test_ekf.py``).
 """

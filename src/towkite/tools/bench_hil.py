@@ -31,7 +31,8 @@ from towkite.policy.network import load_weights, random_weights
 from towkite.sim.closed_loop import LoopTiming, initial_estimate, simulate_run
 from towkite.sim.draws import DrawBoxes, draw_run
 
-#: Columns that may differ between the links: the network's time from its SysTick count (see config/README.md).
+#: Columns that may differ between the links: the network's time from its SysTick count
+#: (see docs/design.md#the-hil-link).
 TIMED_COLUMNS = ("solve_s",)
 
 

@@ -47,9 +47,10 @@ X_START = np.array([0.6, 0.1, 0.3])  # [rad], inside the initial-state box of th
 E0_NOMINAL, V0_NOMINAL = 5.0, 10.0
 #: Two solves reached the same local minimum when their objectives differ by at most this (cost units).
 SAME_MINIMUM_DF = 1e-2
-#: What the paper problem's solve should reach on a 2-core laptop (config/README.md, "The solver, tree_ip"): median
-#: and mean wall time per closed-loop solve [s], speed-ups over fatrop and do-mpc measured in the same run, and
-#: |Δu₀| against the references where both reach the same minimum.
+#: What the paper problem's solve should reach on a 2-core laptop
+#: (docs/measurements.md#2026-12-18-the-four-chains-in-simd-lanes): median and mean wall time per closed-loop
+#: solve [s], speed-ups over fatrop and do-mpc measured in the same run, and |Δu₀| against the references where
+#: both reach the same minimum.
 TARGETS = {"median_s": 0.003, "mean_s": 0.004, "speedup_vs_fatrop": 7.0, "speedup_vs_dompc": 50.0,
            "agreement_max_abs_du": 1e-3}
 #: The targets ``meets_targets`` checks (the agreement is reported per state, not as one figure), and the speed-ups
@@ -192,7 +193,8 @@ def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int
 def _same_min_max(base: dict) -> float | None:
     """Largest |Δu0| over the states where both solvers reached the same local minimum.
 
-    Same minimum: objectives within :data:`SAME_MINIMUM_DF` (config/README.md, nmpc, explains the margin).
+    Same minimum: objectives within :data:`SAME_MINIMUM_DF` (docs/measurements.md#2026-12-13-fatrop-settings
+    explains the margin).
     """
     du, df = np.asarray(base["du"]), np.asarray(base["df"])
     same = np.abs(df) <= SAME_MINIMUM_DF

@@ -46,7 +46,7 @@ from towkite.sim.ekf import KiteEKF
 #: Campaigns whose first runs are recorded.
 RECORDED_CAMPAIGNS = ("train_eta0", "eta_sweep")
 
-#: Variants measured by default (config/README.md, nmpc, "fatrop: where a solve's time goes").
+#: Variants measured by default (docs/measurements.md#2026-12-14-fatrop-time-per-solve-and-tuning).
 DEFAULT_VARIANTS = (
     "solver=fatrop",
     "mu_init=1e-2",

@@ -86,7 +86,7 @@ def _fit_one(kind: str, x: np.ndarray, y: np.ndarray, grid: np.ndarray, random_s
         model = f"GaussianProcessClassifier(C*RBF, Laplace) on standardized eta (seed {random_state})"
     pipe = make_pipeline(StandardScaler(), clf)
     # Tiny dense problems: BLAS threads only oversubscribe the cores the simulator jobs are using
-    # (config/README.md, verification, has the measurement).
+    # (config/README.md#verification-random_state).
     with threadpool_limits(limits=1), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         pipe.fit(x.reshape(-1, 1), y)

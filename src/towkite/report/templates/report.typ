@@ -317,8 +317,8 @@ input's units squared (u²).
                              r.violation_max, r.runs)), left: 3)
 ] else if not tr.feature_study [
   *Input of the network.* The network is fed the paper's [θ̂, φ̂, ψ̂] (`x3`). The study against `x3u` (plus the
-  previous input u#sub[prev]) is not flown in this config (`report.feature_comparison: null`); config/README.md,
-  under `train`, has its results and the lines that fly it again.
+  previous input u#sub[prev]) is not flown in this config (`report.feature_comparison: null`); `config/README.md#report-feature_comparison` has the lines
+  that fly it again, `docs/measurements.md#2026-12-14-network-input-x3-against-x3u` its results.
 ]
 
 // ------------------------------------------------------------------------------------------ 8 noise
