@@ -4,8 +4,9 @@
   at the top of its ``Keys`` section: a key's entry is a heading named by its path with ``: `` between the levels
   (``#### nmpc: horizon`` for ``nmpc.horizon``, anchor ``nmpc-horizon``); a mapping whose keys are names the user
   chooses (:data:`USER_NAMED`) has one heading for its entries, ``campaigns: `<name>``` (anchor
-  ``campaigns-name``), and a field of such an entry, or of a small fixed group (:data:`FIELD_TABLES`), is a row
-  of the table under its parent's heading, the field in backticks in the first cell.
+  ``campaigns-name``), and a field of such an entry, or of a small group (:data:`FIELD_TABLES`), is a row of the
+  table under its parent's heading, the field in backticks in the first cell. The keys inside
+  :data:`FREE_MAPPINGS` (fatrop's options) are not config keys.
 * Every link to an anchor of a Markdown file, from code, config, docs, tests and the READMEs, names a heading that
   exists in that file (GitHub's slugs).
 * ``config/README.md`` stays a reference: below 500 lines.
@@ -37,8 +38,9 @@ USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 #: Groups whose fields are documented as rows of the group's table, not as headings of their own (besides the
 #: entries of :data:`USER_NAMED`, whose fields are table rows too).
 FIELD_TABLES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
-                ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
-                ("nmpc", "fatrop_extra")}
+                ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison")}
+#: Mappings whose keys are not config keys (fatrop's own options): the mapping has its entry, its keys none.
+FREE_MAPPINGS = {("nmpc", "fatrop_extra")}
 NAME = "<name>"
 
 #: Where links to Markdown anchors are looked for (relative to the repository root).
@@ -104,7 +106,7 @@ def key_paths(node: Any, path: tuple[str, ...] = ()) -> Iterator[tuple[str, ...]
         for item in node:
             yield from key_paths(item, path)
         return
-    if not isinstance(node, dict):
+    if not isinstance(node, dict) or path in FREE_MAPPINGS:
         return
     if path in USER_NAMED:
         entry = (*path, NAME)
@@ -259,8 +261,15 @@ def test_the_slugs_are_githubs() -> None:
     assert slug("IPOPT's lower minima and mu_init 0.1") == "ipopts-lower-minima-and-mu_init-01"
 
 
+def test_free_mappings_are_not_walked() -> None:
+    paths = list(key_paths({"nmpc": {"fatrop_extra": {"barrier_tol_factor": 100}}}))
+    assert paths == [("nmpc",), ("nmpc", "fatrop_extra")]
+    assert missing_entries(REFERENCE.read_text(encoding="utf-8"), paths) == []
+
+
 @pytest.mark.parametrize("path, anchor", [
     (("nmpc", "horizon"), "nmpc-horizon"),
+    (("nmpc", "fatrop_extra", "barrier_tol_factor"), "nmpc-fatrop_extra"),
     (("campaigns", "train_eta0", "runs"), "campaigns-name"),
     (("verification", "curve", "step"), "verification-curve"),
     (("verification", "runs_needed", 0, "epsilon"), "verification-runs_needed"),
