@@ -95,12 +95,12 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
     dip_campaigns: [train_eta0, eta_sweep]   # RNMPC runs whose whole-run dips d = η - min(h - h_min) propose η
     margin_m: 2.5           # the network's allowance on top of the largest RNMPC dip [m] (config/README.md)
     tail_quantile: 0.8      # the tail check: exceedances of this pooled dip quantile, low against high η
-  certificates:             # each once, on its own fresh draws; passes iff the 95 % Clopper-Pearson bound >= target
-    host: {campaign: cert_host, target: 0.99, fresh: true}
-    hil: {campaign: cert_hil, target: 0.99, fresh: true}
-    rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}   # Table II's 60 runs: at best 0.951, reported
-  joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - 2 x 0.05 (Bonferroni)
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_3, cert_hil_3, cert_host_4, cert_hil_4]   # flown or seen before (config/README.md): no fresh certificate may use them
+  certificates:             # each a ledger statement flown once on fresh draws; passes iff its Clopper-Pearson bound at the statement's δ >= target
+    host: {campaign: cert_host, target: 0.99}
+    hil: {campaign: cert_hil, target: 0.99}
+  joint_certificates: [host, hil]   # stated together: both hold with confidence >= 1 - Σ δ over their families' statements (Bonferroni)
+  ledger: verification/ledger.csv   # every certificate statement, registered before it flies, its result, the spent draw sets (append-only; the pipeline never writes it)
+  family: {name: family-1, delta: 0.0025, budget: 20}   # new statements: δ each, at most budget of them, so all hold with confidence >= 1 - 20 x 0.0025 = 95 %
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md)

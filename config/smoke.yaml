@@ -75,11 +75,11 @@ verification:
   rule: certified
   certified: {dip_campaigns: [train_eta0, eta_sweep], margin_m: 2.0, tail_quantile: 0.8}
   certificates:             # at these sizes they are expected to fail (6 and 2 runs cannot reach 0.99)
-    host: {campaign: cert_host, target: 0.99, fresh: true}
-    hil: {campaign: cert_hil, target: 0.99, fresh: true}
-    rnmpc: {campaign: test_rnmpc_eta, target: 0.95, fresh: false}
+    host: {campaign: cert_host, target: 0.99}
+    hil: {campaign: cert_hil, target: 0.99}
   joint_certificates: [host, hil]
-  spent_draw_sets: [guarantee, test, cert_host, cert_hil, cert_host_2, cert_hil_2, cert_host_3, cert_hil_3, cert_host_4, cert_hil_4]
+  ledger: tests/fixtures/smoke-ledger.csv   # the smoke run's own ledger (a fixture), never the paper's
+  family: {name: family-1, delta: 0.0025, budget: 20}
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration
   eta_grid_m: 0.5

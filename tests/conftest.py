@@ -34,8 +34,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-#: What a working copy of the pipeline needs (firmware/ holds inputs of the firmware rules).
-WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware", "profiles", "src")
+#: What a working copy of the pipeline needs (firmware/ holds inputs of the firmware rules; verification/ and
+#: tests/fixtures/ the paper's and the smoke config's certificate ledgers).
+WORKFLOW_ITEMS = ("Snakefile", "workflow", "config", "firmware", "profiles", "src", "verification", "tests/fixtures")
 SMOKE_TIMEOUT_S = 1200
 
 

@@ -8,10 +8,12 @@ import pandas as pd
 import pytest
 from scipy import stats
 
+from ledgers import ledger_text, spent_row
 from towkite.policy.dataset import build_pairs, pool_pairs
 from towkite.sim.control import ControlOutcome, LabelledController
-from towkite.verify.certificates import CERTIFICATE_FIELDS, certificate, check_fresh_draws, joint_claim
+from towkite.verify.certificates import certificate, check_fresh_draws
 from towkite.verify.certified import certified_backoff, dip_summary, run_dips, scenario_epsilon, tail_dependence
+from towkite.verify.ledger import parse_ledger
 
 
 # ------------------------------------------------------------------------------------- the certified rule
@@ -94,30 +96,22 @@ SPEC = {"controller": "nn", "model": "deployed", "source": "host", "t_c": 0.15, 
         "duration": 0.25, "draw_set": "cert_host", "runs": 1000, "eta": "backoff"}
 
 
-@pytest.mark.parametrize("runs, violating, passed", [(1000, 4, True), (1000, 5, False), (300, 0, True),
-                                                     (300, 1, False)])
-def test_a_certificate_passes_iff_its_clopper_pearson_bound_reaches_the_target(runs, violating, passed):
-    cert = certificate("host", {**SPEC, "runs": runs}, _table(runs, violating), h_min=100.0, confidence=0.95,
+@pytest.mark.parametrize("runs, violating, delta, passed", [(1000, 4, 0.05, True), (1000, 5, 0.05, False),
+                                                            (300, 0, 0.05, True), (300, 1, 0.05, False),
+                                                            (1000, 1, 0.0025, True), (1000, 2, 0.0025, False)])
+def test_a_certificate_passes_iff_its_clopper_pearson_bound_reaches_the_target(runs, violating, delta, passed):
+    cert = certificate("host", {**SPEC, "runs": runs}, _table(runs, violating), h_min=100.0, delta=delta,
                        target=0.99, n_steps=5, t_e=0.05, eta=4.0, campaign="cert_host")
     k = runs - violating
-    expected = 0.05 ** (1 / runs) if k == runs else stats.beta.ppf(0.05, k, runs - k + 1)
+    expected = delta ** (1 / runs) if k == runs else stats.beta.ppf(delta, k, runs - k + 1)
     assert cert["p_sat_lower"] == pytest.approx(expected, rel=1e-12)
-    assert cert["passed"] is passed and cert["satisfied"] == k and tuple(cert) == CERTIFICATE_FIELDS
+    assert cert["passed"] is passed and cert["satisfied"] == k and cert["confidence"] == 1 - delta
 
 
 def test_a_certificate_refuses_a_table_of_another_run_count():
     with pytest.raises(ValueError, match="fixed before it runs"):
-        certificate("host", SPEC, _table(999, 0), h_min=100.0, confidence=0.95, target=0.99, n_steps=5,
+        certificate("host", SPEC, _table(999, 0), h_min=100.0, delta=0.05, target=0.99, n_steps=5,
                     t_e=0.05, eta=4.0, campaign="cert_host")
-
-
-def test_joint_claim_is_bonferroni():
-    certs = [{"name": "host", "confidence": 0.95, "passed": True}, {"name": "hil", "confidence": 0.95,
-                                                                    "passed": False}]
-    joint = joint_claim(certs, ["host", "hil"])
-    assert joint["confidence"] == pytest.approx(0.90) and joint["passed"] is False
-    with pytest.raises(ValueError, match="not certificates"):
-        joint_claim(certs, ["gone"])
 
 
 CAMPAIGNS = {
@@ -125,30 +119,33 @@ CAMPAIGNS = {
     "eta_sweep": {"draw_set": "eta_sweep", "role": "sweep"},
     "val": {"draw_set": "validation", "role": "validation"},
     "test_rnmpc_eta": {"draw_set": "test", "role": "test"},
-    "cert_host": {"draw_set": "cert_host", "role": "certificate"},
-    "cert_hil": {"draw_set": "cert_hil", "role": "certificate"},
+    "cert_host": {**SPEC, "draw_set": "cert_host", "role": "certificate"},
+    "cert_hil": {**SPEC, "source": "hil", "runs": 300, "draw_set": "cert_hil", "role": "certificate"},
 }
-CERTS = {"host": {"campaign": "cert_host", "target": 0.99, "fresh": True},
-         "hil": {"campaign": "cert_hil", "target": 0.99, "fresh": True},
-         "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.95, "fresh": False}}
+CERTS = {"host": {"campaign": "cert_host", "target": 0.99}, "hil": {"campaign": "cert_hil", "target": 0.99}}
+FAMILY = {"name": "family-1", "delta": 0.0025, "budget": 20}
+LEDGER = parse_ledger(ledger_text([spent_row(1, "guarantee")]))
+
+
+def _check(campaigns=CAMPAIGNS, ledger=LEDGER, certs=CERTS):
+    check_fresh_draws(certs, campaigns, ["train_eta0", "eta_sweep"], ledger, FAMILY)
 
 
 def test_fresh_draws_are_accepted():
-    check_fresh_draws(CERTS, CAMPAIGNS, ["train_eta0", "eta_sweep"], ["guarantee"])
+    _check()
 
 
 @pytest.mark.parametrize("draw_set, used_by", [
     ("train_eta0", "campaign train_eta0 (role train)"),
     ("eta_sweep", "campaign eta_sweep (role sweep)"),
     ("validation", "campaign val (role validation)"),
-    ("guarantee", "verification.spent_draw_sets"),
+    ("guarantee", "is spent: <ledger> row 1"),
     ("cert_hil", "certificate hil: draw set 'cert_hil' is also certificate host's"),
 ])
 def test_a_certificate_refuses_draws_that_training_selection_or_another_certificate_used(draw_set, used_by):
-    campaigns = {**CAMPAIGNS, "cert_host": {"draw_set": draw_set, "role": "certificate"}}
-    assert campaigns["cert_host"] != CAMPAIGNS["cert_host"] or draw_set == "cert_host"
+    campaigns = {**CAMPAIGNS, "cert_host": {**CAMPAIGNS["cert_host"], "draw_set": draw_set}}
     with pytest.raises(ValueError, match="nothing else has seen") as err:
-        check_fresh_draws(CERTS, campaigns, ["train_eta0", "eta_sweep"], ["guarantee"])
+        _check(campaigns)
     assert used_by in str(err.value) and "a draw set of its own" in str(err.value)
 
 
@@ -156,14 +153,13 @@ def test_any_other_campaign_spends_a_draw_set_whatever_its_role():
     for role in ("test", "guarantee"):
         campaigns = {**CAMPAIGNS, "other": {"draw_set": "cert_host", "role": role}}
         with pytest.raises(ValueError, match=f"campaign other \\(role {role}\\)"):
-            check_fresh_draws(CERTS, campaigns, ["train_eta0", "eta_sweep"], [])
+            _check(campaigns)
 
 
-def test_a_certificate_not_marked_fresh_is_not_checked_and_says_so():
-    certs = {**CERTS, "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.95, "fresh": False}}
-    check_fresh_draws(certs, CAMPAIGNS, ["train_eta0", "eta_sweep"], ["test"])
-    with pytest.raises(ValueError, match="certificate rnmpc: draw set 'test'"):
-        check_fresh_draws({**certs, "rnmpc": {**certs["rnmpc"], "fresh": True}}, CAMPAIGNS, ["train_eta0"], ["test"])
+def test_a_plain_bound_is_not_a_certificate():
+    """The RNMPC's Table II runs (role test) cannot be a certificate, fresh or not: they are a plain bound."""
+    with pytest.raises(ValueError, match="has role 'test', not certificate; .* plain bound"):
+        _check(certs={**CERTS, "rnmpc": {"campaign": "test_rnmpc_eta", "target": 0.95}})
 
 
 # --------------------------------------------------------------------------------- data aggregation

@@ -102,7 +102,7 @@ def test_an_unknown_key_is_named(section, key):
      "verification.guarantee_campaigns[1] = 'test_rnmpc_etaa'"),
     ("verification.certified", {"dip_campaigns": ["train_eta0", "eta_swep"], "margin_m": 2.0, "tail_quantile": 0.8},
      "verification.certified.dip_campaigns[1] = 'eta_swep'"),
-    ("verification.certificates", {"host": {"campaign": "cert_hots", "target": 0.99, "fresh": True}},
+    ("verification.certificates", {"host": {"campaign": "cert_hots", "target": 0.99}},
      "verification.certificates.host.campaign = 'cert_hots'"),
     ("models.nn_eta_d1", {"campaign": ["train_eta", "dager_1"]}, "models.nn_eta_d1.campaign[1] = 'dager_1'"),
     ("verification.sweep_campaign", "eta_swep", "verification.sweep_campaign = 'eta_swep'"),

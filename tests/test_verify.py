@@ -10,6 +10,7 @@ import pytest
 import yaml
 
 from conftest import REPO
+from ledgers import ledger_text, registration_row, result_row
 from towkite.artifacts import write_parquet_atomic
 from towkite.sim.records import RECORD_KEY, campaign_record, file_sha256
 from towkite.verify.backoff import compute_backoff, read_backoff, round_up_to_grid
@@ -348,6 +349,7 @@ def test_rules_end_to_end(tmp_path):
     cfg["verification"].update(window_s=5.0, guarantee_campaigns=["nn_eta_tc150", "test_rnmpc_eta"],
                                runs_needed=[{"epsilon": 0.01, "delta": 0.05}], rule="paper")
     cfg["verification"]["certified"]["dip_campaigns"] = ["eta_sweep"]
+    cfg["verification"]["ledger"] = "ledger.csv"
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
     rules = REPO / "workflow" / "rules"
     (tmp_path / "Snakefile").write_text(
@@ -366,6 +368,13 @@ def test_rules_end_to_end(tmp_path):
         path.parent.mkdir(parents=True)
         path.write_bytes(data)
     hashes = {"cert_host": file_sha256(weights), "cert_hil": file_sha256(elf)}
+    # the ledger registers the host certificate with these weights, and the HIL one with another image
+    host, hil = cfg["campaigns"]["cert_host"], cfg["campaigns"]["cert_hil"]
+    reg_host = registration_row(1, "host@test", host["draw_set"], network=file_sha256(weights), runs=30,
+                                duration_s=6.0)
+    reg_hil = registration_row(2, "hil@test", hil["draw_set"], source="hil", network=file_sha256(weights),
+                               image="0" * 64, runs=10, duration_s=6.0)
+    (tmp_path / "ledger.csv").write_text(ledger_text([reg_host, reg_hil, result_row(3, reg_host, 0)]))
 
     def write(frame, name):  # a table with the record rule simulate/merge gives it
         record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, hashes.get(name))
@@ -392,11 +401,15 @@ def test_rules_end_to_end(tmp_path):
     assert g["campaigns"]["test_rnmpc_eta"]["satisfied"] == 11
     assert g["runs_needed"][0]["runs"] == 299
     certs = {c["name"]: c for c in g["certificates"]}
-    assert (certs["host"]["satisfied"], certs["hil"]["satisfied"], certs["rnmpc"]["satisfied"]) == (30, 9, 11)
-    assert not any(c["passed"] for c in certs.values())  # 30, 10 and 12 runs cannot show 0.99
+    assert set(certs) == {"host", "hil"}  # the RNMPC's runs are a plain bound, not a certificate
+    assert (certs["host"]["satisfied"], certs["hil"]["satisfied"]) == (30, 9)
+    assert not any(c["passed"] for c in certs.values())  # 30 and 10 runs cannot show 0.99
     # each network certificate names the weights it flew, on the host or generated into the firmware
     assert certs["host"]["network_sha256"] == certs["hil"]["network_sha256"] == file_sha256(weights)
-    assert certs["rnmpc"]["network_sha256"] is None and certs["rnmpc"]["fresh"] is False
+    # the host one is the registered statement and reproduces its result; the HIL one flew another image
+    assert certs["host"]["registered"] and certs["host"]["ledger_row"] == 1 and certs["host"]["reproduces"]
+    assert certs["host"]["delta"] == 0.0025 and certs["hil"]["image_sha256"] == file_sha256(elf)
+    assert not certs["hil"]["registered"] and g["joint"]["confidence"] is None
     assert [p["campaign"] for p in g["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"]
     assert g["joint"]["names"] == ["host", "hil"] and g["rule"]["eta_paper"] == 4.0
     assert (tmp_path / "results/logs/fit_psat.log").exists()

@@ -8,6 +8,7 @@ from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
 from towkite.policy.dataset import initial_model, training_campaigns
 from towkite.verify.certificates import check_certification, check_fresh_draws
+from towkite.verify.ledger import read_ledger
 from towkite.verify.settings import VerificationSettings
 
 # The closed schema, strictly (integers are integers, numbers are finite), then every name the config refers to.
@@ -23,8 +24,11 @@ VERIFICATION = VerificationSettings.from_config(config["verification"])
 #: The RNMPC campaigns whose dips propose the certified η, and the campaigns validating each network step.
 DIP_CAMPAIGNS = tuple(VERIFICATION.certified["dip_campaigns"])
 VALIDATION_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.role == "validation")
-# a certificate's draws must be fresh: no training, sweep, validation or dip campaign and no other certificate
-check_fresh_draws(VERIFICATION.certificates, config["campaigns"], DIP_CAMPAIGNS, VERIFICATION.spent_draw_sets)
+#: The certificate ledger (read, never written): registered statements, their results, the spent draw sets.
+LEDGER = read_ledger(VERIFICATION.ledger)
+# a certificate's draws must be fresh, by seeding key: no other campaign, no other certificate, nothing the ledger
+# spent, and no statement the ledger registered on them but this one
+check_fresh_draws(VERIFICATION.certificates, config["campaigns"], DIP_CAMPAIGNS, LEDGER, VERIFICATION.family)
 check_certification(config)
 
 #: Final targets of `rule all`; each rule file extends it with what it makes.

@@ -43,6 +43,8 @@ rule guarantee:
         # the certificate states (a firmware image's bytes depend on the checkout's path through its debug info)
         networks=sorted({network_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
         weights=sorted({weights_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
+        # the registered statements each certificate is compared with
+        ledger=VERIFICATION.ledger,
     output:
         json=GUARANTEE_JSON,
         png=report(DIPS_PNG, category="Verification", subcategory="certificates"),
@@ -58,6 +60,7 @@ rule guarantee:
         # be inferred from the (possibly truncated) rows
         expected_steps={c: steps_per_run(c) for c in VERIFICATION.guarantee_campaigns},
         confidence=VERIFICATION.confidence,
+        family=dict(VERIFICATION.family),
         pairs=list(VERIFICATION.runs_needed),
         h_min=config["kite"]["h_min"],
         t_e=config["sim"]["t_e"],

@@ -164,7 +164,7 @@ properties:
     type: object
     additionalProperties: false
     required: [rule, sweep_campaign, window_s, eta_grid_m, eta_override, curve, random_state, certified,
-               guarantee_campaigns, certificates, joint_certificates, spent_draw_sets, confidence, runs_needed]
+               guarantee_campaigns, certificates, joint_certificates, ledger, family, confidence, runs_needed]
     properties:
       rule: {enum: [certified, paper]}
       certified:
@@ -182,14 +182,21 @@ properties:
         additionalProperties:
           type: object
           additionalProperties: false
-          required: [campaign, target, fresh]
+          required: [campaign, target]
           properties:
             campaign: {$ref: "#/$defs/name"}
             target: {$ref: "#/$defs/probability"}
-            # false: a bound on runs whose draws informed earlier choices (reported, not a fresh certificate)
-            fresh: {type: boolean}
       joint_certificates: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
-      spent_draw_sets: {type: array, items: {$ref: "#/$defs/name"}, uniqueItems: true}
+      # the certificate ledger (a CSV file the pipeline reads, never writes), relative to the working directory
+      ledger: {type: string, pattern: "^[A-Za-z0-9_./-]+[.]csv$"}
+      family:
+        type: object
+        additionalProperties: false
+        required: [name, delta, budget]
+        properties:
+          name: {$ref: "#/$defs/name"}
+          delta: {type: number, exclusiveMinimum: 0, maximum: 0.5}
+          budget: {type: integer, minimum: 1, maximum: 1000}
       sweep_campaign: {$ref: "#/$defs/name"}
       window_s: {$ref: "#/$defs/positive"}
       eta_grid_m: {$ref: "#/$defs/positive"}

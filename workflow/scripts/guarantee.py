@@ -6,6 +6,7 @@ from towkite.sim.records import check_record, file_sha256
 from towkite.verify.certificates import certification, plot_dips
 from towkite.verify.guarantee import guarantee_from_files
 from towkite.verify.labels import read_campaign
+from towkite.verify.ledger import read_ledger
 
 smk = snakemake
 log = rule_logger(smk)
@@ -30,6 +31,8 @@ def _network(campaign):
     return file_sha256(path) if path else None
 
 
+# a HIL certificate's table records its firmware image's hash, which the ledger's registration may state
+images = {c: _network(c) if smk.params.all_specs[c]["source"] == "hil" else None for c in evaluated}
 records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=_network(c))
            for c, path in evaluated.items()}
 # a certificate names its network by its weights.json (the same bytes in every checkout)
@@ -38,12 +41,18 @@ for campaign, weights in smk.params.weights.items():
 tables = {c: read_campaign(path, ["run", "t", "height_m", "eta"]) for c, path in evaluated.items()}
 extra = certification(
     smk.params.certificates, tables, records, smk.params.all_specs, smk.params.all_steps, smk.params.validation,
-    smk.params.joint, psat, h_min=float(smk.params.h_min), confidence=float(smk.params.confidence),
-    t_e=float(smk.params.t_e),
+    smk.params.joint, psat, h_min=float(smk.params.h_min), t_e=float(smk.params.t_e),
+    ledger=read_ledger(smk.input.ledger), family=smk.params.family, images=images,
 )
 for cert in extra["certificates"]:
-    log.info("certificate %s: %d/%d satisfied, p_sat >= %.5f, %s", cert["name"], cert["satisfied"], cert["runs"],
-             cert["p_sat_lower"], "passed" if cert["passed"] else "FAILED")
+    where = (f"reproduces ledger row {cert['ledger_row']}" if cert["registered"]
+             else "not the registered controller: an unregistered attempt")
+    log.info("certificate %s: %d/%d satisfied, p_sat >= %.5f at delta %g, %s; %s", cert["name"], cert["satisfied"],
+             cert["runs"], cert["p_sat_lower"], cert["delta"], "passed" if cert["passed"] else "FAILED", where)
+    if cert["reproduces"] is False:
+        log.warning("certificate %s differs from its ledger result (row %d): %d violated, the ledger says %d",
+                    cert["name"], cert["ledger_result"]["row"], cert["runs"] - cert["satisfied"],
+                    cert["ledger_result"]["violated"])
 plot_dips(psat, extra, smk.output.png)
 guarantee_from_files(
     dict(zip(names, paths)),

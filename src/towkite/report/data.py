@@ -371,12 +371,7 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
         return None
     rule = psat.get("certified") or {}
     tail = rule.get("tail_check") or {}
-    certs = [{"name": c["name"], "source": c["source"], "controller": c["controller"], "model": c["model"] or "",
-              "eta_m": plain(c["eta"]), "draw_set": c["draw_set"], "runs": count(c["runs"]),
-              "satisfied": count(c["satisfied"]), "violated": count(c["runs"] - c["satisfied"]),
-              "p_sat_lower": fixed(c["p_sat_lower"], 4), "target": plain(c["target"]),
-              "confidence": percent(c["confidence"], 2), "passed": bool(c["passed"]), "fresh": bool(c["fresh"])}
-             for c in guar["certificates"]]
+    certs = [_certificate_row(c) for c in guar["certificates"]]
     largest = rule.get("largest_dip_m")
     progress = [{"campaign": p["campaign"], "model": p["model"], "draw_set": p.get("draw_set") or "–",
                  "eta_m": plain(p["eta"]), "runs": count(p["runs"]),
@@ -403,9 +398,63 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
         "image": _image(inputs.get("fig_dips"), root),
         "progress": progress,
         "certificates": certs,
-        "joint": {"names": ", ".join(joint["names"]), "confidence": percent(joint["confidence"], 2),
+        "joint": {"names": ", ".join(joint["names"]), "confidence": confidence_text(joint["confidence"]),
+                  "families": ", ".join(joint["families"]), "registered": bool(joint["registered"]),
                   "passed": bool(joint["passed"])},
+        "families": [_family_row(f) for f in guar.get("families") or []],
+        "earlier": _earlier_regime(guar.get("families") or []),
+        "ledger": guar.get("ledger") or "",
     }
+
+
+def confidence_text(value: float | None) -> str:
+    """A confidence as a percentage with up to four significant digits (``99.75 %``, ``65 %``), ``–`` for None."""
+    return "–" if value is None else f"{round(100.0 * float(value), 4):g} %"
+
+
+def _certificate_row(c: Mapping[str, Any]) -> dict[str, Any]:
+    """A certificate of guarantee.json as the report shows it, with what the ledger says of it."""
+    result, differs = c["ledger_result"], None
+    if c["registered"]:
+        ledger = f"reproduces ledger row {c['ledger_row']}"
+        if result is not None and not c["reproduces"]:
+            differs = (f"this flight differs from the ledger's result (row {result['row']}: {result['violated']} "
+                       f"violated, {'passed' if result['passed'] else 'failed'})")
+    else:
+        ledger = ("not the registered controller: this certificate is an unregistered attempt and the ledger's "
+                  "claims do not apply to it")
+    return {"name": c["name"], "source": c["source"], "controller": c["controller"], "model": c["model"] or "",
+            "eta_m": plain(c["eta"]), "draw_set": c["draw_set"], "runs": count(c["runs"]),
+            "satisfied": count(c["satisfied"]), "violated": count(c["runs"] - c["satisfied"]),
+            "p_sat_lower": fixed(c["p_sat_lower"], 4), "target": plain(c["target"]),
+            "confidence": confidence_text(c["confidence"]), "delta": plain(c["delta"]),
+            "family": c["family"] or "–", "family_confidence": confidence_text(c["family_confidence"]),
+            "family_statements": c["family_statements"], "network": (c["network_sha256"] or "")[:12],
+            "registered": bool(c["registered"]), "ledger": ledger, "differs": differs,
+            "passed": bool(c["passed"])}
+
+
+def _family_row(f: Mapping[str, Any]) -> dict[str, Any]:
+    return {"family": f["family"], "current": bool(f["current"]), "statements": count(f["statements"]),
+            "flown": count(f["flown"]), "deltas": ", ".join(plain(d) for d in f["deltas"]) or "–",
+            "confidence": confidence_text(f["confidence"]),
+            "budget": "–" if f.get("budget") is None else count(f["budget"]),
+            "delta": "–" if f.get("delta") is None else plain(f["delta"]),
+            "worst": "–" if f.get("budget") is None else confidence_text(max(0.0, 1.0 - f["budget"] * f["delta"]))}
+
+
+def _earlier_regime(families: list[Mapping[str, Any]]) -> str | None:
+    """One sentence on what the families before the current one give, or None when there are none."""
+    earlier = [f for f in families if not f["current"] and f["statements"]]
+    if not earlier:
+        return None
+    each = "; ".join(f"{f['family']}, {f['statements']} statements at δ = {', '.join(plain(d) for d in f['deltas'])}: "
+                     f"≥ {confidence_text(f['confidence'])}" for f in earlier)
+    together = max(0.0, 1.0 - sum(f["risk"] for f in earlier))
+    flights = max(f["flights"] for f in earlier)
+    return (f"The earlier regime made {flights} certificate flights, every one of which could have been deployed "
+            f"had it passed, so by the union bound each of its certificates holds only with the confidence of its "
+            f"family ({each}) and all of them together with ≥ {confidence_text(together)}.")
 
 
 # ------------------------------------------------------------------------------------------------ training

@@ -1,18 +1,22 @@
 """Certificates: the deployed controller's P(γ_h = +1) ≥ target at a stated confidence, once, on fresh draws.
 
-A certificate is one campaign evaluated once: each of its n runs is a Bernoulli trial (γ_h = +1 iff h ≥ h_min over
-the whole run) and it passes iff the exact one-sided Clopper–Pearson lower bound on p = P(γ_h = +1) at the
-configured confidence is at least its target (:func:`towkite.verify.guarantee.clopper_pearson_lower`). For a
-target of 0.99 at 95 % that is at most 4 violating runs of 1000, and none of 300.
+A certificate is a statement registered in the ledger (:mod:`towkite.verify.ledger`) before it flies, then one
+campaign evaluated once: each of its n runs is a Bernoulli trial (γ_h = +1 iff h ≥ h_min over the whole run) and
+it passes iff the exact one-sided Clopper–Pearson lower bound on p = P(γ_h = +1) at the statement's confidence
+1 − δ reaches its target (:func:`towkite.verify.guarantee.clopper_pearson_lower`). For a target of 0.99 at 95 %
+that is at most 4 violating runs of 1000; at δ = 0.0025, at most 1.
 
 The bound holds only for runs whose draws informed nothing: :func:`check_fresh_draws` refuses, while the DAG is
-built, a certificate whose draw set a training, sweep, validation or dip campaign used, another certificate
-uses, or the config lists as spent (draws an earlier design choice was made on). Several certificates hold
-jointly with confidence at least 1 − Σ δ_i (Bonferroni; no independence needed).
+built, a certificate whose draw set (by seeding key) another campaign uses, another certificate uses, the ledger
+lists as spent, or the ledger registered for another statement. A flown certificate that matches no registration
+(another network or image than the registered one) is reported as an unregistered attempt, and the ledger's claims
+do not apply to it. Every statement of a family holds together with confidence at least 1 − Σ δ over the family's
+registrations (Bonferroni; no independence needed; failed statements count).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -20,65 +24,155 @@ import numpy as np
 import pandas as pd
 
 from towkite.policy.dataset import initial_model, training_campaigns
+from towkite.sim.draws import draw_set_key
 from towkite.verify.certified import dip_summary, run_dips
 from towkite.verify.guarantee import clopper_pearson_lower
 from towkite.verify.labels import label_runs
+from towkite.verify.ledger import STATEMENT_FIELDS, Ledger, LedgerRow
 
 #: Campaign roles whose draws inform the design (training data, the η-sweep, validation of the network steps).
 DESIGN_ROLES = ("train", "sweep", "validation")
 #: The fields of a certificate in ``guarantee.json``, in order.
 CERTIFICATE_FIELDS = ("name", "source", "controller", "model", "eta", "t_c", "noise_std", "duration_s",
-                      "draw_set", "runs", "satisfied", "confidence", "p_sat_lower", "target", "passed", "fresh",
-                      "network_sha256")
+                      "draw_set", "runs", "satisfied", "delta", "confidence", "p_sat_lower", "target", "passed",
+                      "network_sha256", "image_sha256", "registered", "ledger_row", "statement", "family",
+                      "family_statements", "family_confidence", "ledger_result", "reproduces")
 
 
-def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: Mapping[str, Mapping[str, Any]],
-                      dip_campaigns: Iterable[str], spent: Iterable[str]) -> None:
-    """Refuse a certificate whose draws are not fresh.
+def check_draw_keys(campaigns: Mapping[str, Mapping[str, Any]], ledger: Ledger) -> None:
+    """Refuse two draw-set names with one seeding key, among the campaigns and the ledger's rows.
 
-    A draw set is used by every campaign on it that is not itself a certificate's (training, the sweep, the
-    validation steps, Table II's columns, the plain bounds), by the dip campaigns, and by ``spent``. A certificate
-    marked ``fresh: false`` (a bound reported on runs that exist anyway, e.g. the RNMPC's Table II runs) is not
-    checked, and says so in ``guarantee.json``.
-
-    Parameters
-    ----------
-    certificates : mapping
-        ``verification.certificates``: certificate name → ``{campaign, target, fresh}``.
-    campaigns : mapping
-        ``campaigns``: name → config entry (``draw_set``, ``role``).
-    dip_campaigns : iterable of str
-        The campaigns the certified rule's η is computed from.
-    spent : iterable of str
-        ``verification.spent_draw_sets``.
+    Draws are seeded from :func:`towkite.sim.draws.draw_set_key`, so two such names fly the same runs: every
+    draw-set check compares keys, and this check keeps a key to one name.
 
     Raises
     ------
     ValueError
-        Naming the certificate, its draw set, who else used it, and the fix.
+        Naming both names, where each is used, and the fix.
     """
-    own = {entry["campaign"] for entry in certificates.values() if entry["fresh"]}
+    names = {key: set(spelled) for key, spelled in ledger.names_by_key().items()}
+    where: dict[str, str] = {r.draw_set: f"{ledger.path} row {r.row}" for r in ledger.rows}
+    for name, spec in campaigns.items():
+        key = draw_set_key(spec["draw_set"])
+        names.setdefault(key, set()).add(spec["draw_set"])
+        where.setdefault(spec["draw_set"], f"campaigns.{name}.draw_set")
+    clashes = {key: sorted(spelled) for key, spelled in names.items() if len(spelled) > 1}
+    if clashes:
+        lines = [f"key {key}: " + ", ".join(f"{n!r} ({where[n]})" for n in spelled) for key, spelled in clashes.items()]
+        raise ValueError("draw sets with different names but the same seeding key fly the same draws:\n  - "
+                         + "\n  - ".join(lines) + "\nrename the campaign's draw set (campaigns.<name>.draw_set)")
+
+
+def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: Mapping[str, Mapping[str, Any]],
+                      dip_campaigns: Iterable[str], ledger: Ledger, family: Mapping[str, Any]) -> None:
+    """Refuse a certificate whose draws are not fresh, by seeding key; checked while the DAG is built.
+
+    A certificate's draw set (compared by :func:`towkite.sim.draws.draw_set_key`) must not be used by any other
+    campaign (training, the sweep, validation, Table II's columns, the plain bounds, the dip campaigns) nor by
+    another certificate; it must not be spent in the ledger; and if the ledger registers statements on it, the
+    certificate must be one of them (the same source, controller, t_c, noise, run length, runs and target): a
+    registered draw set flies only the statement it was registered for. Its campaign has role ``certificate``.
+    The ledger's registrations in the config's family must not exceed its budget.
+
+    Parameters
+    ----------
+    certificates : mapping
+        ``verification.certificates``: certificate name → ``{campaign, target}``.
+    campaigns : mapping
+        ``campaigns``: name → config entry (``draw_set``, ``role``, the statement fields).
+    dip_campaigns : iterable of str
+        The campaigns the certified rule's η is computed from.
+    ledger : Ledger
+        The certificate ledger (``verification.ledger``).
+    family : mapping
+        ``verification.family``: ``name``, ``delta``, ``budget``.
+
+    Raises
+    ------
+    ValueError
+        Naming the certificate, its draw set, who used it (a campaign or a ledger row), and the fix.
+    """
+    check_draw_keys(campaigns, ledger)
+    own = {entry["campaign"] for entry in certificates.values()}
     dips = set(dip_campaigns)
-    used: dict[str, list[str]] = {}
+    used: dict[int, list[str]] = {}
     for name, spec in campaigns.items():
         if name not in own or name in dips:
-            used.setdefault(spec["draw_set"], []).append(f"campaign {name} (role {spec['role']})")
-    for draw_set in spent:
-        used.setdefault(draw_set, []).append("verification.spent_draw_sets (it informed earlier design choices)")
-    owner: dict[str, str] = {}
+            used.setdefault(draw_set_key(spec["draw_set"]), []).append(f"campaign {name} (role {spec['role']})")
+    owner: dict[int, str] = {}
     problems = []
     for cert, entry in certificates.items():
-        if not entry["fresh"]:
-            continue
-        draw_set = campaigns[entry["campaign"]]["draw_set"]
-        if draw_set in used:
-            problems.append(f"certificate {cert}: draw set {draw_set!r} is used by " + ", ".join(used[draw_set]))
-        if draw_set in owner:
-            problems.append(f"certificate {cert}: draw set {draw_set!r} is also certificate {owner[draw_set]}'s")
-        owner.setdefault(draw_set, cert)
+        spec = campaigns[entry["campaign"]]
+        draw_set, key = spec["draw_set"], draw_set_key(spec["draw_set"])
+        if spec["role"] != "certificate":
+            problems.append(f"certificate {cert}: campaign {entry['campaign']} has role {spec['role']!r}, not "
+                            "certificate; a bound on runs that exist anyway is a plain bound "
+                            "(verification.guarantee_campaigns), never a certificate")
+        if key in used:
+            problems.append(f"certificate {cert}: draw set {draw_set!r} is used by " + ", ".join(used[key]))
+        if key in owner:
+            problems.append(f"certificate {cert}: draw set {draw_set!r} is also certificate {owner[key]}'s")
+        owner.setdefault(key, cert)
+        for row in ledger.by_key(key):
+            if row.event == "spent":
+                problems.append(f"certificate {cert}: draw set {draw_set!r} is spent: {ledger.path} row {row.row} "
+                                f"({row.note})")
+        registered = [r for r in ledger.registrations() if r.draw_key == key]
+        if registered and not any(_same_statement(r, spec, entry["target"]) for r in registered):
+            r = registered[-1]
+            problems.append(f"certificate {cert}: draw set {draw_set!r} is registered in {ledger.path} row {r.row} "
+                            f"for statement {r.statement!r} ({_describe(r.statement_values())}), and this "
+                            f"certificate is another ({_describe(statement_of(spec, entry['target']))})")
+    budget = int(family["budget"])
+    count = len(ledger.family_statements(family["name"]))
+    if count > budget:
+        problems.append(f"{ledger.path} registers {count} statements in family {family['name']!r}, over its budget "
+                        f"of {budget} (verification.family.budget): a new family needs a new, stated budget")
     if problems:
         raise ValueError("a certificate needs draws that nothing else has seen:\n  - " + "\n  - ".join(problems)
-                         + "\ngive its campaign a draw set of its own (campaigns.<name>.draw_set, a new name)")
+                         + "\ngive its campaign a draw set of its own (campaigns.<name>.draw_set, a new name) and "
+                         "register its statement in the ledger before it flies")
+
+
+def statement_of(spec: Mapping[str, Any], target: float) -> dict[str, Any]:
+    """The :data:`towkite.verify.ledger.STATEMENT_FIELDS` of a certificate campaign's config entry."""
+    return {"source": spec["source"], "controller": spec["controller"], "t_c": float(spec["t_c"]),
+            "noise_std": float(spec["noise_std"]), "duration_s": float(spec["duration"]), "runs": int(spec["runs"]),
+            "target": float(target)}
+
+
+def _same_statement(row: LedgerRow, spec: Mapping[str, Any], target: float) -> bool:
+    ours = statement_of(spec, target)
+    return all(_equal(row.statement_values()[k], ours[k]) for k in STATEMENT_FIELDS)
+
+
+def _equal(a: Any, b: Any) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        return a is not None and b is not None and abs(float(a) - float(b)) <= 1e-12 * max(1.0, abs(float(b)))
+    return a == b
+
+
+def _describe(values: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in values.items())
+
+
+def match_registration(ledger: Ledger, spec: Mapping[str, Any], target: float, network_sha256: str | None,
+                       image_sha256: str | None) -> LedgerRow | None:
+    """The registration a flown certificate is, or None for an unregistered attempt.
+
+    A registration matches when its draw set's key, its statement fields and what flew agree: the network's
+    ``weights.json`` SHA-256, and for a registration that states a firmware image, the image's SHA-256 too.
+    """
+    key = draw_set_key(spec["draw_set"])
+    for row in ledger.registrations():
+        if row.draw_key != key or not _same_statement(row, spec, target):
+            continue
+        if not row.network_sha256 or row.network_sha256 != network_sha256:
+            continue
+        if row.image_sha256 and row.image_sha256 != image_sha256:
+            continue
+        return row
+    return None
 
 
 def check_certification(config: Mapping[str, Any]) -> None:
@@ -140,23 +234,23 @@ def training_draw_sets(config: Mapping[str, Any], model: str) -> dict[str, str]:
     return seen
 
 
-def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_min: float, confidence: float,
-                target: float, n_steps: int, t_e: float, eta: float, campaign: str, fresh: bool = True,
+def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_min: float, delta: float,
+                target: float, n_steps: int, t_e: float, eta: float, campaign: str,
                 network_sha256: str | None = None) -> dict[str, Any]:
-    """One certificate from its campaign's table.
+    """One certificate's bound from its campaign's table (the ledger's fields are added by :func:`certification`).
 
     Parameters
     ----------
     name : str
-        Certificate name (``host``, ``hil``, ``rnmpc``).
+        Certificate name (``host``, ``hil``).
     spec : mapping
         The campaign's config entry.
     table : pandas.DataFrame
         Its rows (``run``, ``t``, ``height_m``, ``eta``).
     h_min : float
         Minimal height [m].
-    confidence : float
-        1 − δ.
+    delta : float
+        The statement's risk δ: the bound holds with confidence 1 − δ.
     target : float
         The p_sat the bound must reach, in (0, 1).
     n_steps : int
@@ -167,15 +261,13 @@ def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_mi
         The η the runs flew [m] (from the table's record).
     campaign : str
         Campaign name (for errors).
-    fresh : bool
-        Whether its draws were checked fresh (:func:`check_fresh_draws`).
     network_sha256 : str, optional
         SHA-256 of the weights.json of the network it flew (on the host, or generated into the firmware).
 
     Returns
     -------
     dict
-        The :data:`CERTIFICATE_FIELDS`, ``passed`` = ``p_sat_lower >= target``.
+        ``name`` … ``network_sha256`` of :data:`CERTIFICATE_FIELDS`, ``passed`` = ``p_sat_lower >= target``.
     """
     if not 0.0 < target < 1.0:
         raise ValueError(f"verification.certificates.{name}.target = {target!r} must lie strictly between 0 and 1")
@@ -185,24 +277,56 @@ def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_mi
         raise ValueError(f"certificate {name}: campaign {campaign} has {n} runs, its config says {spec['runs']}; "
                          "rebuild it (a certificate's run count is fixed before it runs)")
     k = int((labels["gamma"] > 0).sum())
-    lower = clopper_pearson_lower(k, n, confidence)
-    values = {
+    lower = clopper_pearson_lower(k, n, 1.0 - float(delta))
+    return {
         "name": name, "source": spec["source"], "controller": spec["controller"], "model": spec.get("model"),
         "eta": float(eta), "t_c": float(spec["t_c"]), "noise_std": float(spec["noise_std"]),
         "duration_s": float(spec["duration"]), "draw_set": spec["draw_set"], "runs": n, "satisfied": k,
-        "confidence": float(confidence), "p_sat_lower": lower, "target": float(target),
-        "passed": bool(lower >= target), "fresh": bool(fresh), "network_sha256": network_sha256,
+        "delta": float(delta), "confidence": 1.0 - float(delta), "p_sat_lower": lower, "target": float(target),
+        "passed": bool(lower >= target), "network_sha256": network_sha256,
     }
-    return {key: values[key] for key in CERTIFICATE_FIELDS}
 
 
-def joint_claim(certificates: list[Mapping[str, Any]], names: Iterable[str]) -> dict[str, Any]:
-    """The certificates ``names`` together: all hold with confidence ≥ 1 − Σ δ_i (Bonferroni).
+def ledger_fields(cert: Mapping[str, Any], registration: LedgerRow | None, ledger: Ledger,
+                  image_sha256: str | None) -> dict[str, Any]:
+    """What the ledger says of a flown certificate: the registration it reproduces (or none) and its family.
 
     Returns
     -------
     dict
-        ``names``, ``confidence`` (1 − Σ δ_i, floored at 0), ``passed`` (all of them passed).
+        ``image_sha256``; ``registered``; ``ledger_row``, ``statement``, ``family``, ``family_statements`` (how many
+        the family registers), ``family_confidence`` (1 − Σ δ over them), each None when unregistered;
+        ``ledger_result`` (the registration's result row: ``row``, ``violated``, ``passed``, or None before it
+        flew) and ``reproduces`` (whether this flight's violated count and verdict equal that row's; None without
+        one).
+    """
+    fields = {"image_sha256": image_sha256, "registered": registration is not None, "ledger_row": None,
+              "statement": None, "family": None, "family_statements": None, "family_confidence": None,
+              "ledger_result": None, "reproduces": None}
+    if registration is None:
+        return fields
+    result = ledger.result_of(registration)
+    fields.update(ledger_row=registration.row, statement=registration.statement, family=registration.family,
+                  family_statements=len(ledger.family_statements(registration.family)),
+                  family_confidence=ledger.family_confidence([registration.family]))
+    if result is not None:
+        violated = int(cert["runs"]) - int(cert["satisfied"])
+        fields["ledger_result"] = {"row": result.row, "violated": result.violated, "passed": result.passed}
+        fields["reproduces"] = bool(violated == result.violated and bool(cert["passed"]) == result.passed)
+    return fields
+
+
+def joint_claim(certificates: list[Mapping[str, Any]], names: Iterable[str], ledger: Ledger) -> dict[str, Any]:
+    """The certificates ``names`` together: all hold with confidence ≥ 1 − Σ δ over the registrations of their
+    families (Bonferroni over every statement that could have been deployed, failed ones included).
+
+    Only registered certificates make a claim: a joint claim with an unregistered member is not made.
+
+    Returns
+    -------
+    dict
+        ``names``, ``families``, ``confidence`` (None when a member is unregistered), ``registered``, ``passed``
+        (all of them registered and passed).
     """
     by_name = {c["name"]: c for c in certificates}
     names = list(names)
@@ -210,8 +334,35 @@ def joint_claim(certificates: list[Mapping[str, Any]], names: Iterable[str]) -> 
     if missing:
         raise ValueError(f"verification.joint_certificates names {missing}, which are not certificates "
                          f"(defined: {sorted(by_name)})")
-    delta = sum(1.0 - float(by_name[n]["confidence"]) for n in names)
-    return {"names": names, "confidence": max(0.0, 1.0 - delta), "passed": all(by_name[n]["passed"] for n in names)}
+    members = [by_name[n] for n in names]
+    registered = all(c["registered"] for c in members)
+    families = list(dict.fromkeys(c["family"] for c in members if c["family"]))
+    return {"names": names, "families": families,
+            "confidence": ledger.family_confidence(families) if registered else None,
+            "registered": registered, "passed": registered and all(c["passed"] for c in members)}
+
+
+def family_summary(ledger: Ledger, family: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Each family of the ledger: its statements, the flights they made (distinct commits), their total risk and
+    its family-wise confidence.
+
+    The config's family (``verification.family``) is listed even before it registers anything, with its budget.
+    """
+    names = ledger.families()
+    if family["name"] not in names:
+        names.append(family["name"])
+    out = []
+    for name in names:
+        rows = ledger.family_statements(name)
+        current = name == family["name"]
+        out.append({"family": name, "current": current, "statements": len(rows),
+                    "flights": len({r.commit for r in rows}),
+                    "deltas": sorted({float(r.delta) for r in rows}), "risk": math.fsum(float(r.delta) for r in rows),
+                    "confidence": ledger.family_confidence([name]),
+                    "flown": sum(ledger.result_of(r) is not None for r in rows),
+                    "budget": int(family["budget"]) if current else None,
+                    "delta": float(family["delta"]) if current else None})
+    return out
 
 
 def certification(
@@ -225,8 +376,10 @@ def certification(
     psat: Mapping[str, Any],
     *,
     h_min: float,
-    confidence: float,
     t_e: float,
+    ledger: Ledger,
+    family: Mapping[str, Any],
+    images: Mapping[str, str | None],
 ) -> dict[str, Any]:
     """The certification sections of ``guarantee.json``.
 
@@ -247,23 +400,34 @@ def certification(
         ``verification.joint_certificates``.
     psat : mapping
         ``psat.json`` (the rule, both η and the RNMPC's largest dip).
-    h_min, confidence, t_e : float
-        Minimal height [m], 1 − δ, row step [s].
+    h_min, t_e : float
+        Minimal height [m], row step [s].
+    ledger : Ledger
+        The certificate ledger: a certificate that is a registered statement is bounded at its registered δ; any
+        other is an unregistered attempt, bounded at the family's δ and making no claim.
+    family : mapping
+        ``verification.family`` (``name``, ``delta``, ``budget``).
+    images : mapping
+        Certificate campaign → SHA-256 of the firmware image it flew (None on the host).
 
     Returns
     -------
     dict
-        ``certificates`` (list, :data:`CERTIFICATE_FIELDS` each), ``joint`` (:func:`joint_claim`), ``progress``
-        (per validation campaign: model, draw set, η, runs, violated, worst dip, 99 % and 99.9 % dip quantiles [m], and
-        the dips), ``rule`` (the rule, both η, the RNMPC's largest dip).
+        ``certificates`` (list, :data:`CERTIFICATE_FIELDS` each), ``joint`` (:func:`joint_claim`), ``families``
+        (:func:`family_summary`), ``progress`` (per validation campaign: model, draw set, η, runs, violated, worst
+        dip, 99 % and 99.9 % dip quantiles [m], and the dips), ``rule`` (the rule, both η, the RNMPC's largest dip).
     """
     certs = []
     for name, entry in certificates.items():
-        campaign = entry["campaign"]
-        certs.append(certificate(name, specs[campaign], tables[campaign], h_min=h_min, confidence=confidence,
-                                 target=float(entry["target"]), n_steps=int(steps[campaign]), t_e=t_e,
-                                 eta=float(records[campaign]["eta_used"]), campaign=campaign,
-                                 fresh=bool(entry["fresh"]), network_sha256=records[campaign].get("network_sha256")))
+        campaign, spec = entry["campaign"], specs[entry["campaign"]]
+        network = records[campaign].get("network_sha256")
+        registration = match_registration(ledger, spec, float(entry["target"]), network, images.get(campaign))
+        delta = float(registration.delta) if registration is not None else float(family["delta"])
+        cert = certificate(name, spec, tables[campaign], h_min=h_min, delta=delta, target=float(entry["target"]),
+                           n_steps=int(steps[campaign]), t_e=t_e, eta=float(records[campaign]["eta_used"]),
+                           campaign=campaign, network_sha256=network)
+        cert.update(ledger_fields(cert, registration, ledger, images.get(campaign)))
+        certs.append({key: cert[key] for key in CERTIFICATE_FIELDS})
     progress = []
     for campaign in validation:
         labels = label_runs(tables[campaign], h_min=h_min, window_s=None, t_e=t_e, n_steps=int(steps[campaign]),
@@ -276,7 +440,9 @@ def certification(
     certified = psat.get("certified") or {}
     return {
         "certificates": certs,
-        "joint": joint_claim(certs, joint),
+        "joint": joint_claim(certs, joint, ledger),
+        "families": family_summary(ledger, family),
+        "ledger": ledger.path,
         "progress": progress,
         "rule": {"rule": psat.get("rule"), "eta": psat.get("eta"), "eta_paper": psat.get("eta_paper"),
                  "eta_certified": psat.get("eta_certified"), "rnmpc_largest_dip_m": certified.get("largest_dip_m")},

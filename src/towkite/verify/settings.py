@@ -29,8 +29,11 @@ class VerificationSettings:
         Certificate name → ``{campaign, target}``.
     joint_certificates : tuple of str
         The certificates stated jointly (Bonferroni).
-    spent_draw_sets : tuple of str
-        Draw sets no certificate may use (they informed earlier design choices).
+    ledger : str
+        Path of the certificate ledger (:mod:`towkite.verify.ledger`), relative to the working directory.
+    family : mapping
+        The family new statements register in: ``name``, ``delta`` (each statement's risk), ``budget`` (how many
+        statements it may register; together they hold with confidence ≥ 1 − budget × delta).
     sweep_campaign : str
         Campaign whose merged table is the η-sweep (one η per run).
     window_s : float
@@ -55,7 +58,8 @@ class VerificationSettings:
     certified: Mapping[str, Any]
     certificates: Mapping[str, Mapping[str, Any]]
     joint_certificates: tuple[str, ...]
-    spent_draw_sets: tuple[str, ...]
+    ledger: str
+    family: Mapping[str, Any]
     sweep_campaign: str
     window_s: float
     eta_grid_m: float
@@ -82,6 +86,10 @@ class VerificationSettings:
         override = section["eta_override"]
         if section["rule"] not in RULES:
             raise ValueError(f"verification.rule = {section['rule']!r} must be one of {RULES}")
+        family = section["family"]
+        if family["budget"] * family["delta"] >= 1.0:
+            raise ValueError(f"verification.family: budget {family['budget']} x delta {family['delta']} >= 1 leaves "
+                             "the family no confidence; lower the budget or the delta")
         certified = dict(section["certified"])
         certified["dip_campaigns"] = tuple(certified["dip_campaigns"])
         certificates = {name: dict(entry) for name, entry in section["certificates"].items()}
@@ -94,7 +102,9 @@ class VerificationSettings:
             certified=certified,
             certificates=certificates,
             joint_certificates=tuple(section["joint_certificates"]),
-            spent_draw_sets=tuple(section["spent_draw_sets"]),
+            ledger=str(section["ledger"]),
+            family={"name": str(section["family"]["name"]), "delta": float(section["family"]["delta"]),
+                    "budget": int(section["family"]["budget"])},
             sweep_campaign=section["sweep_campaign"],
             window_s=float(section["window_s"]),
             eta_grid_m=float(section["eta_grid_m"]),

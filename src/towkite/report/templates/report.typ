@@ -272,19 +272,37 @@ the η this run's sweep chose (@backoff).
                              p.q999_m, if p.q999_within == none [—] else if p.q999_within [yes] else [no])),
        size: 7.5pt, left: 2)
 
-  *The certificates.* Each is evaluated once and passes iff its exact one-sided Clopper–Pearson bound reaches
-  the target. A fresh one flies a draw set nothing else has used; one that is not fresh reports a bound on runs
-  whose draws informed earlier choices (the robust NMPC's Table II runs: 60 runs cannot show more than 0.951).
+  *The certificates.* Each is a statement registered in the certificate ledger (#raw(cz.ledger)) before it
+  flies, flown once on draws nothing else has seen, and passes iff its exact one-sided Clopper–Pearson bound at the
+  statement's confidence 1 − δ reaches the target. Every statement of a family holds together with confidence
+  at least 1 − Σ δ over the family's registered statements, failed ones included (Bonferroni's inequality, which
+  needs no independence): that family-wise figure is the one a reader may rely on. Bounds on runs that exist
+  anyway (the robust NMPC's Table II runs) are plain bounds, in the section above, and make no claim.
 
-  #tbl(("certificate", "source", "controller", "network", [η [m]], "draw set", "fresh", "runs", "violated",
-        [p#sub[sat,lower]], "target", "confidence", "verdict"),
-       cz.certificates.map(c => (c.name, c.source, c.controller, c.model, c.eta_m, c.draw_set,
-                                 if c.fresh [yes] else [no], c.runs, c.violated, c.p_sat_lower, c.target,
-                                 c.confidence, if c.passed [*passed*] else [*failed*])), size: 7pt, left: 2)
+  #tbl(("certificate", "source", "network", [η [m]], "draw set", "runs", "violated", [p#sub[sat,lower]], "target",
+        [per statement], "family", [family-wise], "verdict"),
+       cz.certificates.map(c => (c.name, c.source, raw(c.network), c.eta_m, c.draw_set, c.runs, c.violated,
+                                 c.p_sat_lower, c.target, c.confidence, c.family, c.family_confidence,
+                                 if not c.registered [—] else if c.passed [*passed*] else [*failed*])),
+       size: 7pt, left: 2)
 
-  Jointly (#cz.joint.names, by Bonferroni's inequality, which needs no independence) the certificates hold with confidence
-  ≥ #cz.joint.confidence: #if cz.joint.passed [all of them passed.] else [not all of them passed, so the
-  joint claim is not made.]
+  #for c in cz.certificates [
+    - *#c.name*: #c.ledger#if c.differs != none [; #text(fill: red)[#c.differs]].
+  ]
+
+  #tbl(("family", "statements", "flown", "δ", "family-wise confidence", "budget", [at the budget]),
+       cz.families.map(f => (if f.current [*#f.family* (new statements)] else [#f.family], f.statements, f.flown,
+                             f.deltas, f.confidence, f.budget, f.worst)), size: 7.5pt, left: 1)
+
+  #if cz.earlier != none [#cz.earlier]
+
+  #if cz.joint.registered [
+    Jointly (#cz.joint.names; families #cz.joint.families) the certificates hold with confidence
+    ≥ #cz.joint.confidence: #if cz.joint.passed [all of them passed.] else [not all of them passed, so the
+    joint claim is not made.]
+  ] else [
+    No joint claim (#cz.joint.names): not every one of them is a registered statement.
+  ]
 ]
 
 // --------------------------------------------------------------------------------------- 7 training
