@@ -38,7 +38,8 @@ USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 #: Groups whose fields are documented as rows of the group's table, not as headings of their own (besides the
 #: entries of :data:`USER_NAMED`, whose fields are table rows too).
 FIELD_TABLES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
-                ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison")}
+                ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
+                ("verification", "family")}
 #: Mappings whose keys are not config keys (fatrop's own options): the mapping has its entry, its keys none.
 FREE_MAPPINGS = {("nmpc", "fatrop_extra")}
 NAME = "<name>"
