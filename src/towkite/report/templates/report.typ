@@ -220,7 +220,8 @@ the η this run's sweep chose (@backoff).
   *Confidence bound.* A campaign of n runs of which k keep h ≥ h#sub[min] throughout bounds the probability
   p#sub[sat] that a run of its controller does: the exact one-sided Clopper–Pearson bound gives
   p#sub[sat] ≥ p#sub[sat,lower] at #g.confidence confidence. The bound holds only for the draw
-  distribution, noise level and run length of the runs it counts.
+  distribution, noise level and run length of the runs it counts. These are plain bounds, not certificates:
+  their draws informed choices (Table II's runs among them), so they carry no verdict and join no claim.
 
   #tbl(("campaign", "controller", [η [m]], [T [s]], "runs", "satisfied", "violated", [p̂],
         [p#sub[sat,lower]], [P(viol.) ≤], [min. margin [m]]),
