@@ -6,6 +6,10 @@ BIN    := $(VENV)/bin
 CORES  ?= 2
 APT_PACKAGES := gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+# The pipeline's artifacts: the paths of workflow/rules/common.smk (RESULTS), where the report reads the bench files.
+RESULTS := results
+BENCH   := $(RESULTS)/bench
+MODELS  := $(RESULTS)/models
 
 .PHONY: setup toolchain slurm-toolchain reproduce smoke lint test bench clean
 
@@ -48,11 +52,11 @@ test: setup slurm-toolchain lint
 
 ## Benchmarks: JSON under results/bench/ (not tests).
 bench: setup
-	$(BIN)/python -m towkite.tools.bench_nmpc --config config/config.yaml --out results/bench/nmpc.json
-	$(BIN)/python -m towkite.tools.bench_nn --config config/config.yaml --out results/bench/nn.json \
-	  $$( [ -f results/models/nn_eta0/model.pt ] && echo --model results/models/nn_eta0/model.pt )
-	$(BIN)/python -m towkite.tools.bench_hil --config config/config.yaml --out results/bench/hil_link.json \
-	  $$( [ -f results/models/nn_eta_d2/weights.json ] && echo --weights results/models/nn_eta_d2/weights.json )
+	$(BIN)/python -m towkite.tools.bench_nmpc --config config/config.yaml --out $(BENCH)/nmpc.json
+	$(BIN)/python -m towkite.tools.bench_nn --config config/config.yaml --out $(BENCH)/nn.json \
+	  $$( [ -f $(MODELS)/nn_eta0/model.pt ] && echo --model $(MODELS)/nn_eta0/model.pt )
+	$(BIN)/python -m towkite.tools.bench_hil --config config/config.yaml --out $(BENCH)/hil_link.json \
+	  $$( [ -f $(MODELS)/nn_eta_d2/weights.json ] && echo --weights $(MODELS)/nn_eta_d2/weights.json )
 
 clean:
-	rm -rf results .snakemake
+	rm -rf $(RESULTS) .snakemake

@@ -6,7 +6,11 @@ import os
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
+from towkite.embedded.session import HilSettings
 from towkite.policy.dataset import initial_model, training_campaigns
+from towkite.report.document import template_path
+from towkite.report.settings import report_settings
+from towkite.scripting import imported_sources
 from towkite.verify.certificates import check_certification, check_fresh_draws
 from towkite.verify.settings import VerificationSettings
 
@@ -33,6 +37,10 @@ ALL_TARGETS = []
 RESULTS = "results"
 #: The firmware's C sources, linker script and Makefile (generated files go under results/firmware/).
 FIRMWARE_SRC = "firmware"
+#: The package's sources, of which rule codegen tracks the modules its script imports.
+PACKAGE_SRC = "src"
+#: The decisions the paper leaves open, a source file of the repository (read by the report).
+README_MD = "config/README.md"
 
 
 def campaign_shard(campaign, shard):
@@ -94,6 +102,10 @@ REPORT_PDF = f"{RESULTS}/report/report.pdf"
 REPORT_TYP = f"{RESULTS}/report/report.typ"
 REPORT_JSON = f"{RESULTS}/report/report.json"
 
+#: The package modules the C generator's script imports, directly or through one another: inputs of rule codegen,
+#: so that an edit of any of them regenerates the C.
+CODEGEN_MODULES = imported_sources(workflow.source_path("../scripts/firmware_codegen.py"), PACKAGE_SRC)
+
 
 # ----------------------------------------------------------------------------------- input functions
 def simulate_inputs(wildcards):
@@ -124,9 +136,7 @@ def simulate_params(wildcards):
         shared["nmpc"] = config["nmpc"]
     if spec.source == "hil":
         shared["firmware"] = {
-            k: v
-            for k, v in config["firmware"].items()
-            if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s", "campaign_link")
+            k: v for k, v in config["firmware"].items() if k in (*HilSettings.CONFIG_KEYS, "campaign_link")
         }
     return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
 
@@ -159,51 +169,80 @@ def steps_per_run(campaign):
     return int(round(float(config["campaigns"][campaign]["duration"]) / float(config["sim"]["t_e"])))
 
 
-# ----------------------------------------------------------------------- the report's inputs (report.smk)
+# ---------------------------------------------------------------- the report's inputs (its rules: report.smk)
+#: Optional inputs of the report: name -> (path, what makes it when no rule of this workflow does).
+REPORT_OPTIONAL = {
+    "nmpc_bench": (NMPC_BENCH, "make bench"),
+    "nn_bench": (NN_BENCH, "make bench"),
+    "nmpc_quality": (
+        NMPC_QUALITY,
+        f"python -m towkite.tools.nmpc_quality --config config/config.yaml --out {NMPC_QUALITY}",
+    ),
+    "hil_agreement": (
+        HIL_AGREEMENT,
+        "rule `hil_agreement` (workflow/rules/firmware.smk), which runs when the "
+        "config has HIL campaigns and firmware.agreement",
+    ),
+}
+#: The report section as checked settings (towkite.report.settings).
+REPORT = report_settings(config["report"], REPORT_OPTIONAL)
+#: The networks, in the config's order.
+MODELS = list(config.get("models") or {})
+#: The campaigns of Fig. 2 and Fig. 3: "rnmpc" and "nn" -> campaign name.
+FIGURE_CAMPAIGNS = REPORT["figure_campaigns"]
+
+
 def _figure_outputs():
     """Outputs of the figures rule, only those the config can feed."""
+    campaigns = config["campaigns"]
     out = {}
-    if all(_FIGURE_CAMPAIGNS.get(k) in _CAMPAIGN_CONFIG for k in ("rnmpc", "nn")):
+    if all(FIGURE_CAMPAIGNS.get(k) in campaigns for k in ("rnmpc", "nn")):
         out["fig_trajectory"] = f"{FIGURES}/fig2_trajectory.png"
         out["fig_timeseries"] = f"{FIGURES}/fig3_timeseries.png"
-    if VERIFICATION.sweep_campaign in _CAMPAIGN_CONFIG:
+    if VERIFICATION.sweep_campaign in campaigns:
         out["fig_eta_sweep"] = f"{FIGURES}/eta_sweep.png"  # a copy of psat.png (one rendering)
         out["fig_dips"] = f"{FIGURES}/dips.png"  # a copy of the guarantee's dips.png
-    for model in _MODELS:
+    for model in MODELS:
         out[f"fig_loss_{model}"] = f"{FIGURES}/loss_{model}.png"
     return out
 
 
-def _figure_inputs():
+#: Output name -> path of every figure the figures rule makes.
+FIGURE_OUTPUTS = _figure_outputs()
+
+
+def figure_inputs():
+    """Named inputs of rule `figures` (the tables of Fig. 2 and 3, the PNGs it copies)."""
     inputs = {}
     if "fig_trajectory" in FIGURE_OUTPUTS:
-        inputs["camp_rnmpc"] = campaign_table(_FIGURE_CAMPAIGNS["rnmpc"])
-        inputs["camp_nn"] = campaign_table(_FIGURE_CAMPAIGNS["nn"])
+        inputs["camp_rnmpc"] = campaign_table(FIGURE_CAMPAIGNS["rnmpc"])
+        inputs["camp_nn"] = campaign_table(FIGURE_CAMPAIGNS["nn"])
     if "fig_eta_sweep" in FIGURE_OUTPUTS:
         inputs["psat_png"] = PSAT_PNG
         inputs["dips_png"] = DIPS_PNG
-    for model in _MODELS:
+    for model in MODELS:
         inputs[f"loss_{model}"] = model_file(model, "loss.png")
     return inputs
 
 
 def report_tables():
     """The campaign tables the figures and the report read: input name -> its campaign and config entry."""
+    campaigns = config["campaigns"]
     names = {
-        "camp_rnmpc": _FIGURE_CAMPAIGNS["rnmpc"],
-        "camp_nn": _FIGURE_CAMPAIGNS["nn"],
+        "camp_rnmpc": FIGURE_CAMPAIGNS["rnmpc"],
+        "camp_nn": FIGURE_CAMPAIGNS["nn"],
         "camp_speed": REPORT["speed_campaign"],
     }
-    return {k: {"campaign": c, "spec": _CAMPAIGN_CONFIG[c]} for k, c in names.items() if c in _CAMPAIGN_CONFIG}
+    return {k: {"campaign": c, "spec": campaigns[c]} for k, c in names.items() if c in campaigns}
 
 
 def _made_by_a_rule(path):
     return any(r.is_producer(path) for r in workflow.rules if r.name not in ("all", "report"))
 
 
-def _report_inputs(wildcards):
+def report_inputs(wildcards):
     """Named inputs of rule `report`. Evaluated when the DAG is built, after every rule file is parsed."""
-    camps = _CAMPAIGN_CONFIG
+    camps = config["campaigns"]
     # the template is package data: its absolute path, the same for every copy of the workflow that imports the
     # same package (a path relative to the working directory would change with the copy and rerun the report)
     inputs = {"table2": TABLE2_CSV, "pipeline": PIPELINE_BENCH, "template": str(template_path())}
@@ -213,11 +252,11 @@ def _report_inputs(wildcards):
     guarantee = VERIFICATION.guarantee_campaigns
     if guarantee and all(c in camps for c in guarantee):
         inputs["guarantee"] = GUARANTEE_JSON
-    for model in _MODELS:
+    for model in MODELS:
         inputs[f"metrics_{model}"] = model_file(model, "metrics.json")
     for key in ("rnmpc", "nn"):
-        if _FIGURE_CAMPAIGNS.get(key) in camps:
-            inputs[f"camp_{key}"] = campaign_table(_FIGURE_CAMPAIGNS[key])
+        if FIGURE_CAMPAIGNS.get(key) in camps:
+            inputs[f"camp_{key}"] = campaign_table(FIGURE_CAMPAIGNS[key])
     if REPORT["speed_campaign"] in camps:
         inputs["camp_speed"] = campaign_table(REPORT["speed_campaign"])
     if config.get("firmware"):
@@ -227,18 +266,18 @@ def _report_inputs(wildcards):
     for name, (path, _how) in REPORT_OPTIONAL.items():
         if name in REPORT["require"] or _made_by_a_rule(path):
             inputs[name] = path
-    if _os.path.exists(README_MD):
+    if os.path.exists(README_MD):
         inputs["readme"] = README_MD
     return inputs
 
 
-def _producers(wildcards, input):
+def report_producers(wildcards, input):
     """What makes each input of rule `report`, for the message of a missing one."""
     out = {}
     for name, path in input.items():
         rules = [r for r in workflow.rules if r.name not in ("all", "report") and r.is_producer(path)]
         if rules:
-            out[name] = f"rule `{rules[0].name}` ({_os.path.relpath(rules[0].snakefile)})"
+            out[name] = f"rule `{rules[0].name}` ({os.path.relpath(rules[0].snakefile)})"
         elif name in REPORT_OPTIONAL:
             out[name] = REPORT_OPTIONAL[name][1]
         else:
@@ -246,12 +285,12 @@ def _producers(wildcards, input):
     return out
 
 
-def _report_context(wildcards, input):
+def report_context(wildcards, input):
     """The config facts the report states (towkite.report.data.ReportContext)."""
     firmware = config.get("firmware") or {}
     return {
-        "campaigns": _CAMPAIGN_CONFIG,
-        "models": _MODELS,
+        "campaigns": config["campaigns"],
+        "models": MODELS,
         "t_e": config["sim"]["t_e"],
         "h_min": config["kite"]["h_min"],
         "horizon": config["nmpc"]["horizon"],

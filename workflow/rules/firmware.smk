@@ -32,15 +32,8 @@ FW_GEN_FILES = [
 rule codegen:
     input:
         weights=model_file("{model}", "weights.json"),
-        # the generator's modules (the script only imports them): an edit of any regenerates the C
-        generator=[
-            "src/towkite/embedded/codegen.py",
-            "src/towkite/embedded/ekf_codegen.py",
-            "src/towkite/embedded/network_codegen.py",
-            "src/towkite/embedded/quantize.py",
-            "src/towkite/embedded/c_text.py",
-            "src/towkite/policy/network.py",
-        ],
+        # the package modules the script imports, directly or through one another: an edit of any regenerates the C
+        generator=CODEGEN_MODULES,
     output:
         expand(firmware_file("{{model}}", "gen/{name}"), name=FW_GEN_FILES),
     log:

@@ -1,5 +1,6 @@
 # Deep-learning approximation of the robust NMPC: rule `train` (`table2` is in report.smk).
-# Included by the Snakefile, which provides the validated `config` and the list `ALL_TARGETS`.
+# Included by the Snakefile after common.smk, which provides the validated `config`, the path helpers, the input
+# function `train_inputs` and the list `ALL_TARGETS`.
 # The config helpers live in the package (towkite.policy.dataset), where they are tested.
 
 from towkite.policy.dataset import training_campaigns, training_settings
@@ -32,4 +33,4 @@ rule train:
         "../scripts/train.py"
 
 
-ALL_TARGETS.extend(expand("results/models/{model}/weights.json", model=config.get("models") or {}))
+ALL_TARGETS.extend(model_file(model, "weights.json") for model in config.get("models") or {})

@@ -1,44 +1,20 @@
 # The report stage: Table II, the figures, per-stage wall time, report.json and the PDF.
-# Included by the Snakefile after the other rule files; common.smk provides `config`, `ALL_TARGETS` and the paths.
-# This file names the report's inputs (the names are listed in towkite.report.data) from the config and the rules
-# only: an optional artifact of another stage is an input when a rule of this workflow makes it or `report.require`
-# lists it -- never because the file happens to exist (the bench files come from `make bench`; the report says so
-# when they are not inputs).
-
-import os as _os
+# Included by the Snakefile after common.smk, which provides `config`, `ALL_TARGETS`, the paths, the report
+# settings (REPORT) and the input functions of these rules. The report's inputs (the names are listed in
+# towkite.report.data) come from the config and the rules only: an optional artifact of another stage is an input
+# when a rule of this workflow makes it or `report.require` lists it -- never because the file happens to exist (the
+# bench files come from `make bench`; the report says so when they are not inputs).
 
 from towkite.provenance import config_hash
-from towkite.report.document import template_path
-from towkite.report.settings import report_settings
 from towkite.report.table2 import table2_entries
 
-#: Optional inputs of the report: name -> (path, what makes it when no rule of this workflow does).
-REPORT_OPTIONAL = {
-    "nmpc_bench": (NMPC_BENCH, "make bench"),
-    "nn_bench": (NN_BENCH, "make bench"),
-    "nmpc_quality": (
-        NMPC_QUALITY,
-        f"python -m towkite.tools.nmpc_quality --config config/config.yaml --out {NMPC_QUALITY}",
-    ),
-    "hil_agreement": (
-        HIL_AGREEMENT,
-        "rule `hil_agreement` (workflow/rules/firmware.smk), which runs when the "
-        "config has HIL campaigns and firmware.agreement",
-    ),
-}
-#: The decisions the paper leaves open, a source file of the repository.
-README_MD = "config/README.md"
 #: Rules whose benchmark files pipeline.json does not count: the report runs after it.
 _UNTIMED_RULES = ("report",)
 #: The rule whose benchmark files are <campaign>/<shard>: pipeline.json also sums it per campaign.
 _CAMPAIGN_RULE = "simulate"
 
-REPORT = report_settings(config["report"], REPORT_OPTIONAL)
-_CAMPAIGN_CONFIG = config["campaigns"]
-_MODELS = list(config.get("models") or {})
-_FIGURE_CAMPAIGNS = REPORT["figure_campaigns"]
 _TABLE2_ENTRIES = table2_entries(
-    _CAMPAIGN_CONFIG, config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
+    config["campaigns"], config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
 )
 
 
@@ -50,7 +26,6 @@ localrules:
     table2,
 
 
-FIGURE_OUTPUTS = _figure_outputs()
 #: Figures copied byte for byte: output name -> input name of rule `figures`.
 _FIGURE_COPIES = {
     name: {"fig_eta_sweep": "psat_png", "fig_dips": "dips_png"}.get(name, f"loss_{name.removeprefix('fig_loss_')}")
@@ -86,7 +61,7 @@ rule table2:
 rule figures:
     """Fig. 2, Fig. 3, the η-sweep and the training curves as PNGs in one folder."""
     input:
-        **_figure_inputs(),
+        **figure_inputs(),
     output:
         **{k: report(v, category="Figures", caption="../report/figure.rst") for k, v in FIGURE_OUTPUTS.items()},
     log:
@@ -95,7 +70,7 @@ rule figures:
         benchmark_file("figures")
     params:
         tables=report_tables(),
-        campaigns=_FIGURE_CAMPAIGNS,
+        campaigns=FIGURE_CAMPAIGNS,
         run=REPORT["figure_run"],
         copies=_FIGURE_COPIES,
         h_min=config["kite"]["h_min"],
@@ -129,7 +104,7 @@ rule pipeline_bench:
 rule report:
     """report.json from the artifacts, laid out by the package's typst template into the PDF."""
     input:
-        unpack(_report_inputs),
+        unpack(report_inputs),
     output:
         json=REPORT_JSON,
         typ=REPORT_TYP,
@@ -141,8 +116,8 @@ rule report:
     params:
         tables=report_tables(),
         settings={k: v for k, v in REPORT.items() if k != "require"},
-        context=_report_context,
-        producers=_producers,
+        context=report_context,
+        producers=report_producers,
         config_sha256=config_hash(config),
     script:
         "../scripts/report.py"
