@@ -11,6 +11,9 @@ Fixtures
     test of the session shares it (report tests read the Table II / figures artifacts from it; the pipeline
     tests read the campaign Parquets). A failed pipeline fails every test that uses the fixture, with the
     tail of the log.
+``smoke_copy`` (module scope)
+    A private copy of the finished ``smoke_run`` (``results/`` and the ``.snakemake/`` metadata, mtimes kept) for
+    the tests of one module that run Snakemake in it or change it.
 ``workflow_copy`` (function scope)
     A factory ``workflow_copy(name) -> Path`` making a fresh copy of the workflow in a new temp folder, for
     tests that need their own (modified) config or their own ``results/``.
@@ -104,6 +107,14 @@ def smoke_run(tmp_path_factory) -> Path:
         pytest.fail(f"smoke pipeline failed in {root} (exit {proc.returncode}); tail of the output:\n"
                     f"{proc.stdout[-6000:]}")
     return root
+
+
+@pytest.fixture(scope="module")
+def smoke_copy(smoke_run, tmp_path_factory) -> Path:
+    """A private copy of the finished smoke run (results and .snakemake metadata, mtimes kept)."""
+    dest = tmp_path_factory.mktemp("smoke_copy") / "repo"
+    shutil.copytree(smoke_run, dest, symlinks=True)
+    return dest
 
 
 @pytest.fixture(scope="module")

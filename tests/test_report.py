@@ -1,13 +1,12 @@
 """The report stage: report.json against the artifacts (Table II against table2.csv), the PDF's sections and
-byte-identical rebuilds, the inputs the workflow names, pipeline.json, Snakemake's HTML report, partial reruns,
-and the unit pieces of towkite.report."""
+byte-identical rebuilds, the inputs the workflow names, pipeline.json, Snakemake's HTML report, and the unit
+pieces of towkite.report (what reruns after a change: tests/test_rules.py)."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
-import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -50,14 +49,6 @@ def _logged(root: Path) -> dict[str, dict]:
     log = (root / "results" / "logs" / "report.log").read_text(encoding="utf-8")
     return {key: json.loads(re.search(rf" {key}: (\{{.*\}})$", log, re.M).group(1))
             for key in ("inputs", "settings", "context", "producers")}
-
-
-@pytest.fixture(scope="module")
-def smoke_copy(smoke_run, tmp_path_factory) -> Path:
-    """A private copy of the finished smoke run (results and .snakemake metadata, mtimes kept)."""
-    dest = tmp_path_factory.mktemp("smoke_copy") / "repo"
-    shutil.copytree(smoke_run, dest, symlinks=True)
-    return dest
 
 
 @pytest.fixture(scope="module")
@@ -339,99 +330,6 @@ def test_snakemake_html_report(smoke_copy, run_snakemake):
     run_snakemake(smoke_copy, "--configfile", "config/smoke.yaml", "--report", "results/report/report.html")
     html = smoke_copy / "results" / "report" / "report.html"
     assert html.exists() and html.stat().st_size > 10_000
-
-
-def _planned(output: str) -> list[tuple[str, dict[str, str]]]:
-    """(rule, wildcards) of every job of a dry run's output."""
-    jobs = []
-    for block in re.split(r"\n(?=(?:local)?rule \w+:)", output):
-        m = re.match(r"(?:local)?rule (\w+):", block.strip())
-        if not m:
-            continue
-        wc = re.search(r"^\s+wildcards: (.*)$", block, re.M)
-        wildcards = dict(kv.split("=", 1) for kv in wc.group(1).split(", ")) if wc else {}
-        jobs.append((m.group(1), wildcards))
-    return jobs
-
-
-@pytest.mark.slow
-def test_changing_train_settings_retrains_without_any_nmpc_solve(smoke_copy, run_snakemake):
-    cfg = _config(smoke_copy)
-    nothing = run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke.yaml")
-    assert "Nothing to be done" in nothing.stdout, nothing.stdout[-3000:]
-    cfg["train"]["max_epochs"] = int(cfg["train"]["max_epochs"]) + 1
-    (smoke_copy / "config" / "smoke_train.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
-    proc = run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke_train.yaml")
-    jobs = _planned(proc.stdout)
-    rules = {r for r, _ in jobs}
-    assert "train" in rules and {"table2", "report"} <= rules, sorted(rules)
-    assert {w["model"] for r, w in jobs if r == "train"} == set(cfg["models"])
-    simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
-    rnmpc = {n for n, c in cfg["campaigns"].items() if c["controller"] == "rnmpc"}
-    assert simulated, "network campaigns should re-run with the retrained networks"
-    assert not simulated & rnmpc, f"changing train: re-solves NMPC campaigns {sorted(simulated & rnmpc)}"
-    assert all(cfg["campaigns"][c]["controller"] in ("nn", "nnq") for c in simulated)
-    assert "fit_psat" not in rules  # the sweep is an RNMPC campaign: its η is unchanged
-
-
-@pytest.mark.slow
-def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(smoke_copy, run_snakemake):
-    """The codegen script only imports towkite.embedded.codegen, so the module is a declared input: an edit
-    regenerates the C, rebuilds the ELFs and re-runs the HIL columns, and nothing upstream of the networks."""
-    cfg = _config(smoke_copy)
-    generator = smoke_copy / "src" / "towkite" / "embedded" / "codegen.py"
-    source = generator.read_bytes()
-    generator.write_bytes(source + b"# edited\n")  # content: Snakemake skips a newer mtime with the same checksum
-    try:
-        proc = run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke.yaml")
-    finally:
-        generator.write_bytes(source)
-    jobs = _planned(proc.stdout)
-    rules = {r for r, _ in jobs}
-    assert {"codegen", "firmware", "report"} <= rules, sorted(rules)
-    assert {w["model"] for r, w in jobs if r == "codegen"} == set(cfg["firmware"]["models"])
-    simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
-    hil = {n for n, c in cfg["campaigns"].items() if c.get("source") == "hil"}
-    assert simulated == hil, f"re-simulated {sorted(simulated)}, expected the HIL campaigns {sorted(hil)}"
-    assert "train" not in rules and "fit_psat" not in rules
-
-
-@pytest.mark.slow
-def test_changed_sweep_reruns_the_backoff_branch_only(smoke_run, tmp_path_factory, run_snakemake):
-    """A new η-sweep table reruns fit_psat and every campaign with ``eta: backoff`` (they take psat.json as an
-    input), and leaves the η = 0 campaigns alone. Runs on its own copy so as not to disturb other tests."""
-    root = tmp_path_factory.mktemp("sweep_copy") / "repo"
-    shutil.copytree(smoke_run, root, symlinks=True)
-    cfg = _config(root)
-    sweep = root / "results" / "campaigns" / f"{cfg['verification']['sweep_campaign']}.parquet"
-    # new content, not only a new mtime: Snakemake (>= 8) does not rerun on a newer input whose checksum is
-    # unchanged
-    table = pd.read_parquet(sweep)
-    table.loc[table.index[0], "height_m"] += 1e-3
-    table.to_parquet(sweep, index=False)
-    later = sweep.stat().st_mtime + 3600
-    os.utime(sweep, (later, later))
-    jobs = _planned(run_snakemake(root, "-n", "--cores", "2", "--configfile", "config/smoke.yaml").stdout)
-    rules = {r for r, _ in jobs}
-    assert "fit_psat" in rules
-    simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
-    backoff = {n for n, c in cfg["campaigns"].items() if c["eta"] == "backoff"}
-    assert backoff <= simulated, sorted(backoff - simulated)
-    assert not simulated - backoff, f"not downstream of the sweep, yet planned: {sorted(simulated - backoff)}"
-
-
-@pytest.mark.slow
-def test_changed_nmpc_settings_rerun_every_rnmpc_shard(smoke_run, tmp_path_factory, run_snakemake):
-    """The NMPC settings are parameters of the RNMPC shards: a new weight re-solves them all."""
-    root = tmp_path_factory.mktemp("nmpc_copy") / "repo"
-    shutil.copytree(smoke_run, root, symlinks=True)
-    cfg = _config(root)
-    cfg["nmpc"]["w_u"] = float(cfg["nmpc"]["w_u"]) * 2
-    (root / "config" / "smoke_nmpc.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
-    jobs = _planned(run_snakemake(root, "-n", "--cores", "2", "--configfile", "config/smoke_nmpc.yaml").stdout)
-    planned = {(w["campaign"], int(w["shard"])) for r, w in jobs if r == "simulate"}
-    rnmpc = {(n, i) for n, c in cfg["campaigns"].items() if c["controller"] == "rnmpc" for i in range(c["shards"])}
-    assert rnmpc <= planned, sorted(rnmpc - planned)
 
 
 # ------------------------------------------------------------------------------------------------ units
