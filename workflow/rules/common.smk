@@ -1,6 +1,7 @@
-# Config validation, the default targets and where every artifact lives; the Snakefile includes it first.
-# This file is the one home of the paths under results/ and of the firmware sources' location; the library
-# gets them as arguments and never spells them.
+# Config validation, the default targets, where every artifact lives and the rules' input functions; the Snakefile
+# includes it first, and the other rule files take from it what they do not define themselves. This file is the one
+# home of the paths under results/ and of the sources' locations (the firmware's, the package's, config/README.md);
+# the library gets them as arguments and never spells them.
 
 import os
 

@@ -3,8 +3,8 @@
 Everything the chip runs that depends on the model or on trained numbers is generated, never written into
 ``firmware/``: the EKF from the one CasADi model (:mod:`towkite.embedded.ekf_codegen`) and the network from
 ``weights.json`` (:mod:`towkite.embedded.network_codegen`, with the Q15 quantisation of
-:mod:`towkite.embedded.quantize`). The workflow's ``codegen`` rule lists these modules as inputs, so an edit
-of any of them regenerates the C.
+:mod:`towkite.embedded.quantize`). The workflow's ``codegen`` rule lists every module its script imports, these
+and the model among them, as inputs, so an edit of any of them regenerates the C.
 """
 
 from __future__ import annotations
