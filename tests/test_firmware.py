@@ -358,3 +358,56 @@ def test_importing_hil_leaves_the_environment_alone():
     env = {k: v for k, v in os.environ.items() if k != "QEMU_AUDIO_DRV"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.split() == ["False", "none"]
+
+
+# --- builds that do not depend on where the checkout lies ------------------------------------------------------
+
+def _build_in_copy(root: Path, weights: dict, link: str) -> Path:
+    """Generate the sources into ``root/results/firmware/m/gen`` of a workflow copy at ``root`` and build there."""
+    gen = prepare_sources(root / "results" / "firmware" / "m", weights, paper.EKF)
+    return build_firmware(root / "firmware", gen, root / "results" / "firmware" / "m", nn="float",
+                          stack_reserve=4096, link=link)
+
+
+@needs_arm
+def test_image_hashes_do_not_depend_on_the_checkout_path(tmp_path):
+    """Two copies of the workflow at different paths (of different lengths) build byte-identical ELFs, UART and
+    semihosting link: the whole file's SHA-256 (what ``sha256sum firmware.elf`` prints) is the image's identity."""
+    from towkite.embedded.firmware import image_sha256
+
+    weights = random_weights(with_u_prev=True, seed=3)
+    roots = [copy_workflow(tmp_path / "a"), copy_workflow(tmp_path / "somewhere_else" / "deeper" / "b")]
+    for link in ("uart", "semihost"):
+        first, second = (_build_in_copy(root, weights, link) for root in roots)
+        assert first.read_bytes() == second.read_bytes(), f"{link} images differ between {roots}"
+        digest = image_sha256(first)
+        assert re.fullmatch(r"[0-9a-f]{64}", digest) and digest == image_sha256(second)
+        out = subprocess.run(["sha256sum", str(first)], capture_output=True, text=True, check=True).stdout
+        assert out.split()[0] == digest
+        for root in roots:
+            assert str(root).encode() not in first.read_bytes()
+
+
+#: A directory name that a shell or make would run as code if it were not passed as data.
+HOSTILE_DIR = "x y_$(touch PWNED)_$(shell touch PWNED)_`touch PWNED`"
+
+
+@needs_arm
+def test_a_checkout_path_with_spaces_dollars_and_parentheses_is_data(tmp_path, gen_dir):
+    """A checkout under a directory whose name holds a space, ``$``, parentheses and backquotes builds, and nothing
+    in the name runs: no file PWNED appears; ``make`` called directly with such a path refuses it, naming it."""
+    from towkite.embedded.firmware import image_sha256
+
+    root = copy_workflow(tmp_path / HOSTILE_DIR / "checkout")
+    gen = prepare_sources(root / "results" / "firmware" / "m", random_weights(with_u_prev=True, seed=3), paper.EKF)
+    elf = build_firmware(root / "firmware", gen, root / "results" / "firmware" / "m", nn="float",
+                         stack_reserve=4096)
+    assert elf.is_file() and elf.parent == (root / "results" / "firmware" / "m").resolve()
+    clean = build_firmware(FIRMWARE_DIR, gen_dir.parent / "gen", tmp_path / "clean", nn="float", stack_reserve=4096)
+    assert firmware_size(elf) == firmware_size(clean)
+    direct = subprocess.run([shutil.which("make"), "-C", str(root / "firmware"), f"GEN_DIR={gen}",
+                             f"BUILD_DIR={tmp_path / HOSTILE_DIR / 'direct'}"], capture_output=True, text=True)
+    assert direct.returncode != 0 and "cannot carry" in direct.stderr, direct.stderr
+    assert image_sha256(elf)
+    pwned = [p for p in (tmp_path, REPO, Path.cwd(), FIRMWARE_DIR) for p in p.rglob("PWNED")]
+    assert not pwned, pwned

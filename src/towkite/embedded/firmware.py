@@ -11,11 +11,17 @@ compiles them takes their directory, ``source_dir``, as an argument (the workflo
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import hashlib
 import logging
+import os
+import re
+import shutil
 import subprocess
+import tempfile
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -25,7 +31,7 @@ from towkite.embedded.qemu import LINKS, ToolMissing, require_tool
 from towkite.embedded.session import HilFeedback, HilSession, HilSettings
 from towkite.embedded.targets import meets_targets
 
-__all__ = ["build_firmware", "firmware_size", "stack_high_water", "footprint", "semihost_images",
+__all__ = ["build_firmware", "image_sha256", "firmware_size", "stack_high_water", "footprint", "semihost_images",
            "build_host_library", "HostFirmware", "prepare_sources", "FirmwareBuildError", "ToolMissing", "HOST_SOURCES",
            "FOOTPRINT_TARGET_BYTES", "SIZE_FIGURES", "STACK_CHECK_X0", "TWIN_TICKS_TOLERANCE"]
 
@@ -71,7 +77,8 @@ def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path 
         Stack reserve [bytes] the linker sets aside (and checks against the 96 kB RAM); config
         ``firmware.stack_reserve``.
     extra_cflags : str
-        Extra compiler flags (tests use ``-DBIG_STATIC_BUFFER=...``).
+        Extra compiler flags (tests use ``-DBIG_STATIC_BUFFER=...``). They are code, which make expands: no place
+        for a path.
     target : str, optional
         ELF name without suffix (default ``firmware`` or ``firmware_q``, with ``_semihost`` on that link).
     jobs : int
@@ -92,7 +99,15 @@ def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path 
     FileNotFoundError
         If ``source_dir`` has no ``Makefile``.
     FirmwareBuildError
-        If make fails (for instance a region overflow at link time).
+        If make fails (for instance a region overflow at link time), or ``build_dir`` lies in ``source_dir``.
+
+    Notes
+    -----
+    The three directories may lie at any path (blanks, ``$``, quotes, parentheses): make runs in a temporary
+    directory where ``firmware``, ``gen`` and ``build`` link to them, and sees these names only (:func:`_stage`).
+    The image is the same at every path: the debug information records the sources as ``firmware/src/*.c`` and
+    ``gen/ekf_model.c`` relative to ``.`` (the Makefile's ``-ffile-prefix-map``), and code and data never held a
+    path, so :func:`image_sha256` identifies the image wherever it was built.
     """
     if nn not in ("float", "q15"):
         raise ValueError(f"nn must be 'float' or 'q15', got {nn!r}")
@@ -103,16 +118,90 @@ def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path 
     source_dir = _source_dir(source_dir)
     require_tool("arm-none-eabi-gcc")
     make = require_tool("make")
+    gen_dir = Path(gen_dir).resolve()
     build_dir = Path(build_dir).resolve()
+    if build_dir == source_dir or source_dir in build_dir.parents:
+        raise FirmwareBuildError(f"BUILD_DIR must lie outside the source tree {source_dir}, got {build_dir}: give a "
+                                 "build directory outside firmware/")
     target = target or ("firmware" if nn == "float" else "firmware_q") + ("_semihost" if link == "semihost" else "")
-    cmd = [make, "-C", str(source_dir), f"-j{int(jobs)}", f"GEN_DIR={Path(gen_dir).resolve()}",
-           f"BUILD_DIR={build_dir}", f"NN={nn}", f"STACK_RESERVE={int(stack_reserve)}", f"TARGET={target}",
-           f"EXTRA_CFLAGS={extra_cflags}", f"LINK={link}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if not _MAKE_SAFE.fullmatch(target):
+        raise ValueError(f"target must be a file name of [A-Za-z0-9._+-], got {target!r}")
+    build_dir.mkdir(parents=True, exist_ok=True)
+    # make and the compiler see the fixed relative names of the stage only (see the module's _stage).
+    with _stage(source_dir, gen_dir, build_dir) as stage:
+        cmd = [make, "-f", "firmware/Makefile", f"-j{int(jobs)}", "GEN_DIR=gen", "BUILD_DIR=build", f"NN={nn}",
+               f"STACK_RESERVE={int(stack_reserve)}", f"TARGET={target}", f"EXTRA_CFLAGS={extra_cflags}",
+               f"LINK={link}"]
+        proc = subprocess.run(cmd, cwd=stage, env={**os.environ, "PWD": str(stage)}, capture_output=True,
+                              text=True)
     if proc.returncode != 0:
-        raise FirmwareBuildError(f"firmware build failed ({' '.join(cmd)}):\n{proc.stdout[-3000:]}\n"
+        raise FirmwareBuildError(f"firmware build failed ({' '.join(cmd)} in a directory where firmware -> "
+                                 f"{source_dir}, gen -> {gen_dir}, build -> {build_dir}):\n{proc.stdout[-3000:]}\n"
                                  f"{proc.stderr[-3000:]}")
     return build_dir / f"{target}.elf"
+
+
+#: The characters the firmware Makefile accepts in a path (its PATH_CHARS).
+_MAKE_SAFE = re.compile(r"[A-Za-z0-9/._+-]+")
+
+
+@contextlib.contextmanager
+def _stage(source_dir: Path, gen_dir: Path, build_dir: Path) -> Iterator[Path]:
+    """A new directory where ``firmware``, ``gen`` and ``build`` link to the three directories, removed afterwards.
+
+    make expands ``$`` in the paths it is given, splits them at blanks and hands its recipes to a shell, so the
+    real paths (a checkout under ``/tmp/x y_$(touch p)/``, say) never reach it: it runs in this directory with
+    the relative names only. Its own path comes from :func:`tempfile.mkdtemp` and must be of the Makefile's
+    characters; the debug information maps it to ``.``, so the image does not depend on it either.
+
+    Raises
+    ------
+    FirmwareBuildError
+        If the temporary directory's path (``TMPDIR``) holds characters make cannot carry.
+    """
+    stage = Path(tempfile.mkdtemp(prefix="towkite-fw-")).resolve()
+    try:
+        if not _MAKE_SAFE.fullmatch(str(stage)):
+            raise FirmwareBuildError(f"the temporary directory {stage} holds characters make cannot carry as a path "
+                                     f"(anything but [A-Za-z0-9/._+-]): set TMPDIR to a directory without them")
+        for name, real in (("firmware", source_dir), ("gen", gen_dir), ("build", build_dir)):
+            (stage / name).symlink_to(real, target_is_directory=True)
+        yield stage
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)  # the links only: rmtree does not follow them
+
+
+def image_sha256(elf: Path | str) -> str:
+    """SHA-256 of a firmware image, the whole file: what ``sha256sum firmware.elf`` prints.
+
+    The digest identifies the image a HIL result was flown with (the certificate ledger records it). It depends on
+    the image's sources, the generated C, the flags and the toolchain only, not on where the checkout lies: the
+    build maps every source path to a fixed relative one (``-ffile-prefix-map``, see :func:`build_firmware`), so
+    the debug sections carry no absolute path. The loadable sections are the same bytes at any path.
+
+    Parameters
+    ----------
+    elf : path
+        The ELF (``firmware.elf``, ``firmware_q.elf``, ``firmware_semihost.elf``, ...).
+
+    Returns
+    -------
+    str
+        64 lowercase hexadecimal digits.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``elf`` does not exist (build it with the ``firmware`` rule).
+    """
+    path = Path(elf)
+    if not path.is_file():
+        raise FileNotFoundError(f"firmware image {path} does not exist (build it with the 'firmware' rule)")
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 16), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _source_dir(source_dir: Path | str) -> Path:
