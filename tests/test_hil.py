@@ -321,7 +321,7 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
     _child_subreaper(True)
-    qemu_pid = None
+    qemu_pid = watchdog = None
     try:
         host = subprocess.Popen([sys.executable, "-c", _HOST_SCRIPT, str(elfs["float"])], stdout=subprocess.PIPE,
                                 text=True, env=env)
@@ -330,6 +330,8 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
             assert line, f"the host process printed nothing (exit code {host.poll()})"
             pid_text, address = line.split()
             qemu_pid = int(pid_text)
+            watchdog = os.getpgid(qemu_pid)  # the leader of QEMU's process group
+            assert watchdog not in (os.getpgrp(), qemu_pid), "QEMU does not run in a group of its own"
             assert not os.path.exists(address), f"the socket {address} outlived the connection to it"
             os.kill(host.pid, signal.SIGKILL)
             host.wait(timeout=10)
@@ -340,19 +342,110 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
         status = _wait_exit(qemu_pid, 5.0)  # QEMU is an orphan now, adopted by this process
         assert status is not None, f"QEMU (pid {qemu_pid}) outlived its SIGKILLed host by 5 s"
         assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
+        assert _wait_exit(watchdog, 5.0) is not None, f"the watchdog (pid {watchdog}) outlived its host by 5 s"
         assert not _listening(address), f"something still listens on QEMU's socket {address}"
-        qemu_pid = None
+        qemu_pid = watchdog = None
     finally:
         if qemu_pid is not None:  # the orphan this test made
             with contextlib.suppress(ProcessLookupError):
                 os.kill(qemu_pid, signal.SIGKILL)
             with contextlib.suppress(ChildProcessError):
                 os.waitpid(qemu_pid, 0)
+        if watchdog is not None:  # adopted too: reaped, not left a zombie
+            with contextlib.suppress(ChildProcessError):
+                _wait_exit(watchdog, 5.0)
         _child_subreaper(False)
     with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0) as t:
         pid = t.proc.pid
         t.reset(X_HAT0)
     assert t.proc is None and not Path(f"/proc/{pid}").exists()
+
+
+#: A host process that starts QEMU on ``argv[1]`` and prints the pid and process group of the emulator it started.
+_GROUP_HOST_SCRIPT = """
+import os, sys, time
+from towkite.embedded.qemu import QemuTarget
+t = QemuTarget(sys.argv[1], icount_shift=6, timeout_s=5.0, spin_s=0.0)
+t.start()
+print(t.proc.pid, os.getpgid(t.proc.pid), flush=True)
+time.sleep(120)
+"""
+#: An emulator that runs the real one as its child, not by exec (as a wrapper script or a sandbox may), with a marker.
+_WRAPPER_SCRIPT = """#!/bin/bash
+"$TOWKITE_TEST_REAL_QEMU" "$@" -name "$TOWKITE_TEST_MARKER"
+status=$?
+exit $status
+"""
+
+
+def _processes_of(marker: str, group: int | None) -> list[int]:
+    """Live (not zombie) processes whose command line holds ``marker`` or that belong to process group ``group``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if stat[0] != "Z" and (marker.encode() in cmdline or (group is not None and int(stat[3]) == group)):
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_qemu_behind_a_wrapper_dies_with_its_sigkilled_host(tmp_path, elfs, monkeypatch):
+    """An emulator that runs QEMU as its child (a wrapper script, TOWKITE_QEMU) ends with its host, the real QEMU
+    included: SIGKILL of the host leaves no process of QEMU's group and none with the wrapper's marker within 5 s;
+    a normal close leaves none either."""
+    marker = f"towkite-test-{os.getpid()}-{time.monotonic_ns()}"
+    wrapper_dir = tmp_path / "bin"
+    wrapper_dir.mkdir()
+    wrapper = wrapper_dir / "qemu-system-arm"  # the name too: an emulator found on PATH is wrapped as well
+    wrapper.write_text(_WRAPPER_SCRIPT)
+    wrapper.chmod(0o755)
+    env = {**os.environ, "TOWKITE_QEMU": str(wrapper), "TOWKITE_TEST_REAL_QEMU": shutil.which("qemu-system-arm"),
+           "TOWKITE_TEST_MARKER": marker, "PATH": f"{wrapper_dir}{os.pathsep}{os.environ['PATH']}",
+           "PYTHONPATH": os.pathsep.join([str(Path(towkite.__file__).resolve().parents[1]),
+                                          os.environ.get("PYTHONPATH", "")])}
+    group = None
+    try:
+        host = subprocess.Popen([sys.executable, "-c", _GROUP_HOST_SCRIPT, str(elfs["float"])],
+                                stdout=subprocess.PIPE, text=True, env=env)
+        try:
+            line = host.stdout.readline()
+            assert line, f"the host process printed nothing (exit code {host.poll()})"
+            pid, group = (int(v) for v in line.split())
+            if group == os.getpgrp():
+                group = None  # QEMU in the test's own group: look for the marker only
+            assert _processes_of(marker, None), "the wrapper's QEMU is not running"
+            os.kill(host.pid, signal.SIGKILL)
+            host.wait(timeout=10)
+        finally:
+            if host.poll() is None:
+                host.kill()
+                host.wait()
+        end = time.monotonic() + 5.0
+        while _processes_of(marker, group) and time.monotonic() < end:
+            time.sleep(0.05)
+        left = _processes_of(marker, group)
+        assert not left, f"processes {left} of QEMU (group {group}) outlived their SIGKILLed host by 5 s"
+        from towkite.embedded.qemu import EMULATOR_ENV, emulator
+
+        assert EMULATOR_ENV == "TOWKITE_QEMU"
+        for name, value in env.items():
+            if name.startswith("TOWKITE_"):
+                monkeypatch.setenv(name, value)
+        assert emulator() == str(wrapper)
+        with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0) as t:
+            t.reset(X_HAT0)
+            assert _processes_of(marker, None)
+        assert not _processes_of(marker, None), "a normal close left the wrapper's QEMU running"
+    finally:
+        for pid in _processes_of(marker, None):  # what this test started and left behind
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):

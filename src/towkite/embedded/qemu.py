@@ -14,6 +14,12 @@ and always reaps the process. The frames travel over one of two links (:data:`LI
 
 A reply that is not complete within its request's deadline (``timeout_s``, however many bytes arrive
 meanwhile) is :class:`HilTimeout`, a QEMU that exits or closes the link :class:`HilTargetDied`.
+
+QEMU cannot outlive its host. It runs in a process group of its own with a watchdog (:data:`WATCHDOG_SCRIPT`) that
+holds the read end of a pipe whose write end only the host holds: however the host ends (SIGKILL included), the
+kernel closes that end, and the watchdog kills the whole group, the emulator and whatever it started (a wrapper
+script's child, say). :meth:`QemuTarget.close` kills the group too. The emulator is ``qemu-system-arm`` on PATH, or
+the executable ``TOWKITE_QEMU`` names (:data:`EMULATOR_ENV`, :func:`emulator`).
 """
 
 from __future__ import annotations
@@ -59,8 +65,8 @@ from towkite.embedded.protocol import (
 )
 
 __all__ = ["INSTALL_HINT", "LINKS", "SEMIHOST_PIPES", "SEMIHOST_EXIT_NO_PIPES", "MPS2_SYSCLK_HZ", "REPLY_POLL_S",
-           "START_TIMEOUT_S", "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "require_tool",
-           "environment_check", "die_with_host", "QemuTarget"]
+           "START_TIMEOUT_S", "EMULATOR_ENV", "WATCHDOG_SCRIPT", "HilError", "HilTimeout", "HilTargetDied",
+           "ToolMissing", "require_tool", "emulator", "environment_check", "die_with_host", "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
 INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
@@ -78,6 +84,13 @@ LINKS = ("uart", "semihost")
 SEMIHOST_PIPES = ("h2t", "t2h")
 #: Exit status of a semihosting-link image that found no pipes to open (link_semihost.c): run on the UART link.
 SEMIHOST_EXIT_NO_PIPES = 2
+#: Environment variable naming the emulator to run instead of ``qemu-system-arm`` on PATH: an executable's path, or
+#: a name looked up on PATH. It takes QEMU's arguments (a wrapper script that runs QEMU, say).
+EMULATOR_ENV = "TOWKITE_QEMU"
+#: The watchdog of a target's process group (``sh -c``): it reads its standard input, the read end of a pipe whose
+#: write end only the host holds, until the end of file, which comes when the host closes it or ends however it
+#: ends, then kills its process group (itself, the emulator and the emulator's children). Nothing is ever written.
+WATCHDOG_SCRIPT = "while read -r _; do :; done; kill -s KILL 0"
 
 
 class HilError(RuntimeError):
@@ -105,10 +118,29 @@ def require_tool(name: str) -> str:
     return path
 
 
+def emulator() -> str:
+    """Path of the emulator: the executable :data:`EMULATOR_ENV` (``TOWKITE_QEMU``) names, else ``qemu-system-arm``.
+
+    Raises
+    ------
+    ToolMissing
+        If ``TOWKITE_QEMU`` names no executable (saying so), or, without it, ``qemu-system-arm`` is not on PATH.
+    """
+    name = os.environ.get(EMULATOR_ENV)
+    if not name:
+        return require_tool("qemu-system-arm")
+    path = shutil.which(name)
+    if path is None:
+        raise ToolMissing(f"{EMULATOR_ENV}={name!r} names no executable: give the path of an emulator taking "
+                          f"qemu-system-arm's arguments, or unset {EMULATOR_ENV} to run qemu-system-arm from PATH")
+    return path
+
+
 def environment_check() -> None:
     """Raise :class:`ToolMissing` naming the package to install if the toolchain or QEMU is absent."""
-    for tool in ("arm-none-eabi-gcc", "arm-none-eabi-size", "qemu-system-arm"):
+    for tool in ("arm-none-eabi-gcc", "arm-none-eabi-size"):
         require_tool(tool)
+    emulator()
 
 
 #: prctl(2) option: the signal a process receives when the thread that started it exits (Linux).
@@ -167,9 +199,12 @@ class QemuTarget:
 
     Notes
     -----
-    QEMU dies with its host: :meth:`close` (and leaving the ``with`` block) reaps it, and a host killed
-    outright takes it along (:func:`die_with_host`). The kernel ties QEMU to the thread that started it, so a
-    target is started by the thread that uses it for its whole life (the main thread, in the pipeline).
+    QEMU dies with its host: :meth:`close` (and leaving the ``with`` block) kills its process group and reaps it,
+    and a host killed outright takes the group along, through the group's watchdog (see the module docstring), which
+    outlives no process of the host. QEMU also receives SIGKILL when the thread that started it ends
+    (:func:`die_with_host`), so a target is started by the thread that uses it for its whole life (the main thread,
+    in the pipeline). A process the host forks without exec (``multiprocessing``'s fork) inherits the watchdog's
+    pipe: the group then ends when the last of them does.
     """
 
     def __init__(self, elf: Path | str, *, icount_shift: int, timeout_s: float, spin_s: float,
@@ -188,8 +223,10 @@ class QemuTarget:
         if not 0.0 <= float(spin_s) < self.timeout_s:
             raise ValueError(f"spin_s must be in [0, timeout_s = {self.timeout_s}) s, got {spin_s!r}")
         self.spin_s = float(spin_s)
-        self.qemu = require_tool("qemu-system-arm")
+        self.qemu = emulator()
         self.proc: subprocess.Popen | None = None
+        self._watchdog: subprocess.Popen | None = None  # leader of QEMU's process group, see the module docstring
+        self._lifeline: int | None = None  # the host's end of the watchdog's pipe
         self.address: str | None = None  # path of the socket QEMU served UART0 on (removed once connected; UART link)
         self.sock: socket.socket | None = None
         self._pipes: tuple[int, int] | None = None  # semihosting link: (write to target, read from target) fds
@@ -209,7 +246,7 @@ class QemuTarget:
     def command(self, address: str) -> list[str]:
         """The QEMU command line: UART0 served on the Unix socket ``address`` (a path), or unconnected on the
         semihosting link (whose pipes lie in QEMU's working directory)."""
-        serial = f"unix:{address},server=on,wait=on" if self.link == "uart" else "null"
+        serial = f"unix:{address.replace(',', ',,')},server=on,wait=on" if self.link == "uart" else "null"
         return [self.qemu, "-M", "mps2-an385", "-display", "none", "-monitor", "none",
                 "-semihosting-config", "enable=on,target=native", "-icount", f"shift={self.icount_shift}",
                 "-serial", serial, "-kernel", str(self.elf.resolve())]
@@ -234,8 +271,8 @@ class QemuTarget:
         """Start QEMU in a new temporary directory serving its link there (a socket or two pipes), and connect.
 
         The directory is removed once connected (the connection stays), so nothing is left behind however
-        the host ends later. QEMU receives SIGKILL if this process (the thread calling ``start``) ends without
-        closing it.
+        the host ends later. QEMU and its process group receive SIGKILL if this process ends without closing it
+        (and QEMU if the thread calling ``start`` does).
         """
         folder = tempfile.mkdtemp(prefix="towkite-hil-")
         address = os.path.join(folder, "uart0")
@@ -246,9 +283,10 @@ class QemuTarget:
             if self.link == "semihost":
                 for name in SEMIHOST_PIPES:
                     os.mkfifo(os.path.join(folder, name))
+            group = self._start_watchdog()
             self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
                                          stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host(),
-                                         cwd=folder)
+                                         process_group=group, cwd=folder)
             self.address = address if self.link == "uart" else None
             deadline = time.monotonic() + self.start_timeout_s
             if self.link == "semihost":
@@ -273,6 +311,35 @@ class QemuTarget:
                                 f"stderr:\n{last}")
         finally:
             shutil.rmtree(folder, ignore_errors=True)
+
+    def _start_watchdog(self) -> int:
+        """Start the watchdog of QEMU's process group (:data:`WATCHDOG_SCRIPT`) and return the group's id.
+
+        The watchdog leads a new process group in the host's session (so QEMU can join it), reads the pipe whose
+        write end only this process holds (non-inheritable: no other child gets it), and kills the group once the
+        pipe closes. Started before QEMU, it covers a host that dies while QEMU starts.
+        """
+        self._stop_watchdog()
+        read_end, self._lifeline = os.pipe()
+        try:
+            self._watchdog = subprocess.Popen(["/bin/sh", "-c", WATCHDOG_SCRIPT], stdin=read_end,
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, process_group=0)
+        finally:
+            os.close(read_end)
+        return self._watchdog.pid
+
+    def _stop_watchdog(self) -> None:
+        """Kill QEMU's process group (whatever is left of it: the watchdog, a wrapper's children) and reap the
+        watchdog."""
+        if self._watchdog is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self._watchdog.pid, signal.SIGKILL)
+            self._watchdog.wait()
+            self._watchdog = None
+        if self._lifeline is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._lifeline)
+            self._lifeline = None
 
     def _open_pipes(self, folder: str, deadline: float) -> None:
         """Connect to the semihosting link: our ends of the pipes, once the firmware has opened its own.
@@ -319,6 +386,8 @@ class QemuTarget:
                 with contextlib.suppress(OSError):
                     os.close(fd)
             self._pipes = None
+        if kill:  # the whole group at once: QEMU, a wrapper's children, the watchdog
+            self._stop_watchdog()
         if self.proc is not None:
             if kill and self.proc.poll() is None:
                 self.proc.kill()
@@ -328,6 +397,7 @@ class QemuTarget:
                 self.proc.kill()
                 self.proc.wait()
             self.proc = None
+        self._stop_watchdog()
 
     def close(self, graceful: bool = True) -> TargetStats | None:
         """Stop the target: ask it to end QEMU (graceful), then kill what is left. Always reaps QEMU."""
