@@ -230,7 +230,7 @@ def test_firmware_summary_refuses_an_empty_or_incomplete_artifact(tmp_path):
            (json.dumps({**good_timing, "clock_hz": float("nan")}), r"timing\.json holds NaN"),
            (json.dumps({**good_timing, "clock_hz": None}), r"timing\.json: clock_hz = None is not a positive finite"),
            (json.dumps({**good_timing, "cpi_assumed": 0.0}), r"cpi_assumed = 0\.0 is not a positive finite"),
-           (json.dumps({**good_timing, "ekf_ms_at_89MHz": True}), r"ekf_ms_at_89MHz = True is not a finite")]
+           (json.dumps({**good_timing, "ekf_ms_at_clock": True}), r"ekf_ms_at_clock = True is not a finite")]
     for text, message in bad:
         with pytest.raises(ValueError, match=message):
             publish(text)
@@ -238,6 +238,24 @@ def test_firmware_summary_refuses_an_empty_or_incomplete_artifact(tmp_path):
     size.write_text(json.dumps({**good_size, "q15": {**good_size["q15"], "total_bytes": None}}))
     with pytest.raises(ValueError, match=r"size\.json: q15\.total_bytes = None .*rule 'firmware'"):
         publish(json.dumps(good_timing))
+
+
+def test_a_negative_slack_names_the_clock_the_period_and_the_fix():
+    """A slack below zero at the configured clock is an error of rule firmware_timing: the image, the key
+    firmware.clock_mhz, the slack, the period and a clock that meets it (the busy time scales as 1 / clock)."""
+    from towkite.embedded.timing import DeadlineMissed, check_deadline
+
+    timing = {"clock_mhz": 1.0, "cpi_assumed": 1.25, "slack_period_ms": 50.0, "slack_ms_at_50ms": -112.0,
+              "slack_ms_at_50ms_q": -100.0}
+    with pytest.raises(DeadlineMissed, match=r"timing\.json: the float image misses its real-time deadline at "
+                                             r"firmware\.clock_mhz = 1: .* take 162 ms at 1 MHz .*slack "
+                                             r"\(slack_ms_at_50ms\) of -112 ms against the 50 ms period\. Set "
+                                             r"firmware\.clock_mhz to at least 3\.3 "):
+        check_deadline(timing, "timing.json")
+    with pytest.raises(DeadlineMissed, match=r"the Q15 image .*slack_ms_at_50ms_q"):
+        check_deadline({**timing, "slack_ms_at_50ms": 0.0}, "timing.json")
+    check_deadline({**timing, "slack_ms_at_50ms": 0.0, "slack_ms_at_50ms_q": 20.1}, "timing.json")
+    check_deadline({**timing, "slack_ms_at_50ms": 3.0, "slack_ms_at_50ms_q": None}, "timing.json")  # no Q15 image
 
 
 # --- rebuilds: sources, Makefile and flags -------------------------------------------------------------

@@ -568,11 +568,32 @@ def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
                             settings=dataclasses.replace(SETTINGS, clock_hz=50e6, cpi=2.0))
     assert timing["slack_period_ms"] == SLACK_PERIOD_MS == 50.0
     assert set(TIMING_FIGURES) <= set(timing)  # what firmware_summary requires of timing.json
-    busy = timing["ekf_ms_at_89MHz"] + timing["nn_ms_at_89MHz"] + timing["frame_ms_at_89MHz"]
+    busy = timing["ekf_ms_at_clock"] + timing["nn_ms_at_clock"] + timing["frame_ms_at_clock"]
     assert timing["slack_ms_at_50ms"] == pytest.approx(50.0 - busy)
-    assert timing["nn_ms_at_89MHz"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
+    assert timing["nn_ms_at_clock"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
     met = meets_targets(timing, TIMING_TARGETS_MS, "timing.json", keys=TIMING_MEASURED_KEYS)
     assert set(met) == {"ekf_ms", "nn_ms", "nnq_ms"} and all(isinstance(v, bool) for v in met.values())
+    assert timing["clock_mhz"] == 50.0 and timing["clock_hz"] == 50e6  # the clock the *_ms_at_clock times are at
+    assert not [k for k in timing if "MHz" in k], "a key names a clock the times were not computed at"
+
+
+def test_a_missed_deadline_at_the_configured_clock_fails_the_timing_rule(tmp_path, elfs, weights):
+    """With firmware.clock_mhz = 1 the EKF, network and frame handling take longer than the 50 ms period: rule
+    firmware_timing fails naming the key, the slack, the period and the clock to set, not a warning and rc 0."""
+    import yaml
+
+    from towkite.artifacts import write_json_atomic
+    from towkite.embedded.timing import firmware_timing
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
+    write_json_atomic(weights, tmp_path / "weights.json")
+    slow = dataclasses.replace(SETTINGS, spin_s=0.0, clock_hz=1e6)
+    with pytest.raises(ValueError, match=r"(?s)the float image misses its real-time deadline at firmware\.clock_mhz "
+                                         r"= 1: .*slack \(slack_ms_at_50ms\) of -\d+(\.\d+)? ms against the 50 ms "
+                                         r"period\. Set firmware\.clock_mhz to at least \d"):
+        firmware_timing(elf=elfs["float"], elf_q=elfs["q15"], weights=tmp_path / "weights.json", settings=slow,
+                        steps=10, kite=cfg["kite"], ekf=cfg["ekf"], sim=cfg["sim"], seed=int(cfg["seed"]),
+                        draws=cfg["draws"], timing_artifact="timing.json", bench_artifact="round_trip.json")
 
 
 def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):

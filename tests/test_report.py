@@ -171,8 +171,8 @@ def test_report_json_reads_the_artifacts(smoke_run, pdf_text):
     timing = json.loads((res / "firmware" / "timing.json").read_text())
     emb = report["embedded"]
     assert emb["size"]["total_kB"] == sig(size["total_bytes"] / 1000, 3) and emb["size"]["paper_total_kB"] == "51.32"
-    assert emb["timing"]["ekf_ms"] == sig(timing["ekf_ms_at_89MHz"], 3)
-    assert emb["timing"]["nn_ms"] == sig(timing["nn_ms_at_89MHz"], 3)
+    assert emb["timing"]["ekf_ms"] == sig(timing["ekf_ms_at_clock"], 3)
+    assert emb["timing"]["nn_ms"] == sig(timing["nn_ms_at_clock"], 3)
     assert emb["timing"]["cpi"] == plain(cfg["firmware"]["cpi_assumed"]) and emb["timing"]["clock_MHz"] == "89"
     assert emb["timing"]["machine"] == "mps2-an385"
     assert emb["timing"]["icount_shift"] == plain(cfg["firmware"]["icount_shift"])
