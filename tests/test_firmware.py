@@ -404,6 +404,8 @@ def test_image_hashes_do_not_depend_on_the_checkout_path(tmp_path):
         assert out.split()[0] == digest
         for root in roots:
             assert str(root).encode() not in first.read_bytes()
+    with pytest.raises(FileNotFoundError, match=r"missing\.elf does not exist \(build it with the 'firmware' rule\)"):
+        image_sha256(tmp_path / "missing.elf")
 
 
 #: A directory name that a shell or make would run as code if it were not passed as data.

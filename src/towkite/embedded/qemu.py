@@ -154,8 +154,9 @@ def die_with_host() -> Callable[[], None] | None:
     started it exits, however the host ends (SIGKILL included, when no ``finally`` runs); a host that died
     before the call is detected by the child's parent pid and the child kills itself. The libc function is
     looked up in the host, so the child only calls it. On other systems there is no such signal and the
-    function returns None (a killed host may then leave QEMU running). If prctl refuses, the child raises
-    OSError and ``Popen`` fails.
+    function returns None (the watchdog of QEMU's process group still ends it, see :class:`QemuTarget`). The
+    signal reaches the direct child only: an emulator that runs QEMU as its own child is ended by the watchdog.
+    If prctl refuses, the child raises OSError and ``Popen`` fails.
     """
     if not sys.platform.startswith("linux"):
         return None
@@ -284,9 +285,13 @@ class QemuTarget:
                 for name in SEMIHOST_PIPES:
                     os.mkfifo(os.path.join(folder, name))
             group = self._start_watchdog()
-            self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
-                                         stderr=self._stderr, env=self.environment(), preexec_fn=die_with_host(),
-                                         process_group=group, cwd=folder)
+            try:
+                self.proc = subprocess.Popen(self.command(address), stdin=subprocess.DEVNULL, stdout=self._stderr,
+                                             stderr=self._stderr, env=self.environment(),
+                                             preexec_fn=die_with_host(), process_group=group, cwd=folder)
+            except BaseException:
+                self._stop_watchdog()
+                raise
             self.address = address if self.link == "uart" else None
             deadline = time.monotonic() + self.start_timeout_s
             if self.link == "semihost":
