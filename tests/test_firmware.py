@@ -230,7 +230,7 @@ def test_firmware_summary_refuses_an_empty_or_incomplete_artifact(tmp_path):
            (json.dumps({**good_timing, "clock_hz": float("nan")}), r"timing\.json holds NaN"),
            (json.dumps({**good_timing, "clock_hz": None}), r"timing\.json: clock_hz = None is not a positive finite"),
            (json.dumps({**good_timing, "cpi_assumed": 0.0}), r"cpi_assumed = 0\.0 is not a positive finite"),
-           (json.dumps({**good_timing, "ekf_ms_at_89MHz": True}), r"ekf_ms_at_89MHz = True is not a finite")]
+           (json.dumps({**good_timing, "ekf_ms_at_clock": True}), r"ekf_ms_at_clock = True is not a finite")]
     for text, message in bad:
         with pytest.raises(ValueError, match=message):
             publish(text)
@@ -238,6 +238,24 @@ def test_firmware_summary_refuses_an_empty_or_incomplete_artifact(tmp_path):
     size.write_text(json.dumps({**good_size, "q15": {**good_size["q15"], "total_bytes": None}}))
     with pytest.raises(ValueError, match=r"size\.json: q15\.total_bytes = None .*rule 'firmware'"):
         publish(json.dumps(good_timing))
+
+
+def test_a_negative_slack_names_the_clock_the_period_and_the_fix():
+    """A slack below zero at the configured clock is an error of rule firmware_timing: the image, the key
+    firmware.clock_mhz, the slack, the period and a clock that meets it (the busy time scales as 1 / clock)."""
+    from towkite.embedded.timing import DeadlineMissed, check_deadline
+
+    timing = {"clock_mhz": 1.0, "cpi_assumed": 1.25, "slack_period_ms": 50.0, "slack_ms_at_50ms": -112.0,
+              "slack_ms_at_50ms_q": -100.0}
+    with pytest.raises(DeadlineMissed, match=r"timing\.json: the float image misses its real-time deadline at "
+                                             r"firmware\.clock_mhz = 1: .* take 162 ms at 1 MHz .*slack "
+                                             r"\(slack_ms_at_50ms\) of -112 ms against the 50 ms period\. Set "
+                                             r"firmware\.clock_mhz to at least 3\.3 "):
+        check_deadline(timing, "timing.json")
+    with pytest.raises(DeadlineMissed, match=r"the Q15 image .*slack_ms_at_50ms_q"):
+        check_deadline({**timing, "slack_ms_at_50ms": 0.0}, "timing.json")
+    check_deadline({**timing, "slack_ms_at_50ms": 0.0, "slack_ms_at_50ms_q": 20.1}, "timing.json")
+    check_deadline({**timing, "slack_ms_at_50ms": 3.0, "slack_ms_at_50ms_q": None}, "timing.json")  # no Q15 image
 
 
 # --- rebuilds: sources, Makefile and flags -------------------------------------------------------------
@@ -358,3 +376,58 @@ def test_importing_hil_leaves_the_environment_alone():
     env = {k: v for k, v in os.environ.items() if k != "QEMU_AUDIO_DRV"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert out.split() == ["False", "none"]
+
+
+# --- builds that do not depend on where the checkout lies ------------------------------------------------------
+
+def _build_in_copy(root: Path, weights: dict, link: str) -> Path:
+    """Generate the sources into ``root/results/firmware/m/gen`` of a workflow copy at ``root`` and build there."""
+    gen = prepare_sources(root / "results" / "firmware" / "m", weights, paper.EKF)
+    return build_firmware(root / "firmware", gen, root / "results" / "firmware" / "m", nn="float",
+                          stack_reserve=4096, link=link)
+
+
+@needs_arm
+def test_image_hashes_do_not_depend_on_the_checkout_path(tmp_path):
+    """Two copies of the workflow at different paths (of different lengths) build byte-identical ELFs, UART and
+    semihosting link: the whole file's SHA-256 (what ``sha256sum firmware.elf`` prints) is the image's identity."""
+    from towkite.embedded.firmware import image_sha256
+
+    weights = random_weights(with_u_prev=True, seed=3)
+    roots = [copy_workflow(tmp_path / "a"), copy_workflow(tmp_path / "somewhere_else" / "deeper" / "b")]
+    for link in ("uart", "semihost"):
+        first, second = (_build_in_copy(root, weights, link) for root in roots)
+        assert first.read_bytes() == second.read_bytes(), f"{link} images differ between {roots}"
+        digest = image_sha256(first)
+        assert re.fullmatch(r"[0-9a-f]{64}", digest) and digest == image_sha256(second)
+        out = subprocess.run(["sha256sum", str(first)], capture_output=True, text=True, check=True).stdout
+        assert out.split()[0] == digest
+        for root in roots:
+            assert str(root).encode() not in first.read_bytes()
+    with pytest.raises(FileNotFoundError, match=r"missing\.elf does not exist \(build it with the 'firmware' rule\)"):
+        image_sha256(tmp_path / "missing.elf")
+
+
+#: A directory name that a shell or make would run as code if it were not passed as data.
+HOSTILE_DIR = "x y_$(touch PWNED)_$(shell touch PWNED)_`touch PWNED`"
+
+
+@needs_arm
+def test_a_checkout_path_with_spaces_dollars_and_parentheses_is_data(tmp_path, gen_dir):
+    """A checkout under a directory whose name holds a space, ``$``, parentheses and backquotes builds, and nothing
+    in the name runs: no file PWNED appears; ``make`` called directly with such a path refuses it, naming it."""
+    from towkite.embedded.firmware import image_sha256
+
+    root = copy_workflow(tmp_path / HOSTILE_DIR / "checkout")
+    gen = prepare_sources(root / "results" / "firmware" / "m", random_weights(with_u_prev=True, seed=3), paper.EKF)
+    elf = build_firmware(root / "firmware", gen, root / "results" / "firmware" / "m", nn="float",
+                         stack_reserve=4096)
+    assert elf.is_file() and elf.parent == (root / "results" / "firmware" / "m").resolve()
+    clean = build_firmware(FIRMWARE_DIR, gen_dir.parent / "gen", tmp_path / "clean", nn="float", stack_reserve=4096)
+    assert firmware_size(elf) == firmware_size(clean)
+    direct = subprocess.run([shutil.which("make"), "-C", str(root / "firmware"), f"GEN_DIR={gen}",
+                             f"BUILD_DIR={tmp_path / HOSTILE_DIR / 'direct'}"], capture_output=True, text=True)
+    assert direct.returncode != 0 and "cannot carry" in direct.stderr, direct.stderr
+    assert image_sha256(elf)
+    pwned = [p for p in (tmp_path, REPO, Path.cwd(), FIRMWARE_DIR) for p in p.rglob("PWNED")]
+    assert not pwned, pwned

@@ -321,7 +321,7 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
     _child_subreaper(True)
-    qemu_pid = None
+    qemu_pid = watchdog = None
     try:
         host = subprocess.Popen([sys.executable, "-c", _HOST_SCRIPT, str(elfs["float"])], stdout=subprocess.PIPE,
                                 text=True, env=env)
@@ -330,6 +330,8 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
             assert line, f"the host process printed nothing (exit code {host.poll()})"
             pid_text, address = line.split()
             qemu_pid = int(pid_text)
+            watchdog = os.getpgid(qemu_pid)  # the leader of QEMU's process group
+            assert watchdog not in (os.getpgrp(), qemu_pid), "QEMU does not run in a group of its own"
             assert not os.path.exists(address), f"the socket {address} outlived the connection to it"
             os.kill(host.pid, signal.SIGKILL)
             host.wait(timeout=10)
@@ -340,19 +342,110 @@ def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
         status = _wait_exit(qemu_pid, 5.0)  # QEMU is an orphan now, adopted by this process
         assert status is not None, f"QEMU (pid {qemu_pid}) outlived its SIGKILLed host by 5 s"
         assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
+        assert _wait_exit(watchdog, 5.0) is not None, f"the watchdog (pid {watchdog}) outlived its host by 5 s"
         assert not _listening(address), f"something still listens on QEMU's socket {address}"
-        qemu_pid = None
+        qemu_pid = watchdog = None
     finally:
         if qemu_pid is not None:  # the orphan this test made
             with contextlib.suppress(ProcessLookupError):
                 os.kill(qemu_pid, signal.SIGKILL)
             with contextlib.suppress(ChildProcessError):
                 os.waitpid(qemu_pid, 0)
+        if watchdog is not None:  # adopted too: reaped, not left a zombie
+            with contextlib.suppress(ChildProcessError):
+                _wait_exit(watchdog, 5.0)
         _child_subreaper(False)
     with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0) as t:
         pid = t.proc.pid
         t.reset(X_HAT0)
     assert t.proc is None and not Path(f"/proc/{pid}").exists()
+
+
+#: A host process that starts QEMU on ``argv[1]`` and prints the pid and process group of the emulator it started.
+_GROUP_HOST_SCRIPT = """
+import os, sys, time
+from towkite.embedded.qemu import QemuTarget
+t = QemuTarget(sys.argv[1], icount_shift=6, timeout_s=5.0, spin_s=0.0)
+t.start()
+print(t.proc.pid, os.getpgid(t.proc.pid), flush=True)
+time.sleep(120)
+"""
+#: An emulator that runs the real one as its child, not by exec (as a wrapper script or a sandbox may), with a marker.
+_WRAPPER_SCRIPT = """#!/bin/bash
+"$TOWKITE_TEST_REAL_QEMU" "$@" -name "$TOWKITE_TEST_MARKER"
+status=$?
+exit $status
+"""
+
+
+def _processes_of(marker: str, group: int | None) -> list[int]:
+    """Live (not zombie) processes whose command line holds ``marker`` or that belong to process group ``group``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if stat[0] != "Z" and (marker.encode() in cmdline or (group is not None and int(stat[3]) == group)):
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_qemu_behind_a_wrapper_dies_with_its_sigkilled_host(tmp_path, elfs, monkeypatch):
+    """An emulator that runs QEMU as its child (a wrapper script, TOWKITE_QEMU) ends with its host, the real QEMU
+    included: SIGKILL of the host leaves no process of QEMU's group and none with the wrapper's marker within 5 s;
+    a normal close leaves none either."""
+    marker = f"towkite-test-{os.getpid()}-{time.monotonic_ns()}"
+    wrapper_dir = tmp_path / "bin"
+    wrapper_dir.mkdir()
+    wrapper = wrapper_dir / "qemu-system-arm"  # the name too: an emulator found on PATH is wrapped as well
+    wrapper.write_text(_WRAPPER_SCRIPT)
+    wrapper.chmod(0o755)
+    env = {**os.environ, "TOWKITE_QEMU": str(wrapper), "TOWKITE_TEST_REAL_QEMU": shutil.which("qemu-system-arm"),
+           "TOWKITE_TEST_MARKER": marker, "PATH": f"{wrapper_dir}{os.pathsep}{os.environ['PATH']}",
+           "PYTHONPATH": os.pathsep.join([str(Path(towkite.__file__).resolve().parents[1]),
+                                          os.environ.get("PYTHONPATH", "")])}
+    group = None
+    try:
+        host = subprocess.Popen([sys.executable, "-c", _GROUP_HOST_SCRIPT, str(elfs["float"])],
+                                stdout=subprocess.PIPE, text=True, env=env)
+        try:
+            line = host.stdout.readline()
+            assert line, f"the host process printed nothing (exit code {host.poll()})"
+            pid, group = (int(v) for v in line.split())
+            if group == os.getpgrp():
+                group = None  # QEMU in the test's own group: look for the marker only
+            assert _processes_of(marker, None), "the wrapper's QEMU is not running"
+            os.kill(host.pid, signal.SIGKILL)
+            host.wait(timeout=10)
+        finally:
+            if host.poll() is None:
+                host.kill()
+                host.wait()
+        end = time.monotonic() + 5.0
+        while _processes_of(marker, group) and time.monotonic() < end:
+            time.sleep(0.05)
+        left = _processes_of(marker, group)
+        assert not left, f"processes {left} of QEMU (group {group}) outlived their SIGKILLed host by 5 s"
+        from towkite.embedded.qemu import EMULATOR_ENV, emulator
+
+        assert EMULATOR_ENV == "TOWKITE_QEMU"
+        for name, value in env.items():
+            if name.startswith("TOWKITE_"):
+                monkeypatch.setenv(name, value)
+        assert emulator() == str(wrapper)
+        with QemuTarget(elfs["float"], icount_shift=6, timeout_s=5.0, spin_s=0.0) as t:
+            t.reset(X_HAT0)
+            assert _processes_of(marker, None)
+        assert not _processes_of(marker, None), "a normal close left the wrapper's QEMU running"
+    finally:
+        for pid in _processes_of(marker, None):  # what this test started and left behind
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def test_short_hil_closed_loop_and_replay_agree_with_host(session, weights):
@@ -475,11 +568,32 @@ def test_timing_slack_is_at_50_ms_and_targets_are_checked(elfs):
                             settings=dataclasses.replace(SETTINGS, clock_hz=50e6, cpi=2.0))
     assert timing["slack_period_ms"] == SLACK_PERIOD_MS == 50.0
     assert set(TIMING_FIGURES) <= set(timing)  # what firmware_summary requires of timing.json
-    busy = timing["ekf_ms_at_89MHz"] + timing["nn_ms_at_89MHz"] + timing["frame_ms_at_89MHz"]
+    busy = timing["ekf_ms_at_clock"] + timing["nn_ms_at_clock"] + timing["frame_ms_at_clock"]
     assert timing["slack_ms_at_50ms"] == pytest.approx(50.0 - busy)
-    assert timing["nn_ms_at_89MHz"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
+    assert timing["nn_ms_at_clock"] == pytest.approx(timing["nn_instructions"] * 2.0 / 50e6 * 1e3, rel=1e-3)
     met = meets_targets(timing, TIMING_TARGETS_MS, "timing.json", keys=TIMING_MEASURED_KEYS)
     assert set(met) == {"ekf_ms", "nn_ms", "nnq_ms"} and all(isinstance(v, bool) for v in met.values())
+    assert timing["clock_mhz"] == 50.0 and timing["clock_hz"] == 50e6  # the clock the *_ms_at_clock times are at
+    assert not [k for k in timing if "MHz" in k], "a key names a clock the times were not computed at"
+
+
+def test_a_missed_deadline_at_the_configured_clock_fails_the_timing_rule(tmp_path, elfs, weights):
+    """With firmware.clock_mhz = 1 the EKF, network and frame handling take longer than the 50 ms period: rule
+    firmware_timing fails naming the key, the slack, the period and the clock to set, not a warning and rc 0."""
+    import yaml
+
+    from towkite.artifacts import write_json_atomic
+    from towkite.embedded.timing import firmware_timing
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "smoke.yaml").read_text())
+    write_json_atomic(weights, tmp_path / "weights.json")
+    slow = dataclasses.replace(SETTINGS, spin_s=0.0, clock_hz=1e6)
+    with pytest.raises(ValueError, match=r"(?s)the float image misses its real-time deadline at firmware\.clock_mhz "
+                                         r"= 1: .*slack \(slack_ms_at_50ms\) of -\d+(\.\d+)? ms against the 50 ms "
+                                         r"period\. Set firmware\.clock_mhz to at least \d"):
+        firmware_timing(elf=elfs["float"], elf_q=elfs["q15"], weights=tmp_path / "weights.json", settings=slow,
+                        steps=10, kite=cfg["kite"], ekf=cfg["ekf"], sim=cfg["sim"], seed=int(cfg["seed"]),
+                        draws=cfg["draws"], timing_artifact="timing.json", bench_artifact="round_trip.json")
 
 
 def test_hil_campaigns_wait_for_replies_as_configured(monkeypatch):
