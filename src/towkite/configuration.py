@@ -2,13 +2,16 @@
 
 The schema (``workflow/schemas/config.schema.yaml``) is closed and lists every key as required. It is checked
 with a type checker stricter than JSON Schema's: an ``integer`` is a Python ``int`` (``2.0`` is refused, where
-JSON Schema would take it), and a ``number`` is finite (NaN and inf are refused; a range check alone lets NaN
-through, since every comparison with NaN is false). Every error names the key, the value and the fix.
+JSON Schema would take it), a ``number`` is finite (NaN and inf are refused; a range check alone lets NaN
+through, since every comparison with NaN is false), and a ``pattern`` matches the whole string (``re.fullmatch``:
+JSON Schema's ``pattern`` is a search, so ``^[a-z]+$`` would take ``"name\\n"``, ``$`` matching before a final
+newline, and JSON Schema's regex dialect has no ``\\Z``). Every error names the key, the value and the fix.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -31,13 +34,24 @@ def _is_number(_checker: Any, value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _pattern_whole(_validator: Any, pattern: str, instance: Any, _schema: Any) -> Iterable[jsonschema.ValidationError]:
+    """The ``pattern`` keyword, matched against the whole string (``re.fullmatch``, not JSON Schema's search)."""
+    if isinstance(instance, str) and re.fullmatch(pattern, instance) is None:
+        yield jsonschema.ValidationError(f"{instance!r} does not match {pattern!r} as a whole")
+
+
 _TYPES = jsonschema.Draft202012Validator.TYPE_CHECKER.redefine_many({"integer": _is_integer, "number": _is_number})
-_StrictValidator = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=_TYPES)
+_StrictValidator = jsonschema.validators.extend(jsonschema.Draft202012Validator, validators={"pattern": _pattern_whole},
+                                                type_checker=_TYPES)
 
 
 def _key(path: Iterable[Any]) -> str:
     parts = [f"[{p}]" if isinstance(p, int) else str(p) for p in path]
     return ".".join(parts).replace(".[", "[") or "<top level>"
+
+
+#: The range keywords of the schema and the relation they ask for.
+_BOUNDS = {"minimum": ">=", "maximum": "<=", "exclusiveMinimum": ">", "exclusiveMaximum": "<"}
 
 
 def _explain(err: jsonschema.ValidationError) -> str:
@@ -56,6 +70,13 @@ def _explain(err: jsonschema.ValidationError) -> str:
         if value.is_integer():
             return f"{key} = {value!r} must be an integer; write it without a decimal point ({int(value)})"
         return f"{key} = {value!r} must be a whole number (an integer)"
+    if err.validator in _BOUNDS and not isinstance(value, bool):
+        return (f"{key} = {value!r}: {err.message}; set {key} {_BOUNDS[err.validator]} {err.validator_value!r} "
+                "(config/README.md gives each range's reason)")
+    if err.validator == "pattern":
+        what = f"{key}: the key {value!r}" if "propertyNames" in err.schema_path else f"{key} = {value!r}"
+        return (f"{what} must match {err.validator_value!r} as a whole (no space or newline before or after it); "
+                "write the name alone")
     if err.validator == "not" and err.validator_value == {"required": ["model"]}:
         return f"{key}.model: only a network campaign (controller nn or nnq) names a model; remove the key"
     return f"{key} = {value!r}: {err.message}; see config/README.md for the allowed values"

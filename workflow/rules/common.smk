@@ -3,16 +3,24 @@
 # gets them as arguments and never spells them.
 
 import os
+import sys
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
+from towkite.config_limits import check_limits
+from towkite.config_yaml import check_config_files, check_config_overrides
 from towkite.configuration import check_references, validate_config
 from towkite.policy.dataset import initial_model, training_campaigns
 from towkite.verify.certificates import check_certification, check_fresh_draws
 from towkite.verify.settings import VerificationSettings
 
-# The closed schema, strictly (integers are integers, numbers are finite), then every name the config refers to.
+# The config files (and --config values) read again, refusing a key given twice (Snakemake's loader keeps the
+# last one silently); then the closed schema, strictly (integers are integers, numbers are finite, patterns match
+# whole names), every name the config refers to, and the values that must fit together.
+check_config_files([*map(str, workflow.overwrite_configfiles or ()), *map(str, workflow.configfiles)])
+check_config_overrides(sys.argv)
 validate_config(config, workflow.source_path("../schemas/config.schema.yaml"))
 check_references(config)
+check_limits(config)
 
 #: Campaign specs, checked once while the DAG is built (a bad value fails naming its key).
 CAMPAIGNS = {name: CampaignSpec.from_config(name, cfg) for name, cfg in config["campaigns"].items()}

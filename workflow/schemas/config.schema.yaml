@@ -3,7 +3,9 @@ description: >-
   Configuration of the towing-kite reproduction, documented key by key in config/README.md. Closed: every
   section lists its keys, every key is required (there are no hidden defaults), an unknown key is an error.
   towkite.configuration checks it with a strict type checker: an "integer" is an integer (2.0 is not), a
-  "number" is finite (NaN and inf are not numbers).
+  "number" is finite (NaN and inf are not numbers), and a "pattern" matches the whole string (re.fullmatch, so
+  "name\n" is no name). Every integer has a maximum; a bound the code also enforces is the code's constant
+  named beside it (tests/test_config_bounds.py checks that they agree).
 type: object
 required: [seed, kite, sim, ekf, nmpc, draws, campaigns, failure_budget, train, models, verification, firmware,
            report]
@@ -24,13 +26,13 @@ $defs:
       width: {type: integer, minimum: 1, maximum: 1024}
       features: {enum: [x3, x3u]}
       lr: {type: number, exclusiveMinimum: 0, maximum: 1}
-      batch_size: {type: integer, minimum: 1}
-      max_epochs: {type: integer, minimum: 1}
-      patience: {type: integer, minimum: 1}
+      batch_size: {type: integer, minimum: 1, maximum: 2147483647}
+      max_epochs: {type: integer, minimum: 1, maximum: 2147483647}
+      patience: {type: integer, minimum: 1, maximum: 2147483647}
       val_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
-      seed: {type: integer, minimum: 0}
+      seed: {type: integer, minimum: 0, maximum: 9223372036854775807}   # 2**63 - 1, towkite.sim.draws.SEED_MAX
 properties:
-  seed: {type: integer, minimum: 0}
+  seed: {type: integer, minimum: 0, maximum: 9223372036854775807}     # 2**63 - 1, towkite.sim.draws.SEED_MAX
   kite:
     type: object
     additionalProperties: false
@@ -76,7 +78,7 @@ properties:
       w_s: {type: number, minimum: 0}
       solver: {enum: [tree_ip, fatrop, ipopt]}
       max_iter: {type: integer, minimum: 1, maximum: 10000}
-      tol: {type: number, exclusiveMinimum: 0, maximum: 0.1}
+      tol: {type: number, exclusiveMinimum: 0, maximum: 0.1}    # towkite.nmpc.problem.TOL_MAX
       fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1}]}
       mu_init: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       compiled: {type: boolean}
@@ -139,7 +141,7 @@ properties:
     required: [max_rate, max_count, lost_run_window_s]
     properties:
       max_rate: {type: number, minimum: 0, maximum: 1}
-      max_count: {type: integer, minimum: 0}
+      max_count: {type: integer, minimum: 0, maximum: 9223372036854775807}
       lost_run_window_s: {type: number, minimum: 0}
   train:
     $ref: "#/$defs/train_keys"
@@ -202,7 +204,7 @@ properties:
           eta_min: {type: number, minimum: 0}
           eta_max: {type: number, minimum: 0}
           step: {$ref: "#/$defs/positive"}
-      random_state: {type: integer, minimum: 0}
+      random_state: {type: integer, minimum: 0, maximum: 4294967295}   # towkite.verify.psat.RANDOM_STATE_MAX
       guarantee_campaigns: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       confidence: {$ref: "#/$defs/probability"}
       runs_needed:
@@ -222,13 +224,13 @@ properties:
     properties:
       models: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       primary_model: {$ref: "#/$defs/name"}
-      icount_shift: {type: integer, minimum: 0, maximum: 10}
-      stack_reserve: {type: integer, minimum: 256, maximum: 65536}
+      icount_shift: {type: integer, minimum: 0, maximum: 10}    # towkite.embedded.qemu.ICOUNT_SHIFT_MAX
+      stack_reserve: {type: integer, minimum: 1024, maximum: 65536}   # towkite.embedded.firmware.STACK_RESERVE_MIN
       timeout_s: {type: number, exclusiveMinimum: 0, maximum: 600}
       reply_poll_s: {type: number, minimum: 0, maximum: 1}
       campaign_link: {enum: [uart, semihost]}
-      check_steps: {type: integer, minimum: 1}
-      timing_steps: {type: integer, minimum: 1}
+      check_steps: {type: integer, minimum: 1, maximum: 1000000}
+      timing_steps: {type: integer, minimum: 1, maximum: 1000000}
       cpi_assumed: {type: number, exclusiveMinimum: 0, maximum: 10}
       clock_mhz: {type: number, exclusiveMinimum: 0, maximum: 10000}
       agreement:
@@ -237,7 +239,8 @@ properties:
         required: [campaign, runs]
         properties:
           campaign: {$ref: "#/$defs/name"}
-          runs: {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
+          # run indices of the agreement campaign: below its runs (checked at DAG build)
+          runs: {type: array, items: {type: integer, minimum: 0, maximum: 99999}, minItems: 1, uniqueItems: true}
   report:
     type: object
     additionalProperties: false
@@ -249,7 +252,7 @@ properties:
         additionalProperties: false
         required: [rnmpc, nn]
         properties: {rnmpc: {$ref: "#/$defs/name"}, nn: {$ref: "#/$defs/name"}}
-      figure_run: {type: integer, minimum: 0}
+      figure_run: {type: integer, minimum: 0, maximum: 99999}   # below the figure campaigns' runs (DAG build)
       feature_comparison:   # null: no input study in this run
         oneOf:
           - {type: "null"}

@@ -27,7 +27,7 @@ from towkite.embedded.targets import meets_targets
 
 __all__ = ["build_firmware", "firmware_size", "stack_high_water", "footprint", "semihost_images",
            "build_host_library", "HostFirmware", "prepare_sources", "FirmwareBuildError", "ToolMissing", "HOST_SOURCES",
-           "FOOTPRINT_TARGET_BYTES", "SIZE_FIGURES", "STACK_CHECK_X0", "TWIN_TICKS_TOLERANCE"]
+           "FOOTPRINT_TARGET_BYTES", "SIZE_FIGURES", "STACK_CHECK_X0", "STACK_RESERVE_MIN", "TWIN_TICKS_TOLERANCE"]
 
 #: The firmware's C sources compiled into the host library (with the generated ``ekf_model.c``).
 HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
@@ -38,6 +38,8 @@ FOOTPRINT_TARGET_BYTES = 16_000
 #: (:mod:`towkite.embedded.summary`).
 SIZE_FIGURES = ("text", "data", "bss", "stack_reserve", "flash_bytes", "ram_static_bytes", "total_bytes",
                 "stack_high_water")
+#: Smallest stack reserve [B] (``firmware.stack_reserve``; the schema's bound): firmware/linker.ld asserts it.
+STACK_RESERVE_MIN = 1024
 #: Start of the stack check's run: θ, φ, ψ [rad]; E0 and v0 come from the config's ``ekf`` initial values.
 STACK_CHECK_X0 = (0.6, 0.0, 0.0)
 #: How far [SysTick ticks] a semihosting image's EKF and network counts may lie from its UART twin's: the UART
@@ -98,8 +100,9 @@ def build_firmware(source_dir: Path | str, gen_dir: Path | str, build_dir: Path 
         raise ValueError(f"nn must be 'float' or 'q15', got {nn!r}")
     if link not in LINKS:
         raise ValueError(f"link must be one of {LINKS}, got {link!r}")
-    if int(stack_reserve) < 1024:
-        raise ValueError(f"stack_reserve must be at least 1024 bytes, got {stack_reserve!r}")
+    if int(stack_reserve) < STACK_RESERVE_MIN:
+        raise ValueError(f"firmware.stack_reserve = {stack_reserve!r} must be >= {STACK_RESERVE_MIN} [B] (the linker "
+                         f"script's assertion); set at least {STACK_RESERVE_MIN}")
     source_dir = _source_dir(source_dir)
     require_tool("arm-none-eabi-gcc")
     make = require_tool("make")

@@ -59,7 +59,7 @@ from towkite.embedded.protocol import (
 )
 
 __all__ = ["INSTALL_HINT", "LINKS", "SEMIHOST_PIPES", "SEMIHOST_EXIT_NO_PIPES", "MPS2_SYSCLK_HZ", "REPLY_POLL_S",
-           "START_TIMEOUT_S", "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "require_tool",
+           "START_TIMEOUT_S", "ICOUNT_SHIFT_MAX", "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "require_tool",
            "environment_check", "die_with_host", "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
@@ -72,6 +72,8 @@ MPS2_SYSCLK_HZ = 25_000_000
 REPLY_POLL_S = 0.005
 #: Time allowed for QEMU to open its serial port [s].
 START_TIMEOUT_S = 10.0
+#: Largest ``-icount shift`` taken (``firmware.icount_shift`` in [0, ICOUNT_SHIFT_MAX]; the schema's bound).
+ICOUNT_SHIFT_MAX = 10
 #: The serial links a target can be reached over (see the module docstring).
 LINKS = ("uart", "semihost")
 #: The named pipes of the semihosting link, host to target and target to host, as link_semihost.c opens them.
@@ -180,8 +182,8 @@ class QemuTarget:
         self.elf = Path(elf)
         if not self.elf.is_file():
             raise FileNotFoundError(f"firmware image {self.elf} does not exist (build it with the 'firmware' rule)")
-        if not 0 <= int(icount_shift) <= 10:
-            raise ValueError(f"icount_shift must be in [0, 10], got {icount_shift!r}")
+        if not 0 <= int(icount_shift) <= ICOUNT_SHIFT_MAX:
+            raise ValueError(f"firmware.icount_shift = {icount_shift!r} must be in [0, {ICOUNT_SHIFT_MAX}]")
         self.icount_shift = int(icount_shift)
         self.timeout_s = float(timeout_s)
         self.start_timeout_s = float(start_timeout_s)

@@ -37,6 +37,8 @@ LAYOUTS = ("stacked", "series")
 WARM_STARTS = ("primal", "primal_dual")
 #: fatrop options that NMPCSettings sets from keys of its own (option -> config key).
 FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bound_push", "max_iter": "max_iter"}
+#: Largest convergence tolerance (``nmpc.tol``, ``nmpc.fatrop_tol``): they lie in (0, TOL_MAX]; the schema's bound.
+TOL_MAX = 0.1
 
 
 @dataclass(frozen=True)
@@ -66,9 +68,9 @@ class NMPCSettings:
         Iteration limit of the solver, ≥ 1.
     tol : float
         Convergence tolerance of IPOPT (the plain baseline), and of tree_ip and fatrop when ``fatrop_tol`` is None;
-        in (0, 1).
+        in (0, :data:`TOL_MAX`].
     fatrop_tol : float or None
-        Convergence tolerance (scaled KKT error) of tree_ip and fatrop, in (0, 1); None: ``tol``.
+        Convergence tolerance (scaled KKT error) of tree_ip and fatrop, in (0, :data:`TOL_MAX`]; None: ``tol``.
     mu_init : float
         Initial barrier parameter of tree_ip and fatrop, in (0, 1).
     bound_push : float
@@ -123,10 +125,14 @@ class NMPCSettings:
             raise ValueError(f"nmpc.t_c must be positive, got {self.t_c!r}")
         if len(self.E0_scenarios) != 2 or len(self.v0_scenarios) != 2:
             raise ValueError("nmpc.E0_scenarios and nmpc.v0_scenarios need exactly two values each")
-        for key in ("tol", "mu_init", "bound_push") + (("fatrop_tol",) if self.fatrop_tol is not None else ()):
+        for key in ("tol",) + (("fatrop_tol",) if self.fatrop_tol is not None else ()):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and 0 < value <= TOL_MAX):
+                raise ValueError(f"nmpc.{key} = {value!r} must lie in (0, {TOL_MAX}]; set a tolerance such as 1e-6")
+        for key in ("mu_init", "bound_push"):
             value = getattr(self, key)
             if not (np.isfinite(value) and 0 < value < 1):
-                raise ValueError(f"nmpc.{key} must lie in (0, 1), got {value!r}")
+                raise ValueError(f"nmpc.{key} = {value!r} must lie in (0, 1)")
         if self.max_iter < 1:
             raise ValueError(f"nmpc.max_iter must be >= 1, got {self.max_iter!r}")
         if self.solver not in SOLVERS:

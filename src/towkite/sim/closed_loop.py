@@ -24,6 +24,14 @@ COLUMNS = [
 ]
 
 
+def whole_steps(seconds: float, t_e: float) -> int | None:
+    """``seconds`` as a whole number ≥ 1 of steps of ``t_e`` [s], or None when it is not one (to 1e-9 of a step)."""
+    steps = seconds / t_e
+    if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+        return None
+    return int(round(steps))
+
+
 @dataclass(frozen=True)
 class LoopTiming:
     """Time grid of a run: integer step counters only (never ``t % t_c``).
@@ -47,12 +55,12 @@ class LoopTiming:
         """Grid from seconds; ``duration`` and ``t_c`` must be integer multiples of ``t_e``."""
         if t_e <= 0:
             raise ValueError(f"sim.t_e must be positive, got {t_e!r}")
-        steps, every = duration / t_e, t_c / t_e
-        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+        steps, every = whole_steps(duration, t_e), whole_steps(t_c, t_e)
+        if steps is None:
             raise ValueError(f"campaign duration {duration!r} s must be a positive multiple of t_e = {t_e} s")
-        if abs(every - round(every)) > 1e-9 or round(every) < 1:
+        if every is None:
             raise ValueError(f"t_c = {t_c!r} s must be a positive multiple of t_e = {t_e} s")
-        return cls(t_e=t_e, n_steps=int(round(steps)), control_every=int(round(every)))
+        return cls(t_e=t_e, n_steps=steps, control_every=every)
 
     @property
     def t_c(self) -> float:

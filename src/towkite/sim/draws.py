@@ -14,6 +14,11 @@ import numpy as np
 
 from towkite.sim.plant import Wind
 
+#: Largest seed of the config (``seed``, ``train.seed`` and the models' ``seed``; the schema's bound): a signed
+#: 64-bit integer, which numpy's SeedSequence, torch's manual_seed and the tables' integer columns all take
+#: (torch refuses 2**64 with "Overflow when unpacking long long").
+SEED_MAX = 2**63 - 1
+
 
 @dataclass(frozen=True)
 class DrawBoxes:
@@ -94,6 +99,8 @@ def draw_run(seed: int, draw_set: str, run: int, boxes: DrawBoxes) -> RunDraw:
     """The draws of run ``run`` of ``draw_set`` under the root ``seed``."""
     if run < 0:
         raise ValueError(f"run index must be >= 0, got {run}")
+    if not 0 <= int(seed) <= SEED_MAX:
+        raise ValueError(f"seed = {seed!r} must be in [0, {SEED_MAX}] (a signed 64-bit integer)")
     root = np.random.SeedSequence([int(seed), draw_set_key(draw_set), int(run)])
     params_seq, init_seq, noise_seq, eta_seq = root.spawn(4)
     rng = np.random.default_rng(params_seq)

@@ -31,11 +31,39 @@ from towkite.verify.labels import label_runs, read_campaign
 logger = logging.getLogger(__name__)
 
 
-def eta_curve_grid(eta_min: float, eta_max: float, step: float) -> np.ndarray:
-    """Evaluation grid of p_sat [m], from ``eta_min`` to ``eta_max`` inclusive in steps of ``step``."""
+#: Most points of the p_sat curve (``verification.curve``): a finer grid only costs memory and fit time.
+MAX_CURVE_POINTS = 1_000_000
+#: Largest ``verification.random_state`` (the schema's bound): scikit-learn's seeds are 32-bit.
+RANDOM_STATE_MAX = 2**32 - 1
+
+
+def curve_points(eta_min: float, eta_max: float, step: float) -> int:
+    """How many points :func:`eta_curve_grid` has for these settings (before refusing more than the maximum)."""
     step = _positive("verification.curve.step", step)
-    n = math.floor((eta_max - eta_min) / step + _TOL)
-    return np.round(eta_min + step * np.arange(n + 1), 10)
+    return math.floor((eta_max - eta_min) / step + _TOL) + 1
+
+
+def eta_curve_grid(eta_min: float, eta_max: float, step: float) -> np.ndarray:
+    """Evaluation grid of p_sat [m], from ``eta_min`` to ``eta_max`` inclusive in steps of ``step``.
+
+    Raises
+    ------
+    ValueError
+        More than :data:`MAX_CURVE_POINTS` points, naming ``verification.curve.step``.
+    """
+    n = curve_points(eta_min, eta_max, step)
+    if n > MAX_CURVE_POINTS:
+        raise ValueError(curve_too_long(eta_min, eta_max, step, n))
+    return np.round(eta_min + step * np.arange(n), 10)
+
+
+def curve_too_long(eta_min: float, eta_max: float, step: float, points: int) -> str:
+    """The message refusing a curve of ``points`` > :data:`MAX_CURVE_POINTS` points."""
+    finest = (eta_max - eta_min) / (MAX_CURVE_POINTS - 1)
+    quantum = 10.0 ** (math.floor(math.log10(finest)) - 2)  # rounded up to three digits: the suggestion fits
+    finest = math.ceil(finest / quantum) * quantum
+    return (f"verification.curve.step = {step!r} gives {points} points from eta_min = {eta_min!r} to eta_max = "
+            f"{eta_max!r} m, more than {MAX_CURVE_POINTS}; set verification.curve.step >= {finest:.3g} m")
 
 
 def _curve_record(grid: np.ndarray, p: np.ndarray | None, reason: str | None, model: str,

@@ -1,0 +1,145 @@
+"""Config files read again, strictly: a key given twice in one mapping is refused, with both lines.
+
+Snakemake loads ``--configfile`` itself, with a YAML loader on which the last of two equal keys wins silently (a
+second ``cert_host:``, ``runs: 1000`` then ``runs: 6``). While the DAG is built the workflow reads every config
+file it was given once more with :class:`UniqueKeyLoader` (:func:`check_config_files`), and the YAML values of
+``--config key=value`` overrides likewise (:func:`check_config_overrides`); the values Snakemake loaded are
+still the ones used, this only refuses what it would have resolved silently.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from towkite.configuration import ConfigError
+
+__all__ = ["UniqueKeyLoader", "load_strict", "check_config_files", "config_override_values",
+           "check_config_overrides"]
+
+
+class UniqueKeyLoader(yaml.SafeLoader):
+    """A :class:`yaml.SafeLoader` that refuses a key repeated in one mapping, naming the key path and both lines.
+
+    The key path is the dotted path of the mapping's keys from the document's root (``campaigns.cert_host``,
+    ``models.nn_eta0.seed``; list items as ``[i]``), below ``root`` when the document is the value of a key
+    (a ``--config`` override); the lines are 1-based.
+    """
+
+    def __init__(self, stream: Any, source: str = "<string>", root: str = "") -> None:
+        super().__init__(stream)
+        self.source = source
+        self.root = root
+        self._paths: dict[int, str] = {}
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        """The mapping of ``node``, after checking that no key occurs twice in it (merge keys ``<<`` aside)."""
+        prefix = self._paths.get(id(node), self.root)
+        seen: dict[Any, tuple[int, int]] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            path = f"{prefix}.{key}" if prefix else str(key)
+            self._mark(value_node, path)
+            here = (key_node.start_mark.line + 1, key_node.start_mark.column + 1)
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key: the base class refuses it with its own message
+                continue
+            if first is not None:
+                where = (f"on line {first[0]} and on line {here[0]}" if first[0] != here[0]
+                         else f"twice on line {here[0]} (columns {first[1]} and {here[1]})")
+                raise ConfigError(f"{self.source}: key {path} is given twice, {where.removeprefix('twice ')}; YAML "
+                                  "would silently keep the last one: delete one of them")
+            seen[key] = here
+        return super().construct_mapping(node, deep=deep)
+
+    def _mark(self, node: yaml.Node, path: str) -> None:
+        """Record the key path of ``node`` and of the items of a sequence node (``path[i]``)."""
+        self._paths[id(node)] = path
+        if isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                self._mark(item, f"{path}[{i}]")
+
+
+def load_strict(text: str, source: str = "<string>", root: str = "") -> Any:
+    """Parse YAML ``text`` with :class:`UniqueKeyLoader`.
+
+    Parameters
+    ----------
+    text : str
+        A YAML (or JSON) document.
+    source : str
+        What the messages call it (a file name, a command-line option).
+    root : str
+        The key path of the document itself (``""``: the config's root).
+
+    Raises
+    ------
+    ConfigError
+        A key repeated in a mapping, with its key path and both lines.
+    """
+    loader = UniqueKeyLoader(text, source, root)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def check_config_files(paths: Iterable[str | Path]) -> None:
+    """Read every config file in ``paths`` with :class:`UniqueKeyLoader` (each file once).
+
+    Raises
+    ------
+    ConfigError
+        The first key given twice, with the file, the key path and both lines; a file that does not exist.
+    """
+    done: set[Path] = set()
+    for path in paths:
+        resolved = Path(path).resolve()
+        if not resolved.is_file():
+            raise ConfigError(f"config file {path} does not exist; check the --configfile argument")
+        if resolved not in done:
+            done.add(resolved)
+            load_strict(Path(path).read_text(encoding="utf-8"), str(path))
+
+
+def config_override_values(argv: Sequence[str]) -> list[str]:
+    """The ``key=value`` entries of the ``--config``/``-C`` options in a Snakemake command line ``argv``."""
+    entries: list[str] = []
+    taking = False
+    for arg in argv:
+        if arg in ("--config", "-C"):
+            taking = True
+        elif arg.startswith("--config="):
+            entries.append(arg.split("=", 1)[1])
+            taking = True
+        elif arg.startswith("-"):
+            taking = False
+        elif taking:
+            entries.append(arg)
+    return entries
+
+
+def check_config_overrides(argv: Sequence[str]) -> None:
+    """Read the YAML value of every ``--config key=value`` in ``argv`` with :class:`UniqueKeyLoader`.
+
+    Snakemake parses a value that is not a plain number or boolean as YAML (``--config 'train={seed: 1}'``), where
+    a repeated key would silently keep the last value.
+
+    Raises
+    ------
+    ConfigError
+        A key repeated inside a value, named as ``--config <key>`` and the path inside it.
+    """
+    for entry in config_override_values(argv):
+        key, sep, value = entry.partition("=")
+        if sep and (value.lstrip()[:1] in ("{", "[", "-") or "\n" in value):
+            try:
+                load_strict(value, f"--config {key}=...", root=key)
+            except yaml.YAMLError:
+                pass  # Snakemake takes a value that is not YAML as a string; the schema judges it
