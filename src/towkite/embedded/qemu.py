@@ -59,8 +59,8 @@ from towkite.embedded.protocol import (
 )
 
 __all__ = ["INSTALL_HINT", "LINKS", "SEMIHOST_PIPES", "SEMIHOST_EXIT_NO_PIPES", "MPS2_SYSCLK_HZ", "REPLY_POLL_S",
-           "START_TIMEOUT_S", "ICOUNT_SHIFT_MAX", "HilError", "HilTimeout", "HilTargetDied", "ToolMissing", "require_tool",
-           "environment_check", "die_with_host", "QemuTarget"]
+           "START_TIMEOUT_S", "ICOUNT_SHIFT_MAX", "HilError", "HilTimeout", "HilTargetDied", "ToolMissing",
+           "require_tool", "environment_check", "die_with_host", "QemuTarget"]
 
 #: How to install the cross toolchain and the emulator (Debian/Ubuntu).
 INSTALL_HINT = ("apt-get install --no-install-recommends gcc-arm-none-eabi libnewlib-arm-none-eabi "
