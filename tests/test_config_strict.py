@@ -13,7 +13,7 @@ import yaml
 
 from conftest import REPO
 from towkite.config_limits import check_limits
-from towkite.config_yaml import check_config_files, check_config_overrides, config_override_values, load_strict
+from towkite.config_yaml import check_config_files, check_config_overrides, load_strict
 from towkite.configuration import ConfigError, check_references, validate_config
 
 SCHEMA = REPO / "workflow" / "schemas" / "config.schema.yaml"
@@ -100,12 +100,11 @@ def test_a_repeated_key_on_one_line_names_the_columns():
 
 
 def test_a_repeated_key_in_a_config_override_is_refused():
-    argv = ["snakemake", "-n", "--configfile", "config/smoke.yaml", "--config", "seed=1",
-            "train={seed: 1, seed: 2}", "--cores", "1"]
-    assert config_override_values(argv) == ["seed=1", "train={seed: 1, seed: 2}"]
     with pytest.raises(ConfigError, match=r"--config train=\.\.\.: key train\.seed is given twice"):
-        check_config_overrides(argv)
-    check_config_overrides(["snakemake", "--config", "report={title: a}", "seed=3"])  # no repeat: passes
+        check_config_overrides(["seed=1", "train={seed: 1, seed: 2}"])
+    with pytest.raises(ConfigError, match=r"key report\.noise\.low is given twice, on line 2 and on line 3"):
+        check_config_overrides(["report=noise:\n  low: a\n  low: b\n"])
+    check_config_overrides(["report={title: a}", "seed=3", "title=a: b: c"])  # no repeat, or no YAML: passes
 
 
 def test_a_missing_config_file_is_named(tmp_path):

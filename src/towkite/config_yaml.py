@@ -9,7 +9,7 @@ still the ones used, this only refuses what it would have resolved silently.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +17,7 @@ import yaml
 
 from towkite.configuration import ConfigError
 
-__all__ = ["UniqueKeyLoader", "load_strict", "check_config_files", "config_override_values",
-           "check_config_overrides"]
+__all__ = ["UniqueKeyLoader", "load_strict", "check_config_files", "check_config_overrides"]
 
 
 class UniqueKeyLoader(yaml.SafeLoader):
@@ -108,35 +107,23 @@ def check_config_files(paths: Iterable[str | Path]) -> None:
             load_strict(Path(path).read_text(encoding="utf-8"), str(path))
 
 
-def config_override_values(argv: Sequence[str]) -> list[str]:
-    """The ``key=value`` entries of the ``--config``/``-C`` options in a Snakemake command line ``argv``."""
-    entries: list[str] = []
-    taking = False
-    for arg in argv:
-        if arg in ("--config", "-C"):
-            taking = True
-        elif arg.startswith("--config="):
-            entries.append(arg.split("=", 1)[1])
-            taking = True
-        elif arg.startswith("-"):
-            taking = False
-        elif taking:
-            entries.append(arg)
-    return entries
-
-
-def check_config_overrides(argv: Sequence[str]) -> None:
-    """Read the YAML value of every ``--config key=value`` in ``argv`` with :class:`UniqueKeyLoader`.
+def check_config_overrides(entries: Iterable[str]) -> None:
+    """Read the YAML value of every ``--config`` entry ``key=value`` with :class:`UniqueKeyLoader`.
 
     Snakemake parses a value that is not a plain number or boolean as YAML (``--config 'train={seed: 1}'``), where
     a repeated key would silently keep the last value.
+
+    Parameters
+    ----------
+    entries : iterable of str
+        The entries as given on the command line (``workflow.config_settings.config_args`` in a Snakefile).
 
     Raises
     ------
     ConfigError
         A key repeated inside a value, named as ``--config <key>`` and the path inside it.
     """
-    for entry in config_override_values(argv):
+    for entry in entries:
         key, sep, value = entry.partition("=")
         if sep and (value.lstrip()[:1] in ("{", "[", "-") or "\n" in value):
             try:

@@ -3,7 +3,6 @@
 # gets them as arguments and never spells them.
 
 import os
-import sys
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.config_limits import check_limits
@@ -17,7 +16,7 @@ from towkite.verify.settings import VerificationSettings
 # last one silently); then the closed schema, strictly (integers are integers, numbers are finite, patterns match
 # whole names), every name the config refers to, and the values that must fit together.
 check_config_files([*map(str, workflow.overwrite_configfiles or ()), *map(str, workflow.configfiles)])
-check_config_overrides(sys.argv)
+check_config_overrides(workflow.config_settings.config_args or ())
 validate_config(config, workflow.source_path("../schemas/config.schema.yaml"))
 check_references(config)
 check_limits(config)
