@@ -13,7 +13,7 @@ import yaml
 
 from conftest import REPO
 from towkite.config_limits import check_limits
-from towkite.config_yaml import check_config_files, check_config_overrides, load_strict
+from towkite.config_yaml import check_config_files, check_config_overrides, load_config_file, load_strict
 from towkite.configuration import ConfigError, check_references, validate_config
 
 SCHEMA = REPO / "workflow" / "schemas" / "config.schema.yaml"
@@ -105,6 +105,15 @@ def test_a_repeated_key_in_a_config_override_is_refused():
     with pytest.raises(ConfigError, match=r"key report\.noise\.low is given twice, on line 2 and on line 3"):
         check_config_overrides(["report=noise:\n  low: a\n  low: b\n"])
     check_config_overrides(["report={title: a}", "seed=3", "title=a: b: c"])  # no repeat, or no YAML: passes
+
+
+def test_the_tools_read_their_config_file_strictly(tmp_path):
+    """``python -m towkite.tools.<tool> --config FILE`` reads FILE with the same loader (load_config_file)."""
+    assert load_config_file(REPO / "config" / "smoke.yaml") == SMOKE
+    with pytest.raises(ConfigError, match="key seed is given twice"):
+        load_config_file(write(tmp_path, SMOKE_TEXT.replace("seed: 7\n", "seed: 7\nseed: 8\n", 1)))
+    with pytest.raises(ConfigError, match="a config is a mapping of sections"):
+        load_config_file(write(tmp_path, "- seed\n"))
 
 
 def test_a_missing_config_file_is_named(tmp_path):

@@ -17,7 +17,7 @@ import yaml
 
 from towkite.configuration import ConfigError
 
-__all__ = ["UniqueKeyLoader", "load_strict", "check_config_files", "check_config_overrides"]
+__all__ = ["UniqueKeyLoader", "load_strict", "load_config_file", "check_config_files", "check_config_overrides"]
 
 
 class UniqueKeyLoader(yaml.SafeLoader):
@@ -87,6 +87,20 @@ def load_strict(text: str, source: str = "<string>", root: str = "") -> Any:
         return loader.get_single_data()
     finally:
         loader.dispose()
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """A config file read with :class:`UniqueKeyLoader`, for the command-line tools that take ``--config FILE``.
+
+    Raises
+    ------
+    ConfigError
+        A key given twice (the file, the key path, both lines), or a document that is not a mapping.
+    """
+    config = load_strict(Path(path).read_text(encoding="utf-8"), str(path))
+    if not isinstance(config, dict):
+        raise ConfigError(f"{path}: a config is a mapping of sections (seed:, kite:, ...), got {type(config).__name__}")
+    return config
 
 
 def check_config_files(paths: Iterable[str | Path]) -> None:

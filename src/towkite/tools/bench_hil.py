@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
+from towkite.config_yaml import load_config_file
 from towkite.embedded.firmware import build_firmware, prepare_sources
 from towkite.embedded.qemu import LINKS
 from towkite.embedded.session import HilSettings
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.runs < 1 or not args.duration > 0:
         parser.error(f"--runs must be >= 1 and --duration > 0 s, got {args.runs} and {args.duration}")
-    config = yaml.safe_load(Path(args.config).read_text())
+    config = load_config_file(args.config)
     weights = load_weights(args.weights) if args.weights else random_weights(with_u_prev=False, seed=0)
     source = Path(args.firmware_src)
     per_link: dict[str, dict[str, list]] = {link: {"wall_s": [], "cpu_s": [], "tables": []} for link in LINKS}

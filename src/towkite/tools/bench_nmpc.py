@@ -30,10 +30,10 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
+from towkite.config_yaml import load_config_file
 from towkite.embedded.targets import meets_targets
 from towkite.model import STATE_LOWER, STATE_UPPER, KiteModel
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--agreement-states and --steps must be >= 1 (got {args.agreement_states} and {args.steps}): the "
                  "IPOPT and fatrop baselines and the speed ratios are measured on those states")
 
-    config = yaml.safe_load(Path(args.config).read_text())
+    config = load_config_file(args.config)
     model = kite_model(config)
     settings = NMPCSettings.from_config(config["nmpc"])
     if args.horizon is not None:

@@ -14,14 +14,13 @@ from __future__ import annotations
 import argparse
 import platform
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import kite_model
+from towkite.config_yaml import load_config_file
 from towkite.policy.controller import NetworkController
 from towkite.policy.training import MLP, export_weights, load_model
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
@@ -112,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--bank-runs", type=int, default=256, help="runs of the lockstep comparison (0: skip)")
     args = parser.parse_args(argv)
-    config = yaml.safe_load(Path(args.config).read_text())
+    config = load_config_file(args.config)
     torch.set_num_threads(1)
     if args.model:
         net, source = load_model(args.model), args.model

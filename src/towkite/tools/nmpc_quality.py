@@ -36,16 +36,15 @@ import argparse
 import logging
 import time
 from dataclasses import asdict, replace
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pandas as pd
-import yaml
 from scipy import stats
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import CampaignSpec, _simulate_runs, kite_model
+from towkite.config_yaml import load_config_file
 from towkite.model import KiteModel
 from towkite.nmpc.controller import MultiStageNMPC
 from towkite.nmpc.problem import NMPCSettings
@@ -332,7 +331,7 @@ def main(argv: list[str] | None = None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.every < 1:
         raise ValueError(f"--every must be >= 1, got {args.every}")
-    config = yaml.safe_load(Path(args.config).read_text())
+    config = load_config_file(args.config)
     spec = loop_spec(config, args.campaign, args.runs, args.duration)
     base = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
     variants = variant_settings(base, args.variant, ipopt=not args.no_ipopt)

@@ -27,7 +27,6 @@ import argparse
 import json
 import time
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -35,6 +34,7 @@ import yaml
 
 from towkite.artifacts import write_json_atomic
 from towkite.campaign import CampaignSpec, _simulate_runs, kite_model, simulate_shard
+from towkite.config_yaml import load_config_file
 from towkite.model import KiteModel
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
 from towkite.nmpc.problem import N_SCEN, NXS, NMPCSettings
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dual-runs", type=int, default=2, help="runs of the dual warm-start closed loops")
     ap.add_argument("--dual-duration", type=float, default=20.0, help="seconds per dual warm-start closed loop")
     args = ap.parse_args(argv)
-    config = yaml.safe_load(Path(args.config).read_text())
+    config = load_config_file(args.config)
     base = NMPCSettings.from_config(config["nmpc"])
     variants = {text: parse_variant(text, base) for text in (args.variant or DEFAULT_VARIANTS)}
     problems = record_problems(config, campaigns=RECORDED_CAMPAIGNS, runs=args.runs, duration=args.duration)
