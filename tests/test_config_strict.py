@@ -208,6 +208,15 @@ def test_a_period_that_is_no_whole_number_of_plant_steps_is_refused(key):
     assert "set a multiple of sim.t_e" in msg
 
 
+@pytest.mark.parametrize("edits, message", [
+    ({"nmpc.solver": "fatrop"}, "nmpc.warm_start: primal_dual needs nmpc.solver: tree_ip"),
+    ({"nmpc.fatrop_extra": {"mu_linear_decrease_factor": 0.1}}, "nmpc.fatrop_extra applies to nmpc.solver: fatrop"),
+    ({"draws.E0": [6.0, 4.0]}, "draws.E0 must be [low, high] with low <= high"),
+])
+def test_settings_a_job_would_refuse_are_refused_at_dag_build(edits, message):
+    assert message in refused(smoke(edits))
+
+
 def test_a_reply_poll_beyond_the_timeout_is_refused():
     msg = refused(smoke({"firmware.reply_poll_s": 0.5, "firmware.timeout_s": 0.25}))
     assert "firmware.reply_poll_s = 0.5 s must be < firmware.timeout_s = 0.25 s" in msg

@@ -2,7 +2,8 @@
 
 Each of them would otherwise fail late or badly: a p_sat curve of 10^13 points (a MemoryError in the fit), a
 figure or agreement run beyond its campaign's runs (a ValueError naming the run, minutes into the pipeline), a
-controller period that is not a whole number of plant steps. Every message names the key, the value, the bound
+controller period that is not a whole number of plant steps, NMPC options that contradict each other (found by the
+first NMPC job). Every message names the key, the value, the bound
 and the fix.
 """
 
@@ -12,7 +13,9 @@ from collections.abc import Mapping
 from typing import Any
 
 from towkite.configuration import ConfigError
+from towkite.nmpc.problem import NMPCSettings
 from towkite.sim.closed_loop import whole_steps
+from towkite.sim.draws import DrawBoxes
 from towkite.verify.psat import MAX_CURVE_POINTS, curve_points, curve_too_long
 
 __all__ = ["check_limits", "run_indices"]
@@ -76,6 +79,17 @@ def _firmware(config: Mapping[str, Any]) -> list[str]:
             "(the poll is part of a request's deadline); lower the poll or raise the timeout"]
 
 
+def _settings(config: Mapping[str, Any]) -> list[str]:
+    """The checks of the settings objects the jobs build (NMPCSettings, DrawBoxes), made now rather than in a job."""
+    problems = []
+    for build, section in ((NMPCSettings.from_config, "nmpc"), (DrawBoxes.from_config, "draws")):
+        try:
+            build(config[section])
+        except ValueError as err:
+            problems.append(str(err))
+    return problems
+
+
 def check_limits(config: Mapping[str, Any]) -> None:
     """Refuse values whose combination the pipeline cannot run, each naming its key.
 
@@ -91,9 +105,11 @@ def check_limits(config: Mapping[str, Any]) -> None:
         whole number of steps ``sim.t_e``; a p_sat curve (``verification.curve``) of more than
         :data:`~towkite.verify.psat.MAX_CURVE_POINTS` points; a ``report.figure_run`` or a
         ``firmware.agreement.runs`` entry that is not a run index of its campaign; ``firmware.reply_poll_s`` not
-        below ``firmware.timeout_s``.
+        below ``firmware.timeout_s``; what :class:`~towkite.nmpc.problem.NMPCSettings` and
+        :class:`~towkite.sim.draws.DrawBoxes` refuse (``nmpc.warm_start: primal_dual`` with another solver than
+        tree_ip, ``nmpc.fatrop_extra`` without fatrop, a draw interval with low > high).
     """
-    problems = _timing(config) + _curve(config) + _runs(config) + _firmware(config)
+    problems = _timing(config) + _curve(config) + _runs(config) + _firmware(config) + _settings(config)
     if problems:
         lines = "\n".join(f"  - {p}" for p in problems)
         raise ConfigError(f"the config's values do not fit together:\n{lines}")
