@@ -94,6 +94,13 @@ def test_a_repeated_key_inside_a_block_mapping_is_refused_with_its_path(tmp_path
         check_config_files([write(tmp_path, text)])
 
 
+def test_a_repeated_key_in_a_json_config_is_refused(tmp_path):
+    path = tmp_path / "mine.json"
+    path.write_text('{"seed": 7,\t"seed": 8}')  # a tab: JSON, not YAML
+    with pytest.raises(ConfigError, match="mine.json: key 'seed' is given twice in one JSON object"):
+        check_config_files([path])
+
+
 def test_a_repeated_key_on_one_line_names_the_columns():
     with pytest.raises(ConfigError, match=r"key models\.a\.seed is given twice, on line 2 \(columns 7 and 16\)"):
         load_strict("models:\n  a: {seed: 1, seed: 2}\n", "f.yaml")

@@ -1,14 +1,17 @@
 """Config files read again, strictly: a key given twice in one mapping is refused, with both lines.
 
-Snakemake loads ``--configfile`` itself, with a YAML loader on which the last of two equal keys wins silently (a
-second ``cert_host:``, ``runs: 1000`` then ``runs: 6``). While the DAG is built the workflow reads every config
-file it was given once more with :class:`UniqueKeyLoader` (:func:`check_config_files`), and the YAML values of
-``--config key=value`` overrides likewise (:func:`check_config_overrides`); the values Snakemake loaded are
-still the ones used, this only refuses what it would have resolved silently.
+Snakemake loads ``--configfile`` itself, as JSON or else YAML, with loaders on which the last of two equal
+keys wins silently (a second ``cert_host:``, ``runs: 1000`` then ``runs: 6``). While the DAG is built the
+workflow reads every config file it was given once more (:func:`check_config_files`: YAML with
+:class:`UniqueKeyLoader`, JSON with a hook refusing a repeated key), and the YAML values of ``--config key=value``
+overrides likewise (:func:`check_config_overrides`); the values Snakemake loaded are still the ones used, this
+only refuses what it would have resolved silently. The command-line tools read their ``--config`` file with
+:func:`load_config_file`.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -103,6 +106,24 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     return config
 
 
+def _json_strict(text: str, source: str) -> bool:
+    """Whether ``text`` is JSON (Snakemake tries JSON first), refusing an object with a key given twice."""
+
+    def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        keys = [k for k, _ in pairs]
+        repeated = sorted({k for k in keys if keys.count(k) > 1})
+        if repeated:
+            raise ConfigError(f"{source}: key {repeated[0]!r} is given twice in one JSON object (with the keys "
+                              f"{', '.join(map(repr, keys))}); JSON would silently keep the last one: delete one")
+        return dict(pairs)
+
+    try:
+        json.loads(text, object_pairs_hook=unique)
+    except json.JSONDecodeError:
+        return False
+    return True
+
+
 def check_config_files(paths: Iterable[str | Path]) -> None:
     """Read every config file in ``paths`` with :class:`UniqueKeyLoader` (each file once).
 
@@ -118,7 +139,9 @@ def check_config_files(paths: Iterable[str | Path]) -> None:
             raise ConfigError(f"config file {path} does not exist; check the --configfile argument")
         if resolved not in done:
             done.add(resolved)
-            load_strict(Path(path).read_text(encoding="utf-8"), str(path))
+            text = Path(path).read_text(encoding="utf-8")
+            if not _json_strict(text, str(path)):
+                load_strict(text, str(path))
 
 
 def check_config_overrides(entries: Iterable[str]) -> None:
