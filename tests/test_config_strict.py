@@ -161,6 +161,20 @@ def test_an_integer_beyond_what_its_consumer_takes_is_refused(key, value, bound)
     assert f"{key} = {value}:" in msg and f"set {key} {bound}" in msg, msg
 
 
+def test_a_bound_is_given_with_its_reason():
+    msg = refused(smoke({"firmware.stack_reserve": 512}))
+    assert ("firmware.stack_reserve = 512: 512 is less than the minimum of 1024; set firmware.stack_reserve >= 1024 "
+            "(towkite.embedded.firmware.STACK_RESERVE_MIN: firmware/linker.ld asserts __stack_size >= 1024 [B])") in msg
+
+
+@pytest.mark.parametrize("key, value, named", [
+    ("nmpc.fatrop_tol", 0.5, "nmpc.fatrop_tol = 0.5: 0.5 is greater than the maximum of 0.1; set nmpc.fatrop_tol"),
+    ("campaigns.cert_host.eta", -1.0, "campaigns.cert_host.eta = -1.0: -1.0 is less than the minimum of 0"),
+])
+def test_a_value_out_of_range_in_one_branch_of_alternatives_names_the_range(key, value, named):
+    assert named in refused(smoke({key: value}))
+
+
 def test_every_integer_of_the_schema_has_a_maximum():
     schema = yaml.safe_load(SCHEMA.read_text())
     unbounded = []

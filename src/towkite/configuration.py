@@ -71,8 +71,15 @@ def _explain(err: jsonschema.ValidationError) -> str:
             return f"{key} = {value!r} must be an integer; write it without a decimal point ({int(value)})"
         return f"{key} = {value!r} must be a whole number (an integer)"
     if err.validator in _BOUNDS and not isinstance(value, bool):
-        return (f"{key} = {value!r}: {err.message}; set {key} {_BOUNDS[err.validator]} {err.validator_value!r} "
-                "(config/README.md gives each range's reason)")
+        reason = err.schema.get("$comment", "config/README.md gives each range's reason")
+        relation = f"{_BOUNDS[err.validator]} {err.validator_value!r}"
+        return f"{key} = {value!r}: {err.message}; set {key} {relation} ({reason})"
+    if err.validator in ("oneOf", "anyOf") and err.context:
+        # a value of the right type in one branch (a number where the alternative is null or a word): that branch's
+        # complaint, e.g. its range, rather than "not valid under any of the given schemas"
+        specific = [sub for sub in err.context if sub.validator not in ("type", "const", "enum")]
+        if len(specific) == 1:
+            return _explain(specific[0])
     if err.validator == "pattern":
         what = f"{key}: the key {value!r}" if "propertyNames" in err.schema_path else f"{key} = {value!r}"
         return (f"{what} must match {err.validator_value!r} as a whole (no space or newline before or after it); "

@@ -4,8 +4,9 @@ description: >-
   section lists its keys, every key is required (there are no hidden defaults), an unknown key is an error.
   towkite.configuration checks it with a strict type checker: an "integer" is an integer (2.0 is not), a
   "number" is finite (NaN and inf are not numbers), and a "pattern" matches the whole string (re.fullmatch, so
-  "name\n" is no name). Every integer has a maximum; a bound the code also enforces is the code's constant
-  named beside it (tests/test_config_bounds.py checks that they agree).
+  "name\n" is no name). Every integer has a maximum. A bound's "$comment" gives its reason (the
+  messages quote it) and names the code's constant where the code enforces the same bound
+  (tests/test_config_bounds.py checks that they agree).
 type: object
 required: [seed, kite, sim, ekf, nmpc, draws, campaigns, failure_budget, train, models, verification, firmware,
            report]
@@ -26,13 +27,21 @@ $defs:
       width: {type: integer, minimum: 1, maximum: 1024}
       features: {enum: [x3, x3u]}
       lr: {type: number, exclusiveMinimum: 0, maximum: 1}
-      batch_size: {type: integer, minimum: 1, maximum: 2147483647}
-      max_epochs: {type: integer, minimum: 1, maximum: 2147483647}
-      patience: {type: integer, minimum: 1, maximum: 2147483647}
+      batch_size:
+        type: integer
+        minimum: 1
+        maximum: 2147483647
+        $comment: &count "a 32-bit count, far beyond any training the pipeline runs"
+      max_epochs: {type: integer, minimum: 1, maximum: 2147483647, $comment: *count}
+      patience: {type: integer, minimum: 1, maximum: 2147483647, $comment: *count}
       val_fraction: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
-      seed: {type: integer, minimum: 0, maximum: 9223372036854775807}   # 2**63 - 1, towkite.sim.draws.SEED_MAX
+      seed:
+        type: integer
+        minimum: 0
+        maximum: 9223372036854775807
+        $comment: &seed "towkite.sim.draws.SEED_MAX = 2**63 - 1: an int64, which numpy, torch and the tables take"
 properties:
-  seed: {type: integer, minimum: 0, maximum: 9223372036854775807}     # 2**63 - 1, towkite.sim.draws.SEED_MAX
+  seed: {type: integer, minimum: 0, maximum: 9223372036854775807, $comment: *seed}
   kite:
     type: object
     additionalProperties: false
@@ -78,8 +87,12 @@ properties:
       w_s: {type: number, minimum: 0}
       solver: {enum: [tree_ip, fatrop, ipopt]}
       max_iter: {type: integer, minimum: 1, maximum: 10000}
-      tol: {type: number, exclusiveMinimum: 0, maximum: 0.1}    # towkite.nmpc.problem.TOL_MAX
-      fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1}]}
+      tol:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 0.1
+        $comment: &tol "towkite.nmpc.problem.TOL_MAX: a looser tolerance is no convergence test"
+      fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1, $comment: *tol}]}
       mu_init: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
       compiled: {type: boolean}
       bound_push: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
@@ -141,7 +154,7 @@ properties:
     required: [max_rate, max_count, lost_run_window_s]
     properties:
       max_rate: {type: number, minimum: 0, maximum: 1}
-      max_count: {type: integer, minimum: 0, maximum: 9223372036854775807}
+      max_count: {type: integer, minimum: 0, maximum: 9223372036854775807, $comment: "a signed 64-bit count"}
       lost_run_window_s: {type: number, minimum: 0}
   train:
     $ref: "#/$defs/train_keys"
@@ -204,7 +217,11 @@ properties:
           eta_min: {type: number, minimum: 0}
           eta_max: {type: number, minimum: 0}
           step: {$ref: "#/$defs/positive"}
-      random_state: {type: integer, minimum: 0, maximum: 4294967295}   # towkite.verify.psat.RANDOM_STATE_MAX
+      random_state:
+        type: integer
+        minimum: 0
+        maximum: 4294967295
+        $comment: "towkite.verify.psat.RANDOM_STATE_MAX: scikit-learn's seeds are 32-bit"
       guarantee_campaigns: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       confidence: {$ref: "#/$defs/probability"}
       runs_needed:
@@ -224,13 +241,25 @@ properties:
     properties:
       models: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       primary_model: {$ref: "#/$defs/name"}
-      icount_shift: {type: integer, minimum: 0, maximum: 10}    # towkite.embedded.qemu.ICOUNT_SHIFT_MAX
-      stack_reserve: {type: integer, minimum: 1024, maximum: 65536}   # towkite.embedded.firmware.STACK_RESERVE_MIN
+      icount_shift:
+        type: integer
+        minimum: 0
+        maximum: 10
+        $comment: "towkite.embedded.qemu.ICOUNT_SHIFT_MAX: QEMU's -icount shift"
+      stack_reserve:
+        type: integer
+        minimum: 1024
+        maximum: 65536
+        $comment: "towkite.embedded.firmware.STACK_RESERVE_MIN: firmware/linker.ld asserts __stack_size >= 1024 [B]"
       timeout_s: {type: number, exclusiveMinimum: 0, maximum: 600}
       reply_poll_s: {type: number, minimum: 0, maximum: 1}
       campaign_link: {enum: [uart, semihost]}
-      check_steps: {type: integer, minimum: 1, maximum: 1000000}
-      timing_steps: {type: integer, minimum: 1, maximum: 1000000}
+      check_steps:
+        type: integer
+        minimum: 1
+        maximum: 1000000
+        $comment: &steps "each step is an emulator round trip whose reply is kept"
+      timing_steps: {type: integer, minimum: 1, maximum: 1000000, $comment: *steps}
       cpi_assumed: {type: number, exclusiveMinimum: 0, maximum: 10}
       clock_mhz: {type: number, exclusiveMinimum: 0, maximum: 10000}
       agreement:
@@ -240,7 +269,15 @@ properties:
         properties:
           campaign: {$ref: "#/$defs/name"}
           # run indices of the agreement campaign: below its runs (checked at DAG build)
-          runs: {type: array, items: {type: integer, minimum: 0, maximum: 99999}, minItems: 1, uniqueItems: true}
+          runs:
+            type: array
+            items:
+              type: integer
+              minimum: 0
+              maximum: 99999
+              $comment: "a run index; campaigns have at most 100000 runs"
+            minItems: 1
+            uniqueItems: true
   report:
     type: object
     additionalProperties: false
@@ -252,7 +289,12 @@ properties:
         additionalProperties: false
         required: [rnmpc, nn]
         properties: {rnmpc: {$ref: "#/$defs/name"}, nn: {$ref: "#/$defs/name"}}
-      figure_run: {type: integer, minimum: 0, maximum: 99999}   # below the figure campaigns' runs (DAG build)
+      # below the figure campaigns' runs (checked at DAG build)
+      figure_run:
+        type: integer
+        minimum: 0
+        maximum: 99999
+        $comment: "a run index; campaigns have at most 100000 runs"
       feature_comparison:   # null: no input study in this run
         oneOf:
           - {type: "null"}
