@@ -443,16 +443,20 @@ def _family_row(f: Mapping[str, Any]) -> dict[str, Any]:
             "worst": "–" if f.get("budget") is None else confidence_text(max(0.0, 1.0 - f["budget"] * f["delta"]))}
 
 
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _earlier_regime(families: list[Mapping[str, Any]]) -> str | None:
     """One sentence on what the families before the current one give, or None when there are none."""
     earlier = [f for f in families if not f["current"] and f["statements"]]
     if not earlier:
         return None
-    each = "; ".join(f"{f['family']}, {f['statements']} statements at δ = {', '.join(plain(d) for d in f['deltas'])}: "
+    each = "; ".join(f"{f['family']}, {_plural(f['statements'], 'statement')} at δ = {', '.join(plain(d) for d in f['deltas'])}: "
                      f"≥ {confidence_text(f['confidence'])}" for f in earlier)
     together = max(0.0, 1.0 - sum(f["risk"] for f in earlier))
     flights = max(f["flights"] for f in earlier)
-    return (f"The earlier regime made {flights} certificate flights, every one of which could have been deployed "
+    return (f"The earlier regime made {_plural(flights, 'certificate flight')}, every one of which could have been deployed "
             f"had it passed, so by the union bound each of its certificates holds only with the confidence of its "
             f"family ({each}) and all of them together with ≥ {confidence_text(together)}.")
 
