@@ -452,13 +452,14 @@ def _earlier_regime(families: list[Mapping[str, Any]]) -> str | None:
     earlier = [f for f in families if not f["current"] and f["statements"]]
     if not earlier:
         return None
-    each = "; ".join(f"{f['family']}, {_plural(f['statements'], 'statement')} at δ = {', '.join(plain(d) for d in f['deltas'])}: "
-                     f"≥ {confidence_text(f['confidence'])}" for f in earlier)
+    each = "; ".join(f"{f['family']}, {_plural(f['statements'], 'statement')} at δ = "
+                     f"{', '.join(plain(d) for d in f['deltas'])}: ≥ {confidence_text(f['confidence'])}"
+                     for f in earlier)
     together = max(0.0, 1.0 - sum(f["risk"] for f in earlier))
     flights = max(f["flights"] for f in earlier)
-    return (f"The earlier regime made {_plural(flights, 'certificate flight')}, every one of which could have been deployed "
-            f"had it passed, so by the union bound each of its certificates holds only with the confidence of its "
-            f"family ({each}) and all of them together with ≥ {confidence_text(together)}.")
+    return (f"The earlier regime made {_plural(flights, 'certificate flight')}, every one of which could have been "
+            f"deployed had it passed, so by the union bound each of its certificates holds only with the confidence "
+            f"of its family ({each}) and all of them together with ≥ {confidence_text(together)}.")
 
 
 # ------------------------------------------------------------------------------------------------ training
