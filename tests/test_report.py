@@ -544,3 +544,32 @@ def test_a_fitted_p_sat_curve_is_read_at_the_chosen_eta_and_at_the_level(tmp_pat
     assert (f"gives psat = {at_paper} at the paper's rule's η and 0.980 at the η flown and reaches 0.99 at η = 2 m"
             in text), text
     assert "the paper's rule gives η = 1.25 m" in text and "(rule certified, computed)" in text, text
+
+
+def test_the_report_names_the_ledger_row_a_certificate_reproduces_and_says_when_it_differs():
+    """A registered certificate 'reproduces ledger row N' (and says so when its result is not the ledger's); any other
+    is an unregistered attempt; the earlier regime's families give one sentence with their family-wise figures."""
+    from towkite.report.data import _certificate_row, _earlier_regime, confidence_text
+
+    base = {"name": "host", "source": "host", "controller": "nn", "model": "nn_eta_d2", "eta": 5.5,
+            "draw_set": "cert_host_5", "runs": 1000, "satisfied": 999, "p_sat_lower": 0.99527, "target": 0.99,
+            "confidence": 0.95, "delta": 0.05, "family": "legacy-host", "family_confidence": 0.65,
+            "family_statements": 7, "network_sha256": "ab" * 32, "registered": True, "ledger_row": 31,
+            "ledger_result": {"row": 33, "violated": 1, "passed": True}, "reproduces": True, "passed": True}
+    row = _certificate_row(base)
+    assert row["ledger"] == "reproduces ledger row 31" and row["differs"] is None
+    assert (row["confidence"], row["family_confidence"]) == ("95 %", "65 %")
+    row = _certificate_row({**base, "satisfied": 990, "reproduces": False, "passed": False})
+    assert row["ledger"] == "reproduces ledger row 31" and "row 33: 1 violated, passed" in row["differs"]
+    row = _certificate_row({**base, "registered": False, "ledger_row": None, "family": None,
+                            "family_confidence": None, "ledger_result": None, "reproduces": None})
+    assert row["ledger"].startswith("not the registered controller") and row["family_confidence"] == "–"
+    families = [{"family": "legacy-host", "current": False, "statements": 7, "flights": 7, "deltas": [0.05],
+                 "risk": 0.35, "confidence": 0.65},
+                {"family": "legacy-hil", "current": False, "statements": 7, "flights": 7, "deltas": [0.05],
+                 "risk": 0.35, "confidence": 0.65},
+                {"family": "family-1", "current": True, "statements": 0, "flights": 0, "deltas": [], "risk": 0.0,
+                 "confidence": 1.0}]
+    sentence = _earlier_regime(families)
+    assert "7 certificate flights" in sentence and "≥ 65 %" in sentence and "together with ≥ 30 %" in sentence
+    assert _earlier_regime(families[2:]) is None and confidence_text(0.9975) == "99.75 %"
