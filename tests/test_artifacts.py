@@ -26,12 +26,12 @@ def test_read_json_checked_names_the_file_and_the_fix(tmp_path):
 
     good = tmp_path / "timing.json"
     good.write_text('{"ekf_ms": 1.2}')
-    assert read_json_checked(good, "rule 'firmware_timing'", required=("ekf_ms",)) == {"ekf_ms": 1.2}
+    assert read_json_checked(good, "rule 'firmware_timing'", required=("ekf_ms",), checksum=False) == {"ekf_ms": 1.2}
     for text, match in (("", "is empty"), ("{oops", "is not valid JSON"), ('{"ekf_ms": NaN}', "holds NaN"),
                         ('{"ekf_ms": 1e999}', "overflows to inf"), ("{}", r"lacks \['ekf_ms'\]")):
         good.write_text(text)
         with pytest.raises(ValueError, match=match) as err:
-            read_json_checked(good, "rule 'firmware_timing'", required=("ekf_ms",))
+            read_json_checked(good, "rule 'firmware_timing'", required=("ekf_ms",), checksum=False)
         assert str(good) in str(err.value) and "rerun rule 'firmware_timing'" in str(err.value)
     with pytest.raises(FileNotFoundError, match="made by rule 'guarantee'"):
         read_json_checked(tmp_path / "missing.json", "rule 'guarantee'")

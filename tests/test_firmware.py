@@ -207,6 +207,7 @@ def test_firmware_summary_refuses_an_empty_or_incomplete_artifact(tmp_path):
     from towkite.embedded.firmware import SIZE_FIGURES
     from towkite.embedded.summary import publish_firmware_summary
     from towkite.embedded.timing import TIMING_FIGURES
+    from towkite.integrity import sealed_json_text
 
     size, timing = tmp_path / "m" / "size.json", tmp_path / "m" / "timing.json"
     size.parent.mkdir()
@@ -214,30 +215,31 @@ def test_firmware_summary_refuses_an_empty_or_incomplete_artifact(tmp_path):
     good_size = {**{k: 100 for k in SIZE_FIGURES}, "q15": {k: 100 for k in SIZE_FIGURES},
                  "target_total_bytes": 16000, "meets_targets": {"total_bytes": True}}
     good_timing = {**{k: 1.5 for k in TIMING_FIGURES}, "targets": {}, "meets_targets": {}}
-    size.write_text(json.dumps(good_size, indent=2))
+    size.write_text(sealed_json_text(good_size))
 
     def publish(timing_text):
         timing.write_text(timing_text)
         publish_firmware_summary(size_json=size, timing_json=timing, **out)
 
-    publish(json.dumps(good_timing, indent=2) + "\n")
+    publish(sealed_json_text(good_timing))
     assert out["size_out"].read_bytes() == size.read_bytes()
     assert out["timing_out"].read_bytes() == timing.read_bytes()
     for f in out.values():
         f.unlink()
     bad = [("", r"timing\.json is empty; .*rule 'firmware_timing'"),
-           ("{}", r"timing\.json lacks \['clock_hz'"),
+           (sealed_json_text({}), r"timing\.json lacks \['clock_hz'"),
            (json.dumps({**good_timing, "clock_hz": float("nan")}), r"timing\.json holds NaN"),
-           (json.dumps({**good_timing, "clock_hz": None}), r"timing\.json: clock_hz = None is not a positive finite"),
-           (json.dumps({**good_timing, "cpi_assumed": 0.0}), r"cpi_assumed = 0\.0 is not a positive finite"),
-           (json.dumps({**good_timing, "ekf_ms_at_89MHz": True}), r"ekf_ms_at_89MHz = True is not a finite")]
+           (sealed_json_text({**good_timing, "clock_hz": None}),
+            r"timing\.json: clock_hz = None is not a positive finite"),
+           (sealed_json_text({**good_timing, "cpi_assumed": 0.0}), r"cpi_assumed = 0\.0 is not a positive finite"),
+           (sealed_json_text({**good_timing, "ekf_ms_at_89MHz": True}), r"ekf_ms_at_89MHz = True is not a finite")]
     for text, message in bad:
         with pytest.raises(ValueError, match=message):
             publish(text)
         assert not any(f.exists() for f in out.values()), f"published despite {text!r}"
-    size.write_text(json.dumps({**good_size, "q15": {**good_size["q15"], "total_bytes": None}}))
+    size.write_text(sealed_json_text({**good_size, "q15": {**good_size["q15"], "total_bytes": None}}))
     with pytest.raises(ValueError, match=r"size\.json: q15\.total_bytes = None .*rule 'firmware'"):
-        publish(json.dumps(good_timing))
+        publish(sealed_json_text(good_timing))
 
 
 # --- rebuilds: sources, Makefile and flags -------------------------------------------------------------

@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
+from towkite.artifacts import write_parquet_atomic
 from towkite.verify.guarantee import build_guarantee, clopper_pearson_lower, guarantee_from_files, runs_needed
 
 T_E = 0.05
@@ -100,7 +101,7 @@ def test_truncated_run_is_an_error_naming_campaign_and_run():
 
 def test_guarantee_from_files(tmp_path):
     p = tmp_path / "c.parquet"
-    _campaign(30, {0, 1}).to_parquet(p)
+    write_parquet_atomic(_campaign(30, {0, 1}), p)
     out = tmp_path / "v" / "guarantee.json"
     guarantee_from_files({"c": p}, out, **CP, t_e=T_E, expected_steps={"c": STEPS})
     rep = json.loads(out.read_text())

@@ -301,7 +301,7 @@ def test_failed_parquet_write_leaves_old_file_and_no_temporary(tmp_path, monkeyp
 
 
 def test_corrupt_parquet_is_named_with_its_rule(tmp_path):
-    from towkite.artifacts import read_parquet_checked
+    from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 
     bad = tmp_path / "shard-1.parquet"
     bad.write_bytes(b"PAR1 truncated")
@@ -310,7 +310,7 @@ def test_corrupt_parquet_is_named_with_its_rule(tmp_path):
     with pytest.raises(FileNotFoundError, match="shard-7.parquet"):
         read_parquet_checked(tmp_path / "shard-7.parquet", rule="simulate")
     good = tmp_path / "table.parquet"
-    pd.DataFrame({"run": [0, 1], "eta": [1.0, 2.0], "height_m": [99.0, 120.0]}).to_parquet(good)
+    write_parquet_atomic(pd.DataFrame({"run": [0, 1], "eta": [1.0, 2.0], "height_m": [99.0, 120.0]}), good)
     assert list(read_parquet_checked(good, columns=("run", "height_m")).columns) == ["run", "height_m"]
     with pytest.raises(ValueError, match=r"table\.parquet has no column u_label; .* rule 'merge'"):
         read_parquet_checked(good, columns=("run", "u_label"))

@@ -11,6 +11,7 @@ import yaml
 
 from conftest import REPO
 from towkite.artifacts import write_parquet_atomic
+from towkite.integrity import canonical_json, sha256_hex
 from towkite.sim.records import (
     RECORD_KEY,
     FailureBudgetExceeded,
@@ -83,6 +84,10 @@ def test_failure_budget():
 
 def _psat(tmp_path, **data):
     path = tmp_path / "psat.json"
+    try:
+        data = {**data, "sha256": sha256_hex(canonical_json(data))}  # with its checksum
+    except ValueError:  # NaN: no checksum can be taken, as the pipeline never writes one
+        pass
     path.write_text(json.dumps(data))
     return path
 
@@ -92,7 +97,7 @@ def test_read_backoff_checks_eta_against_its_own_record(tmp_path):
     assert read_backoff(_psat(tmp_path, eta=5.0, eta_computed=0.5, eta_override=5.0, eta_source="override")) == 5.0
     with pytest.raises(ValueError, match="does not match its own record"):
         read_backoff(_psat(tmp_path, eta=3.0, eta_computed=0.5, eta_override=None, eta_source="computed"))
-    with pytest.raises(ValueError, match="does not match its own record"):  # a NaN record is no record
+    with pytest.raises(ValueError, match="carries no checksum"):  # a NaN record is no record (nor checksummed)
         read_backoff(_psat(tmp_path, eta=3.0, eta_computed=float("nan"), eta_override=None, eta_source="computed"))
     with pytest.raises(ValueError, match="above the largest backoff"):
         read_backoff(_psat(tmp_path, eta=1e6, eta_computed=0.5, eta_override=None, eta_source="computed"))

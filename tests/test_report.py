@@ -15,6 +15,8 @@ import pytest
 import yaml
 
 from conftest import REPO
+from towkite.artifacts import read_json_checked
+from towkite.integrity import sealed_json_text
 from towkite.paper import TABLE2
 from towkite.report import data as D
 from towkite.report import document as R
@@ -246,7 +248,7 @@ def test_report_inputs_do_not_depend_on_existing_files(smoke_copy, run_snakemake
     strays = [bench / "nmpc.json", bench / "nn.json"]
     try:
         for p in strays:
-            p.write_text(json.dumps({"median_s": 0.001}))
+            p.write_text(sealed_json_text({"median_s": 0.001}))
         # the report job as planned: its input list (forced, so the dry run prints it) has no bench file
         planned = _planned_inputs(run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
                                                 "--configfile", "config/smoke.yaml", "--forcerun", "report"))
@@ -281,7 +283,7 @@ def test_required_input_and_verification_defaults(smoke_copy, run_snakemake):
     cfg["report"]["require"] = ["nmpc_bench"]
     (smoke_copy / "config" / "smoke_require.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     stray = smoke_copy / "results" / "bench" / "nmpc.json"
-    stray.write_text(json.dumps({"median_s": 0.001}))
+    stray.write_text(sealed_json_text({"median_s": 0.001}))
     try:
         planned = _planned_inputs(run_snakemake(smoke_copy, "results/report/report.pdf", "-n", "--cores", "1",
                                                 "--configfile", "config/smoke_require.yaml", "--forcerun", "report"))
@@ -477,7 +479,7 @@ def test_minimal_report_compiles(tmp_path):
     outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
     data = R.make_report(inputs, settings, ctx, {}, outputs, tmp_path, {})
     assert data["trajectory"] is None and data["backoff"] is None and data["embedded"]["size"] is None
-    assert json.loads(outputs["json"].read_text(encoding="utf-8")) == data
+    assert read_json_checked(outputs["json"], "rule 'report'") == data  # with its checksum
     text = _text(outputs["pdf"])
     for piece in ("was not found", "No η-sweep in this config", "builds no firmware", "make bench"):
         assert piece in text, piece
@@ -499,7 +501,7 @@ def test_a_config_without_the_input_study_says_so_and_where_to_find_it(tmp_path)
 
 def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
     settings, inputs, ctx = _minimal(tmp_path)
-    (tmp_path / "nmpc.json").write_text(json.dumps({"median_s": 0.0123}))
+    (tmp_path / "nmpc.json").write_text(sealed_json_text({"median_s": 0.0123}))
     speed = D.build_report_data(inputs, settings, ctx, {}, tmp_path)["speed"]
     assert speed["nmpc"] is None and speed["absent"] == [{"name": "nmpc_bench", "command": "make bench"}]
     ctx_bench = D.ReportContext(**{**ctx.__dict__, "absent": {}})
@@ -507,7 +509,8 @@ def test_speed_section_says_how_to_make_the_bench_files(tmp_path):
                                 tmp_path)["speed"]
     assert speed["nmpc"]["median_ms"] == "12.3" and speed["absent"] == []  # read only when an input
     assert speed["nmpc"]["fatrop_median_ms"] is None  # an older bench file without the fatrop reference
-    (tmp_path / "nmpc.json").write_text(json.dumps({"solver": "tree_ip", "median_s": 0.01, "fatrop_median_s": 0.033}))
+    (tmp_path / "nmpc.json").write_text(sealed_json_text({"solver": "tree_ip", "median_s": 0.01,
+                                                          "fatrop_median_s": 0.033}))
     speed = D.build_report_data({**inputs, "nmpc_bench": str(tmp_path / "nmpc.json")}, settings, ctx_bench, {},
                                 tmp_path)["speed"]
     assert speed["nmpc"]["solver"] == "tree_ip" and speed["nmpc"]["fatrop_median_ms"] == "33.0"
@@ -526,7 +529,7 @@ def _quality_file(path: Path) -> Path:
          "confidence": 0.95, "objective_margin": 1.0,
          "summary": {"default": variant(214.236), "mu_init=0.1": variant(222.767, more=4)},
          "objectives": {"default": {"compared": 0}, "mu_init=0.1": {"compared": 460, "lower_fraction": 0.2174}}}
-    path.write_text(json.dumps(q))
+    path.write_text(sealed_json_text(q))
     return path
 
 
@@ -546,7 +549,7 @@ def test_speed_section_shows_the_quality_table(tmp_path):
 
 def test_inconsistent_guarantee_json_raises_value_error(tmp_path):
     settings, inputs, ctx = _minimal(tmp_path)
-    (tmp_path / "g.json").write_text(json.dumps({"confidence": 0.95, "campaigns": {},
+    (tmp_path / "g.json").write_text(sealed_json_text({"confidence": 0.95, "campaigns": {},
                                                  "runs_needed": [{"epsilon": 0.01, "delta": 0.05, "runs": 300}]}))
     with pytest.raises(ValueError, match=r"300 runs for epsilon = 0.01, delta = 0.05 disagrees .* 299"):
         D.build_report_data({**inputs, "guarantee": str(tmp_path / "g.json")}, settings, ctx, {}, tmp_path)
@@ -636,7 +639,7 @@ def test_a_fitted_p_sat_curve_is_read_at_the_chosen_eta_and_at_the_level(tmp_pat
     psat = {"campaign": "eta_sweep", "n_runs": 100, "n_violated": 7, "window_s": 70.0, "eta_sat": 1.22, "eta": 1.5,
             "eta_source": "computed", "eta_grid_m": 0.5, "no_violation": False, "svm": svm, "gp": gp,
             "rule": "certified", "eta_paper": 1.25}
-    (tmp_path / "psat.json").write_text(json.dumps(psat))
+    (tmp_path / "psat.json").write_text(sealed_json_text(psat))
     outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
     data = R.make_report({**inputs, "psat": str(tmp_path / "psat.json")}, settings, ctx, {}, outputs, tmp_path, {})
     assert [c["p_at_eta"] for c in data["backoff"]["curves"]] == ["0.980", "0.800"]

@@ -11,6 +11,7 @@ import yaml
 
 from conftest import REPO
 from towkite.artifacts import write_parquet_atomic
+from towkite.integrity import sealed_json_text
 from towkite.sim.records import RECORD_KEY, campaign_record, file_sha256
 from towkite.verify.backoff import compute_backoff, read_backoff, round_up_to_grid
 from towkite.verify.labels import label_runs
@@ -207,7 +208,7 @@ def test_fit_psat_from_files_and_read_backoff(tmp_path):
     df = make_sweep(etas, etas < 3.7, duration=70.0)
     src = tmp_path / "results/campaigns/eta_sweep.parquet"
     src.parent.mkdir(parents=True)
-    df.to_parquet(src)
+    write_parquet_atomic(df, src)
     js, png = tmp_path / "v/psat.json", tmp_path / "v/psat.png"
     fit_psat_from_files(src, js, png, settings(), h_min=100.0, t_e=T_E)
     rep = json.loads(js.read_text())
@@ -233,10 +234,10 @@ def test_the_certified_rule_takes_the_largest_dip_of_the_dip_campaigns(tmp_path)
     etas = threshold_etas(60, seed=5)
     sweep = make_sweep(etas, etas < 3.7, duration=70.0)
     src = tmp_path / "eta_sweep.parquet"
-    sweep.to_parquet(src)
+    write_parquet_atomic(sweep, src)
     zero = make_sweep(np.zeros(8), np.ones(8, dtype=bool), duration=70.0).assign(campaign="train_eta0")
     zero_path = tmp_path / "train_eta0.parquet"
-    zero.to_parquet(zero_path)
+    write_parquet_atomic(zero, zero_path)
     steps = int(round(70.0 / T_E))
     js, png = tmp_path / "psat.json", tmp_path / "psat.png"
     cfg = settings(rule="certified", certified={"dip_campaigns": ["train_eta0", "eta_sweep"], "margin_m": 2.0,
@@ -299,7 +300,7 @@ def test_read_backoff_errors(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ValueError, match=r"not valid JSON.*fit_psat"):
         read_backoff(bad)
-    bad.write_text(json.dumps({"eta": None}))
+    bad.write_text(sealed_json_text({"eta": None}))
     with pytest.raises(ValueError, match="no finite 'eta'"):
         read_backoff(bad)
 

@@ -1,4 +1,8 @@
-"""Atomic artifact writing and checked reading: nothing half-written, a corrupt file named."""
+"""Atomic artifact writing and checked reading: nothing half-written, a corrupt file named.
+
+Tables and JSON artifacts carry their own checksums (:mod:`towkite.integrity`): Parquet page checksums and a
+digest of the footer, a top-level ``"sha256"`` in JSON. The readers here verify them.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +15,15 @@ from pathlib import Path
 from typing import Any, Callable
 
 import pandas as pd
+
+from towkite.integrity import (
+    PARQUET_READ_OPTIONS,
+    PARQUET_WRITE_OPTIONS,
+    check_json,
+    check_schema,
+    seal_schema,
+    sealed_json_text,
+)
 
 
 def _default_mode() -> int:
@@ -41,6 +54,9 @@ def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike,
     metadata : dict, optional
         Key-value metadata of the Parquet file: each value is stored as JSON under its key (read back with
         :func:`read_parquet_metadata`).
+
+    The file has page checksums and a sealed footer (:func:`towkite.integrity.seal_schema`); the data pages are
+    the same as without them.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -52,7 +68,8 @@ def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike,
         if metadata:
             extra = {k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode() for k, v in metadata.items()}
             table = table.replace_schema_metadata({**(table.schema.metadata or {}), **extra})
-        pq.write_table(table, tmp)
+        table = table.replace_schema_metadata(seal_schema(table.schema).metadata)
+        pq.write_table(table, tmp, **PARQUET_WRITE_OPTIONS)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -67,6 +84,8 @@ def read_parquet_metadata(path: str | os.PathLike, key: str) -> Any | None:
         The file does not exist.
     ValueError
         The file is not a readable Parquet file, or the value is not JSON.
+    towkite.integrity.ChecksumError
+        The key is there but the footer does not match its checksum (or carries none).
     """
     import pyarrow.parquet as pq
 
@@ -74,24 +93,38 @@ def read_parquet_metadata(path: str | os.PathLike, key: str) -> Any | None:
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     try:
-        meta = pq.read_schema(path).metadata or {}
+        schema = pq.read_schema(path)
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun") from exc
-    raw = meta.get(key.encode())
+    raw = (schema.metadata or {}).get(key.encode())
     if raw is None:
         return None
+    check_schema(schema, path, "delete it and rerun the rule that makes it")
     try:
         return json.loads(raw)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: metadata {key!r} is not JSON ({exc}); delete the file and rerun") from exc
 
 
-def write_json_atomic(data: Any, path: str | os.PathLike) -> None:
-    """Write ``data`` as indented JSON to ``path`` atomically."""
+def write_json_atomic(data: Any, path: str | os.PathLike, checksum: bool = True) -> None:
+    """Write ``data`` as indented JSON to ``path`` atomically.
+
+    Parameters
+    ----------
+    data : object
+        The content: a JSON object (a mapping) when ``checksum``.
+    path : path
+        Destination.
+    checksum : bool
+        Add the top-level ``"sha256"`` of the content (:func:`towkite.integrity.seal_json`), which
+        :func:`read_json_checked` verifies. False only for a file whose bytes are its identity (a network's
+        ``weights.json``).
+    """
     path = Path(path)
+    text = sealed_json_text(data) if checksum else json.dumps(data, indent=2, sort_keys=False) + "\n"
     tmp = _temp_beside(path)
     try:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -133,17 +166,29 @@ def write_bytes_atomic(data: bytes, path: str | os.PathLike) -> None:
 def read_parquet_checked(path: str | os.PathLike, rule: str = "merge",
                          columns: Sequence[str] | None = None) -> pd.DataFrame:
     """Read a Parquet artifact (all its columns, or only ``columns``); a missing or corrupt file, or a missing
-    column, raises an error naming it and its rule."""
+    column, raises an error naming it and its rule.
+
+    The pages' checksums are verified as they are read, and the footer against its digest
+    (:func:`towkite.integrity.check_schema`): a damaged file is a :class:`towkite.integrity.ChecksumError` (a
+    ``ValueError``), not data.
+    """
     import pyarrow.parquet as pq
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist; it is made by rule '{rule}' (snakemake {path})")
+    fix = f"delete it and rerun rule '{rule}' (snakemake {path} --forcerun {rule})"
     try:
         names = pq.read_schema(path).names
-        frame = pd.read_parquet(path, columns=None if columns is None else [c for c in columns if c in names])
+        table = pq.read_table(path, columns=None if columns is None else [c for c in columns if c in names],
+                              use_pandas_metadata=True, **PARQUET_READ_OPTIONS)
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}'") from exc
+    check_schema(table.schema, path, fix)
+    try:
+        frame = table.to_pandas()
+    except Exception as exc:  # a damaged pandas metadata that still matched would be a bug of the seal
+        raise ValueError(f"{path} is not a readable Parquet file ({exc}); {fix}") from exc
     missing = [c for c in columns or () if c not in names]
     if missing:
         raise ValueError(f"{path} has no column {', '.join(missing)}; it was made by another version of rule "
@@ -151,7 +196,8 @@ def read_parquet_checked(path: str | os.PathLike, rule: str = "merge",
     return frame
 
 
-def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, ...] = ()) -> Any:
+def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, ...] = (),
+                      checksum: bool = True) -> Any:
     """Read a JSON artifact; a missing, empty, corrupt or incomplete file raises an error naming it and its maker.
 
     Parameters
@@ -162,6 +208,9 @@ def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, 
         What makes it, named in the fix (e.g. ``"rule 'fit_psat'"`` or ``"make bench"``).
     required : tuple of str
         Top-level keys the file must have (it must then be a JSON object).
+    checksum : bool
+        Verify the file's ``"sha256"`` (:func:`towkite.integrity.check_json`); every JSON artifact of the
+        pipeline has one except a network's ``weights.json``.
 
     Raises
     ------
@@ -169,6 +218,13 @@ def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, 
         The file does not exist.
     ValueError
         The file is empty or not valid JSON, holds NaN or inf, or lacks a required key.
+    towkite.integrity.ChecksumError
+        Its content does not match its ``"sha256"`` field, or it has none (unless ``checksum`` is False).
+
+    Returns
+    -------
+    object
+        The content, without the checksum field.
     """
     path = Path(path)
     fix = f"delete it and rerun {maker}"
@@ -191,6 +247,8 @@ def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, 
         data = json.loads(text, parse_constant=_refuse_constant, parse_float=_finite_float)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path} is not valid JSON ({exc}); {fix}") from None
+    if checksum:
+        data = check_json(data, path, fix)
     if required:
         missing = [k for k in required if not isinstance(data, dict) or k not in data]
         if missing:

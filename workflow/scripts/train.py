@@ -2,9 +2,9 @@
 
 from pathlib import Path
 
-import pandas as pd
 import torch
 
+from towkite.artifacts import read_parquet_checked
 from towkite.policy.training import TrainConfig, train_and_save
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record
@@ -16,7 +16,7 @@ for path, name, spec in zip(smk.input.campaigns, smk.params.campaigns, smk.param
 torch.set_num_threads(max(1, int(smk.threads)))
 cfg = TrainConfig.from_mapping({**smk.params.train, "u_max": float(smk.params.u_max)})
 log.info("model %s from %s with %s", smk.wildcards.model, list(smk.input.campaigns), cfg)
-frames = [pd.read_parquet(path) for path in smk.input.campaigns]
+frames = [read_parquet_checked(path) for path in smk.input.campaigns]
 init = smk.input.get("init")
 if init:
     log.info("starting from %s", init)

@@ -20,6 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from towkite.artifacts import read_parquet_checked
 from towkite.embedded.session import HilSession, HilSettings, replay
 from towkite.embedded.targets import meets_targets
 from towkite.sim.closed_loop import initial_estimate
@@ -211,7 +212,7 @@ def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Pa
     result: dict[str, Any] = {"targets": dict(AGREEMENT_TARGETS)}
 
     # 1. Replay: the firmware fed the host run's own measurements open loop, step for step.
-    host = pd.read_parquet(tables[replay_campaign])
+    host = read_parquet_checked(tables[replay_campaign])
     boxes = DrawBoxes.from_config(draws)
     replays, replays_q = [], []
     with settings.session(elf) as s, settings.session(elf_q) as sq:
@@ -249,8 +250,8 @@ def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Pa
     # 2. Closed loop: Table II thrust and violations of every HIL campaign against its host twin.
     closed = []
     for pair in pairs:
-        c = closed_loop_comparison(pd.read_parquet(tables[pair["hil"]]), pd.read_parquet(tables[pair["host"]]),
-                                   h_min)
+        hil, host = read_parquet_checked(tables[pair["hil"]]), read_parquet_checked(tables[pair["host"]])
+        c = closed_loop_comparison(hil, host, h_min)
         closed.append({**pair, **c})
         _log.info("closed loop %s", closed[-1])
     result["closed_loop_pairs"] = closed

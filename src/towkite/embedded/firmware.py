@@ -393,6 +393,6 @@ def prepare_sources(root: Path | str, weights: dict[str, Any], ekf: Mapping[str,
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(weights, root / "weights.json")
+    write_json_atomic(weights, root / "weights.json", checksum=False)  # a network's file: no checksum field
     generate(root / "weights.json", root / "gen", KiteModel(), ekf["t_e"], ekf["Q"], ekf["R"], ekf["P0"])
     return root / "gen"

@@ -34,6 +34,7 @@ import pandas as pd
 import torch
 
 from towkite.artifacts import replace_atomic
+from towkite.integrity import sealed_json_text
 from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, pool_pairs, split_by_run
 from towkite.policy.network import WEIGHTS_FORMAT, feature_columns, make_weights
 
@@ -444,9 +445,12 @@ def load_model(path: str | Path) -> MLP:
     return model
 
 
-def _write_json(obj: Any) -> Callable[[Path], None]:
+def _write_json(obj: Any, checksum: bool = False) -> Callable[[Path], None]:
+    # weights.json is written without a checksum field: its bytes are the network's identity (its SHA-256)
+    text = sealed_json_text(obj, indent=1) if checksum else json.dumps(obj, indent=1) + "\n"
+
     def write(tmp: Path) -> None:
-        tmp.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8")
 
     return write
 
@@ -483,7 +487,7 @@ def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
     paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png")}
     replace_atomic(paths["model.pt"], _save_torch(model_state(result.model)))
     replace_atomic(paths["weights.json"], _write_json(export_weights(result.model)))
-    replace_atomic(paths["metrics.json"], _write_json(result.metrics))
+    replace_atomic(paths["metrics.json"], _write_json(result.metrics, checksum=True))
     fig = plot_loss(result, title=f"{out.name}: {result.metrics.get('features', '')}, "
                                f"val MSE {result.metrics.get('val_mse_u2', float('nan')):.3g} u²")
     replace_atomic(paths["loss.png"], lambda tmp: fig.savefig(tmp, dpi=120, format="png"))

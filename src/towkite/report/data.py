@@ -22,7 +22,6 @@ Every input but ``table2`` may be absent; its section then says what is missing.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from towkite.artifacts import read_json_checked, read_parquet_checked
 from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.report.markdown import markdown_blocks
 from towkite.report.numbers import count, fixed, paper_value, percent, plain, sig, signed_percent
@@ -106,8 +106,7 @@ class ReportContext:
 def _read_json(path: str | None) -> Any:
     if not path:
         return None
-    with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
+    return read_json_checked(path, f"the workflow (snakemake --force {path})")
 
 
 def _image(path: str | None, root: str | os.PathLike) -> str | None:
@@ -260,7 +259,7 @@ def _figure_runs(inputs: Mapping[str, str], run: int) -> dict[str, pd.DataFrame]
     frames = {}
     for key in ("rnmpc", "nn"):
         if inputs.get(f"camp_{key}"):
-            df = pd.read_parquet(inputs[f"camp_{key}"])
+            df = read_parquet_checked(inputs[f"camp_{key}"])
             frames[key] = df[df["run"] == run].sort_values("t")
     return frames
 
@@ -526,7 +525,7 @@ def _embedded(inputs: Mapping[str, str], ctx: ReportContext) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------------ speed
 def _controller_times(path: str, name: str) -> dict[str, str] | None:
-    df = pd.read_parquet(path, columns=["ctrl", "solve_s"])
+    df = read_parquet_checked(path, columns=["ctrl", "solve_s"])
     s = df.loc[df["ctrl"].astype(bool), "solve_s"].to_numpy(dtype=float)
     s = s[np.isfinite(s)]
     if s.size == 0:

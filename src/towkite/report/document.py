@@ -8,7 +8,6 @@ PNGs without metadata, so the same inputs give the same PDF bytes.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from importlib import resources
@@ -16,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from towkite.artifacts import read_json_checked, write_bytes_atomic, write_text_atomic
+from towkite.integrity import sealed_json_text
 from towkite.provenance import git_info, machine_info, package_versions
 from towkite.report.data import ReportContext, build_report_data
 
@@ -113,7 +113,7 @@ def make_report(inputs: Mapping[str, str], settings: Mapping[str, Any], ctx: Rep
     """
     check_inputs(inputs, producers)
     data = build_report_data(inputs, settings, ctx, provenance, root)
-    write_text_atomic(json.dumps(data, indent=1, ensure_ascii=False) + "\n", outputs["json"])
+    write_text_atomic(sealed_json_text(data, indent=1), outputs["json"])  # with its checksum (towkite.integrity)
     write_text_atomic(template_path().read_text(encoding="utf-8"), outputs["typ"])
     compile_pdf(outputs["typ"], outputs["pdf"], root, data_path=outputs["json"])
     return data

@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from towkite.artifacts import replace_atomic  # noqa: E402
+from towkite.artifacts import read_parquet_checked, replace_atomic  # noqa: E402
 from towkite.plotting import save_png  # noqa: E402
 
 #: Columns the trajectory figures read from a campaign table (the campaign table of docs/design.md).
@@ -127,8 +127,8 @@ def make_figures(inputs: Mapping[str, str], outputs: Mapping[str, str], copies: 
         Minimum height [m].
     """
     if "fig_trajectory" in outputs or "fig_timeseries" in outputs:
-        rn = select_run(pd.read_parquet(inputs["camp_rnmpc"], columns=TRAJECTORY_COLUMNS), run, campaigns["rnmpc"])
-        nn = select_run(pd.read_parquet(inputs["camp_nn"], columns=TRAJECTORY_COLUMNS), run, campaigns["nn"])
+        rn = select_run(read_parquet_checked(inputs["camp_rnmpc"], columns=TRAJECTORY_COLUMNS), run, campaigns["rnmpc"])
+        nn = select_run(read_parquet_checked(inputs["camp_nn"], columns=TRAJECTORY_COLUMNS), run, campaigns["nn"])
         fig_trajectory(rn, nn, outputs["fig_trajectory"], h_min=h_min)
         fig_timeseries(rn, nn, outputs["fig_timeseries"])
     for out_name, in_name in copies.items():

@@ -22,6 +22,7 @@ from typing import Any
 
 import pandas as pd
 
+from towkite.artifacts import read_parquet_checked
 from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.sim.metrics import campaign_metrics
 from towkite.sim.records import check_record, failure_counts, file_sha256
@@ -255,7 +256,7 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
                      eta_used=backoff if spec["eta"] == "backoff" else None,
                      # on the host the table flew weights.json itself; under HIL, the firmware built from it
                      network_sha256=file_sha256(weights) if weights and spec["source"] == "host" else None)
-        frame = pd.read_parquet(Path(entry["parquet"]), columns=None)
+        frame = read_parquet_checked(Path(entry["parquet"]))
         specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features,
                                eta_spec=entry.get("eta"), runs=entry.get("runs"),
                                steps_per_run=entry.get("steps_per_run")))

@@ -140,6 +140,9 @@ def read_backoff(psat_json_path: str | os.PathLike) -> float:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"backoff file {path} is not valid JSON ({exc}); delete it and rerun; {hint}") from None
+    from towkite.integrity import check_json
+
+    data = check_json(data, path, f"delete it and rerun; {hint}")  # its "sha256" (towkite.integrity)
     eta = data.get("eta") if isinstance(data, dict) else None
     if isinstance(eta, bool) or not isinstance(eta, (int, float)) or not math.isfinite(eta) or eta < 0:
         raise ValueError(f"backoff file {path} has no finite 'eta' >= 0 (got {eta!r}); {hint}")

@@ -12,7 +12,6 @@ none may fail follow from (1 − ε)^N ≤ δ: N = ⌈ln(1/δ) / ln(1/(1 − ε)
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -22,6 +21,7 @@ import pandas as pd
 from scipy import stats
 
 from towkite.artifacts import write_text_atomic
+from towkite.integrity import sealed_json_text
 from towkite.verify.labels import infer_step, label_runs, read_campaign
 
 logger = logging.getLogger(__name__)
@@ -231,5 +231,5 @@ def guarantee_from_files(
     tables = {name: read_campaign(p, cols) for name, p in campaign_paths.items()}
     report = {**build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs, expected_steps),
               **(extra or {})}
-    write_text_atomic(json.dumps(report, indent=2, allow_nan=False) + "\n", json_path)
+    write_text_atomic(sealed_json_text(report, indent=2), json_path)  # with its checksum (towkite.integrity)
     return report

@@ -138,11 +138,14 @@ def label_runs(
 
 
 def read_campaign(path: str | os.PathLike, columns: Sequence[str]) -> pd.DataFrame:
-    """Read the listed columns of a campaign Parquet that exist (missing optional ones are skipped)."""
+    """Read the listed columns of a campaign Parquet that exist (missing optional ones are skipped), its checksums
+    verified (:func:`towkite.artifacts.read_parquet_checked`)."""
     import pyarrow.parquet as pq
+
+    from towkite.artifacts import read_parquet_checked
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"campaign table {path} does not exist; build it with snakemake {path}")
     names = set(pq.read_schema(path).names)
-    return pd.read_parquet(path, columns=[c for c in columns if c in names])
+    return read_parquet_checked(path, "merge", [c for c in columns if c in names])

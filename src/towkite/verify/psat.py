@@ -9,7 +9,6 @@ deployed controllers live in :mod:`towkite.verify.guarantee`.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -22,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from towkite.artifacts import write_text_atomic
+from towkite.integrity import sealed_json_text
 from towkite.verify.backoff import compute_backoff
 from towkite.verify.certified import certified_backoff, run_dips, tail_dependence
 from towkite.verify.checks import TOL as _TOL
@@ -151,8 +151,9 @@ def fit_psat_curves(
 
 # ----------------------------------------------------------------------------------------- artifacts
 def _json_text(obj: Any) -> str:
-    """Strict JSON (``allow_nan=False``: NaN or inf is a bug, not an artifact)."""
-    return json.dumps(obj, indent=2, allow_nan=False) + "\n"
+    """Strict JSON (``allow_nan=False``: NaN or inf is a bug, not an artifact), with its checksum
+    (:func:`towkite.integrity.sealed_json_text`)."""
+    return sealed_json_text(obj, indent=2)
 
 
 def build_psat_report(
