@@ -115,3 +115,55 @@ def test_the_figures_and_the_report_check_every_campaign_table_they_read(tmp_pat
     check_records({"camp_rnmpc": str(good)}, tables)  # camp_speed is not an input here: skipped
     with pytest.raises(ValueError, match="is not the table campaign 'nn_eta_tc150' asks for"):
         check_records({"camp_rnmpc": str(good), "camp_nn": str(swapped)}, tables)
+
+
+# ------------------------------------------------------------------------------ what a table was flown with
+def _depends(config, name):
+    from towkite.sim.dependencies import campaign_dependencies, campaign_sections
+
+    return campaign_dependencies(config["campaigns"][name], campaign_sections(config, name))
+
+
+def test_a_shard_flown_with_another_seed_is_refused_naming_the_section(tmp_path):
+    """The stale shard of another config (seed 8) in a smoke results/ tree: its spec is the same, its seed not."""
+    name = "test_rnmpc_eta0"
+    other = {**SMOKE, "seed": 8}
+    path = tmp_path / name / "shard-0.parquet"
+    record = {**campaign_record(name, SMOKE["campaigns"][name], 0.0, None, _depends(other, name)), "shard": 0,
+              "shards": 1}
+    write_parquet_atomic(_table(["ok"] * 3), path, metadata={RECORD_KEY: record})
+    check_record(path, name, SMOKE["campaigns"][name], depends=_depends(other, name))
+    with pytest.raises(ValueError) as err:
+        check_record(path, name, SMOKE["campaigns"][name], depends=_depends(SMOKE, name))
+    msg = str(err.value)
+    assert f"{path} was flown with another `seed:` section than this config's" in msg
+    assert f"rerun it: snakemake --cores 1 --force {path}" in msg and "`nmpc:`" not in msg
+
+
+def test_every_section_a_campaign_depends_on_is_named_and_train_is_not_among_them():
+    from towkite.sim.dependencies import campaign_sections
+
+    rnmpc, nn = _depends(SMOKE, "test_rnmpc_eta0"), _depends(SMOKE, "nn_eta0_tc150")
+    assert set(rnmpc) == {"campaign", "seed", "kite", "sim", "ekf", "draws", "nmpc", "code"}
+    assert set(nn) == set(rnmpc) - {"nmpc"}  # a network campaign depends on the NMPC through its weights only
+    hil = next(n for n, c in SMOKE["campaigns"].items() if c.get("source") == "hil")
+    assert set(campaign_sections(SMOKE, hil)) == {"seed", "kite", "sim", "ekf", "draws", "firmware"}
+    retrained = {**SMOKE, "train": {**SMOKE["train"], "max_epochs": SMOKE["train"]["max_epochs"] + 1}}
+    assert all(_depends(retrained, n) == _depends(SMOKE, n) for n in SMOKE["campaigns"])
+    renmpc = {**SMOKE, "nmpc": {**SMOKE["nmpc"], "w_u": 2 * SMOKE["nmpc"]["w_u"]}}
+    assert _depends(renmpc, "test_rnmpc_eta0")["nmpc"] != rnmpc["nmpc"] and _depends(renmpc, "nn_eta0_tc150") == nn
+
+
+def test_a_table_of_another_simulator_version_or_without_dependencies_is_refused(tmp_path):
+    from towkite.sim.dependencies import SIMULATOR_VERSION, campaign_dependencies, campaign_sections
+
+    name = "nn_eta0_tc150"
+    spec, sections = SMOKE["campaigns"][name], campaign_sections(SMOKE, name)
+    path = tmp_path / "t.parquet"
+    old = campaign_dependencies(spec, sections, SIMULATOR_VERSION - 1)
+    write_parquet_atomic(_table(["ok"]), path, metadata={RECORD_KEY: campaign_record(name, spec, 0.0, None, old)})
+    with pytest.raises(ValueError, match=r"another simulator version .* snakemake --cores 2 .* --forcerun simulate"):
+        check_record(path, name, spec, depends=_depends(SMOKE, name))
+    _write(path, name)  # a record without `depends`
+    with pytest.raises(ValueError, match="records no dependencies"):
+        check_record(path, name, spec, depends=_depends(SMOKE, name))

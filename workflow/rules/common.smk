@@ -7,6 +7,7 @@ import os
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
 from towkite.configuration import check_references, validate_config
 from towkite.policy.dataset import initial_model, training_campaigns
+from towkite.sim.dependencies import SIMULATOR_VERSION, campaign_dependencies, campaign_sections
 from towkite.verify.certificates import check_certification, check_fresh_draws
 from towkite.verify.settings import VerificationSettings
 
@@ -117,18 +118,22 @@ def simulate_params(wildcards):
 
     The NMPC settings matter to RNMPC campaigns only: retuning the network leaves them alone, and changing
     the NMPC leaves the network campaigns alone (their dependence on it goes through the trained weights).
+    The sections are towkite.sim.dependencies.campaign_sections; ``simulator`` is the simulator's version.
     """
     spec = CAMPAIGNS[wildcards.campaign]
-    shared = {key: config[key] for key in ("seed", "kite", "sim", "ekf", "draws")}
-    if spec.controller == "rnmpc" or spec.label == "rnmpc":
-        shared["nmpc"] = config["nmpc"]
-    if spec.source == "hil":
-        shared["firmware"] = {
-            k: v
-            for k, v in config["firmware"].items()
-            if k in ("icount_shift", "timeout_s", "clock_mhz", "cpi_assumed", "reply_poll_s", "campaign_link")
-        }
-    return {"spec": config["campaigns"][wildcards.campaign], "shared": shared}
+    params = {
+        "spec": config["campaigns"][wildcards.campaign],
+        "shared": campaign_sections(config, wildcards.campaign),
+        "simulator": SIMULATOR_VERSION,
+    }
+    if spec.select is not None:  # the table it selects its runs from, checked before it is read
+        params["select"] = {"spec": config["campaigns"][spec.select], "depends": campaign_depends(spec.select)}
+    return params
+
+
+def campaign_depends(campaign):
+    """The section hashes a table of ``campaign`` must record (towkite.sim.dependencies.campaign_dependencies)."""
+    return campaign_dependencies(config["campaigns"][campaign], campaign_sections(config, campaign))
 
 
 def network_of(campaign):
@@ -194,7 +199,11 @@ def report_tables():
         "camp_nn": _FIGURE_CAMPAIGNS["nn"],
         "camp_speed": REPORT["speed_campaign"],
     }
-    return {k: {"campaign": c, "spec": _CAMPAIGN_CONFIG[c]} for k, c in names.items() if c in _CAMPAIGN_CONFIG}
+    return {
+        k: {"campaign": c, "spec": _CAMPAIGN_CONFIG[c], "depends": campaign_depends(c)}
+        for k, c in names.items()
+        if c in _CAMPAIGN_CONFIG
+    }
 
 
 def _made_by_a_rule(path):

@@ -165,6 +165,7 @@ if FW_AGREE and HIL_PAIRS:
             table_campaigns=_AGREE_TABLES,
             # every table is checked against its campaign's config entry (towkite.sim.records.check_record)
             specs={c: config["campaigns"][c] for c in _AGREE_TABLES},
+            depends={c: campaign_depends(c) for c in _AGREE_TABLES},
             replay_campaign=_AGREE_CAMPAIGN,
             replay_runs=FW_AGREE["runs"],
             hil=FW_HIL,

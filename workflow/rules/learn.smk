@@ -27,6 +27,8 @@ rule train:
         train=lambda wc: training_settings(config, wc.model),
         campaigns=lambda wc: training_campaigns(config, wc.model),
         specs=lambda wc: [config["campaigns"][c] for c in training_campaigns(config, wc.model)],
+        # the section hashes each table must record (towkite.sim.dependencies); not the train: section
+        depends=lambda wc: [campaign_depends(c) for c in training_campaigns(config, wc.model)],
         u_max=config["kite"]["u_max"],
     script:
         "../scripts/train.py"

@@ -37,9 +37,13 @@ REPORT = report_settings(config["report"], REPORT_OPTIONAL)
 _CAMPAIGN_CONFIG = config["campaigns"]
 _MODELS = list(config.get("models") or {})
 _FIGURE_CAMPAIGNS = REPORT["figure_campaigns"]
-_TABLE2_ENTRIES = table2_entries(
-    _CAMPAIGN_CONFIG, config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
-)
+_TABLE2_ENTRIES = [
+    # with the section hashes each table must record (towkite.sim.dependencies)
+    {**entry, "depends": campaign_depends(entry["campaign"])}
+    for entry in table2_entries(
+        _CAMPAIGN_CONFIG, config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
+    )
+]
 
 
 # quick jobs that read what the others made: on a cluster they run on the submit host

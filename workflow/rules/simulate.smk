@@ -41,6 +41,8 @@ rule merge:
         benchmark_file("merge", "{campaign}")
     params:
         spec=lambda wc: config["campaigns"][wc.campaign],
+        # the section hashes every shard must record (towkite.sim.dependencies)
+        depends=lambda wc: campaign_depends(wc.campaign),
         failure_budget=config["failure_budget"],
     script:
         "../scripts/merge.py"

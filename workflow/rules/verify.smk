@@ -28,6 +28,8 @@ rule fit_psat:
         n_steps=steps_per_run(VERIFICATION.sweep_campaign),
         dip_campaigns=list(DIP_CAMPAIGNS),
         dip_specs={c: config["campaigns"][c] for c in DIP_CAMPAIGNS},
+        # the section hashes each table must record (towkite.sim.dependencies)
+        depends={c: campaign_depends(c) for c in sorted({VERIFICATION.sweep_campaign, *DIP_CAMPAIGNS})},
         dip_steps={c: steps_per_run(c) for c in DIP_CAMPAIGNS},
     script:
         "../scripts/fit_psat.py"
@@ -66,6 +68,17 @@ rule guarantee:
         validation=list(VALIDATION_CAMPAIGNS),
         networks={e["campaign"]: network_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
         weights={e["campaign"]: weights_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
+        # the section hashes each table must record (towkite.sim.dependencies)
+        depends={
+            c: campaign_depends(c)
+            for c in sorted(
+                {
+                    *VERIFICATION.guarantee_campaigns,
+                    *VALIDATION_CAMPAIGNS,
+                    *(e["campaign"] for e in VERIFICATION.certificates.values()),
+                }
+            )
+        },
         all_specs={
             c: config["campaigns"][c]
             for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})

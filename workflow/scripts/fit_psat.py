@@ -5,10 +5,12 @@ from towkite.sim.records import check_record
 from towkite.verify.psat import fit_psat_from_files
 
 rule_logger(snakemake)
-check_record(snakemake.input.campaign, snakemake.params.campaign, snakemake.params.spec)
+depends = snakemake.params.depends  # campaign -> the section hashes its table must record
+check_record(snakemake.input.campaign, snakemake.params.campaign, snakemake.params.spec,
+             depends=depends[snakemake.params.campaign])
 dip_names = list(snakemake.params.dip_campaigns)
 for name, path in zip(dip_names, snakemake.input.dips, strict=True):
-    check_record(path, name, snakemake.params.dip_specs[name])
+    check_record(path, name, snakemake.params.dip_specs[name], depends=depends[name])
 fit_psat_from_files(
     snakemake.input.campaign,
     snakemake.output.json,

@@ -13,7 +13,7 @@ names, paths = list(smk.params.names), list(smk.input.campaigns)
 if len(names) != len(paths):
     raise ValueError(f"{len(names)} campaign names but {len(paths)} input tables")
 for name, path in zip(names, paths):
-    check_record(path, name, smk.params.specs[name])
+    check_record(path, name, smk.params.specs[name], depends=smk.params.depends[name])
 cert_campaigns = [entry["campaign"] for entry in smk.params.certificates.values()]
 evaluated = dict(zip(cert_campaigns, smk.input.certificates, strict=True))
 evaluated.update(zip(smk.params.validation, smk.input.validation, strict=True))
@@ -30,7 +30,8 @@ def _network(campaign):
     return file_sha256(path) if path else None
 
 
-records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=_network(c))
+records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=_network(c),
+                           depends=smk.params.depends[c])
            for c, path in evaluated.items()}
 # a certificate names its network by its weights.json (the same bytes in every checkout)
 for campaign, weights in smk.params.weights.items():

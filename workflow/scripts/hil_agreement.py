@@ -14,6 +14,7 @@ result = hil_agreement(
     pairs=sm.params.pairs, tables=dict(zip(sm.params.table_campaigns, sm.input.tables)), specs=sm.params.specs,
     replay_campaign=sm.params.replay_campaign, replay_runs=sm.params.replay_runs,
     elf=sm.input.elf, elf_q=sm.input.elf_q, settings=HilSettings.from_config(sm.params.hil), seed=int(sm.params.seed),
-    draws=sm.params.draws, ekf=sm.params.ekf, h_min=float(sm.params.h_min), artifact=sm.output[0])
+    draws=sm.params.draws, ekf=sm.params.ekf, h_min=float(sm.params.h_min), artifact=sm.output[0],
+    depends=sm.params.depends)
 write_json_atomic(result, sm.output[0])
 log.info("wrote %s", sm.output[0])

@@ -9,8 +9,8 @@ from towkite.sim.records import RECORD_KEY, check_failure_budget, check_label_bu
 log = rule_logger(snakemake)
 name, spec, budget = snakemake.wildcards.campaign, snakemake.params.spec, snakemake.params.failure_budget
 frames, records = [], []
-for path in snakemake.input:
-    records.append(check_record(path, name, spec))
+for path in snakemake.input:  # each shard flown for this campaign with this config's sections (its `depends`)
+    records.append(check_record(path, name, spec, depends=snakemake.params.depends))
     frames.append(read_parquet_checked(path, rule="simulate"))
 shards = sorted(r["shard"] for r in records)
 counts = sorted({r["shards"] for r in records})

@@ -3,7 +3,8 @@
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 from towkite.campaign import SELECTION_COLUMNS, CampaignSpec, simulate_shard, worst_runs
 from towkite.scripting import rule_logger
-from towkite.sim.records import RECORD_KEY, campaign_record, failure_counts, file_sha256
+from towkite.sim.dependencies import campaign_dependencies
+from towkite.sim.records import RECORD_KEY, campaign_record, check_record, failure_counts, file_sha256
 from towkite.verify.backoff import read_backoff
 
 log = rule_logger(snakemake)
@@ -20,13 +21,17 @@ elf = inputs.elf if "elf" in inputs.keys() else None
 spec = CampaignSpec.from_config(campaign, settings["spec"])
 runs = None
 if spec.select is not None:  # re-fly the runs of another campaign that came closest to the limit
+    check_record(inputs.select_from, spec.select, settings["select"]["spec"], depends=settings["select"]["depends"])
     table = read_parquet_checked(inputs.select_from, columns=SELECTION_COLUMNS)  # 3 of ~30 columns: 0.1 s, not 10 s
     runs = worst_runs(table, spec.runs, float(config["kite"]["h_min"]))
     log.info("the %d runs of %s with the largest dips: %s", spec.runs, spec.select, runs)
 frame = simulate_shard(config, campaign, shard, weights, backoff, elf, runs)
 
 network = weights or elf
-record = campaign_record(campaign, settings["spec"], spec.eta_flown(backoff), file_sha256(network) if network else None)
+# what the shard was flown with, hashed per section (the config's sections and the simulator's version)
+depends = campaign_dependencies(settings["spec"], settings["shared"], int(settings["simulator"]))
+record = campaign_record(campaign, settings["spec"], spec.eta_flown(backoff), file_sha256(network) if network else None,
+                         depends)
 record.update(shard=shard, shards=spec.shards)
 if runs is not None:
     record["selected_runs"] = runs

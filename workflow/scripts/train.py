@@ -11,8 +11,9 @@ from towkite.sim.records import check_record
 
 smk = snakemake
 log = rule_logger(smk)
-for path, name, spec in zip(smk.input.campaigns, smk.params.campaigns, smk.params.specs, strict=True):
-    check_record(path, name, spec)  # a table made for this campaign
+for path, name, spec, depends in zip(smk.input.campaigns, smk.params.campaigns, smk.params.specs, smk.params.depends,
+                                     strict=True):
+    check_record(path, name, spec, depends=depends)  # a table made for this campaign, with this config's sections
 torch.set_num_threads(max(1, int(smk.threads)))
 cfg = TrainConfig.from_mapping({**smk.params.train, "u_max": float(smk.params.u_max)})
 log.info("model %s from %s with %s", smk.wildcards.model, list(smk.input.campaigns), cfg)

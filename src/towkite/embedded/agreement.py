@@ -138,7 +138,7 @@ def replay_run(session: HilSession, rows: pd.DataFrame, x0_hat: Sequence[float])
 
 
 def check_tables(tables: Mapping[str, Path | str], specs: Mapping[str, Mapping[str, Any]],
-                 names: Sequence[str]) -> None:
+                 names: Sequence[str], depends: Mapping[str, Mapping[str, str]] | None = None) -> None:
     """Refuse a campaign table that was not made for its campaign (:func:`towkite.sim.records.check_record`).
 
     Parameters
@@ -149,6 +149,8 @@ def check_tables(tables: Mapping[str, Path | str], specs: Mapping[str, Mapping[s
         Campaign name → its config entry (``campaigns.<name>``).
     names : sequence of str
         The campaigns whose tables are checked.
+    depends : mapping, optional
+        Campaign name → the section hashes its table must record (:mod:`towkite.sim.dependencies`).
 
     Raises
     ------
@@ -164,13 +166,14 @@ def check_tables(tables: Mapping[str, Path | str], specs: Mapping[str, Mapping[s
         raise ValueError(f"hil_agreement needs the config entry of campaigns {unspecified} to check their tables; "
                          f"given {sorted(specs)} (rule hil_agreement's params.specs)")
     for name in sorted(set(names)):
-        check_record(tables[name], name, specs[name])
+        check_record(tables[name], name, specs[name], depends=(depends or {}).get(name))
 
 
 def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Path | str],
                   specs: Mapping[str, Mapping[str, Any]], replay_campaign: str, replay_runs: Sequence[int],
                   elf: Path | str, elf_q: Path | str, settings: HilSettings, seed: int,
-                  draws: Mapping[str, Any], ekf: Mapping[str, Any], h_min: float, artifact: str) -> dict[str, Any]:
+                  draws: Mapping[str, Any], ekf: Mapping[str, Any], h_min: float, artifact: str,
+                  depends: Mapping[str, Mapping[str, str]] | None = None) -> dict[str, Any]:
     """The content of ``agreement.json``: replay numerics and closed-loop thrust against the host.
 
     Parameters
@@ -198,6 +201,8 @@ def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Pa
         The config's ``ekf`` section (``P0``, ``E0_init``, ``v0_init`` give the runs' initial estimate).
     h_min : float
         Minimum height of the violations [m] (config ``kite.h_min``).
+    depends : mapping, optional
+        Campaign name → the section hashes its table must record (:func:`check_tables`).
     artifact : str
         Name of the output for the warning of a missed target.
 
@@ -207,7 +212,7 @@ def hil_agreement(*, pairs: Sequence[Mapping[str, str]], tables: Mapping[str, Pa
         ``targets``, the replay figures (``replay_*``, ``replay_q_*``), the closed-loop pairs and worst case
         (``closed_loop_*``) and ``meets_targets`` (a missed target is recorded and warned about, not fatal).
     """
-    check_tables(tables, specs, [replay_campaign] + [p[k] for p in pairs for k in ("hil", "host")])
+    check_tables(tables, specs, [replay_campaign] + [p[k] for p in pairs for k in ("hil", "host")], depends)
     replay_spec = specs[replay_campaign]
     result: dict[str, Any] = {"targets": dict(AGREEMENT_TARGETS)}
 

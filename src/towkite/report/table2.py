@@ -232,7 +232,8 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
         From :func:`table2_entries`: ``campaign``, ``parquet`` (path), ``spec`` (the campaign's config entry),
         ``source``, ``weights`` (path of the network's weights.json, for its features and its hash, or None),
         ``eta`` (the campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against
-        the table).
+        the table), and optionally ``depends`` (the section hashes the table must record, added by the workflow:
+        :mod:`towkite.sim.dependencies`).
     h_min : float
         Minimum height [m].
     backoff : float, optional
@@ -255,7 +256,9 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
         check_record(entry["parquet"], entry["campaign"], spec,
                      eta_used=backoff if spec["eta"] == "backoff" else None,
                      # on the host the table flew weights.json itself; under HIL, the firmware built from it
-                     network_sha256=file_sha256(weights) if weights and spec["source"] == "host" else None)
+                     network_sha256=file_sha256(weights) if weights and spec["source"] == "host" else None,
+                     # the config sections it must have been flown with (towkite.sim.dependencies), when given
+                     depends=entry.get("depends"))
         frame = read_parquet_checked(Path(entry["parquet"]))
         specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features,
                                eta_spec=entry.get("eta"), runs=entry.get("runs"),

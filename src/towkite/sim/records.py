@@ -5,8 +5,13 @@ campaign's settings as the job resolved them: the configured spec, the η actual
 of an ``eta: backoff`` campaign), and the SHA-256 of the network it flew (``weights.json`` on the host, the
 firmware image under HIL). A consumer states what it expects of a table — the campaign's config entry, and
 where it knows them the backoff and the network's hash — and :func:`check_record` refuses a table that was made
-for something else (a file copied over another, a stale table after a config change). Only the campaign's own
-settings are recorded, not a hash of the whole config, so a partial rerun keeps every other table valid.
+for something else (a file copied over another, a stale table after a config change).
+
+The record also holds ``depends``: the SHA-256 of each config section the shards were flown with (the campaign's
+spec, ``seed``, ``kite``, ``sim``, ``ekf``, ``draws``, and ``nmpc`` or ``firmware`` where they matter) and of the
+simulator's version (:mod:`towkite.sim.dependencies`). A consumer that passes the current config's ``depends``
+has a table flown with another section refused, naming the section. Only the sections the campaign depends on are
+recorded, not a hash of the whole config, so a partial rerun keeps every other table valid.
 """
 
 from __future__ import annotations
@@ -22,8 +27,10 @@ import pandas as pd
 
 from towkite.artifacts import read_parquet_metadata
 from towkite.sim.control import ESTIMATE_OUT_OF_BOUNDS, OK_STATUSES
+from towkite.sim.dependencies import section_label
 
 __all__ = ["RECORD_KEY", "SPEC_FIELDS", "campaign_record", "read_record", "check_record", "check_records",
+           "check_dependencies",
            "file_sha256",
            "failure_counts", "check_failure_budget", "FailureBudgetExceeded", "lost_label_rows", "check_label_budget"]
 
@@ -40,7 +47,7 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def campaign_record(name: str, spec: Mapping[str, Any], eta_used: float | None,
-                    network_sha256: str | None) -> dict[str, Any]:
+                    network_sha256: str | None, depends: Mapping[str, str] | None = None) -> dict[str, Any]:
     """The record a campaign table carries.
 
     Parameters
@@ -53,9 +60,15 @@ def campaign_record(name: str, spec: Mapping[str, Any], eta_used: float | None,
         The η every run flew [m], or None when it is drawn per run (the η-sweep).
     network_sha256 : str or None
         SHA-256 of the network's ``weights.json`` (host) or firmware image (HIL); None for the NMPC.
+    depends : mapping, optional
+        Section → SHA-256 of what the table was flown with
+        (:func:`towkite.sim.dependencies.campaign_dependencies`); every table of the pipeline has it.
     """
-    return {"campaign": name, "spec": {k: spec.get(k) for k in SPEC_FIELDS}, "eta_used": eta_used,
-            "network_sha256": network_sha256}
+    record = {"campaign": name, "spec": {k: spec.get(k) for k in SPEC_FIELDS}, "eta_used": eta_used,
+              "network_sha256": network_sha256}
+    if depends is not None:
+        record["depends"] = dict(depends)
+    return record
 
 
 def read_record(path: str | os.PathLike) -> dict[str, Any]:
@@ -83,8 +96,38 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
+def _rerun(path: str | os.PathLike, record: Mapping[str, Any]) -> str:
+    """The command that rebuilds a shard (its record has ``shard``) or a merged table from new shards."""
+    if "shard" in record:
+        return f"snakemake --cores 1 --force {path}"
+    return f"snakemake --cores 2 {path} --forcerun simulate"
+
+
+def check_dependencies(path: str | os.PathLike, name: str, record: Mapping[str, Any],
+                       depends: Mapping[str, str]) -> None:
+    """Refuse a table whose recorded ``depends`` differ from ``depends`` (the current config's).
+
+    Raises
+    ------
+    ValueError
+        Naming the file, every differing section (one recorded but not expected, or expected but not recorded,
+        differs too) and the command that rebuilds it.
+    """
+    recorded = record.get("depends")
+    if not isinstance(recorded, Mapping):
+        raise ValueError(f"{path} records no dependencies (`depends`): it was made before tables recorded what "
+                         f"they were flown with; rerun it: {_rerun(path, record)}")
+    differing = sorted(k for k in {*recorded, *depends} if recorded.get(k) != depends.get(k))
+    if differing:
+        sections = ", ".join(section_label(k, name) for k in differing)
+        hashes = ", ".join(f"{k}: {str(recorded.get(k))[:12]} recorded, {str(depends.get(k))[:12]} expected"
+                           for k in differing)
+        raise ValueError(f"{path} was flown with another {sections} than this config's (sha256 {hashes}); "
+                         f"rerun it: {_rerun(path, record)}")
+
+
 def check_record(path: str | os.PathLike, name: str, spec: Mapping[str, Any], *, eta_used: float | None = None,
-                 network_sha256: str | None = None) -> dict[str, Any]:
+                 network_sha256: str | None = None, depends: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Refuse a campaign table whose record does not match what the config asks of it.
 
     Parameters
@@ -99,6 +142,10 @@ def check_record(path: str | os.PathLike, name: str, spec: Mapping[str, Any], *,
         The backoff the table should have flown [m] (for ``eta: backoff`` campaigns, when known).
     network_sha256 : str, optional
         The hash of the network it should have flown, when known.
+    depends : mapping, optional
+        The current config's section hashes for the campaign (:func:`towkite.sim.dependencies.campaign_dependencies`,
+        given to the rule as a parameter): a table flown with another section is refused
+        (:func:`check_dependencies`).
 
     Returns
     -------
@@ -127,6 +174,8 @@ def check_record(path: str | os.PathLike, name: str, spec: Mapping[str, Any], *,
         raise ValueError(f"{path} is not the table campaign {name!r} asks for:\n  - " + "\n  - ".join(problems)
                          + f"\nrebuild it from new shards with `snakemake {path} --forcerun simulate` (a table copied "
                          "over another, or made before the config, the backoff or the network changed)")
+    if depends is not None:
+        check_dependencies(path, name, record, depends)
     return record
 
 
@@ -138,12 +187,12 @@ def check_records(inputs: Mapping[str, str], tables: Mapping[str, Mapping[str, A
     inputs : mapping
         Input name → path (a rule's named inputs).
     tables : mapping
-        Input name → ``{"campaign": name, "spec": config entry}`` for the inputs that are campaign tables; names
-        that are not inputs are skipped.
+        Input name → ``{"campaign": name, "spec": config entry, "depends": section hashes}`` for the inputs that
+        are campaign tables (``depends`` optional); names that are not inputs are skipped.
     """
     for name, table in tables.items():
         if name in inputs:
-            check_record(inputs[name], table["campaign"], table["spec"])
+            check_record(inputs[name], table["campaign"], table["spec"], depends=table.get("depends"))
 
 
 def failure_counts(frame: pd.DataFrame, column: str = "status") -> dict[str, int]:
