@@ -73,6 +73,58 @@ def without_timing(frame: pd.DataFrame) -> pd.DataFrame:
 
 # ------------------------------------------------------------------------------------------ smoke
 
+def test_smoke_artifacts_carry_their_checksums_and_what_they_were_flown_with(smoke_run):
+    """Every table verifies (page checksums, sealed footer) and reads as pandas reads it; every shard and merged
+    table records the smoke config's section hashes; every JSON artifact but weights.json carries its sha256."""
+    from towkite.artifacts import read_json_checked, read_parquet_checked
+    from towkite.sim.dependencies import campaign_dependencies, campaign_sections
+    from towkite.sim.records import read_record
+
+    smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
+    results = smoke_run / "results"
+    tables = sorted((results / "campaigns").rglob("*.parquet"))
+    assert len(tables) > len(smoke["campaigns"])
+    for path in tables:
+        pd.testing.assert_frame_equal(read_parquet_checked(path), pd.read_parquet(path), check_exact=True)
+        name = path.parent.name if path.name.startswith("shard-") else path.stem
+        want = campaign_dependencies(smoke["campaigns"][name], campaign_sections(smoke, name))
+        assert read_record(path)["depends"] == want, path
+    artifacts = [p for p in results.rglob("*.json") if p.name != "weights.json"]
+    assert {"psat.json", "guarantee.json", "metrics.json", "report.json", "size.json"} <= {p.name for p in artifacts}
+    for path in artifacts:
+        read_json_checked(path, "the smoke run")
+    for path in results.rglob("weights.json"):  # the network's identity: no checksum field of ours
+        assert "sha256" not in json.loads(path.read_text())
+
+
+def test_a_stale_shard_of_another_seed_is_refused_by_merge(smoke_run, tmp_path_factory):
+    """A shard of another config (seed 8) copied into the smoke results: merge fails naming the seed, and Table II
+    is left as it was."""
+    import shutil
+
+    from towkite.artifacts import read_parquet_checked, write_parquet_atomic
+    from towkite.sim.dependencies import campaign_dependencies, campaign_sections
+    from towkite.sim.records import RECORD_KEY, read_record
+
+    root = tmp_path_factory.mktemp("stale_shard") / "repo"
+    shutil.copytree(smoke_run, root, symlinks=True)
+    smoke = yaml.safe_load((root / "config" / "smoke.yaml").read_text())
+    name = "test_rnmpc_eta0"
+    shard = root / "results" / "campaigns" / name / "shard-0.parquet"
+    record = read_record(shard)
+    other = {**smoke, "seed": 8}
+    record["depends"] = campaign_dependencies(other["campaigns"][name], campaign_sections(other, name))
+    frame = read_parquet_checked(shard)
+    frame["thrust_kN"] += 1.0  # flown with another seed: other data
+    write_parquet_atomic(frame, shard, metadata={RECORD_KEY: record})
+    table2 = (root / "results" / "tables" / "table2.csv").read_bytes()
+    proc = snakemake(root, "--cores", "1", "--configfile", "config/smoke.yaml", "results/tables/table2.csv",
+                     check=False)
+    assert proc.returncode != 0, proc.stdout[-3000:]
+    assert "was flown with another `seed:` section than this config's" in proc.stdout, proc.stdout[-3000:]
+    assert (root / "results" / "tables" / "table2.csv").read_bytes() == table2
+
+
 def test_smoke_campaign_parquets_have_design_columns(smoke_run):
     smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
     t_e = smoke["sim"]["t_e"]

@@ -377,6 +377,30 @@ def test_changing_train_settings_retrains_without_any_nmpc_solve(smoke_copy, run
 
 
 @pytest.mark.slow
+def test_changing_train_leaves_the_rnmpc_tables_valid_and_their_jobs_unplanned(smoke_copy, run_snakemake):
+    """The tables record what they were flown with (towkite.sim.dependencies), never the ``train:`` section: after
+    a change of ``train:`` the RNMPC tables' records still match the config, and the plan reruns none of their
+    shards, merges or the backoff fitted on them."""
+    from towkite.sim.dependencies import campaign_dependencies, campaign_sections
+    from towkite.sim.records import read_record
+
+    cfg = _config(smoke_copy)
+    cfg["train"]["batch_size"] = int(cfg["train"]["batch_size"]) + 1
+    cfg["train"]["max_epochs"] = int(cfg["train"]["max_epochs"]) + 2
+    (smoke_copy / "config" / "smoke_train2.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    jobs = _planned(run_snakemake(smoke_copy, "-n", "--cores", "2", "--configfile", "config/smoke_train2.yaml").stdout)
+    rnmpc = {n for n, c in cfg["campaigns"].items() if c["controller"] == "rnmpc"}
+    assert rnmpc and "train" in {r for r, _ in jobs}
+    replanned = {w["campaign"] for r, w in jobs if r in ("simulate", "merge")} & rnmpc
+    assert not replanned, f"a change of train: reruns the RNMPC campaigns {sorted(replanned)}"
+    assert "fit_psat" not in {r for r, _ in jobs}
+    for name in rnmpc:
+        table = smoke_copy / "results" / "campaigns" / f"{name}.parquet"
+        depends = campaign_dependencies(cfg["campaigns"][name], campaign_sections(cfg, name))
+        assert read_record(table)["depends"] == depends, name  # still the table this config asks for
+
+
+@pytest.mark.slow
 def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(smoke_copy, run_snakemake):
     """The codegen script only imports towkite.embedded.codegen, so the module is a declared input: an edit
     regenerates the C, rebuilds the ELFs and re-runs the HIL columns, and nothing upstream of the networks."""
