@@ -118,7 +118,7 @@ def test_a_stale_shard_of_another_seed_is_refused_by_merge(smoke_run, tmp_path_f
     frame["thrust_kN"] += 1.0  # flown with another seed: other data
     write_parquet_atomic(frame, shard, metadata={RECORD_KEY: record})
     table2 = (root / "results" / "tables" / "table2.csv").read_bytes()
-    proc = snakemake(root, "--cores", "1", "--configfile", "config/smoke.yaml", "results/tables/table2.csv",
+    proc = snakemake(root, "results/tables/table2.csv", "--cores", "1", "--configfile", "config/smoke.yaml",
                      check=False)
     assert proc.returncode != 0, proc.stdout[-3000:]
     assert "was flown with another `seed:` section than this config's" in proc.stdout, proc.stdout[-3000:]
