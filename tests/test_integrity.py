@@ -123,3 +123,32 @@ def test_json_checksum_names_the_file_and_survives_reformatting(tmp_path):
     path.write_text('{"ekf_ms": 1.2}')
     with pytest.raises(ChecksumError, match="carries no checksum"):
         read_json_checked(path, "rule 'firmware_timing'")
+
+
+def test_weights_json_keeps_its_bytes_and_is_checked_through_the_sidecar(tmp_path):
+    """weights.json is written as before (its SHA-256 is the network's identity); SHA256SUMS beside it lists it and
+    model.pt, and a flipped bit in either is refused by their readers."""
+    from towkite.integrity import SUMS_NAME, check_sums, sums_text
+    from towkite.policy.network import load_weights, random_weights
+    from towkite.policy.training import _write_json
+
+    weights = random_weights(seed=3)
+    path = tmp_path / "weights.json"
+    _write_json(weights)(path)
+    assert path.read_text() == json.dumps(weights, indent=1) + "\n"  # the bytes of before: no field of ours
+    (tmp_path / "model.pt").write_bytes(b"a model")
+    (tmp_path / SUMS_NAME).write_text(sums_text([tmp_path / "model.pt", path]))
+    assert (tmp_path / SUMS_NAME).read_text().splitlines()[1].endswith("  weights.json")  # sha256sum -c reads it
+    check_sums(path, "retrain it", required=True)
+    load_weights(path)
+    original, refused = path.read_bytes(), 0
+    for damaged in _flips(original, 50, seed=3):
+        path.write_bytes(damaged)
+        with pytest.raises(ChecksumError, match=rf"{path} is damaged: its SHA-256 is not the one .*; retrain it"):
+            check_sums(path, "retrain it")
+        refused += 1
+    assert refused == 50
+    (tmp_path / SUMS_NAME).unlink()
+    check_sums(path, "retrain it")  # a file made by hand: no sidecar, nothing to check
+    with pytest.raises(ChecksumError, match="has no .*SHA256SUMS listing its SHA-256"):
+        check_sums(path, "retrain it", required=True)

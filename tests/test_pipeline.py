@@ -77,6 +77,7 @@ def test_smoke_artifacts_carry_their_checksums_and_what_they_were_flown_with(smo
     """Every table verifies (page checksums, sealed footer) and reads as pandas reads it; every shard and merged
     table records the smoke config's section hashes; every JSON artifact but weights.json carries its sha256."""
     from towkite.artifacts import read_json_checked, read_parquet_checked
+    from towkite.integrity import check_sums
     from towkite.sim.dependencies import campaign_dependencies, campaign_sections
     from towkite.sim.records import read_record
 
@@ -93,8 +94,10 @@ def test_smoke_artifacts_carry_their_checksums_and_what_they_were_flown_with(smo
     assert {"psat.json", "guarantee.json", "metrics.json", "report.json", "size.json"} <= {p.name for p in artifacts}
     for path in artifacts:
         read_json_checked(path, "the smoke run")
-    for path in results.rglob("weights.json"):  # the network's identity: no checksum field of ours
+    for path in results.rglob("weights.json"):  # the network's identity: no checksum field of ours, a sidecar
         assert "sha256" not in json.loads(path.read_text())
+        check_sums(path, "the smoke run", required=True)
+        check_sums(path.with_name("model.pt"), "the smoke run", required=True)
 
 
 def test_a_stale_shard_of_another_seed_is_refused_by_merge(smoke_run, tmp_path_factory):

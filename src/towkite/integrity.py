@@ -13,8 +13,11 @@ JSON
     stays indented and readable, any reformatting that keeps the values keeps it valid, and a changed value, key
     or the checksum itself is refused.
 
-A network's ``weights.json`` is the exception: its bytes identify the network (certificates and campaign records
-state their SHA-256), so it is written without a checksum field and checked through that hash.
+Files whose bytes are their identity
+    A network's ``weights.json`` (certificates and campaign records state its SHA-256) and its ``model.pt`` are
+    written as they are; their SHA-256 are listed in a sidecar :data:`SUMS_NAME` beside them, in the format of
+    ``sha256sum`` (``sha256sum -c SHA256SUMS`` verifies them by hand), which their readers verify
+    (:func:`check_sums`).
 """
 
 from __future__ import annotations
@@ -23,11 +26,12 @@ import hashlib
 import json
 import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 __all__ = ["PARQUET_DIGEST_KEY", "JSON_CHECKSUM_FIELD", "PARQUET_WRITE_OPTIONS", "PARQUET_READ_OPTIONS",
            "canonical_json", "sha256_hex", "seal_schema", "check_schema", "seal_json", "check_json",
-           "sealed_json_text", "ChecksumError"]
+           "sealed_json_text", "ChecksumError", "SUMS_NAME", "sums_text", "check_sums"]
 
 #: Key of the footer digest in a table's Parquet key-value metadata.
 PARQUET_DIGEST_KEY = "towkite.sha256"
@@ -37,6 +41,8 @@ JSON_CHECKSUM_FIELD = "sha256"
 PARQUET_WRITE_OPTIONS: Mapping[str, Any] = {"write_page_checksum": True}
 #: Keyword arguments of ``pyarrow.parquet.read_table`` / ``ParquetFile`` for every table the project reads.
 PARQUET_READ_OPTIONS: Mapping[str, Any] = {"page_checksum_verification": True}
+#: Name of the sidecar listing the SHA-256 of the files beside it (``sha256sum`` format).
+SUMS_NAME = "SHA256SUMS"
 
 
 class ChecksumError(ValueError):
@@ -151,3 +157,43 @@ def check_json(data: Any, path: str | os.PathLike, fix: str) -> dict[str, Any]:
         raise ChecksumError(f"{path} is damaged: its content does not match its SHA-256 "
                             f"({JSON_CHECKSUM_FIELD!r} field); {fix}")
     return body
+
+
+# ------------------------------------------------------------------------------------- sidecar SHA256SUMS
+def sums_text(paths: list[Path]) -> str:
+    """The text of a :data:`SUMS_NAME` sidecar for ``paths`` (files of one folder): ``<sha256>  <name>`` lines."""
+    return "".join(f"{sha256_hex(Path(p).read_bytes())}  {Path(p).name}\n" for p in sorted(paths, key=str))
+
+
+def check_sums(path: str | os.PathLike, fix: str, required: bool = False) -> None:
+    """Verify ``path`` against the :data:`SUMS_NAME` sidecar in its folder.
+
+    Parameters
+    ----------
+    path : path
+        The file (e.g. a network's ``weights.json``).
+    fix : str
+        What to do, for the message.
+    required : bool
+        Refuse a file without a sidecar (in the pipeline, where the rule that makes the file writes one); else a
+        missing sidecar is no error (a file made by hand or by a test).
+
+    Raises
+    ------
+    ChecksumError
+        The sidecar is missing (when ``required``) or does not list the file, or the file's SHA-256 differs.
+    """
+    path = Path(path)
+    sums = path.parent / SUMS_NAME
+    if not sums.exists():
+        if required:
+            raise ChecksumError(f"{path} has no {sums} listing its SHA-256; {fix}")
+        return
+    listed = {}
+    for line in sums.read_text(encoding="utf-8", errors="replace").splitlines():
+        digest, _, name = line.partition("  ")
+        listed[name] = digest
+    if path.name not in listed:
+        raise ChecksumError(f"{sums} does not list {path.name}; {fix}")
+    if sha256_hex(path.read_bytes()) != listed[path.name]:
+        raise ChecksumError(f"{path} is damaged: its SHA-256 is not the one {sums} lists; {fix}")

@@ -17,6 +17,8 @@ rule train:
         model=model_file("{model}", "model.pt"),
         weights=model_file("{model}", "weights.json"),
         metrics=model_file("{model}", "metrics.json"),
+        # the SHA-256 of model.pt and weights.json, which carry no checksum of their own (towkite.integrity)
+        sums=model_file("{model}", "SHA256SUMS"),
         loss=report(model_file("{model}", "loss.png"), category="Training", subcategory="{model}"),
     log:
         log_file("train", "{model}"),

@@ -2,6 +2,7 @@
 
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 from towkite.campaign import SELECTION_COLUMNS, CampaignSpec, simulate_shard, worst_runs
+from towkite.integrity import check_sums
 from towkite.scripting import rule_logger
 from towkite.sim.dependencies import campaign_dependencies
 from towkite.sim.records import RECORD_KEY, campaign_record, check_record, failure_counts, file_sha256
@@ -17,6 +18,8 @@ backoff = read_backoff(inputs.psat) if "psat" in inputs.keys() else None
 if backoff is not None:
     log.info("verified backoff eta = %s m from %s", backoff, inputs.psat)
 weights = inputs.weights if "weights" in inputs.keys() else None
+if weights:  # the network's bytes against the SHA256SUMS rule train wrote beside them (towkite.integrity)
+    check_sums(weights, f"retrain it: snakemake --cores 1 --force {weights}", required=True)
 elf = inputs.elf if "elf" in inputs.keys() else None
 spec = CampaignSpec.from_config(campaign, settings["spec"])
 runs = None

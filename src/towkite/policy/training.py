@@ -34,7 +34,7 @@ import pandas as pd
 import torch
 
 from towkite.artifacts import replace_atomic
-from towkite.integrity import sealed_json_text
+from towkite.integrity import SUMS_NAME, check_sums, sealed_json_text, sums_text
 from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, pool_pairs, split_by_run
 from towkite.policy.network import WEIGHTS_FORMAT, feature_columns, make_weights
 
@@ -428,6 +428,7 @@ def load_model(path: str | Path) -> MLP:
         fit the stored architecture; the message names the file.
     """
     path = Path(path)
+    check_sums(path, _retrain_hint(path))  # against the SHA256SUMS beside it, when there is one
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types (UnpicklingError, RuntimeError, EOFError, ...)
@@ -481,12 +482,19 @@ def plot_loss(result: TrainResult, title: str = ""):
 
 
 def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
-    """Write model.pt, weights.json, metrics.json and loss.png into ``out_dir`` (atomically each)."""
+    """Write model.pt, weights.json, metrics.json, loss.png and SHA256SUMS into ``out_dir`` (atomically each).
+
+    ``SHA256SUMS`` (:func:`towkite.integrity.sums_text`) lists the SHA-256 of model.pt and weights.json, whose bytes
+    carry no checksum of their own; it is written after them, so that a crash in between leaves a mismatch (an
+    error), never a damaged file that passes.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png")}
+    paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png", SUMS_NAME)}
     replace_atomic(paths["model.pt"], _save_torch(model_state(result.model)))
     replace_atomic(paths["weights.json"], _write_json(export_weights(result.model)))
+    text = sums_text([paths["model.pt"], paths["weights.json"]])
+    replace_atomic(paths[SUMS_NAME], lambda tmp: tmp.write_text(text, encoding="utf-8"))
     replace_atomic(paths["metrics.json"], _write_json(result.metrics, checksum=True))
     fig = plot_loss(result, title=f"{out.name}: {result.metrics.get('features', '')}, "
                                f"val MSE {result.metrics.get('val_mse_u2', float('nan')):.3g} u²")

@@ -23,6 +23,7 @@ from typing import Any
 import pandas as pd
 
 from towkite.artifacts import read_parquet_checked
+from towkite.integrity import check_sums
 from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.sim.metrics import campaign_metrics
 from towkite.sim.records import check_record, failure_counts, file_sha256
@@ -250,7 +251,8 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
     for entry in entries:
         features = None
         weights = entry.get("weights")
-        if weights:
+        if weights:  # verified against the SHA256SUMS beside it, when there is one (rule train writes it)
+            check_sums(weights, f"retrain it: snakemake --cores 1 --force {weights}")
             features = feature_set_name(load_weights(weights)["features"])
         spec = entry["spec"]
         check_record(entry["parquet"], entry["campaign"], spec,
