@@ -64,7 +64,7 @@ def test_bit_flips_in_a_campaign_table_are_refused(tmp_path):
     record = {"campaign": "test_rnmpc_eta0", "eta_used": 0.0, "depends": {"seed": "ab" * 32}}
     write_parquet_atomic(_campaign_frame(), path, metadata={RECORD_KEY: record})
     silent, refused = _silent_parquet_flips(path, FLIPS)
-    # measured: 0 of 400 (page checksums + the sealed footer); without them 164 of 300 read silently
+    # measured: 0 of 400 read silently (page checksums + the sealed footer); 186 of 400 with the code before
     assert silent <= SILENT_SHARE * FLIPS, f"{silent} of {FLIPS} single-bit flips read without error"
     assert refused > FLIPS / 2
 
