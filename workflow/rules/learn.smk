@@ -18,6 +18,8 @@ rule train:
         model=model_file("{model}", "model.pt"),
         weights=model_file("{model}", "weights.json"),
         metrics=model_file("{model}", "metrics.json"),
+        # the SHA-256 of model.pt and weights.json, which carry no checksum of their own (towkite.integrity)
+        sums=model_file("{model}", "SHA256SUMS"),
         loss=report(model_file("{model}", "loss.png"), category="Training", subcategory="{model}"),
     log:
         log_file("train", "{model}"),
@@ -28,6 +30,8 @@ rule train:
         train=lambda wc: training_settings(config, wc.model),
         campaigns=lambda wc: training_campaigns(config, wc.model),
         specs=lambda wc: [config["campaigns"][c] for c in training_campaigns(config, wc.model)],
+        # the section hashes each table must record (towkite.sim.dependencies); not the train: section
+        depends=lambda wc: [campaign_depends(c) for c in training_campaigns(config, wc.model)],
         u_max=config["kite"]["u_max"],
     script:
         "../scripts/train.py"

@@ -13,9 +13,13 @@ _UNTIMED_RULES = ("report",)
 #: The rule whose benchmark files are <campaign>/<shard>: pipeline.json also sums it per campaign.
 _CAMPAIGN_RULE = "simulate"
 
-_TABLE2_ENTRIES = table2_entries(
-    config["campaigns"], config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
-)
+_TABLE2_ENTRIES = [
+    # with the section hashes each table must record (towkite.sim.dependencies)
+    {**entry, "depends": campaign_depends(entry["campaign"])}
+    for entry in table2_entries(
+        config["campaigns"], config["sim"]["t_e"], campaign_table, lambda model: model_file(model, "weights.json")
+    )
+]
 
 
 # quick jobs that read what the others made: on a cluster they run on the submit host

@@ -34,6 +34,7 @@ import pandas as pd
 import torch
 
 from towkite.artifacts import replace_atomic
+from towkite.integrity import SUMS_NAME, check_sums, sealed_json_text, sums_text
 from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, pool_pairs, split_by_run
 from towkite.policy.network import WEIGHTS_FORMAT, feature_columns, make_weights
 from towkite.sim.draws import SEED_MAX
@@ -429,6 +430,7 @@ def load_model(path: str | Path) -> MLP:
         fit the stored architecture; the message names the file.
     """
     path = Path(path)
+    check_sums(path, _retrain_hint(path))  # against the SHA256SUMS beside it, when there is one
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises many types (UnpicklingError, RuntimeError, EOFError, ...)
@@ -446,9 +448,12 @@ def load_model(path: str | Path) -> MLP:
     return model
 
 
-def _write_json(obj: Any) -> Callable[[Path], None]:
+def _write_json(obj: Any, checksum: bool = False) -> Callable[[Path], None]:
+    # weights.json is written without a checksum field: its bytes are the network's identity (its SHA-256)
+    text = sealed_json_text(obj, indent=1) if checksum else json.dumps(obj, indent=1) + "\n"
+
     def write(tmp: Path) -> None:
-        tmp.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8")
 
     return write
 
@@ -479,13 +484,20 @@ def plot_loss(result: TrainResult, title: str = ""):
 
 
 def save_artifacts(result: TrainResult, out_dir: str | Path) -> dict[str, Path]:
-    """Write model.pt, weights.json, metrics.json and loss.png into ``out_dir`` (atomically each)."""
+    """Write model.pt, weights.json, metrics.json, loss.png and SHA256SUMS into ``out_dir`` (atomically each).
+
+    ``SHA256SUMS`` (:func:`towkite.integrity.sums_text`) lists the SHA-256 of model.pt and weights.json, whose bytes
+    carry no checksum of their own; it is written after them, so that a crash in between leaves a mismatch (an
+    error), never a damaged file that passes.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png")}
+    paths = {name: out / name for name in ("model.pt", "weights.json", "metrics.json", "loss.png", SUMS_NAME)}
     replace_atomic(paths["model.pt"], _save_torch(model_state(result.model)))
     replace_atomic(paths["weights.json"], _write_json(export_weights(result.model)))
-    replace_atomic(paths["metrics.json"], _write_json(result.metrics))
+    text = sums_text([paths["model.pt"], paths["weights.json"]])
+    replace_atomic(paths[SUMS_NAME], lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    replace_atomic(paths["metrics.json"], _write_json(result.metrics, checksum=True))
     fig = plot_loss(result, title=f"{out.name}: {result.metrics.get('features', '')}, "
                                f"val MSE {result.metrics.get('val_mse_u2', float('nan')):.3g} u²")
     replace_atomic(paths["loss.png"], lambda tmp: fig.savefig(tmp, dpi=120, format="png"))

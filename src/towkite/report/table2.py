@@ -22,6 +22,8 @@ from typing import Any
 
 import pandas as pd
 
+from towkite.artifacts import read_parquet_checked
+from towkite.integrity import check_sums
 from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.sim.metrics import campaign_metrics
 from towkite.sim.records import check_record, failure_counts, file_sha256
@@ -231,7 +233,8 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
         From :func:`table2_entries`: ``campaign``, ``parquet`` (path), ``spec`` (the campaign's config entry),
         ``source``, ``weights`` (path of the network's weights.json, for its features and its hash, or None),
         ``eta`` (the campaign's config η, for the paper column), ``runs`` and ``steps_per_run`` (checked against
-        the table).
+        the table), and optionally ``depends`` (the section hashes the table must record, added by the workflow:
+        :mod:`towkite.sim.dependencies`).
     h_min : float
         Minimum height [m].
     backoff : float, optional
@@ -248,14 +251,17 @@ def table2_from_files(entries: Iterable[Mapping[str, Any]], h_min: float,
     for entry in entries:
         features = None
         weights = entry.get("weights")
-        if weights:
+        if weights:  # verified against the SHA256SUMS beside it, when there is one (rule train writes it)
+            check_sums(weights, f"retrain it: snakemake --cores 1 --force {weights}")
             features = feature_set_name(load_weights(weights)["features"])
         spec = entry["spec"]
         check_record(entry["parquet"], entry["campaign"], spec,
                      eta_used=backoff if spec["eta"] == "backoff" else None,
                      # on the host the table flew weights.json itself; under HIL, the firmware built from it
-                     network_sha256=file_sha256(weights) if weights and spec["source"] == "host" else None)
-        frame = pd.read_parquet(Path(entry["parquet"]), columns=None)
+                     network_sha256=file_sha256(weights) if weights and spec["source"] == "host" else None,
+                     # the config sections it must have been flown with (towkite.sim.dependencies), when given
+                     depends=entry.get("depends"))
+        frame = read_parquet_checked(Path(entry["parquet"]))
         specs.append(Table2Row(str(entry["campaign"]), frame, str(entry.get("source", "host")), features,
                                eta_spec=entry.get("eta"), runs=entry.get("runs"),
                                steps_per_run=entry.get("steps_per_run")))
