@@ -13,6 +13,7 @@ from conftest import REPO
 from ledgers import ledger_text, registration_row, result_row
 from towkite.artifacts import write_parquet_atomic
 from towkite.integrity import sealed_json_text
+from towkite.sim.dependencies import campaign_dependencies, campaign_sections
 from towkite.sim.records import RECORD_KEY, campaign_record, file_sha256
 from towkite.verify.backoff import compute_backoff, read_backoff, round_up_to_grid
 from towkite.verify.labels import label_runs
@@ -353,6 +354,7 @@ def test_rules_end_to_end(tmp_path):
     cfg["verification"]["ledger"] = "ledger.csv"
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
     rules = REPO / "workflow" / "rules"
+    (tmp_path / "src").symlink_to(REPO / "src")  # common.smk reads the C generator's imports from src/
     (tmp_path / "Snakefile").write_text(
         f'configfile: "config.yaml"\ninclude: "{rules / "common.smk"}"\ninclude: "{rules / "verify.smk"}"\n'
         "rule all:\n    input: ALL_TARGETS\n    default_target: True\n")
@@ -378,7 +380,9 @@ def test_rules_end_to_end(tmp_path):
     (tmp_path / "ledger.csv").write_text(ledger_text([reg_host, reg_hil, result_row(3, reg_host, 0)]))
 
     def write(frame, name):  # a table with the record rule simulate/merge gives it
-        record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, hashes.get(name))
+        depends = campaign_dependencies(cfg["campaigns"][name], campaign_sections(cfg, name))
+        record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, hashes.get(name),
+                                 depends)
         write_parquet_atomic(frame, camp / f"{name}.parquet", metadata={RECORD_KEY: record})
 
     write(make_sweep(etas, etas < 3.7, duration=6.0, dip_at=2.0), "eta_sweep")
