@@ -67,7 +67,8 @@ def campaign_table(campaign):
 
 
 def model_file(model, name):
-    """An artifact of a trained network: model.pt, weights.json, metrics.json, loss.png."""
+    """An artifact of a trained network: model.pt, weights.json, metrics.json, loss.png (rule train), model.onnx
+    (rule onnx)."""
     return f"{RESULTS}/models/{model}/{name}"
 
 
@@ -118,6 +119,8 @@ REPORT_JSON = f"{RESULTS}/report/report.json"
 #: The package modules the C generator's script imports, directly or through one another: inputs of rule codegen,
 #: so that an edit of any of them regenerates the C.
 CODEGEN_MODULES = imported_sources(workflow.source_path("../scripts/firmware_codegen.py"), PACKAGE_SRC)
+#: Likewise the modules of the ONNX builder's script: inputs of rule onnx, so that an edit rewrites every model.onnx.
+ONNX_MODULES = imported_sources(workflow.source_path("../scripts/onnx_export.py"), PACKAGE_SRC)
 
 
 # ----------------------------------------------------------------------------------- input functions

@@ -1,4 +1,4 @@
-# Deep-learning approximation of the robust NMPC: rule `train` (`table2` is in report.smk).
+# Deep-learning approximation of the robust NMPC: rules `train` and `onnx` (`table2` is in report.smk).
 # Included by the Snakefile after common.smk, which provides the validated `config`, the path helpers, the input
 # function `train_inputs` and the list `ALL_TARGETS`.
 # The config helpers live in the package (towkite.policy.dataset), where they are tested.
@@ -37,4 +37,22 @@ rule train:
         "../scripts/train.py"
 
 
+rule onnx:
+    """The network of weights.json as an ONNX graph, its scalings and its clip inside (towkite.policy.onnx_graph)."""
+    input:
+        weights=model_file("{model}", "weights.json"),
+        # the package modules the script imports, directly or through one another: an edit rewrites every model.onnx
+        builder=ONNX_MODULES,
+    output:
+        onnx=model_file("{model}", "model.onnx"),
+    log:
+        log_file("onnx", "{model}"),
+    benchmark:
+        benchmark_file("onnx", "{model}")
+    threads: 1
+    script:
+        "../scripts/onnx_export.py"
+
+
 ALL_TARGETS.extend(model_file(model, "weights.json") for model in config.get("models") or {})
+ALL_TARGETS.extend(model_file(model, "model.onnx") for model in config.get("models") or {})
