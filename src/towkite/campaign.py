@@ -173,7 +173,7 @@ def _make_nmpc(spec: CampaignSpec, config: dict, model: KiteModel):
     return MultiStageNMPC(model, settings, eta=eta)
 
 
-def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights: str | Path | None):
+def _make_controller(spec: CampaignSpec, config: dict, model: KiteModel, weights: str | Path | dict | None):
     if spec.controller == "rnmpc":
         return _make_nmpc(spec, config, model)
     from towkite.policy.controller import NetworkController
@@ -219,7 +219,7 @@ def simulate_shard(
     config: dict,
     campaign: str,
     shard: int,
-    weights: str | Path | None = None,
+    weights: str | Path | dict | None = None,
     backoff: float | None = None,
     elf: str | Path | None = None,
     runs: list[int] | None = None,
@@ -234,8 +234,8 @@ def simulate_shard(
         Campaign name (a key of ``config["campaigns"]``).
     shard : int
         Shard index.
-    weights : path, optional
-        ``weights.json`` of the network for host ``nn`` campaigns.
+    weights : path or dict, optional
+        ``weights.json`` of the network for host ``nn`` campaigns: its path, or the decoded object.
     backoff : float, optional
         Verified backoff η [m] for campaigns with ``eta: backoff``.
     elf : path, optional
