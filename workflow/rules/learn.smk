@@ -37,6 +37,11 @@ rule train:
         "../scripts/train.py"
 
 
+# a second's work on one small file: on a cluster it runs on the submit host
+localrules:
+    onnx,
+
+
 rule onnx:
     """The network of weights.json as an ONNX graph, its scalings and its clip inside (towkite.policy.onnx_graph)."""
     input:

@@ -49,7 +49,7 @@ class Controller:
 
     name: str
     weights_path: Path
-    weights: dict[str, Any] = field(repr=False)
+    weights: dict[str, Any] = field(repr=False, compare=False)
     sha256: str
     features: str
     network: NetworkController = field(repr=False, compare=False)
