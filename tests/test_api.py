@@ -42,6 +42,18 @@ def test_importing_towkite_stays_light():
         towkite.nonesuch  # noqa: B018
 
 
+def test_the_rules_tracked_sources_do_not_follow_the_lazy_api():
+    """``towkite/__init__.py`` imports the API by name, so the modules a rule's script imports (its tracked inputs)
+    stay those it uses: the C generator's and the ONNX builder's scripts reach no API module and no campaign."""
+    from towkite.scripting import imported_sources
+
+    for script in ("firmware_codegen.py", "onnx_export.py"):
+        sources = [Path(s).relative_to(REPO / "src").as_posix()
+                   for s in imported_sources(REPO / "workflow" / "scripts" / script, REPO / "src")]
+        assert "towkite/__init__.py" in sources
+        assert not [s for s in sources if s.startswith("towkite/api/") or s == "towkite/campaign.py"], (script, sources)
+
+
 # ------------------------------------------------------------------------------------------- controller
 def test_load_controller_from_the_directory_or_its_weights(tmp_path):
     folder = write_model(tmp_path)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,6 +152,26 @@ def test_casadi_through_do_mpcs_onnx_conversion_gives_the_torch_networks_u(featu
     err = float(np.max(np.abs(u - reference)))
     print(f"CasADi (do-mpc ONNXConversion) vs torch, {features}: max |du| = {err:.3g} over {len(x)} inputs")
     assert err <= TOLERANCE
+
+
+def test_onnx_inputs_are_the_modules_its_script_imports(workflow_copy, run_snakemake, monkeypatch):
+    """Every towkite module the onnx script imports, directly or through another, is an input of every onnx job:
+    an edit of the builder (or of the network's contract) rewrites every model.onnx."""
+    from test_rules import _loaded_modules, _planned_jobs  # the codegen rule's check, for this rule
+    from towkite.scripting import imported_sources
+
+    root = workflow_copy()
+    monkeypatch.chdir(root)
+    script = Path("workflow") / "scripts" / "onnx_export.py"
+    modules = set(imported_sources(script, "src"))
+    assert {"src/towkite/policy/onnx_graph.py", "src/towkite/policy/network.py"} <= modules
+    loaded = _loaded_modules(root, root / script)
+    assert loaded <= modules, f"loaded but not found by imported_sources: {sorted(loaded - modules)}"
+    proc = run_snakemake(root, "-n", "--cores", "1", "--configfile", "config/smoke.yaml")
+    jobs = [(wildcards, inputs) for rule, wildcards, inputs in _planned_jobs(proc.stdout) if rule == "onnx"]
+    assert {w["model"] for w, _ in jobs} == set(yaml.safe_load((root / "config" / "smoke.yaml").read_text())["models"])
+    for wildcards, inputs in jobs:
+        assert modules <= inputs, f"onnx ({wildcards['model']}) misses {sorted(modules - inputs)}"
 
 
 @pytest.mark.slow

@@ -8,6 +8,8 @@ The Python API (:mod:`towkite.api`) is available here: :func:`load_controller`, 
 first use, so ``import towkite`` stays light (no numpy, CasADi or torch).
 """
 
+import importlib
+
 __version__ = "0.1.0"
 
 #: The names :mod:`towkite.api` provides here, imported on first access.
@@ -17,9 +19,9 @@ __all__ = ["__version__", *_API]
 
 def __getattr__(name: str) -> object:
     if name in _API:
-        from towkite import api
-
-        return getattr(api, name)
+        # by name, not by an import statement: the rules track the modules their scripts import by following import
+        # statements (towkite.scripting.imported_sources), and every script runs this file, none uses the API
+        return getattr(importlib.import_module("towkite.api"), name)
     raise AttributeError(f"module 'towkite' has no attribute {name!r}")
 
 
