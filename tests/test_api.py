@@ -90,6 +90,14 @@ def test_a_network_on_another_feature_set_is_refused(tmp_path):
     assert "load it with features='x3u'" in msg and "config models.nn_u.features: x3" in msg
     with pytest.raises(ValueError, match="unknown feature set 'x4'"):
         towkite.load_controller(folder, features="x4")
+    from towkite.integrity import ChecksumError, sums_text
+
+    (folder / "SHA256SUMS").write_text(sums_text([folder / "weights.json"]), encoding="utf-8")
+    assert towkite.load_controller(folder).features == "x3u"  # verified against its sidecar
+    (folder / "weights.json").write_text((folder / "weights.json").read_text().replace("10.0", "11.0"))
+    with pytest.raises(ChecksumError, match=r"weights.json is damaged: .*retrain it: snakemake --cores 1 --force"):
+        towkite.load_controller(folder)
+    (folder / "SHA256SUMS").unlink()
     (folder / "weights.json").write_text('{"format": "towkite-mlp-1"', encoding="utf-8")
     with pytest.raises(ValueError, match=r"weights.json: not a weights.json .*snakemake"):
         towkite.load_controller(folder)
@@ -158,6 +166,14 @@ def test_read_certificate_types_its_fields_and_passes_the_others_through(tmp_pat
         towkite.read_certificate(path, "joint")
     with pytest.raises(KeyError, match="has no field 'nonesuch'"):
         cert["nonesuch"]
+    from towkite.integrity import ChecksumError, sealed_json_text
+
+    sealed = {"campaigns": {}, "certificates": [CERTIFICATE]}
+    path.write_text(sealed_json_text(sealed, indent=2), encoding="utf-8")  # as rule guarantee writes it
+    assert towkite.read_certificate(path).p_sat_lower == 0.369
+    path.write_text(path.read_text().replace("0.369", "0.999"), encoding="utf-8")
+    with pytest.raises(ChecksumError, match=r"guarantee.json is damaged: .*rebuild it: snakemake"):
+        towkite.read_certificate(path)
     minimal = {k: CERTIFICATE[k] for k in ("name", "p_sat_lower", "target", "confidence", "passed", "runs",
                                            "satisfied", "network_sha256")}
     only = write_guarantee(tmp_path / "minimal", [minimal])

@@ -14,6 +14,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from towkite.integrity import JSON_CHECKSUM_FIELD, check_json
+
 #: The file the guarantee rule writes, inside ``results/verification/``.
 GUARANTEE_FILE = "guarantee.json"
 #: How to make the file, for the error messages.
@@ -136,12 +138,17 @@ def read_certificates(path: str | Path) -> dict[str, Certificate]:
         If the file does not exist (the message gives the command that makes it).
     ValueError
         If it is not JSON, has no certificates, or a certificate lacks a typed field or has one out of range.
+    towkite.integrity.ChecksumError
+        If its content does not match its ``"sha256"`` field (a file written before the checksums has none, and
+        is read as it is).
     """
     path = _guarantee_file(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: not valid JSON ({err}); rebuild it: {MAKE_IT} --forcerun guarantee") from None
+    if isinstance(data, dict) and JSON_CHECKSUM_FIELD in data:  # sealed (every file since the checksums): verified
+        data = check_json(data, path, f"rebuild it: {MAKE_IT} --forcerun guarantee")
     entries = data.get("certificates") if isinstance(data, dict) else None
     if not isinstance(entries, list):
         raise ValueError(f"{path} has no certificates; the guarantee rule writes them when the config lists "

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from towkite.integrity import check_sums
 from towkite.policy.controller import NetworkController
 from towkite.policy.network import feature_columns, feature_set_name, validate_weights
 from towkite.sim.control import ControlOutcome
@@ -147,9 +148,12 @@ def load_controller(path: str | Path, features: str | None = None) -> Controller
     FileNotFoundError
         If ``path`` does not exist, or a directory has no weights.json (the message gives the command that trains it).
     ValueError
-        If the file is not a ``towkite-mlp-1`` weights file, or its feature set is not ``features``.
+        If the file is not a ``towkite-mlp-1`` weights file, its feature set is not ``features``, or its SHA-256 is
+        not the one the ``SHA256SUMS`` beside it lists (:class:`towkite.integrity.ChecksumError`).
     """
     weights_path = _weights_file(Path(path))
+    # against the SHA256SUMS rule train writes beside it, when there is one (a hand-made file has none)
+    check_sums(weights_path, f"retrain it: snakemake --cores 1 --force {weights_path}")
     data = weights_path.read_bytes()
     try:
         weights = validate_weights(json.loads(data.decode("utf-8")), weights_path)
