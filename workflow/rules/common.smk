@@ -54,6 +54,8 @@ FIRMWARE_SRC = "firmware"
 PACKAGE_SRC = "src"
 #: The decisions the paper leaves open, a source file of the repository (read by the report).
 README_MD = "config/README.md"
+#: The deployment bundle's own sources: its Makefile and example main.c (towkite.embedded.bundle).
+BUNDLE_SRC = f"{FIRMWARE_SRC}/bundle"
 
 
 def campaign_shard(campaign, shard):
@@ -115,6 +117,10 @@ HIL_ROUND_TRIP = f"{RESULTS}/bench/hil_round_trip_{{model}}.json"
 REPORT_PDF = f"{RESULTS}/report/report.pdf"
 REPORT_TYP = f"{RESULTS}/report/report.typ"
 REPORT_JSON = f"{RESULTS}/report/report.json"
+#: The deployment bundle's directory: towkite-controller-<first 12 hex of weights.json's SHA-256>.tar.gz and
+#: bundle.json naming it (the name depends on the trained weights, so the directory is the rule's output).
+DEPLOY_DIR = f"{RESULTS}/deploy"
+KITE_GIF = f"{FIGURES}/kite.gif"
 
 #: The package modules the C generator's script imports, directly or through one another: inputs of rule codegen,
 #: so that an edit of any of them regenerates the C.
