@@ -35,6 +35,7 @@ from towkite.artifacts import read_json_checked, read_parquet_checked
 from towkite.paper import NOISE_STD, TABLE2, TEXT
 from towkite.report.markdown import markdown_blocks
 from towkite.report.numbers import count, fixed, paper_value, percent, plain, sig, signed_percent
+from towkite.report.summary import summary_data
 from towkite.report.table2 import paper_match
 from towkite.verify.guarantee import clopper_pearson_lower, runs_needed
 
@@ -710,8 +711,8 @@ def build_report_data(inputs: Mapping[str, str], settings: Mapping[str, Any], ct
     Returns
     -------
     dict
-        ``title``, ``headings`` (:data:`SECTIONS`) and one entry per section key; a section whose inputs
-        are missing is ``None``.
+        ``title``, ``headings`` (:data:`SECTIONS`), ``summary`` (the first page, :mod:`towkite.report.summary`) and
+        one entry per section key; a section whose inputs are missing is ``None``.
     """
     tab = read_table2(inputs["table2"])
     by_campaign = {r["campaign"]: r for r in tab.to_dict("records")}
@@ -719,6 +720,10 @@ def build_report_data(inputs: Mapping[str, str], settings: Mapping[str, Any], ct
     return {
         "title": settings["title"],
         "headings": dict(SECTIONS),
+        "summary": summary_data(table2_columns(tab, ctx.features), guarantee=_read_json(inputs.get("guarantee")),
+                                size=_read_json(inputs.get("fw_size")), timing=_read_json(inputs.get("fw_timing")),
+                                nmpc=_read_json(inputs.get("nmpc_bench")), nmpc_absent=ctx.absent.get("nmpc_bench"),
+                                h_min=ctx.h_min),
         "overview": _overview(ctx),
         "decisions": _decisions(inputs, ctx, settings["readme_skip_sections"]),
         "table2": table2_data(tab, ctx.features, ctx.h_min),

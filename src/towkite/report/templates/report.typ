@@ -63,6 +63,20 @@
   wrote. The paper's values (Lucia et al.), shown in grey beside ours, are those the paper prints.
 ])
 
+// --------------------------------------------------------------------------------------------- summary
+#let sm = d.summary
+#v(0.4em)
+#block(width: 100%, inset: (x: 8pt, y: 6pt), stroke: (left: 1.5pt + luma(150)))[
+  *What was found.* #sm.table2.sentence (@table2) #sm.claim.sentence (@certification) #sm.firmware.sentence
+  (@embedded) #sm.nmpc.sentence (@speed)
+
+  #tbl(("finding", "ours", "reference", "ours / reference", "evidence"),
+       sm.rows.map(r => (r.finding, r.ours, r.paper, r.ratio, ref(label(r.section)))), size: 7.5pt,
+       columns: (1fr, auto, auto, auto, auto))
+  #grey[Reference: the paper's value; for the NMPC, the solver timed beside it in the same benchmark. A ratio is
+    ours / reference; "–" where the reference is missing or zero.]
+]
+
 // ---------------------------------------------------------------------------------------- 1 overview
 #let o = d.overview
 = #H.overview
@@ -98,7 +112,7 @@ probability of constraint satisfaction, and flew the networks in the loop on the
 
 // ---------------------------------------------------------------------------------------- 3 Table II
 #let t = d.table2
-= #H.table2
+= #H.table2 <table2>
 The paper's Table II gives, for the robust NMPC and the network at three sampling times t#sub[c], with and
 without the backoff, the average thrust and the average and largest violation of the height constraint over
 60 simulations of 70 s. Here each column is one campaign. Its thrust is the mean of T#sub[F] over every step
@@ -355,7 +369,7 @@ input's units squared (u²).
 ]
 
 // --------------------------------------------------------------------------------------- 9 embedded
-= #H.embedded
+= #H.embedded <embedded>
 #let e = d.embedded
 #let tm = e.timing
 #let sz = e.size
