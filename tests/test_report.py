@@ -332,6 +332,8 @@ def test_snakemake_html_report(smoke_copy, run_snakemake):
     run_snakemake(smoke_copy, "--configfile", "config/smoke.yaml", "--report", "results/report/report.html")
     html = smoke_copy / "results" / "report" / "report.html"
     assert html.exists() and html.stat().st_size > 10_000
+    text = html.read_text(encoding="utf-8", errors="replace")
+    assert "kite.gif" in text and "One Table II run (run 0) animated" in text  # the animation, with its caption
 
 
 # ------------------------------------------------------------------------------------------------ units
@@ -576,3 +578,95 @@ def test_the_report_names_the_ledger_row_a_certificate_reproduces_and_says_when_
     sentence = _earlier_regime(families)
     assert "7 certificate flights" in sentence and "≥ 65 %" in sentence and "together with ≥ 30 %" in sentence
     assert _earlier_regime(families[2:]) is None and confidence_text(0.9975) == "99.75 %"
+
+
+# ------------------------------------------------------------------------------------------ the first page
+def _paper_like_table(scale: float) -> pd.DataFrame:
+    """A table2.csv frame with one row per paper column, thrust = scale × the paper's, violations the paper's
+    except one backoff column that violates."""
+    rows = []
+    for i, col in enumerate(TABLE2):
+        rows.append({"campaign": f"c{i}", "method": col["method"], "source": "host", "features": "x3",
+                     "eta": 0.0 if col["eta"] == "zero" else 5.5, "paper_eta": col["eta"], "t_c_ms": col["t_c_ms"],
+                     "noise_std": 0.01, "thrust_avg_kN": scale * col["thrust_avg_kN"],
+                     "violation_avg_m": col["violation_avg_m"], "violation_max_m": 0.25 if i == 7 else
+                     col["violation_max_m"], "runs": 60})
+    return pd.DataFrame(rows)
+
+
+def _summary_certificate(**fields) -> dict:
+    base = {"name": "hil", "source": "hil", "model": "nn_x", "eta": 5.5, "t_c": 0.15, "noise_std": 0.01,
+            "duration_s": 70.0, "runs": 1000, "satisfied": 999, "confidence": 0.9975, "p_sat_lower": 0.99402,
+            "target": 0.99, "passed": True}
+    return {**base, **fields}
+
+
+def test_summary_ratios_claim_firmware_and_nmpc():
+    from towkite.report.summary import summary_data
+
+    cols = D.table2_columns(_paper_like_table(1.02), "x3")
+    guarantee = {"certificates": [_summary_certificate(name="host", source="host"), _summary_certificate(
+        registered=True, family="family-1", family_statements=3, family_confidence=0.9925)]}
+    size = {"total_bytes": 15016}
+    timing = {"ekf_ms_at_89MHz": 1.0104, "nn_ms_at_89MHz": 0.7774}
+    s = summary_data(cols, guarantee=guarantee, size=size, timing=timing, nmpc=None, nmpc_absent="make bench",
+                     h_min=100.0)
+    t2 = s["table2"]
+    assert t2["matched"] == 8 and t2["thrust_ratio_min"] == pytest.approx(1.02) == t2["thrust_ratio_max"]
+    assert t2["backoff_thrust_ratio"] == pytest.approx(221.59 / 224.44) == t2["paper_backoff_thrust_ratio"]
+    assert t2["nn_thrust_ratio"] == pytest.approx(226.85 / 224.44)
+    assert t2["violation_max_m"] == t2["paper_violation_max_m"] == 2.499
+    assert (t2["backoff_violating"], t2["backoff_columns"]) == (1, 4)
+    assert "our average thrust is 1.02 × the paper's" in t2["sentence"] and "1 of the 4 backoff" in t2["sentence"]
+    claim = s["claim"]["sentence"]
+    assert claim.startswith("Certificate hil:") and "≥ 0.9940 at confidence 99.75 %" in claim
+    assert "family-wise 99.25 % over the 3 statements of family family-1" in claim and "70 s run" in claim
+    assert "0.293 × the paper's 51.32 kB" in s["firmware"]["sentence"]
+    assert "0.0424 × the paper's 23.84 ms" in s["firmware"]["sentence"]
+    assert "not in this run" in s["nmpc"]["sentence"] and "make bench" in s["nmpc"]["sentence"]
+    assert [r["section"] for r in s["rows"]] == ["table2"] * 5 + ["certification"] + ["embedded"] * 3 + ["speed"]
+    assert s["rows"][-3]["ratio"] == "0.0424" and s["rows"][0]["ratio"] == "1.02"
+    # an unregistered attempt makes no claim; a faster NMPC is quoted against each peer
+    s = summary_data(cols, guarantee={"certificates": [_summary_certificate(registered=False, passed=False)]},
+                     size=None, timing=None, nmpc={"solver": "tree_ip", "median_s": 0.01, "fatrop_median_s": 0.033,
+                                                   "baseline_ipopt_median_s": 0.05}, nmpc_absent=None, h_min=100.0)
+    assert "unregistered attempt" in s["claim"]["sentence"] and "makes no claim" in s["claim"]["sentence"]
+    assert "3.3× faster than fatrop, 5.0× faster than IPOPT" in s["nmpc"]["sentence"]
+    assert [r["ratio"] for r in s["nmpc"]["rows"]] == ["0.303", "0.200"]
+    assert s["firmware"]["sentence"] == "This run builds no firmware."
+    empty = summary_data(D.table2_columns(_paper_like_table(1.0).iloc[:0], "x3"), guarantee=None, size=None,
+                         timing=None, nmpc=None, nmpc_absent=None, h_min=100.0)
+    assert "No campaign" in empty["table2"]["sentence"] and "not an input" in empty["claim"]["sentence"]
+
+
+def test_summary_points_at_sections_the_report_has(tmp_path):
+    """Without guarantee.json the claim points at the backoff section (the certification section is absent), and
+    the minimal report's first page still says what was found."""
+    settings, inputs, ctx = _minimal(tmp_path)
+    outputs = {k: tmp_path / f"r.{k}" for k in ("json", "typ", "pdf")}
+    data = R.make_report(inputs, settings, ctx, {}, outputs, tmp_path, {})
+    assert data["certification"] is None and data["summary"]["claim"]["section"] == "backoff"
+    first = re.sub(r"\s+", " ", pypdf.PdfReader(str(outputs["pdf"])).pages[0].extract_text())
+    assert "What was found." in first and "not in this run" in first
+
+
+def test_first_page_says_what_was_found(smoke_run):
+    """report.json's summary from the smoke run's artifacts, and the PDF's first page carrying it."""
+    res = smoke_run / "results"
+    summary = _report_json(smoke_run)["summary"]
+    tab = D.read_table2(res / "tables" / "table2.csv")
+    cols = [c for c in D.table2_columns(tab, "x3") if c["ours"] is not None]
+    ratios = [c["ours"]["thrust_avg_kN"] / c["paper"]["thrust_avg_kN"] for c in cols]
+    assert summary["table2"]["thrust_ratio_min"] == pytest.approx(min(ratios))
+    assert summary["table2"]["thrust_ratio_max"] == pytest.approx(max(ratios))
+    certs = json.loads((res / "verification" / "guarantee.json").read_text())["certificates"]
+    hil = next(c for c in certs if c["source"] == "hil")
+    assert summary["claim"]["name"] == hil["name"] and summary["claim"]["registered"] == hil["registered"]
+    assert (not hil["registered"]) == ("unregistered attempt" in summary["claim"]["sentence"])
+    size = json.loads((res / "firmware" / "size.json").read_text())
+    assert sig(size["total_bytes"] / 1000.0, 3) + " kB" in summary["firmware"]["sentence"]
+    assert "not in this run" in summary["nmpc"]["sentence"]  # the smoke report has no nmpc.json
+    reader = pypdf.PdfReader(str(res / "report" / "report.pdf"))
+    first = re.sub(r"\s+", " ", reader.pages[0].extract_text())
+    assert "What was found." in first and "Section 3" in first and "ours / reference" in first
+    assert " ".join(summary["claim"]["sentence"].split()[:4]) in first

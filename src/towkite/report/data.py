@@ -717,13 +717,14 @@ def build_report_data(inputs: Mapping[str, str], settings: Mapping[str, Any], ct
     tab = read_table2(inputs["table2"])
     by_campaign = {r["campaign"]: r for r in tab.to_dict("records")}
     trajectory, timeseries = _figures(inputs, settings, ctx, root)
+    certification = _certification(inputs, root)
     return {
         "title": settings["title"],
         "headings": dict(SECTIONS),
         "summary": summary_data(table2_columns(tab, ctx.features), guarantee=_read_json(inputs.get("guarantee")),
                                 size=_read_json(inputs.get("fw_size")), timing=_read_json(inputs.get("fw_timing")),
                                 nmpc=_read_json(inputs.get("nmpc_bench")), nmpc_absent=ctx.absent.get("nmpc_bench"),
-                                h_min=ctx.h_min),
+                                h_min=ctx.h_min, claim_section="certification" if certification else "backoff"),
         "overview": _overview(ctx),
         "decisions": _decisions(inputs, ctx, settings["readme_skip_sections"]),
         "table2": table2_data(tab, ctx.features, ctx.h_min),
@@ -731,7 +732,7 @@ def build_report_data(inputs: Mapping[str, str], settings: Mapping[str, Any], ct
         "timeseries": timeseries,
         "backoff": _backoff(inputs, root),
         "guarantee": _guarantee(inputs),
-        "certification": _certification(inputs, root),
+        "certification": certification,
         "training": _training(inputs, settings, ctx, by_campaign, root),
         "noise": _noise(settings, by_campaign),
         "embedded": _embedded(inputs, ctx),

@@ -137,22 +137,28 @@ def _confidence(value: Any) -> str:
     return "–" if value is None else f"{round(100.0 * float(value), 4):g} %"
 
 
-def certified_claim(guarantee: Mapping[str, Any] | None, h_min: float) -> dict[str, Any]:
+def certified_claim(guarantee: Mapping[str, Any] | None, h_min: float,
+                    section: str = "certification") -> dict[str, Any]:
     """The certified claim in one sentence: the firmware's certificate (``source: hil``) first, else the first one.
 
     A certificate with ``family_confidence`` gets that family-wise confidence beside its own; one whose
     ``registered`` is false is an unregistered attempt, which makes no claim.
 
+    ``section`` is the label of the section holding the evidence (the certification section, or the backoff
+    section when the report has no certification section).
+
     Returns
     -------
     dict
-        ``sentence``, ``rows`` (table rows), ``name``, ``registered``, ``passed`` (None without a certificate).
+        ``sentence``, ``rows`` (table rows), ``section``, ``name``, ``registered``, ``passed`` (None without a
+        certificate).
     """
     certs = list((guarantee or {}).get("certificates") or [])
     if not certs:
         sentence = ("This run made no certificate." if guarantee is not None else
                     "The certificates (guarantee.json) are not an input of this report.")
-        return {"sentence": sentence, "rows": [], "name": None, "registered": None, "passed": None}
+        return {"sentence": sentence, "rows": [], "section": section, "name": None, "registered": None,
+                "passed": None}
     c = sorted(certs, key=lambda c: c.get("source") != "hil")[0]
     who = "the firmware in the loop" if c.get("source") == "hil" else "the host controller"
     bound = (f"P(h ≥ {plain(h_min)} m over a whole {plain(c.get('duration_s'))} s run) ≥ "
@@ -178,9 +184,9 @@ def certified_claim(guarantee: Mapping[str, Any] | None, h_min: float) -> dict[s
         ours += ", unregistered"
     n_paper = int(TEXT["test_runs"])
     rows = [_row(f"certified p_sat, certificate {c['name']}", ours,
-                 f"no bound ({count(n_paper)} clean runs)", None, "certification")]
-    return {"sentence": sentence, "rows": rows, "name": c["name"], "registered": c.get("registered"),
-            "passed": bool(c.get("passed"))}
+                 f"no bound ({count(n_paper)} clean runs)", None, section)]
+    return {"sentence": sentence, "rows": rows, "section": section, "name": c["name"],
+            "registered": c.get("registered"), "passed": bool(c.get("passed"))}
 
 
 def firmware_findings(size: Mapping[str, Any] | None, timing: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -234,7 +240,7 @@ def nmpc_findings(nmpc: Mapping[str, Any] | None, absent: str | None) -> dict[st
 
 def summary_data(columns: Sequence[Mapping[str, Any]], *, guarantee: Mapping[str, Any] | None,
                  size: Mapping[str, Any] | None, timing: Mapping[str, Any] | None, nmpc: Mapping[str, Any] | None,
-                 nmpc_absent: str | None, h_min: float) -> dict[str, Any]:
+                 nmpc_absent: str | None, h_min: float, claim_section: str = "certification") -> dict[str, Any]:
     """The first page's summary.
 
     Parameters
@@ -248,6 +254,8 @@ def summary_data(columns: Sequence[Mapping[str, Any]], *, guarantee: Mapping[str
         How to make ``nmpc.json`` when it is not an input.
     h_min : float
         Minimum height [m].
+    claim_section : str
+        The label of the section the claim points at (see :func:`certified_claim`).
 
     Returns
     -------
@@ -255,7 +263,7 @@ def summary_data(columns: Sequence[Mapping[str, Any]], *, guarantee: Mapping[str
         ``table2``, ``claim``, ``firmware``, ``nmpc`` (each with its ``sentence`` and ``rows``) and ``rows``, the
         table of all of them in that order (finding, ours, paper, ratio = ours / paper, section label).
     """
-    parts = {"table2": table2_pattern(columns), "claim": certified_claim(guarantee, h_min),
+    parts = {"table2": table2_pattern(columns), "claim": certified_claim(guarantee, h_min, claim_section),
              "firmware": firmware_findings(size, timing), "nmpc": nmpc_findings(nmpc, nmpc_absent)}
     rows = [r for key in ("table2", "claim", "firmware", "nmpc") for r in parts[key]["rows"]]
     return {**parts, "rows": rows}

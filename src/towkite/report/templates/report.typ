@@ -67,7 +67,7 @@
 #let sm = d.summary
 #v(0.4em)
 #block(width: 100%, inset: (x: 8pt, y: 6pt), stroke: (left: 1.5pt + luma(150)))[
-  *What was found.* #sm.table2.sentence (@table2) #sm.claim.sentence (@certification) #sm.firmware.sentence
+  *What was found.* #sm.table2.sentence (@table2) #sm.claim.sentence (#ref(label(sm.claim.section))) #sm.firmware.sentence
   (@embedded) #sm.nmpc.sentence (@speed)
 
   #tbl(("finding", "ours", "reference", "ours / reference", "evidence"),
