@@ -152,7 +152,8 @@ def _certificates(facts: BundleFacts) -> list[str]:
               "**What the certificates do not cover**: runs longer than their run length, draws outside those boxes, "
               "another t_c, η or noise level, another plant than the simulated kite model, the Q15 build "
               "(`NN=q15`, never certified), other compilers or flags than the firmware's, the NACK paths (no "
-              "certificate run met one), and the timing of a real chip (QEMU counts instructions). A certificate's "
+              "certificate run met one: the host stops a run at any NACK but a retried bad CRC), and the timing "
+              "of a real chip (QEMU counts instructions). A certificate's "
               "bound is a statement about the probability over those draws, not about any single run.", ""]
     return lines
 
