@@ -182,12 +182,13 @@ def _make(top: Path, *targets: str) -> None:
     assert "warning" not in proc.stderr.replace("is not implemented and will always fail", ""), proc.stderr
 
 
-def _example(top: Path, x0, y, ctrl) -> tuple[np.ndarray, np.ndarray]:
-    """The host example's u (n,) and x_hat (n, 5) on a measurement sequence (floats passed as exact hex)."""
+def _example(top: Path, x0, y, ctrl, nn: str = "float") -> tuple[np.ndarray, np.ndarray]:
+    """The host example's u (n,) and x_hat (n, 5) on a measurement sequence (floats passed as exact hex), from its
+    ``nn`` build (``make host NN=<nn>``)."""
     hexf = lambda v: float(np.float32(v)).hex()  # noqa: E731
     text = " ".join(hexf(v) for v in x0) + "\n" + "".join(
         f"{int(c)} {hexf(a)} {hexf(b)}\n" for c, (a, b) in zip(ctrl, y))
-    out = subprocess.run([str(top / "build" / "host-float" / "example")], input=text, capture_output=True, text=True,
+    out = subprocess.run([str(top / "build" / f"host-{nn}" / "example")], input=text, capture_output=True, text=True,
                          check=True).stdout.splitlines()
     assert all(line.split()[1] == "ok" for line in out) and len(out) == len(y), out[:5]
     vals = np.array([[float.fromhex(v) for v in line.split()[2:]] for line in out])
@@ -220,8 +221,9 @@ def _smoke_bundle(smoke_run: Path) -> tuple[Path, dict]:
 @pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("arm-none-eabi-gcc") is None,
                     reason="needs gcc and arm-none-eabi-gcc")
 def test_smoke_bundle_computes_what_the_certified_firmware_computed(smoke_run, tmp_path):
-    """The host build of the pipeline's bundle, fed the HIL certificate's recorded measurements, gives the
-    firmware's inputs and estimates under QEMU (its campaign table) bit for bit."""
+    """The host build of the pipeline's bundle, fed the recorded measurements of every HIL campaign of the deployed
+    network (the certificate's among them; the Q15 build for the ``nnq`` ones), gives the firmware's inputs and
+    estimates under QEMU (the campaign tables) bit for bit."""
     cfg = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
     model = cfg["firmware"]["primary_model"]
     tarball, manifest = _smoke_bundle(smoke_run)
@@ -237,23 +239,26 @@ def test_smoke_bundle_computes_what_the_certified_firmware_computed(smoke_run, t
     assert (top / "certificate" / "guarantee.json").read_bytes() == (
         smoke_run / "results" / "verification" / "guarantee.json").read_bytes()
     _make(top, "host", "arm")
-    certs = {e["campaign"]: e for e in cfg["verification"]["certificates"].values()}
-    campaign = next(c for c in certs
-                    if cfg["campaigns"][c]["source"] == "hil" and cfg["campaigns"][c]["model"] == model)
-    spec = cfg["campaigns"][campaign]
-    table = pd.read_parquet(smoke_run / "results" / "campaigns" / f"{campaign}.parquet")
+    _make(top, "host", "NN=q15")
+    certified = {e["campaign"] for e in cfg["verification"]["certificates"].values()}
+    campaigns = {c: spec for c, spec in cfg["campaigns"].items() if spec["source"] == "hil" and spec["model"] == model}
+    assert certified & set(campaigns), "the smoke config must fly a certificate on the deployed firmware"
     boxes = DrawBoxes.from_config(cfg["draws"])
-    steps = 0
-    for run in sorted(table["run"].unique()):
-        rows = table[table["run"] == run].sort_values("t")
-        draw = draw_run(cfg["seed"], spec["draw_set"], int(run), boxes)
-        assert int(rows["seed"].iloc[0]) == draw.seed
-        x0 = initial_estimate(draw, cfg["ekf"]["P0"], cfg["ekf"]["E0_init"], cfg["ekf"]["v0_init"])
-        u, x_hat = _example(top, x0, rows[["y_theta", "y_phi"]].to_numpy(), rows["ctrl"].to_numpy())
-        np.testing.assert_array_equal(u, rows["u"].to_numpy())  # bit for bit: both are float32 values
-        np.testing.assert_array_equal(x_hat, rows[X_HAT].to_numpy())
-        steps += len(rows)
-    assert steps == spec["runs"] * round(spec["duration"] / cfg["sim"]["t_e"])
+    for campaign, spec in campaigns.items():
+        table = pd.read_parquet(smoke_run / "results" / "campaigns" / f"{campaign}.parquet")
+        nn = "q15" if spec["controller"] == "nnq" else "float"
+        steps = 0
+        for run in sorted(table["run"].unique()):
+            rows = table[table["run"] == run].sort_values("t")
+            draw = draw_run(cfg["seed"], spec["draw_set"], int(run), boxes)
+            assert int(rows["seed"].iloc[0]) == draw.seed
+            x0 = initial_estimate(draw, cfg["ekf"]["P0"], cfg["ekf"]["E0_init"], cfg["ekf"]["v0_init"])
+            u, x_hat = _example(top, x0, rows[["y_theta", "y_phi"]].to_numpy(), rows["ctrl"].to_numpy(), nn)
+            # bit for bit: both are float32 values, the table's as float64
+            np.testing.assert_array_equal(u, rows["u"].to_numpy(), err_msg=f"{campaign} run {run}")
+            np.testing.assert_array_equal(x_hat, rows[X_HAT].to_numpy(), err_msg=f"{campaign} run {run}")
+            steps += len(rows)
+        assert steps == spec["runs"] * round(spec["duration"] / cfg["sim"]["t_e"]), campaign
 
 
 def test_smoke_bundle_reproduces_byte_for_byte(smoke_run, tmp_path):
