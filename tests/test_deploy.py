@@ -26,6 +26,7 @@ import pandas as pd
 import pytest
 import yaml
 
+from towkite.artifacts import write_json_atomic
 from towkite.embedded import bundle as B
 from towkite.embedded.bundle_readme import NACK_WHEN, BundleFacts, bundle_readme, certificate_sentence
 from towkite.embedded.firmware import prepare_sources
@@ -47,8 +48,8 @@ SIZE = {"text": 13768, "data": 0, "bss": 1248, "stack_reserve": 4096, "flash_byt
         "total_bytes": 15016, "stack_high_water": 568,
         "q15": {"flash_bytes": 14292, "ram_static_bytes": 1248, "stack_high_water": 560, "total_bytes": 15540}}
 TIMING = {"cpi_assumed": 1.25, "clock_hz": 89e6, "icount_shift": 6, "steps": 20, "slack_period_ms": 50.0,
-          "nn_instructions": 55354, "nn_ms_at_89MHz": 0.7774, "ekf_instructions": 71938, "ekf_ms_at_89MHz": 1.0104,
-          "slack_ms_at_50ms": 48.18, "nnq_instructions": 3680, "nnq_ms_at_89MHz": 0.0517}
+          "nn_instructions": 55354, "nn_ms_at_clock": 0.7774, "ekf_instructions": 71938, "ekf_ms_at_clock": 1.0104,
+          "slack_ms_at_50ms": 48.18, "nnq_instructions": 3680, "nnq_ms_at_clock": 0.0517}
 DRAWS = {"E0": [4.0, 6.0], "v_m": [8.0, 12.0], "v_A": [0.0, 1.0], "v_f": [0.05, 0.15],
          "v_off": [0.0, 6.283185307179586], "theta0": [0.5, 0.7], "phi0": [-0.3, 0.3], "psi0": [-1.0, 1.0]}
 EKF = {"R": [0.01, 0.01], "E0_init": 5.0, "v0_init": 10.0, "P0": PAPER_EKF["P0"]}
@@ -120,9 +121,9 @@ def _bundle_inputs(root: Path, weights: dict) -> dict:
     image = root / "firmware.elf"
     image.write_bytes(b"image")
     cert = _certificate(network_sha256=sha, image_sha256=hashlib.sha256(b"image").hexdigest(), registered=False)
-    guarantee.write_text(json.dumps({"certificates": [cert, _certificate(name="other", network_sha256="0" * 64)]}))
-    (root / "size.json").write_text(json.dumps(SIZE))
-    (root / "timing.json").write_text(json.dumps(TIMING))
+    write_json_atomic({"certificates": [cert, _certificate(name="other", network_sha256="0" * 64)]}, guarantee)
+    write_json_atomic(SIZE, root / "size.json")
+    write_json_atomic(TIMING, root / "timing.json")
     return dict(model="nn_x", weights=root / "weights.json",
                 sources=[FIRMWARE_SRC / "src" / n for n in B.BUNDLE_SOURCES], generated=sorted(gen.iterdir()),
                 makefile=FIRMWARE_SRC / "bundle" / "Makefile", example=FIRMWARE_SRC / "bundle" / "main.c",

@@ -608,7 +608,7 @@ def test_summary_ratios_claim_firmware_and_nmpc():
     guarantee = {"certificates": [_summary_certificate(name="host", source="host"), _summary_certificate(
         registered=True, family="family-1", family_statements=3, family_confidence=0.9925)]}
     size = {"total_bytes": 15016}
-    timing = {"ekf_ms_at_89MHz": 1.0104, "nn_ms_at_89MHz": 0.7774}
+    timing = {"clock_hz": 89e6, "ekf_ms_at_clock": 1.0104, "nn_ms_at_clock": 0.7774}
     s = summary_data(cols, guarantee=guarantee, size=size, timing=timing, nmpc=None, nmpc_absent="make bench",
                      h_min=100.0)
     t2 = s["table2"]

@@ -117,6 +117,17 @@ HIL_ROUND_TRIP = f"{RESULTS}/bench/hil_round_trip_{{model}}.json"
 REPORT_PDF = f"{RESULTS}/report/report.pdf"
 REPORT_TYP = f"{RESULTS}/report/report.typ"
 REPORT_JSON = f"{RESULTS}/report/report.json"
+#: The generated sources of a network's firmware, under firmware_file(model, "gen/<name>") (rule codegen makes them;
+#: rule firmware builds from them and rule deploy ships them).
+FW_GEN_FILES = [
+    "ekf_model.c",
+    "ekf_model.h",
+    "ekf_params.h",
+    "nn_config.h",
+    "nn_weights.h",
+    "nn_tanh_table.h",
+    "nn_weights_q.h",
+]
 #: The deployment bundle's directory: towkite-controller-<first 12 hex of weights.json's SHA-256>.tar.gz and
 #: bundle.json naming it (the name depends on the trained weights, so the directory is the rule's output).
 DEPLOY_DIR = f"{RESULTS}/deploy"

@@ -1,11 +1,12 @@
 # Deployment stage: the certified controller's C (the files its firmware was built from), a Makefile, an example,
 # a README written from the data, and the certificate, as one deterministic tarball (towkite.embedded.bundle).
-# Included after firmware.smk (FW_CFG, FW_GEN_FILES) and verify.smk; common.smk provides every path.
+# Included after common.smk, which provides the validated `config`, the campaign specs, the certificates, FW_GEN_FILES
+# and every path.
 
 from towkite.embedded.bundle import BUNDLE_SOURCES
 
 #: The deployed network: the one whose firmware size.json and timing.json the report states.
-DEPLOY_MODEL = FW_CFG["primary_model"]
+DEPLOY_MODEL = config["firmware"]["primary_model"]
 #: The certificates that flew the deployed network's firmware: their images are checked against guarantee.json.
 _DEPLOY_FIRMWARE_CERTS = {
     name: campaign_image(CAMPAIGNS[entry["campaign"]])
@@ -15,9 +16,11 @@ _DEPLOY_FIRMWARE_CERTS = {
 
 
 rule deploy:
-    """The deployment bundle results/deploy/towkite-controller-<short sha256 of weights.json>.tar.gz."""
+    """The deployment bundle DEPLOY_DIR/towkite-controller-<first 12 hex of weights.json's SHA-256>.tar.gz."""
     input:
         weights=model_file(DEPLOY_MODEL, "weights.json"),
+        # rule train's SHA256SUMS beside it: the bundle ships the weights it lists
+        sums=model_file(DEPLOY_MODEL, "SHA256SUMS"),
         sources=[f"{FIRMWARE_SRC}/src/{name}" for name in BUNDLE_SOURCES],
         generated=expand(firmware_file(DEPLOY_MODEL, "gen/{name}"), name=FW_GEN_FILES),
         makefile=f"{BUNDLE_SRC}/Makefile",

@@ -18,17 +18,6 @@ wildcard_constraints:
     model=r"[A-Za-z0-9_\-]+",
 
 
-FW_GEN_FILES = [
-    "ekf_model.c",
-    "ekf_model.h",
-    "ekf_params.h",
-    "nn_config.h",
-    "nn_weights.h",
-    "nn_tanh_table.h",
-    "nn_weights_q.h",
-]
-
-
 rule codegen:
     input:
         weights=model_file("{model}", "weights.json"),

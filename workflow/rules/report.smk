@@ -87,8 +87,8 @@ if "fig_trajectory" in FIGURE_OUTPUTS:
     rule animation:
         """One run of Fig. 2's campaigns as an animated GIF, the RNMPC and the network side by side."""
         input:
-            camp_rnmpc=campaign_table(_FIGURE_CAMPAIGNS["rnmpc"]),
-            camp_nn=campaign_table(_FIGURE_CAMPAIGNS["nn"]),
+            camp_rnmpc=campaign_table(FIGURE_CAMPAIGNS["rnmpc"]),
+            camp_nn=campaign_table(FIGURE_CAMPAIGNS["nn"]),
         output:
             gif=report(KITE_GIF, category="Figures", caption="../report/kite.rst"),
         log:
@@ -97,7 +97,7 @@ if "fig_trajectory" in FIGURE_OUTPUTS:
             benchmark_file("animation")
         params:
             tables={k: v for k, v in report_tables().items() if k in ("camp_rnmpc", "camp_nn")},
-            campaigns=_FIGURE_CAMPAIGNS,
+            campaigns=FIGURE_CAMPAIGNS,
             run=REPORT["figure_run"],
             h_min=config["kite"]["h_min"],
         script:

@@ -23,7 +23,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from towkite.artifacts import write_json_atomic
+from towkite.artifacts import read_json_checked, write_json_atomic
 from towkite.embedded.bundle_readme import BundleFacts, bundle_readme
 from towkite.embedded.tarball import write_targz
 
@@ -140,7 +140,7 @@ def make_bundle(*, out_dir: str | os.PathLike, model: str, weights: str | os.Pat
     weights_bytes = Path(weights).read_bytes()
     weights_sha = _sha256(weights_bytes)
     name = BUNDLE_PREFIX + weights_sha[:SHORT_HASH_LEN]
-    guar = json.loads(Path(guarantee).read_text(encoding="utf-8"))
+    guar = read_json_checked(guarantee, "rule 'guarantee'", required=("certificates",))
     certs = network_certificates(guar, weights_sha)
     _check_image(certs, images)
     files: dict[str, str | os.PathLike] = {f"src/{Path(s).name}": s for s in sources}
@@ -149,8 +149,9 @@ def make_bundle(*, out_dir: str | os.PathLike, model: str, weights: str | os.Pat
                   "certificate/guarantee.json": guarantee})
     facts = BundleFacts(name=name, model=model, weights=json.loads(weights_bytes), weights_sha256=weights_sha,
                         t_e=float(t_e), ekf=dict(ekf), draws=dict(draws), h_min=float(h_min),
-                        size=json.loads(Path(size_json).read_text(encoding="utf-8")),
-                        timing=json.loads(Path(timing_json).read_text(encoding="utf-8")), certificates=certs)
+                        size=read_json_checked(size_json, "rule 'firmware'", required=("flash_bytes",)),
+                        timing=read_json_checked(timing_json, "rule 'firmware_timing'", required=("clock_hz",)),
+                        certificates=certs)
     readme = bundle_readme(facts, [*files, "README.md", "SHA256SUMS"])
     members = bundle_members(name, files, readme)
     out_dir = Path(out_dir)

@@ -190,7 +190,8 @@ def certified_claim(guarantee: Mapping[str, Any] | None, h_min: float,
 
 
 def firmware_findings(size: Mapping[str, Any] | None, timing: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The firmware's footprint [kB, 1 kB = 1000 B] and its EKF and network times [ms] against the paper's."""
+    """The firmware's footprint [kB, 1 kB = 1000 B] and its EKF and network times [ms at ``timing.json``'s clock]
+    against the paper's."""
     rows, parts = [], []
     if size is not None:
         kb = float(size["total_bytes"]) / 1000.0
@@ -199,10 +200,12 @@ def firmware_findings(size: Mapping[str, Any] | None, timing: Mapping[str, Any] 
         parts.append(f"a footprint of {sig(kb, 3)} kB ({_ratio_text(r)} × the paper's {plain(TEXT['footprint_kB'])} "
                      "kB)")
     if timing is not None:
-        for key, label, paper in (("ekf_ms_at_89MHz", "EKF step", TEXT["ekf_ms"]),
-                                  ("nn_ms_at_89MHz", "network call", TEXT["nn_ms"])):
+        clock = plain(float(timing["clock_hz"]) / 1e6)
+        for key, label, paper in (("ekf_ms_at_clock", "EKF step", TEXT["ekf_ms"]),
+                                  ("nn_ms_at_clock", "network call", TEXT["nn_ms"])):
             r = ratio(timing[key], paper)
-            rows.append(_row(f"{label} at {plain(TEXT['clock_MHz'])} MHz [ms]", sig(timing[key], 3), plain(paper), r,
+            at_paper = "" if clock == plain(TEXT["clock_MHz"]) else f" (paper at {plain(TEXT['clock_MHz'])} MHz)"
+            rows.append(_row(f"{label} at {clock} MHz [ms]{at_paper}", sig(timing[key], 3), plain(paper), r,
                              "embedded"))
             parts.append(f"{sig(timing[key], 3)} ms per {label} ({_ratio_text(r)} × the paper's {plain(paper)} ms)")
     sentence = ("The firmware has " + ", ".join(parts) + ", times estimated from QEMU's instruction counts."
