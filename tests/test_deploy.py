@@ -96,7 +96,8 @@ def test_readme_states_the_data_and_every_nack():
                                               family_statements=3, family_confidence=0.9925, reproduces=True)]),
                          ["Makefile", "src/ekf.c"])
     for piece in ("t_e = 0.05 s", "every 3 steps (t_c = 0.15 s", "y = [θ, φ] [rad]", "13,768", "1,248", "568",
-                  "71,938 instructions, 1.01 ms", "55,354 instructions, 0.777 ms", "≥ 0.994", "99.75 %",
+                  "71,938 instructions ≈ 89,922 cycles, 1.01 ms", "55,354 instructions ≈ 69,192 cycles, 0.777 ms",
+                  "≥ 0.994", "99.75 %",
                   "ledger row 7", "`hil@abc`", "≥ 99.25 %", "1000 runs", "70 s each", "η = 5.5 m",
                   "wind phase v_off: [0, 6.283] rad", "do not cover", "- `src/ekf.c`", "[`theta_hat`, `phi_hat`"):
         assert piece in text, piece

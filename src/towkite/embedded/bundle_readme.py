@@ -185,12 +185,19 @@ def _b(value: Any) -> str:
     return "–" if value is None else f"{int(value):,}"
 
 
+def _work(t: Mapping[str, Any], tag: str) -> str:
+    """``<n> instructions ≈ <n × cpi> cycles, <ms>`` of one part of ``timing.json`` (``ekf``, ``nn``, ``nnq``)."""
+    n, cpi = t.get(f"{tag}_instructions"), t.get("cpi_assumed")
+    if n is None:
+        return "–"
+    cycles = f" ≈ {_b(round(float(n) * float(cpi)))} cycles" if cpi is not None else ""
+    return f"{_b(n)} instructions{cycles}, {_ms(t.get(f'{tag}_ms_at_clock'))}"
+
+
 def _footprint(facts: BundleFacts) -> list[str]:
     s, t = facts.size, facts.timing
     q = s.get("q15") or {}
     clock = float(t["clock_hz"]) / 1e6 if t.get("clock_hz") else None
-    nnq = (f"{_b(t.get('nnq_instructions'))} instructions, {_ms(t.get('nnq_ms_at_clock'))}"
-           if t.get("nnq_instructions") is not None else "–")
     return [
         "## Footprint and time on target", "",
         "Figures of the certified firmware image (with its startup, UART driver and wire protocol, so an upper "
@@ -200,8 +207,8 @@ def _footprint(facts: BundleFacts) -> list[str]:
         f"| static RAM (data + bss) [B] | {_b(s.get('ram_static_bytes'))} | {_b(q.get('ram_static_bytes'))} |",
         f"| stack high-water mark [B] (of {_b(s.get('stack_reserve'))} reserved) | {_b(s.get('stack_high_water'))} "
         f"| {_b(q.get('stack_high_water'))} |",
-        f"| EKF step | {_b(t.get('ekf_instructions'))} instructions, {_ms(t.get('ekf_ms_at_clock'))} | the same |",
-        f"| network call | {_b(t.get('nn_instructions'))} instructions, {_ms(t.get('nn_ms_at_clock'))} | {nnq} |",
+        f"| EKF step | {_work(t, 'ekf')} | the same |",
+        f"| network call | {_work(t, 'nn')} | {_work(t, 'nnq')} |",
         "",
         f"Times are the largest instruction counts over {t.get('steps', '–')} steps under QEMU (`-icount shift="
         f"{t.get('icount_shift', '–')}`) × {_g(t.get('cpi_assumed'))} cycles per instruction (assumed) at "
