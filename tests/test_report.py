@@ -196,7 +196,8 @@ def test_figures_kept_under_results_figures(smoke_run):
     figures = smoke_run / "results" / "figures"
     names = ["fig2_trajectory.png", "fig3_timeseries.png", "eta_sweep.png", "dips.png"] + [
         f"loss_{m}.png" for m in cfg["models"]]
-    assert sorted(p.name for p in figures.iterdir()) == sorted(names)
+    assert sorted(p.name for p in figures.iterdir()) == sorted([*names, "kite.gif"])  # the animation beside them
+    assert (figures / "kite.gif").read_bytes()[:6] == b"GIF89a"
     for name in names:
         data = (figures / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
