@@ -303,6 +303,28 @@ def _wait_exit(pid: int, timeout_s: float) -> int | None:
     return None
 
 
+def _package_pythonpath() -> str:
+    """PYTHONPATH for a host process: the towkite the tests import, then the caller's path."""
+    return os.pathsep.join([str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])
+
+
+def _sigkilled_host(script: str, elf: Path, env: dict, started):
+    """Run ``script`` on ``elf`` as a host process, hand the first line it prints to ``started`` (which checks it
+    and returns what the test needs), SIGKILL the host and reap it; returns ``started``'s result."""
+    host = subprocess.Popen([sys.executable, "-c", script, str(elf)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        line = host.stdout.readline()  # QEMU's start is bounded by START_TIMEOUT_S
+        assert line, f"the host process printed nothing (exit code {host.poll()})"
+        result = started(line)
+        os.kill(host.pid, signal.SIGKILL)
+        host.wait(timeout=10)
+        return result
+    finally:
+        if host.poll() is None:
+            host.kill()
+            host.wait()
+
+
 #: A host process that starts QEMU on ``argv[1]``, prints QEMU's pid and socket path, and waits to be killed.
 _HOST_SCRIPT = """
 import sys, time
@@ -318,27 +340,19 @@ time.sleep(120)
 def test_qemu_dies_with_its_host_and_a_normal_close_reaps_it(elfs):
     """SIGKILL of the host (the HIL job) must not leave QEMU running or its socket behind; a normal close
     reaps QEMU (no zombie left)."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(Path(towkite.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": _package_pythonpath()}
     _child_subreaper(True)
     qemu_pid = watchdog = None
     try:
-        host = subprocess.Popen([sys.executable, "-c", _HOST_SCRIPT, str(elfs["float"])], stdout=subprocess.PIPE,
-                                text=True, env=env)
-        try:
-            line = host.stdout.readline()  # QEMU's start is bounded by START_TIMEOUT_S
-            assert line, f"the host process printed nothing (exit code {host.poll()})"
+
+        def started(line):
             pid_text, address = line.split()
-            qemu_pid = int(pid_text)
-            watchdog = os.getpgid(qemu_pid)  # the leader of QEMU's process group
-            assert watchdog not in (os.getpgrp(), qemu_pid), "QEMU does not run in a group of its own"
+            watchdog = os.getpgid(int(pid_text))  # the leader of QEMU's process group
+            assert watchdog not in (os.getpgrp(), int(pid_text)), "QEMU does not run in a group of its own"
             assert not os.path.exists(address), f"the socket {address} outlived the connection to it"
-            os.kill(host.pid, signal.SIGKILL)
-            host.wait(timeout=10)
-        finally:
-            if host.poll() is None:
-                host.kill()
-                host.wait()
+            return int(pid_text), watchdog, address
+
+        qemu_pid, watchdog, address = _sigkilled_host(_HOST_SCRIPT, elfs["float"], env, started)
         status = _wait_exit(qemu_pid, 5.0)  # QEMU is an orphan now, adopted by this process
         assert status is not None, f"QEMU (pid {qemu_pid}) outlived its SIGKILLed host by 5 s"
         assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
@@ -407,25 +421,16 @@ def test_qemu_behind_a_wrapper_dies_with_its_sigkilled_host(tmp_path, elfs, monk
     wrapper.chmod(0o755)
     env = {**os.environ, "TOWKITE_QEMU": str(wrapper), "TOWKITE_TEST_REAL_QEMU": shutil.which("qemu-system-arm"),
            "TOWKITE_TEST_MARKER": marker, "PATH": f"{wrapper_dir}{os.pathsep}{os.environ['PATH']}",
-           "PYTHONPATH": os.pathsep.join([str(Path(towkite.__file__).resolve().parents[1]),
-                                          os.environ.get("PYTHONPATH", "")])}
+           "PYTHONPATH": _package_pythonpath()}
     group = None
     try:
-        host = subprocess.Popen([sys.executable, "-c", _GROUP_HOST_SCRIPT, str(elfs["float"])],
-                                stdout=subprocess.PIPE, text=True, env=env)
-        try:
-            line = host.stdout.readline()
-            assert line, f"the host process printed nothing (exit code {host.poll()})"
-            pid, group = (int(v) for v in line.split())
-            if group == os.getpgrp():
-                group = None  # QEMU in the test's own group: look for the marker only
+
+        def started(line):
+            _pid, group = (int(v) for v in line.split())
             assert _processes_of(marker, None), "the wrapper's QEMU is not running"
-            os.kill(host.pid, signal.SIGKILL)
-            host.wait(timeout=10)
-        finally:
-            if host.poll() is None:
-                host.kill()
-                host.wait()
+            return None if group == os.getpgrp() else group  # in the test's own group: look for the marker only
+
+        group = _sigkilled_host(_GROUP_HOST_SCRIPT, elfs["float"], env, started)
         end = time.monotonic() + 5.0
         while _processes_of(marker, group) and time.monotonic() < end:
             time.sleep(0.05)
