@@ -31,9 +31,10 @@ def _network(campaign):
     return file_sha256(path) if path else None
 
 
+recorded = {c: _network(c) for c in evaluated}  # each file hashed once
 # a HIL certificate's table records its firmware image's hash, which the ledger's registration may state
-images = {c: _network(c) if smk.params.all_specs[c]["source"] == "hil" else None for c in evaluated}
-records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=_network(c),
+images = {c: recorded[c] if smk.params.all_specs[c]["source"] == "hil" else None for c in evaluated}
+records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), network_sha256=recorded[c],
                            depends=smk.params.depends[c])
            for c, path in evaluated.items()}
 # a certificate names its network by its weights.json (the same bytes in every checkout)
