@@ -233,15 +233,43 @@ def test_the_readme_example_runs_on_the_smoke_results(smoke_run, monkeypatch, ca
 
 
 @pytest.mark.slow
-def test_fly_gives_the_pipelines_campaign_table(smoke_run):
-    """A config's host network campaign, flown through the API with its settings, is its table (solve_s aside)."""
-    import yaml
+def test_fly_gives_the_pipelines_campaign_table(smoke_run, tmp_path):
+    """A config's host network campaign, flown through the API with its settings in a process started on the pinned
+    processor paths (as the pipeline's jobs are), is its table (solve_s aside)."""
+    import os
+    import subprocess
+    import sys
 
-    config = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
+    from towkite.pinning import pinned_environment
+
+    script = (
+        "import sys, yaml, towkite\n"
+        "root, name, out = sys.argv[1:]\n"
+        "config = yaml.safe_load(open(f'{root}/config/smoke.yaml'))\n"
+        "spec = config['campaigns'][name]\n"
+        "runs = towkite.fly(f\"{root}/results/models/{spec['model']}\", config=config, draw_set=spec['draw_set'],\n"
+        "                   runs=spec['runs'], t_c=spec['t_c'], noise_std=spec['noise_std'],\n"
+        "                   duration=spec['duration'], eta=spec['eta'], campaign=name)\n"
+        "assert runs.attrs['unpinned'] == [], runs.attrs['unpinned']\n"
+        "runs.to_parquet(out)\n")
+    env = {**os.environ, **pinned_environment(os.environ)}
     for name in ("nn_eta0_tc150", "nn_eta0_x3u_tc150"):  # x3 and x3u
-        spec = config["campaigns"][name]
-        network = towkite.load_controller(smoke_run / "results" / "models" / spec["model"])
-        runs = towkite.fly(network, config=config, draw_set=spec["draw_set"], runs=spec["runs"], t_c=spec["t_c"],
-                           noise_std=spec["noise_std"], duration=spec["duration"], eta=spec["eta"], campaign=name)
+        out = tmp_path / f"{name}.parquet"
+        proc = subprocess.run([sys.executable, "-c", script, str(smoke_run), name, str(out)], env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        runs = pd.read_parquet(out)
         table = pd.read_parquet(smoke_run / "results" / "campaigns" / f"{name}.parquet")
         pd.testing.assert_frame_equal(runs.drop(columns="solve_s"), table.drop(columns="solve_s"), check_exact=True)
+
+
+def test_fly_states_whether_its_process_runs_the_pinned_processor_paths(tmp_path, monkeypatch):
+    from towkite import pinning
+
+    network = towkite.load_controller(write_model(tmp_path))
+    monkeypatch.setattr(pinning, "start_environment", lambda: {"MKL_CBWR": "AUTO"})
+    loose = towkite.fly(network, config=SMOKE, draw_set="test", runs=1, duration=0.2)
+    assert any("MKL_CBWR='AUTO'" in p for p in loose.attrs["unpinned"])
+    monkeypatch.setattr(pinning, "start_environment", lambda: pinning.pinned_environment({}))
+    monkeypatch.setattr(pinning, "TORCH_CAPABILITY", __import__("torch").backends.cpu.get_cpu_capability().lower())
+    assert towkite.fly(network, config=SMOKE, draw_set="test", runs=1, duration=0.2).attrs["unpinned"] == []

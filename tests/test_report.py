@@ -50,7 +50,7 @@ def _logged(root: Path) -> dict[str, dict]:
     """What the report job was given (logged by workflow/scripts/report.py, one JSON object per line)."""
     log = (root / "results" / "logs" / "report.log").read_text(encoding="utf-8")
     return {key: json.loads(re.search(rf" {key}: (\{{.*\}})$", log, re.M).group(1))
-            for key in ("inputs", "settings", "context", "producers")}
+            for key in ("inputs", "settings", "context", "producers", "dispatch")}
 
 
 @pytest.fixture(scope="module")
@@ -222,7 +222,8 @@ def test_report_pdf_byte_identical_on_rerun(smoke_copy, run_snakemake):
     # and built a third time directly from the library, into other files, from what the job was given
     job = _logged(smoke_copy)
     inputs = {k: str(smoke_copy / v) for k, v in job["inputs"].items()}
-    prov = R.report_provenance(json.loads(first["report.json"])["provenance"]["config_sha256"], smoke_copy)
+    prov = R.report_provenance(json.loads(first["report.json"])["provenance"]["config_sha256"], smoke_copy, inputs,
+                               job["dispatch"])
     again = {"json": out / "again.json", "typ": out / "again.typ", "pdf": out / "again.pdf"}
     R.make_report(inputs, job["settings"], D.ReportContext(**job["context"]), prov, again, smoke_copy,
                   job["producers"])
@@ -522,7 +523,7 @@ def test_provenance_has_no_time():
     prov = collect(cfg)
     assert set(prov) == {"git", "config_sha256", "packages", "machine"}
     assert not re.search(r"\d\d:\d\d:\d\d", json.dumps(prov))
-    assert set(R.report_provenance("abc", ".")) == set(prov)
+    assert set(R.report_provenance("abc", ".")) == set(prov) | {"dispatch", "deployed"}
 
 
 def test_a_fitted_p_sat_curve_is_read_at_the_chosen_eta_and_at_the_level(tmp_path):

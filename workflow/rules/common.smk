@@ -10,6 +10,7 @@ from towkite.config_limits import check_limits
 from towkite.config_yaml import check_config_files, check_config_overrides
 from towkite.configuration import check_references, validate_config
 from towkite.embedded.session import HilSettings
+from towkite.pinning import pin_environment
 from towkite.policy.dataset import initial_model, training_campaigns
 from towkite.report.document import template_path
 from towkite.report.settings import report_settings
@@ -18,6 +19,12 @@ from towkite.sim.dependencies import SIMULATOR_VERSION, campaign_dependencies, c
 from towkite.verify.certificates import check_certification, check_fresh_draws
 from towkite.verify.ledger import read_ledger
 from towkite.verify.settings import VerificationSettings
+
+# The same bits on every processor: torch, MKL, numpy and glibc's libm pick their code by the processor, and their
+# AVX2/FMA/AVX-512 paths round differently. Every job starts on the paths every x86-64-v2 processor takes
+# (towkite.pinning), whatever the user's shell sets; the scripts that make bits refuse to run otherwise. Here, so
+# that every rule file, included with this one, runs its jobs pinned.
+pin_environment()
 
 # The config files (and --config values) read again, refusing a key given twice (Snakemake's loader keeps the
 # last one silently); then the closed schema, strictly (integers are integers, numbers are finite, patterns match
@@ -311,7 +318,22 @@ def report_inputs(wildcards):
             inputs[name] = path
     if os.path.exists(README_MD):
         inputs["readme"] = README_MD
+    inputs.update(deployed_artifacts())
     return inputs
+
+
+def deployed_artifacts():
+    """What the certificates fly, hashed in the report's provenance: ``deployed_weights`` (the host certificate's
+    network) and ``deployed_image`` (the HIL certificate's firmware image)."""
+    out = {}
+    for entry in VERIFICATION.certificates.values():
+        spec = CAMPAIGNS.get(entry["campaign"])
+        if spec is None or spec.model is None:
+            continue
+        if spec.source == "hil":
+            out.setdefault("deployed_image", campaign_image(spec))
+        out.setdefault("deployed_weights", model_file(spec.model, "weights.json"))
+    return out
 
 
 def report_producers(wildcards, input):

@@ -1,9 +1,11 @@
 """Rule fit_psat: label the η-sweep, fit p_sat(η) (SVM, GP), choose the backoff η."""
 
+from towkite.pinning import require_pinned
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record
 from towkite.verify.psat import fit_psat_from_files
 
+require_pinned("rule fit_psat")  # the same bits on every processor (towkite.pinning)
 rule_logger(snakemake)
 depends = snakemake.params.depends  # campaign -> the section hashes its table must record
 check_record(snakemake.input.campaign, snakemake.params.campaign, snakemake.params.spec,

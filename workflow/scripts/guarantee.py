@@ -1,6 +1,7 @@
 """Rule guarantee: Clopper–Pearson bounds per listed campaign, the certificates and the network's progress."""
 
 from towkite.artifacts import read_json_checked
+from towkite.pinning import require_pinned
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record, file_sha256
 from towkite.verify.certificates import certification, plot_dips
@@ -8,6 +9,7 @@ from towkite.verify.guarantee import guarantee_from_files
 from towkite.verify.labels import read_campaign
 from towkite.verify.ledger import read_ledger
 
+require_pinned("rule guarantee")  # the same bits on every processor (towkite.pinning)
 smk = snakemake
 log = rule_logger(smk)
 names, paths = list(smk.params.names), list(smk.input.campaigns)

@@ -3,6 +3,7 @@
 import json
 import os
 
+from towkite.pinning import dispatch_facts
 from towkite.report.data import ReportContext
 from towkite.report.document import make_report, report_provenance
 from towkite.scripting import rule_logger
@@ -17,7 +18,10 @@ inputs = dict(smk.input.items())
 for name, value in (("inputs", inputs), ("settings", params.settings), ("context", params.context),
                     ("producers", params.producers)):
     log.info("%s: %s", name, json.dumps(value))
+dispatch = dispatch_facts()  # the processor paths this job runs, which the provenance states
+log.info("dispatch: %s", json.dumps(dispatch))
 root = os.getcwd()
-make_report(inputs, params.settings, ReportContext(**params.context), report_provenance(params.config_sha256, root),
+provenance = report_provenance(params.config_sha256, root, inputs, dispatch)
+make_report(inputs, params.settings, ReportContext(**params.context), provenance,
             {"json": smk.output.json, "typ": smk.output.typ, "pdf": smk.output.pdf}, root, params.producers)
 log.info("wrote %s", list(smk.output))

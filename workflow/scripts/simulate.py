@@ -3,11 +3,13 @@
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 from towkite.campaign import SELECTION_COLUMNS, CampaignSpec, simulate_shard, worst_runs
 from towkite.integrity import check_sums
+from towkite.pinning import require_pinned
 from towkite.scripting import rule_logger
 from towkite.sim.dependencies import campaign_dependencies
 from towkite.sim.records import RECORD_KEY, campaign_record, check_record, failure_counts, file_sha256
 from towkite.verify.backoff import read_backoff
 
+require_pinned("rule simulate")  # the same bits on every processor (towkite.pinning)
 log = rule_logger(snakemake)
 inputs = snakemake.input
 campaign, shard = snakemake.wildcards.campaign, int(snakemake.wildcards.shard)

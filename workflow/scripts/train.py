@@ -5,10 +5,12 @@ from pathlib import Path
 import torch
 
 from towkite.artifacts import read_parquet_checked
+from towkite.pinning import require_pinned
 from towkite.policy.training import TrainConfig, train_and_save
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record
 
+require_pinned("rule train")  # the same bits on every processor (towkite.pinning)
 smk = snakemake
 log = rule_logger(smk)
 for path, name, spec, depends in zip(smk.input.campaigns, smk.params.campaigns, smk.params.specs, smk.params.depends,

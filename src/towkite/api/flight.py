@@ -17,6 +17,7 @@ import yaml
 
 from towkite.api.controller import Controller, load_controller
 from towkite.campaign import simulate_shard
+from towkite.pinning import unpinned
 from towkite.sim.closed_loop import LoopTiming
 
 #: The config sections a flight reads (the plant, the EKF, the draws and their seed).
@@ -82,7 +83,11 @@ def fly(controller: Controller | str | Path, *, config: str | Path | Mapping[str
     pandas.DataFrame
         One row per plant step of every run, the columns of a campaign table (the data contract, docs/design.md),
         ordered by run and time; ``solve_s`` [s] is each run's share of the network's evaluation. ``attrs["spec"]``
-        is the campaign entry it flew, ``attrs["network_sha256"]`` the SHA-256 of the weights.
+        is the campaign entry it flew, ``attrs["network_sha256"]`` the SHA-256 of the weights, and
+        ``attrs["unpinned"]`` what in this process does not run the pinned processor paths
+        (:func:`towkite.pinning.unpinned`): when it is empty the rows are the pipeline's bits on any x86-64
+        processor; otherwise they may differ from them in the last bits. To pin, start Python with
+        :func:`towkite.pinning.pinned_environment` set (the Snakefile does this for every job).
 
     Raises
     ------
@@ -116,5 +121,5 @@ def fly(controller: Controller | str | Path, *, config: str | Path | Mapping[str
     flight = {key: cfg[key] for key in CONFIG_SECTIONS}
     flight["campaigns"] = {campaign: spec}
     frame = simulate_shard(flight, campaign, 0, weights=controller.weights)
-    frame.attrs.update(spec=spec, network_sha256=controller.sha256)
+    frame.attrs.update(spec=spec, network_sha256=controller.sha256, unpinned=unpinned())
     return frame

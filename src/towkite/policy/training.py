@@ -35,6 +35,7 @@ import torch
 
 from towkite.artifacts import replace_atomic
 from towkite.integrity import SUMS_NAME, check_sums, sealed_json_text, sums_text
+from towkite.pinning import unpinned
 from towkite.policy.dataset import WRAP_PSI, Pairs, build_pairs, pool_pairs, split_by_run
 from towkite.policy.network import WEIGHTS_FORMAT, feature_columns, make_weights
 from towkite.sim.draws import SEED_MAX
@@ -297,6 +298,10 @@ def train_model(pairs: Pairs, cfg: TrainConfig,
     TrainResult
         Deterministic for a given ``pairs`` and ``cfg`` (torch deterministic algorithms, seeded RNGs).
     """
+    off_pin = unpinned(torch_loaded=True)
+    if off_pin:  # the rule refuses (towkite.pinning.require_pinned); a direct call trains, processor-dependent
+        LOG.warning("training off the pinned processor paths (%s): the network's bits depend on this processor; "
+                    "run it through the Snakefile, which pins them (towkite.pinning)", "; ".join(off_pin))
     if pairs.features != cfg.features:
         raise ValueError(f"pairs have features {pairs.features!r} but the config asks for {cfg.features!r}")
     train_mask, val_mask = split_by_run(pairs.group, cfg.val_fraction, cfg.seed)

@@ -15,7 +15,9 @@ The artifacts arrive as a mapping of named inputs, made by the workflow:
 * ``fw_size``, ``fw_timing``, ``fw_round_trip`` — the firmware's footprint, time on target and HIL round trip;
 * ``hil_agreement``, ``nmpc_bench``, ``nn_bench``, ``nmpc_quality`` — optional: present only when the workflow
   declares them;
-* ``readme`` — config/README.md, the decisions table.
+* ``readme`` — config/README.md, the decisions table;
+* ``deployed_weights``, ``deployed_image`` — the certified network's weights.json and the firmware image its HIL
+  certificate flies (their SHA-256 go into the provenance).
 
 Every input but ``table2`` may be absent; its section then says what is missing.
 """
@@ -687,7 +689,30 @@ def _provenance(prov: Mapping[str, Any]) -> dict[str, Any]:
             "machine": {"system": str(mach.get("system", "–")), "arch": str(mach.get("machine", "–")),
                         "cpu": str(mach.get("cpu", "–")), "logical_cpus": plain(mach.get("logical_cpus")),
                         "python": str(mach.get("python", "–"))},
-            "packages": [{"package": k, "version": str(v)} for k, v in (prov.get("packages") or {}).items()]}
+            "packages": [{"package": k, "version": str(v)} for k, v in (prov.get("packages") or {}).items()],
+            "deployed": [{"what": str(d["what"]), "sha256": str(d["sha256"])} for d in prov.get("deployed") or []],
+            "dispatch": _dispatch(prov.get("dispatch") or {})}
+
+
+def _dispatch(facts: Mapping[str, Any]) -> list[dict[str, str]]:
+    """The processor paths the run pinned (:func:`towkite.pinning.dispatch_facts`), one row per library."""
+    if not facts:
+        return []
+    branch = facts.get("mkl_cbwr_branch")
+    branch_text = {3: "COMPATIBLE (3)", 2: "AUTO (2)", 1: "off (1)"}.get(branch, str(branch))
+    numpy_targets = facts.get("numpy_dispatch")
+    return [
+        {"library": "torch", "path": f"kernels {facts.get('torch_capability')}",
+         "switch": f"ATEN_CPU_CAPABILITY={facts.get('ATEN_CPU_CAPABILITY')}"},
+        {"library": "MKL (torch's)", "path": f"CNR branch {branch_text}",
+         "switch": f"MKL_CBWR={facts.get('MKL_CBWR')}"},
+        {"library": "numpy", "path": "baseline X86_V2" if numpy_targets == [] else f"dispatch {numpy_targets}",
+         "switch": f"NPY_DISABLE_CPU_FEATURES={facts.get('NPY_DISABLE_CPU_FEATURES')}"},
+        {"library": "glibc libm", "path": "SSE2 variants" if facts.get("pinned") else "as the processor picks",
+         "switch": f"GLIBC_TUNABLES={facts.get('GLIBC_TUNABLES')}"},
+        {"library": "OpenBLAS (numpy's)", "path": "the machine's kernel (not pinned)",
+         "switch": f"OPENBLAS_CORETYPE={facts.get('OPENBLAS_CORETYPE')}"},
+    ]
 
 
 # ------------------------------------------------------------------------------------------------ the report

@@ -15,9 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from towkite.artifacts import read_json_checked, write_bytes_atomic, write_text_atomic
-from towkite.integrity import sealed_json_text
+from towkite.embedded.firmware import image_sha256
+from towkite.integrity import check_sums, sealed_json_text
+from towkite.pinning import dispatch_facts
 from towkite.provenance import git_info, machine_info, package_versions
 from towkite.report.data import ReportContext, build_report_data
+from towkite.sim.records import file_sha256
 
 __all__ = ["MissingArtifactError", "check_inputs", "compile_pdf", "make_report", "report_provenance",
            "template_path"]
@@ -60,13 +63,47 @@ def check_inputs(inputs: Mapping[str, str], producers: Mapping[str, str]) -> Non
         raise MissingArtifactError("report: missing input(s); run what makes each:\n" + "\n".join(lines))
     for name, path in inputs.items():  # an empty, corrupt or NaN-holding JSON input is named, never half-read
         if str(path).endswith(".json"):
-            read_json_checked(path, producers.get(name, f"the workflow (snakemake --force {path})"))
+            maker = producers.get(name, f"the workflow (snakemake --force {path})")
+            if Path(path).name == "weights.json":  # a network's: unsealed, checked against its folder's sidecar
+                read_json_checked(path, maker, checksum=False)
+                check_sums(path, f"rerun {maker}", required=True)
+            else:
+                read_json_checked(path, maker)
 
 
-def report_provenance(config_sha256: str, repo_dir: str | os.PathLike) -> dict[str, Any]:
-    """Provenance of the report: git commit of ``repo_dir``, the config's hash, package versions, machine."""
+def report_provenance(config_sha256: str, repo_dir: str | os.PathLike, inputs: Mapping[str, str] | None = None,
+                      dispatch: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Provenance of the report.
+
+    Parameters
+    ----------
+    config_sha256 : str
+        The config's hash.
+    repo_dir : path-like
+        The checkout (its git commit).
+    inputs : mapping, optional
+        The report's inputs: ``deployed_weights`` and ``deployed_image``, when present, are hashed.
+    dispatch : mapping, optional
+        The processor paths to state (default: this process's, :func:`towkite.pinning.dispatch_facts`; the
+        report job logs its own, so that a replay states the job's).
+
+    Returns
+    -------
+    dict
+        ``git``, ``config_sha256``, ``packages``, ``machine``, ``dispatch`` (the pinned processor paths,
+        :func:`towkite.pinning.dispatch_facts`) and ``deployed`` (what the certificates fly, with its SHA-256).
+    """
+    inputs = inputs or {}
+    deployed = []
+    if inputs.get("deployed_weights"):
+        path = Path(inputs["deployed_weights"])
+        deployed.append({"what": f"network {path.parent.name}/{path.name}", "sha256": file_sha256(path)})
+    if inputs.get("deployed_image"):
+        path = Path(inputs["deployed_image"])
+        deployed.append({"what": f"firmware {path.parent.name}/{path.name}", "sha256": image_sha256(path)})
     return {"git": git_info(repo_dir), "config_sha256": config_sha256, "packages": package_versions(),
-            "machine": machine_info()}
+            "machine": machine_info(), "dispatch": dict(dispatch_facts() if dispatch is None else dispatch),
+            "deployed": deployed}
 
 
 def compile_pdf(typ_path: str | os.PathLike, pdf_path: str | os.PathLike, root: str | os.PathLike,

@@ -530,7 +530,15 @@ the machine is where the times of @speed were measured.
   [Config SHA-256], raw(pv.config_sha256),
   [Machine], [#pv.machine.system, #pv.machine.arch, #pv.machine.cpu, #pv.machine.logical_cpus logical CPUs,
     Python #pv.machine.python],
+  ..pv.deployed.map(d => ([Deployed #d.what], raw(d.sha256))).flatten(),
 )))
+
+#if pv.dispatch.len() > 0 [
+  The libraries ran the paths every x86-64-v2 processor takes, so that another processor gives the same bits
+  (the Snakefile sets the switches for every job; the rules that make bits refuse to run without them):
+  #tbl(("library", "path", "switch"), pv.dispatch.map(r => (r.library, r.path, raw(r.switch))),
+    columns: (auto, auto, 1fr), size: 7.5pt, left: 3)
+]
 
 #let per = calc.ceil(pv.packages.len() / 3)
 #block(breakable: false, grid(columns: (1fr,) * 3, column-gutter: 10pt,
