@@ -101,6 +101,7 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
   joint_certificates: [host, hil]   # both hold with confidence >= 1 - Σ δ over their families' statements (Bonferroni)
   ledger: verification/ledger.csv   # registered statements, results, spent draw sets (config/README.md#verification-ledger)
   family: {name: family-1, delta: 0.0025, budget: 20}   # new statements: all hold together with >= 1 - 20 x 0.0025 = 95 %
+  figure_eight: {window_s: 30.0, min_span_rad: 4.2, max_winding_rad: 7.0}   # lost iff ψ spans less, or winds more, over [0, window_s) [s, rad] (config/README.md#verification-figure_eight)
   sweep_campaign: eta_sweep # campaign whose merged table feeds fit_psat (η per run from U[0, 10])
   window_s: 70.0            # γ_h = +1 iff h >= h_min on t in [0, window_s) [s]; ≤ the sweep's duration;
                             # 70 s = the runs the backoff protects (30 s left violations: config/README.md#verification-window_s)

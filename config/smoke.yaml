@@ -80,6 +80,7 @@ verification:
   joint_certificates: [host, hil]
   ledger: tests/fixtures/smoke-ledger.csv   # the smoke run's own ledger (a fixture), never the paper's
   family: {name: family-1, delta: 0.0025, budget: 20}
+  figure_eight: {window_s: 3.0, min_span_rad: 0.0, max_winding_rad: 7.0}   # 3 s runs: shorter than one figure, so no span is required
   sweep_campaign: eta_sweep
   window_s: 2.0             # must not exceed the smoke sweep's duration
   eta_grid_m: 0.5

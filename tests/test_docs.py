@@ -39,7 +39,7 @@ USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 #: entries of :data:`USER_NAMED`, whose fields are table rows too).
 FIELD_TABLES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
                 ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
-                ("verification", "family")}
+                ("verification", "family"), ("verification", "figure_eight")}
 #: Mappings whose keys are not config keys (fatrop's own options): the mapping has its entry, its keys none.
 FREE_MAPPINGS = {("nmpc", "fatrop_extra")}
 NAME = "<name>"

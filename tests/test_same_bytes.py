@@ -1,7 +1,8 @@
 """The same bits on every processor: the smoke config's bit-making stages, as this machine runs them and as a
 processor without anything above x86-64-v2 would, give the same artifacts.
 
-The second run masks, in its environment, every feature above x86-64-v2 that this machine has, for each
+The first run is the session's smoke run (``smoke_run`` in conftest.py), as the machine chooses; the second, in a
+fresh copy, makes the stages below again and masks, in its environment, every feature above x86-64-v2 that this machine has, for each
 library that dispatches on the processor: torch (``ATEN_CPU_CAPABILITY=default``), MKL
 (``MKL_ENABLE_INSTRUCTIONS=SSE4_2``), numpy (``NPY_DISABLE_CPU_FEATURES`` of its dispatch targets found here) and
 glibc's ifuncs (``GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA,...``). Each mask is checked to take effect first
@@ -118,13 +119,12 @@ def _run(root: Path, env: dict[str, str]) -> None:
 
 
 @pytest.fixture(scope="module")
-def two_runs(tmp_path_factory, cache) -> tuple[Path, Path]:
-    """The stages run as this machine chooses, then under :func:`v2_masks` (the same compiled-library cache)."""
-    chosen = copy_workflow(tmp_path_factory.mktemp("chosen"))
+def two_runs(smoke_run, tmp_path_factory, cache) -> tuple[Path, Path]:
+    """The stages as this machine chooses (the session's smoke run), then under :func:`v2_masks` in a fresh copy
+    (with an empty compiled-library cache)."""
     masked = copy_workflow(tmp_path_factory.mktemp("masked"))
-    _run(chosen, {})
     _run(masked, v2_masks())
-    return chosen, masked
+    return smoke_run, masked
 
 
 @pytest.mark.parametrize("name", TABLES)

@@ -1,11 +1,15 @@
 """The SLURM profile on a real SLURM: the smoke pipeline through ``profiles/slurm`` equals the local run.
 
-A single-node cluster on this host (``.ci/slurm up``: slurmctld and slurmd, no accounting) runs the smoke DAG
-with ``--profile profiles/slurm``: every job but the profile's local rules is an ``sbatch`` job. The test checks
-that the jobs went through SLURM (one submission per simulate shard, each a job that slurmctld lists as
-COMPLETED, each with its SLURM log) and that the results equal the local smoke run's (``smoke_run`` in
-conftest.py): the campaign tables up to the ``solve_s`` timing column, and table2.csv, psat.json,
-guarantee.json, the networks' weights.json and agreement.json byte for byte.
+A single-node cluster on this host (``.ci/slurm up``: slurmctld and slurmd, no accounting) runs, with
+``--profile profiles/slurm``, the part of the smoke DAG that holds every kind of job the profile gives its own
+resources or threads, and each kind of campaign: the RNMPC campaigns ``train_eta0`` and ``eta_sweep``, the training
+of ``nn_eta0``, its ONNX, C, firmware and timing, ``fit_psat``, and the network campaigns ``nn_eta0_tc150`` (host)
+and ``hil_nn_eta0_tc150`` (QEMU). Every job but the profile's local rules is an ``sbatch`` job. (The whole smoke DAG
+would be 56 sbatch jobs, each paying a Snakemake start inside its allocation: 11 minutes here, for no rule that this
+part lacks a kind of.) The test checks that the jobs went through SLURM (one submission per simulate shard, each a
+job that slurmctld lists as COMPLETED, each with its SLURM log) and that the results equal the local smoke run's
+(``smoke_run`` in conftest.py): the campaign tables up to the ``solve_s`` timing column, and psat.json, the
+network's weights.json and model.onnx, and the firmware image byte for byte.
 
 The cluster: one already answering ``sinfo`` is used as it is; otherwise the test starts one with
 ``.ci/slurm up`` and stops it again with ``.ci/slurm down``. Without slurm-wlm installed the test skips,
@@ -40,14 +44,18 @@ SINGLE_NODE_ARGS = (
     "--slurm-keep-successful-logs",
 )
 SLURM_TIMEOUT_S = 1200
-#: The artifacts that must be byte-identical, relative to the workflow root.
+#: The campaigns the SLURM run makes (with what they need), and the artifacts that must be byte-identical to the
+#: local run's, relative to the workflow root.
+CAMPAIGNS = ("train_eta0", "eta_sweep", "nn_eta0_tc150", "hil_nn_eta0_tc150")
 BYTE_IDENTICAL = (
-    "results/tables/table2.csv",
     "results/verification/psat.json",
-    "results/verification/guarantee.json",
-    "results/verification/dips.png",
-    "results/hil/agreement.json",
+    "results/models/nn_eta0/weights.json",
+    "results/models/nn_eta0/model.onnx",
+    "results/firmware/nn_eta0/firmware_semihost.elf",
 )
+#: What the SLURM run is asked for: the campaigns, the artifacts above and the firmware's timing.
+TARGETS = (*(f"results/campaigns/{name}.parquet" for name in CAMPAIGNS), *BYTE_IDENTICAL,
+           "results/firmware/nn_eta0/timing.json")
 #: Wall-time columns (the labelling NMPC's only in labelled campaigns).
 TIMING_COLUMNS = ["solve_s", "label_solve_s"]
 
@@ -90,7 +98,7 @@ def slurm_run(slurm_cluster, tmp_path_factory, run_snakemake):
     """A workflow copy where the smoke DAG ran with ``--profile profiles/slurm``; returns (root, output)."""
     root = copy_workflow(tmp_path_factory.mktemp("slurm_run"))
     proc = run_snakemake(root, "--profile", "profiles/slurm", "--configfile", "config/smoke.yaml",
-                         *SINGLE_NODE_ARGS, timeout=SLURM_TIMEOUT_S)
+                         *SINGLE_NODE_ARGS, *TARGETS, timeout=SLURM_TIMEOUT_S)
     (root / "slurm.log").write_text(proc.stdout, encoding="utf-8")
     return root, proc.stdout
 
@@ -110,7 +118,8 @@ def test_every_simulate_shard_is_a_completed_slurm_job(slurm_run):
     run_id = re.search(r"^SLURM run ID: (\S+)$", output, re.M)
     assert run_id, f"no 'SLURM run ID' in the Snakemake output:\n{output[-3000:]}"
     submitted = _submissions(output)
-    shards = {(name, str(i)) for name, c in _smoke_config(root)["campaigns"].items() for i in range(c["shards"])}
+    campaigns = _smoke_config(root)["campaigns"]
+    shards = {(name, str(i)) for name in CAMPAIGNS for i in range(campaigns[name]["shards"])}
     simulate_logs = {jobid: log for jobid, log in submitted.items() if log.parent.parent.name == "rule_simulate"}
     assert len(simulate_logs) == len(shards), (len(simulate_logs), len(shards))
     seen = set()
@@ -133,14 +142,11 @@ def test_every_simulate_shard_is_a_completed_slurm_job(slurm_run):
 
 def test_slurm_results_equal_the_local_run(slurm_run, smoke_run):
     root, _ = slurm_run
-    for campaign in _smoke_config(root)["campaigns"]:
+    for campaign in CAMPAIGNS:
         rel = f"results/campaigns/{campaign}.parquet"
         ours, local = pd.read_parquet(root / rel), pd.read_parquet(smoke_run / rel)
         pd.testing.assert_frame_equal(ours.drop(columns=TIMING_COLUMNS, errors="ignore"),
                                       local.drop(columns=TIMING_COLUMNS, errors="ignore"),
                                       check_exact=True, obj=rel)
-    weights = sorted(p.relative_to(smoke_run).as_posix()
-                     for p in (smoke_run / "results" / "models").glob("*/weights.json"))
-    assert weights, "the local smoke run has no results/models/*/weights.json"
-    for rel in (*BYTE_IDENTICAL, *weights):
+    for rel in BYTE_IDENTICAL:
         assert (root / rel).read_bytes() == (smoke_run / rel).read_bytes(), f"{rel} differs from the local run"

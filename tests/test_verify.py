@@ -380,6 +380,8 @@ def test_rules_end_to_end(tmp_path):
     (tmp_path / "ledger.csv").write_text(ledger_text([reg_host, reg_hil, result_row(3, reg_host, 0)]))
 
     def write(frame, name):  # a table with the record rule simulate/merge gives it
+        # ψ still, but run 1 of the last validation loops: 3 rad/s winds 9 rad in the smoke window of 3 s
+        frame = frame.assign(psi=np.where((name == "val_nn_eta_d2") & (frame["run"] == 1), 3.0 * frame["t"], 0.0))
         depends = campaign_dependencies(cfg["campaigns"][name], campaign_sections(cfg, name))
         record = campaign_record(name, cfg["campaigns"][name], None if name == "eta_sweep" else 4.0, hashes.get(name),
                                  depends)
@@ -416,6 +418,12 @@ def test_rules_end_to_end(tmp_path):
     assert certs["host"]["delta"] == 0.0025 and certs["hil"]["image_sha256"] == file_sha256(elf)
     assert not certs["hil"]["registered"] and g["joint"]["confidence"] is None
     assert [p["campaign"] for p in g["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"]
+    # the lost figure-eight, per validation step, certificate and listed campaign (config verification.figure_eight)
+    lost = [(p["figure_eight"]["lost"], p["figure_eight"]["looping"], p["figure_eight"]["lost_runs"])
+            for p in g["progress"]]
+    assert lost == [(0, 0, []), (0, 0, []), (1, 1, [1])]
+    assert (certs["host"]["figure_eight"]["runs"], certs["hil"]["figure_eight"]["runs"]) == (30, 10)
+    assert g["campaigns"]["nn_eta_tc150"]["figure_eight"]["lost"] == 0
     assert g["joint"]["names"] == ["host", "hil"] and g["rule"]["eta_paper"] == 4.0
     assert (tmp_path / "results/logs/fit_psat.log").exists()
     assert (tmp_path / "results/benchmarks/guarantee.tsv").exists()

@@ -179,7 +179,8 @@ properties:
     type: object
     additionalProperties: false
     required: [rule, sweep_campaign, window_s, eta_grid_m, eta_override, curve, random_state, certified,
-               guarantee_campaigns, certificates, joint_certificates, ledger, family, confidence, runs_needed]
+               guarantee_campaigns, certificates, joint_certificates, ledger, family, figure_eight, confidence,
+               runs_needed]
     properties:
       rule: {enum: [certified, paper]}
       certified:
@@ -212,6 +213,15 @@ properties:
           name: {$ref: "#/$defs/name"}
           delta: {type: number, exclusiveMinimum: 0, maximum: 0.5}
           budget: {type: integer, minimum: 1, maximum: 1000}
+      # a lost figure-eight, from ψ (towkite.verify.figure_eight)
+      figure_eight:
+        type: object
+        additionalProperties: false
+        required: [window_s, min_span_rad, max_winding_rad]
+        properties:
+          window_s: {type: number, exclusiveMinimum: 0, maximum: 3600}
+          min_span_rad: {type: number, minimum: 0, maximum: 1000}
+          max_winding_rad: {type: number, minimum: 0, maximum: 1000}
       sweep_campaign: {$ref: "#/$defs/name"}
       window_s: {$ref: "#/$defs/positive"}
       eta_grid_m: {$ref: "#/$defs/positive"}

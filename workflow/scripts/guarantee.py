@@ -5,6 +5,7 @@ from towkite.pinning import require_pinned
 from towkite.scripting import rule_logger
 from towkite.sim.records import check_record, file_sha256
 from towkite.verify.certificates import certification, plot_dips
+from towkite.verify.figure_eight import FigureEightRule
 from towkite.verify.guarantee import guarantee_from_files
 from towkite.verify.labels import read_campaign
 from towkite.verify.ledger import read_ledger
@@ -42,12 +43,17 @@ records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c
 # a certificate names its network by its weights.json (the same bytes in every checkout)
 for campaign, weights in smk.params.weights.items():
     records[campaign] = {**records[campaign], "network_sha256": file_sha256(weights) if weights else None}
-tables = {c: read_campaign(path, ["run", "t", "height_m", "eta"]) for c, path in evaluated.items()}
+tables = {c: read_campaign(path, ["run", "t", "height_m", "eta", "psi"]) for c, path in evaluated.items()}
+figure_eight = FigureEightRule.from_config(smk.params.figure_eight)
 extra = certification(
     smk.params.certificates, tables, records, smk.params.all_specs, smk.params.all_steps, smk.params.validation,
     smk.params.joint, psat, h_min=float(smk.params.h_min), t_e=float(smk.params.t_e),
-    ledger=read_ledger(smk.input.ledger), family=smk.params.family, images=images,
+    ledger=read_ledger(smk.input.ledger), family=smk.params.family, images=images, figure_eight=figure_eight,
 )
+for entry in (*extra["certificates"], *extra["progress"]):
+    fig = entry["figure_eight"]
+    log.info("%s: %d of %d runs lost the figure-eight (%d never turned, %d looped)",
+             entry.get("campaign") or entry["name"], fig["lost"], fig["runs"], fig["no_figure"], fig["looping"])
 for cert in extra["certificates"]:
     where = (f"reproduces ledger row {cert['ledger_row']}" if cert["registered"]
              else "not the registered controller: an unregistered attempt")
@@ -68,4 +74,5 @@ guarantee_from_files(
     expected_runs=dict(smk.params.expected_runs),
     expected_steps=dict(smk.params.expected_steps),
     extra=extra,
+    figure_eight=figure_eight,
 )

@@ -379,7 +379,8 @@ def _certification(inputs: Mapping[str, str], root: str | os.PathLike) -> dict[s
                  "eta_m": plain(p["eta"]), "runs": count(p["runs"]),
                  "violated": count(p["violated"]), "rate": percent(p["violated"] / p["runs"], 2),
                  "worst_m": fixed(p["worst_dip_m"], 2), "q99_m": fixed(p["q99_m"], 2), "q999_m": fixed(p["q999_m"], 2),
-                 "q999_within": (None if largest is None else bool(p["q999_m"] <= largest + DIP_TARGET_M))}
+                 "q999_within": (None if largest is None else bool(p["q999_m"] <= largest + DIP_TARGET_M)),
+                 "lost_figure": "–" if "figure_eight" not in p else count(p["figure_eight"]["lost"])}
                 for p in guar["progress"]]
     joint = guar["joint"]
     return {

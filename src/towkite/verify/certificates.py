@@ -26,6 +26,7 @@ import pandas as pd
 from towkite.policy.dataset import initial_model, training_campaigns
 from towkite.sim.draws import draw_set_key
 from towkite.verify.certified import dip_summary, run_dips
+from towkite.verify.figure_eight import FigureEightRule, figure_eight_summary
 from towkite.verify.guarantee import clopper_pearson_lower
 from towkite.verify.labels import label_runs
 from towkite.verify.ledger import STATEMENT_FIELDS, Ledger, LedgerRow
@@ -380,6 +381,7 @@ def certification(
     ledger: Ledger,
     family: Mapping[str, Any],
     images: Mapping[str, str | None],
+    figure_eight: FigureEightRule | None = None,
 ) -> dict[str, Any]:
     """The certification sections of ``guarantee.json``.
 
@@ -409,6 +411,9 @@ def certification(
         ``verification.family`` (``name``, ``delta``, ``budget``).
     images : mapping
         Certificate campaign → SHA-256 of the firmware image it flew (None on the host).
+    figure_eight : FigureEightRule, optional
+        When given, every certificate and progress entry has ``figure_eight``, its runs that lost the figure-eight
+        (:func:`towkite.verify.figure_eight.figure_eight_summary`; the tables then need ``psi``).
 
     Returns
     -------
@@ -428,6 +433,8 @@ def certification(
                            campaign=campaign, network_sha256=network)
         cert.update(ledger_fields(cert, registration, ledger, images.get(campaign)))
         certs.append({key: cert[key] for key in CERTIFICATE_FIELDS})
+        if figure_eight is not None:
+            certs[-1]["figure_eight"] = figure_eight_summary(tables[campaign], figure_eight)
     progress = []
     for campaign in validation:
         labels = label_runs(tables[campaign], h_min=h_min, window_s=None, t_e=t_e, n_steps=int(steps[campaign]),
@@ -437,6 +444,8 @@ def certification(
                          "draw_set": specs[campaign].get("draw_set"),
                          **dip_summary(dips, float(records[campaign]["eta_used"])),
                          "dips_m": [float(d) for d in dips]})
+        if figure_eight is not None:
+            progress[-1]["figure_eight"] = figure_eight_summary(tables[campaign], figure_eight)
     certified = psat.get("certified") or {}
     return {
         "certificates": certs,

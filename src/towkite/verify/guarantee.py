@@ -22,6 +22,7 @@ from scipy import stats
 
 from towkite.artifacts import write_text_atomic
 from towkite.integrity import sealed_json_text
+from towkite.verify.figure_eight import FigureEightRule, figure_eight_summary
 from towkite.verify.labels import infer_step, label_runs, read_campaign
 
 logger = logging.getLogger(__name__)
@@ -106,6 +107,7 @@ def campaign_guarantee(
     *,
     n_steps: int,
     campaign: str | None = None,
+    figure_eight: FigureEightRule | None = None,
 ) -> dict[str, Any]:
     """Clopper–Pearson bound for one campaign, γ_h over the whole of each run.
 
@@ -127,13 +129,16 @@ def campaign_guarantee(
         rows: a truncated run would otherwise count as a whole, satisfied one).
     campaign : str, optional
         Campaign name, for error messages.
+    figure_eight : FigureEightRule, optional
+        When given, ``figure_eight`` holds the runs that lost the figure-eight (``df`` then needs ``psi`` [rad]).
 
     Returns
     -------
     dict
         ``runs``, ``satisfied``, ``violated``, ``confidence``, ``p_sat_lower``, ``p_hat``,
         ``violation_prob_upper`` (= 1 − p_sat_lower), ``min_robustness_m``, ``duration_s`` and the run
-        settings ``controller``, ``eta``, ``t_c``, ``noise_std`` when present.
+        settings ``controller``, ``eta``, ``t_c``, ``noise_std`` when present; ``figure_eight``
+        (:func:`towkite.verify.figure_eight.figure_eight_summary`) with a rule.
     """
     labels = label_runs(df, h_min=h_min, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
     n = int(len(labels))
@@ -156,6 +161,8 @@ def campaign_guarantee(
     }
     for col in ("controller", "eta", "t_c", "noise_std"):
         out[col] = _settings_of(df, col)
+    if figure_eight is not None:
+        out["figure_eight"] = figure_eight_summary(df, figure_eight)
     return out
 
 
@@ -167,6 +174,7 @@ def build_guarantee(
     t_e: float | None = None,
     expected_runs: Mapping[str, int] | None = None,
     expected_steps: Mapping[str, int] | None = None,
+    figure_eight: FigureEightRule | None = None,
 ) -> dict[str, Any]:
     """``guarantee.json`` content for several campaigns plus the runs-needed table.
 
@@ -181,6 +189,8 @@ def build_guarantee(
     expected_steps : mapping of str to int
         Configured steps per run (``duration / t_e``) of every campaign; a campaign missing from it is an
         error (its run length would otherwise be inferred from its own, possibly truncated, rows).
+    figure_eight : FigureEightRule, optional
+        Count each campaign's runs that lost the figure-eight (:func:`campaign_guarantee`).
     """
     if not tables:
         raise ValueError("no campaigns to evaluate; list them in verification.guarantee_campaigns")
@@ -193,7 +203,7 @@ def build_guarantee(
     camps = {}
     for name, df in tables.items():
         camps[name] = campaign_guarantee(df, h_min, confidence, t_e, expected_runs.get(name),
-                                         n_steps=expected_steps[name], campaign=name)
+                                         n_steps=expected_steps[name], campaign=name, figure_eight=figure_eight)
         c = camps[name]
         logger.info("%s: %d/%d satisfied, p_sat >= %.5f at %.0f%% confidence", name, c["satisfied"], c["runs"],
                     c["p_sat_lower"], 100 * confidence)
@@ -221,15 +231,16 @@ def guarantee_from_files(
     expected_runs: Mapping[str, int] | None = None,
     expected_steps: Mapping[str, int] | None = None,
     extra: Mapping[str, Any] | None = None,
+    figure_eight: FigureEightRule | None = None,
 ) -> dict[str, Any]:
     """Read the campaign Parquets, build the guarantee report and write ``json_path`` atomically.
 
     ``expected_steps`` (campaign → ``duration / t_e``) is required for every campaign (see
     :func:`build_guarantee`); ``extra`` holds further sections (the certificates) written with it.
     """
-    cols = ["run", "t", "height_m", "eta", "controller", "t_c", "noise_std"]
+    cols = ["run", "t", "height_m", "eta", "controller", "t_c", "noise_std", *(["psi"] if figure_eight else [])]
     tables = {name: read_campaign(p, cols) for name, p in campaign_paths.items()}
-    report = {**build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs, expected_steps),
+    report = {**build_guarantee(tables, h_min, confidence, pairs, t_e, expected_runs, expected_steps, figure_eight),
               **(extra or {})}
     write_text_atomic(sealed_json_text(report, indent=2), json_path)  # with its checksum (towkite.integrity)
     return report

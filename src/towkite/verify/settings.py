@@ -6,6 +6,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from towkite.verify.figure_eight import FigureEightRule
+
 #: The keys of ``verification:`` that the η-sweep fit uses (rule ``fit_psat`` takes only these as params, so
 #: editing the guarantee's settings does not refit p_sat).
 PSAT_KEYS = ("rule", "window_s", "eta_grid_m", "eta_override", "curve", "random_state", "certified", "confidence")
@@ -34,6 +36,8 @@ class VerificationSettings:
     family : mapping
         The family new statements register in: ``name``, ``delta`` (each statement's risk), ``budget`` (how many
         statements it may register; together they hold with confidence ≥ 1 − budget × delta).
+    figure_eight : FigureEightRule
+        When a run has lost its figure-eight (:mod:`towkite.verify.figure_eight`).
     sweep_campaign : str
         Campaign whose merged table is the η-sweep (one η per run).
     window_s : float
@@ -60,6 +64,7 @@ class VerificationSettings:
     joint_certificates: tuple[str, ...]
     ledger: str
     family: Mapping[str, Any]
+    figure_eight: FigureEightRule
     sweep_campaign: str
     window_s: float
     eta_grid_m: float
@@ -105,6 +110,7 @@ class VerificationSettings:
             ledger=str(section["ledger"]),
             family={"name": str(section["family"]["name"]), "delta": float(section["family"]["delta"]),
                     "budget": int(section["family"]["budget"])},
+            figure_eight=FigureEightRule.from_config(section["figure_eight"]),
             sweep_campaign=section["sweep_campaign"],
             window_s=float(section["window_s"]),
             eta_grid_m=float(section["eta_grid_m"]),

@@ -279,12 +279,14 @@ the η this run's sweep chose (@backoff).
   NMPC labels every estimate it visits, and retrains on the pooled labels; a step whose runs are selected
   re-flies the runs of the previous network's validation that dipped deepest. Each network is validated at the
   η flown on draws it was not trained on; the target is a 99.9 % dip quantile within #cz.dip_target_m m of the
-  NMPC's largest dip.
+  NMPC's largest dip. A run that lost the figure-eight never turned through it, or looped, in its first seconds
+  (its heading ψ's span and winding; config `verification.figure_eight`).
 
   #tbl(("campaign", "network", "draw set", [η [m]], "runs", "violated", "rate", [worst dip [m]],
-        [q#sub[0.99] [m]], [q#sub[0.999] [m]], [within #cz.dip_target_m m]),
+        [q#sub[0.99] [m]], [q#sub[0.999] [m]], [within #cz.dip_target_m m], [lost figure-eight]),
        cz.progress.map(p => (p.campaign, p.model, p.draw_set, p.eta_m, p.runs, p.violated, p.rate, p.worst_m, p.q99_m,
-                             p.q999_m, if p.q999_within == none [—] else if p.q999_within [yes] else [no])),
+                             p.q999_m, if p.q999_within == none [—] else if p.q999_within [yes] else [no],
+                             p.lost_figure)),
        size: 7.5pt, left: 2)
 
   *The certificates.* Each is a statement registered in the certificate ledger (#raw(cz.ledger)) before it
