@@ -11,7 +11,7 @@ RESULTS := results
 BENCH   := $(RESULTS)/bench
 MODELS  := $(RESULTS)/models
 
-.PHONY: setup toolchain slurm-toolchain reproduce smoke lint test bench clean
+.PHONY: setup toolchain slurm-toolchain reproduce smoke lint test check bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -48,7 +48,12 @@ slurm-toolchain:
 
 ## The linters, then the test suite (runs the smoke pipeline inside the tests, and on a single-node SLURM).
 test: setup slurm-toolchain lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=40
+
+## The edit loop: ruff and the tests not marked slow (no set-up, no pipeline, no SLURM, no QEMU); needs `make setup` once.
+check:
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not slow"
 
 ## Benchmarks: JSON under results/bench/ (not tests).
 bench: setup

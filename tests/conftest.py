@@ -95,6 +95,18 @@ def workflow_copy(tmp_path_factory):
     return make
 
 
+#: Fixtures that run the pipeline, Snakemake or a compiler: a test that uses one is marked ``slow``
+#: (:func:`pytest_collection_modifyitems`), which ``make check`` leaves out and ``make test`` runs.
+SLOW_FIXTURES = frozenset({"smoke_run", "smoke_copy", "workflow_copy", "run_snakemake", "cache"})
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark ``slow`` every test that uses one of :data:`SLOW_FIXTURES`."""
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory) -> Path:
     """Temp copy of the workflow where the whole smoke DAG has run once (see the module docstring)."""

@@ -2,8 +2,8 @@
 processor without anything above x86-64-v2 would, give the same artifacts.
 
 The first run is the session's smoke run (``smoke_run`` in conftest.py), as the machine chooses; the second, in a
-fresh copy, makes the stages below again and masks, in its environment, every feature above x86-64-v2 that this machine has, for each
-library that dispatches on the processor: torch (``ATEN_CPU_CAPABILITY=default``), MKL
+fresh copy, makes the stages below again and masks, in its environment, every feature above x86-64-v2 that this
+machine has, for each library that dispatches on the processor: torch (``ATEN_CPU_CAPABILITY=default``), MKL
 (``MKL_ENABLE_INSTRUCTIONS=SSE4_2``), numpy (``NPY_DISABLE_CPU_FEATURES`` of its dispatch targets found here) and
 glibc's ifuncs (``GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA,...``). Each mask is checked to take effect first
 (a mask that cannot be applied fails the test, naming it). The stages: the RNMPC campaign ``train_eta0`` and the
