@@ -197,6 +197,7 @@ def _example(top: Path, x0, y, ctrl, nn: str = "float") -> tuple[np.ndarray, np.
     return vals[:, 0], vals[:, 2:]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("arm-none-eabi-gcc") is None,
                     reason="needs gcc and arm-none-eabi-gcc")
 def test_example_builds_from_the_tarball_alone_and_refuses_bad_measurements(made_bundle, tmp_path):
@@ -309,6 +310,7 @@ def test_frames_are_subsampled_and_end_at_the_last_row():
         frame_rows(0, 0.05)
 
 
+@pytest.mark.slow
 def test_animation_of_a_70_s_run_is_small_quick_and_deterministic(tmp_path):
     rn, nn = _run(1400, 0.0), _run(1400, 0.2)
     t0 = time.perf_counter()

@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: The firmware's sources, given to every build explicitly (the library does not locate them).
 FIRMWARE_DIR = REPO / "firmware"
 
+pytestmark = pytest.mark.slow  # the cross compiler, the host compiler and QEMU
 needs_arm = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
                                reason=f"arm-none-eabi-gcc not installed ({INSTALL_HINT})")
 

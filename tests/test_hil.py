@@ -55,9 +55,9 @@ from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, 
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
-    reason=f"cross toolchain or QEMU missing ({INSTALL_HINT})")
+pytestmark = [pytest.mark.slow,  # the cross compiler and QEMU
+              pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
+                                 reason=f"cross toolchain or QEMU missing ({INSTALL_HINT})")]
 
 FIRMWARE_SRC = Path(__file__).resolve().parents[1] / "firmware"
 #: The sessions of these tests: the configs' icount shift, timeout and chip (89 MHz, 1.25 cycles per instruction),

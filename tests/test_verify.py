@@ -333,6 +333,7 @@ def _snakemake(workdir, *args):
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_rules_end_to_end(tmp_path):
     """verify.smk (with common.smk) on a valid config: dry run from clean, real run, rerun on a changed sweep."""
     import time
