@@ -75,3 +75,4 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match=r"figure_eight.min_span_rad = nan must be a finite number"):
         FigureEightRule(30.0, float("nan"), 7.0)
     assert FigureEightRule.from_config({"window_s": 30, "min_span_rad": 4.2, "max_winding_rad": 7}) == RULE
+    assert FigureEightRule.from_config(RULE.as_config()) == RULE

@@ -63,7 +63,7 @@ rule guarantee:
         expected_steps={c: steps_per_run(c) for c in VERIFICATION.guarantee_campaigns},
         confidence=VERIFICATION.confidence,
         family=dict(VERIFICATION.family),
-        figure_eight=config["verification"]["figure_eight"],
+        figure_eight=VERIFICATION.figure_eight.as_config(),
         pairs=list(VERIFICATION.runs_needed),
         h_min=config["kite"]["h_min"],
         t_e=config["sim"]["t_e"],

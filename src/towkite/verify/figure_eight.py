@@ -57,6 +57,10 @@ class FigureEightRule:
         """The rule of config ``verification.figure_eight``."""
         return cls(float(section["window_s"]), float(section["min_span_rad"]), float(section["max_winding_rad"]))
 
+    def as_config(self) -> dict[str, float]:
+        """The rule as config ``verification.figure_eight`` holds it (:meth:`from_config` reads it back)."""
+        return {"window_s": self.window_s, "min_span_rad": self.min_span_rad, "max_winding_rad": self.max_winding_rad}
+
 
 def psi_excursions(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
     """ψ's span and winding per run over ``[0, window_s)``.
