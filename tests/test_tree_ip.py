@@ -1,6 +1,8 @@
 """The tree interior-point solver (towkite.nmpc.tree_ip): its stage functions are the stacked NLP's, its
-solutions meet the tolerance and equal the NLP's cost, it is deterministic, cached and checks its input, and its
-C interface names its statuses and frees a partial allocation.
+solutions meet the tolerance and equal the NLP's cost, it is deterministic, cached and checks its input; its C
+library builds from its header and a generated unit, names its statuses, lays its workspace out in one block of the
+size it states, and its struct mirror is checked field by field; its iterates are those recorded before the library
+took that form, to the bit.
 
 The closed-loop properties it shares with fatrop (constraints, non-anticipativity, η, agreement with plain
 IPOPT, failures falling back) are tested for both solvers in tests/test_nmpc.py.
@@ -9,8 +11,8 @@ IPOPT, failures falling back) are tested for both solvers in tests/test_nmpc.py.
 from __future__ import annotations
 
 import ctypes
+import re
 import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,15 +26,24 @@ from towkite import compiled
 from towkite.nmpc.controller import MultiStageNMPC
 from towkite.nmpc.problem import N_SCEN, NMPCSettings
 from towkite.nmpc.tree_ip import (
+    CFLAGS,
+    CSRC,
+    MEM_ALIGN,
     N_XI,
     N_Z,
     SOLVED,
+    STAGE_UNIT,
+    SolveOptions,
+    SolveStats,
     TreeIPSolver,
     _bind,
+    check_mirror,
+    library_sources,
     require_jacobian_structure,
     stacked_index,
     stage_functions,
 )
+from tree_ip_iterates import iterates_digests
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])
@@ -163,8 +174,8 @@ def test_settings_and_environment_errors_name_the_fix(cache, model, settings, mo
 
 def test_status_names_come_from_the_c_table(ctrl, model, settings):
     assert ctrl.solver.status_names == {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded",
-                                        2: "Line_Search_Failed", 3: "Non_Finite_Or_Singular", 4: "Out_Of_Memory",
-                                        5: "Invalid_Horizon"}
+                                        2: "Line_Search_Failed", 3: "Non_Finite_Or_Singular", 4: "Invalid_Horizon",
+                                        5: "Invalid_Options", 6: "Misaligned_Memory"}
     assert ctrl.solver.status_names[SOLVED] == "Solve_Succeeded"
     lib = _bind(ctrl.library.path)
     assert lib.tip_status_name(len(ctrl.solver.status_names)) is None and lib.tip_status_name(-1) is None
@@ -176,44 +187,117 @@ def test_status_names_come_from_the_c_table(ctrl, model, settings):
     assert stats["iter_count"] == 1
 
 
+def _block(size: int) -> tuple[np.ndarray, int]:
+    """A byte block of ``size`` bytes and :data:`MEM_ALIGN` more, and the first aligned address in it."""
+    block = np.zeros(size + MEM_ALIGN, dtype=np.uint8)
+    return block, block.ctypes.data + (-block.ctypes.data % MEM_ALIGN)
+
+
 def test_workspace_creation_reports_its_failures(ctrl):
+    lib, names = _bind(ctrl.library.path), ctrl.solver.status_names
+    ws = ctypes.c_void_p(1)
+    block, start = _block(lib.tip_memsize(N_TEST, 10))
+    assert names[lib.tip_create(0, 10, ctypes.c_void_p(start), ctypes.byref(ws))] == "Invalid_Horizon" and not ws
+    assert names[lib.tip_create(N_TEST, -1, ctypes.c_void_p(start), ctypes.byref(ws))] == "Invalid_Options"
+    assert names[lib.tip_create(N_TEST, 10, ctypes.c_void_p(start + 8), ctypes.byref(ws))] == "Misaligned_Memory"
+    assert lib.tip_memsize(0, 10) == 0 and lib.tip_memsize(N_TEST, -1) == 0 and lib.tip_memsize(10**7, 10) == 0
+    assert lib.tip_create(N_TEST, 10, ctypes.c_void_p(start), ctypes.byref(ws)) == SOLVED and ws.value == start
+
+
+def test_the_workspace_is_one_block_of_the_size_it_states(cache, model, ctrl):
+    """``tip_memsize`` grows with the horizon (the stage arrays) and with ``max_iter`` (the filter, two doubles per
+    iteration); a solver laid out in exactly that many bytes, followed by guard bytes, solves without touching them;
+    a solve asking for more iterations than its workspace has room for is refused, its guess untouched."""
     lib = _bind(ctrl.library.path)
-    mem = ctypes.c_void_p(1)
-    assert ctrl.solver.status_names[lib.tip_create(0, ctypes.byref(mem))] == "Invalid_Horizon"
-    assert not mem
-    assert lib.tip_create(N_TEST, ctypes.byref(mem)) == SOLVED and mem
-    lib.tip_free(mem)
+    per_iteration = lib.tip_memsize(N_TEST, 2000) - lib.tip_memsize(N_TEST, 1000)
+    assert 16 * 1000 <= per_iteration <= 16 * 1000 + MEM_ALIGN
+    assert lib.tip_memsize(2 * N_TEST, 10) > lib.tip_memsize(N_TEST, 10)
+    size = lib.tip_memsize(N_TEST, 200)
+    block = np.full(size + 2 * MEM_ALIGN + 4096, 0xA5, dtype=np.uint8)
+    start = -block.ctypes.data % MEM_ALIGN
+    ws = ctypes.c_void_p()
+    assert lib.tip_create(N_TEST, 200, ctypes.c_void_p(block.ctypes.data + start), ctypes.byref(ws)) == SOLVED
+    tree = ctrl.solver
+    z = np.zeros_like(tree._z)
+    w0 = np.asarray(ctrl.cold_guess(X_HAT, 0.0), dtype=float).ravel()
+    z[tree._used] = w0[tree._source]
+    z3 = z.reshape(N_SCEN, N_TEST + 1, N_Z)
+    z3[:, 0, :3], z3[:, 0, 3] = X_HAT, 0.0
+    stats = SolveStats()
+    code = lib.tip_solve(ws, z, ctypes.byref(tree._data), ctypes.byref(tree._options), ctypes.byref(stats))
+    assert code == SOLVED and stats.iterations > 5
+    assert np.all(block[start + size:] == 0xA5) and np.all(block[:start] == 0xA5)
+    asking = SolveOptions.from_buffer_copy(tree._options)
+    asking.max_iter = 201
+    before = z.copy()
+    code = lib.tip_solve(ws, z, ctypes.byref(tree._data), ctypes.byref(asking), ctypes.byref(stats))
+    assert tree.status_names[code] == "Invalid_Options" and np.array_equal(z, before)
 
 
-#: Run in a fresh interpreter: the address space is limited to 64 MB above its current size, so the workspace of a
-#: horizon of 10^5 (about 700 MB: the first few of its arrays fit, a later one does not) fails part-way, ten times.
-_PARTIAL_ALLOCATION = """
-import ctypes, resource, sys
-from towkite.nmpc.tree_ip import _bind
-lib = _bind(sys.argv[1])
-def vm_size():
-    return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize:")) * 1024
-limit = vm_size() + 64 * 2**20
-resource.setrlimit(resource.RLIMIT_AS, (limit, resource.getrlimit(resource.RLIMIT_AS)[1]))
-before = vm_size()
-for _ in range(10):
-    mem = ctypes.c_void_p()
-    code = lib.tip_create(100000, ctypes.byref(mem))
-    assert lib.tip_status_name(code) == b"Out_Of_Memory" and not mem, (code, mem)
-grown = vm_size() - before
-assert grown < 2**20, f"the address space grew by {grown} bytes over ten failed creations"
-mem = ctypes.c_void_p()
-assert lib.tip_create(20, ctypes.byref(mem)) == 0 and mem
-lib.tip_free(mem)
-print("ok")
-"""
+def test_a_solve_may_take_many_iterations_with_its_filter_sized_for_them(cache, model, settings):
+    """The filter has room for every iteration of ``max_iter`` (it once stopped growing at 512 entries): a solver
+    created for 10,000 iterations solves as one created for the config's."""
+    pr_settings = replace(settings, max_iter=10_000)
+    wide = MultiStageNMPC(model, pr_settings, eta=0.0)
+    narrow = MultiStageNMPC(model, settings, eta=0.0)
+    assert wide.solver.workspace.bytes > narrow.solver.workspace.bytes + 16 * 9_000
+    a, b = wide.control(X_HAT, 0.0), narrow.control(X_HAT, 0.0)
+    assert wide.solver.stats()["success"] and narrow.solver.stats()["success"] and a.status == b.status
+    assert a.u == b.u and wide.solver.stats() == narrow.solver.stats()
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
-def test_a_partial_allocation_failure_frees_what_was_allocated(ctrl):
-    proc = subprocess.run([sys.executable, "-c", _PARTIAL_ALLOCATION, str(ctrl.library.path)],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
+def test_the_options_default_to_ipopts_and_the_caller_sets_its_four(ctrl, settings):
+    lib = _bind(ctrl.library.path)
+    defaults = SolveOptions()
+    lib.tip_default_options(ctypes.byref(defaults))
+    assert (defaults.tol, defaults.mu_init, defaults.bound_push, defaults.max_iter) == (1e-8, 0.1, 1e-2, 3000)
+    assert (defaults.mu_linear_decrease_factor, defaults.mu_superlinear_decrease_power, defaults.kappa_sigma,
+            defaults.tau_min, defaults.s_phi, defaults.s_theta) == (0.2, 1.5, 1e10, 0.99, 2.3, 1.1)
+    ours = ctrl.solver._options
+    assert (ours.tol, ours.mu_init, ours.bound_push, ours.max_iter) == (
+        settings.interior_point_tol, settings.mu_init, settings.bound_push, settings.max_iter)
+    assert ours.gamma_theta == defaults.gamma_theta and ours.perturb_inc_fact == defaults.perturb_inc_fact
+
+
+def test_the_struct_mirrors_are_checked_field_by_field(ctrl):
+    """The library's layout table (name, type, offset, size of every field) against the ctypes mirrors: ours pass; a
+    mirror with two int fields swapped, a double taken for an int, or a field missing does not (the same total size
+    in the first two, which a size check alone would pass)."""
+    lib = _bind(ctrl.library.path)
+    fields = list(SolveStats._fields_)
+    i, j = fields.index(("inertia_corrections", ctypes.c_int)), fields.index(("backtracks", ctypes.c_int))
+    fields[i], fields[j] = fields[j], fields[i]
+    swapped = type("SwappedStats", (ctypes.Structure,), {"_fields_": fields})
+    assert ctypes.sizeof(swapped) == ctypes.sizeof(SolveStats)
+    with pytest.raises(RuntimeError, match=r"SwappedStats does not mirror.*backtracks"):
+        check_mirror(lib, 2, swapped)
+    options = [(n, ctypes.c_int if n == "delta" else t) for n, t in SolveOptions._fields_]
+    with pytest.raises(RuntimeError, match="does not mirror"):
+        check_mirror(lib, 1, type("IntDelta", (ctypes.Structure,), {"_fields_": options}))
+    with pytest.raises(RuntimeError, match="does not mirror"):
+        check_mirror(lib, 1, type("Short", (ctypes.Structure,), {"_fields_": SolveOptions._fields_[:-1]}))
+    with pytest.raises(RuntimeError, match="no struct 3"):
+        check_mirror(lib, 3, SolveStats)
+
+
+def test_the_library_is_its_header_its_algorithm_and_a_generated_unit(model, settings, tmp_path):
+    """The generated unit holds the four lane functions and nothing of CasADi's, compiled against the header; the
+    header declares every function the library exports; no libm name is redefined by a macro."""
+    sources = library_sources(model, settings)
+    assert sorted(sources) == sorted(["tree_ip.h", "tip_math.h", "tree_ip.c", STAGE_UNIT])
+    unit = sources[STAGE_UNIT]
+    assert unit.count('#include "tree_ip.h"') == 1 and "casadi" not in unit.lower()
+    for name in ("ts_stage_lanes", "ts_val_lanes", "ts_term_lanes", "ts_tval_lanes"):
+        assert f"void {name}(" in unit and f"TIP_EXPORT void {name}(" in sources["tree_ip.h"]
+    for text in sources.values():
+        for libm in ("sin", "cos", "sqrt", "tan", "exp", "log", "pow"):
+            assert f"#define {libm} " not in text
+    library = compiled.compile_library(sources, CFLAGS, tmp_path).path
+    proc = subprocess.run(["nm", "-D", "--defined-only", str(library)], capture_output=True, text=True, check=True)
+    exported = {line.split()[-1] for line in proc.stdout.splitlines() if line.split()[-2:-1] in (["T"], ["i"])}
+    header = (CSRC / "tree_ip.h").read_text()
+    undeclared = sorted(name for name in exported if not re.search(rf"\bTIP_EXPORT [^;]*\b{name}\(", header))
+    assert len(exported) >= 17 and not undeclared, undeclared
 
 
 @pytest.fixture(scope="module")
@@ -296,48 +380,91 @@ def test_warm_multipliers_shorten_the_first_barrier_problem(cache, model, ctrl, 
     assert first["primal_dual"] < first["primal"] and total["primal_dual"] < total["primal"], (first, total)
 
 
+#: :func:`tree_ip_iterates.iterates_digests` recorded on commit 1717c23, the last library of one C file with the
+#: scalar stage evaluation, the chain-by-chain Riccati step and values-only trials beside the production path (record
+#: again with ``python tests/tree_ip_iterates.py`` only for a change meant to move the iterates, and say so).
+RECORDED_ITERATES = {
+    "closed_loop": "15319d7be7441ec6ac74684132ce20010c384efaf73907ef92b05525eee12392",
+    "primal": "2e1ab6ff0a587f12c661358ac511106bc6a2f31e18571e0e89aa6f702fb181fb",
+    "primal_dual": "46e2df7a8d687bbb6276bdbcae9fdf9fb3bb340f56a43f5b5af641d4f5ae06a3",
+}
+
+
+def test_the_iterates_are_those_recorded_before_the_library_took_its_form(cache, model, settings):
+    assert iterates_digests(model, settings) == RECORDED_ITERATES
+
+
 @pytest.mark.parametrize("warm_start", ["primal", "primal_dual"])
-def test_derivatives_of_the_accepted_trial_are_reused_without_changing_a_bit(cache, model, ctrl, closed_loop_states,
-                                                                             warm_start):
-    """The benchmark's warm guesses solved in turn with ``trial_derivatives`` on and off: the same solutions,
-    iterations, objectives and stored multipliers to the bit.
-
-    Off, each iteration evaluates the derivatives at its iterate and the values at each trial point. On, only the
-    backtracked trials (and the initial slacks) are evaluated for their values alone, and the derivatives are
-    evaluated again only where a first trial was rejected."""
+def test_derivatives_of_the_accepted_trial_are_reused(cache, model, ctrl, closed_loop_states, warm_start):
+    """The benchmark's warm guesses solved in turn: only the backtracked trials (and the initial slacks) are evaluated
+    for their values alone, and the derivatives once per iteration plus where a first trial was rejected."""
     rec, _ = closed_loop_states
-    runs = {}
-    for reuse in (False, True):
-        tree = TreeIPSolver(ctrl.problem, replace(ctrl.settings, warm_start=warm_start), model)
-        tree.trial_derivatives = reuse
-        runs[reuse] = (_replayed(tree, ctrl, rec["cases"]), tree.warm_state())
-    (off, duals_off), (on, duals_on) = runs[False], runs[True]
-    for (w_off, st_off), (w_on, st_on) in zip(off, on, strict=True):
-        assert np.array_equal(w_off, w_on)
-        for key in ("iter_count", "objective", "kkt_error", "backtracks", "inertia_corrections", "mu_init_iterations"):
-            assert st_off[key] == st_on[key], key
-        iters, backtracks = st_on["iter_count"], st_on["backtracks"]
-        assert st_off["derivative_passes"] == iters + 1 and st_off["value_passes"] == 1 + iters + backtracks
-        assert st_on["value_passes"] == 1 + backtracks
-        assert iters + 1 <= st_on["derivative_passes"] <= iters + 1 + backtracks
-    assert np.array_equal(duals_off, duals_on)
-    assert sum(st["value_passes"] for _, st in on) < 0.3 * sum(st["value_passes"] for _, st in off)
+    tree = TreeIPSolver(ctrl.problem, replace(ctrl.settings, warm_start=warm_start), model)
+    for _, st in _replayed(tree, ctrl, rec["cases"]):
+        iters, backtracks = st["iter_count"], st["backtracks"]
+        assert st["success"] and st["value_passes"] == 1 + backtracks
+        assert iters + 1 <= st["derivative_passes"] <= iters + 1 + backtracks
 
 
-def test_stages_evaluated_in_lanes_give_the_same_solves_to_the_bit(cache, model, ctrl, closed_loop_states):
-    """The benchmark's warm guesses solved in turn with ``lane_evaluation`` off (one CasADi call per stage) and on
-    (stage k of the four chains in one call): the same solutions, statistics and stored multipliers to the bit."""
-    rec, _ = closed_loop_states
-    runs = {}
-    for lanes in (False, True):
-        tree = TreeIPSolver(ctrl.problem, ctrl.settings, model)
-        tree.lane_evaluation = lanes
-        runs[lanes] = (_replayed(tree, ctrl, rec["cases"]), tree.warm_state())
-    (off, duals_off), (on, duals_on) = runs[False], runs[True]
-    for (w_off, st_off), (w_on, st_on) in zip(off, on, strict=True):
-        assert np.array_equal(w_off.view(np.int64), w_on.view(np.int64))
-        assert st_off == st_on
-    assert np.array_equal(duals_off.view(np.int64), duals_on.view(np.int64))
+#: The reference the lane functions are compared with: CasADi's own scalar C code of the four stage functions, with
+#: the library's scalar sin and cos (tip_math.h) in place of libm's. The library evaluated stages this way, a call per
+#: stage and chain, until the lanes replaced it; the lane code claims each lane's numbers are this code's.
+_SCALAR_REFERENCE_PRELUDE = """#include "tip_math.h"
+#define sin tip_sin
+#define cos tip_cos
+"""
+
+
+@pytest.fixture(scope="module")
+def scalar_reference(model, settings, tmp_path_factory):
+    functions = stage_functions(model, settings)
+    gen = ca.CodeGenerator("reference.c", {"with_header": False, "verbose": False})
+    for fn in functions:
+        gen.add(fn)
+    sources = {name: text for name, text in library_sources(model, settings).items() if name.endswith(".h")}
+    sources["reference.c"] = _SCALAR_REFERENCE_PRELUDE + gen.dump()
+    path = compiled.compile_library(sources, CFLAGS, tmp_path_factory.mktemp("reference")).path
+    return functions, {fn.name(): ca.external(fn.name(), str(path)) for fn in functions}
+
+
+def _lane_outputs(lib: ctypes.CDLL, fn: ca.Function, inputs: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+    """``<fn>_lanes`` of the library on four chains' inputs: every output of every chain."""
+    arg_bufs = [np.ascontiguousarray(v, dtype=float) for chain in inputs for v in chain]
+    res_bufs = [np.full(fn.nnz_out(j), np.nan) for _ in inputs for j in range(fn.n_out())]
+    ptr = ctypes.POINTER(ctypes.c_double)
+    arg = (ptr * len(arg_bufs))(*(b.ctypes.data_as(ptr) for b in arg_bufs))
+    res = (ptr * len(res_bufs))(*(b.ctypes.data_as(ptr) for b in res_bufs))
+    getattr(lib, f"{fn.name()}_lanes")(arg, res)
+    return [res_bufs[c * fn.n_out():(c + 1) * fn.n_out()] for c in range(len(inputs))]
+
+
+def test_each_lane_of_the_stage_functions_is_the_scalar_reference_to_the_bit(ctrl, scalar_reference):
+    """Fifty draws of four chains each, in and beyond the states' bounds: every output of every lane of the four
+    library functions equals the scalar reference's, bit for bit."""
+    functions, reference = scalar_reference
+    lib = ctypes.CDLL(str(ctrl.library.path))
+    rng = np.random.default_rng(5)
+
+    def chain_state(n: int) -> np.ndarray:  # (θ, φ, ψ) over and beyond their bounds, then u_prev (and u, σ)
+        return np.r_[rng.uniform([0.1, -1.2, -3.5], [1.6, 1.2, 3.5]), rng.uniform(-12.0, 12.0, n - 3)]
+
+    def draw(fn: ca.Function) -> list[np.ndarray]:  # the inputs of stage_functions' signatures
+        scenario = np.r_[rng.uniform(4.0, 6.0), rng.uniform(6.0, 12.0)]
+        if fn.name() in ("ts_term", "ts_tval"):
+            return [chain_state(N_Z), scenario]
+        args = [chain_state(N_XI), np.r_[rng.uniform(-10.0, 10.0), rng.uniform(-5.0, 5.0)], scenario,
+                np.r_[rng.uniform(0.0, 8.0), float(rng.integers(0, 2))]]
+        return args + [rng.normal(0.0, 3.0, N_XI), rng.uniform(0.0, 5.0, 1)] if fn.name() == "ts_stage" else args
+
+    for fn in functions:
+        for _ in range(50):
+            inputs = [draw(fn) for _ in range(N_SCEN)]
+            lanes = _lane_outputs(lib, fn, inputs)
+            for chain, args in enumerate(inputs):
+                outs = reference[fn.name()].call(args)
+                want = [np.asarray(o, dtype=float).ravel(order="F") for o in outs]
+                for j, w in enumerate(want):
+                    assert np.array_equal(lanes[chain][j].view(np.int64), w.view(np.int64)), (fn.name(), chain, j)
 
 
 def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, closed_loop_states):
@@ -429,7 +556,7 @@ def test_the_multiplier_safeguard_without_divisions_equals_the_clamp_to_the_bit(
               (1.0, 0.1, 0.0), (1e300, 0.1, 1e300), (1e-300, 0.1, 1e-300), (5e-324, 1e-5, 1.0)]
     wrong = []
     for v, mu, s in cases:
-        got, want = lib.tip_multiplier_safeguard(v, mu, s), _clamped_multiplier(v, mu, s)
+        got, want = lib.tip_multiplier_safeguard(v, mu, s, 1e10), _clamped_multiplier(v, mu, s)
         if np.float64(got).tobytes() != np.float64(want).tobytes() and not (np.isnan(got) and np.isnan(want)):
             wrong.append((v, mu, s, got, want))
     assert not wrong, wrong[:5]
@@ -449,7 +576,7 @@ def _ulps(got: np.ndarray, exact: list) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def trig(ctrl):
-    """The library's scalar and lane sincos (csrc/tip_math.c) as numpy functions."""
+    """The library's scalar and lane sincos (csrc/tip_math.h) as numpy functions."""
     lib = ctypes.CDLL(str(ctrl.library.path))
     dbl = ctypes.POINTER(ctypes.c_double)
     lib.tip_test_sincos.argtypes = [ctypes.c_double, dbl, dbl]

@@ -3,10 +3,11 @@
 The NMPC's solvers (:mod:`towkite.nmpc.tree_ip`, :mod:`towkite.nmpc.fatrop`) and the plant step and EKF transition
 of the lockstep runs (:func:`compiled_function`, used by :mod:`towkite.sim.lockstep`) are such libraries.
 
-A library lives in ``<root>/<key>/lib.so`` next to its source ``lib.c``, where the key is the SHA-256 of the
-source, the compiler's name and the flags (:func:`library_key`), so any change of the generated code compiles a new
-library and an unchanged one is reused by every process. The library is written to a temporary name and renamed
-atomically, so concurrent jobs never load a partial file.
+A library lives in ``<root>/<key>/lib.so`` next to its source: one file ``lib.c``, or the files of a library built
+from several units and headers (the tree_ip solver's). The key is the SHA-256 of the sources and their names, the
+compiler's name and the flags (:func:`library_key`), so any change of the generated code compiles a new library and
+an unchanged one is reused by every process. The library is written to a temporary name and renamed atomically, so
+concurrent jobs never load a partial file.
 
 Root: ``$TOWKITE_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/towkite`` or ``~/.cache/towkite`` (:func:`cache_dir`).
 """
@@ -19,7 +20,7 @@ import shutil
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -61,7 +62,7 @@ class CompiledLibrary:
     codegen_s, compile_s : float
         Wall time of code generation and of the compiler [s] (``compile_s`` is 0 when loaded from the cache).
     source_bytes : int
-        Size of the C source [bytes].
+        Size of the C sources [bytes].
     """
 
     path: Path
@@ -76,55 +77,82 @@ class CompiledLibrary:
         return ca.external(name, str(self.path))
 
 
-def library_key(source: str, cc: str | None, flags: tuple[str, ...]) -> str:
-    """Cache key: SHA-256 of the C source, the compiler's name (None: no compiler) and the flags."""
-    h = hashlib.sha256(source.encode())
+#: A library's sources: one C source, or file names (``*.c`` units, compiled; headers, included) and their texts.
+Sources = str | Mapping[str, str]
+
+
+def _files(sources: Sources) -> dict[str, str]:
+    """The file names and texts of ``sources`` (one source: ``lib.c``)."""
+    if isinstance(sources, str):
+        return {"lib.c": sources}
+    if not any(name.endswith(".c") for name in sources) or any(os.sep in name or name.startswith(".")
+                                                                  for name in sources):
+        raise ValueError(f"a library's sources need a *.c unit and plain file names, got {sorted(sources)}")
+    return dict(sources)
+
+
+def library_key(sources: Sources, cc: str | None, flags: tuple[str, ...]) -> str:
+    """Cache key: SHA-256 of the C sources (one source: its text; several: their names and texts), the compiler's
+    name (None: no compiler) and the flags."""
+    if isinstance(sources, str):
+        h = hashlib.sha256(sources.encode())
+    else:
+        h = hashlib.sha256()
+        for name in sorted(sources):
+            h.update(f"\0{name}\0{len(sources[name])}\0".encode() + sources[name].encode())
     h.update(("\0" + os.path.basename(cc or "") + "\0" + " ".join(flags)).encode())
     return h.hexdigest()
 
 
-def compile_library(source: str, flags: tuple[str, ...], root: Path | None = None) -> CompiledLibrary:
-    """Compile ``source`` with ``flags`` into ``<root>/<key>/lib.so``, or reuse the cached library.
+def compile_library(sources: Sources, flags: tuple[str, ...], root: Path | None = None) -> CompiledLibrary:
+    """Compile ``sources`` with ``flags`` into ``<root>/<key>/lib.so``, or reuse the cached library.
 
-    ``root`` None is :func:`cache_dir`.
+    ``sources`` is one C source, or a mapping of file names to texts: every ``*.c`` is compiled (with the folder of
+    the headers on the include path) and linked into the library. ``root`` None is :func:`cache_dir`.
 
     Raises
     ------
     RuntimeError
         If no C compiler is installed or the compiler fails (with its message).
+    ValueError
+        If a mapping has no ``*.c`` unit, or a name that is not a plain file name.
     """
     global COMPILE_COUNT
+    files = _files(sources)
+    size = sum(len(text) for text in files.values())
     cc = compiler()
-    key = library_key(source, cc, flags)
+    key = library_key(sources, cc, flags)
     folder = (root or cache_dir()) / key
     lib = folder / "lib.so"
     if lib.is_file():
-        return CompiledLibrary(lib, key, False, 0.0, 0.0, len(source))
+        return CompiledLibrary(lib, key, False, 0.0, 0.0, size)
     if cc is None:
         raise RuntimeError("no C compiler (gcc/cc, or $CC) found to build a compiled library (the NMPC's solver, the "
                            "lockstep plant and EKF); install gcc, or set $CC")
     folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp_c = tempfile.mkstemp(suffix=".c", prefix=".lib-", dir=folder)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(source)
-    tmp_so = tmp_c[:-2] + ".so"
+    build = Path(tempfile.mkdtemp(prefix=".build-", dir=folder))
     start = time.perf_counter()
     try:
-        proc = subprocess.run([cc, *flags, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
+        for name, text in files.items():
+            (build / name).write_text(text)
+        units = [str(build / name) for name in files if name.endswith(".c")]
+        proc = subprocess.run([cc, *flags, "-I", str(build), *units, "-o", str(build / "lib.so"), "-lm"],
+                              capture_output=True, text=True)
         if proc.returncode != 0:
-            raise RuntimeError(f"compiling the library {folder / 'lib.c'} failed ({cc}): {proc.stderr[-2000:]}")
-        os.replace(tmp_c, folder / "lib.c")
-        os.replace(tmp_so, lib)  # atomic: a concurrent loader sees no partial library
+            raise RuntimeError(f"compiling the library {folder} ({', '.join(files)}) failed ({cc}): "
+                               f"{proc.stderr[-2000:]}")
+        for name in files:
+            os.replace(build / name, folder / name)
+        os.replace(build / "lib.so", lib)  # atomic, and last: a concurrent loader sees no partial library
     finally:
-        for leftover in (tmp_c, tmp_so):
-            if os.path.exists(leftover):
-                os.remove(leftover)
+        shutil.rmtree(build, ignore_errors=True)
     COMPILE_COUNT += 1
-    return CompiledLibrary(lib, key, True, 0.0, time.perf_counter() - start, len(source))
+    return CompiledLibrary(lib, key, True, 0.0, time.perf_counter() - start, size)
 
 
-def generated_library(generate: Callable[[], str], flags: tuple[str, ...], root: Path | None = None) -> CompiledLibrary:
-    """:func:`compile_library` of the source ``generate()`` returns; ``codegen_s`` is the wall time of ``generate``."""
+def generated_library(generate: Callable[[], Sources], flags: tuple[str, ...],
+                      root: Path | None = None) -> CompiledLibrary:
+    """:func:`compile_library` of the sources ``generate()`` returns; ``codegen_s`` is the wall time of ``generate``."""
     start = time.perf_counter()
     source = generate()
     codegen_s = time.perf_counter() - start

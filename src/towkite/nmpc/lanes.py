@@ -10,7 +10,8 @@ same numbers to the bit (the library is compiled without ``-ffast-math`` and wit
 operation is fused or reordered). :mod:`towkite.nmpc.tree_ip` uses it to evaluate a stage of the four scenario
 chains in one call.
 
-The emitted function is ``static void <name>(const double *const *arg, double *const *res)`` with
+The emitted function is ``static void <name>(const double *const *arg, double *const *res)`` (or external, see
+:func:`lane_source`'s ``storage``) with
 ``arg[lane * n_in + i]`` the ``i``-th input of lane ``lane`` and ``res[lane * n_out + j]`` its ``j``-th output; every
 input and output must be dense and present (no NULL pointers, unlike CasADi's calling convention).
 """
@@ -37,7 +38,7 @@ def lane_preamble(lanes: int, provided: tuple[str, ...] = ()) -> str:
 
     The lane version of each function named in ``provided`` (of ``sin``, ``cos``, ``tan``, ``sqrt``) is left to the
     caller, who defines ``tip_lanes_<name>`` before the lane functions (:mod:`towkite.nmpc.tree_ip` its own sin and
-    cos, ``csrc/tip_math.c``).
+    cos, ``csrc/tip_math.h``).
     """
     if lanes < 1:
         raise ValueError(f"lanes must be >= 1, got {lanes}")
@@ -63,7 +64,7 @@ def _constant(value: float) -> str:
     return float(value).hex()
 
 
-def lane_source(fn: ca.Function, name: str, lanes: int) -> str:
+def lane_source(fn: ca.Function, name: str, lanes: int, storage: str = "static") -> str:
     """The C function ``name`` that evaluates the SX function ``fn`` on ``lanes`` argument sets at once.
 
     Parameters
@@ -74,6 +75,9 @@ def lane_source(fn: ca.Function, name: str, lanes: int) -> str:
         Name of the emitted C function.
     lanes : int
         Argument sets per call (the vector width of :func:`lane_preamble`, which must be emitted before it).
+    storage : str
+        Storage class of the emitted function: ``"static"``, or ``""`` for a function of external linkage that a
+        header declares (:mod:`towkite.nmpc.tree_ip`'s stage functions, in a unit of their own).
 
     Returns
     -------
@@ -132,7 +136,10 @@ def lane_source(fn: ca.Function, name: str, lanes: int) -> str:
                              "add it to towkite.nmpc.lanes")
         body.append(f"  {target} = {expr};")
     declared = ", ".join(f"a{i}" for i in sorted(used))
-    head = [f"{CLONES} static void {name}(const double *const *arg, double *const *res) {{"]
+    if storage not in ("static", ""):
+        raise ValueError(f"lane_source: storage {storage!r}; use 'static' or '' (external linkage)")
+    qualifiers = " ".join(q for q in (CLONES, storage) if q)
+    head = [f"{qualifiers} void {name}(const double *const *arg, double *const *res) {{"]
     if declared:
         head.append(f"  {LANE_TYPE} {declared};")
     return "\n".join(head + body + ["}"]) + "\n"

@@ -20,29 +20,31 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   problem is what finds the better minima, and warm multipliers solve it in about 3 iterations instead of 7.6
   (docs/measurements.md#2026-12-18-warm-multipliers-warm_start-primal_dual). :meth:`TreeIPSolver.warm_state` and
   :meth:`TreeIPSolver.restore_warm_state` copy them out and back, so a replay starts where the recording did.
-* **Derivatives:** exact, from four SX functions per stage (dynamics, cost, soft-height row, Lagrangian
-  Hessian), generated into the same C file with common subexpressions merged (``cse``: the same operations on the
-  same operands, so the same numbers). The first trial point of each line search is evaluated with its derivatives
-  (and the multipliers the step gives it) instead of its values alone; it is accepted in most iterations, and then the
-  next iteration starts from those derivatives instead of evaluating them again. The iterates are the same to the
-  bit either way (:attr:`TreeIPSolver.trial_derivatives`); ``derivative_passes`` and ``value_passes`` in
-  ``stats()`` count the evaluations of all stages with and without derivatives.
-* **Lanes:** stage k of the four chains is evaluated in one call, a chain per SIMD lane: ``ts_stage_lanes`` and
-  ``ts_val_lanes`` are ``ts_stage`` and ``ts_val`` emitted over a four-double vector type by
-  :mod:`towkite.nmpc.lanes`, and the chains' Riccati recursions run together the same way. Each lane does the
-  operations of the scalar code on its own numbers, so the iterates are the same to the bit
-  (:attr:`TreeIPSolver.lane_evaluation` switches back to one call per stage and chain; tested). The library is
-  compiled with ``-ffp-contract=off``, and the lane functions for AVX and for the x86-64 baseline; the loader picks
-  one (the same numbers either way).
-* **sin and cos** of the stage functions, scalar and in lanes, are the library's own (``csrc/tip_math.c``: fdlibm's
-  reduction and kernels, below 1.5 units in the last place): the four lanes take one pass of vector operations, shared
-  by sin and cos of one argument, where glibc's were called once per lane and saved and restored the rounding mode
-  on each call. Made of IEEE additions and multiplications only, they give the same bits on every x86-64.
+* **Derivatives:** exact, from four SX functions (a stage's dynamics, cost, soft-height row and Lagrangian Hessian;
+  their values alone; the thrust term at stage N with and without derivatives), common subexpressions merged
+  (``cse``). The first trial point of each line search is evaluated with its derivatives (and the multipliers the step
+  gives it); it is accepted in most iterations, and then the next iteration starts from those derivatives instead of
+  evaluating them again. ``derivative_passes`` and ``value_passes`` in ``stats()`` count the evaluations of all
+  stages with and without derivatives.
+* **Lanes:** stage k of the four chains is evaluated in one call, a chain per SIMD lane: the four functions are
+  emitted over a four-double vector type by :mod:`towkite.nmpc.lanes` (``ts_stage_lanes`` …), and the chains' Riccati
+  recursions run together the same way. Each lane does the operations of CasADi's scalar C code of the function on
+  its own numbers, so the numbers are that code's to the bit (``tests/test_tree_ip.py`` keeps CasADi's scalar code as
+  the reference it compares them with). The library is compiled with ``-ffp-contract=off``, and the lane code for AVX
+  and for the x86-64 baseline; the loader picks one (the same numbers either way).
+* **sin and cos** of the stage functions are the library's own (``csrc/tip_math.h``: fdlibm's reduction and kernels,
+  below 1.5 units in the last place): the four lanes take one pass of vector operations, shared by sin and cos of one
+  argument, where glibc's were called once per lane and saved and restored the rounding mode on each call. Made of
+  IEEE additions and multiplications only, they give the same bits on every x86-64.
 
-The library is compiled once per formulation into the cache of :mod:`towkite.compiled`. Its interface is three
-C structs (:class:`SolveData`, :class:`SolveOptions`, :class:`SolveStats` mirror them) and the status codes of one
-C table, whose names the library reports. The solver is called like an ``nlpsol``: stacked guess in, stacked
-solution out, and ``stats()`` with ``return_status``, ``success`` and ``iter_count``.
+The library is a C library in HPIPM's manner: ``csrc/tree_ip.h`` is its interface (the problem, options, workspace
+and statistics structs, the status codes), ``csrc/tree_ip.c`` the algorithm, and the generated stage functions a unit
+of their own (``tip_stages.c``, :func:`stage_unit`) compiled against the header; the workspace is one block the
+caller allocates, of the size ``tip_memsize`` gives. It is compiled once per formulation into the cache of
+:mod:`towkite.compiled`. :class:`SolveData`, :class:`SolveOptions` and :class:`SolveStats` mirror the structs, and
+:func:`_bind` checks them against the library's own layout table field by field (name, type, offset, size). The
+solver is called like an ``nlpsol``: stacked guess in, stacked solution out, and ``stats()`` with ``return_status``,
+``success`` and ``iter_count``.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ import numpy as np
 
 from towkite.compiled import CompiledLibrary, generated_library
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
-from towkite.nmpc.lanes import lane_preamble, lane_source
+from towkite.nmpc.lanes import lane_source
 from towkite.nmpc.problem import N_SCEN, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
 
 #: Sizes of a chain stage: xi = [x (3), u_prev], v = [u, σ].
@@ -63,11 +65,15 @@ N_XI, N_V = N_X + 1, 2
 N_Z = N_XI + N_V
 #: The C status code of a converged solve (TIP_SOLVED, the first entry of the C status table).
 SOLVED = 0
-SOURCE = Path(__file__).with_name("csrc") / "tree_ip.c"
-#: The library's sin and cos (scalar and on the lanes), prepended to the generated stage functions.
-MATH_SOURCE = Path(__file__).with_name("csrc") / "tip_math.c"
+CSRC = Path(__file__).with_name("csrc")
+#: The library's own files: its interface, its lane type with sin and cos, and the algorithm.
+LIBRARY_FILES = ("tree_ip.h", "tip_math.h", "tree_ip.c")
+#: The unit of the generated stage functions.
+STAGE_UNIT = "tip_stages.c"
 #: Compiler flags of the solver library (no -march: the same floating-point results on every x86-64).
 CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-math-errno", "-ffp-contract=off")
+#: Alignment of the workspace block [bytes] (TIP_MEM_ALIGN).
+MEM_ALIGN = 64
 
 
 class SolveData(ctypes.Structure):
@@ -77,17 +83,22 @@ class SolveData(ctypes.Structure):
         ("scenario", (ctypes.c_double * 2) * N_SCEN),  # (E0 [-], v0 [m/s]) per scenario
         ("x_lower", ctypes.c_double * N_X),  # kite-state bounds on the stages k >= 1 [rad]
         ("x_upper", ctypes.c_double * N_X),
-        ("u_max", ctypes.c_double),  # |u| <= u_max
+        ("u_max", ctypes.c_double),  # |u| <= u_max [rad/s]
         ("eta", ctypes.c_double),  # height backoff [m]
     ]
 
 
 class SolveOptions(ctypes.Structure):
-    """``tip_options_t``: the options of a solve."""
+    """``tip_options_t``: the options of a solve (``csrc/tree_ip.h`` documents each; ``tip_default_options`` sets
+    IPOPT's values)."""
 
-    _fields_ = [("tol", ctypes.c_double), ("mu_init", ctypes.c_double), ("bound_push", ctypes.c_double),
-                ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int), ("trial_derivatives", ctypes.c_int),
-                ("lanes", ctypes.c_int)]
+    _fields_ = [(name, ctypes.c_double) for name in (
+        "tol", "mu_init", "bound_push", "mu_linear_decrease_factor", "mu_superlinear_decrease_power",
+        "barrier_tol_factor", "mu_min_divisor", "tau_min", "kappa_sigma", "s_max", "gamma_theta", "gamma_phi", "delta",
+        "s_phi", "s_theta", "eta_phi", "alpha_min_frac", "alpha_min_floor", "theta_max_fact", "theta_min_fact",
+        "first_hessian_perturbation", "min_hessian_perturbation", "max_hessian_perturbation",
+        "perturb_inc_fact_first", "perturb_inc_fact", "perturb_dec_divisor")] + [
+        ("max_iter", ctypes.c_int), ("warm_duals", ctypes.c_int)]
 
 
 class SolveStats(ctypes.Structure):
@@ -98,6 +109,18 @@ class SolveStats(ctypes.Structure):
                 ("inertia_corrections", ctypes.c_int), ("backtracks", ctypes.c_int), ("warm_duals", ctypes.c_int),
                 ("mu_init_iterations", ctypes.c_int), ("derivative_passes", ctypes.c_int),
                 ("value_passes", ctypes.c_int)]
+
+
+class _Field(ctypes.Structure):
+    """``tip_field_t``: one entry of the library's layout table."""
+
+    _fields_ = [("name", ctypes.c_char_p), ("type", ctypes.c_char_p), ("offset", ctypes.c_size_t),
+                ("size", ctypes.c_size_t)]
+
+
+#: The mirrors in the order of ``tip_struct_t``.
+MIRRORS = (SolveData, SolveOptions, SolveStats)
+_C_TYPES = {"double": ctypes.c_double, "int": ctypes.c_int}
 
 
 def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Function]:
@@ -152,23 +175,22 @@ def require_jacobian_structure(jac: ca.SX) -> None:
                            "loops with the formulation")
 
 
-def generate_source(model: KiteModel, settings: NMPCSettings) -> str:
-    """C source of the solver library: the lane preamble, the library's sin and cos (``csrc/tip_math.c``), the generated
-    stage functions and their lane versions (:mod:`towkite.nmpc.lanes`), and ``csrc/tree_ip.c``."""
-    gen = ca.CodeGenerator("towkite_tree_ip.c", {"with_header": False, "verbose": False})
-    functions = stage_functions(model, settings)
-    for fn in functions:
-        gen.add(fn)
-    stage, value = functions[:2]
-    lanes = [lane_source(stage, "ts_stage_lanes", N_SCEN), lane_source(value, "ts_val_lanes", N_SCEN)]
-    parts = [lane_preamble(N_SCEN, provided=("sin", "cos")), MATH_SOURCE.read_text(), gen.dump(), *lanes,
-             SOURCE.read_text()]
-    return "\n".join(parts)
+def stage_unit(model: KiteModel, settings: NMPCSettings) -> str:
+    """C source of the generated unit: the four :func:`stage_functions` on the four chains' lanes
+    (``ts_stage_lanes``, ``ts_val_lanes``, ``ts_term_lanes``, ``ts_tval_lanes``, declared by ``csrc/tree_ip.h``)."""
+    lanes = [lane_source(fn, f"{fn.name()}_lanes", N_SCEN, storage="") for fn in stage_functions(model, settings)]
+    head = f"/* {STAGE_UNIT}: the stage functions of one formulation, generated by towkite.nmpc.tree_ip. */\n"
+    return head + '#include "tree_ip.h"\n#include "tip_math.h"\n\n' + "\n".join(lanes)
+
+
+def library_sources(model: KiteModel, settings: NMPCSettings) -> dict[str, str]:
+    """The solver library's files: ``csrc/``'s header, math header and algorithm, and the generated stage unit."""
+    return {**{name: (CSRC / name).read_text() for name in LIBRARY_FILES}, STAGE_UNIT: stage_unit(model, settings)}
 
 
 def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:
     """Generate and compile (or load from the cache under ``root``, None: the user cache) the solver library."""
-    return generated_library(lambda: generate_source(model, settings), CFLAGS, root)
+    return generated_library(lambda: library_sources(model, settings), CFLAGS, root)
 
 
 def stacked_index(horizon: int) -> np.ndarray:
@@ -180,6 +202,29 @@ def stacked_index(horizon: int) -> np.ndarray:
     return np.concatenate([layout.scenario_index(k, s) for s in range(N_SCEN) for k in range(horizon + 1)])
 
 
+def check_mirror(lib: ctypes.CDLL, which: int, mirror: type[ctypes.Structure]) -> None:
+    """Raise RuntimeError unless ``mirror`` has the fields of the library's struct ``which`` (``tip_struct_t``): the
+    same names in the same order, each of the same element type, offset and size, and the same total size."""
+    fields, size = ctypes.POINTER(_Field)(), ctypes.c_size_t()
+    count = lib.tip_fields(which, ctypes.byref(fields), ctypes.byref(size))
+    if count < 0:
+        raise RuntimeError(f"tree_ip: the library has no struct {which} to check {mirror.__name__} against")
+    c_fields = [(fields[i].name.decode(), fields[i].type.decode(), fields[i].offset, fields[i].size)
+                for i in range(count)]
+    ours = []
+    for name, ctype in mirror._fields_:
+        element = ctype
+        while hasattr(element, "_type_") and hasattr(element, "_length_"):
+            element = element._type_
+        kind = next((k for k, v in _C_TYPES.items() if v is element), element.__name__)
+        ours.append((name, kind, getattr(mirror, name).offset, getattr(mirror, name).size))
+    if ours != c_fields or ctypes.sizeof(mirror) != size.value:
+        wrong = next(((o, c) for o, c in zip(ours, c_fields) if o != c), (ours[len(c_fields):], c_fields[len(ours):]))
+        raise RuntimeError(f"tree_ip: {mirror.__name__} does not mirror the library's struct (ours, the library's "
+                           f"(name, type, offset, size): {wrong}; {ctypes.sizeof(mirror)} against {size.value} "
+                           "bytes); make tree_ip.py's mirror match csrc/tree_ip.h")
+
+
 def _bind(path: Path) -> ctypes.CDLL:
     """The library at ``path`` with the signatures of its entry points, its structs checked against ours."""
     lib = ctypes.CDLL(str(path))
@@ -187,16 +232,17 @@ def _bind(path: Path) -> ctypes.CDLL:
     lib.tip_status_count.argtypes = []
     lib.tip_status_name.restype = ctypes.c_char_p
     lib.tip_status_name.argtypes = [ctypes.c_int]
-    size = ctypes.POINTER(ctypes.c_size_t)
-    lib.tip_struct_sizes.restype = None
-    lib.tip_struct_sizes.argtypes = [size, size, size]
+    lib.tip_fields.restype = ctypes.c_int
+    lib.tip_fields.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.POINTER(_Field)), ctypes.POINTER(ctypes.c_size_t)]
+    lib.tip_memsize.restype = ctypes.c_size_t
+    lib.tip_memsize.argtypes = [ctypes.c_int, ctypes.c_int]
     lib.tip_create.restype = ctypes.c_int
-    lib.tip_create.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_void_p)]
-    lib.tip_free.restype = None
-    lib.tip_free.argtypes = [ctypes.c_void_p]
+    lib.tip_create.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+    lib.tip_default_options.restype = None
+    lib.tip_default_options.argtypes = [ctypes.POINTER(SolveOptions)]
     dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
     lib.tip_multiplier_safeguard.restype = ctypes.c_double
-    lib.tip_multiplier_safeguard.argtypes = [ctypes.c_double] * 3
+    lib.tip_multiplier_safeguard.argtypes = [ctypes.c_double] * 4
     lib.tip_forget_duals.restype = None
     lib.tip_forget_duals.argtypes = [ctypes.c_void_p]
     lib.tip_duals_size.restype = ctypes.c_int
@@ -208,13 +254,32 @@ def _bind(path: Path) -> ctypes.CDLL:
     lib.tip_solve.restype = ctypes.c_int
     lib.tip_solve.argtypes = [ctypes.c_void_p, dbl, ctypes.POINTER(SolveData), ctypes.POINTER(SolveOptions),
                               ctypes.POINTER(SolveStats)]
-    sizes = [ctypes.c_size_t() for _ in range(3)]
-    lib.tip_struct_sizes(*(ctypes.byref(s) for s in sizes))
-    for struct, c_size in zip((SolveData, SolveOptions, SolveStats), sizes):
-        if ctypes.sizeof(struct) != c_size.value:
-            raise RuntimeError(f"tree_ip: {struct.__name__} has {ctypes.sizeof(struct)} bytes but the library "
-                               f"{path} expects {c_size.value}; csrc/tree_ip.c and tree_ip.py disagree")
+    for which, mirror in enumerate(MIRRORS):
+        check_mirror(lib, which, mirror)
     return lib
+
+
+class Workspace:
+    """The library's workspace for horizon ``horizon`` and solves of at most ``max_iter`` iterations: one block of
+    ``tip_memsize`` bytes, aligned to :data:`MEM_ALIGN`, that ``tip_create`` lays it out in (freed with this object).
+
+    Raises
+    ------
+    RuntimeError
+        If the library refuses the horizon or ``max_iter`` (its status names which).
+    """
+
+    def __init__(self, lib: ctypes.CDLL, horizon: int, max_iter: int, status_names: dict[int, str]) -> None:
+        size = lib.tip_memsize(horizon, max_iter)
+        self._block = np.zeros(size + MEM_ALIGN, dtype=np.uint8)
+        start = -self._block.ctypes.data % MEM_ALIGN
+        self.bytes = size
+        self.address = self._block.ctypes.data + start
+        self.handle = ctypes.c_void_p()
+        code = lib.tip_create(horizon, max_iter, ctypes.c_void_p(self.address), ctypes.byref(self.handle))
+        if code != SOLVED:
+            raise RuntimeError(f"tree_ip: could not lay out the solver workspace for nmpc.horizon = {horizon}, "
+                               f"max_iter = {max_iter} ({status_names.get(code, code)})")
 
 
 class TreeIPSolver:
@@ -237,12 +302,8 @@ class TreeIPSolver:
         self._lib = lib
         #: Recorded name of each C status code (the library's status table).
         self.status_names = {code: lib.tip_status_name(code).decode() for code in range(lib.tip_status_count())}
-        mem = ctypes.c_void_p()
-        code = lib.tip_create(settings.horizon, ctypes.byref(mem))
-        if code != SOLVED:
-            raise RuntimeError(f"tree_ip: could not create the solver workspace for nmpc.horizon = "
-                               f"{settings.horizon} ({self.status_names.get(code, code)})")
-        self._mem = mem
+        self.workspace = Workspace(lib, settings.horizon, settings.max_iter, self.status_names)
+        self._mem = self.workspace.handle
         index = stacked_index(settings.horizon)
         self._used = index >= 0  # entries of z that are variables (stage N has no input)
         self._source = index[self._used]  # their places in the stacked vector
@@ -253,28 +314,16 @@ class TreeIPSolver:
         self._data.x_lower[:] = [float(b) for b in STATE_LOWER]
         self._data.x_upper[:] = [float(b) for b in STATE_UPPER]
         self._data.u_max = model.params.u_max
-        self._options = SolveOptions(tol=settings.interior_point_tol, mu_init=settings.mu_init,
-                                     bound_push=settings.bound_push, max_iter=settings.max_iter,
-                                     warm_duals=0, trial_derivatives=1, lanes=1)
+        self._options = SolveOptions()
+        lib.tip_default_options(ctypes.byref(self._options))
+        self._options.tol, self._options.mu_init = settings.interior_point_tol, settings.mu_init
+        self._options.bound_push, self._options.max_iter = settings.bound_push, settings.max_iter
         self._out = SolveStats()
         #: Set True to start the next solve from the stored multipliers (``warm_start: primal_dual``; reset by the
         #: solve). :meth:`towkite.nmpc.controller.MultiStageNMPC.solve` sets it for a warm-started call.
         self.warm_duals_next = False
-        #: Evaluate the first trial of each line search with its derivatives and reuse them when it is accepted
-        #: (True). False evaluates values only, as the solver did before; the iterates are the same to the bit
-        #: (tested), so it exists for that test.
-        self.trial_derivatives = True
-        #: Evaluate stage k of the four chains in one call, a chain per SIMD lane (True), or one CasADi call per
-        #: stage (False); the numbers are the same to the bit (tested), so it exists for that test.
-        self.lane_evaluation = True
         self._refs = (ctypes.byref(self._data), ctypes.byref(self._options), ctypes.byref(self._out))
         self._stats: dict = {}
-
-    def __del__(self) -> None:
-        mem, lib = getattr(self, "_mem", None), getattr(self, "_lib", None)
-        if mem and lib is not None:
-            lib.tip_free(mem)
-            self._mem = None
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:
         pr = self.problem
@@ -291,8 +340,6 @@ class TreeIPSolver:
         out = self._out
         self._options.warm_duals = int(self.warm_duals_next and self.settings.warm_start == "primal_dual")
         self.warm_duals_next = False
-        self._options.trial_derivatives = int(self.trial_derivatives)
-        self._options.lanes = int(self.lane_evaluation)
         code = self._lib.tip_solve(self._mem, z, *self._refs)
         w = np.empty(pr.layout.n_w)
         w[self._source] = z[self._used]

@@ -1,11 +1,10 @@
 /*
- * tip_math.c: sin and cos of the tree_ip solver library (towkite.nmpc.tree_ip), scalar and on the four lanes.
- *
- * Prepended to the library after the lane preamble (towkite.nmpc.lanes, which defines the lane type tip_lanes) and
- * before the generated stage functions, whose sin and cos are then these (the macros at the end). Why: glibc's sin
- * and cos were about a sixth of a solve, half of it spent saving and restoring the floating-point control register,
- * and called once per lane; here the four lanes take one pass of vector operations, and sin and cos of the same
- * argument share the reduction and both kernels (the compiler merges them when both are inlined).
+ * tip_math.h: the lane type of the tree_ip solver library (towkite.nmpc.tree_ip), and its sin and cos, scalar and on
+ * the four lanes; included by tree_ip.c and by the generated stage functions (tip_stages.c), whose lane code calls
+ * tip_lanes_sin and tip_lanes_cos (towkite.nmpc.lanes). Why its own sin and cos: glibc's were about a sixth of a
+ * solve, half of it spent saving and restoring the floating-point control register, and called once per lane; here the
+ * four lanes take one pass of vector operations, and sin and cos of the same argument share the reduction and both
+ * kernels (the compiler merges them when both are inlined).
  *
  * The method is fdlibm's (as in musl): x = n pi/2 + (y0 + y1) by Cody-Waite reduction with pi/2 in three parts
  * (151 bits), then the minimax polynomials of __kernel_sin and __kernel_cos on [-pi/4, pi/4] and the quadrant n mod 4.
@@ -15,9 +14,21 @@
  * arguments go to libm. Only IEEE additions, subtractions and multiplications, none fused (-ffp-contract=off), and
  * exact sign flips and selections: every lane gives the scalar function's bits, on every x86-64.
  */
+#ifndef TIP_MATH_H
+#define TIP_MATH_H
+
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+
+#include "tree_ip.h"
+
+/* Four doubles, one per scenario chain: the vector type of the lane code (towkite.nmpc.lanes.LANE_TYPE). */
+typedef double tip_lanes __attribute__((vector_size(TIP_NS * sizeof(double))));
+/* Lane code is compiled for AVX (four doubles per instruction) and for the x86-64 baseline (SSE2, two), and the loader
+   picks the one the processor runs (GCC's target_clones, an ifunc): the same IEEE operations, none fused, so the same
+   numbers to the bit (towkite.nmpc.lanes.CLONES, which the generated functions carry, is the same attribute). */
+#define TIP_LANES_CLONES __attribute__((target_clones("avx", "default")))
 
 #define TIP_TRIG_REDUCE_MAX 1.0e6
 
@@ -138,6 +149,10 @@ TIP_LANES_INLINE tip_lanes tip_lanes_cos(tip_lanes x) {
   return c;
 }
 
-/* the generated stage functions' sin and cos */
-#define sin tip_sin
-#define cos tip_cos
+/* sqrt and tan on the lanes: one correctly rounded (sqrt) or libm (tan) call per lane. */
+static inline tip_lanes tip_lanes_sqrt(tip_lanes x) {
+  return (tip_lanes){sqrt(x[0]), sqrt(x[1]), sqrt(x[2]), sqrt(x[3])};
+}
+static inline tip_lanes tip_lanes_tan(tip_lanes x) { return (tip_lanes){tan(x[0]), tan(x[1]), tan(x[2]), tan(x[3])}; }
+
+#endif /* TIP_MATH_H */
