@@ -46,9 +46,10 @@ lint: setup
 slurm-toolchain:
 	bash .ci/slurm install
 
-## The linters, then the test suite (runs the smoke pipeline inside the tests, and on a single-node SLURM).
+## The linters, then the test suite (runs the smoke pipeline inside the tests, and on a single-node SLURM), in two
+## pytest-xdist workers, a test module in one of them; the workers share the session's smoke run (tests/conftest.py).
 test: setup slurm-toolchain lint
-	$(BIN)/python -m pytest -q --durations=40
+	$(BIN)/python -m pytest -q -n $(CORES) --dist loadfile --durations=40
 
 ## The edit loop: ruff and the tests not marked slow (no set-up, no pipeline, no SLURM, no QEMU); needs `make setup` once.
 check:

@@ -2,7 +2,7 @@
 
 Fixtures
 --------
-``smoke_run`` (session scope)
+``smoke_run`` (session scope, shared by the pytest-xdist workers)
     A temporary copy of the workflow (``Snakefile``, ``workflow/``, ``config/`` and ``firmware/``, whose
     Makefile and linker script are inputs of the firmware rules, and profiles/) in which
     ``snakemake --cores 2 --configfile config/smoke.yaml`` has run the whole DAG once. Returns the
@@ -29,12 +29,14 @@ Fixtures
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 REPO = Path(__file__).resolve().parents[1]
 #: What a working copy of the pipeline needs (firmware/ holds inputs of the firmware rules; verification/ and
@@ -107,18 +109,32 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
 
+def shared_temp(tmp_path_factory) -> Path:
+    """A folder every process of the test session shares: the session's temp folder, which holds each pytest-xdist
+    worker's own (``make test`` runs ``-n 2 --dist loadfile``), or the base temp folder without workers."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory) -> Path:
-    """Temp copy of the workflow where the whole smoke DAG has run once (see the module docstring)."""
-    root = copy_workflow(tmp_path_factory.mktemp("smoke_run"))
-    proc = subprocess.run(
-        [snakemake_executable(), "--cores", "2", "--configfile", "config/smoke.yaml"],
-        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=SMOKE_TIMEOUT_S,
-    )
-    (root / "smoke.log").write_text(proc.stdout, encoding="utf-8")
-    if proc.returncode != 0:
-        pytest.fail(f"smoke pipeline failed in {root} (exit {proc.returncode}); tail of the output:\n"
-                    f"{proc.stdout[-6000:]}")
+    """Temp copy of the workflow where the whole smoke DAG has run once (see the module docstring): the first worker
+    of the session that needs it runs the pipeline, under a file lock, and every worker shares the folder."""
+    shared = shared_temp(tmp_path_factory)
+    root, outcome = shared / "smoke_run", shared / "smoke_run.exit"
+    with FileLock(str(shared / "smoke_run.lock")):
+        if not outcome.exists():
+            shutil.rmtree(root, ignore_errors=True)  # a worker that died part-way left it
+            copy_workflow(root)
+            proc = subprocess.run(
+                [snakemake_executable(), "--cores", "2", "--configfile", "config/smoke.yaml"],
+                cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=SMOKE_TIMEOUT_S,
+            )
+            (root / "smoke.log").write_text(proc.stdout, encoding="utf-8")
+            outcome.write_text(str(proc.returncode))
+    if outcome.read_text() != "0":
+        pytest.fail(f"smoke pipeline failed in {root} (exit {outcome.read_text()}); tail of the output:\n"
+                    f"{(root / 'smoke.log').read_text(encoding='utf-8')[-6000:]}")
     return root
 
 
