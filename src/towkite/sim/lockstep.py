@@ -22,7 +22,7 @@ from towkite.model import KiteModel
 from towkite.sim.closed_loop import LoopTiming, run_frame
 from towkite.sim.draws import RunDraw
 from towkite.sim.ekf import KiteEKFBank
-from towkite.sim.plant import KitePlantBank, true_thrust_and_height
+from towkite.sim.plant import KitePlantBank, measure, true_thrust_and_height
 
 #: Runs stepped together at most; a shard with more is flown in banks of this size. Memory grows with it (about
 #: 0.15 MB of records per run of 70 s), the per-step overhead shrinks with it; beyond a few hundred runs the
@@ -116,7 +116,7 @@ def _fly_bank(model, draws, x0_hats, network, ekf_settings, timing, noise_std, p
     u_applied = np.zeros(runs)
     u_prev_at_call = np.zeros(runs)
     for k in range(n):
-        y = x[:, :2] + noise[:, k]  # towkite.sim.plant.measure, per run
+        y = measure(x, noise[:, k])
         if k > 0:
             ekf.predict(u_applied)
         ekf.update(y)

@@ -259,5 +259,6 @@ class KitePlantBank:
 
 
 def measure(x: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """Measurement y = [θ, φ] + noise, eq. (12) [rad]."""
-    return np.asarray(x[:2], dtype=float) + noise
+    """Measurement y = [θ, φ] + noise, eq. (12) [rad], of one state (shape (3,)) or of a bank's (shape (runs, 3),
+    ``noise`` (runs, 2))."""
+    return np.asarray(x, dtype=float)[..., :2] + noise
