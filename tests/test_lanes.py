@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from towkite.compiled import compile_library
-from towkite.nmpc.lanes import lane_preamble, lane_source
-from towkite.nmpc.tree_ip import CFLAGS
+from towkite.nmpc.lanes import CLONES, LANE_TYPE, lane_preamble, lane_source
+from towkite.nmpc.tree_ip import CFLAGS, CSRC
 
 LANES = 4
 
@@ -74,3 +74,14 @@ def test_the_preamble_leaves_provided_functions_to_the_caller_and_refuses_unknow
     assert "tip_lanes_sin(" not in provided and "tip_lanes_cos(" not in provided and "tip_lanes_tan(" in provided
     with pytest.raises(ValueError, match=r"provided names \['exp'\]"):
         lane_preamble(LANES, provided=("exp",))
+
+
+def test_the_solver_library_defines_the_lane_type_and_clones_the_emitter_uses():
+    """tree_ip's own header defines the vector type and the clone attribute instead of :func:`lane_preamble`: the same
+    type name over one double per scenario chain, and the same ``target_clones`` as the emitted functions carry."""
+    header = (CSRC / "tip_math.h").read_text()
+    assert f"typedef double {LANE_TYPE} __attribute__((vector_size(TIP_NS * sizeof(double))));" in header
+    assert f"#define TIP_LANES_CLONES {CLONES}" in header
+    assert f"{CLONES} void f(" in lane_source(_every_operation(), "f", LANES, storage="")
+    with pytest.raises(ValueError, match="storage 'extern'"):
+        lane_source(_every_operation(), "f", LANES, storage="extern")

@@ -207,7 +207,7 @@ def test_workspace_creation_reports_its_failures(ctrl):
 def test_the_workspace_is_one_block_of_the_size_it_states(cache, model, ctrl):
     """``tip_memsize`` grows with the horizon (the stage arrays) and with ``max_iter`` (the filter, two doubles per
     iteration); a solver laid out in exactly that many bytes, followed by guard bytes, solves without touching them;
-    a solve asking for more iterations than its workspace has room for is refused, its guess untouched."""
+    options out of their ranges, or more iterations than the workspace has room for, are refused."""
     lib = _bind(ctrl.library.path)
     per_iteration = lib.tip_memsize(N_TEST, 2000) - lib.tip_memsize(N_TEST, 1000)
     assert 16 * 1000 <= per_iteration <= 16 * 1000 + MEM_ALIGN
@@ -227,16 +227,23 @@ def test_the_workspace_is_one_block_of_the_size_it_states(cache, model, ctrl):
     code = lib.tip_solve(ws, z, ctypes.byref(tree._data), ctypes.byref(tree._options), ctypes.byref(stats))
     assert code == SOLVED and stats.iterations > 5
     assert np.all(block[start + size:] == 0xA5) and np.all(block[:start] == 0xA5)
-    asking = SolveOptions.from_buffer_copy(tree._options)
-    asking.max_iter = 201
     before = z.copy()
-    code = lib.tip_solve(ws, z, ctypes.byref(tree._data), ctypes.byref(asking), ctypes.byref(stats))
-    assert tree.status_names[code] == "Invalid_Options" and np.array_equal(z, before)
+    # options out of their ranges (tree_ip.h), among them those that would never end the inertia correction or the
+    # line search, and more iterations than the workspace has room for: refused, the guess untouched
+    for name, value in (("max_iter", 201), ("perturb_inc_fact", 1.0), ("first_hessian_perturbation", float("nan")),
+                        ("alpha_min_floor", 0.0), ("kappa_sigma", 4.0), ("tau_min", 1.0), ("tol", -1e-6)):
+        asking = SolveOptions.from_buffer_copy(tree._options)
+        setattr(asking, name, value)
+        code = lib.tip_solve(ws, z, ctypes.byref(tree._data), ctypes.byref(asking), ctypes.byref(stats))
+        assert tree.status_names[code] == "Invalid_Options" and stats.status == code, name
+        assert np.array_equal(z, before), name
 
 
 def test_a_solve_may_take_many_iterations_with_its_filter_sized_for_them(cache, model, settings):
-    """The filter has room for every iteration of ``max_iter`` (it once stopped growing at 512 entries): a solver
-    created for 10,000 iterations solves as one created for the config's."""
+    """A workspace for 10,000 iterations (the schema's bound of ``max_iter``) has a filter of 10,000 entries, and
+    solves as one for the config's 200. (That the filter never overflows is structural: a line search adds at most one
+    entry, a solve makes at most ``max_iter`` of them, and tip_solve refuses more than the workspace's; the filter of
+    a fixed 512 entries it replaces stopped growing silently, which no solve of at most 512 iterations could reach.)"""
     pr_settings = replace(settings, max_iter=10_000)
     wide = MultiStageNMPC(model, pr_settings, eta=0.0)
     narrow = MultiStageNMPC(model, settings, eta=0.0)

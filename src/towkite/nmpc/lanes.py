@@ -3,8 +3,11 @@
 :func:`lane_source` turns the instruction list of a CasADi SX function into a C function over GCC vector types
 (``vector_size``): every arithmetic instruction becomes one operation on a vector of ``lanes`` doubles, which the
 compiler maps to SIMD instructions (two doubles per SSE2 instruction on any x86-64). ``sin``, ``cos``, ``tan`` and
-``sqrt`` are called once per lane on the lane's value, unless the caller provides their lane versions
-(:func:`lane_preamble`). Each lane then computes exactly what CasADi's own C code
+``sqrt`` are called once per lane on the lane's value, unless the caller provides their lane versions. The vector
+type and those functions come from :func:`lane_preamble`, or from a header of the caller's that defines the same
+(:mod:`towkite.nmpc.tree_ip`'s ``csrc/tip_math.h``, with its own sin and cos; ``tests/test_lanes.py`` checks that its
+type and clone attribute are :data:`LANE_TYPE`'s and :data:`CLONES`). Each lane then computes exactly what CasADi's
+own C code
 computes for its arguments: the same IEEE operations on the same operands, in the same order for each value, so the
 same numbers to the bit (the library is compiled without ``-ffast-math`` and with ``-ffp-contract=off``, so no
 operation is fused or reordered). :mod:`towkite.nmpc.tree_ip` uses it to evaluate a stage of the four scenario
@@ -20,7 +23,8 @@ from __future__ import annotations
 
 import casadi as ca
 
-#: The C vector type of the emitted functions, one double per lane (defined by :func:`lane_preamble`).
+#: The C vector type of the emitted functions, one double per lane (defined by :func:`lane_preamble`, or by the
+#: caller's header).
 LANE_TYPE = "tip_lanes"
 
 #: The emitted functions are compiled twice, for AVX (four doubles per instruction) and for the x86-64 baseline

@@ -85,7 +85,9 @@ static int has_hi(const tip_workspace_t *m, int s, int k, int i) {
   if (k == m->N) return i < NX;
   return i < NX || i == Z_U;
 }
-static double lo_of(const tip_workspace_t *m, int i) { return i < NX ? m->data.x_lower[i] : (i == Z_U ? -m->data.u_max : 0.0); }
+static double lo_of(const tip_workspace_t *m, int i) {
+  return i < NX ? m->data.x_lower[i] : (i == Z_U ? -m->data.u_max : 0.0);
+}
 static double hi_of(const tip_workspace_t *m, int i) { return i < NX ? m->data.x_upper[i] : m->data.u_max; }
 /* whether stage variable i at stage k is a decision variable (xi_0 is fixed, stage N has no v). */
 static int is_var(const tip_workspace_t *m, int k, int i) {
@@ -184,8 +186,8 @@ static void eval_values(tip_workspace_t *m) {
 /* barrier objective and l1 constraint violation of (z, t) with values (f, l, c).
    The barrier terms of a stage (up to ten slacks) take one log of their product; a stage whose product leaves
    [PRODUCT_MIN, PRODUCT_MAX], or has a slack that is not positive, takes one log per slack. */
-static void merit(const tip_workspace_t *m, const double *z, const double *t, const double *f, const double *l, const double *c,
-                  double mu, double *phi, double *theta) {
+static void merit(const tip_workspace_t *m, const double *z, const double *t, const double *f, const double *l,
+                  const double *c, double mu, double *phi, double *theta) {
   double ph = 0.0, th = 0.0;
   for (int s = 0; s < NS; s++) {
     for (int k = 0; k <= m->N; k++) {
@@ -1053,9 +1055,29 @@ static void take_step(tip_workspace_t *m, double alpha_z, double mu, int with_de
     }
 }
 
+/* Whether the options are in the ranges the algorithm needs (tree_ip.h); each comparison is false for a NaN. The
+   growth factors above 1, a positive first shift and a positive floor of the step make the inertia correction and the
+   line search end; kappa_sigma > 4 is the multiplier safeguard's shortcut's premise. */
+static int options_valid(const tip_options_t *o, int max_iter_capacity) {
+  int in_unit = o->mu_linear_decrease_factor > 0.0 && o->mu_linear_decrease_factor < 1.0 && o->tau_min > 0.0 &&
+                o->tau_min < 1.0 && o->gamma_theta > 0.0 && o->gamma_theta < 1.0 && o->gamma_phi > 0.0 &&
+                o->gamma_phi < 1.0 && o->eta_phi > 0.0 && o->eta_phi < 0.5 && o->alpha_min_frac > 0.0 &&
+                o->alpha_min_frac <= 1.0 && o->bound_push > 0.0 && o->bound_push < 1.0;
+  int positive = o->tol > 0.0 && o->mu_init > 0.0 && o->barrier_tol_factor > 0.0 && o->mu_min_divisor > 0.0 &&
+                 o->s_max >= 1.0 && o->delta > 0.0 && o->alpha_min_floor > 0.0 && o->theta_max_fact > 0.0 &&
+                 o->theta_min_fact > 0.0 && o->min_hessian_perturbation > 0.0 &&
+                 o->first_hessian_perturbation > 0.0 && isfinite(o->max_hessian_perturbation) &&
+                 o->max_hessian_perturbation >= o->first_hessian_perturbation;
+  int growing = o->mu_superlinear_decrease_power > 1.0 && o->mu_superlinear_decrease_power < 2.0 &&
+                o->s_phi > 1.0 && o->s_theta > 1.0 && o->perturb_inc_fact_first > 1.0 && o->perturb_inc_fact > 1.0 &&
+                o->perturb_dec_divisor > 1.0 && o->kappa_sigma > 4.0;
+  return in_unit && positive && growing && isfinite(o->tol + o->mu_init + o->s_max + o->theta_max_fact) &&
+         o->max_iter >= 0 && o->max_iter <= max_iter_capacity;
+}
+
 TIP_EXPORT int tip_solve(tip_workspace_t *m, double *z_io, const tip_data_t *data, const tip_options_t *opt,
                          tip_stats_t *stats) {
-  if (opt->max_iter < 0 || opt->max_iter > m->max_iter || !(opt->kappa_sigma > 4.0)) {
+  if (!options_valid(opt, m->max_iter)) {
     memset(stats, 0, sizeof *stats);
     stats->status = TIP_INVALID_OPTIONS;
     return TIP_INVALID_OPTIONS;

@@ -72,9 +72,12 @@ typedef enum { TIP_STATUS_TABLE(TIP_STATUS_ENUM) TIP_STATUS_COUNT } tip_status_t
   X(double, u_max, )               /* |u| <= u_max [rad/s] */                                  \
   X(double, eta, )                 /* height backoff [m] */
 
-/* Options of a solve: the caller's four (tol, mu_init, bound_push, max_iter), warm_duals, and IPOPT's algorithmic
-   constants (Waechter & Biegler 2006; IPOPT's option names where it has one), which tip_default_options sets to
-   IPOPT's values. */
+/* Options of a solve: the caller's four (tol, mu_init, bound_push, max_iter), warm_duals, and the algorithmic
+   constants of IPOPT's method (Waechter & Biegler 2006; IPOPT's option names where it has one), which
+   tip_default_options sets to IPOPT's values, but for mu_min_divisor and alpha_min_floor (this solver's own) and
+   max_hessian_perturbation (1e40 here, 1e20 in IPOPT). tip_solve refuses options outside their ranges
+   (TIP_INVALID_OPTIONS): the factors in (0, 1) where they shrink and above 1 where they grow, the rest positive,
+   bound_push below 1, eta_phi below 0.5, kappa_sigma above 4, max_iter in [0, the workspace's]. */
 #define TIP_OPTIONS_FIELDS(X)                                                                                      \
   X(double, tol, )                           /* convergence tolerance of the scaled KKT error */                   \
   X(double, mu_init, )                       /* initial barrier parameter */                                       \
@@ -192,12 +195,13 @@ TIP_EXPORT size_t tip_memsize(int N, int max_iter);
 /* Lay the workspace out in mem (tip_memsize(N, max_iter) bytes, aligned to TIP_MEM_ALIGN, zeroed here) and point *ws
    at it: TIP_SOLVED, or TIP_INVALID_HORIZON, TIP_INVALID_OPTIONS (max_iter < 0), TIP_MISALIGNED_MEMORY (*ws NULL). */
 TIP_EXPORT int tip_create(int N, int max_iter, void *mem, tip_workspace_t **ws);
-/* IPOPT's values of every option (tol 1e-8, mu_init 0.1, bound_push 0.01, max_iter 3000 as there), warm_duals 0. */
+/* The default of every option (IPOPT's where it has the option: tol 1e-8, mu_init 0.1, bound_push 0.01, max_iter 3000
+   as there), warm_duals 0. */
 TIP_EXPORT void tip_default_options(tip_options_t *opt);
 /* Solve from the primal guess z_io (TIP_NS x (N + 1) x TIP_NZ, stage-major; z[s][0][0:TIP_NXI] = xi_0 fixed,
    z[s][0][TIP_Z_U] the guess of u_0, replaced by its mean over s) and write the solution back into z_io; the outcome
    goes to *stats, its status (TIP_SOLVED, TIP_MAX_ITER, TIP_LINE_SEARCH_FAILED, TIP_NON_FINITE, or
-   TIP_INVALID_OPTIONS with z_io untouched) is also returned. */
+   TIP_INVALID_OPTIONS, options out of their ranges, with z_io untouched) is also returned. */
 TIP_EXPORT int tip_solve(tip_workspace_t *ws, double *z_io, const tip_data_t *data, const tip_options_t *opt,
                          tip_stats_t *stats);
 /* The stored multipliers: forget them (the next solve starts from IPOPT's), their number of doubles (y, zl, zu, pi,
