@@ -83,14 +83,14 @@ class SolveData(ctypes.Structure):
         ("scenario", (ctypes.c_double * 2) * N_SCEN),  # (E0 [-], v0 [m/s]) per scenario
         ("x_lower", ctypes.c_double * N_X),  # kite-state bounds on the stages k >= 1 [rad]
         ("x_upper", ctypes.c_double * N_X),
-        ("u_max", ctypes.c_double),  # |u| <= u_max [rad/s]
+        ("u_max", ctypes.c_double),  # input bound, |u| <= u_max [-]
         ("eta", ctypes.c_double),  # height backoff [m]
     ]
 
 
 class SolveOptions(ctypes.Structure):
-    """``tip_options_t``: the options of a solve (``csrc/tree_ip.h`` documents each; ``tip_default_options`` sets
-    IPOPT's values)."""
+    """``tip_options_t``: the options of a solve (``csrc/tree_ip.h`` documents each and their ranges;
+    ``tip_default_options`` sets the defaults, IPOPT's where it has the option)."""
 
     _fields_ = [(name, ctypes.c_double) for name in (
         "tol", "mu_init", "bound_push", "mu_linear_decrease_factor", "mu_superlinear_decrease_power",

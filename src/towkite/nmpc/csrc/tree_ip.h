@@ -69,7 +69,7 @@ typedef enum { TIP_STATUS_TABLE(TIP_STATUS_ENUM) TIP_STATUS_COUNT } tip_status_t
   X(double, scenario, [TIP_NS][2]) /* (E0 [-], v0 [m/s]) per scenario */                       \
   X(double, x_lower, [TIP_NX])     /* kite-state bounds on the stages k >= 1 [rad] */           \
   X(double, x_upper, [TIP_NX])                                                                 \
-  X(double, u_max, )               /* |u| <= u_max [rad/s] */                                  \
+  X(double, u_max, )               /* input bound, |u| <= u_max [-] */                         \
   X(double, eta, )                 /* height backoff [m] */
 
 /* Options of a solve: the caller's four (tol, mu_init, bound_push, max_iter), warm_duals, and the algorithmic
