@@ -275,6 +275,18 @@ def simulate_shard(
     return _simulate_runs(config, spec, shard, host_feedback, backoff, controller, runs)
 
 
+def simulate_shard_with(config: dict, campaign: str, shard: int, make_feedback, backoff: float | None = None,
+                        runs: list[int] | None = None) -> pd.DataFrame:
+    """The runs of one shard of ``campaign`` flown with the output feedback ``make_feedback(draw, x0_hat)`` gives each
+    (an :class:`towkite.sim.control.OutputFeedback`), with the campaign's draws, noise, plant and time grid: the rows
+    :func:`simulate_shard` gives when that feedback is the campaign's own. For flying a campaign's draws with
+    another implementation of its controller (:class:`towkite.embedded.native.NativeFeedback` for a HIL campaign)."""
+    if campaign not in config["campaigns"]:
+        raise ValueError(f"unknown campaign {campaign!r}; the config defines {sorted(config['campaigns'])}")
+    spec = CampaignSpec.from_config(campaign, config["campaigns"][campaign])
+    return _simulate_runs(config, spec, shard, make_feedback, backoff, runs=runs)
+
+
 def _shard_draws(config: dict, spec: CampaignSpec, shard: int, backoff,
                  runs: list[int] | None) -> list[tuple[RunDraw, float, np.ndarray]]:
     """Each run of the shard: its draw, its η [m] and its initial estimate, in run order."""

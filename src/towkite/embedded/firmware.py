@@ -374,11 +374,14 @@ def _check_replies(elf: Path | str, settings: HilSettings, x0: np.ndarray, steps
     return numbers, np.array([(r.ticks_ekf, r.ticks_nn) for r in fb.replies], dtype=np.int64).reshape(-1, 2)
 
 
-def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Path | str) -> Path:
-    """Compile the firmware's EKF, network and step logic with the host gcc into ``libtowkite_fw.so``.
+def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Path | str, *,
+                       fixed: bool = False) -> Path:
+    """Compile the firmware's EKF, network and step logic with the host gcc into ``libtowkite_fw.so`` (``fixed``:
+    ``node_step`` calls the Q15 network, as ``firmware_q.elf`` does, in ``libtowkite_fw_q.so``).
 
     The flags keep IEEE single precision without contraction (``-ffp-contract=off``), so + − × ÷ round
-    as libgcc's soft float does on the chip; only the maths library (sinf, cosf, tanf) differs.
+    as libgcc's soft float does on the chip, and ``fastmath.h`` gives the EKF the firmware's own sinf, cosf and
+    tanf: the host library computes what the image computes, bit for bit (:mod:`towkite.embedded.native`).
     ``source_dir`` is the firmware's source directory, ``gen_dir`` the generated sources.
     """
     gcc = require_tool("gcc")
@@ -386,12 +389,12 @@ def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Pat
     gen_dir = Path(gen_dir).resolve()
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    lib = out_dir / "libtowkite_fw.so"
+    lib = out_dir / ("libtowkite_fw_q.so" if fixed else "libtowkite_fw.so")
     srcs = [str(src / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")]
     cmd = [gcc, "-shared", "-fPIC", "-O2", "-std=c11", "-ffp-contract=off", "-fno-fast-math",
            "-fsingle-precision-constant", "-Wdouble-promotion", "-Werror=double-promotion", "-DHOST_BUILD",
-           "-DNN_FIXED=0", "-include", str(src / "fastmath.h"), f"-I{src}", f"-I{gen_dir}", "-o", str(lib),
-           *srcs, "-lm"]
+           f"-DNN_FIXED={int(bool(fixed))}", "-include", str(src / "fastmath.h"), f"-I{src}", f"-I{gen_dir}",
+           "-o", str(lib), *srcs, "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FirmwareBuildError(f"host build failed:\n{proc.stderr[-3000:]}")

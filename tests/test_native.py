@@ -1,0 +1,87 @@
+"""The firmware's computation on the host (towkite.embedded.native): a HIL campaign's runs flown with the host build
+of the firmware's C give the rows the image gave under QEMU, bit for bit, float and Q15; a measurement the firmware
+refuses is refused; the first differing row of two tables is named."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from towkite.campaign import simulate_shard_with
+from towkite.config_yaml import load_config_file
+from towkite.embedded.firmware import HostFirmware, build_host_library
+from towkite.embedded.native import NativeFeedback, first_difference
+from towkite.verify.backoff import read_backoff
+
+#: The smoke config's HIL campaigns: both networks, float and Q15, at η = 0 and at the backoff, and a certificate.
+HIL_CAMPAIGNS = ("hil_nn_eta0_tc150", "hil_nnq_eta0_tc150", "hil_nn_eta_tc150", "hil_nnq_eta_tc150", "cert_hil")
+
+
+def _table(**columns) -> pd.DataFrame:
+    base = {"run": [0, 0, 0, 1, 1, 1], "t": [0.0, 0.05, 0.1, 0.0, 0.05, 0.1], "u": [0.0, 0.1, 0.2, 0.0, -0.1, -0.2],
+            "status": ["ok", "", "", "ok", "", ""], "solve_s": [1e-3, 0.0, 0.0, 2e-3, 0.0, 0.0]}
+    base.update(columns)
+    return pd.DataFrame(base)
+
+
+def test_equal_tables_have_no_first_difference_but_for_the_columns_left_out():
+    assert first_difference(_table(), _table(solve_s=[9.0] * 6)) is None
+    assert "solve_s" in first_difference(_table(), _table(solve_s=[9.0] * 6), ignore=())
+
+
+def test_the_first_difference_names_the_run_the_step_and_every_column_that_differs_there():
+    other = _table(u=[0.0, 0.1, 0.2, 0.0, -0.1, np.nextafter(-0.2, 0.0)],
+                   status=["ok", "", "", "ok", "", "repeat"])
+    message = first_difference(_table(), other)
+    assert message.startswith("run 1, step 2, t = 0.1 s (row 5): ") and "u " in message and "status" in message
+    assert "run 0" in first_difference(_table(), _table(u=[-0.0, 0.1, 0.2, 0.0, -0.1, -0.2]))  # -0.0 is not 0.0
+    assert "columns differ" in first_difference(_table(), _table().drop(columns="status"))
+    assert "6 rows against 5" in first_difference(_table(), _table().iloc[:5])
+    nan = _table(u=[np.nan] * 6)
+    assert first_difference(nan, nan.copy()) is None
+
+
+@pytest.fixture(scope="module")
+def smoke_config(smoke_run):
+    return load_config_file(smoke_run / "config" / "smoke.yaml")
+
+
+@pytest.fixture(scope="module")
+def host_firmware(smoke_run, smoke_config, tmp_path_factory):
+    """The host library of each network with firmware in the smoke run, float and Q15: {(model, fixed): library}."""
+    out = {}
+    for model in smoke_config["firmware"]["models"]:
+        gen = smoke_run / "results" / "firmware" / model / "gen"
+        for fixed in (False, True):
+            folder = tmp_path_factory.mktemp(f"host-{model}-{'q15' if fixed else 'f32'}")
+            out[model, fixed] = HostFirmware(build_host_library(smoke_run / "firmware", gen, folder, fixed=fixed))
+    return out
+
+
+@pytest.mark.parametrize("campaign", HIL_CAMPAIGNS)
+def test_a_hil_campaign_flown_with_the_host_build_gives_the_rows_of_the_image_under_qemu(
+        smoke_run, smoke_config, host_firmware, campaign):
+    spec = smoke_config["campaigns"][campaign]
+    assert spec["source"] == "hil"
+    firmware = host_firmware[spec["model"], spec["controller"] == "nnq"]
+    backoff = read_backoff(smoke_run / "results" / "verification" / "psat.json") if spec["eta"] == "backoff" else None
+    for shard in range(spec["shards"]):
+        native = simulate_shard_with(smoke_config, campaign, shard, lambda draw, x0_hat: NativeFeedback(firmware,
+                                                                                                         x0_hat),
+                                     backoff)
+        qemu = pd.read_parquet(smoke_run / "results" / "campaigns" / campaign / f"shard-{shard}.parquet")
+        assert len(qemu) > 0 and (qemu["status"] == "ok").any()
+        assert first_difference(native, qemu) is None, f"{campaign} shard {shard}: {first_difference(native, qemu)}"
+
+
+def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):
+    firmware = next(iter(host_firmware.values()))
+    feedback = NativeFeedback(firmware, [0.6, 0.1, 0.3, 5.0, 10.0])
+    assert feedback.step(np.array([0.6, 0.1]), 0, True).status == "ok"
+    with pytest.raises(ValueError, match="beyond"):
+        feedback.step(np.array([0.6, 1000.5]), 1, False)
+    with pytest.raises(ValueError, match="not finite as a float"):
+        feedback.step(np.array([1e39, 0.1]), 1, False)  # finite as a double, infinite as the frame's float
+    with pytest.raises(ValueError, match="x0_hat must be finite"):
+        NativeFeedback(firmware, [0.6, np.nan, 0.3, 5.0, 10.0])
