@@ -1,6 +1,7 @@
 """The firmware's computation on the host (towkite.embedded.native): a HIL campaign's runs flown with the host build
-of the firmware's C give the rows the image gave under QEMU, bit for bit, float and Q15; a measurement the firmware
-refuses is refused; the first differing row of two tables is named."""
+of the firmware's C, in the Python closed loop and in the C loop, give the rows the image gave under QEMU, bit for
+bit, float and Q15; a measurement the firmware refuses is refused, and the loop names the run and step; the first
+differing row of two tables is named."""
 
 from __future__ import annotations
 
@@ -8,10 +9,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.campaign import simulate_shard_with
+from towkite.campaign import kite_model, simulate_shard_natively, simulate_shard_with
 from towkite.config_yaml import load_config_file
-from towkite.embedded.firmware import HostFirmware, build_host_library
-from towkite.embedded.native import NativeFeedback, first_difference
+from towkite.embedded.firmware import HostFirmware
+from towkite.embedded.native import NativeFeedback, NativeLoop, build_native_library, first_difference
+from towkite.sim.closed_loop import LoopTiming
+from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.verify.backoff import read_backoff
 
 #: The smoke config's HIL campaigns: both networks, float and Q15, at η = 0 and at the backoff, and a certificate.
@@ -48,15 +51,20 @@ def smoke_config(smoke_run):
 
 
 @pytest.fixture(scope="module")
-def host_firmware(smoke_run, smoke_config, tmp_path_factory):
-    """The host library of each network with firmware in the smoke run, float and Q15: {(model, fixed): library}."""
+def host_libraries(smoke_run, smoke_config, tmp_path_factory):
+    """The host library of each network with firmware in the smoke run, float and Q15: {(model, fixed): path}."""
     out = {}
     for model in smoke_config["firmware"]["models"]:
         gen = smoke_run / "results" / "firmware" / model / "gen"
         for fixed in (False, True):
             folder = tmp_path_factory.mktemp(f"host-{model}-{'q15' if fixed else 'f32'}")
-            out[model, fixed] = HostFirmware(build_host_library(smoke_run / "firmware", gen, folder, fixed=fixed))
+            out[model, fixed] = build_native_library(smoke_run / "firmware", gen, folder, fixed=fixed)
     return out
+
+
+@pytest.fixture(scope="module")
+def host_firmware(host_libraries):
+    return {key: HostFirmware(path) for key, path in host_libraries.items()}
 
 
 @pytest.mark.parametrize("campaign", HIL_CAMPAIGNS)
@@ -73,6 +81,48 @@ def test_a_hil_campaign_flown_with_the_host_build_gives_the_rows_of_the_image_un
         qemu = pd.read_parquet(smoke_run / "results" / "campaigns" / campaign / f"shard-{shard}.parquet")
         assert len(qemu) > 0 and (qemu["status"] == "ok").any()
         assert first_difference(native, qemu) is None, f"{campaign} shard {shard}: {first_difference(native, qemu)}"
+
+
+@pytest.mark.parametrize("campaign", HIL_CAMPAIGNS)
+def test_the_c_loop_gives_the_rows_of_the_image_under_qemu(smoke_run, smoke_config, host_libraries, campaign):
+    spec = smoke_config["campaigns"][campaign]
+    library = host_libraries[spec["model"], spec["controller"] == "nnq"]
+    backoff = read_backoff(smoke_run / "results" / "verification" / "psat.json") if spec["eta"] == "backoff" else None
+    for shard in range(spec["shards"]):
+        native = simulate_shard_natively(smoke_config, campaign, shard, library, backoff)
+        qemu = pd.read_parquet(smoke_run / "results" / "campaigns" / campaign / f"shard-{shard}.parquet")
+        assert first_difference(native, qemu) is None, f"{campaign} shard {shard}: {first_difference(native, qemu)}"
+        assert (native["solve_s"][native["ctrl"]] > 0).all() and (native["solve_s"][~native["ctrl"]] == 0).all()
+
+
+def test_the_c_loop_names_the_run_and_step_the_firmware_or_the_plant_fails_at(smoke_config, host_libraries):
+    """A measurement noise that throws y beyond the firmware's range at run 1, step 7, and a non-finite one: the
+    loop stops there and says so; a run of NaN noise from the first step on fails at step 0."""
+    loop = NativeLoop(next(iter(host_libraries.values())), kite_model(smoke_config), smoke_config["sim"]["t_e"],
+                      smoke_config["sim"]["plant_substeps"])
+    boxes = DrawBoxes.from_config(smoke_config["draws"])
+    draws = [draw_run(smoke_config["seed"], "test", run, boxes) for run in (4, 5)]
+    timing = LoopTiming.from_seconds(smoke_config["sim"]["t_e"], 1.0, 0.15)
+    metas = [{"campaign": "probe", "eta": 0.0, "controller": "nn:probe"}] * 2
+    x0_hats = np.array([[*d.x0, 5.0, 10.0] for d in draws])
+
+    class Noisy:  # a draw whose measurement noise is given
+        def __init__(self, draw, noise):
+            self._draw, self._noise = draw, noise
+
+        def __getattr__(self, name):
+            return getattr(self._draw, name)
+
+        def measurement_noise(self, n):
+            return self._noise[:n]
+
+    assert len(loop.fly(draws, x0_hats, timing, 0.01, metas)) == 2
+    wild = np.zeros((timing.n_steps, 2))
+    wild[7, 1] = 2000.0
+    with pytest.raises(ValueError, match="run 5, step 7: the measurement lies beyond"):
+        loop.fly([draws[0], Noisy(draws[1], wild)], x0_hats, timing, 1.0, metas)
+    with pytest.raises(ValueError, match="run 4, step 0: the measurement is not finite"):
+        loop.fly([Noisy(draws[0], np.full((timing.n_steps, 2), np.nan)), draws[1]], x0_hats, timing, 1.0, metas)
 
 
 def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):

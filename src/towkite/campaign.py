@@ -287,6 +287,26 @@ def simulate_shard_with(config: dict, campaign: str, shard: int, make_feedback, 
     return _simulate_runs(config, spec, shard, make_feedback, backoff, runs=runs)
 
 
+def simulate_shard_natively(config: dict, campaign: str, shard: int, firmware_library: str | Path,
+                            backoff: float | None = None, runs: list[int] | None = None) -> pd.DataFrame:
+    """The runs of one shard of a HIL ``campaign`` with the firmware's computation on the host, loop in C
+    (:class:`towkite.embedded.native.NativeLoop` on ``firmware_library``, the host build of the campaign's network,
+    float or Q15, :func:`towkite.embedded.native.build_native_library`): the rows the image gives under QEMU but
+    ``solve_s``."""
+    if campaign not in config["campaigns"]:
+        raise ValueError(f"unknown campaign {campaign!r}; the config defines {sorted(config['campaigns'])}")
+    spec = CampaignSpec.from_config(campaign, config["campaigns"][campaign])
+    from towkite.embedded.native import NativeLoop
+
+    loop = NativeLoop(firmware_library, kite_model(config), config["sim"]["t_e"], config["sim"]["plant_substeps"])
+    shard_draws = _shard_draws(config, spec, shard, backoff, runs)
+    label = _controller_label(spec)
+    frames = loop.fly([d for d, _, _ in shard_draws], np.stack([x for _, _, x in shard_draws]),
+                      LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c), spec.noise_std,
+                      [{"campaign": spec.name, "eta": eta, "controller": label} for _, eta, _ in shard_draws])
+    return pd.concat(frames, ignore_index=True)
+
+
 def _shard_draws(config: dict, spec: CampaignSpec, shard: int, backoff,
                  runs: list[int] | None) -> list[tuple[RunDraw, float, np.ndarray]]:
     """Each run of the shard: its draw, its η [m] and its initial estimate, in run order."""

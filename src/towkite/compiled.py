@@ -164,6 +164,23 @@ def generated_library(generate: Callable[[], Sources], flags: tuple[str, ...],
 VM_EQUAL_CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno", "-ffp-contract=off")
 
 
+def compiled_function_library(function: ca.Function, root: Path | None = None) -> CompiledLibrary:
+    """The library :func:`compiled_function` loads ``function`` from: CasADi's C of it (its symbol is the function's
+    name, with CasADi's calling convention), compiled with :data:`VM_EQUAL_CFLAGS` into the cache.
+
+    Raises
+    ------
+    RuntimeError
+        If no C compiler is installed or it fails (:func:`compile_library`).
+    """
+    def generate() -> str:
+        cg = ca.CodeGenerator("lib.c", {"with_header": False})
+        cg.add(function)
+        return cg.dump()
+
+    return generated_library(generate, VM_EQUAL_CFLAGS, root)
+
+
 def compiled_function(function: ca.Function, root: Path | None = None) -> ca.Function:
     """``function`` generated as C, compiled into the cache and loaded: the same numbers, several times faster.
 
@@ -183,9 +200,4 @@ def compiled_function(function: ca.Function, root: Path | None = None) -> ca.Fun
     RuntimeError
         If no C compiler is installed or it fails (:func:`compile_library`).
     """
-    def generate() -> str:
-        cg = ca.CodeGenerator("lib.c", {"with_header": False})
-        cg.add(function)
-        return cg.dump()
-
-    return generated_library(generate, VM_EQUAL_CFLAGS, root).function(function.name())
+    return compiled_function_library(function, root).function(function.name())

@@ -375,14 +375,16 @@ def _check_replies(elf: Path | str, settings: HilSettings, x0: np.ndarray, steps
 
 
 def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Path | str, *,
-                       fixed: bool = False) -> Path:
+                       fixed: bool = False, extra_sources: Sequence[Path | str] = ()) -> Path:
     """Compile the firmware's EKF, network and step logic with the host gcc into ``libtowkite_fw.so`` (``fixed``:
     ``node_step`` calls the Q15 network, as ``firmware_q.elf`` does, in ``libtowkite_fw_q.so``).
 
     The flags keep IEEE single precision without contraction (``-ffp-contract=off``), so + − × ÷ round
     as libgcc's soft float does on the chip, and ``fastmath.h`` gives the EKF the firmware's own sinf, cosf and
     tanf: the host library computes what the image computes, bit for bit (:mod:`towkite.embedded.native`).
-    ``source_dir`` is the firmware's source directory, ``gen_dir`` the generated sources.
+    ``source_dir`` is the firmware's source directory, ``gen_dir`` the generated sources; ``extra_sources`` are
+    host-only units compiled with them, with the same flags (the closed loop of
+    :func:`towkite.embedded.native.build_native_library`).
     """
     gcc = require_tool("gcc")
     src = _source_dir(source_dir) / "src"
@@ -390,7 +392,7 @@ def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Pat
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     lib = out_dir / ("libtowkite_fw_q.so" if fixed else "libtowkite_fw.so")
-    srcs = [str(src / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")]
+    srcs = [str(src / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")] + [str(s) for s in extra_sources]
     cmd = [gcc, "-shared", "-fPIC", "-O2", "-std=c11", "-ffp-contract=off", "-fno-fast-math",
            "-fsingle-precision-constant", "-Wdouble-promotion", "-Werror=double-promotion", "-DHOST_BUILD",
            f"-DNN_FIXED={int(bool(fixed))}", "-include", str(src / "fastmath.h"), f"-I{src}", f"-I{gen_dir}",

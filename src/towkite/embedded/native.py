@@ -16,17 +16,33 @@ columns left out).
 
 from __future__ import annotations
 
+import ctypes
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from towkite.embedded.firmware import HostFirmware
-from towkite.embedded.protocol import STEP_Y_ABS_MAX_RAD
+from towkite import compiled
+from towkite.embedded.firmware import HostFirmware, build_host_library
+from towkite.embedded.protocol import STATE_DIM, STEP_Y_ABS_MAX_RAD
+from towkite.model import KiteModel
+from towkite.sim.closed_loop import LoopTiming, run_frame
 from towkite.sim.control import FeedbackOutput
+from towkite.sim.draws import RunDraw
+from towkite.sim.plant import plant_step_function, true_thrust_and_height
 
-__all__ = ["NativeFeedback", "first_difference"]
+__all__ = ["NativeFeedback", "NativeLoop", "build_native_library", "first_difference"]
+
+#: The closed loop around the firmware's node_step, a host-only unit of the library :func:`build_native_library` builds.
+LOOP_SOURCE = Path(__file__).with_name("csrc") / "native_loop.c"
+
+#: ``native_fly_runs``' failure codes (csrc/native_loop.c) and what they mean.
+NATIVE_FAILURES = {1: "the measurement is not finite as a float (the firmware refuses it)",
+                   2: f"the measurement lies beyond ±{STEP_Y_ABS_MAX_RAD} rad (the firmware refuses it)",
+                   3: "the firmware's EKF or network met a non-finite value",
+                   4: "the plant state became non-finite", 5: "bad arguments"}
 
 
 class NativeFeedback:
@@ -99,3 +115,97 @@ def first_difference(a: pd.DataFrame, b: pd.DataFrame, ignore: Sequence[str] = (
     t = f", t = {a['t'].iloc[row]} s" if "t" in a else ""
     where = [f"{c} {a[c].iloc[row]!r} against {b[c].iloc[row]!r}" for c in cols_a if per_column[c][row]]
     return f"run {run}, step {step}{t} (row {row}): " + "; ".join(where)
+
+
+def build_native_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Path | str, *,
+                         fixed: bool = False) -> Path:
+    """The firmware's host library (:func:`towkite.embedded.firmware.build_host_library`, float or ``fixed`` Q15)
+    with the closed loop ``native_fly_runs`` (``csrc/native_loop.c``, the same flags) that :class:`NativeLoop` calls."""
+    return build_host_library(source_dir, gen_dir, out_dir, fixed=fixed, extra_sources=(LOOP_SOURCE,))
+
+
+class NativeLoop:
+    """The closed loop of runs in C around the firmware's host build (``native_fly_runs``).
+
+    Parameters
+    ----------
+    firmware_library : path
+        The host library with the loop (:func:`build_native_library`, float or Q15).
+    model : KiteModel
+        The kite model of the plant.
+    t_e : float
+        Plant step [s].
+    plant_substeps : int
+        RK4 substeps per plant step (``sim.plant_substeps``).
+    """
+
+    def __init__(self, firmware_library: Path | str, model: KiteModel, t_e: float, plant_substeps: int) -> None:
+        self.model, self.t_e, self.plant_substeps = model, float(t_e), int(plant_substeps)
+        self._lib = ctypes.CDLL(str(firmware_library))
+        dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+        flt = np.ctypeslib.ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
+        i64 = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+        i32 = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
+        self._lib.native_fly_runs.restype = ctypes.c_int
+        self._lib.native_fly_runs.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,
+                                              ctypes.c_void_p, i64, dbl, dbl, flt, dbl, dbl, dbl, dbl, dbl, flt, flt,
+                                              flt, i32]
+        step = plant_step_function(model, self.t_e, self.plant_substeps)
+        self._plant_lib = ctypes.CDLL(str(compiled.compiled_function_library(step).path))
+        self._plant = ctypes.cast(getattr(self._plant_lib, step.name()), ctypes.c_void_p)
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(self._plant_lib, f"{step.name()}_work")(*(ctypes.byref(v) for v in sizes))
+        self._iw = np.zeros(max(1, sizes[2].value), dtype=np.int64)
+        self._w = np.zeros(max(1, sizes[3].value), dtype=np.float64)
+
+    def fly(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
+            metas: Sequence[dict]) -> list[pd.DataFrame]:
+        """Fly the runs of ``draws`` from the initial estimates ``x0_hats`` (runs, 5); each run's rows, as
+        :func:`~towkite.sim.closed_loop.simulate_run` gives them with :class:`NativeFeedback`.
+
+        Raises
+        ------
+        ValueError
+            If the arguments do not give one draw, estimate and setting per run, ``noise_std`` is negative, or the
+            firmware refuses a measurement (the message names the campaign, run and step).
+        FloatingPointError
+            If the firmware's EKF or network, or the plant, meets a non-finite value (the message names them).
+        """
+        if not noise_std >= 0:
+            raise ValueError(f"noise_std must be >= 0 rad, got {noise_std!r}")
+        runs, n = len(draws), timing.n_steps
+        x0_hats = np.asarray(x0_hats, dtype=float).reshape(-1, STATE_DIM)
+        if not runs == len(x0_hats) == len(metas):
+            raise ValueError(f"{runs} draws, {len(x0_hats)} initial estimates and {len(metas)} run settings: one of "
+                             "each per run")
+        if runs == 0:
+            return []
+        noise = np.ascontiguousarray(np.stack([noise_std * d.measurement_noise(n) for d in draws]))
+        wind = np.array([[d.wind.v_m, d.wind.v_A, d.wind.v_f, d.wind.v_off] for d in draws], dtype=float)
+        x0 = np.ascontiguousarray(np.stack([d.x0 for d in draws]), dtype=float)
+        E0 = np.array([d.E0 for d in draws], dtype=float)
+        state, ys = np.empty((runs, n, 3)), np.empty((runs, n, 2))
+        u, u_prev = np.empty((runs, n), dtype=np.float32), np.empty((runs, n), dtype=np.float32)
+        x_hat, fail = np.empty((runs, n, STATE_DIM), dtype=np.float32), np.zeros(3, dtype=np.int32)
+        start = time.perf_counter()
+        code = self._lib.native_fly_runs(runs, n, timing.control_every, self.t_e, self._plant, self._iw, self._w,
+                                         x0, np.ascontiguousarray(x0_hats, dtype=np.float32), E0, wind, noise, state,
+                                         ys, u, u_prev, x_hat, fail)
+        wall_s = time.perf_counter() - start
+        if code != 0:
+            what = NATIVE_FAILURES.get(int(fail[0]), f"failure {int(fail[0])}")
+            run = draws[int(fail[1])].run if 0 <= fail[1] < runs else int(fail[1])
+            error = FloatingPointError if fail[0] in (3, 4) else ValueError
+            raise error(f"campaign {metas[0].get('campaign')!r}, run {run}, step {int(fail[2])}: {what}")
+        ctrl = np.arange(n) % timing.control_every == 0
+        solve_s = np.where(ctrl, wall_s / (runs * int(ctrl.sum())), 0.0)
+        status = np.where(ctrl, "ok", "").tolist()
+        # true thrust and height of all runs in one evaluation, each run's v0 as KitePlant.thrust_and_height forms it
+        u, u_prev, x_hat = u.astype(float), u_prev.astype(float), x_hat.astype(float)
+        v0 = np.stack([np.asarray(d.wind.speed(np.arange(n) * timing.t_e), dtype=float) for d in draws])
+        thrust_n, height = true_thrust_and_height(self.model, state.reshape(-1, 3), u.ravel(), np.repeat(E0, n),
+                                                  v0.ravel())
+        thrust_n, height = thrust_n.reshape(runs, n), height.reshape(runs, n)
+        return [run_frame(draw, timing, noise_std, meta, state[r], x_hat[r], ys[r], u[r], u_prev[r], ctrl, solve_s,
+                          list(status), thrust_n[r], height[r])
+                for r, (draw, meta) in enumerate(zip(draws, metas))]
