@@ -10,6 +10,13 @@ so a run flown with it gives the rows of the same run flown under QEMU, bit for 
 host's wall time of the step, there the network's time on the chip): ``tests/test_native.py`` compares them on the
 smoke run's HIL campaigns, float and Q15.
 
+:class:`NativeLoop` is the same computation with its loop in C as well (``csrc/native_loop.c``, which
+:func:`build_native_library` builds into the host library): a shard's runs one after another, each plant step
+CasADi's C of :func:`towkite.sim.plant.plant_step_function` compiled as :func:`towkite.compiled.compiled_function`
+compiles it (the virtual machine's numbers), each controller step the firmware's ``node_step``. It gives the rows of
+:class:`NativeFeedback` in :func:`~towkite.sim.closed_loop.simulate_run`, but ``solve_s``, which is the loop's wall
+time shared out over the controller calls.
+
 :func:`first_difference` names the first row and column where two campaign tables differ (None: equal but for the
 columns left out).
 """
