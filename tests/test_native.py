@@ -135,3 +135,23 @@ def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):
         feedback.step(np.array([1e39, 0.1]), 1, False)  # finite as a double, infinite as the frame's float
     with pytest.raises(ValueError, match="x0_hat must be finite"):
         NativeFeedback(firmware, [0.6, np.nan, 0.3, 5.0, 10.0])
+
+
+@pytest.mark.slow
+def test_the_benchmark_measures_the_three_loops_and_checks_the_native_one_against_qemu(tmp_path):
+    """``make bench``'s native benchmark on the smoke config: the three loops' rates, the native loop's ratios and its
+    target, and the native tables equal to the HIL ones (it exits naming the first difference otherwise)."""
+    import json
+
+    from conftest import REPO
+    from towkite.tools.bench_native import TARGET_NATIVE_OVER_LOCKSTEP, main
+
+    out = tmp_path / "native.json"
+    result = main(["--config", str(REPO / "config" / "smoke.yaml"), "--out", str(out), "--runs", "3", "--hil-runs",
+                   "2", "--rounds", "2", "--duration", "1.5"])
+    assert json.loads(out.read_text())["native_equals_semihost"] is True and result["first_difference"] is None
+    rates = result["run_steps_per_s"]
+    assert set(rates) == {"native", "lockstep", "semihost"} and all(v > 0 for v in rates.values())
+    assert result["native_over_lockstep"] == rates["native"] / rates["lockstep"]
+    assert result["meets_target"] == (result["native_over_lockstep"] >= TARGET_NATIVE_OVER_LOCKSTEP)
+    assert len(result["seconds"]["native"]) == len(result["seconds"]["lockstep"]) == 2
