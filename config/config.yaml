@@ -31,15 +31,25 @@ nmpc:                       # paper eq. (8), (14), (15)
   w_F: 1.0e-4               # per N of thrust
   w_u: 0.5
   w_s: 1000.0
-  solver: tree_ip           # tree_ip (our scenario-tree interior point, fastest), fatrop (general OCP solver) or ipopt (plain baseline)
-  max_iter: 200
-  tol: 1.0e-6                # IPOPT tolerance (and fatrop's when fatrop_tol is null)
-  fatrop_tol: 1.0e-4          # tree_ip and fatrop tolerance (null: use tol); agreement with IPOPT ≤ 1e-3 where both reach the same minimum
-  mu_init: 0.1                # tree_ip / fatrop initial barrier parameter: IPOPT's; +3.9 % closed-loop thrust over 3e-2 (config/README.md#nmpc-mu_init)
-  compiled: true              # fatrop: exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
-  bound_push: 5.0e-2           # tree_ip / fatrop bound_push
-  layout: series              # fatrop: four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
-  warm_start: primal_dual     # tree_ip: primal_dual (warm multipliers: 23 % fewer iterations, config/README.md#nmpc-warm_start) or primal
+
+nmpc_solver:                # how the nmpc problem is solved: the solver that flies and each solver's own options
+  name: tree_ip             # tree_ip (our scenario-tree interior point, fastest), fatrop (general OCP solver) or ipopt (plain baseline)
+  tree_ip:
+    tol: 1.0e-4             # scaled KKT error; |du0| against a tight IPOPT solve below 1e-4 at half the iterations of 1e-6
+    max_iter: 200
+    mu_init: 0.1            # IPOPT's; +3.9 % closed-loop thrust over 3e-2 (config/README.md#nmpc_solver-tree_ip)
+    bound_push: 5.0e-2
+    warm_start: primal_dual # warm multipliers: 23 % fewer iterations (config/README.md#nmpc_solver-tree_ip)
+  fatrop:                   # the reference in make bench
+    tol: 1.0e-4
+    max_iter: 200
+    mu_init: 0.1
+    bound_push: 5.0e-2
+    compiled: true          # exact derivatives from a compiled per-stage library (cached in ~/.cache/towkite)
+    layout: series          # four scenarios in series as one OCP of 4(N+1) stages (5 states, 2 inputs)
+  ipopt:                    # the plain baseline: IPOPT's defaults but these
+    tol: 1.0e-6
+    max_iter: 200
 
 draws:                      # the boxes random draws come from
   E0: [4.0, 6.0]

@@ -18,15 +18,11 @@ nmpc:
   w_F: 1.0e-4
   w_u: 0.5
   w_s: 1000.0
-  solver: tree_ip
-  max_iter: 200
-  tol: 1.0e-6
-  fatrop_tol: 1.0e-4
-  mu_init: 0.1
-  compiled: true
-  bound_push: 5.0e-2
-  layout: series
-  warm_start: primal_dual
+nmpc_solver:
+  name: tree_ip
+  tree_ip: {tol: 1.0e-4, max_iter: 200, mu_init: 0.1, bound_push: 5.0e-2, warm_start: primal_dual}
+  fatrop: {tol: 1.0e-4, max_iter: 200, mu_init: 0.1, bound_push: 5.0e-2, compiled: true, layout: series}
+  ipopt: {tol: 1.0e-6, max_iter: 200}
 draws:
   E0: [4.0, 6.0]
   v_m: [8.0, 12.0]

@@ -10,7 +10,7 @@ from scipy import stats
 
 from ledgers import ledger_text, spent_row
 from towkite.policy.dataset import build_pairs, pool_pairs
-from towkite.sim.control import ControlOutcome, LabelledController
+from towkite.sim.control import ControlOutcome, Fallback, LabelledController, SolveStatus
 from towkite.verify.certificates import certificate, check_fresh_draws
 from towkite.verify.certified import certified_backoff, dip_summary, run_dips, scenario_epsilon, tail_dependence
 from towkite.verify.ledger import parse_ledger
@@ -166,19 +166,19 @@ def test_a_plain_bound_is_not_a_certificate():
 class _Fixed:
     """A controller returning a fixed input and counting its calls."""
 
-    def __init__(self, u: float, status: str = "ok") -> None:
-        self.u, self.status, self.calls, self.eta, self.resets = u, status, [], 0.0, 0
+    def __init__(self, u: float, status: SolveStatus = SolveStatus.OK, fallback: Fallback | None = None) -> None:
+        self.u, self.status, self.fallback, self.calls, self.eta, self.resets = u, status, fallback, [], 0.0, 0
 
     def control(self, x_hat, u_prev):
         self.calls.append((x_hat.copy(), u_prev))
-        return ControlOutcome(self.u, self.status, 1e-3)
+        return ControlOutcome(self.u, self.status, 1e-3, self.fallback)
 
     def reset(self):
         self.resets += 1
 
 
 def test_the_actor_flies_and_the_labeller_labels_the_same_estimate():
-    actor, labeller = _Fixed(1.5), _Fixed(-2.0, "Maximum_Iterations_Exceeded|fallback:prev_plan")
+    actor, labeller = _Fixed(1.5), _Fixed(-2.0, SolveStatus.MAXIMUM_ITERATIONS_EXCEEDED, Fallback.PREV_PLAN)
     ctrl = LabelledController(actor, labeller)
     ctrl.eta = 3.5
     x = np.array([0.6, 0.1, 0.2, 5.0, 10.0])

@@ -15,7 +15,7 @@ from conftest import REPO
 from towkite.campaign import CampaignSpec, check_campaigns, simulate_shard, worst_runs
 from towkite.model import KiteModel, wrap_angle
 from towkite.sim.closed_loop import COLUMNS, HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.sim.control import ControlOutcome
+from towkite.sim.control import ControlOutcome, Fallback, SolveStatus
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
 from towkite.sim.plant import KitePlant
@@ -39,7 +39,7 @@ SMOKE = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
 EKF_CFG = SMOKE["ekf"]
 T_E = SMOKE["sim"]["t_e"]
 SUBSTEPS = SMOKE["sim"]["plant_substeps"]
-FAIL_STATUS = "maximum_iterations|fallback:previous_plan"
+FAIL_STATUS = "Maximum_Iterations_Exceeded|fallback:prev_plan"
 
 
 class StubController:
@@ -67,9 +67,11 @@ class StubController:
         elif x_hat[1] > 0.4:
             self.side = 1
         u = float(np.clip(8.0 * wrap_angle(1.2 * self.side - x_hat[2]), -9.9, 9.9)) + 1e-3 * (c % 7 + 1)
-        status = FAIL_STATUS if c == self.fail_call else "acceptable" if c == self.acceptable_call else "ok"
+        status = (SolveStatus.MAXIMUM_ITERATIONS_EXCEEDED if c == self.fail_call else
+                  SolveStatus.ACCEPTABLE if c == self.acceptable_call else SolveStatus.OK)
         self.calls.append({"x_hat": np.array(x_hat, copy=True), "u_prev": u_prev, "u": u, "eta": self.eta})
-        return ControlOutcome(u=u, status=status, solve_s=1e-3 * (c + 1))
+        return ControlOutcome(u=u, status=status, solve_s=1e-3 * (c + 1),
+                              fallback=None if status.succeeded else Fallback.PREV_PLAN)
 
 
 def _run(duration=70.0, t_c=0.15, noise_std=0.01, run=4, draw_set="test"):

@@ -3,12 +3,13 @@
 The code's bound is a named constant where one exists (``TOL_MAX``, ``STACK_RESERVE_MIN``, ``ICOUNT_SHIFT_MAX``,
 ``SEED_MAX``, ``RANDOM_STATE_MAX``), else the literal of its check. For each known pair the test asserts that the
 schema's bound is the code's, and probes the code just inside and just beyond it: so a bound changed on one side
-only (the schema's ``stack_reserve >= 256`` against the linker's 1024, ``nmpc.tol`` in (0, 0.1] against (0, 1))
-fails here.
+only (the schema's ``stack_reserve >= 256`` against the linker's 1024, ``nmpc_solver.ipopt.tol`` in (0, 0.1] against
+(0, 1)) fails here.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from typing import Any
@@ -20,7 +21,7 @@ from conftest import REPO
 from towkite.embedded.firmware import STACK_RESERVE_MIN, build_firmware
 from towkite.embedded.qemu import ICOUNT_SHIFT_MAX, QemuTarget
 from towkite.model import KiteParameters
-from towkite.nmpc.problem import TOL_MAX, NMPCSettings
+from towkite.nmpc.settings import TOL_MAX, NMPCSettings
 from towkite.policy.training import TrainConfig
 from towkite.sim.closed_loop import LoopTiming
 from towkite.sim.draws import SEED_MAX, DrawBoxes, draw_run
@@ -53,7 +54,16 @@ def _resolve(node: dict[str, Any]) -> dict[str, Any]:
 
 
 def nmpc(key: str) -> Callable[[Any], object]:
-    return lambda v: NMPCSettings.from_config({**SMOKE["nmpc"], key: v})
+    """The settings built with the dotted key ``key`` (``nmpc.horizon``, ``nmpc_solver.tree_ip.tol``) set to v."""
+    def build(v: Any) -> object:
+        config = copy.deepcopy(SMOKE)
+        *parents, leaf = key.split(".")
+        node = config
+        for part in parents:
+            node = node[part]
+        node[leaf] = v
+        return NMPCSettings.from_config(config)
+    return build
 
 
 def train(key: str) -> Callable[[Any], object]:
@@ -81,17 +91,15 @@ def random_state(value: int) -> object:
 
 #: (config key, schema keyword, the code's bound, a call of the code that enforces it, probe inside too).
 PAIRS = [
-    ("nmpc.tol", "exclusiveMinimum", 0, nmpc("tol"), True),
-    ("nmpc.tol", "maximum", TOL_MAX, nmpc("tol"), True),
-    ("nmpc.fatrop_tol", "exclusiveMinimum", 0, nmpc("fatrop_tol"), True),
-    ("nmpc.fatrop_tol", "maximum", TOL_MAX, nmpc("fatrop_tol"), True),
-    ("nmpc.mu_init", "exclusiveMinimum", 0, nmpc("mu_init"), True),
-    ("nmpc.mu_init", "exclusiveMaximum", 1, nmpc("mu_init"), True),
-    ("nmpc.bound_push", "exclusiveMinimum", 0, nmpc("bound_push"), True),
-    ("nmpc.bound_push", "exclusiveMaximum", 1, nmpc("bound_push"), True),
-    ("nmpc.horizon", "minimum", 1, nmpc("horizon"), True),
-    ("nmpc.max_iter", "minimum", 1, nmpc("max_iter"), True),
-    ("nmpc.t_c", "exclusiveMinimum", 0, nmpc("t_c"), True),
+    *[(f"nmpc_solver.{solver}.{key}", keyword, bound, nmpc(f"nmpc_solver.{solver}.{key}"), True)
+      for solver in ("tree_ip", "fatrop", "ipopt")
+      for key, keyword, bound in (("tol", "exclusiveMinimum", 0), ("tol", "maximum", TOL_MAX),
+                                  ("max_iter", "minimum", 1))],
+    *[(f"nmpc_solver.{solver}.{key}", keyword, bound, nmpc(f"nmpc_solver.{solver}.{key}"), True)
+      for solver in ("tree_ip", "fatrop") for key in ("mu_init", "bound_push")
+      for keyword, bound in (("exclusiveMinimum", 0), ("exclusiveMaximum", 1))],
+    ("nmpc.horizon", "minimum", 1, nmpc("nmpc.horizon"), True),
+    ("nmpc.t_c", "exclusiveMinimum", 0, nmpc("nmpc.t_c"), True),
     ("train.layers", "minimum", 1, train("layers"), True),
     ("train.width", "minimum", 1, train("width"), True),
     ("train.batch_size", "minimum", 1, train("batch_size"), True),
@@ -150,7 +158,7 @@ def test_the_linker_script_asserts_the_same_stack_reserve():
 def test_the_code_messages_name_the_key_the_value_and_the_bound():
     with pytest.raises(ValueError, match=r"firmware.stack_reserve = 512 must be >= 1024 \[B\]"):
         stack(512)
-    with pytest.raises(ValueError, match=r"nmpc.tol = 0.5 must lie in \(0, 0.1\]"):
-        nmpc("tol")(0.5)
+    with pytest.raises(ValueError, match=r"nmpc_solver.ipopt.tol = 0.5 must lie in \(0, 0.1\]"):
+        nmpc("nmpc_solver.ipopt.tol")(0.5)
     with pytest.raises(ValueError, match=f"train.seed = {2**64} must be an integer in \\[0, {SEED_MAX}\\]"):
         train("seed")(2**64)

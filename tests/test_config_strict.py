@@ -168,7 +168,7 @@ def test_a_bound_is_given_with_its_reason():
 
 
 @pytest.mark.parametrize("key, value, named", [
-    ("nmpc.fatrop_tol", 0.5, "nmpc.fatrop_tol = 0.5: 0.5 is greater than the maximum of 0.1; set nmpc.fatrop_tol"),
+    ("verification.eta_override", 101.0, "verification.eta_override = 101.0: 101.0 is greater than the maximum of 100"),
     ("campaigns.cert_host.eta", -1.0, "campaigns.cert_host.eta = -1.0: -1.0 is less than the minimum of 0"),
 ])
 def test_a_value_out_of_range_in_one_branch_of_alternatives_names_the_range(key, value, named):
@@ -230,8 +230,8 @@ def test_a_period_that_is_no_whole_number_of_plant_steps_is_refused(key):
 
 
 @pytest.mark.parametrize("edits, message", [
-    ({"nmpc.solver": "fatrop"}, "nmpc.warm_start: primal_dual needs nmpc.solver: tree_ip"),
-    ({"nmpc.fatrop_extra": {"mu_linear_decrease_factor": 0.1}}, "nmpc.fatrop_extra applies to nmpc.solver: fatrop"),
+    ({"nmpc_solver.fatrop.extra": {"mu_init": 0.1}},
+     "nmpc_solver.fatrop.extra.mu_init: set it with nmpc_solver.fatrop.mu_init"),
     ({"draws.E0": [6.0, 4.0]}, "draws.E0 must be [low, high] with low <= high"),
 ])
 def test_settings_a_job_would_refuse_are_refused_at_dag_build(edits, message):

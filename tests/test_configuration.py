@@ -75,7 +75,7 @@ def test_integers_are_integers(key, value):
 
 
 @pytest.mark.parametrize("key, value", [("nmpc.w_F", math.nan), ("kite.h_min", math.nan), ("kite.area", math.inf),
-                                        ("sim.t_e", -math.inf), ("nmpc.fatrop_tol", math.nan),
+                                        ("sim.t_e", -math.inf), ("nmpc_solver.tree_ip.tol", math.nan),
                                         ("campaigns.eta_sweep.noise_std", math.nan)])
 def test_non_finite_numbers_are_refused(key, value):
     msg = refused(smoke(**{key: value}))

@@ -39,9 +39,10 @@ USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 #: entries of :data:`USER_NAMED`, whose fields are table rows too).
 FIELD_TABLES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
                 ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
-                ("verification", "family"), ("verification", "figure_eight")}
+                ("verification", "family"), ("verification", "figure_eight"), ("nmpc_solver", "tree_ip"),
+                ("nmpc_solver", "fatrop"), ("nmpc_solver", "ipopt")}
 #: Mappings whose keys are not config keys (fatrop's own options): the mapping has its entry, its keys none.
-FREE_MAPPINGS = {("nmpc", "fatrop_extra")}
+FREE_MAPPINGS = {("nmpc_solver", "fatrop", "extra")}
 NAME = "<name>"
 
 #: Where links to Markdown anchors are looked for (relative to the repository root).
@@ -263,14 +264,15 @@ def test_the_slugs_are_githubs() -> None:
 
 
 def test_free_mappings_are_not_walked() -> None:
-    paths = list(key_paths({"nmpc": {"fatrop_extra": {"barrier_tol_factor": 100}}}))
-    assert paths == [("nmpc",), ("nmpc", "fatrop_extra")]
+    paths = list(key_paths({"nmpc_solver": {"fatrop": {"extra": {"barrier_tol_factor": 100}}}}))
+    assert paths == [("nmpc_solver",), ("nmpc_solver", "fatrop"), ("nmpc_solver", "fatrop", "extra")]
     assert missing_entries(REFERENCE.read_text(encoding="utf-8"), paths) == []
 
 
 @pytest.mark.parametrize("path, anchor", [
     (("nmpc", "horizon"), "nmpc-horizon"),
-    (("nmpc", "fatrop_extra", "barrier_tol_factor"), "nmpc-fatrop_extra"),
+    (("nmpc_solver", "fatrop", "extra", "barrier_tol_factor"), "nmpc_solver-fatrop"),
+    (("nmpc_solver", "tree_ip", "tol"), "nmpc_solver-tree_ip"),
     (("campaigns", "train_eta0", "runs"), "campaigns-name"),
     (("verification", "curve", "step"), "verification-curve"),
     (("verification", "runs_needed", 0, "epsilon"), "verification-runs_needed"),

@@ -22,26 +22,28 @@ import yaml
 
 from towkite import compiled as compiled_libraries
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, wrap_angle
-from towkite.nmpc import fatrop
+from towkite.nmpc import fatrop, tree_ip
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
-from towkite.nmpc.problem import N_SCEN, NUS, NXS, SOLVERS, NMPCSettings, OCPLayout
+from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCProblem, OCPLayout
+from towkite.nmpc.settings import SOLVERS, FatropOptions, NMPCSettings, SolverOptions, TreeIPOptions
 from towkite.nmpc.solver import create_solver
+from towkite.sim.control import ControlOutcome, Fallback, SolveStatus
 
 N_TEST = 20
 STATES = [np.array([0.6, 0.1, 0.3]), np.array([0.5, -0.2, -0.8]), np.array([0.7, 0.25, 1.0])]
-PAPER_NMPC = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["nmpc"]
+PAPER = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())
 
 
 @pytest.fixture(scope="module")
 def settings():
     """fatrop's settings: the layout and library tests are about its compiled NLP."""
-    return NMPCSettings.from_config({**PAPER_NMPC, "horizon": N_TEST, "solver": "fatrop", "warm_start": "primal"})
+    return NMPCSettings.from_config(PAPER, horizon=N_TEST).with_solver("fatrop")
 
 
 @pytest.fixture(scope="module")
 def tree(cache, model, settings):
     """The controller on the tree interior-point solver (the default)."""
-    return MultiStageNMPC(model, replace(settings, solver="tree_ip"), eta=0.0)
+    return MultiStageNMPC(model, settings.with_solver("tree_ip"), eta=0.0)
 
 
 @pytest.fixture(scope="module", params=["tree_ip", "fatrop"])
@@ -53,13 +55,14 @@ def fast(request, ctrl, tree):
 @pytest.fixture(scope="module")
 def ctrl(cache, model, settings):
     """The controller with the default layout (series)."""
-    assert settings.layout == "series"
+    assert settings.solver.fatrop.layout == "series"
     return MultiStageNMPC(model, settings, eta=0.0)
 
 
 @pytest.fixture(scope="module")
 def stacked(cache, model, settings):
-    return MultiStageNMPC(model, replace(settings, layout="stacked"), eta=0.0)
+    stacked = replace(settings.solver.fatrop, layout="stacked")
+    return MultiStageNMPC(model, replace(settings, solver=replace(settings.solver, fatrop=stacked)), eta=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +75,7 @@ def ipopt(ctrl, model, settings):
 def _solve_from(solver, ctrl, x, u_prev, guess, eta=0.0):
     pr = ctrl.problem
     res = solver(x0=guess, p=np.r_[x, u_prev, eta], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
-    return np.asarray(res["x"]).ravel(), solve_status(solver.stats(), ctrl.settings.max_iter)
+    return np.asarray(res["x"]).ravel(), solve_status(solver.stats(), ctrl.settings.solver.max_iter)
 
 
 def test_compiled_nlp_equals_plain_nlp(stacked, model, settings):
@@ -103,7 +106,7 @@ def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     """The series library: its cost at the mapped point equals the stacked NLP's, its derivatives equal
     CasADi's AD of its own values, and its constraints vanish at the mapped stacked solution."""
     lib = ctrl.library
-    lay, maps, structure = fatrop.series_structure(settings)
+    lay, maps, structure = fatrop.series_structure(N_TEST)
     assert lay.K == N_SCEN * (N_TEST + 1) and len(structure["nx"]) == lay.K
     assert sum(structure["nx"][1:]) + sum(structure["ng"]) == maps.n_g
     rng = np.random.default_rng(4)
@@ -116,7 +119,7 @@ def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     f1, _ = lib.function("nlp")(z, p)
     assert float(f1) == pytest.approx(f_stacked, rel=1e-12)
     # derivatives of the library against AD of the (uncompiled) series functions
-    funcs = fatrop.build_nlp_functions(model, settings)
+    funcs = fatrop.build_nlp_functions(model, settings.problem, "series")
     x, pp, lf, lg = ca.MX.sym("x", lay.n_w), ca.MX.sym("p", 5), ca.MX.sym("lf"), ca.MX.sym("lg", maps.n_g)
     f, g = funcs["nlp"](x, pp)
     hess, grad = ca.hessian(lf * f + ca.dot(lg, g), x)
@@ -133,7 +136,7 @@ def test_series_library_matches_stacked_nlp(ctrl, model, settings):
     w_opt, status = ctrl.solve(x_hat, u_prev, ctrl.cold_guess(x_hat, u_prev))[:2]
     assert status == "ok"
     _, g_opt = lib.function("nlp")(lay.from_stacked(w_opt), np.r_[x_hat, u_prev, 0.0])
-    lbg, ubg = fatrop.series_constraint_bounds(settings)
+    lbg, ubg = fatrop.series_constraint_bounds(N_TEST)
     g_opt = np.asarray(g_opt).ravel()
     assert np.all(g_opt >= lbg - 1e-6) and np.all(g_opt <= ubg + 1e-6)
 
@@ -175,11 +178,11 @@ def test_solution_satisfies_constraints(fast, model, settings):
     X, U = lay.states(w), lay.inputs(w)
     # initial condition, with u_prev
     np.testing.assert_allclose(X[0], np.r_[np.tile(x_hat, N_SCEN), np.full(N_SCEN, u_prev)], atol=1e-8)
-    F = model.rk4_step(settings.t_c, settings.rk4_substeps)
+    F = model.rk4_step(settings.problem.t_c, settings.problem.rk4_substeps)
     h_min = model.params.h_min
     tol = 1e-6
     for k in range(N_TEST):
-        for s, (E0, v0) in enumerate(settings.scenarios):
+        for s, (E0, v0) in enumerate(settings.problem.scenarios):
             x_next = np.asarray(F(X[k, 3 * s:3 * s + 3], U[k, s], E0, v0)).ravel()
             np.testing.assert_allclose(X[k + 1, 3 * s:3 * s + 3], x_next, atol=1e-7)  # dynamics
             assert X[k + 1, N_SCEN * N_X + s] == pytest.approx(U[k, s], abs=1e-8)  # u_prev shift
@@ -238,10 +241,13 @@ def test_fast_solver_matches_plain_ipopt(fast, ipopt):
 
 def test_forced_failure_falls_back(cache, model, fast):
     ctrl = fast
-    failing = MultiStageNMPC(model, replace(fast.settings, max_iter=1), eta=0.0)
+    name = fast.settings.solver.name
+    options = replace(fast.settings.solver, **{name: replace(fast.settings.solver.active, max_iter=1)})
+    failing = MultiStageNMPC(model, replace(fast.settings, solver=options), eta=0.0)
     x_hat = STATES[0]
     out = failing.control(x_hat, 0.4)  # no previous plan: u_prev is held
-    assert out.status.endswith("|fallback:u_prev") and out.status.split("|")[0] not in ("ok", "acceptable")
+    assert out.fallback is Fallback.U_PREV and not out.status.succeeded and isinstance(out.status, SolveStatus)
+    assert out.recorded_status == f"{out.status.value}|fallback:u_prev"
     assert out.u == 0.4
     # with a previous plan: its next input, never the failed solve's input
     good = ctrl.solve(x_hat, 0.4, ctrl.cold_guess(x_hat, 0.4))[0]
@@ -252,7 +258,7 @@ def test_forced_failure_falls_back(cache, model, fast):
     out = failing.control(x_hat, 0.4)
     lay = failing.problem.layout
     expected = float(np.mean(good[lay.u_slice(1)][:N_SCEN]))
-    assert out.status.endswith("|fallback:prev_plan")
+    assert out.fallback is Fallback.PREV_PLAN and out.recorded_status.endswith("|fallback:prev_plan")
     assert out.u == pytest.approx(expected)
     assert out.u != pytest.approx(float(failed_w[lay.u_slice(0)][0]))
 
@@ -270,15 +276,16 @@ def test_library_cache_is_reused(cache, model, settings, ctrl):
 
 
 def test_changed_formulation_changes_cache_key(model, settings):
-    def key(s):
-        src = fatrop.generate_source(fatrop.build_nlp_functions(model, s))
+    def key(problem, layout="series"):
+        src = fatrop.generate_source(fatrop.build_nlp_functions(model, problem, layout))
         return compiled_libraries.library_key(src, "gcc", fatrop.CFLAGS)
 
-    base = key(replace(settings, horizon=4))
-    assert key(replace(settings, horizon=4)) == base  # deterministic
-    assert key(replace(settings, horizon=4, w_u=0.6)) != base
-    assert key(replace(settings, horizon=5)) != base
-    assert key(replace(settings, horizon=4, max_iter=7)) == base  # solver options are not the formulation
+    short = replace(settings.problem, horizon=4)
+    base = key(short)
+    assert key(replace(settings.problem, horizon=4)) == base  # deterministic
+    assert key(replace(short, w_u=0.6)) != base
+    assert key(replace(short, horizon=5)) != base
+    assert key(short, "stacked") != base  # the layout is part of the formulation fatrop sees
 
 
 def test_solve_status_mapping():
@@ -293,34 +300,69 @@ def test_solve_status_mapping():
         "Maximum_Iterations_Exceeded"
 
 
+def test_solve_status_is_an_enum_whose_values_are_the_recorded_names():
+    failed = {"return_status": "Restoration_Failed", "success": False}
+    assert solve_status(failed, 200) is SolveStatus.RESTORATION_FAILED
+    with pytest.warns(RuntimeWarning, match="'Brand_New_Failure'.*add it to SolveStatus"):
+        assert solve_status({"return_status": "Brand New Failure", "success": False}, 200) is SolveStatus.UNKNOWN
+    header = (Path(tree_ip.__file__).parent / "csrc" / "tree_ip.h").read_text()
+    names = [line.split('"')[1] for line in header.splitlines() if line.strip().startswith("X(TIP_")]
+    assert len(names) == 7 and all(SolveStatus(n) for n in names if n != "Solve_Succeeded")  # every C status
+
+
+def test_an_outcome_names_its_fallback_exactly_when_it_failed():
+    assert ControlOutcome(0.1, SolveStatus.OK, 0.0).recorded_status == "ok"
+    failed = ControlOutcome(0.1, SolveStatus.LINE_SEARCH_FAILED, 0.0, Fallback.PREV_PLAN)
+    assert failed.recorded_status == "Line_Search_Failed|fallback:prev_plan"
+    with pytest.raises(ValueError, match="a failure names its fallback"):
+        ControlOutcome(0.1, SolveStatus.LINE_SEARCH_FAILED, 0.0)
+    with pytest.raises(ValueError, match="a success has none"):
+        ControlOutcome(0.1, SolveStatus.ACCEPTABLE, 0.0, Fallback.U_PREV)
+
+
 def test_settings_are_checked(settings):
-    with pytest.raises(ValueError, match="mu_init"):
-        replace(settings, mu_init=0.0)
-    with pytest.raises(ValueError, match="fatrop_tol"):
-        replace(settings, fatrop_tol=2.0)
-    with pytest.raises(ValueError, match="bound_push"):
-        replace(settings, bound_push=0.0)
-    with pytest.raises(ValueError, match="nmpc.layout"):
-        replace(settings, layout="diagonal")
-    with pytest.raises(ValueError, match="nmpc.warm_start must be one of primal, primal_dual"):
-        replace(settings, warm_start="dual")
-    with pytest.raises(ValueError, match="primal_dual needs nmpc.solver: tree_ip .* set nmpc.warm_start: primal"):
-        replace(settings, solver="fatrop", warm_start="primal_dual")
-    tree = replace(settings, solver="tree_ip", warm_start="primal_dual", fatrop_extra=())
-    assert tree.with_solver("fatrop").warm_start == "primal" and tree.with_solver("tree_ip") == tree
-    extra = replace(settings, solver="fatrop", warm_start="primal", fatrop_extra=(("tiny_step_tol", 1e-9),))
-    assert extra.with_solver("ipopt").fatrop_extra == () and extra.with_solver("fatrop") == extra
+    tree, fat = settings.solver.tree_ip, settings.solver.fatrop
+    with pytest.raises(ValueError, match="nmpc_solver.tree_ip.mu_init"):
+        replace(tree, mu_init=0.0)
+    with pytest.raises(ValueError, match=r"nmpc_solver.fatrop.tol = 2.0 must lie in \(0, 0.1\]"):
+        replace(fat, tol=2.0)
+    with pytest.raises(ValueError, match="nmpc_solver.fatrop.bound_push"):
+        replace(fat, bound_push=0.0)
+    with pytest.raises(ValueError, match="nmpc_solver.fatrop.layout"):
+        replace(fat, layout="diagonal")
+    with pytest.raises(ValueError, match="nmpc_solver.tree_ip.warm_start must be one of primal, primal_dual"):
+        replace(tree, warm_start="dual")
+    with pytest.raises(ValueError, match="nmpc_solver.fatrop.extra.tol: set it with nmpc_solver.fatrop.tol"):
+        replace(fat, extra=(("tol", 1e-3),))
+    with pytest.raises(ValueError, match="nmpc_solver.name must be one of tree_ip, fatrop, ipopt"):
+        replace(settings.solver, name="snopt")
+    with pytest.raises(ValueError, match="nmpc.horizon must be >= 1"):
+        replace(settings.problem, horizon=0)
+    # a reference solver keeps the problem and brings its own options; only tree_ip warms its multipliers
+    on_tree = settings.with_solver("tree_ip")
+    assert on_tree.problem == settings.problem and on_tree.solver.active is tree and on_tree.solver.warm_duals
+    assert not settings.with_solver("fatrop").solver.warm_duals and settings.with_solver("ipopt").solver.max_iter == \
+        PAPER["nmpc_solver"]["ipopt"]["max_iter"]
     assert NXS == 16 and NUS == 8
 
 
 def test_settings_from_config_name_missing_and_unknown_keys():
-    assert NMPCSettings.from_config(PAPER_NMPC).fatrop_extra == ()  # the one optional key
-    without = {k: v for k, v in PAPER_NMPC.items() if k not in ("layout", "mu_init")}
-    with pytest.raises(ValueError, match="config section nmpc lacks mu_init, layout"):
-        NMPCSettings.from_config(without)
-    with pytest.raises(ValueError, match="unknown keys horizon_s"):
-        NMPCSettings.from_config({**PAPER_NMPC, "horizon_s": 12.0})
-
+    assert NMPCSettings.from_config(PAPER).solver.fatrop.extra == ()  # the one optional key
+    assert isinstance(NMPCSettings.from_config(PAPER).problem, NMPCProblem)
+    without = {k: v for k, v in PAPER["nmpc"].items() if k not in ("w_u", "horizon")}
+    with pytest.raises(ValueError, match="config section nmpc lacks horizon, w_u"):
+        NMPCSettings.from_config({**PAPER, "nmpc": without})
+    with pytest.raises(ValueError, match=r"unknown keys tol; .*\(the solver's options are in nmpc_solver\)"):
+        NMPCSettings.from_config({**PAPER, "nmpc": {**PAPER["nmpc"], "tol": 1e-6}})
+    solver = PAPER["nmpc_solver"]
+    fat = {k: v for k, v in solver["fatrop"].items() if k != "layout"}
+    with pytest.raises(ValueError, match="config section nmpc_solver.fatrop lacks layout"):
+        SolverOptions.from_config({**solver, "fatrop": fat})
+    with pytest.raises(ValueError, match="config section nmpc_solver.tree_ip has unknown keys compiled"):
+        SolverOptions.from_config({**solver, "tree_ip": {**solver["tree_ip"], "compiled": True}})
+    extra = SolverOptions.from_config({**solver, "fatrop": {**solver["fatrop"], "extra": {"b": 1, "a": 2.0}}})
+    assert isinstance(extra.fatrop, FatropOptions) and extra.fatrop.extra == (("a", 2.0), ("b", 1))
+    assert isinstance(extra.tree_ip, TreeIPOptions) and extra.fatrop.solver_options()["a"] == 2.0
 
 
 class _SolveSpy:
@@ -332,7 +374,7 @@ class _SolveSpy:
     def __call__(self, x, u_prev, guess, *, warm_duals=False):
         self.guesses.append(guess.copy())
         w, status, stats = self.real(x, u_prev, guess, warm_duals=warm_duals)
-        return (w, "MaxIterExceeded", stats) if len(self.guesses) <= self.fail else (w, status, stats)
+        return (w, SolveStatus.MAX_ITER_EXCEEDED, stats) if len(self.guesses) <= self.fail else (w, status, stats)
 
 
 def _wrapped(x: np.ndarray) -> np.ndarray:
@@ -358,7 +400,7 @@ def test_after_a_fallback_the_next_call_starts_cold(cache, model, settings):
     u1 = ctrl.control(x_hat, 0.0).u
     ctrl.solve = spy = _SolveSpy(ctrl, fail=2)  # warm try and cold retry both fail
     out = ctrl.control(x_hat, u1)
-    assert out.status == "MaxIterExceeded|fallback:prev_plan"
+    assert out.recorded_status == "MaxIterExceeded|fallback:prev_plan"
     ctrl.solve = spy = _SolveSpy(ctrl, fail=0)
     ctrl.control(x_hat, out.u)
     assert len(spy.guesses) == 1
@@ -387,16 +429,17 @@ def test_fatrop_without_a_compiler_falls_back_to_the_sx_expansion(cache, model, 
 
 
 #: Run in a fresh interpreter, because a solver handed a bad estimate may never return and no signal interrupts its C
-#: code: builds the controller of the settings argv[1] (JSON, an ``nmpc`` section), then makes the calls argv[3] (JSON:
-#: ``[x_hat, u_prev]`` pairs, or ``"reset"``) under a watchdog that ends the process after argv[2] seconds. Prints per
-#: call its status, input and solver calls, whether its first guess was the cold guess, and the previous plan's next
-#: input before the call (the ``prev_plan`` fallback); or the ValueError it raised.
+#: code: builds the controller of the settings argv[1] (JSON, the ``nmpc`` and ``nmpc_solver`` sections), then makes the
+#: calls argv[3] (JSON: ``[x_hat, u_prev]`` pairs, or ``"reset"``) under a watchdog that ends the process after argv[2]
+#: seconds. Prints per call its status, input and solver calls, whether its first guess was the cold guess, and the
+#: previous plan's next input before the call (the ``prev_plan`` fallback); or the ValueError it raised.
 _GUARDED_CALLS = """
 import faulthandler, json, sys
 import numpy as np
 from towkite.model import N_X, KiteModel, wrap_angle
 from towkite.nmpc.controller import MultiStageNMPC
-from towkite.nmpc.problem import N_SCEN, NMPCSettings
+from towkite.nmpc.problem import N_SCEN
+from towkite.nmpc.settings import NMPCSettings
 
 cfg, limit, calls = json.loads(sys.argv[1]), float(sys.argv[2]), json.loads(sys.argv[3])
 ctrl = MultiStageNMPC(KiteModel(), NMPCSettings.from_config(cfg), eta=0.0)
@@ -441,7 +484,7 @@ for call in calls:
         continue
     x = np.r_[x_hat[:2], wrap_angle(x_hat[2])] if np.all(np.isfinite(x_hat[:N_X])) else None
     cold = bool(guesses) and np.array_equal(guesses[0], ctrl.cold_guess(x, u_prev))
-    out.append({"status": o.status, "u": o.u, "solves": counted.calls - before, "cold": cold,
+    out.append({"status": o.recorded_status, "u": o.u, "solves": counted.calls - before, "cold": cold,
                 "plan_next": plan_next})
 faulthandler.cancel_dump_traceback_later()
 print(json.dumps(out))
@@ -452,8 +495,7 @@ GUARD_S = 30.0
 
 def _guarded_calls(solver: str, calls: list) -> list[dict]:
     """The outcomes of ``calls`` on a fresh controller with ``solver`` (see ``_GUARDED_CALLS``); a hang fails."""
-    cfg = {**PAPER_NMPC, "horizon": N_TEST, "solver": solver,
-           "warm_start": PAPER_NMPC["warm_start"] if solver == "tree_ip" else "primal"}
+    cfg = {"nmpc": {**PAPER["nmpc"], "horizon": N_TEST}, "nmpc_solver": {**PAPER["nmpc_solver"], "name": solver}}
     proc = subprocess.run([sys.executable, "-c", _GUARDED_CALLS, json.dumps(cfg), str(GUARD_S), json.dumps(calls)],
                           capture_output=True, text=True, timeout=GUARD_S + 300)
     assert proc.returncode == 0, (f"the calls on {solver} did not return within {GUARD_S} s or failed "

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from towkite.nmpc.problem import NMPCSettings
+from towkite.nmpc.settings import NMPCSettings
 from towkite.tools.nmpc_quality import (
     DEFAULT,
     IPOPT,
@@ -52,7 +52,7 @@ def test_the_json_has_every_variant_run_summary_and_replay(result):
     assert "paired" not in result["summary"][DEFAULT]
     paired = result["summary"][IPOPT]["paired"]["thrust_diff_pct"]
     assert paired["n"] == 1 and paired["low"] is None  # one run: no interval
-    assert result["variants"][VARIANT]["settings"]["mu_init"] == 0.03
+    assert result["variants"][VARIANT]["settings"]["solver"]["tree_ip"]["mu_init"] == 0.03
 
 
 def test_paired_runs_share_their_draws(result):
@@ -69,14 +69,15 @@ def test_the_default_replays_its_own_recording_exactly(result):
 def test_ipopt_differs_from_the_default_in_the_solver_options_only_as_listed(result):
     diff = result["variants"][IPOPT]["differs_from_default"]
     assert diff["solver"] == ["tree_ip", "ipopt"]
-    assert diff["tol"] == [SMOKE["nmpc"]["fatrop_tol"], SMOKE["nmpc"]["tol"]]
+    tree, ipopt = SMOKE["nmpc_solver"]["tree_ip"], SMOKE["nmpc_solver"]["ipopt"]
+    assert diff["tol"] == [tree["tol"], ipopt["tol"]]
     # IPOPT's μ₀ is 0.1: a difference only where the config's is another
-    assert diff.get("mu_init") == (None if SMOKE["nmpc"]["mu_init"] == 0.1 else [SMOKE["nmpc"]["mu_init"], 0.1])
+    assert diff.get("mu_init") == (None if tree["mu_init"] == 0.1 else [tree["mu_init"], 0.1])
     assert diff["bound_push"][1] == 0.01
     assert diff["nlp_scaling_method"] == ["none", "gradient-based"]
-    assert "max_iter" not in diff  # both run to nmpc.max_iter
+    assert "max_iter" not in diff  # both run to the same max_iter
     assert result["variants"][IPOPT]["ipopt_defaults_replaced"]["max_iter"] == {"ipopt_default": 3000,
-                                                                                  "used": SMOKE["nmpc"]["max_iter"]}
+                                                                                  "used": ipopt["max_iter"]}
 
 
 def test_paired_interval_is_the_student_t_interval():
@@ -93,13 +94,14 @@ def test_paired_interval_is_the_student_t_interval():
 
 
 def test_variants_parse_and_their_option_differences_are_named():
-    base = NMPCSettings.from_config(SMOKE["nmpc"])
+    base = NMPCSettings.from_config(SMOKE)
     both = parse_variants(VARIANT, base)
-    assert (both.mu_init, both.bound_push, both.solver) == (0.03, 1e-2, "tree_ip")
+    tree, old = both.solver.tree_ip, base.solver.tree_ip
+    assert (tree.mu_init, tree.bound_push, both.solver.name) == (0.03, 1e-2, "tree_ip")
     assert option_differences(solver_options(both), solver_options(base)) == {
-        "mu_init": [base.mu_init, 0.03], "bound_push": [base.bound_push, 0.01], "bound_frac": [base.bound_push, 0.01]}
-    with pytest.raises(ValueError, match="not an nmpc setting"):
+        "mu_init": [old.mu_init, 0.03], "bound_push": [old.bound_push, 0.01], "bound_frac": [old.bound_push, 0.01]}
+    with pytest.raises(ValueError, match="'nope' is not an option of nmpc_solver.tree_ip"):
         parse_variants("mu_init=0.1,nope=1", base)
     with pytest.raises(ValueError, match="given twice"):
         variant_settings(base, ["mu_init=0.1", "mu_init=0.1"])
-    assert variant_settings(base, [])[IPOPT].solver == "ipopt"
+    assert variant_settings(base, [])[IPOPT].solver.name == "ipopt"

@@ -144,14 +144,21 @@ def test_every_section_a_campaign_depends_on_is_named_and_train_is_not_among_the
     from towkite.sim.dependencies import campaign_sections
 
     rnmpc, nn = _depends(SMOKE, "test_rnmpc_eta0"), _depends(SMOKE, "nn_eta0_tc150")
-    assert set(rnmpc) == {"campaign", "seed", "kite", "sim", "ekf", "draws", "nmpc", "code"}
-    assert set(nn) == set(rnmpc) - {"nmpc"}  # a network campaign depends on the NMPC through its weights only
+    assert set(rnmpc) == {"campaign", "seed", "kite", "sim", "ekf", "draws", "nmpc", "nmpc_solver", "code"}
+    assert set(nn) == set(rnmpc) - {"nmpc", "nmpc_solver"}  # a network depends on the NMPC through its weights only
     hil = next(n for n, c in SMOKE["campaigns"].items() if c.get("source") == "hil")
     assert set(campaign_sections(SMOKE, hil)) == {"seed", "kite", "sim", "ekf", "draws", "firmware"}
     retrained = {**SMOKE, "train": {**SMOKE["train"], "max_epochs": SMOKE["train"]["max_epochs"] + 1}}
     assert all(_depends(retrained, n) == _depends(SMOKE, n) for n in SMOKE["campaigns"])
     renmpc = {**SMOKE, "nmpc": {**SMOKE["nmpc"], "w_u": 2 * SMOKE["nmpc"]["w_u"]}}
     assert _depends(renmpc, "test_rnmpc_eta0")["nmpc"] != rnmpc["nmpc"] and _depends(renmpc, "nn_eta0_tc150") == nn
+    # the flying solver's options are a dependency, a reference solver's are not
+    solver = SMOKE["nmpc_solver"]
+    assert solver["name"] == "tree_ip"
+    retol = {**SMOKE, "nmpc_solver": {**solver, "tree_ip": {**solver["tree_ip"], "tol": 1e-5}}}
+    assert _depends(retol, "test_rnmpc_eta0")["nmpc_solver"] != rnmpc["nmpc_solver"]
+    refatrop = {**SMOKE, "nmpc_solver": {**solver, "fatrop": {**solver["fatrop"], "tol": 1e-5}}}
+    assert _depends(refatrop, "test_rnmpc_eta0") == rnmpc
 
 
 def test_a_table_of_another_simulator_version_or_without_dependencies_is_refused(tmp_path):

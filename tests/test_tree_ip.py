@@ -24,7 +24,8 @@ import yaml
 from conftest import REPO
 from towkite import compiled
 from towkite.nmpc.controller import MultiStageNMPC
-from towkite.nmpc.problem import N_SCEN, NMPCSettings
+from towkite.nmpc.problem import N_SCEN
+from towkite.nmpc.settings import NMPCSettings
 from towkite.nmpc.tree_ip import (
     CFLAGS,
     CSRC,
@@ -43,17 +44,28 @@ from towkite.nmpc.tree_ip import (
     stacked_index,
     stage_functions,
 )
+from towkite.sim.control import Fallback, SolveStatus
 from tree_ip_iterates import iterates_digests
 
 N_TEST = 20
 X_HAT = np.array([0.55, -0.15, 0.6])
-PAPER_NMPC = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())["nmpc"]
+PAPER = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "config.yaml").read_text())
 
 
 @pytest.fixture(scope="module")
 def settings():
     """The paper's settings at a short horizon."""
-    return NMPCSettings.from_config({**PAPER_NMPC, "horizon": N_TEST, "solver": "tree_ip"})
+    return NMPCSettings.from_config(PAPER, horizon=N_TEST).with_solver("tree_ip")
+
+
+def with_tree(settings: NMPCSettings, **changes) -> NMPCSettings:
+    """``settings`` with tree_ip's options ``changes`` replaced."""
+    return replace(settings, solver=replace(settings.solver, tree_ip=replace(settings.solver.tree_ip, **changes)))
+
+
+def tree_solver(problem, settings: NMPCSettings, model) -> TreeIPSolver:
+    """A tree_ip solver of ``problem`` with ``settings``' problem and tree_ip options."""
+    return TreeIPSolver(problem, settings.problem, settings.solver.tree_ip, model)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +84,7 @@ def test_stacked_index_is_a_permutation_of_the_stacked_vector(ctrl):
 def test_stage_functions_add_up_to_the_stacked_nlp(ctrl, model, settings):
     """Σ stage costs = the NLP cost, f = the stage dynamics, c = −(path row); H = ∇²(l + λᵀf − y c)
     (checked against finite differences of the gradient l + Jᵀλ − y ∇c)."""
-    stage, value, term, _ = stage_functions(model, settings)
+    stage, value, term, _ = stage_functions(model, settings.problem)
     pr = ctrl.problem
     rng = np.random.default_rng(7)
     w = 0.5 + 0.3 * rng.uniform(-1, 1, pr.layout.n_w)
@@ -81,7 +93,7 @@ def test_stage_functions_add_up_to_the_stacked_nlp(ctrl, model, settings):
     f_nlp = float(ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])(w, p))
     z = w[stacked_index(N_TEST).clip(min=0)].reshape(N_SCEN, N_TEST + 1, N_Z)
     total = 0.0
-    for s, d in enumerate(settings.scenarios):
+    for s, d in enumerate(settings.problem.scenarios):
         for k in range(N_TEST):
             f, cost, c = (np.asarray(o).ravel()
                           for o in value(z[s, k, :N_XI], z[s, k, N_XI:], d, [eta, float(k >= 1)]))
@@ -93,7 +105,7 @@ def test_stage_functions_add_up_to_the_stacked_nlp(ctrl, model, settings):
     assert total == pytest.approx(f_nlp, rel=1e-12)
     # the path rows of stage 1 in the stacked NLP: h_min + η − h − σ ≤ 0, i.e. −c
     path = np.asarray(pr.stages.path(pr.layout.states(w)[1], pr.layout.inputs(w)[1], eta)).ravel()
-    for s, d in enumerate(settings.scenarios):
+    for s, d in enumerate(settings.problem.scenarios):
         c = float(value(z[s, 1, :N_XI], z[s, 1, N_XI:], d, [eta, 1.0])[2])
         assert c == pytest.approx(-path[s], abs=1e-9)
     # Hessian of the stage Lagrangian against finite differences of its gradient
@@ -101,12 +113,12 @@ def test_stage_functions_add_up_to_the_stacked_nlp(ctrl, model, settings):
     par = [eta, 1.0]
 
     def lagrangian_gradient(zz):
-        out = stage(zz[:N_XI], zz[N_XI:], settings.scenarios[s], par, lam, y)
+        out = stage(zz[:N_XI], zz[N_XI:], settings.problem.scenarios[s], par, lam, y)
         J, gl, gc = (np.asarray(out[i]) for i in (1, 3, 5))
         return gl.ravel() + J.T @ lam - y * gc.ravel()
 
     z0 = z[s, k].copy()
-    H = np.asarray(stage(z0[:N_XI], z0[N_XI:], settings.scenarios[s], par, lam, y)[6])
+    H = np.asarray(stage(z0[:N_XI], z0[N_XI:], settings.problem.scenarios[s], par, lam, y)[6])
     step = 1e-6
     fd = np.column_stack([(lagrangian_gradient(z0 + step * e) - lagrangian_gradient(z0 - step * e)) / (2 * step)
                           for e in np.eye(N_Z)])
@@ -117,8 +129,8 @@ def test_solution_meets_the_tolerance_and_reports_the_nlp_cost(ctrl, settings):
     pr = ctrl.problem
     w, status, stats = ctrl.solve(X_HAT, 0.2, ctrl.cold_guess(X_HAT, 0.2))
     assert status == "ok" and stats["return_status"] == "Solve_Succeeded"
-    assert stats["kkt_error"] <= settings.fatrop_tol
-    assert 0 < stats["iter_count"] < settings.max_iter
+    assert stats["kkt_error"] <= settings.solver.tree_ip.tol
+    assert 0 < stats["iter_count"] < settings.solver.tree_ip.max_iter
     f_nlp = float(ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])(w, np.r_[X_HAT, 0.2, ctrl.eta]))
     assert stats["objective"] == pytest.approx(f_nlp, rel=1e-10)
 
@@ -154,19 +166,17 @@ def test_other_bounds_are_refused(ctrl):
 
 def test_library_is_compiled_once_per_formulation(cache, model, settings, ctrl):
     count = compiled.COMPILE_COUNT
-    again = TreeIPSolver(ctrl.problem, settings, model)
+    again = tree_solver(ctrl.problem, settings, model)
     assert again.library.path == ctrl.library.path and not again.library.compiled
     assert compiled.COMPILE_COUNT == count
     assert ctrl.library.path.parent.parent == cache
-    changed = MultiStageNMPC(model, replace(settings, w_u=0.6), eta=0.0)
+    changed = MultiStageNMPC(model, settings.with_problem(w_u=0.6), eta=0.0)
     assert changed.library.key != ctrl.library.key
 
 
 def test_settings_and_environment_errors_name_the_fix(cache, model, settings, monkeypatch):
-    with pytest.raises(ValueError, match="solver: fatrop only"):
-        replace(settings, fatrop_extra=(("tiny_step_tol", 1e-9),))
     with pytest.raises(ValueError, match="tree_ip, fatrop, ipopt"):
-        replace(settings, solver="qpoases")
+        settings.with_solver("qpoases")
     monkeypatch.setattr(compiled, "compiler", lambda: None)
     with pytest.raises(RuntimeError, match="tree_ip needs a C compiler"):
         MultiStageNMPC(model, settings, eta=0.0)
@@ -179,7 +189,7 @@ def test_status_names_come_from_the_c_table(ctrl, model, settings):
     assert ctrl.solver.status_names[SOLVED] == "Solve_Succeeded"
     lib = _bind(ctrl.library.path)
     assert lib.tip_status_name(len(ctrl.solver.status_names)) is None and lib.tip_status_name(-1) is None
-    limited = TreeIPSolver(ctrl.problem, replace(settings, max_iter=1), model)
+    limited = tree_solver(ctrl.problem, with_tree(settings, max_iter=1), model)
     pr = ctrl.problem
     limited(x0=ctrl.cold_guess(X_HAT, 0.0), p=np.r_[X_HAT, 0.0, 0.0], lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
     stats = limited.stats()
@@ -244,7 +254,7 @@ def test_a_solve_may_take_many_iterations_with_its_filter_sized_for_them(cache, 
     solves as one for the config's 200. (That the filter never overflows is structural: a line search adds at most one
     entry, a solve makes at most ``max_iter`` of them, and tip_solve refuses more than the workspace's; the filter of
     a fixed 512 entries it replaces stopped growing silently, which no solve of at most 512 iterations could reach.)"""
-    pr_settings = replace(settings, max_iter=10_000)
+    pr_settings = with_tree(settings, max_iter=10_000)
     wide = MultiStageNMPC(model, pr_settings, eta=0.0)
     narrow = MultiStageNMPC(model, settings, eta=0.0)
     assert wide.solver.workspace.bytes > narrow.solver.workspace.bytes + 16 * 9_000
@@ -262,7 +272,8 @@ def test_the_options_default_to_ipopts_and_the_caller_sets_its_four(ctrl, settin
             defaults.tau_min, defaults.s_phi, defaults.s_theta) == (0.2, 1.5, 1e10, 0.99, 2.3, 1.1)
     ours = ctrl.solver._options
     assert (ours.tol, ours.mu_init, ours.bound_push, ours.max_iter) == (
-        settings.interior_point_tol, settings.mu_init, settings.bound_push, settings.max_iter)
+        settings.solver.tree_ip.tol, settings.solver.tree_ip.mu_init, settings.solver.tree_ip.bound_push,
+        settings.solver.tree_ip.max_iter)
     assert ours.gamma_theta == defaults.gamma_theta and ours.perturb_inc_fact == defaults.perturb_inc_fact
 
 
@@ -290,7 +301,7 @@ def test_the_struct_mirrors_are_checked_field_by_field(ctrl):
 def test_the_library_is_its_header_its_algorithm_and_a_generated_unit(model, settings, tmp_path):
     """The generated unit holds the four lane functions and nothing of CasADi's, compiled against the header; the
     header declares every function the library exports; no libm name is redefined by a macro."""
-    sources = library_sources(model, settings)
+    sources = library_sources(model, settings.problem)
     assert sorted(sources) == sorted(["tree_ip.h", "tip_math.h", "tree_ip.c", STAGE_UNIT])
     unit = sources[STAGE_UNIT]
     assert unit.count('#include "tree_ip.h"') == 1 and "casadi" not in unit.lower()
@@ -327,9 +338,9 @@ def test_agrees_with_ipopt_from_the_same_guess_on_benchmark_states(cache, model,
     from towkite.tools.bench_nmpc import SAME_MINIMUM_DF
 
     rec, _ = closed_loop_states
-    settings = replace(ctrl.settings, warm_start=warm_start)
-    settings = settings if mu_init is None else replace(settings, mu_init=mu_init)
-    tree = TreeIPSolver(ctrl.problem, settings, model)
+    settings = with_tree(ctrl.settings, warm_start=warm_start)
+    settings = settings if mu_init is None else with_tree(settings, mu_init=mu_init)
+    tree = tree_solver(ctrl.problem, settings, model)
     ipopt, _ = create_solver(ctrl.problem, settings.with_solver("ipopt"), model, name="test_ipopt")
     pr = ctrl.problem
     cost = ca.Function("f", [pr.nlp["x"], pr.nlp["p"]], [pr.nlp["f"]])
@@ -340,7 +351,7 @@ def test_agrees_with_ipopt_from_the_same_guess_on_benchmark_states(cache, model,
         tree.warm_duals_next = True
         w_tree = np.asarray(tree(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)["x"]).ravel()
         stats = tree.stats()
-        assert stats["success"] and stats["kkt_error"] <= settings.interior_point_tol
+        assert stats["success"] and stats["kkt_error"] <= settings.solver.tree_ip.tol
         assert stats["warm_duals"] == (warm_start == "primal_dual" and i > 0)
         w_ref = np.asarray(ipopt(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)["x"]).ravel()
         assert ipopt.stats()["success"]
@@ -377,7 +388,7 @@ def test_warm_multipliers_shorten_the_first_barrier_problem(cache, model, ctrl, 
     """The benchmark's warm guesses solved in turn: the first solve, with no multipliers stored, is the primal one bit
     for bit; after it, ``primal_dual`` spends fewer iterations at ``mu_init`` and fewer in all."""
     rec, _ = closed_loop_states
-    runs = {ws: _replayed(TreeIPSolver(ctrl.problem, replace(ctrl.settings, warm_start=ws), model), ctrl, rec["cases"])
+    runs = {ws: _replayed(tree_solver(ctrl.problem, with_tree(ctrl.settings, warm_start=ws), model), ctrl, rec["cases"])
             for ws in ("primal", "primal_dual")}
     (w_p, st_p), (w_d, st_d) = runs["primal"][0], runs["primal_dual"][0]
     assert np.array_equal(w_p, w_d) and st_p["iter_count"] == st_d["iter_count"] and not st_d["warm_duals"]
@@ -406,7 +417,7 @@ def test_derivatives_of_the_accepted_trial_are_reused(cache, model, ctrl, closed
     """The benchmark's warm guesses solved in turn: only the backtracked trials (and the initial slacks) are evaluated
     for their values alone, and the derivatives once per iteration plus where a first trial was rejected."""
     rec, _ = closed_loop_states
-    tree = TreeIPSolver(ctrl.problem, replace(ctrl.settings, warm_start=warm_start), model)
+    tree = tree_solver(ctrl.problem, with_tree(ctrl.settings, warm_start=warm_start), model)
     for _, st in _replayed(tree, ctrl, rec["cases"]):
         iters, backtracks = st["iter_count"], st["backtracks"]
         assert st["success"] and st["value_passes"] == 1 + backtracks
@@ -424,11 +435,11 @@ _SCALAR_REFERENCE_PRELUDE = """#include "tip_math.h"
 
 @pytest.fixture(scope="module")
 def scalar_reference(model, settings, tmp_path_factory):
-    functions = stage_functions(model, settings)
+    functions = stage_functions(model, settings.problem)
     gen = ca.CodeGenerator("reference.c", {"with_header": False, "verbose": False})
     for fn in functions:
         gen.add(fn)
-    sources = {name: text for name, text in library_sources(model, settings).items() if name.endswith(".h")}
+    sources = {name: text for name, text in library_sources(model, settings.problem).items() if name.endswith(".h")}
     sources["reference.c"] = _SCALAR_REFERENCE_PRELUDE + gen.dump()
     path = compiled.compile_library(sources, CFLAGS, tmp_path_factory.mktemp("reference")).path
     return functions, {fn.name(): ca.external(fn.name(), str(path)) for fn in functions}
@@ -478,8 +489,8 @@ def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, 
     """A failed solve stores none; forgetting them makes the next solve the primal one; a state taken with
     ``warm_state`` and restored repeats a solve bit for bit; a state of another horizon is refused."""
     rec, _ = closed_loop_states
-    settings = replace(ctrl.settings, warm_start="primal_dual")
-    tree = TreeIPSolver(ctrl.problem, settings, model)
+    settings = with_tree(ctrl.settings, warm_start="primal_dual")
+    tree = tree_solver(ctrl.problem, settings, model)
     cases = rec["cases"]
     assert tree.warm_state() is None
     _replayed(tree, ctrl, cases[:1])
@@ -491,10 +502,10 @@ def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, 
     assert st1["warm_duals"] and np.array_equal(w1, w2) and st1["iter_count"] == st2["iter_count"]
     tree.restore_warm_state(None)
     (w3, st3), = _replayed(tree, ctrl, cases[1:2])
-    plain = TreeIPSolver(ctrl.problem, replace(settings, warm_start="primal"), model)
+    plain = tree_solver(ctrl.problem, with_tree(settings, warm_start="primal"), model)
     (w4, _), = _replayed(plain, ctrl, cases[1:2])
     assert not st3["warm_duals"] and np.array_equal(w3, w4)
-    failing = TreeIPSolver(ctrl.problem, replace(settings, max_iter=2), model)
+    failing = tree_solver(ctrl.problem, with_tree(settings, max_iter=2), model)
     _replayed(failing, ctrl, cases[:1])
     assert not failing.stats()["success"] and failing.warm_state() is None
     with pytest.raises(ValueError, match="another horizon"):
@@ -504,11 +515,12 @@ def test_stored_multipliers_are_kept_forgotten_and_restored(cache, model, ctrl, 
 def test_a_failed_solve_is_recorded_with_its_fallback(cache, model, settings):
     """A solve stopped by max_iter: the call reports the solver's status and the fallback it applied, the solver
     its iterations, and the next call starts cold."""
-    failing = MultiStageNMPC(model, replace(settings, max_iter=2), eta=0.0)
+    failing = MultiStageNMPC(model, with_tree(settings, max_iter=2), eta=0.0)
     out = failing.control(X_HAT, 0.3)
-    assert out.status == "Maximum_Iterations_Exceeded|fallback:u_prev" and out.u == 0.3
+    assert out.status is SolveStatus.MAXIMUM_ITERATIONS_EXCEEDED and out.fallback is Fallback.U_PREV and out.u == 0.3
+    assert out.recorded_status == "Maximum_Iterations_Exceeded|fallback:u_prev"
     stats = failing.solver.stats()
-    assert not stats["success"] and stats["iter_count"] == 2 and stats["kkt_error"] > settings.fatrop_tol
+    assert not stats["success"] and stats["iter_count"] == 2 and stats["kkt_error"] > settings.solver.tree_ip.tol
     assert failing._cold_next
 
 

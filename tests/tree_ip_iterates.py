@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 
 from towkite.model import KiteModel
-from towkite.nmpc.problem import NMPCSettings
+from towkite.nmpc.settings import NMPCSettings
 from towkite.nmpc.tree_ip import TreeIPSolver
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "config.yaml"
@@ -45,7 +45,8 @@ def iterates_digests(model: KiteModel, settings: NMPCSettings) -> dict[str, str]
     digests = {"closed_loop": loop.hexdigest()}
     problem = rec["controller"].problem
     for warm_start in ("primal", "primal_dual"):
-        tree, h = TreeIPSolver(problem, replace(settings, warm_start=warm_start), model), hashlib.sha256()
+        options = replace(settings.solver.tree_ip, warm_start=warm_start)
+        tree, h = TreeIPSolver(problem, settings.problem, options, model), hashlib.sha256()
         for x, u_prev, guess, _, _ in rec["cases"]:
             tree.warm_duals_next = True
             w = tree(x0=guess, p=np.r_[x, u_prev, 0.0], lbx=problem.lbw, ubx=problem.ubw, lbg=problem.lbg,
@@ -59,8 +60,7 @@ def iterates_digests(model: KiteModel, settings: NMPCSettings) -> dict[str, str]
 
 def paper_settings(horizon: int = 20) -> NMPCSettings:
     """The paper's NMPC settings at ``horizon``, solved by tree_ip."""
-    nmpc = yaml.safe_load(CONFIG.read_text())["nmpc"]
-    return NMPCSettings.from_config({**nmpc, "horizon": horizon, "solver": "tree_ip"})
+    return NMPCSettings.from_config(yaml.safe_load(CONFIG.read_text()), horizon=horizon).with_solver("tree_ip")
 
 
 if __name__ == "__main__":  # record: python tests/tree_ip_iterates.py

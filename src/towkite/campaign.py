@@ -165,9 +165,9 @@ def kite_model(config: dict) -> KiteModel:
 
 def _make_nmpc(spec: CampaignSpec, config: dict, model: KiteModel):
     from towkite.nmpc.controller import MultiStageNMPC
-    from towkite.nmpc.problem import NMPCSettings
+    from towkite.nmpc.settings import NMPCSettings
 
-    settings = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
+    settings = NMPCSettings.from_config(config, t_c=spec.t_c)
     # the campaign's η when it has one; a drawn or verified η is set before each run (_simulate_runs)
     eta = 0.0 if isinstance(spec.eta, (str, dict)) else float(spec.eta)
     return MultiStageNMPC(model, settings, eta=eta)

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from towkite.configuration import ConfigError
-from towkite.nmpc.problem import NMPCSettings
+from towkite.nmpc.settings import NMPCSettings
 from towkite.sim.closed_loop import whole_steps
 from towkite.sim.draws import DrawBoxes
 from towkite.verify.psat import MAX_CURVE_POINTS, curve_points, curve_too_long
@@ -82,9 +82,9 @@ def _firmware(config: Mapping[str, Any]) -> list[str]:
 def _settings(config: Mapping[str, Any]) -> list[str]:
     """The checks of the settings objects the jobs build (NMPCSettings, DrawBoxes), made now rather than in a job."""
     problems = []
-    for build, section in ((NMPCSettings.from_config, "nmpc"), (DrawBoxes.from_config, "draws")):
+    for build in (NMPCSettings.from_config, lambda cfg: DrawBoxes.from_config(cfg["draws"])):
         try:
-            build(config[section])
+            build(config)
         except ValueError as err:
             problems.append(str(err))
     return problems
@@ -105,9 +105,9 @@ def check_limits(config: Mapping[str, Any]) -> None:
         whole number of steps ``sim.t_e``; a p_sat curve (``verification.curve``) of more than
         :data:`~towkite.verify.psat.MAX_CURVE_POINTS` points; a ``report.figure_run`` or a
         ``firmware.agreement.runs`` entry that is not a run index of its campaign; ``firmware.reply_poll_s`` not
-        below ``firmware.timeout_s``; what :class:`~towkite.nmpc.problem.NMPCSettings` and
-        :class:`~towkite.sim.draws.DrawBoxes` refuse (``nmpc.warm_start: primal_dual`` with another solver than
-        tree_ip, ``nmpc.fatrop_extra`` without fatrop, a draw interval with low > high).
+        below ``firmware.timeout_s``; what :class:`~towkite.nmpc.settings.NMPCSettings` and
+        :class:`~towkite.sim.draws.DrawBoxes` refuse (an option of its own in ``nmpc_solver.fatrop.extra``, a draw
+        interval with low > high).
     """
     problems = _timing(config) + _curve(config) + _runs(config) + _firmware(config) + _settings(config)
     if problems:

@@ -46,7 +46,8 @@ _USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 #: Groups whose fields are rows of the group's entry in config/README.md, not entries of their own.
 _GROUP_ENTRIES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
                   ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
-                  ("verification", "family"), ("verification", "figure_eight"), ("nmpc", "fatrop_extra")}
+                  ("verification", "family"), ("verification", "figure_eight"), ("nmpc_solver", "tree_ip"),
+                  ("nmpc_solver", "fatrop"), ("nmpc_solver", "ipopt")}
 
 
 def readme_anchor(path: Iterable[Any]) -> str:

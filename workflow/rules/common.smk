@@ -359,7 +359,7 @@ def report_context(wildcards, input):
         "t_e": config["sim"]["t_e"],
         "h_min": config["kite"]["h_min"],
         "horizon": config["nmpc"]["horizon"],
-        "solver": config["nmpc"]["solver"],
+        "solver": config["nmpc_solver"]["name"],
         "layers": config["train"]["layers"],
         "width": config["train"]["width"],
         "features": config["train"]["features"],

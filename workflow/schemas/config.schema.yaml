@@ -8,7 +8,7 @@ description: >-
   messages quote it) and names the code's constant where the code enforces the same bound
   (tests/test_config_bounds.py checks that they agree).
 type: object
-required: [seed, kite, sim, ekf, nmpc, draws, campaigns, failure_budget, train, models, verification, firmware,
+required: [seed, kite, sim, ekf, nmpc, nmpc_solver, draws, campaigns, failure_budget, train, models, verification, firmware,
            report]
 additionalProperties: false
 $defs:
@@ -20,6 +20,17 @@ $defs:
   positive: {type: number, exclusiveMinimum: 0}
   name: {type: string, pattern: "^[A-Za-z0-9_-]+$"}
   probability: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+  open_unit: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+  solver_tol:
+    type: number
+    exclusiveMinimum: 0
+    maximum: 0.1
+    $comment: "towkite.nmpc.settings.TOL_MAX: a looser tolerance is no convergence test"
+  solver_max_iter:
+    type: integer
+    minimum: 1
+    maximum: 10000
+    $comment: "tree_ip sizes its line-search filter from it (one workspace block)"
   train_keys:
     type: object
     properties:
@@ -74,8 +85,7 @@ properties:
   nmpc:
     type: object
     additionalProperties: false
-    required: [horizon, t_c, rk4_substeps, E0_scenarios, v0_scenarios, w_F, w_u, w_s, solver, max_iter, tol,
-               fatrop_tol, mu_init, compiled, bound_push, layout, warm_start]
+    required: [horizon, t_c, rk4_substeps, E0_scenarios, v0_scenarios, w_F, w_u, w_s]
     properties:
       horizon: {type: integer, minimum: 1, maximum: 400}
       t_c: {type: number, exclusiveMinimum: 0, maximum: 10}
@@ -85,21 +95,42 @@ properties:
       w_F: {type: number, minimum: 0}
       w_u: {type: number, minimum: 0}
       w_s: {type: number, minimum: 0}
-      solver: {enum: [tree_ip, fatrop, ipopt]}
-      max_iter: {type: integer, minimum: 1, maximum: 10000}
-      tol:
-        type: number
-        exclusiveMinimum: 0
-        maximum: 0.1
-        $comment: &tol "towkite.nmpc.problem.TOL_MAX: a looser tolerance is no convergence test"
-      fatrop_tol: {oneOf: [{type: "null"}, {type: number, exclusiveMinimum: 0, maximum: 0.1, $comment: *tol}]}
-      mu_init: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
-      compiled: {type: boolean}
-      bound_push: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
-      layout: {enum: [stacked, series]}
-      warm_start: {enum: [primal, primal_dual]}
-      # optional: further fatrop options passed verbatim (solver: fatrop only); absent = none
-      fatrop_extra: {type: object, additionalProperties: {type: [number, boolean]}}
+  nmpc_solver:
+    type: object
+    additionalProperties: false
+    required: [name, tree_ip, fatrop, ipopt]
+    properties:
+      name: {enum: [tree_ip, fatrop, ipopt]}
+      tree_ip:
+        type: object
+        additionalProperties: false
+        required: [tol, max_iter, mu_init, bound_push, warm_start]
+        properties:
+          tol: {$ref: "#/$defs/solver_tol"}
+          max_iter: {$ref: "#/$defs/solver_max_iter"}
+          mu_init: {$ref: "#/$defs/open_unit"}
+          bound_push: {$ref: "#/$defs/open_unit"}
+          warm_start: {enum: [primal, primal_dual]}
+      fatrop:
+        type: object
+        additionalProperties: false
+        required: [tol, max_iter, mu_init, bound_push, compiled, layout]
+        properties:
+          tol: {$ref: "#/$defs/solver_tol"}
+          max_iter: {$ref: "#/$defs/solver_max_iter"}
+          mu_init: {$ref: "#/$defs/open_unit"}
+          bound_push: {$ref: "#/$defs/open_unit"}
+          compiled: {type: boolean}
+          layout: {enum: [stacked, series]}
+          # optional: further fatrop options passed verbatim; absent = none
+          extra: {type: object, additionalProperties: {type: [number, boolean]}}
+      ipopt:
+        type: object
+        additionalProperties: false
+        required: [tol, max_iter]
+        properties:
+          tol: {$ref: "#/$defs/solver_tol"}
+          max_iter: {$ref: "#/$defs/solver_max_iter"}
   draws:
     type: object
     additionalProperties: false

@@ -1,7 +1,7 @@
 """The robust multi-stage NMPC controller of the kite: warm starts, retries and fallbacks around one NLP solve.
 
 The problem is :mod:`towkite.nmpc.problem` (four scenarios stacked into one OCP); its solver comes from the one
-factory, :func:`towkite.nmpc.solver.create_solver`, as ``nmpc.solver`` names it. The controller exchanges guesses
+factory, :func:`towkite.nmpc.solver.create_solver`, as ``nmpc_solver.name`` names it. The controller exchanges guesses
 and solutions with every solver in the stacked convention of :class:`towkite.nmpc.problem.OCPLayout`.
 """
 
@@ -14,9 +14,10 @@ import numpy as np
 
 from towkite.casadi_buffer import BufferedFunction
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel, wrap_angle
-from towkite.nmpc.problem import N_SCEN, NUS, NXS, NMPCSettings, build_nlp
+from towkite.nmpc.problem import N_SCEN, NUS, NXS, build_nlp
+from towkite.nmpc.settings import NMPCSettings
 from towkite.nmpc.solver import create_solver
-from towkite.sim.control import ESTIMATE_OUT_OF_BOUNDS, OK_STATUSES, ControlOutcome
+from towkite.sim.control import ControlOutcome, Fallback, SolveStatus
 
 
 class MultiStageNMPC:
@@ -27,7 +28,7 @@ class MultiStageNMPC:
     model : KiteModel
         The kite model.
     settings : NMPCSettings
-        Horizon, weights, scenarios and solver.
+        The problem (horizon, weights, scenarios) and the solver's options.
     eta : float
         Height backoff η [m], keyword only and required (a runtime parameter: setting :attr:`eta` later needs no
         rebuild).
@@ -36,8 +37,8 @@ class MultiStageNMPC:
     -----
     The first call starts from a cold guess: each scenario simulated from x̂ with u = u_prev and slacks
     at their smallest feasible value. Later calls warm start from the previous solution shifted by one
-    stage (last stage repeated), with ``nmpc.warm_start: primal_dual`` also from tree_ip's stored multipliers
-    (:meth:`solve`, ``warm_duals``). ψ̂ is wrapped into [-π, π) before a solve, which is exact because ψ
+    stage (last stage repeated), with ``nmpc_solver.tree_ip.warm_start: primal_dual`` also from tree_ip's stored
+    multipliers (:meth:`solve`, ``warm_duals``). ψ̂ is wrapped into [-π, π) before a solve, which is exact because ψ
     enters the dynamics only through sin ψ and cos ψ. An estimate outside the state box after that
     (``towkite.model.STATE_LOWER``/``STATE_UPPER``), or with a non-finite entry, is handed to no solver
     (status ``Estimate_Out_Of_Bounds``). A call that fails so or whose solve does not succeed never applies a
@@ -49,8 +50,8 @@ class MultiStageNMPC:
         self.model = model
         self.settings = settings
         self.eta = float(eta)
-        self.problem = build_nlp(model, settings)
-        #: The NLP solver (``nmpc.solver``) and the compiled library it runs on (None: it runs on none).
+        self.problem = build_nlp(model, settings.problem)
+        #: The NLP solver (``nmpc_solver.name``) and the compiled library it runs on (None: it runs on none).
         self.solver, self.library = create_solver(self.problem, settings, model)
         self._previous: np.ndarray | None = None
         self._cold_next = False
@@ -143,11 +144,11 @@ class MultiStageNMPC:
         return _positive_part(self.model.params.h_min + self.eta - heights.res[0])
 
     def solve(self, x_hat: np.ndarray, u_prev: float, guess: np.ndarray, *,
-              warm_duals: bool = False) -> tuple[np.ndarray, str, dict]:
+              warm_duals: bool = False) -> tuple[np.ndarray, SolveStatus, dict]:
         """Solve from ``guess`` at the estimate ``x_hat`` = [θ̂, φ̂, ψ̂] (ψ̂ wrapped); returns (solution, status, stats).
 
-        With ``warm_duals`` (and ``nmpc.warm_start: primal_dual``, tree_ip) the solve starts from the multipliers the
-        solver stored at its last successful solve, shifted by one stage; otherwise from the solver's own initial
+        With ``warm_duals`` (and ``nmpc_solver.tree_ip.warm_start: primal_dual``) the solve starts from the multipliers
+        the solver stored at its last successful solve, shifted by one stage; otherwise from the solver's own initial
         multipliers, so the result depends on the arguments only. :meth:`control` sets it for a warm-started call.
 
         Raises
@@ -170,14 +171,14 @@ class MultiStageNMPC:
         except RuntimeError as err:
             unsupported = [line for line in str(err).splitlines() if "option not supported" in line]
             if unsupported:
-                raise ValueError(f"nmpc.fatrop_extra: {unsupported[-1].split(': ', 1)[-1]} (fatrop 1.1.8 rejects this "
-                                 "option name; remove it or correct its spelling)") from None
+                raise ValueError(f"nmpc_solver.fatrop.extra: {unsupported[-1].split(': ', 1)[-1]} (fatrop 1.1.8 "
+                                 "rejects this option name; remove it or correct its spelling)") from None
             raise
         stats = self.solver.stats()
         w = np.asarray(result["x"], dtype=float).ravel()
-        status = solve_status(stats, self.settings.max_iter)
-        if status in OK_STATUSES and not np.all(np.isfinite(w)):
-            status = "non_finite_solution"
+        status = solve_status(stats, self.settings.solver.max_iter)
+        if status.succeeded and not np.all(np.isfinite(w)):
+            status = SolveStatus.NON_FINITE_SOLUTION
         return w, status, stats
 
     def control(self, x_hat: np.ndarray, u_prev: float) -> ControlOutcome:
@@ -200,43 +201,43 @@ class MultiStageNMPC:
         u_prev = finite_u_prev(u_prev, "control")
         x = wrapped_estimate(x_hat)
         if x is None:
-            w, status = None, ESTIMATE_OUT_OF_BOUNDS
+            w, status = None, SolveStatus.ESTIMATE_OUT_OF_BOUNDS
         else:
             w, status = self._solve_with_retry(x, u_prev)
-        if status in OK_STATUSES:
+        fallback = None
+        if status.succeeded:
             self._previous = w
             self._cold_next = False
             self.last_solution = w
             u = float(w[self.problem.layout.u_slice(0)][0])
         else:
             u, fallback = self.fallback(u_prev)
-            status = f"{status}|fallback:{fallback}"
             self._cold_next = True
         u_max = self.model.params.u_max
         u = min(max(float(u), -u_max), u_max)  # np.clip's value, NaN included, without its overhead
-        return ControlOutcome(u=u, status=status, solve_s=time.perf_counter() - start)
+        return ControlOutcome(u=u, status=status, solve_s=time.perf_counter() - start, fallback=fallback)
 
-    def _solve_with_retry(self, x: np.ndarray, u_prev: float) -> tuple[np.ndarray, str]:
+    def _solve_with_retry(self, x: np.ndarray, u_prev: float) -> tuple[np.ndarray, SolveStatus]:
         """Solve warm (after a success) or cold; a failed warm solve is retried once from the cold guess."""
         warm = self._previous is not None and not self._cold_next
         guess = self.shifted_guess(self._previous, x, u_prev) if warm else self.cold_guess(x, u_prev)
         w, status, _ = self.solve(x, u_prev, guess, warm_duals=warm)
-        if warm and status not in OK_STATUSES:
+        if warm and not status.succeeded:
             self.cold_retries += 1
             w, status, _ = self.solve(x, u_prev, self.cold_guess(x, u_prev))
         return w, status
 
-    def fallback(self, u_prev: float) -> tuple[float, str]:
+    def fallback(self, u_prev: float) -> tuple[float, Fallback]:
         """Input applied after a failed call and its name: the previous plan's next input, else u_prev.
 
         The previous plan is shifted so that a second failure in a row applies the plan's following input.
         """
         if self._previous is None:
-            return float(u_prev), "u_prev"
+            return float(u_prev), Fallback.U_PREV
         layout = self.problem.layout
         u_next = float(np.mean(self._previous[layout.u_slice(1)][:N_SCEN]))
         self._previous = layout.shifted(self._previous)
-        return u_next, "prev_plan"
+        return u_next, Fallback.PREV_PLAN
 
 
 def _positive_part(a: np.ndarray) -> np.ndarray:
@@ -285,8 +286,8 @@ def finite_u_prev(u_prev: float, method: str) -> float:
     return value
 
 
-def solve_status(stats: dict, max_iter: int) -> str:
-    """Map solver stats to ``ok``, ``acceptable`` or the solver's own failure name.
+def solve_status(stats: dict, max_iter: int) -> SolveStatus:
+    """Map solver stats to ``OK``, ``ACCEPTABLE`` or the solver's own failure (:class:`SolveStatus`).
 
     IPOPT and tree_ip report strings (``Solve_Succeeded``, ``Solved_To_Acceptable_Level``,
     ``Maximum_Iterations_Exceeded``, …). fatrop 1.1.8 through CasADi 3.8.2 reports only an integer, 0 for success
@@ -297,12 +298,12 @@ def solve_status(stats: dict, max_iter: int) -> str:
     raw = stats.get("return_status", "unknown")
     if isinstance(raw, (int, np.integer)) and not isinstance(raw, bool):
         if raw == 0 and stats.get("success", False):
-            return "ok"
+            return SolveStatus.OK
         iterations = stats.get("iter_count")
         if iterations is not None and iterations >= max_iter:
-            return "MaxIterExceeded"
-        return "fatrop_failed"
+            return SolveStatus.MAX_ITER_EXCEEDED
+        return SolveStatus.FATROP_FAILED
     raw = str(raw)
     if stats.get("success", False):
-        return "acceptable" if "acceptable" in raw.lower() else "ok"
-    return raw.replace(" ", "_").replace("|", "/") or "unknown"
+        return SolveStatus.ACCEPTABLE if "acceptable" in raw.lower() else SolveStatus.OK
+    return SolveStatus.of(raw.replace(" ", "_").replace("|", "/") or "unknown")

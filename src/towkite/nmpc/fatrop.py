@@ -29,7 +29,8 @@ import numpy as np
 
 from towkite.compiled import CompiledLibrary, generated_library
 from towkite.model import N_X, KiteModel
-from towkite.nmpc.problem import N_PARAM, N_SCEN, NUS, NXS, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
+from towkite.nmpc.problem import N_PARAM, N_SCEN, NUS, NXS, MultiStageNLP, NMPCProblem, OCPLayout, require_own_bounds
+from towkite.nmpc.settings import FatropOptions
 
 #: Functions of the generated library (and the names nlpsol's factory asks for).
 NLP_FUNCTIONS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l")
@@ -89,7 +90,7 @@ def _gather(source: ca.MX, index: np.ndarray) -> ca.MX:
 
 @dataclass
 class SeriesLayout:
-    """Index bookkeeping of the scenario-series OCP (``nmpc.layout: series``).
+    """Index bookkeeping of the scenario-series OCP (``nmpc_solver.fatrop.layout: series``).
 
     The four scenarios run one after another as one OCP of 4 (N + 1) stages; chain ``s`` stage ``k`` is global
     stage ``j = s (N + 1) + k`` with state ``[x (3), u_prev, carry]`` and input ``[u, σ]`` (no input at k = N).
@@ -160,10 +161,10 @@ class SeriesLayout:
         return lo, hi
 
 
-def _block_functions(model: KiteModel, settings: NMPCSettings) -> dict:
+def _block_functions(model: KiteModel, ocp: NMPCProblem) -> dict:
     """SX functions of one (stage, scenario) block and of the terminal block, and their sparsities."""
     weight = 1.0 / N_SCEN
-    F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
+    F = model.rk4_step(ocp.t_c, ocp.rk4_substeps, name="nmpc_rk4")
     h_min = model.params.h_min
     v = ca.SX.sym("v", N_X + 3)
     vn = ca.SX.sym("vn", N_X + 1)
@@ -174,8 +175,8 @@ def _block_functions(model: KiteModel, settings: NMPCSettings) -> dict:
     E0, v0, eta, c_thr = par[0], par[1], par[2], par[3]
     x_next = F(x, u, E0, v0)
     g_b = ca.vertcat(vn[:N_X] - x_next, vn[N_X] - u, h_min + eta - model.height(x_next) - slack)
-    f_b = (weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * slack**2)
-           - c_thr * weight * settings.w_F * model.thrust(x, u_prev, E0, v0))
+    f_b = (weight * (ocp.w_u * (u - u_prev) ** 2 + ocp.w_s * slack**2)
+           - c_thr * weight * ocp.w_F * model.thrust(x, u_prev, E0, v0))
     vv = ca.vertcat(v, vn)
     jac_b = ca.jacobian(g_b, vv)
     lag_b = lam_f * f_b + ca.dot(lam, g_b)
@@ -184,7 +185,7 @@ def _block_functions(model: KiteModel, settings: NMPCSettings) -> dict:
     cse = {"cse": True}
     vt = ca.SX.sym("vt", N_X + 1)
     part = ca.SX.sym("part", 2)
-    f_t = -weight * settings.w_F * model.thrust(vt[:N_X], vt[N_X], part[0], part[1])
+    f_t = -weight * ocp.w_F * model.thrust(vt[:N_X], vt[N_X], part[0], part[1])
     hess_t, grad_t = ca.hessian(lam_f * f_t, vt)
     return {
         "con": ca.Function("tk_block_con", [v, vn, par], [g_b, ca.vertcat(*jac_b.nonzeros())],
@@ -221,8 +222,7 @@ class _Maps:
     p_vals: np.ndarray
 
 
-def _stacked_maps(settings: NMPCSettings) -> _Maps:
-    N = settings.horizon
+def _stacked_maps(N: int) -> _Maps:
     nz = NXS + NUS
     n_w = N * nz + NXS
     n_g0 = 2 * NXS + (N_SCEN - 1) + N_SCEN
@@ -252,9 +252,9 @@ def _stacked_maps(settings: NMPCSettings) -> _Maps:
                  a_rows, a_cols, a_vals, p_rows, p_cols, np.ones(NXS))
 
 
-def series_structure(settings: NMPCSettings) -> tuple[SeriesLayout, _Maps, dict]:
-    """Layout, block maps and fatrop's manual structure (``N``, ``nx``, ``nu``, ``ng``) of the series OCP."""
-    N = settings.horizon
+def series_structure(N: int) -> tuple[SeriesLayout, _Maps, dict]:
+    """Layout, block maps and fatrop's manual structure (``N``, ``nx``, ``nu``, ``ng``) of the series OCP of
+    horizon ``N``."""
     lay = SeriesLayout(N)
     K, nx, nu = lay.K, lay.nx, lay.nu
     # rows per stage: gap rows of stage j + 1 (nx[j + 1], none at the very last stage), then own rows
@@ -312,17 +312,17 @@ def series_structure(settings: NMPCSettings) -> tuple[SeriesLayout, _Maps, dict]
     return lay, maps, structure
 
 
-def series_constraint_bounds(settings: NMPCSettings) -> tuple[np.ndarray, np.ndarray]:
-    """Constraint bounds of the series OCP: equalities, the soft-height rows ≤ 0."""
-    _, maps, _ = series_structure(settings)
+def series_constraint_bounds(N: int) -> tuple[np.ndarray, np.ndarray]:
+    """Constraint bounds of the series OCP of horizon ``N``: equalities, the soft-height rows ≤ 0."""
+    _, maps, _ = series_structure(N)
     lbg, ubg = np.zeros(maps.n_g), np.zeros(maps.n_g)
     lbg[maps.g_idx[-1]] = -np.inf
     return lbg, ubg
 
 
-def _assemble(blk: dict, maps: _Maps, settings: NMPCSettings) -> dict[str, ca.Function]:
+def _assemble(blk: dict, maps: _Maps, ocp: NMPCProblem) -> dict[str, ca.Function]:
     """The NLP functions of a layout from the mapped blocks and the linear rows."""
-    scen = settings.scenarios
+    scen = ocp.scenarios
     n_w, n_g = maps.n_w, maps.n_g
     v_idx, vn_idx, g_idx, vt_idx = maps.v_idx, maps.vn_idx, maps.g_idx, maps.vt_idx
     n_b = v_idx.shape[1]
@@ -397,8 +397,8 @@ def _assemble(blk: dict, maps: _Maps, settings: NMPCSettings) -> dict[str, ca.Fu
     }
 
 
-def build_nlp_functions(model: KiteModel, settings: NMPCSettings) -> dict[str, ca.Function]:
-    """The NLP functions (MX over mapped SX scenario blocks, :data:`NLP_FUNCTIONS`) in ``settings.layout``.
+def build_nlp_functions(model: KiteModel, ocp: NMPCProblem, layout: str) -> dict[str, ca.Function]:
+    """The NLP functions of ``ocp`` (MX over mapped SX scenario blocks, :data:`NLP_FUNCTIONS`) in ``layout``.
 
     ``stacked``: the decision vector, the constraint order and the cost are exactly those of
     :func:`towkite.nmpc.problem.build_nlp` (a test checks values and derivatives against it). ``series``: the
@@ -412,8 +412,8 @@ def build_nlp_functions(model: KiteModel, settings: NMPCSettings) -> dict[str, c
     condition, non-anticipativity (and in series the carry and the jumps between chains) are linear rows
     ``A w − P p``, assembled directly.
     """
-    maps = series_structure(settings)[1] if settings.layout == "series" else _stacked_maps(settings)
-    return _assemble(_block_functions(model, settings), maps, settings)
+    maps = series_structure(ocp.horizon)[1] if layout == "series" else _stacked_maps(ocp.horizon)
+    return _assemble(_block_functions(model, ocp), maps, ocp)
 
 
 def generate_source(functions: dict[str, ca.Function]) -> str:
@@ -426,28 +426,23 @@ def generate_source(functions: dict[str, ca.Function]) -> str:
 
 
 
-def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:
-    """Build, code-generate and compile (or load from the cache under ``root``) the NLP library of a formulation."""
-    return generated_library(lambda: generate_source(build_nlp_functions(model, settings)), CFLAGS, root)
+def compiled_library(model: KiteModel, ocp: NMPCProblem, layout: str, root: Path | None = None) -> CompiledLibrary:
+    """Build, code-generate and compile (or load from the cache under ``root``) the NLP library of ``ocp`` in
+    ``layout``."""
+    return generated_library(lambda: generate_source(build_nlp_functions(model, ocp, layout)), CFLAGS, root)
 
 
-def fatrop_options(settings: NMPCSettings) -> dict:
-    """Options handed to fatrop."""
-    return {"print_level": 0, "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
-            "mu_init": settings.mu_init, "bound_push": settings.bound_push, **dict(settings.fatrop_extra)}
-
-
-def expanded_solver(problem: MultiStageNLP, settings: NMPCSettings, name: str) -> ca.Function:
+def expanded_solver(problem: MultiStageNLP, options: FatropOptions, name: str) -> ca.Function:
     """fatrop on ``problem``'s NLP expanded to SX, derivatives by CasADi's AD (no compiler needed)."""
     opts = {"expand": True, "print_time": False, "structure_detection": "auto", "equality": problem.equality,
-            "fatrop": fatrop_options(settings)}
+            "fatrop": options.solver_options()}
     return ca.nlpsol(name, "fatrop", problem.nlp, opts)
 
 
-def stacked_solver(problem: MultiStageNLP, settings: NMPCSettings, lib: CompiledLibrary, name: str) -> ca.Function:
+def stacked_solver(problem: MultiStageNLP, options: FatropOptions, lib: CompiledLibrary, name: str) -> ca.Function:
     """fatrop on the compiled library ``lib`` of the stacked layout (an ``nlpsol``)."""
     opts = {"print_time": False, "structure_detection": "auto", "equality": problem.equality, "calc_lam_p": False,
-            "fatrop": fatrop_options(settings)}
+            "fatrop": options.solver_options()}
     return ca.nlpsol(name, "fatrop", lib.function("nlp"), opts)
 
 
@@ -460,12 +455,12 @@ class SeriesSolver:
     meaning); anything else raises.
     """
 
-    def __init__(self, problem: MultiStageNLP, settings: NMPCSettings, lib: CompiledLibrary, name: str) -> None:
-        self.layout, _, structure = series_structure(settings)
-        self._lbg, self._ubg = series_constraint_bounds(settings)
+    def __init__(self, problem: MultiStageNLP, options: FatropOptions, lib: CompiledLibrary, name: str) -> None:
+        self.layout, _, structure = series_structure(problem.layout.horizon)
+        self._lbg, self._ubg = series_constraint_bounds(problem.layout.horizon)
         self.problem = problem
         opts = {"print_time": False, "structure_detection": "manual", **structure, "calc_lam_p": False,
-                "fatrop": fatrop_options(settings)}
+                "fatrop": options.solver_options()}
         self.solver = ca.nlpsol(name, "fatrop", lib.function("nlp"), opts)
 
     def __call__(self, *, x0, p, lbx, ubx, lbg, ubg) -> dict:

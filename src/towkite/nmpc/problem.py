@@ -18,7 +18,9 @@ path constraints of its stage, which is the layout that fatrop's structure detec
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -29,21 +31,11 @@ N_SCEN = 4
 NXS = N_SCEN * N_X + N_SCEN  # stage state size (16)
 NUS = 2 * N_SCEN  # stage input size (8)
 N_PARAM = 5  # [theta, phi, psi] estimate, u_prev, eta
-#: NLP solvers of the controller (NMPCSettings.solver).
-SOLVERS = ("tree_ip", "fatrop", "ipopt")
-#: How fatrop sees the four scenarios (NMPCSettings.layout).
-LAYOUTS = ("stacked", "series")
-#: What a warm-started solve starts from (``nmpc.warm_start``); ``primal_dual`` is tree_ip's only.
-WARM_STARTS = ("primal", "primal_dual")
-#: fatrop options that NMPCSettings sets from keys of its own (option -> config key).
-FATROP_OWN_KEYS = {"tol": "fatrop_tol", "mu_init": "mu_init", "bound_push": "bound_push", "max_iter": "max_iter"}
-#: Largest convergence tolerance (``nmpc.tol``, ``nmpc.fatrop_tol``): they lie in (0, TOL_MAX]; the schema's bound.
-TOL_MAX = 0.1
 
 
 @dataclass(frozen=True)
-class NMPCSettings:
-    """Settings of the multi-stage NMPC (config section ``nmpc``; config/README.md#nmpc explains each value).
+class NMPCProblem:
+    """The multi-stage NMPC's problem, apart from any solver (config section ``nmpc``; config/README.md#nmpc).
 
     Attributes
     ----------
@@ -61,42 +53,6 @@ class NMPCSettings:
         Input-change weight, per unit of u squared.
     w_s : float
         Height-slack weight, per m².
-    solver : str
-        One of :data:`SOLVERS`: ``"tree_ip"`` (:mod:`towkite.nmpc.tree_ip`), ``"fatrop"`` (general
-        structure-exploiting OCP solver, :mod:`towkite.nmpc.fatrop`) or ``"ipopt"`` (plain baseline).
-    max_iter : int
-        Iteration limit of the solver, ≥ 1.
-    tol : float
-        Convergence tolerance of IPOPT (the plain baseline), and of tree_ip and fatrop when ``fatrop_tol`` is None;
-        in (0, :data:`TOL_MAX`].
-    fatrop_tol : float or None
-        Convergence tolerance (scaled KKT error) of tree_ip and fatrop, in (0, :data:`TOL_MAX`]; None: ``tol``.
-    mu_init : float
-        Initial barrier parameter of tree_ip and fatrop, in (0, 1).
-    bound_push : float
-        ``bound_push`` of tree_ip (IPOPT's rule) and fatrop, in (0, 1): how far inside the bounds the initial
-        point and slacks are put, relative to max(1, |bound|).
-    compiled : bool
-        fatrop only (tree_ip is always compiled): evaluate the NLP and its exact derivatives from a compiled
-        library of per-stage blocks (:mod:`towkite.nmpc.fatrop`, cached per formulation). False: CasADi's SX
-        expansion (no compiler needed). Ignored for ``ipopt``, which stays the plain SX baseline.
-    layout : str
-        fatrop only, one of :data:`LAYOUTS`: how the four scenarios form one OCP. ``"stacked"``: side by side,
-        N + 1 stages of 16 states and 8 inputs. ``"series"``: one after another, 4 (N + 1) stages of 5 states
-        ``[x, u_prev, carry]`` and 2 inputs ``[u, σ]`` (:class:`towkite.nmpc.fatrop.SeriesLayout`; the same NLP
-        up to the carried u^1_0 and the order of variables and constraints), with cheaper Riccati steps. Needs
-        the compiled library (without a compiler the stacked SX expansion is used).
-    warm_start : str
-        One of :data:`WARM_STARTS`: what a warm-started solve starts from. Both take the previous solution
-        shifted by one stage as the primal guess. ``"primal"``: with the solver's own initial multipliers (IPOPT's
-        rule; every solver). ``"primal_dual"`` (tree_ip only): with the multipliers at which the previous solve
-        left its first barrier problem (``mu_init``), shifted by one stage (:mod:`towkite.nmpc.tree_ip`). A cold
-        start or a cold retry starts from the cold guess and the solver's own multipliers with either.
-    fatrop_extra : tuple of (str, value) pairs
-        Further fatrop options passed verbatim (config: an optional mapping, e.g.
-        ``{mu_linear_decrease_factor: 0.1}``; absent: none); only with ``solver: fatrop``. Options with a key of
-        their own here (:data:`FATROP_OWN_KEYS`) are refused. ``python -m towkite.tools.nmpc_tuning`` measures
-        such variants on replayed problems.
     """
 
     horizon: int
@@ -107,16 +63,6 @@ class NMPCSettings:
     w_F: float
     w_u: float
     w_s: float
-    solver: str
-    max_iter: int
-    tol: float
-    fatrop_tol: float | None
-    mu_init: float
-    bound_push: float
-    compiled: bool
-    layout: str
-    warm_start: str
-    fatrop_extra: tuple[tuple[str, float | int | bool], ...]
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -125,47 +71,6 @@ class NMPCSettings:
             raise ValueError(f"nmpc.t_c must be positive, got {self.t_c!r}")
         if len(self.E0_scenarios) != 2 or len(self.v0_scenarios) != 2:
             raise ValueError("nmpc.E0_scenarios and nmpc.v0_scenarios need exactly two values each")
-        for key in ("tol",) + (("fatrop_tol",) if self.fatrop_tol is not None else ()):
-            value = getattr(self, key)
-            if not (np.isfinite(value) and 0 < value <= TOL_MAX):
-                raise ValueError(f"nmpc.{key} = {value!r} must lie in (0, {TOL_MAX}]; set a tolerance such as 1e-6")
-        for key in ("mu_init", "bound_push"):
-            value = getattr(self, key)
-            if not (np.isfinite(value) and 0 < value < 1):
-                raise ValueError(f"nmpc.{key} = {value!r} must lie in (0, 1)")
-        if self.max_iter < 1:
-            raise ValueError(f"nmpc.max_iter must be >= 1, got {self.max_iter!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"nmpc.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        if self.layout not in LAYOUTS:
-            raise ValueError(f"nmpc.layout must be 'stacked' or 'series', got {self.layout!r}")
-        if self.warm_start not in WARM_STARTS:
-            raise ValueError(f"nmpc.warm_start must be one of {', '.join(WARM_STARTS)}, got {self.warm_start!r}")
-        if self.warm_start == "primal_dual" and self.solver != "tree_ip":
-            raise ValueError(f"nmpc.warm_start: primal_dual needs nmpc.solver: tree_ip (the solver is {self.solver!r}, "
-                             "which keeps no multipliers between solves); set nmpc.warm_start: primal")
-        if self.fatrop_extra and self.solver != "fatrop":
-            raise ValueError(f"nmpc.fatrop_extra applies to nmpc.solver: fatrop only (the solver is {self.solver!r}); "
-                             "remove it or set nmpc.solver: fatrop")
-        for key, value in self.fatrop_extra:
-            if key in FATROP_OWN_KEYS:
-                raise ValueError(f"nmpc.fatrop_extra.{key}: set it with nmpc.{FATROP_OWN_KEYS[key]} instead")
-            if isinstance(value, str) or not np.isfinite(float(value)):
-                raise ValueError(f"nmpc.fatrop_extra.{key} must be a finite number or a boolean, got {value!r}")
-
-    def with_solver(self, solver: str) -> "NMPCSettings":
-        """These settings for ``solver``: the same problem, with the options another solver has no use for reset.
-
-        ``fatrop_extra`` is kept for fatrop only, and ``warm_start: primal_dual`` (tree_ip's) becomes ``primal``
-        for the others, so a reference solver can run beside the configured one on the same problem.
-        """
-        return replace(self, solver=solver, fatrop_extra=self.fatrop_extra if solver == "fatrop" else (),
-                       warm_start=self.warm_start if solver == "tree_ip" else "primal")
-
-    @property
-    def interior_point_tol(self) -> float:
-        """Convergence tolerance of tree_ip and fatrop: ``fatrop_tol``, or ``tol`` when it is None."""
-        return self.tol if self.fatrop_tol is None else self.fatrop_tol
 
     @property
     def scenarios(self) -> list[tuple[float, float]]:
@@ -173,22 +78,18 @@ class NMPCSettings:
         return [(e, v) for e in self.E0_scenarios for v in self.v0_scenarios]
 
     @classmethod
-    def from_config(cls, cfg: dict) -> "NMPCSettings":
-        """Settings from the config section ``nmpc``.
-
-        Every key but ``fatrop_extra`` is required; unknown keys are rejected.
-        """
-        cfg = dict(cfg)
-        cfg["fatrop_extra"] = tuple(sorted(dict(cfg.get("fatrop_extra") or {}).items()))
-        keys = list(cls.__dataclass_fields__)
+    def from_config(cls, section: Mapping[str, Any]) -> "NMPCProblem":
+        """The problem from the config section ``nmpc``: every key required, unknown keys rejected."""
+        cfg = dict(section)
+        keys = [f.name for f in fields(cls)]
         missing = [key for key in keys if key not in cfg]
         if missing:
             raise ValueError(f"config section nmpc lacks {', '.join(missing)}; set them there "
                              "(config/config.yaml has every key, config/README.md#nmpc explains them)")
         unknown = sorted(set(cfg) - set(keys))
         if unknown:
-            raise ValueError(f"config section nmpc has unknown keys {', '.join(unknown)}; "
-                             f"the keys are {', '.join(keys)}")
+            raise ValueError(f"config section nmpc has unknown keys {', '.join(unknown)}; the keys are "
+                             f"{', '.join(keys)} (the solver's options are in nmpc_solver)")
         for key in ("E0_scenarios", "v0_scenarios"):
             cfg[key] = tuple(float(v) for v in cfg[key])
         return cls(**cfg)
@@ -208,22 +109,22 @@ class StageFunctions:
     thrust_cost: ca.Function
 
 
-def build_stage_functions(model: KiteModel, settings: NMPCSettings) -> StageFunctions:
+def build_stage_functions(model: KiteModel, problem: NMPCProblem) -> StageFunctions:
     """Stage functions of the stacked four-scenario OCP (see module docstring)."""
-    F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="nmpc_rk4")
+    F = model.rk4_step(problem.t_c, problem.rk4_substeps, name="nmpc_rk4")
     X = ca.SX.sym("X", NXS)
     U = ca.SX.sym("U", NUS)
     eta = ca.SX.sym("eta")
     weight = 1.0 / N_SCEN
     nxt, path, running, thrust = [], [], 0, 0
     h_min = model.params.h_min
-    for s, (E0, v0) in enumerate(settings.scenarios):
+    for s, (E0, v0) in enumerate(problem.scenarios):
         x_s, u_s, slack, u_prev = X[3 * s : 3 * s + 3], U[s], U[N_SCEN + s], X[N_SCEN * N_X + s]
         x_next = F(x_s, u_s, E0, v0)
         nxt.append(x_next)
         path.append(h_min + eta - model.height(x_next) - slack)
-        running += weight * (settings.w_u * (u_s - u_prev) ** 2 + settings.w_s * slack**2)
-        thrust += -weight * settings.w_F * model.thrust(x_s, u_prev, E0, v0)
+        running += weight * (problem.w_u * (u_s - u_prev) ** 2 + problem.w_s * slack**2)
+        thrust += -weight * problem.w_F * model.thrust(x_s, u_prev, E0, v0)
     return StageFunctions(
         dynamics=ca.Function("stage_dynamics", [X, U], [ca.vertcat(*nxt, U[:N_SCEN])], ["X", "U"], ["X_next"]),
         path=ca.Function("stage_path", [X, U, eta], [ca.vertcat(*path)], ["X", "U", "eta"], ["g"]),
@@ -322,10 +223,10 @@ class MultiStageNLP:
     stages: StageFunctions = field(repr=False)
 
 
-def build_nlp(model: KiteModel, settings: NMPCSettings) -> MultiStageNLP:
+def build_nlp(model: KiteModel, problem: NMPCProblem) -> MultiStageNLP:
     """Assemble the multi-stage NLP from mapped stage functions."""
-    stages = build_stage_functions(model, settings)
-    N = settings.horizon
+    stages = build_stage_functions(model, problem)
+    N = problem.horizon
     layout = OCPLayout(N)
     p = ca.MX.sym("p", N_PARAM)
     Xs = [ca.MX.sym(f"X_{k}", NXS) for k in range(N + 1)]

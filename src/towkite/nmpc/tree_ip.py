@@ -1,4 +1,4 @@
-"""A tree-structured interior-point solver for the multi-stage NLP (``nmpc.solver: tree_ip``).
+"""A tree-structured interior-point solver for the multi-stage NLP (``nmpc_solver.name: tree_ip``).
 
 The NLP of :mod:`towkite.nmpc.problem` has a scenario tree with robust horizon 1: four chains of N stages that share
 their first input. This module solves it with a small C solver, ``csrc/tree_ip.c``, that knows that shape:
@@ -8,15 +8,15 @@ their first input. This module solves it with a small C solver, ``csrc/tree_ip.c
   ties its four copies by non-anticipativity instead; both have the same solutions.
 * **Algorithm:** IPOPT's primal-dual interior-point method, the one fatrop also implements. It uses
   monotone barrier updates from ``mu_init``, fraction to the boundary, a filter line search and inertia
-  correction by a diagonal shift. It solves to ``NMPCSettings.interior_point_tol``, and its ``bound_push``
+  correction by a diagonal shift. It solves to ``nmpc_solver.tree_ip.tol``, and its ``bound_push``
   initialisation is IPOPT's.
 * **Newton step:** a tree Riccati recursion. Each chain is eliminated backwards with 4 × 4 cost-to-go
   matrices and 2 × 2 input blocks; the root ``(u_0, σ^1..4_0)`` is a 5 × 5 solve. Fixed-size loops in
   plain C replace a general OCP solver's block algebra.
-* **Warm multipliers** (``nmpc.warm_start: primal_dual``): the workspace keeps the bound multipliers, height-row
-  multipliers and costates at which the last successful solve left its first barrier problem (μ = ``mu_init``).
-  A solve asked to (``warm_duals_next``, set by the controller for a warm-started call) starts from them shifted by
-  one stage instead of IPOPT's initial ones; the primal guess is the caller's either way. That first barrier
+* **Warm multipliers** (``nmpc_solver.tree_ip.warm_start: primal_dual``): the workspace keeps the bound multipliers,
+  height-row multipliers and costates at which the last successful solve left its first barrier problem (μ =
+  ``mu_init``). A solve asked to (``warm_duals_next``, set by the controller for a warm-started call) starts from them
+  shifted by one stage instead of IPOPT's initial ones; the primal guess is the caller's either way. That first barrier
   problem is what finds the better minima, and warm multipliers solve it in about 3 iterations instead of 7.6
   (docs/measurements.md#2026-12-18-warm-multipliers-warm_start-primal_dual). :meth:`TreeIPSolver.warm_state` and
   :meth:`TreeIPSolver.restore_warm_state` copy them out and back, so a replay starts where the recording did.
@@ -58,7 +58,8 @@ import numpy as np
 from towkite.compiled import CompiledLibrary, generated_library
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
 from towkite.nmpc.lanes import lane_source
-from towkite.nmpc.problem import N_SCEN, MultiStageNLP, NMPCSettings, OCPLayout, require_own_bounds
+from towkite.nmpc.problem import N_SCEN, MultiStageNLP, NMPCProblem, OCPLayout, require_own_bounds
+from towkite.nmpc.settings import TreeIPOptions
 
 #: Sizes of a chain stage: xi = [x (3), u_prev], v = [u, σ].
 N_XI, N_V = N_X + 1, 2
@@ -123,8 +124,8 @@ MIRRORS = (SolveData, SolveOptions, SolveStats)
 _C_TYPES = {"double": ctypes.c_double, "int": ctypes.c_int}
 
 
-def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Function]:
-    """The SX functions the C solver calls, in the order it expects them.
+def stage_functions(model: KiteModel, ocp: NMPCProblem) -> list[ca.Function]:
+    """The SX functions of ``ocp`` the C solver calls, in the order it expects them.
 
     ``ts_stage(xi, v, d, par, lam, y) -> (f, J, l, gl, c, gc, H)``: next chain state ``f``, its Jacobian
     ``J = ∂f/∂(xi, v)`` (4 × 6), stage cost ``l`` and its gradient, the soft-height row
@@ -133,15 +134,15 @@ def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Functio
     ``ts_val(xi, v, d, par) -> (f, l, c)`` is the same without derivatives; ``ts_term(z, d) -> (l, gl, H)``
     and ``ts_tval(z, d) -> l`` are the thrust term at stage N on ``z = [xi, v]`` (v unused there).
     """
-    F = model.rk4_step(settings.t_c, settings.rk4_substeps, name="tree_rk4")
+    F = model.rk4_step(ocp.t_c, ocp.rk4_substeps, name="tree_rk4")
     xi, v, d = ca.SX.sym("xi", N_XI), ca.SX.sym("v", N_V), ca.SX.sym("d", 2)
     par, lam, y = ca.SX.sym("par", 2), ca.SX.sym("lam", N_XI), ca.SX.sym("y")
     x, u_prev, u, sigma = xi[:N_X], xi[N_X], v[0], v[1]
     weight = 1.0 / N_SCEN
     x_next = F(x, u, d[0], d[1])
     f = ca.vertcat(x_next, u)
-    thrust = -weight * settings.w_F * model.thrust(x, u_prev, d[0], d[1])
-    cost = weight * (settings.w_u * (u - u_prev) ** 2 + settings.w_s * sigma**2) + par[1] * thrust
+    thrust = -weight * ocp.w_F * model.thrust(x, u_prev, d[0], d[1])
+    cost = weight * (ocp.w_u * (u - u_prev) ** 2 + ocp.w_s * sigma**2) + par[1] * thrust
     c = model.height(x_next) + sigma - model.params.h_min - par[0]
     z = ca.vertcat(xi, v)
     jac = ca.jacobian(f, z)
@@ -154,7 +155,7 @@ def stage_functions(model: KiteModel, settings: NMPCSettings) -> list[ca.Functio
                          dense(hess)], opts)
     value = ca.Function("ts_val", [xi, v, d, par], [f, cost, c], opts)
     zN = ca.SX.sym("z", N_Z)
-    lN = -weight * settings.w_F * model.thrust(zN[:N_X], zN[N_X], d[0], d[1])
+    lN = -weight * ocp.w_F * model.thrust(zN[:N_X], zN[N_X], d[0], d[1])
     term = ca.Function("ts_term", [zN, d], [lN, dense(ca.gradient(lN, zN)), dense(ca.hessian(lN, zN)[0])], opts)
     term_value = ca.Function("ts_tval", [zN, d], [lN], opts)
     return [stage, value, term, term_value]
@@ -175,22 +176,23 @@ def require_jacobian_structure(jac: ca.SX) -> None:
                            "loops with the formulation")
 
 
-def stage_unit(model: KiteModel, settings: NMPCSettings) -> str:
+def stage_unit(model: KiteModel, ocp: NMPCProblem) -> str:
     """C source of the generated unit: the four :func:`stage_functions` on the four chains' lanes
     (``ts_stage_lanes``, ``ts_val_lanes``, ``ts_term_lanes``, ``ts_tval_lanes``, declared by ``csrc/tree_ip.h``)."""
-    lanes = [lane_source(fn, f"{fn.name()}_lanes", N_SCEN, storage="") for fn in stage_functions(model, settings)]
+    lanes = [lane_source(fn, f"{fn.name()}_lanes", N_SCEN, storage="") for fn in stage_functions(model, ocp)]
     head = f"/* {STAGE_UNIT}: the stage functions of one formulation, generated by towkite.nmpc.tree_ip. */\n"
     return head + '#include "tree_ip.h"\n#include "tip_math.h"\n\n' + "\n".join(lanes)
 
 
-def library_sources(model: KiteModel, settings: NMPCSettings) -> dict[str, str]:
+def library_sources(model: KiteModel, ocp: NMPCProblem) -> dict[str, str]:
     """The solver library's files: ``csrc/``'s header, math header and algorithm, and the generated stage unit."""
-    return {**{name: (CSRC / name).read_text() for name in LIBRARY_FILES}, STAGE_UNIT: stage_unit(model, settings)}
+    return {**{name: (CSRC / name).read_text() for name in LIBRARY_FILES}, STAGE_UNIT: stage_unit(model, ocp)}
 
 
-def compiled_library(model: KiteModel, settings: NMPCSettings, root: Path | None = None) -> CompiledLibrary:
-    """Generate and compile (or load from the cache under ``root``, None: the user cache) the solver library."""
-    return generated_library(lambda: library_sources(model, settings), CFLAGS, root)
+def compiled_library(model: KiteModel, ocp: NMPCProblem, root: Path | None = None) -> CompiledLibrary:
+    """Generate and compile (or load from the cache under ``root``, None: the user cache) the solver library of
+    ``ocp``."""
+    return generated_library(lambda: library_sources(model, ocp), CFLAGS, root)
 
 
 def stacked_index(horizon: int) -> np.ndarray:
@@ -279,7 +281,7 @@ class Workspace:
         code = lib.tip_create(horizon, max_iter, ctypes.c_void_p(self.address), ctypes.byref(self.handle))
         if code != SOLVED:
             raise RuntimeError(f"tree_ip: could not lay out the solver workspace for nmpc.horizon = {horizon}, "
-                               f"max_iter = {max_iter} ({status_names.get(code, code)})")
+                               f"nmpc_solver.tree_ip.max_iter = {max_iter} ({status_names.get(code, code)})")
 
 
 class TreeIPSolver:
@@ -289,35 +291,37 @@ class TreeIPSolver:
     ----------
     problem : towkite.nmpc.problem.MultiStageNLP
         The stacked NLP: its bounds are checked on every call (the solver has them built in).
-    settings : towkite.nmpc.problem.NMPCSettings
-        Horizon, weights, scenarios, ``interior_point_tol``, ``mu_init``, ``bound_push``, ``max_iter``.
+    ocp : towkite.nmpc.problem.NMPCProblem
+        Horizon, weights, scenarios.
+    options : towkite.nmpc.settings.TreeIPOptions
+        ``tol``, ``max_iter``, ``mu_init``, ``bound_push``, ``warm_start``.
     model : towkite.model.KiteModel
         The kite model.
     """
 
-    def __init__(self, problem: MultiStageNLP, settings: NMPCSettings, model: KiteModel) -> None:
-        self.problem, self.settings = problem, settings
-        self.library = compiled_library(model, settings)
+    def __init__(self, problem: MultiStageNLP, ocp: NMPCProblem, options: TreeIPOptions, model: KiteModel) -> None:
+        self.problem, self.options = problem, options
+        self.library = compiled_library(model, ocp)
         lib = _bind(self.library.path)
         self._lib = lib
         #: Recorded name of each C status code (the library's status table).
         self.status_names = {code: lib.tip_status_name(code).decode() for code in range(lib.tip_status_count())}
-        self.workspace = Workspace(lib, settings.horizon, settings.max_iter, self.status_names)
+        self.workspace = Workspace(lib, ocp.horizon, options.max_iter, self.status_names)
         self._mem = self.workspace.handle
-        index = stacked_index(settings.horizon)
+        index = stacked_index(ocp.horizon)
         self._used = index >= 0  # entries of z that are variables (stage N has no input)
         self._source = index[self._used]  # their places in the stacked vector
         self._z = np.zeros(index.size)
         self._data = SolveData()
-        for s, (E0, v0) in enumerate(settings.scenarios):
+        for s, (E0, v0) in enumerate(ocp.scenarios):
             self._data.scenario[s][0], self._data.scenario[s][1] = E0, v0
         self._data.x_lower[:] = [float(b) for b in STATE_LOWER]
         self._data.x_upper[:] = [float(b) for b in STATE_UPPER]
         self._data.u_max = model.params.u_max
         self._options = SolveOptions()
         lib.tip_default_options(ctypes.byref(self._options))
-        self._options.tol, self._options.mu_init = settings.interior_point_tol, settings.mu_init
-        self._options.bound_push, self._options.max_iter = settings.bound_push, settings.max_iter
+        self._options.tol, self._options.mu_init = options.tol, options.mu_init
+        self._options.bound_push, self._options.max_iter = options.bound_push, options.max_iter
         self._out = SolveStats()
         #: Set True to start the next solve from the stored multipliers (``warm_start: primal_dual``; reset by the
         #: solve). :meth:`towkite.nmpc.controller.MultiStageNMPC.solve` sets it for a warm-started call.
@@ -333,12 +337,12 @@ class TreeIPSolver:
         z = self._z
         z[:] = 0.0
         z[self._used] = w0[self._source]
-        z3 = z.reshape(-1, self.settings.horizon + 1, N_Z)
+        z3 = z.reshape(-1, pr.layout.horizon + 1, N_Z)
         z3[:, 0, :N_X] = p[:N_X]
         z3[:, 0, N_X] = p[N_X]
         self._data.eta = p[N_X + 1]
         out = self._out
-        self._options.warm_duals = int(self.warm_duals_next and self.settings.warm_start == "primal_dual")
+        self._options.warm_duals = int(self.warm_duals_next and self.options.warm_start == "primal_dual")
         self.warm_duals_next = False
         code = self._lib.tip_solve(self._mem, z, *self._refs)
         w = np.empty(pr.layout.n_w)

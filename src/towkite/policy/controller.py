@@ -22,7 +22,7 @@ from towkite.policy.network import (
     validate_weights,
     wrapped_rows,
 )
-from towkite.sim.control import ControlOutcome
+from towkite.sim.control import ControlOutcome, SolveStatus
 
 
 class NetworkController:
@@ -83,7 +83,7 @@ class NetworkController:
                              f"{u_prev}; a non-finite estimate or a corrupt weights.json")
         u_max = self.u_max
         u = u_max if u > u_max else (-u_max if u < -u_max else u)
-        return ControlOutcome(u, "ok", time.perf_counter() - t0)
+        return ControlOutcome(u, SolveStatus.OK, time.perf_counter() - t0)
 
     def control_bank(self, x_hat: np.ndarray, u_prev: np.ndarray, runs=None) -> np.ndarray:
         """The inputs :meth:`control` returns, for several runs at once and each run's to the bit.

@@ -78,7 +78,7 @@ class ReportContext:
     horizon : int
         NMPC prediction horizon N.
     solver : str
-        The NMPC solver (config ``nmpc.solver``).
+        The NMPC solver (config ``nmpc_solver.name``).
     layers, width : int
         Network size (hidden layers × neurons).
     features : str

@@ -89,7 +89,7 @@ class HostFeedback:
         if control_now:
             self._u_prev_at_call = self._u_applied
             outcome = self.controller.control(self.ekf.x.copy(), self._u_prev_at_call)
-            self._u_applied, status, solve_s = outcome.u, outcome.status, outcome.solve_s
+            self._u_applied, status, solve_s = outcome.u, outcome.recorded_status, outcome.solve_s
         return FeedbackOutput(self._u_applied, self.ekf.x.copy(), self._u_prev_at_call, status, solve_s)
 
 

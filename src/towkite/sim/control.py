@@ -8,16 +8,88 @@ zero-order hold until the next step. The host implementation is an EKF plus a :c
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
 
+
+class SolveStatus(StrEnum):
+    """The outcome of one controller call, as its status column records it (a :class:`str`: ``SolveStatus.OK ==
+    "ok"``).
+
+    ``OK`` and ``ACCEPTABLE`` are successes (:data:`OK_STATUSES`); every other member is a failure, whose input is
+    a :class:`Fallback`. The failures are what the three NLP solvers can report, under their own names: IPOPT's
+    ``ApplicationReturnStatus`` (as CasADi spells it), ``csrc/tree_ip.h``'s status table, fatrop's two (fatrop
+    reports a bare integer through CasADi), and the controller's own two (an estimate no solver is handed, a
+    solution that is not finite). :meth:`of` maps a name outside them to ``UNKNOWN``, with a warning naming it.
+    """
+
+    OK = "ok"
+    ACCEPTABLE = "acceptable"
+    # the controller's own
+    ESTIMATE_OUT_OF_BOUNDS = "Estimate_Out_Of_Bounds"
+    NON_FINITE_SOLUTION = "non_finite_solution"
+    # IPOPT's (and tree_ip's Maximum_Iterations_Exceeded)
+    INFEASIBLE_PROBLEM_DETECTED = "Infeasible_Problem_Detected"
+    SEARCH_DIRECTION_BECOMES_TOO_SMALL = "Search_Direction_Becomes_Too_Small"
+    DIVERGING_ITERATES = "Diverging_Iterates"
+    USER_REQUESTED_STOP = "User_Requested_Stop"
+    FEASIBLE_POINT_FOUND = "Feasible_Point_Found"
+    MAXIMUM_ITERATIONS_EXCEEDED = "Maximum_Iterations_Exceeded"
+    RESTORATION_FAILED = "Restoration_Failed"
+    ERROR_IN_STEP_COMPUTATION = "Error_In_Step_Computation"
+    MAXIMUM_CPUTIME_EXCEEDED = "Maximum_CpuTime_Exceeded"
+    MAXIMUM_WALLTIME_EXCEEDED = "Maximum_WallTime_Exceeded"
+    NOT_ENOUGH_DEGREES_OF_FREEDOM = "Not_Enough_Degrees_Of_Freedom"
+    INVALID_PROBLEM_DEFINITION = "Invalid_Problem_Definition"
+    INVALID_OPTION = "Invalid_Option"
+    INVALID_NUMBER_DETECTED = "Invalid_Number_Detected"
+    UNRECOVERABLE_EXCEPTION = "Unrecoverable_Exception"
+    NONIPOPT_EXCEPTION_THROWN = "NonIpopt_Exception_Thrown"
+    INSUFFICIENT_MEMORY = "Insufficient_Memory"
+    INTERNAL_ERROR = "Internal_Error"
+    # tree_ip's others
+    LINE_SEARCH_FAILED = "Line_Search_Failed"
+    NON_FINITE_OR_SINGULAR = "Non_Finite_Or_Singular"
+    INVALID_HORIZON = "Invalid_Horizon"
+    INVALID_OPTIONS = "Invalid_Options"
+    MISALIGNED_MEMORY = "Misaligned_Memory"
+    # fatrop's
+    MAX_ITER_EXCEEDED = "MaxIterExceeded"
+    FATROP_FAILED = "fatrop_failed"
+    UNKNOWN = "unknown"
+
+    @classmethod
+    def of(cls, name: str) -> "SolveStatus":
+        """The member named ``name``; ``UNKNOWN`` (with a warning naming it) for a name no solver is known to give."""
+        try:
+            return cls(name)
+        except ValueError:
+            warnings.warn(f"a solver reported the status {name!r}, which towkite.sim.control.SolveStatus does not "
+                          "list; it is recorded as 'unknown': add it to SolveStatus", RuntimeWarning, stacklevel=2)
+            return cls.UNKNOWN
+
+    @property
+    def succeeded(self) -> bool:
+        """Whether the call's input is the controller's own (``OK`` or ``ACCEPTABLE``)."""
+        return self in OK_STATUSES
+
+
+class Fallback(StrEnum):
+    """The input a failed controller call applies instead of the controller's."""
+
+    PREV_PLAN = "prev_plan"  # the previous plan's next input
+    U_PREV = "u_prev"  # the input applied last (no previous plan)
+
+
 #: Statuses of a controller call whose input was the controller's own; every other status is a failure,
-#: recorded as ``"<failure>|fallback:<what was applied>"``.
-OK_STATUSES: tuple[str, ...] = ("ok", "acceptable")
+#: recorded as ``"<failure>|fallback:<what was applied>"`` (:attr:`ControlOutcome.recorded_status`).
+OK_STATUSES: tuple[str, ...] = (SolveStatus.OK, SolveStatus.ACCEPTABLE)
 #: Status of a call whose estimate lies outside the controller's state box or is not finite (no solver is handed it).
-ESTIMATE_OUT_OF_BOUNDS = "Estimate_Out_Of_Bounds"
+ESTIMATE_OUT_OF_BOUNDS = SolveStatus.ESTIMATE_OUT_OF_BOUNDS
 
 
 @dataclass(frozen=True)
@@ -28,15 +100,30 @@ class ControlOutcome:
     ----------
     u : float
         Input to apply [-], within the input bounds.
-    status : str
-        ``"ok"``, ``"acceptable"``, or ``"<failure>|fallback:<what was applied>"``.
+    status : SolveStatus
+        The call's outcome.
     solve_s : float
         Wall time of the evaluation [s].
+    fallback : Fallback or None
+        What was applied after a failure (None after a success).
     """
 
     u: float
-    status: str
+    status: SolveStatus
     solve_s: float
+    fallback: Fallback | None = None
+
+    def __post_init__(self) -> None:
+        if (self.fallback is None) != self.status.succeeded:
+            raise ValueError(f"ControlOutcome: status {self.status} with fallback {self.fallback}: a failure names "
+                             "its fallback, a success has none")
+
+    @property
+    def recorded_status(self) -> str:
+        """The status column's text: ``"ok"``, ``"acceptable"``, or ``"<failure>|fallback:<fallback>"``."""
+        if self.fallback is None:
+            return str(self.status)
+        return f"{self.status}|fallback:{self.fallback}"
 
 
 class Controller(Protocol):
@@ -60,7 +147,8 @@ class FeedbackOutput:
     u_prev : float
         Input applied before the latest controller call.
     status : str
-        Status of the controller call at this step ("" where the controller was not due).
+        Recorded status of the controller call at this step (:attr:`ControlOutcome.recorded_status`; "" where the
+        controller was not due).
     solve_s : float
         Controller wall time at this step [s] (0 where it was not due).
     """
@@ -89,7 +177,8 @@ class Label:
     u : float
         The labeller's input for the estimate the actor was called on [-].
     status : str
-        The labeller's status (a label whose status is not in :data:`OK_STATUSES` must not be trained on).
+        The labeller's recorded status (:attr:`ControlOutcome.recorded_status`; a label whose status is not in
+        :data:`OK_STATUSES` must not be trained on).
     solve_s : float
         The labeller's wall time [s].
     """
@@ -146,7 +235,7 @@ class LabelledController:
         x_label = x_hat.copy()  # the labeller sees the estimate the actor was given, whatever the actor does to it
         outcome = self.actor.control(x_hat, u_prev)
         label = self.labeller.control(x_label, u_prev)
-        self._labels.append(Label(label.u, label.status, label.solve_s))
+        self._labels.append(Label(label.u, label.recorded_status, label.solve_s))
         return outcome
 
     def take_labels(self) -> list[Label]:

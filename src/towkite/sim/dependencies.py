@@ -1,7 +1,8 @@
 """What a campaign table depends on: the config sections its shards were flown with and the simulator's version.
 
 A shard of campaign ``c`` is a function of ``campaigns.c`` (its spec), the ``seed``, the ``kite``, ``sim``,
-``ekf`` and ``draws`` sections, the ``nmpc`` section when an RNMPC flies or labels it, the HIL subset of
+``ekf`` and ``draws`` sections, the ``nmpc`` section and the flying solver's part of ``nmpc_solver`` (its
+``name`` and its options, not the reference solvers') when an RNMPC flies or labels it, the HIL subset of
 ``firmware`` when it flies under QEMU, the simulator's code (:data:`SIMULATOR_VERSION`), and the files it reads
 (the network, ``psat.json``, the table it selects its runs from), whose hashes its record states apart
 (:mod:`towkite.sim.records`). :func:`campaign_sections` names those config sections; they are the parameters of
@@ -51,13 +52,16 @@ def campaign_sections(config: Mapping[str, Any], campaign: str) -> dict[str, Any
     Returns
     -------
     dict
-        Section name → its value: the :data:`SHARED_SECTIONS`, ``nmpc`` for a campaign an RNMPC flies or labels,
-        and ``firmware`` (its :data:`HIL_FIRMWARE_KEYS`) for a HIL campaign.
+        Section name → its value: the :data:`SHARED_SECTIONS`, ``nmpc`` and ``nmpc_solver`` (its ``name`` and
+        that solver's options) for a campaign an RNMPC flies or labels, and ``firmware`` (its
+        :data:`HIL_FIRMWARE_KEYS`) for a HIL campaign.
     """
     spec = config["campaigns"][campaign]
     sections = {key: config[key] for key in SHARED_SECTIONS}
     if spec.get("controller") == "rnmpc" or spec.get("label") == "rnmpc":
         sections["nmpc"] = config["nmpc"]
+        solver = config["nmpc_solver"]
+        sections["nmpc_solver"] = {"name": solver["name"], solver["name"]: solver[solver["name"]]}
     if spec.get("source") == "hil":
         sections["firmware"] = {k: v for k, v in config["firmware"].items() if k in HIL_FIRMWARE_KEYS}
     return sections

@@ -2,7 +2,7 @@
 
 One run measures, on the problem of the config (its ``nmpc.horizon`` unless ``--horizon``):
 
-* the configured solver (``nmpc.solver``, tree_ip by default) over ``--steps`` consecutive warm-started
+* the configured solver (``nmpc_solver.name``, tree_ip by default) over ``--steps`` consecutive warm-started
   closed-loop steps: nominal plant (:class:`towkite.sim.plant.KitePlant`, E0 = 5, constant v0 = 10 m/s),
   full-state feedback, zero-order hold over t_c; the first (cold) call is excluded from the figures;
 * two references from the same warm guesses at the first ``--agreement-states`` closed-loop states: the
@@ -25,7 +25,7 @@ import os
 import tempfile
 import time
 from collections import Counter
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import casadi as ca
@@ -37,7 +37,8 @@ from towkite.config_yaml import load_config_file
 from towkite.embedded.targets import meets_targets
 from towkite.model import STATE_LOWER, STATE_UPPER, KiteModel
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
-from towkite.nmpc.problem import NMPCSettings
+from towkite.nmpc.problem import NMPCProblem
+from towkite.nmpc.settings import NMPCSettings
 from towkite.nmpc.solver import create_solver, solver_library
 from towkite.provenance import machine_info, package_versions
 from towkite.sim.control import OK_STATUSES
@@ -128,7 +129,7 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
         res = solver(x0=guess, p=p, lbx=pr.lbw, ubx=pr.ubw, lbg=pr.lbg, ubg=pr.ubg)
         seconds.append(time.perf_counter() - start)
         st = solver.stats()
-        statuses.append(solve_status(st, settings.max_iter))
+        statuses.append(solve_status(st, reference.solver.max_iter))
         iters.append(int(st.get("iter_count", -1)))
         u0 = float(np.asarray(res["x"]).ravel()[pr.layout.u_slice(0)][0])
         du.append(abs(u0 - u0_fast))
@@ -136,7 +137,7 @@ def run_baseline(model: KiteModel, settings: NMPCSettings, ctrl: MultiStageNMPC,
     return {"seconds": seconds, "du": du, "iterations": iters, "status": statuses, "df": df}
 
 
-def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int, eta: float) -> dict:
+def run_dompc(model: KiteModel, ocp: NMPCProblem, config: dict, steps: int, eta: float) -> dict:
     """do-mpc on the same problem at backoff ``eta`` [m] (its default orthogonal collocation), closed loop, per-step
     wall time."""
     import do_mpc  # the optional extra "bench"
@@ -157,21 +158,21 @@ def run_dompc(model: KiteModel, settings: NMPCSettings, config: dict, steps: int
     m.set_expression("height", model.height(xs))
     m.setup()
     mpc = do_mpc.controller.MPC(m)
-    mpc.settings.n_horizon = settings.horizon
-    mpc.settings.t_step = settings.t_c
+    mpc.settings.n_horizon = ocp.horizon
+    mpc.settings.t_step = ocp.t_c
     mpc.settings.n_robust = 1
     mpc.settings.store_full_solution = False
     mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
-    mpc.set_objective(lterm=-settings.w_F * m.aux["T_F"], mterm=ca.DM(0))
-    mpc.set_rterm(u=settings.w_u)
+    mpc.set_objective(lterm=-ocp.w_F * m.aux["T_F"], mterm=ca.DM(0))
+    mpc.set_rterm(u=ocp.w_u)
     for i, name in enumerate(("theta", "phi", "psi")):
         mpc.bounds["lower", "_x", name] = STATE_LOWER[i]
         mpc.bounds["upper", "_x", name] = STATE_UPPER[i]
     mpc.bounds["lower", "_u", "u"] = -model.params.u_max
     mpc.bounds["upper", "_u", "u"] = model.params.u_max
     mpc.set_nl_cons("height", -m.aux["height"], ub=-(model.params.h_min + eta), soft_constraint=True,
-                    penalty_term_cons=settings.w_s)
-    mpc.set_uncertainty_values(E0=np.array(settings.E0_scenarios), v0=np.array(settings.v0_scenarios))
+                    penalty_term_cons=ocp.w_s)
+    mpc.set_uncertainty_values(E0=np.array(ocp.E0_scenarios), v0=np.array(ocp.v0_scenarios))
     mpc.setup()
     plant, per = nominal_plant(model, config)
     x, k = X_START.copy(), 0
@@ -224,11 +225,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     config = load_config_file(args.config)
     model = kite_model(config)
-    settings = NMPCSettings.from_config(config["nmpc"])
+    settings = NMPCSettings.from_config(config)
     if args.horizon is not None:
-        settings = replace(settings, horizon=args.horizon)
-    if settings.solver == "ipopt":
-        raise SystemExit("bench_nmpc measures a fast solver against plain IPOPT: set nmpc.solver to tree_ip or fatrop")
+        settings = settings.with_problem(horizon=args.horizon)
+    if settings.solver.name == "ipopt":
+        raise SystemExit("bench_nmpc measures a fast solver against plain IPOPT: set nmpc_solver.name to tree_ip or "
+                         "fatrop")
     t0 = time.perf_counter()
     load_start = os.getloadavg()
     compile_info = fresh_compile_seconds(model, settings)
@@ -241,9 +243,9 @@ def main(argv: list[str] | None = None) -> dict:
     base = run_baseline(model, settings, ctrl, cases, "ipopt")
     base_stats = _stats(base["seconds"])
     result = {
-        "solver": settings.solver,
-        "horizon": settings.horizon,
-        "layout": settings.layout,
+        "solver": settings.solver.name,
+        "horizon": settings.problem.horizon,
+        "layout": settings.solver.fatrop.layout,
         "steps": len(fast["solve_s"]),
         **fast_stats,
         "iterations_median": float(np.median(fast["iterations"])),
@@ -264,7 +266,7 @@ def main(argv: list[str] | None = None) -> dict:
         "agreement_max_abs_du_same_local_min": _same_min_max(base),
         "agreement_per_state": [{"du": d, "f_ipopt_minus_f_fast": f} for d, f in zip(base["du"], base["df"])],
     }
-    if settings.solver != "fatrop":
+    if settings.solver.name != "fatrop":
         ref = run_baseline(model, settings, ctrl, cases, solver_name="fatrop")
         ref_stats = _stats(ref["seconds"])
         result.update({
@@ -276,7 +278,7 @@ def main(argv: list[str] | None = None) -> dict:
             "fatrop_agreement_states_over_1e-3": int(np.sum(np.asarray(ref["du"]) > 1e-3)),
         })
     if args.dompc_steps > 0:
-        dm = run_dompc(model, settings, config, args.dompc_steps, ctrl.eta)
+        dm = run_dompc(model, settings.problem, config, args.dompc_steps, ctrl.eta)
         dm_stats = _stats(dm["seconds"])
         result.update({"dompc_median_s": dm_stats["median_s"], "dompc_mean_s": dm_stats["mean_s"],
                        "dompc_steps": dm_stats["n"], "dompc_status_counts": dict(Counter(dm["status"])),
@@ -289,7 +291,7 @@ def main(argv: list[str] | None = None) -> dict:
         "library": {"path": str(lib.path) if lib else None, "key": lib.key if lib else None,
                     "loaded_from_cache": (not lib.compiled) if lib else None},
         "compile": compile_info,
-        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()},
+        "settings": asdict(settings),  # {"problem": …, "solver": …}; tuples become JSON lists
         "plant": {"E0": E0_NOMINAL, "v0": V0_NOMINAL, "x_start": X_START.tolist(), "feedback": "full state"},
         "machine": {**machine_info(), "loadavg_1min": os.getloadavg()[0], "loadavg_start": list(load_start),
                     "loadavg_end": list(os.getloadavg())},

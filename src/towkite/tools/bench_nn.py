@@ -24,7 +24,7 @@ from towkite.config_yaml import load_config_file
 from towkite.policy.controller import NetworkController
 from towkite.policy.training import MLP, export_weights, load_model
 from towkite.sim.closed_loop import HostFeedback, LoopTiming, initial_estimate, simulate_run
-from towkite.sim.control import ControlOutcome
+from towkite.sim.control import ControlOutcome, SolveStatus
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
 from towkite.sim.lockstep import BANK_RUNS, simulate_runs_lockstep
@@ -43,7 +43,7 @@ class TorchController:
         start = time.perf_counter()
         z = torch.as_tensor(self._features_of(x_hat, u_prev)[None, :])
         u = float(torch.clamp(self.model(z), -self.u_max, self.u_max)[0])
-        return ControlOutcome(u, "ok", time.perf_counter() - start)
+        return ControlOutcome(u, SolveStatus.OK, time.perf_counter() - start)
 
 
 def _per_call_seconds(controller, inputs: np.ndarray, u_prev: np.ndarray) -> np.ndarray:

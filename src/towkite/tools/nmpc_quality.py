@@ -17,9 +17,9 @@ minima. This offline tool (not a pipeline stage) measures what that costs or buy
    and the distribution of f_variant − f_default over the problems both solved is reported (how often lower or
    higher by more than :data:`OBJECTIVE_MARGIN`, median, quantiles) with |Δu₀|.
 
-Variants: ``default`` (the config's ``nmpc`` as it is), ``ipopt_defaults`` (``solver: ipopt``, i.e.
-:func:`towkite.nmpc.solver.ipopt_solver`: IPOPT with its own defaults except ``tol`` = ``nmpc.tol`` and
-``max_iter`` = ``nmpc.max_iter``; the JSON lists every option that differs from the default variant, see
+Variants: ``default`` (the config's ``nmpc_solver`` as it is), ``ipopt_defaults`` (``name: ipopt``, i.e.
+:func:`towkite.nmpc.solver.ipopt_solver`: IPOPT with its own defaults except ``tol`` and ``max_iter``, from
+``nmpc_solver.ipopt``; the JSON lists every option that differs from the default variant, see
 :func:`solver_options`) and one per ``--variant`` (``key=value`` as in :func:`towkite.tools.nmpc_tuning.parse_variant`,
 several joined by commas, applied to the config's settings). The JSON (written again after every stage, with
 ``complete`` false until the last) is deterministic apart from the timing fields (``*_ms*``) and ``machine``.
@@ -47,7 +47,7 @@ from towkite.campaign import CampaignSpec, _simulate_runs, kite_model
 from towkite.config_yaml import load_config_file
 from towkite.model import KiteModel
 from towkite.nmpc.controller import MultiStageNMPC
-from towkite.nmpc.problem import NMPCSettings
+from towkite.nmpc.settings import NMPCSettings
 from towkite.provenance import config_hash, machine_info
 from towkite.sim.closed_loop import HostFeedback
 from towkite.sim.control import OK_STATUSES
@@ -70,7 +70,7 @@ CONFIDENCE = 0.95
 IPOPT_DEFAULTS = {"mu_init": 0.1, "bound_push": 0.01, "bound_frac": 0.01, "mu_strategy": "monotone",
                   "nlp_scaling_method": "gradient-based", "nlp_scaling_max_gradient": 100.0,
                   "acceptable_tol": 1e-6, "acceptable_iter": 15, "linear_solver": "mumps"}
-#: IPOPT's own defaults of the two options that towkite sets from ``nmpc.tol`` and ``nmpc.max_iter``.
+#: IPOPT's own defaults of the two options that towkite sets from ``nmpc_solver.ipopt``.
 IPOPT_REPLACED_DEFAULTS = {"tol": 1e-8, "max_iter": 3000}
 
 
@@ -113,17 +113,18 @@ def solver_options(settings: NMPCSettings) -> dict:
     """The options the solver of ``settings`` runs with, by their solver's names (what towkite sets and defaults).
 
     ``tree_ip`` has no NLP scaling and no acceptable-level termination; ``ipopt`` runs with IPOPT's defaults
-    (:data:`IPOPT_DEFAULTS`) except ``tol`` and ``max_iter``, which come from ``nmpc.tol`` and ``nmpc.max_iter``
-    (IPOPT's own: :data:`IPOPT_REPLACED_DEFAULTS`).
+    (:data:`IPOPT_DEFAULTS`) except ``tol`` and ``max_iter``, which come from ``nmpc_solver.ipopt`` (IPOPT's own:
+    :data:`IPOPT_REPLACED_DEFAULTS`); fatrop and IPOPT start a warm solve from the primal guess only.
     """
-    if settings.solver == "ipopt":
-        return {"solver": "ipopt", "tol": settings.tol, "max_iter": settings.max_iter, **IPOPT_DEFAULTS}
-    common = {"solver": settings.solver, "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
-              "mu_init": settings.mu_init, "bound_push": settings.bound_push, "warm_start": settings.warm_start}
-    if settings.solver == "tree_ip":
-        return {**common, "bound_frac": settings.bound_push, "mu_strategy": "monotone", "nlp_scaling_method": "none",
+    name, options = settings.solver.name, settings.solver.active
+    if name == "ipopt":
+        return {"solver": "ipopt", "tol": options.tol, "max_iter": options.max_iter, **IPOPT_DEFAULTS}
+    common = {"solver": name, "tol": options.tol, "max_iter": options.max_iter, "mu_init": options.mu_init,
+              "bound_push": options.bound_push, "warm_start": getattr(options, "warm_start", "primal")}
+    if name == "tree_ip":
+        return {**common, "bound_frac": options.bound_push, "mu_strategy": "monotone", "nlp_scaling_method": "none",
                 "acceptable_tol": None}
-    return {**common, "layout": settings.layout, "compiled": settings.compiled, **dict(settings.fatrop_extra)}
+    return {**common, "layout": options.layout, "compiled": options.compiled, **dict(options.extra)}
 
 
 def option_differences(options: dict, reference: dict) -> dict:
@@ -211,7 +212,7 @@ def closed_loops(config: dict, spec: CampaignSpec, settings: NMPCSettings, *, ba
         first = len(ctrl.solves)
         frame = _simulate_runs(config, spec, run, feedback, backoff, ctrl)
         rows.append(run_row(frame, ctrl.solves[first:], h_min))
-        LOG.info("%s run %d: %.2f kN, %d fallbacks, %.1f iterations, %.1f ms CPU per solve", settings.solver, run,
+        LOG.info("%s run %d: %.2f kN, %d fallbacks, %.1f iterations, %.1f ms CPU per solve", settings.solver.name, run,
                  rows[-1]["thrust_avg_kN"], rows[-1]["fallbacks"], rows[-1]["iterations_mean"],
                  rows[-1]["cpu_ms_per_solve"])
     return rows, ctrl.problems
@@ -324,7 +325,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--every", type=int, default=10, help="record every n-th solve of the default for the replay")
     ap.add_argument("--backoff", type=float, default=None, help="η [m] for a campaign with eta: backoff")
     ap.add_argument("--variant", action="append", default=[],
-                    help="key=value[,key=value...] of nmpc settings applied to the config's (repeatable)")
+                    help="key=value[,key=value...] of nmpc_solver options applied to the config's (repeatable)")
     ap.add_argument("--no-ipopt", action="store_true",
                     help="leave out plain IPOPT (its closed loops cost ~0.2-0.4 s per solve)")
     args = ap.parse_args(argv)
@@ -333,7 +334,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(f"--every must be >= 1, got {args.every}")
     config = load_config_file(args.config)
     spec = loop_spec(config, args.campaign, args.runs, args.duration)
-    base = NMPCSettings.from_config({**config["nmpc"], "t_c": spec.t_c})
+    base = NMPCSettings.from_config(config, t_c=spec.t_c)
     variants = variant_settings(base, args.variant, ipopt=not args.no_ipopt)
     model = kite_model(config)
     reference_options = solver_options(base)

@@ -1,9 +1,9 @@
 """Solver variants measured on replayed closed-loop NMPC problems: iterations, CPU time and solution quality.
 
 A closed loop of the configured controller is run once and every problem it solved is recorded: the estimate
-x̂, u_prev, η, the warm-start guess and the solution. Each variant (a change of the ``nmpc`` settings, fatrop
-options included through ``nmpc.fatrop_extra``) then solves the same problems from the same guesses, and is
-compared problem by problem with the recorded solutions:
+x̂, u_prev, η, the warm-start guess and the solution. Each variant (a change of the ``nmpc_solver`` options, further
+fatrop options included through ``fatrop.extra``; :func:`parse_variant`) then solves the same problems from the
+same guesses, and is compared problem by problem with the recorded solutions:
 
 * iterations (mean, median, max) and CPU time per solve [ms] (the best of ``reps`` passes),
 * failures (anything but ``ok``),
@@ -16,7 +16,7 @@ solver on identical problems; closed-loop effects need a campaign. Usage (``--ou
 
     python -m towkite.tools.nmpc_tuning --config config/config.yaml --out tuning.json       # the default variants
     python -m towkite.tools.nmpc_tuning --config config/config.yaml --out tuning.json \
-        --variant mu_init=1e-2 --variant fatrop_extra.barrier_tol_factor=100
+        --variant mu_init=1e-2 --variant fatrop.extra.barrier_tol_factor=100
     python -m towkite.tools.nmpc_tuning --config config/config.yaml --out tuning.json \
         --dual-warm-start                                        # + closed loops of IPOPT with cold / warm duals
 """
@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import casadi as ca
 import numpy as np
@@ -37,7 +37,8 @@ from towkite.campaign import CampaignSpec, _simulate_runs, kite_model, simulate_
 from towkite.config_yaml import load_config_file
 from towkite.model import KiteModel
 from towkite.nmpc.controller import MultiStageNMPC, solve_status
-from towkite.nmpc.problem import N_SCEN, NXS, NMPCSettings
+from towkite.nmpc.problem import N_SCEN, NXS
+from towkite.nmpc.settings import SOLVERS, NMPCSettings
 from towkite.provenance import machine_info
 from towkite.sim.closed_loop import HostFeedback
 from towkite.sim.control import OK_STATUSES
@@ -48,13 +49,13 @@ RECORDED_CAMPAIGNS = ("train_eta0", "eta_sweep")
 
 #: Variants measured by default (docs/measurements.md#2026-12-14-fatrop-time-per-solve-and-tuning).
 DEFAULT_VARIANTS = (
-    "solver=fatrop",
+    "name=fatrop",
     "mu_init=1e-2",
     "mu_init=3e-3",
-    "fatrop_tol=1e-3",
-    "fatrop_tol=3e-4",
-    "fatrop_extra.mu_superlinear_decrease_power=1.8",
-    "fatrop_extra.barrier_tol_factor=100",
+    "tol=1e-3",
+    "tol=3e-4",
+    "fatrop.extra.mu_superlinear_decrease_power=1.8",
+    "fatrop.extra.barrier_tol_factor=100",
 )
 
 #: A variant's objective counts as a different local minimum when it differs from the recorded one by more than this.
@@ -106,31 +107,52 @@ def record_problems(config: dict, *, campaigns: tuple[str, ...], runs: int, dura
 
 
 def parse_variant(text: str, base: NMPCSettings) -> NMPCSettings:
-    """``key=value`` (an ``nmpc`` key, e.g. ``solver=fatrop``) or ``fatrop_extra.<option>=value`` applied to ``base``.
+    """``key=value`` applied to ``base``'s solver options (config section ``nmpc_solver``).
 
-    A ``fatrop_extra`` variant runs fatrop (``solver`` set to ``fatrop``), the solver its options are for.
+    ``name=fatrop`` switches the solver (each keeps its own options); ``<solver>.<option>=value`` (e.g.
+    ``fatrop.tol=1e-3``, ``fatrop.extra.barrier_tol_factor=100``) sets an option of that solver and runs it; a bare
+    ``<option>=value`` (e.g. ``mu_init=1e-2``) sets an option of ``base``'s solver.
     """
     key, sep, raw = text.partition("=")
-    if not sep:
-        raise ValueError(f"variant {text!r}: write key=value, e.g. mu_init=1e-2 or fatrop_extra.barrier_tol_factor=100")
-    if key == "solver":
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"variant {text!r}: write key=value, e.g. mu_init=1e-2 or fatrop.extra.barrier_tol_factor=100")
+    if key == "name":
         return base.with_solver(raw.strip())
-    if key in ("warm_start", "layout"):
-        return replace(base, **{key: raw.strip()})
+    head, dot, rest = key.partition(".")
+    solver, option = (head, rest) if dot and head in SOLVERS else (base.solver.name, key)
+    options = getattr(base.solver, solver)
+    if solver == "fatrop" and option.startswith("extra."):
+        extra = {**dict(options.extra), option.split(".", 1)[1]: _number(text, raw)}
+        changed = replace(options, extra=tuple(sorted(extra.items())))
+    else:
+        names = [f.name for f in fields(options) if f.name != "extra"]
+        if option not in names:
+            more = ", extra.<fatrop option>" if solver == "fatrop" else ""
+            raise ValueError(f"variant {text!r}: {option!r} is not an option of nmpc_solver.{solver} "
+                             f"(its options: {', '.join(names)}{more})")
+        current = getattr(options, option)
+        if isinstance(current, bool):
+            value = yaml.safe_load(raw)
+            if not isinstance(value, bool):
+                raise ValueError(f"variant {text!r}: {option} is true or false, got {raw!r}")
+        elif isinstance(current, str):
+            value = raw.strip()
+        else:  # keep the field's type (an int stays an int)
+            value = type(current)(_number(text, raw))
+        changed = replace(options, **{option: value})
+    settings = base.with_solver(solver)
+    return replace(settings, solver=replace(settings.solver, **{solver: changed}))
+
+
+def _number(text: str, raw: str) -> float | int | bool:
     value = yaml.safe_load(raw)
     if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
         try:
             value = float(value)
         except ValueError:
             raise ValueError(f"variant {text!r}: {raw!r} is not a number") from None
-    if key.startswith("fatrop_extra."):
-        extra = dict(base.fatrop_extra)
-        extra[key.split(".", 1)[1]] = value
-        return replace(base.with_solver("fatrop"), fatrop_extra=tuple(sorted(extra.items())))
-    if key not in NMPCSettings.__dataclass_fields__:
-        raise ValueError(f"variant {text!r}: {key!r} is not an nmpc setting")
-    current = getattr(base, key)  # keep the field's type (an int stays an int); fatrop_tol may be None
-    return replace(base, **{key: value if current is None else type(current)(value)})
+    return value
 
 
 def replay(model: KiteModel, settings: NMPCSettings, problems: list[Problem], reps: int) -> dict:
@@ -186,8 +208,10 @@ class DualWarmStartIpopt(MultiStageNMPC):
     def __init__(self, model: KiteModel, settings: NMPCSettings, mu_init: float, warm_duals: bool,
                  eta: float = 0.0) -> None:
         super().__init__(model, settings.with_solver("ipopt"), eta=eta)
-        # the same tolerance and iteration limit as the interior-point controllers
-        opts = {"print_level": 0, "sb": "yes", "tol": settings.interior_point_tol, "max_iter": settings.max_iter,
+        # the same tolerance and iteration limit as the configured interior-point solver
+        interior_point = settings.solver.active
+        self.max_iter = interior_point.max_iter
+        opts = {"print_level": 0, "sb": "yes", "tol": interior_point.tol, "max_iter": interior_point.max_iter,
                 "mu_init": float(mu_init)}
         if warm_duals:
             opts.update({"warm_start_init_point": "yes", **{f"warm_start_{k}": 1e-6 for k in (
@@ -228,7 +252,7 @@ class DualWarmStartIpopt(MultiStageNMPC):
         stats = self.solver.stats()
         self.iterations.append(int(stats["iter_count"]))
         w = np.asarray(result["x"], dtype=float).ravel()
-        status = solve_status(stats, self.settings.max_iter)
+        status = solve_status(stats, self.max_iter)
         if status == "ok":
             self.duals = (np.asarray(result["lam_x"], dtype=float).ravel(),
                           np.asarray(result["lam_g"], dtype=float).ravel())
@@ -247,7 +271,7 @@ def dual_warm_start_experiment(config: dict, *, campaign: str, runs: int, durati
     cfg["campaigns"][campaign].update(runs=int(runs), duration=float(duration), shards=1)
     spec = CampaignSpec.from_config(campaign, cfg["campaigns"][campaign])
     model, ekf = kite_model(cfg), cfg["ekf"]
-    settings = NMPCSettings.from_config({**cfg["nmpc"], "t_c": spec.t_c})
+    settings = NMPCSettings.from_config(cfg, t_c=spec.t_c)
     out = {}
     for warm, mu in variants:
         ctrl = DualWarmStartIpopt(model, settings, mu, warm)
@@ -270,7 +294,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--config", required=True)
     ap.add_argument("--out", required=True, help="the JSON file written")
     ap.add_argument("--variant", action="append",
-                    help="key=value (e.g. solver=fatrop) or fatrop_extra.<option>=value, run on fatrop (repeatable)")
+                    help="key=value of nmpc_solver (name=fatrop, mu_init=1e-2 for the flying solver, "
+                         "fatrop.extra.<option>=value, which runs fatrop); repeatable")
     ap.add_argument("--runs", type=int, default=2, help="runs recorded per campaign")
     ap.add_argument("--duration", type=float, default=25.0, help="seconds recorded per run")
     ap.add_argument("--reps", type=int, default=2, help="timed passes per variant (the fastest counts)")
@@ -281,7 +306,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dual-duration", type=float, default=20.0, help="seconds per dual warm-start closed loop")
     args = ap.parse_args(argv)
     config = load_config_file(args.config)
-    base = NMPCSettings.from_config(config["nmpc"])
+    base = NMPCSettings.from_config(config)
     variants = {text: parse_variant(text, base) for text in (args.variant or DEFAULT_VARIANTS)}
     problems = record_problems(config, campaigns=RECORDED_CAMPAIGNS, runs=args.runs, duration=args.duration)
     model = kite_model(config)
