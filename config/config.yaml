@@ -156,6 +156,7 @@ firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
   timing_steps: 200         # steps of the timing run (controller every step: t_c = t_e)
   cpi_assumed: 1.25         # cycles per instruction for the ms figures
   clock_mhz: 89.0           # the paper's Cortex-M3 clock
+  equality: {runs: 100, uart_runs: 10}  # native campaigns: their first runs flown again by the semihosting / UART image
   agreement:                # results/hil/agreement.json: host runs replayed open loop on the firmware
     campaign: nn_eta_tc150  # host campaign whose runs are replayed (its model's firmware.elf/firmware_q.elf)
     runs: [0, 1, 2]         # run indices replayed (each a whole run, step for step)

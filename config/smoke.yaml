@@ -47,6 +47,8 @@ campaigns:
   val_nn_eta:                 {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation, shards: 1, role: validation, source: host}
   val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation, shards: 1, role: validation, source: host}
   val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation_2, shards: 1, role: validation, source: host}
+  val_native_nn_eta_d2:       {controller: nn, source: native, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation_3, shards: 1, role: validation}
+  val_native_nnq_eta_d2:      {controller: nnq, source: native, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 3, duration: 3.0, draw_set: validation_3, shards: 1, role: validation}
   nn_eta_tc150:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   nn_eta_tc100:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
@@ -108,6 +110,7 @@ firmware:
   timing_steps: 20
   cpi_assumed: 1.25
   clock_mhz: 89.0
+  equality: {runs: 2, uart_runs: 1}
   agreement: {campaign: nn_eta_tc150, runs: [0, 1]}
 
 report:                     # the PDF (towkite.report)

@@ -40,7 +40,7 @@ USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 FIELD_TABLES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
                 ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
                 ("verification", "family"), ("verification", "figure_eight"), ("nmpc_solver", "tree_ip"),
-                ("nmpc_solver", "fatrop"), ("nmpc_solver", "ipopt")}
+                ("nmpc_solver", "fatrop"), ("nmpc_solver", "ipopt"), ("firmware", "equality")}
 #: Mappings whose keys are not config keys (fatrop's own options): the mapping has its entry, its keys none.
 FREE_MAPPINGS = {("nmpc_solver", "fatrop", "extra")}
 NAME = "<name>"

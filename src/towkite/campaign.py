@@ -23,7 +23,7 @@ from towkite.sim.lockstep import simulate_runs_lockstep
 
 LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
-SOURCES = ("host", "hil")
+SOURCES = ("host", "hil", "native")
 ROLES = ("train", "test", "sweep", "guarantee", "validation", "certificate")
 BACKOFF = "backoff"
 #: Controllers that may label the estimates a network campaign visits (``label:``).
@@ -66,7 +66,9 @@ class CampaignSpec:
         ``train``, ``test`` (a Table II column), ``sweep``, ``guarantee`` (a plain bound), ``validation`` (a network
         step on the validation draws) or ``certificate``.
     source : str
-        ``host`` (EKF and controller in Python) or ``hil`` (firmware under QEMU).
+        ``host`` (EKF and controller in Python), ``hil`` (the firmware image under QEMU) or ``native`` (the
+        firmware's C, EKF and network, compiled for the host, in a closed loop in C: the rows the image gives under
+        QEMU, at a fraction of the time; :mod:`towkite.embedded.native`).
     label : str or None
         ``rnmpc``: the network flies and the robust NMPC labels every estimate it visits (the columns
         :data:`LABEL_COLUMNS`; data aggregation for training). Host network campaigns only.
@@ -109,8 +111,9 @@ class CampaignSpec:
             raise ValueError(f"{key}.source must be one of {SOURCES}, got {self.source!r}")
         if self.role not in ROLES:
             raise ValueError(f"{key}.role must be one of {ROLES}, got {self.role!r}")
-        if self.controller == "nnq" and self.source != "hil":
-            raise ValueError(f"{key}: the fixed-point network (nnq) runs only on the firmware; set source: hil")
+        if self.controller == "nnq" and self.source not in ("hil", "native"):
+            raise ValueError(f"{key}: the fixed-point network (nnq) runs only in the firmware's C; set source: hil "
+                             "or native")
         if self.controller == "rnmpc" and self.source != "host":
             raise ValueError(f"{key}: the NMPC runs on the host only; set source: host")
         if self.label is not None and (self.label not in LABELLERS or self.controller != "nn"
@@ -223,6 +226,7 @@ def simulate_shard(
     backoff: float | None = None,
     elf: str | Path | None = None,
     runs: list[int] | None = None,
+    native: tuple[str | Path, str | Path] | None = None,
 ) -> pd.DataFrame:
     """Simulate the runs of one shard of ``campaign`` and return their rows (the data contract, docs/design.md).
 
@@ -243,6 +247,9 @@ def simulate_shard(
         link of config ``firmware.campaign_link`` (``uart`` when the key is absent).
     runs : list of int, optional
         The campaign's run indices when it selects them (``select``, :func:`worst_runs`); 0 … runs − 1 otherwise.
+    native : (path, path), optional
+        For ``source: native`` campaigns: the firmware's source directory and the network's generated C (rule
+        codegen's ``gen/``), compiled here into the host library the loop runs on (float, or Q15 for ``nnq``).
     """
     if campaign not in config["campaigns"]:
         raise ValueError(f"unknown campaign {campaign!r}; the config defines {sorted(config['campaigns'])}")
@@ -259,6 +266,11 @@ def simulate_shard(
         with HilSettings.from_config(config["firmware"]).session(elf, link=link) as session:
             return _simulate_runs(config, spec, shard, lambda draw, x0_hat: session.feedback(x0_hat), backoff,
                                   runs=runs)
+    if spec.source == "native":
+        if native is None:
+            raise ValueError(f"campaign {campaign} flies the firmware's C natively but no firmware sources and "
+                             "generated C were given (native=(firmware_src, gen_dir))")
+        return _simulate_natively(config, campaign, shard, native, backoff, runs)
     model = kite_model(config)
     ekf_cfg = config["ekf"]
     t_e = config["sim"]["t_e"]
@@ -305,6 +317,19 @@ def simulate_shard_natively(config: dict, campaign: str, shard: int, firmware_li
                       LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c), spec.noise_std,
                       [{"campaign": spec.name, "eta": eta, "controller": label} for _, eta, _ in shard_draws])
     return pd.concat(frames, ignore_index=True)
+
+
+def _simulate_natively(config: dict, campaign: str, shard: int, native: tuple[str | Path, str | Path], backoff,
+                       runs: list[int] | None) -> pd.DataFrame:
+    """A native campaign's shard: its network's host library built in a temporary directory, then flown."""
+    import tempfile
+
+    from towkite.embedded.native import build_native_library
+
+    fixed = config["campaigns"][campaign]["controller"] == "nnq"
+    with tempfile.TemporaryDirectory(prefix="towkite-native-") as tmp:
+        library = build_native_library(native[0], native[1], tmp, fixed=fixed)
+        return simulate_shard_natively(config, campaign, shard, library, backoff, runs)
 
 
 def _shard_draws(config: dict, spec: CampaignSpec, shard: int, backoff,

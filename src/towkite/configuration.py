@@ -47,7 +47,7 @@ _USER_NAMED = {("campaigns",), ("models",), ("verification", "certificates")}
 _GROUP_ENTRIES = {("verification", "curve"), ("verification", "runs_needed"), ("firmware", "agreement"),
                   ("report", "noise"), ("report", "figure_campaigns"), ("report", "feature_comparison"),
                   ("verification", "family"), ("verification", "figure_eight"), ("nmpc_solver", "tree_ip"),
-                  ("nmpc_solver", "fatrop"), ("nmpc_solver", "ipopt")}
+                  ("nmpc_solver", "fatrop"), ("nmpc_solver", "ipopt"), ("firmware", "equality")}
 
 
 def readme_anchor(path: Iterable[Any]) -> str:

@@ -3,6 +3,7 @@
 # home of the paths under results/ and of the sources' locations (the firmware's, the package's, config/README.md);
 # the library gets them as arguments and never spells them.
 
+import glob
 import os
 
 from towkite.campaign import BACKOFF, CampaignSpec, check_campaigns
@@ -44,6 +45,10 @@ VERIFICATION = VerificationSettings.from_config(config["verification"])
 #: The RNMPC campaigns whose dips propose the certified η, and the campaigns validating each network step.
 DIP_CAMPAIGNS = tuple(VERIFICATION.certified["dip_campaigns"])
 VALIDATION_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.role == "validation")
+#: What every HIL session reads from the config (towkite.embedded.session.HilSettings).
+HIL_SETTINGS = {k: config["firmware"][k] for k in HilSettings.CONFIG_KEYS}
+#: Campaigns that fly the firmware's C natively: each has its equality proof against the images under QEMU.
+NATIVE_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.source == "native")
 #: The certificate ledger (read, never written): registered statements, their results, the spent draw sets.
 LEDGER = read_ledger(VERIFICATION.ledger)
 # a certificate's draws must be fresh, by seeding key: no other campaign, no other certificate, nothing the ledger
@@ -57,8 +62,12 @@ ALL_TARGETS = []
 RESULTS = "results"
 #: The firmware's C sources, linker script and Makefile (generated files go under results/firmware/).
 FIRMWARE_SRC = "firmware"
+#: The firmware's C files, which the images and the native loop's host library are compiled from.
+FIRMWARE_SOURCES = sorted(glob.glob(f"{FIRMWARE_SRC}/src/*.[ch]"))
 #: The package's sources, of which rule codegen tracks the modules its script imports.
 PACKAGE_SRC = "src"
+#: The closed loop in C around the firmware's host build that native campaigns fly (towkite.embedded.native).
+NATIVE_LOOP_C = f"{PACKAGE_SRC}/towkite/embedded/csrc/native_loop.c"
 #: The decisions the paper leaves open, a source file of the repository (read by the report).
 README_MD = "config/README.md"
 #: The deployment bundle's own sources: its Makefile and example main.c (towkite.embedded.bundle).
@@ -109,6 +118,13 @@ BENCHMARKS = f"{RESULTS}/benchmarks"
 PSAT_JSON = f"{RESULTS}/verification/psat.json"
 PSAT_PNG = f"{RESULTS}/verification/psat.png"
 GUARANTEE_JSON = f"{RESULTS}/verification/guarantee.json"
+
+
+def equality_proof_file(campaign):
+    """A native campaign's equality proof (a wildcard pattern when given "{campaign}")."""
+    return f"{RESULTS}/verification/equality/{campaign}.json"
+
+
 DIPS_PNG = f"{RESULTS}/verification/dips.png"
 TABLE2_CSV = f"{RESULTS}/tables/table2.csv"
 TABLE2_MD = f"{RESULTS}/tables/table2.md"
@@ -149,12 +165,18 @@ ONNX_MODULES = imported_sources(workflow.source_path("../scripts/onnx_export.py"
 
 # ----------------------------------------------------------------------------------- input functions
 def simulate_inputs(wildcards):
-    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), psat.json (eta: backoff),
-    and the table of the campaign it selects its runs from (select)."""
+    """The artifacts a shard reads: the firmware image (HIL), the network (host nn), the network's generated C and
+    the firmware's sources (native, whose table records the weights' hash), psat.json (eta: backoff), and the table
+    of the campaign it selects its runs from (select)."""
     spec = CAMPAIGNS[wildcards.campaign]
     inputs = {}
     if spec.source == "hil":
         inputs["elf"] = campaign_image(spec)
+    elif spec.source == "native":
+        inputs["weights"] = model_file(spec.model, "weights.json")
+        inputs["gen"] = [firmware_file(spec.model, f"gen/{name}") for name in FW_GEN_FILES]
+        inputs["firmware_src"] = FIRMWARE_SOURCES
+        inputs["native_loop"] = NATIVE_LOOP_C
     elif spec.controller == "nn":
         inputs["weights"] = model_file(spec.model, "weights.json")
     if spec.eta == BACKOFF:
@@ -177,9 +199,32 @@ def simulate_params(wildcards):
         "shared": campaign_sections(config, wildcards.campaign),
         "simulator": SIMULATOR_VERSION,
     }
+    if spec.source == "native":  # the directory of the firmware's sources (its src/ is compiled)
+        params["firmware_dir"] = FIRMWARE_SRC
     if spec.select is not None:  # the table it selects its runs from, checked before it is read
         params["select"] = {"spec": config["campaigns"][spec.select], "depends": campaign_depends(spec.select)}
     return params
+
+
+def equality_inputs(wildcards):
+    """What a native campaign's equality proof reads: its table, its network's semihosting and UART images (float
+    or Q15), and psat.json when it flies the backoff."""
+    spec = CAMPAIGNS[wildcards.campaign]
+    network = "firmware_q" if spec.controller == "nnq" else "firmware"
+    inputs = {
+        "table": campaign_table(wildcards.campaign),
+        "semihost": firmware_file(spec.model, f"{network}_semihost.elf"),
+        "uart": firmware_file(spec.model, f"{network}.elf"),
+    }
+    if spec.eta == BACKOFF:
+        inputs["psat"] = PSAT_JSON
+    return inputs
+
+
+def equality_counts(campaign):
+    """Runs of ``campaign`` the proof flies on each link: firmware.equality's, at most the campaign's runs."""
+    runs, equality = CAMPAIGNS[campaign].runs, config["firmware"]["equality"]
+    return {"semihost": min(runs, equality["runs"]), "uart": min(runs, equality["uart_runs"])}
 
 
 def campaign_depends(campaign):
@@ -192,7 +237,7 @@ def network_of(campaign):
     spec = CAMPAIGNS[campaign]
     if spec.source == "hil":
         return campaign_image(spec)
-    return model_file(spec.model, "weights.json") if spec.controller == "nn" else None
+    return model_file(spec.model, "weights.json") if spec.controller == "nn" or spec.source == "native" else None
 
 
 def train_inputs(wildcards):

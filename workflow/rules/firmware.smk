@@ -2,16 +2,13 @@
 # against the host (docs/design.md, "Stages"). Included by the Snakefile after common.smk, which provides the
 # validated `config`, `ALL_TARGETS` and every path under results/ (and FIRMWARE_SRC, the firmware's sources).
 
-import glob as _glob
 import os
 
 from towkite.embedded.agreement import hil_twin_pairs
-from towkite.embedded.session import HilSettings
 
 FW_CFG = config["firmware"]
 FW_MODELS = list(FW_CFG["models"])
-#: What every HIL session of this stage reads from the config (towkite.embedded.session.HilSettings).
-FW_HIL = {k: FW_CFG[k] for k in HilSettings.CONFIG_KEYS}
+FW_HIL = HIL_SETTINGS
 
 
 wildcard_constraints:
@@ -42,7 +39,7 @@ rule firmware:
         gen=expand(firmware_file("{{model}}", "gen/{name}"), name=FW_GEN_FILES),
         makefile=f"{FIRMWARE_SRC}/Makefile",
         linker=f"{FIRMWARE_SRC}/linker.ld",
-        src=sorted(_glob.glob(f"{FIRMWARE_SRC}/src/*.[ch]")),
+        src=FIRMWARE_SOURCES,
     output:
         elf=firmware_file("{model}", "firmware.elf"),
         elf_q=firmware_file("{model}", "firmware_q.elf"),

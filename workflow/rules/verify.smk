@@ -35,9 +35,36 @@ rule fit_psat:
         "../scripts/fit_psat.py"
 
 
+rule equality_proof:
+    """A native campaign's first runs flown again by its network's semihosting and UART images under QEMU: the same
+    rows, or the job fails naming the first differing step."""
+    input:
+        unpack(equality_inputs),
+    output:
+        equality_proof_file("{campaign}"),
+    log:
+        log_file("equality_proof", "{campaign}"),
+    benchmark:
+        benchmark_file("equality_proof", "{campaign}")
+    params:
+        # the spec and the sections its shards were flown with, and the emulator's settings
+        settings=simulate_params,
+        depends=lambda wc: campaign_depends(wc.campaign),
+        hil=HIL_SETTINGS,
+        counts=lambda wc: equality_counts(wc.campaign),
+    script:
+        "../scripts/equality_proof.py"
+
+
 rule guarantee:
     input:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
+        # the native certificates and validations stand on their equality proofs
+        equality=[
+            equality_proof_file(c)
+            for c in NATIVE_CAMPAIGNS
+            if c in VALIDATION_CAMPAIGNS or c in {e["campaign"] for e in VERIFICATION.certificates.values()}
+        ],
         certificates=[campaign_table(e["campaign"]) for e in VERIFICATION.certificates.values()],
         validation=[campaign_table(c) for c in VALIDATION_CAMPAIGNS],
         psat=PSAT_JSON,
@@ -96,3 +123,4 @@ rule guarantee:
 
 
 ALL_TARGETS.extend([PSAT_JSON, PSAT_PNG, GUARANTEE_JSON, DIPS_PNG])
+ALL_TARGETS.extend(equality_proof_file(c) for c in NATIVE_CAMPAIGNS)

@@ -156,7 +156,7 @@ properties:
         controller: {enum: [rnmpc, nn, nnq]}
         model: {$ref: "#/$defs/name"}
         role: {enum: [train, test, sweep, guarantee, validation, certificate]}
-        source: {enum: [host, hil]}
+        source: {enum: [host, hil, native]}
         # the network flies and the robust NMPC labels every estimate it visits (data aggregation)
         label: {enum: [rnmpc]}
         # fly the `runs` runs of that campaign with the largest dips (its draws, its conditions)
@@ -285,7 +285,7 @@ properties:
     type: object
     additionalProperties: false
     required: [models, primary_model, icount_shift, stack_reserve, timeout_s, reply_poll_s, campaign_link,
-               check_steps, timing_steps, cpi_assumed, clock_mhz, agreement]
+               check_steps, timing_steps, cpi_assumed, clock_mhz, agreement, equality]
     properties:
       models: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       primary_model: {$ref: "#/$defs/name"}
@@ -310,6 +310,14 @@ properties:
       timing_steps: {type: integer, minimum: 1, maximum: 1000000, $comment: *steps}
       cpi_assumed: {type: number, exclusiveMinimum: 0, maximum: 10}
       clock_mhz: {type: number, exclusiveMinimum: 0, maximum: 10000}
+      equality:
+        type: object
+        additionalProperties: false
+        required: [runs, uart_runs]
+        properties:
+          # the first runs of every native campaign flown again under QEMU (capped at the campaign's runs)
+          runs: {type: integer, minimum: 0, maximum: 100000, $comment: &proof "runs of 70 s cost about 1 s each"}
+          uart_runs: {type: integer, minimum: 0, maximum: 100000, $comment: *proof}
       agreement:
         type: object
         additionalProperties: false

@@ -1,5 +1,7 @@
 """Rule simulate: the closed-loop runs of one shard of a campaign, with the record of what it flew."""
 
+import os
+
 from towkite.artifacts import read_parquet_checked, write_parquet_atomic
 from towkite.campaign import SELECTION_COLUMNS, CampaignSpec, simulate_shard, worst_runs
 from towkite.integrity import check_sums
@@ -30,7 +32,10 @@ if spec.select is not None:  # re-fly the runs of another campaign that came clo
     table = read_parquet_checked(inputs.select_from, columns=SELECTION_COLUMNS)  # 3 of ~30 columns: 0.1 s, not 10 s
     runs = worst_runs(table, spec.runs, float(config["kite"]["h_min"]))
     log.info("the %d runs of %s with the largest dips: %s", spec.runs, spec.select, runs)
-frame = simulate_shard(config, campaign, shard, weights, backoff, elf, runs)
+native = None
+if spec.source == "native":  # the firmware's C and the network's generated C, compiled in the job
+    native = (settings["firmware_dir"], os.path.dirname(inputs.gen[0]))
+frame = simulate_shard(config, campaign, shard, None if native else weights, backoff, elf, runs, native)
 
 network = weights or elf
 # what the shard was flown with, hashed per section (the config's sections and the simulator's version)
