@@ -1,0 +1,53 @@
+"""The validation tool's reduction (towkite.tools.native_validation): one row per run and the target's counts, on
+constructed runs whose lowest heights and ψ traces are known; and the tool end to end on the smoke run's network."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from towkite.tools.native_validation import main, per_run, summary
+from towkite.verify.figure_eight import FigureEightRule
+
+RULE = FigureEightRule(window_s=30.0, min_span_rad=4.2, max_winding_rad=7.0)
+H_MIN = 100.0
+
+
+def _runs() -> pd.DataFrame:
+    """Three runs of 40 s at 1 s: a figure-eight above the limit, one dipping to 99.2 m, one that never turns."""
+    t = np.arange(40.0)
+    frames = []
+    for run, (low, psi) in enumerate([(105.0, 2.5 * np.sin(t / 3)), (99.2, 2.5 * np.sin(t / 3)),
+                                      (98.5, np.full_like(t, 0.3))]):
+        height = np.full_like(t, 120.0)
+        height[20] = low
+        frames.append(pd.DataFrame({"run": run, "t": t, "height_m": height, "eta": 5.5, "psi": psi}))
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_each_run_is_reduced_to_its_lowest_height_dip_and_figure_eight():
+    runs = per_run(_runs(), H_MIN, RULE)
+    assert runs["min_height_m"].tolist() == [105.0, 99.2, 98.5]
+    np.testing.assert_allclose(runs["dip_m"], [5.5 - 5.0, 5.5 + 0.8, 5.5 + 1.5])
+    assert runs["lost_figure_eight"].tolist() == [False, False, True]
+
+
+def test_the_summary_counts_violations_deep_violations_and_lost_figure_eights():
+    out = summary(per_run(_runs(), H_MIN, RULE), H_MIN)
+    assert (out["runs"], out["violated"], out["below_h_min_minus_1m"], out["lost_figure_eight"]) == (3, 2, 1, 1)
+    assert out["violated_and_lost"] == 1 and out["lowest_height_m"] == 98.5
+    assert [r["run"] for r in out["lowest_runs"]] == [2, 1, 0] and out["lowest_runs"][0]["lost"] is True
+
+
+def test_the_tool_flies_the_smoke_network_natively(smoke_run, tmp_path):
+    out = tmp_path / "val.json"
+    result = main(["--config", str(smoke_run / "config" / "smoke.yaml"), "--gen",
+                   str(smoke_run / "results" / "firmware" / "nn_eta_d2" / "gen"), "--firmware-src",
+                   str(smoke_run / "firmware"), "--psat", str(smoke_run / "results" / "verification" / "psat.json"),
+                   "--draw-set", "validation_3", "--runs", "3", "--out", str(out)])
+    assert json.loads(out.read_text())["runs"] == 3 == result["runs"]
+    with pytest.raises(SystemExit):
+        main(["--config", "x", "--gen", "y", "--draw-set", "v", "--runs", "3", "--out", str(out)])  # no backoff
