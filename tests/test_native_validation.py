@@ -47,7 +47,10 @@ def test_the_tool_flies_the_smoke_network_natively(smoke_run, tmp_path):
     result = main(["--config", str(smoke_run / "config" / "smoke.yaml"), "--gen",
                    str(smoke_run / "results" / "firmware" / "nn_eta_d2" / "gen"), "--firmware-src",
                    str(smoke_run / "firmware"), "--psat", str(smoke_run / "results" / "verification" / "psat.json"),
-                   "--draw-set", "validation_3", "--runs", "3", "--out", str(out)])
+                   "--draw-set", "validation_3", "--runs", "3", "--out", str(out),
+                   "--runs-out", str(tmp_path / "r.pq")])
     assert json.loads(out.read_text())["runs"] == 3 == result["runs"]
+    rows = pd.read_parquet(tmp_path / "r.pq")
+    assert rows["run"].tolist() == [0, 1, 2] and {"min_height_m", "lost_figure_eight", "phi0", "psi0"} <= set(rows)
     with pytest.raises(SystemExit):
         main(["--config", "x", "--gen", "y", "--draw-set", "v", "--runs", "3", "--out", str(out)])  # no backoff

@@ -419,5 +419,6 @@ def test_smoke_certification_stages_run_end_to_end(smoke_run):
         assert (cert["runs"], cert["draw_set"], cert["source"]) == (campaign["runs"], campaign["draw_set"],
                                                                     campaign["source"])
         assert cert["eta"] == psat["eta"] and cert["passed"] is False
-    assert [p["campaign"] for p in guarantee["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2"]
+    assert [p["campaign"] for p in guarantee["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2",
+                                                              "val_native_nn_eta_d2", "val_native_nnq_eta_d2"]
     assert (results / "figures" / "dips.png").read_bytes() == (results / "verification" / "dips.png").read_bytes()

@@ -188,8 +188,9 @@ def test_changing_the_c_generator_rebuilds_the_firmware_without_any_nmpc_solve(s
     assert {"codegen", "firmware", "report"} <= rules, sorted(rules)
     assert {w["model"] for r, w in jobs if r == "codegen"} == set(cfg["firmware"]["models"])
     simulated = {w["campaign"] for r, w in jobs if r == "simulate"}
-    hil = {n for n, c in cfg["campaigns"].items() if c.get("source") == "hil"}
-    assert simulated == hil, f"re-simulated {sorted(simulated)}, expected the HIL campaigns {sorted(hil)}"
+    firmware = {n for n, c in cfg["campaigns"].items() if c.get("source") in ("hil", "native")}
+    assert simulated == firmware, (f"re-simulated {sorted(simulated)}, expected the campaigns that fly the firmware's "
+                                   f"C (HIL and native) {sorted(firmware)}")
     assert "train" not in rules and "fit_psat" not in rules
 
 

@@ -339,6 +339,8 @@ def test_rules_end_to_end(tmp_path):
     import time
 
     cfg = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
+    for name in [n for n, c in cfg["campaigns"].items() if c["source"] == "native"]:
+        del cfg["campaigns"][name]  # their tables come from the firmware's C (tests/test_equality.py)
     sizes = {"eta_sweep": 40, "cert_host": 30, "cert_hil": 10, "val_nn_eta": 5, "val_nn_eta_d1": 5,
              "val_nn_eta_d2": 5}
     for name, runs in sizes.items():

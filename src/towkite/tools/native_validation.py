@@ -23,11 +23,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from towkite.artifacts import write_json_atomic
+from towkite.artifacts import write_json_atomic, write_parquet_atomic
 from towkite.campaign import simulate_shard_natively
 from towkite.config_yaml import load_config_file
 from towkite.embedded.native import build_native_library
 from towkite.provenance import machine_info
+from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.verify.backoff import read_backoff
 from towkite.verify.figure_eight import FigureEightRule, psi_excursions
 
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--duration", type=float, default=70.0, help="run length [s] (the campaigns')")
     parser.add_argument("--noise-std", type=float, default=0.01, help="measurement noise [rad] (the campaigns')")
     parser.add_argument("--out", required=True, help="the JSON file written")
+    parser.add_argument("--runs-out", default=None, help="also write the per-run rows here (Parquet), with the draws")
     args = parser.parse_args(argv)
     if (args.psat is None) == (args.eta is None):
         parser.error("give the backoff by --psat or by --eta, one of them")
@@ -100,6 +102,12 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"chunk {shard + 1}/{spec['shards']}: {sum(len(r) for r in rows)} runs, "
                   f"{time.perf_counter() - start:.0f} s", flush=True)
     runs = pd.concat(rows).sort_index()
+    if args.runs_out:  # with each run's initial state and glide ratio, for finding where the losses start
+        draws = [draw_run(config["seed"], args.draw_set, int(r), DrawBoxes.from_config(config["draws"]))
+                 for r in runs.index]
+        extra = pd.DataFrame({"theta0": [d.x0[0] for d in draws], "phi0": [d.x0[1] for d in draws],
+                              "psi0": [d.x0[2] for d in draws], "E0": [d.E0 for d in draws]}, index=runs.index)
+        write_parquet_atomic(runs.join(extra).reset_index(), args.runs_out)
     result = {"gen": str(args.gen), "q15": args.q15, "eta_m": eta, "t_c": t_c, "duration_s": args.duration,
               "noise_std": args.noise_std, "draw_set": args.draw_set,
               "h_min_m": h_min, "figure_eight": rule.as_config(), **summary(runs, h_min),
