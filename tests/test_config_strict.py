@@ -262,3 +262,23 @@ def test_the_dag_build_refuses_each_attack(workflow_copy, run_snakemake):
     proc = run_snakemake(wf, "-n", "--configfile", "config/far.yaml", check=False)
     assert proc.returncode != 0 and "report.figure_run = 99 is not a run of campaign" in proc.stdout, \
         proc.stdout[-3000:]
+
+
+def test_a_training_campaign_draws_from_its_own_box_inside_the_configs():
+    from towkite.campaign import CampaignSpec, _shard_draws
+
+    corner = {"phi0": [0.22, 0.3], "psi0": [-0.45, -0.2]}
+    cfg = smoke({"campaigns.train_eta0.box": corner})
+    dag_checks(cfg)  # passes
+    spec = CampaignSpec.from_config("train_eta0", cfg["campaigns"]["train_eta0"])
+    draws = [d for d, _, _ in _shard_draws(cfg, spec, 0, None, None)]
+    assert all(0.22 <= d.x0[1] <= 0.3 and -0.45 <= d.x0[2] <= -0.2 for d in draws)
+    plain = [d for d, _, _ in _shard_draws(SMOKE, CampaignSpec.from_config("train_eta0",
+                                                                          SMOKE["campaigns"]["train_eta0"]), 0, None,
+                                           None)]
+    assert [d.E0 for d in draws] == [d.E0 for d in plain]  # the same streams: only the initial state's box moved
+    assert "box.phi0 = [0.2, 0.4] must be [low, high] with low <= high inside draws.phi0 = [-0.3, 0.3]" in refused(
+        smoke({"campaigns.train_eta0.box": {"phi0": [0.2, 0.4]}}))
+    assert "only a training campaign (role: train) draws from a box of its own" in refused(
+        smoke({"campaigns.val_nn_eta.box": corner}))
+    assert "campaigns.train_eta0.box" in refused(smoke({"campaigns.train_eta0.box": {"E0": [4.0, 5.0]}}))

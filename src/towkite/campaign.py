@@ -24,6 +24,8 @@ from towkite.sim.lockstep import simulate_runs_lockstep
 LOG = logging.getLogger(__name__)
 CONTROLLERS = ("rnmpc", "nn", "nnq")
 SOURCES = ("host", "hil", "native")
+#: The draws a training campaign may narrow to a box of its own (``box``): the initial state.
+BOX_KEYS = ("theta0", "phi0", "psi0")
 ROLES = ("train", "test", "sweep", "guarantee", "validation", "certificate")
 BACKOFF = "backoff"
 #: Controllers that may label the estimates a network campaign visits (``label:``).
@@ -77,6 +79,10 @@ class CampaignSpec:
         d = η − min_t (h − h_min) (:func:`worst_runs`), with their run indices, so their draws. It must share the
         draw set, η, t_c, noise and duration (:func:`check_campaigns`); the aggregation steps label where the
         network they retrain came closest to the limit.
+    box : dict or None
+        A training campaign's own initial-state box (:data:`BOX_KEYS` → ``[lo, hi]`` [rad]), inside the config's
+        ``draws``: its runs start where a network's losses start (:meth:`draw_boxes`). Training campaigns only; the
+        validation, test and certificate campaigns fly the config's box.
     """
 
     name: str
@@ -93,6 +99,7 @@ class CampaignSpec:
     model: str | None = None
     label: str | None = None
     select: str | None = None
+    box: dict | None = None
 
     @classmethod
     def from_config(cls, name: str, cfg: dict) -> "CampaignSpec":
@@ -120,6 +127,13 @@ class CampaignSpec:
                                        or self.source != "host"):
             raise ValueError(f"{key}.label = {self.label!r}: only a host network campaign (controller: nn, "
                              f"source: host) can be labelled, by one of {LABELLERS}; remove the key otherwise")
+        if self.box is not None:
+            if self.role != "train":
+                raise ValueError(f"{key}.box: only a training campaign (role: train) draws from a box of its own; the "
+                                 f"{self.role} campaigns fly the config's draws")
+            unknown = sorted(set(self.box) - set(BOX_KEYS))
+            if unknown or not self.box:
+                raise ValueError(f"{key}.box has keys {unknown or 'none'}; give intervals of {', '.join(BOX_KEYS)}")
         if not 1 <= self.shards <= self.runs:
             raise ValueError(f"{key}.shards must be in [1, runs={self.runs}], got {self.shards}")
         if isinstance(self.eta, dict):
@@ -332,10 +346,29 @@ def _simulate_natively(config: dict, campaign: str, shard: int, native: tuple[st
         return simulate_shard_natively(config, campaign, shard, library, backoff, runs)
 
 
+def draw_boxes(spec: CampaignSpec, draws: dict) -> DrawBoxes:
+    """The boxes ``spec``'s runs are drawn from: the config's ``draws``, its initial state narrowed to ``spec.box``.
+
+    Raises
+    ------
+    ValueError
+        If a box interval is not [lo, hi] with lo <= hi inside the config's (the message names the key).
+    """
+    if spec.box is None:
+        return DrawBoxes.from_config(draws)
+    for key, interval in spec.box.items():
+        lo, hi = (float(v) for v in interval)
+        outer = [float(v) for v in draws[key]]
+        if not outer[0] <= lo <= hi <= outer[1]:
+            raise ValueError(f"campaigns.{spec.name}.box.{key} = {[lo, hi]} must be [low, high] with low <= high "
+                             f"inside draws.{key} = {outer}")
+    return DrawBoxes.from_config({**draws, **spec.box})
+
+
 def _shard_draws(config: dict, spec: CampaignSpec, shard: int, backoff,
                  runs: list[int] | None) -> list[tuple[RunDraw, float, np.ndarray]]:
     """Each run of the shard: its draw, its η [m] and its initial estimate, in run order."""
-    boxes = DrawBoxes.from_config(config["draws"])
+    boxes = draw_boxes(spec, config["draws"])
     ekf_cfg = config["ekf"]
     out = []
     for position in spec.shard_runs(shard):

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from towkite.campaign import CampaignSpec, draw_boxes
 from towkite.configuration import ConfigError
 from towkite.nmpc.settings import NMPCSettings
 from towkite.sim.closed_loop import whole_steps
@@ -82,6 +83,12 @@ def _firmware(config: Mapping[str, Any]) -> list[str]:
 def _settings(config: Mapping[str, Any]) -> list[str]:
     """The checks of the settings objects the jobs build (NMPCSettings, DrawBoxes), made now rather than in a job."""
     problems = []
+    for name, cfg in config["campaigns"].items():
+        if cfg.get("box") is not None:
+            try:
+                draw_boxes(CampaignSpec.from_config(name, cfg), config["draws"])
+            except ValueError as err:
+                problems.append(str(err))
     for build in (NMPCSettings.from_config, lambda cfg: DrawBoxes.from_config(cfg["draws"])):
         try:
             build(config)

@@ -157,6 +157,13 @@ properties:
         model: {$ref: "#/$defs/name"}
         role: {enum: [train, test, sweep, guarantee, validation, certificate]}
         source: {enum: [host, hil, native]}
+        # a training campaign's own initial-state box, inside draws (checked at DAG build)
+        box:
+          type: object
+          additionalProperties: false
+          minProperties: 1
+          properties: {theta0: {$ref: "#/$defs/interval"}, phi0: {$ref: "#/$defs/interval"},
+                       psi0: {$ref: "#/$defs/interval"}}
         # the network flies and the robust NMPC labels every estimate it visits (data aggregation)
         label: {enum: [rnmpc]}
         # fly the `runs` runs of that campaign with the largest dips (its draws, its conditions)
