@@ -10,7 +10,7 @@ import re
 import numpy as np
 import pytest
 
-from towkite.artifacts import read_parquet_checked
+from towkite.artifacts import read_parquet_checked, write_json_atomic
 from towkite.campaign import CampaignSpec, simulate_shard
 from towkite.config_yaml import load_config_file
 from towkite.verify.backoff import read_backoff
@@ -82,6 +82,8 @@ def test_what_a_native_campaign_may_fly_and_what_its_shard_needs():
         CampaignSpec.from_config("r", {**base, "controller": "rnmpc"})
     with pytest.raises(ValueError, match="only a host network campaign"):
         CampaignSpec.from_config("l", {**base, "controller": "nn", "model": "m", "label": "rnmpc"})
+    with pytest.raises(ValueError, match="a native campaign is a validation for now"):
+        CampaignSpec.from_config("c", {**base, "controller": "nn", "model": "m", "role": "certificate"})
     with pytest.raises(ValueError, match="fixed-point network .* set source: hil or native"):
         CampaignSpec.from_config("h", {**base, "controller": "nnq", "model": "m", "source": "host"})
     config = {"campaigns": {"n": {**base, "controller": "nn", "model": "m"}}}
@@ -95,3 +97,13 @@ def test_the_guarantee_reads_the_equality_proofs(smoke_copy, run_snakemake):
     block = out[out.index("rule guarantee:"):]
     inputs = re.search(r"^\s+input: (.*)$", block, re.M).group(1).split(", ")
     assert {f"results/verification/equality/{c}.json" for c in NATIVE} <= set(inputs)
+
+
+def test_a_proof_that_proves_nothing_stops_the_certification(smoke_copy, run_snakemake):
+    path = smoke_copy / "results" / "verification" / "equality" / f"{NATIVE[0]}.json"
+    proof = json.loads(path.read_text())
+    proof.pop("sha256")
+    write_json_atomic({**proof, "equal": False}, path)
+    out = run_snakemake(smoke_copy, "results/verification/guarantee.json", "--cores", "1", "--configfile",
+                        "config/smoke.yaml", "--forcerun", "guarantee", check=False)
+    assert out.returncode != 0 and "proves nothing for a campaign of this certification" in out.stdout + out.stderr

@@ -9,7 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from towkite.tools.native_validation import main, per_run, summary
+from conftest import REPO
+from towkite.config_yaml import load_config_file
+from towkite.tools.native_validation import certificate_draws, main, per_run, summary
 from towkite.verify.figure_eight import FigureEightRule
 
 RULE = FigureEightRule(window_s=30.0, min_span_rad=4.2, max_winding_rad=7.0)
@@ -40,6 +42,16 @@ def test_the_summary_counts_violations_deep_violations_and_lost_figure_eights():
     assert (out["runs"], out["violated"], out["below_h_min_minus_1m"], out["lost_figure_eight"]) == (3, 2, 1, 1)
     assert out["violated_and_lost"] == 1 and out["lowest_height_m"] == 98.5
     assert [r["run"] for r in out["lowest_runs"]] == [2, 1, 0] and out["lowest_runs"][0]["lost"] is True
+
+
+def test_a_certificates_draws_are_refused(monkeypatch):
+    monkeypatch.chdir(REPO)  # the config's ledger path is the repository's
+    config = load_config_file(REPO / "config" / "config.yaml")
+    certificate_draws(config, "validation_3")  # validation draws pass
+    with pytest.raises(ValueError, match="certificate host's"):
+        certificate_draws(config, config["campaigns"]["cert_host"]["draw_set"])
+    with pytest.raises(ValueError, match=r"registered for a certificate in ledger row 1 \(host@31dc70c\)"):
+        certificate_draws(config, "cert_host")
 
 
 def test_the_tool_flies_the_smoke_network_natively(smoke_run, tmp_path):

@@ -81,7 +81,7 @@ class CampaignSpec:
         network they retrain came closest to the limit.
     box : dict or None
         A training campaign's own initial-state box (:data:`BOX_KEYS` → ``[lo, hi]`` [rad]), inside the config's
-        ``draws``: its runs start where a network's losses start (:meth:`draw_boxes`). Training campaigns only; the
+        ``draws``: its runs start where a network's losses start (:func:`draw_boxes`). Training campaigns only; the
         validation, test and certificate campaigns fly the config's box.
     """
 
@@ -121,6 +121,9 @@ class CampaignSpec:
         if self.controller == "nnq" and self.source not in ("hil", "native"):
             raise ValueError(f"{key}: the fixed-point network (nnq) runs only in the firmware's C; set source: hil "
                              "or native")
+        if self.source == "native" and self.role != "validation":
+            raise ValueError(f"{key}: a native campaign is a validation for now (role: validation); the ledger "
+                             "registers host and hil certificates only, and Table II's columns are host or hil")
         if self.controller == "rnmpc" and self.source != "host":
             raise ValueError(f"{key}: the NMPC runs on the host only; set source: host")
         if self.label is not None and (self.label not in LABELLERS or self.controller != "nn"
@@ -184,7 +187,8 @@ def _make_nmpc(spec: CampaignSpec, config: dict, model: KiteModel):
     from towkite.nmpc.controller import MultiStageNMPC
     from towkite.nmpc.settings import NMPCSettings
 
-    settings = NMPCSettings.from_config(config, t_c=spec.t_c)
+    # a shard's config holds the flying solver's options only (towkite.sim.dependencies)
+    settings = NMPCSettings.from_config(config, require_all=False, t_c=spec.t_c)
     # the campaign's η when it has one; a drawn or verified η is set before each run (_simulate_runs)
     eta = 0.0 if isinstance(spec.eta, (str, dict)) else float(spec.eta)
     return MultiStageNMPC(model, settings, eta=eta)
@@ -469,7 +473,7 @@ def _check_selection(name: str, spec: CampaignSpec, campaigns: dict[str, Campaig
     if source.select is not None:
         raise ValueError(f"{key}: campaign {spec.select} selects its own runs; select from a campaign that flies "
                          "all of its draws")
-    fields = ("draw_set", "eta", "t_c", "noise_std", "duration")
+    fields = ("draw_set", "eta", "t_c", "noise_std", "duration", "box")
     differ = [f"{f} ({getattr(spec, f)!r} against {getattr(source, f)!r})" for f in fields
               if getattr(spec, f) != getattr(source, f)]
     if differ:

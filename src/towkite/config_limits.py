@@ -74,10 +74,16 @@ def _runs(config: Mapping[str, Any]) -> list[str]:
 
 def _firmware(config: Mapping[str, Any]) -> list[str]:
     fw = config["firmware"]
-    if fw["reply_poll_s"] < fw["timeout_s"]:
-        return []
-    return [f"firmware.reply_poll_s = {fw['reply_poll_s']!r} s must be < firmware.timeout_s = {fw['timeout_s']!r} s "
-            "(the poll is part of a request's deadline); lower the poll or raise the timeout"]
+    problems = []
+    proof = fw["equality"]
+    if proof["uart_runs"] > proof["runs"]:
+        problems.append(f"firmware.equality.uart_runs = {proof['uart_runs']} must be <= firmware.equality.runs = "
+                        f"{proof['runs']} (the UART image flies some of the proof's runs); lower it")
+    if fw["reply_poll_s"] >= fw["timeout_s"]:
+        problems.append(f"firmware.reply_poll_s = {fw['reply_poll_s']!r} s must be < firmware.timeout_s = "
+                        f"{fw['timeout_s']!r} s (the poll is part of a request's deadline); lower the poll or raise "
+                        "the timeout")
+    return problems
 
 
 def _settings(config: Mapping[str, Any]) -> list[str]:
@@ -112,7 +118,8 @@ def check_limits(config: Mapping[str, Any]) -> None:
         whole number of steps ``sim.t_e``; a p_sat curve (``verification.curve``) of more than
         :data:`~towkite.verify.psat.MAX_CURVE_POINTS` points; a ``report.figure_run`` or a
         ``firmware.agreement.runs`` entry that is not a run index of its campaign; ``firmware.reply_poll_s`` not
-        below ``firmware.timeout_s``; what :class:`~towkite.nmpc.settings.NMPCSettings` and
+        below ``firmware.timeout_s``; ``firmware.equality.uart_runs`` above its ``runs``; a training campaign's
+        ``box`` outside ``draws``; what :class:`~towkite.nmpc.settings.NMPCSettings` and
         :class:`~towkite.sim.draws.DrawBoxes` refuse (an option of its own in ``nmpc_solver.fatrop.extra``, a draw
         interval with low > high).
     """

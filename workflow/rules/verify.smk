@@ -59,7 +59,7 @@ rule equality_proof:
 rule guarantee:
     input:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
-        # the native certificates and validations stand on their equality proofs
+        # the native validations (and certificates) stand on their equality proofs, which it checks
         equality=[
             equality_proof_file(c)
             for c in NATIVE_CAMPAIGNS

@@ -322,8 +322,9 @@ properties:
         additionalProperties: false
         required: [runs, uart_runs]
         properties:
-          # the first runs of every native campaign flown again under QEMU (capped at the campaign's runs)
-          runs: {type: integer, minimum: 0, maximum: 100000, $comment: &proof "runs of 70 s cost about 1 s each"}
+          # the first runs of every native campaign flown again under QEMU (capped at the campaign's runs); of them
+          # uart_runs on the UART image too (uart_runs <= runs, checked at DAG build)
+          runs: {type: integer, minimum: 1, maximum: 100000, $comment: &proof "runs of 70 s cost about 1 s each"}
           uart_runs: {type: integer, minimum: 0, maximum: 100000, $comment: *proof}
       agreement:
         type: object

@@ -22,6 +22,11 @@ cert_campaigns = [entry["campaign"] for entry in smk.params.certificates.values(
 evaluated = dict(zip(cert_campaigns, smk.input.certificates, strict=True))
 evaluated.update(zip(smk.params.validation, smk.input.validation, strict=True))
 psat = read_json_checked(smk.input.psat, "rule fit_psat", required=("eta", "rule"))
+for path in smk.input.equality:  # a native table counts only with its equality proof (towkite.verify.equality)
+    proof = read_json_checked(path, "rule equality_proof", required=("campaign", "equal", "runs"))
+    if proof["campaign"] not in evaluated or proof["equal"] is not True or int(proof["runs"]["semihost"]) < 1:
+        raise ValueError(f"{path} proves nothing for a campaign of this certification ({proof['campaign']!r}, "
+                         f"equal {proof['equal']!r}, runs {proof['runs']!r}); rerun rule equality_proof")
 
 def _backoff(campaign):
     # the η a backoff campaign must have flown: psat.json's

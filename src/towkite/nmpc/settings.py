@@ -195,15 +195,17 @@ class SolverOptions:
         return self.name == "tree_ip" and self.tree_ip.warm_start == "primal_dual"
 
     @classmethod
-    def from_config(cls, section: Mapping[str, Any]) -> "SolverOptions":
+    def from_config(cls, section: Mapping[str, Any], *, require_all: bool = True) -> "SolverOptions":
         """Options from the config section ``nmpc_solver``.
 
-        ``name`` and its solver's section are required, the other solvers' sections optional (None when absent);
-        within a section every key but ``fatrop.extra`` is required. Unknown keys are rejected, each error naming
+        Every solver's section is required, or with ``require_all`` False only ``name``'s (a campaign's shard is
+        handed the flying solver's options alone, :mod:`towkite.sim.dependencies`; the others are then None).
+        Within a section every key but ``fatrop.extra`` is required. Unknown keys are rejected, each error naming
         its key.
         """
         section = dict(section)
-        _require_keys("nmpc_solver", section, [f.name for f in fields(cls)], optional=tuple(_OPTION_CLASSES))
+        _require_keys("nmpc_solver", section, [f.name for f in fields(cls)],
+                      optional=() if require_all else tuple(_OPTION_CLASSES))
         built = {}
         for name, options_class in _OPTION_CLASSES.items():
             if section.get(name) is None:
@@ -245,7 +247,17 @@ class NMPCSettings:
     solver: SolverOptions
 
     def with_solver(self, name: str) -> "NMPCSettings":
-        """The same problem solved by solver ``name`` with its own options (a reference beside the configured one)."""
+        """The same problem solved by solver ``name`` with its own options (a reference beside the configured one).
+
+        Raises
+        ------
+        ValueError
+            If these settings lack ``name``'s options (a shard's settings have the flying solver's only).
+        """
+        if name in SOLVERS and getattr(self.solver, name) is None:
+            raise ValueError(f"these NMPC settings have no nmpc_solver.{name} section (a campaign's shard is given "
+                             f"the options of its flying solver, {self.solver.name}, only); build them from the whole "
+                             "config to run a reference solver")
         return replace(self, solver=replace(self.solver, name=name))
 
     def with_problem(self, **changes: Any) -> "NMPCSettings":
@@ -253,8 +265,10 @@ class NMPCSettings:
         return replace(self, problem=replace(self.problem, **changes))
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], **problem_changes: Any) -> "NMPCSettings":
-        """Settings from the config sections ``nmpc`` and ``nmpc_solver``, the problem's fields ``problem_changes``
-        replaced (e.g. ``t_c=`` a campaign's)."""
+    def from_config(cls, config: Mapping[str, Any], *, require_all: bool = True,
+                    **problem_changes: Any) -> "NMPCSettings":
+        """Settings from the config sections ``nmpc`` and ``nmpc_solver`` (``require_all``: as
+        :meth:`SolverOptions.from_config`), the problem's fields ``problem_changes`` replaced (e.g. ``t_c=`` a
+        campaign's)."""
         problem = NMPCProblem.from_config({**config["nmpc"], **problem_changes})
-        return cls(problem=problem, solver=SolverOptions.from_config(config["nmpc_solver"]))
+        return cls(problem=problem, solver=SolverOptions.from_config(config["nmpc_solver"], require_all=require_all))

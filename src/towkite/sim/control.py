@@ -60,6 +60,7 @@ class SolveStatus(StrEnum):
     # fatrop's
     MAX_ITER_EXCEEDED = "MaxIterExceeded"
     FATROP_FAILED = "fatrop_failed"
+    CASADI_UNKNOWN = "Unknown"  # CasADi's return_status when the solver reported none
     UNKNOWN = "unknown"
 
     @classmethod

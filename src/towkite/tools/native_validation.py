@@ -28,9 +28,10 @@ from towkite.campaign import simulate_shard_natively
 from towkite.config_yaml import load_config_file
 from towkite.embedded.native import build_native_library
 from towkite.provenance import machine_info
-from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.draws import DrawBoxes, draw_run, draw_set_key
 from towkite.verify.backoff import read_backoff
 from towkite.verify.figure_eight import FigureEightRule, psi_excursions
+from towkite.verify.ledger import read_ledger
 
 #: Runs per chunk: one chunk's table (1,401 rows a run of 70 s) is built, reduced and dropped.
 CHUNK_RUNS = 1000
@@ -65,6 +66,26 @@ def summary(runs: pd.DataFrame, h_min: float, listed: int = 20) -> dict:
     }
 
 
+def certificate_draws(config: dict, draw_set: str) -> None:
+    """Refuse ``draw_set`` if a certificate of the config or a registration of its ledger flies it (by draw key).
+
+    Raises
+    ------
+    ValueError
+        Naming the certificate or ledger row whose draws those are.
+    """
+    key = draw_set_key(draw_set)
+    for name, entry in config["verification"]["certificates"].items():
+        spec = config["campaigns"][entry["campaign"]]
+        if draw_set_key(spec["draw_set"]) == key:
+            raise ValueError(f"draw set {draw_set!r} is certificate {name}'s ({entry['campaign']}): a validation "
+                             "flies validation draws; name another draw set")
+    for row in read_ledger(config["verification"]["ledger"]).registrations():
+        if row.draw_key == key:
+            raise ValueError(f"draw set {draw_set!r} is registered for a certificate in ledger row {row.row} "
+                             f"({row.statement}); name another draw set")
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, help="the pipeline config (e.g. config/config.yaml)")
@@ -86,6 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.runs < 1:
         parser.error(f"--runs must be >= 1, got {args.runs}")
     config = load_config_file(args.config)
+    certificate_draws(config, args.draw_set)
     eta = read_backoff(args.psat) if args.psat else float(args.eta)
     h_min = float(config["kite"]["h_min"])
     rule = FigureEightRule.from_config(config["verification"]["figure_eight"])

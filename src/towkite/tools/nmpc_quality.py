@@ -57,9 +57,9 @@ from towkite.tools.nmpc_tuning import Problem, parse_variant
 
 LOG = logging.getLogger("towkite.tools.nmpc_quality")
 
-#: Name of the variant every other one is compared with: the config's ``nmpc`` section as it is.
+#: Name of the variant every other one is compared with: the config's ``nmpc`` and ``nmpc_solver`` as they are.
 DEFAULT = "default"
-#: Name of the plain-IPOPT variant (``solver: ipopt``).
+#: Name of the plain-IPOPT variant (``nmpc_solver.name: ipopt``).
 IPOPT = "ipopt_defaults"
 #: A variant's objective counts as a different local minimum when it differs from the default's by more than this.
 OBJECTIVE_MARGIN = 1.0
@@ -369,7 +369,7 @@ def main(argv: list[str] | None = None) -> dict:
         result["objectives"][name] = replay_objectives(model, settings, problems)
         write_json_atomic(result, args.out)
     others = [name for name in variants if name != DEFAULT]
-    for name in sorted(others, key=lambda n: variants[n].solver == "ipopt"):  # IPOPT's (slow) loops last; stable
+    for name in sorted(others, key=lambda n: variants[n].solver.name == "ipopt"):  # IPOPT's (slow) loops last; stable
         closed_loop(name)
     result["runs"] = {name: result["runs"][name] for name in variants}
     result["summary"] = {name: result["summary"][name] for name in variants}

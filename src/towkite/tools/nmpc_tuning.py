@@ -208,8 +208,8 @@ class DualWarmStartIpopt(MultiStageNMPC):
     def __init__(self, model: KiteModel, settings: NMPCSettings, mu_init: float, warm_duals: bool,
                  eta: float = 0.0) -> None:
         super().__init__(model, settings.with_solver("ipopt"), eta=eta)
-        # the same tolerance and iteration limit as the configured interior-point solver
-        interior_point = settings.solver.active
+        # the same tolerance and iteration limit as the interior-point controller it is measured for, tree_ip
+        interior_point = settings.solver.tree_ip
         self.max_iter = interior_point.max_iter
         opts = {"print_level": 0, "sb": "yes", "tol": interior_point.tol, "max_iter": interior_point.max_iter,
                 "mu_init": float(mu_init)}

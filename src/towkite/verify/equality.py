@@ -74,7 +74,6 @@ def prove_equality(config: Mapping[str, Any], campaign: str, table: pd.DataFrame
         if not 0 <= int(counts.get(link, 0)) <= spec.runs:
             raise ValueError(f"{key}: {counts.get(link)} runs on the {link} link; give 0 to {spec.runs} "
                              "(firmware.equality)")
-    rows_by_run = table.groupby("run", sort=True).size()
     out: dict[str, Any] = {"campaign": campaign, "equal": True, "runs": {}, "rows": {}}
     for link in LINKS:
         count = int(counts.get(link, 0))
@@ -86,7 +85,8 @@ def prove_equality(config: Mapping[str, Any], campaign: str, table: pd.DataFrame
                  "campaigns": {campaign: {**dict(config["campaigns"][campaign]), "source": "hil", "runs": count,
                                           "shards": 1}}}
         qemu = simulate_shard(flown, campaign, 0, backoff=backoff, elf=images[link])
-        native = table.iloc[: int(rows_by_run.iloc[:count].sum())].reset_index(drop=True)
+        native = table.loc[table["run"].to_numpy() < count].sort_values(["run", "t"], kind="stable")
+        native = native.reset_index(drop=True)
         where = first_difference(native, qemu.reset_index(drop=True))
         if where is not None:
             raise EqualityError(f"{key}: the native loop and the {link} image under QEMU differ at {where}. The "
