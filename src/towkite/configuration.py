@@ -19,7 +19,7 @@ from typing import Any
 import jsonschema
 import yaml
 
-__all__ = ["ConfigError", "readme_anchor", "validate_config", "check_references"]
+__all__ = ["ConfigError", "readme_anchor", "require_section_keys", "validate_config", "check_references"]
 
 
 class ConfigError(ValueError):
@@ -74,6 +74,22 @@ def readme_anchor(path: Iterable[Any]) -> str:
 
 _StrictValidator = jsonschema.validators.extend(jsonschema.Draft202012Validator, validators={"pattern": _pattern_whole},
                                                 type_checker=_TYPES)
+
+
+def require_section_keys(section: str, given: Mapping[str, Any], keys: Iterable[str], optional: Iterable[str] = (),
+                         hint: str = "") -> None:
+    """Raise ``ValueError`` if config section ``section`` (dotted) lacks one of ``keys`` not in ``optional``, or has
+    a key outside ``keys``; the message names the keys, the section's entry in config/README.md, and ``hint``."""
+    keys, optional = list(keys), set(optional)
+    where = readme_anchor(section.split("."))
+    missing = [key for key in keys if key not in given and key not in optional]
+    if missing:
+        raise ValueError(f"config section {section} lacks {', '.join(missing)}; set them there (config/config.yaml "
+                         f"has every key, {where} explains them)")
+    unknown = sorted(set(given) - set(keys))
+    if unknown:
+        raise ValueError(f"config section {section} has unknown keys {', '.join(unknown)}; the keys are "
+                         f"{', '.join(keys)}{hint}")
 
 
 def _key(path: Iterable[Any]) -> str:

@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from towkite.configuration import require_section_keys
 from towkite.model import N_X, STATE_LOWER, STATE_UPPER, KiteModel
 
 N_SCEN = 4
@@ -81,15 +82,8 @@ class NMPCProblem:
     def from_config(cls, section: Mapping[str, Any]) -> "NMPCProblem":
         """The problem from the config section ``nmpc``: every key required, unknown keys rejected."""
         cfg = dict(section)
-        keys = [f.name for f in fields(cls)]
-        missing = [key for key in keys if key not in cfg]
-        if missing:
-            raise ValueError(f"config section nmpc lacks {', '.join(missing)}; set them there "
-                             "(config/config.yaml has every key, config/README.md#nmpc explains them)")
-        unknown = sorted(set(cfg) - set(keys))
-        if unknown:
-            raise ValueError(f"config section nmpc has unknown keys {', '.join(unknown)}; the keys are "
-                             f"{', '.join(keys)} (the solver's options are in nmpc_solver)")
+        require_section_keys("nmpc", cfg, [f.name for f in fields(cls)],
+                             hint=" (the solver's options are in nmpc_solver)")
         for key in ("E0_scenarios", "v0_scenarios"):
             cfg[key] = tuple(float(v) for v in cfg[key])
         return cls(**cfg)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from towkite.configuration import require_section_keys
 from towkite.nmpc.problem import NMPCProblem
 
 __all__ = ["SOLVERS", "LAYOUTS", "WARM_STARTS", "FATROP_OWN_KEYS", "TOL_MAX", "TreeIPOptions", "FatropOptions",
@@ -204,7 +205,7 @@ class SolverOptions:
         its key.
         """
         section = dict(section)
-        _require_keys("nmpc_solver", section, [f.name for f in fields(cls)],
+        require_section_keys("nmpc_solver", section, [f.name for f in fields(cls)],
                       optional=() if require_all else tuple(_OPTION_CLASSES))
         built = {}
         for name, options_class in _OPTION_CLASSES.items():
@@ -213,22 +214,11 @@ class SolverOptions:
                 continue
             sub = dict(section[name])
             optional = ("extra",) if name == "fatrop" else ()
-            _require_keys(f"nmpc_solver.{name}", sub, [f.name for f in fields(options_class)], optional)
+            require_section_keys(f"nmpc_solver.{name}", sub, [f.name for f in fields(options_class)], optional)
             if name == "fatrop":
                 sub["extra"] = tuple(sorted(dict(sub.get("extra") or {}).items()))
             built[name] = options_class(**sub)
         return cls(name=section["name"], **built)
-
-
-def _require_keys(section: str, given: Mapping[str, Any], keys: list[str], optional: tuple[str, ...]) -> None:
-    missing = [key for key in keys if key not in given and key not in optional]
-    if missing:
-        raise ValueError(f"config section {section} lacks {', '.join(missing)}; set them there "
-                         "(config/config.yaml has every key, config/README.md explains them)")
-    unknown = sorted(set(given) - set(keys))
-    if unknown:
-        raise ValueError(f"config section {section} has unknown keys {', '.join(unknown)}; "
-                         f"the keys are {', '.join(keys)}")
 
 
 @dataclass(frozen=True)
