@@ -1,7 +1,7 @@
 """The firmware's computation on the host (towkite.embedded.native): a HIL campaign's runs flown with the host build
 of the firmware's C, in the Python closed loop and in the C loop, give the rows the image gave under QEMU, bit for
-bit, float and Q15; a measurement the firmware refuses is refused, and the loop names the run and step; the first
-differing row of two tables is named."""
+bit, float and Q15; the C loop's thrust and height are the plant's; a measurement the firmware refuses is refused,
+and the loop names the run and step; the first differing row of two tables is named."""
 
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ from towkite.campaign import kite_model, simulate_shard_natively, simulate_shard
 from towkite.config_yaml import load_config_file
 from towkite.embedded.firmware import HostFirmware
 from towkite.embedded.native import NativeFeedback, NativeLoop, build_native_library, first_difference
-from towkite.sim.closed_loop import LoopTiming
+from towkite.sim.closed_loop import LoopTiming, initial_estimate
 from towkite.sim.draws import DrawBoxes, draw_run
+from towkite.sim.plant import true_thrust_and_height
 from towkite.verify.backoff import read_backoff
 
 #: The smoke config's HIL campaigns: both networks, float and Q15, at η = 0 and at the backoff, and a certificate.
@@ -123,6 +124,31 @@ def test_the_c_loop_names_the_run_and_step_the_firmware_or_the_plant_fails_at(sm
         loop.fly([draws[0], Noisy(draws[1], wild)], x0_hats, timing, 1.0, metas)
     with pytest.raises(ValueError, match="run 4, step 0: the measurement is not finite"):
         loop.fly([Noisy(draws[0], np.full((timing.n_steps, 2), np.nan)), draws[1]], x0_hats, timing, 1.0, metas)
+
+
+def _probe_runs(config: dict) -> tuple[list, np.ndarray, LoopTiming, list[dict]]:
+    """Three runs of the test draw set, 6 s each at t_c = 0.15 s, with their initial estimates and settings."""
+    boxes, ekf = DrawBoxes.from_config(config["draws"]), config["ekf"]
+    draws = [draw_run(config["seed"], "test", run, boxes) for run in (0, 3, 8)]
+    x0_hats = np.stack([initial_estimate(d, ekf["P0"], ekf["E0_init"], ekf["v0_init"]) for d in draws])
+    metas = [{"campaign": "probe", "eta": eta, "controller": "nn:probe"} for eta in (0.0, 2.5, 5.0)]
+    return draws, x0_hats, LoopTiming.from_seconds(config["sim"]["t_e"], 6.0, 0.15), metas
+
+
+def _native_loop(config: dict, library) -> NativeLoop:
+    return NativeLoop(library, kite_model(config), config["sim"]["t_e"], config["sim"]["plant_substeps"])
+
+
+def test_the_c_loops_thrust_and_height_are_the_plants(smoke_config, host_libraries):
+    """The thrust and height the loop evaluates in C are true_thrust_and_height's at the rows' states, inputs, E0 and
+    v0, to the bit."""
+    loop = _native_loop(smoke_config, next(iter(host_libraries.values())))
+    draws, x0_hats, timing, metas = _probe_runs(smoke_config)
+    rows = pd.concat(loop.fly(draws, x0_hats, timing, 0.01, metas), ignore_index=True)
+    thrust_n, height = true_thrust_and_height(loop.model, rows[["theta", "phi", "psi"]].to_numpy(),
+                                              rows["u"].to_numpy(), rows["E0"].to_numpy(), rows["v0"].to_numpy())
+    plant = pd.DataFrame({"thrust_kN": thrust_n / 1e3, "height_m": height})
+    assert first_difference(rows[["thrust_kN", "height_m"]], plant) is None
 
 
 def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):

@@ -13,7 +13,8 @@ smoke run's HIL campaigns, float and Q15.
 :class:`NativeLoop` is the same computation with its loop in C as well (``csrc/native_loop.c``, which
 :func:`build_native_library` builds into the host library): a shard's runs one after another, each plant step
 CasADi's C of :func:`towkite.sim.plant.plant_step_function` compiled as :func:`towkite.compiled.compiled_function`
-compiles it (the virtual machine's numbers), each controller step the firmware's ``node_step``. It gives the rows of
+compiles it (the virtual machine's numbers), each controller step the firmware's ``node_step``, each row's true
+thrust and height CasADi's C of :func:`towkite.sim.plant.thrust_height_function`, compiled alike. It gives the rows of
 :class:`NativeFeedback` in :func:`~towkite.sim.closed_loop.simulate_run`, but ``solve_s``, which is the loop's wall
 time shared out over the controller calls.
 
@@ -26,8 +27,10 @@ from __future__ import annotations
 import ctypes
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pandas as pd
 
@@ -38,7 +41,7 @@ from towkite.model import KiteModel
 from towkite.sim.closed_loop import LoopTiming, run_frame
 from towkite.sim.control import FeedbackOutput
 from towkite.sim.draws import RunDraw
-from towkite.sim.plant import plant_step_function, true_thrust_and_height
+from towkite.sim.plant import plant_step_function, thrust_height_function
 
 __all__ = ["NativeFeedback", "NativeLoop", "build_native_library", "first_difference"]
 
@@ -131,6 +134,35 @@ def build_native_library(source_dir: Path | str, gen_dir: Path | str, out_dir: P
     return build_host_library(source_dir, gen_dir, out_dir, fixed=fixed, extra_sources=(LOOP_SOURCE,))
 
 
+@dataclass(frozen=True, eq=False)
+class _LoadedFunction:
+    """A CasADi function's C (:func:`towkite.compiled.compiled_function_library`) loaded for a loop in C to call.
+
+    Attributes
+    ----------
+    library : ctypes.CDLL
+        The loaded library (kept, so that ``address`` stays valid).
+    address : ctypes.c_void_p
+        The function, with CasADi's calling convention.
+    iw, w : numpy.ndarray
+        Its integer and real work arrays (sizes from ``<name>_work``).
+    """
+
+    library: ctypes.CDLL
+    address: ctypes.c_void_p
+    iw: np.ndarray
+    w: np.ndarray
+
+    @classmethod
+    def load(cls, function: ca.Function) -> "_LoadedFunction":
+        """Compile ``function`` into the cache (or find it there) and load it."""
+        library = ctypes.CDLL(str(compiled.compiled_function_library(function).path))
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(library, f"{function.name()}_work")(*(ctypes.byref(v) for v in sizes))
+        return cls(library, ctypes.cast(getattr(library, function.name()), ctypes.c_void_p),
+                   np.zeros(max(1, sizes[2].value), dtype=np.int64), np.zeros(max(1, sizes[3].value), dtype=np.float64))
+
+
 class NativeLoop:
     """The closed loop of runs in C around the firmware's host build (``native_fly_runs``).
 
@@ -154,16 +186,13 @@ class NativeLoop:
         i64 = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
         i32 = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
         self._lib.native_fly_runs.restype = ctypes.c_int
-        self._lib.native_fly_runs.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,
-                                              ctypes.c_void_p, i64, dbl, dbl, flt, dbl, dbl, dbl, dbl, dbl, flt, flt,
-                                              flt, i32]
-        step = plant_step_function(model, self.t_e, self.plant_substeps)
-        self._plant_lib = ctypes.CDLL(str(compiled.compiled_function_library(step).path))
-        self._plant = ctypes.cast(getattr(self._plant_lib, step.name()), ctypes.c_void_p)
-        sizes = [ctypes.c_longlong() for _ in range(4)]
-        getattr(self._plant_lib, f"{step.name()}_work")(*(ctypes.byref(v) for v in sizes))
-        self._iw = np.zeros(max(1, sizes[2].value), dtype=np.int64)
-        self._w = np.zeros(max(1, sizes[3].value), dtype=np.float64)
+        self._lib.native_fly_runs.argtypes = [
+            ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,  # runs, n_steps, control_every, t_e
+            ctypes.c_void_p, i64, dbl, ctypes.c_void_p, i64, dbl,  # the two functions, their work arrays
+            dbl, flt, dbl, dbl, dbl, dbl,  # x0, x0_hat, E0, wind, noise, v0
+            dbl, dbl, dbl, dbl, dbl, dbl, dbl, i32]  # state, y, u, u_prev, x_hat, thrust, height, fail
+        self._plant = _LoadedFunction.load(plant_step_function(model, self.t_e, self.plant_substeps))
+        self._thrust_height = _LoadedFunction.load(thrust_height_function(model))
 
     def fly(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
             metas: Sequence[dict]) -> list[pd.DataFrame]:
@@ -191,13 +220,16 @@ class NativeLoop:
         wind = np.array([[d.wind.v_m, d.wind.v_A, d.wind.v_f, d.wind.v_off] for d in draws], dtype=float)
         x0 = np.ascontiguousarray(np.stack([d.x0 for d in draws]), dtype=float)
         E0 = np.array([d.E0 for d in draws], dtype=float)
-        state, ys = np.empty((runs, n, 3)), np.empty((runs, n, 2))
-        u, u_prev = np.empty((runs, n), dtype=np.float32), np.empty((runs, n), dtype=np.float32)
-        x_hat, fail = np.empty((runs, n, STATE_DIM), dtype=np.float32), np.zeros(3, dtype=np.int32)
+        # each run's v0 as KitePlant.thrust_and_height forms it (numpy's sin, not C's)
+        v0 = np.stack([np.asarray(d.wind.speed(np.arange(n) * timing.t_e), dtype=float) for d in draws])
+        state, ys, x_hat = np.empty((runs, n, 3)), np.empty((runs, n, 2)), np.empty((runs, n, STATE_DIM))
+        u, u_prev, thrust_n, height = (np.empty((runs, n)) for _ in range(4))
+        fail = np.zeros(3, dtype=np.int32)
+        plant, th = self._plant, self._thrust_height
         start = time.perf_counter()
-        code = self._lib.native_fly_runs(runs, n, timing.control_every, self.t_e, self._plant, self._iw, self._w,
-                                         x0, np.ascontiguousarray(x0_hats, dtype=np.float32), E0, wind, noise, state,
-                                         ys, u, u_prev, x_hat, fail)
+        code = self._lib.native_fly_runs(runs, n, timing.control_every, self.t_e, plant.address, plant.iw, plant.w,
+                                         th.address, th.iw, th.w, x0, np.ascontiguousarray(x0_hats, dtype=np.float32),
+                                         E0, wind, noise, v0, state, ys, u, u_prev, x_hat, thrust_n, height, fail)
         wall_s = time.perf_counter() - start
         if code != 0:
             what = NATIVE_FAILURES.get(int(fail[0]), f"failure {int(fail[0])}")
@@ -207,12 +239,6 @@ class NativeLoop:
         ctrl = np.arange(n) % timing.control_every == 0
         solve_s = np.where(ctrl, wall_s / (runs * int(ctrl.sum())), 0.0)
         status = np.where(ctrl, "ok", "").tolist()
-        # true thrust and height of all runs in one evaluation, each run's v0 as KitePlant.thrust_and_height forms it
-        u, u_prev, x_hat = u.astype(float), u_prev.astype(float), x_hat.astype(float)
-        v0 = np.stack([np.asarray(d.wind.speed(np.arange(n) * timing.t_e), dtype=float) for d in draws])
-        thrust_n, height = true_thrust_and_height(self.model, state.reshape(-1, 3), u.ravel(), np.repeat(E0, n),
-                                                  v0.ravel())
-        thrust_n, height = thrust_n.reshape(runs, n), height.reshape(runs, n)
         return [run_frame(draw, timing, noise_std, meta, state[r], x_hat[r], ys[r], u[r], u_prev[r], ctrl, solve_s,
                           list(status), thrust_n[r], height[r])
                 for r, (draw, meta) in enumerate(zip(draws, metas))]

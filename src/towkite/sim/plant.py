@@ -196,6 +196,23 @@ def true_thrust_and_height(model: KiteModel, states: np.ndarray, inputs: np.ndar
     return np.asarray(thrust, dtype=float).ravel(), np.asarray(height, dtype=float).ravel()
 
 
+def thrust_height_function(model: KiteModel) -> ca.Function:
+    """The thrust and height of one point as one SX function, for a loop in C to evaluate row by row.
+
+    Returns ``true_thrust_height(x, u, E0, v0) -> (T_F, h)``: ``model.thrust`` [N] and ``model.height`` [m]
+    inlined, their SX instructions unchanged, so that it gives the numbers :func:`true_thrust_and_height` gives at
+    that point (compiled by :func:`towkite.compiled.compiled_function_library`, the same to the bit).
+
+    Parameters
+    ----------
+    model : KiteModel
+        The kite model.
+    """
+    x, u, E0, v0 = ca.SX.sym("x", N_X), ca.SX.sym("u"), ca.SX.sym("E0"), ca.SX.sym("v0")
+    return ca.Function("true_thrust_height", [x, u, E0, v0], [model.thrust(x, u, E0, v0), model.height(x)],
+                       ["x", "u", "E0", "v0"], ["T_F", "h"])
+
+
 class KitePlantBank:
     """The true kites of several runs, stepped together: each run's states those of its own :class:`KitePlant`.
 
