@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -14,7 +16,15 @@ import towkite.campaign as campaign_mod
 from conftest import REPO
 from towkite.campaign import CampaignSpec, check_campaigns, simulate_shard, worst_runs
 from towkite.model import KiteModel, wrap_angle
-from towkite.sim.closed_loop import COLUMNS, HostFeedback, LoopTiming, initial_estimate, simulate_run
+from towkite.sim.closed_loop import (
+    COLUMNS,
+    HostFeedback,
+    LoopTiming,
+    initial_estimate,
+    run_frame,
+    runs_frame,
+    simulate_run,
+)
 from towkite.sim.control import ControlOutcome, Fallback, SolveStatus
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.ekf import KiteEKF
@@ -242,6 +252,55 @@ def test_thrust_and_height_columns_from_true_state(run70):
         assert r["thrust_kN"] == pytest.approx(t_f / 1e3, rel=1e-12)
         assert r["height_m"] == pytest.approx(400 * math.sin(r["theta"]) * math.cos(r["phi"]), rel=1e-12)
     assert (frame["height_m"] > 100).all() and (frame["thrust_kN"] > 0).all()  # the stub keeps it flying
+
+
+@contextlib.contextmanager
+def _text_as_object():
+    """pandas set to keep text as Python objects (its behaviour before its str dtype), or a skip where it cannot."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*'future.infer_string' option is deprecated")
+        try:
+            pd.get_option("future.infer_string")
+        except pd.errors.OptionError:
+            pytest.skip("this pandas always infers its str dtype for text")
+        with pd.option_context("future.infer_string", False):
+            yield
+
+
+@pytest.mark.parametrize("text", ["inferred", "object"])
+def test_the_table_of_several_runs_is_their_tables_concatenated(text):
+    """runs_frame is pd.concat of each run's run_frame (ignore_index): the columns, their order and dtypes, the index
+    and every value, floats to the bit; solve_s per run or shared; text as pandas makes it either way."""
+    boxes = DrawBoxes.from_config(SMOKE["draws"])
+    draws = [draw_run(SMOKE["seed"], "test", run, boxes) for run in (2, 5, 9)]
+    timing = LoopTiming.from_seconds(T_E, 1.0, 0.15)
+    runs, n = len(draws), timing.n_steps
+    rng = np.random.default_rng(3)
+    state, est, ys = (rng.standard_normal((runs, n, width)) for width in (3, 5, 2))
+    u, u_prev, solve_s, thrust_n, height = (rng.standard_normal((runs, n)) for _ in range(5))
+    u[0, 1] = -0.0
+    ctrl = np.arange(n) % timing.control_every == 0
+    status = np.where(ctrl, "ok", "").tolist()
+    status[3] = FAIL_STATUS
+    metas = [{"campaign": "unit", "eta": 1.5, "controller": "stub"}, {"campaign": "unit", "eta": 2, "controller": "nn"},
+             {"campaign": "other", "eta": 0.0, "controller": "stub"}]
+    with _text_as_object() if text == "object" else contextlib.nullcontext():
+        for each_run in (solve_s, solve_s[0]):
+            expected = pd.concat([run_frame(d, timing, 0.01, m, state[r], est[r], ys[r], u[r], u_prev[r], ctrl,
+                                            np.broadcast_to(each_run, (runs, n))[r], list(status), thrust_n[r],
+                                            height[r]) for r, (d, m) in enumerate(zip(draws, metas))],
+                                 ignore_index=True)
+            got = runs_frame(draws, timing, 0.01, metas, state, est, ys, u, u_prev, ctrl, each_run, status, thrust_n,
+                             height)
+            pd.testing.assert_frame_equal(got, expected, check_exact=True)
+            for c in COLUMNS:
+                if expected[c].dtype == np.float64:
+                    assert np.array_equal(got[c].to_numpy().view(np.int64), expected[c].to_numpy().view(np.int64)), c
+        if text == "object":
+            assert got["status"].dtype == object
+    with pytest.raises(ValueError, match="at least one run"):
+        runs_frame([], timing, 0.01, [], state[:0], est[:0], ys[:0], u[:0], u_prev[:0], ctrl, solve_s[:0], status,
+                   thrust_n[:0], height[:0])
 
 
 def test_noise_std_scales_the_same_draws():

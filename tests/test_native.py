@@ -1,7 +1,8 @@
 """The firmware's computation on the host (towkite.embedded.native): a HIL campaign's runs flown with the host build
 of the firmware's C, in the Python closed loop and in the C loop, give the rows the image gave under QEMU, bit for
-bit, float and Q15; the C loop's thrust and height are the plant's; a measurement the firmware refuses is refused,
-and the loop names the run and step; the first differing row of two tables is named."""
+bit, float and Q15; the C loop's table of a shard is its tables of the runs concatenated, its thrust and height the
+plant's; a measurement the firmware refuses is refused, and the loop names the run and step; the first differing row
+of two tables is named."""
 
 from __future__ import annotations
 
@@ -124,6 +125,8 @@ def test_the_c_loop_names_the_run_and_step_the_firmware_or_the_plant_fails_at(sm
         loop.fly([draws[0], Noisy(draws[1], wild)], x0_hats, timing, 1.0, metas)
     with pytest.raises(ValueError, match="run 4, step 0: the measurement is not finite"):
         loop.fly([Noisy(draws[0], np.full((timing.n_steps, 2), np.nan)), draws[1]], x0_hats, timing, 1.0, metas)
+    with pytest.raises(ValueError, match="run 5, step 7: the measurement lies beyond"):
+        loop.fly_frame([draws[0], Noisy(draws[1], wild)], x0_hats, timing, 1.0, metas)
 
 
 def _probe_runs(config: dict) -> tuple[list, np.ndarray, LoopTiming, list[dict]]:
@@ -149,6 +152,22 @@ def test_the_c_loops_thrust_and_height_are_the_plants(smoke_config, host_librari
                                               rows["u"].to_numpy(), rows["E0"].to_numpy(), rows["v0"].to_numpy())
     plant = pd.DataFrame({"thrust_kN": thrust_n / 1e3, "height_m": height})
     assert first_difference(rows[["thrust_kN", "height_m"]], plant) is None
+
+
+def test_the_c_loops_table_of_a_shard_is_its_tables_of_the_runs_concatenated(smoke_config, host_libraries):
+    """NativeLoop.fly_frame's one table is pd.concat of fly's tables of the runs (ignore_index): the columns, their
+    order and dtypes, the index and every value to the bit but solve_s (the loop's wall time, shared out over the
+    controller rows)."""
+    loop = _native_loop(smoke_config, next(iter(host_libraries.values())))
+    draws, x0_hats, timing, metas = _probe_runs(smoke_config)
+    shard = loop.fly_frame(draws, x0_hats, timing, 0.01, metas)
+    runs = pd.concat(loop.fly(draws, x0_hats, timing, 0.01, metas), ignore_index=True)
+    pd.testing.assert_frame_equal(shard.drop(columns="solve_s"), runs.drop(columns="solve_s"), check_exact=True)
+    assert first_difference(shard, runs) is None, first_difference(shard, runs)
+    ctrl = shard["ctrl"].to_numpy()
+    assert (shard["solve_s"][ctrl] > 0).all() and (shard["solve_s"][~ctrl] == 0).all()
+    with pytest.raises(ValueError, match="no runs to fly"):
+        loop.fly_frame([], x0_hats[:0], timing, 0.01, [])
 
 
 def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):

@@ -301,10 +301,9 @@ def simulate_shard_natively(config: dict, campaign: str, shard: int, firmware_li
     loop = NativeLoop(firmware_library, kite_model(config), config["sim"]["t_e"], config["sim"]["plant_substeps"])
     shard_draws = _shard_draws(config, spec, shard, backoff, runs)
     label = _controller_label(spec)
-    frames = loop.fly([d for d, _, _ in shard_draws], np.stack([x for _, _, x in shard_draws]),
-                      LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c), spec.noise_std,
-                      [{"campaign": spec.name, "eta": eta, "controller": label} for _, eta, _ in shard_draws])
-    return pd.concat(frames, ignore_index=True)
+    return loop.fly_frame([d for d, _, _ in shard_draws], np.stack([x for _, _, x in shard_draws]),
+                          LoopTiming.from_seconds(config["sim"]["t_e"], spec.duration, spec.t_c), spec.noise_std,
+                          [{"campaign": spec.name, "eta": eta, "controller": label} for _, eta, _ in shard_draws])
 
 
 def _shard_draws(config: dict, spec: CampaignSpec, shard: int, backoff,

@@ -16,7 +16,8 @@ CasADi's C of :func:`towkite.sim.plant.plant_step_function` compiled as :func:`t
 compiles it (the virtual machine's numbers), each controller step the firmware's ``node_step``, each row's true
 thrust and height CasADi's C of :func:`towkite.sim.plant.thrust_height_function`, compiled alike. It gives the rows of
 :class:`NativeFeedback` in :func:`~towkite.sim.closed_loop.simulate_run`, but ``solve_s``, which is the loop's wall
-time shared out over the controller calls.
+time shared out over the controller calls: a table per run (:meth:`NativeLoop.fly`) or the runs' rows in one table
+(:meth:`NativeLoop.fly_frame`, a campaign's shard).
 
 :func:`first_difference` names the first row and column where two campaign tables differ (None: equal but for the
 columns left out).
@@ -38,7 +39,7 @@ from towkite import compiled
 from towkite.embedded.firmware import HostFirmware, build_host_library
 from towkite.embedded.protocol import STATE_DIM, STEP_Y_ABS_MAX_RAD
 from towkite.model import KiteModel
-from towkite.sim.closed_loop import LoopTiming, run_frame
+from towkite.sim.closed_loop import LoopTiming, run_frame, runs_frame
 from towkite.sim.control import FeedbackOutput
 from towkite.sim.draws import RunDraw
 from towkite.sim.plant import plant_step_function, thrust_height_function
@@ -163,6 +164,42 @@ class _LoadedFunction:
                    np.zeros(max(1, sizes[2].value), dtype=np.int64), np.zeros(max(1, sizes[3].value), dtype=np.float64))
 
 
+@dataclass(frozen=True, eq=False)
+class _Flight:
+    """The per-step records of a shard's runs as ``native_fly_runs`` leaves them (R runs of n steps).
+
+    Attributes
+    ----------
+    state : numpy.ndarray, shape (R, n, 3)
+        True states [rad].
+    x_hat : numpy.ndarray, shape (R, n, 5)
+        The firmware's estimates (its floats, as doubles).
+    ys : numpy.ndarray, shape (R, n, 2)
+        Measurements [rad].
+    u, u_prev : numpy.ndarray, shape (R, n)
+        Applied input and the input before the latest controller call (the firmware's floats, as doubles) [-].
+    thrust_n, height : numpy.ndarray, shape (R, n)
+        True thrust [N] and height [m].
+    ctrl : numpy.ndarray of bool, shape (n,)
+        Controller rows.
+    solve_s : numpy.ndarray, shape (n,)
+        The loop's wall time shared out over the controller calls [s] (0 between calls).
+    status : list of str, length n
+        "ok" at the controller rows, "" between them.
+    """
+
+    state: np.ndarray
+    x_hat: np.ndarray
+    ys: np.ndarray
+    u: np.ndarray
+    u_prev: np.ndarray
+    thrust_n: np.ndarray
+    height: np.ndarray
+    ctrl: np.ndarray
+    solve_s: np.ndarray
+    status: list[str]
+
+
 class NativeLoop:
     """The closed loop of runs in C around the firmware's host build (``native_fly_runs``).
 
@@ -207,15 +244,48 @@ class NativeLoop:
         FloatingPointError
             If the firmware's EKF or network, or the plant, meets a non-finite value (the message names them).
         """
+        if len(draws) == 0:
+            self._check(draws, x0_hats, noise_std, metas)
+            return []
+        f = self._fly_arrays(draws, x0_hats, timing, noise_std, metas)
+        return [run_frame(draw, timing, noise_std, meta, f.state[r], f.x_hat[r], f.ys[r], f.u[r], f.u_prev[r], f.ctrl,
+                          f.solve_s, list(f.status), f.thrust_n[r], f.height[r])
+                for r, (draw, meta) in enumerate(zip(draws, metas))]
+
+    def fly_frame(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
+                  metas: Sequence[dict]) -> pd.DataFrame:
+        """Fly the runs of ``draws`` as :meth:`fly` does; their rows in one table, built at once
+        (:func:`~towkite.sim.closed_loop.runs_frame`): ``pd.concat(fly(...), ignore_index=True)`` but ``solve_s``.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`fly`, and if there is no run.
+        FloatingPointError
+            As :meth:`fly`.
+        """
+        if len(draws) == 0:
+            raise ValueError("no runs to fly: a table of runs needs at least one draw")
+        f = self._fly_arrays(draws, x0_hats, timing, noise_std, metas)
+        return runs_frame(draws, timing, noise_std, metas, f.state, f.x_hat, f.ys, f.u, f.u_prev, f.ctrl, f.solve_s,
+                          f.status, f.thrust_n, f.height)
+
+    @staticmethod
+    def _check(draws: Sequence[RunDraw], x0_hats: np.ndarray, noise_std: float, metas: Sequence[dict]) -> np.ndarray:
+        """``x0_hats`` as (runs, 5) doubles, after checking the arguments (:meth:`fly`'s ValueError)."""
         if not noise_std >= 0:
             raise ValueError(f"noise_std must be >= 0 rad, got {noise_std!r}")
-        runs, n = len(draws), timing.n_steps
         x0_hats = np.asarray(x0_hats, dtype=float).reshape(-1, STATE_DIM)
-        if not runs == len(x0_hats) == len(metas):
-            raise ValueError(f"{runs} draws, {len(x0_hats)} initial estimates and {len(metas)} run settings: one of "
-                             "each per run")
-        if runs == 0:
-            return []
+        if not len(draws) == len(x0_hats) == len(metas):
+            raise ValueError(f"{len(draws)} draws, {len(x0_hats)} initial estimates and {len(metas)} run settings: "
+                             "one of each per run")
+        return x0_hats
+
+    def _fly_arrays(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
+                    metas: Sequence[dict]) -> _Flight:
+        """One call of ``native_fly_runs`` on the runs of ``draws`` (at least one): their per-step records."""
+        x0_hats = self._check(draws, x0_hats, noise_std, metas)
+        runs, n = len(draws), timing.n_steps
         noise = np.ascontiguousarray(np.stack([noise_std * d.measurement_noise(n) for d in draws]))
         wind = np.array([[d.wind.v_m, d.wind.v_A, d.wind.v_f, d.wind.v_off] for d in draws], dtype=float)
         x0 = np.ascontiguousarray(np.stack([d.x0 for d in draws]), dtype=float)
@@ -238,7 +308,4 @@ class NativeLoop:
             raise error(f"campaign {metas[0].get('campaign')!r}, run {run}, step {int(fail[2])}: {what}")
         ctrl = np.arange(n) % timing.control_every == 0
         solve_s = np.where(ctrl, wall_s / (runs * int(ctrl.sum())), 0.0)
-        status = np.where(ctrl, "ok", "").tolist()
-        return [run_frame(draw, timing, noise_std, meta, state[r], x_hat[r], ys[r], u[r], u_prev[r], ctrl, solve_s,
-                          list(status), thrust_n[r], height[r])
-                for r, (draw, meta) in enumerate(zip(draws, metas))]
+        return _Flight(state, x_hat, ys, u, u_prev, thrust_n, height, ctrl, solve_s, np.where(ctrl, "ok", "").tolist())

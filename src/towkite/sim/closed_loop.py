@@ -5,6 +5,7 @@ Rows follow the data contract of docs/design.md, one per plant step.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,3 +193,91 @@ def run_frame(draw: RunDraw, timing: LoopTiming, noise_std: float, meta: dict, s
         "solve_s": solve_s, "status": status,
     })
     return frame[COLUMNS]
+
+
+def runs_frame(draws: Sequence[RunDraw], timing: LoopTiming, noise_std: float, metas: Sequence[dict],
+               state: np.ndarray, est: np.ndarray, ys: np.ndarray, u: np.ndarray, u_prev: np.ndarray,
+               ctrl: np.ndarray, solve_s: np.ndarray, status: Sequence[str], thrust_n: np.ndarray,
+               height: np.ndarray) -> pd.DataFrame:
+    """The rows of several runs of one time grid in one table, built column by column.
+
+    The table equals ``pd.concat([run_frame(...) for each run], ignore_index=True)``: the same columns, dtypes and
+    values, but without a table per run (the cost of many short runs).
+
+    Parameters
+    ----------
+    draws : sequence of RunDraw
+        The runs' draws (R of them, R ≥ 1).
+    timing, noise_std
+        As for :func:`simulate_run`.
+    metas : sequence of dict
+        Each run's constant columns (``campaign``, ``eta`` [m], ``controller``).
+    state : numpy.ndarray, shape (R, n, 3)
+        True states [rad].
+    est : numpy.ndarray, shape (R, n, 5)
+        Estimates after each update.
+    ys : numpy.ndarray, shape (R, n, 2)
+        Measurements [rad].
+    u, u_prev : numpy.ndarray, shape (R, n)
+        Applied input and the input applied before the latest controller call [-].
+    ctrl : numpy.ndarray of bool, shape (n,)
+        Controller rows, the same in every run.
+    solve_s : numpy.ndarray, shape (R, n) or (n,)
+        Controller wall time [s] (0 between calls), per run or the same in every run.
+    status : sequence of str, length n
+        Controller status per step, the same in every run ("" between calls).
+    thrust_n, height : numpy.ndarray, shape (R, n)
+        True thrust [N] and height [m] along the states.
+
+    Raises
+    ------
+    ValueError
+        If there is no run, or not one setting per draw.
+    """
+    runs, n = len(draws), timing.n_steps
+    if runs == 0 or len(metas) != runs:
+        raise ValueError(f"a table of runs needs at least one run and one setting per draw, got {runs} draws and "
+                         f"{len(metas)} settings")
+    t = np.arange(n) * timing.t_e
+    run_of_row, step_of_row = np.repeat(np.arange(runs), n), np.tile(np.arange(n), runs)
+
+    def per_run(values: list, dtype=None) -> np.ndarray:  # dtype None: as pandas infers it from each run's scalar
+        return np.repeat(np.asarray(values, dtype=dtype), n)
+
+    def per_step(values: np.ndarray) -> np.ndarray:
+        return np.asarray(values).reshape(runs * n, -1)
+
+    state, est, ys = per_step(state), per_step(est), per_step(ys)
+    winds = [d.wind for d in draws]
+    columns = {
+        "campaign": _repeated_column([m["campaign"] for m in metas], run_of_row),
+        "run": per_run([d.run for d in draws]), "t": np.tile(t, runs),
+        "theta": state[:, 0], "phi": state[:, 1], "psi": state[:, 2],
+        "theta_hat": est[:, 0], "phi_hat": est[:, 1], "psi_hat": est[:, 2], "E0_hat": est[:, 3], "v0_hat": est[:, 4],
+        "y_theta": ys[:, 0], "y_phi": ys[:, 1], "u": per_step(u)[:, 0], "u_prev": per_step(u_prev)[:, 0],
+        "ctrl": np.tile(np.asarray(ctrl, dtype=bool), runs),
+        "E0": per_run([d.E0 for d in draws]), "v0": np.concatenate([w.speed(t) for w in winds]),
+        "v_m": per_run([w.v_m for w in winds]), "v_A": per_run([w.v_A for w in winds]),
+        "v_f": per_run([w.v_f for w in winds]), "v_off": per_run([w.v_off for w in winds]),
+        "eta": per_run([float(m["eta"]) for m in metas]), "t_c": np.full(runs * n, timing.t_c),
+        "noise_std": np.full(runs * n, float(noise_std)),
+        "controller": _repeated_column([m["controller"] for m in metas], run_of_row),
+        "seed": per_run([d.seed for d in draws], np.int64), "thrust_kN": per_step(thrust_n)[:, 0] / 1e3,
+        "height_m": per_step(height)[:, 0],
+        "solve_s": np.broadcast_to(np.asarray(solve_s, dtype=float), (runs, n)).ravel(),
+        "status": _repeated_column(list(status), step_of_row),
+    }
+    return pd.DataFrame({c: columns[c] for c in COLUMNS})
+
+
+def _repeated_column(values: list, rows: np.ndarray):
+    """The column ``[values[i] for i in rows]`` as pandas makes it of those values (text: pandas' text dtype).
+
+    Text that pandas keeps in Arrow is gathered in Arrow, without a Python object per row.
+    """
+    dtype = pd.Series(values).dtype
+    if isinstance(dtype, pd.StringDtype) and dtype.storage == "pyarrow" and all(isinstance(v, str) for v in values):
+        import pyarrow as pa
+
+        return pd.array(pa.array(values, type=pa.large_string()).take(pa.array(rows)), dtype=dtype)
+    return np.asarray(values, dtype=object)[rows]
