@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from towkite import compiled
 from towkite.campaign import kite_model, simulate_shard_natively, simulate_shard_with
 from towkite.config_yaml import load_config_file
 from towkite.embedded.firmware import HostFirmware
@@ -168,6 +169,20 @@ def test_the_c_loops_table_of_a_shard_is_its_tables_of_the_runs_concatenated(smo
     assert (shard["solve_s"][ctrl] > 0).all() and (shard["solve_s"][~ctrl] == 0).all()
     with pytest.raises(ValueError, match="no runs to fly"):
         loop.fly_frame([], x0_hats[:0], timing, 0.01, [])
+
+
+def test_loops_on_an_equal_kite_share_one_set_up(smoke_config, host_libraries):
+    """A second loop on the same library and an equal kite (a new model object, as each shard makes) compiles and
+    loads nothing: it shares the first one's plant functions and library; a library without the loop is named."""
+    library = next(iter(host_libraries.values()))
+    first = _native_loop(smoke_config, library)
+    compiles = compiled.COMPILE_COUNT
+    second = _native_loop(smoke_config, library)
+    assert compiled.COMPILE_COUNT == compiles
+    assert second._plant is first._plant and second._thrust_height is first._thrust_height
+    assert second._lib is first._lib
+    with pytest.raises(ValueError, match="has no native_fly_runs: build the host library with build_native_library"):
+        _native_loop(smoke_config, first._plant.library._name)  # a library, but not the loop's
 
 
 def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):

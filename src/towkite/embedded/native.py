@@ -17,7 +17,7 @@ compiles it (the virtual machine's numbers), each controller step the firmware's
 thrust and height CasADi's C of :func:`towkite.sim.plant.thrust_height_function`, compiled alike. It gives the rows of
 :class:`NativeFeedback` in :func:`~towkite.sim.closed_loop.simulate_run`, but ``solve_s``, which is the loop's wall
 time shared out over the controller calls: a table per run (:meth:`NativeLoop.fly`) or the runs' rows in one table
-(:meth:`NativeLoop.fly_frame`, a campaign's shard).
+(:meth:`NativeLoop.fly_frame`, a campaign's shard). The compiled plant functions are set up once per process.
 
 :func:`first_difference` names the first row and column where two campaign tables differ (None: equal but for the
 columns left out).
@@ -29,6 +29,7 @@ import ctypes
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import casadi as ca
@@ -164,6 +165,53 @@ class _LoadedFunction:
                    np.zeros(max(1, sizes[2].value), dtype=np.int64), np.zeros(max(1, sizes[3].value), dtype=np.float64))
 
 
+#: The plant functions of :func:`_plant_functions`, per (kite parameters, t_e [s], substeps).
+_PLANT_FUNCTIONS: dict[tuple, tuple[_LoadedFunction, _LoadedFunction]] = {}
+
+
+def _plant_functions(model: KiteModel, t_e: float, plant_substeps: int) -> tuple[_LoadedFunction, _LoadedFunction]:
+    """The plant's step (:func:`~towkite.sim.plant.plant_step_function`) and its true thrust and height
+    (:func:`~towkite.sim.plant.thrust_height_function`), loaded once per process for each kite, plant step and number
+    of substeps: building the symbolic RK4 and generating its C costs more than flying a short shard.
+
+    The key is the model's parameters (a :class:`~towkite.model.KiteModel` is a function of them), so the shards of a
+    campaign, each with its own model object, share one set-up.
+    """
+    key = (model.params, float(t_e), int(plant_substeps))
+    if key not in _PLANT_FUNCTIONS:
+        _PLANT_FUNCTIONS[key] = (_LoadedFunction.load(plant_step_function(model, float(t_e), int(plant_substeps))),
+                                 _LoadedFunction.load(thrust_height_function(model)))
+    return _PLANT_FUNCTIONS[key]
+
+
+@lru_cache(maxsize=32)
+def _loop_library(path: str) -> ctypes.CDLL:
+    """The host library at ``path`` with ``native_fly_runs``' signature declared, loaded once per process (the
+    dynamic loader maps a path once anyway).
+
+    Raises
+    ------
+    ValueError
+        If the library has no ``native_fly_runs`` (a host build without the loop).
+    """
+    lib = ctypes.CDLL(path)
+    try:
+        fly_runs = lib.native_fly_runs
+    except AttributeError:
+        raise ValueError(f"{path} has no native_fly_runs: build the host library with build_native_library, which "
+                         "adds the loop") from None
+    dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    flt = np.ctypeslib.ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
+    i64 = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+    i32 = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
+    fly_runs.restype = ctypes.c_int
+    fly_runs.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,  # runs, n_steps, control_every, t_e
+                         ctypes.c_void_p, i64, dbl, ctypes.c_void_p, i64, dbl,  # the two functions, their work arrays
+                         dbl, flt, dbl, dbl, dbl, dbl,  # x0, x0_hat, E0, wind, noise, v0
+                         dbl, dbl, dbl, dbl, dbl, dbl, dbl, i32]  # state, y, u, u_prev, x_hat, thrust, height, fail
+    return lib
+
+
 @dataclass(frozen=True, eq=False)
 class _Flight:
     """The per-step records of a shard's runs as ``native_fly_runs`` leaves them (R runs of n steps).
@@ -203,6 +251,9 @@ class _Flight:
 class NativeLoop:
     """The closed loop of runs in C around the firmware's host build (``native_fly_runs``).
 
+    The plant's compiled functions and the loaded library are set up once per process and shared by every loop on
+    the same kite, plant step and library (one loop flies at a time: they share the firmware's state and work arrays).
+
     Parameters
     ----------
     firmware_library : path
@@ -217,19 +268,8 @@ class NativeLoop:
 
     def __init__(self, firmware_library: Path | str, model: KiteModel, t_e: float, plant_substeps: int) -> None:
         self.model, self.t_e, self.plant_substeps = model, float(t_e), int(plant_substeps)
-        self._lib = ctypes.CDLL(str(firmware_library))
-        dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-        flt = np.ctypeslib.ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
-        i64 = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
-        i32 = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
-        self._lib.native_fly_runs.restype = ctypes.c_int
-        self._lib.native_fly_runs.argtypes = [
-            ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,  # runs, n_steps, control_every, t_e
-            ctypes.c_void_p, i64, dbl, ctypes.c_void_p, i64, dbl,  # the two functions, their work arrays
-            dbl, flt, dbl, dbl, dbl, dbl,  # x0, x0_hat, E0, wind, noise, v0
-            dbl, dbl, dbl, dbl, dbl, dbl, dbl, i32]  # state, y, u, u_prev, x_hat, thrust, height, fail
-        self._plant = _LoadedFunction.load(plant_step_function(model, self.t_e, self.plant_substeps))
-        self._thrust_height = _LoadedFunction.load(thrust_height_function(model))
+        self._lib = _loop_library(str(Path(firmware_library).resolve()))
+        self._plant, self._thrust_height = _plant_functions(model, self.t_e, self.plant_substeps)
 
     def fly(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
             metas: Sequence[dict]) -> list[pd.DataFrame]:
