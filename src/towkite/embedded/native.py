@@ -248,6 +248,14 @@ class _Flight:
     status: list[str]
 
 
+def _pieces(*shapes: tuple[int, ...]) -> list[np.ndarray]:
+    """Uninitialised C-contiguous float64 arrays of ``shapes``, consecutive pieces of one block: fresh memory in one
+    large piece costs a fraction of what many pieces cost to fault in (numpy asks for huge pages above a few MB)."""
+    sizes = [int(np.prod(shape)) for shape in shapes]
+    block, ends = np.empty(sum(sizes)), np.cumsum(sizes)
+    return [block[end - size:end].reshape(shape) for shape, size, end in zip(shapes, sizes, ends)]
+
+
 class NativeLoop:
     """The closed loop of runs in C around the firmware's host build (``native_fly_runs``).
 
@@ -323,17 +331,19 @@ class NativeLoop:
 
     def _fly_arrays(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
                     metas: Sequence[dict]) -> _Flight:
-        """One call of ``native_fly_runs`` on the runs of ``draws`` (at least one): their per-step records."""
+        """One call of ``native_fly_runs`` on the runs of ``draws`` (at least one): their per-step records (pieces of
+        one block with the loop's inputs, which a table built on them keeps whole)."""
         x0_hats = self._check(draws, x0_hats, noise_std, metas)
         runs, n = len(draws), timing.n_steps
-        noise = np.ascontiguousarray(np.stack([noise_std * d.measurement_noise(n) for d in draws]))
         wind = np.array([[d.wind.v_m, d.wind.v_A, d.wind.v_f, d.wind.v_off] for d in draws], dtype=float)
         x0 = np.ascontiguousarray(np.stack([d.x0 for d in draws]), dtype=float)
         E0 = np.array([d.E0 for d in draws], dtype=float)
-        # each run's v0 as KitePlant.thrust_and_height forms it (numpy's sin, not C's)
-        v0 = np.stack([np.asarray(d.wind.speed(np.arange(n) * timing.t_e), dtype=float) for d in draws])
-        state, ys, x_hat = np.empty((runs, n, 3)), np.empty((runs, n, 2)), np.empty((runs, n, STATE_DIM))
-        u, u_prev, thrust_n, height = (np.empty((runs, n)) for _ in range(4))
+        noise, v0, state, ys, x_hat, u, u_prev, thrust_n, height = _pieces(
+            (runs, n, 2), (runs, n), (runs, n, 3), (runs, n, 2), (runs, n, STATE_DIM), *[(runs, n)] * 4)
+        for r, d in enumerate(draws):
+            np.multiply(noise_std, d.measurement_noise(n), out=noise[r])
+            # each run's v0 as KitePlant.thrust_and_height forms it (numpy's sin, not C's)
+            v0[r] = d.wind.speed(np.arange(n) * timing.t_e)
         fail = np.zeros(3, dtype=np.int32)
         plant, th = self._plant, self._thrust_height
         start = time.perf_counter()

@@ -202,7 +202,8 @@ def runs_frame(draws: Sequence[RunDraw], timing: LoopTiming, noise_std: float, m
     """The rows of several runs of one time grid in one table, built column by column.
 
     The table equals ``pd.concat([run_frame(...) for each run], ignore_index=True)``: the same columns, dtypes and
-    values, but without a table per run (the cost of many short runs).
+    values, but without a table per run (the cost of many short runs). It holds the arrays it is given (views of
+    them, not copies), so they must not change afterwards.
 
     Parameters
     ----------
@@ -238,36 +239,46 @@ def runs_frame(draws: Sequence[RunDraw], timing: LoopTiming, noise_std: float, m
     if runs == 0 or len(metas) != runs:
         raise ValueError(f"a table of runs needs at least one run and one setting per draw, got {runs} draws and "
                          f"{len(metas)} settings")
-    t = np.arange(n) * timing.t_e
-    run_of_row, step_of_row = np.repeat(np.arange(runs), n), np.tile(np.arange(n), runs)
-
-    def per_run(values: list, dtype=None) -> np.ndarray:  # dtype None: as pandas infers it from each run's scalar
-        return np.repeat(np.asarray(values, dtype=dtype), n)
-
-    def per_step(values: np.ndarray) -> np.ndarray:
-        return np.asarray(values).reshape(runs * n, -1)
-
-    state, est, ys = per_step(state), per_step(est), per_step(ys)
-    winds = [d.wind for d in draws]
-    columns = {
+    rows = runs * n
+    columns = _made_columns(draws, timing, noise_std, metas, thrust_n, solve_s)
+    state, est, ys = (np.asarray(a).reshape(rows, -1) for a in (state, est, ys))
+    run_of_row, step_of_row = np.repeat(np.arange(runs, dtype=np.int32), n), np.tile(np.arange(n, dtype=np.int32), runs)
+    columns.update({
         "campaign": _repeated_column([m["campaign"] for m in metas], run_of_row),
-        "run": per_run([d.run for d in draws]), "t": np.tile(t, runs),
         "theta": state[:, 0], "phi": state[:, 1], "psi": state[:, 2],
         "theta_hat": est[:, 0], "phi_hat": est[:, 1], "psi_hat": est[:, 2], "E0_hat": est[:, 3], "v0_hat": est[:, 4],
-        "y_theta": ys[:, 0], "y_phi": ys[:, 1], "u": per_step(u)[:, 0], "u_prev": per_step(u_prev)[:, 0],
+        "y_theta": ys[:, 0], "y_phi": ys[:, 1], "u": np.reshape(u, rows), "u_prev": np.reshape(u_prev, rows),
         "ctrl": np.tile(np.asarray(ctrl, dtype=bool), runs),
-        "E0": per_run([d.E0 for d in draws]), "v0": np.concatenate([w.speed(t) for w in winds]),
-        "v_m": per_run([w.v_m for w in winds]), "v_A": per_run([w.v_A for w in winds]),
-        "v_f": per_run([w.v_f for w in winds]), "v_off": per_run([w.v_off for w in winds]),
-        "eta": per_run([float(m["eta"]) for m in metas]), "t_c": np.full(runs * n, timing.t_c),
-        "noise_std": np.full(runs * n, float(noise_std)),
         "controller": _repeated_column([m["controller"] for m in metas], run_of_row),
-        "seed": per_run([d.seed for d in draws], np.int64), "thrust_kN": per_step(thrust_n)[:, 0] / 1e3,
-        "height_m": per_step(height)[:, 0],
-        "solve_s": np.broadcast_to(np.asarray(solve_s, dtype=float), (runs, n)).ravel(),
-        "status": _repeated_column(list(status), step_of_row),
-    }
-    return pd.DataFrame({c: columns[c] for c in COLUMNS})
+        "height_m": np.reshape(height, rows), "status": _repeated_column(list(status), step_of_row),
+    })
+    return pd.DataFrame({c: columns[c] for c in COLUMNS}, copy=False)
+
+
+def _made_columns(draws: Sequence[RunDraw], timing: LoopTiming, noise_std: float, metas: Sequence[dict],
+                  thrust_n: np.ndarray, solve_s: np.ndarray) -> dict[str, np.ndarray]:
+    """The numeric columns of :func:`runs_frame` that are not the records themselves, by name (each of R·n rows).
+
+    They come from two blocks (floats, integers), which the table takes without a copy: fresh memory in one large
+    piece costs a fraction of what many pieces cost (numpy asks for huge pages above a few MB).
+    """
+    runs, n, t, winds = len(draws), timing.n_steps, np.arange(timing.n_steps) * timing.t_e, [d.wind for d in draws]
+    per_run = {"E0": [d.E0 for d in draws], "v_m": [w.v_m for w in winds], "v_A": [w.v_A for w in winds],
+               "v_f": [w.v_f for w in winds], "v_off": [w.v_off for w in winds],
+               "eta": [float(m["eta"]) for m in metas], "t_c": [timing.t_c] * runs,
+               "noise_std": [float(noise_std)] * runs}
+    made = dict(zip([*per_run, "t", "v0", "thrust_kN", "solve_s"], np.empty((len(per_run) + 4, runs, n))))
+    for name, values in per_run.items():
+        made[name][:] = np.asarray(values, dtype=float)[:, None]
+    made["t"][:] = t
+    for r, wind in enumerate(winds):
+        made["v0"][r] = wind.speed(t)  # as run_frame: each run's Wind.speed at the grid's times
+    np.divide(thrust_n, 1e3, out=made["thrust_kN"])
+    made["solve_s"][:] = solve_s
+    made.update(zip(("run", "seed"), np.empty((2, runs, n), dtype=np.int64)))
+    made["run"][:] = np.array([d.run for d in draws], dtype=np.int64)[:, None]
+    made["seed"][:] = np.array([d.seed for d in draws], dtype=np.int64)[:, None]
+    return {name: block.reshape(runs * n) for name, block in made.items()}
 
 
 def _repeated_column(values: list, rows: np.ndarray):
