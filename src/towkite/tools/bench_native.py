@@ -2,10 +2,11 @@
 ``results/bench/native.json``).
 
 Flies the same runs of the ``bench`` draw set (the config's plant, EKF settings and draw boxes; one network) three
-ways, in one sitting: natively (:class:`towkite.embedded.native.NativeLoop`: the firmware's C and the plant's C in
-one loop), in lockstep (:func:`towkite.sim.lockstep.simulate_runs_lockstep`: the host network campaigns' loop) and,
-for the first few runs, on the semihosting HIL link under QEMU; records each loop's run-steps per second (the best of
-the rounds, the loops alternating), the native loop's ratios to the other two against the target of
+ways, in one sitting: natively (:meth:`towkite.embedded.native.NativeLoop.fly_frame`: the firmware's C and the
+plant's C in one loop, the runs' rows in one table, as a campaign's shard gets them), in lockstep
+(:func:`towkite.sim.lockstep.simulate_runs_lockstep`: the host network campaigns' loop, a table per run) and, for the
+first few runs, on the semihosting HIL link under QEMU; records each loop's run-steps per second (the best of the
+rounds, the loops alternating), the native loop's ratios to the other two against the target of
 :data:`TARGET_NATIVE_OVER_LOCKSTEP`, and whether the native tables equal the HIL ones (every column but ``solve_s``
 to the bit). Usage::
 
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
         network = NetworkController(weights)
         for _ in range(args.rounds):  # alternating, so that a drift of the machine hits both loops alike
             start = time.perf_counter()
-            native = loop.fly(draws, x0_hats, timing, 0.01, metas)
+            native = loop.fly_frame(draws, x0_hats, timing, 0.01, metas)
             seconds["native"].append(time.perf_counter() - start)
             start = time.perf_counter()
             simulate_runs_lockstep(model, draws, x0_hats, network, ekf, timing, 0.01, sim["plant_substeps"], metas)
@@ -86,12 +87,14 @@ def main(argv: list[str] | None = None) -> dict:
     run_steps = {"native": args.runs * timing.n_steps, "lockstep": args.runs * timing.n_steps,
                  "semihost": args.hil_runs * timing.n_steps}
     rate = {loop_name: run_steps[loop_name] / min(s) for loop_name, s in seconds.items()}
-    difference = first_difference(pd.concat(native[:args.hil_runs], ignore_index=True),
-                                  pd.concat(hil, ignore_index=True))
+    difference = first_difference(native.iloc[:args.hil_runs * timing.n_steps], pd.concat(hil, ignore_index=True))
     result = {
         "network": args.weights or "random x3 network of the configured size (same cost per call as a trained one)",
         "settings": {"runs": args.runs, "hil_runs": args.hil_runs, "rounds": args.rounds, "duration_s": args.duration,
-                     "t_c_s": args.t_c, "steps_per_run": timing.n_steps, "order": "native and lockstep alternating"},
+                     "t_c_s": args.t_c, "steps_per_run": timing.n_steps, "order": "native and lockstep alternating",
+                     "tables": {"native": "one table of the runs (NativeLoop.fly_frame)",
+                                "lockstep": "a table per run (simulate_runs_lockstep)",
+                                "semihost": "a table per run (simulate_run)"}},
         "seconds": seconds,
         "run_steps_per_s": rate,
         "native_over_lockstep": rate["native"] / rate["lockstep"],
