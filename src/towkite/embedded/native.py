@@ -13,9 +13,11 @@ smoke run's HIL campaigns, float and Q15.
 :class:`NativeLoop` is the same computation with its loop in C as well (``csrc/native_loop.c``, which
 :func:`build_native_library` builds into the host library): a shard's runs one after another, each plant step
 CasADi's C of :func:`towkite.sim.plant.plant_step_function` compiled as :func:`towkite.compiled.compiled_function`
-compiles it (the virtual machine's numbers), each controller step the firmware's ``node_step``. It gives the rows of
+compiles it (the virtual machine's numbers), each controller step the firmware's ``node_step``, each row's true
+thrust and height CasADi's C of :func:`towkite.sim.plant.thrust_height_function`, compiled alike. It gives the rows of
 :class:`NativeFeedback` in :func:`~towkite.sim.closed_loop.simulate_run`, but ``solve_s``, which is the loop's wall
-time shared out over the controller calls.
+time shared out over the controller calls: a table per run (:meth:`NativeLoop.fly`) or the runs' rows in one table
+(:meth:`NativeLoop.fly_frame`, a campaign's shard). The compiled plant functions are set up once per process.
 
 :func:`first_difference` names the first row and column where two campaign tables differ (None: equal but for the
 columns left out).
@@ -26,8 +28,11 @@ from __future__ import annotations
 import ctypes
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pandas as pd
 
@@ -35,10 +40,10 @@ from towkite import compiled
 from towkite.embedded.firmware import HostFirmware, build_host_library
 from towkite.embedded.protocol import STATE_DIM, STEP_Y_ABS_MAX_RAD
 from towkite.model import KiteModel
-from towkite.sim.closed_loop import LoopTiming, run_frame
+from towkite.sim.closed_loop import LoopTiming, run_frame, runs_frame
 from towkite.sim.control import FeedbackOutput
 from towkite.sim.draws import RunDraw
-from towkite.sim.plant import plant_step_function, true_thrust_and_height
+from towkite.sim.plant import plant_step_function, thrust_height_function
 
 __all__ = ["NativeFeedback", "NativeLoop", "build_native_library", "first_difference"]
 
@@ -131,8 +136,131 @@ def build_native_library(source_dir: Path | str, gen_dir: Path | str, out_dir: P
     return build_host_library(source_dir, gen_dir, out_dir, fixed=fixed, extra_sources=(LOOP_SOURCE,))
 
 
+@dataclass(frozen=True, eq=False)
+class _LoadedFunction:
+    """A CasADi function's C (:func:`towkite.compiled.compiled_function_library`) loaded for a loop in C to call.
+
+    Attributes
+    ----------
+    library : ctypes.CDLL
+        The loaded library (kept, so that ``address`` stays valid).
+    address : ctypes.c_void_p
+        The function, with CasADi's calling convention.
+    iw, w : numpy.ndarray
+        Its integer and real work arrays (sizes from ``<name>_work``).
+    """
+
+    library: ctypes.CDLL
+    address: ctypes.c_void_p
+    iw: np.ndarray
+    w: np.ndarray
+
+    @classmethod
+    def load(cls, function: ca.Function) -> "_LoadedFunction":
+        """Compile ``function`` into the cache (or find it there) and load it."""
+        library = ctypes.CDLL(str(compiled.compiled_function_library(function).path))
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(library, f"{function.name()}_work")(*(ctypes.byref(v) for v in sizes))
+        return cls(library, ctypes.cast(getattr(library, function.name()), ctypes.c_void_p),
+                   np.zeros(max(1, sizes[2].value), dtype=np.int64), np.zeros(max(1, sizes[3].value), dtype=np.float64))
+
+
+#: The plant functions of :func:`_plant_functions`, per (kite parameters, t_e [s], substeps).
+_PLANT_FUNCTIONS: dict[tuple, tuple[_LoadedFunction, _LoadedFunction]] = {}
+
+
+def _plant_functions(model: KiteModel, t_e: float, plant_substeps: int) -> tuple[_LoadedFunction, _LoadedFunction]:
+    """The plant's step (:func:`~towkite.sim.plant.plant_step_function`) and its true thrust and height
+    (:func:`~towkite.sim.plant.thrust_height_function`), loaded once per process for each kite, plant step and number
+    of substeps: building the symbolic RK4 and generating its C costs more than flying a short shard.
+
+    The key is the model's parameters (a :class:`~towkite.model.KiteModel` is a function of them), so the shards of a
+    campaign, each with its own model object, share one set-up.
+    """
+    key = (model.params, float(t_e), int(plant_substeps))
+    if key not in _PLANT_FUNCTIONS:
+        _PLANT_FUNCTIONS[key] = (_LoadedFunction.load(plant_step_function(model, float(t_e), int(plant_substeps))),
+                                 _LoadedFunction.load(thrust_height_function(model)))
+    return _PLANT_FUNCTIONS[key]
+
+
+@lru_cache(maxsize=32)
+def _loop_library(path: str) -> ctypes.CDLL:
+    """The host library at ``path`` with ``native_fly_runs``' signature declared, loaded once per process (the
+    dynamic loader maps a path once anyway).
+
+    Raises
+    ------
+    ValueError
+        If the library has no ``native_fly_runs`` (a host build without the loop).
+    """
+    lib = ctypes.CDLL(path)
+    try:
+        fly_runs = lib.native_fly_runs
+    except AttributeError:
+        raise ValueError(f"{path} has no native_fly_runs: build the host library with build_native_library, which "
+                         "adds the loop") from None
+    dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    flt = np.ctypeslib.ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
+    i64 = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+    i32 = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
+    fly_runs.restype = ctypes.c_int
+    fly_runs.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,  # runs, n_steps, control_every, t_e
+                         ctypes.c_void_p, i64, dbl, ctypes.c_void_p, i64, dbl,  # the two functions, their work arrays
+                         dbl, flt, dbl, dbl, dbl, dbl,  # x0, x0_hat, E0, wind, noise, v0
+                         dbl, dbl, dbl, dbl, dbl, dbl, dbl, i32]  # state, y, u, u_prev, x_hat, thrust, height, fail
+    return lib
+
+
+@dataclass(frozen=True, eq=False)
+class _Flight:
+    """The per-step records of a shard's runs as ``native_fly_runs`` leaves them (R runs of n steps).
+
+    Attributes
+    ----------
+    state : numpy.ndarray, shape (R, n, 3)
+        True states [rad].
+    x_hat : numpy.ndarray, shape (R, n, 5)
+        The firmware's estimates (its floats, as doubles).
+    ys : numpy.ndarray, shape (R, n, 2)
+        Measurements [rad].
+    u, u_prev : numpy.ndarray, shape (R, n)
+        Applied input and the input before the latest controller call (the firmware's floats, as doubles) [-].
+    thrust_n, height : numpy.ndarray, shape (R, n)
+        True thrust [N] and height [m].
+    ctrl : numpy.ndarray of bool, shape (n,)
+        Controller rows.
+    solve_s : numpy.ndarray, shape (n,)
+        The loop's wall time shared out over the controller calls [s] (0 between calls).
+    status : list of str, length n
+        "ok" at the controller rows, "" between them.
+    """
+
+    state: np.ndarray
+    x_hat: np.ndarray
+    ys: np.ndarray
+    u: np.ndarray
+    u_prev: np.ndarray
+    thrust_n: np.ndarray
+    height: np.ndarray
+    ctrl: np.ndarray
+    solve_s: np.ndarray
+    status: list[str]
+
+
+def _pieces(*shapes: tuple[int, ...]) -> list[np.ndarray]:
+    """Uninitialised C-contiguous float64 arrays of ``shapes``, consecutive pieces of one block: fresh memory in one
+    large piece costs a fraction of what many pieces cost to fault in (numpy asks for huge pages above a few MB)."""
+    sizes = [int(np.prod(shape)) for shape in shapes]
+    block, ends = np.empty(sum(sizes)), np.cumsum(sizes)
+    return [block[end - size:end].reshape(shape) for shape, size, end in zip(shapes, sizes, ends)]
+
+
 class NativeLoop:
     """The closed loop of runs in C around the firmware's host build (``native_fly_runs``).
+
+    The plant's compiled functions and the loaded library are set up once per process and shared by every loop on
+    the same kite, plant step and library (one loop flies at a time: they share the firmware's state and work arrays).
 
     Parameters
     ----------
@@ -148,22 +276,8 @@ class NativeLoop:
 
     def __init__(self, firmware_library: Path | str, model: KiteModel, t_e: float, plant_substeps: int) -> None:
         self.model, self.t_e, self.plant_substeps = model, float(t_e), int(plant_substeps)
-        self._lib = ctypes.CDLL(str(firmware_library))
-        dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-        flt = np.ctypeslib.ndpointer(dtype=np.float32, flags="C_CONTIGUOUS")
-        i64 = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
-        i32 = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
-        self._lib.native_fly_runs.restype = ctypes.c_int
-        self._lib.native_fly_runs.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_double,
-                                              ctypes.c_void_p, i64, dbl, dbl, flt, dbl, dbl, dbl, dbl, dbl, flt, flt,
-                                              flt, i32]
-        step = plant_step_function(model, self.t_e, self.plant_substeps)
-        self._plant_lib = ctypes.CDLL(str(compiled.compiled_function_library(step).path))
-        self._plant = ctypes.cast(getattr(self._plant_lib, step.name()), ctypes.c_void_p)
-        sizes = [ctypes.c_longlong() for _ in range(4)]
-        getattr(self._plant_lib, f"{step.name()}_work")(*(ctypes.byref(v) for v in sizes))
-        self._iw = np.zeros(max(1, sizes[2].value), dtype=np.int64)
-        self._w = np.zeros(max(1, sizes[3].value), dtype=np.float64)
+        self._lib = _loop_library(str(Path(firmware_library).resolve()))
+        self._plant, self._thrust_height = _plant_functions(model, self.t_e, self.plant_substeps)
 
     def fly(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
             metas: Sequence[dict]) -> list[pd.DataFrame]:
@@ -178,26 +292,64 @@ class NativeLoop:
         FloatingPointError
             If the firmware's EKF or network, or the plant, meets a non-finite value (the message names them).
         """
+        if len(draws) == 0:
+            self._check(draws, x0_hats, noise_std, metas)
+            return []
+        f = self._fly_arrays(draws, x0_hats, timing, noise_std, metas)
+        return [run_frame(draw, timing, noise_std, meta, f.state[r], f.x_hat[r], f.ys[r], f.u[r], f.u_prev[r], f.ctrl,
+                          f.solve_s, list(f.status), f.thrust_n[r], f.height[r])
+                for r, (draw, meta) in enumerate(zip(draws, metas))]
+
+    def fly_frame(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
+                  metas: Sequence[dict]) -> pd.DataFrame:
+        """Fly the runs of ``draws`` as :meth:`fly` does; their rows in one table, built at once
+        (:func:`~towkite.sim.closed_loop.runs_frame`): ``pd.concat(fly(...), ignore_index=True)`` but ``solve_s``.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`fly`, and if there is no run.
+        FloatingPointError
+            As :meth:`fly`.
+        """
+        if len(draws) == 0:
+            raise ValueError("no runs to fly: a table of runs needs at least one draw")
+        f = self._fly_arrays(draws, x0_hats, timing, noise_std, metas)
+        return runs_frame(draws, timing, noise_std, metas, f.state, f.x_hat, f.ys, f.u, f.u_prev, f.ctrl, f.solve_s,
+                          f.status, f.thrust_n, f.height)
+
+    @staticmethod
+    def _check(draws: Sequence[RunDraw], x0_hats: np.ndarray, noise_std: float, metas: Sequence[dict]) -> np.ndarray:
+        """``x0_hats`` as (runs, 5) doubles, after checking the arguments (:meth:`fly`'s ValueError)."""
         if not noise_std >= 0:
             raise ValueError(f"noise_std must be >= 0 rad, got {noise_std!r}")
-        runs, n = len(draws), timing.n_steps
         x0_hats = np.asarray(x0_hats, dtype=float).reshape(-1, STATE_DIM)
-        if not runs == len(x0_hats) == len(metas):
-            raise ValueError(f"{runs} draws, {len(x0_hats)} initial estimates and {len(metas)} run settings: one of "
-                             "each per run")
-        if runs == 0:
-            return []
-        noise = np.ascontiguousarray(np.stack([noise_std * d.measurement_noise(n) for d in draws]))
+        if not len(draws) == len(x0_hats) == len(metas):
+            raise ValueError(f"{len(draws)} draws, {len(x0_hats)} initial estimates and {len(metas)} run settings: "
+                             "one of each per run")
+        return x0_hats
+
+    def _fly_arrays(self, draws: Sequence[RunDraw], x0_hats: np.ndarray, timing: LoopTiming, noise_std: float,
+                    metas: Sequence[dict]) -> _Flight:
+        """One call of ``native_fly_runs`` on the runs of ``draws`` (at least one): their per-step records (pieces of
+        one block with the loop's inputs, which a table built on them keeps whole)."""
+        x0_hats = self._check(draws, x0_hats, noise_std, metas)
+        runs, n = len(draws), timing.n_steps
         wind = np.array([[d.wind.v_m, d.wind.v_A, d.wind.v_f, d.wind.v_off] for d in draws], dtype=float)
         x0 = np.ascontiguousarray(np.stack([d.x0 for d in draws]), dtype=float)
         E0 = np.array([d.E0 for d in draws], dtype=float)
-        state, ys = np.empty((runs, n, 3)), np.empty((runs, n, 2))
-        u, u_prev = np.empty((runs, n), dtype=np.float32), np.empty((runs, n), dtype=np.float32)
-        x_hat, fail = np.empty((runs, n, STATE_DIM), dtype=np.float32), np.zeros(3, dtype=np.int32)
+        noise, v0, state, ys, x_hat, u, u_prev, thrust_n, height = _pieces(
+            (runs, n, 2), (runs, n), (runs, n, 3), (runs, n, 2), (runs, n, STATE_DIM), *[(runs, n)] * 4)
+        for r, d in enumerate(draws):
+            np.multiply(noise_std, d.measurement_noise(n), out=noise[r])
+            # each run's v0 as KitePlant.thrust_and_height forms it (numpy's sin, not C's)
+            v0[r] = d.wind.speed(np.arange(n) * timing.t_e)
+        fail = np.zeros(3, dtype=np.int32)
+        plant, th = self._plant, self._thrust_height
         start = time.perf_counter()
-        code = self._lib.native_fly_runs(runs, n, timing.control_every, self.t_e, self._plant, self._iw, self._w,
-                                         x0, np.ascontiguousarray(x0_hats, dtype=np.float32), E0, wind, noise, state,
-                                         ys, u, u_prev, x_hat, fail)
+        code = self._lib.native_fly_runs(runs, n, timing.control_every, self.t_e, plant.address, plant.iw, plant.w,
+                                         th.address, th.iw, th.w, x0, np.ascontiguousarray(x0_hats, dtype=np.float32),
+                                         E0, wind, noise, v0, state, ys, u, u_prev, x_hat, thrust_n, height, fail)
         wall_s = time.perf_counter() - start
         if code != 0:
             what = NATIVE_FAILURES.get(int(fail[0]), f"failure {int(fail[0])}")
@@ -206,13 +358,4 @@ class NativeLoop:
             raise error(f"campaign {metas[0].get('campaign')!r}, run {run}, step {int(fail[2])}: {what}")
         ctrl = np.arange(n) % timing.control_every == 0
         solve_s = np.where(ctrl, wall_s / (runs * int(ctrl.sum())), 0.0)
-        status = np.where(ctrl, "ok", "").tolist()
-        # true thrust and height of all runs in one evaluation, each run's v0 as KitePlant.thrust_and_height forms it
-        u, u_prev, x_hat = u.astype(float), u_prev.astype(float), x_hat.astype(float)
-        v0 = np.stack([np.asarray(d.wind.speed(np.arange(n) * timing.t_e), dtype=float) for d in draws])
-        thrust_n, height = true_thrust_and_height(self.model, state.reshape(-1, 3), u.ravel(), np.repeat(E0, n),
-                                                  v0.ravel())
-        thrust_n, height = thrust_n.reshape(runs, n), height.reshape(runs, n)
-        return [run_frame(draw, timing, noise_std, meta, state[r], x_hat[r], ys[r], u[r], u_prev[r], ctrl, solve_s,
-                          list(status), thrust_n[r], height[r])
-                for r, (draw, meta) in enumerate(zip(draws, metas))]
+        return _Flight(state, x_hat, ys, u, u_prev, thrust_n, height, ctrl, solve_s, np.where(ctrl, "ok", "").tolist())

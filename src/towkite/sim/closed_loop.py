@@ -5,6 +5,7 @@ Rows follow the data contract of docs/design.md, one per plant step.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,3 +193,102 @@ def run_frame(draw: RunDraw, timing: LoopTiming, noise_std: float, meta: dict, s
         "solve_s": solve_s, "status": status,
     })
     return frame[COLUMNS]
+
+
+def runs_frame(draws: Sequence[RunDraw], timing: LoopTiming, noise_std: float, metas: Sequence[dict],
+               state: np.ndarray, est: np.ndarray, ys: np.ndarray, u: np.ndarray, u_prev: np.ndarray,
+               ctrl: np.ndarray, solve_s: np.ndarray, status: Sequence[str], thrust_n: np.ndarray,
+               height: np.ndarray) -> pd.DataFrame:
+    """The rows of several runs of one time grid in one table, built column by column.
+
+    The table equals ``pd.concat([run_frame(...) for each run], ignore_index=True)``: the same columns, dtypes and
+    values, but without a table per run (the cost of many short runs). It holds the arrays it is given (views of
+    them, not copies), so they must not change afterwards.
+
+    Parameters
+    ----------
+    draws : sequence of RunDraw
+        The runs' draws (R of them, R ≥ 1).
+    timing, noise_std
+        As for :func:`simulate_run`.
+    metas : sequence of dict
+        Each run's constant columns (``campaign``, ``eta`` [m], ``controller``).
+    state : numpy.ndarray, shape (R, n, 3)
+        True states [rad].
+    est : numpy.ndarray, shape (R, n, 5)
+        Estimates after each update.
+    ys : numpy.ndarray, shape (R, n, 2)
+        Measurements [rad].
+    u, u_prev : numpy.ndarray, shape (R, n)
+        Applied input and the input applied before the latest controller call [-].
+    ctrl : numpy.ndarray of bool, shape (n,)
+        Controller rows, the same in every run.
+    solve_s : numpy.ndarray, shape (R, n) or (n,)
+        Controller wall time [s] (0 between calls), per run or the same in every run.
+    status : sequence of str, length n
+        Controller status per step, the same in every run ("" between calls).
+    thrust_n, height : numpy.ndarray, shape (R, n)
+        True thrust [N] and height [m] along the states.
+
+    Raises
+    ------
+    ValueError
+        If there is no run, or not one setting per draw.
+    """
+    runs, n = len(draws), timing.n_steps
+    if runs == 0 or len(metas) != runs:
+        raise ValueError(f"a table of runs needs at least one run and one setting per draw, got {runs} draws and "
+                         f"{len(metas)} settings")
+    rows = runs * n
+    columns = _made_columns(draws, timing, noise_std, metas, thrust_n, solve_s)
+    state, est, ys = (np.asarray(a).reshape(rows, -1) for a in (state, est, ys))
+    run_of_row, step_of_row = np.repeat(np.arange(runs, dtype=np.int32), n), np.tile(np.arange(n, dtype=np.int32), runs)
+    columns.update({
+        "campaign": _repeated_column([m["campaign"] for m in metas], run_of_row),
+        "theta": state[:, 0], "phi": state[:, 1], "psi": state[:, 2],
+        "theta_hat": est[:, 0], "phi_hat": est[:, 1], "psi_hat": est[:, 2], "E0_hat": est[:, 3], "v0_hat": est[:, 4],
+        "y_theta": ys[:, 0], "y_phi": ys[:, 1], "u": np.reshape(u, rows), "u_prev": np.reshape(u_prev, rows),
+        "ctrl": np.tile(np.asarray(ctrl, dtype=bool), runs),
+        "controller": _repeated_column([m["controller"] for m in metas], run_of_row),
+        "height_m": np.reshape(height, rows), "status": _repeated_column(list(status), step_of_row),
+    })
+    return pd.DataFrame({c: columns[c] for c in COLUMNS}, copy=False)
+
+
+def _made_columns(draws: Sequence[RunDraw], timing: LoopTiming, noise_std: float, metas: Sequence[dict],
+                  thrust_n: np.ndarray, solve_s: np.ndarray) -> dict[str, np.ndarray]:
+    """The numeric columns of :func:`runs_frame` that are not the records themselves, by name (each of R·n rows).
+
+    They come from two blocks (floats, integers), which the table takes without a copy: fresh memory in one large
+    piece costs a fraction of what many pieces cost (numpy asks for huge pages above a few MB).
+    """
+    runs, n, t, winds = len(draws), timing.n_steps, np.arange(timing.n_steps) * timing.t_e, [d.wind for d in draws]
+    per_run = {"E0": [d.E0 for d in draws], "v_m": [w.v_m for w in winds], "v_A": [w.v_A for w in winds],
+               "v_f": [w.v_f for w in winds], "v_off": [w.v_off for w in winds],
+               "eta": [float(m["eta"]) for m in metas], "t_c": [timing.t_c] * runs,
+               "noise_std": [float(noise_std)] * runs}
+    made = dict(zip([*per_run, "t", "v0", "thrust_kN", "solve_s"], np.empty((len(per_run) + 4, runs, n))))
+    for name, values in per_run.items():
+        made[name][:] = np.asarray(values, dtype=float)[:, None]
+    made["t"][:] = t
+    for r, wind in enumerate(winds):
+        made["v0"][r] = wind.speed(t)  # as run_frame: each run's Wind.speed at the grid's times
+    np.divide(thrust_n, 1e3, out=made["thrust_kN"])
+    made["solve_s"][:] = solve_s
+    made.update(zip(("run", "seed"), np.empty((2, runs, n), dtype=np.int64)))
+    made["run"][:] = np.array([d.run for d in draws], dtype=np.int64)[:, None]
+    made["seed"][:] = np.array([d.seed for d in draws], dtype=np.int64)[:, None]
+    return {name: block.reshape(runs * n) for name, block in made.items()}
+
+
+def _repeated_column(values: list, rows: np.ndarray):
+    """The column ``[values[i] for i in rows]`` as pandas makes it of those values (text: pandas' text dtype).
+
+    Text that pandas keeps in Arrow is gathered in Arrow, without a Python object per row.
+    """
+    dtype = pd.Series(values).dtype
+    if isinstance(dtype, pd.StringDtype) and dtype.storage == "pyarrow" and all(isinstance(v, str) for v in values):
+        import pyarrow as pa
+
+        return pd.array(pa.array(values, type=pa.large_string()).take(pa.array(rows)), dtype=dtype)
+    return np.asarray(values, dtype=object)[rows]
