@@ -56,6 +56,8 @@ campaigns:
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test, source: host}
   cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 6, duration: 3.0, draw_set: cert_host_5, shards: 2, role: certificate, source: host}
   cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_hil_5, shards: 1, role: certificate}
+  cert_native:                {controller: nn, source: native, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 4, duration: 3.0, draw_set: cert_native_1, shards: 1, role: certificate}
+  pair_rnmpc:                 {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: cert_native_1, shards: 1, role: pairing, source: host}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
   hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2, duration: 3.0, draw_set: test, shards: 1, role: test}
@@ -75,6 +77,9 @@ verification:
   certificates:             # at these sizes they are expected to fail (6 and 2 runs cannot reach 0.99)
     host: {campaign: cert_host, target: 0.99}
     hil: {campaign: cert_hil, target: 0.99}
+    native: {campaign: cert_native, target: 0.99}
+    native_floor: {campaign: cert_native, target: 0.99, claim: "floor:1.0"}       # how deep a violation goes
+    native_thrust: {campaign: cert_native, target: 0.5, claim: "thrust:0.97", reference: pair_rnmpc}   # vs the RNMPC
   joint_certificates: [host, hil]
   ledger: tests/fixtures/smoke-ledger.csv   # the smoke run's own ledger (a fixture), never the paper's
   family: {name: family-1, delta: 0.0025, budget: 20}

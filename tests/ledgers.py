@@ -30,11 +30,12 @@ def spent_row(row: int, draw_set: str, date: str = "2026-12-25") -> dict[str, ob
 
 def registration_row(row: int, statement: str, draw_set: str, *, family: str = "family-1", source: str = "host",
                      network: str = SHA_A, image: str = "", runs: int = 1000, duration_s: float = 0.25,
-                     target: float = 0.99, delta: float = 0.0025, date: str = "2026-12-25") -> dict[str, object]:
+                     target: float = 0.99, delta: float = 0.0025, date: str = "2026-12-25",
+                     claim: str = "") -> dict[str, object]:
     return {"row": row, "date": date, "event": "registration", "statement": statement, "family": family,
             "commit": "abcdef0", "source": source, "controller": "nn", "network_sha256": network,
             "image_sha256": image, "t_c": 0.15, "noise_std": 0.01, "duration_s": duration_s, "draw_set": draw_set,
-            "draw_key": draw_set_key(draw_set), "runs": runs, "target": target, "delta": delta}
+            "draw_key": draw_set_key(draw_set), "runs": runs, "target": target, "delta": delta, "claim": claim}
 
 
 def result_row(row: int, registration: Mapping[str, object], violated: int,

@@ -35,3 +35,24 @@ def test_read_json_checked_names_the_file_and_the_fix(tmp_path):
         assert str(good) in str(err.value) and "rerun rule 'firmware_timing'" in str(err.value)
     with pytest.raises(FileNotFoundError, match="made by rule 'guarantee'"):
         read_json_checked(tmp_path / "missing.json", "rule 'guarantee'")
+
+
+def test_a_table_of_many_chunks_is_written_as_the_file_its_frame_gives(tmp_path):
+    """rule merge joins its shards' Arrow tables (many chunks) and writes them a row group at a time: the file is
+    byte for byte the one the joined frame gives, across a row-group boundary and the shards' chunk boundaries."""
+    import numpy as np
+    import pyarrow as pa
+
+    from towkite.artifacts import ROW_GROUP_ROWS, read_table_checked
+
+    n = ROW_GROUP_ROWS + 300_000
+    frame = pd.DataFrame({"run": np.arange(n) // 1400, "t": (np.arange(n) % 1400) * 0.05,
+                          "status": np.where(np.arange(n) % 3 == 0, "Solve_Succeeded", "")})
+    cuts = (0, 400_000, 1_100_000, n)
+    for i, (a, b) in enumerate(zip(cuts, cuts[1:])):
+        write_parquet_atomic(frame.iloc[a:b].reset_index(drop=True), tmp_path / f"part{i}.parquet", {"r": i})
+    joined = pa.concat_tables([read_table_checked(tmp_path / f"part{i}.parquet") for i in range(3)])
+    assert joined["t"].num_chunks > 3
+    write_parquet_atomic(frame, tmp_path / "frame.parquet", {"r": "all"})
+    write_parquet_atomic(joined, tmp_path / "joined.parquet", {"r": "all"})
+    assert (tmp_path / "joined.parquet").read_bytes() == (tmp_path / "frame.parquet").read_bytes()

@@ -82,8 +82,12 @@ def test_what_a_native_campaign_may_fly_and_what_its_shard_needs():
         CampaignSpec.from_config("r", {**base, "controller": "rnmpc"})
     with pytest.raises(ValueError, match="only a host network campaign"):
         CampaignSpec.from_config("l", {**base, "controller": "nn", "model": "m", "label": "rnmpc"})
-    with pytest.raises(ValueError, match="a native campaign is a validation for now"):
-        CampaignSpec.from_config("c", {**base, "controller": "nn", "model": "m", "role": "certificate"})
+    assert CampaignSpec.from_config("c", {**base, "controller": "nn", "model": "m", "role": "certificate"}).role \
+        == "certificate"
+    with pytest.raises(ValueError, match="a native campaign is a validation or a certificate"):
+        CampaignSpec.from_config("t", {**base, "controller": "nn", "model": "m", "role": "test"})
+    with pytest.raises(ValueError, match="a pairing campaign is the robust NMPC"):
+        CampaignSpec.from_config("p", {**base, "controller": "nn", "model": "m", "role": "pairing", "source": "host"})
     with pytest.raises(ValueError, match="fixed-point network .* set source: hil or native"):
         CampaignSpec.from_config("h", {**base, "controller": "nnq", "model": "m", "source": "host"})
     config = {"campaigns": {"n": {**base, "controller": "nn", "model": "m"}}}
@@ -106,4 +110,5 @@ def test_a_proof_that_proves_nothing_stops_the_certification(smoke_copy, run_sna
     write_json_atomic({**proof, "equal": False}, path)
     out = run_snakemake(smoke_copy, "results/verification/guarantee.json", "--cores", "1", "--configfile",
                         "config/smoke.yaml", "--forcerun", "guarantee", check=False)
-    assert out.returncode != 0 and "proves nothing for a campaign of this certification" in out.stdout + out.stderr
+    assert out.returncode != 0, out.stdout[-3000:]
+    assert "proves nothing for a campaign of this certification" in out.stdout, out.stdout[-3000:]

@@ -13,7 +13,7 @@ from conftest import REPO
 from ledgers import SHA_A, SHA_B, ledger_text, registration_row, result_row, spent_row
 from towkite.sim.draws import draw_set_key
 from towkite.verify.certificates import certification, check_fresh_draws, joint_claim
-from towkite.verify.ledger import check_append_only, git_versions, parse_ledger, read_ledger
+from towkite.verify.ledger import APPENDED_FIELDS, FIELDS, check_append_only, git_versions, parse_ledger, read_ledger
 
 LEDGER = "verification/ledger.csv"
 FAMILY = {"name": "family-1", "delta": 0.0025, "budget": 20}
@@ -59,6 +59,37 @@ def test_the_prefix_check_fails_on_a_changed_history(change):
         today = lines[:-1]
     with pytest.raises(ValueError, match="append-only"):
         check_append_only([BASE, "".join(today)])
+
+
+def _without_appended_columns(text):
+    """A ledger's text as written before the appended columns existed: the header and each row stop before them."""
+    keep = len(FIELDS) - len(APPENDED_FIELDS)
+    return "".join(",".join(line.rstrip("\n").split(",")[:keep]) + "\n" for line in _lines(text))
+
+
+def test_a_ledger_written_before_the_claim_column_reads_with_an_empty_claim():
+    old = _without_appended_columns(ledger_text([REG, result_row(2, REG, 0)]))
+    assert "claim" not in old.splitlines()[0]
+    ledger = parse_ledger(old)
+    assert [r.claim for r in ledger.rows] == ["", ""] and ledger.rows[0].runs == 1000
+
+
+def test_appending_a_column_keeps_the_ledger_append_only():
+    old = _without_appended_columns(BASE)
+    widened = ",".join(FIELDS) + "\n" + old.split("\n", 1)[1]  # the header gains the column, the rows stay
+    longer = widened + ledger_text([registration_row(4, "s", "cert_x", claim="floor:1.0")]).split("\n", 1)[1]
+    check_append_only([old, widened, longer])
+    parse_ledger(longer)
+    for header in (",".join([*FIELDS[:-1], "other"]), ",".join(FIELDS[:-2])):
+        with pytest.raises(ValueError, match="append-only"):
+            check_append_only([old, header + "\n" + old.split("\n", 1)[1]])
+
+
+@pytest.mark.parametrize("claim, message", [("floor", "not a number"), ("floor:0", "must lie in"),
+                                            ("thrust:3", "must lie in"), ("height:1", "is not one of")])
+def test_a_registration_with_a_malformed_claim_is_refused(claim, message):
+    with pytest.raises(ValueError, match=message):
+        parse_ledger(ledger_text([registration_row(1, "s", "cert_x", claim=claim)]))
 
 
 def test_the_repository_ledger_only_ever_grew():
@@ -223,3 +254,77 @@ def test_a_joint_claim_needs_registered_members():
     assert joint_claim(certs, ["host", "hil"], REGISTERED)["confidence"] is None
     with pytest.raises(ValueError, match="not certificates"):
         joint_claim(certs, ["rnmpc"], REGISTERED)
+
+
+# ------------------------------------------------------------------------------------------------ claims
+PAIR = {**SPEC, "controller": "rnmpc", "model": None, "runs": 100, "role": "pairing"}
+CLAIMED = {"host": {"campaign": "cert_host", "target": 0.99},
+           "floor": {"campaign": "cert_host", "target": 0.999, "claim": "floor:1.0"},
+           "thrust": {"campaign": "cert_host", "target": 0.9, "claim": "thrust:0.97", "reference": "pair"}}
+CLAIM_ROWS = [REG, registration_row(2, "floor@new", "cert_new", claim="floor:1.0", target=0.999),
+              registration_row(3, "thrust@new", "cert_new", claim="thrust:0.97", target=0.9, runs=100)]
+
+
+def test_statements_of_several_claims_share_their_certificates_runs():
+    """The severity and thrust statements fly the satisfaction certificate's runs; the pairing its first draws."""
+    check_fresh_draws(CLAIMED, {**CAMPAIGNS, "pair": PAIR}, ["train_eta0"], parse_ledger(ledger_text(CLAIM_ROWS)),
+                      FAMILY)
+
+
+def test_a_pairing_flies_only_for_a_thrust_claim():
+    with pytest.raises(ValueError, match=r"draw set 'cert_new' is used by campaign pair \(role pairing\)"):
+        check_fresh_draws(CERTS, {**CAMPAIGNS, "pair": PAIR}, ["train_eta0"], REGISTERED, FAMILY)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"reference": None}, "name its campaign"),
+    ({"claim": "floor:1.0"}, "belongs to a thrust claim only"),
+    ({"reference": "train_eta0"}, "must be an RNMPC campaign of role pairing"),
+])
+def test_a_thrust_claim_needs_its_pairing(change, message):
+    certs = {**CLAIMED, "thrust": {k: v for k, v in {**CLAIMED["thrust"], **change}.items() if v is not None}}
+    campaigns = {**CAMPAIGNS, "pair": PAIR, "train_eta0": {**PAIR, "role": "train", "draw_set": "train_eta0"}}
+    with pytest.raises(ValueError, match=message):
+        check_fresh_draws(certs, campaigns, ["train_eta0"], parse_ledger(ledger_text(CLAIM_ROWS)), FAMILY)
+
+
+@pytest.mark.parametrize("change, message", [({"runs": 2000}, "more than the 1000"),
+                                             ({"noise_std": 0.03}, "flies noise_std 0.03")])
+def test_a_pairing_flies_the_certificates_first_draws_the_same_way(change, message):
+    with pytest.raises(ValueError, match=message):
+        check_fresh_draws(CLAIMED, {**CAMPAIGNS, "pair": {**PAIR, **change}}, ["train_eta0"],
+                          parse_ledger(ledger_text(CLAIM_ROWS)), FAMILY)
+
+
+def test_a_registration_matches_its_claim_only():
+    """A severity certificate is not the satisfaction statement registered on the same draws, nor the reverse."""
+    only_satisfaction = parse_ledger(ledger_text([REG]))
+    with pytest.raises(ValueError, match="claim floor:1.0"):
+        check_fresh_draws({"floor": CLAIMED["floor"]}, CAMPAIGNS, ["train_eta0"], only_satisfaction, FAMILY)
+
+
+def test_each_claim_counts_its_own_trials():
+    """Run 0 dips 1.5 m below h_min, run 1 0.5 m, run 2 stays above; run 2 also makes the least thrust."""
+    n = 5
+    heights = {0: 98.5, 1: 99.5, 2: 104.0}
+    thrust = {0: 300.0, 1: 300.0, 2: 280.0}
+    table = pd.DataFrame([{"run": r, "t": 0.05 * k, "height_m": 120.0 if k else heights[r], "eta": 4.0,
+                           "thrust_kN": thrust[r], "psi": 0.0} for r in range(3) for k in range(n)])
+    reference = pd.DataFrame([{"run": r, "t": 0.05 * k, "thrust_kN": 300.0} for r in range(2) for k in range(n)])
+    spec = {**SPEC, "runs": 3}
+    campaigns = {"cert_host": spec, "pair": {**PAIR, "runs": 2}}
+    certs = {name: entry for name, entry in CLAIMED.items()}
+    sections = certification(
+        certs, {"cert_host": table, "pair": reference},
+        {"cert_host": {"eta_used": 4.0, "network_sha256": SHA_A}}, campaigns, {"cert_host": n, "pair": n}, [],
+        ["host"], {}, h_min=100.0, t_e=0.05, ledger=parse_ledger(ledger_text([])), family=FAMILY,
+        images={"cert_host": None})
+    got = {c["name"]: (c["runs"], c["satisfied"], c["claim"]) for c in sections["certificates"]}
+    assert got == {"host": (3, 1, ""), "floor": (3, 2, "floor:1.0"), "thrust": (2, 2, "thrust:0.97")}
+    short = reference.assign(thrust_kN=310.0)  # the RNMPC's 310 kN: 300 kN is below 0.97 × 310 = 300.7 kN
+    sections = certification(
+        {"thrust": certs["thrust"]}, {"cert_host": table, "pair": short},
+        {"cert_host": {"eta_used": 4.0, "network_sha256": SHA_A}}, campaigns, {"cert_host": n, "pair": n}, [],
+        ["thrust"], {}, h_min=100.0, t_e=0.05, ledger=parse_ledger(ledger_text([])), family=FAMILY,
+        images={"cert_host": None})
+    assert sections["certificates"][0]["satisfied"] == 0

@@ -393,7 +393,8 @@ def test_smoke_table2_equals_a_recomputation_from_the_campaign_parquets(smoke_ru
 def test_smoke_certification_stages_run_end_to_end(smoke_run):
     """The certification stages at smoke size: the aggregation campaigns carry the NMPC's label at every controller
     row, the aggregated networks start from the previous step, every validation step and certificate is in
-    guarantee.json (all certificates fail: a handful of runs cannot show 0.99), and psat.json holds both rules."""
+    guarantee.json with its claim (all certificates fail: a handful of runs cannot show 0.99; the thrust claim counts
+    its pairing's runs), and psat.json holds both rules."""
     smoke = yaml.safe_load((smoke_run / "config" / "smoke.yaml").read_text())
     results = smoke_run / "results"
     for name in ("dagger_1", "dagger_2"):
@@ -415,10 +416,14 @@ def test_smoke_certification_stages_run_end_to_end(smoke_run):
     certs = {c["name"]: c for c in guarantee["certificates"]}
     assert set(certs) == set(smoke["verification"]["certificates"])
     for name, cert in certs.items():
-        campaign = smoke["campaigns"][smoke["verification"]["certificates"][name]["campaign"]]
-        assert (cert["runs"], cert["draw_set"], cert["source"]) == (campaign["runs"], campaign["draw_set"],
-                                                                    campaign["source"])
+        entry = smoke["verification"]["certificates"][name]
+        campaign = smoke["campaigns"][entry["campaign"]]
+        counted = smoke["campaigns"][entry.get("reference") or entry["campaign"]]["runs"]  # a thrust claim's pairing
+        assert (cert["runs"], cert["draw_set"], cert["source"]) == (counted, campaign["draw_set"], campaign["source"])
+        assert (cert["claim"], cert["reference"]) == (entry.get("claim", ""), entry.get("reference"))
         assert cert["eta"] == psat["eta"] and cert["passed"] is False
+    assert {c["source"] for c in certs.values()} == {"host", "hil", "native"}
+    assert certs["native_thrust"]["runs"] == 2 < certs["native"]["runs"] == 4
     assert [p["campaign"] for p in guarantee["progress"]] == ["val_nn_eta", "val_nn_eta_d1", "val_nn_eta_d2",
                                                               "val_native_nn_eta_d2", "val_native_nnq_eta_d2"]
     assert (results / "figures" / "dips.png").read_bytes() == (results / "verification" / "dips.png").read_bytes()

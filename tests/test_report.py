@@ -662,9 +662,11 @@ def test_first_page_says_what_was_found(smoke_run):
     assert summary["table2"]["thrust_ratio_min"] == pytest.approx(min(ratios))
     assert summary["table2"]["thrust_ratio_max"] == pytest.approx(max(ratios))
     certs = json.loads((res / "verification" / "guarantee.json").read_text())["certificates"]
-    hil = next(c for c in certs if c["source"] == "hil")
-    assert summary["claim"]["name"] == hil["name"] and summary["claim"]["registered"] == hil["registered"]
-    assert (not hil["registered"]) == ("unregistered attempt" in summary["claim"]["sentence"])
+    # the firmware's own computation's satisfaction claim: natively flown, not the severity or thrust statement
+    native = next(c for c in certs if c["source"] == "native" and c["claim"] == "")
+    assert summary["claim"]["name"] == native["name"] and summary["claim"]["registered"] == native["registered"]
+    assert (not native["registered"]) == ("unregistered attempt" in summary["claim"]["sentence"])
+    assert "the firmware's C in a native loop" in summary["claim"]["sentence"]
     size = json.loads((res / "firmware" / "size.json").read_text())
     assert sig(size["total_bytes"] / 1000.0, 3) + " kB" in summary["firmware"]["sentence"]
     assert "not in this run" in summary["nmpc"]["sentence"]  # the smoke report has no nmpc.json

@@ -339,8 +339,10 @@ def test_rules_end_to_end(tmp_path):
     import time
 
     cfg = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
-    for name in [n for n, c in cfg["campaigns"].items() if c["source"] == "native"]:
-        del cfg["campaigns"][name]  # their tables come from the firmware's C (tests/test_equality.py)
+    for name in [n for n, c in cfg["campaigns"].items() if c["source"] == "native" or c["role"] == "pairing"]:
+        del cfg["campaigns"][name]  # their tables come from the firmware's C (tests/test_equality.py), the pairing's
+    cfg["verification"]["certificates"] = {n: c for n, c in cfg["verification"]["certificates"].items()
+                                           if c["campaign"] in cfg["campaigns"]}  # with their native certificates
     sizes = {"eta_sweep": 40, "cert_host": 30, "cert_hil": 10, "val_nn_eta": 5, "val_nn_eta_d1": 5,
              "val_nn_eta_d2": 5}
     for name, runs in sizes.items():

@@ -17,6 +17,7 @@ from typing import Any, Callable
 import pandas as pd
 
 from towkite.integrity import (
+    PARQUET_DIGEST_KEY,
     PARQUET_READ_OPTIONS,
     PARQUET_WRITE_OPTIONS,
     check_json,
@@ -41,14 +42,16 @@ def _temp_beside(path: Path) -> Path:
     return Path(tmp)
 
 
-def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike,
+def write_parquet_atomic(frame: pd.DataFrame | Any, path: str | os.PathLike,
                          metadata: dict[str, Any] | None = None) -> None:
     """Write ``frame`` to ``path`` via a temporary file in the same folder and an atomic rename.
 
     Parameters
     ----------
-    frame : pandas.DataFrame
-        The table (its index is not written).
+    frame : pandas.DataFrame or pyarrow.Table
+        The table (a frame's index is not written). A ``pyarrow.Table`` read by :func:`read_table_checked` keeps
+        its pandas metadata and gets a new seal; it is written one row group at a time (:func:`_write_row_groups`),
+        so a table of many chunks is never copied whole, and the file is the one its frame gives.
     path : path
         Destination.
     metadata : dict, optional
@@ -64,15 +67,41 @@ def write_parquet_atomic(frame: pd.DataFrame, path: str | os.PathLike,
     path = Path(path)
     tmp = _temp_beside(path)
     try:
-        table = pa.Table.from_pandas(frame, preserve_index=False)
+        if isinstance(frame, pa.Table):
+            digest = PARQUET_DIGEST_KEY.encode()
+            table = frame.replace_schema_metadata({k: v for k, v in (frame.schema.metadata or {}).items()
+                                                   if k != digest})
+        else:
+            table = pa.Table.from_pandas(frame, preserve_index=False)
         if metadata:
             extra = {k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode() for k, v in metadata.items()}
             table = table.replace_schema_metadata({**(table.schema.metadata or {}), **extra})
         table = table.replace_schema_metadata(seal_schema(table.schema).metadata)
-        pq.write_table(table, tmp, **PARQUET_WRITE_OPTIONS)
+        if isinstance(frame, pa.Table) and table.num_rows:
+            _write_row_groups(table, tmp)
+        else:
+            pq.write_table(table, tmp, **PARQUET_WRITE_OPTIONS)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+#: Rows per row group: pyarrow's default for ``write_table`` (1024²), which :func:`_write_row_groups` cuts at too.
+ROW_GROUP_ROWS = 1024 * 1024
+
+
+def _write_row_groups(table: Any, path: Path) -> None:
+    """``pyarrow.parquet.write_table``'s file for ``table``, one row group's slice made contiguous at a time.
+
+    ``write_table`` cuts a table into row groups of :data:`ROW_GROUP_ROWS` rows and writes each column's pages from
+    its chunks; a chunk boundary moves the pages' boundaries. Each slice is combined into one chunk per column
+    before it is written, so the pages are those of a one-chunk table, and only one row group is copied at a time.
+    """
+    import pyarrow.parquet as pq
+
+    with pq.ParquetWriter(path, table.schema, **PARQUET_WRITE_OPTIONS) as writer:
+        for start in range(0, table.num_rows, ROW_GROUP_ROWS):
+            writer.write_table(table.slice(start, ROW_GROUP_ROWS).combine_chunks(), row_group_size=ROW_GROUP_ROWS)
 
 
 def read_parquet_metadata(path: str | os.PathLike, key: str) -> Any | None:
@@ -163,15 +192,27 @@ def write_bytes_atomic(data: bytes, path: str | os.PathLike) -> None:
     replace_atomic(path, lambda tmp: tmp.write_bytes(data))
 
 
-def read_parquet_checked(path: str | os.PathLike, rule: str = "merge",
-                         columns: Sequence[str] | None = None) -> pd.DataFrame:
-    """Read a Parquet artifact (all its columns, or only ``columns``); a missing or corrupt file, or a missing
+def read_parquet_checked(path: str | os.PathLike, rule: str = "merge", columns: Sequence[str] | None = None,
+                         filters: Sequence[tuple[str, str, Any]] | None = None) -> pd.DataFrame:
+    """Read a Parquet artifact (all its columns, or only ``columns``; all its rows, or those ``filters`` keep, in
+    ``pyarrow.parquet.read_table``'s form, e.g. ``[("run", "<", 100)]``); a missing or corrupt file, or a missing
     column, raises an error naming it and its rule.
 
     The pages' checksums are verified as they are read, and the footer against its digest
     (:func:`towkite.integrity.check_schema`): a damaged file is a :class:`towkite.integrity.ChecksumError` (a
     ``ValueError``), not data.
     """
+    table = read_table_checked(path, rule, columns, filters)
+    try:
+        return table.to_pandas()
+    except Exception as exc:  # a damaged pandas metadata that still matched would be a bug of the seal
+        raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}' "
+                         f"(snakemake {path} --forcerun {rule})") from exc
+
+
+def read_table_checked(path: str | os.PathLike, rule: str = "merge", columns: Sequence[str] | None = None,
+                       filters: Sequence[tuple[str, str, Any]] | None = None) -> Any:
+    """:func:`read_parquet_checked` as a ``pyarrow.Table`` (no pandas copy), for tables too large to copy."""
     import pyarrow.parquet as pq
 
     path = Path(path)
@@ -181,19 +222,16 @@ def read_parquet_checked(path: str | os.PathLike, rule: str = "merge",
     try:
         names = pq.read_schema(path).names
         table = pq.read_table(path, columns=None if columns is None else [c for c in columns if c in names],
-                              use_pandas_metadata=True, **PARQUET_READ_OPTIONS)
+                              filters=None if filters is None else list(filters), use_pandas_metadata=True,
+                              **PARQUET_READ_OPTIONS)
     except Exception as exc:  # pyarrow raises several types for damaged files
         raise ValueError(f"{path} is not a readable Parquet file ({exc}); delete it and rerun rule '{rule}'") from exc
     check_schema(table.schema, path, fix)
-    try:
-        frame = table.to_pandas()
-    except Exception as exc:  # a damaged pandas metadata that still matched would be a bug of the seal
-        raise ValueError(f"{path} is not a readable Parquet file ({exc}); {fix}") from exc
     missing = [c for c in columns or () if c not in names]
     if missing:
         raise ValueError(f"{path} has no column {', '.join(missing)}; it was made by another version of rule "
                          f"'{rule}': rerun it (snakemake {path} --forcerun {rule})")
-    return frame
+    return table
 
 
 def read_json_checked(path: str | os.PathLike, maker: str, required: tuple[str, ...] = (),

@@ -26,7 +26,7 @@ CONTROLLERS = ("rnmpc", "nn", "nnq")
 SOURCES = ("host", "hil", "native")
 #: The draws a training campaign may narrow to a box of its own (``box``): the initial state.
 BOX_KEYS = ("theta0", "phi0", "psi0")
-ROLES = ("train", "test", "sweep", "guarantee", "validation", "certificate")
+ROLES = ("train", "test", "sweep", "guarantee", "validation", "certificate", "pairing")
 BACKOFF = "backoff"
 #: Controllers that may label the estimates a network campaign visits (``label:``).
 LABELLERS = ("rnmpc",)
@@ -66,7 +66,8 @@ class CampaignSpec:
         Network name for ``nn``/``nnq`` campaigns (a key of the config's ``models``).
     role : str
         ``train``, ``test`` (a Table II column), ``sweep``, ``guarantee`` (a plain bound), ``validation`` (a network
-        step on the validation draws) or ``certificate``.
+        step on the validation draws), ``certificate`` or ``pairing`` (the robust NMPC on a certificate's first
+        draws, the reference of its thrust claim).
     source : str
         ``host`` (EKF and controller in Python), ``hil`` (the firmware image under QEMU) or ``native`` (the
         firmware's C, EKF and network, compiled for the host, in a closed loop in C: the rows the image gives under
@@ -121,9 +122,12 @@ class CampaignSpec:
         if self.controller == "nnq" and self.source not in ("hil", "native"):
             raise ValueError(f"{key}: the fixed-point network (nnq) runs only in the firmware's C; set source: hil "
                              "or native")
-        if self.source == "native" and self.role != "validation":
-            raise ValueError(f"{key}: a native campaign is a validation for now (role: validation); the ledger "
-                             "registers host and hil certificates only, and Table II's columns are host or hil")
+        if self.source == "native" and self.role not in ("validation", "certificate"):
+            raise ValueError(f"{key}: a native campaign is a validation or a certificate (role: validation or "
+                             f"certificate), got role {self.role!r}; Table II's columns fly on the host or under QEMU")
+        if self.role == "pairing" and self.controller != "rnmpc":
+            raise ValueError(f"{key}: a pairing campaign is the robust NMPC flying a certificate's first draws "
+                             f"(controller: rnmpc), got controller {self.controller!r}")
         if self.controller == "rnmpc" and self.source != "host":
             raise ValueError(f"{key}: the NMPC runs on the host only; set source: host")
         if self.label is not None and (self.label not in LABELLERS or self.controller != "nn"

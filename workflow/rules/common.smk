@@ -49,6 +49,12 @@ VALIDATION_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.ro
 HIL_SETTINGS = {k: config["firmware"][k] for k in HilSettings.CONFIG_KEYS}
 #: Campaigns that fly the firmware's C natively: each has its equality proof against the images under QEMU.
 NATIVE_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.source == "native")
+#: The campaigns the certificates fly (each once: statements on the same runs share it), and the RNMPC pairings
+#: their thrust claims compare with.
+CERTIFICATE_CAMPAIGNS = tuple(dict.fromkeys(e["campaign"] for e in VERIFICATION.certificates.values()))
+PAIRING_CAMPAIGNS = tuple(
+    dict.fromkeys(e["reference"] for e in VERIFICATION.certificates.values() if e.get("reference"))
+)
 #: The certificate ledger (read, never written): registered statements, their results, the spent draw sets.
 LEDGER = read_ledger(VERIFICATION.ledger)
 # a certificate's draws must be fresh, by seeding key: no other campaign, no other certificate, nothing the ledger

@@ -61,17 +61,17 @@ rule guarantee:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
         # the native validations (and certificates) stand on their equality proofs, which it checks
         equality=[
-            equality_proof_file(c)
-            for c in NATIVE_CAMPAIGNS
-            if c in VALIDATION_CAMPAIGNS or c in {e["campaign"] for e in VERIFICATION.certificates.values()}
+            equality_proof_file(c) for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS
         ],
-        certificates=[campaign_table(e["campaign"]) for e in VERIFICATION.certificates.values()],
+        certificates=[campaign_table(c) for c in CERTIFICATE_CAMPAIGNS],
+        # the robust NMPC on a certificate's first draws, which its thrust claim compares with
+        pairings=[campaign_table(c) for c in PAIRING_CAMPAIGNS],
         validation=[campaign_table(c) for c in VALIDATION_CAMPAIGNS],
         psat=PSAT_JSON,
         # the networks the certificates flew: each table must record their hash; and their weights.json, whose hash
         # the certificate states (a firmware image's bytes depend on the checkout's path through its debug info)
-        networks=sorted({network_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
-        weights=sorted({weights_of(e["campaign"]) for e in VERIFICATION.certificates.values()} - {None}),
+        networks=sorted({network_of(c) for c in CERTIFICATE_CAMPAIGNS} - {None}),
+        weights=sorted({weights_of(c) for c in CERTIFICATE_CAMPAIGNS} - {None}),
         # the registered statements each certificate is compared with
         ledger=VERIFICATION.ledger,
     output:
@@ -97,8 +97,10 @@ rule guarantee:
         certificates={k: dict(v) for k, v in VERIFICATION.certificates.items()},
         joint=list(VERIFICATION.joint_certificates),
         validation=list(VALIDATION_CAMPAIGNS),
-        networks={e["campaign"]: network_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
-        weights={e["campaign"]: weights_of(e["campaign"]) for e in VERIFICATION.certificates.values()},
+        certificate_campaigns=list(CERTIFICATE_CAMPAIGNS),
+        pairings=list(PAIRING_CAMPAIGNS),
+        networks={c: network_of(c) for c in CERTIFICATE_CAMPAIGNS},
+        weights={c: weights_of(c) for c in CERTIFICATE_CAMPAIGNS},
         # the section hashes each table must record (towkite.sim.dependencies)
         depends={
             c: campaign_depends(c)
@@ -106,17 +108,17 @@ rule guarantee:
                 {
                     *VERIFICATION.guarantee_campaigns,
                     *VALIDATION_CAMPAIGNS,
-                    *(e["campaign"] for e in VERIFICATION.certificates.values()),
+                    *CERTIFICATE_CAMPAIGNS,
+                    *PAIRING_CAMPAIGNS,
                 }
             )
         },
         all_specs={
             c: config["campaigns"][c]
-            for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})
+            for c in sorted({*VALIDATION_CAMPAIGNS, *CERTIFICATE_CAMPAIGNS, *PAIRING_CAMPAIGNS})
         },
         all_steps={
-            c: steps_per_run(c)
-            for c in sorted({*VALIDATION_CAMPAIGNS, *(e["campaign"] for e in VERIFICATION.certificates.values())})
+            c: steps_per_run(c) for c in sorted({*VALIDATION_CAMPAIGNS, *CERTIFICATE_CAMPAIGNS, *PAIRING_CAMPAIGNS})
         },
     script:
         "../scripts/guarantee.py"

@@ -155,7 +155,7 @@ properties:
       properties:
         controller: {enum: [rnmpc, nn, nnq]}
         model: {$ref: "#/$defs/name"}
-        role: {enum: [train, test, sweep, guarantee, validation, certificate]}
+        role: {enum: [train, test, sweep, guarantee, validation, certificate, pairing]}
         source: {enum: [host, hil, native]}
         # a training campaign's own initial-state box, inside draws (checked at DAG build)
         box:
@@ -240,6 +240,10 @@ properties:
           properties:
             campaign: {$ref: "#/$defs/name"}
             target: {$ref: "#/$defs/probability"}
+            # the event each run is a trial of (towkite.verify.ledger.CLAIMS): absent = h >= h_min throughout
+            claim: {type: string, pattern: "^(floor|thrust):[0-9]+([.][0-9]+)?$"}
+            # a thrust claim's RNMPC campaign (role pairing) on the certificate's first draws
+            reference: {$ref: "#/$defs/name"}
       joint_certificates: {type: array, items: {$ref: "#/$defs/name"}, minItems: 1, uniqueItems: true}
       # the certificate ledger (a CSV file the pipeline reads, never writes), relative to the working directory
       ledger: {type: string, pattern: "^[A-Za-z0-9_./-]+[.]csv$"}

@@ -16,9 +16,10 @@ settings = smk.params.settings
 backoff = read_backoff(smk.input.psat) if "psat" in smk.input.keys() else None
 check_record(smk.input.table, campaign, settings["spec"], eta_used=backoff, depends=smk.params.depends)
 config = {**settings["shared"], "firmware": dict(smk.params.hil), "campaigns": {campaign: settings["spec"]}}
-table = read_parquet_checked(smk.input.table)
+counts = dict(smk.params.counts)
+table = read_parquet_checked(smk.input.table, filters=[("run", "<", max([1, *counts.values()]))])  # the runs it flies
 result = prove_equality(config, campaign, table, {"semihost": smk.input.semihost, "uart": smk.input.uart},
-                        dict(smk.params.counts), backoff)
+                        counts, backoff)
 log.info("%s: the native rows equal the images' under QEMU: %s runs (%s rows)", campaign, result["runs"],
          result["rows"])
 write_json_atomic(result, smk.output[0])

@@ -18,9 +18,9 @@ if len(names) != len(paths):
     raise ValueError(f"{len(names)} campaign names but {len(paths)} input tables")
 for name, path in zip(names, paths):
     check_record(path, name, smk.params.specs[name], depends=smk.params.depends[name])
-cert_campaigns = [entry["campaign"] for entry in smk.params.certificates.values()]
-evaluated = dict(zip(cert_campaigns, smk.input.certificates, strict=True))
+evaluated = dict(zip(smk.params.certificate_campaigns, smk.input.certificates, strict=True))
 evaluated.update(zip(smk.params.validation, smk.input.validation, strict=True))
+pairings = dict(zip(smk.params.pairings, smk.input.pairings, strict=True))
 psat = read_json_checked(smk.input.psat, "rule fit_psat", required=("eta", "rule"))
 for path in smk.input.equality:  # a native table counts only with its equality proof (towkite.verify.equality)
     proof = read_json_checked(path, "rule equality_proof", required=("campaign", "equal", "runs"))
@@ -48,7 +48,13 @@ records = {c: check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c
 # a certificate names its network by its weights.json (the same bytes in every checkout)
 for campaign, weights in smk.params.weights.items():
     records[campaign] = {**records[campaign], "network_sha256": file_sha256(weights) if weights else None}
-tables = {c: read_campaign(path, ["run", "t", "height_m", "eta", "psi"]) for c, path in evaluated.items()}
+for c, path in pairings.items():  # the RNMPC flies the deployed η: psat.json's backoff
+    records[c] = check_record(path, c, smk.params.all_specs[c], eta_used=_backoff(c), depends=smk.params.depends[c])
+# the columns the claims read: thrust_kN where a thrust claim compares a certificate with its pairing
+thrust = {c for e in smk.params.certificates.values() if e.get("reference") for c in (e["campaign"], e["reference"])}
+tables = {c: read_campaign(path, ["run", "t", "height_m", "eta", "psi", *(["thrust_kN"] if c in thrust else [])])
+          for c, path in evaluated.items()}
+tables.update({c: read_campaign(path, ["run", "t", "thrust_kN"]) for c, path in pairings.items()})
 figure_eight = FigureEightRule.from_config(smk.params.figure_eight)
 extra = certification(
     smk.params.certificates, tables, records, smk.params.all_specs, smk.params.all_steps, smk.params.validation,

@@ -1,8 +1,14 @@
-"""Rule merge: shards -> one campaign table, ordered by run and time, within the failure budget."""
+"""Rule merge: shards -> one campaign table, ordered by run and time, within the failure budget.
 
-import pandas as pd
+The shards are contiguous blocks of runs, so their tables follow one another; they are joined as Arrow tables and
+the budgets read only the columns they count, so a certificate's 20,000 runs fit in memory.
+"""
 
-from towkite.artifacts import read_parquet_checked, write_parquet_atomic
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from towkite.artifacts import read_table_checked, write_parquet_atomic
 from towkite.scripting import rule_logger
 from towkite.sim.records import RECORD_KEY, check_failure_budget, check_label_budget, check_record
 
@@ -11,7 +17,7 @@ name, spec, budget = snakemake.wildcards.campaign, snakemake.params.spec, snakem
 frames, records = [], []
 for path in snakemake.input:  # each shard flown for this campaign with this config's sections (its `depends`)
     records.append(check_record(path, name, spec, depends=snakemake.params.depends))
-    frames.append(read_parquet_checked(path, rule="simulate"))
+    frames.append(read_table_checked(path, rule="simulate"))
 shards = sorted(r["shard"] for r in records)
 counts = sorted({r["shards"] for r in records})
 if shards != list(range(len(records))) or counts != [spec["shards"]] or len(records) != spec["shards"]:
@@ -22,14 +28,21 @@ for key in ("eta_used", "network_sha256"):
     if len({str(r[key]) for r in records}) != 1:
         raise ValueError(f"campaign {name!r}: the shards disagree on {key} ({sorted({str(r[key]) for r in records})}); "
                          f"rebuild them with `snakemake {snakemake.output[0]} --forcerun simulate`")
-merged = pd.concat(frames, ignore_index=True).sort_values(["run", "t"], kind="stable").reset_index(drop=True)
-counts = check_failure_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]))
-log.info("%d shards, %d runs, %d rows; %d of %d controller calls failed (%.3f %%)", len(frames),
-         merged["run"].nunique(), len(merged), counts["failed"], counts["calls"], 100 * counts["rate"])
+frames.sort(key=lambda table: table["run"][0].as_py() if len(table) else -1)  # shards in the order of their runs
+merged = pa.concat_tables(frames, promote_options="default")  # no copy: written a row group at a time
+del frames
+run, t = merged["run"].to_numpy(), merged["t"].to_numpy()
+if not np.all((np.diff(run) > 0) | ((np.diff(run) == 0) & (np.diff(t) >= 0))):  # ordered by run, then time
+    merged = merged.take(pc.sort_indices(merged, sort_keys=[("run", "ascending"), ("t", "ascending")]))
+counted = [c for c in ("run", "t", "ctrl", "status", "label_status") if c in merged.column_names]
+rows = merged.select(counted).to_pandas()  # what the budgets count, not the whole table
+counts = check_failure_budget(rows, name, float(budget["max_rate"]), int(budget["max_count"]))
+log.info("%d shards, %d runs, %d rows; %d of %d controller calls failed (%.3f %%)", len(records),
+         rows["run"].nunique(), len(rows), counts["failed"], counts["calls"], 100 * counts["rate"])
 record = {k: v for k, v in records[0].items() if k not in ("shard", "shards")}
 record["failures"] = counts
-if "label_status" in merged.columns:  # a labelled campaign: its NMPC labels fail within the same budget
-    labels = check_label_budget(merged, name, float(budget["max_rate"]), int(budget["max_count"]),
+if "label_status" in rows.columns:  # a labelled campaign: its NMPC labels fail within the same budget
+    labels = check_label_budget(rows, name, float(budget["max_rate"]), int(budget["max_count"]),
                                 float(budget["lost_run_window_s"]))
     lost = labels["lost"]
     log.info("%d of %d label solves failed; %d runs were lost (the kite left the NMPC's state box): %d of their %d "

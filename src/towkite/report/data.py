@@ -40,6 +40,7 @@ from towkite.report.numbers import count, fixed, paper_value, percent, plain, si
 from towkite.report.summary import summary_data
 from towkite.report.table2 import paper_match
 from towkite.verify.guarantee import clopper_pearson_lower, runs_needed
+from towkite.verify.ledger import describe_claim
 
 __all__ = ["SECTIONS", "ReportContext", "build_report_data", "read_table2", "table2_columns", "table2_data",
            "paper_violation_text", "thrust_text", "violation_text"]
@@ -427,6 +428,7 @@ def _certificate_row(c: Mapping[str, Any]) -> dict[str, Any]:
         ledger = ("not the registered controller: this certificate is an unregistered attempt and the ledger's "
                   "claims do not apply to it")
     return {"name": c["name"], "source": c["source"], "controller": c["controller"], "model": c["model"] or "",
+            "claim": describe_claim(c.get("claim") or ""),
             "eta_m": plain(c["eta"]), "draw_set": c["draw_set"], "runs": count(c["runs"]),
             "satisfied": count(c["satisfied"]), "violated": count(c["runs"] - c["satisfied"]),
             "p_sat_lower": fixed(c["p_sat_lower"], 4), "target": plain(c["target"]),

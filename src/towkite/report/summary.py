@@ -21,6 +21,9 @@ __all__ = ["RATIO_DIGITS", "ratio", "table2_pattern", "certified_claim", "firmwa
 
 #: Significant digits of an ours / paper ratio.
 RATIO_DIGITS = 3
+#: The order in which the summary prefers a certificate's source: the firmware's computation natively, under QEMU, then
+#: the host's Python network.
+SUMMARY_SOURCES = ("native", "hil", "host")
 
 
 def ratio(ours: Any, paper: Any) -> float | None:
@@ -159,8 +162,10 @@ def certified_claim(guarantee: Mapping[str, Any] | None, h_min: float,
                     "The certificates (guarantee.json) are not an input of this report.")
         return {"sentence": sentence, "rows": [], "section": section, "name": None, "registered": None,
                 "passed": None}
-    c = sorted(certs, key=lambda c: c.get("source") != "hil")[0]
-    who = "the firmware in the loop" if c.get("source") == "hil" else "the host controller"
+    # the satisfaction claim of the firmware's own computation first: natively, then under QEMU, then the host's
+    c = sorted(certs, key=lambda c: (bool(c.get("claim")), SUMMARY_SOURCES.index(c.get("source", "host"))))[0]
+    who = {"native": "the firmware's C in a native loop", "hil": "the firmware in the loop"}.get(
+        c.get("source"), "the host controller")
     bound = (f"P(h ≥ {plain(h_min)} m over a whole {plain(c.get('duration_s'))} s run) ≥ "
              f"{fixed(c.get('p_sat_lower'), 4)} at confidence {_confidence(c.get('confidence'))}")
     family = c.get("family_confidence")

@@ -4,7 +4,9 @@ A certificate is a statement registered in the ledger (:mod:`towkite.verify.ledg
 campaign evaluated once: each of its n runs is a Bernoulli trial (γ_h = +1 iff h ≥ h_min over the whole run) and
 it passes iff the exact one-sided Clopper–Pearson lower bound on p = P(γ_h = +1) at the statement's confidence
 1 − δ reaches its target (:func:`towkite.verify.guarantee.clopper_pearson_lower`). For a target of 0.99 at 95 %
-that is at most 4 violating runs of 1000; at δ = 0.0025, at most 1.
+that is at most 4 violating runs of 1000; at δ = 0.0025, at most 1. A statement may claim another event of each
+run instead (:data:`towkite.verify.ledger.CLAIMS`: a floor below h_min, or a thrust against the robust NMPC's on
+the same draws, which a campaign of role ``pairing`` flies); statements on the same runs share their campaign.
 
 The bound holds only for runs whose draws informed nothing: :func:`check_fresh_draws` refuses, while the DAG is
 built, a certificate whose draw set (by seeding key) another campaign uses, another certificate uses, the ledger
@@ -29,15 +31,15 @@ from towkite.verify.certified import dip_summary, run_dips
 from towkite.verify.figure_eight import FigureEightRule, figure_eight_summary
 from towkite.verify.guarantee import clopper_pearson_lower
 from towkite.verify.labels import label_runs
-from towkite.verify.ledger import STATEMENT_FIELDS, Ledger, LedgerRow
+from towkite.verify.ledger import STATEMENT_FIELDS, Ledger, LedgerRow, claim_problem
 
 #: Campaign roles whose draws inform the design (training data, the η-sweep, validation of the network steps).
 DESIGN_ROLES = ("train", "sweep", "validation")
 #: The fields of a certificate in ``guarantee.json``, in order.
 CERTIFICATE_FIELDS = ("name", "source", "controller", "model", "eta", "t_c", "noise_std", "duration_s",
-                      "draw_set", "runs", "satisfied", "delta", "confidence", "p_sat_lower", "target", "passed",
-                      "network_sha256", "image_sha256", "registered", "ledger_row", "statement", "family",
-                      "family_statements", "family_confidence", "ledger_result", "reproduces")
+                      "draw_set", "claim", "reference", "runs", "satisfied", "delta", "confidence", "p_sat_lower",
+                      "target", "passed", "network_sha256", "image_sha256", "registered", "ledger_row", "statement",
+                      "family", "family_statements", "family_confidence", "ledger_result", "reproduces")
 
 
 def check_draw_keys(campaigns: Mapping[str, Mapping[str, Any]], ledger: Ledger) -> None:
@@ -70,15 +72,17 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
 
     A certificate's draw set (compared by :func:`towkite.sim.draws.draw_set_key`) must not be used by any other
     campaign (training, the sweep, validation, Table II's columns, the plain bounds, the dip campaigns) nor by
-    another certificate; it must not be spent in the ledger; and if the ledger registers statements on it, the
-    certificate must be one of them (the same source, controller, t_c, noise, run length, runs and target): a
+    another certificate's campaign, but for the pairing its thrust claim names (the RNMPC on its first draws, the
+    same way: :func:`_claim_problems`); it must not be spent in the ledger; and if the ledger registers statements
+    on it, the certificate must be one of them (the same source, controller, t_c, noise, run length, runs, claim
+    and target): a
     registered draw set flies only the statement it was registered for. Its campaign has role ``certificate``.
     The ledger's registrations in the config's family must not exceed its budget.
 
     Parameters
     ----------
     certificates : mapping
-        ``verification.certificates``: certificate name → ``{campaign, target}``.
+        ``verification.certificates``: certificate name → ``{campaign, target}``, and ``claim``, ``reference``.
     campaigns : mapping
         ``campaigns``: name → config entry (``draw_set``, ``role``, the statement fields).
     dip_campaigns : iterable of str
@@ -95,13 +99,14 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
     """
     check_draw_keys(campaigns, ledger)
     own = {entry["campaign"] for entry in certificates.values()}
+    own |= {entry["reference"] for entry in certificates.values() if entry.get("reference")}
     dips = set(dip_campaigns)
     used: dict[int, list[str]] = {}
     for name, spec in campaigns.items():
         if name not in own or name in dips:
             used.setdefault(draw_set_key(spec["draw_set"]), []).append(f"campaign {name} (role {spec['role']})")
-    owner: dict[int, str] = {}
-    problems = []
+    owner: dict[int, tuple[str, str]] = {}
+    problems = [p for cert, entry in certificates.items() for p in _claim_problems(cert, entry, campaigns)]
     for cert, entry in certificates.items():
         spec = campaigns[entry["campaign"]]
         draw_set, key = spec["draw_set"], draw_set_key(spec["draw_set"])
@@ -111,19 +116,20 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
                             "(verification.guarantee_campaigns), never a certificate")
         if key in used:
             problems.append(f"certificate {cert}: draw set {draw_set!r} is used by " + ", ".join(used[key]))
-        if key in owner:
-            problems.append(f"certificate {cert}: draw set {draw_set!r} is also certificate {owner[key]}'s")
-        owner.setdefault(key, cert)
+        if key in owner and owner[key][1] != entry["campaign"]:
+            problems.append(f"certificate {cert}: draw set {draw_set!r} is also certificate {owner[key][0]}'s "
+                            f"(campaign {owner[key][1]}); statements on the same runs share one campaign")
+        owner.setdefault(key, (cert, entry["campaign"]))
         for row in ledger.by_key(key):
             if row.event == "spent":
                 problems.append(f"certificate {cert}: draw set {draw_set!r} is spent: {ledger.path} row {row.row} "
                                 f"({row.note})")
         registered = [r for r in ledger.registrations() if r.draw_key == key]
-        if registered and not any(_same_statement(r, spec, entry["target"]) for r in registered):
+        if registered and not any(_same_statement(r, entry, campaigns) for r in registered):
             r = registered[-1]
             problems.append(f"certificate {cert}: draw set {draw_set!r} is registered in {ledger.path} row {r.row} "
                             f"for statement {r.statement!r} ({_describe(r.statement_values())}), and this "
-                            f"certificate is another ({_describe(statement_of(spec, entry['target']))})")
+                            f"certificate is another ({_describe(statement_of(entry, campaigns))})")
     budget = int(family["budget"])
     count = len(ledger.family_statements(family["name"]))
     if count > budget:
@@ -135,15 +141,52 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
                          "register its statement in the ledger before it flies")
 
 
-def statement_of(spec: Mapping[str, Any], target: float) -> dict[str, Any]:
-    """The :data:`towkite.verify.ledger.STATEMENT_FIELDS` of a certificate campaign's config entry."""
+def _claim_problems(cert: str, entry: Mapping[str, Any], campaigns: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """A certificate's claim and its reference campaign fit together (a thrust claim has one, no other claim does)."""
+    claim, reference = entry.get("claim", ""), entry.get("reference")
+    wrong = claim_problem(claim)
+    if wrong:
+        return [f"certificate {cert}: {wrong}"]
+    if not claim.startswith("thrust:"):
+        return [f"certificate {cert}: a reference campaign ({reference}) belongs to a thrust claim only"] if reference \
+            else []
+    if not reference:
+        return [f"certificate {cert}: claim {claim!r} compares with the robust NMPC on the same draws; name its "
+                "campaign (verification.certificates.<name>.reference, a campaign of role pairing)"]
+    if reference not in campaigns:
+        return [f"certificate {cert}: reference {reference!r} is not a campaign"]
+    ref, spec = campaigns[reference], campaigns[entry["campaign"]]
+    problems = []
+    if ref["role"] != "pairing" or ref["controller"] != "rnmpc":
+        problems.append(f"certificate {cert}: reference {reference} must be an RNMPC campaign of role pairing")
+    for key in ("draw_set", "t_c", "noise_std", "duration", "eta"):
+        if ref[key] != spec[key]:
+            problems.append(f"certificate {cert}: reference {reference} flies {key} {ref[key]!r}, its certificate "
+                            f"campaign {entry['campaign']} {spec[key]!r}: a pairing flies the same draws the same way")
+    if int(ref["runs"]) > int(spec["runs"]):
+        problems.append(f"certificate {cert}: reference {reference} flies {ref['runs']} runs, more than the "
+                        f"{spec['runs']} of {entry['campaign']}")
+    return problems
+
+
+def statement_runs(entry: Mapping[str, Any], campaigns: Mapping[str, Mapping[str, Any]]) -> int:
+    """The runs a certificate's statement counts: its campaign's, or for a thrust claim its reference's (the
+    certificate's first runs, which the RNMPC flies too)."""
+    return int(campaigns[entry.get("reference") or entry["campaign"]]["runs"])
+
+
+def statement_of(entry: Mapping[str, Any], campaigns: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The :data:`towkite.verify.ledger.STATEMENT_FIELDS` of a certificate's config entry
+    (``verification.certificates.<name>``) and its campaign's."""
+    spec = campaigns[entry["campaign"]]
     return {"source": spec["source"], "controller": spec["controller"], "t_c": float(spec["t_c"]),
-            "noise_std": float(spec["noise_std"]), "duration_s": float(spec["duration"]), "runs": int(spec["runs"]),
-            "target": float(target)}
+            "noise_std": float(spec["noise_std"]), "duration_s": float(spec["duration"]),
+            "runs": statement_runs(entry, campaigns), "claim": entry.get("claim", ""),
+            "target": float(entry["target"])}
 
 
-def _same_statement(row: LedgerRow, spec: Mapping[str, Any], target: float) -> bool:
-    ours = statement_of(spec, target)
+def _same_statement(row: LedgerRow, entry: Mapping[str, Any], campaigns: Mapping[str, Mapping[str, Any]]) -> bool:
+    ours = statement_of(entry, campaigns)
     return all(_equal(row.statement_values()[k], ours[k]) for k in STATEMENT_FIELDS)
 
 
@@ -157,16 +200,16 @@ def _describe(values: Mapping[str, Any]) -> str:
     return ", ".join(f"{k} {v}" for k, v in values.items())
 
 
-def match_registration(ledger: Ledger, spec: Mapping[str, Any], target: float, network_sha256: str | None,
-                       image_sha256: str | None) -> LedgerRow | None:
-    """The registration a flown certificate is, or None for an unregistered attempt.
+def match_registration(ledger: Ledger, entry: Mapping[str, Any], campaigns: Mapping[str, Mapping[str, Any]],
+                       network_sha256: str | None, image_sha256: str | None) -> LedgerRow | None:
+    """The registration a flown certificate (config entry ``entry``) is, or None for an unregistered attempt.
 
     A registration matches when its draw set's key, its statement fields and what flew agree: the network's
     ``weights.json`` SHA-256, and for a registration that states a firmware image, the image's SHA-256 too.
     """
-    key = draw_set_key(spec["draw_set"])
+    key = draw_set_key(campaigns[entry["campaign"]]["draw_set"])
     for row in ledger.registrations():
-        if row.draw_key != key or not _same_statement(row, spec, target):
+        if row.draw_key != key or not _same_statement(row, entry, campaigns):
             continue
         if not row.network_sha256 or row.network_sha256 != network_sha256:
             continue
@@ -235,25 +278,65 @@ def training_draw_sets(config: Mapping[str, Any], model: str) -> dict[str, str]:
     return seen
 
 
+def claim_trials(claim: str, table: pd.DataFrame, *, h_min: float, t_e: float, n_steps: int, campaign: str,
+                 reference: pd.DataFrame | None = None, reference_campaign: str | None = None) -> pd.Series:
+    """Each run's trial of a claim (:data:`towkite.verify.ledger.CLAIMS`): run → True where the claim held.
+
+    ``""``: h ≥ h_min at every step; ``floor:<m>``: h ≥ h_min − m at every step; ``thrust:<r>``: the run's mean
+    ``thrust_kN`` ≥ r × the reference table's (the RNMPC on the same draws), over the reference's runs, which the
+    certificate's table must hold too.
+
+    Raises
+    ------
+    ValueError
+        A run of the wrong length, a thrust claim without its reference or with runs the certificate lacks.
+    """
+    kind, _, number = claim.partition(":")
+    if kind in ("", "floor"):
+        floor = float(number) if kind == "floor" else 0.0
+        labels = label_runs(table, h_min=h_min - floor, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
+        return (labels["gamma"] > 0).rename("held")
+    if kind != "thrust" or reference is None:
+        raise ValueError(f"campaign {campaign}: claim {claim!r} needs the robust NMPC's table of the same draws"
+                         if kind == "thrust" else f"campaign {campaign}: unknown claim {claim!r}")
+    ours, theirs = (_mean_thrust(t, n_steps, c) for t, c in ((table, campaign), (reference, reference_campaign)))
+    missing = theirs.index.difference(ours.index)
+    if len(missing):
+        raise ValueError(f"campaign {campaign} lacks runs {list(missing[:5])} that its reference "
+                         f"{reference_campaign} flew; the pairing flies the certificate's first runs")
+    return (ours.loc[theirs.index] >= float(number) * theirs).rename("held")
+
+
+def _mean_thrust(table: pd.DataFrame, n_steps: int, campaign: str | None) -> pd.Series:
+    runs = table.groupby("run")["thrust_kN"]
+    size = runs.size()
+    wrong = size[size != n_steps]
+    if len(wrong):
+        raise ValueError(f"campaign {campaign}: run {wrong.index[0]} has {wrong.iloc[0]} rows, not the {n_steps} "
+                         "steps of its duration; rebuild it")
+    return runs.mean()
+
+
 def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_min: float, delta: float,
                 target: float, n_steps: int, t_e: float, eta: float, campaign: str,
-                network_sha256: str | None = None) -> dict[str, Any]:
+                network_sha256: str | None = None, claim: str = "", runs: int | None = None,
+                reference: pd.DataFrame | None = None, reference_campaign: str | None = None) -> dict[str, Any]:
     """One certificate's bound from its campaign's table (the ledger's fields are added by :func:`certification`).
 
     Parameters
     ----------
     name : str
-        Certificate name (``host``, ``hil``).
+        Certificate name (``host``, ``native_150``, …).
     spec : mapping
         The campaign's config entry.
     table : pandas.DataFrame
-        Its rows (``run``, ``t``, ``height_m``, ``eta``).
+        Its rows (``run``, ``t``, ``height_m``, ``eta``; ``thrust_kN`` for a thrust claim).
     h_min : float
         Minimal height [m].
     delta : float
         The statement's risk δ: the bound holds with confidence 1 − δ.
     target : float
-        The p_sat the bound must reach, in (0, 1).
+        The probability the bound must reach, in (0, 1).
     n_steps : int
         Steps of every run (duration / t_e).
     t_e : float
@@ -264,25 +347,35 @@ def certificate(name: str, spec: Mapping[str, Any], table: pd.DataFrame, *, h_mi
         Campaign name (for errors).
     network_sha256 : str, optional
         SHA-256 of the weights.json of the network it flew (on the host, or generated into the firmware).
+    claim : str, optional
+        The event each run is a trial of (:func:`claim_trials`); the default is h ≥ h_min throughout.
+    runs : int, optional
+        The trials the statement counts (its reference's runs for a thrust claim); the campaign's runs by default.
+    reference, reference_campaign : DataFrame and str, optional
+        A thrust claim's RNMPC table on the same draws (``run``, ``thrust_kN``) and its campaign.
 
     Returns
     -------
     dict
-        ``name`` … ``network_sha256`` of :data:`CERTIFICATE_FIELDS`, ``passed`` = ``p_sat_lower >= target``.
+        ``name`` … ``network_sha256`` of :data:`CERTIFICATE_FIELDS`, ``passed`` = ``p_sat_lower >= target``;
+        ``satisfied`` counts the runs where the claim held and ``p_sat_lower`` bounds the claim's probability.
     """
     if not 0.0 < target < 1.0:
         raise ValueError(f"verification.certificates.{name}.target = {target!r} must lie strictly between 0 and 1")
-    labels = label_runs(table, h_min=h_min, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
-    n = int(len(labels))
-    if n != int(spec["runs"]):
-        raise ValueError(f"certificate {name}: campaign {campaign} has {n} runs, its config says {spec['runs']}; "
-                         "rebuild it (a certificate's run count is fixed before it runs)")
-    k = int((labels["gamma"] > 0).sum())
+    held = claim_trials(claim, table, h_min=h_min, t_e=t_e, n_steps=n_steps, campaign=campaign,
+                        reference=reference, reference_campaign=reference_campaign)
+    n = int(len(held))
+    expected = int(spec["runs"]) if runs is None else int(runs)
+    if n != expected:
+        raise ValueError(f"certificate {name}: campaign {reference_campaign or campaign} has {n} runs, its config "
+                         f"says {expected}; rebuild it (a certificate's run count is fixed before it runs)")
+    k = int(held.sum())
     lower = clopper_pearson_lower(k, n, 1.0 - float(delta))
     return {
         "name": name, "source": spec["source"], "controller": spec["controller"], "model": spec.get("model"),
         "eta": float(eta), "t_c": float(spec["t_c"]), "noise_std": float(spec["noise_std"]),
-        "duration_s": float(spec["duration"]), "draw_set": spec["draw_set"], "runs": n, "satisfied": k,
+        "duration_s": float(spec["duration"]), "draw_set": spec["draw_set"], "claim": claim,
+        "reference": reference_campaign, "runs": n, "satisfied": k,
         "delta": float(delta), "confidence": 1.0 - float(delta), "p_sat_lower": lower, "target": float(target),
         "passed": bool(lower >= target), "network_sha256": network_sha256,
     }
@@ -388,14 +481,15 @@ def certification(
     Parameters
     ----------
     certificates : mapping
-        ``verification.certificates`` (name → ``{campaign, target}``).
+        ``verification.certificates`` (name → ``{campaign, target}``, and ``claim``, ``reference``).
     tables : mapping
-        Campaign → rows (``run``, ``t``, ``height_m``, ``eta``) of every certificate and validation campaign.
+        Campaign → rows (``run``, ``t``, ``height_m``, ``eta``) of every certificate and validation campaign, and
+        of each thrust claim's reference (``run``, ``thrust_kN``; its certificate's table has ``thrust_kN`` too).
     records : mapping
         Campaign → the table's record (:func:`towkite.sim.records.read_record`): the η it flew and the network's
         SHA-256.
     specs, steps : mapping
-        Campaign → config entry, and → steps per run.
+        Campaign → config entry, and → steps per run (the references' entries among them).
     validation : iterable of str
         The validation campaigns, one per network step, in order.
     joint : iterable of str
@@ -424,13 +518,15 @@ def certification(
     """
     certs = []
     for name, entry in certificates.items():
-        campaign, spec = entry["campaign"], specs[entry["campaign"]]
+        campaign, spec, reference = entry["campaign"], specs[entry["campaign"]], entry.get("reference")
         network = records[campaign].get("network_sha256")
-        registration = match_registration(ledger, spec, float(entry["target"]), network, images.get(campaign))
+        registration = match_registration(ledger, entry, specs, network, images.get(campaign))
         delta = float(registration.delta) if registration is not None else float(family["delta"])
         cert = certificate(name, spec, tables[campaign], h_min=h_min, delta=delta, target=float(entry["target"]),
                            n_steps=int(steps[campaign]), t_e=t_e, eta=float(records[campaign]["eta_used"]),
-                           campaign=campaign, network_sha256=network)
+                           campaign=campaign, network_sha256=network, claim=entry.get("claim", ""),
+                           runs=statement_runs(entry, specs), reference=tables.get(reference) if reference else None,
+                           reference_campaign=reference)
         cert.update(ledger_fields(cert, registration, ledger, images.get(campaign)))
         certs.append({key: cert[key] for key in CERTIFICATE_FIELDS})
         if figure_eight is not None:

@@ -7,13 +7,26 @@ file's git history). One row per event, numbered from 1 in the ``row`` column:
 ``registration``
     A certificate statement, committed before it flies: what flies (the SHA-256 of the network's ``weights.json``
     and, for a firmware certificate, of the image), ``t_c`` [s], ``noise_std`` [rad], ``duration_s`` [s], the
-    draw set, ``runs``, the ``target`` p_sat, its ``delta`` (1 − confidence) and the ``family`` whose family-wise
-    confidence it draws on.
+    draw set, ``runs``, the ``claim`` (the event each run is a trial of, :data:`CLAIMS`), its ``target``
+    probability, its ``delta`` (1 − confidence) and the ``family`` whose family-wise confidence it draws on.
 ``result``
     The flight of the registration of the same ``statement``: ``violated`` runs, the ``p_sat_lower`` bound,
     ``passed``. At most one per registration, after it.
 ``spent``
     A draw set that informed a design choice without a certificate: no certificate may fly it.
+
+A run is a Bernoulli trial of the statement's claim:
+
+``""`` (empty)
+    γ_h = +1: h ≥ h_min at every step of the run (the satisfaction p_sat; every row before the column existed).
+``floor:<m>``
+    min_t h ≥ h_min − m [m]: a severity statement (its complement bounds how deep a violation goes).
+``thrust:<r>``
+    the run's mean thrust ≥ r × the robust NMPC's mean thrust on the same draws (a performance statement, on the
+    first ``runs`` runs of the certificate's draws, which the RNMPC flies too).
+
+Columns are only appended, like rows: a row written before a column existed stops before it and reads it as empty
+(:data:`APPENDED_FIELDS`), and a version of the file may extend its predecessor's header by such columns.
 
 Draw sets are identified by what seeds them, their key (:func:`towkite.sim.draws.draw_set_key`), not by their
 names: each row states the key of its draw set, and a ledger in which two names share a key is refused.
@@ -39,11 +52,17 @@ from towkite.verify.guarantee import clopper_pearson_lower
 #: The ledger's columns, in order (its header line).
 FIELDS = ("row", "date", "event", "statement", "family", "commit", "source", "controller", "network_sha256",
           "image_sha256", "t_c", "noise_std", "duration_s", "draw_set", "draw_key", "runs", "target", "delta",
-          "violated", "p_sat_lower", "passed", "note")
+          "violated", "p_sat_lower", "passed", "note", "claim")
+#: Columns appended after the ledger's first rows, in order: an earlier row may stop before them (read as empty).
+APPENDED_FIELDS = ("claim",)
 #: The kinds of row.
 EVENTS = ("registration", "result", "spent")
 #: What a registration states about the flight, beside the draw set: the fields a certificate must match.
-STATEMENT_FIELDS = ("source", "controller", "t_c", "noise_std", "duration_s", "runs", "target")
+STATEMENT_FIELDS = ("source", "controller", "t_c", "noise_std", "duration_s", "runs", "claim", "target")
+#: What flies a certificate: the Python network on the host, the firmware image under QEMU, or its C natively.
+SOURCES = ("host", "hil", "native")
+#: The claim kinds beside the satisfaction claim ``""``: their prefixes and the range of their number.
+CLAIMS = {"floor": (0.0, 100.0), "thrust": (0.0, 2.0)}
 #: How far a recorded p_sat bound may lie from the one its counts give (the records kept four decimals).
 P_SAT_TOLERANCE = 5e-5
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -76,6 +95,7 @@ class LedgerRow:
     p_sat_lower: float | None
     passed: bool | None
     note: str
+    claim: str = ""
 
     def statement_values(self) -> dict[str, object]:
         """The :data:`STATEMENT_FIELDS` of a registration."""
@@ -169,14 +189,18 @@ def parse_ledger(text: str, path: str = "<ledger>") -> Ledger:
         header = next(reader)
     except StopIteration:
         raise ValueError(f"{path}: empty; the first line must be the header {','.join(FIELDS)}") from None
-    if tuple(header) != FIELDS:
-        raise ValueError(f"{path}: header {','.join(header)!r} is not {','.join(FIELDS)!r}")
+    shortest = len(FIELDS) - len(APPENDED_FIELDS)
+    if not (shortest <= len(header) <= len(FIELDS) and tuple(header) == FIELDS[:len(header)]):
+        raise ValueError(f"{path}: header {','.join(header)!r} is not {','.join(FIELDS)!r} (its last "
+                         f"{len(APPENDED_FIELDS)} columns, appended later, may be missing)")
     rows = []
     for line_no, values in enumerate(reader, start=2):
         if not values:
             continue
-        if len(values) != len(FIELDS):
-            raise ValueError(f"{path}, line {line_no}: {len(values)} fields, the header has {len(FIELDS)}")
+        if not shortest <= len(values) <= len(FIELDS):
+            raise ValueError(f"{path}, line {line_no}: {len(values)} fields, the header has {len(FIELDS)} (a row "
+                             f"written before the columns {', '.join(APPENDED_FIELDS)} existed has {shortest})")
+        values = values + [""] * (len(FIELDS) - len(values))
         rows.append(_row(dict(zip(FIELDS, values)), f"{path}, line {line_no}"))
     return Ledger(rows, path)
 
@@ -206,7 +230,7 @@ def _row(values: dict[str, str], where: str) -> LedgerRow:
         duration_s=number("duration_s"), draw_set=values["draw_set"].strip(), draw_key=key, runs=number("runs", int),
         target=number("target"), delta=number("delta"), violated=number("violated", int),
         p_sat_lower=number("p_sat_lower"), passed=None if passed == "" else passed == "true",
-        note=values["note"].strip(),
+        note=values["note"].strip(), claim=values["claim"].strip(),
     )
 
 
@@ -262,8 +286,12 @@ def _registration_problems(r: LedgerRow) -> list[str]:
     problems = []
     if not r.statement or not r.family:
         problems.append("a registration names its statement and family")
-    if r.source not in ("host", "hil") or r.controller not in ("nn", "nnq"):
-        problems.append(f"source {r.source!r} / controller {r.controller!r} must be host or hil / nn or nnq")
+    if r.source not in SOURCES or r.controller not in ("nn", "nnq"):
+        problems.append(f"source {r.source!r} / controller {r.controller!r} must be one of {', '.join(SOURCES)} / "
+                        "nn or nnq")
+    claim = claim_problem(r.claim)
+    if claim:
+        problems.append(claim)
     for key in ("network_sha256", "image_sha256"):
         value = getattr(r, key)
         if value and not _SHA256.fullmatch(value):
@@ -279,6 +307,33 @@ def _registration_problems(r: LedgerRow) -> list[str]:
     if any(getattr(r, k) is not None for k in ("violated", "p_sat_lower", "passed")):
         problems.append("a registration has no result fields (the result is a row of its own)")
     return problems
+
+
+def claim_problem(claim: str) -> str | None:
+    """What is wrong with a claim's text (:data:`CLAIMS`), or None for a valid one."""
+    if claim == "":
+        return None
+    kind, _, number = claim.partition(":")
+    if kind not in CLAIMS:
+        return (f"claim {claim!r} is not one of '' (h >= h_min), " + ", ".join(f"'{k}:<number>'" for k in CLAIMS))
+    low, high = CLAIMS[kind]
+    try:
+        value = float(number)
+    except ValueError:
+        return f"claim {claim!r}: {number!r} is not a number"
+    if not (math.isfinite(value) and low < value <= high):
+        return f"claim {claim!r}: {value} must lie in ({low:g}, {high:g}]"
+    return None
+
+
+def describe_claim(claim: str) -> str:
+    """A claim in words, for reports: ``h ≥ h_min``, ``h ≥ h_min − 1 m``, ``thrust ≥ 0.97 × RNMPC's``."""
+    kind, _, number = claim.partition(":")
+    if kind == "floor":
+        return f"h ≥ h_min − {float(number):g} m"
+    if kind == "thrust":
+        return f"thrust ≥ {float(number):g} × RNMPC's"
+    return "h ≥ h_min"
 
 
 def _result_problems(r: LedgerRow, reg: LedgerRow) -> list[str]:
@@ -315,13 +370,22 @@ def check_append_only(versions: Sequence[str], path: str = "the ledger") -> None
     """
     for i in range(1, len(versions)):
         before, after = versions[i - 1].splitlines(), versions[i].splitlines()
+        if before and after and _header_extends(before[0], after[0]):
+            before, after = before[1:], after[1:]
         if after[:len(before)] == before:
             continue
         line = next((j for j, (a, b) in enumerate(zip(before, after)) if a != b), min(len(before), len(after)))
         was = before[line] if line < len(before) else "(nothing)"
         now = after[line] if line < len(after) else "(nothing: the row was dropped)"
+        line += len(versions[i - 1].splitlines()) - len(before)
         raise ValueError(f"{path}: version {i + 1} of {len(versions)} does not extend version {i}: line {line + 1} "
                          f"was {was!r}, is {now!r}; the ledger is append-only (add a row instead)")
+
+
+def _header_extends(before: str, after: str) -> bool:
+    """Whether header ``after`` is ``before`` with columns of :data:`APPENDED_FIELDS` appended (or the same)."""
+    old, new = before.split(","), after.split(",")
+    return new[:len(old)] == old and all(column in APPENDED_FIELDS for column in new[len(old):])
 
 
 def git_versions(path: str | Path, repo: str | Path) -> list[str]:

@@ -291,14 +291,16 @@ the η this run's sweep chose (@backoff).
 
   *The certificates.* Each is a statement registered in the certificate ledger (#raw(cz.ledger)) before it
   flies, flown once on draws nothing else has seen, and passes iff its exact one-sided Clopper–Pearson bound at the
-  statement's confidence 1 − δ reaches the target. Every statement of a family holds together with confidence
+  statement's confidence 1 − δ reaches the target. A run is a trial of the statement's claim: h ≥ h_min at every
+  step (p#sub[sat]), h above a floor below h_min (how deep a violation goes), or a mean thrust of at least a
+  fraction of the robust NMPC's on the same draws. Every statement of a family holds together with confidence
   at least 1 − Σ δ over the family's registered statements, failed ones included (Bonferroni's inequality, which
   needs no independence): that family-wise figure is the one a reader may rely on. Bounds on runs that exist
   anyway (the robust NMPC's Table II runs) are plain bounds, in the section above, and make no claim.
 
-  #tbl(("certificate", "source", "network", [η [m]], "draw set", "runs", "violated", [p#sub[sat,lower]], "target",
-        [per statement], "family", [family-wise], "verdict"),
-       cz.certificates.map(c => (c.name, c.source, raw(c.network), c.eta_m, c.draw_set, c.runs, c.violated,
+  #tbl(("certificate", "source", "claim", "network", [η [m]], "draw set", "runs", "violated", [p#sub[lower]],
+        "target", [per statement], "family", [family-wise], "verdict"),
+       cz.certificates.map(c => (c.name, c.source, c.claim, raw(c.network), c.eta_m, c.draw_set, c.runs, c.violated,
                                  c.p_sat_lower, c.target, c.confidence, c.family, c.family_confidence,
                                  if not c.registered [—] else if c.passed [*passed*] else [*failed*])),
        size: 7pt, left: 2)
