@@ -74,24 +74,34 @@ campaigns:
   # step 1 on random draws, step 2 on the 50 runs of 4000 where the step-1 network dipped deepest (select)
   dagger_1:                   {controller: nn, model: nn_eta, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: dagger_1, shards: 4, role: train, source: host}
   dagger_2:                   {controller: nn, model: nn_eta_d1, label: rnmpc, select: val_nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 50, duration: 70.0, draw_set: validation, shards: 4, role: train, source: host}
+  # step 3: the deployed network's losses start at two edges of the φ₀ box (ψ₀ pointing inward): the step-2 network
+  # flies runs drawn there, labelled (config/README.md#campaigns-name)
+  dagger_3a:                  {controller: nn, model: nn_eta_d2, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: dagger_3a, shards: 4, role: train, source: host, box: {phi0: [0.22, 0.30], psi0: [-0.45, -0.2]}}
+  dagger_3b:                  {controller: nn, model: nn_eta_d2, label: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: dagger_3b, shards: 4, role: train, source: host, box: {phi0: [-0.30, -0.22], psi0: [0.1, 0.45]}}
   # each network step on validation draws (the report's progress table); val_nn_eta_d1 is also step 2's pool
   val_nn_eta:                 {controller: nn, model: nn_eta, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 500, duration: 70.0, draw_set: validation, shards: 2, role: validation, source: host}
   val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 4000, duration: 70.0, draw_set: validation, shards: 8, role: validation, source: host}
   val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation_2, shards: 2, role: validation, source: host}
-  nn_eta_tc150:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
-  nn_eta_tc100:               {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
-  nn_eta_tc50:                {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
-  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
-  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
-  # the certificates: the deployed network once, each on draws nothing else has seen
-  cert_host:                  {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_host_6, shards: 4, role: certificate, source: host}
-  cert_hil:                   {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: cert_hil_6, shards: 10, role: certificate}
+  # the deployed step-3 network's firmware computation on 20,000 fresh validation runs (the figure-eight target)
+  val_native_nn_eta_d3:       {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 20000, duration: 70.0, draw_set: validation_5, shards: 10, role: validation}
+  nn_eta_tc150:               {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc100:               {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc50:                {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc150_noise001:      {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.001, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
+  # the certificates: the deployed network's firmware computation natively (each proved equal to the images under
+  # QEMU on its first runs), once, each on draws nothing else has seen; the RNMPC on the first 100 of the 150 ms draws
+  cert_native_150:            {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 20000, duration: 70.0, draw_set: cert_native_150_1, shards: 10, role: certificate}
+  cert_native_100:            {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 5000, duration: 70.0, draw_set: cert_native_100_1, shards: 4, role: certificate}
+  cert_native_50:             {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 5000, duration: 70.0, draw_set: cert_native_50_1, shards: 4, role: certificate}
+  cert_native_q15:            {controller: nnq, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2000, duration: 70.0, draw_set: cert_native_q15_1, shards: 2, role: certificate}
+  pair_rnmpc_150:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: cert_native_150_1, shards: 4, role: pairing, source: host}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
   hil_nnq_eta0_tc150:         {controller: nnq, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
-  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nn_eta_tc150:           {controller: nn, source: hil, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nn_eta_tc100:           {controller: nn, source: hil, model: nn_eta_d3, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nn_eta_tc50:            {controller: nn, source: hil, model: nn_eta_d3, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
+  hil_nnq_eta_tc150:          {controller: nnq, source: hil, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}
 
 failure_budget:             # a campaign whose failed controller calls exceed both fails its merge, with the counts
   max_rate: 0.01            # fraction of its controller calls
@@ -106,9 +116,14 @@ verification:               # paper §IV-B/§VI-C; the rules, the window and the
     margin_m: 2.5           # the network's allowance on top of the largest RNMPC dip [m] (config/README.md#verification-certified-margin_m)
     tail_quantile: 0.8      # the tail check: exceedances of this pooled dip quantile, low against high η
   certificates:             # ledger statements, each flown once on fresh draws (config/README.md#verification-certificates-name)
-    host: {campaign: cert_host, target: 0.985}
-    hil: {campaign: cert_hil, target: 0.985}
-  joint_certificates: [host, hil]   # both hold with confidence >= 1 - Σ δ over their families' statements (Bonferroni)
+    native_150: {campaign: cert_native_150, target: 0.999}
+    native_100: {campaign: cert_native_100, target: 0.995}
+    native_50: {campaign: cert_native_50, target: 0.995}
+    native_q15: {campaign: cert_native_q15, target: 0.99}
+    severity_150: {campaign: cert_native_150, target: 0.999, claim: "floor:1.0"}    # P(min h >= h_min - 1 m)
+    thrust_150: {campaign: cert_native_150, target: 0.85, claim: "thrust:0.97", reference: pair_rnmpc_150}
+  # all hold with confidence >= 1 - Σ δ over their families' statements (Bonferroni)
+  joint_certificates: [native_150, native_100, native_50, native_q15, severity_150, thrust_150]
   ledger: verification/ledger.csv   # registered statements, results, spent draw sets (config/README.md#verification-ledger)
   family: {name: family-1, delta: 0.0025, budget: 20}   # new statements: all hold together with >= 1 - 20 x 0.0025 = 95 %
   figure_eight: {window_s: 30.0, min_span_rad: 4.2, max_winding_rad: 7.0}   # lost iff ψ spans less, or winds more, over [0, window_s) [s, rad] (config/README.md#verification-figure_eight)
@@ -142,11 +157,12 @@ models:                     # results/models/<name>/ ← train on the campaign; 
   nn_eta0:     {campaign: train_eta0, features: x3}
   nn_eta:      {campaign: train_eta, features: x3}
   nn_eta_d1:   {campaign: [train_eta, dagger_1], features: x3, init: nn_eta, patience: 50}
-  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3, init: nn_eta_d1, patience: 50}   # the deployed network
+  nn_eta_d2:   {campaign: [train_eta, dagger_1, dagger_2], features: x3, init: nn_eta_d1, patience: 50}
+  nn_eta_d3:   {campaign: [train_eta, dagger_1, dagger_2, dagger_3a, dagger_3b], features: x3, init: nn_eta_d2, patience: 50}   # the deployed network
 
 firmware:                   # generated C, Cortex-M3 firmware, QEMU HIL
-  models: [nn_eta0, nn_eta_d2]  # networks to build firmware for (results/models/<name>/weights.json)
-  primary_model: nn_eta_d2  # the deployed (backoff) network, copied to results/firmware/size.json and timing.json
+  models: [nn_eta0, nn_eta_d3]  # networks to build firmware for (results/models/<name>/weights.json)
+  primary_model: nn_eta_d3  # the deployed (backoff) network, copied to results/firmware/size.json and timing.json
   icount_shift: 6           # QEMU -icount shift: 2^6 ns per instruction (1.6 SysTick ticks each)
   stack_reserve: 4096       # [bytes] stack set aside by the linker (checked against 96 kB RAM)
   timeout_s: 5.0            # host reply timeout per request [s]

@@ -26,7 +26,8 @@ def _runs() -> pd.DataFrame:
                                       (98.5, np.full_like(t, 0.3))]):
         height = np.full_like(t, 120.0)
         height[20] = low
-        frames.append(pd.DataFrame({"run": run, "t": t, "height_m": height, "eta": 5.5, "psi": psi}))
+        frames.append(pd.DataFrame({"run": run, "t": t, "height_m": height, "eta": 5.5, "psi": psi,
+                                    "thrust_kN": 240.0 + run + np.where(t < 20, 10.0, -10.0)}))
     return pd.concat(frames, ignore_index=True)
 
 
@@ -35,6 +36,7 @@ def test_each_run_is_reduced_to_its_lowest_height_dip_and_figure_eight():
     assert runs["min_height_m"].tolist() == [105.0, 99.2, 98.5]
     np.testing.assert_allclose(runs["dip_m"], [5.5 - 5.0, 5.5 + 0.8, 5.5 + 1.5])
     assert runs["lost_figure_eight"].tolist() == [False, False, True]
+    np.testing.assert_allclose(runs["mean_thrust_kN"], [240.0, 241.0, 242.0])
 
 
 def test_the_summary_counts_violations_deep_violations_and_lost_figure_eights():
@@ -48,8 +50,8 @@ def test_a_certificates_draws_are_refused(monkeypatch):
     monkeypatch.chdir(REPO)  # the config's ledger path is the repository's
     config = load_config_file(REPO / "config" / "config.yaml")
     certificate_draws(config, "validation_3")  # validation draws pass
-    with pytest.raises(ValueError, match="certificate host's"):
-        certificate_draws(config, config["campaigns"]["cert_host"]["draw_set"])
+    with pytest.raises(ValueError, match="certificate native_150's"):
+        certificate_draws(config, config["campaigns"]["cert_native_150"]["draw_set"])
     with pytest.raises(ValueError, match=r"registered for a certificate in ledger row 1 \(host@31dc70c\)"):
         certificate_draws(config, "cert_host")
 

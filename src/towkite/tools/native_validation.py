@@ -40,9 +40,10 @@ QUANTILES = (0.5, 0.99, 0.999)
 
 
 def per_run(table: pd.DataFrame, h_min: float, rule: FigureEightRule) -> pd.DataFrame:
-    """One row per run: ``min_height_m``, ``dip_m`` (η − (min_t h − h_min)), ``span_rad``, ``winding_rad``,
-    ``lost_figure_eight``."""
-    runs = table.groupby("run", sort=True).agg(min_height_m=("height_m", "min"), eta=("eta", "first"))
+    """One row per run: ``min_height_m``, ``mean_thrust_kN``, ``dip_m`` (η − (min_t h − h_min)), ``span_rad``,
+    ``winding_rad``, ``lost_figure_eight``."""
+    runs = table.groupby("run", sort=True).agg(min_height_m=("height_m", "min"), mean_thrust_kN=("thrust_kN", "mean"),
+                                               eta=("eta", "first"))
     runs["dip_m"] = runs["eta"] - (runs["min_height_m"] - h_min)
     exc = psi_excursions(table, rule.window_s)
     runs = runs.join(exc)
