@@ -31,7 +31,7 @@ from towkite.verify.certified import dip_summary, run_dips
 from towkite.verify.figure_eight import FigureEightRule, figure_eight_summary
 from towkite.verify.guarantee import clopper_pearson_lower
 from towkite.verify.labels import label_runs
-from towkite.verify.ledger import STATEMENT_FIELDS, Ledger, LedgerRow, claim_problem
+from towkite.verify.ledger import STATEMENT_FIELDS, Ledger, LedgerRow, claim_problem, parse_claim
 
 #: Campaign roles whose draws inform the design (training data, the η-sweep, validation of the network steps).
 DESIGN_ROLES = ("train", "sweep", "validation")
@@ -75,8 +75,8 @@ def check_fresh_draws(certificates: Mapping[str, Mapping[str, Any]], campaigns: 
     another certificate's campaign, but for the pairing its thrust claim names (the RNMPC on its first draws, the
     same way: :func:`_claim_problems`); it must not be spent in the ledger; and if the ledger registers statements
     on it, the certificate must be one of them (the same source, controller, t_c, noise, run length, runs, claim
-    and target): a
-    registered draw set flies only the statement it was registered for. Its campaign has role ``certificate``.
+    and target): a registered draw set flies only the statement it was registered for. Its campaign has role
+    ``certificate``.
     The ledger's registrations in the config's family must not exceed its budget.
 
     Parameters
@@ -291,20 +291,18 @@ def claim_trials(claim: str, table: pd.DataFrame, *, h_min: float, t_e: float, n
     ValueError
         A run of the wrong length, a thrust claim without its reference or with runs the certificate lacks.
     """
-    kind, _, number = claim.partition(":")
-    if kind in ("", "floor"):
-        floor = float(number) if kind == "floor" else 0.0
-        labels = label_runs(table, h_min=h_min - floor, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
+    kind, value = parse_claim(claim)
+    if kind in ("", "floor"):  # the floor's value lowers h_min; the satisfaction claim's is 0
+        labels = label_runs(table, h_min=h_min - value, window_s=None, t_e=t_e, n_steps=n_steps, campaign=campaign)
         return (labels["gamma"] > 0).rename("held")
-    if kind != "thrust" or reference is None:
-        raise ValueError(f"campaign {campaign}: claim {claim!r} needs the robust NMPC's table of the same draws"
-                         if kind == "thrust" else f"campaign {campaign}: unknown claim {claim!r}")
+    if reference is None:
+        raise ValueError(f"campaign {campaign}: claim {claim!r} needs the robust NMPC's table of the same draws")
     ours, theirs = (_mean_thrust(t, n_steps, c) for t, c in ((table, campaign), (reference, reference_campaign)))
     missing = theirs.index.difference(ours.index)
     if len(missing):
         raise ValueError(f"campaign {campaign} lacks runs {list(missing[:5])} that its reference "
                          f"{reference_campaign} flew; the pairing flies the certificate's first runs")
-    return (ours.loc[theirs.index] >= float(number) * theirs).rename("held")
+    return (ours.loc[theirs.index] >= value * theirs).rename("held")
 
 
 def _mean_thrust(table: pd.DataFrame, n_steps: int, campaign: str | None) -> pd.Series:

@@ -309,30 +309,46 @@ def _registration_problems(r: LedgerRow) -> list[str]:
     return problems
 
 
-def claim_problem(claim: str) -> str | None:
-    """What is wrong with a claim's text (:data:`CLAIMS`), or None for a valid one."""
+def parse_claim(claim: str) -> tuple[str, float]:
+    """A claim's kind (``""``, ``floor``, ``thrust``) and number (0 for ``""``), checked against :data:`CLAIMS`.
+
+    Raises
+    ------
+    ValueError
+        Naming the claim and what is wrong with it.
+    """
     if claim == "":
-        return None
+        return "", 0.0
     kind, _, number = claim.partition(":")
     if kind not in CLAIMS:
-        return (f"claim {claim!r} is not one of '' (h >= h_min), " + ", ".join(f"'{k}:<number>'" for k in CLAIMS))
+        raise ValueError(f"claim {claim!r} is not one of '' (h >= h_min), "
+                         + ", ".join(f"'{k}:<number>'" for k in CLAIMS))
     low, high = CLAIMS[kind]
     try:
         value = float(number)
     except ValueError:
-        return f"claim {claim!r}: {number!r} is not a number"
+        raise ValueError(f"claim {claim!r}: {number!r} is not a number") from None
     if not (math.isfinite(value) and low < value <= high):
-        return f"claim {claim!r}: {value} must lie in ({low:g}, {high:g}]"
+        raise ValueError(f"claim {claim!r}: {value} must lie in ({low:g}, {high:g}]")
+    return kind, value
+
+
+def claim_problem(claim: str) -> str | None:
+    """What is wrong with a claim's text (:func:`parse_claim`), or None for a valid one."""
+    try:
+        parse_claim(claim)
+    except ValueError as exc:
+        return str(exc)
     return None
 
 
 def describe_claim(claim: str) -> str:
     """A claim in words, for reports: ``h ≥ h_min``, ``h ≥ h_min − 1 m``, ``thrust ≥ 0.97 × RNMPC's``."""
-    kind, _, number = claim.partition(":")
+    kind, value = parse_claim(claim)
     if kind == "floor":
-        return f"h ≥ h_min − {float(number):g} m"
+        return f"h ≥ h_min − {value:g} m"
     if kind == "thrust":
-        return f"thrust ≥ {float(number):g} × RNMPC's"
+        return f"thrust ≥ {value:g} × RNMPC's"
     return "h ≥ h_min"
 
 
