@@ -103,11 +103,15 @@ def firmware_file(model, name):
     return f"{RESULTS}/firmware/{model}/{name}"
 
 
-def campaign_image(spec):
-    """The firmware image a HIL campaign flies: the network's build (float or Q15) for config firmware.campaign_link."""
+def network_image(spec, link):
+    """A campaign's network's firmware image (float, or Q15 for nnq) for ``link``: semihost or uart."""
     network = "firmware_q" if spec.controller == "nnq" else "firmware"
-    suffix = "_semihost" if config["firmware"]["campaign_link"] == "semihost" else ""
-    return firmware_file(spec.model, f"{network}{suffix}.elf")
+    return firmware_file(spec.model, f"{network}{'_semihost' if link == 'semihost' else ''}.elf")
+
+
+def campaign_image(spec):
+    """The firmware image a HIL campaign flies: its network's for config firmware.campaign_link."""
+    return network_image(spec, config["firmware"]["campaign_link"])
 
 
 def log_file(rule, *detail):
@@ -216,11 +220,10 @@ def equality_inputs(wildcards):
     """What a native campaign's equality proof reads: its table, its network's semihosting and UART images (float
     or Q15), and psat.json when it flies the backoff."""
     spec = CAMPAIGNS[wildcards.campaign]
-    network = "firmware_q" if spec.controller == "nnq" else "firmware"
     inputs = {
         "table": campaign_table(wildcards.campaign),
-        "semihost": firmware_file(spec.model, f"{network}_semihost.elf"),
-        "uart": firmware_file(spec.model, f"{network}.elf"),
+        "semihost": network_image(spec, "semihost"),
+        "uart": network_image(spec, "uart"),
     }
     if spec.eta == BACKOFF:
         inputs["psat"] = PSAT_JSON
