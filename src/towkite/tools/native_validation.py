@@ -47,7 +47,8 @@ def per_run(table: pd.DataFrame, h_min: float, rule: FigureEightRule) -> pd.Data
     runs["dip_m"] = runs["eta"] - (runs["min_height_m"] - h_min)
     exc = psi_excursions(table, rule.window_s)
     runs = runs.join(exc)
-    runs["lost_figure_eight"] = (runs["span_rad"] < rule.min_span_rad) | (runs["winding_rad"] > rule.max_winding_rad)
+    no_figure, looping = rule.lost(runs)
+    runs["lost_figure_eight"] = no_figure | looping
     return runs
 
 

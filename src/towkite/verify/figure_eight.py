@@ -57,6 +57,10 @@ class FigureEightRule:
         """The rule of config ``verification.figure_eight``."""
         return cls(float(section["window_s"]), float(section["min_span_rad"]), float(section["max_winding_rad"]))
 
+    def lost(self, excursions: pd.DataFrame) -> tuple[pd.Series, pd.Series]:
+        """Which runs never flew the figure and which looped, from :func:`psi_excursions`'s rows (booleans by run)."""
+        return excursions["span_rad"] < self.min_span_rad, excursions["winding_rad"] > self.max_winding_rad
+
     def as_config(self) -> dict[str, float]:
         """The rule as config ``verification.figure_eight`` holds it (:meth:`from_config` reads it back)."""
         return {"window_s": self.window_s, "min_span_rad": self.min_span_rad, "max_winding_rad": self.max_winding_rad}
@@ -107,8 +111,7 @@ def figure_eight_summary(df: pd.DataFrame, rule: FigureEightRule, listed: int = 
         ``min_span_rad`` and ``max_winding_rad`` over the campaign's runs [rad].
     """
     exc = psi_excursions(df, rule.window_s)
-    no_figure = exc["span_rad"] < rule.min_span_rad
-    looping = exc["winding_rad"] > rule.max_winding_rad
+    no_figure, looping = rule.lost(exc)
     lost = no_figure | looping
     return {"lost": int(lost.sum()), "no_figure": int(no_figure.sum()), "looping": int(looping.sum()),
             "runs": int(len(exc)), "lost_runs": [int(r) for r in exc.index[lost.to_numpy()][:listed]],
