@@ -62,9 +62,9 @@ bench: setup
 	$(BIN)/python -m towkite.tools.bench_nn --config config/config.yaml --out $(BENCH)/nn.json \
 	  $$( [ -f $(MODELS)/nn_eta0/model.pt ] && echo --model $(MODELS)/nn_eta0/model.pt )
 	$(BIN)/python -m towkite.tools.bench_hil --config config/config.yaml --out $(BENCH)/hil_link.json \
-	  $$( [ -f $(MODELS)/nn_eta_d2/weights.json ] && echo --weights $(MODELS)/nn_eta_d2/weights.json )
+	  $$( [ -f $(MODELS)/nn_eta_d3/weights.json ] && echo --weights $(MODELS)/nn_eta_d3/weights.json )
 	$(BIN)/python -m towkite.tools.bench_native --config config/config.yaml --out $(BENCH)/native.json \
-	  $$( [ -f $(MODELS)/nn_eta_d2/weights.json ] && echo --weights $(MODELS)/nn_eta_d2/weights.json )
+	  $$( [ -f $(MODELS)/nn_eta_d3/weights.json ] && echo --weights $(MODELS)/nn_eta_d3/weights.json )
 
 clean:
 	rm -rf $(RESULTS) .snakemake

@@ -83,7 +83,7 @@ campaigns:
   val_nn_eta_d1:              {controller: nn, model: nn_eta_d1, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 4000, duration: 70.0, draw_set: validation, shards: 8, role: validation, source: host}
   val_nn_eta_d2:              {controller: nn, model: nn_eta_d2, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 1000, duration: 70.0, draw_set: validation_2, shards: 2, role: validation, source: host}
   # the deployed step-3 network's firmware computation on 20,000 fresh validation runs (the figure-eight target)
-  val_native_nn_eta_d3:       {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 20000, duration: 70.0, draw_set: validation_5, shards: 10, role: validation}
+  val_native_nn_eta_d3:       {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 20000, duration: 70.0, draw_set: validation_5, shards: 5, role: validation}
   nn_eta_tc150:               {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   nn_eta_tc100:               {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   nn_eta_tc50:                {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
@@ -91,9 +91,9 @@ campaigns:
   nn_eta_tc150_noise030:      {controller: nn, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.03, runs: 60, duration: 70.0, draw_set: test, shards: 2, role: test, source: host}
   # the certificates: the deployed network's firmware computation natively (each proved equal to the images under
   # QEMU on its first runs), once, each on draws nothing else has seen; the RNMPC on the first 100 of the 150 ms draws
-  cert_native_150:            {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 20000, duration: 70.0, draw_set: cert_native_150_1, shards: 10, role: certificate}
-  cert_native_100:            {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 5000, duration: 70.0, draw_set: cert_native_100_1, shards: 4, role: certificate}
-  cert_native_50:             {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 5000, duration: 70.0, draw_set: cert_native_50_1, shards: 4, role: certificate}
+  cert_native_150:            {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 20000, duration: 70.0, draw_set: cert_native_150_1, shards: 5, role: certificate}
+  cert_native_100:            {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.1, noise_std: 0.01, runs: 5000, duration: 70.0, draw_set: cert_native_100_1, shards: 2, role: certificate}
+  cert_native_50:             {controller: nn, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.05, noise_std: 0.01, runs: 5000, duration: 70.0, draw_set: cert_native_50_1, shards: 2, role: certificate}
   cert_native_q15:            {controller: nnq, source: native, model: nn_eta_d3, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 2000, duration: 70.0, draw_set: cert_native_q15_1, shards: 2, role: certificate}
   pair_rnmpc_150:             {controller: rnmpc, eta: backoff, t_c: 0.15, noise_std: 0.01, runs: 100, duration: 70.0, draw_set: cert_native_150_1, shards: 4, role: pairing, source: host}
   hil_nn_eta0_tc150:          {controller: nn, source: hil, model: nn_eta0, eta: 0.0, t_c: 0.15, noise_std: 0.01, runs: 60, duration: 70.0, draw_set: test, shards: 4, role: test}

@@ -4,6 +4,7 @@ import os
 import stat
 
 import pandas as pd
+import pytest
 
 from towkite.artifacts import write_json_atomic, write_parquet_atomic
 
@@ -56,3 +57,35 @@ def test_a_table_of_many_chunks_is_written_as_the_file_its_frame_gives(tmp_path)
     write_parquet_atomic(frame, tmp_path / "frame.parquet", {"r": "all"})
     write_parquet_atomic(joined, tmp_path / "joined.parquet", {"r": "all"})
     assert (tmp_path / "joined.parquet").read_bytes() == (tmp_path / "frame.parquet").read_bytes()
+
+
+def test_tables_written_one_at_a_time_give_the_file_of_their_concatenation(tmp_path):
+    """rule merge writes a campaign's shards one after another (write_parquet_stream_atomic): the file is byte for
+    byte the one their joined table and their frame give, across row-group and part boundaries, with a part that
+    ends exactly on a row group and an empty part; no tables is an error."""
+    import numpy as np
+    import pyarrow as pa
+
+    from towkite.artifacts import ROW_GROUP_ROWS, read_parquet_checked, read_table_checked, write_parquet_stream_atomic
+
+    n = 2 * ROW_GROUP_ROWS + 300_000
+    frame = pd.DataFrame({"run": np.arange(n) // 1400, "t": (np.arange(n) % 1400) * 0.05,
+                          "status": np.where(np.arange(n) % 3 == 0, "Solve_Succeeded", "")})
+    cuts = (0, 400_000, 400_000, ROW_GROUP_ROWS, 1_900_000, n)
+    for i, (a, b) in enumerate(zip(cuts, cuts[1:])):
+        write_parquet_atomic(frame.iloc[a:b].reset_index(drop=True), tmp_path / f"part{i}.parquet", {"r": i})
+    parts = [tmp_path / f"part{i}.parquet" for i in range(len(cuts) - 1)]
+    write_parquet_atomic(frame, tmp_path / "frame.parquet", {"r": "all"})
+    rows = write_parquet_stream_atomic((read_table_checked(p) for p in parts), tmp_path / "stream.parquet",
+                                       {"r": "all"})
+    assert rows == n
+    assert (tmp_path / "stream.parquet").read_bytes() == (tmp_path / "frame.parquet").read_bytes()
+    joined = pa.concat_tables([read_table_checked(p) for p in parts])
+    write_parquet_atomic(joined, tmp_path / "joined.parquet", {"r": "all"})
+    assert (tmp_path / "joined.parquet").read_bytes() == (tmp_path / "stream.parquet").read_bytes()
+    small = frame.iloc[:10].reset_index(drop=True)
+    write_parquet_atomic(small, tmp_path / "small.parquet")
+    write_parquet_stream_atomic([read_table_checked(tmp_path / "small.parquet")], tmp_path / "small2.parquet")
+    pd.testing.assert_frame_equal(read_parquet_checked(tmp_path / "small2.parquet"), small)
+    with pytest.raises(ValueError, match="no tables to write"):
+        write_parquet_stream_atomic([], tmp_path / "none.parquet")

@@ -14,10 +14,13 @@ from towkite.artifacts import read_parquet_checked, write_json_atomic
 from towkite.campaign import CampaignSpec, simulate_shard
 from towkite.config_yaml import load_config_file
 from towkite.verify.backoff import read_backoff
-from towkite.verify.equality import EqualityError, prove_equality
+from towkite.verify.equality import EqualityError, prove_equality, proving_campaigns
 
-#: The smoke config's native campaigns: the deployed network, float and Q15.
-NATIVE = ("val_native_nn_eta_d2", "val_native_nnq_eta_d2")
+#: The smoke config's native campaigns with a proof of their own: the float certificate's and the Q15 validation's
+#: (no certificate flies the Q15 build); the float validation stands on the certificate's proof.
+NATIVE = ("cert_native", "val_native_nnq_eta_d2")
+#: A native campaign that stands on another's proof (the same computation), and that one.
+SHARED = ("val_native_nn_eta_d2", "cert_native")
 
 
 @pytest.fixture(scope="module")
@@ -69,9 +72,9 @@ def test_a_proof_is_only_for_a_native_campaign_and_within_its_runs(smoke_run, sm
     spec = smoke_config["campaigns"][hil]
     with pytest.raises(ValueError, match="has source: hil; only a native campaign has one"):
         prove_equality({**smoke_config, "campaigns": {hil: spec}}, hil, None, _images(smoke_run, spec), {})
-    native = smoke_config["campaigns"][NATIVE[0]]
+    native = smoke_config["campaigns"][NATIVE[1]]
     with pytest.raises(ValueError, match=r"4 runs on the uart link; give 0 to 3 \(firmware.equality\)"):
-        prove_equality({**smoke_config, "campaigns": {NATIVE[0]: native}}, NATIVE[0], None, {}, {"uart": 4})
+        prove_equality({**smoke_config, "campaigns": {NATIVE[1]: native}}, NATIVE[1], None, {}, {"uart": 4})
 
 
 def test_what_a_native_campaign_may_fly_and_what_its_shard_needs():
@@ -100,7 +103,35 @@ def test_the_guarantee_reads_the_equality_proofs(smoke_copy, run_snakemake):
                         "config/smoke.yaml", "--forcerun", "guarantee").stdout
     block = out[out.index("rule guarantee:"):]
     inputs = re.search(r"^\s+input: (.*)$", block, re.M).group(1).split(", ")
-    assert {f"results/verification/equality/{c}.json" for c in NATIVE} <= set(inputs)
+    proofs = {i for i in inputs if i.startswith("results/verification/equality/")}
+    assert proofs == {f"results/verification/equality/{c}.json" for c in NATIVE}
+
+
+def test_a_validation_flying_a_certificates_computation_stands_on_its_proof(smoke_run, smoke_config):
+    """The float validation flies the certificate's network, build, t_c, noise and run length: it has no proof of its
+    own, and guarantee.json names the one it stands on; the Q15 validation, which no certificate flies, has its own."""
+    equality = smoke_run / "results" / "verification" / "equality"
+    assert sorted(p.stem for p in equality.glob("*.json")) == sorted(NATIVE)
+    guarantee = json.loads((smoke_run / "results" / "verification" / "guarantee.json").read_text())
+    assert guarantee["equality_proofs"] == {"cert_native": "cert_native", SHARED[0]: SHARED[1],
+                                            "val_native_nnq_eta_d2": "val_native_nnq_eta_d2"}
+
+
+def test_which_proof_a_native_campaign_stands_on():
+    base = {"eta": "backoff", "t_c": 0.15, "noise_std": 0.01, "runs": 20, "duration": 70.0, "shards": 1,
+            "source": "native", "controller": "nn", "model": "m"}
+    specs = {"cert_a": {**base, "draw_set": "a", "role": "certificate"},
+             "cert_b": {**base, "draw_set": "b", "role": "certificate", "runs": 5},
+             "val": {**base, "draw_set": "v", "role": "validation", "runs": 200, "eta": 3.0},
+             "val_q": {**base, "draw_set": "v", "role": "validation", "controller": "nnq"},
+             "val_100": {**base, "draw_set": "v", "role": "validation", "t_c": 0.1},
+             "val_other": {**base, "draw_set": "v", "role": "validation", "model": "n"},
+             "host": {**base, "draw_set": "h", "role": "validation", "source": "host"}}
+    campaigns = {name: CampaignSpec.from_config(name, spec) for name, spec in specs.items()}
+    assert proving_campaigns(campaigns, ["cert_a", "cert_b"]) == {
+        "cert_a": "cert_a", "cert_b": "cert_b", "val": "cert_a", "val_q": "val_q", "val_100": "val_100",
+        "val_other": "val_other"}
+    assert proving_campaigns(campaigns, [])["val"] == "val"
 
 
 def test_a_proof_that_proves_nothing_stops_the_certification(smoke_copy, run_snakemake):

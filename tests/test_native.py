@@ -6,6 +6,8 @@ of two tables is named."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -14,7 +16,14 @@ from towkite import compiled
 from towkite.campaign import kite_model, simulate_shard_natively, simulate_shard_with
 from towkite.config_yaml import load_config_file
 from towkite.embedded.firmware import HostFirmware
-from towkite.embedded.native import NativeFeedback, NativeLoop, build_native_library, first_difference
+from towkite.embedded.native import (
+    NativeFeedback,
+    NativeLoop,
+    build_native_library,
+    cached_native_library,
+    first_difference,
+    native_library_key,
+)
 from towkite.sim.closed_loop import LoopTiming, initial_estimate
 from towkite.sim.draws import DrawBoxes, draw_run
 from towkite.sim.plant import true_thrust_and_height
@@ -183,6 +192,29 @@ def test_loops_on_an_equal_kite_share_one_set_up(smoke_config, host_libraries):
     assert second._lib is first._lib
     with pytest.raises(ValueError, match="has no native_fly_runs: build the host library with build_native_library"):
         _native_loop(smoke_config, first._plant.library._name)  # a library, but not the loop's
+
+
+def test_the_cached_library_is_built_once_per_network_and_build_and_equals_a_fresh_one(smoke_run, smoke_config,
+                                                                                      host_libraries, tmp_path):
+    """The shards' library comes from the cache: a second call returns the same file without building it; the Q15
+    build, another network's sources or a changed generated file are other keys; the cached library flies the rows
+    of a freshly built one."""
+    model = smoke_config["firmware"]["models"][0]
+    firmware, gen = smoke_run / "firmware", smoke_run / "results" / "firmware" / model / "gen"
+    first = cached_native_library(firmware, gen, root=tmp_path / "cache")
+    built_at = first.stat().st_mtime_ns
+    assert cached_native_library(firmware, gen, root=tmp_path / "cache") == first
+    assert first.stat().st_mtime_ns == built_at  # reused, not rebuilt
+    assert native_library_key(firmware, gen, fixed=True) != native_library_key(firmware, gen)
+    assert not list(first.parent.glob(".build-*"))  # the build folder is gone
+    changed = tmp_path / "gen"
+    shutil.copytree(gen, changed)
+    (changed / "nn_weights.h").write_text((changed / "nn_weights.h").read_text() + "\n/* another network */\n")
+    assert native_library_key(firmware, changed) != native_library_key(firmware, gen)
+    draws, x0_hats, timing, metas = _probe_runs(smoke_config)
+    tables = [_native_loop(smoke_config, lib).fly_frame(draws, x0_hats, timing, 0.01, metas)
+              for lib in (first, host_libraries[model, False])]
+    assert first_difference(*tables) is None, first_difference(*tables)
 
 
 def test_a_measurement_the_firmware_refuses_is_refused(host_firmware):

@@ -6,11 +6,12 @@ digest of the footer, a top-level ``"sha256"`` in JSON. The readers here verify 
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Callable
 
@@ -102,6 +103,72 @@ def _write_row_groups(table: Any, path: Path) -> None:
     with pq.ParquetWriter(path, table.schema, **PARQUET_WRITE_OPTIONS) as writer:
         for start in range(0, table.num_rows, ROW_GROUP_ROWS):
             writer.write_table(table.slice(start, ROW_GROUP_ROWS).combine_chunks(), row_group_size=ROW_GROUP_ROWS)
+
+
+def write_parquet_stream_atomic(tables: Iterable[Any], path: str | os.PathLike,
+                                metadata: dict[str, Any] | None = None) -> int:
+    """Write the concatenation of ``tables`` to ``path`` as :func:`write_parquet_atomic` writes
+    ``pyarrow.concat_tables(tables)``: the same file, byte for byte, holding one input table and one row group at a
+    time, not the whole table.
+
+    Parameters
+    ----------
+    tables : iterable of pyarrow.Table
+        The parts in order (e.g. a generator reading a campaign's shards one by one), each with the fields of the
+        first; the file's schema metadata is the first part's (a concatenation's), ``metadata`` added.
+    path : path
+        Destination.
+    metadata : dict, optional
+        As :func:`write_parquet_atomic`'s.
+
+    Returns
+    -------
+    int
+        The rows written.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    parts = iter(tables)
+    first = next(parts, None)
+    if first is None:
+        raise ValueError(f"no tables to write to {path}")
+    rest = [first]
+    for table in parts:  # an empty table is written as write_table writes it: buffer until a row exists
+        rest.append(table)
+        if first.num_rows or table.num_rows:
+            break
+    if not sum(t.num_rows for t in rest):
+        write_parquet_atomic(pa.concat_tables([*rest, *parts]), path, metadata)
+        return 0
+    digest = PARQUET_DIGEST_KEY.encode()
+    schema_metadata = {k: v for k, v in (first.schema.metadata or {}).items() if k != digest}
+    if metadata:
+        schema_metadata.update({k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode()
+                                for k, v in metadata.items()})
+    schema = seal_schema(first.schema.with_metadata(schema_metadata))
+    path = Path(path)
+    tmp = _temp_beside(path)
+    rows = 0
+    try:
+        with pq.ParquetWriter(tmp, schema, **PARQUET_WRITE_OPTIONS) as writer:
+            pending: list[Any] = []
+            count = 0
+            for table in itertools.chain(rest, parts):
+                pending.append(table.replace_schema_metadata(schema.metadata))
+                count += table.num_rows
+                while count >= ROW_GROUP_ROWS:  # write_table's row groups: ROW_GROUP_ROWS rows, one chunk a column
+                    block = pa.concat_tables(pending)
+                    writer.write_table(block.slice(0, ROW_GROUP_ROWS).combine_chunks(), row_group_size=ROW_GROUP_ROWS)
+                    pending, count = [block.slice(ROW_GROUP_ROWS)], count - ROW_GROUP_ROWS
+                    rows += ROW_GROUP_ROWS
+            if count:
+                writer.write_table(pa.concat_tables(pending).combine_chunks(), row_group_size=ROW_GROUP_ROWS)
+                rows += count
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return rows
 
 
 def read_parquet_metadata(path: str | os.PathLike, key: str) -> Any | None:

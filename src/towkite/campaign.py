@@ -342,15 +342,13 @@ def simulate_shard_natively(config: dict, campaign: str, shard: int, firmware_li
 
 def _simulate_natively(config: dict, campaign: str, shard: int, native: tuple[str | Path, str | Path], backoff,
                        runs: list[int] | None) -> pd.DataFrame:
-    """A native campaign's shard: its network's host library built in a temporary directory, then flown."""
-    import tempfile
-
-    from towkite.embedded.native import build_native_library
+    """A native campaign's shard: its network's host library from the compiled-library cache (built there once per
+    network and build, :func:`towkite.embedded.native.cached_native_library`), then flown."""
+    from towkite.embedded.native import cached_native_library
 
     fixed = config["campaigns"][campaign]["controller"] == "nnq"
-    with tempfile.TemporaryDirectory(prefix="towkite-native-") as tmp:
-        library = build_native_library(native[0], native[1], tmp, fixed=fixed)
-        return simulate_shard_natively(config, campaign, shard, library, backoff, runs)
+    library = cached_native_library(native[0], native[1], fixed=fixed)
+    return simulate_shard_natively(config, campaign, shard, library, backoff, runs)
 
 
 def draw_boxes(spec: CampaignSpec, draws: dict) -> DrawBoxes:

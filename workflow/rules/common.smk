@@ -18,6 +18,7 @@ from towkite.report.settings import report_settings
 from towkite.scripting import imported_sources
 from towkite.sim.dependencies import SIMULATOR_VERSION, campaign_dependencies, campaign_sections
 from towkite.verify.certificates import check_certification, check_fresh_draws
+from towkite.verify.equality import proving_campaigns
 from towkite.verify.ledger import read_ledger
 from towkite.verify.settings import VerificationSettings
 
@@ -47,11 +48,16 @@ DIP_CAMPAIGNS = tuple(VERIFICATION.certified["dip_campaigns"])
 VALIDATION_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.role == "validation")
 #: What every HIL session reads from the config (towkite.embedded.session.HilSettings).
 HIL_SETTINGS = {k: config["firmware"][k] for k in HilSettings.CONFIG_KEYS}
-#: Campaigns that fly the firmware's C natively: each has its equality proof against the images under QEMU.
+#: Campaigns that fly the firmware's C natively: each stands on an equality proof against the images under QEMU.
 NATIVE_CAMPAIGNS = tuple(name for name, spec in CAMPAIGNS.items() if spec.source == "native")
 #: The campaigns the certificates fly (each once: statements on the same runs share it), and the RNMPC pairings
 #: their thrust claims compare with.
 CERTIFICATE_CAMPAIGNS = tuple(dict.fromkeys(e["campaign"] for e in VERIFICATION.certificates.values()))
+#: Native campaign -> the campaign whose proof it stands on: a certificate's own; a validation's, a certificate
+#: campaign's that flies the same computation (towkite.verify.equality.proving_campaigns), else its own.
+PROVEN_BY = proving_campaigns(CAMPAIGNS, CERTIFICATE_CAMPAIGNS)
+#: The native campaigns with an equality proof of their own (rule equality_proof).
+PROVED_CAMPAIGNS = tuple(dict.fromkeys(PROVEN_BY.values()))
 PAIRING_CAMPAIGNS = tuple(
     dict.fromkeys(e["reference"] for e in VERIFICATION.certificates.values() if e.get("reference"))
 )

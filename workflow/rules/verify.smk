@@ -59,9 +59,12 @@ rule equality_proof:
 rule guarantee:
     input:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
-        # the native validations (and certificates) stand on their equality proofs, which it checks
+        # the native validations and certificates stand on equality proofs (PROVEN_BY), which it checks
         equality=[
-            equality_proof_file(c) for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS
+            equality_proof_file(p)
+            for p in dict.fromkeys(
+                PROVEN_BY[c] for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS
+            )
         ],
         certificates=[campaign_table(c) for c in CERTIFICATE_CAMPAIGNS],
         # the robust NMPC on a certificate's first draws, which its thrust claim compares with
@@ -99,6 +102,7 @@ rule guarantee:
         validation=list(VALIDATION_CAMPAIGNS),
         certificate_campaigns=list(CERTIFICATE_CAMPAIGNS),
         pairings=list(PAIRING_CAMPAIGNS),
+        proven_by={c: PROVEN_BY[c] for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS},
         networks={c: network_of(c) for c in CERTIFICATE_CAMPAIGNS},
         weights={c: weights_of(c) for c in CERTIFICATE_CAMPAIGNS},
         # the section hashes each table must record (towkite.sim.dependencies)
@@ -125,4 +129,4 @@ rule guarantee:
 
 
 ALL_TARGETS.extend([PSAT_JSON, PSAT_PNG, GUARANTEE_JSON, DIPS_PNG])
-ALL_TARGETS.extend(equality_proof_file(c) for c in NATIVE_CAMPAIGNS)
+ALL_TARGETS.extend(equality_proof_file(c) for c in PROVED_CAMPAIGNS)

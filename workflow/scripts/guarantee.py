@@ -22,11 +22,19 @@ evaluated = dict(zip(smk.params.certificate_campaigns, smk.input.certificates, s
 evaluated.update(zip(smk.params.validation, smk.input.validation, strict=True))
 pairings = dict(zip(smk.params.pairings, smk.input.pairings, strict=True))
 psat = read_json_checked(smk.input.psat, "rule fit_psat", required=("eta", "rule"))
-for path in smk.input.equality:  # a native table counts only with its equality proof (towkite.verify.equality)
+proofs = {}
+for path in smk.input.equality:  # a native table counts only with an equality proof (towkite.verify.equality)
     proof = read_json_checked(path, "rule equality_proof", required=("campaign", "equal", "runs"))
     if proof["campaign"] not in evaluated or proof["equal"] is not True or int(proof["runs"]["semihost"]) < 1:
         raise ValueError(f"{path} proves nothing for a campaign of this certification ({proof['campaign']!r}, "
                          f"equal {proof['equal']!r}, runs {proof['runs']!r}); rerun rule equality_proof")
+    proofs[proof["campaign"]] = path
+for campaign, prover in smk.params.proven_by.items():  # each native campaign's proof: its own or its certificate's
+    if prover not in proofs:
+        raise ValueError(f"native campaign {campaign!r} stands on the equality proof of {prover!r}, which is not among "
+                         f"the inputs {sorted(proofs)}; rerun rule equality_proof")
+    if prover != campaign:
+        log.info("%s stands on the equality proof of %s (the same computation)", campaign, prover)
 
 def _backoff(campaign):
     # the η a backoff campaign must have flown: psat.json's
@@ -74,6 +82,8 @@ for cert in extra["certificates"]:
         log.warning("certificate %s differs from its ledger result (row %d): %d violated, the ledger says %d",
                     cert["name"], cert["ledger_result"]["row"], cert["runs"] - cert["satisfied"],
                     cert["ledger_result"]["violated"])
+# which equality proof each native campaign stands on (towkite.verify.equality.proving_campaigns)
+extra["equality_proofs"] = dict(sorted(smk.params.proven_by.items()))
 plot_dips(psat, extra, smk.output.png)
 guarantee_from_files(
     dict(zip(names, paths)),

@@ -37,6 +37,9 @@ __all__ = ["build_firmware", "image_sha256", "firmware_size", "stack_high_water"
 
 #: The firmware's C sources compiled into the host library (with the generated ``ekf_model.c``).
 HOST_SOURCES = ("ekf.c", "nn_f32.c", "nn_q15.c", "controller.c", "node.c", "fastmath.c", "crc16.c")
+#: The host build's flags (:func:`build_host_library`) but the network's selection, includes and files.
+HOST_CFLAGS = ("-shared", "-fPIC", "-O2", "-std=c11", "-ffp-contract=off", "-fno-fast-math",
+               "-fsingle-precision-constant", "-Wdouble-promotion", "-Werror=double-promotion", "-DHOST_BUILD")
 #: Footprint target (≤ 16 kB) in bytes. Convention: 1 kB = 1000 B, as in the report and the paper's 51.32 kB
 #: (``paper_total_bytes`` = :data:`towkite.paper.FOOTPRINT_BYTES`).
 FOOTPRINT_TARGET_BYTES = 16_000
@@ -393,10 +396,8 @@ def build_host_library(source_dir: Path | str, gen_dir: Path | str, out_dir: Pat
     out_dir.mkdir(parents=True, exist_ok=True)
     lib = out_dir / ("libtowkite_fw_q.so" if fixed else "libtowkite_fw.so")
     srcs = [str(src / s) for s in HOST_SOURCES] + [str(gen_dir / "ekf_model.c")] + [str(s) for s in extra_sources]
-    cmd = [gcc, "-shared", "-fPIC", "-O2", "-std=c11", "-ffp-contract=off", "-fno-fast-math",
-           "-fsingle-precision-constant", "-Wdouble-promotion", "-Werror=double-promotion", "-DHOST_BUILD",
-           f"-DNN_FIXED={int(bool(fixed))}", "-include", str(src / "fastmath.h"), f"-I{src}", f"-I{gen_dir}",
-           "-o", str(lib), *srcs, "-lm"]
+    cmd = [gcc, *HOST_CFLAGS, f"-DNN_FIXED={int(bool(fixed))}", "-include", str(src / "fastmath.h"), f"-I{src}",
+           f"-I{gen_dir}", "-o", str(lib), *srcs, "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise FirmwareBuildError(f"host build failed:\n{proc.stderr[-3000:]}")

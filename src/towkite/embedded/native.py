@@ -26,6 +26,10 @@ columns left out).
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import os
+import shutil
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,7 +41,7 @@ import numpy as np
 import pandas as pd
 
 from towkite import compiled
-from towkite.embedded.firmware import HostFirmware, build_host_library
+from towkite.embedded.firmware import HOST_CFLAGS, HostFirmware, build_host_library
 from towkite.embedded.protocol import STATE_DIM, STEP_Y_ABS_MAX_RAD
 from towkite.model import KiteModel
 from towkite.sim.closed_loop import LoopTiming, run_frame, runs_frame
@@ -45,7 +49,8 @@ from towkite.sim.control import FeedbackOutput
 from towkite.sim.draws import RunDraw
 from towkite.sim.plant import plant_step_function, thrust_height_function
 
-__all__ = ["NativeFeedback", "NativeLoop", "build_native_library", "first_difference"]
+__all__ = ["NativeFeedback", "NativeLoop", "build_native_library", "cached_native_library", "first_difference",
+           "native_library_key"]
 
 #: The closed loop around the firmware's node_step, a host-only unit of the library :func:`build_native_library` builds.
 LOOP_SOURCE = Path(__file__).with_name("csrc") / "native_loop.c"
@@ -134,6 +139,39 @@ def build_native_library(source_dir: Path | str, gen_dir: Path | str, out_dir: P
     """The firmware's host library (:func:`towkite.embedded.firmware.build_host_library`, float or ``fixed`` Q15)
     with the closed loop ``native_fly_runs`` (``csrc/native_loop.c``, the same flags) that :class:`NativeLoop` calls."""
     return build_host_library(source_dir, gen_dir, out_dir, fixed=fixed, extra_sources=(LOOP_SOURCE,))
+
+
+def native_library_key(source_dir: Path | str, gen_dir: Path | str, *, fixed: bool = False) -> str:
+    """SHA-256 of what :func:`build_native_library` compiles: every file of the firmware's ``src/`` and of
+    ``gen_dir`` (names and bytes), the loop's source, the host flags and the network's selection."""
+    h = hashlib.sha256()
+    for label, folder in (("src", Path(source_dir) / "src"), ("gen", Path(gen_dir))):
+        for path in sorted(p for p in folder.iterdir() if p.is_file()):
+            data = path.read_bytes()
+            h.update(f"\0{label}/{path.name}\0{len(data)}\0".encode() + data)
+    h.update(LOOP_SOURCE.read_bytes())
+    h.update(("\0" + " ".join(HOST_CFLAGS) + f"\0NN_FIXED={int(bool(fixed))}").encode())
+    return h.hexdigest()
+
+
+def cached_native_library(source_dir: Path | str, gen_dir: Path | str, *, fixed: bool = False,
+                          root: Path | str | None = None) -> Path:
+    """:func:`build_native_library`'s library in the compiled-library cache (:func:`towkite.compiled.cache_dir`, or
+    ``root``), built once per :func:`native_library_key`: the shards of a campaign, and the campaigns flying the same
+    network, load one build instead of compiling it each (1.3 s a shard here). Built in a temporary folder beside it
+    and renamed into place, so a concurrent job never loads a partial library.
+    """
+    folder = Path(root or compiled.cache_dir()) / "native" / native_library_key(source_dir, gen_dir, fixed=fixed)
+    lib = folder / ("libtowkite_fw_q.so" if fixed else "libtowkite_fw.so")
+    if lib.is_file():
+        return lib
+    folder.mkdir(parents=True, exist_ok=True)
+    build = Path(tempfile.mkdtemp(prefix=".build-", dir=folder))
+    try:
+        os.replace(build_native_library(source_dir, gen_dir, build, fixed=fixed), lib)
+    finally:
+        shutil.rmtree(build, ignore_errors=True)
+    return lib
 
 
 @dataclass(frozen=True, eq=False)

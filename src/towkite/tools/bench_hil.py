@@ -6,7 +6,7 @@ and records per link the wall time and the CPU time (host and QEMU together) per
 whether the two tables agree (every column but ``solve_s`` to the bit). Usage::
 
     python -m towkite.tools.bench_hil --config config/config.yaml --out results/bench/hil_link.json \
-        [--weights results/models/nn_eta_d2/weights.json] [--runs 3] [--duration 70] [--firmware-src firmware]
+        [--weights results/models/nn_eta_d3/weights.json] [--runs 3] [--duration 70] [--firmware-src firmware]
 """
 
 from __future__ import annotations

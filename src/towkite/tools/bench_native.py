@@ -11,7 +11,7 @@ rounds, the loops alternating), the native loop's ratios to the other two agains
 to the bit). Usage::
 
     python -m towkite.tools.bench_native --config config/config.yaml --out results/bench/native.json \\
-        [--weights results/models/nn_eta_d2/weights.json] [--runs 60] [--hil-runs 4] [--rounds 3]
+        [--weights results/models/nn_eta_d3/weights.json] [--runs 60] [--hil-runs 4] [--rounds 3]
 """
 
 from __future__ import annotations

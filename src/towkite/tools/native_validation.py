@@ -16,7 +16,6 @@ The draws are validation draws: what this explores or tunes is never a certifica
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import pandas as pd
 from towkite.artifacts import write_json_atomic, write_parquet_atomic
 from towkite.campaign import simulate_shard_natively
 from towkite.config_yaml import load_config_file
-from towkite.embedded.native import build_native_library
+from towkite.embedded.native import cached_native_library
 from towkite.provenance import machine_info
 from towkite.sim.draws import DrawBoxes, draw_run, draw_set_key
 from towkite.verify.backoff import read_backoff
@@ -119,12 +118,11 @@ def main(argv: list[str] | None = None) -> dict:
             "shards": -(-args.runs // CHUNK_RUNS), "role": "validation", "source": "native"}
     config = {**config, "campaigns": {"native_validation": spec}}
     start, rows = time.perf_counter(), []
-    with tempfile.TemporaryDirectory(prefix="towkite-native-") as tmp:
-        library = build_native_library(args.firmware_src, args.gen, tmp, fixed=args.q15)
-        for shard in range(spec["shards"]):
-            rows.append(per_run(simulate_shard_natively(config, "native_validation", shard, library), h_min, rule))
-            print(f"chunk {shard + 1}/{spec['shards']}: {sum(len(r) for r in rows)} runs, "
-                  f"{time.perf_counter() - start:.0f} s", flush=True)
+    library = cached_native_library(args.firmware_src, args.gen, fixed=args.q15)
+    for shard in range(spec["shards"]):
+        rows.append(per_run(simulate_shard_natively(config, "native_validation", shard, library), h_min, rule))
+        print(f"chunk {shard + 1}/{spec['shards']}: {sum(len(r) for r in rows)} runs, "
+              f"{time.perf_counter() - start:.0f} s", flush=True)
     runs = pd.concat(rows).sort_index()
     if args.runs_out:  # with each run's initial state and glide ratio, for finding where the losses start
         draws = [draw_run(config["seed"], args.draw_set, int(r), DrawBoxes.from_config(config["draws"]))

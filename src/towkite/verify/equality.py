@@ -7,11 +7,15 @@ runs flown by the semihosting image under QEMU, and its first ``uart_runs`` by t
 must give the native table's rows exactly (every column but ``solve_s``; floats by their bits). A row that differs
 fails the proof, naming the first differing run, step and columns (:class:`EqualityError`); the certification stage
 takes the proofs as inputs, so it stops there.
+
+Every certificate's campaign has its own proof, on its own draws. A native campaign that is no certificate's (a
+validation) stands on the proof of a certificate campaign that flies the same computation (:data:`COMPUTATION_KEYS`,
+:func:`proving_campaigns`), which proves the build it flies; only without one does it get a proof of its own.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -20,10 +24,14 @@ import pandas as pd
 from towkite.campaign import CampaignSpec, simulate_shard
 from towkite.embedded.native import first_difference
 
-__all__ = ["LINKS", "EqualityError", "prove_equality"]
+__all__ = ["LINKS", "EqualityError", "prove_equality", "proving_campaigns"]
 
 #: The two links the proof flies, in order: the semihosting image (the campaigns' link), then the UART image.
 LINKS = ("semihost", "uart")
+
+#: What makes two native campaigns fly the same computation on runs of the same kind: the same host build (network
+#: and float or Q15), control period, noise and run length. Their draws, η and run count are data, not code.
+COMPUTATION_KEYS = ("controller", "model", "t_c", "noise_std", "duration")
 
 
 class EqualityError(RuntimeError):
@@ -93,4 +101,34 @@ def prove_equality(config: Mapping[str, Any], campaign: str, table: pd.DataFrame
                                 "native loop does not compute what the image computes, so its runs certify nothing; "
                                 "find the cause (towkite.embedded.native, the host build's flags) before flying")
         out["rows"][link] = len(native)
+    return out
+
+
+def proving_campaigns(campaigns: Mapping[str, CampaignSpec], certificate_campaigns: Iterable[str]) -> dict[str, str]:
+    """For each native campaign, the campaign whose equality proof it stands on.
+
+    Parameters
+    ----------
+    campaigns : mapping
+        Campaign name → its spec (every campaign of the config; the native ones are mapped).
+    certificate_campaigns : iterable of str
+        The campaigns the certificates fly.
+
+    Returns
+    -------
+    dict
+        Native campaign → itself if a certificate flies it or no native certificate campaign flies the same
+        computation (:data:`COMPUTATION_KEYS`), else the first such certificate campaign (in the order given).
+    """
+    certificates = [c for c in certificate_campaigns if campaigns[c].source == "native"]
+
+    def computation(name: str) -> tuple:
+        return tuple(getattr(campaigns[name], key) for key in COMPUTATION_KEYS)
+
+    out = {}
+    for name, spec in campaigns.items():
+        if spec.source != "native":
+            continue
+        same = [c for c in certificates if computation(c) == computation(name)]
+        out[name] = name if name in certificates or not same else same[0]
     return out
