@@ -38,7 +38,7 @@ from towkite.embedded.protocol import (
     encode_step,
 )
 from towkite.embedded.qemu import INSTALL_HINT, REPLY_POLL_S, HilError, HilTargetDied, HilTimeout, QemuTarget
-from towkite.embedded.session import HilSession, HilSettings
+from towkite.embedded.session import HilSession, HilSettings, replay
 from towkite.embedded.targets import meets_targets
 from towkite.embedded.timing import (
     SLACK_PERIOD_MS,
@@ -183,18 +183,11 @@ def test_dead_qemu_is_detected_and_reaped(elfs):
     assert s.target.proc is None and proc.poll() is not None
 
 
-#: One SysTick tick of the network's count as ``solve_s`` [s] (1.6 ticks per instruction at shift 6, 1.25 cycles
-#: per instruction at 89 MHz). On the UART link the counter's phase at a step depends on how long the core slept
-#: waiting for bytes, so the same step's count moves by a few ticks from one session to the next (up to 2.4 ticks
-#: seen); the semihosting link never sleeps, and its counts repeat exactly.
-ONE_TICK_S = 1.25 / (1.6 * paper.CLOCK_HZ)
-
-
 @pytest.mark.parametrize("nn", ["float", "q15"])
 def test_semihosting_link_flies_the_uart_links_closed_loop(elfs, semihost_elfs, nn):
     """The HIL campaigns' link: a closed loop over semihosting pipes gives the UART link's table (every input and
-    estimate to the bit, the network's time within the UART link's jitter of a few SysTick ticks), and the same table,
-    time included, again."""
+    estimate to the bit, and the network's time: both count the same code from the same restart of SysTick), and the
+    same table again."""
     draw, x0_hat = draw_and_estimate(2)
     timing = LoopTiming(PAPER_EKF["t_e"], 45, 3)
 
@@ -204,8 +197,7 @@ def test_semihosting_link_flies_the_uart_links_closed_loop(elfs, semihost_elfs, 
             return simulate_run(KiteModel(), draw, s.feedback(x0_hat), timing, 0.01, 10, META)
 
     uart, semihost = fly(elfs[nn], "uart"), fly(semihost_elfs[nn], "semihost")
-    pd.testing.assert_frame_equal(uart.drop(columns="solve_s"), semihost.drop(columns="solve_s"), check_exact=True)
-    assert np.abs(uart["solve_s"] - semihost["solve_s"]).max() <= 5 * ONE_TICK_S
+    pd.testing.assert_frame_equal(uart, semihost, check_exact=True)
     assert (semihost.loc[semihost["ctrl"], "solve_s"] > 0).all()
     pd.testing.assert_frame_equal(semihost, fly(semihost_elfs[nn], "semihost"), check_exact=True)
 
@@ -251,6 +243,41 @@ def test_a_twin_that_answers_differently_fails_the_build(tmp_path, elfs):
         semihost_images(source_dir=FIRMWARE_SRC, gen_dir=gen,
                         images={"float": (elfs["float"], tmp_path / "build" / "other_semihost.elf")},
                         stack_reserve=4096, settings=SETTINGS, check_steps=3, ekf={"E0_init": 5.0, "v0_init": 10.0})
+
+
+def test_the_tick_counts_do_not_depend_on_the_hosts_pace_nor_on_the_link(elfs, semihost_elfs):
+    """The firmware restarts SysTick at every byte it receives, so a frame's counts start from its last byte, not
+    from however long the core slept waiting for it (under QEMU the host's time): the same measurements replayed
+    with the host pausing 0-2 ms at random before each step give every step's EKF, network and frame counts to the
+    tick, and the semihosting twin the same EKF and network counts."""
+    import random
+
+    rng = np.random.default_rng(5)
+    y = np.stack([0.55 + 0.05 * rng.standard_normal(40), 0.1 + 0.05 * rng.standard_normal(40)], axis=1)
+    ctrl = np.arange(40) % 3 == 0
+    x0 = [0.55, 0.1, 0.3, 5.0, 10.0]
+    pause = random.Random(7)
+
+    def counts(elf, link, paced):
+        with SETTINGS.session(elf, link=link) as s:
+            if paced:
+                step = s.target.step
+
+                def slow_step(*args, **kwargs):
+                    time.sleep(pause.random() * 0.002)
+                    return step(*args, **kwargs)
+
+                s.target.step = slow_step
+            return replay(s, x0, y, ctrl)
+
+    for nn, elf in elfs.items():
+        steady, paced = counts(elf, "uart", False), counts(elf, "uart", True)
+        twin = counts(semihost_elfs[nn], "semihost", True)
+        for key in ("ticks_ekf", "ticks_nn", "ticks_frame"):
+            np.testing.assert_array_equal(paced[key], steady[key], err_msg=f"{nn} {key}")
+        for key in ("ticks_ekf", "ticks_nn"):
+            np.testing.assert_array_equal(twin[key], steady[key], err_msg=f"{nn} twin {key}")
+        assert (steady["ticks_ekf"] > 0).all() and (steady["ticks_nn"][ctrl] > 0).all()
 
 
 def test_link_benchmark_flies_both_links_and_finds_the_same_loop(tmp_path):

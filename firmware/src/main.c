@@ -190,6 +190,7 @@ int main(void)
 #endif
     for (;;) {
         const uint8_t c = uart_getc();
+        systick_restart(); /* a frame's times count from its last byte, not from the wait before it */
         const uint32_t t0 = systick_now();
         switch (proto_feed(&rx, c)) {
         case PROTO_NONE:

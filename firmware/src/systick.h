@@ -18,6 +18,19 @@ static inline uint32_t systick_now(void)
 }
 #endif
 
+/* Restart the count: the counter reloads from here, so what is timed after it does not depend on how long the
+   core waited before (an emulator's idle time is the host's). Nothing counts across a restart. */
+#ifdef HOST_BUILD
+static inline void systick_restart(void)
+{
+}
+#else
+static inline void systick_restart(void)
+{
+    *(volatile uint32_t *)0xE000E018u = 0u; /* SYST_CVR: any write clears it; it reloads on the next tick */
+}
+#endif
+
 /* Ticks from `start` to `end` (both from systick_now), valid below 2^24 ticks. */
 static inline uint32_t systick_elapsed(uint32_t start, uint32_t end)
 {

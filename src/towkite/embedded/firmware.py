@@ -51,10 +51,10 @@ SIZE_FIGURES = ("text", "data", "bss", "stack_reserve", "flash_bytes", "ram_stat
 STACK_RESERVE_MIN = 1024
 #: Start of the stack check's run: θ, φ, ψ [rad]; E0 and v0 come from the config's ``ekf`` initial values.
 STACK_CHECK_X0 = (0.6, 0.0, 0.0)
-#: How far [SysTick ticks] a semihosting image's EKF and network counts may lie from its UART twin's: the UART
-#: link's counts move by a few ticks between sessions (the counter's phase after the core's sleeps); different
-#: code differs by many instructions (1.6 ticks each).
-TWIN_TICKS_TOLERANCE = 4
+#: How far [SysTick ticks] a semihosting image's EKF and network counts may lie from its UART twin's: none. The
+#: firmware restarts SysTick at every byte it receives (``systick_restart``), so a count no longer carries the
+#: counter's phase after the core's sleep (under QEMU the host's time) and the same code counts the same ticks.
+TWIN_TICKS_TOLERANCE = 0
 
 _log = logging.getLogger(__name__)
 
@@ -362,7 +362,8 @@ def semihost_images(*, source_dir: Path | str, gen_dir: Path | str, images: Mapp
         if off > TWIN_TICKS_TOLERANCE:
             raise FirmwareBuildError(f"the semihosting image {built} counts up to {off} SysTick ticks more or fewer "
                                      f"for its EKF or network than its UART twin {uart_elf}; the same code must "
-                                     f"take the same instructions (within {TWIN_TICKS_TOLERANCE} ticks of phase)")
+                                     f"take the same instructions (tolerance {TWIN_TICKS_TOLERANCE} ticks): rebuild "
+                                     "both from the same sources")
         _log.info("%s: %s answers the %d check steps as %s (ticks within %d)", nn, built.name, check_steps,
                   Path(uart_elf).name, off)
 
