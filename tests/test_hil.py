@@ -246,8 +246,8 @@ def test_a_twin_that_answers_differently_fails_the_build(tmp_path, elfs):
 
 
 def test_the_tick_counts_do_not_depend_on_the_hosts_pace_nor_on_the_link(elfs, semihost_elfs):
-    """The firmware restarts SysTick at every byte it receives, so a frame's counts start from its last byte, not
-    from however long the core slept waiting for it (under QEMU the host's time): the same measurements replayed
+    """The firmware restarts SysTick once a frame is decoded, so a frame's counts start there, not from however long
+    the core slept waiting for its bytes (under QEMU the host's time): the same measurements replayed
     with the host pausing 0-2 ms at random before each step give every step's EKF, network and frame counts to the
     tick, and the semihosting twin the same EKF and network counts."""
     import random

@@ -124,7 +124,7 @@ static void handle_step(const uint8_t *payload, uint32_t t_frame0)
     put_u32(p + 33, out.ticks_ekf);
     put_u32(p + 37, out.ticks_nn);
     put_counters(p + 45);
-    /* Frame handling: this frame's decoding and encoding plus the previous reply's transmission. */
+    /* Frame handling: this frame's once its last byte is decoded, plus the previous reply's transmission. */
     const uint32_t busy = systick_elapsed(t_frame0, systick_now()) - out.ticks_ekf - out.ticks_nn;
     put_u32(p + 41, busy + last_send_ticks);
     have_last = 1;
@@ -190,13 +190,14 @@ int main(void)
 #endif
     for (;;) {
         const uint8_t c = uart_getc();
-        systick_restart(); /* a frame's times count from its last byte, not from the wait before it */
-        const uint32_t t0 = systick_now();
         switch (proto_feed(&rx, c)) {
         case PROTO_NONE:
             break;
         case PROTO_FRAME:
-            handle_frame(t0);
+            /* A frame's times count from here, once it is decoded, not from the core's wait for its bytes (under an
+               emulator, the host's time): one restart a frame, as each costs the emulator a timer update. */
+            systick_restart();
+            handle_frame(systick_now());
             break;
         case PROTO_BAD_CRC:
             err_crc++;

@@ -19,7 +19,8 @@ static inline uint32_t systick_now(void)
 #endif
 
 /* Restart the count: the counter reloads from here, so what is timed after it does not depend on how long the
-   core waited before (an emulator's idle time is the host's). Nothing counts across a restart. */
+   core waited before (an emulator's idle time is the host's). Nothing counts across a restart; main restarts it
+   once a frame, after the frame's last byte. */
 #ifdef HOST_BUILD
 static inline void systick_restart(void)
 {

@@ -52,7 +52,7 @@ STACK_RESERVE_MIN = 1024
 #: Start of the stack check's run: θ, φ, ψ [rad]; E0 and v0 come from the config's ``ekf`` initial values.
 STACK_CHECK_X0 = (0.6, 0.0, 0.0)
 #: How far [SysTick ticks] a semihosting image's EKF and network counts may lie from its UART twin's: none. The
-#: firmware restarts SysTick at every byte it receives (``systick_restart``), so a count no longer carries the
+#: firmware restarts SysTick once a frame is decoded (``systick_restart``), so a count no longer carries the
 #: counter's phase after the core's sleep (under QEMU the host's time) and the same code counts the same ticks.
 TWIN_TICKS_TOLERANCE = 0
 
