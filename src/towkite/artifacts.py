@@ -51,8 +51,9 @@ def write_parquet_atomic(frame: pd.DataFrame | Any, path: str | os.PathLike,
     ----------
     frame : pandas.DataFrame or pyarrow.Table
         The table (a frame's index is not written). A ``pyarrow.Table`` read by :func:`read_table_checked` keeps
-        its pandas metadata and gets a new seal; it is written one row group at a time (:func:`_write_row_groups`),
-        so a table of many chunks is never copied whole, and the file is the one its frame gives.
+        its pandas metadata and gets a new seal; it is written one row group at a time
+        (:func:`write_parquet_stream_atomic`), so a table of many chunks is never copied whole, and the file is the
+        one its frame gives.
     path : path
         Destination.
     metadata : dict, optional
@@ -65,51 +66,42 @@ def write_parquet_atomic(frame: pd.DataFrame | Any, path: str | os.PathLike,
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    if isinstance(frame, pa.Table) and frame.num_rows:
+        write_parquet_stream_atomic([frame], path, metadata)
+        return
+    table = frame if isinstance(frame, pa.Table) else pa.Table.from_pandas(frame, preserve_index=False)
+    table = table.replace_schema_metadata(_sealed_metadata(table.schema, metadata))
     path = Path(path)
     tmp = _temp_beside(path)
     try:
-        if isinstance(frame, pa.Table):
-            digest = PARQUET_DIGEST_KEY.encode()
-            table = frame.replace_schema_metadata({k: v for k, v in (frame.schema.metadata or {}).items()
-                                                   if k != digest})
-        else:
-            table = pa.Table.from_pandas(frame, preserve_index=False)
-        if metadata:
-            extra = {k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode() for k, v in metadata.items()}
-            table = table.replace_schema_metadata({**(table.schema.metadata or {}), **extra})
-        table = table.replace_schema_metadata(seal_schema(table.schema).metadata)
-        if isinstance(frame, pa.Table) and table.num_rows:
-            _write_row_groups(table, tmp)
-        else:
-            pq.write_table(table, tmp, **PARQUET_WRITE_OPTIONS)
+        pq.write_table(table, tmp, **PARQUET_WRITE_OPTIONS)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
 
-#: Rows per row group: pyarrow's default for ``write_table`` (1024²), which :func:`_write_row_groups` cuts at too.
+def _sealed_metadata(schema: Any, metadata: dict[str, Any] | None) -> dict[bytes, bytes]:
+    """``schema``'s key-value metadata without its old seal, ``metadata`` added as JSON, sealed anew."""
+    digest = PARQUET_DIGEST_KEY.encode()
+    kept = {k: v for k, v in (schema.metadata or {}).items() if k != digest}
+    kept.update({k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode()
+                 for k, v in (metadata or {}).items()})
+    return seal_schema(schema.with_metadata(kept)).metadata
+
+
+#: Rows per row group: pyarrow's default for ``write_table`` (1024²), which :func:`write_parquet_stream_atomic`
+#: cuts at too.
 ROW_GROUP_ROWS = 1024 * 1024
-
-
-def _write_row_groups(table: Any, path: Path) -> None:
-    """``pyarrow.parquet.write_table``'s file for ``table``, one row group's slice made contiguous at a time.
-
-    ``write_table`` cuts a table into row groups of :data:`ROW_GROUP_ROWS` rows and writes each column's pages from
-    its chunks; a chunk boundary moves the pages' boundaries. Each slice is combined into one chunk per column
-    before it is written, so the pages are those of a one-chunk table, and only one row group is copied at a time.
-    """
-    import pyarrow.parquet as pq
-
-    with pq.ParquetWriter(path, table.schema, **PARQUET_WRITE_OPTIONS) as writer:
-        for start in range(0, table.num_rows, ROW_GROUP_ROWS):
-            writer.write_table(table.slice(start, ROW_GROUP_ROWS).combine_chunks(), row_group_size=ROW_GROUP_ROWS)
 
 
 def write_parquet_stream_atomic(tables: Iterable[Any], path: str | os.PathLike,
                                 metadata: dict[str, Any] | None = None) -> int:
-    """Write the concatenation of ``tables`` to ``path`` as :func:`write_parquet_atomic` writes
-    ``pyarrow.concat_tables(tables)``: the same file, byte for byte, holding one input table and one row group at a
-    time, not the whole table.
+    """Write the concatenation of ``tables`` to ``path`` as :func:`write_parquet_atomic` writes its frame: the same
+    file, byte for byte, holding one input table and one row group at a time, not the whole table.
+
+    ``write_table`` cuts a table into row groups of :data:`ROW_GROUP_ROWS` rows and writes each column's pages from
+    its chunks; a chunk boundary moves the pages' boundaries. Each row group here is combined into one chunk per
+    column before it is written, so the pages are those of a one-chunk table.
 
     Parameters
     ----------
@@ -130,23 +122,17 @@ def write_parquet_stream_atomic(tables: Iterable[Any], path: str | os.PathLike,
     import pyarrow.parquet as pq
 
     parts = iter(tables)
-    first = next(parts, None)
-    if first is None:
-        raise ValueError(f"no tables to write to {path}")
-    rest = [first]
-    for table in parts:  # an empty table is written as write_table writes it: buffer until a row exists
-        rest.append(table)
-        if first.num_rows or table.num_rows:
+    head: list[Any] = []
+    for table in parts:  # up to the first part with rows: a table without any is written as write_table writes it
+        head.append(table)
+        if table.num_rows:
             break
-    if not sum(t.num_rows for t in rest):
-        write_parquet_atomic(pa.concat_tables([*rest, *parts]), path, metadata)
+    else:
+        if not head:
+            raise ValueError(f"no tables to write to {path}")
+        write_parquet_atomic(pa.concat_tables(head), path, metadata)
         return 0
-    digest = PARQUET_DIGEST_KEY.encode()
-    schema_metadata = {k: v for k, v in (first.schema.metadata or {}).items() if k != digest}
-    if metadata:
-        schema_metadata.update({k.encode(): json.dumps(v, sort_keys=True, allow_nan=False).encode()
-                                for k, v in metadata.items()})
-    schema = seal_schema(first.schema.with_metadata(schema_metadata))
+    schema = head[0].schema.with_metadata(_sealed_metadata(head[0].schema, metadata))
     path = Path(path)
     tmp = _temp_beside(path)
     rows = 0
@@ -154,10 +140,10 @@ def write_parquet_stream_atomic(tables: Iterable[Any], path: str | os.PathLike,
         with pq.ParquetWriter(tmp, schema, **PARQUET_WRITE_OPTIONS) as writer:
             pending: list[Any] = []
             count = 0
-            for table in itertools.chain(rest, parts):
+            for table in itertools.chain(head, parts):
                 pending.append(table.replace_schema_metadata(schema.metadata))
                 count += table.num_rows
-                while count >= ROW_GROUP_ROWS:  # write_table's row groups: ROW_GROUP_ROWS rows, one chunk a column
+                while count >= ROW_GROUP_ROWS:
                     block = pa.concat_tables(pending)
                     writer.write_table(block.slice(0, ROW_GROUP_ROWS).combine_chunks(), row_group_size=ROW_GROUP_ROWS)
                     pending, count = [block.slice(ROW_GROUP_ROWS)], count - ROW_GROUP_ROWS
