@@ -58,6 +58,10 @@ CERTIFICATE_CAMPAIGNS = tuple(dict.fromkeys(e["campaign"] for e in VERIFICATION.
 PROVEN_BY = proving_campaigns(CAMPAIGNS, CERTIFICATE_CAMPAIGNS)
 #: The native campaigns with an equality proof of their own (rule equality_proof).
 PROVED_CAMPAIGNS = tuple(dict.fromkeys(PROVEN_BY.values()))
+#: The native campaigns the guarantee evaluates (validations and certificates) -> the proof each stands on.
+EVALUATED_PROOFS = {
+    c: PROVEN_BY[c] for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS
+}
 PAIRING_CAMPAIGNS = tuple(
     dict.fromkeys(e["reference"] for e in VERIFICATION.certificates.values() if e.get("reference"))
 )

@@ -59,13 +59,8 @@ rule equality_proof:
 rule guarantee:
     input:
         campaigns=[campaign_table(c) for c in VERIFICATION.guarantee_campaigns],
-        # the native validations and certificates stand on equality proofs (PROVEN_BY), which it checks
-        equality=[
-            equality_proof_file(p)
-            for p in dict.fromkeys(
-                PROVEN_BY[c] for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS
-            )
-        ],
+        # the native validations and certificates stand on equality proofs (EVALUATED_PROOFS), which it checks
+        equality=[equality_proof_file(p) for p in dict.fromkeys(EVALUATED_PROOFS.values())],
         certificates=[campaign_table(c) for c in CERTIFICATE_CAMPAIGNS],
         # the robust NMPC on a certificate's first draws, which its thrust claim compares with
         pairings=[campaign_table(c) for c in PAIRING_CAMPAIGNS],
@@ -102,7 +97,7 @@ rule guarantee:
         validation=list(VALIDATION_CAMPAIGNS),
         certificate_campaigns=list(CERTIFICATE_CAMPAIGNS),
         pairings=list(PAIRING_CAMPAIGNS),
-        proven_by={c: PROVEN_BY[c] for c in NATIVE_CAMPAIGNS if c in VALIDATION_CAMPAIGNS or c in CERTIFICATE_CAMPAIGNS},
+        proven_by=EVALUATED_PROOFS,
         networks={c: network_of(c) for c in CERTIFICATE_CAMPAIGNS},
         weights={c: weights_of(c) for c in CERTIFICATE_CAMPAIGNS},
         # the section hashes each table must record (towkite.sim.dependencies)

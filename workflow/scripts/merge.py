@@ -1,8 +1,8 @@
 """Rule merge: shards -> one campaign table, ordered by run and time, within the failure budget.
 
 The shards are contiguous blocks of runs, so their tables follow one another: the budgets and the order check read
-only the columns they count, and the table is written a shard at a time (the file the joined table gives), so a
-certificate's 20,000 runs take the memory of one shard.
+only the columns they count, and the table is written a shard at a time (the file the joined table gives), never
+copied whole; the memory grows with the shard size (docs/measurements.md).
 """
 
 import numpy as np
